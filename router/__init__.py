@@ -1,0 +1,1 @@
+"""The Zenoh router process and its configuration."""

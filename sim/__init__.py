@@ -1,0 +1,1 @@
+"""Whole runs: scenario files, the in-process engine, launching, metrics, recording, the CLI."""
