@@ -1,0 +1,93 @@
+"""What one agent is, fully resolved: the frozen specification an agent runs from.
+
+The scenario file is parsed once, in ``sim/``; it resolves each agent's own
+``AgentSpec`` (kind, plant, gains, reference, neighbours, options with the
+boundary-layer width already chosen) and hands it to the engine or to an agent
+process, neither of which needs a parser of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agents.controllers import Switch
+from agents.dynamics import PointMass, TwoLinkArm
+from agents.references import Reference
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Controller gains of one agent (the paper's beta_i, alpha; eta_i, kappa, gamma, mu)."""
+
+    beta: float = 25.0
+    alpha: float = 15.0
+    eta: float = 3.0
+    kappa: float = 2.0
+    gamma: float = 1.0
+    mu: float = 2.0
+
+
+@dataclass(frozen=True)
+class Options:
+    """Numerical options, resolved: ``eps`` is a number even when the scenario said ``"auto"``.
+
+    Parameters
+    ----------
+    sign : {"sgn", "sat"}
+    eps : float
+        Boundary-layer width (unused by ``sgn``).
+    coupling : {"node", "edge"}
+        Algorithm 2's filter coupling.
+    eps_auto : bool
+        Whether ``eps`` was picked by :func:`agents.controllers.auto_eps`.
+    """
+
+    sign: str = "sgn"
+    eps: float = 0.0
+    coupling: str = "node"
+    eps_auto: bool = False
+
+    @property
+    def switch(self) -> Switch:
+        """The sign function in force."""
+        return Switch(self.sign, self.eps)
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One agent, as its process or the engine needs it.
+
+    Parameters
+    ----------
+    id : int
+        The agent's id in the scenario (not necessarily 1..N).
+    kind : {"single", "double", "euler-lagrange"}
+    x0, v0 : tuple of float, length p
+    plant : PointMass or TwoLinkArm or None
+        True plant of an Euler-Lagrange agent, None otherwise.
+    theta_hat0 : tuple of float
+        Initial parameter estimate (empty unless Euler-Lagrange).
+    reference : Reference
+    gains : Gains
+    neighbours : tuple of int
+        Neighbour ids, ascending; the order in which relative terms are summed.
+    algorithm : {1, 2}
+    options : Options
+    """
+
+    id: int
+    kind: str
+    x0: tuple[float, ...]
+    v0: tuple[float, ...]
+    plant: PointMass | TwoLinkArm | None
+    theta_hat0: tuple[float, ...]
+    reference: Reference
+    gains: Gains
+    neighbours: tuple[int, ...]
+    algorithm: int
+    options: Options
+
+    @property
+    def dim(self) -> int:
+        """Dimension p of the agent's position."""
+        return len(self.x0)
