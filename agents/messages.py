@@ -1,0 +1,161 @@
+"""The wire format: one frozen dataclass per message, msgpack encoded, versioned.
+
+Every message carries the schema version, its type tag, the sender's id, the
+sender's step and its simulation time. Arrays travel as flat lists of floats
+with their shape implied by the type (positions have the scenario's dimension
+p). :func:`decode` never raises on bad input: it returns a :class:`Rejected`
+naming why (malformed, wrong version, non-finite), so a receiver drops and
+counts it and carries on.
+
+Keys (see :func:`key`): ``hetdat/<run>/agent/<i>/pos``, ``.../filter``,
+``.../telemetry``, ``.../status``; liveliness tokens ``hetdat/<run>/alive/<i>``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import MISSING, dataclass, fields
+from typing import Any, ClassVar
+
+import msgpack
+
+SCHEMA_VERSION = 1
+KEY_ROOT = "hetdat"
+
+
+@dataclass(frozen=True)
+class Position:
+    """What a neighbour's sensor sees of agent ``sender``: its position (Algorithm 1)."""
+
+    TYPE: ClassVar[str] = "pos"
+    sender: int
+    step: int
+    t: float
+    x: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """Agent ``sender``'s filter state p, q and its state-based gain beta (Algorithm 2)."""
+
+    TYPE: ClassVar[str] = "filter"
+    sender: int
+    step: int
+    t: float
+    p: tuple[float, ...]
+    q: tuple[float, ...]
+    beta: float
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What the recorder shows of one agent, sent every few steps."""
+
+    TYPE: ClassVar[str] = "telemetry"
+    sender: int
+    step: int
+    t: float
+    kind: str
+    x: tuple[float, ...]
+    v: tuple[float, ...]
+    r: tuple[float, ...]
+    theta_hat: tuple[float, ...]
+    tracking_error: float
+    sent: int
+    received: int
+    dropped: int
+
+
+@dataclass(frozen=True)
+class Status:
+    """Lifecycle events of an agent: ``ready``, ``done``, ``error`` (with a reason)."""
+
+    TYPE: ClassVar[str] = "status"
+    sender: int
+    step: int
+    t: float
+    state: str
+    detail: str = ""
+
+
+Message = Position | FilterState | Telemetry | Status
+_TYPES: dict[str, type] = {cls.TYPE: cls for cls in (Position, FilterState, Telemetry, Status)}
+_FLOAT_FIELDS = {"t", "beta", "tracking_error"}
+_VECTOR_FIELDS = {"x", "v", "r", "p", "q", "theta_hat"}
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A payload that was dropped, and why: ``malformed``, ``version`` or ``non-finite``."""
+
+    reason: str
+    detail: str = ""
+
+
+def key(run: str, agent: int | str, channel: str) -> str:
+    """Key expression ``hetdat/<run>/agent/<agent>/<channel>``."""
+    return f"{KEY_ROOT}/{run}/agent/{agent}/{channel}"
+
+
+def alive_key(run: str, agent: int | str) -> str:
+    """Liveliness token key ``hetdat/<run>/alive/<agent>``."""
+    return f"{KEY_ROOT}/{run}/alive/{agent}"
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message: a msgpack map with ``v`` (version) and ``type`` first."""
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE}
+    for f in fields(msg):
+        val = getattr(msg, f.name)
+        body[f.name] = list(val) if isinstance(val, tuple) else val
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
+    """Parse a payload; a :class:`Rejected` instead of an exception for anything bad."""
+    try:
+        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure means malformed
+        return Rejected("malformed", f"not msgpack: {type(exc).__name__}")
+    if not isinstance(body, dict):
+        return Rejected("malformed", "not a map")
+    if body.get("v") != SCHEMA_VERSION:
+        return Rejected("version", f"schema version {body.get('v')!r}, expected {SCHEMA_VERSION}")
+    cls = _TYPES.get(body.get("type"))  # type: ignore[arg-type]
+    if cls is None:
+        return Rejected("malformed", f"unknown type {body.get('type')!r}")
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in body:
+            if f.default is not MISSING:
+                continue
+            return Rejected("malformed", f"{cls.TYPE}: missing {f.name!r}")
+        val = body[f.name]
+        try:
+            kwargs[f.name] = _coerce(f.name, val)
+        except (TypeError, ValueError) as exc:
+            return Rejected("malformed", f"{cls.TYPE}.{f.name}: {exc}")
+    for name, val in kwargs.items():
+        if name in _FLOAT_FIELDS and not math.isfinite(val):
+            return Rejected("non-finite", f"{cls.TYPE}.{name} = {val!r}")
+        if name in _VECTOR_FIELDS and not all(math.isfinite(c) for c in val):
+            return Rejected("non-finite", f"{cls.TYPE}.{name} has a non-finite component")
+    return cls(**kwargs)
+
+
+def _coerce(name: str, val: Any) -> Any:
+    if name in _VECTOR_FIELDS:
+        if not isinstance(val, list) or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in val):
+            raise TypeError("expected a list of numbers")
+        return tuple(float(c) for c in val)
+    if name in _FLOAT_FIELDS:
+        if isinstance(val, bool) or not isinstance(val, int | float):
+            raise TypeError("expected a number")
+        return float(val)
+    if name in ("sender", "step", "sent", "received", "dropped"):
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise TypeError("expected an integer")
+        return val
+    if not isinstance(val, str):
+        raise TypeError("expected a string")
+    return val
