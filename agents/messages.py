@@ -103,8 +103,9 @@ def alive_key(run: str, agent: int | str) -> str:
 
 
 def encode(msg: Message) -> bytes:
-    """Serialise a message: a msgpack map with ``v`` (version) and ``type`` first."""
-    body: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE}
+    """Serialise a message: a msgpack map with ``schema`` (the version) and ``type`` first."""
+    # "schema", not "v": Telemetry has a field v (velocity) that would overwrite it.
+    body: dict[str, Any] = {"schema": SCHEMA_VERSION, "type": msg.TYPE}
     for f in fields(msg):
         val = getattr(msg, f.name)
         body[f.name] = list(val) if isinstance(val, tuple) else val
@@ -119,8 +120,8 @@ def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
         return Rejected("malformed", f"not msgpack: {type(exc).__name__}")
     if not isinstance(body, dict):
         return Rejected("malformed", "not a map")
-    if body.get("v") != SCHEMA_VERSION:
-        return Rejected("version", f"schema version {body.get('v')!r}, expected {SCHEMA_VERSION}")
+    if body.get("schema") != SCHEMA_VERSION:
+        return Rejected("version", f"schema version {body.get('schema')!r}, expected {SCHEMA_VERSION}")
     cls = _TYPES.get(body.get("type"))  # type: ignore[arg-type]
     if cls is None:
         return Rejected("malformed", f"unknown type {body.get('type')!r}")
