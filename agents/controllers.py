@@ -342,15 +342,20 @@ def theorem2_violations(eta_min: float, kappa: float, gamma: float, alpha: float
     return out
 
 
+AUTO_EPS_STEP_RATIO = 1.6
+
+
 def auto_eps(dt: float, stiffest_gain: float) -> float:
-    """Smallest boundary-layer width for which the explicit Euler step does not overshoot.
+    """Smallest boundary-layer width that keeps the explicit Euler step stable, with a margin.
 
     Inside the layer ``z' = -(k / eps) z`` for the stiffest sign site, whose
     gain ``k`` includes the coupling graph's largest Laplacian eigenvalue. Forward
-    Euler multiplies that mode by ``1 - dt k / eps``: it is stable for
-    ``dt k / eps < 2`` and free of overshoot for ``dt k / eps <= 1``. We take the
-    latter, ``eps = dt k``, which leaves a factor-2 margin for the time variation
-    of state-based gains and the coupling between sites.
+    Euler multiplies that mode by ``1 - dt k / eps``, which is stable only for
+    ``dt k / eps < 2``. We take ``dt k / eps = AUTO_EPS_STEP_RATIO = 1.6``: a 25 %
+    margin for the time variation of state-based gains and the coupling between
+    sites. (On the paper's example at dt = 1e-3 the step diverges below
+    eps = 0.17-0.23 and this picks 0.29.) A narrower layer tracks more closely,
+    so the smallest stable width is the one to want.
 
     Parameters
     ----------
@@ -359,4 +364,4 @@ def auto_eps(dt: float, stiffest_gain: float) -> float:
     stiffest_gain : float
         ``k`` of the stiffest site, > 0.
     """
-    return float(dt * stiffest_gain)
+    return float(dt * stiffest_gain / AUTO_EPS_STEP_RATIO)
