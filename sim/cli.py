@@ -1,0 +1,143 @@
+"""The ``hetdat`` command line: ``sim | run | router | agent | record | view | bench | demo``.
+
+Every command line of the project lives here; the work is done by the module
+each subcommand names, imported only when that subcommand runs (so ``hetdat
+sim`` never imports Zenoh or rerun). Bad input is one line on stderr and exit
+code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+EXIT_BAD_INPUT = 2
+
+_EPILOG = """\
+examples:
+  hetdat sim examples/paper.toml                      # the paper's example, in process
+  hetdat sim examples/paper.toml --set algorithm.id=2 --set algorithm.mode=robust
+  hetdat run examples/paper-filter.toml --out out/run # one OS process per agent, over Zenoh
+  hetdat bench engine --json
+Any scenario value can be overridden with --set KEY=VALUE (a TOML value; bare words are strings),
+e.g. --set run.dt=2e-4, --set graph.kind=ring, --set agents.5.beta=30.
+"""
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario file (TOML), e.g. examples/paper.toml")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one scenario value, e.g. --set run.dt=2e-4 (repeatable)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="hetdat",
+        description="Heterogeneous distributed average tracking (Rahili and Ren): simulate it in process, "
+        "run it as one OS process per agent over Eclipse Zenoh, record and compare.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("sim", help="simulate a scenario in process (the vectorised engine)")
+    _scenario_args(p)
+    p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>)")
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+    p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
+    p.set_defaults(func=_lazy("sim.report", "sim_command"))
+
+    p = sub.add_parser("run", help="run a scenario as one OS process per agent over Zenoh")
+    _scenario_args(p)
+    p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>-run)")
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+    p.add_argument("--topology", choices=("router", "peer"), default="router", help="through a router or peer to peer")
+    p.add_argument("--run-id", default=None, help="key prefix hetdat/<run-id>/... (default: a fresh id)")
+    p.add_argument("--router-listen", default="tcp/127.0.0.1:0", help="router endpoint (port 0 picks a free port)")
+    p.add_argument("--no-record", action="store_true", help="do not start the rerun recorder")
+    p.set_defaults(func=_lazy("sim.launch", "run_command"))
+
+    p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)",
+    )
+    p.add_argument("--config", default=None, help="Zenoh JSON5 configuration file to start from")
+    p.set_defaults(func=_lazy("router.server", "router_command"))
+
+    p = sub.add_parser("agent", help="run one agent of a scenario as this process")
+    _scenario_args(p)
+    p.add_argument("--id", type=int, required=True, help="the agent's id in the scenario")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="router or peer endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on (peer-to-peer runs)"
+    )
+    p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
+    p.add_argument("--run", dest="run_id", default="default", help="run id: keys are hetdat/<run>/...")
+    p.add_argument("--out", default=None, help="folder for this agent's own trajectory file")
+    p.set_defaults(func=_lazy("sim.launch", "agent_command"))
+
+    p = sub.add_parser("record", help="write recording.rrd for a finished run folder (sim or run)")
+    p.add_argument("dir", help="run folder holding trajectory.npz or the agents' files")
+    p.set_defaults(func=_lazy("sim.record", "record_command"))
+
+    p = sub.add_parser("view", help="open a run folder's recording.rrd in the rerun viewer")
+    p.add_argument("dir", help="run folder holding recording.rrd")
+    p.set_defaults(func=_lazy("sim.record", "view_command"))
+
+    p = sub.add_parser("bench", help="benchmarks: medians of several runs, as JSON or a table")
+    p.add_argument("what", choices=("engine", "net"), help="engine: in-process simulator; net: Zenoh runtime")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median reported)")
+    p.add_argument("--quick", action="store_true", help="shorter workloads, for a smoke test")
+    p.set_defaults(func=_lazy("sim.bench", "bench_command"))
+
+    p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.set_defaults(func=_lazy("sim.report", "demo_command"))
+    return parser
+
+
+def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:
+    def call(args: argparse.Namespace) -> int:
+        import importlib
+
+        return importlib.import_module(module).__getattribute__(name)(args)
+
+    return call
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``hetdat`` console script; returns the exit code."""
+    from sim.scenario import ScenarioError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"hetdat {args.command}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"hetdat {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,512 @@
+"""The in-process, vectorised simulator: forward Euler of the whole closed loop.
+
+One call integrates a batch of B variants of a scenario that share the agents'
+ids, kinds, plant models, graph, algorithm, options, dt and T (gains,
+references, plant parameters and initial states may differ). State arrays are
+``(B, N, p)``; agents are permuted internally so each (kind, model) group is a
+contiguous slice, and the laws of :mod:`agents.controllers` are called once per
+group per step, on views. Neighbour sums run over a directed edge list with
+``np.add.reduceat``, so a sparse graph of 10,000 agents costs O(E) per step,
+and every sum runs in the same order (ascending neighbour id) as an agent
+process computes it.
+
+Conventions (those of the independent reference in ``tests/data``): every state
+(x, v, theta_hat, p, q) is updated at once from the previous step's values; the
+sample at t is taken before the step from t; t_k = k dt; filter p(0) = x(0),
+q(0) = 0. A single integrator's recorded velocity is the input it last applied.
+
+Divergence (a non-finite state, or one above ``DIVERGED_ABS``) is checked at
+every sample; a diverged variant is frozen at NaN and reported, and the run
+stops early once every variant has diverged.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents import controllers as law
+from agents.dynamics import PointMass, TwoLinkArm
+from agents.references import ReferenceBank, bank_of, evaluate_bank
+from sim.scenario import Scenario
+
+DIVERGED_ABS = 1e8
+_CHUNK_ELEMENTS = 1 << 20
+_KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
+
+
+@dataclass
+class Result:
+    """Samples of one run (or, from :func:`simulate_batch`, of every variant).
+
+    Arrays carry a leading batch axis ``B`` only in batch results.
+
+    Attributes
+    ----------
+    t : ndarray, shape (S,)
+    x, v : ndarray, shape ([B,] S, N, p)
+        Positions and velocities, agents in scenario order.
+    theta_hat : ndarray, shape ([B,] S, N, n_theta_max)
+        NaN for agents that are not Euler-Lagrange and for padding.
+    p, q : ndarray or None, shape ([B,] S, N, p)
+        Algorithm 2's filter states; None for Algorithm 1.
+    r : ndarray, shape ([B,] S, N, p)
+        Each agent's reference.
+    r_avg : ndarray, shape ([B,] S, p)
+    diverged : bool or ndarray, shape (B,)
+    diverged_at : float or None, or ndarray, shape (B,)
+        Time of the first sample found diverged (NaN in a batch when none).
+    complete : bool
+        False when the run was interrupted (Ctrl-C) before T.
+    steps_done : int
+    wall_time_s : float
+    """
+
+    t: NDArray
+    x: NDArray
+    v: NDArray
+    theta_hat: NDArray
+    p: NDArray | None
+    q: NDArray | None
+    r: NDArray
+    r_avg: NDArray
+    diverged: NDArray | bool
+    diverged_at: NDArray | float | None
+    complete: bool = True
+    steps_done: int = 0
+    wall_time_s: float = 0.0
+    ids: tuple[int, ...] = field(default_factory=tuple)
+    kinds: tuple[str, ...] = field(default_factory=tuple)
+
+    def variant(self, b: int) -> Result:
+        """Variant ``b`` of a batch result, as a single-run result."""
+
+        def pick(a: NDArray | None) -> NDArray | None:
+            return None if a is None else a[b]
+
+        da = float(self.diverged_at[b])  # type: ignore[index]
+        return Result(
+            self.t,
+            self.x[b],
+            self.v[b],
+            self.theta_hat[b],
+            pick(self.p),
+            pick(self.q),
+            self.r[b],
+            self.r_avg[b],
+            bool(self.diverged[b]),  # type: ignore[index]
+            None if np.isnan(da) else da,
+            self.complete,
+            self.steps_done,
+            self.wall_time_s,
+            self.ids,
+            self.kinds,
+        )
+
+
+@dataclass(frozen=True)
+class _Group:
+    kind: str
+    sl: slice
+    plant: PointMass | TwoLinkArm | None
+    n_theta: int
+
+
+def simulate(scn: Scenario, progress: Callable[[float], None] | None = None) -> Result:
+    """Run one scenario in process.
+
+    Parameters
+    ----------
+    scn : Scenario
+    progress : callable, optional
+        Called with the fraction done, a few times a second at most.
+    """
+    return simulate_batch([scn], progress).variant(0)
+
+
+def simulate_batch(scns: Sequence[Scenario], progress: Callable[[float], None] | None = None) -> Result:
+    """Run B compatible variants of a scenario at once; see the module docstring.
+
+    Internally the state is laid out ``(N, B, p)``: a (kind, model) group is then
+    one contiguous block, and gathering neighbours or summing per agent moves
+    whole contiguous ``(B, p)`` rows, which is what makes large batches and
+    large graphs fast; the laws see ``(..., p)`` as everywhere else.
+
+    Raises
+    ------
+    ValueError
+        If the variants differ in anything but gains, references, plant
+        parameters and initial states.
+    """
+    start = time.perf_counter()
+    base = scns[0]
+    _check_compatible(scns)
+    B, N, P = len(scns), len(base.agents), base.dim
+    run = base.run
+    dt, n_steps, every = run.dt, run.n_steps, run.sample_every
+    alg = base.algorithm
+    sw = base.options.switch
+    edge_wise = base.options.coupling == "edge"
+
+    # Permute agents so each (kind, model) group is contiguous; `perm[k]` is the
+    # scenario index of internal agent k, `inv[i]` the internal index of agent i.
+    def group_key(i: int) -> tuple[int, str, int]:
+        a = base.agents[i]
+        return _KIND_ORDER[a.kind], type(a.plant).__name__ if a.plant is not None else "", i
+
+    perm = np.array(sorted(range(N), key=group_key))
+    inv = np.empty(N, dtype=int)
+    inv[perm] = np.arange(N)
+    cols = [[s.agents[i] for s in scns] for i in perm]  # cols[k][b]: internal agent k of variant b
+    groups = _groups(cols)
+
+    # Directed edges sorted by (source, neighbour id): the order of every neighbour sum.
+    id_to_int = {base.agents[i].id: int(inv[i]) for i in range(N)}
+    src_l: list[int] = []
+    dst_l: list[int] = []
+    for k in range(N):
+        for j in cols[k][0].neighbours:
+            src_l.append(k)
+            dst_l.append(id_to_int[j])
+    src, dst = np.array(src_l, dtype=np.intp), np.array(dst_l, dtype=np.intp)
+    nsum = NeighbourSum(src, N)
+    edge_diff = EdgeDiff(src, dst)
+
+    def per_agent(attr: str, width: int = P) -> NDArray:
+        # Gains are spread over the p components up front: a multiply against a
+        # trailing axis of length 1 broadcasts two elements at a time and costs
+        # several times a same-shape multiply on large arrays.
+        g = np.array([[getattr(a.gains, attr) for a in col] for col in cols], dtype=float)[..., None]
+        return _spread(g, width)
+
+    beta, eta = per_agent("beta"), per_agent("eta")
+    alpha, kappa, mu = (per_agent(k) for k in ("alpha", "kappa", "mu"))
+    eta1, gamma1 = per_agent("eta", 1), per_agent("gamma", 1)
+
+    x = np.array([[a.x0 for a in col] for col in cols], dtype=float)
+    v = np.array([[a.v0 for a in col] for col in cols], dtype=float)
+    th = {
+        g.sl.start: np.array([[a.theta_hat0 for a in col] for col in cols[g.sl]], dtype=float)
+        for g in groups
+        if g.kind == "euler-lagrange"
+    }
+    pf = x.copy() if alg == 2 else None
+    qf = np.zeros_like(x) if alg == 2 else None
+    # Variants sharing their references share one bank, broadcast over B.
+    shared_refs = all(len({a.reference for a in col}) == 1 for col in cols)
+    bank = bank_of([[col[0].reference] if shared_refs else [a.reference for a in col] for col in cols])
+
+    n_samples = n_steps // every + 1 + (1 if n_steps % every else 0)
+    n_theta_max = max((g.n_theta for g in groups), default=0) or 1
+    rec_t = np.full(n_samples, np.nan)
+    rec_x = np.full((n_samples, N, B, P), np.nan)  # internal layout; reordered once at the end
+    rec_v = np.full_like(rec_x, np.nan)
+    rec_th = np.full((n_samples, N, B, n_theta_max), np.nan)
+    rec_p = np.full_like(rec_x, np.nan) if alg == 2 else None
+    rec_q = np.full_like(rec_x, np.nan) if alg == 2 else None
+    diverged = np.zeros(B, dtype=bool)
+    diverged_at = np.full(B, np.nan)
+    s_idx = 0
+    states = [x, v, *th.values()] + ([pf, qf] if alg == 2 else [])
+
+    def record(k: int) -> None:
+        nonlocal s_idx
+        t = k * dt
+        bad = np.zeros(B, dtype=bool)
+        for arr in states:
+            flat = np.moveaxis(arr, 1, 0).reshape(B, -1)
+            bad |= ~np.isfinite(flat).all(1) | (np.abs(flat) > DIVERGED_ABS).any(1)
+        new = bad & ~diverged
+        if new.any():
+            diverged_at[new] = t
+            diverged[new] = True
+            for arr in states:
+                arr[:, new] = np.nan
+        rec_t[s_idx] = t
+        rec_x[s_idx] = x
+        rec_v[s_idx] = v
+        for g in groups:
+            if g.kind == "euler-lagrange":
+                rec_th[s_idx, g.sl, :, : g.n_theta] = th[g.sl.start]
+        if alg == 2:
+            rec_p[s_idx] = pf  # type: ignore[index]
+            rec_q[s_idx] = qf  # type: ignore[index]
+        s_idx += 1
+
+    if alg == 1:
+        step1 = _build_alg1(x, v, th, beta, alpha, sw, groups, edge_diff, nsum, dt)
+    else:
+        step2 = _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_diff, nsum, edge_wise, dt)
+    BE = None
+    chunk = max(1, min(n_steps, _CHUNK_ELEMENTS // max(1, B * N * P)))
+    complete = True
+    k = 0
+    last_progress = time.perf_counter()
+    try:
+        with np.errstate(all="ignore"):  # divergence is detected explicitly at samples
+            while k < n_steps:
+                kk = min(chunk, n_steps - k)
+                tc = (k + np.arange(kk)) * dt
+                R, VR, AR = evaluate_bank(bank, tc)  # (kk, N, B or 1, P)
+                if shared_refs and B > 1:
+                    # Materialised once per chunk: the laws then multiply same-shape
+                    # arrays, several times faster than broadcasting over B every step.
+                    R, VR, AR = (np.repeat(a, B, axis=2) for a in (R, VR, AR))
+                if alg == 2:
+                    bt1 = law.filter_gain(R, VR, AR, eta1, gamma1)  # (kk, N, B, 1)
+                    if edge_wise:
+                        BE = _spread(law.edge_gain(bt1[:, src], bt1[:, dst]), P)  # (kk, M, B, P)
+                    BT = _spread(bt1, P)
+                for c in range(kk):
+                    if k % every == 0:
+                        record(k)
+                        if diverged.all():
+                            raise _AllDiverged
+                    if alg == 1:
+                        step1(R[c], VR[c], AR[c])
+                    else:
+                        step2(R[c], VR[c], AR[c], BT[c], BE[c] if BE is not None else None)
+                    k += 1
+                    if progress is not None and k % 1024 == 0 and time.perf_counter() - last_progress > 0.25:
+                        progress(k / n_steps)
+                        last_progress = time.perf_counter()
+            record(k)
+    except _AllDiverged:
+        pass
+    except KeyboardInterrupt:
+        complete = False
+        if s_idx < n_samples and not np.isclose(rec_t[max(0, s_idx - 1)], k * dt):
+            record(k)
+
+    # Samples never reached (early stop) stay NaN; their times are still laid out.
+    all_t = np.minimum(np.arange(n_samples) * every, n_steps) * dt
+    rec_t = np.where(np.isnan(rec_t), all_t, rec_t)
+    r_s, _, _ = evaluate_bank(bank, rec_t)  # (S, N, B, P)
+
+    def out(a: NDArray | None) -> NDArray | None:
+        """(S, N_internal, B, ...) -> (B, S, N_scenario, ...)."""
+        return None if a is None else np.ascontiguousarray(np.moveaxis(a[:, inv], 2, 0))
+
+    r_out = out(np.broadcast_to(r_s, r_s.shape[:2] + (B, P)))
+    return Result(
+        t=rec_t,
+        x=out(rec_x),
+        v=out(rec_v),
+        theta_hat=out(rec_th),
+        p=out(rec_p),
+        q=out(rec_q),
+        r=r_out,
+        r_avg=r_out.mean(axis=2),
+        diverged=diverged,
+        diverged_at=diverged_at,
+        complete=complete,
+        steps_done=k,
+        wall_time_s=time.perf_counter() - start,
+        ids=base.ids,
+        kinds=tuple(a.kind for a in base.agents),
+    )
+
+
+class _AllDiverged(Exception):
+    pass
+
+
+def _spread(a: NDArray, p: int) -> NDArray:
+    """``a`` of shape (..., 1) copied out to (..., p), contiguous (np.repeat is the fastest such copy)."""
+    return np.repeat(a, p, axis=-1)
+
+
+class NeighbourSum:
+    """Per-agent sums of per-edge terms, strictly sequential in neighbour order.
+
+    ``terms`` rows are directed edges sorted by source, then by neighbour id;
+    agent i's sum is ``((t_i1 + t_i2) + t_i3) + ...`` in that order, which is
+    exactly what an agent process computes from its neighbours' messages. (numpy's
+    ``add.reduceat`` and ``add.at`` reorder the additions, and are slower.)
+    Agents are visited by decreasing degree so that the k-th neighbour slot is a
+    prefix of them (an ELL layout): the work is O(E) with dmax vector operations.
+
+    Parameters
+    ----------
+    src : ndarray of int, shape (M,)
+        Source agent of each directed edge, sorted.
+    n : int
+        Number of agents.
+    """
+
+    def __init__(self, src: NDArray, n: int) -> None:
+        deg = np.bincount(src, minlength=n)
+        first = np.r_[0, np.cumsum(deg)[:-1]]
+        order = np.argsort(-deg, kind="stable")
+        self.n = n
+        self.slots = [
+            (int((deg > k).sum()), first[order[: int((deg > k).sum())]] + k) for k in range(int(deg.max(initial=0)))
+        ]
+        self.rank = np.empty(n, dtype=np.intp)
+        self.rank[order] = np.arange(n)
+        self.sorted = bool((order == np.arange(n)).all())
+        self.full = bool(deg.min(initial=0) > 0)
+
+    def __call__(self, terms: NDArray) -> NDArray:
+        """Sum ``terms`` of shape (M, *rest) per agent, to shape (n, *rest)."""
+        rest = terms.shape[1:]
+        if not self.slots:
+            return np.zeros((self.n, *rest))
+        t2 = terms.reshape(terms.shape[0], -1)
+        acc = np.take(t2, self.slots[0][1], axis=0)
+        if len(acc) < self.n:  # agents without neighbours (a one-agent run) sum to zero
+            acc = np.concatenate([acc, np.zeros((self.n - len(acc), t2.shape[1]))])
+        for nk, rows in self.slots[1:]:
+            acc[:nk] += np.take(t2, rows, axis=0)
+        if not self.sorted:
+            acc = np.take(acc, self.rank, axis=0)
+        return acc.reshape(self.n, *rest)
+
+
+class EdgeDiff:
+    """``z_i - z_j`` for every directed edge (i, j), shape (M, *rest), from z of shape (N, *rest)."""
+
+    def __init__(self, src: NDArray, dst: NDArray) -> None:
+        self.src, self.dst = src, dst
+        self.n_edges = len(src)
+
+    def __call__(self, z: NDArray) -> NDArray:
+        """Gather both ends with ``np.take`` on a 2-D view (an order of magnitude faster than 3-D fancy indexing)."""
+        z2 = z.reshape(z.shape[0], -1)
+        d = np.take(z2, self.src, axis=0) - np.take(z2, self.dst, axis=0)
+        return d.reshape(self.n_edges, *z.shape[1:])
+
+
+def _build_alg1(x, v, th, beta, alpha, sw, groups, edge_diff, nsum, dt):  # noqa: ANN001, ANN202
+    """The in-place Euler step of Algorithm 1, over views sliced once (the arrays are updated in place)."""
+    laws = []
+    for g in groups:
+        sl = g.sl
+        xs, vs, bs = x[sl], v[sl], beta[sl]
+        if g.kind == "single":
+            laws.append((0, sl, xs, vs, bs, None, None, None))
+        elif g.kind == "double":
+            laws.append((1, sl, xs, vs, bs, None, None, None))
+        else:
+            laws.append((2, sl, xs, vs, bs, alpha[sl], th[sl.start], g.plant))
+    has_edges = edge_diff.n_edges > 0
+
+    def step(r: NDArray, vr: NDArray, ar: NDArray) -> None:
+        e = nsum(edge_diff(x)) if has_edges else np.zeros_like(x)
+        updates = []
+        for code, sl, xs, vs, bs, als, ths, plant in laws:
+            if code == 0:
+                # a single integrator's velocity is its input
+                vs[...] = law.alg1_single(xs, e[sl], r[sl], vr[sl], bs, sw)
+            elif code == 1:
+                updates.append((vs, law.alg1_double(xs, vs, e[sl], r[sl], vr[sl], ar[sl], bs, sw)))
+            else:
+                u, thd = law.alg1_euler_lagrange(xs, vs, e[sl], r[sl], vr[sl], ar[sl], ths, bs, als, sw, plant)
+                updates.append((vs, plant.acceleration(xs, vs, u)))
+                ths += dt * thd
+        np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
+        for vs, acc in updates:
+            vs += dt * acc
+
+    return step
+
+
+def _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_diff, nsum, edge_wise, dt):  # noqa: ANN001, ANN202
+    """The in-place Euler step of Algorithm 2 (filter and tracking laws), over views sliced once."""
+    laws = []
+    for g in groups:
+        sl = g.sl
+        views = (x[sl], v[sl], pf[sl], qf[sl])
+        if g.kind == "euler-lagrange":
+            laws.append((2, sl, *views, mu[sl], alpha[sl], th[sl.start], g.plant))
+        else:
+            laws.append((0 if g.kind == "single" else 1, sl, *views, eta[sl], None, None, None))
+
+    def step(r: NDArray, vr: NDArray, ar: NDArray, bt: NDArray, be: NDArray | None) -> None:
+        z = pf + qf
+        dz = edge_diff(z)
+        if edge_wise:
+            coupling = nsum(law.edge_coupling_terms(dz, be, sw))
+        else:
+            coupling = law.node_coupling(nsum(dz), bt, sw)
+        _, qd = law.filter_derivative(pf, qf, coupling, r, vr, ar, kappa)
+        updates = []
+        for code, sl, xs, vs, ps, qs, g1, g2, ths, plant in laws:
+            if code == 0:
+                vs[...] = law.alg2_single(xs, ps, qs, g1, sw)
+            elif code == 1:
+                updates.append((vs, law.alg2_double(xs, vs, ps, qs, qd[sl], g1, sw)))
+            else:
+                u, thd = law.alg2_euler_lagrange(xs, vs, ps, qs, qd[sl], ths, g1, g2, plant)
+                updates.append((vs, plant.acceleration(xs, vs, u)))
+                ths += dt * thd
+        np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
+        for vs, acc in updates:
+            vs += dt * acc
+        np.add(pf, dt * qf, out=pf)
+        np.add(qf, dt * qd, out=qf)
+
+    return step
+
+
+def _groups(cols: list[list]) -> list[_Group]:  # noqa: ANN001
+    """Contiguous (kind, model) groups with batched plant parameters, shape (n_g, B)."""
+    row0 = [col[0] for col in cols]
+    out: list[_Group] = []
+    k = 0
+    while k < len(row0):
+        kind, model = row0[k].kind, type(row0[k].plant)
+        j = k
+        while j < len(row0) and row0[j].kind == kind and type(row0[j].plant) is model:
+            j += 1
+        sl = slice(k, j)
+        plant = None
+        n_theta = 0
+        if kind == "euler-lagrange":
+            fields = [f for f in row0[k].plant.__dataclass_fields__ if f not in ("n_theta", "g0")]
+            params = {
+                f: np.array([[getattr(a.plant, f) for a in col] for col in cols[sl]], dtype=float) for f in fields
+            }
+            if model is TwoLinkArm:
+                g0s = {a.plant.g0 for col in cols[sl] for a in col}
+                if len(g0s) > 1:
+                    raise ValueError("two-link arms of one run must share g0")
+                plant = TwoLinkArm(**params, g0=g0s.pop())
+            else:
+                plant = PointMass(**params)
+            n_theta = plant.n_theta
+        out.append(_Group(kind, sl, plant, n_theta))
+        k = j
+    return out
+
+
+def _check_compatible(scns: Sequence[Scenario]) -> None:
+    base = scns[0]
+    for n, s in enumerate(scns[1:], 1):
+        same = (
+            s.ids == base.ids
+            and [a.kind for a in s.agents] == [a.kind for a in base.agents]
+            and [type(a.plant) for a in s.agents] == [type(a.plant) for a in base.agents]
+            and s.edges == base.edges
+            and s.algorithm == base.algorithm
+            and s.options.sign == base.options.sign
+            and s.options.coupling == base.options.coupling
+            and s.options.eps == base.options.eps
+            and s.run.dt == base.run.dt
+            and s.run.n_steps == base.run.n_steps
+            and s.run.sample_every == base.run.sample_every
+            and s.dim == base.dim
+        )
+        if not same:
+            raise ValueError(
+                f"variant {n} differs from variant 0 in ids, kinds, plant models, graph, algorithm, "
+                "options, dt, T or sampling; a batch may vary only gains, references, plant parameters "
+                "and initial states"
+            )
+
+
+__all__ = ["Result", "simulate", "simulate_batch", "ReferenceBank"]
