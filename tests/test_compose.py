@@ -1,0 +1,153 @@
+"""The container files: docker-compose.yml runs the paper's example, every command a valid hetdat invocation.
+
+PyYAML is not a dependency, so the compose file is read by :func:`parse_yaml`, a
+parser of the small YAML subset it is written in (block mappings, ``- item``
+sequences, JSON flow sequences, plain scalars, full-line comments); anything
+outside the subset fails the test rather than being misread.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sim import record, scenario
+from sim.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker-compose.yml"
+PORT = 7447
+
+
+def _scalar(text: str) -> Any:
+    if text.startswith(("[", "{", '"')):
+        return json.loads(text)
+    if re.fullmatch(r"-?\d+", text):
+        return int(text)
+    if text in ("", "null", "~"):
+        return None
+    if text[0] in "'&*!|>%@`" or ": " in text or " #" in text:
+        raise ValueError(f"outside the supported YAML subset: {text!r}")
+    return text
+
+
+def parse_yaml(text: str) -> Any:
+    """Parse the block-style YAML subset described in the module docstring."""
+    lines = [(len(raw) - len(raw.lstrip(" ")), raw.strip()) for raw in text.splitlines()
+             if raw.strip() and not raw.lstrip().startswith("#")]
+    if any("\t" in raw for raw in text.splitlines()):
+        raise ValueError("tabs are not YAML indentation")
+
+    def block(i: int, indent: int) -> tuple[Any, int]:
+        if lines[i][1].startswith("- "):
+            items: list[Any] = []
+            while i < len(lines) and lines[i][0] == indent and lines[i][1].startswith("- "):
+                items.append(_scalar(lines[i][1][2:].strip()))
+                i += 1
+            return items, i
+        mapping: dict[str, Any] = {}
+        while i < len(lines) and lines[i][0] == indent:
+            key, sep, rest = lines[i][1].partition(":")
+            if not sep or key in mapping or (rest and not rest.startswith(" ")):
+                raise ValueError(f"bad mapping line {lines[i][1]!r}")
+            i += 1
+            if rest.strip():
+                mapping[key] = _scalar(rest.strip())
+            elif i < len(lines) and lines[i][0] > indent:
+                mapping[key], i = block(i, lines[i][0])
+            else:
+                mapping[key] = None
+        return mapping, i
+
+    doc, end = block(0, lines[0][0])
+    if end != len(lines):
+        raise ValueError(f"unexpected indentation at {lines[end][1]!r}")
+    return doc
+
+
+def test_the_subset_parser_reads_what_it_claims() -> None:
+    doc = parse_yaml('# c\na:\n  b: ["x", 1]\n  c:\n    - 2\n    - y\n  d:\ne: plain words\n')
+    assert doc == {"a": {"b": ["x", 1], "c": [2, "y"], "d": None}, "e": "plain words"}
+    for bad in ("a: &anchor 1\n", "a:\n  b: 1\n c: 2\n", "a: x # comment\n", "a: 1\na: 2\n"):
+        with pytest.raises(ValueError):
+            parse_yaml(bad)
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict[str, Any]:
+    return parse_yaml(COMPOSE.read_text())
+
+
+def agents_of(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {name: svc for name, svc in compose["services"].items() if svc.get("command", [None])[0] == "agent"}
+
+
+def test_router_listens_on_every_interface(compose: dict[str, Any]) -> None:
+    router = compose["services"]["router"]
+    args = build_parser().parse_args(router["command"])
+    assert args.command == "router" and args.listen == [f"tcp/0.0.0.0:{PORT}"]
+    assert "entrypoint" not in router and str(PORT) in [str(p) for p in router["expose"]]
+    assert "healthcheck" in router
+
+
+def test_one_agent_service_per_agent_of_the_papers_example(compose: dict[str, Any]) -> None:
+    agents = agents_of(compose)
+    ids = []
+    for name, svc in agents.items():
+        args = build_parser().parse_args(svc["command"])
+        scn = scenario.load(ROOT / args.scenario, args.overrides)
+        assert scn.name == "paper-filter"
+        scn.agent(args.id)  # the id is in the scenario
+        ids.append(args.id)
+        assert name == f"agent-{args.id}"
+        assert args.connect == [f"tcp/router:{PORT}"] and args.mode == "client"
+        assert args.run_id == "compose"
+        assert args.out.startswith("/out/")
+        assert svc["depends_on"]["router"]["condition"] == "service_healthy"
+        assert "out:/out" in svc["volumes"]
+    assert sorted(ids) == [1, 2, 3, 4, 5, 6] == sorted(scenario.load(ROOT / "examples/paper-filter.toml").ids)
+
+
+def test_recorder_service_records_the_compose_run(compose: dict[str, Any]) -> None:
+    rec = compose["services"]["recorder"]
+    assert rec["entrypoint"] == ["python", "-m", "sim.record"]
+    args = record.build_parser().parse_args(rec["command"])
+    assert args.run == "compose" and args.connect == [f"tcp/router:{PORT}"]
+    assert args.agents == len(agents_of(compose)) and args.out.startswith("/out/")
+    assert "out:/out" in rec["volumes"]
+
+
+def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[str, Any]) -> None:
+    services = compose["services"]
+    assert set(services) == {"router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
+    for name, svc in services.items():
+        assert svc["image"] == "hetdat:latest" and svc["build"] == ".", name
+        assert all(isinstance(c, str) for c in svc["command"]), name
+        if "entrypoint" not in svc:
+            build_parser().parse_args(svc["command"])
+        for vol in svc.get("volumes", []):
+            assert vol.split(":")[0] in compose["volumes"], name
+        for dep in svc.get("depends_on", {}):
+            assert dep in services, name
+    # Agents reach the router by its service name.
+    assert all(f"tcp/router:{PORT}" in svc["command"] for n, svc in services.items() if n != "router")
+
+
+def test_dockerfile_installs_the_project_with_hetdat_as_entrypoint() -> None:
+    lines = [ln for ln in (ROOT / "Dockerfile").read_text().splitlines() if not ln.lstrip().startswith("#")]
+    logical = re.sub(r"\\\n", " ", "\n".join(lines))  # join continuation lines
+    instructions = [ln.split(None, 1) for ln in logical.splitlines() if ln.strip()]
+    keywords = [kw for kw, _ in instructions]
+    assert all(kw.isupper() for kw in keywords)
+    assert instructions[0] == ["FROM", "python:3.11-slim"]
+    assert ["ENTRYPOINT", '["hetdat"]'] in instructions
+    assert any(kw == "RUN" and "pip install ." in rest for kw, rest in instructions)
+    assert keywords.index("COPY") < keywords.index("RUN") < keywords.index("ENTRYPOINT")
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    for needed in ("pyproject.toml", "agents", "sim", "router", "examples"):
+        assert needed not in ignored and (ROOT / needed).exists()
+    assert {".venv", "out", ".git"} <= set(ignored)

@@ -1,0 +1,306 @@
+"""The recorder: ``hetdat record``, ``hetdat view`` and the live recorder over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents import messages as msg
+from sim import record
+from sim.cli import main as cli_main
+
+ROOT = Path(__file__).resolve().parents[1]
+RRD_MAGIC = b"RRF2"
+
+
+def read_rrd(path: Path) -> dict[str, list]:
+    """Entity path -> temporal chunks' record batches (static chunks under 'static:<path>')."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).stream():
+        name = ("static:" if chunk.is_static else "") + chunk.entity_path
+        out.setdefault(name, []).append(chunk.to_record_batch())
+    return out
+
+
+def column(batches: list, name: str) -> list:
+    return [v for b in batches for v in b.column(name).to_pylist()]
+
+
+def times(batches: list) -> np.ndarray:
+    return np.concatenate([b.column(record.TIMELINE).cast("int64").to_numpy() for b in batches]) * 1e-9
+
+
+# --------------------------------------------------------------------------- after the fact
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    rc = cli_main(["sim", str(ROOT / "examples/paper-filter.toml"), "--set", "run.T=5", "--set", "run.tail_from=2",
+                   "--out", str(out), "--no-figure"])
+    assert rc == 0
+    return out
+
+
+def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    start = time.perf_counter()
+    assert record.record_command(argparse.Namespace(dir=str(run_dir))) == 0
+    assert time.perf_counter() - start < 5
+    assert "recording.rrd" in capsys.readouterr().out
+    rrd = run_dir / "recording.rrd"
+    assert rrd.stat().st_size > 10_000
+    assert rrd.read_bytes()[:4] == RRD_MAGIC
+    assert not list(run_dir.glob(".recording.rrd.*"))  # the temporary file is gone
+
+    data = np.load(run_dir / "trajectory.npz")
+    t, x, r_avg = data["t"], data["x"], data["r_avg"]
+    ids = data["ids"].tolist()
+    ents = read_rrd(rrd)
+    for i, agent in enumerate(ids):
+        for path in (f"/world/agents/{agent}", f"/world/trails/{agent}", f"/tracking_error/{agent}"):
+            assert path in ents, path
+            assert f"static:{path}" in ents, path
+        pos = ents[f"/world/agents/{agent}"]
+        np.testing.assert_allclose(times(pos), t, atol=1e-9)
+        np.testing.assert_allclose(np.array(column(pos, "Points2D:positions"))[:, 0, :], x[:, i, :2], rtol=1e-6)
+        err = ents[f"/tracking_error/{agent}"]
+        np.testing.assert_allclose(np.array(column(err, "Scalars:scalars"))[:, 0],
+                                   np.linalg.norm(x[:, i] - r_avg, axis=-1), rtol=1e-12)
+        trail = column(ents[f"/world/trails/{agent}"], "LineStrips2D:strips")
+        assert len(trail) == len(t)
+        assert all(1 <= len(row[0]) <= record.TRAIL_POINTS + 1 for row in trail)
+        np.testing.assert_allclose(trail[-1][0][-1], x[-1, i, :2], rtol=1e-6)  # the trail ends at the agent
+    np.testing.assert_allclose(np.array(column(ents["/world/average"], "Points2D:positions"))[:, 0, :], r_avg,
+                               rtol=1e-6)
+    kinds = data["kinds"].tolist()
+    for agent, kind in zip(ids, kinds, strict=True):
+        assert (f"/theta_hat/{agent}" in ents) == (kind == "euler-lagrange")
+    el = ids[kinds.index("euler-lagrange")]
+    theta = np.array(column(ents[f"/theta_hat/{el}"], "Scalars:scalars"))
+    assert theta.shape == (len(t), 2) and np.all(np.isfinite(theta))
+
+
+@pytest.mark.parametrize("p", [1, 3])
+def test_record_plots_the_first_two_components(tmp_path: Path, p: int) -> None:
+    S, N = 50, 3
+    rng = np.random.default_rng(p)
+    x = rng.normal(size=(S, N, p))
+    r_avg = rng.normal(size=(S, p))
+    theta = np.full((S, N, 2), np.nan)
+    theta[:, 2, 0] = 1.5  # agent 3: one component, one NaN pad column
+    np.savez(tmp_path / "trajectory.npz", t=np.arange(S) * 0.1, x=x, v=x, r=x, r_avg=r_avg, theta_hat=theta,
+             ids=np.array([1, 2, 3]), kinds=np.array(["single", "double", "euler-lagrange"]))
+    assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 0
+    ents = read_rrd(tmp_path / "recording.rrd")
+    pos = np.array(column(ents["/world/agents/2"], "Points2D:positions"))[:, 0, :]
+    expect = x[:, 1, :2] if p >= 2 else np.concatenate([x[:, 1, :], np.zeros((S, 1))], axis=1)
+    np.testing.assert_allclose(pos, expect, rtol=1e-6)
+    np.testing.assert_allclose(np.array(column(ents["/tracking_error/1"], "Scalars:scalars"))[:, 0],
+                               np.linalg.norm(x[:, 0] - r_avg, axis=-1), rtol=1e-12)
+    assert np.array(column(ents["/theta_hat/3"], "Scalars:scalars")).shape == (S, 1)
+
+
+def test_record_without_a_trajectory_is_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 2
+    assert "trajectory.npz not found" in capsys.readouterr().err
+    (tmp_path / "trajectory.npz").write_bytes(b"not a zip")
+    assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 2
+    assert "not a trajectory file" in capsys.readouterr().err
+    assert not (tmp_path / "recording.rrd").exists()
+
+
+def test_trail_is_bounded_evenly_spaced_and_ends_at_the_point() -> None:
+    trail = record.Trail(max_points=16)
+    pts = np.stack([np.arange(1000.0), np.zeros(1000)], axis=1)
+    for k in range(1000):
+        strip = trail.push(pts[k])
+        assert len(strip) <= 17
+        assert strip[0, 0] == 0 and strip[-1, 0] == k
+        assert np.all(np.diff(strip[:, 0]) > 0)
+    steps = np.diff(strip[:-1, 0])
+    assert np.all(steps == steps[0])  # kept points evenly spaced
+    assert len(trail) == 1000
+
+
+# --------------------------------------------------------------------------- view
+def test_view_without_display_prints_the_hint_and_spawns_nothing(
+    run_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    record.record_command(argparse.Namespace(dir=str(run_dir)))
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+    def no_spawn(*args: object, **kwargs: object) -> int:
+        raise AssertionError("spawned a viewer without a display")
+
+    monkeypatch.setattr(subprocess, "call", no_spawn)
+    monkeypatch.setattr(subprocess, "Popen", no_spawn)
+    assert record.view_command(argparse.Namespace(dir=str(run_dir))) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    assert f"`rerun {run_dir / 'recording.rrd'}`" in out
+
+
+def test_view_with_a_display_runs_the_viewer_on_the_file(run_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    record.record_command(argparse.Namespace(dir=str(run_dir)))
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setenv("DISPLAY", ":0")
+    calls: list[list[str]] = []
+    assert record.view_command(argparse.Namespace(dir=str(run_dir)), spawn=lambda cmd: calls.append(cmd) or 0) == 0
+    assert calls == [[sys.executable, "-m", "rerun", str(run_dir / "recording.rrd")]]
+
+
+def test_view_without_a_recording_is_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert record.view_command(argparse.Namespace(dir=str(tmp_path)), spawn=lambda cmd: 1 / 0) == 2
+    assert "recording.rrd not found" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- live
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def telemetry(agent: int, step: int, kind: str = "euler-lagrange") -> bytes:
+    t = step * 0.1
+    return msg.encode(msg.Telemetry(
+        sender=agent, step=step, t=t, kind=kind, x=(np.cos(t) + agent, np.sin(t)), v=(0.0, 0.0),
+        r=(float(agent), 0.0), theta_hat=(0.1 * step, 0.2) if kind == "euler-lagrange" else (),
+        tracking_error=0.5 / (1 + step), sent=step, received=2 * step, dropped=0,
+    ))
+
+
+def start_recorder(run: str, port: int, out: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "sim.record", "live", "--run", run, "--connect", f"tcp/127.0.0.1:{port}",
+         "--out", str(out), *extra],
+        cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def stop_group(proc: subprocess.Popen[str]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=10)
+
+
+def wait_recorder(session: object, run: str, timeout: float = 10.0) -> None:
+    """Wait for the recorder's liveliness token (a publisher's matching status turns true too early)."""
+    import zenoh
+
+    deadline = time.monotonic() + timeout
+    with session.liveliness().declare_subscriber(  # type: ignore[attr-defined]
+        record.recorder_token_key(run), zenoh.handlers.FifoChannel(16), history=True
+    ) as sub:
+        while (sample := sub.try_recv()) is None or sample.kind != zenoh.SampleKind.PUT:
+            assert time.monotonic() < deadline, "the recorder never subscribed"
+            time.sleep(0.01)
+
+
+@pytest.mark.multiprocess
+def test_live_recorder_records_counts_rejects_and_stops_on_sigterm(tmp_path: Path) -> None:
+    import zenoh
+
+    port, run, out = free_port(), "t-live", tmp_path / "rec"
+    with zenoh.open(record.zenoh_config([], mode="router", listen=[f"tcp/127.0.0.1:{port}"])) as session:
+        proc = start_recorder(run, port, out)
+        try:
+            pub = session.declare_publisher(msg.key(run, 1, "telemetry"))
+            wait_recorder(session, run)
+            for step in range(20):
+                pub.put(telemetry(1, step))
+            pub.put(b"\xc1 not msgpack")
+            session.put(msg.key(run, 1, "pos"), msg.encode(msg.Position(1, 3, 0.3, (1.0, 2.0))))
+            time.sleep(0.5)  # let the samples cross the loopback before the signal
+            start = time.monotonic()
+            os.killpg(proc.pid, signal.SIGTERM)
+            _, err = proc.communicate(timeout=10)
+            assert time.monotonic() - start < 5
+            assert proc.returncode == 0, err
+        finally:
+            stop_group(proc)
+    stats = json.loads((out / "recorder-stats.json").read_text())
+    assert stats["stopped_by"] == "signal"
+    assert stats["received"] == 22
+    assert stats["rejected"] == {"malformed": 1} and stats["rejected_total"] == 1
+    assert stats["by_type"] == {"telemetry": 20, "pos": 1}
+    assert stats["by_key"][msg.key(run, 1, "telemetry")] == 21
+    assert stats["agents"] == [1]
+    rrd = out / "recording.rrd"
+    assert rrd.read_bytes()[:4] == RRD_MAGIC
+    ents = read_rrd(rrd)
+    np.testing.assert_allclose(times(ents["/world/agents/1"]), np.arange(20) * 0.1, atol=1e-9)
+    # One agent: r_avg = r_1 = (1, 0) and x_1 = r_1 + (cos t, sin t), so the true error is 1.
+    np.testing.assert_allclose(np.array(column(ents["/tracking_error/1"], "Scalars:scalars"))[:, 0], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.array(column(ents["/agent_error/1"], "Scalars:scalars"))[:, 0],
+                               0.5 / (1 + np.arange(20)))
+    assert np.array(column(ents["/theta_hat/1"], "Scalars:scalars")).shape == (20, 2)
+    assert np.array(column(ents["/network/1"], "Scalars:scalars")).shape == (20, 3)
+    assert len(column(ents["/world/average"], "Points2D:positions")) == 20
+    rates = ents["/messages/1/telemetry"]
+    assert record.WALL_TIMELINE in rates[0].schema.names
+    assert sum(v[0] for v in column(rates, "Scalars:scalars")) > 0
+    assert "/messages/1/pos" in ents
+
+
+@pytest.mark.multiprocess
+def test_live_recorder_stops_by_itself_when_every_agent_is_done_or_gone(tmp_path: Path) -> None:
+    import zenoh
+
+    port, run, out = free_port(), "t-done", tmp_path / "rec"
+    with zenoh.open(record.zenoh_config([], mode="router", listen=[f"tcp/127.0.0.1:{port}"])) as session:
+        token = session.liveliness().declare_token(msg.alive_key(run, 2))
+        proc = start_recorder(run, port, out, "--agents", "2")
+        try:
+            pub = session.declare_publisher(msg.key(run, 1, "status"))
+            wait_recorder(session, run)
+            session.put(msg.key(run, 1, "telemetry"), telemetry(1, 0, "single"))
+            session.put(msg.key(run, 2, "telemetry"), telemetry(2, 0, "double"))
+            pub.put(msg.encode(msg.Status(1, 50, 5.0, "done")))
+            time.sleep(0.3)
+            assert proc.poll() is None  # agent 2 is still alive
+            token.undeclare()
+            _, err = proc.communicate(timeout=10)
+            assert proc.returncode == 0, err
+        finally:
+            stop_group(proc)
+    stats = json.loads((out / "recorder-stats.json").read_text())
+    assert stats["stopped_by"] == "all-done"
+    assert stats["agents"] == [1, 2] and stats["final"] == {"1": "done"} and stats["lost"] == [2]
+    ents = read_rrd(out / "recording.rrd")
+    assert column(ents["/status/1"], "TextLog:text") == [["done"]]
+    np.testing.assert_allclose(np.array(column(ents["/world/average"], "Points2D:positions"))[:, 0, :], [[1.5, 0.0]])
+    # r_avg = (1.5, 0); x_1 = (2, 0), x_2 = (3, 0).
+    np.testing.assert_allclose(column(ents["/tracking_error/1"], "Scalars:scalars"), [[0.5]])
+    np.testing.assert_allclose(column(ents["/tracking_error/2"], "Scalars:scalars"), [[1.5]])
+
+
+def test_live_recorder_without_a_router_fails_cleanly(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim.record", "live", "--run", "x", "--connect", f"tcp/127.0.0.1:{free_port()}",
+         "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=30, start_new_session=True,
+    )
+    assert proc.returncode == 1
+    assert "cannot open a Zenoh session" in proc.stderr
+    assert json.loads((tmp_path / "recorder-stats.json").read_text())["stopped_by"] == "error"
+
+
+def test_recorder_imports_nothing_heavy() -> None:
+    code = ("import sys, sim.record; heavy = [m for m in ('matplotlib', 'sim.engine', 'sim.report', 'zenoh', 'rerun') "
+            "if m in sys.modules]; print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.stdout.strip() == "[]", out.stderr
