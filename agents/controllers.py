@@ -48,12 +48,18 @@ class Switch:
         if self.kind == "sat" and not self.eps > 0:
             raise ValueError(f"sat needs eps > 0, got {self.eps!r}")
 
+        # Bound once: the laws call this several times per step on small arrays.
+        object.__setattr__(self, "_apply", np.sign if self.kind == "sgn" else self._sat)
+
+    def _sat(self, z: NDArray) -> NDArray:
+        # np.clip is several times slower than this in-place pair on the hot loop's small arrays.
+        out = z / self.eps
+        np.maximum(out, -1.0, out=out)
+        return np.minimum(out, 1.0, out=out)
+
     def __call__(self, z: NDArray) -> NDArray:
         """Apply componentwise: ``sign(z)`` (with ``sgn(0) = 0``) or ``clip(z / eps, -1, 1)``."""
-        if self.kind == "sgn":
-            return np.sign(z)
-        # np.clip is several times slower than this pair on the small arrays of the hot loop.
-        return np.minimum(np.maximum(z / self.eps, -1.0), 1.0)
+        return self._apply(z)  # type: ignore[attr-defined]
 
 
 # --------------------------------------------------------------------------- Algorithm 1

@@ -139,6 +139,17 @@ class ReferenceBank:
     omega: NDArray
     phase: NDArray
 
+    def __post_init__(self) -> None:
+        """Cache ``a w`` and ``a w w`` (the velocity and acceleration amplitudes) and which parts are zero."""
+        aw = self.amplitude * self.omega
+        object.__setattr__(self, "_aw", aw)
+        object.__setattr__(self, "_aww", aw * self.omega)
+        object.__setattr__(self, "_has_offset", bool(self.offset.any()))
+        object.__setattr__(self, "_has_slope", bool(self.slope.any()))
+        object.__setattr__(
+            self, "_distinct", [_distinct_pairs(w, ph) for w, ph in zip(self.omega, self.phase, strict=True)]
+        )
+
 
 def bank_of(refs: list[Reference] | list[list[Reference]]) -> ReferenceBank:
     """Stack references, a list (shape (N,)) or a list of lists (shape (B, N)), into a bank."""
@@ -196,35 +207,50 @@ def evaluate_bank(bank: ReferenceBank, t: ArrayLike, squeeze: bool = False) -> t
     t_arr = np.asarray(t, dtype=float)
     tt = t_arr.reshape(t_arr.shape + (1,) * bank.offset.ndim)
     shape = t_arr.shape + bank.offset.shape
-    r = bank.offset + bank.slope * tt if bank.slope.any() else np.broadcast_to(bank.offset, shape).copy()
-    vr = np.broadcast_to(bank.slope, shape).copy()
-    ar = np.zeros(shape)
-    for a, w, ph in zip(bank.amplitude, bank.omega, bank.phase, strict=True):
-        s, c = _sin_cos(w, ph, t_arr)
-        r += a * s
-        vr += a * w * c
-        ar -= a * w * w * s
+    r = vr = ar = None
+    if bank._has_offset or bank._has_slope or len(bank.amplitude) == 0:  # type: ignore[attr-defined]
+        r = bank.offset + bank.slope * tt
+        vr = np.broadcast_to(bank.slope, shape).copy()
+        ar = np.zeros(shape)
+    # The zero parts are skipped rather than added: 0 + y == y exactly, so the values do not change.
+    terms = zip(bank.amplitude, bank.omega, bank.phase, bank._aw, bank._aww, bank._distinct, strict=True)  # type: ignore[attr-defined]
+    for a, w, ph, aw, aww, distinct in terms:
+        s, c = _sin_cos(w, ph, t_arr, distinct)
+        if r is None:
+            r, vr, ar = a * s, aw * c, -(aww * s)
+        else:
+            r += a * s
+            vr += aw * c
+            ar -= aww * s
     if squeeze:
         axis = t_arr.ndim
         r, vr, ar = (np.squeeze(z, axis=axis) for z in (r, vr, ar))
     return r, vr, ar
 
 
-def _sin_cos(w: NDArray, ph: NDArray, t: NDArray) -> tuple[NDArray, NDArray]:
-    """``sin`` and ``cos`` of ``w t + ph``, shape t.shape + w.shape, one evaluation per distinct (w, ph)."""
+def _distinct_pairs(w: NDArray, ph: NDArray) -> tuple[NDArray, NDArray, NDArray] | None:
+    """Distinct ``(omega, phase)`` pairs of one term and where each element takes its pair from.
+
+    None when fewer than half the elements share a pair, where spreading costs more than it saves.
+    """
     pairs = np.stack([w.ravel(), ph.ravel()], -1)
     uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)
     if 2 * len(uniq) > len(pairs):
+        return None
+    return uniq[:, 0].copy(), uniq[:, 1].copy(), inverse.ravel()
+
+
+def _sin_cos(
+    w: NDArray, ph: NDArray, t: NDArray, distinct: tuple[NDArray, NDArray, NDArray] | None
+) -> tuple[NDArray, NDArray]:
+    """``sin`` and ``cos`` of ``w t + ph``, shape t.shape + w.shape, once per distinct (w, ph) when given."""
+    if distinct is None:
         arg = w * t.reshape(t.shape + (1,) * w.ndim) + ph
         return np.sin(arg), np.cos(arg)
-    uw, uph = uniq[:, 0], uniq[:, 1]
+    uw, uph, flat = distinct
     arg = uw * t.reshape(t.shape + (1,)) + uph
-    flat = inverse.ravel()
     out_shape = t.shape + w.shape
-    return (
-        np.take(np.sin(arg), flat, axis=-1).reshape(out_shape),
-        np.take(np.cos(arg), flat, axis=-1).reshape(out_shape),
-    )
+    return np.sin(arg).take(flat, axis=-1).reshape(out_shape), np.cos(arg).take(flat, axis=-1).reshape(out_shape)
 
 
 def _vec(value: ArrayLike, p: int | None = None) -> tuple[float, ...]:

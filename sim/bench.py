@@ -1,0 +1,177 @@
+"""``hetdat bench``: speed of the in-process engine (``engine``) and of the Zenoh runtime (``net``).
+
+Benchmarks report medians of several runs measured in the same invocation, and
+the targets they are held to; tests never time anything. Workloads:
+
+- ``single_run_wall_s``: the paper's example, 100 s at dt = 1e-3, one run,
+  under Algorithm 1 with the boundary layer (mode ``robust``). As printed
+  (mode ``paper``) it diverges at t = 2.5 s and stops, which would time nothing.
+  ``single_run_wall_s_alg2`` is ``examples/paper-filter.toml`` (Algorithm 2).
+- ``batch_agent_steps_per_s``: 1,000 variants of the paper's example (initial
+  positions and gains beta_i drawn at random, references shared), Algorithm 1.
+  ``batch_distinct_refs_agent_steps_per_s`` draws every variant its own
+  references, which costs the sin/cos of every agent at every step.
+- ``large_graph_agent_steps_per_s``: N = 10,000 agents (a third of each kind)
+  on a random connected graph of mean degree 6, Algorithm 1 with the layer,
+  references ``a_i [sin(pi t / 25), cos(pi t / 50)]`` with a_i drawn per agent.
+
+``*_alg2`` keys give the same workloads under Algorithm 2 (robust).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.references import sinusoid
+from sim.engine import simulate, simulate_batch
+from sim.scenario import Scenario, from_dict, load
+
+TARGETS = {
+    "single_run_wall_s": ("<=", 3.0),
+    "batch_agent_steps_per_s": (">=", 2e7),
+    "large_graph_agent_steps_per_s": (">=", 1e7),
+}
+_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+def batch_variants(base: Scenario, n: int, seed: int, distinct_refs: bool) -> list[Scenario]:
+    """``n`` variants of ``base``: initial positions and beta_i (and optionally references) drawn at random."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        agents = []
+        for a in base.agents:
+            kw: dict[str, Any] = {
+                "x0": tuple(np.array(a.x0) + rng.normal(size=a.dim)),
+                "gains": dataclasses.replace(a.gains, beta=float(rng.uniform(25.0, 35.0))),
+            }
+            if distinct_refs:
+                kw["reference"] = sinusoid(
+                    rng.uniform(3, 24, a.dim), rng.uniform(0.05, 0.15, a.dim), rng.uniform(0, 3, a.dim)
+                )
+            agents.append(dataclasses.replace(a, **kw))
+        out.append(dataclasses.replace(base, agents=tuple(agents)))
+    return out
+
+
+def large_graph(n: int, algorithm: int, T: float, seed: int = 0) -> Scenario:
+    """N agents, a third of each kind, on a random connected graph of mean degree 6."""
+    rng = np.random.default_rng(seed)
+    w = [np.pi / 25, np.pi / 50]
+    agents = []
+    for i in range(n):
+        a = float(rng.uniform(1.0, 5.0))
+        kind = ("single", "double", "euler-lagrange")[i % 3]
+        entry: dict[str, Any] = {
+            "id": i + 1,
+            "kind": kind,
+            "x0": rng.normal(scale=3.0, size=2).tolist(),
+            "reference": {"kind": "sinusoid", "amplitude": [3 * a, 4 * a], "omega": w, "phase": [0.0, np.pi / 2]},
+        }
+        if kind == "euler-lagrange":
+            entry["plant"] = {"model": "point-mass", "m": float(rng.uniform(0.8, 1.6)), "c": 0.5}
+        agents.append(entry)
+    raw = {
+        "name": f"random-{n}",
+        "run": {"T": T, "dt": 1e-3, "tail_from": 0.0, "sample_dt": 0.1},
+        "algorithm": {"id": algorithm, "mode": "robust"},
+        "graph": {"kind": "random", "mean_degree": 6.0, "seed": seed},
+        "agents": agents,
+    }
+    return from_dict(raw)
+
+
+def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the engine workloads of the module docstring; medians in agent-steps/s or seconds."""
+    say = log or (lambda msg: None)
+    rep = 1 if quick else repeats
+    out: dict[str, Any] = {}
+    single_T = 10.0 if quick else 100.0
+    for key, path, sets in (
+        ("single_run_wall_s", "paper.toml", ["algorithm.mode=robust"]),
+        ("single_run_wall_s_alg2", "paper-filter.toml", []),
+    ):
+        scn = load(_EXAMPLES / path, sets + [f"run.T={single_T}", f"run.tail_from={0.6 * single_T}"])
+        say(f"{key}: {path} {' '.join(sets)}, T = {single_T:g} s, {rep} run(s)")
+        res = simulate(scn)
+        assert not res.diverged, f"{key}: the benchmark run diverged"
+        med, times = _median_time(lambda s=scn: simulate(s), rep)
+        out[key], out[f"{key}_runs"] = med, times
+
+    n_batch, batch_T = (100, 0.2) if quick else (1000, 2.0)
+    for key, path, distinct in (
+        ("batch_agent_steps_per_s", "paper.toml", False),
+        ("batch_distinct_refs_agent_steps_per_s", "paper.toml", True),
+        ("batch_agent_steps_per_s_alg2", "paper-filter.toml", False),
+    ):
+        sets = [f"run.T={batch_T}", f"run.tail_from={batch_T / 2}", "run.sample_dt=0.1"]
+        base = load(_EXAMPLES / path, sets + (["algorithm.mode=robust"] if path == "paper.toml" else []))
+        scns = batch_variants(base, n_batch, seed=1, distinct_refs=distinct)
+        say(f"{key}: {n_batch} variants x {len(base.agents)} agents x {base.run.n_steps} steps, {rep} run(s)")
+        med, times = _median_time(lambda s=scns: simulate_batch(s), rep)
+        work = n_batch * len(base.agents) * base.run.n_steps
+        out[key], out[f"{key}_runs"] = work / med, [work / t for t in times]
+
+    n_large, large_T = (2000, 0.2) if quick else (10_000, 1.0)
+    for key, alg in (("large_graph_agent_steps_per_s", 1), ("large_graph_agent_steps_per_s_alg2", 2)):
+        scn = large_graph(n_large, alg, large_T)
+        say(f"{key}: {n_large} agents, {len(scn.edges)} edges, {scn.run.n_steps} steps, {rep} run(s)")
+        med, times = _median_time(lambda s=scn: simulate(s), rep)
+        work = n_large * scn.run.n_steps
+        out[key], out[f"{key}_runs"] = work / med, [work / t for t in times]
+
+    # A quick run's workloads are smaller than the targets', so it judges nothing.
+    out["targets"] = {
+        k: {"op": op, "value": v, "met": None if quick else _met(out[k], op, v)} for k, (op, v) in TARGETS.items()
+    }
+    out["quick"] = quick
+    out["repeats"] = rep
+    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__}
+    return out
+
+
+def _met(val: float, op: str, target: float) -> bool:
+    return val <= target if op == "<=" else val >= target
+
+
+def bench_command(args: argparse.Namespace) -> int:
+    """``hetdat bench engine|net``: print a table, or JSON with ``--json``."""
+    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.json else None
+    if args.what == "engine":
+        res = bench_engine(args.repeats, args.quick, log)
+    else:
+        from sim.bench_net import bench_net
+
+        res = bench_net(args)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    for key, val in res.items():
+        if key.endswith("_runs") or key in ("targets", "machine"):
+            continue
+        print(f"  {key:<44} {val:.4g}" if isinstance(val, float) else f"  {key:<44} {val}")
+    for key, t in res.get("targets", {}).items():
+        verdict = "not judged (--quick)" if t["met"] is None else ("met" if t["met"] else "NOT met")
+        print(f"  target {key} {t['op']} {t['value']:g}: {verdict}")
+    return 0
