@@ -1,0 +1,112 @@
+"""`hetdat sim`, `hetdat demo`'s table and the metrics, as a user meets them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.cli import build_parser, main
+from sim.metrics import consensus_error, mean_error, settling_time, summarise, tracking_error
+from sim.report import comparison_table
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = str(ROOT / "examples" / "paper.toml")
+FILTER = str(ROOT / "examples" / "paper-filter.toml")
+SHORT = ["--set", "run.T=3", "--set", "run.tail_from=2"]
+
+SUMMARY_KEYS = {"schema", "scenario", "algorithm", "mode", "options", "dt", "T", "tail_from", "seed", "n_agents",
+                "metrics", "wall_time_s"}
+METRIC_KEYS = {"tracking_error_max_tail", "tracking_error_rms_tail", "mean_error_max_tail",
+               "consensus_error_max_tail", "settling_time", "diverged"}
+
+
+def test_sim_writes_summary_trajectory_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert main(["sim", FILTER, "--out", str(out), *SHORT]) == 0
+    summ = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= summ.keys()
+    assert METRIC_KEYS <= summ["metrics"].keys()
+    assert set(summ["options"]) >= {"sign", "eps", "coupling"}
+    assert summ["schema"] == 1 and summ["algorithm"] == 2 and summ["mode"] == "robust"
+    assert summ["options"]["sign"] == "sat" and summ["options"]["eps"] > 0 and summ["options"]["eps_auto"]
+    traj = np.load(out / "trajectory.npz")
+    assert {"t", "x", "v", "r", "r_avg", "theta_hat"} <= set(traj.files)
+    assert traj["x"].shape == (31, 6, 2) and traj["r_avg"].shape == (31, 2)
+    png = (out / "trajectories.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    text = capsys.readouterr().out
+    assert "Algorithm 2, mode robust" in text and "eps=" in text and "(auto)" in text
+
+
+def test_sim_json_prints_the_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", PAPER, "--out", str(tmp_path), "--json", "--no-figure", *SHORT]) == 0
+    summ = json.loads(capsys.readouterr().out)
+    assert summ["mode"] == "paper" and summ["options"]["eps"] is None
+    assert summ["warnings"] and "Theorem 1" in summ["warnings"][0]
+    assert not (tmp_path / "trajectories.png").exists()
+
+
+def test_diverged_run_is_reported_as_such(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", PAPER, "--out", str(tmp_path), "--set", "run.T=10", "--set", "run.tail_from=5"]) == 0
+    assert "DIVERGED at t = 2.5 s" in capsys.readouterr().out
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    assert summ["metrics"]["diverged"] is True and summ["diverged_at"] == pytest.approx(2.5)
+    assert summ["metrics"]["tracking_error_max_tail"] is None
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["sim", "no-such-file.toml"], "cannot read the scenario file"),
+        (["sim", PAPER, "--set", "run.dt=-1"], "run.dt: must be > 0"),
+        (["sim", PAPER, "--set", "algorithm.mode=fast"], "algorithm.mode: got 'fast'; allowed: paper, robust"),
+        (["sim", PAPER, "--set", "agents.9.beta=3"], "no agent with id 9"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_help_explains_every_command() -> None:
+    text = build_parser().format_help()
+    for cmd in ("sim", "run", "router", "agent", "record", "view", "bench", "demo"):
+        assert cmd in text
+    assert "--set" in text
+
+
+def test_comparison_table_names_mode_options_and_divergence() -> None:
+    base = {"options": {"sign": "sat", "eps": 0.29, "coupling": "edge"}, "diverged_at": None, "wall_time_s": 1.0,
+            "metrics": dict.fromkeys(METRIC_KEYS, 0.1) | {"diverged": False, "settling_time": None}}
+    div = base | {"options": {"sign": "sgn", "eps": None, "coupling": None}, "diverged_at": 2.5,
+                  "metrics": base["metrics"] | {"diverged": True}}
+    table = comparison_table([("a", "in-process", base), ("b", "in-process", div)])
+    assert "| a | in-process | sat | 0.29 | edge | no |" in table
+    assert "| b | in-process | sgn | - | - | yes (t=2.5) |" in table
+
+
+# --------------------------------------------------------------------------- metrics by hand
+def test_metrics_against_hand_values() -> None:
+    t = np.array([0.0, 1.0, 2.0])
+    x = np.array([[[3.0, 4.0], [0.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0]], [[0.0, 0.1], [0.0, -0.1]]])
+    r_avg = np.zeros((3, 2))
+    np.testing.assert_allclose(tracking_error(x, r_avg), [5.0, 1.0, 0.1])
+    np.testing.assert_allclose(mean_error(x, r_avg), [2.5, 0.0, 0.0])
+    np.testing.assert_allclose(consensus_error(x), [2.5, 1.0, 0.1])
+    r = np.zeros((3, 2, 2))
+    r[:, 0, 0] = 10.0  # largest |r_i(t)| = 10, so the settling threshold is 0.5
+    m = summarise(t, x, r, r_avg, tail_from=1.0, diverged=False)
+    assert m["tracking_error_max_tail"] == pytest.approx(1.0)
+    assert m["tracking_error_rms_tail"] == pytest.approx(np.sqrt((1.0 + 0.01) / 2))
+    assert m["settling_time"] == pytest.approx(2.0)
+
+
+def test_settling_time_never_and_always() -> None:
+    t = np.arange(4.0)
+    assert settling_time(t, np.array([1.0, 0.0, 0.0, 2.0]), 0.5) is None
+    assert settling_time(t, np.array([0.1, 0.1, 0.1, 0.1]), 0.5) == 0.0
+    assert settling_time(t, np.array([1.0, np.nan, 0.1, 0.1]), 0.5) == 2.0
