@@ -33,7 +33,7 @@ from agents.controllers import (
 )
 from agents.dynamics import EL_MODELS, KINDS, PointMass, TwoLinkArm
 from agents.references import KINDS as REF_KINDS
-from agents.references import Reference, constant, ramp, sinusoid, sum_of_sinusoids
+from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
 from agents.spec import AgentSpec, Gains, Options
 
 TIME_MODES = ("lockstep", "realtime")
@@ -291,10 +291,9 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
         _check_connected(ids, nbrs)
 
     refs = [s["reference"] for s in specs]
-    t_grid = np.linspace(0.0, run.T, 4001)
-    ref_vals = [r.evaluate(t_grid) for r in refs]
-    r_bar = max(float(np.linalg.norm(rv[0], axis=-1).max()) for rv in ref_vals)
-    vr_bar = max(float(np.linalg.norm(rv[1], axis=-1).max()) for rv in ref_vals)
+    r_bar, vr_bar, filt = _reference_bounds(
+        refs, [s["gains"].eta for s in specs], [s["gains"].gamma for s in specs], run.T
+    )
     d_max = max((len(v) for v in nbrs.values()), default=0)
     lam_bound = 2.0 * d_max  # Gershgorin bound on the Laplacian's largest eigenvalue
 
@@ -304,11 +303,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
         stiffest = beta_max * lam_bound
         warnings += theorem1_violations(min(s["gains"].beta for s in specs), r_bar, vr_bar, gains.alpha)
     else:
-        filt = [
-            float(filter_gain(*rv, s["gains"].eta, s["gains"].gamma).max())
-            for rv, s in zip(ref_vals, specs, strict=True)
-        ]
-        stiffest = max(max(filt) * lam_bound, max(s["gains"].eta for s in specs))
+        stiffest = max(filt * lam_bound, max(s["gains"].eta for s in specs))
         warnings += theorem2_violations(
             min(s["gains"].eta for s in specs), gains.kappa, gains.gamma, gains.alpha, gains.mu
         )
@@ -571,6 +566,30 @@ def generate_graph(kind: str, n: int, mean_degree: float = 4.0, seed: int = 0) -
             if u != v and len(edges) < target:
                 edges.add((min(u, v), max(u, v)))
     return sorted(edges)
+
+
+def _reference_bounds(
+    refs: list[Reference], eta: list[float], gamma: list[float], T: float
+) -> tuple[float, float, float]:
+    """Sampled ``max |r_i|``, ``max |vr_i|`` (Euclidean) and the largest filter gain beta_i over [0, T].
+
+    The grid has 64 samples per period of the fastest sinusoid (257 to 4001
+    points), which puts a sampled peak within 0.1 % of the true one; one bank
+    evaluation per block of agents keeps a 10,000-agent scenario quick to load.
+    """
+    w_max = max((abs(w) for r in refs for row in r.omega for w in row), default=0.0)
+    n_grid = int(np.clip(64 * T * w_max / (2 * np.pi) + 1, 257, 4001))
+    t = np.linspace(0.0, T, n_grid)
+    r_bar = vr_bar = filt = 0.0
+    block = max(1, 2_000_000 // (n_grid * refs[0].dim))
+    for k in range(0, len(refs), block):
+        r, vr, ar = evaluate_bank(bank_of(refs[k : k + block]), t)
+        r_bar = max(r_bar, float(np.linalg.norm(r, axis=-1).max()))
+        vr_bar = max(vr_bar, float(np.linalg.norm(vr, axis=-1).max()))
+        e = np.array(eta[k : k + block])[:, None]
+        g = np.array(gamma[k : k + block])[:, None]
+        filt = max(filt, float(filter_gain(r, vr, ar, e, g).max()))
+    return r_bar, vr_bar, filt
 
 
 def _check_connected(ids: list[int], nbrs: dict[int, list[int]]) -> None:
