@@ -15,6 +15,7 @@ replacement ``clip(z / eps, -1, 1)``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,36 @@ class Switch:
     def __call__(self, z: NDArray) -> NDArray:
         """Apply componentwise: ``sign(z)`` (with ``sgn(0) = 0``) or ``clip(z / eps, -1, 1)``."""
         return self._apply(z)  # type: ignore[attr-defined]
+
+    def scalar(self) -> Callable[[float], float]:
+        """Return the switch as a function of one Python float, with the arithmetic used on arrays.
+
+        An agent process steps its few components as floats (a numpy call on a
+        2-vector costs more than the arithmetic); ``sgn`` keeps a NaN and maps
+        both zeros to 0, ``sat`` bounds ``z / eps`` below by -1 and then above by 1
+        and keeps a NaN, as ``np.sign``, ``np.maximum`` and ``np.minimum`` do.
+        """
+        if self.kind == "sgn":
+
+            def sgn(z: float) -> float:
+                if z > 0.0:
+                    return 1.0
+                if z < 0.0:
+                    return -1.0
+                return z if z != z else 0.0  # NaN stays NaN
+
+            return sgn
+        eps = self.eps
+
+        def sat(z: float) -> float:
+            out = z / eps
+            if out < -1.0:
+                out = -1.0
+            if out > 1.0:
+                out = 1.0
+            return out
+
+        return sat
 
 
 # --------------------------------------------------------------------------- Algorithm 1

@@ -418,8 +418,19 @@ def test_theorem2_violations():
         assert len(out) == 1 and name in out[0]
 
 
-def test_auto_eps_is_dt_times_gain():
-    # eps = dt k: 1e-3 * 100 = 0.1, 2e-4 * 100 = 0.02
-    np.testing.assert_allclose(auto_eps(1e-3, 100.0), 0.1, rtol=1e-15, atol=0)
-    np.testing.assert_allclose(auto_eps(2e-4, 100.0), 0.02, rtol=1e-15, atol=0)
+def test_auto_eps_is_dt_times_gain_over_the_step_ratio():
+    # eps = dt k / 1.6 (the explicit step's stability limit dt k / eps < 2, with a 25 % margin):
+    # 1e-3 * 100 / 1.6 = 0.0625, 2e-4 * 100 / 1.6 = 0.0125
+    np.testing.assert_allclose(auto_eps(1e-3, 100.0), 0.0625, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(auto_eps(2e-4, 100.0), 0.0125, rtol=1e-15, atol=0)
+    assert 1e-3 * 100.0 / auto_eps(1e-3, 100.0) < 2.0
     assert isinstance(auto_eps(1e-3, 100.0), float)
+
+
+@pytest.mark.parametrize("sw", [Switch("sgn"), Switch("sat", 0.5), Switch("sat", 3e-3)])
+def test_scalar_switch_equals_the_array_switch(sw: Switch) -> None:
+    rng = np.random.default_rng(0)
+    z = np.r_[rng.normal(size=200) * 10.0 ** rng.integers(-4, 3, size=200), 0.0, -0.0, 1e-300, np.nan, np.inf, -np.inf]
+    f = sw.scalar()
+    got = np.array([f(float(v)) for v in z])
+    np.testing.assert_array_equal(got, sw(z))

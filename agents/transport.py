@@ -1,0 +1,457 @@
+"""The small transport interface an agent talks to, over Zenoh or in memory.
+
+An agent needs four things of the network: publish bytes on a key, subscribe
+to keys and read what arrived (with a deadline), declare its liveliness token
+and see which tokens are alive. :class:`Transport` and :class:`Inbox` name them;
+:class:`ZenohTransport` implements them on an open ``zenoh.Session`` and
+:class:`MemoryTransport` on an in-process :class:`MemoryBus` for tests (several
+agents in threads of one process). Impairment models wrap this interface rather
+than living in the agent.
+
+Every subscription is a queue (an :class:`Inbox`) that the agent's step loop
+reads; over Zenoh it is a subscriber with a ``zenoh.handlers.FifoChannel``, so
+nothing runs in a callback. Waiting with a deadline, which lockstep needs to
+name a silent neighbour instead of hanging, is done without polling: see
+:class:`ZenohInbox`.
+
+Each publication carries the sender's wall-clock time as an 8-byte attachment,
+so a receiver can measure the message's latency and, in realtime mode, the age of
+the data it uses; the payload itself is the msgpack message, untouched.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import struct
+import threading
+import time
+from collections.abc import Iterable
+from typing import Any, NamedTuple, Protocol
+
+_STAMP = struct.Struct("<d")
+
+
+class Delivery(NamedTuple):
+    """One received publication.
+
+    Attributes
+    ----------
+    key : str
+        The concrete key it was published on.
+    payload : bytes
+    sent : float
+        Sender's ``time.time()`` at publication (NaN if it carried none).
+    received : float
+        Receiver's ``time.time()`` when its step loop took it (from a Zenoh FIFO,
+        when it was read; on the memory bus, when it was queued). ``received -
+        sent`` is the latency as the agent experiences it.
+    """
+
+    key: str
+    payload: bytes
+    sent: float
+    received: float
+
+
+class Inbox(Protocol):
+    """The queue of one subscription, read by the step loop."""
+
+    def recv(self, timeout: float) -> Delivery | None:
+        """Return the next delivery, waiting at most about ``timeout`` seconds (None if none came)."""
+        ...
+
+    def poll(self) -> Delivery | None:
+        """Return the next delivery, or None at once."""
+        ...
+
+
+class Transport(Protocol):
+    """What an agent needs of the network."""
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on the concrete key ``key`` (reliably, in order per key)."""
+        ...
+
+    def subscribe(self, key_expr: str) -> Inbox:
+        """Subscribe to ``key_expr``; what arrives is queued in the returned inbox."""
+        ...
+
+    def declare_token(self, key: str) -> None:
+        """Declare this process's liveliness token ``key`` (withdrawn when the transport closes)."""
+        ...
+
+    def alive(self, key_expr: str) -> set[str]:
+        """Return the keys of the liveliness tokens matching ``key_expr`` that are alive now."""
+        ...
+
+    def close(self) -> None:
+        """Withdraw tokens and subscriptions; idempotent."""
+        ...
+
+
+# --------------------------------------------------------------------------- key matching
+def key_matches(key_expr: str, key: str) -> bool:
+    """Whether the concrete ``key`` matches ``key_expr`` (``*`` one chunk, ``**`` any number)."""
+    return _match(key_expr.split("/"), key.split("/"))
+
+
+def _match(pat: list[str], key: list[str]) -> bool:
+    if not pat:
+        return not key
+    head = pat[0]
+    if head == "**":
+        return any(_match(pat[1:], key[n:]) for n in range(len(key) + 1))
+    if not key:
+        return False
+    if head == "*" or head == key[0]:
+        return _match(pat[1:], key[1:])
+    return False
+
+
+# --------------------------------------------------------------------------- in memory
+class MemoryInbox:
+    """An :class:`Inbox` on a ``queue.SimpleQueue``."""
+
+    def __init__(self, key_expr: str) -> None:
+        self.key_expr = key_expr
+        self._queue: queue.SimpleQueue[Delivery] = queue.SimpleQueue()
+
+    def recv(self, timeout: float) -> Delivery | None:
+        """Return the next delivery within ``timeout`` seconds, else None."""
+        try:
+            return self._queue.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+
+    def poll(self) -> Delivery | None:
+        """Return the next delivery, or None at once."""
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    def put(self, d: Delivery) -> None:
+        """Queue ``d``."""
+        self._queue.put(d)
+
+
+class MemoryBus:
+    """An in-process stand-in for a Zenoh network: shared subscriptions and tokens.
+
+    Every :class:`MemoryTransport` made from one bus sees the others'
+    publications and tokens, synchronously and in order. Thread-safe.
+
+    Attributes
+    ----------
+    log : list of (str, bytes)
+        Every publication, in order (what a tap on the wire would see).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subs: list[tuple[MemoryInbox, MemoryTransport]] = []
+        self._tokens: dict[str, int] = {}
+        self.log: list[tuple[str, bytes]] = []
+
+    def transport(self) -> MemoryTransport:
+        """Make a new endpoint on this bus."""
+        return MemoryTransport(self)
+
+    @property
+    def subscriptions(self) -> list[str]:
+        """Key expressions subscribed to now, by every endpoint."""
+        with self._lock:
+            return [box.key_expr for box, _ in self._subs]
+
+    def _publish(self, key: str, payload: bytes, sent: float) -> None:
+        with self._lock:
+            self.log.append((key, payload))
+            targets = [box for box, _ in self._subs if key_matches(box.key_expr, key)]
+        now = time.time()
+        for box in targets:
+            box.put(Delivery(key, payload, sent, now))
+
+    def _subscribe(self, box: MemoryInbox, t: MemoryTransport) -> None:
+        with self._lock:
+            self._subs.append((box, t))
+
+    def _unsubscribe(self, t: MemoryTransport) -> None:
+        with self._lock:
+            self._subs = [(b, s) for b, s in self._subs if s is not t]
+
+    def _token(self, key: str, delta: int) -> None:
+        with self._lock:
+            n = self._tokens.get(key, 0) + delta
+            if n > 0:
+                self._tokens[key] = n
+            else:
+                self._tokens.pop(key, None)
+
+    def _alive(self, expr: str) -> set[str]:
+        with self._lock:
+            return {k for k in self._tokens if key_matches(expr, k)}
+
+
+class MemoryTransport:
+    """A :class:`Transport` on a :class:`MemoryBus`; the fake the node tests use.
+
+    Parameters
+    ----------
+    bus : MemoryBus
+
+    Attributes
+    ----------
+    subscriptions : list of str
+        What this endpoint subscribed to, in order.
+    """
+
+    def __init__(self, bus: MemoryBus) -> None:
+        self._bus = bus
+        self._tokens: list[str] = []
+        self._inboxes: list[MemoryInbox] = []
+        self._pending: list[Delivery] = []
+        self.subscriptions: list[str] = []
+        self._closed = False
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Publish to every matching subscription on the bus."""
+        if self._closed:
+            raise RuntimeError("transport is closed")
+        self._bus._publish(key, bytes(payload), time.time())
+
+    def subscribe(self, key_expr: str) -> MemoryInbox:
+        """Subscribe to ``key_expr`` (injected deliveries that match are queued first)."""
+        box = MemoryInbox(key_expr)
+        for d in self._pending:
+            if key_matches(key_expr, d.key):
+                box.put(d)
+        self._pending = [d for d in self._pending if not key_matches(key_expr, d.key)]
+        self.subscriptions.append(key_expr)
+        self._inboxes.append(box)
+        self._bus._subscribe(box, self)
+        return box
+
+    def declare_token(self, key: str) -> None:
+        """Declare a liveliness token on the bus."""
+        self._tokens.append(key)
+        self._bus._token(key, +1)
+
+    def alive(self, key_expr: str) -> set[str]:
+        """Return the live tokens matching ``key_expr``."""
+        return self._bus._alive(key_expr)
+
+    def inject(self, key: str, payload: bytes, sent: float | None = None) -> None:
+        """Deliver ``payload`` on ``key`` to this endpoint alone, as if from the wire (tests of bad input).
+
+        Before a matching subscription exists the delivery waits for it.
+        """
+        now = time.time()
+        d = Delivery(key, bytes(payload), now if sent is None else sent, now)
+        boxes = [b for b in self._inboxes if key_matches(b.key_expr, key)]
+        if not boxes:
+            self._pending.append(d)
+        for b in boxes:
+            b.put(d)
+
+    def close(self) -> None:
+        """Withdraw this endpoint's tokens and subscriptions."""
+        if self._closed:
+            return
+        self._closed = True
+        for k in self._tokens:
+            self._bus._token(k, -1)
+        self._tokens.clear()
+        self._bus._unsubscribe(self)
+
+
+# --------------------------------------------------------------------------- Zenoh
+def zenoh_config(
+    mode: str = "client",
+    connect: Iterable[str] = (),
+    listen: Iterable[str] = (),
+    base: Any = None,
+) -> Any:
+    """Build a ``zenoh.Config`` for an agent, recorder or router: explicit endpoints, no multicast scouting.
+
+    Parameters
+    ----------
+    mode : {"client", "peer", "router"}
+    connect, listen : iterable of str
+        Endpoints such as ``tcp/127.0.0.1:7447``.
+    base : zenoh.Config, optional
+        Configuration to start from (e.g. read from a file); modified in place.
+    """
+    import json
+
+    import zenoh
+
+    conf = base if base is not None else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    connect, listen = list(connect), list(listen)
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    elif mode != "router":
+        # A client or peer given no endpoint to listen on listens nowhere,
+        # rather than on zenoh's default of every interface.
+        conf.insert_json5("listen/endpoints", "[]")
+    return conf
+
+
+_WAKE = b"hetdat-wake"
+
+
+class ZenohInbox:
+    """An :class:`Inbox` on a subscriber with a ``zenoh.handlers.FifoChannel``.
+
+    ``FifoChannel.recv`` blocks without a deadline, so a wait with a timeout is a
+    plain blocking ``recv`` that the transport's watchdog thread ends, once the
+    deadline has passed, by publishing an empty wake-up sample on the same key to
+    this session only (``Locality.SESSION_LOCAL``): the inbox returns None for it.
+    """
+
+    def __init__(self, transport: ZenohTransport, key_expr: str, subscriber: Any) -> None:
+        self.key_expr = key_expr
+        self._t = transport
+        self._sub = subscriber
+        self._fixed = "*" not in key_expr and "$" not in key_expr
+        self.wake_key = "/".join("_wake" if "*" in c or "$" in c else c for c in key_expr.split("/"))
+
+    def poll(self) -> Delivery | None:
+        """Return the next delivery, or None at once."""
+        while True:
+            s = self._sub.try_recv()
+            if s is None:
+                return None
+            d = self._delivery(s)
+            if d is not None:
+                return d
+
+    def recv(self, timeout: float) -> Delivery | None:
+        """Return the next delivery, or None once ``timeout`` has passed (to the watchdog's resolution)."""
+        s = self._sub.try_recv()
+        if s is not None:
+            d = self._delivery(s)
+            if d is not None:
+                return d
+        if timeout <= 0:
+            return None
+        self._t._arm(self.wake_key, time.monotonic() + timeout)
+        try:
+            s = self._sub.recv()
+        finally:
+            self._t._disarm()
+        return self._delivery(s)
+
+    def _delivery(self, sample: Any) -> Delivery | None:
+        now = time.time()
+        att = sample.attachment
+        sent = math.nan
+        if att is not None:
+            raw = att.to_bytes()
+            if len(raw) == 8:
+                sent = _STAMP.unpack(raw)[0]
+            elif raw == _WAKE:
+                return None
+        key = self.key_expr if self._fixed else str(sample.key_expr)
+        return Delivery(key, sample.payload.to_bytes(), sent, now)
+
+
+class ZenohTransport:
+    """A :class:`Transport` on an open ``zenoh.Session`` (which the caller opens and closes).
+
+    Publications are reliable and block under congestion (lockstep must not lose
+    a message). They are not ``express``: letting zenoh's transmission task batch
+    what is queued measured faster in lockstep on two shared cores (about 10 %
+    for the paper's example) than sending every message at once. Subscribers use
+    FIFO channels read by the step loop; nothing runs in a callback.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    capacity : int
+        Capacity of each subscriber's FIFO channel.
+    """
+
+    def __init__(self, session: Any, capacity: int = 4096) -> None:
+        import zenoh
+
+        self._zenoh = zenoh
+        self._session = session
+        self._capacity = capacity
+        self._publishers: dict[str, Any] = {}
+        self._subscribers: list[Any] = []
+        self._tokens: list[Any] = []
+        self._closed = False
+        self._armed: tuple[str, float] | None = None
+        self._stop = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch, name="hetdat-transport-watchdog", daemon=True)
+        self._watchdog.start()
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Publish through a publisher declared once per key, with the send time as attachment."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            z = self._zenoh
+            pub = self._session.declare_publisher(
+                key, congestion_control=z.CongestionControl.BLOCK, express=False, reliability=z.Reliability.RELIABLE
+            )
+            self._publishers[key] = pub
+        pub.put(payload, attachment=_STAMP.pack(time.time()))
+
+    def subscribe(self, key_expr: str) -> ZenohInbox:
+        """Declare a subscriber with a FIFO channel; return its inbox."""
+        sub = self._session.declare_subscriber(key_expr, self._zenoh.handlers.FifoChannel(self._capacity))
+        self._subscribers.append(sub)
+        return ZenohInbox(self, key_expr, sub)
+
+    def declare_token(self, key: str) -> None:
+        """Declare a liveliness token."""
+        self._tokens.append(self._session.liveliness().declare_token(key))
+
+    def alive(self, key_expr: str) -> set[str]:
+        """Return the live tokens matching ``key_expr``, from a liveliness query (at most 1 s)."""
+        out: set[str] = set()
+        for reply in self._session.liveliness().get(key_expr, timeout=1.0):
+            if reply.ok is not None:
+                out.add(str(reply.ok.key_expr))
+        return out
+
+    def close(self) -> None:
+        """Stop the watchdog; undeclare tokens, subscribers and publishers (the session is the caller's)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._watchdog.join(timeout=1.0)
+        for ent in [*self._tokens, *self._subscribers, *self._publishers.values()]:
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001, S110 - the session may already be closing
+                pass
+        self._tokens.clear()
+        self._subscribers.clear()
+        self._publishers.clear()
+
+    # A blocking recv announces its deadline here; the watchdog wakes it when it passes.
+    def _arm(self, wake_key: str, deadline: float) -> None:
+        self._armed = (wake_key, deadline)
+
+    def _disarm(self) -> None:
+        self._armed = None
+
+    def _watch(self) -> None:
+        z = self._zenoh
+        while not self._stop.wait(_WATCH_PERIOD):
+            armed = self._armed
+            if armed is not None and time.monotonic() >= armed[1]:
+                try:
+                    self._session.put(armed[0], b"", attachment=_WAKE, allowed_destination=z.Locality.SESSION_LOCAL)
+                except Exception:  # noqa: BLE001 - the session is closing; nothing left to wake
+                    return
+
+
+_WATCH_PERIOD = 0.025

@@ -1,0 +1,108 @@
+"""The Zenoh router, from Python: ``hetdat router [--listen ENDPOINT] [--config FILE]``.
+
+A Zenoh session opened in router mode is a complete router (eclipse-zenoh
+ships it inside the Python wheel), so no separate ``zenohd`` binary is needed.
+The router listens on explicit endpoints (default ``tcp/127.0.0.1:7447``), with
+multicast scouting off, logs every session that connects or disconnects (from a
+queued transport-events listener read by the main loop), and stops cleanly on
+SIGINT or SIGTERM, closing its session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | Path | None = None) -> Any:
+    """Build the router's ``zenoh.Config``: router mode, ``listen`` endpoints, no multicast scouting.
+
+    Parameters
+    ----------
+    listen : sequence of str
+        Endpoints to listen on; they replace those of ``config_file``.
+    config_file : str or Path, optional
+        A Zenoh JSON5 configuration to start from (ACL, TLS, ...).
+    """
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def serve(conf: Any, stop: threading.Event, log: Any = None) -> None:
+    """Run a router session until ``stop`` is set, logging transports that open and close.
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+    stop : threading.Event
+    log : file-like, optional
+        Where the connection log goes (default stderr).
+    """
+    import zenoh
+
+    out = log or sys.stderr
+
+    def say(msg: str) -> None:
+        print(f"[router {time.strftime('%H:%M:%S')}] {msg}", file=out, flush=True)
+
+    with zenoh.open(conf) as session:
+        listen = json.loads(conf.get_json("listen/endpoints") or "[]")
+        say(f"zid {session.info.zid()} listening on {', '.join(map(str, listen)) or '(config default)'}")
+        events = session.info.declare_transport_events_listener(zenoh.handlers.FifoChannel(256), history=True)
+        try:
+            while not stop.is_set():
+                ev = events.try_recv()
+                if ev is None:
+                    stop.wait(0.05)
+                    continue
+                tr = ev.transport
+                what = "connected" if ev.kind == zenoh.SampleKind.PUT else "disconnected"
+                say(f"{what}: {tr.whatami} {tr.zid}")
+        finally:
+            events.undeclare()
+        say("stopping")
+
+
+def router_command(args: argparse.Namespace) -> int:
+    """``hetdat router``: serve until SIGINT/SIGTERM; exit 0, or 2 (one line on stderr) on bad input.
+
+    ``router/`` imports nothing of ``sim/`` (imports run one way), so it reports
+    bad input itself rather than raising the scenario error the CLI catches.
+    """
+    listen = list(args.listen) if args.listen else ([] if args.config else [DEFAULT_LISTEN])
+    if args.config is not None and not Path(args.config).is_file():
+        return _bad(f"--config {args.config!r}: no such file")
+    try:
+        conf = router_config(listen, args.config)
+    except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
+        return _bad(f"not a valid Zenoh configuration ({exc})")
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        serve(conf, stop)
+    except Exception as exc:  # noqa: BLE001 - e.g. the port is taken: one line, not a traceback
+        return _bad(f"cannot serve on {', '.join(listen) or 'the configured endpoints'}: {exc}")
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return 0
+
+
+def _bad(msg: str) -> int:
+    print(f"hetdat router: {msg}", file=sys.stderr)
+    return 2

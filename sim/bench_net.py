@@ -1,0 +1,239 @@
+"""``hetdat bench net``: speed of the Zenoh runtime, medians of several runs in their own process trees.
+
+Every measurement starts its own processes (a router and the agents, or a
+router and a ping-pong pair) and ends them before the next one; the numbers of
+one invocation are comparable with each other. Workloads:
+
+- ``raw_rtt_s``: round-trip time of a 64-byte message between two processes
+  through a Python router, median of 2,000 round trips (``python -m
+  sim.bench_net pong|ping``), published as the agents publish (reliable,
+  blocking, not express): what the message pattern costs with nothing else.
+- ``lockstep_steps_per_s_2``: two agents (a single and a double integrator,
+  Algorithm 2), lockstep over the router; ``lockstep_step_over_rtt`` is one such
+  step in raw round trips (target: at most 1.5).
+- ``lockstep_steps_per_s_router`` and ``..._peer``: the paper's example
+  (``examples/paper-filter.toml``: six agents, two of each kind) through the
+  router and peer to peer; ``paper_100s_wall_s`` is what the 100 s example at
+  dt = 1e-3 would take at that rate.
+- ``lockstep_steps_per_s_32``: 32 agents (a third of each kind) on a random
+  connected graph of mean degree 4, over the router.
+- ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
+
+A run's rate is its agents' median of steps over wall time, from passing the
+start barrier to the last step (process start-up is excluded); each key is the
+median over ``--repeats`` runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.launch import Child, free_port, launch, spawn, stop_children, wait_listening
+
+_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+TARGETS = {
+    "lockstep_steps_per_s_router": (">=", 2000.0),
+    "lockstep_steps_per_s_peer": (">=", 2500.0),
+    "lockstep_steps_per_s_32": (">=", 400.0),
+    "lockstep_step_over_rtt": ("<=", 1.5),
+    "agent_rss_mb": ("<=", 60.0),
+    "paper_100s_wall_s": ("<=", 50.0),
+}
+_RTT_PAYLOAD = 64
+
+
+# --------------------------------------------------------------------------- scenarios
+def two_agent_toml() -> str:
+    """Two agents of the paper's example (a single and a double integrator) joined by one edge."""
+    return _toml(
+        "bench-2",
+        [("single", (8.0, 0.0), 1.0), ("double", (10.0, 6.0), 3.0)],
+        "edges = [[1, 2]]",
+    )
+
+
+def random_graph_toml(n: int = 32, mean_degree: float = 4.0) -> str:
+    """``n`` agents, kinds in turn single, double, Euler-Lagrange, on a random connected graph."""
+    kinds = ("single", "double", "euler-lagrange")
+    agents = [(kinds[i % 3], (8.0 + i, 3.0 * (i % 6)), 1.0 + (i % 6)) for i in range(n)]
+    return _toml(f"bench-{n}", agents, f'kind = "random"\nmean_degree = {mean_degree}\nseed = 0')
+
+
+def _toml(name: str, agents: list[tuple[str, tuple[float, float], float]], graph: str) -> str:
+    lines = [
+        f'name = "{name}"',
+        "[run]",
+        "T = 1.0",
+        "dt = 1e-3",
+        "tail_from = 0.0",
+        "[algorithm]",
+        'id = 2\nmode = "robust"\neta = 3.0\nkappa = 2.0\ngamma = 1.0\nmu = 2.0\nalpha = 15.0',
+        "[graph]",
+        graph,
+    ]
+    w1, w2 = 0.12566370614359174, 0.06283185307179587
+    for i, (kind, x0, a) in enumerate(agents, 1):
+        lines += ["[[agents]]", f"id = {i}", f'kind = "{kind}"', f"x0 = [{x0[0]}, {x0[1]}]"]
+        if kind == "euler-lagrange":
+            lines.append(f'plant = {{ model = "point-mass", m = {1.0 + 0.1 * (i % 5)}, c = 0.5 }}')
+        lines.append(
+            f'reference = {{ kind = "sinusoid", amplitude = [{3 * a}, {4 * a}], omega = [{w1}, {w2}], '
+            "phase = [0.0, 1.5707963267948966] }"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- measurements
+def lockstep_rate(scenario: Path, overrides: list[str], topology: str, work: Path) -> tuple[float, float]:
+    """One networked lockstep run: (median agent steps per second, median agent peak RSS in MB)."""
+    out = Path(tempfile.mkdtemp(dir=work, prefix="run-"))
+    summ = launch(scenario, overrides, out=out, topology=topology, record=False, figure=False, log=lambda m: None)
+    if not summ["complete"]:
+        raise RuntimeError(f"benchmark run {scenario.name} ({topology}) did not complete: {summ['processes']}")
+    rates, rss = [], []
+    for f in sorted((out / "agents").glob("agent-*.npz")):
+        with np.load(f) as z:
+            rates.append(int(z["steps_done"]) / float(z["wall_time_s"]))
+            rss.append(float(z["max_rss_mb"]))
+    return statistics.median(rates), statistics.median(rss)
+
+
+def raw_rtt(work: Path, n: int = 2000) -> float:
+    """Median round trip of a small message between two processes through a router."""
+    log_dir = Path(tempfile.mkdtemp(dir=work, prefix="rtt-"))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    me = [sys.executable, "-m", "sim.bench_net"]
+    router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir)
+    kids: list[Child] = [router]
+    try:
+        wait_listening(ep, router, timeout=20.0)
+        kids.append(spawn("pong", [*me, "pong", ep], log_dir))
+        ping = subprocess.run([*me, "ping", ep, str(n)], capture_output=True, text=True, timeout=120)
+        if ping.returncode != 0:
+            raise RuntimeError(f"ping failed: {ping.stderr.strip()}")
+        return float(json.loads(ping.stdout)["rtt_s"])
+    finally:
+        stop_children(kids, 1.0)
+
+
+def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the workloads of the module docstring; medians, targets and the machine.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``repeats`` (runs per measurement) and ``quick`` (shorter runs, one repeat,
+        targets not judged).
+    log : callable, optional
+        Progress lines (default: stderr unless ``args.json``).
+    """
+    quiet = getattr(args, "json", False)
+    say = log or ((lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    quick = bool(args.quick)
+    rep = 1 if quick else max(1, int(args.repeats))
+    T6, T2, T32 = (1.0, 1.0, 0.3) if quick else (5.0, 5.0, 2.0)
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="hetdat-bench-net-") as tmp:
+        work = Path(tmp)
+        s2 = work / "bench-2.toml"
+        s2.write_text(two_agent_toml())
+        s32 = work / "bench-32.toml"
+        s32.write_text(random_graph_toml())
+        runs: dict[str, list[float]] = {k: [] for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss")}
+        for r in range(rep):
+            say(f"[{r + 1}/{rep}] raw round trip through the router ...")
+            runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
+            say(f"[{r + 1}/{rep}] 2 agents, lockstep, router, T = {T2:g} s ...")
+            runs["2"].append(lockstep_rate(s2, [f"run.T={T2}"], "router", work)[0])
+            for topo in ("router", "peer"):
+                say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, {topo}, T = {T6:g} s ...")
+                paper = _EXAMPLES / "paper-filter.toml"
+                rate, rss = lockstep_rate(paper, [f"run.T={T6}", "run.tail_from=0"], topo, work)
+                runs[topo].append(rate)
+                runs["rss"].append(rss)
+            say(f"[{r + 1}/{rep}] 32 agents, random graph of mean degree 4, lockstep, router, T = {T32:g} s ...")
+            runs["32"].append(lockstep_rate(s32, [f"run.T={T32}"], "router", work)[0])
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    out["raw_rtt_s"] = med["raw_rtt_s"]
+    out["lockstep_steps_per_s_2"] = med["2"]
+    out["lockstep_step_over_rtt"] = (1.0 / med["2"]) / med["raw_rtt_s"]
+    out["lockstep_steps_per_s_router"] = med["router"]
+    out["lockstep_steps_per_s_peer"] = med["peer"]
+    out["paper_100s_wall_s"] = 100_000 / med["router"]
+    out["lockstep_steps_per_s_32"] = med["32"]
+    out["agent_rss_mb"] = med["rss"]
+    sources = {
+        "raw_rtt_s": "raw_rtt_s",
+        "lockstep_steps_per_s_2": "2",
+        "lockstep_steps_per_s_router": "router",
+        "lockstep_steps_per_s_peer": "peer",
+        "lockstep_steps_per_s_32": "32",
+        "agent_rss_mb": "rss",
+    }
+    for k, src in sources.items():
+        out[f"{k}_runs"] = runs[src]
+    out["targets"] = {
+        k: {"op": op, "value": v, "met": None if quick else (out[k] <= v if op == "<=" else out[k] >= v)}
+        for k, (op, v) in TARGETS.items()
+    }
+    out["quick"] = quick
+    out["repeats"] = rep
+    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version()}
+    return out
+
+
+# --------------------------------------------------------------------------- ping-pong processes
+def _pingpong(role: str, ep: str, n: int) -> int:
+    """``pong``: echo ``bench/ping`` to ``bench/pong`` until told to stop; ``ping``: time ``n`` round trips."""
+    import zenoh
+
+    from agents.transport import zenoh_config
+
+    mine, theirs = ("bench/ping", "bench/pong") if role == "ping" else ("bench/pong", "bench/ping")
+    with zenoh.open(zenoh_config("client", [ep])) as session:
+        pub = session.declare_publisher(mine, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
+        sub = session.declare_subscriber(theirs, zenoh.handlers.FifoChannel(1024))
+        if role == "pong":
+            token = session.liveliness().declare_token("bench/pong-ready")  # held: dropping it undeclares it
+            while True:
+                payload = sub.recv().payload.to_bytes()
+                pub.put(payload)
+                if payload == b"stop":
+                    token.undeclare()
+                    return 0
+        deadline = time.monotonic() + 30
+        while not any(r.ok is not None for r in session.liveliness().get("bench/pong-ready", timeout=1.0)):
+            if time.monotonic() > deadline:
+                print("no pong", file=sys.stderr)
+                return 1
+        payload = b"x" * _RTT_PAYLOAD
+        for _ in range(50):  # warm up the route
+            pub.put(payload)
+            sub.recv()
+        rtts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            pub.put(payload)
+            sub.recv()
+            rtts.append(time.perf_counter() - t0)
+        pub.put(b"stop")
+        sub.recv()
+    print(json.dumps({"rtt_s": statistics.median(rtts), "n": n}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_pingpong(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0))

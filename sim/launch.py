@@ -1,0 +1,646 @@
+"""Networked runs: a Zenoh router, one OS process per agent and the recorder; stopping them all.
+
+``hetdat run SCENARIO`` (:func:`run_command`) starts, each in its own process
+group (``start_new_session=True``):
+
+- a router, ``hetdat router --listen ENDPOINT`` (``--topology router``, the
+  default), or none (``--topology peer``: every agent listens on its own loopback
+  port and connects to the agents started before it);
+- one ``hetdat agent SCENARIO --id I`` per agent;
+- the recorder ``python -m sim.record live`` (skipped with ``--no-record``; a
+  recorder that fails or is absent is a warning, never the run's failure).
+  Through a router it starts before the agents, which wait (at most 30 s) for
+  its liveliness token, so it misses nothing; peer to peer it is a client of
+  the agents' own endpoints, so it starts once they listen.
+
+It waits for the agents, then assembles a :class:`sim.engine.Result` from the
+files the agents wrote themselves (``agents/agent-<id>.npz``) and writes the
+same outputs as ``hetdat sim`` (``summary.json``, ``trajectory.npz``,
+``trajectories.png``) with a ``network`` block (and, in realtime mode, a
+``realtime`` block) added to the summary. SIGINT or SIGTERM stops every child
+within 2 s (SIGTERM to each group, SIGKILL after a grace period) and still
+writes what was run, marked incomplete. Children also get SIGTERM if the
+launcher itself dies (``PR_SET_PDEATHSIG`` on Linux), so no process outlives a run.
+
+``hetdat agent SCENARIO --id I`` (:func:`agent_command`) is the agent's own
+command line: it resolves the agent's spec here, in ``sim/``, and hands it to
+:func:`agents.node.main`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import math
+import os
+import re
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.scenario import Scenario, ScenarioError, load
+
+TOPOLOGIES = ("router", "peer")
+STOP_GRACE_S = 1.2  # SIGTERM -> SIGKILL for agents and recorder; the router gets the rest of the 2 s
+_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+# --------------------------------------------------------------------------- the agent command
+def node_settings(
+    scn: Scenario,
+    run_id: str,
+    out_dir: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    session_mode: str = "client",
+) -> Any:
+    """Build the :class:`agents.node.NodeSettings` shared by every agent of ``scn``.
+
+    Raises
+    ------
+    ScenarioError
+        For a run id that is not a single key chunk.
+    """
+    from agents.node import NodeSettings
+
+    check_run_id(run_id)
+    r = scn.run
+    return NodeSettings(
+        run_id=run_id,
+        dt=r.dt,
+        n_steps=r.n_steps,
+        sample_every=r.sample_every,
+        all_ids=scn.ids,
+        time_mode=r.mode,
+        timeout_s=r.timeout_s,
+        telemetry_every=r.telemetry_every,
+        out_dir=out_dir,
+        connect=tuple(connect),
+        listen=tuple(listen),
+        session_mode=session_mode,
+    )
+
+
+def agent_command(args: argparse.Namespace) -> int:
+    """``hetdat agent SCENARIO --id I``: run one agent of the scenario as this process."""
+    from agents import node
+
+    scn = load(args.scenario, args.overrides)
+    spec = scn.agent(args.id)
+    connect = [check_endpoint(e, "--connect") for e in (args.connect or [])]
+    listen = [check_endpoint(e, "--listen") for e in (args.listen or [])]
+    if not connect and not listen:
+        connect = ["tcp/127.0.0.1:7447"]
+    settings = node_settings(scn, args.run_id, args.out, connect, listen, args.mode)
+    return node.main(spec, settings)
+
+
+def check_endpoint(ep: str, where: str) -> str:
+    """Return ``ep`` if it looks like ``tcp/HOST:PORT``; ScenarioError otherwise."""
+    if not _ENDPOINT.match(ep):
+        raise ScenarioError(f"{where} {ep!r}: expected an endpoint like tcp/127.0.0.1:7447")
+    return ep
+
+
+def check_run_id(run_id: str) -> str:
+    """Return ``run_id`` if it is one key chunk of letters, digits, ``_ . -``; ScenarioError otherwise."""
+    if not _RUN_ID.match(run_id or ""):
+        raise ScenarioError(f"--run-id {run_id!r}: use letters, digits, '_', '.' or '-' (it is one key chunk)")
+    return run_id
+
+
+# --------------------------------------------------------------------------- ports and children
+def free_port(host: str = "127.0.0.1") -> int:
+    """Return a TCP port that was free a moment ago (bound to port 0, then released)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def resolve_endpoint(ep: str) -> str:
+    """``ep`` with port 0 replaced by a free port (zenoh does not report the port it bound)."""
+    m = _ENDPOINT.match(ep)
+    if not m:
+        raise ScenarioError(f"--router-listen {ep!r}: expected an endpoint like tcp/127.0.0.1:7447 (port 0: any)")
+    proto, host, port = m.groups()
+    if int(port) == 0:
+        port = str(free_port(host.strip("[]") if host != "localhost" else "127.0.0.1"))
+    return f"{proto}/{host}:{port}"
+
+
+def _host_port(ep: str) -> tuple[str, int]:
+    m = _ENDPOINT.match(ep)
+    assert m is not None
+    return m.group(2).strip("[]"), int(m.group(3))
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+@dataclass
+class Child:
+    """A child process in its own process group, with its log file."""
+
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    @property
+    def alive(self) -> bool:
+        """Whether it is still running."""
+        return self.proc.poll() is None
+
+    def tail(self, n: int = 5) -> str:
+        """Return the last ``n`` lines of its log, for error messages."""
+        try:
+            lines = self.log.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def spawn(name: str, cmd: list[str], log_dir: Path) -> Child:
+    """Start ``cmd`` in a new session (its own process group), output to ``log_dir/<name>.log``."""
+    log = log_dir / f"{name}.log"
+    with open(log, "wb") as fh:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,  # noqa: PLW1509
+            env=env,
+        )
+    return Child(name, proc, log)
+
+
+def stop_children(children: Sequence[Child], grace: float) -> None:
+    """SIGTERM every child's process group, wait up to ``grace`` s, then SIGKILL what is left, and reap."""
+    for c in children:
+        _signal_group(c, signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for c in children:
+        try:
+            c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    for c in children:
+        _signal_group(c, signal.SIGKILL)  # also reaps grandchildren left in the group
+        try:
+            c.proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:  # pragma: no cover - a process that survives SIGKILL
+            pass
+
+
+def _signal_group(c: Child, sig: int) -> None:
+    try:
+        os.killpg(c.proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def wait_listening(ep: str, child: Child, timeout: float) -> None:
+    """Wait until ``ep`` accepts TCP connections; ScenarioError if the child dies or time runs out."""
+    host, port = _host_port(ep)
+    deadline = time.monotonic() + timeout
+    while True:
+        if not child.alive:
+            raise ScenarioError(
+                f"{child.name} exited ({child.proc.returncode}) before listening on {ep}: {child.tail()}"
+            )
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise ScenarioError(
+                    f"{child.name} is not listening on {ep} after {timeout:g} s: {child.tail()}"
+                ) from None
+            time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------- a run
+@dataclass
+class RunHandle:
+    """What :func:`launch` started, for tests and benchmarks that look inside."""
+
+    run_id: str
+    out: Path
+    children: list[Child] = field(default_factory=list)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sim.cli", *args]
+
+
+def launch(
+    scenario: str | Path,
+    overrides: Sequence[str] = (),
+    out: str | Path | None = None,
+    topology: str = "router",
+    run_id: str | None = None,
+    router_listen: str = "tcp/127.0.0.1:0",
+    record: bool = True,
+    stop: threading.Event | None = None,
+    figure: bool = True,
+    on_start: Callable[[RunHandle], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run ``scenario`` as one process per agent over Zenoh; write the outputs; return the summary.
+
+    Parameters
+    ----------
+    scenario : str or Path
+    overrides : sequence of str
+        ``--set`` items, passed on to every agent.
+    out : str or Path, optional
+        Output folder (default ``out/<name>-run``).
+    topology : {"router", "peer"}
+    run_id : str, optional
+        Key prefix; default a fresh random id.
+    router_listen : str
+        Router endpoint; port 0 picks a free port.
+    record : bool
+        Start the recorder.
+    stop : threading.Event, optional
+        Set to stop the run early (the command line sets it on SIGINT/SIGTERM).
+    figure : bool
+        Write ``trajectories.png``.
+    on_start : callable, optional
+        Called with the :class:`RunHandle` once every child is started.
+    log : callable, optional
+        Progress and warnings (default: stderr).
+
+    Returns
+    -------
+    dict
+        The summary (also written to ``out/summary.json``), with ``network``
+        (and ``realtime``) blocks and ``processes`` (each agent's status).
+    """
+    say = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    if topology not in TOPOLOGIES:
+        raise ScenarioError(f"--topology {topology!r}: allowed: {', '.join(TOPOLOGIES)}")
+    scn = load(scenario, list(overrides))
+    run_id = check_run_id(run_id or f"run-{secrets.token_hex(4)}")
+    out_dir = Path(out) if out is not None else Path("out") / f"{scn.name}-run"
+    agent_dir = out_dir / "agents"
+    log_dir = out_dir / "logs"
+    for d in (agent_dir, log_dir):
+        d.mkdir(parents=True, exist_ok=True)
+    for old in agent_dir.glob("agent-*.npz"):
+        old.unlink()
+    stop = stop or threading.Event()
+    handle = RunHandle(run_id, out_dir)
+    router: Child | None = None
+    recorder: Child | None = None
+    agents: dict[int, Child] = {}
+    start = time.perf_counter()
+    interrupted = False
+    sets = [a for o in overrides for a in ("--set", o)]
+    scenario_path = str(Path(scenario).resolve())
+    try:
+        if topology == "router":
+            router_ep = ""
+            for _attempt in range(3):
+                router_ep = resolve_endpoint(router_listen)
+                router = spawn("router", _cli("router", "--listen", router_ep), log_dir)
+                try:
+                    wait_listening(router_ep, router, timeout=15.0)
+                    break
+                except ScenarioError:
+                    stop_children([router], 0.5)
+                    if _attempt == 2 or _host_port(router_listen)[1] != 0:
+                        raise
+            handle.children.append(router)  # type: ignore[arg-type]
+            agent_eps: dict[int, tuple[list[str], list[str]]] = {i: ([router_ep], []) for i in scn.ids}
+            recorder_eps = [router_ep]
+            mode = "client"
+        else:
+            listen = {i: f"tcp/127.0.0.1:{free_port()}" for i in scn.ids}
+            order = list(scn.ids)
+            agent_eps = {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}
+            recorder_eps = [listen[i] for i in order]
+            mode = "peer"
+        if record and topology == "router":
+            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say)
+            if recorder is not None:
+                handle.children.append(recorder)
+                _wait_recorder(run_id, recorder_eps[0], recorder, stop, say)
+        for i in scn.ids:
+            connect, listen_eps = agent_eps[i]
+            cmd = _cli("agent", scenario_path, *sets, "--id", str(i), "--run", run_id, "--out", str(agent_dir),
+                       "--mode", mode)
+            for ep in connect:
+                cmd += ["--connect", ep]
+            for ep in listen_eps:
+                cmd += ["--listen", ep]
+            agents[i] = spawn(f"agent-{i}", cmd, log_dir)
+            handle.children.append(agents[i])
+        if record and topology == "peer":
+            # The recorder is a client of the agents' own endpoints: they must listen first.
+            for i, ep in zip(scn.ids, recorder_eps, strict=True):
+                wait_listening(ep, agents[i], timeout=30.0)
+            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say)
+            if recorder is not None:
+                handle.children.append(recorder)
+        if on_start is not None:
+            on_start(handle)
+        interrupted = _wait_agents(agents, stop, scn.run.timeout_s)
+    except BaseException:
+        stop_children(handle.children, STOP_GRACE_S)
+        raise
+    finally:
+        if interrupted:
+            stop_children([c for c in handle.children if c is not router], STOP_GRACE_S)
+            if router is not None:
+                stop_children([router], 0.5)
+        elif handle.children:
+            if recorder is not None and recorder.alive:
+                try:
+                    recorder.proc.wait(timeout=5.0)  # it stops by itself once every agent is done
+                except subprocess.TimeoutExpired:
+                    say("hetdat run: warning: the recorder did not stop by itself; stopping it")
+            stop_children([c for c in handle.children if c is not router], STOP_GRACE_S)
+            if router is not None:
+                stop_children([router], 0.5)
+    wall = time.perf_counter() - start
+    if recorder is not None and recorder.proc.returncode not in (0, None, -signal.SIGTERM):
+        say(f"hetdat run: warning: the recorder exited with {recorder.proc.returncode}: {recorder.tail(3)}")
+
+    from sim.report import summary, write_outputs
+
+    res, extra = assemble(scn, agent_dir, wall, interrupted)
+    extra["network"].update({"topology": topology, "run_id": run_id})
+    extra["processes"] = {
+        str(i): {**extra["processes"].get(str(i), {}), "exit_code": agents[i].proc.returncode} for i in agents
+    }
+    summ = summary(scn, res, extra)
+    write_outputs(out_dir, scn, res, summ, figure=figure)
+    return summ
+
+
+def _start_recorder(
+    run_id: str, eps: list[str], out_dir: Path, log_dir: Path, n_agents: int, say: Callable[[str], None]
+) -> Child | None:
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec("sim.record") is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        say("hetdat run: warning: no recorder (sim.record) installed; running without a recording")
+        return None
+    cmd = [sys.executable, "-m", "sim.record", "live", "--run", run_id, "--out", str(out_dir)]
+    cmd += ["--agents", str(n_agents)]
+    for ep in eps:
+        cmd += ["--connect", ep]
+    try:
+        return spawn("recorder", cmd, log_dir)
+    except OSError as exc:
+        say(f"hetdat run: warning: cannot start the recorder ({exc}); running without a recording")
+        return None
+
+
+def _wait_recorder(run_id: str, ep: str, recorder: Child, stop: threading.Event, say: Callable[[str], None]) -> None:
+    """Wait (at most 30 s) for the recorder's liveliness token, so it misses no message; warn if it never shows."""
+    import zenoh
+
+    from agents.transport import zenoh_config
+    from sim.record import recorder_token_key
+
+    key = recorder_token_key(run_id)
+    deadline = time.monotonic() + 30.0
+    with zenoh.open(zenoh_config("client", [ep])) as session:
+        while not stop.is_set():
+            if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+                return
+            if not recorder.alive:
+                say(f"hetdat run: warning: the recorder exited ({recorder.proc.returncode}): {recorder.tail(3)}")
+                return
+            if time.monotonic() > deadline:
+                say("hetdat run: warning: the recorder is not subscribed after 30 s; starting the agents anyway")
+                return
+            time.sleep(0.05)
+
+
+def _wait_agents(agents: dict[int, Child], stop: threading.Event, timeout_s: float) -> bool:
+    """Wait for every agent to exit; True if stopped by ``stop``. Agents left hanging after a failure are ended."""
+    failed_at: float | None = None
+    while any(c.alive for c in agents.values()):
+        if stop.wait(0.05):
+            return True
+        if failed_at is None and any(c.proc.returncode not in (None, 0) for c in agents.values()):
+            failed_at = time.monotonic()
+        if failed_at is not None and time.monotonic() - failed_at > timeout_s + 5.0:
+            stop_children([c for c in agents.values() if c.alive], STOP_GRACE_S)
+    return False
+
+
+# --------------------------------------------------------------------------- assembling the result
+def sample_times(scn: Scenario) -> np.ndarray:
+    """Return the engine's sample times: every ``sample_every`` steps from 0, plus the final state."""
+    n, every, dt = scn.run.n_steps, scn.run.sample_every, scn.run.dt
+    n_samples = n // every + 1 + (1 if n % every else 0)
+    return np.minimum(np.arange(n_samples) * every, n) * dt
+
+
+def assemble(
+    scn: Scenario, agent_dir: Path, wall_time_s: float, interrupted: bool = False
+) -> tuple[Any, dict[str, Any]]:
+    """Build a :class:`sim.engine.Result` and the summary's extra blocks from the agents' own files.
+
+    Samples an agent did not reach (it stopped, failed or never wrote a file) are
+    NaN. If an agent diverged, every sample from its divergence time on is NaN
+    for every agent, as in the engine.
+
+    Returns
+    -------
+    result : Result
+    extra : dict
+        ``network``, ``processes`` and, in realtime mode, ``realtime``.
+    """
+    from agents.references import bank_of, evaluate_bank
+    from sim.engine import Result
+
+    t = sample_times(scn)
+    S, N, P = len(t), len(scn.agents), scn.dim
+    n_theta = max((len(a.theta_hat0) for a in scn.agents), default=0) or 1
+    x = np.full((S, N, P), np.nan)
+    v = np.full_like(x, np.nan)
+    th = np.full((S, N, n_theta), np.nan)
+    alg2 = scn.algorithm == 2
+    pf = np.full_like(x, np.nan) if alg2 else None
+    qf = np.full_like(x, np.nan) if alg2 else None
+    files: dict[int, dict[str, Any]] = {}
+    for n, a in enumerate(scn.agents):
+        path = agent_dir / f"agent-{a.id}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                f = {k: z[k] for k in z.files}
+        except (OSError, ValueError):
+            continue
+        files[a.id] = f
+        m = min(S, len(f["t"]))
+        x[:m, n] = f["x"][:m]
+        v[:m, n] = f["v"][:m]
+        k = f["theta_hat"].shape[1]
+        if k:
+            th[:m, n, :k] = f["theta_hat"][:m]
+        if alg2 and "p" in f:
+            pf[:m, n] = f["p"][:m]  # type: ignore[index]
+            qf[:m, n] = f["q"][:m]  # type: ignore[index]
+    div_times = [float(f["diverged_at"]) for f in files.values() if math.isfinite(float(f["diverged_at"]))]
+    diverged = bool(div_times)
+    diverged_at = min(div_times) if diverged else None
+    if diverged:
+        bad = t >= diverged_at - 1e-12  # type: ignore[operator]
+        for arr in (x, v, th, pf, qf):
+            if arr is not None:
+                arr[bad] = np.nan
+    statuses = {i: str(f["status"]) for i, f in files.items()}
+    complete = (
+        not interrupted
+        and len(files) == N
+        and all(s in ("done", "diverged") for s in statuses.values())
+    )
+    steps = [int(f["steps_done"]) for f in files.values()]
+    if diverged:
+        steps_done = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
+    else:
+        steps_done = min(steps, default=0)  # of the agents that wrote a file
+    r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
+    res = Result(
+        t=t, x=x, v=v, theta_hat=th, p=pf, q=qf, r=r_s, r_avg=r_s.mean(axis=1), diverged=diverged,
+        diverged_at=diverged_at, complete=complete, steps_done=steps_done, wall_time_s=wall_time_s,
+        ids=scn.ids, kinds=tuple(a.kind for a in scn.agents),
+    )
+    extra: dict[str, Any] = {
+        "network": network_stats(scn, files),
+        "processes": {
+            str(a.id): (
+                {
+                    "status": statuses[a.id],
+                    "detail": str(files[a.id]["detail"]),
+                    "steps_done": int(files[a.id]["steps_done"]),
+                }
+                if a.id in files else {"status": "missing", "detail": "no trajectory file", "steps_done": 0}
+            )
+            for a in scn.agents
+        },
+    }
+    if scn.run.mode == "realtime":
+        extra["realtime"] = realtime_stats(scn, files)
+    return res, extra
+
+
+def _dist(a: np.ndarray) -> dict[str, float | None]:
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Sum the agents' files into the summary's ``network`` block."""
+    def total(key: str) -> int:
+        return int(sum(int(f[key]) for f in files.values()))
+
+    lat = np.concatenate([f["latency"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    return {
+        "mode": scn.run.mode,
+        "messages_sent": total("sent"),
+        "messages_received": total("received"),
+        "messages_dropped": total("dropped"),
+        "bytes_sent": total("bytes_sent"),
+        "malformed": total("malformed"),
+        "stale": total("stale"),
+        "resent": total("resent"),
+        "latency_s": _dist(lat),
+    }
+
+
+def realtime_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Gather the summary's ``realtime`` block: data ages, step start lateness and deadline misses."""
+    ages = np.concatenate([f["ages"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    late = np.concatenate([f["lateness"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    steps = int(sum(len(f["lateness"]) for f in files.values()))
+    misses = int(sum(int(f["deadline_misses"]) for f in files.values()))
+    return {
+        "rate_hz": 1.0 / scn.run.dt,
+        "steps": steps,
+        "deadline_misses": misses,
+        "deadline_miss_fraction": misses / steps if steps else None,
+        "data_age_s": _dist(ages),
+        "step_lateness_s": _dist(late),
+        "per_agent_deadline_misses": {str(i): int(f["deadline_misses"]) for i, f in files.items()},
+    }
+
+
+# --------------------------------------------------------------------------- command line
+def run_command(args: argparse.Namespace) -> int:
+    """``hetdat run SCENARIO``: the networked run; prints the summary (or its JSON)."""
+    from sim.report import print_summary
+
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summ = launch(
+            args.scenario,
+            args.overrides,
+            out=args.out,
+            topology=args.topology,
+            run_id=args.run_id,
+            router_listen=args.router_listen,
+            record=not args.no_record,
+            stop=stop,
+        )
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    out = Path(args.out) if args.out else Path("out") / f"{summ['scenario']}-run"
+    if args.json:
+        print(json.dumps(summ, indent=2))
+    else:
+        print_summary(summ)
+        net = summ["network"]
+        lat = net["latency_s"]
+        p50 = "n/a" if lat["p50"] is None else f"{1e6 * lat['p50']:.0f} us"
+        print(
+            f"  network: {net['topology']}, {net['mode']}; {net['messages_sent']} sent, {net['messages_received']} "
+            f"received, {net['messages_dropped']} dropped ({net['malformed']} malformed); latency p50 {p50}"
+        )
+        for i, p in summ["processes"].items():
+            if p["status"] not in ("done", "diverged"):
+                print(f"  agent {i}: {p['status']} {p['detail']}".rstrip())
+        print(f"  wrote {out}/summary.json, trajectory.npz, trajectories.png")
+    if stop.is_set():
+        return 130
+    return 0 if summ["complete"] else 1
+
+
+def demo_runs(out: Path, example: Callable[[str], str]) -> list[tuple[str, str, dict[str, Any]]]:
+    """Run the networked rows of ``hetdat demo``: the corrected Algorithm 2 over a router, lockstep."""
+    label = "alg2-robust"
+    print(f"[net] {label}: 6 agent processes, router, recorder ...", file=sys.stderr, flush=True)
+    summ = launch(example("examples/paper-filter.toml"), out=out / f"{label}-zenoh", topology="router")
+    return [(label, "zenoh router, lockstep", summ)]

@@ -1,0 +1,71 @@
+"""The launcher's pure parts: endpoints, run ids, settings, assembling a run from the agents' files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.transport import zenoh_config
+from sim.engine import simulate
+from sim.launch import agent_command, assemble, check_run_id, node_settings, resolve_endpoint, sample_times
+from sim.scenario import ScenarioError, load
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def test_port_zero_is_replaced_by_a_free_port() -> None:
+    ep = resolve_endpoint("tcp/127.0.0.1:0")
+    port = int(ep.rsplit(":", 1)[1])
+    assert ep.startswith("tcp/127.0.0.1:") and 0 < port < 65536
+    assert resolve_endpoint("tcp/127.0.0.1:7447") == "tcp/127.0.0.1:7447"
+    with pytest.raises(ScenarioError, match="expected an endpoint"):
+        resolve_endpoint("127.0.0.1:7447")
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "x*", "run id"])
+def test_run_ids_are_one_key_chunk(bad: str) -> None:
+    with pytest.raises(ScenarioError, match="--run-id"):
+        check_run_id(bad)
+    assert check_run_id("run-1.a_b") == "run-1.a_b"
+
+
+@pytest.mark.parametrize("T", ["1.0", "1.05", "0.0123"])
+def test_sample_times_are_the_engines(T: str) -> None:
+    scn = load(EXAMPLES / "paper-filter.toml", [f"run.T={T}", "run.tail_from=0", "run.sample_dt=0.01"])
+    np.testing.assert_array_equal(sample_times(scn), simulate(scn).t)
+
+
+def test_settings_come_from_the_scenario() -> None:
+    scn = load(EXAMPLES / "paper-filter.toml", ["run.mode=realtime", "run.timeout_s=3", "run.telemetry_every=7"])
+    s = node_settings(scn, "r1", "/tmp/x", ["tcp/127.0.0.1:1"], [], "client")
+    assert (s.time_mode, s.timeout_s, s.telemetry_every, s.all_ids) == ("realtime", 3.0, 7, scn.ids)
+    assert s.n_steps == scn.run.n_steps and s.sample_every == scn.run.sample_every
+    assert s.agent_file(4) == Path("/tmp/x/agent-4.npz")
+
+
+def test_zenoh_config_is_explicit_and_quiet() -> None:
+    conf = zenoh_config("peer", ["tcp/127.0.0.1:1"], [])
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    assert json.loads(conf.get_json("mode")) == "peer"
+
+
+def test_a_run_with_no_agent_files_is_incomplete_and_nan(tmp_path: Path) -> None:
+    scn = load(EXAMPLES / "paper.toml", ["run.T=1", "run.tail_from=0"])
+    res, extra = assemble(scn, tmp_path, 1.0)
+    assert not res.complete and res.steps_done == 0
+    assert np.isnan(res.x).all() and res.p is None
+    assert {p["status"] for p in extra["processes"].values()} == {"missing"}
+    assert extra["network"]["messages_sent"] == 0 and extra["network"]["latency_s"]["p50"] is None
+
+
+def test_agent_command_names_an_unknown_id() -> None:
+    args = argparse.Namespace(scenario=str(EXAMPLES / "paper.toml"), overrides=[], id=9, connect=None, listen=None,
+                              mode="client", run_id="r", out=None)
+    with pytest.raises(ScenarioError, match="no agent 9"):
+        agent_command(args)

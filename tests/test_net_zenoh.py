@@ -1,0 +1,221 @@
+"""Every agent its own process over Zenoh: router, agents, recorder, launcher, signals (marked multiprocess).
+
+Short runs (T = 1-2 s at dt = 1e-3) keep the suite well under a minute on two
+cores, except the realtime run, which lasts its 20 s of wall time by design.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from sim.engine import simulate
+from sim.launch import RunHandle, free_port, launch, wait_listening
+from sim.scenario import load
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "examples" / "paper.toml"
+FILTER = ROOT / "examples" / "paper-filter.toml"
+SHORT = ["run.T=2", "run.tail_from=1", "run.timeout_s=20"]
+
+pytestmark = pytest.mark.multiprocess
+
+
+def children() -> list[psutil.Process]:
+    """Live (non-zombie) descendants of this test process."""
+    out = []
+    for p in psutil.Process().children(recursive=True):
+        try:
+            if p.status() != psutil.STATUS_ZOMBIE:
+                out.append(p)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+@pytest.fixture(autouse=True)
+def no_process_left_behind() -> object:
+    before = {p.pid for p in children()}
+    yield
+    left = [p for p in children() if p.pid not in before]
+    for p in left:  # clean up before failing, so one failure does not poison the next test
+        p.kill()
+    assert not left, f"processes left behind: {[p.cmdline() for p in left]}"
+
+
+def quiet(_msg: str) -> None:
+    pass
+
+
+def max_abs_diff(out: Path, ref: object, fields: tuple[str, ...]) -> float:
+    with np.load(out / "trajectory.npz") as z:
+        return max(float(np.max(np.abs(z[f] - getattr(ref, f)))) for f in fields)
+
+
+@pytest.mark.parametrize(
+    ("path", "sets", "channel", "other"),
+    [(PAPER, ["algorithm.mode=robust"], "pos", "filter"), (FILTER, [], "filter", "pos")],
+    ids=["alg1-robust", "alg2-robust"],
+)
+def test_lockstep_over_the_router_reproduces_the_engine(
+    tmp_path: Path, path: Path, sets: list[str], channel: str, other: str
+) -> None:
+    """Router, six agents (two of each kind) and the recorder; the trajectories equal ``hetdat sim`` to 1e-9."""
+    overrides = [*sets, *SHORT]
+    summ = launch(path, overrides, out=tmp_path, topology="router", record=True, log=quiet)
+    scn = load(path, overrides)
+    ref = simulate(scn)
+    assert summ["complete"] and summ["steps_done"] == scn.run.n_steps
+    assert {p["status"] for p in summ["processes"].values()} == {"done"}
+    fields = ("x", "v", "theta_hat") + (("p", "q") if scn.algorithm == 2 else ())
+    assert max_abs_diff(tmp_path, ref, fields) <= 1e-9
+    net = summ["network"]
+    n_edges = sum(len(a.neighbours) for a in scn.agents)
+    assert net["messages_received"] == n_edges * scn.run.n_steps
+    assert net["messages_dropped"] == net["malformed"] == 0
+    assert net["topology"] == "router" and net["mode"] == "lockstep"
+    assert set(net["latency_s"]) == {"p50", "p99", "max"}
+    # On the wire, as the recorder (subscribed to hetdat/<run>/**) saw it: each algorithm its own channel only.
+    stats = json.loads((tmp_path / "recorder-stats.json").read_text())
+    assert stats["by_type"].get(channel) == len(scn.agents) * scn.run.n_steps
+    assert other not in stats["by_type"]
+    assert not any(k.endswith(f"/{other}") for k in stats["by_key"])
+    assert (tmp_path / "recording.rrd").stat().st_size > 0
+    for name in ("summary.json", "trajectory.npz", "trajectories.png"):
+        assert (tmp_path / name).exists()
+
+
+def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path) -> None:
+    overrides = ["run.T=1", "run.tail_from=0.5", "run.timeout_s=20"]
+    summ = launch(FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet)
+    ref = simulate(load(FILTER, overrides))
+    assert summ["complete"]
+    assert summ["network"]["topology"] == "peer"
+    assert max_abs_diff(tmp_path, ref, ("x", "v", "p", "q", "theta_hat")) <= 1e-9
+
+
+def test_a_killed_agent_is_named_by_its_neighbours_and_the_run_ends(tmp_path: Path) -> None:
+    overrides = ["run.T=1000", "run.tail_from=0", "run.timeout_s=1.5"]
+
+    def kill_agent_4(handle: RunHandle) -> None:
+        victim = next(c for c in handle.children if c.name == "agent-4")
+        threading.Timer(2.0, lambda: os.killpg(victim.proc.pid, signal.SIGKILL)).start()
+
+    summ = launch(FILTER, overrides, out=tmp_path, record=False, on_start=kill_agent_4, log=quiet)
+    procs = summ["processes"]
+    assert not summ["complete"]
+    assert procs["4"]["status"] == "missing" and procs["4"]["exit_code"] == -signal.SIGKILL
+    for i in ("3", "5"):
+        assert procs[i]["status"] == "error"
+        assert "no message from neighbour(s) [4]" in procs[i]["detail"]
+    assert summ["steps_done"] > 0
+
+
+def test_sigterm_to_the_launcher_stops_every_child_and_writes_an_incomplete_run(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "sim.cli", "run", str(FILTER), "--set", "run.T=1000", "--set", "run.tail_from=0",
+           "--out", str(tmp_path), "--no-record"]
+    launcher = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list((tmp_path / "logs").glob("agent-*.log"))) < 6 or not _stepping(tmp_path):
+            assert launcher.poll() is None, launcher.communicate()
+            assert time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.2)
+        tree = psutil.Process(launcher.pid).children(recursive=True)
+        assert len(tree) >= 7  # router and six agents
+        launcher.send_signal(signal.SIGTERM)
+        out, err = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGKILL)
+            launcher.wait()
+    assert launcher.returncode == 130, err
+    assert not [p for p in tree if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    assert summ["complete"] is False
+    assert summ["steps_done"] > 0
+    assert {p["status"] for p in summ["processes"].values()} == {"stopped"}
+    with np.load(tmp_path / "trajectory.npz") as z:
+        assert np.isfinite(z["x"][0]).all()
+
+
+def _stepping(out: Path) -> bool:
+    """Whether the router has seen all six agents connect (they step right after)."""
+    log = out / "logs" / "router.log"
+    return log.exists() and log.read_text().count("connected: client") >= 6
+
+
+def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> None:
+    import zenoh
+
+    from agents.transport import zenoh_config
+    from sim.launch import Child
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "router", "--listen", ep], cwd=ROOT,
+                                start_new_session=True, stdout=fh, stderr=subprocess.STDOUT)
+    try:
+        wait_listening(ep, Child("router", proc, log), timeout=20)
+        with zenoh.open(zenoh_config("client", [ep])) as session:
+            zid = str(session.info.zid())
+            deadline = time.monotonic() + 10
+            while f"connected: client {zid}" not in log.read_text():
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+        deadline = time.monotonic() + 10
+        while f"disconnected: client {zid}" not in log.read_text():
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert "stopping" in log.read_text()
+
+
+def test_router_command_rejects_a_bad_endpoint(tmp_path: Path) -> None:
+    res = subprocess.run([sys.executable, "-m", "sim.cli", "router", "--listen", "tcp/127.0.0.1:notaport"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2
+    assert res.stderr.startswith("hetdat router: ") and len(res.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_realtime_run_of_the_paper_filter_example_tracks_the_average(tmp_path: Path) -> None:
+    """20 s at 1 kHz per agent, zero-order hold over the router.
+
+    The bound: the in-process run's tail (t >= 12 s) tracking error is 0.06. In
+    realtime every agent uses neighbour data 1-6 ms old (p50-p99 on this
+    machine), so the two ends of an edge evaluate its edge-wise term from values
+    of different ages and the terms no longer cancel: the team's mean picks up a
+    bias of order |sum_i coupling_i| / (N kappa), measured at 0.3-0.4. We assert
+    a tail tracking error below 1.0, 6 % of the size of the average of the
+    references (about 17.5), a margin for a busier machine; an untracked average
+    would be off by the reference's own swing, tens of units.
+    """
+    overrides = ["run.T=20", "run.tail_from=12", "run.mode=realtime"]
+    summ = launch(FILTER, overrides, out=tmp_path, record=False, log=quiet)
+    assert summ["complete"]
+    m = summ["metrics"]
+    assert not m["diverged"]
+    assert m["tracking_error_max_tail"] < 1.0
+    rt = summ["realtime"]
+    assert rt["steps"] == 6 * 20_000
+    assert rt["data_age_s"]["p50"] > 0 and rt["step_lateness_s"]["max"] is not None
+    assert 0 <= rt["deadline_misses"] <= rt["steps"]
+    assert summ["network"]["mode"] == "realtime"
