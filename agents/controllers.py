@@ -109,7 +109,8 @@ def alg1_single(x: NDArray, e: NDArray, r: NDArray, vr: NDArray, beta: ArrayLike
     -------
     u : ndarray, shape (..., p)
     """
-    return -beta * switch(e) - (x - r) + vr
+    # vr - (a + b) is -a - b + vr to the last bit (negation is exact) and one operation fewer.
+    return vr - (beta * switch(e) + (x - r))
 
 
 def alg1_double(
@@ -136,7 +137,7 @@ def alg1_double(
     -------
     u : ndarray, shape (..., p)
     """
-    return -beta * switch(e) - e - (x - r) - 2.0 * (v - vr) + ar
+    return ar - (beta * switch(e) + e + (x - r) + 2.0 * (v - vr))  # the printed sum, negated exactly
 
 
 def alg1_euler_lagrange(
@@ -173,7 +174,7 @@ def alg1_euler_lagrange(
     u : ndarray, shape (..., p)
     theta_hat_dot : ndarray, shape (..., n_theta)
     """
-    nu = -beta * switch(e) - (x - r) + vr
+    nu = vr - (beta * switch(e) + (x - r))  # = -beta sgn(e) - (x - r) + vr, bit for bit
     ups = -(v - vr) + ar
     s = v - nu
     u = plant.Y_theta(x, v, ups, nu, theta_hat) - alpha * s - e
@@ -203,8 +204,14 @@ def l1_norm(z: NDArray) -> NDArray:
     several times faster than a numpy reduction, and the order is fixed.
     """
     a = np.abs(z)
-    acc = a[..., 0:1].copy()
-    for k in range(1, a.shape[-1]):
+    return _sum_last(a)
+
+
+def _sum_last(a: NDArray) -> NDArray:
+    """``a[..., 0] + a[..., 1] + ...`` in that order, keeping the last axis (shape (..., 1))."""
+    p = a.shape[-1]
+    acc = a[..., 0:1] if p == 1 else a[..., 0:1] + a[..., 1:2]
+    for k in range(2, p):
         acc += a[..., k : k + 1]
     return acc
 
@@ -289,7 +296,7 @@ def alg2_single(x: NDArray, p: NDArray, q: NDArray, eta: ArrayLike, switch: Swit
     -------
     u : ndarray, shape (..., p)
     """
-    return -eta * switch(x - p) + q
+    return q - eta * switch(x - p)
 
 
 def alg2_double(
@@ -310,7 +317,7 @@ def alg2_double(
     u : ndarray, shape (..., p)
     """
     ex, ev = x - p, v - q
-    return -eta * switch(ex + ev) - eta * ex - eta * ev + q_dot
+    return q_dot - (eta * switch(ex + ev) + eta * ex + eta * ev)  # the printed sum, negated exactly
 
 
 def alg2_euler_lagrange(

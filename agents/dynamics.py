@@ -251,8 +251,9 @@ def _dot_last(a: NDArray, b: NDArray) -> NDArray:
     For the 2 or 3 components of a position this beats a numpy reduction several times over.
     """
     prod = a * b
-    acc = prod[..., 0:1].copy()
-    for k in range(1, prod.shape[-1]):
+    p = prod.shape[-1]
+    acc = prod[..., 0:1] if p == 1 else prod[..., 0:1] + prod[..., 1:2]
+    for k in range(2, p):
         acc += prod[..., k : k + 1]
     return acc
 
