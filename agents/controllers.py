@@ -49,18 +49,16 @@ class Switch:
         if self.kind == "sat" and not self.eps > 0:
             raise ValueError(f"sat needs eps > 0, got {self.eps!r}")
 
-        # Bound once: the laws call this several times per step on small arrays.
-        object.__setattr__(self, "_apply", np.sign if self.kind == "sgn" else self._sat)
+        object.__setattr__(self, "_sgn", self.kind == "sgn")
 
-    def _sat(self, z: NDArray) -> NDArray:
+    def __call__(self, z: NDArray) -> NDArray:
+        """Apply componentwise: ``sign(z)`` (with ``sgn(0) = 0``) or ``clip(z / eps, -1, 1)``."""
+        if self._sgn:  # type: ignore[attr-defined]
+            return np.sign(z)
         # np.clip is several times slower than this in-place pair on the hot loop's small arrays.
         out = z / self.eps
         np.maximum(out, -1.0, out=out)
         return np.minimum(out, 1.0, out=out)
-
-    def __call__(self, z: NDArray) -> NDArray:
-        """Apply componentwise: ``sign(z)`` (with ``sgn(0) = 0``) or ``clip(z / eps, -1, 1)``."""
-        return self._apply(z)  # type: ignore[attr-defined]
 
     def scalar(self) -> Callable[[float], float]:
         """Return the switch as a function of one Python float, with the arithmetic used on arrays.
@@ -175,7 +173,7 @@ def alg1_euler_lagrange(
     theta_hat_dot : ndarray, shape (..., n_theta)
     """
     nu = vr - (beta * switch(e) + (x - r))  # = -beta sgn(e) - (x - r) + vr, bit for bit
-    ups = -(v - vr) + ar
+    ups = ar - (v - vr)  # = -(v - vr) + ar exactly
     s = v - nu
     u = plant.Y_theta(x, v, ups, nu, theta_hat) - alpha * s - e
     return u, -plant.Yt_s(x, v, ups, nu, s)

@@ -131,8 +131,7 @@ class PointMass:
 
     def acceleration(self, x: NDArray, v: NDArray, u: NDArray) -> NDArray:
         """``(u - c v) / m``, shape (..., p)."""
-        m, c = self._mc()
-        return (u - c * v) / m
+        return (u - self._c1 * v) / self._m1  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)

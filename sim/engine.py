@@ -173,7 +173,7 @@ def simulate_batch(scns: Sequence[Scenario], progress: Callable[[float], None] |
             src_l.append(k)
             dst_l.append(id_to_int[j])
     src, dst = np.array(src_l, dtype=np.intp), np.array(dst_l, dtype=np.intp)
-    nsum = NeighbourSum(src, N)
+    nsum = NeighbourSum(src, dst, N)
     edge_diff = EdgeDiff(src, dst)
 
     gains = np.array(
@@ -342,11 +342,13 @@ class NeighbourSum:
     ----------
     src : ndarray of int, shape (M,)
         Source agent of each directed edge, sorted.
+    dst : ndarray of int, shape (M,)
+        Neighbour of each directed edge, ascending by id within a source.
     n : int
         Number of agents.
     """
 
-    def __init__(self, src: NDArray, n: int) -> None:
+    def __init__(self, src: NDArray, dst: NDArray, n: int) -> None:
         deg = np.bincount(src, minlength=n)
         first = np.r_[0, np.cumsum(deg)[:-1]]
         order = np.argsort(-deg, kind="stable")
@@ -357,7 +359,7 @@ class NeighbourSum:
         self.order = order
         self.rank = np.empty(n, dtype=np.intp)
         self.rank[order] = np.arange(n)
-        self._nbr: tuple[NDArray, list[NDArray]] | None = None
+        self.nbr = [dst.take(rows) for _, rows in self.slots]  # the k-th neighbour of each agent in slot k
         self.sorted = bool((order == np.arange(n)).all())
         self.full = bool(deg.min(initial=0) > 0)
 
@@ -376,7 +378,7 @@ class NeighbourSum:
             acc = acc.take(self.rank, axis=0)
         return acc.reshape(self.n, *rest)
 
-    def laplacian(self, x: NDArray, dst: NDArray) -> NDArray:
+    def laplacian(self, x: NDArray) -> NDArray:
         """``sum_j (x_i - x_j)`` per agent, the same sequential sum as ``self(EdgeDiff(src, dst)(x))``.
 
         Slot by slot, without materialising the per-edge differences: about 40 % less memory traffic.
@@ -386,15 +388,16 @@ class NeighbourSum:
             return np.zeros_like(x)
         x2 = x.reshape(self.n, -1)
         xs = x2 if self.sorted else x2.take(self.order, axis=0)
-        if self._nbr is None or self._nbr[0] is not dst:
-            self._nbr = (dst, [dst.take(rows) for _, rows in self.slots])
-        nbr = self._nbr[1]
+        nbr = self.nbr
         n0 = self.slots[0][0]
-        acc = xs[:n0] - x2.take(nbr[0], axis=0)
+        acc = (xs if n0 == self.n else xs[:n0]) - x2.take(nbr[0], axis=0)
         if n0 < self.n:
             acc = np.concatenate([acc, np.zeros((self.n - n0, x2.shape[1]))])
         for (nk, _), cols in zip(self.slots[1:], nbr[1:], strict=True):
-            acc[:nk] += xs[:nk] - x2.take(cols, axis=0)
+            if nk == self.n:  # every agent has a k-th neighbour (a regular graph): no prefix views
+                acc += xs - x2.take(cols, axis=0)
+            else:
+                acc[:nk] += xs[:nk] - x2.take(cols, axis=0)
         if not self.sorted:
             acc = acc.take(self.rank, axis=0)
         return acc.reshape(self.n, *rest)
@@ -429,7 +432,7 @@ def _build_alg1(x, v, th, beta, alpha, sw, groups, edge_diff, nsum, dt):  # noqa
     has_edges = edge_diff.n_edges > 0
 
     def step(r: NDArray, vr: NDArray, ar: NDArray) -> None:
-        e = nsum.laplacian(x, edge_diff.dst) if has_edges else np.zeros_like(x)
+        e = nsum.laplacian(x) if has_edges else np.zeros_like(x)
         updates = []
         for code, sl, xs, vs, bs, als, ths, plant in laws:
             if code == 0:
@@ -464,7 +467,7 @@ def _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_diff, 
         if edge_wise:
             coupling = nsum(law.edge_coupling_terms(edge_diff(z), be, sw))
         else:
-            coupling = law.node_coupling(nsum.laplacian(z, edge_diff.dst), bt, sw)
+            coupling = law.node_coupling(nsum.laplacian(z), bt, sw)
         _, qd = law.filter_derivative(pf, qf, coupling, r, vr, ar, kappa)
         updates = []
         for code, sl, xs, vs, ps, qs, g1, g2, ths, plant in laws:

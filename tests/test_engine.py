@@ -223,9 +223,9 @@ def test_neighbour_sum_is_sequential_in_neighbour_order(seed: int) -> None:
     src = np.array([i for i in range(n) for _ in sorted(nbrs[i])])
     dst = np.array([j for i in range(n) for j in sorted(nbrs[i])])
     x = rng.normal(size=(n, 3, 2)) * 10.0 ** rng.integers(-3, 4, size=(n, 1, 1))
-    ns = NeighbourSum(src, n)
+    ns = NeighbourSum(src, dst, n)
     got = ns(EdgeDiff(src, dst)(x))
-    np.testing.assert_array_equal(ns.laplacian(x, dst), got)
+    np.testing.assert_array_equal(ns.laplacian(x), got)
     want = np.zeros_like(x)
     for i in range(n):
         acc = x[i] - x[sorted(nbrs[i])[0]]
