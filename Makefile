@@ -23,6 +23,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
+	mkdir -p out
 	$(BIN)/hetdat bench engine --json | tee out/bench-engine.json
 
 clean:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents.dynamics import EulerLagrangePlant
+from agents.dynamics import EulerLagrangePlant, sum_last
 
 SIGNS = ("sgn", "sat")
 COUPLINGS = ("node", "edge")
@@ -196,22 +196,8 @@ def filter_gain(r: NDArray, vr: NDArray, ar: NDArray, eta: ArrayLike, gamma: Arr
 
 
 def l1_norm(z: NDArray) -> NDArray:
-    """``|z|_1`` over the last axis, keeping it: shape (..., 1).
-
-    Summed component by component, in order: over a last axis of 2 or 3 that is
-    several times faster than a numpy reduction, and the order is fixed.
-    """
-    a = np.abs(z)
-    return _sum_last(a)
-
-
-def _sum_last(a: NDArray) -> NDArray:
-    """``a[..., 0] + a[..., 1] + ...`` in that order, keeping the last axis (shape (..., 1))."""
-    p = a.shape[-1]
-    acc = a[..., 0:1] if p == 1 else a[..., 0:1] + a[..., 1:2]
-    for k in range(2, p):
-        acc += a[..., k : k + 1]
-    return acc
+    """``|z|_1`` over the last axis, keeping it: shape (..., 1), summed component by component."""
+    return sum_last(np.abs(z))
 
 
 def edge_gain(beta_i: NDArray, beta_j: NDArray) -> NDArray:

@@ -245,15 +245,21 @@ class TwoLinkArm:
 
 
 def _dot_last(a: NDArray, b: NDArray) -> NDArray:
-    """``sum_k a_k b_k`` over the last axis, keeping it (shape (..., 1)), summed in component order.
+    """``sum_k a_k b_k`` over the last axis, keeping it (shape (..., 1)), summed in component order."""
+    return sum_last(a * b)
 
-    For the 2 or 3 components of a position this beats a numpy reduction several times over.
+
+def sum_last(a: NDArray) -> NDArray:
+    """``a[..., 0] + a[..., 1] + ...`` in that order, keeping the last axis: shape (..., 1).
+
+    For the 2 or 3 components of a position this beats a numpy reduction several
+    times over, and the order of the additions is fixed (an agent process sums
+    the same way).
     """
-    prod = a * b
-    p = prod.shape[-1]
-    acc = prod[..., 0:1] if p == 1 else prod[..., 0:1] + prod[..., 1:2]
+    p = a.shape[-1]
+    acc = a[..., 0:1] if p == 1 else a[..., 0:1] + a[..., 1:2]
     for k in range(2, p):
-        acc += prod[..., k : k + 1]
+        acc += a[..., k : k + 1]
     return acc
 
 

@@ -22,6 +22,7 @@ stops early once every variant has diverged.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +33,7 @@ from numpy.typing import NDArray
 from agents import controllers as law
 from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import ReferenceBank, bank_of, evaluate_bank
+from agents.spec import AgentSpec
 from sim.scenario import Scenario
 
 DIVERGED_ABS = 1e8
@@ -116,7 +118,9 @@ class _Group:
     n_theta: int
 
 
-def simulate(scn: Scenario, progress: Callable[[float], None] | None = None) -> Result:
+def simulate(
+    scn: Scenario, progress: Callable[[float], None] | None = None, stop: threading.Event | None = None
+) -> Result:
     """Run one scenario in process.
 
     Parameters
@@ -124,11 +128,18 @@ def simulate(scn: Scenario, progress: Callable[[float], None] | None = None) -> 
     scn : Scenario
     progress : callable, optional
         Called with the fraction done, a few times a second at most.
+    stop : threading.Event, optional
+        Set (e.g. by a SIGINT handler) to end the run after the current step; the
+        result then holds what was run, ``complete=False``.
     """
-    return simulate_batch([scn], progress).variant(0)
+    return simulate_batch([scn], progress, stop).variant(0)
 
 
-def simulate_batch(scns: Sequence[Scenario], progress: Callable[[float], None] | None = None) -> Result:
+def simulate_batch(
+    scns: Sequence[Scenario],
+    progress: Callable[[float], None] | None = None,
+    stop: threading.Event | None = None,
+) -> Result:
     """Run B compatible variants of a scenario at once; see the module docstring.
 
     Internally the state is laid out ``(N, B, p)``: a (kind, model) group is then
@@ -270,6 +281,8 @@ def simulate_batch(scns: Sequence[Scenario], progress: Callable[[float], None] |
                         BE = _spread(law.edge_gain(bt1[:, src], bt1[:, dst]), P)  # (kk, M, B, P)
                     BT = _spread(bt1, P)
                 for c in range(kk):
+                    if stop is not None and stop.is_set():
+                        raise KeyboardInterrupt  # between two steps, so the state is whole
                     if k % every == 0:
                         record(k)
                         if diverged.all():
@@ -417,7 +430,18 @@ class EdgeDiff:
         return d.reshape(self.n_edges, *z.shape[1:])
 
 
-def _build_alg1(x, v, th, beta, alpha, sw, groups, edge_diff, nsum, dt):  # noqa: ANN001, ANN202
+def _build_alg1(
+    x: NDArray,
+    v: NDArray,
+    th: dict[int, NDArray],
+    beta: NDArray,
+    alpha: NDArray,
+    sw: law.Switch,
+    groups: list[_Group],
+    edge_diff: EdgeDiff,
+    nsum: NeighbourSum,
+    dt: float,
+) -> Callable[[NDArray, NDArray, NDArray], None]:
     """The in-place Euler step of Algorithm 1, over views sliced once (the arrays are updated in place)."""
     laws = []
     for g in groups:
@@ -451,7 +475,23 @@ def _build_alg1(x, v, th, beta, alpha, sw, groups, edge_diff, nsum, dt):  # noqa
     return step
 
 
-def _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_diff, nsum, edge_wise, dt):  # noqa: ANN001, ANN202
+def _build_alg2(
+    x: NDArray,
+    v: NDArray,
+    th: dict[int, NDArray],
+    pf: NDArray,
+    qf: NDArray,
+    eta: NDArray,
+    kappa: NDArray,
+    alpha: NDArray,
+    mu: NDArray,
+    sw: law.Switch,
+    groups: list[_Group],
+    edge_diff: EdgeDiff,
+    nsum: NeighbourSum,
+    edge_wise: bool,
+    dt: float,
+) -> Callable[[NDArray, NDArray, NDArray, NDArray, NDArray | None], None]:
     """The in-place Euler step of Algorithm 2 (filter and tracking laws), over views sliced once."""
     laws = []
     for g in groups:
@@ -488,7 +528,7 @@ def _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_diff, 
     return step
 
 
-def _groups(cols: list[list]) -> list[_Group]:  # noqa: ANN001
+def _groups(cols: list[list[AgentSpec]]) -> list[_Group]:
     """Contiguous (kind, model) groups with batched plant parameters, shape (n_g, B)."""
     row0 = [col[0] for col in cols]
     out: list[_Group] = []

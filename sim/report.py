@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -194,7 +196,13 @@ def progress_printer(label: str) -> Callable[[float], None] | None:
 def run_in_process(scn: Scenario, out: Path | None, figure: bool = True) -> dict[str, Any]:
     """Simulate ``scn`` in process, write its outputs (if ``out``), return the summary."""
     show = progress_printer(f"simulating {scn.name}")
-    res = simulate(scn, show)
+    stop = threading.Event()
+    # Ctrl-C ends the run between two steps; what was run is still written, marked incomplete.
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        res = simulate(scn, show, stop)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     if show is not None:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     summ = summary(scn, res, {"engine": "in-process"})

@@ -281,6 +281,13 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
             raise ScenarioError(f"agents[{n}].reference: has {s['reference'].dim} components but positions have {dim}")
         if isinstance(s["plant"], TwoLinkArm) and dim != 2:
             raise ScenarioError(f"agents[{n}].plant: a two-link-arm has 2 joint angles, but positions have {dim}")
+    arms = [(n, s["plant"].g0) for n, s in enumerate(specs) if isinstance(s["plant"], TwoLinkArm)]
+    for n, g0 in arms[1:]:
+        if g0 != arms[0][1]:
+            raise ScenarioError(
+                f"agents[{n}].plant.g0: {g0!r} differs from agents[{arms[0][0]}].plant.g0 = {arms[0][1]!r}; "
+                "all two-link arms of a run share one gravity"
+            )
 
     edges = _graph(_table(raw, "graph"), ids, run.seed)
     nbrs: dict[int, list[int]] = {i: [] for i in ids}

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +50,28 @@ def test_sim_json_prints_the_summary(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert summ["mode"] == "paper" and summ["options"]["eps"] is None
     assert summ["warnings"] and "Theorem 1" in summ["warnings"][0]
     assert not (tmp_path / "trajectories.png").exists()
+
+
+def test_ctrl_c_ends_the_run_and_still_writes_it_marked_incomplete(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sim.report as report
+
+    real = report.simulate
+
+    def interrupted(scn, progress, stop):  # noqa: ANN001, ANN202
+        # A real SIGINT to this process, once the run is under way: the handler hetdat sim installs
+        # must end the run between two steps instead of raising in the middle of one.
+        threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
+        return real(scn, progress, stop)
+
+    monkeypatch.setattr(report, "simulate", interrupted)
+    assert main(["sim", FILTER, "--out", str(tmp_path), "--no-figure"]) == 130
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    assert summ["complete"] is False and 0 < summ["steps_done"] < 100_000
+    x = np.load(tmp_path / "trajectory.npz")["x"]
+    done = np.isfinite(x[:, 0, 0])
+    assert done[0] and not done[-1]
 
 
 def test_diverged_run_is_reported_as_such(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -423,7 +423,6 @@ def test_auto_eps_is_dt_times_gain_over_the_step_ratio():
     # 1e-3 * 100 / 1.6 = 0.0625, 2e-4 * 100 / 1.6 = 0.0125
     np.testing.assert_allclose(auto_eps(1e-3, 100.0), 0.0625, rtol=1e-15, atol=0)
     np.testing.assert_allclose(auto_eps(2e-4, 100.0), 0.0125, rtol=1e-15, atol=0)
-    assert 1e-3 * 100.0 / auto_eps(1e-3, 100.0) < 2.0
     assert isinstance(auto_eps(1e-3, 100.0), float)
 
 

@@ -75,7 +75,9 @@ def test_finding1_alg1_as_printed_diverges_with_el_agents(dt: float) -> None:
     assert scn.mode == "paper"
     res = simulate(scn)
     assert res.diverged is True
-    assert res.diverged_at is not None and res.diverged_at < 20.0
+    # measured: 2.5 s at dt = 1e-3, 11.3 s at 2e-4 (sgn runs are chaotic: bands, not values)
+    lo, hi = (1.5, 4.0) if dt == 1e-3 else (6.0, 17.0)
+    assert res.diverged_at is not None and lo <= res.diverged_at <= hi
     assert np.isnan(res.x[-1]).all()  # frozen at NaN after divergence
     assert metrics(scn, res)["tracking_error_max_tail"] is None
 
@@ -86,7 +88,7 @@ def test_alg2_as_printed_also_diverges_through_theta_hat() -> None:
     res = simulate(load(FILTER, ["algorithm.mode=paper"]))
     assert res.diverged is True
     last = int(np.flatnonzero(np.isfinite(res.theta_hat[:, 5, 0]))[-1])
-    assert np.abs(res.theta_hat[last, 4:]).max() > 100.0  # true theta is [1.5, 0.6]
+    assert np.abs(res.theta_hat[last, 4:]).max() > 100.0  # measured ~980; the true theta is [1.5, 0.6]
     assert np.abs(res.x[last]).max() < 50.0  # positions were still sane: the estimate blew up first
 
 
@@ -98,16 +100,16 @@ def test_finding2_nodewise_filter_reaches_consensus_not_the_average() -> None:
     res = simulate(scn)
     assert not res.diverged
     tail = res.t >= scn.run.tail_from
-    assert consensus_error(res.p)[tail].max() < 0.2
-    assert mean_error(res.p, res.r_avg)[tail].max() > 1.0  # measured 2.8; ALGORITHMS.md says about 2.7
+    assert consensus_error(res.p)[tail].max() < 0.2  # measured 0.09
+    assert 2.0 < mean_error(res.p, res.r_avg)[tail].max() < 3.6  # measured 2.8; ALGORITHMS.md says about 2.7
 
 
 def test_nodewise_filter_keeps_its_bias_with_the_boundary_layer() -> None:
     scn = load(FILTER, ["algorithm.coupling=node"])
     m = metrics(scn, simulate(scn))
     assert not m["diverged"]
-    assert m["consensus_error_max_tail"] < 0.5
-    assert m["mean_error_max_tail"] > 1.0  # measured 4.4 with eps = 0.29
+    assert m["consensus_error_max_tail"] < 0.3  # measured 0.14
+    assert 3.0 < m["mean_error_max_tail"] < 5.8  # measured 4.4 with eps = 0.29
 
 
 def test_robust_alg2_tracks_the_average_at_dt_1e3() -> None:
@@ -116,7 +118,8 @@ def test_robust_alg2_tracks_the_average_at_dt_1e3() -> None:
     assert scn.options.eps_auto
     m = metrics(scn, simulate(scn))
     assert not m["diverged"]
-    assert m["tracking_error_max_tail"] < 0.2  # measured 0.079 with eps = 0.29
+    assert m["tracking_error_max_tail"] < 0.2  # the bound; measured 0.077 with eps = 0.29
+    assert m["tracking_error_max_tail"] > 0.03  # a boundary layer of width 0.29 cannot track exactly
     assert m["mean_error_max_tail"] < 1e-3  # the edge-wise coupling preserves the mean
     assert m["settling_time"] is not None and m["settling_time"] < 20.0
 
@@ -125,7 +128,8 @@ def test_robust_alg2_tracks_the_average_at_dt_1e3() -> None:
 def test_robust_alg2_tracks_the_average_at_dt_2e4() -> None:
     scn = load(FILTER, ["run.dt=2e-4"])
     m = metrics(scn, simulate(scn))
-    assert m["tracking_error_max_tail"] < 0.02  # measured 0.013 with the auto eps = 0.058
+    assert m["tracking_error_max_tail"] < 0.02  # the bound; measured 0.016 with the auto eps = 0.058
+    assert m["mean_error_max_tail"] < 1e-4  # measured 3e-5
 
 
 def test_alg1_with_boundary_layer_is_bounded_but_biased() -> None:
@@ -133,12 +137,13 @@ def test_alg1_with_boundary_layer_is_bounded_but_biased() -> None:
     scn = load(PAPER, ["algorithm.mode=robust"])
     m = metrics(scn, simulate(scn))
     assert not m["diverged"]
-    assert m["consensus_error_max_tail"] < 0.1
-    assert m["mean_error_max_tail"] > 0.3  # measured 0.74 at eps = 0.0625
+    assert m["consensus_error_max_tail"] < 0.05  # measured 0.025
+    assert 0.6 < m["mean_error_max_tail"] < 1.2  # measured 0.89 at eps = 0.0625
 
 
-def test_auto_eps_is_narrower_than_a_diverging_width_and_stable() -> None:
-    # At dt = 1e-3 the paper-filter example diverges for eps <= 0.17; auto must stay clear of it.
+def test_auto_eps_is_wider_than_a_diverging_width_and_narrow_enough_to_track() -> None:
+    # At dt = 1e-3 the paper-filter example diverges for eps <= 0.17; auto must stay clear of it,
+    # but not by so much that the layer costs accuracy (the stability limit is dt k / 2 = 0.23).
     auto = load(FILTER).options.eps
     assert 0.2 < auto < 0.5
     assert simulate(load(FILTER, ["algorithm.eps=0.12", "run.T=20", "run.tail_from=10"])).diverged is True

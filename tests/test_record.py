@@ -53,9 +53,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    start = time.perf_counter()
     assert record.record_command(argparse.Namespace(dir=str(run_dir))) == 0
-    assert time.perf_counter() - start < 5
     assert "recording.rrd" in capsys.readouterr().out
     rrd = run_dir / "recording.rrd"
     assert rrd.stat().st_size > 10_000

@@ -472,3 +472,20 @@ def test_cli_malformed_set_exits_2_with_one_line(tmp_path, capsys):
     assert main(["sim", str(PAPER), "--set", "foo", "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--set" in err
+
+
+def test_two_link_arms_must_share_gravity() -> None:
+    from sim.scenario import from_dict as _from_dict
+
+    arm = {"model": "two-link-arm", "g0": 9.81}
+    raw = {
+        "graph": {"edges": [[1, 2]]},
+        "agents": [
+            {"id": 1, "kind": "euler-lagrange", "x0": [0.0, 0.0], "plant": dict(arm),
+             "reference": {"kind": "constant", "value": [0.0, 0.0]}},
+            {"id": 2, "kind": "euler-lagrange", "x0": [0.0, 0.0], "plant": dict(arm, g0=1.62),
+             "reference": {"kind": "constant", "value": [0.0, 0.0]}},
+        ],
+    }
+    with pytest.raises(ScenarioError, match=r"agents\[1\]\.plant\.g0: 1\.62 differs from agents\[0\]\.plant\.g0"):
+        _from_dict(raw)
