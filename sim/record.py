@@ -710,8 +710,8 @@ def zenoh_config(connect: Iterable[str], mode: str = "client", listen: Iterable[
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    # Given no endpoint, listen nowhere rather than on zenoh's default of every interface.
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
 
