@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import msgpack
 
@@ -80,6 +80,29 @@ class Status:
 
 Message = Position | FilterState | Telemetry | Status
 _TYPES: dict[str, type] = {cls.TYPE: cls for cls in (Position, FilterState, Telemetry, Status)}
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {cls: tuple(f.name for f in fields(cls)) for cls in _TYPES.values()}
+_packb = msgpack.packb
+_unpackb = msgpack.unpackb
+
+
+class PositionRecord(NamedTuple):
+    """A validated :class:`Position` as a plain tuple: what :func:`decode_record` returns for one."""
+
+    sender: int
+    step: int
+    t: float
+    x: tuple[float, ...]
+
+
+class FilterRecord(NamedTuple):
+    """A validated :class:`FilterState` as a plain tuple (it has the p, q, beta Algorithm 2 reads)."""
+
+    sender: int
+    step: int
+    t: float
+    p: tuple[float, ...]
+    q: tuple[float, ...]
+    beta: float
 _FLOAT_FIELDS = {"t", "beta", "tracking_error"}
 _VECTOR_FIELDS = {"x", "v", "r", "p", "q", "theta_hat"}
 
@@ -106,10 +129,47 @@ def encode(msg: Message) -> bytes:
     """Serialise a message: a msgpack map with ``schema`` (the version) and ``type`` first."""
     # "schema", not "v": Telemetry has a field v (velocity) that would overwrite it.
     body: dict[str, Any] = {"schema": SCHEMA_VERSION, "type": msg.TYPE}
-    for f in fields(msg):
-        val = getattr(msg, f.name)
-        body[f.name] = list(val) if isinstance(val, tuple) else val
-    return msgpack.packb(body, use_bin_type=True)
+    for name in _FIELD_NAMES[type(msg)]:  # cached: dataclasses.fields() per message costs more than packing
+        val = getattr(msg, name)
+        body[name] = list(val) if isinstance(val, tuple) else val
+    return _packb(body, use_bin_type=True)
+
+
+def encode_position(sender: int, step: int, t: float, x: Any) -> bytes:
+    """The bytes of ``encode(Position(sender, step, t, tuple(x)))``, without building the message.
+
+    An agent publishes one message per step; this is its hot path. Same map,
+    same key order, so a receiver cannot tell the two apart.
+
+    Parameters
+    ----------
+    sender, step : int
+    t : float
+    x : sequence of float
+    """
+    return _packb(
+        {"schema": SCHEMA_VERSION, "type": "pos", "sender": sender, "step": step, "t": t, "x": list(x)},
+        use_bin_type=True,
+    )
+
+
+def encode_filter(sender: int, step: int, t: float, p: Any, q: Any, beta: float) -> bytes:
+    """The bytes of ``encode(FilterState(sender, step, t, tuple(p), tuple(q), beta))``, without building it.
+
+    Parameters
+    ----------
+    sender, step : int
+    t : float
+    p, q : sequence of float
+    beta : float
+    """
+    return _packb(
+        {
+            "schema": SCHEMA_VERSION, "type": "filter", "sender": sender, "step": step, "t": t,
+            "p": list(p), "q": list(q), "beta": beta,
+        },
+        use_bin_type=True,
+    )
 
 
 def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
@@ -211,3 +271,57 @@ def decode_as(payload: bytes | bytearray | memoryview, cls: type) -> Message | R
         else:
             return cls(*args)
     return decode(payload)
+
+
+_RECORDS: dict[type, type] = {Position: PositionRecord, FilterState: FilterRecord}
+
+
+def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
+    """Decode a payload expected to hold a ``cls`` (:class:`Position` or :class:`FilterState`) as a record.
+
+    What :func:`decode_as` decides, returned lighter: a well-formed ``cls``
+    message becomes a :class:`PositionRecord` or :class:`FilterRecord` (a named
+    tuple, cheaper to build than a frozen dataclass); anything else is what
+    :func:`decode` returns for it, a :class:`Rejected` or a message of another
+    type, so a receiver drops and counts it exactly as before.
+
+    The fast path accepts only the exact form :func:`encode` writes (every field
+    with its exact type, vectors of floats, finite numbers); every other payload,
+    including every one to reject, goes through :func:`decode`, the one place
+    that decides, and a valid message it returns (say, integers where floats
+    were expected) is turned into the record.
+    """
+    rec = _RECORDS[cls]
+    try:
+        # use_list=False: vectors arrive as the tuples the record holds, with no copy.
+        body = _unpackb(payload, raw=False, strict_map_key=True, use_list=False)
+    except Exception:  # noqa: BLE001 - decode() names the failure
+        body = None
+    if type(body) is dict and body.get("schema") == SCHEMA_VERSION and body.get("type") == cls.TYPE:
+        get = body.get
+        sender, step, t = get("sender"), get("step"), get("t")
+        if type(sender) is int and type(step) is int and type(t) is float:
+            if rec is FilterRecord:
+                p, q, beta = get("p"), get("q"), get("beta")
+                if type(p) is tuple and type(q) is tuple and type(beta) is float and _floats(p) and _floats(q):
+                    # A sum of floats is finite only if every term is (an inf or a NaN stays), so one
+                    # isfinite covers them all; a finite total of huge terms that overflows just takes
+                    # the slow path, which decides the same.
+                    if math.isfinite(t + beta + sum(p) + sum(q)):
+                        return FilterRecord(sender, step, t, p, q, beta)
+            else:
+                x = get("x")
+                if type(x) is tuple and _floats(x) and math.isfinite(t + sum(x)):
+                    return PositionRecord(sender, step, t, x)
+    msg = decode(payload)
+    if type(msg) is cls:
+        return rec(*(getattr(msg, n) for n in _FIELD_NAMES[cls]))
+    return msg
+
+
+def _floats(vec: tuple) -> bool:
+    """Whether every component is exactly a float (no int, bool or anything else)."""
+    for c in vec:
+        if type(c) is not float:
+            return False
+    return True

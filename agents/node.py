@@ -246,6 +246,9 @@ class Node:
         self.alg = spec.algorithm
         self.channel = "pos" if self.alg == 1 else "filter"
         self.msg_type: type = wire.Position if self.alg == 1 else wire.FilterState
+        # What a neighbour's message is decoded to on the hot path: a named tuple, not the dataclass.
+        self.rec_type: type = wire.PositionRecord if self.alg == 1 else wire.FilterRecord
+        self._lockstep_mode = settings.time_mode == "lockstep"
         run = settings.run_id
         self.own_key = wire.key(run, spec.id, self.channel)
         self.nbr_of_key = {wire.key(run, j, self.channel): j for j in spec.neighbours}
@@ -482,15 +485,16 @@ class Node:
         else:
             self.stepper.step_alg2(msgs)  # FilterState has the p, q, beta a NeighbourFilter has
 
-    def _outgoing(self, k: int) -> Any:
+    def _outgoing(self, k: int) -> bytes:
+        """The encoded message of step k (the bytes of ``wire.encode`` of a Position or FilterState)."""
         st = self.stepper
         t = k * self.s.dt
         if self.alg == 1:
-            return wire.Position(self.spec.id, k, t, tuple(st.x))
-        return wire.FilterState(self.spec.id, k, t, tuple(st.p), tuple(st.q), st.filter_gain(k))  # type: ignore[arg-type]
+            return wire.encode_position(self.spec.id, k, t, st.x)
+        return wire.encode_filter(self.spec.id, k, t, st.p, st.q, st.filter_gain(k))
 
     def _publish_step(self, k: int) -> None:
-        payload = wire.encode(self._outgoing(k))
+        payload = self._outgoing(k)
         self.tr.publish(self.own_key, payload)
         c = self.counters
         c.sent += 1
@@ -567,28 +571,36 @@ class Node:
         """Decode one delivery; buffer data, act on statuses, count and drop everything bad."""
         c = self.counters
         j = self.nbr_of_key.get(d.key)
-        msg = wire.decode(d.payload) if j is None else wire.decode_as(d.payload, self.msg_type)
-        if isinstance(msg, wire.Rejected):
-            c.malformed += 1
-            return
         if j is not None:
-            if type(msg) is not self.msg_type or msg.sender != j:
+            msg = wire.decode_record(d.payload, self.msg_type)
+            if type(msg) is not self.rec_type:
+                if isinstance(msg, wire.Rejected):
+                    c.malformed += 1
+                else:
+                    c.foreign += 1
+                return
+            if msg.sender != j:
                 c.foreign += 1
                 return
             c.received += 1
             if math.isfinite(d.sent):
                 c.latency.append(d.received - d.sent)
-            if self.s.time_mode == "lockstep":
-                if msg.step < k or msg.step > k + 2 or msg.step in self.buffers[j]:
+            if self._lockstep_mode:
+                step, buf = msg.step, self.buffers[j]
+                if step < k or step > k + 2 or step in buf:
                     c.stale += 1
                     return
-                self.buffers[j][msg.step] = msg
+                buf[step] = msg
             else:
                 prev = self.latest.get(j)
                 if prev is not None and msg.step <= prev[0].step:
                     c.stale += 1
                     return
                 self.latest[j] = (msg, d.sent, d.received)
+            return
+        msg = wire.decode(d.payload)
+        if isinstance(msg, wire.Rejected):
+            c.malformed += 1
             return
         if isinstance(msg, wire.Status):
             if not d.key.endswith("/status") or d.key != wire.key(self.s.run_id, msg.sender, "status"):

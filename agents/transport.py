@@ -298,6 +298,17 @@ def zenoh_config(
         # A client or peer given no endpoint to listen on listens nowhere,
         # rather than on zenoh's default of every interface.
         conf.insert_json5("listen/endpoints", "[]")
+    if mode != "router":
+        # The low-latency transport (without QoS priorities, which it cannot have) sends
+        # from the publishing thread instead of waking zenoh's transmission task: fewer
+        # context switches per message, measured at 10-30 % more lockstep steps per second
+        # peer to peer on two shared cores. A node that does not ask for it (our router,
+        # the recorder) negotiates the ordinary transport with us, so through the router
+        # nothing changes. Not for a router: zenoh 1.10 panics listing low-latency
+        # transports from a thread outside its runtime (a transport-events listener with
+        # history does), and it then misses the "connected" events the router logs.
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     return conf
 
 

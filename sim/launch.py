@@ -55,6 +55,13 @@ TOPOLOGIES = ("router", "peer")
 STOP_GRACE_S = 1.2  # SIGTERM -> SIGKILL for agents and recorder; the router gets the rest of the 2 s
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
+# Zenoh's thread pools for an agent that is a client of the router (unless the caller's
+# environment sets its own): one receiving worker instead of two. Its one link brings a handful
+# of small messages per step, which one thread handles; a second one only adds wake-ups between
+# the two (about 1.5 fewer voluntary context switches per agent step, 5-15 % more steps per
+# second on two shared cores). Not for peers: a peer opening links to several others at once
+# with one receiving worker hung in about one run in six.
+CLIENT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 
 
 # --------------------------------------------------------------------------- the agent command
@@ -176,11 +183,15 @@ class Child:
         return "\n".join(lines[-n:])
 
 
-def spawn(name: str, cmd: list[str], log_dir: Path) -> Child:
-    """Start ``cmd`` in a new session (its own process group), output to ``log_dir/<name>.log``."""
+def spawn(name: str, cmd: list[str], log_dir: Path, env_defaults: dict[str, str] | None = None) -> Child:
+    """Start ``cmd`` in a new session (its own process group), output to ``log_dir/<name>.log``.
+
+    ``env_defaults`` are environment variables set for the child unless this
+    process's environment already sets them.
+    """
     log = log_dir / f"{name}.log"
     with open(log, "wb") as fh:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = {**(env_defaults or {}), **os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,
@@ -353,7 +364,8 @@ def launch(
                 cmd += ["--connect", ep]
             for ep in listen_eps:
                 cmd += ["--listen", ep]
-            agents[i] = spawn(f"agent-{i}", cmd, log_dir)
+            agent_env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
+            agents[i] = spawn(f"agent-{i}", cmd, log_dir, agent_env)
             handle.children.append(agents[i])
         if record and topology == "peer":
             # The recorder is a client of the agents' own endpoints: they must listen first.

@@ -69,3 +69,21 @@ def test_agent_command_names_an_unknown_id() -> None:
                               mode="client", run_id="r", out=None)
     with pytest.raises(ScenarioError, match="no agent 9"):
         agent_command(args)
+
+
+def test_spawn_env_defaults_yield_to_the_callers_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from sim.launch import CLIENT_ZENOH_RUNTIME, spawn
+
+    cmd = [sys.executable, "-c", "import os; print(os.environ.get('ZENOH_RUNTIME'))"]
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    defaults = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME}
+    for name, env, want in (("a", defaults, CLIENT_ZENOH_RUNTIME), ("b", None, "None")):
+        child = spawn(name, cmd, tmp_path, env)
+        assert child.proc.wait(timeout=30) == 0
+        assert child.log.read_text().strip() == want
+    monkeypatch.setenv("ZENOH_RUNTIME", "(rx: (worker_threads: 2))")
+    child = spawn("c", cmd, tmp_path, defaults)
+    assert child.proc.wait(timeout=30) == 0
+    assert child.log.read_text().strip() == "(rx: (worker_threads: 2))"

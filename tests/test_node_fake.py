@@ -230,3 +230,42 @@ def test_key_matching() -> None:
 
 def test_node_error_is_a_runtime_error() -> None:
     assert issubclass(NodeError, RuntimeError)
+
+
+def test_fast_encoders_write_the_bytes_of_encode() -> None:
+    pos = wire.Position(3, 7, 0.007, (1.5, -2.25))
+    filt = wire.FilterState(3, 7, 0.007, (1.5, -2.25), (0.125, 4.0), 9.5)
+    assert wire.encode_position(3, 7, 0.007, [1.5, -2.25]) == wire.encode(pos)
+    assert wire.encode_filter(3, 7, 0.007, [1.5, -2.25], [0.125, 4.0], 9.5) == wire.encode(filt)
+
+
+def test_decode_record_decides_as_decode() -> None:
+    import msgpack
+
+    filt = wire.FilterState(2, 5, 0.005, (1.0, 2.0), (0.5, 0.25), 3.0)
+    rec = wire.decode_record(wire.encode(filt), wire.FilterState)
+    assert type(rec) is wire.FilterRecord and tuple(rec) == (2, 5, 0.005, (1.0, 2.0), (0.5, 0.25), 3.0)
+    pos = wire.decode_record(wire.encode(wire.Position(2, 5, 0.005, (1.0, 2.0))), wire.Position)
+    assert type(pos) is wire.PositionRecord and pos.x == (1.0, 2.0)
+    # integers where floats belong: valid for decode, so a record with floats
+    body = {"schema": 1, "type": "filter", "sender": 2, "step": 5, "t": 0, "p": [1, 2], "q": [0.5, 0.25], "beta": 3}
+    rec = wire.decode_record(msgpack.packb(body), wire.FilterState)
+    assert type(rec) is wire.FilterRecord and rec.p == (1.0, 2.0) and type(rec.t) is float
+    # everything decode rejects is rejected the same way; another type is returned as decoded
+    bad = [
+        b"\xc1not msgpack",
+        wire.encode(wire.FilterState(2, 0, 0.0, (math.nan, 1.0), (0.0, 0.0), 1.0)),
+        wire.encode(wire.FilterState(2, 0, 0.0, (1.0, 1.0), (0.0, -math.inf), 1.0)),
+        wire.encode(wire.FilterState(2, 0, 0.0, (1.0, 1.0), (0.0, 0.0), math.inf)),
+        msgpack.packb({**body, "p": [True, 2.0]}),
+        msgpack.packb({**body, "schema": 7}),
+        msgpack.packb({k: v for k, v in body.items() if k != "beta"}),
+    ]
+    for payload in bad:
+        assert wire.decode_record(payload, wire.FilterState) == wire.decode(payload)
+        assert isinstance(wire.decode(payload), wire.Rejected)
+    other = wire.encode(wire.Position(2, 0, 0.0, (1.0, 1.0)))
+    assert wire.decode_record(other, wire.FilterState) == wire.decode(other)
+    # finite components whose sum overflows are still valid
+    huge = wire.FilterState(2, 0, 0.0, (1e308, 1e308), (0.0, 0.0), 1.0)
+    assert wire.decode_record(wire.encode(huge), wire.FilterState).p == (1e308, 1e308)
