@@ -76,10 +76,9 @@ import numpy as np
 
 from agents import messages as wire
 from agents.agent import AgentStepper
-from agents.spec import AgentSpec
+from agents.spec import TIME_MODES, AgentSpec
 from agents.transport import Delivery, Inbox, Transport
 
-TIME_MODES = ("lockstep", "realtime")
 SESSION_MODES = ("client", "peer")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
@@ -582,6 +581,11 @@ class Node:
             if msg.sender != j:
                 c.foreign += 1
                 return
+            dim = self.stepper.dim
+            vectors = (msg.p, msg.q) if self.rec_type is wire.FilterRecord else (msg.x,)
+            if any(len(vec) != dim for vec in vectors):
+                c.malformed += 1  # a vector of another dimension would break the step, or be cut short
+                return
             c.received += 1
             if math.isfinite(d.sent):
                 c.latency.append(d.received - d.sent)
@@ -618,9 +622,15 @@ class Node:
         self.statuses[who] = msg
         if msg.state == "ready":
             try:
-                self.ready_at.setdefault(who, float(msg.detail))
+                when = float(msg.detail)
             except ValueError:
+                when = math.nan
+            # A ready time that is not finite or not near our clock would put the common
+            # realtime epoch out of reach, so every agent would wait for it forever.
+            if not math.isfinite(when) or abs(when - time.time()) > self.s.timeout_s:
                 self.counters.malformed += 1
+                return
+            self.ready_at.setdefault(who, when)
             return
         if who == self.spec.id:
             return

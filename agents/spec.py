@@ -14,6 +14,8 @@ from agents.controllers import Switch
 from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import Reference
 
+TIME_MODES = ("lockstep", "realtime")
+
 
 @dataclass(frozen=True)
 class Gains:

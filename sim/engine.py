@@ -31,12 +31,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents import controllers as law
+from agents.agent import DIVERGED_ABS
 from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import ReferenceBank, bank_of, evaluate_bank
 from agents.spec import AgentSpec
 from sim.scenario import Scenario
 
-DIVERGED_ABS = 1e8
 _CHUNK_ELEMENTS = 1 << 20
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
 

@@ -82,7 +82,7 @@ def node_settings(
     """
     from agents.node import NodeSettings
 
-    check_run_id(run_id)
+    check_run_id(run_id, "--run")
     r = scn.run
     return NodeSettings(
         run_id=run_id,
@@ -121,10 +121,10 @@ def check_endpoint(ep: str, where: str) -> str:
     return ep
 
 
-def check_run_id(run_id: str) -> str:
-    """Return ``run_id`` if it is one key chunk of letters, digits, ``_ . -``; ScenarioError otherwise."""
+def check_run_id(run_id: str, flag: str = "--run-id") -> str:
+    """Return ``run_id`` if it is one key chunk (letters, digits, ``_ . -``); else a ScenarioError naming ``flag``."""
     if not _RUN_ID.match(run_id or ""):
-        raise ScenarioError(f"--run-id {run_id!r}: use letters, digits, '_', '.' or '-' (it is one key chunk)")
+        raise ScenarioError(f"{flag} {run_id!r}: use letters, digits, '_', '.' or '-' (it is one key chunk)")
     return run_id
 
 
@@ -275,6 +275,7 @@ def launch(
     figure: bool = True,
     on_start: Callable[[RunHandle], None] | None = None,
     log: Callable[[str], None] | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Run ``scenario`` as one process per agent over Zenoh; write the outputs; return the summary.
 
@@ -298,6 +299,8 @@ def launch(
         Write ``trajectories.png``.
     on_start : callable, optional
         Called with the :class:`RunHandle` once every child is started.
+    progress : bool
+        Show the slowest agent's step on stderr while the run goes (:mod:`sim.progress`).
     log : callable, optional
         Progress and warnings (default: stderr).
 
@@ -326,6 +329,7 @@ def launch(
     agents: dict[int, Child] = {}
     start = time.perf_counter()
     interrupted = False
+    close_progress: Callable[[], None] | None = None
     sets = [a for o in overrides for a in ("--set", o)]
     scenario_path = str(Path(scenario).resolve())
     try:
@@ -367,13 +371,19 @@ def launch(
             agent_env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
             agents[i] = spawn(f"agent-{i}", cmd, log_dir, agent_env)
             handle.children.append(agents[i])
-        if record and topology == "peer":
-            # The recorder is a client of the agents' own endpoints: they must listen first.
+        if topology == "peer" and (record or progress):
+            # The recorder and the progress line are clients of the agents' own endpoints:
+            # the agents must listen first.
             for i, ep in zip(scn.ids, recorder_eps, strict=True):
                 wait_listening(ep, agents[i], timeout=30.0)
+        if record and topology == "peer":
             recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say)
             if recorder is not None:
                 handle.children.append(recorder)
+        if progress:
+            from sim.progress import watch
+
+            close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, f"{scn.name}, slowest agent")
         if on_start is not None:
             on_start(handle)
         interrupted = _wait_agents(agents, stop, scn.run.timeout_s)
@@ -381,6 +391,8 @@ def launch(
         stop_children(handle.children, STOP_GRACE_S)
         raise
     finally:
+        if close_progress is not None:
+            close_progress()
         if interrupted:
             stop_children([c for c in handle.children if c is not router], STOP_GRACE_S)
             if router is not None:
@@ -625,6 +637,7 @@ def run_command(args: argparse.Namespace) -> int:
             router_listen=args.router_listen,
             record=not args.no_record,
             stop=stop,
+            progress=not args.json,
         )
     finally:
         for s, h in previous.items():
@@ -654,5 +667,5 @@ def demo_runs(out: Path, example: Callable[[str], str]) -> list[tuple[str, str, 
     """Run the networked rows of ``hetdat demo``: the corrected Algorithm 2 over a router, lockstep."""
     label = "alg2-robust"
     print(f"[net] {label}: 6 agent processes, router, recorder ...", file=sys.stderr, flush=True)
-    summ = launch(example("examples/paper-filter.toml"), out=out / f"{label}-zenoh", topology="router")
+    summ = launch(example("examples/paper-filter.toml"), out=out / f"{label}-zenoh", topology="router", progress=True)
     return [(label, "zenoh router, lockstep", summ)]

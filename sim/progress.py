@@ -56,7 +56,7 @@ class RunProgress(threading.Thread):
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.steps: dict[int, int] = {}
         self.rejected = 0
-        self._stop = threading.Event()
+        self._halt = threading.Event()
         self._shown = -1.0
 
     def fraction(self) -> float:
@@ -97,10 +97,10 @@ class RunProgress(threading.Thread):
             with zenoh.open(zenoh_config("client", self.endpoints)) as session:
                 key = f"{wire.KEY_ROOT}/{self.run_id}/agent/*/telemetry"
                 with session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024)) as sub:
-                    while not self._stop.is_set():
+                    while not self._halt.is_set():
                         sample = sub.try_recv()
                         if sample is None:
-                            self._stop.wait(0.05)
+                            self._halt.wait(0.05)
                             continue
                         self.handle(sample.payload.to_bytes())
         except Exception as exc:  # noqa: BLE001 - progress is a convenience, never a run's failure
@@ -108,7 +108,7 @@ class RunProgress(threading.Thread):
 
     def close(self, timeout: float = 2.0) -> None:
         """Stop the thread, close its session, print the last line."""
-        self._stop.set()
+        self._halt.set()
         if self.is_alive():
             self.join(timeout)
         if self.steps:

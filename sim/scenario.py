@@ -34,9 +34,8 @@ from agents.controllers import (
 from agents.dynamics import EL_MODELS, KINDS, PointMass, TwoLinkArm
 from agents.references import KINDS as REF_KINDS
 from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
-from agents.spec import AgentSpec, Gains, Options
+from agents.spec import TIME_MODES, AgentSpec, Gains, Options
 
-TIME_MODES = ("lockstep", "realtime")
 GRAPH_KINDS = ("ring", "path", "star", "complete", "random")
 GAIN_KEYS = ("beta", "alpha", "eta", "kappa", "gamma", "mu")
 

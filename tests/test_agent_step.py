@@ -64,3 +64,30 @@ def test_stepper_matches_engine(name: str, sets: list[str]) -> None:
         if a.kind == "euler-lagrange":
             got = np.array([row[n] for row in ths])
             np.testing.assert_allclose(got, res.theta_hat[:, n, : len(a.theta_hat0)], rtol=0, atol=1e-12)
+
+
+ARMS = [
+    f"agents.{i}.plant={{ model = \"two-link-arm\", m1 = 1.0, m2 = 0.8, lc2 = 0.4 }}" for i in (5, 6)
+] + [f"agents.{i}.theta_hat0=[0.0, 0.0, 0.0, 0.0, 0.0]" for i in (5, 6)]
+
+
+@pytest.mark.parametrize(
+    ("name", "sets"),
+    [
+        ("paper.toml", []),  # sgn, as printed: chaotic, so only identical arithmetic agrees
+        ("paper-filter.toml", ["algorithm.mode=paper"]),
+        ("paper-filter.toml", ["graph.kind=star"]),  # uneven degrees: the engine re-ranks its sums
+        ("paper.toml", ["algorithm.mode=robust", "graph.kind=star"]),
+        ("paper-filter.toml", ARMS),
+    ],
+)
+def test_stepper_matches_engine_bit_for_bit(name: str, sets: list[str]) -> None:
+    # T = 2 s ends before the sgn runs diverge (t = 2.5 s).
+    scn = load(EXAMPLES / name, [*sets, "run.T=2.0", "run.tail_from=1.0", "run.sample_dt=0.01"])
+    res = simulate(scn)
+    assert not res.diverged
+    x, v, ths, p = lockstep(scn)
+    np.testing.assert_array_equal(x, res.x)
+    np.testing.assert_array_equal(v, res.v)
+    if p is not None:
+        np.testing.assert_array_equal(p, res.p)

@@ -129,6 +129,10 @@ def test_bad_messages_are_dropped_counted_and_harmless(tmp_path: Path, monkeypat
         (k12, wire.encode(wire.Position(2, 0, 0.0, (1.0, 1.0)))),  # the other algorithm's message
         (k12, wire.encode(wire.FilterState(2, 10_000, 0.0, (1.0, 1.0), (0.0, 0.0), 1.0))),  # far future
         (wire.key("t", 2, "status"), b"\x93\x01\x02"),
+        (k12, wire.encode(wire.FilterState(2, 0, 0.0, (1.0,), (0.0,), 1.0))),  # another dimension
+        (k12, wire.encode(wire.FilterState(2, 0, 0.0, (1.0, 1.0, 1.0), (0.0, 0.0), 1.0))),
+        (wire.key("t", 2, "status"), wire.encode(wire.Status(2, 0, 0.0, "ready", "nan"))),  # an unreachable epoch
+        (wire.key("t", 2, "status"), wire.encode(wire.Status(2, 0, 0.0, "ready", "1e30"))),
     ]
     assert wire.decode(future).reason == "version"
     outcomes = run_nodes(scn, tmp_path, before={1: junk})
@@ -136,12 +140,12 @@ def test_bad_messages_are_dropped_counted_and_harmless(tmp_path: Path, monkeypat
     res, extra = assemble(scn, tmp_path, 0.0)
     np.testing.assert_allclose(res.x, simulate(scn).x, rtol=0, atol=1e-12)
     with np.load(tmp_path / "agent-1.npz") as f:
-        assert int(f["malformed"]) == 5
+        assert int(f["malformed"]) == 9
         assert int(f["foreign"]) == 2
         assert int(f["stale"]) == 1
-        assert int(f["dropped"]) == 8
-    assert extra["network"]["malformed"] == 5
-    assert extra["network"]["messages_dropped"] == 8
+        assert int(f["dropped"]) == 12
+    assert extra["network"]["malformed"] == 9
+    assert extra["network"]["messages_dropped"] == 12
 
 
 def test_missing_agent_fails_the_barrier_naming_it(tmp_path: Path) -> None:
@@ -200,7 +204,7 @@ def test_divergence_is_reported_like_the_engine(tmp_path: Path) -> None:
     np.testing.assert_allclose(res.x, ref.x, rtol=0, atol=1e-9)
 
 
-def test_realtime_nodes_track_with_zero_order_hold(tmp_path: Path) -> None:
+def test_realtime_nodes_step_on_their_clocks_with_zero_order_hold(tmp_path: Path) -> None:
     scn = scenario("paper-filter.toml", "run.mode=realtime", "run.T=0.3", "run.dt=1e-2", "run.sample_dt=1e-2")
     outcomes = run_nodes(scn, tmp_path)
     assert {o.status for o in outcomes.values()} == {"done"}
@@ -208,7 +212,8 @@ def test_realtime_nodes_track_with_zero_order_hold(tmp_path: Path) -> None:
     assert res.complete and np.isfinite(res.x).all()
     rt = extra["realtime"]
     assert rt["steps"] == 6 * scn.run.n_steps
-    assert rt["data_age_s"]["max"] is not None and rt["data_age_s"]["max"] >= 0
+    # zero-order hold: a neighbour's value is always older than the step that uses it
+    assert rt["data_age_s"]["p50"] > 0 and rt["data_age_s"]["max"] >= rt["data_age_s"]["p50"]
 
 
 def test_settings_reject_bad_values() -> None:
