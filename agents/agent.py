@@ -144,6 +144,30 @@ class AgentStepper:
         return any(not math.isfinite(c) or abs(c) > limit for arr in states for c in arr)  # type: ignore[union-attr]
 
     # ------------------------------------------------------------------ steps
+    def _advance(
+        self, x: list[float], v: list[float], rate: list[float], theta_dot: list[float] | None = None
+    ) -> None:
+        """Euler step of the plant from step k's values: ``x' = rate`` (single) or ``x' = v, v' = rate``.
+
+        Parameters
+        ----------
+        x, v : list of float
+            The state at t_k.
+        rate : list of float
+            A single integrator's input, or the acceleration of the others.
+        theta_dot : list of float, optional
+            An Euler-Lagrange agent's adaptation rate.
+        """
+        dt, P = self.dt, len(x)
+        if self.spec.kind == "single":
+            self.v = rate  # a single integrator's velocity is its input
+            self.x = [x[c] + dt * rate[c] for c in range(P)]
+        else:
+            self.x = [x[c] + dt * v[c] for c in range(P)]
+            self.v = [v[c] + dt * rate[c] for c in range(P)]
+        if theta_dot is not None:
+            self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, theta_dot, strict=True)]
+
     def step_alg1(self, neighbour_x: Sequence[Sequence[float]]) -> None:
         """One Euler step of Algorithm 1 from the neighbours' positions at t_k.
 
@@ -152,7 +176,7 @@ class AgentStepper:
         neighbour_x : sequence of sequence of float
             ``x_j(t_k)`` for each neighbour, in ascending id order.
         """
-        x, v, dt, P = self.x, self.v, self.dt, len(self.x)
+        x, v, P = self.x, self.v, len(self.x)
         r, vr, ar = self.reference()
         e = [0.0] * P
         for n, xj in enumerate(neighbour_x):
@@ -161,13 +185,9 @@ class AgentStepper:
         self.last_e = e
         kind, beta, sw = self.spec.kind, self._beta, self._ssw
         if kind == "single":
-            u = [law.alg1_single(x[c], e[c], r[c], vr[c], beta, sw) for c in range(P)]
-            self.v = u  # a single integrator's velocity is its input
-            self.x = [x[c] + dt * u[c] for c in range(P)]
+            self._advance(x, v, [law.alg1_single(x[c], e[c], r[c], vr[c], beta, sw) for c in range(P)])
         elif kind == "double":
-            u = [law.alg1_double(x[c], v[c], e[c], r[c], vr[c], ar[c], beta, sw) for c in range(P)]
-            self.x = [x[c] + dt * v[c] for c in range(P)]
-            self.v = [v[c] + dt * u[c] for c in range(P)]
+            self._advance(x, v, [law.alg1_double(x[c], v[c], e[c], r[c], vr[c], ar[c], beta, sw) for c in range(P)])
         else:
             plant = self.spec.plant
             xa, va = np.array(x), np.array(v)
@@ -175,10 +195,7 @@ class AgentStepper:
                 xa, va, np.array(e), np.array(r), np.array(vr), np.array(ar), np.array(self.theta_hat),
                 beta, self._alpha, self._sw, plant,  # type: ignore[arg-type]
             )
-            acc = plant.acceleration(xa, va, ua).tolist()  # type: ignore[union-attr]
-            self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, thd.tolist(), strict=True)]
-            self.x = [x[c] + dt * v[c] for c in range(P)]
-            self.v = [v[c] + dt * acc[c] for c in range(P)]
+            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd.tolist())  # type: ignore[union-attr]
         self.k += 1
 
     def step_alg2(self, neighbours: Sequence[NeighbourFilter]) -> None:
@@ -217,13 +234,9 @@ class AgentStepper:
         qd = [law.filter_derivative(pf[c], qf[c], coupling[c], r[c], vr[c], ar[c], kappa)[1] for c in range(P)]
         kind, eta = self.spec.kind, self._eta
         if kind == "single":
-            u = [law.alg2_single(x[c], pf[c], qf[c], eta, sw) for c in range(P)]
-            self.v = u
-            self.x = [x[c] + dt * u[c] for c in range(P)]
+            self._advance(x, v, [law.alg2_single(x[c], pf[c], qf[c], eta, sw) for c in range(P)])
         elif kind == "double":
-            u = [law.alg2_double(x[c], v[c], pf[c], qf[c], qd[c], eta, sw) for c in range(P)]
-            self.x = [x[c] + dt * v[c] for c in range(P)]
-            self.v = [v[c] + dt * u[c] for c in range(P)]
+            self._advance(x, v, [law.alg2_double(x[c], v[c], pf[c], qf[c], qd[c], eta, sw) for c in range(P)])
         else:
             plant = self.spec.plant
             xa, va = np.array(x), np.array(v)
@@ -231,10 +244,7 @@ class AgentStepper:
                 xa, va, np.array(pf), np.array(qf), np.array(qd), np.array(self.theta_hat),
                 self._mu, self._alpha, plant,  # type: ignore[arg-type]
             )
-            acc = plant.acceleration(xa, va, ua).tolist()  # type: ignore[union-attr]
-            self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, thd.tolist(), strict=True)]
-            self.x = [x[c] + dt * v[c] for c in range(P)]
-            self.v = [v[c] + dt * acc[c] for c in range(P)]
+            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd.tolist())  # type: ignore[union-attr]
         self.p = [pf[c] + dt * qf[c] for c in range(P)]
         self.q = [qf[c] + dt * qd[c] for c in range(P)]
         self.k += 1

@@ -216,6 +216,10 @@ class _Diverged(Exception):
         self.who, self.step = who, step
 
 
+def _say_on_stderr(line: str) -> None:
+    print(f"hetdat {line}", file=sys.stderr, flush=True)
+
+
 class Node:
     """One agent's step loop on a :class:`~agents.transport.Transport`.
 
@@ -226,6 +230,8 @@ class Node:
     transport : Transport
     should_stop : callable, optional
         Polled every step and while waiting; True ends the run as ``stopped``.
+    say : callable, optional
+        Where the node's few lifecycle lines go (the agent process: stderr).
     """
 
     def __init__(
@@ -234,6 +240,7 @@ class Node:
         settings: NodeSettings,
         transport: Transport,
         should_stop: Callable[[], bool] | None = None,
+        say: Callable[[str], None] | None = None,
     ) -> None:
         if spec.id not in settings.all_ids:
             raise ValueError(f"agent {spec.id} is not among the run's agents {list(settings.all_ids)}")
@@ -241,6 +248,7 @@ class Node:
         self.s = settings
         self.tr = transport
         self._should_stop = should_stop or (lambda: False)
+        self._say = say or (lambda line: None)
         self.stepper = AgentStepper(spec, settings.dt)
         self.alg = spec.algorithm
         self.channel = "pos" if self.alg == 1 else "filter"
@@ -283,6 +291,7 @@ class Node:
         try:
             self._subscribe()
             self._barrier()
+            self._say(f"agent {self.spec.id}: all {len(self.s.all_ids)} agents up; stepping ({self.s.time_mode})")
             self.wall_start = time.time()
             t0, cpu0 = time.perf_counter(), _cpu_time()
             try:
@@ -764,7 +773,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
         with session_cm as session:
             transport = ZenohTransport(session)
             try:
-                outcome = Node(spec, settings, transport, stop.is_set).run()
+                outcome = Node(spec, settings, transport, stop.is_set, _say_on_stderr).run()
             finally:
                 transport.close()
     finally:

@@ -151,9 +151,9 @@ def test_sigterm_to_the_launcher_stops_every_child_and_writes_an_incomplete_run(
 
 
 def _stepping(out: Path) -> bool:
-    """Whether the router has seen all six agents connect (they step right after)."""
-    log = out / "logs" / "router.log"
-    return log.exists() and log.read_text().count("connected: client") >= 6
+    """Whether all six agents have passed the start barrier (each says so on its log)."""
+    logs = list((out / "logs").glob("agent-*.log"))
+    return len(logs) == 6 and all("agents up; stepping" in log.read_text() for log in logs)
 
 
 def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> None:
