@@ -150,6 +150,31 @@ def test_sigterm_to_the_launcher_stops_every_child_and_writes_an_incomplete_run(
         assert np.isfinite(z["x"][0]).all()
 
 
+def test_children_die_with_a_killed_launcher(tmp_path: Path) -> None:
+    # SIGKILL cannot be caught: only the children's parent-death signal (PR_SET_PDEATHSIG) ends them.
+    cmd = [sys.executable, "-m", "sim.cli", "run", str(FILTER), "--set", "run.T=1000", "--set", "run.tail_from=0",
+           "--out", str(tmp_path), "--no-record"]
+    launcher = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+    tree: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 60
+        while not _stepping(tmp_path):
+            assert launcher.poll() is None, "the launcher exited early"
+            assert time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.2)
+        tree = psutil.Process(launcher.pid).children(recursive=True)
+        assert len(tree) >= 7  # router and six agents
+        launcher.kill()
+        launcher.wait()
+        gone, alive = psutil.wait_procs(tree, timeout=10)
+        assert not alive, [p.pid for p in alive]
+    finally:
+        for p in tree:
+            if p.is_running():
+                p.kill()
+
+
 def _stepping(out: Path) -> bool:
     """Whether all six agents have passed the start barrier (each says so on its log)."""
     logs = list((out / "logs").glob("agent-*.log"))
