@@ -222,64 +222,13 @@ def _coerce(name: str, val: Any) -> Any:
     return val
 
 
-def _field_kind(name: str) -> str:
-    """The check :func:`decode_as` applies to a field, by the same name sets :func:`_coerce` uses."""
-    if name in _VECTOR_FIELDS:
-        return "vec"
-    if name in _FLOAT_FIELDS:
-        return "float"
-    if name in ("sender", "step", "sent", "received", "dropped"):
-        return "int"
-    return "str"
-
-
-_FAST_SPECS: dict[type, tuple[tuple[str, str], ...]] = {
-    cls: tuple((f.name, _field_kind(f.name)) for f in fields(cls)) for cls in _TYPES.values()
-}
-
-
-def decode_as(payload: bytes | bytearray | memoryview, cls: type) -> Message | Rejected:
-    """Decode a payload expected to hold a ``cls`` message: the result of :func:`decode`, faster.
-
-    The hot path of an agent's step loop. A well-formed message of the expected
-    type (schema version, every field present with its exact type, finite numbers)
-    is checked and built directly; anything else, including every payload to
-    reject, goes through :func:`decode`, so there is one place that decides.
-    """
-    try:
-        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception:  # noqa: BLE001 - decode() names the failure
-        return decode(payload)
-    if type(body) is dict and body.get("schema") == SCHEMA_VERSION and body.get("type") == cls.TYPE:
-        isfinite = math.isfinite
-        args: list[Any] = []
-        for name, kind in _FAST_SPECS[cls]:
-            val = body.get(name)
-            if kind == "vec":
-                if type(val) is not list or not all(type(c) is float and isfinite(c) for c in val):
-                    break
-                val = tuple(val)
-            elif kind == "float":
-                if type(val) is not float or not isfinite(val):
-                    break
-            elif kind == "int":
-                if type(val) is not int:
-                    break
-            elif type(val) is not str:
-                break
-            args.append(val)
-        else:
-            return cls(*args)
-    return decode(payload)
-
-
 _RECORDS: dict[type, type] = {Position: PositionRecord, FilterState: FilterRecord}
 
 
 def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
     """Decode a payload expected to hold a ``cls`` (:class:`Position` or :class:`FilterState`) as a record.
 
-    What :func:`decode_as` decides, returned lighter: a well-formed ``cls``
+    The agent's hot path: a well-formed ``cls``
     message becomes a :class:`PositionRecord` or :class:`FilterRecord` (a named
     tuple, cheaper to build than a frozen dataclass); anything else is what
     :func:`decode` returns for it, a :class:`Rejected` or a message of another

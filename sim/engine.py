@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from agents import controllers as law
 from agents.agent import DIVERGED_ABS
 from agents.dynamics import PointMass, TwoLinkArm
-from agents.references import ReferenceBank, bank_of, evaluate_bank
+from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
 from sim.scenario import Scenario
 
@@ -584,4 +584,4 @@ def _check_compatible(scns: Sequence[Scenario]) -> None:
             )
 
 
-__all__ = ["Result", "simulate", "simulate_batch", "ReferenceBank"]
+__all__ = ["Result", "simulate", "simulate_batch"]

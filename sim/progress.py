@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import time
 from collections.abc import Callable, Sequence
 from typing import TextIO
 
@@ -119,5 +118,4 @@ def watch(run_id: str, endpoints: Sequence[str], ids: Sequence[int], n_steps: in
     """Start a :class:`RunProgress` and return the function that stops it."""
     prog = RunProgress(run_id, endpoints, ids, n_steps, label)
     prog.start()
-    time.sleep(0)  # let it start before the agents do
     return prog.close
