@@ -103,6 +103,12 @@ class AgentStepper:
         self._AR: list = []
         self._BT: list = []
         self.last_e = [0.0] * len(self.x)
+        # An Euler-Lagrange plant with float methods (the point mass) is stepped on floats
+        # like the integrators; any other (the two-link arm) on small numpy arrays.
+        plant = spec.plant
+        self._floats_plant = (
+            spec.kind == "euler-lagrange" and hasattr(plant, "acceleration_floats") and np.ndim(plant.m) == 0  # type: ignore[union-attr]
+        )
 
     # ------------------------------------------------------------------ reference
     @property
@@ -144,9 +150,7 @@ class AgentStepper:
         return any(not math.isfinite(c) or abs(c) > limit for arr in states for c in arr)  # type: ignore[union-attr]
 
     # ------------------------------------------------------------------ steps
-    def _advance(
-        self, x: list[float], v: list[float], rate: list[float], theta_dot: list[float] | None = None
-    ) -> None:
+    def _advance(self, x: list[float], v: list[float], rate: list[float], theta_dot: list[float] | None = None) -> None:
         """Euler step of the plant from step k's values: ``x' = rate`` (single) or ``x' = v, v' = rate``.
 
         Parameters
@@ -158,15 +162,15 @@ class AgentStepper:
         theta_dot : list of float, optional
             An Euler-Lagrange agent's adaptation rate.
         """
-        dt, P = self.dt, len(x)
+        dt = self.dt
         if self.spec.kind == "single":
             self.v = rate  # a single integrator's velocity is its input
-            self.x = [x[c] + dt * rate[c] for c in range(P)]
+            self.x = [a + dt * b for a, b in zip(x, rate)]
         else:
-            self.x = [x[c] + dt * v[c] for c in range(P)]
-            self.v = [v[c] + dt * rate[c] for c in range(P)]
+            self.x = [a + dt * b for a, b in zip(x, v)]
+            self.v = [a + dt * b for a, b in zip(v, rate)]
         if theta_dot is not None:
-            self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, theta_dot, strict=True)]
+            self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, theta_dot)]
 
     def step_alg1(self, neighbour_x: Sequence[Sequence[float]]) -> None:
         """One Euler step of Algorithm 1 from the neighbours' positions at t_k.
@@ -176,26 +180,46 @@ class AgentStepper:
         neighbour_x : sequence of sequence of float
             ``x_j(t_k)`` for each neighbour, in ascending id order.
         """
-        x, v, P = self.x, self.v, len(self.x)
+        x, v = self.x, self.v
         r, vr, ar = self.reference()
-        e = [0.0] * P
-        for n, xj in enumerate(neighbour_x):
-            for c in range(P):
-                e[c] = x[c] - xj[c] if n == 0 else e[c] + (x[c] - xj[c])
+        e: list[float] | None = None
+        for xj in neighbour_x:
+            d = [a - b for a, b in zip(x, xj)]
+            e = d if e is None else [a + b for a, b in zip(e, d)]
+        if e is None:
+            e = [0.0] * len(x)
         self.last_e = e
         kind, beta, sw = self.spec.kind, self._beta, self._ssw
         if kind == "single":
-            self._advance(x, v, [law.alg1_single(x[c], e[c], r[c], vr[c], beta, sw) for c in range(P)])
+            f = law.alg1_single
+            self._advance(x, v, [f(*c, beta, sw) for c in zip(x, e, r, vr)])
         elif kind == "double":
-            self._advance(x, v, [law.alg1_double(x[c], v[c], e[c], r[c], vr[c], ar[c], beta, sw) for c in range(P)])
+            f = law.alg1_double
+            self._advance(x, v, [f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)])
+        elif self._floats_plant:
+            plant, f = self.spec.plant, law.alg1_el_signals
+            ups, nu, s = (list(c) for c in zip(*[f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)]))
+            inp, alpha = law.alg1_el_input, self._alpha
+            u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(ups, nu, self.theta_hat), s, e)]
+            thd = [-c for c in plant.Yt_s_floats(ups, nu, s)]
+            self._advance(x, v, plant.acceleration_floats(v, u), thd)
         else:
             plant = self.spec.plant
             xa, va = np.array(x), np.array(v)
-            ua, thd = law.alg1_euler_lagrange(
-                xa, va, np.array(e), np.array(r), np.array(vr), np.array(ar), np.array(self.theta_hat),
-                beta, self._alpha, self._sw, plant,  # type: ignore[arg-type]
+            ua, thd_a = law.alg1_euler_lagrange(
+                xa,
+                va,
+                np.array(e),
+                np.array(r),
+                np.array(vr),
+                np.array(ar),
+                np.array(self.theta_hat),
+                beta,
+                self._alpha,
+                self._sw,
+                plant,  # type: ignore[arg-type]
             )
-            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd.tolist())  # type: ignore[union-attr]
+            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd_a.tolist())  # type: ignore[union-attr]
         self.k += 1
 
     def step_alg2(self, neighbours: Sequence[NeighbourFilter]) -> None:
@@ -209,42 +233,57 @@ class AgentStepper:
         """
         x, v, pf, qf, dt = self.x, self.v, self.p, self.q, self.dt
         assert pf is not None and qf is not None
-        P = len(x)
         r, vr, ar = self.reference()
         sw = self._ssw
-        z = [pf[c] + qf[c] for c in range(P)]
-        coupling = [0.0] * P
+        z = [a + b for a, b in zip(pf, qf)]
+        coupling: list[float] | None = None
         if self._edge:
             bi = self.filter_gain()
-            for n, nb in enumerate(neighbours):
-                bij = float(law.edge_gain(bi, nb.beta))
-                pj, qj = nb.p, nb.q
-                for c in range(P):
-                    term = law.edge_coupling_terms(z[c] - (pj[c] + qj[c]), bij, sw)
-                    coupling[c] = term if n == 0 else coupling[c] + term
+            gain, term = law.edge_gain_scalar, law.edge_coupling_terms
+            for nb in neighbours:
+                bij = gain(bi, nb.beta)
+                t = [term(zc - (a + b), bij, sw) for zc, a, b in zip(z, nb.p, nb.q)]
+                coupling = t if coupling is None else [a + b for a, b in zip(coupling, t)]
         elif neighbours:
-            dz = [0.0] * P
-            for n, nb in enumerate(neighbours):
-                pj, qj = nb.p, nb.q
-                for c in range(P):
-                    dz[c] = z[c] - (pj[c] + qj[c]) if n == 0 else dz[c] + (z[c] - (pj[c] + qj[c]))
-            bi = self.filter_gain()
-            coupling = [law.node_coupling(dz[c], bi, sw) for c in range(P)]
-        kappa = self._kappa
-        qd = [law.filter_derivative(pf[c], qf[c], coupling[c], r[c], vr[c], ar[c], kappa)[1] for c in range(P)]
+            dz: list[float] | None = None
+            for nb in neighbours:
+                d = [zc - (a + b) for zc, a, b in zip(z, nb.p, nb.q)]
+                dz = d if dz is None else [a + b for a, b in zip(dz, d)]
+            bi, node = self.filter_gain(), law.node_coupling
+            coupling = [node(d, bi, sw) for d in dz]  # type: ignore[union-attr]
+        if coupling is None:
+            coupling = [0.0] * len(x)
+        kappa, fd = self._kappa, law.filter_derivative
+        qd = [fd(*c, kappa)[1] for c in zip(pf, qf, coupling, r, vr, ar)]
         kind, eta = self.spec.kind, self._eta
         if kind == "single":
-            self._advance(x, v, [law.alg2_single(x[c], pf[c], qf[c], eta, sw) for c in range(P)])
+            f = law.alg2_single
+            self._advance(x, v, [f(*c, eta, sw) for c in zip(x, pf, qf)])
         elif kind == "double":
-            self._advance(x, v, [law.alg2_double(x[c], v[c], pf[c], qf[c], qd[c], eta, sw) for c in range(P)])
+            f = law.alg2_double
+            self._advance(x, v, [f(*c, eta, sw) for c in zip(x, v, pf, qf, qd)])
+        elif self._floats_plant:
+            plant, f, mu = self.spec.plant, law.alg2_el_signals, self._mu
+            s, chi, psi = (list(c) for c in zip(*[f(*c, mu) for c in zip(x, v, pf, qf, qd)]))
+            inp, alpha = law.alg2_el_input, self._alpha
+            u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(chi, psi, self.theta_hat), s)]
+            thd = [-c for c in plant.Yt_s_floats(chi, psi, s)]
+            self._advance(x, v, plant.acceleration_floats(v, u), thd)
         else:
             plant = self.spec.plant
             xa, va = np.array(x), np.array(v)
-            ua, thd = law.alg2_euler_lagrange(
-                xa, va, np.array(pf), np.array(qf), np.array(qd), np.array(self.theta_hat),
-                self._mu, self._alpha, plant,  # type: ignore[arg-type]
+            ua, thd_a = law.alg2_euler_lagrange(
+                xa,
+                va,
+                np.array(pf),
+                np.array(qf),
+                np.array(qd),
+                np.array(self.theta_hat),
+                self._mu,
+                self._alpha,
+                plant,  # type: ignore[arg-type]
             )
-            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd.tolist())  # type: ignore[union-attr]
-        self.p = [pf[c] + dt * qf[c] for c in range(P)]
-        self.q = [qf[c] + dt * qd[c] for c in range(P)]
+            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd_a.tolist())  # type: ignore[union-attr]
+        self.p = [a + dt * b for a, b in zip(pf, qf)]
+        self.q = [a + dt * b for a, b in zip(qf, qd)]
         self.k += 1

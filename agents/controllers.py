@@ -172,11 +172,28 @@ def alg1_euler_lagrange(
     u : ndarray, shape (..., p)
     theta_hat_dot : ndarray, shape (..., n_theta)
     """
+    ups, nu, s = alg1_el_signals(x, v, e, r, vr, ar, beta, switch)
+    return alg1_el_input(plant.Y_theta(x, v, ups, nu, theta_hat), s, e, alpha), -plant.Yt_s(x, v, ups, nu, s)
+
+
+def alg1_el_signals(
+    x: NDArray, v: NDArray, e: NDArray, r: NDArray, vr: NDArray, ar: NDArray, beta: ArrayLike, switch: Switch
+) -> tuple[NDArray, NDArray, NDArray]:
+    """The componentwise signals of :func:`alg1_euler_lagrange`: ``(ups, nu, s)``.
+
+    ``nu = -beta sgn(e) - (x - r) + vr``, ``ups = -(v - vr) + ar``, ``s = v - nu``.
+    Elementwise, so it works on arrays (with a :class:`Switch`) or on one
+    component's floats (with :meth:`Switch.scalar`), which is how an agent
+    process with a point-mass plant calls it.
+    """
     nu = vr - (beta * switch(e) + (x - r))  # = -beta sgn(e) - (x - r) + vr, bit for bit
     ups = ar - (v - vr)  # = -(v - vr) + ar exactly
-    s = v - nu
-    u = plant.Y_theta(x, v, ups, nu, theta_hat) - alpha * s - e
-    return u, -plant.Yt_s(x, v, ups, nu, s)
+    return ups, nu, v - nu
+
+
+def alg1_el_input(y_theta: NDArray, s: NDArray, e: NDArray, alpha: ArrayLike) -> NDArray:
+    """``u = Y theta_hat - alpha s - e`` from the regressor product ``y_theta``; elementwise."""
+    return y_theta - alpha * s - e
 
 
 # --------------------------------------------------------------------------- Algorithm 2
@@ -203,6 +220,17 @@ def l1_norm(z: NDArray) -> NDArray:
 def edge_gain(beta_i: NDArray, beta_j: NDArray) -> NDArray:
     """Edge-wise gain ``beta_ij = max(beta_i, beta_j)``: symmetric, so the coupling is antisymmetric."""
     return np.maximum(beta_i, beta_j)
+
+
+def edge_gain_scalar(beta_i: float, beta_j: float) -> float:
+    """:func:`edge_gain` of two floats, as ``np.maximum`` computes it (a NaN on either side wins).
+
+    ``np.maximum`` on two floats costs about a microsecond, several times the
+    rest of an agent's coupling term.
+    """
+    if beta_i >= beta_j or beta_i != beta_i:
+        return beta_i
+    return beta_j
 
 
 def node_coupling(dz_sum: NDArray, beta: ArrayLike, switch: Switch) -> NDArray:
@@ -332,11 +360,24 @@ def alg2_euler_lagrange(
     u : ndarray, shape (..., p)
     theta_hat_dot : ndarray, shape (..., n_theta)
     """
-    s = mu * (x - p) + (v - q)
-    chi = mu * (q - v) + q_dot
-    psi = mu * (p - x) + q
-    u = plant.Y_theta(x, v, chi, psi, theta_hat) - alpha * s
-    return u, -plant.Yt_s(x, v, chi, psi, s)
+    s, chi, psi = alg2_el_signals(x, v, p, q, q_dot, mu)
+    return alg2_el_input(plant.Y_theta(x, v, chi, psi, theta_hat), s, alpha), -plant.Yt_s(x, v, chi, psi, s)
+
+
+def alg2_el_signals(
+    x: NDArray, v: NDArray, p: NDArray, q: NDArray, q_dot: NDArray, mu: ArrayLike
+) -> tuple[NDArray, NDArray, NDArray]:
+    """The componentwise signals of :func:`alg2_euler_lagrange`: ``(s, chi, psi)``.
+
+    ``s = mu (x - p) + (v - q)``, ``chi = mu (q - v) + q'``, ``psi = mu (p - x) + q``;
+    elementwise, so it works on arrays or on one component's floats.
+    """
+    return mu * (x - p) + (v - q), mu * (q - v) + q_dot, mu * (p - x) + q
+
+
+def alg2_el_input(y_theta: NDArray, s: NDArray, alpha: ArrayLike) -> NDArray:
+    """``u = Y theta_hat - alpha s`` from the regressor product ``y_theta``; elementwise."""
+    return y_theta - alpha * s
 
 
 # --------------------------------------------------------------------------- gain checks

@@ -97,6 +97,8 @@ class PointMass:
         """Cache m and c shaped (..., 1) so the hot loop broadcasts them without reshaping."""
         object.__setattr__(self, "_m1", np.asarray(self.m, float)[..., None])
         object.__setattr__(self, "_c1", np.asarray(self.c, float)[..., None])
+        if np.ndim(self.m) == 0 and np.ndim(self.c) == 0:  # one agent's plant: its float methods may be used
+            object.__setattr__(self, "_mc_floats", (float(self.m), float(self.c)))  # type: ignore[arg-type]
 
     def _mc(self) -> tuple[NDArray, NDArray]:
         return self._m1, self._c1  # type: ignore[attr-defined]
@@ -132,6 +134,23 @@ class PointMass:
     def acceleration(self, x: NDArray, v: NDArray, u: NDArray) -> NDArray:
         """``(u - c v) / m``, shape (..., p)."""
         return (u - self._c1 * v) / self._m1  # type: ignore[attr-defined]
+
+    # One agent's plant on lists of floats: what an agent process steps with (a numpy call on a
+    # 2-vector costs more than its arithmetic). The same operations in the same order as the
+    # array methods above, so bit for bit their results; only for a plant of one agent.
+    def Y_theta_floats(self, chi: list[float], psi: list[float], theta: list[float]) -> list[float]:
+        """:meth:`Y_theta` of one agent, component by component."""
+        t0, t1 = theta
+        return [a * t0 + b * t1 for a, b in zip(chi, psi, strict=True)]
+
+    def Yt_s_floats(self, chi: list[float], psi: list[float], s: list[float]) -> list[float]:
+        """:meth:`Yt_s` of one agent: ``[chi . s, psi . s]``, summed in component order."""
+        return [_dot_floats(chi, s), _dot_floats(psi, s)]
+
+    def acceleration_floats(self, v: list[float], u: list[float]) -> list[float]:
+        """:meth:`acceleration` of one agent, component by component."""
+        m, c = self._mc_floats  # type: ignore[attr-defined]
+        return [(uc - c * vc) / m for uc, vc in zip(u, v, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -247,6 +266,14 @@ class TwoLinkArm:
 def _dot_last(a: NDArray, b: NDArray) -> NDArray:
     """``sum_k a_k b_k`` over the last axis, keeping it (shape (..., 1)), summed in component order."""
     return sum_last(a * b)
+
+
+def _dot_floats(a: list[float], b: list[float]) -> float:
+    """:func:`_dot_last` of two lists of floats: the products summed in component order."""
+    acc = a[0] * b[0]
+    for k in range(1, len(a)):
+        acc = acc + a[k] * b[k]
+    return acc
 
 
 def sum_last(a: NDArray) -> NDArray:

@@ -103,6 +103,8 @@ class FilterRecord(NamedTuple):
     p: tuple[float, ...]
     q: tuple[float, ...]
     beta: float
+
+
 _FLOAT_FIELDS = {"t", "beta", "tracking_error"}
 _VECTOR_FIELDS = {"x", "v", "r", "p", "q", "theta_hat"}
 
@@ -165,8 +167,14 @@ def encode_filter(sender: int, step: int, t: float, p: Any, q: Any, beta: float)
     """
     return _packb(
         {
-            "schema": SCHEMA_VERSION, "type": "filter", "sender": sender, "step": step, "t": t,
-            "p": list(p), "q": list(q), "beta": beta,
+            "schema": SCHEMA_VERSION,
+            "type": "filter",
+            "sender": sender,
+            "step": step,
+            "t": t,
+            "p": list(p),
+            "q": list(q),
+            "beta": beta,
         },
         use_bin_type=True,
     )

@@ -520,8 +520,18 @@ class Node:
         if not finite:
             return  # a diverging agent's telemetry would only be dropped as non-finite
         msg = wire.Telemetry(
-            self.spec.id, st.k, st.t, self.spec.kind, tuple(st.x), tuple(st.v), tuple(r),
-            tuple(st.theta_hat), err if math.isfinite(err) else 0.0, c.sent, c.received, c.dropped,
+            self.spec.id,
+            st.k,
+            st.t,
+            self.spec.kind,
+            tuple(st.x),
+            tuple(st.v),
+            tuple(r),
+            tuple(st.theta_hat),
+            err if math.isfinite(err) else 0.0,
+            c.sent,
+            c.received,
+            c.dropped,
         )
         payload = wire.encode(msg)
         self.tr.publish(self.tel_key, payload)

@@ -66,9 +66,9 @@ def test_stepper_matches_engine(name: str, sets: list[str]) -> None:
             np.testing.assert_allclose(got, res.theta_hat[:, n, : len(a.theta_hat0)], rtol=0, atol=1e-12)
 
 
-ARMS = [
-    f"agents.{i}.plant={{ model = \"two-link-arm\", m1 = 1.0, m2 = 0.8, lc2 = 0.4 }}" for i in (5, 6)
-] + [f"agents.{i}.theta_hat0=[0.0, 0.0, 0.0, 0.0, 0.0]" for i in (5, 6)]
+ARMS = [f'agents.{i}.plant={{ model = "two-link-arm", m1 = 1.0, m2 = 0.8, lc2 = 0.4 }}' for i in (5, 6)] + [
+    f"agents.{i}.theta_hat0=[0.0, 0.0, 0.0, 0.0, 0.0]" for i in (5, 6)
+]
 
 
 @pytest.mark.parametrize(

@@ -20,10 +20,28 @@ PAPER = str(ROOT / "examples" / "paper.toml")
 FILTER = str(ROOT / "examples" / "paper-filter.toml")
 SHORT = ["--set", "run.T=3", "--set", "run.tail_from=2"]
 
-SUMMARY_KEYS = {"schema", "scenario", "algorithm", "mode", "options", "dt", "T", "tail_from", "seed", "n_agents",
-                "metrics", "wall_time_s"}
-METRIC_KEYS = {"tracking_error_max_tail", "tracking_error_rms_tail", "mean_error_max_tail",
-               "consensus_error_max_tail", "settling_time", "diverged"}
+SUMMARY_KEYS = {
+    "schema",
+    "scenario",
+    "algorithm",
+    "mode",
+    "options",
+    "dt",
+    "T",
+    "tail_from",
+    "seed",
+    "n_agents",
+    "metrics",
+    "wall_time_s",
+}
+METRIC_KEYS = {
+    "tracking_error_max_tail",
+    "tracking_error_rms_tail",
+    "mean_error_max_tail",
+    "consensus_error_max_tail",
+    "settling_time",
+    "diverged",
+}
 
 
 def test_sim_writes_summary_trajectory_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -105,10 +123,17 @@ def test_help_explains_every_command() -> None:
 
 
 def test_comparison_table_names_mode_options_and_divergence() -> None:
-    base = {"options": {"sign": "sat", "eps": 0.29, "coupling": "edge"}, "diverged_at": None, "wall_time_s": 1.0,
-            "metrics": dict.fromkeys(METRIC_KEYS, 0.1) | {"diverged": False, "settling_time": None}}
-    div = base | {"options": {"sign": "sgn", "eps": None, "coupling": None}, "diverged_at": 2.5,
-                  "metrics": base["metrics"] | {"diverged": True}}
+    base = {
+        "options": {"sign": "sat", "eps": 0.29, "coupling": "edge"},
+        "diverged_at": None,
+        "wall_time_s": 1.0,
+        "metrics": dict.fromkeys(METRIC_KEYS, 0.1) | {"diverged": False, "settling_time": None},
+    }
+    div = base | {
+        "options": {"sign": "sgn", "eps": None, "coupling": None},
+        "diverged_at": 2.5,
+        "metrics": base["metrics"] | {"diverged": True},
+    }
     table = comparison_table([("a", "in-process", base), ("b", "in-process", div)])
     assert "| a | in-process | sat | 0.29 | edge | no |" in table
     assert "| b | in-process | sgn | - | - | yes (t=2.5) |" in table

@@ -37,8 +37,11 @@ def _scalar(text: str) -> Any:
 
 def parse_yaml(text: str) -> Any:
     """Parse the block-style YAML subset described in the module docstring."""
-    lines = [(len(raw) - len(raw.lstrip(" ")), raw.strip()) for raw in text.splitlines()
-             if raw.strip() and not raw.lstrip().startswith("#")]
+    lines = [
+        (len(raw) - len(raw.lstrip(" ")), raw.strip())
+        for raw in text.splitlines()
+        if raw.strip() and not raw.lstrip().startswith("#")
+    ]
     if any("\t" in raw for raw in text.splitlines()):
         raise ValueError("tabs are not YAML indentation")
 

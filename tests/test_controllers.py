@@ -17,14 +17,19 @@ from hypothesis import strategies as st
 from agents.controllers import (
     Switch,
     alg1_double,
+    alg1_el_input,
+    alg1_el_signals,
     alg1_euler_lagrange,
     alg1_single,
     alg2_double,
+    alg2_el_input,
+    alg2_el_signals,
     alg2_euler_lagrange,
     alg2_single,
     auto_eps,
     edge_coupling_terms,
     edge_gain,
+    edge_gain_scalar,
     filter_derivative,
     filter_gain,
     node_coupling,
@@ -65,9 +70,7 @@ def test_switch_keeps_shape_of_a_stack():
     assert Switch("sat", 2.0)(z).shape == (3, 2, 2)
 
 
-@pytest.mark.parametrize(
-    ("kind", "eps"), [("tanh", 1.0), ("sat", 0.0), ("sat", -1.0), ("sat", float("nan"))]
-)
+@pytest.mark.parametrize(("kind", "eps"), [("tanh", 1.0), ("sat", 0.0), ("sat", -1.0), ("sat", float("nan"))])
 def test_switch_rejects_bad_kind_or_width(kind, eps):
     with pytest.raises(ValueError, match="sign|eps"):
         Switch(kind, eps)
@@ -187,6 +190,39 @@ def test_edge_gain_is_symmetric_max():
     bi, bj = a(2.0, 7.0), a(3.0, 1.0)
     np.testing.assert_array_equal(edge_gain(bi, bj), a(3.0, 7.0))
     np.testing.assert_array_equal(edge_gain(bj, bi), a(3.0, 7.0))
+
+
+@pytest.mark.parametrize(
+    ("bi", "bj"), [(2.0, 3.0), (3.0, 2.0), (4.0, 4.0), (math.nan, 1.0), (1.0, math.nan), (math.inf, 1.0)]
+)
+def test_edge_gain_scalar_is_np_maximum_of_two_floats(bi, bj):
+    got, want = edge_gain_scalar(bi, bj), float(np.maximum(bi, bj))
+    assert type(got) is float
+    assert got == want or (math.isnan(got) and math.isnan(want))
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), sign=st.sampled_from(["sgn", "sat"]))
+def test_el_laws_on_floats_component_by_component_equal_the_array_laws(data, sign):
+    # An agent with a point mass calls the signals and input laws on one component's floats,
+    # and the plant's float methods for the rest; that must be the array law to the bit.
+    xs = [data.draw(st.lists(st.floats(-20.0, 20.0), min_size=2, max_size=2)) for _ in range(6)]
+    th = data.draw(st.lists(st.floats(0.1, 5.0), min_size=2, max_size=2))
+    sw = Switch(sign, 0.3)
+    ssw = sw.scalar()
+    pm = PointMass(1.3, 0.4)
+    x, v, e, r, vr, ar = (np.array(c) for c in xs)
+    u_a, thd_a = alg1_euler_lagrange(x, v, e, r, vr, ar, np.array(th), 2.5, 3.0, sw, pm)
+    ups, nu, s = (list(c) for c in zip(*[alg1_el_signals(*c, 2.5, ssw) for c in zip(*xs, strict=True)], strict=True))
+    u = [alg1_el_input(*c, 3.0) for c in zip(pm.Y_theta_floats(ups, nu, th), s, xs[2], strict=True)]
+    assert u == u_a.tolist()
+    assert [-c for c in pm.Yt_s_floats(ups, nu, s)] == thd_a.tolist()
+    p, q, qd = x, e, r  # any three vectors
+    u_a, thd_a = alg2_euler_lagrange(x, v, p, q, qd, np.array(th), 2.0, 3.0, pm)
+    cols = zip(xs[0], xs[1], xs[0], xs[2], xs[3], strict=True)
+    s, chi, psi = (list(c) for c in zip(*[alg2_el_signals(*c, 2.0) for c in cols], strict=True))
+    assert [alg2_el_input(*c, 3.0) for c in zip(pm.Y_theta_floats(chi, psi, th), s, strict=True)] == u_a.tolist()
+    assert [-c for c in pm.Yt_s_floats(chi, psi, s)] == thd_a.tolist()
 
 
 def test_node_coupling_values():
@@ -375,8 +411,10 @@ def test_node_coupling_does_not_sum_to_zero_for_unequal_beta():
     assert node.sum() == -1.0
     # The edge-wise form on the same state: beta_01 = 2, terms [2, -2], sum exactly 0.
     edge = np.array(
-        [edge_coupling_terms(z[0] - z[1], edge_gain(beta[0], beta[1]), SGN),
-         edge_coupling_terms(z[1] - z[0], edge_gain(beta[1], beta[0]), SGN)]
+        [
+            edge_coupling_terms(z[0] - z[1], edge_gain(beta[0], beta[1]), SGN),
+            edge_coupling_terms(z[1] - z[0], edge_gain(beta[1], beta[0]), SGN),
+        ]
     )
     np.testing.assert_allclose(edge, np.array([[2.0], [-2.0]]), **TOL)
     assert edge.sum() == 0.0

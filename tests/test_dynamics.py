@@ -216,8 +216,16 @@ def _check_stack(stacked, singles, x, v, chi, psi, th, s, u):
         "acc": stacked.acceleration(x, v, u),
     }
     p, n = x.shape[-1], th.shape[-1]
-    shapes = {"theta": (B, n), "M": (B, p, p), "C": (B, p, p), "g": (B, p), "Y": (B, p, n),
-              "Y_theta": (B, p), "Yt_s": (B, n), "acc": (B, p)}
+    shapes = {
+        "theta": (B, n),
+        "M": (B, p, p),
+        "C": (B, p, p),
+        "g": (B, p),
+        "Y": (B, p, n),
+        "Y_theta": (B, p),
+        "Yt_s": (B, n),
+        "acc": (B, p),
+    }
     for k, shp in shapes.items():
         assert out[k].shape == shp, k
     for b, one in enumerate(singles):
@@ -263,8 +271,9 @@ def test_stack_with_shared_scalar_parameters():
     for b in range(3):
         np.testing.assert_allclose(arm.M(x)[b], arm.M(x[b]), **TOL)
         np.testing.assert_allclose(arm.acceleration(x, v, u)[b], arm.acceleration(x[b], v[b], u[b]), **TOL)
-        np.testing.assert_allclose(arm.Y_theta(x, v, chi, psi, th)[b], arm.Y_theta(x[b], v[b], chi[b], psi[b], th[b]),
-                                   **TOL)
+        np.testing.assert_allclose(
+            arm.Y_theta(x, v, chi, psi, th)[b], arm.Y_theta(x[b], v[b], chi[b], psi[b], th[b]), **TOL
+        )
 
 
 def test_el_plant_factory():
@@ -272,3 +281,22 @@ def test_el_plant_factory():
     assert isinstance(el_plant("two-link-arm", {"m1": 2.0}), TwoLinkArm)
     with pytest.raises(ValueError, match="point-mass"):
         el_plant("wheel", {})
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    m=st.floats(0.1, 10.0),
+    c=st.floats(0.0, 5.0),
+    p=st.integers(1, 3),
+    data=st.data(),
+)
+def test_point_mass_float_methods_equal_the_array_methods_bit_for_bit(m, c, p, data):
+    # An agent process steps its point mass on floats; the engine on arrays. A lockstep run
+    # equals the engine to the bit only if both give the same floats.
+    chi, psi, s, v, u = (data.draw(vec(p, -50.0, 50.0)) for _ in range(5))
+    theta = data.draw(vec(2, -10.0, 10.0))
+    pm = PointMass(m, c)
+    x = np.zeros(p)
+    assert pm.Y_theta_floats(list(chi), list(psi), list(theta)) == pm.Y_theta(x, v, chi, psi, theta).tolist()
+    assert pm.Yt_s_floats(list(chi), list(psi), list(s)) == pm.Yt_s(x, v, chi, psi, s).tolist()
+    assert pm.acceleration_floats(list(v), list(u)) == pm.acceleration(x, v, u).tolist()

@@ -65,8 +65,16 @@ def test_a_run_with_no_agent_files_is_incomplete_and_nan(tmp_path: Path) -> None
 
 
 def test_agent_command_names_an_unknown_id() -> None:
-    args = argparse.Namespace(scenario=str(EXAMPLES / "paper.toml"), overrides=[], id=9, connect=None, listen=None,
-                              mode="client", run_id="r", out=None)
+    args = argparse.Namespace(
+        scenario=str(EXAMPLES / "paper.toml"),
+        overrides=[],
+        id=9,
+        connect=None,
+        listen=None,
+        mode="client",
+        run_id="r",
+        out=None,
+    )
     with pytest.raises(ScenarioError, match="no agent 9"):
         agent_command(args)
 

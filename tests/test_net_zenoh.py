@@ -122,10 +122,23 @@ def test_a_killed_agent_is_named_by_its_neighbours_and_the_run_ends(tmp_path: Pa
 
 
 def test_sigterm_to_the_launcher_stops_every_child_and_writes_an_incomplete_run(tmp_path: Path) -> None:
-    cmd = [sys.executable, "-m", "sim.cli", "run", str(FILTER), "--set", "run.T=1000", "--set", "run.tail_from=0",
-           "--out", str(tmp_path), "--no-record"]
-    launcher = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim.cli",
+        "run",
+        str(FILTER),
+        "--set",
+        "run.T=1000",
+        "--set",
+        "run.tail_from=0",
+        "--out",
+        str(tmp_path),
+        "--no-record",
+    ]
+    launcher = subprocess.Popen(
+        cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         deadline = time.monotonic() + 60
         while len(list((tmp_path / "logs").glob("agent-*.log"))) < 6 or not _stepping(tmp_path):
@@ -152,10 +165,23 @@ def test_sigterm_to_the_launcher_stops_every_child_and_writes_an_incomplete_run(
 
 def test_children_die_with_a_killed_launcher(tmp_path: Path) -> None:
     # SIGKILL cannot be caught: only the children's parent-death signal (PR_SET_PDEATHSIG) ends them.
-    cmd = [sys.executable, "-m", "sim.cli", "run", str(FILTER), "--set", "run.T=1000", "--set", "run.tail_from=0",
-           "--out", str(tmp_path), "--no-record"]
-    launcher = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim.cli",
+        "run",
+        str(FILTER),
+        "--set",
+        "run.T=1000",
+        "--set",
+        "run.tail_from=0",
+        "--out",
+        str(tmp_path),
+        "--no-record",
+    ]
+    launcher = subprocess.Popen(
+        cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     tree: list[psutil.Process] = []
     try:
         deadline = time.monotonic() + 60
@@ -190,8 +216,13 @@ def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> No
     ep = f"tcp/127.0.0.1:{free_port()}"
     log = tmp_path / "router.log"
     with open(log, "wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "router", "--listen", ep], cwd=ROOT,
-                                start_new_session=True, stdout=fh, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "sim.cli", "router", "--listen", ep],
+            cwd=ROOT,
+            start_new_session=True,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
     try:
         wait_listening(ep, Child("router", proc, log), timeout=20)
         with zenoh.open(zenoh_config("client", [ep])) as session:
@@ -214,8 +245,13 @@ def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> No
 
 
 def test_router_command_rejects_a_bad_endpoint(tmp_path: Path) -> None:
-    res = subprocess.run([sys.executable, "-m", "sim.cli", "router", "--listen", "tcp/127.0.0.1:notaport"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    res = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "router", "--listen", "tcp/127.0.0.1:notaport"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert res.returncode == 2
     assert res.stderr.startswith("hetdat router: ") and len(res.stderr.strip().splitlines()) == 1
 

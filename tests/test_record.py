@@ -46,8 +46,19 @@ def times(batches: list) -> np.ndarray:
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("run")
-    rc = cli_main(["sim", str(ROOT / "examples/paper-filter.toml"), "--set", "run.T=5", "--set", "run.tail_from=2",
-                   "--out", str(out), "--no-figure"])
+    rc = cli_main(
+        [
+            "sim",
+            str(ROOT / "examples/paper-filter.toml"),
+            "--set",
+            "run.T=5",
+            "--set",
+            "run.tail_from=2",
+            "--out",
+            str(out),
+            "--no-figure",
+        ]
+    )
     assert rc == 0
     return out
 
@@ -72,14 +83,16 @@ def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytes
         np.testing.assert_allclose(times(pos), t, atol=1e-9)
         np.testing.assert_allclose(np.array(column(pos, "Points2D:positions"))[:, 0, :], x[:, i, :2], rtol=1e-6)
         err = ents[f"/tracking_error/{agent}"]
-        np.testing.assert_allclose(np.array(column(err, "Scalars:scalars"))[:, 0],
-                                   np.linalg.norm(x[:, i] - r_avg, axis=-1), rtol=1e-12)
+        np.testing.assert_allclose(
+            np.array(column(err, "Scalars:scalars"))[:, 0], np.linalg.norm(x[:, i] - r_avg, axis=-1), rtol=1e-12
+        )
         trail = column(ents[f"/world/trails/{agent}"], "LineStrips2D:strips")
         assert len(trail) == len(t)
         assert all(1 <= len(row[0]) <= record.TRAIL_POINTS + 1 for row in trail)
         np.testing.assert_allclose(trail[-1][0][-1], x[-1, i, :2], rtol=1e-6)  # the trail ends at the agent
-    np.testing.assert_allclose(np.array(column(ents["/world/average"], "Points2D:positions"))[:, 0, :], r_avg,
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        np.array(column(ents["/world/average"], "Points2D:positions"))[:, 0, :], r_avg, rtol=1e-6
+    )
     kinds = data["kinds"].tolist()
     for agent, kind in zip(ids, kinds, strict=True):
         assert (f"/theta_hat/{agent}" in ents) == (kind == "euler-lagrange")
@@ -96,15 +109,27 @@ def test_record_plots_the_first_two_components(tmp_path: Path, p: int) -> None:
     r_avg = rng.normal(size=(S, p))
     theta = np.full((S, N, 2), np.nan)
     theta[:, 2, 0] = 1.5  # agent 3: one component, one NaN pad column
-    np.savez(tmp_path / "trajectory.npz", t=np.arange(S) * 0.1, x=x, v=x, r=x, r_avg=r_avg, theta_hat=theta,
-             ids=np.array([1, 2, 3]), kinds=np.array(["single", "double", "euler-lagrange"]))
+    np.savez(
+        tmp_path / "trajectory.npz",
+        t=np.arange(S) * 0.1,
+        x=x,
+        v=x,
+        r=x,
+        r_avg=r_avg,
+        theta_hat=theta,
+        ids=np.array([1, 2, 3]),
+        kinds=np.array(["single", "double", "euler-lagrange"]),
+    )
     assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 0
     ents = read_rrd(tmp_path / "recording.rrd")
     pos = np.array(column(ents["/world/agents/2"], "Points2D:positions"))[:, 0, :]
     expect = x[:, 1, :2] if p >= 2 else np.concatenate([x[:, 1, :], np.zeros((S, 1))], axis=1)
     np.testing.assert_allclose(pos, expect, rtol=1e-6)
-    np.testing.assert_allclose(np.array(column(ents["/tracking_error/1"], "Scalars:scalars"))[:, 0],
-                               np.linalg.norm(x[:, 0] - r_avg, axis=-1), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.array(column(ents["/tracking_error/1"], "Scalars:scalars"))[:, 0],
+        np.linalg.norm(x[:, 0] - r_avg, axis=-1),
+        rtol=1e-12,
+    )
     assert np.array(column(ents["/theta_hat/3"], "Scalars:scalars")).shape == (S, 1)
 
 
@@ -174,18 +199,44 @@ def free_port() -> int:
 
 def telemetry(agent: int, step: int, kind: str = "euler-lagrange") -> bytes:
     t = step * 0.1
-    return msg.encode(msg.Telemetry(
-        sender=agent, step=step, t=t, kind=kind, x=(np.cos(t) + agent, np.sin(t)), v=(0.0, 0.0),
-        r=(float(agent), 0.0), theta_hat=(0.1 * step, 0.2) if kind == "euler-lagrange" else (),
-        tracking_error=0.5 / (1 + step), sent=step, received=2 * step, dropped=0,
-    ))
+    return msg.encode(
+        msg.Telemetry(
+            sender=agent,
+            step=step,
+            t=t,
+            kind=kind,
+            x=(np.cos(t) + agent, np.sin(t)),
+            v=(0.0, 0.0),
+            r=(float(agent), 0.0),
+            theta_hat=(0.1 * step, 0.2) if kind == "euler-lagrange" else (),
+            tracking_error=0.5 / (1 + step),
+            sent=step,
+            received=2 * step,
+            dropped=0,
+        )
+    )
 
 
 def start_recorder(run: str, port: int, out: Path, *extra: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "sim.record", "live", "--run", run, "--connect", f"tcp/127.0.0.1:{port}",
-         "--out", str(out), *extra],
-        cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "sim.record",
+            "live",
+            "--run",
+            run,
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--out",
+            str(out),
+            *extra,
+        ],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
 
 
@@ -243,8 +294,9 @@ def test_live_recorder_records_counts_rejects_and_stops_on_sigterm(tmp_path: Pat
     np.testing.assert_allclose(times(ents["/world/agents/1"]), np.arange(20) * 0.1, atol=1e-9)
     # One agent: r_avg = r_1 = (1, 0) and x_1 = r_1 + (cos t, sin t), so the true error is 1.
     np.testing.assert_allclose(np.array(column(ents["/tracking_error/1"], "Scalars:scalars"))[:, 0], 1.0, rtol=1e-6)
-    np.testing.assert_allclose(np.array(column(ents["/agent_error/1"], "Scalars:scalars"))[:, 0],
-                               0.5 / (1 + np.arange(20)))
+    np.testing.assert_allclose(
+        np.array(column(ents["/agent_error/1"], "Scalars:scalars"))[:, 0], 0.5 / (1 + np.arange(20))
+    )
     assert np.array(column(ents["/theta_hat/1"], "Scalars:scalars")).shape == (20, 2)
     assert np.array(column(ents["/network/1"], "Scalars:scalars")).shape == (20, 3)
     assert len(column(ents["/world/average"], "Points2D:positions")) == 20
@@ -288,9 +340,23 @@ def test_live_recorder_stops_by_itself_when_every_agent_is_done_or_gone(tmp_path
 
 def test_live_recorder_without_a_router_fails_cleanly(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "sim.record", "live", "--run", "x", "--connect", f"tcp/127.0.0.1:{free_port()}",
-         "--out", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=30, start_new_session=True,
+        [
+            sys.executable,
+            "-m",
+            "sim.record",
+            "live",
+            "--run",
+            "x",
+            "--connect",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--out",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        start_new_session=True,
     )
     assert proc.returncode == 1
     assert "cannot open a Zenoh session" in proc.stderr
@@ -298,7 +364,9 @@ def test_live_recorder_without_a_router_fails_cleanly(tmp_path: Path) -> None:
 
 
 def test_recorder_imports_nothing_heavy() -> None:
-    code = ("import sys, sim.record; heavy = [m for m in ('matplotlib', 'sim.engine', 'sim.report', 'zenoh', 'rerun') "
-            "if m in sys.modules]; print(heavy)")
+    code = (
+        "import sys, sim.record; heavy = [m for m in ('matplotlib', 'sim.engine', 'sim.report', 'zenoh', 'rerun') "
+        "if m in sys.modules]; print(heavy)"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert out.stdout.strip() == "[]", out.stderr

@@ -118,8 +118,10 @@ BAD_CASES = {
     "T zero": ({"run.T": 0.0}, ["run.T"]),
     "x0 dims differ": ({"agents.1.x0": [1.0, 0.0, 0.0]}, ["agents[1].x0", "3", "2"]),
     "v0 dims differ": ({"agents.1.v0": [1.0]}, ["agents[1].v0"]),
-    "reference dims differ": ({"agents.0.reference": {"kind": "constant", "value": [1.0, 2.0, 3.0]}},
-                              ["agents[0].reference", "3"]),
+    "reference dims differ": (
+        {"agents.0.reference": {"kind": "constant", "value": [1.0, 2.0, 3.0]}},
+        ["agents[0].reference", "3"],
+    ),
     "reference internally inconsistent": (
         {"agents.1.reference": {"kind": "sinusoid", "amplitude": [1.0, 1.0], "omega": [1.0]}},
         ["agents[1].reference"],
@@ -214,9 +216,9 @@ def test_load_small_file_from_tmp_path(tmp_path):
     f = tmp_path / "two.toml"
     f.write_text(
         "[run]\nT = 2.0\ndt = 0.01\n"
-        "[graph]\nkind = \"path\"\n"
-        "[[agents]]\nid = 10\nkind = \"single\"\nx0 = [0.0]\nreference = { kind = \"ramp\", slope = [1.0] }\n"
-        "[[agents]]\nid = 20\nkind = \"double\"\nx0 = [1]\nreference = { kind = \"constant\", value = [2] }\n"
+        '[graph]\nkind = "path"\n'
+        '[[agents]]\nid = 10\nkind = "single"\nx0 = [0.0]\nreference = { kind = "ramp", slope = [1.0] }\n'
+        '[[agents]]\nid = 20\nkind = "double"\nx0 = [1]\nreference = { kind = "constant", value = [2] }\n'
     )
     scn = load(f)
     assert scn.name == "two"  # the file's stem
@@ -481,10 +483,20 @@ def test_two_link_arms_must_share_gravity() -> None:
     raw = {
         "graph": {"edges": [[1, 2]]},
         "agents": [
-            {"id": 1, "kind": "euler-lagrange", "x0": [0.0, 0.0], "plant": dict(arm),
-             "reference": {"kind": "constant", "value": [0.0, 0.0]}},
-            {"id": 2, "kind": "euler-lagrange", "x0": [0.0, 0.0], "plant": dict(arm, g0=1.62),
-             "reference": {"kind": "constant", "value": [0.0, 0.0]}},
+            {
+                "id": 1,
+                "kind": "euler-lagrange",
+                "x0": [0.0, 0.0],
+                "plant": dict(arm),
+                "reference": {"kind": "constant", "value": [0.0, 0.0]},
+            },
+            {
+                "id": 2,
+                "kind": "euler-lagrange",
+                "x0": [0.0, 0.0],
+                "plant": dict(arm, g0=1.62),
+                "reference": {"kind": "constant", "value": [0.0, 0.0]},
+            },
         ],
     }
     with pytest.raises(ScenarioError, match=r"agents\[1\]\.plant\.g0: 1\.62 differs from agents\[0\]\.plant\.g0"):
