@@ -1,11 +1,16 @@
 """The wire format: one frozen dataclass per message, msgpack encoded, versioned.
 
-Every message carries the schema version, its type tag, the sender's id, the
-sender's step and its simulation time. Arrays travel as flat lists of floats
-with their shape implied by the type (positions have the scenario's dimension
-p). :func:`decode` never raises on bad input: it returns a :class:`Rejected`
-naming why (malformed, wrong version, non-finite), so a receiver drops and
-counts it and carries on.
+A message is a msgpack array ``[schema, type, sender, step, t, *fields]``: the
+schema version, the type tag (``pos``, ``filter``, ``telemetry``, ``status``),
+the sender's id, the sender's step and its simulation time, then the type's
+own fields in their declared order (see each dataclass). Vectors travel as
+arrays of floats with their length implied by the type (positions have the
+scenario's dimension p). An array, not a map with named fields: an agent sends
+and reads one of these per neighbour and step, and a map of eight named fields
+costs three times as much to pack and to unpack, for 50 % more bytes.
+:func:`decode` never raises on bad input: it returns a :class:`Rejected` naming
+why (malformed, wrong version, non-finite), so a receiver drops and counts it
+and carries on. Version 1 (maps) is recognised and rejected as ``version``.
 
 Keys (see :func:`key`): ``hetdat/<run>/agent/<i>/pos``, ``.../filter``,
 ``.../telemetry``, ``.../status``; liveliness tokens ``hetdat/<run>/alive/<i>``.
@@ -19,7 +24,7 @@ from typing import Any, ClassVar, NamedTuple
 
 import msgpack
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 KEY_ROOT = "hetdat"
 
 
@@ -128,20 +133,18 @@ def alive_key(run: str, agent: int | str) -> str:
 
 
 def encode(msg: Message) -> bytes:
-    """Serialise a message: a msgpack map with ``schema`` (the version) and ``type`` first."""
-    # "schema", not "v": Telemetry has a field v (velocity) that would overwrite it.
-    body: dict[str, Any] = {"schema": SCHEMA_VERSION, "type": msg.TYPE}
+    """Serialise a message: ``[schema, type, sender, step, t, *fields]`` as a msgpack array."""
+    body: list[Any] = [SCHEMA_VERSION, msg.TYPE]
     for name in _FIELD_NAMES[type(msg)]:  # cached: dataclasses.fields() per message costs more than packing
         val = getattr(msg, name)
-        body[name] = list(val) if isinstance(val, tuple) else val
-    return _packb(body, use_bin_type=True)
+        body.append(list(val) if isinstance(val, tuple) else val)
+    return _packb(body)
 
 
 def encode_position(sender: int, step: int, t: float, x: Any) -> bytes:
     """The bytes of ``encode(Position(sender, step, t, tuple(x)))``, without building the message.
 
-    An agent publishes one message per step; this is its hot path. Same map,
-    same key order, so a receiver cannot tell the two apart.
+    An agent publishes one message per step; this is its hot path.
 
     Parameters
     ----------
@@ -149,10 +152,7 @@ def encode_position(sender: int, step: int, t: float, x: Any) -> bytes:
     t : float
     x : sequence of float
     """
-    return _packb(
-        {"schema": SCHEMA_VERSION, "type": "pos", "sender": sender, "step": step, "t": t, "x": list(x)},
-        use_bin_type=True,
-    )
+    return _packb([SCHEMA_VERSION, "pos", sender, step, t, x])
 
 
 def encode_filter(sender: int, step: int, t: float, p: Any, q: Any, beta: float) -> bytes:
@@ -165,19 +165,7 @@ def encode_filter(sender: int, step: int, t: float, p: Any, q: Any, beta: float)
     p, q : sequence of float
     beta : float
     """
-    return _packb(
-        {
-            "schema": SCHEMA_VERSION,
-            "type": "filter",
-            "sender": sender,
-            "step": step,
-            "t": t,
-            "p": list(p),
-            "q": list(q),
-            "beta": beta,
-        },
-        use_bin_type=True,
-    )
+    return _packb([SCHEMA_VERSION, "filter", sender, step, t, p, q, beta])
 
 
 def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
@@ -186,24 +174,32 @@ def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
         body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
     except Exception as exc:  # noqa: BLE001 - any decoder failure means malformed
         return Rejected("malformed", f"not msgpack: {type(exc).__name__}")
-    if not isinstance(body, dict):
-        return Rejected("malformed", "not a map")
-    if body.get("schema") != SCHEMA_VERSION:
-        return Rejected("version", f"schema version {body.get('schema')!r}, expected {SCHEMA_VERSION}")
-    cls = _TYPES.get(body.get("type"))  # type: ignore[arg-type]
+    if isinstance(body, dict) and "schema" in body:  # schema 1 was a map with the version under "schema"
+        return Rejected(
+            "version",
+            f"a map with schema {body.get('schema')!r} (schema 1's form), expected a schema {SCHEMA_VERSION} array",
+        )
+    if not isinstance(body, list) or len(body) < 2:
+        return Rejected("malformed", "not an array [schema, type, ...]")
+    version, tag = body[0], body[1]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        return Rejected("version", f"schema version {version!r}, expected {SCHEMA_VERSION}")
+    cls = _TYPES.get(tag) if isinstance(tag, str) else None
     if cls is None:
-        return Rejected("malformed", f"unknown type {body.get('type')!r}")
+        return Rejected("malformed", f"unknown type {tag!r}")
+    values = body[2:]
     kwargs: dict[str, Any] = {}
-    for f in fields(cls):
-        if f.name not in body:
+    for n, f in enumerate(fields(cls)):
+        if n >= len(values):
             if f.default is not MISSING:
                 continue
-            return Rejected("malformed", f"{cls.TYPE}: missing {f.name!r}")
-        val = body[f.name]
+            return Rejected("malformed", f"{cls.TYPE}: missing {f.name!r} (field {n + 3} of the array)")
         try:
-            kwargs[f.name] = _coerce(f.name, val)
+            kwargs[f.name] = _coerce(f.name, values[n])
         except (TypeError, ValueError) as exc:
             return Rejected("malformed", f"{cls.TYPE}.{f.name}: {exc}")
+    if len(values) > len(kwargs):
+        return Rejected("malformed", f"{cls.TYPE}: {len(values) - len(kwargs)} value(s) past its last field")
     for name, val in kwargs.items():
         if name in _FLOAT_FIELDS and not math.isfinite(val):
             return Rejected("non-finite", f"{cls.TYPE}.{name} = {val!r}")
@@ -248,31 +244,44 @@ def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
     that decides, and a valid message it returns (say, integers where floats
     were expected) is turned into the record.
     """
-    rec = _RECORDS[cls]
     try:
-        # use_list=False: vectors arrive as the tuples the record holds, with no copy.
-        body = _unpackb(payload, raw=False, strict_map_key=True, use_list=False)
+        # use_list=False: the arrays arrive as tuples, the vectors as the tuples the record holds.
+        body = _unpackb(payload, use_list=False)
     except Exception:  # noqa: BLE001 - decode() names the failure
         body = None
-    if type(body) is dict and body.get("schema") == SCHEMA_VERSION and body.get("type") == cls.TYPE:
-        get = body.get
-        sender, step, t = get("sender"), get("step"), get("t")
-        if type(sender) is int and type(step) is int and type(t) is float:
-            if rec is FilterRecord:
-                p, q, beta = get("p"), get("q"), get("beta")
-                if type(p) is tuple and type(q) is tuple and type(beta) is float and _floats(p) and _floats(q):
+    if type(body) is tuple and len(body) > 1 and type(body[0]) is int:
+        if cls is FilterState:
+            if len(body) == 8 and body[1] == "filter" and body[0] == SCHEMA_VERSION:
+                _, _, sender, step, t, p, q, beta = body
+                if (
+                    type(sender) is int
+                    and type(step) is int
+                    and type(t) is float
+                    and type(beta) is float
+                    and type(p) is tuple
+                    and type(q) is tuple
+                    and _floats(p)
+                    and _floats(q)
                     # A sum of floats is finite only if every term is (an inf or a NaN stays), so one
                     # isfinite covers them all; a finite total of huge terms that overflows just takes
                     # the slow path, which decides the same.
-                    if math.isfinite(t + beta + sum(p) + sum(q)):
-                        return FilterRecord(sender, step, t, p, q, beta)
-            else:
-                x = get("x")
-                if type(x) is tuple and _floats(x) and math.isfinite(t + sum(x)):
-                    return PositionRecord(sender, step, t, x)
+                    and math.isfinite(t + beta + sum(p) + sum(q))
+                ):
+                    return FilterRecord(sender, step, t, p, q, beta)
+        elif len(body) == 6 and body[1] == "pos" and body[0] == SCHEMA_VERSION:
+            _, _, sender, step, t, x = body
+            if (
+                type(sender) is int
+                and type(step) is int
+                and type(t) is float
+                and type(x) is tuple
+                and _floats(x)
+                and math.isfinite(t + sum(x))
+            ):
+                return PositionRecord(sender, step, t, x)
     msg = decode(payload)
     if type(msg) is cls:
-        return rec(*(getattr(msg, n) for n in _FIELD_NAMES[cls]))
+        return _RECORDS[cls](*(getattr(msg, n) for n in _FIELD_NAMES[cls]))
     return msg
 
 

@@ -256,6 +256,7 @@ class Node:
         # What a neighbour's message is decoded to on the hot path: a named tuple, not the dataclass.
         self.rec_type: type = wire.PositionRecord if self.alg == 1 else wire.FilterRecord
         self._lockstep_mode = settings.time_mode == "lockstep"
+        self._dim = len(spec.x0)
         run = settings.run_id
         self.own_key = wire.key(run, spec.id, self.channel)
         self.nbr_of_key = {wire.key(run, j, self.channel): j for j in spec.neighbours}
@@ -400,7 +401,7 @@ class Node:
             while k not in buf:
                 d = inbox.recv(_WAIT_SLICE)
                 if d is not None:
-                    self._handle(d, k)
+                    self._take(j, d, k)
                     continue
                 # A wait slice passed with nothing from j: look at the statuses, the clock, the stop flag.
                 now = time.monotonic()
@@ -411,9 +412,9 @@ class Node:
                 if self._should_stop():
                     raise _Stopped
                 if now >= give_up:
-                    for box in self.inboxes.values():  # what the others sent meanwhile
+                    for i, box in self.inboxes.items():  # what the others sent meanwhile
                         while (d := box.poll()) is not None:
-                            self._handle(d, k)
+                            self._take(i, d, k)
                     missing = [i for i in self.spec.neighbours if k not in bufs[i]]
                     raise NeighbourTimeout(
                         f"agent {self.spec.id}: lockstep timeout: no message from neighbour(s) {missing} "
@@ -430,7 +431,7 @@ class Node:
         nbrs = self.spec.neighbours
         dt, every, tel = s.dt, s.sample_every, s.telemetry_every
         epoch = time.monotonic() + (self.epoch_wall - time.time())
-        inboxes = [self.inboxes[j] for j in nbrs]
+        inboxes = [(j, self.inboxes[j]) for j in nbrs]
         for k in range(s.n_steps):
             due = epoch + k * dt
             while True:
@@ -446,9 +447,9 @@ class Node:
             self._publish_step(k)
             if k % tel == 0:
                 self._telemetry()
-            for inbox in inboxes:
+            for j, inbox in inboxes:
                 while (d := inbox.poll()) is not None:
-                    self._handle(d, k)
+                    self._take(j, d, k)
             self._poll_statuses(k)
             if len(self.latest) < len(nbrs):
                 self._await_first(k)
@@ -474,7 +475,7 @@ class Node:
             while j not in self.latest:
                 d = self.inboxes[j].recv(_WAIT_SLICE)
                 if d is not None:
-                    self._handle(d, k)
+                    self._take(j, d, k)
                     continue
                 self._poll_statuses(k)
                 if self._should_stop():
@@ -587,40 +588,11 @@ class Node:
 
     def _handle(self, d: Delivery, k: int) -> None:
         """Decode one delivery; buffer data, act on statuses, count and drop everything bad."""
-        c = self.counters
         j = self.nbr_of_key.get(d.key)
         if j is not None:
-            msg = wire.decode_record(d.payload, self.msg_type)
-            if type(msg) is not self.rec_type:
-                if isinstance(msg, wire.Rejected):
-                    c.malformed += 1
-                else:
-                    c.foreign += 1
-                return
-            if msg.sender != j:
-                c.foreign += 1
-                return
-            dim = self.stepper.dim
-            vectors = (msg.p, msg.q) if self.rec_type is wire.FilterRecord else (msg.x,)
-            if any(len(vec) != dim for vec in vectors):
-                c.malformed += 1  # a vector of another dimension would break the step, or be cut short
-                return
-            c.received += 1
-            if math.isfinite(d.sent):
-                c.latency.append(d.received - d.sent)
-            if self._lockstep_mode:
-                step, buf = msg.step, self.buffers[j]
-                if step < k or step > k + 2 or step in buf:
-                    c.stale += 1
-                    return
-                buf[step] = msg
-            else:
-                prev = self.latest.get(j)
-                if prev is not None and msg.step <= prev[0].step:
-                    c.stale += 1
-                    return
-                self.latest[j] = (msg, d.sent, d.received)
+            self._take(j, d, k)
             return
+        c = self.counters
         msg = wire.decode(d.payload)
         if isinstance(msg, wire.Rejected):
             c.malformed += 1
@@ -632,6 +604,41 @@ class Node:
             self._on_status(msg)
             return
         c.foreign += 1
+
+    def _take(self, j: int, d: Delivery, k: int) -> None:
+        """A delivery on neighbour ``j``'s data key, at step k: decode, check, buffer; count and drop the bad."""
+        c = self.counters
+        msg = wire.decode_record(d.payload, self.msg_type)
+        if type(msg) is not self.rec_type:
+            if isinstance(msg, wire.Rejected):
+                c.malformed += 1
+            else:
+                c.foreign += 1
+            return
+        if msg.sender != j:
+            c.foreign += 1
+            return
+        dim = self._dim
+        # A vector of another dimension would break the step, or be cut short.
+        if (len(msg.p) != dim or len(msg.q) != dim) if self.alg == 2 else len(msg.x) != dim:
+            c.malformed += 1
+            return
+        c.received += 1
+        sent = d.sent
+        if math.isfinite(sent):  # the sender stamped it
+            c.latency.append(d.received - sent)
+        if self._lockstep_mode:
+            step, buf = msg.step, self.buffers[j]
+            if step < k or step > k + 2 or step in buf:
+                c.stale += 1
+                return
+            buf[step] = msg
+        else:
+            prev = self.latest.get(j)
+            if prev is not None and msg.step <= prev[0].step:
+                c.stale += 1
+                return
+            self.latest[j] = (msg, sent, d.received)
 
     def _on_status(self, msg: wire.Status) -> None:
         who = msg.sender

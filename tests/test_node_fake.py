@@ -253,7 +253,7 @@ def test_decode_record_decides_as_decode() -> None:
     pos = wire.decode_record(wire.encode(wire.Position(2, 5, 0.005, (1.0, 2.0))), wire.Position)
     assert type(pos) is wire.PositionRecord and pos.x == (1.0, 2.0)
     # integers where floats belong: valid for decode, so a record with floats
-    body = {"schema": 1, "type": "filter", "sender": 2, "step": 5, "t": 0, "p": [1, 2], "q": [0.5, 0.25], "beta": 3}
+    body = [wire.SCHEMA_VERSION, "filter", 2, 5, 0, [1, 2], [0.5, 0.25], 3]
     rec = wire.decode_record(msgpack.packb(body), wire.FilterState)
     assert type(rec) is wire.FilterRecord and rec.p == (1.0, 2.0) and type(rec.t) is float
     # everything decode rejects is rejected the same way; another type is returned as decoded
@@ -262,9 +262,11 @@ def test_decode_record_decides_as_decode() -> None:
         wire.encode(wire.FilterState(2, 0, 0.0, (math.nan, 1.0), (0.0, 0.0), 1.0)),
         wire.encode(wire.FilterState(2, 0, 0.0, (1.0, 1.0), (0.0, -math.inf), 1.0)),
         wire.encode(wire.FilterState(2, 0, 0.0, (1.0, 1.0), (0.0, 0.0), math.inf)),
-        msgpack.packb({**body, "p": [True, 2.0]}),
-        msgpack.packb({**body, "schema": 7}),
-        msgpack.packb({k: v for k, v in body.items() if k != "beta"}),
+        msgpack.packb([*body[:5], [True, 2.0], *body[6:]]),
+        msgpack.packb([7, *body[1:]]),
+        msgpack.packb(body[:-1]),  # no beta
+        msgpack.packb([*body, 1.0]),  # a value too many
+        msgpack.packb(dict(zip(("schema", "type", "sender", "step", "t", "p", "q", "beta"), body, strict=True))),
     ]
     for payload in bad:
         assert wire.decode_record(payload, wire.FilterState) == wire.decode(payload)
