@@ -756,6 +756,21 @@ def write_agent_file(path: Path, arrays: dict[str, Any]) -> None:
             os.unlink(tmp)
 
 
+def await_peer_links(session: Any, n: int, timeout_s: float, stop: threading.Event) -> None:
+    """Peer to peer: wait (at most ``timeout_s``) until the links to the ``n`` peers we connect to are up.
+
+    Zenoh 1.10 can deadlock a peer that declares a subscriber while its links are
+    still being set up (routing-tables lock against ``block_in_place``: zenoh
+    issues 2581 and zenoh-c 1308); we saw it hang an agent at its first
+    subscription in about one peer-to-peer start in fifteen (5 of 80). Declaring
+    once the links are up narrows that window: 0 of 60 since.
+    """
+    deadline = time.monotonic() + timeout_s
+    while len(session.info.peers_zid()) < n and time.monotonic() < deadline and not stop.is_set():
+        time.sleep(0.005)
+    time.sleep(0.02)  # and the declarations the new links exchange at once
+
+
 def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None = None) -> int:
     """Run one agent as this process over Zenoh; returns the exit code.
 
@@ -788,6 +803,8 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
             print(f"hetdat agent {spec.id}: cannot open a Zenoh session ({where}): {exc}", file=sys.stderr)
             return 1
         with session_cm as session:
+            if settings.session_mode == "peer":
+                await_peer_links(session, len(settings.connect), settings.timeout_s, stop)
             transport = ZenohTransport(session)
             try:
                 outcome = Node(spec, settings, transport, stop.is_set, _say_on_stderr).run()

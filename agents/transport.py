@@ -289,6 +289,7 @@ def zenoh_config(
     conf = base if base is not None else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/delay", "0")  # no multicast, nothing to scout: open at once, not after 500 ms
     connect, listen = list(connect), list(listen)
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
@@ -302,11 +303,8 @@ def zenoh_config(
         # The low-latency transport (without QoS priorities, which it cannot have) sends
         # from the publishing thread instead of waking zenoh's transmission task: fewer
         # context switches per message, measured at 10-30 % more lockstep steps per second
-        # peer to peer on two shared cores. A node that does not ask for it (our router,
-        # the recorder) negotiates the ordinary transport with us, so through the router
-        # nothing changes. Not for a router: zenoh 1.10 panics listing low-latency
-        # transports from a thread outside its runtime (a transport-events listener with
-        # history does), and it then misses the "connected" events the router logs.
+        # peer to peer on two shared cores. Our router asks for it too (router/server.py);
+        # a node that does not (the recorder) negotiates the ordinary transport with us.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
     return conf

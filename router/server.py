@@ -38,8 +38,18 @@ def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | 
     conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # zenoh.open waits scouting/delay (500 ms) for scouted peers; with multicast off there are
+    # none, and while it waits a session could connect before the events listener exists.
+    conf.insert_json5("scouting/delay", "0")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    # Low-latency links (the agents ask for them too): a publication is written to the socket
+    # by the thread that routes it instead of waking a transmission task, one wake-up less per
+    # message; measured 5 % more lockstep steps per second and 6 % less agent CPU per step for
+    # the six-agent example on two shared cores. A peer that does not ask for it (the recorder)
+    # still connects, over the ordinary transport.
+    conf.insert_json5("transport/unicast/lowlatency", "true")
+    conf.insert_json5("transport/unicast/qos/enabled", "false")
     return conf
 
 
@@ -61,9 +71,13 @@ def serve(conf: Any, stop: threading.Event, log: Any = None) -> None:
         print(f"[router {time.strftime('%H:%M:%S')}] {msg}", file=out, flush=True)
 
     with zenoh.open(conf) as session:
+        # history=False: zenoh 1.10 panics listing existing low-latency transports from a thread
+        # outside its runtime, which history=True does. A session that connects within the
+        # millisecond or two between opening and this line is not logged: wait for the
+        # "listening" line below before connecting if the log must show it.
+        events = session.info.declare_transport_events_listener(zenoh.handlers.FifoChannel(256), history=False)
         listen = json.loads(conf.get_json("listen/endpoints") or "[]")
         say(f"zid {session.info.zid()} listening on {', '.join(map(str, listen)) or '(config default)'}")
-        events = session.info.declare_transport_events_listener(zenoh.handlers.FifoChannel(256), history=True)
         try:
             while not stop.is_set():
                 ev = events.try_recv()

@@ -18,6 +18,13 @@ one invocation are comparable with each other. Workloads:
 - ``lockstep_steps_per_s_32``: 32 agents (a third of each kind) on a random
   connected graph of mean degree 4, over the router.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
+- ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
+  alone, with no dynamics, no checks and no bookkeeping (``python -m
+  sim.bench_net pattern``): 6 processes on a ring (router, peer to peer) and 32
+  on a ring (router), each publishing an Algorithm 2 filter message per step and
+  waiting for its two neighbours'. What the agents reach is to be read against
+  it: ``lockstep_over_pattern_router`` and ``..._peer`` are measured in the same
+  invocation.
 
 A run's rate is its agents' median of steps over wall time, from passing the
 start barrier to the last step (process start-up is excluded); each key is the
@@ -31,6 +38,7 @@ import json
 import os
 import platform
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -41,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.launch import Child, free_port, launch, spawn, stop_children, wait_listening
+from sim.launch import CLIENT_ZENOH_RUNTIME, Child, free_port, launch, spawn, stop_children, wait_listening
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TARGETS = {
@@ -53,6 +61,7 @@ TARGETS = {
     "paper_100s_wall_s": ("<=", 50.0),
 }
 _RTT_PAYLOAD = 64
+_STAMP = struct.Struct("<d")  # the agents' attachment: their send time
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -152,7 +161,9 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         s2.write_text(two_agent_toml())
         s32 = work / "bench-32.toml"
         s32.write_text(random_graph_toml())
-        runs: dict[str, list[float]] = {k: [] for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss")}
+        runs: dict[str, list[float]] = {
+            k: [] for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32")
+        }
         for r in range(rep):
             say(f"[{r + 1}/{rep}] raw round trip through the router ...")
             runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
@@ -166,6 +177,13 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
                 runs["rss"].append(rss)
             say(f"[{r + 1}/{rep}] 32 agents, random graph of mean degree 4, lockstep, router, T = {T32:g} s ...")
             runs["32"].append(lockstep_rate(s32, [f"run.T={T32}"], "router", work)[0])
+            for key, n, topo, steps in (
+                ("p_router", 6, "router", T6),
+                ("p_peer", 6, "peer", T6),
+                ("p_32", 32, "router", T32),
+            ):
+                say(f"[{r + 1}/{rep}] message pattern alone, {n} processes on a ring, {topo} ...")
+                runs[key].append(pattern_rate(n, topo, round(steps * 1000), work))
     med = {k: statistics.median(v) for k, v in runs.items()}
     out["raw_rtt_s"] = med["raw_rtt_s"]
     out["lockstep_steps_per_s_2"] = med["2"]
@@ -175,6 +193,11 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     out["paper_100s_wall_s"] = 100_000 / med["router"]
     out["lockstep_steps_per_s_32"] = med["32"]
     out["agent_rss_mb"] = med["rss"]
+    out["pattern_steps_per_s_router"] = med["p_router"]
+    out["pattern_steps_per_s_peer"] = med["p_peer"]
+    out["pattern_steps_per_s_32"] = med["p_32"]
+    out["lockstep_over_pattern_router"] = med["router"] / med["p_router"]
+    out["lockstep_over_pattern_peer"] = med["peer"] / med["p_peer"]
     sources = {
         "raw_rtt_s": "raw_rtt_s",
         "lockstep_steps_per_s_2": "2",
@@ -182,6 +205,9 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         "lockstep_steps_per_s_peer": "peer",
         "lockstep_steps_per_s_32": "32",
         "agent_rss_mb": "rss",
+        "pattern_steps_per_s_router": "p_router",
+        "pattern_steps_per_s_peer": "p_peer",
+        "pattern_steps_per_s_32": "p_32",
     }
     for k, src in sources.items():
         out[f"{k}_runs"] = runs[src]
@@ -193,6 +219,92 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     out["repeats"] = rep
     out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version()}
     return out
+
+
+def pattern_rate(n: int, topology: str, steps: int, work: Path) -> float:
+    """The message pattern alone: ``n`` processes on a ring, lockstep; their median steps per second."""
+    log_dir = Path(tempfile.mkdtemp(dir=work, prefix="pattern-"))
+    me = [sys.executable, "-m", "sim.bench_net", "pattern"]
+    kids: list[Child] = []
+    try:
+        if topology == "router":
+            ep = f"tcp/127.0.0.1:{free_port()}"
+            router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir)
+            kids.append(router)
+            wait_listening(ep, router, timeout=20.0)
+            eps = {i: ([ep], []) for i in range(1, n + 1)}
+        else:
+            own = {i: f"tcp/127.0.0.1:{free_port()}" for i in range(1, n + 1)}
+            eps = {i: ([own[j] for j in range(1, i)], [own[i]]) for i in own}
+        mode = "client" if topology == "router" else "peer"
+        env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
+        procs = [spawn(f"p{i}", [*me, str(i), str(n), mode, json.dumps(eps[i]), str(steps)], log_dir, env) for i in eps]
+        kids += procs
+        deadline = time.monotonic() + 120
+        while any(c.alive for c in procs):
+            failed = [c for c in procs if not c.alive and c.proc.returncode != 0]
+            if failed:  # its neighbours would wait for it for ever
+                raise RuntimeError(f"pattern process {failed[0].name} ({topology}) failed: {failed[0].tail()}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the message pattern ({n}, {topology}) did not finish within 120 s")
+            time.sleep(0.05)
+        if any(c.proc.returncode != 0 for c in procs):
+            bad = next(c for c in procs if c.proc.returncode != 0)
+            raise RuntimeError(f"pattern process {bad.name} ({topology}) failed: {bad.tail()}")
+        rates = [float(json.loads(c.tail(1))["rate"]) for c in procs]
+        return statistics.median(rates)
+    finally:
+        stop_children(kids, 1.0)
+
+
+def _pattern(i: int, n: int, mode: str, eps: str, steps: int) -> int:
+    """One process of the bare message pattern: publish a filter message per step, wait for both ring neighbours'."""
+    import threading
+
+    import msgpack
+    import zenoh
+
+    from agents import messages as wire
+    from agents.node import await_peer_links
+    from agents.transport import zenoh_config
+
+    connect, listen = json.loads(eps)
+    nbrs = sorted({(i - 2) % n + 1, i % n + 1} - {i})
+    with zenoh.open(zenoh_config(mode, connect, listen)) as session:
+        if mode == "peer":
+            await_peer_links(session, len(connect), 20.0, threading.Event())
+        pub = session.declare_publisher(
+            f"bench/pattern/{i}", congestion_control=zenoh.CongestionControl.BLOCK, express=False
+        )
+        subs = [session.declare_subscriber(f"bench/pattern/{j}", zenoh.handlers.FifoChannel(1024)) for j in nbrs]
+        token = session.liveliness().declare_token(f"bench/pattern-alive/{i}")
+        deadline = time.monotonic() + 60  # 32 interpreters starting on two cores take a while
+        while sum(r.ok is not None for r in session.liveliness().get("bench/pattern-alive/*", timeout=1.0)) < n:
+            if time.monotonic() > deadline:
+                print("the other pattern processes did not come up", file=sys.stderr)
+                return 1
+            time.sleep(0.02)
+        # Seeing every token does not mean our session has heard of every subscriber yet, and a
+        # publication nobody is known to want is not sent: with no resend (the agents have one),
+        # the first step could wait for ever. Let the declarations settle.
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        bufs: list[dict[int, Any]] = [{} for _ in nbrs]
+        p, q = [1.0, 2.0], [0.5, 0.25]
+        t0 = time.perf_counter()
+        for k in range(steps):
+            pub.put(wire.encode_filter(i, k, k * 1e-3, p, q, 3.0), attachment=_STAMP.pack(time.time()))
+            for sub, buf in zip(subs, bufs, strict=True):
+                while k not in buf:
+                    msg = msgpack.unpackb(sub.recv().payload.to_bytes(), use_list=False)
+                    buf[msg[3]] = msg
+                del buf[k]
+        rate = steps / (time.perf_counter() - t0)
+        time.sleep(0.3)  # our last message reaches the slower neighbours before the session closes
+        token.undeclare()
+    print(json.dumps({"rate": rate}), flush=True)
+    return 0
 
 
 # --------------------------------------------------------------------------- ping-pong processes
@@ -236,4 +348,6 @@ def _pingpong(role: str, ep: str, n: int) -> int:
 
 
 if __name__ == "__main__":
+    if sys.argv[1] == "pattern":
+        sys.exit(_pattern(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6])))
     sys.exit(_pingpong(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0))

@@ -362,8 +362,9 @@ def launch(
                 _wait_recorder(run_id, recorder_eps[0], recorder, stop, say)
         for i in scn.ids:
             connect, listen_eps = agent_eps[i]
-            cmd = _cli("agent", scenario_path, *sets, "--id", str(i), "--run", run_id, "--out", str(agent_dir),
-                       "--mode", mode)
+            cmd = _cli(
+                "agent", scenario_path, *sets, "--id", str(i), "--run", run_id, "--out", str(agent_dir), "--mode", mode
+            )
             for ep in connect:
                 cmd += ["--connect", ep]
             for ep in listen_eps:
@@ -542,11 +543,7 @@ def assemble(
             if arr is not None:
                 arr[bad] = np.nan
     statuses = {i: str(f["status"]) for i, f in files.items()}
-    complete = (
-        not interrupted
-        and len(files) == N
-        and all(s in ("done", "diverged") for s in statuses.values())
-    )
+    complete = not interrupted and len(files) == N and all(s in ("done", "diverged") for s in statuses.values())
     steps = [int(f["steps_done"]) for f in files.values()]
     if diverged:
         steps_done = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
@@ -554,9 +551,21 @@ def assemble(
         steps_done = min(steps, default=0)  # of the agents that wrote a file
     r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
     res = Result(
-        t=t, x=x, v=v, theta_hat=th, p=pf, q=qf, r=r_s, r_avg=r_s.mean(axis=1), diverged=diverged,
-        diverged_at=diverged_at, complete=complete, steps_done=steps_done, wall_time_s=wall_time_s,
-        ids=scn.ids, kinds=tuple(a.kind for a in scn.agents),
+        t=t,
+        x=x,
+        v=v,
+        theta_hat=th,
+        p=pf,
+        q=qf,
+        r=r_s,
+        r_avg=r_s.mean(axis=1),
+        diverged=diverged,
+        diverged_at=diverged_at,
+        complete=complete,
+        steps_done=steps_done,
+        wall_time_s=wall_time_s,
+        ids=scn.ids,
+        kinds=tuple(a.kind for a in scn.agents),
     )
     extra: dict[str, Any] = {
         "network": network_stats(scn, files),
@@ -567,7 +576,8 @@ def assemble(
                     "detail": str(files[a.id]["detail"]),
                     "steps_done": int(files[a.id]["steps_done"]),
                 }
-                if a.id in files else {"status": "missing", "detail": "no trajectory file", "steps_done": 0}
+                if a.id in files
+                else {"status": "missing", "detail": "no trajectory file", "steps_done": 0}
             )
             for a in scn.agents
         },
@@ -586,6 +596,7 @@ def _dist(a: np.ndarray) -> dict[str, float | None]:
 
 def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """Sum the agents' files into the summary's ``network`` block."""
+
     def total(key: str) -> int:
         return int(sum(int(f[key]) for f in files.values()))
 

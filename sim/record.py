@@ -63,7 +63,7 @@ import tempfile
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -72,6 +72,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents import messages as msg
+from agents.transport import zenoh_config
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -144,7 +145,7 @@ def _blueprint(live: bool) -> Any:
 def kind_color(kind: str, shade: int = 0) -> tuple[int, int, int]:
     """Return the paper's colour of an agent kind, lightened a little for the ``shade``-th agent of that kind."""
     base = KIND_COLORS.get(kind, UNKNOWN_COLOR)
-    f = 0.35 * (1.0 - 0.6 ** shade)
+    f = 0.35 * (1.0 - 0.6**shade)
     return tuple(int(round(c + (255 - c) * f)) for c in base)  # type: ignore[return-value]
 
 
@@ -198,9 +199,7 @@ def _index(t: ArrayLike) -> list[Any]:
     return [rr.TimeColumn(TIMELINE, duration=np.asarray(t, dtype=np.float64))]
 
 
-def log_agent_style(
-    rec: rr.RecordingStream, agent_id: int | str, kind: str, shade: int = 0, n_theta: int = 0
-) -> None:
+def log_agent_style(rec: rr.RecordingStream, agent_id: int | str, kind: str, shade: int = 0, n_theta: int = 0) -> None:
     """Log the static appearance of one agent: colour, size and label of its point, trail and series.
 
     Parameters
@@ -241,9 +240,7 @@ def log_average_style(rec: rr.RecordingStream) -> None:
 
     rec.log(
         "world/average",
-        rr.Points2D.from_fields(
-            colors=[AVERAGE_COLOR], radii=rr.components.Radius.ui_points(5.0), labels=["r_avg"]
-        ),
+        rr.Points2D.from_fields(colors=[AVERAGE_COLOR], radii=rr.components.Radius.ui_points(5.0), labels=["r_avg"]),
         static=True,
     )
     rec.log(
@@ -425,15 +422,18 @@ def record_command(args: argparse.Namespace) -> int:
     fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=f".{RRD_NAME}.", suffix=".tmp")
     os.close(fd)
     try:
-        record_arrays(tmp, arrays["t"], x, arrays["r_avg"], arrays["ids"].tolist(),
-                      [str(k) for k in arrays["kinds"]], theta_hat)
+        record_arrays(
+            tmp, arrays["t"], x, arrays["r_avg"], arrays["ids"].tolist(), [str(k) for k in arrays["kinds"]], theta_hat
+        )
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
     n_samples, n_agents = x.shape[:2]
-    print(f"wrote {out} ({n_agents} agents, {n_samples} samples, {out.stat().st_size / 1e6:.1f} MB, "
-          f"{time.perf_counter() - start:.1f} s); open it with `hetdat view {run_dir}`")
+    print(
+        f"wrote {out} ({n_agents} agents, {n_samples} samples, {out.stat().st_size / 1e6:.1f} MB, "
+        f"{time.perf_counter() - start:.1f} s); open it with `hetdat view {run_dir}`"
+    )
     return 0
 
 
@@ -462,8 +462,10 @@ def view_command(args: argparse.Namespace, spawn: Callable[[list[str]], int] | N
         print(f"hetdat view: {path} not found; make it with `hetdat record {args.dir}`", file=sys.stderr)
         return EXIT_BAD_INPUT
     if not has_display():
-        print(f"hetdat view: no display (DISPLAY and WAYLAND_DISPLAY unset); the recording is {path} - on a machine "
-              f"with a display, open it with `rerun {path}` (rerun-sdk 0.41: pip install 'rerun-sdk==0.41.*')")
+        print(
+            f"hetdat view: no display (DISPLAY and WAYLAND_DISPLAY unset); the recording is {path} - on a machine "
+            f"with a display, open it with `rerun {path}` (rerun-sdk 0.41: pip install 'rerun-sdk==0.41.*')"
+        )
         return 0
     run = spawn if spawn is not None else subprocess.call
     return int(run([sys.executable, "-m", "rerun", str(path)]))
@@ -570,7 +572,7 @@ class LiveRecorder:
             self.lost.add(agent)
 
     def _parse(self, key: str) -> tuple[int | None, str]:
-        parts = key[len(self._prefix):].split("/") if key.startswith(self._prefix) else []
+        parts = key[len(self._prefix) :].split("/") if key.startswith(self._prefix) else []
         if len(parts) == 3 and parts[0] == "agent" and parts[1].isdigit():
             return int(parts[1]), parts[2]
         return None, ""
@@ -703,19 +705,6 @@ class LiveSettings:
     mode: str = "client"
 
 
-def zenoh_config(connect: Iterable[str], mode: str = "client", listen: Iterable[str] = ()) -> Any:
-    """Build a Zenoh configuration: ``mode``, explicit endpoints, multicast scouting off."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    # Given no endpoint, listen nowhere rather than on zenoh's default of every interface.
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
 def recorder_token_key(run: str) -> str:
     """Return the key of the token the live recorder holds once subscribed: ``hetdat/<run>/recorder/alive``."""
     return f"{msg.KEY_ROOT}/{run}/recorder/alive"
@@ -751,7 +740,7 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     alive_keys = f"{msg.KEY_ROOT}/{settings.run}/alive/*"
     stopped_by = "signal"
     try:
-        session = zenoh.open(zenoh_config(settings.connect, settings.mode))
+        session = zenoh.open(zenoh_config(settings.mode, settings.connect))
     except zenoh.ZError as exc:
         print(f"hetdat recorder: cannot open a Zenoh session to {', '.join(settings.connect)}: {exc}", file=sys.stderr)
         _write_json(out / STATS_NAME, {"run": settings.run, "stopped_by": "error", "error": str(exc)})
@@ -816,8 +805,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = sub.add_parser("live", help="record hetdat/<run>/** from a Zenoh network into OUT/recording.rrd")
     p.add_argument("--run", required=True, help="run id: keys are hetdat/<run>/...")
-    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
-                   help="router or peer endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="router or peer endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
     p.add_argument("--out", required=True, help="folder for recording.rrd and recorder-stats.json")
     p.add_argument("--agents", type=int, default=None, help="number of agents to wait for before stopping on 'done'")
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")

@@ -53,6 +53,19 @@ def test_zenoh_config_is_explicit_and_quiet() -> None:
     assert json.loads(conf.get_json("listen/endpoints")) == []
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
     assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/delay")) == 0  # open at once: nothing to scout
+    assert json.loads(conf.get_json("transport/unicast/lowlatency")) is True
+
+
+def test_router_config_asks_for_the_agents_low_latency_links() -> None:
+    from router.server import router_config
+
+    conf = router_config(["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("transport/unicast/lowlatency")) is True
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("scouting/delay")) == 0
 
 
 def test_a_run_with_no_agent_files_is_incomplete_and_nan(tmp_path: Path) -> None:

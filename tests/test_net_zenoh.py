@@ -225,6 +225,10 @@ def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> No
         )
     try:
         wait_listening(ep, Child("router", proc, log), timeout=20)
+        deadline = time.monotonic() + 10
+        while "listening on" not in log.read_text():  # printed once it logs sessions
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
         with zenoh.open(zenoh_config("client", [ep])) as session:
             zid = str(session.info.zid())
             deadline = time.monotonic() + 10
@@ -280,3 +284,14 @@ def test_realtime_run_of_the_paper_filter_example_tracks_the_average(tmp_path: P
     assert rt["data_age_s"]["p50"] > 0 and rt["step_lateness_s"]["max"] is not None
     assert isinstance(rt["deadline_misses"], int)  # how many is the machine's business, not the test's
     assert summ["network"]["mode"] == "realtime"
+
+
+@pytest.mark.parametrize("topology", ["router", "peer"])
+def test_the_bare_message_pattern_benchmark_runs_and_leaves_nothing(tmp_path: Path, topology: str) -> None:
+    from sim.bench_net import pattern_rate
+
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    rate = pattern_rate(3, topology, 300, tmp_path)
+    assert rate > 0
+    left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before and p.is_running()]
+    assert not left, left

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from agents import messages as msg
+from agents.transport import zenoh_config
 from sim import record
 from sim.cli import main as cli_main
 
@@ -264,7 +265,7 @@ def test_live_recorder_records_counts_rejects_and_stops_on_sigterm(tmp_path: Pat
     import zenoh
 
     port, run, out = free_port(), "t-live", tmp_path / "rec"
-    with zenoh.open(record.zenoh_config([], mode="router", listen=[f"tcp/127.0.0.1:{port}"])) as session:
+    with zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"])) as session:
         proc = start_recorder(run, port, out)
         try:
             pub = session.declare_publisher(msg.key(run, 1, "telemetry"))
@@ -311,7 +312,7 @@ def test_live_recorder_stops_by_itself_when_every_agent_is_done_or_gone(tmp_path
     import zenoh
 
     port, run, out = free_port(), "t-done", tmp_path / "rec"
-    with zenoh.open(record.zenoh_config([], mode="router", listen=[f"tcp/127.0.0.1:{port}"])) as session:
+    with zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"])) as session:
         token = session.liveliness().declare_token(msg.alive_key(run, 2))
         proc = start_recorder(run, port, out, "--agents", "2")
         try:
