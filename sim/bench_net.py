@@ -21,7 +21,7 @@ one invocation are comparable with each other. Workloads:
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
   alone, with no dynamics, no checks and no bookkeeping (``python -m
   sim.bench_net pattern``): 6 processes on a ring (router, peer to peer) and 32
-  on a ring (router), each publishing an Algorithm 2 filter message per step and
+  on the 32 agents' graph (router), each publishing an Algorithm 2 filter message per step and
   waiting for its two neighbours'. What the agents reach is to be read against
   it: ``lockstep_over_pattern_router`` and ``..._peer`` are measured in the same
   invocation.
@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from sim.launch import CLIENT_ZENOH_RUNTIME, Child, free_port, launch, spawn, stop_children, wait_listening
+from sim.scenario import load
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TARGETS = {
@@ -161,6 +162,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         s2.write_text(two_agent_toml())
         s32 = work / "bench-32.toml"
         s32.write_text(random_graph_toml())
+        scn32 = load(s32)
+        g32 = {i: list(scn32.agent(i).neighbours) for i in scn32.ids}
         runs: dict[str, list[float]] = {
             k: [] for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32")
         }
@@ -177,13 +180,14 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
                 runs["rss"].append(rss)
             say(f"[{r + 1}/{rep}] 32 agents, random graph of mean degree 4, lockstep, router, T = {T32:g} s ...")
             runs["32"].append(lockstep_rate(s32, [f"run.T={T32}"], "router", work)[0])
-            for key, n, topo, steps in (
-                ("p_router", 6, "router", T6),
-                ("p_peer", 6, "peer", T6),
-                ("p_32", 32, "router", T32),
+            for key, n, topo, steps, nb in (
+                ("p_router", 6, "router", T6, None),
+                ("p_peer", 6, "peer", T6, None),
+                ("p_32", 32, "router", T32, g32),
             ):
-                say(f"[{r + 1}/{rep}] message pattern alone, {n} processes on a ring, {topo} ...")
-                runs[key].append(pattern_rate(n, topo, round(steps * 1000), work))
+                shape = "the 32 agents' graph" if nb else "a ring"
+                say(f"[{r + 1}/{rep}] message pattern alone, {n} processes on {shape}, {topo} ...")
+                runs[key].append(pattern_rate(n, topo, round(steps * 1000), work, nb))
     med = {k: statistics.median(v) for k, v in runs.items()}
     out["raw_rtt_s"] = med["raw_rtt_s"]
     out["lockstep_steps_per_s_2"] = med["2"]
@@ -221,8 +225,14 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     return out
 
 
-def pattern_rate(n: int, topology: str, steps: int, work: Path) -> float:
-    """The message pattern alone: ``n`` processes on a ring, lockstep; their median steps per second."""
+def pattern_rate(
+    n: int, topology: str, steps: int, work: Path, neighbours: dict[int, list[int]] | None = None
+) -> float:
+    """The message pattern alone: ``n`` processes, lockstep; their median steps per second.
+
+    ``neighbours`` maps each id 1..n to whom it waits for (default: the ring).
+    """
+    nbrs = neighbours or {i: sorted({(i - 2) % n + 1, i % n + 1} - {i}) for i in range(1, n + 1)}
     log_dir = Path(tempfile.mkdtemp(dir=work, prefix="pattern-"))
     me = [sys.executable, "-m", "sim.bench_net", "pattern"]
     kids: list[Child] = []
@@ -238,7 +248,10 @@ def pattern_rate(n: int, topology: str, steps: int, work: Path) -> float:
             eps = {i: ([own[j] for j in range(1, i)], [own[i]]) for i in own}
         mode = "client" if topology == "router" else "peer"
         env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
-        procs = [spawn(f"p{i}", [*me, str(i), str(n), mode, json.dumps(eps[i]), str(steps)], log_dir, env) for i in eps]
+        procs = [
+            spawn(f"p{i}", [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps)], log_dir, env)
+            for i in eps
+        ]
         kids += procs
         deadline = time.monotonic() + 120
         while any(c.alive for c in procs):
@@ -268,8 +281,7 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int) -> int:
     from agents.node import await_peer_links
     from agents.transport import zenoh_config
 
-    connect, listen = json.loads(eps)
-    nbrs = sorted({(i - 2) % n + 1, i % n + 1} - {i})
+    connect, listen, nbrs = json.loads(eps)
     with zenoh.open(zenoh_config(mode, connect, listen)) as session:
         if mode == "peer":
             await_peer_links(session, len(connect), 20.0, threading.Event())
