@@ -23,8 +23,8 @@ one invocation are comparable with each other. Workloads:
   sim.bench_net pattern``): 6 processes on a ring (router, peer to peer) and 32
   on the 32 agents' graph (router), each publishing an Algorithm 2 filter message per step and
   waiting for its two neighbours'. What the agents reach is to be read against
-  it: ``lockstep_over_pattern_router`` and ``..._peer`` are measured in the same
-  invocation.
+  it: ``lockstep_over_pattern_router``, ``..._peer`` and ``..._32`` are measured
+  in the same invocation.
 
 A run's rate is its agents' median of steps over wall time, from passing the
 start barrier to the last step (process start-up is excluded); each key is the
@@ -202,6 +202,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     out["pattern_steps_per_s_32"] = med["p_32"]
     out["lockstep_over_pattern_router"] = med["router"] / med["p_router"]
     out["lockstep_over_pattern_peer"] = med["peer"] / med["p_peer"]
+    out["lockstep_over_pattern_32"] = med["32"] / med["p_32"]
     sources = {
         "raw_rtt_s": "raw_rtt_s",
         "lockstep_steps_per_s_2": "2",
