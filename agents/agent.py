@@ -21,8 +21,9 @@ The reference and the filter gain are evaluated in chunks of steps with the same
 vectorised functions the engine uses (:func:`agents.references.evaluate_bank`).
 
 The state is held as Python floats, one per component, and the laws are called
-on floats component by component (an Euler-Lagrange agent calls its law and its
-plant on small arrays built from them). Elementwise IEEE arithmetic is the same
+on floats component by component; a point mass also uses its plant's float
+methods (a two-link arm calls its law and plant on small arrays built from the
+floats). Elementwise IEEE arithmetic is the same
 on a float and on an array element, so the result is bit for bit the engine's;
 the point is speed: an agent process steps once per message round trip, where a
 few dozen numpy calls on 2-vectors would cost more than the messaging itself.
@@ -107,7 +108,10 @@ class AgentStepper:
         # like the integrators; any other (the two-link arm) on small numpy arrays.
         plant = spec.plant
         self._floats_plant = (
-            spec.kind == "euler-lagrange" and hasattr(plant, "acceleration_floats") and np.ndim(plant.m) == 0  # type: ignore[union-attr]
+            spec.kind == "euler-lagrange"
+            and hasattr(plant, "acceleration_floats")
+            and np.ndim(plant.m) == 0  # type: ignore[union-attr]
+            and np.ndim(plant.c) == 0  # type: ignore[union-attr]
         )
 
     # ------------------------------------------------------------------ reference

@@ -150,7 +150,7 @@ def encode_position(sender: int, step: int, t: float, x: Any) -> bytes:
     ----------
     sender, step : int
     t : float
-    x : sequence of float
+    x : list or tuple of float
     """
     return _packb([SCHEMA_VERSION, "pos", sender, step, t, x])
 
@@ -162,7 +162,7 @@ def encode_filter(sender: int, step: int, t: float, p: Any, q: Any, beta: float)
     ----------
     sender, step : int
     t : float
-    p, q : sequence of float
+    p, q : list or tuple of float
     beta : float
     """
     return _packb([SCHEMA_VERSION, "filter", sender, step, t, p, q, beta])
@@ -177,7 +177,8 @@ def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
     if isinstance(body, dict) and "schema" in body:  # schema 1 was a map with the version under "schema"
         return Rejected(
             "version",
-            f"a map with schema {body.get('schema')!r} (schema 1's form), expected a schema {SCHEMA_VERSION} array",
+            f"a map with a 'schema' field of {body.get('schema')!r} (the map form ended with schema 1), "
+            f"expected a schema {SCHEMA_VERSION} array",
         )
     if not isinstance(body, list) or len(body) < 2:
         return Rejected("malformed", "not an array [schema, type, ...]")

@@ -756,8 +756,15 @@ def write_agent_file(path: Path, arrays: dict[str, Any]) -> None:
             os.unlink(tmp)
 
 
-def await_peer_links(session: Any, n: int, timeout_s: float, stop: threading.Event) -> None:
-    """Peer to peer: wait (at most ``timeout_s``) until the links to the ``n`` peers we connect to are up.
+def await_peer_links(
+    session: Any, n: int, timeout_s: float, stop: threading.Event, say: Callable[[str], None] | None = None
+) -> bool:
+    """Peer to peer: wait (at most ``timeout_s``) until this session has links to ``n`` peers; whether it has.
+
+    ``n`` is the number of peers we connect to; a peer that connected to us
+    counts too (zenoh does not say which link is whose), so this waits for the
+    mesh to be under way rather than for those very links. On expiry it says so
+    through ``say`` and returns False; the start barrier then names who is missing.
 
     Zenoh 1.10 can deadlock a peer that declares a subscriber while its links are
     still being set up (routing-tables lock against ``block_in_place``: zenoh
@@ -766,9 +773,16 @@ def await_peer_links(session: Any, n: int, timeout_s: float, stop: threading.Eve
     once the links are up narrows that window: 0 of 60 since.
     """
     deadline = time.monotonic() + timeout_s
-    while len(session.info.peers_zid()) < n and time.monotonic() < deadline and not stop.is_set():
+    while (have := len(session.info.peers_zid())) < n:
+        if stop.is_set():
+            return False
+        if time.monotonic() > deadline:
+            if say is not None:
+                say(f"links to {have} of the {n} peers to connect to after {timeout_s:g} s; declaring anyway")
+            return False
         time.sleep(0.005)
     time.sleep(0.02)  # and the declarations the new links exchange at once
+    return True
 
 
 def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None = None) -> int:
@@ -804,7 +818,13 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
             return 1
         with session_cm as session:
             if settings.session_mode == "peer":
-                await_peer_links(session, len(settings.connect), settings.timeout_s, stop)
+                await_peer_links(
+                    session,
+                    len(settings.connect),
+                    min(settings.timeout_s, 5.0),
+                    stop,
+                    lambda m: _say_on_stderr(f"agent {spec.id}: {m}"),
+                )
             transport = ZenohTransport(session)
             try:
                 outcome = Node(spec, settings, transport, stop.is_set, _say_on_stderr).run()

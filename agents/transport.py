@@ -271,6 +271,7 @@ def zenoh_config(
     connect: Iterable[str] = (),
     listen: Iterable[str] = (),
     base: Any = None,
+    lowlatency: bool = True,
 ) -> Any:
     """Build a ``zenoh.Config`` for an agent, recorder or router: explicit endpoints, no multicast scouting.
 
@@ -281,6 +282,8 @@ def zenoh_config(
         Endpoints such as ``tcp/127.0.0.1:7447``.
     base : zenoh.Config, optional
         Configuration to start from (e.g. read from a file); modified in place.
+    lowlatency : bool
+        Ask for zenoh's low-latency links (clients and peers only; see below).
     """
     import json
 
@@ -299,7 +302,7 @@ def zenoh_config(
         # A client or peer given no endpoint to listen on listens nowhere,
         # rather than on zenoh's default of every interface.
         conf.insert_json5("listen/endpoints", "[]")
-    if mode != "router":
+    if mode != "router" and lowlatency:
         # The low-latency transport (without QoS priorities, which it cannot have) sends
         # from the publishing thread instead of waking zenoh's transmission task: fewer
         # context switches per message, measured at 10-30 % more lockstep steps per second
@@ -373,9 +376,10 @@ class ZenohTransport:
     """A :class:`Transport` on an open ``zenoh.Session`` (which the caller opens and closes).
 
     Publications are reliable and block under congestion (lockstep must not lose
-    a message). They are not ``express``: letting zenoh's transmission task batch
-    what is queued measured faster in lockstep on two shared cores (about 10 %
-    for the paper's example) than sending every message at once. Subscribers use
+    a message). They are not ``express``: on an ordinary link (to the recorder)
+    zenoh's transmission task then batches what is queued, which measured faster
+    in lockstep on two shared cores (about 10 % for the paper's example); the
+    low-latency links between agents and router send at once either way. Subscribers use
     FIFO channels read by the step loop; nothing runs in a callback.
 
     Parameters

@@ -31,7 +31,8 @@ def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | 
     listen : sequence of str
         Endpoints to listen on; they replace those of ``config_file``.
     config_file : str or Path, optional
-        A Zenoh JSON5 configuration to start from (ACL, TLS, ...).
+        A Zenoh JSON5 configuration to start from (ACL, TLS, ...). Its transport
+        settings are kept; without one the router asks for low-latency links.
     """
     import zenoh
 
@@ -43,13 +44,14 @@ def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | 
     conf.insert_json5("scouting/delay", "0")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    # Low-latency links (the agents ask for them too): a publication is written to the socket
-    # by the thread that routes it instead of waking a transmission task, one wake-up less per
-    # message; measured 5 % more lockstep steps per second and 6 % less agent CPU per step for
-    # the six-agent example on two shared cores. A peer that does not ask for it (the recorder)
-    # still connects, over the ordinary transport.
-    conf.insert_json5("transport/unicast/lowlatency", "true")
-    conf.insert_json5("transport/unicast/qos/enabled", "false")
+    if config_file is None:
+        # Low-latency links (the agents ask for them too): a publication is written to the socket
+        # by the thread that routes it instead of waking a transmission task, one wake-up less per
+        # message; measured 5 % more lockstep steps per second and 6 % less agent CPU per step for
+        # the six-agent example on two shared cores. A node that does not ask for it (the
+        # recorder) still connects, over the ordinary transport.
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     return conf
 
 

@@ -19,12 +19,14 @@ one invocation are comparable with each other. Workloads:
   connected graph of mean degree 4, over the router.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
-  alone, with no dynamics, no checks and no bookkeeping (``python -m
-  sim.bench_net pattern``): 6 processes on a ring (router, peer to peer) and 32
-  on the 32 agents' graph (router), each publishing an Algorithm 2 filter message per step and
-  waiting for its two neighbours'. What the agents reach is to be read against
-  it: ``lockstep_over_pattern_router``, ``..._peer`` and ``..._32`` are measured
-  in the same invocation.
+  alone, with no dynamics, no checks and no bookkeeping (:func:`pattern_rate`):
+  6 processes on a ring (router, peer to peer) and 32 on the 32 agents' graph
+  (router), each publishing an Algorithm 2 filter message per step and waiting
+  for its neighbours'. A lost message is not resent (the agents resend): after
+  the barrier each process waits for its publisher to match and lets the
+  declarations settle, and a run that still stalls fails after 120 s. What the
+  agents reach is to be read against it: ``lockstep_over_pattern_router``,
+  ``..._peer`` and ``..._32`` are ratios within the same invocation.
 
 A run's rate is its agents' median of steps over wall time, from passing the
 start barrier to the last step (process start-up is excluded); each key is the
@@ -249,11 +251,12 @@ def pattern_rate(
             eps = {i: ([own[j] for j in range(1, i)], [own[i]]) for i in own}
         mode = "client" if topology == "router" else "peer"
         env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
-        procs = [
-            spawn(f"p{i}", [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps)], log_dir, env)
-            for i in eps
-        ]
-        kids += procs
+        procs: list[Child] = []
+        for i in eps:
+            procs.append(
+                spawn(f"p{i}", [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps)], log_dir, env)
+            )
+            kids.append(procs[-1])  # stopped in the finally clause even if a later spawn fails
         deadline = time.monotonic() + 120
         while any(c.alive for c in procs):
             failed = [c for c in procs if not c.alive and c.proc.returncode != 0]
@@ -265,14 +268,26 @@ def pattern_rate(
         if any(c.proc.returncode != 0 for c in procs):
             bad = next(c for c in procs if c.proc.returncode != 0)
             raise RuntimeError(f"pattern process {bad.name} ({topology}) failed: {bad.tail()}")
-        rates = [float(json.loads(c.tail(1))["rate"]) for c in procs]
+        rates = [_rate_line(c) for c in procs]
         return statistics.median(rates)
     finally:
         stop_children(kids, 1.0)
 
 
+def _rate_line(c: Child) -> float:
+    """The ``{"rate": ...}`` line a pattern process printed (its log also holds its stderr)."""
+    for line in reversed(c.log.read_text(errors="replace").splitlines()):
+        if line.startswith('{"rate"'):
+            return float(json.loads(line)["rate"])
+    raise RuntimeError(f"pattern process {c.name} printed no rate: {c.tail()}")
+
+
 def _pattern(i: int, n: int, mode: str, eps: str, steps: int) -> int:
-    """One process of the bare message pattern: publish a filter message per step, wait for both ring neighbours'."""
+    """One process of the bare message pattern: publish a filter message per step, wait for every neighbour's.
+
+    The entry point of ``python -m sim.bench_net pattern I N MODE ENDPOINTS STEPS``,
+    which :func:`pattern_rate` starts; ``ENDPOINTS`` is the JSON ``[connect, listen, neighbours]``.
+    """
     import threading
 
     import msgpack

@@ -740,7 +740,9 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     alive_keys = f"{msg.KEY_ROOT}/{settings.run}/alive/*"
     stopped_by = "signal"
     try:
-        session = zenoh.open(zenoh_config(settings.mode, settings.connect))
+        # The ordinary transport, with its transmit queue: a recorder that falls behind
+        # should not push back on the routing of the agents' messages sooner than it must.
+        session = zenoh.open(zenoh_config(settings.mode, settings.connect, lowlatency=False))
     except zenoh.ZError as exc:
         print(f"hetdat recorder: cannot open a Zenoh session to {', '.join(settings.connect)}: {exc}", file=sys.stderr)
         _write_json(out / STATS_NAME, {"run": settings.run, "stopped_by": "error", "error": str(exc)})

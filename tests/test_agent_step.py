@@ -89,5 +89,8 @@ def test_stepper_matches_engine_bit_for_bit(name: str, sets: list[str]) -> None:
     x, v, ths, p = lockstep(scn)
     np.testing.assert_array_equal(x, res.x)
     np.testing.assert_array_equal(v, res.v)
+    for n, a in enumerate(scn.agents):  # an Euler-Lagrange agent's estimates too
+        got = np.array([t[n] for t in ths]).reshape(len(ths), len(a.theta_hat0))
+        np.testing.assert_array_equal(got, res.theta_hat[:, n, : len(a.theta_hat0)])
     if p is not None:
         np.testing.assert_array_equal(p, res.p)

@@ -217,9 +217,9 @@ def test_el_laws_on_floats_component_by_component_equal_the_array_laws(data, sig
     u = [alg1_el_input(*c, 3.0) for c in zip(pm.Y_theta_floats(ups, nu, th), s, xs[2], strict=True)]
     assert u == u_a.tolist()
     assert [-c for c in pm.Yt_s_floats(ups, nu, s)] == thd_a.tolist()
-    p, q, qd = x, e, r  # any three vectors
+    p, q, qd = vr, ar, e  # three more vectors, none of them x or v
     u_a, thd_a = alg2_euler_lagrange(x, v, p, q, qd, np.array(th), 2.0, 3.0, pm)
-    cols = zip(xs[0], xs[1], xs[0], xs[2], xs[3], strict=True)
+    cols = zip(xs[0], xs[1], xs[4], xs[5], xs[2], strict=True)
     s, chi, psi = (list(c) for c in zip(*[alg2_el_signals(*c, 2.0) for c in cols], strict=True))
     assert [alg2_el_input(*c, 3.0) for c in zip(pm.Y_theta_floats(chi, psi, th), s, strict=True)] == u_a.tolist()
     assert [-c for c in pm.Yt_s_floats(chi, psi, s)] == thd_a.tolist()
