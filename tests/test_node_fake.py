@@ -233,6 +233,30 @@ def test_key_matching() -> None:
     assert not key_matches("hetdat/r/alive/*", "hetdat/r/alive")
 
 
+def test_a_duplicate_message_is_dropped_as_stale_and_changes_nothing(tmp_path: Path) -> None:
+    from agents.agent import AgentStepper, NeighbourFilter
+
+    scn = scenario("paper-filter.toml")
+    st = {i: AgentStepper(scn.agent(i), scn.run.dt) for i in scn.ids}
+    at0 = {i: NeighbourFilter(list(a.p), list(a.q), a.filter_gain()) for i, a in st.items()}
+    two = st[2]
+    two.step_alg2([at0[j] for j in scn.agent(2).neighbours])
+    step1 = wire.encode_filter(2, 1, two.t, two.p, two.q, two.filter_gain())  # what agent 2 will send at step 1
+    # Agent 1 finds two copies of agent 2's step-1 message queued before anything else. While it
+    # waits for step 0 it buffers the first and drops the second (that step is already held); the
+    # one agent 2 then really sends comes after step 1 was used, and is dropped too.
+    k12 = wire.key("t", 2, "filter")
+    outcomes = run_nodes(scn, tmp_path, before={1: [(k12, step1), (k12, step1)]})
+    assert {o.status for o in outcomes.values()} == {"done"}
+    res, _ = assemble(scn, tmp_path, 0.0)
+    np.testing.assert_array_equal(res.x, simulate(scn).x)  # the copies were the real message: no change
+    with np.load(tmp_path / "agent-1.npz") as f:
+        assert int(f["stale"]) == 2
+        assert int(f["malformed"]) == int(f["foreign"]) == 0
+    with np.load(tmp_path / "agent-3.npz") as f:
+        assert int(f["stale"]) == 0  # nobody else saw a copy
+
+
 def test_node_error_is_a_runtime_error() -> None:
     assert issubclass(NodeError, RuntimeError)
 
