@@ -176,6 +176,14 @@ class AgentStepper:
         if theta_dot is not None:
             self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, theta_dot)]
 
+    def _advance_point_mass(
+        self, x: list[float], v: list[float], u: list[float], chi: list[float], psi: list[float], s: list[float]
+    ) -> None:
+        """Euler step of a point mass on floats: input ``u``, adaptation ``theta_hat' = -Y(chi, psi)^T s``."""
+        plant = self.spec.plant
+        thd = [-c for c in plant.Yt_s_floats(chi, psi, s)]  # type: ignore[union-attr]
+        self._advance(x, v, plant.acceleration_floats(v, u), thd)  # type: ignore[union-attr]
+
     def step_alg1(self, neighbour_x: Sequence[Sequence[float]]) -> None:
         """One Euler step of Algorithm 1 from the neighbours' positions at t_k.
 
@@ -205,8 +213,7 @@ class AgentStepper:
             ups, nu, s = (list(c) for c in zip(*[f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)]))
             inp, alpha = law.alg1_el_input, self._alpha
             u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(ups, nu, self.theta_hat), s, e)]
-            thd = [-c for c in plant.Yt_s_floats(ups, nu, s)]
-            self._advance(x, v, plant.acceleration_floats(v, u), thd)
+            self._advance_point_mass(x, v, u, ups, nu, s)
         else:
             plant = self.spec.plant
             xa, va = np.array(x), np.array(v)
@@ -271,8 +278,7 @@ class AgentStepper:
             s, chi, psi = (list(c) for c in zip(*[f(*c, mu) for c in zip(x, v, pf, qf, qd)]))
             inp, alpha = law.alg2_el_input, self._alpha
             u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(chi, psi, self.theta_hat), s)]
-            thd = [-c for c in plant.Yt_s_floats(chi, psi, s)]
-            self._advance(x, v, plant.acceleration_floats(v, u), thd)
+            self._advance_point_mass(x, v, u, chi, psi, s)
         else:
             plant = self.spec.plant
             xa, va = np.array(x), np.array(v)
