@@ -408,7 +408,7 @@ class Node:
                 if not start:
                     start = now
                     resend_at, give_up = now + self.s.resend_s, now + self.s.timeout_s
-                self._poll_statuses(k)
+                self._poll_statuses()
                 if self._should_stop():
                     raise _Stopped
                 if now >= give_up:
@@ -450,7 +450,7 @@ class Node:
             for j, inbox in inboxes:
                 while (d := inbox.poll()) is not None:
                     self._take(j, d, k)
-            self._poll_statuses(k)
+            self._poll_statuses()
             if len(self.latest) < len(nbrs):
                 self._await_first(k)
             now = time.time()
@@ -477,7 +477,7 @@ class Node:
                 if d is not None:
                     self._take(j, d, k)
                     continue
-                self._poll_statuses(k)
+                self._poll_statuses()
                 if self._should_stop():
                     raise _Stopped
                 if time.monotonic() > give_up:
@@ -566,32 +566,27 @@ class Node:
             self.q_s.append(np.array(q, dtype=float))
 
     # ------------------------------------------------------------------ receiving
-    def _poll_statuses(self, k: int) -> None:
+    def _poll_statuses(self) -> None:
         """Handle every status message queued now."""
         assert self.status_inbox is not None
         while (d := self.status_inbox.poll()) is not None:
-            self._handle(d, k)
+            self._handle(d)
 
     def _drain(self, until: float) -> None:
         """Handle status messages until ``until`` (monotonic), checking for a stop request."""
         assert self.status_inbox is not None
-        k = self.stepper.k
         while True:
             left = until - time.monotonic()
             if left <= 0:
                 return
             d = self.status_inbox.recv(min(left, _WAIT_SLICE))
             if d is not None:
-                self._handle(d, k)
+                self._handle(d)
             elif self._should_stop():
                 raise _Stopped
 
-    def _handle(self, d: Delivery, k: int) -> None:
-        """Decode one delivery; buffer data, act on statuses, count and drop everything bad."""
-        j = self.nbr_of_key.get(d.key)
-        if j is not None:
-            self._take(j, d, k)
-            return
+    def _handle(self, d: Delivery) -> None:
+        """Decode one delivery of the status subscription; act on a status, count and drop everything else."""
         c = self.counters
         msg = wire.decode(d.payload)
         if isinstance(msg, wire.Rejected):
@@ -671,14 +666,13 @@ class Node:
     def _farewell(self) -> None:
         """Stay until every neighbour is finished, so none waits for a message this session still holds."""
         give_up = time.monotonic() + min(self.s.timeout_s, 10.0)
-        k = self.stepper.k
         while any(self.statuses.get(j) is None or self.statuses[j].state not in TERMINAL for j in self.spec.neighbours):
             if time.monotonic() > give_up or self._should_stop():
                 return
             d = self.status_inbox.recv(_WAIT_SLICE)  # type: ignore[union-attr]
             if d is not None:
                 try:
-                    self._handle(d, k)
+                    self._handle(d)
                 except (NodeError, _Diverged):
                     return
 
