@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from agents.channel import IDEAL, Link
 from agents.controllers import Switch
 from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import Reference
@@ -75,6 +76,19 @@ class AgentSpec:
         Neighbour ids, ascending; the order in which relative terms are summed.
     algorithm : {1, 2}
     options : Options
+    incoming : tuple of Link
+        The link from each neighbour, in ``neighbours`` order, on the channel the
+        algorithm reads (``sensing`` for 1, ``comm`` for 2); empty means ideal
+        links (see :meth:`links`).
+    period : int
+        The control updates every ``period`` base steps (the input held between,
+        the plant integrated every step); >= 1.
+    offset : int
+        Base step of the first update; before it the input is zero.
+    clock_skew : float
+        Realtime only: the agent's clock runs at ``1 + clock_skew`` times real time.
+    jitter : float
+        Realtime only: standard deviation of each step's start time, seconds.
     """
 
     id: int
@@ -88,8 +102,28 @@ class AgentSpec:
     neighbours: tuple[int, ...]
     algorithm: int
     options: Options
+    incoming: tuple[Link, ...] = ()
+    period: int = 1
+    offset: int = 0
+    clock_skew: float = 0.0
+    jitter: float = 0.0
 
     @property
     def dim(self) -> int:
         """Dimension p of the agent's position."""
         return len(self.x0)
+
+    @property
+    def channel(self) -> str:
+        """The channel the agent's algorithm reads: ``sensing`` (Algorithm 1) or ``comm`` (Algorithm 2)."""
+        return "sensing" if self.algorithm == 1 else "comm"
+
+    def links(self) -> tuple[Link, ...]:
+        """The incoming link of every neighbour, in ``neighbours`` order (ideal ones when none were given)."""
+        if self.incoming:
+            return self.incoming
+        return tuple(Link(self.channel, j, self.id, IDEAL) for j in self.neighbours)
+
+    def updates_at(self, k: int) -> bool:
+        """Whether the agent's control updates (and it publishes) at base step ``k``."""
+        return k >= self.offset and (k - self.offset) % self.period == 0

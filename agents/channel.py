@@ -1,0 +1,704 @@
+r"""Impairment models of the two channels: delay, loss, bursts, duplication, reordering, noise, hold.
+
+Pure maths, no I/O. The in-process engine and the agent process call the same
+functions, so a lockstep networked run applies exactly the draws the engine
+applies. What this module answers, for every directed link j -> i of the
+channel an algorithm reads (``sensing`` for Algorithm 1, ``comm`` for
+Algorithm 2) and every step k: which of j's past messages does i hold at k,
+with which noise, and is it fresh enough to use.
+
+Semantics, at the receiving end of link j -> i:
+
+- j offers a message at each step m at which it updates (every ``period``
+  steps from ``offset``) and, on the sensing channel, ``m % every == 0`` (a
+  fresh measurement every ``every`` steps, held between);
+- each offered message is lost (Bernoulli, or a Gilbert-Elliott chain whose
+  state moves once per offered message) or delayed by d seconds, then usable
+  from step ``m + ceil(d / dt)``; with probability ``duplicate`` it arrives a
+  second time, with a delay of its own;
+- at each step i holds, per neighbour, the newest usable message (the largest
+  m; with ``reorder`` the one that became usable last, the largest m among
+  those that became usable at the same step) and keeps it until another is
+  usable; a usable copy that is not taken is counted as ``discarded_old``;
+- before its first usable message, and while its held message is older than
+  ``stale_after`` seconds, the neighbour is left out of i's sums.
+
+Randomness is counter-based: every draw for link (channel, j, i), purpose and
+message step m is SplitMix64's output at counter m for a key hashed from
+``(seed, channel, j, i, purpose)``, so any subset of the draws, taken in any
+order and any chunking (all links and steps at once in the engine, one
+message at a time in an agent), has the same values. SplitMix64 is the
+generator that seeds xoshiro and passes BigCrush; here it is evaluated on
+numpy ``uint64`` arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+CHANNELS = ("sensing", "comm")
+DELAY_KINDS = ("constant", "uniform", "normal", "pareto", "empirical")
+LOSS_KINDS = ("bernoulli", "gilbert-elliott")
+NOISE_KINDS = ("gaussian",)
+# Draw purposes: each has its own stream per link. Truncated-normal delays use
+# up to _MAX_TRIES Box-Muller pairs (two candidates each) before falling back to 0.
+_P_LOSS, _P_STATE, _P_DUP = 0, 1, 2
+_P_DELAY = 8  # + 2 * try (+1): the original copy's delay draws
+_P_DUP_DELAY = 48  # the duplicate copy's delay draws
+_P_NOISE = 96  # + 2 * component (+1)
+_MAX_TRIES = 16
+_STEP_TOL = 1e-9  # d / dt within this of an integer counts as that integer (0.02 / 1e-3 = 20.000000000000004)
+# Delay histogram for p50 / p99: an exact zero bin, then 100 bins per decade from 1 us to 1000 s.
+_HIST_LO, _HIST_DECADES, _HIST_PER_DECADE = 1e-6, 9, 100
+HIST_BINS = 2 + _HIST_DECADES * _HIST_PER_DECADE
+
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
+_TWO_M53 = 2.0**-53
+
+
+# --------------------------------------------------------------------------- models
+@dataclass(frozen=True)
+class Delay:
+    """A delay distribution, in seconds.
+
+    Parameters
+    ----------
+    kind : {"constant", "uniform", "normal", "pareto", "empirical"}
+    value : float
+        ``constant``.
+    low, high : float
+        ``uniform`` on [low, high].
+    mean, std : float
+        ``normal``, truncated at 0 (drawn again while negative).
+    scale, shape : float
+        ``pareto`` (type I): ``scale / U ** (1 / shape)``, at least ``scale``; mean
+        ``shape scale / (shape - 1)`` for shape > 1.
+    cap : float
+        Upper bound applied to ``pareto`` (inf: none).
+    samples : tuple of float
+        ``empirical``: drawn uniformly from these.
+    """
+
+    kind: str = "constant"
+    value: float = 0.0
+    low: float = 0.0
+    high: float = 0.0
+    mean: float = 0.0
+    std: float = 0.0
+    scale: float = 0.0
+    shape: float = 1.0
+    cap: float = math.inf
+    samples: tuple[float, ...] = ()
+
+    @property
+    def zero(self) -> bool:
+        """Whether every draw is 0."""
+        k = self.kind
+        return (
+            (k == "constant" and self.value == 0)
+            or (k == "uniform" and self.high == 0)
+            or (k == "normal" and self.mean == 0 and self.std == 0)
+            or (k == "empirical" and not any(self.samples))
+            or (k == "pareto" and (self.scale == 0 or self.cap == 0))
+        )
+
+
+@dataclass(frozen=True)
+class Loss:
+    """A loss model: ``bernoulli {p}`` or ``gilbert-elliott {p, r, loss_bad, loss_good}``.
+
+    Gilbert-Elliott is netem's ``gemodel p r 1-h 1-k``: ``p`` and ``r`` are the
+    per-message transition probabilities good -> bad and bad -> good; each
+    message is lost with ``loss_bad`` or ``loss_good`` by the state it finds,
+    then the state moves. The chain starts good. Long-run loss rate
+    ``(p loss_bad + r loss_good) / (p + r)``.
+    """
+
+    kind: str = "bernoulli"
+    p: float = 0.0
+    r: float = 1.0
+    loss_bad: float = 1.0
+    loss_good: float = 0.0
+
+    @property
+    def zero(self) -> bool:
+        """Whether no message is ever lost."""
+        if self.kind == "bernoulli":
+            return self.p == 0
+        return self.loss_good == 0 and (self.p == 0 or self.loss_bad == 0)
+
+    @property
+    def rate(self) -> float:
+        """Long-run fraction of messages lost."""
+        if self.kind == "bernoulli":
+            return self.p
+        if self.p + self.r == 0:
+            return self.loss_good
+        return (self.p * self.loss_bad + self.r * self.loss_good) / (self.p + self.r)
+
+
+@dataclass(frozen=True)
+class ChannelModel:
+    """Everything that happens to one directed link's messages (see the module docstring).
+
+    Parameters
+    ----------
+    delay : Delay
+    loss : Loss
+    noise_std : float
+        Standard deviation of the Gaussian noise added to each measured
+        component (the sensing channel's).
+    every : int
+        A fresh measurement every ``every`` steps (the sensing channel's).
+    duplicate : float
+        Probability that a message arrives a second time.
+    reorder : bool
+        Whether the copy that became usable last is held, even if older.
+    stale_after : float
+        Seconds; held data older than this leaves the receiver's sums (inf: never).
+    """
+
+    delay: Delay = field(default_factory=Delay)
+    loss: Loss = field(default_factory=Loss)
+    noise_std: float = 0.0
+    every: int = 1
+    duplicate: float = 0.0
+    reorder: bool = False
+    stale_after: float = math.inf
+
+    @property
+    def ideal(self) -> bool:
+        """Whether the link delivers every message at once, intact (today's network)."""
+        return (
+            self.delay.zero
+            and self.loss.zero
+            and self.noise_std == 0
+            and self.every == 1
+            and self.duplicate == 0
+            and math.isinf(self.stale_after)
+        )
+
+
+IDEAL = ChannelModel()
+
+
+@dataclass(frozen=True)
+class Link:
+    """One directed link ``src -> dst`` of a channel, as its receiver (``dst``) applies it.
+
+    Parameters
+    ----------
+    channel : {"sensing", "comm"}
+    src, dst : int
+        Sender and receiver ids.
+    model : ChannelModel
+    seed : int
+        The run's seed; with (channel, src, dst) it keys every draw of the link.
+    src_period, src_offset : int
+        When the sender updates, and so publishes: steps ``src_offset + n src_period``.
+    """
+
+    channel: str
+    src: int
+    dst: int
+    model: ChannelModel = IDEAL
+    seed: int = 0
+    src_period: int = 1
+    src_offset: int = 0
+
+    @property
+    def ideal(self) -> bool:
+        """Whether every message of every step arrives at once, intact."""
+        return self.model.ideal and self.src_period == 1 and self.src_offset == 0
+
+
+# --------------------------------------------------------------------------- counter-based draws
+def _mix(z: NDArray) -> NDArray:
+    """SplitMix64's output function on a uint64 array (wrapping arithmetic, meant to overflow)."""
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> _S30)) * _M1
+        z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+def _zigzag(v: NDArray) -> NDArray:
+    """Signed integers to uint64 without collisions (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...)."""
+    v = np.asarray(v, dtype=np.int64)
+    return np.where(
+        v >= 0, v.astype(np.uint64) * np.uint64(2), (-(v + 1)).astype(np.uint64) * np.uint64(2) + np.uint64(1)
+    )
+
+
+def link_keys(seed: NDArray, channel: NDArray, src: NDArray, dst: NDArray) -> NDArray:
+    """64-bit key of each link, hashed from (seed, channel index, src, dst); arrays broadcast together."""
+    h = np.zeros(np.broadcast_shapes(*(np.shape(a) for a in (seed, channel, src, dst))), dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for part in (seed, channel, src, dst):
+            h = _mix(h ^ _mix(_zigzag(part) + _GAMMA))
+    return h
+
+
+def uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
+    """Uniform draws in [0, 1): SplitMix64 at counter ``m`` of stream ``(key, purpose)``.
+
+    Parameters
+    ----------
+    key : ndarray of uint64
+        Link keys (:func:`link_keys`), broadcast against ``m``.
+    purpose : int
+    m : ndarray of int
+        Message steps, >= 0.
+    """
+    with np.errstate(over="ignore"):
+        stream = _mix(key ^ _mix(np.asarray(purpose + 1, dtype=np.uint64) * _GAMMA))
+        z = _mix(stream + (np.asarray(m, dtype=np.uint64) + np.uint64(1)) * _GAMMA)
+    return (z >> _S11).astype(np.float64) * _TWO_M53
+
+
+def _normal_pair(key: NDArray, purpose: int, m: NDArray) -> tuple[NDArray, NDArray]:
+    """Two independent standard normals per (key, m) by Box-Muller, from streams ``purpose`` and ``purpose + 1``."""
+    u1 = uniforms(key, purpose, m)
+    u2 = uniforms(key, purpose + 1, m)
+    rad = np.sqrt(-2.0 * np.log1p(-u1))  # 1 - u1 in (0, 1]: the log is finite
+    ang = 2.0 * np.pi * u2
+    return rad * np.cos(ang), rad * np.sin(ang)
+
+
+@dataclass(frozen=True)
+class LinkTable:
+    """Links as parallel arrays, one row each (a batch repeats the links once per variant).
+
+    Built by :func:`link_table`; every array has one entry per row.
+    """
+
+    links: tuple[Link, ...]
+    key: NDArray
+    src: NDArray
+    dst: NDArray
+    period: NDArray
+    offset: NDArray
+    every: NDArray
+    reorder: NDArray
+    stale_steps: NDArray  # float: inf for never
+    duplicate: NDArray
+    noise_std: NDArray
+
+    @property
+    def n(self) -> int:
+        """Number of rows."""
+        return len(self.links)
+
+
+def link_table(links: Sequence[Link], dt: float) -> LinkTable:
+    """The arrays of ``links`` for vectorised draws at step size ``dt``."""
+    ls = tuple(links)
+
+    def arr(f, dtype=float) -> NDArray:  # noqa: ANN001
+        return np.array([f(lk) for lk in ls], dtype=dtype).reshape(len(ls))
+
+    key = link_keys(
+        arr(lambda lk: lk.seed, np.int64),
+        arr(lambda lk: CHANNELS.index(lk.channel), np.int64),
+        arr(lambda lk: lk.src, np.int64),
+        arr(lambda lk: lk.dst, np.int64),
+    )
+    stale = arr(
+        lambda lk: (
+            math.floor(lk.model.stale_after / dt + _STEP_TOL) if math.isfinite(lk.model.stale_after) else math.inf
+        )
+    )
+    return LinkTable(
+        links=ls,
+        key=key,
+        src=arr(lambda lk: lk.src, np.int64),
+        dst=arr(lambda lk: lk.dst, np.int64),
+        period=arr(lambda lk: lk.src_period, np.int64),
+        offset=arr(lambda lk: lk.src_offset, np.int64),
+        every=arr(lambda lk: lk.model.every, np.int64),
+        reorder=arr(lambda lk: lk.model.reorder, bool),
+        stale_steps=stale,
+        duplicate=arr(lambda lk: lk.model.duplicate),
+        noise_std=arr(lambda lk: lk.model.noise_std),
+    )
+
+
+def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
+    """Delay in seconds of each row's message m, shape (R, K) for ``m`` of shape (K,) or (R, K).
+
+    ``copy`` 0 is the message itself, 1 its duplicate (independent draws).
+    """
+    m2 = np.broadcast_to(np.asarray(m), (tab.n, np.shape(m)[-1]))
+    out = np.zeros(m2.shape)
+    base = _P_DELAY if copy == 0 else _P_DUP_DELAY
+    by_kind: dict[str, list[int]] = {}
+    for r, lk in enumerate(tab.links):
+        if not lk.model.delay.zero:
+            by_kind.setdefault(lk.model.delay.kind, []).append(r)
+    for kind, rows_l in by_kind.items():
+        rows = np.array(rows_l)
+        key, mm = tab.key[rows, None], m2[rows]
+        ds = [tab.links[r].model.delay for r in rows_l]
+
+        def col(name: str, ds: list[Delay] = ds) -> NDArray:
+            return np.array([getattr(d, name) for d in ds])[:, None]
+
+        if kind == "constant":
+            val = np.broadcast_to(col("value"), mm.shape)
+        elif kind == "uniform":
+            lo, hi = col("low"), col("high")
+            val = lo + (hi - lo) * uniforms(key, base, mm)
+        elif kind == "pareto":
+            u = uniforms(key, base, mm)
+            val = np.minimum(col("scale") / (1.0 - u) ** (1.0 / col("shape")), col("cap"))
+        elif kind == "empirical":
+            width = max(len(d.samples) for d in ds)
+            table = np.array([list(d.samples) + [0.0] * (width - len(d.samples)) for d in ds])
+            n = np.array([len(d.samples) for d in ds])[:, None]
+            pick = np.minimum((uniforms(key, base, mm) * n).astype(np.int64), n - 1)
+            val = np.take_along_axis(table, pick, axis=1)
+        else:  # normal, truncated at 0: the first non-negative of up to 2 * _MAX_TRIES candidates
+            mean, std = col("mean"), col("std")
+            val = np.full(mm.shape, np.nan)
+            todo = np.ones(mm.shape, dtype=bool)
+            for t in range(_MAX_TRIES):
+                if not todo.any():
+                    break
+                rr, cc = np.nonzero(todo)
+                z1, z2 = _normal_pair(key[rr, 0], base + 2 * t, mm[rr, cc])
+                for z in (z1, z2):
+                    cand = mean[rr, 0] + std[rr, 0] * z
+                    ok = todo[rr, cc] & (cand >= 0)
+                    val[rr[ok], cc[ok]] = cand[ok]
+                    todo[rr[ok], cc[ok]] = False
+            val[todo] = 0.0  # probability below 2^-32 for a mean >= 0
+        out[rows] = val
+    return out
+
+
+def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
+    """Sensing noise of message m on each given row, shape (len(rows), dim); zero on noiseless rows."""
+    rows = np.asarray(rows, dtype=np.int64)
+    m = np.asarray(m, dtype=np.int64)
+    out = np.zeros((len(rows), dim))
+    std = tab.noise_std[rows]
+    live = std > 0
+    if not live.any():
+        return out
+    key, mm = tab.key[rows[live]], m[live]
+    for c in range(0, dim, 2):
+        z1, z2 = _normal_pair(key, _P_NOISE + 2 * c, mm)
+        out[live, c] = std[live] * z1
+        if c + 1 < dim:
+            out[live, c + 1] = std[live] * z2
+    return out
+
+
+# --------------------------------------------------------------------------- losses
+def _loss_params(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    """(is_ge, p, r, loss_bad, loss_good) per row; Bernoulli rows have loss_good = p and never go bad."""
+    ge = np.array([lk.model.loss.kind == "gilbert-elliott" for lk in tab.links], dtype=bool)
+    p = np.array([lk.model.loss.p for lk in tab.links])
+    r = np.array([lk.model.loss.r for lk in tab.links])
+    lb = np.array([lk.model.loss.loss_bad for lk in tab.links])
+    lg = np.array(
+        [lk.model.loss.loss_good if lk.model.loss.kind == "gilbert-elliott" else lk.model.loss.p for lk in tab.links]
+    )
+    return ge, p, r, lb, lg
+
+
+def gilbert_elliott_states(
+    u_tr: NDArray, offered: NDArray, p: NDArray, r: NDArray, bad0: NDArray
+) -> tuple[NDArray, NDArray]:
+    """States found by each message and the state after the last, for rows of transition draws.
+
+    Parameters
+    ----------
+    u_tr : ndarray, shape (R, K)
+        Transition draws per message step.
+    offered : ndarray of bool, shape (R, K)
+        Steps at which a message is offered; the chain moves only at those.
+    p, r : ndarray, shape (R,)
+        Good -> bad and bad -> good probabilities.
+    bad0 : ndarray of bool, shape (R,)
+        State before the first step.
+
+    Returns
+    -------
+    bad : ndarray of bool, shape (R, K)
+        The state each step's message finds (before its own transition).
+    bad_end : ndarray of bool, shape (R,)
+    """
+    R, K = u_tr.shape
+    to_bad = u_tr < p[:, None]  # a good chain goes bad
+    to_good = u_tr < r[:, None]  # a bad chain comes back
+    # Each step either sets the state whatever it was (bad: to_bad & ~to_good; good: ~to_bad & to_good),
+    # toggles it (both) or keeps it (neither); the chain is a scan of these, vectorised: the state after
+    # step k is the last set value up to k, flipped once per toggle since.
+    set_bad = offered & to_bad & ~to_good
+    set_good = offered & ~to_bad & to_good
+    toggle = offered & to_bad & to_good
+    is_set = set_bad | set_good
+    cols = np.arange(K)
+    last_set = np.maximum.accumulate(np.where(is_set, cols, -1), axis=1)
+    rows = np.arange(R)[:, None]
+    base = np.where(last_set >= 0, set_bad[rows, np.maximum(last_set, 0)], bad0[:, None])
+    tog = np.cumsum(toggle, axis=1)
+    tog_at_set = np.where(last_set >= 0, tog[rows, np.maximum(last_set, 0)], 0)
+    after = base ^ ((tog - tog_at_set) % 2 == 1)  # state after each step's transition
+    before = np.concatenate([bad0[:, None], after[:, :-1]], axis=1)
+    return before, after[:, -1] if K else bad0
+
+
+# --------------------------------------------------------------------------- the schedule
+def delay_histogram(d: NDArray) -> NDArray:
+    """Counts of delays (seconds) in :data:`HIST_BINS` bins: an exact 0 bin, then log bins from 1 us."""
+    d = np.asarray(d, dtype=float).ravel()
+    idx = np.zeros(d.shape, dtype=np.int64)
+    pos = d > 0
+    lg = np.floor((np.log10(np.maximum(d[pos], _HIST_LO)) - math.log10(_HIST_LO)) * _HIST_PER_DECADE).astype(np.int64)
+    idx[pos] = 1 + np.clip(lg, 0, HIST_BINS - 2)
+    return np.bincount(idx, minlength=HIST_BINS)
+
+
+def histogram_quantile(hist: NDArray, q: float) -> float | None:
+    """Quantile ``q`` of a :func:`delay_histogram` (the upper edge of the bin that holds it); None if empty."""
+    total = int(hist.sum())
+    if total == 0:
+        return None
+    b = int(np.searchsorted(np.cumsum(hist), q * total, side="left"))
+    if b == 0:
+        return 0.0
+    return _HIST_LO * 10 ** (b / _HIST_PER_DECADE)
+
+
+@dataclass
+class LinkCounts:
+    """What happened on each row so far (arrays of shape (R,), delay histogram (R, bins))."""
+
+    offered: NDArray
+    lost: NDArray
+    delivered: NDArray
+    duplicated: NDArray
+    discarded_old: NDArray
+    stale_intervals: NDArray
+    stale_steps: NDArray
+    delay_sum: NDArray
+    delay_max: NDArray
+    delay_hist: NDArray
+
+    @classmethod
+    def zeros(cls, n: int) -> LinkCounts:
+        """All zero, for ``n`` rows."""
+        z = np.zeros(n, dtype=np.int64)
+        return cls(
+            z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
+            np.zeros(n), np.zeros(n), np.zeros((n, HIST_BINS), dtype=np.int64),
+        )  # fmt: skip
+
+
+@dataclass
+class ScheduleChunk:
+    """The schedule of steps ``k0 .. k0 + K - 1`` on every row.
+
+    Attributes
+    ----------
+    k0 : int
+    held : ndarray of int64, shape (R, K)
+        Message step held at each step (-1: nothing held yet).
+    active : ndarray of bool, shape (R, K)
+        Whether the held message enters the receiver's sums (held and not stale).
+    """
+
+    k0: int
+    held: NDArray
+    active: NDArray
+
+    def changes(self, prev_held: NDArray) -> tuple[NDArray, NDArray]:
+        """(step offset, row) of every change of the held message, sorted by step, then row.
+
+        ``prev_held`` is the held message before ``k0``.
+        """
+        h = self.held
+        chg = np.empty(h.shape, dtype=bool)
+        chg[:, 0] = h[:, 0] != prev_held
+        chg[:, 1:] = h[:, 1:] != h[:, :-1]
+        c, r = np.nonzero(chg.T)
+        return c, r
+
+
+class Schedule:
+    """What every receiver holds at each step, chunk by chunk; counts what happened.
+
+    The engine advances one over all links of a batch, an agent one over its own
+    incoming links; both get the same held messages and the same counts for a
+    link, whatever their chunk lengths (every draw is indexed by message step).
+
+    Parameters
+    ----------
+    tab : LinkTable
+    dt : float
+    n_steps : int
+        Steps of the run: arrivals at or after it are never delivered.
+    """
+
+    def __init__(self, tab: LinkTable, dt: float, n_steps: int) -> None:
+        self.tab = tab
+        self.dt = float(dt)
+        self.n_steps = int(n_steps)
+        self.k = 0
+        R = tab.n
+        self.held = np.full(R, -1, dtype=np.int64)
+        self.was_stale = np.zeros(R, dtype=bool)
+        self.bad = np.zeros(R, dtype=bool)
+        self.counts = LinkCounts.zeros(R)
+        # Copies in flight: row, usable-from step, message step.
+        self._pend_r = np.zeros(0, dtype=np.int64)
+        self._pend_a = np.zeros(0, dtype=np.int64)
+        self._pend_m = np.zeros(0, dtype=np.int64)
+        self._ge, self._p, self._r, self._lb, self._lg = _loss_params(tab)
+        self._any_dup = bool((tab.duplicate > 0).any())
+        self._any_delay = any(not lk.model.delay.zero for lk in tab.links)
+        self._any_loss = any(not lk.model.loss.zero for lk in tab.links)
+        self.last_max_delay_steps = 0
+
+    def offered(self, m: NDArray) -> NDArray:
+        """Whether each row's sender offers a message at step m, shape (R, K)."""
+        t = self.tab
+        mm = np.asarray(m)[None, :]
+        return (
+            ((mm - t.offset[:, None]) % t.period[:, None] == 0)
+            & (mm >= t.offset[:, None])
+            & (mm % t.every[:, None] == 0)
+        )
+
+    def advance(self, K: int) -> ScheduleChunk:
+        """The schedule of the next ``K`` steps (from ``self.k``), and the counts updated by it."""
+        t, cnt = self.tab, self.counts
+        R, k0, dt = t.n, self.k, self.dt
+        K = max(0, min(K, self.n_steps - k0))
+        m = np.arange(k0, k0 + K, dtype=np.int64)
+        offered = self.offered(m)
+        # Losses: the Gilbert-Elliott chain moves once per offered message.
+        if self._any_loss:
+            u_loss = uniforms(t.key[:, None], _P_LOSS, m[None, :])
+            bad, self.bad = (
+                gilbert_elliott_states(
+                    uniforms(t.key[:, None], _P_STATE, m[None, :]), offered, self._p, self._r, self.bad
+                )
+                if self._ge.any()
+                else (np.zeros((R, K), dtype=bool), self.bad)
+            )
+            bad &= self._ge[:, None]
+            p_loss = np.where(bad, self._lb[:, None], self._lg[:, None])
+            lost = offered & (u_loss < p_loss)
+        else:
+            lost = np.zeros((R, K), dtype=bool)
+        sent = offered & ~lost
+        cnt.offered += offered.sum(axis=1)
+        cnt.lost += lost.sum(axis=1)
+        # Copies: (row, usable from, message step, delay).
+        rr, cc = np.nonzero(sent)
+        ev_r, ev_m = [rr], [m[cc]]
+        d0 = draw_delays(t, m)[rr, cc] if self._any_delay else np.zeros(len(rr))
+        ev_d, ev_dup = [d0], [np.zeros(len(rr), dtype=bool)]
+        if self._any_dup:
+            dup = sent & (uniforms(t.key[:, None], _P_DUP, m[None, :]) < t.duplicate[:, None])
+            dr, dc = np.nonzero(dup)
+            ev_r.append(dr)
+            ev_m.append(m[dc])
+            ev_d.append(draw_delays(t, m, copy=1)[dr, dc] if self._any_delay else np.zeros(len(dr)))
+            ev_dup.append(np.ones(len(dr), dtype=bool))
+        er, em, ed, edup = (np.concatenate(a) for a in (ev_r, ev_m, ev_d, ev_dup))
+        steps = np.maximum(np.ceil(ed / dt - _STEP_TOL), 0).astype(np.int64)
+        ea = em + steps
+        # Copies that become usable within the run are delivered: count them (and their delays) as they are sent.
+        inrun = ea < self.n_steps
+        np.add.at(cnt.delivered, er[inrun & ~edup], 1)
+        np.add.at(cnt.duplicated, er[inrun & edup], 1)
+        np.add.at(cnt.delay_sum, er[inrun], ed[inrun])
+        np.maximum.at(cnt.delay_max, er[inrun], ed[inrun])
+        if inrun.any():
+            for row in np.unique(er[inrun]):
+                sel = inrun & (er == row)
+                cnt.delay_hist[row] += delay_histogram(ed[sel])
+        keep = inrun
+        # The sender's state of step m must be kept this long for a copy drawn now to be read on arrival.
+        self.last_max_delay_steps = int(steps[keep].max()) if keep.any() else 0
+        ar = np.concatenate([self._pend_r, er[keep]])
+        aa = np.concatenate([self._pend_a, ea[keep]])
+        am = np.concatenate([self._pend_m, em[keep]])
+        now = aa < k0 + K
+        self._pend_r, self._pend_a, self._pend_m = ar[~now], aa[~now], am[~now]
+        ar, aa, am = ar[now], aa[now], am[now]
+        # The newest copy usable at each (row, step); then hold it.
+        best = np.full((R, K), -1, dtype=np.int64)
+        np.maximum.at(best, (ar, aa - k0), am)
+        slot_has = best >= 0
+        held = np.empty((R, K), dtype=np.int64)
+        used = np.zeros(R, dtype=np.int64)
+        ro = t.reorder
+        if (~ro).any():
+            nr = ~ro
+            h = np.maximum.accumulate(np.concatenate([self.held[nr, None], best[nr]], axis=1), axis=1)
+            held[nr] = h[:, 1:]
+            used[nr] = (best[nr] > h[:, :-1]).sum(axis=1)
+        if ro.any():
+            cols = np.maximum.accumulate(np.where(slot_has[ro], np.arange(K), -1), axis=1)
+            fill = np.take_along_axis(best[ro], np.maximum(cols, 0), axis=1)
+            held[ro] = np.where(cols >= 0, fill, self.held[ro, None])
+            used[ro] = slot_has[ro].sum(axis=1)
+        arrived = np.bincount(ar, minlength=R)
+        cnt.discarded_old += arrived - used
+        # Freshness.
+        age = m[None, :] - held
+        has = held >= 0
+        active = has & (age <= t.stale_steps[:, None])
+        stale = has & ~active
+        prev = np.concatenate([self.was_stale[:, None], stale], axis=1)
+        cnt.stale_intervals += (prev[:, 1:] & ~prev[:, :-1]).sum(axis=1)
+        cnt.stale_steps += stale.sum(axis=1)
+        if K:
+            self.was_stale = stale[:, -1].copy()
+            self.held = held[:, -1].copy()
+        self.k = k0 + K
+        return ScheduleChunk(k0, held, active)
+
+    def max_delay_steps(self) -> int:
+        """Largest ``usable-from - message step`` of any copy still in flight (0 if none)."""
+        if not len(self._pend_a):
+            return 0
+        return int((self._pend_a - self._pend_m).max())
+
+    def in_flight(self) -> NDArray:
+        """Copies in flight per row (originals and duplicates not yet usable)."""
+        return np.bincount(self._pend_r, minlength=self.tab.n)
+
+
+__all__ = [
+    "CHANNELS",
+    "DELAY_KINDS",
+    "IDEAL",
+    "LOSS_KINDS",
+    "ChannelModel",
+    "Delay",
+    "Link",
+    "LinkCounts",
+    "LinkTable",
+    "Loss",
+    "Schedule",
+    "ScheduleChunk",
+    "draw_delays",
+    "draw_noise",
+    "gilbert_elliott_states",
+    "link_keys",
+    "link_table",
+    "uniforms",
+]
