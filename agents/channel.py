@@ -504,6 +504,33 @@ class LinkCounts:
         )  # fmt: skip
 
 
+    FIELDS = (
+        "offered",
+        "lost",
+        "delivered",
+        "duplicated",
+        "discarded_old",
+        "stale_intervals",
+        "stale_steps",
+        "delay_sum",
+        "delay_max",
+        "delay_hist",
+    )
+
+    def as_arrays(self, prefix: str = "link_") -> dict[str, NDArray]:
+        """The counts as named arrays (for an agent's ``.npz`` file)."""
+        return {prefix + f: getattr(self, f) for f in self.FIELDS}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, NDArray], prefix: str = "link_") -> LinkCounts:
+        """Counts read back from :meth:`as_arrays`."""
+        return cls(**{f: np.asarray(arrays[prefix + f]) for f in cls.FIELDS})
+
+    def rows(self, sel: NDArray) -> LinkCounts:
+        """The counts of the rows ``sel`` (an index or mask array)."""
+        return LinkCounts(**{f: getattr(self, f)[sel] for f in self.FIELDS})
+
+
 @dataclass
 class ScheduleChunk:
     """The schedule of steps ``k0 .. k0 + K - 1`` on every row.
