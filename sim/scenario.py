@@ -1,14 +1,32 @@
 """The scenario file: parse, override, validate, resolve.
 
 A scenario is a TOML file naming the run, the algorithm and its options, the
-graph and one entry per agent (see ``examples/paper.toml``). It is parsed once,
+graph, one entry per agent (see ``examples/paper.toml``) and, optionally, the
+impairments of the network (``examples/impaired.toml``). It is parsed once,
 here: :func:`load` returns a :class:`Scenario` whose agents are fully resolved
 :class:`agents.spec.AgentSpec` objects (boundary-layer width already chosen,
-neighbours listed), which the engine and the agent processes use as they are.
+neighbours listed, the incoming link of every neighbour with its channel model),
+which the engine and the agent processes use as they are.
+
+The ``[network]`` table has one table per channel and a list of per-link
+overrides. ``[network.sensing]`` is what Algorithm 1 measures of its neighbours'
+positions: ``delay``, ``loss``, ``noise``, ``every``, ``stale_after``.
+``[network.comm]`` is Algorithm 2's filter messages: ``delay``, ``loss``,
+``duplicate``, ``reorder``, ``stale_after``. The rule for the keys only one
+channel has: a measurement is taken by the receiver, so only it is noisy or
+sampled every k steps; a message travels, so only it can arrive twice or out
+of order. A key of the other channel is an error naming the channel and its
+keys. Each ``[[network.links]]`` entry (``from``, ``to``, ``channel``) replaces
+the keys it gives, whole (a ``delay`` table replaces the channel's ``delay``
+table, it is not merged into it), on that one directed link. A kind's
+parameters that are not given take :class:`agents.channel.Delay`'s and
+:class:`agents.channel.Loss`'s defaults; ``kind`` itself defaults to
+``constant`` (delay), ``bernoulli`` (loss) and ``gaussian`` (noise).
 
 Every problem with the input raises :class:`ScenarioError` with one line that
 names the field, the value and what is allowed; the CLI prints it and exits 2.
-Gains that break a theorem's condition are warnings, not errors.
+Gains that break a theorem's condition, impairments of a channel the algorithm
+does not read and realtime-only timing in a lockstep run are warnings, not errors.
 """
 
 from __future__ import annotations
@@ -16,12 +34,13 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents.channel import CHANNELS, DELAY_KINDS, IDEAL, LOSS_KINDS, NOISE_KINDS, ChannelModel, Delay, Link, Loss
 from agents.controllers import (
     COUPLINGS,
     MODES,
@@ -43,7 +62,12 @@ _TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network")
 _RUN_KEYS = ("T", "dt", "tail_from", "seed", "sample_dt", "mode", "timeout_s", "telemetry_every")
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
 _GRAPH_KEYS = ("edges", "kind", "n", "mean_degree", "seed")
-_AGENT_KEYS = ("id", "kind", "x0", "v0", "plant", "theta_hat0", "reference", "beta", "eta")
+# An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
+_TIMING_DEFAULTS: dict[str, Any] = {
+    f.name: f.default for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"
+}
+_TIMING_KEYS = tuple(_TIMING_DEFAULTS)
+_AGENT_KEYS = ("id", "kind", "x0", "v0", "plant", "theta_hat0", "reference", "beta", "eta", *_TIMING_KEYS)
 _POINT_MASS_KEYS = ("model", "m", "c")
 _ARM_KEYS = ("model", "m1", "m2", "l1", "lc1", "lc2", "I1", "I2", "g0")
 _REF_KEYS = {
@@ -51,6 +75,41 @@ _REF_KEYS = {
     "sinusoid": ("kind", "amplitude", "omega", "phase", "offset"),
     "sum-of-sinusoids": ("kind", "terms", "offset"),
     "ramp": ("kind", "slope", "offset"),
+}
+
+_NETWORK_KEYS = (*CHANNELS, "links")
+_LINK_KEYS = ("from", "to", "channel")
+# A channel table's keys are ChannelModel's fields; noise_std is written as a noise table.
+_FILE_KEY = {"noise_std": "noise"}
+_MODEL_FIELD = {_FILE_KEY.get(f.name, f.name): f.name for f in fields(ChannelModel)}
+# Only a measurement is noisy and sampled; only a message in flight is duplicated or reordered.
+_ONLY = {"sensing": ("noise", "every"), "comm": ("duplicate", "reorder")}
+_WHY = {"sensing": "only measurements are noisy and sampled", "comm": "only messages are duplicated or reordered"}
+_CHANNEL_KEYS = {
+    ch: tuple(k for k in _MODEL_FIELD if k not in _ONLY[other])
+    for ch, other in zip(CHANNELS, reversed(CHANNELS), strict=True)
+}
+# A kind's parameters, each one of Delay's fields except ``file`` (read into ``samples``).
+_DELAY_PARAMS = {
+    "constant": ("value",),
+    "uniform": ("low", "high"),
+    "normal": ("mean", "std"),
+    "pareto": ("scale", "shape", "cap"),
+    "empirical": ("samples", "file"),
+}
+_DELAY_KEYS = {k: ("kind", *_DELAY_PARAMS[k]) for k in DELAY_KINDS}
+_LOSS_KEYS = {"bernoulli": ("kind", "p"), "gilbert-elliott": tuple(f.name for f in fields(Loss))}
+_NOISE_KEYS = {"gaussian": ("kind", "std")}
+# The tables chosen by a kind: keys per kind and the kind a table without one has.
+_KINDED: dict[str, tuple[dict[str, tuple[str, ...]], str]] = {
+    "delay": (_DELAY_KEYS, Delay().kind),
+    "loss": (_LOSS_KEYS, Loss().kind),
+    "noise": (_NOISE_KEYS, NOISE_KINDS[0]),
+}
+_EXAMPLE = {
+    "delay": '{ kind = "normal", mean = 0.02, std = 0.005 }',
+    "loss": '{ kind = "bernoulli", p = 0.01 }',
+    "noise": '{ kind = "gaussian", std = 0.05 }',
 }
 
 
@@ -103,6 +162,60 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class LinkOverride:
+    """One ``[[network.links]]`` entry, resolved: the whole model of one directed link.
+
+    Parameters
+    ----------
+    channel : {"sensing", "comm"}
+    src, dst : int
+        The entry's ``from`` (sender) and ``to`` (receiver).
+    model : ChannelModel
+        The channel's model with the entry's keys replaced.
+    keys : tuple of str
+        The keys the entry gave (as written in the file: ``noise``, not ``noise_std``).
+    """
+
+    channel: str
+    src: int
+    dst: int
+    model: ChannelModel
+    keys: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The ``[network]`` table, resolved (all ideal when the file has none).
+
+    Parameters
+    ----------
+    sensing : ChannelModel
+        ``[network.sensing]``: what Algorithm 1 measures of each neighbour.
+    comm : ChannelModel
+        ``[network.comm]``: Algorithm 2's filter messages.
+    overrides : tuple of LinkOverride
+        ``[[network.links]]`` in file order, at most one per (channel, from, to).
+    """
+
+    sensing: ChannelModel = IDEAL
+    comm: ChannelModel = IDEAL
+    overrides: tuple[LinkOverride, ...] = ()
+
+    def channel(self, name: str) -> ChannelModel:
+        """The table of channel ``name`` (``"sensing"`` or ``"comm"``)."""
+        if name not in CHANNELS:
+            raise ValueError(f"channel: got {name!r}; allowed: {', '.join(CHANNELS)}")
+        return getattr(self, name)
+
+    def model(self, channel: str, src: int, dst: int) -> ChannelModel:
+        """The model of link ``src -> dst`` on ``channel``: its override if it has one, else the channel's."""
+        for o in self.overrides:
+            if (o.channel, o.src, o.dst) == (channel, src, dst):
+                return o.model
+        return self.channel(channel)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated, resolved scenario.
 
@@ -120,9 +233,11 @@ class Scenario:
     edges : tuple of (int, int)
         Undirected edges by agent id, each once with the smaller id first.
     warnings : tuple of str
-        Theorem conditions the gains break, assumptions the references break.
-    network : dict
-        The ``[network]`` table as given (impairments, used by networked runs).
+        Theorem conditions the gains break, assumptions the references break,
+        settings that have no effect in this run.
+    network : NetworkConfig
+        The ``[network]`` table, resolved; every agent's ``incoming`` links already
+        carry the model of their direction.
     """
 
     name: str
@@ -133,7 +248,7 @@ class Scenario:
     agents: tuple[AgentSpec, ...]
     edges: tuple[tuple[int, int], ...]
     warnings: tuple[str, ...] = ()
-    network: Mapping[str, Any] = field(default_factory=dict)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -144,6 +259,19 @@ class Scenario:
     def dim(self) -> int:
         """Common position dimension p."""
         return self.agents[0].dim
+
+    def links(self) -> tuple[Link, ...]:
+        """Every directed link: each agent's incoming links, agents in file order, neighbours ascending."""
+        return tuple(lk for a in self.agents for lk in a.links())
+
+    @property
+    def ideal_network(self) -> bool:
+        """Whether every link is ideal and every agent updates at every step from step 0.
+
+        Then a run is today's: every neighbour's value of the current step, intact.
+        ``clock_skew`` and ``jitter`` (realtime timing) do not enter.
+        """
+        return all(a.period == 1 and a.offset == 0 for a in self.agents) and all(lk.ideal for lk in self.links())
 
     def agent(self, agent_id: int) -> AgentSpec:
         """The spec of agent ``agent_id``; ScenarioError naming the known ids if absent."""
@@ -160,11 +288,11 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
     Parameters
     ----------
     path : str or Path
-        TOML file.
+        TOML file. Files it names (an empirical delay's ``file``) are relative to its folder.
     overrides : list of str
         ``key=value`` items as given to ``--set``: a dotted key (``run.dt``,
-        ``algorithm.mode``, ``agents.5.beta`` for the agent with id 5) and a TOML
-        value (bare words are taken as strings).
+        ``algorithm.mode``, ``agents.5.beta`` for the agent with id 5,
+        ``network.comm.delay.mean``) and a TOML value (bare words are taken as strings).
 
     Raises
     ------
@@ -181,11 +309,17 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     for item in overrides:
         apply_override(raw, item)
-    return from_dict(raw, default_name=p.stem)
+    return from_dict(raw, default_name=p.stem, base_dir=p.parent)
 
 
 def apply_override(raw: dict[str, Any], item: str) -> None:
-    """Apply one ``--set key=value`` to the raw scenario dict, in place."""
+    """Apply one ``--set key=value`` to the raw scenario dict, in place.
+
+    Missing tables on the way are created. Since ``--set`` cannot delete keys, setting
+    ``graph.kind`` drops the file's edge list (and ``graph.edges`` the generator's keys),
+    and changing the kind of a ``network.<channel>.delay``, ``.loss`` or ``.noise`` table
+    drops the keys the new kind does not have.
+    """
     if "=" not in item:
         raise ScenarioError(f"--set {item!r}: expected key=value, e.g. --set run.dt=2e-4")
     key, _, text = item.partition("=")
@@ -198,6 +332,7 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
     if not all(parts):
         raise ScenarioError(f"--set {item!r}: empty part in key {key!r}")
     node: Any = raw
+    rooted = True
     if parts[0] == "agents" and len(parts) >= 3:
         try:
             want = int(parts[1])
@@ -207,7 +342,7 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         if not match:
             ids = [a.get("id") for a in raw.get("agents", []) if isinstance(a, dict)]
             raise ScenarioError(f"--set {item!r}: no agent with id {want}; ids are {ids}")
-        node, parts = match[0], parts[2:]
+        node, parts, rooted = match[0], parts[2:], False
     for part in parts[:-1]:
         nxt = node.get(part) if isinstance(node, dict) else None
         if nxt is None:
@@ -215,17 +350,35 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         if not isinstance(nxt, dict):
             raise ScenarioError(f"--set {item!r}: {part!r} is not a table")
         node = nxt
+    old = node.get(parts[-1])
     node[parts[-1]] = value
-    if parts[0] == "graph" and len(parts) == 2 and parts[1] in ("kind", "edges") and node is raw.get("graph"):
+    if not rooted:
+        return
+    if parts[0] == "graph" and len(parts) == 2 and parts[1] in ("kind", "edges"):
         # A graph is given one way: setting a generator from the command line replaces the
         # file's edge list (and the other way round), since --set cannot delete keys.
         other = ("edges",) if parts[1] == "kind" else ("kind", "n", "mean_degree", "seed")
         for k in other:
             node.pop(k, None)
+    elif len(parts) == 4 and parts[0] == "network" and parts[1] in CHANNELS and parts[3] == "kind":
+        # The old kind's parameters would be unknown keys of the new one, and --set cannot delete them.
+        kinds, default = _KINDED.get(parts[2], ({}, ""))
+        if value in kinds and value != (default if old is None else old):
+            for k in [k for k in node if k not in kinds[value]]:
+                del node[k]
 
 
-def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenario:
+def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: str | Path | None = None) -> Scenario:
     """Validate a raw scenario mapping (as parsed from TOML) and resolve it.
+
+    Parameters
+    ----------
+    raw : Mapping
+    default_name : str
+        The name when ``raw`` has none.
+    base_dir : str or Path, optional
+        Folder that relative paths in the scenario (an empirical delay's ``file``) are
+        taken from; the working directory when None.
 
     Raises
     ------
@@ -235,9 +388,52 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
     name = raw.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise ScenarioError(f"name: expected a non-empty string, got {name!r}")
-
     run = _run(_table(raw, "run"))
-    alg = _table(raw, "algorithm")
+    alg = _algorithm(_table(raw, "algorithm"))
+    specs = _agents(raw.get("agents"), alg.gains)
+    ids = [s["id"] for s in specs]
+    edges = _graph(_table(raw, "graph"), ids, run.seed)
+    nbrs = _neighbours(ids, edges)
+    network = _network(_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path())
+    stiffest, warnings = _theorem_warnings(alg, run, specs, nbrs)
+    warnings += _network_warnings(network, alg.id, run, specs)
+    options = _options(alg, run, stiffest)
+    agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
+    return Scenario(
+        name=name,
+        run=run,
+        algorithm=alg.id,
+        mode=alg.effective_mode,
+        options=options,
+        agents=agents,
+        edges=edges,
+        warnings=tuple(warnings),
+        network=network,
+    )
+
+
+def with_options(scn: Scenario, **changes: Any) -> Scenario:
+    """Return ``scn`` with its options (``sign``, ``eps``, ``coupling``) replaced on every agent."""
+    opts = replace(scn.options, **changes)
+    agents = tuple(replace(a, options=opts) for a in scn.agents)
+    return replace(scn, options=opts, agents=agents, mode="custom")
+
+
+# --------------------------------------------------------------------------- pieces
+@dataclass(frozen=True)
+class _Algorithm:
+    """The ``[algorithm]`` table, validated; ``eps`` is still ``"auto"`` or a number."""
+
+    id: int
+    mode: str
+    effective_mode: str
+    sign: str
+    coupling: str
+    eps: str | float
+    gains: Gains
+
+
+def _algorithm(alg: Mapping[str, Any]) -> _Algorithm:
     _keys(alg, _ALG_KEYS, "algorithm")
     algorithm = _int(alg.get("id", 1), "algorithm.id")
     if algorithm not in (1, 2):
@@ -252,22 +448,24 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
         eps_val = _num(eps_raw, "algorithm.eps", 'a width > 0 or "auto"')
         if not eps_val > 0:
             raise ScenarioError(f'algorithm.eps: must be > 0 or "auto", got {eps_raw!r}')
+        eps_raw = eps_val
     named = {"paper": ("sgn", "node"), "robust": ("sat", "edge")}[mode]
     # Algorithm 1 has no filter, so its coupling option neither applies nor changes the mode's name.
     same = sign == named[0] and (algorithm == 1 or coupling == named[1])
     effective_mode = mode if same and (mode == "paper" or eps_raw == "auto") else "custom"
     gains = Gains(**{k: _num(alg[k], f"algorithm.{k}") for k in GAIN_KEYS if k in alg})
+    return _Algorithm(algorithm, mode, effective_mode, sign, coupling, eps_raw, gains)
 
-    agents_raw = raw.get("agents")
+
+def _agents(agents_raw: Any, gains: Gains) -> list[dict[str, Any]]:
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ScenarioError("agents: expected at least one [[agents]] entry")
     specs = [_agent(a, n, gains) for n, a in enumerate(agents_raw)]
-    ids = [s["id"] for s in specs]
     seen: set[int] = set()
-    for n, i in enumerate(ids):
-        if i in seen:
-            raise ScenarioError(f"agents[{n}].id: duplicate id {i}; every agent needs its own id")
-        seen.add(i)
+    for n, s in enumerate(specs):
+        if s["id"] in seen:
+            raise ScenarioError(f"agents[{n}].id: duplicate id {s['id']}; every agent needs its own id")
+        seen.add(s["id"])
     dim = len(specs[0]["x0"])
     for n, s in enumerate(specs):
         for fld in ("x0", "v0"):
@@ -287,24 +485,83 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
                 f"agents[{n}].plant.g0: {g0!r} differs from agents[{arms[0][0]}].plant.g0 = {arms[0][1]!r}; "
                 "all two-link arms of a run share one gravity"
             )
+    return specs
 
-    edges = _graph(_table(raw, "graph"), ids, run.seed)
+
+def _neighbours(ids: list[int], edges: tuple[tuple[int, int], ...]) -> dict[int, list[int]]:
+    """Each agent's neighbours, ascending; ScenarioError if the graph is disconnected."""
     nbrs: dict[int, list[int]] = {i: [] for i in ids}
     for a, b in edges:
         nbrs[a].append(b)
         nbrs[b].append(a)
+    for v in nbrs.values():
+        v.sort()
     if len(ids) > 1:
         _check_connected(ids, nbrs)
+    return nbrs
 
+
+def _resolve(
+    specs: list[dict[str, Any]],
+    nbrs: dict[int, list[int]],
+    algorithm: int,
+    options: Options,
+    network: NetworkConfig,
+    seed: int,
+) -> tuple[AgentSpec, ...]:
+    """The agents' specs, each with the link from every neighbour on the channel its algorithm reads."""
+    by_id = {s["id"]: s for s in specs}
+    channel = "sensing" if algorithm == 1 else "comm"
+    read = network.channel(channel)
+    own = {(o.src, o.dst): o.model for o in network.overrides if o.channel == channel}
+
+    def incoming(i: int) -> tuple[Link, ...]:
+        return tuple(
+            Link(
+                channel,
+                j,
+                i,
+                own.get((j, i), read),
+                seed=seed,
+                src_period=by_id[j]["period"],
+                src_offset=by_id[j]["offset"],
+            )
+            for j in nbrs[i]
+        )
+
+    return tuple(
+        AgentSpec(
+            id=s["id"],
+            kind=s["kind"],
+            x0=s["x0"],
+            v0=s["v0"],
+            plant=s["plant"],
+            theta_hat0=s["theta_hat0"],
+            reference=s["reference"],
+            gains=s["gains"],
+            neighbours=tuple(nbrs[s["id"]]),
+            algorithm=algorithm,
+            options=options,
+            incoming=incoming(s["id"]),
+            **{k: s[k] for k in _TIMING_KEYS},
+        )
+        for s in specs
+    )
+
+
+def _theorem_warnings(
+    alg: _Algorithm, run: RunConfig, specs: list[dict[str, Any]], nbrs: dict[int, list[int]]
+) -> tuple[float, list[str]]:
+    """The stiffest rate of the closed loop (for the boundary layer) and the theorems' broken conditions."""
     refs = [s["reference"] for s in specs]
     r_bar, vr_bar, filt = _reference_bounds(
         refs, [s["gains"].eta for s in specs], [s["gains"].gamma for s in specs], run.T
     )
     d_max = max((len(v) for v in nbrs.values()), default=0)
     lam_bound = 2.0 * d_max  # Gershgorin bound on the Laplacian's largest eigenvalue
-
+    gains = alg.gains
     warnings: list[str] = []
-    if algorithm == 1:
+    if alg.id == 1:
         beta_max = max(s["gains"].beta for s in specs)
         stiffest = beta_max * lam_bound
         warnings += theorem1_violations(min(s["gains"].beta for s in specs), r_bar, vr_bar, gains.alpha)
@@ -316,44 +573,42 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario") -> Scenari
     for n, r in enumerate(refs):
         if not r.bounded:
             warnings.append(f"agents[{n}].reference: a ramp is unbounded, so Assumption 2 does not hold")
-    if eps_raw == "auto":
+    return stiffest, warnings
+
+
+def _options(alg: _Algorithm, run: RunConfig, stiffest: float) -> Options:
+    if alg.eps == "auto":
         eps, is_auto = auto_eps(run.dt, stiffest) if stiffest > 0 else 1e-3, True
     else:
-        eps, is_auto = float(eps_raw), False
-    options = Options(
-        sign=sign, eps=eps if sign == "sat" else 0.0, coupling=coupling, eps_auto=is_auto and sign == "sat"
-    )
-
-    agents = tuple(
-        AgentSpec(
-            id=s["id"],
-            kind=s["kind"],
-            x0=s["x0"],
-            v0=s["v0"],
-            plant=s["plant"],
-            theta_hat0=s["theta_hat0"],
-            reference=s["reference"],
-            gains=s["gains"],
-            neighbours=tuple(sorted(nbrs[s["id"]])),
-            algorithm=algorithm,
-            options=options,
-        )
-        for s in specs
-    )
-    network = raw.get("network", {})
-    if not isinstance(network, dict):
-        raise ScenarioError(f"network: expected a table, got {type(network).__name__}")
-    return Scenario(name, run, algorithm, effective_mode, options, agents, edges, tuple(warnings), network)
+        eps, is_auto = float(alg.eps), False
+    sat = alg.sign == "sat"
+    return Options(sign=alg.sign, eps=eps if sat else 0.0, coupling=alg.coupling, eps_auto=is_auto and sat)
 
 
-def with_options(scn: Scenario, **changes: Any) -> Scenario:
-    """Return ``scn`` with its options (``sign``, ``eps``, ``coupling``) replaced on every agent."""
-    opts = replace(scn.options, **changes)
-    agents = tuple(replace(a, options=opts) for a in scn.agents)
-    return replace(scn, options=opts, agents=agents, mode="custom")
+def _network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, specs: list[dict[str, Any]]) -> list[str]:
+    """Settings that have no effect in this run: the unread channel, realtime timing in lockstep."""
+    used = "sensing" if algorithm == 1 else "comm"
+    unused = "comm" if algorithm == 1 else "sensing"
+    out: list[str] = []
+    tail = f"but algorithm {algorithm} reads the {used} channel; it has no effect in this run"
+    if network.channel(unused) != IDEAL:
+        out.append(f"network.{unused}: set, {tail}")
+    for n, o in enumerate(network.overrides):
+        if o.channel == unused:
+            out.append(f"network.links[{n}]: on the {unused} channel, {tail}")
+    if run.mode == "lockstep":
+        given = [
+            f"agents[{n}].{k}"
+            for n, s in enumerate(specs)
+            for k in ("clock_skew", "jitter")
+            if s[k] != _TIMING_DEFAULTS[k]
+        ]
+        if given:
+            shown = ", ".join(given[:5]) + (f" and {len(given) - 5} more" if len(given) > 5 else "")
+            out.append(f'{shown}: set, but run.mode is "lockstep"; clock_skew and jitter apply to realtime runs only')
+    return out
 
 
-# --------------------------------------------------------------------------- pieces
 def _run(tab: Mapping[str, Any]) -> RunConfig:
     _keys(tab, _RUN_KEYS, "run")
     d = RunConfig()
@@ -429,7 +684,33 @@ def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
         "theta_hat0": theta_hat0,
         "reference": ref,
         "gains": replace(gains, **own),
+        **_timing(a, where),
     }
+
+
+def _timing(a: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """An agent's ``period``, ``offset``, ``clock_skew`` and ``jitter``, defaults where not given."""
+    out = dict(_TIMING_DEFAULTS)
+    if "period" in a:
+        out["period"] = _int(a["period"], f"{where}.period")
+        if out["period"] < 1:
+            raise ScenarioError(f"{where}.period: must be >= 1 step, got {out['period']}")
+    if "offset" in a:
+        out["offset"] = _int(a["offset"], f"{where}.offset")
+        if out["offset"] < 0:
+            raise ScenarioError(f"{where}.offset: must be >= 0 steps, got {out['offset']}")
+    if "clock_skew" in a:
+        out["clock_skew"] = _num(a["clock_skew"], f"{where}.clock_skew")
+        if not out["clock_skew"] > -1:
+            raise ScenarioError(
+                f"{where}.clock_skew: must be > -1 (the clock runs at 1 + clock_skew times real time), "
+                f"got {out['clock_skew']!r}"
+            )
+    if "jitter" in a:
+        out["jitter"] = _num(a["jitter"], f"{where}.jitter")
+        if not out["jitter"] >= 0:
+            raise ScenarioError(f"{where}.jitter: must be >= 0 seconds, got {out['jitter']!r}")
+    return out
 
 
 def _plant(p: Any, where: str) -> PointMass | TwoLinkArm:
@@ -574,6 +855,186 @@ def generate_graph(kind: str, n: int, mean_degree: float = 4.0, seed: int = 0) -
     return sorted(edges)
 
 
+def _network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: Path) -> NetworkConfig:
+    """``[network]``: both channel tables and the per-link overrides, checked against the graph."""
+    _keys(tab, _NETWORK_KEYS, "network")
+    models: dict[str, ChannelModel] = {}
+    for ch in CHANNELS:
+        sub = tab.get(ch, {})
+        if not isinstance(sub, dict):
+            raise ScenarioError(f"network.{ch}: expected a table [network.{ch}], got {type(sub).__name__}")
+        _channel_keys(sub, ch, f"network.{ch}")
+        models[ch] = ChannelModel(**_channel_fields(sub, f"network.{ch}", base_dir))
+    entries = tab.get("links", [])
+    if not isinstance(entries, list):
+        raise ScenarioError(
+            f"network.links: expected [[network.links]] entries (a list of tables), got {type(entries).__name__}"
+        )
+    overrides: list[LinkOverride] = []
+    first: dict[tuple[str, int, int], int] = {}
+    for n, e in enumerate(entries):
+        where = f"network.links[{n}]"
+        if not isinstance(e, dict):
+            raise ScenarioError(
+                f'{where}: expected a table like {{ from = 3, to = 4, channel = "comm", ... }}, got {e!r}'
+            )
+        ch = _choice(e.get("channel"), f"{where}.channel", CHANNELS)
+        _channel_keys(e, ch, where, extra=_LINK_KEYS)
+        ends = []
+        for end in ("from", "to"):
+            if end not in e:
+                raise ScenarioError(
+                    f"{where}.{end}: missing; give the {'sending' if end == 'from' else 'receiving'} agent's id"
+                )
+            v = _int(e[end], f"{where}.{end}")
+            if v not in nbrs:
+                raise ScenarioError(f"{where}.{end}: agent {v} does not exist; agent ids are {sorted(nbrs)}")
+            ends.append(v)
+        src, dst = ends
+        if dst not in nbrs[src]:
+            have = ", ".join(f"[{src}, {j}]" for j in nbrs[src]) or "none"
+            raise ScenarioError(
+                f"{where}: [{src}, {dst}] is not an edge of the graph; the edges of agent {src}: {have}"
+            )
+        if (ch, src, dst) in first:
+            raise ScenarioError(
+                f"{where}: the {ch} link {src} -> {dst} is already overridden by network.links[{first[ch, src, dst]}]; "
+                "give each directed link once"
+            )
+        first[ch, src, dst] = n
+        given = {k: v for k, v in e.items() if k not in _LINK_KEYS}
+        model = replace(models[ch], **_channel_fields(given, where, base_dir))
+        overrides.append(LinkOverride(ch, src, dst, model, tuple(given)))
+    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides))
+
+
+def _channel_keys(tab: Mapping[str, Any], channel: str, where: str, extra: tuple[str, ...] = ()) -> None:
+    allowed = (*extra, *_CHANNEL_KEYS[channel])
+    other = "comm" if channel == "sensing" else "sensing"
+    for k in tab:
+        if k not in allowed:
+            hint = f" ({k} is a network.{other} key: {_WHY[other]})" if k in _ONLY[other] else ""
+            raise ScenarioError(
+                f"{where}: unknown key {k!r} on the {channel} channel; allowed: {', '.join(allowed)}{hint}"
+            )
+
+
+def _channel_fields(tab: Mapping[str, Any], where: str, base_dir: Path) -> dict[str, Any]:
+    """The :class:`ChannelModel` fields ``tab`` gives (keys already checked for its channel)."""
+    out: dict[str, Any] = {}
+    for k, v in tab.items():
+        w = f"{where}.{k}"
+        if k == "delay":
+            val: Any = _delay(v, w, base_dir)
+        elif k == "loss":
+            val = _loss(v, w)
+        elif k == "noise":
+            val = _noise(v, w)
+        elif k == "every":
+            val = _int(v, w)
+            if val < 1:
+                raise ScenarioError(f"{w}: must be >= 1 step (a fresh measurement every k steps), got {val}")
+        elif k == "duplicate":
+            val = _prob(v, w)
+        elif k == "reorder":
+            if not isinstance(v, bool):
+                raise ScenarioError(f"{w}: expected true or false, got {v!r}")
+            val = v
+        else:  # stale_after
+            val = math.inf if isinstance(v, float) and v == math.inf else _num(v, w, "seconds > 0 or inf")
+            if not val > 0:
+                raise ScenarioError(f"{w}: must be > 0 seconds (inf: never stale), got {val!r}")
+        out[_MODEL_FIELD[k]] = val
+    return out
+
+
+def _kinded(t: Any, where: str, what: str, kinds: tuple[str, ...]) -> str:
+    """Check ``t`` is a table with a valid kind and only that kind's keys; return the kind."""
+    if not isinstance(t, dict):
+        raise ScenarioError(f"{where}: expected a table like {_EXAMPLE[what]}, got {t!r}")
+    keys_of, default = _KINDED[what]
+    kind = _choice(t.get("kind", default), f"{where}.kind", kinds)
+    _keys(t, keys_of[kind], where)
+    return kind
+
+
+def _delay(d: Any, where: str, base_dir: Path) -> Delay:
+    kind = _kinded(d, where, "delay", DELAY_KINDS)
+    if kind == "empirical":
+        if ("samples" in d) == ("file" in d):
+            raise ScenarioError(
+                f'{where}: an empirical delay needs samples = [...] or file = "delays.csv" (one of them, not both)'
+            )
+        if "samples" in d:
+            s = d["samples"]
+            if not isinstance(s, list) or not s:
+                raise ScenarioError(f"{where}.samples: expected a non-empty list of delays in seconds, got {s!r}")
+            samples = tuple(_num(v, f"{where}.samples[{k}]") for k, v in enumerate(s))
+            for k, v in enumerate(samples):
+                if v < 0:
+                    raise ScenarioError(f"{where}.samples[{k}]: a delay must be >= 0 seconds, got {v!r}")
+        else:
+            samples = _delay_file(d["file"], f"{where}.file", base_dir)
+        return Delay(kind=kind, samples=samples)
+    vals = {k: _num(d[k], f"{where}.{k}") for k in _DELAY_PARAMS[kind] if k in d}
+    for k, v in vals.items():
+        if k in ("shape", "cap"):
+            if not v > 0:
+                raise ScenarioError(f"{where}.{k}: must be > 0, got {v!r}")
+        elif v < 0:
+            raise ScenarioError(f"{where}.{k}: must be >= 0 seconds, got {v!r}")
+    model = Delay(kind=kind, **vals)
+    if model.high < model.low:
+        raise ScenarioError(f"{where}.high: must be >= low = {model.low!r}, got {model.high!r}")
+    return model
+
+
+def _delay_file(name: Any, where: str, base_dir: Path) -> tuple[float, ...]:
+    """Delays in seconds from a text file: one number per line or comma-separated."""
+    if not isinstance(name, str) or not name:
+        raise ScenarioError(f"{where}: expected a path (a string, relative to the scenario's folder), got {name!r}")
+    path = base_dir / name
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ScenarioError(f"{where}: cannot read {str(path)!r} ({exc.strerror or type(exc).__name__})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{where}: {str(path)!r} is not a text file of delays") from None
+    out: list[float] = []
+    for line_no, line in enumerate(text.splitlines(), start=1):
+        for tok in line.split(","):
+            tok = tok.strip()
+            if not tok:
+                continue
+            try:
+                v = float(tok)
+            except ValueError:
+                raise ScenarioError(f"{where}: {str(path)!r} line {line_no}: {tok!r} is not a number") from None
+            if not (math.isfinite(v) and v >= 0):
+                raise ScenarioError(
+                    f"{where}: {str(path)!r} line {line_no}: {tok!r}; a delay must be finite and >= 0 seconds"
+                )
+            out.append(v)
+    if not out:
+        raise ScenarioError(
+            f"{where}: {str(path)!r} holds no delays; expected one number (seconds) per line or comma-separated"
+        )
+    return tuple(out)
+
+
+def _loss(t: Any, where: str) -> Loss:
+    kind = _kinded(t, where, "loss", LOSS_KINDS)
+    return Loss(kind=kind, **{k: _prob(t[k], f"{where}.{k}") for k in _LOSS_KEYS[kind][1:] if k in t})
+
+
+def _noise(t: Any, where: str) -> float:
+    _kinded(t, where, "noise", NOISE_KINDS)
+    std = _num(t.get("std", 0.0), f"{where}.std")
+    if std < 0:
+        raise ScenarioError(f"{where}.std: must be >= 0, got {std!r}")
+    return std
+
+
 def _reference_bounds(
     refs: list[Reference], eta: list[float], gamma: list[float], T: float
 ) -> tuple[float, float, float]:
@@ -647,6 +1108,13 @@ def _int(val: Any, where: str) -> int:
     if isinstance(val, bool) or not isinstance(val, int):
         raise ScenarioError(f"{where}: expected an integer, got {val!r}")
     return int(val)
+
+
+def _prob(val: Any, where: str) -> float:
+    v = _num(val, where, "a probability in [0, 1]")
+    if not 0 <= v <= 1:
+        raise ScenarioError(f"{where}: must lie in [0, 1], got {v!r}")
+    return v
 
 
 def _choice(val: Any, where: str, allowed: tuple[str, ...]) -> str:
