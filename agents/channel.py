@@ -62,6 +62,7 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
 _TWO_M53 = 2.0**-53
+STALE_LOG_MAX = 1000  # stale intervals logged per schedule (all are counted)
 
 
 # --------------------------------------------------------------------------- models
@@ -584,6 +585,9 @@ class Schedule:
         R = tab.n
         self.held = np.full(R, -1, dtype=np.int64)
         self.was_stale = np.zeros(R, dtype=bool)
+        # Stale intervals as (row, first stale step, first fresh step or -1 while open), the first STALE_LOG_MAX.
+        self.stale_log: list[list[int]] = []
+        self._open: dict[int, int] = {}
         self.bad = np.zeros(R, dtype=bool)
         self.counts = LinkCounts.zeros(R)
         # Copies in flight: row, usable-from step, message step.
@@ -690,13 +694,33 @@ class Schedule:
         active = has & (age <= t.stale_steps[:, None])
         stale = has & ~active
         prev = np.concatenate([self.was_stale[:, None], stale], axis=1)
-        cnt.stale_intervals += (prev[:, 1:] & ~prev[:, :-1]).sum(axis=1)
+        rise = prev[:, 1:] & ~prev[:, :-1]
+        cnt.stale_intervals += rise.sum(axis=1)
+        fall = ~prev[:, 1:] & prev[:, :-1]
+        if rise.any() or fall.any():
+            self._log_intervals(rise, fall, k0)
         cnt.stale_steps += stale.sum(axis=1)
         if K:
             self.was_stale = stale[:, -1].copy()
             self.held = held[:, -1].copy()
         self.k = k0 + K
         return ScheduleChunk(k0, held, active)
+
+    def _log_intervals(self, rise: NDArray, fall: NDArray, k0: int) -> None:
+        """Record where stale intervals open and close (rises and falls of shape (R, K)), in step order."""
+        rr, cc = np.nonzero(rise | fall)
+        order = np.lexsort((rr, cc))
+        for r, c in zip(rr[order].tolist(), cc[order].tolist(), strict=True):
+            if rise[r, c]:
+                if len(self.stale_log) < STALE_LOG_MAX:
+                    self._open[r] = len(self.stale_log)
+                    self.stale_log.append([r, k0 + c, -1])
+            elif r in self._open:
+                self.stale_log[self._open.pop(r)][2] = k0 + c
+
+    def stale_log_array(self) -> NDArray:
+        """The logged stale intervals, shape (n, 3): row, first stale step, first fresh step (-1: still stale)."""
+        return np.array(self.stale_log, dtype=np.int64).reshape(-1, 3)
 
     def max_delay_steps(self) -> int:
         """Largest ``usable-from - message step`` of any copy still in flight (0 if none)."""

@@ -32,9 +32,11 @@ from numpy.typing import NDArray
 
 from agents import controllers as law
 from agents.agent import DIVERGED_ABS
+from agents.channel import Link, LinkCounts
 from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
+from sim.linkfeed import LinkFeed
 from sim.scenario import Scenario
 
 _CHUNK_ELEMENTS = 1 << 20
@@ -83,6 +85,9 @@ class Result:
     wall_time_s: float = 0.0
     ids: tuple[int, ...] = field(default_factory=tuple)
     kinds: tuple[str, ...] = field(default_factory=tuple)
+    links: tuple[Link, ...] = ()
+    link_counts: LinkCounts | None = None
+    stale_log: NDArray | None = None
 
     def variant(self, b: int) -> Result:
         """Variant ``b`` of a batch result, as a single-run result."""
@@ -107,7 +112,26 @@ class Result:
             self.wall_time_s,
             self.ids,
             self.kinds,
+            self.links[b * self._n_links : (b + 1) * self._n_links] if self.links else (),
+            None if self.link_counts is None else self.link_counts.rows(self._variant_rows(b)),
+            self._variant_stale_log(b),
         )
+
+    def _variant_stale_log(self, b: int) -> NDArray | None:
+        if self.stale_log is None:
+            return None
+        n = self._n_links
+        log = self.stale_log[(self.stale_log[:, 0] >= b * n) & (self.stale_log[:, 0] < (b + 1) * n)].copy()
+        log[:, 0] -= b * n
+        return log
+
+    @property
+    def _n_links(self) -> int:
+        n_var = 1 if np.ndim(self.diverged) == 0 else len(self.diverged)  # type: ignore[arg-type]
+        return len(self.links) // max(1, n_var)
+
+    def _variant_rows(self, b: int) -> NDArray:
+        return np.arange(b * self._n_links, (b + 1) * self._n_links)
 
 
 @dataclass(frozen=True)
@@ -256,12 +280,32 @@ def simulate_batch(
             rec_q[s_idx] = qf  # type: ignore[index]
         s_idx += 1
 
+    # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
+    # less often) make every receiver read a per-link held value instead of its neighbour's state.
+    row_links = [
+        cols[k][b].links()[cols[k][b].neighbours.index(base.agents[perm[n]].id)]
+        for k, n in zip(src_l, dst_l, strict=True)
+        for b in range(B)
+    ]
+    impaired = not all(lk.ideal for lk in row_links)
+    period = np.array([[a.period for a in col] for col in cols], dtype=np.int64)  # (N, B)
+    offset = np.array([[a.offset for a in col] for col in cols], dtype=np.int64)
+    asynch = bool((period != 1).any() or (offset != 0).any())
+    hold = _Hold(groups, x, period, offset, dt) if asynch else None
+    feed = (
+        LinkFeed(row_links, src, dst, N, B, P + (1 if alg == 2 else 0), P if alg == 1 else 0, dt, n_steps)
+        if impaired
+        else None
+    )
     if alg == 1:
-        step1 = _build_alg1(x, v, th, beta, alpha, sw, groups, edge_diff, nsum, dt)
+        step1 = _build_alg1(x, v, th, beta, alpha, sw, groups, dt, hold)
     else:
-        step2 = _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_diff, nsum, edge_wise, dt)
+        step2 = _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_wise, dt, hold)
+    neighbours = _neighbour_terms(alg, edge_wise, sw, x, pf, qf, src, dst, nsum, edge_diff, feed, B, P)
     BE = None
-    chunk = max(1, min(n_steps, _CHUNK_ELEMENTS // max(1, B * N * P)))
+    # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule).
+    per_step = B * N * P + (2 * len(src) * B if feed is not None else 0)
+    chunk = max(1, min(n_steps, _CHUNK_ELEMENTS // max(1, per_step)))
     complete = True
     k = 0
     last_progress = time.perf_counter()
@@ -277,9 +321,11 @@ def simulate_batch(
                     R, VR, AR = (np.repeat(a, B, axis=2) for a in (R, VR, AR))
                 if alg == 2:
                     bt1 = law.filter_gain(R, VR, AR, eta1, gamma1)  # (kk, N, B, 1)
-                    if edge_wise:
+                    if edge_wise and feed is None:
                         BE = _spread(law.edge_gain(bt1[:, src], bt1[:, dst]), P)  # (kk, M, B, P)
                     BT = _spread(bt1, P)
+                if feed is not None:
+                    feed.start_chunk(kk)
                 for c in range(kk):
                     if stop is not None and stop.is_set():
                         raise KeyboardInterrupt  # between two steps, so the state is whole
@@ -287,10 +333,12 @@ def simulate_batch(
                         record(k)
                         if diverged.all():
                             raise _AllDiverged
+                    upd = hold.at(k) if hold is not None else None
                     if alg == 1:
-                        step1(R[c], VR[c], AR[c])
+                        step1(R[c], VR[c], AR[c], neighbours(c, k, None, None), upd)
                     else:
-                        step2(R[c], VR[c], AR[c], BT[c], BE[c] if BE is not None else None)
+                        coupling = neighbours(c, k, bt1[c], BT[c] if BE is None else BE[c])
+                        step2(R[c], VR[c], AR[c], coupling, upd)
                     k += 1
                     if progress is not None and k % 1024 == 0 and time.perf_counter() - last_progress > 0.25:
                         progress(k / n_steps)
@@ -313,6 +361,7 @@ def simulate_batch(
         return None if a is None else np.ascontiguousarray(np.moveaxis(a[:, inv], 2, 0))
 
     r_out = out(np.broadcast_to(r_s, r_s.shape[:2] + (B, P)))
+    links, counts, stale_log = _links_by_variant(base, src, dst, perm, row_links, feed, k, B)
     return Result(
         t=rec_t,
         x=out(rec_x),
@@ -329,6 +378,9 @@ def simulate_batch(
         wall_time_s=time.perf_counter() - start,
         ids=base.ids,
         kinds=tuple(a.kind for a in base.agents),
+        links=links,
+        link_counts=counts,
+        stale_log=stale_log,
     )
 
 
@@ -430,6 +482,97 @@ class EdgeDiff:
         return d.reshape(self.n_edges, *z.shape[1:])
 
 
+class _Hold:
+    """Control periods: which agents update at a step, each group's held input, the controller step ``period dt``.
+
+    An agent with period P and offset O updates at steps k >= O with (k - O) % P == 0;
+    between updates its input is held (zero before the first), and its controller
+    states (theta_hat, the filter) move by ``P dt`` times their rate at each update.
+    """
+
+    def __init__(self, groups: list[_Group], x: NDArray, period: NDArray, offset: NDArray, dt: float) -> None:
+        self.period, self.offset = period, offset
+        self.h = _spread((period.astype(float) * dt)[:, :, None], x.shape[-1])  # (N, B, P)
+        self.u = {g.sl.start: np.zeros_like(x[g.sl]) for g in groups if g.kind != "single"}
+
+    def at(self, k: int) -> NDArray:
+        """Which agents update at step k, shape (N, B, 1)."""
+        return (((k - self.offset) % self.period == 0) & (k >= self.offset))[:, :, None]
+
+    def input(self, sl: slice, upd: NDArray, u: NDArray) -> NDArray:
+        """The input group ``sl`` applies: the law's ``u`` where it updates, the held one elsewhere (kept)."""
+        held = self.u[sl.start]
+        held[...] = np.where(upd[sl], u, held)
+        return held
+
+
+def _neighbour_terms(
+    alg: int,
+    edge_wise: bool,
+    sw: law.Switch,
+    x: NDArray,
+    pf: NDArray | None,
+    qf: NDArray | None,
+    recv: NDArray,
+    send: NDArray,
+    nsum: NeighbourSum,
+    edge_diff: EdgeDiff,
+    feed: LinkFeed | None,
+    B: int,
+    P: int,
+) -> Callable[[int, int, NDArray | None, NDArray | None], NDArray]:
+    """The one place neighbour data enters a step, as ``f(c, k, beta_i, gain)``.
+
+    It returns Algorithm 1's ``e_i`` or Algorithm 2's filter coupling, shape (N, B, P).
+    Without impairments the neighbours' states of step k are read directly; with
+    them, each receiver's held value of each link (``feed``), an inactive link's
+    term being 0. ``beta_i`` is the filter gain of step k, shape (N, B, 1);
+    ``gain`` the node-wise gain (N, B, P) or, unimpaired, the edge-wise one (M, B, P).
+    """
+    has_edges = edge_diff.n_edges > 0
+    M = len(recv)
+
+    if feed is None:
+        if alg == 1:
+            return lambda c, k, bt, gain: nsum.laplacian(x) if has_edges else np.zeros_like(x)
+
+        def ideal2(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
+            z = pf + qf  # type: ignore[operator]
+            if edge_wise:
+                return nsum(law.edge_coupling_terms(edge_diff(z), gain, sw))
+            return law.node_coupling(nsum.laplacian(z), gain, sw)
+
+        return ideal2
+
+    N = x.shape[0]
+
+    def own(a: NDArray) -> NDArray:
+        """Receiver-side values of every edge, shape (M, B, width)."""
+        return a.reshape(N, -1).take(recv, axis=0).reshape(M, B, a.shape[-1])
+
+    if alg == 1:
+
+        def sensed(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
+            held, active = feed.feed(c, k, x)
+            terms = own(x) - held.reshape(M, B, P)
+            return nsum(np.where(active.reshape(M, B, 1), terms, 0.0))
+
+        return sensed
+
+    def communicated(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
+        z = pf + qf  # type: ignore[operator]
+        held, active = feed.feed(c, k, np.concatenate([z, bt], axis=-1))  # type: ignore[list-item]
+        h3 = held.reshape(M, B, P + 1)
+        dz = own(z) - h3[..., :P]
+        mask = active.reshape(M, B, 1)
+        if edge_wise:
+            bij = _spread(law.edge_gain(own(bt), h3[..., P:]), P)  # type: ignore[arg-type]
+            return nsum(np.where(mask, law.edge_coupling_terms(dz, bij, sw), 0.0))
+        return law.node_coupling(nsum(np.where(mask, dz, 0.0)), gain, sw)
+
+    return communicated
+
+
 def _build_alg1(
     x: NDArray,
     v: NDArray,
@@ -438,11 +581,14 @@ def _build_alg1(
     alpha: NDArray,
     sw: law.Switch,
     groups: list[_Group],
-    edge_diff: EdgeDiff,
-    nsum: NeighbourSum,
     dt: float,
-) -> Callable[[NDArray, NDArray, NDArray], None]:
-    """The in-place Euler step of Algorithm 1, over views sliced once (the arrays are updated in place)."""
+    hold: _Hold | None,
+) -> Callable[[NDArray, NDArray, NDArray, NDArray, NDArray | None], None]:
+    """The in-place Euler step of Algorithm 1, over views sliced once (the arrays are updated in place).
+
+    ``step(r, vr, ar, e, upd)``: ``e`` is each agent's sensed ``sum_j (x_i - x_j)``;
+    ``upd`` which agents update their control (None: all, every step).
+    """
     laws = []
     for g in groups:
         sl = g.sl
@@ -453,21 +599,25 @@ def _build_alg1(
             laws.append((1, sl, xs, vs, bs, None, None, None))
         else:
             laws.append((2, sl, xs, vs, bs, alpha[sl], th[sl.start], g.plant))
-    has_edges = edge_diff.n_edges > 0
 
-    def step(r: NDArray, vr: NDArray, ar: NDArray) -> None:
-        e = nsum.laplacian(x) if has_edges else np.zeros_like(x)
+    def step(r: NDArray, vr: NDArray, ar: NDArray, e: NDArray, upd: NDArray | None) -> None:
         updates = []
         for code, sl, xs, vs, bs, als, ths, plant in laws:
             if code == 0:
-                # a single integrator's velocity is its input
-                vs[...] = law.alg1_single(xs, e[sl], r[sl], vr[sl], bs, sw)
+                u = law.alg1_single(xs, e[sl], r[sl], vr[sl], bs, sw)
+                # a single integrator's velocity is its (held) input
+                vs[...] = u if upd is None else np.where(upd[sl], u, vs)
             elif code == 1:
-                updates.append((vs, law.alg1_double(xs, vs, e[sl], r[sl], vr[sl], ar[sl], bs, sw)))
+                u = law.alg1_double(xs, vs, e[sl], r[sl], vr[sl], ar[sl], bs, sw)
+                updates.append((vs, u if upd is None else hold.input(sl, upd, u)))  # type: ignore[union-attr]
             else:
                 u, thd = law.alg1_euler_lagrange(xs, vs, e[sl], r[sl], vr[sl], ar[sl], ths, bs, als, sw, plant)
-                updates.append((vs, plant.acceleration(xs, vs, u)))
-                ths += dt * thd
+                if upd is None:
+                    updates.append((vs, plant.acceleration(xs, vs, u)))
+                    ths += dt * thd
+                else:
+                    updates.append((vs, plant.acceleration(xs, vs, hold.input(sl, upd, u))))  # type: ignore[union-attr]
+                    ths[...] = np.where(upd[sl], ths + hold.h[sl] * thd, ths)  # type: ignore[union-attr]
         np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
         for vs, acc in updates:
             vs += dt * acc
@@ -487,12 +637,15 @@ def _build_alg2(
     mu: NDArray,
     sw: law.Switch,
     groups: list[_Group],
-    edge_diff: EdgeDiff,
-    nsum: NeighbourSum,
     edge_wise: bool,
     dt: float,
+    hold: _Hold | None,
 ) -> Callable[[NDArray, NDArray, NDArray, NDArray, NDArray | None], None]:
-    """The in-place Euler step of Algorithm 2 (filter and tracking laws), over views sliced once."""
+    """The in-place Euler step of Algorithm 2 (filter and tracking laws), over views sliced once.
+
+    ``step(r, vr, ar, coupling, upd)``: ``coupling`` is each agent's filter
+    coupling; ``upd`` which agents update (None: all, every step).
+    """
     laws = []
     for g in groups:
         sl = g.sl
@@ -502,30 +655,71 @@ def _build_alg2(
         else:
             laws.append((0 if g.kind == "single" else 1, sl, *views, eta[sl], None, None, None))
 
-    def step(r: NDArray, vr: NDArray, ar: NDArray, bt: NDArray, be: NDArray | None) -> None:
-        z = pf + qf
-        if edge_wise:
-            coupling = nsum(law.edge_coupling_terms(edge_diff(z), be, sw))
-        else:
-            coupling = law.node_coupling(nsum.laplacian(z), bt, sw)
+    def step(r: NDArray, vr: NDArray, ar: NDArray, coupling: NDArray, upd: NDArray | None) -> None:
         _, qd = law.filter_derivative(pf, qf, coupling, r, vr, ar, kappa)
         updates = []
         for code, sl, xs, vs, ps, qs, g1, g2, ths, plant in laws:
             if code == 0:
-                vs[...] = law.alg2_single(xs, ps, qs, g1, sw)
+                u = law.alg2_single(xs, ps, qs, g1, sw)
+                vs[...] = u if upd is None else np.where(upd[sl], u, vs)
             elif code == 1:
-                updates.append((vs, law.alg2_double(xs, vs, ps, qs, qd[sl], g1, sw)))
+                u = law.alg2_double(xs, vs, ps, qs, qd[sl], g1, sw)
+                updates.append((vs, u if upd is None else hold.input(sl, upd, u)))  # type: ignore[union-attr]
             else:
                 u, thd = law.alg2_euler_lagrange(xs, vs, ps, qs, qd[sl], ths, g1, g2, plant)
-                updates.append((vs, plant.acceleration(xs, vs, u)))
-                ths += dt * thd
+                if upd is None:
+                    updates.append((vs, plant.acceleration(xs, vs, u)))
+                    ths += dt * thd
+                else:
+                    updates.append((vs, plant.acceleration(xs, vs, hold.input(sl, upd, u))))  # type: ignore[union-attr]
+                    ths[...] = np.where(upd[sl], ths + hold.h[sl] * thd, ths)  # type: ignore[union-attr]
         np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
         for vs, acc in updates:
             vs += dt * acc
-        np.add(pf, dt * qf, out=pf)
-        np.add(qf, dt * qd, out=qf)
+        if upd is None:
+            np.add(pf, dt * qf, out=pf)
+            np.add(qf, dt * qd, out=qf)
+        else:
+            h = hold.h  # type: ignore[union-attr]
+            pf[...] = np.where(upd, pf + h * qf, pf)
+            qf[...] = np.where(upd, qf + h * qd, qf)
 
     return step
+
+
+def _links_by_variant(
+    base: Scenario,
+    recv: NDArray,
+    send: NDArray,
+    perm: NDArray,
+    row_links: list[Link],
+    feed: LinkFeed | None,
+    steps_done: int,
+    B: int,
+) -> tuple[tuple[Link, ...], LinkCounts, NDArray]:
+    """Every variant's links in scenario order (receivers in file order, senders ascending), counts, stale log.
+
+    Ideal links have the counts of a perfect network: every message of every step
+    offered and delivered at once. The stale log's rows are renumbered to that order.
+    """
+    M = len(recv)
+    by_ends = {(int(perm[recv[e]]), int(perm[send[e]])): e for e in range(M)}
+    order = [
+        by_ends[(i, base.ids.index(j))] for i, a in enumerate(base.agents) for j in a.neighbours
+    ]  # internal edge of each scenario-ordered link
+    rows = np.array([e * B + b for b in range(B) for e in order], dtype=np.int64)
+    links = tuple(row_links[r] for r in rows)
+    if feed is not None:
+        log = feed.sched.stale_log_array()
+        where = np.empty(len(rows), dtype=np.int64)
+        where[rows] = np.arange(len(rows))
+        log[:, 0] = where[log[:, 0]]
+        return links, feed.counts.rows(rows), log
+    counts = LinkCounts.zeros(len(rows))
+    counts.offered[:] = steps_done
+    counts.delivered[:] = steps_done
+    counts.delay_hist[:, 0] = steps_done
+    return links, counts, np.zeros((0, 3), dtype=np.int64)
 
 
 def _groups(cols: list[list[AgentSpec]]) -> list[_Group]:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from sim.engine import Result, simulate
+from sim.impairments import impairments_block, write_links_csv
 from sim.metrics import summarise
 from sim.scenario import Scenario, load
 
@@ -65,6 +66,7 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
         "steps_done": res.steps_done,
         "wall_time_s": res.wall_time_s,
         "warnings": list(scn.warnings),
+        "impairments": impairments_block(res.links, res.link_counts, scn.run.dt, res.stale_log),
     }
     if extra:
         out.update(extra)
@@ -72,7 +74,7 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
 
 
 def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool = True) -> None:
-    """Write ``summary.json``, ``trajectory.npz`` and (optionally) ``trajectories.png`` into ``out_dir``."""
+    """Write ``summary.json``, ``trajectory.npz``, ``links.csv`` and (optionally) ``trajectories.png``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {
@@ -93,6 +95,9 @@ def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[st
     if figure:
         with _atomic(out / "trajectories.png") as tmp:
             plot_trajectories(res, scn, tmp)
+    if res.link_counts is not None and res.links:
+        with _atomic(out / "links.csv") as tmp:
+            write_links_csv(tmp, res.links, res.link_counts, scn.run.dt)
     with _atomic(out / "summary.json") as tmp:
         Path(tmp).write_text(json.dumps(summ, indent=2) + "\n")
 

@@ -397,7 +397,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     network = _network(_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path())
     stiffest, warnings = _theorem_warnings(alg, run, specs, nbrs)
     warnings += _network_warnings(network, alg.id, run, specs)
-    options = _options(alg, run, stiffest)
+    options = _options(alg, run, stiffest, max(s.get("period", 1) for s in specs))
     agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
     return Scenario(
         name=name,
@@ -576,9 +576,11 @@ def _theorem_warnings(
     return stiffest, warnings
 
 
-def _options(alg: _Algorithm, run: RunConfig, stiffest: float) -> Options:
+def _options(alg: _Algorithm, run: RunConfig, stiffest: float, max_period: int = 1) -> Options:
+    # A control updated every `period` steps is a forward-Euler step of `period dt` for the stiff
+    # sign sites, so the automatic width is chosen for the slowest controller's step.
     if alg.eps == "auto":
-        eps, is_auto = auto_eps(run.dt, stiffest) if stiffest > 0 else 1e-3, True
+        eps, is_auto = auto_eps(run.dt * max_period, stiffest) if stiffest > 0 else 1e-3, True
     else:
         eps, is_auto = float(alg.eps), False
     sat = alg.sign == "sat"

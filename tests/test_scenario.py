@@ -255,10 +255,10 @@ def test_override_agent_by_id():
 def test_override_nested_and_new_tables():
     raw = base()
     apply_override(raw, "agents.3.plant.m=2.5")
-    apply_override(raw, "network.loss = 0.1")
+    apply_override(raw, "network.comm.loss.p = 0.1")
     apply_override(raw, 'name="renamed"')
     assert raw["agents"][2]["plant"]["m"] == 2.5
-    assert raw["network"] == {"loss": 0.1}
+    assert raw["network"] == {"comm": {"loss": {"p": 0.1}}}
     scn = from_dict(raw)
     assert scn.agent(3).plant.m == 2.5 and scn.name == "renamed"
 

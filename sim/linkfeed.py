@@ -1,0 +1,130 @@
+"""What every receiver of a batch holds of its neighbours, step by step: the engine's side of the channel.
+
+The engine's one place where neighbour data enters a step under impairments.
+A :class:`LinkFeed` owns the :class:`agents.channel.Schedule` of every directed
+link of every variant (row ``e * B + b`` for internal edge ``e``, variant
+``b``), a ring buffer of the senders' published values (``x`` under Algorithm
+1; ``z = p + q`` and the gain beta under Algorithm 2) long enough for the
+longest delay drawn so far, and each row's held value. At each step it writes
+the senders' values of that step into the ring, then copies the value of every
+message that becomes held at that step (plus its sensing noise) into the held
+values; the laws read those, masked by the schedule's ``active``.
+
+An agent process computes the same schedule for its own incoming links with
+the same functions, so both sides hold the same messages at every step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.channel import Link, LinkCounts, Schedule, draw_noise, link_table
+
+
+class LinkFeed:
+    """Schedule, ring buffer and held values of every link row of a batch.
+
+    Parameters
+    ----------
+    links : sequence of Link
+        Row ``e * B + b``: internal edge ``e`` (receiver ``recv[e]``, sender
+        ``send[e]``) of variant ``b``.
+    recv, send : ndarray of int, shape (M,)
+        Internal agent indices of each edge's receiver and sender.
+    n_agents, n_variants : int
+    width : int
+        Values per agent in the ring (p under Algorithm 1, p + 1 under Algorithm 2).
+    noise_dim : int
+        Components that get sensing noise (the first ``noise_dim`` of the width; 0 for none).
+    dt : float
+    n_steps : int
+    """
+
+    def __init__(
+        self,
+        links: Sequence[Link],
+        recv: NDArray,
+        send: NDArray,
+        n_agents: int,
+        n_variants: int,
+        width: int,
+        noise_dim: int,
+        dt: float,
+        n_steps: int,
+    ) -> None:
+        self.M, self.B, self.N, self.W = len(recv), n_variants, n_agents, width
+        self.tab = link_table(links, dt)
+        self.sched = Schedule(self.tab, dt, n_steps)
+        self.noise_dim = noise_dim if bool((self.tab.noise_std > 0).any()) else 0
+        R = self.M * self.B
+        self._row_sender = (np.repeat(send, self.B) * self.B + np.tile(np.arange(self.B), self.M)).astype(np.int64)
+        self.L = 1
+        self.ring = np.zeros((self.L * self.N * self.B, width))
+        self.held = np.zeros((R, width))
+        self._chunk_k0 = 0
+        self._bounds = np.zeros(1, dtype=np.int64)
+        self._rows = np.zeros(0, dtype=np.int64)
+        self._src_idx = np.zeros(0, dtype=np.int64)
+        self._msg = np.zeros(0, dtype=np.int64)
+        self._noise = np.zeros((0, width))
+        self.active = np.zeros((R, 0), dtype=bool)
+
+    def start_chunk(self, K: int) -> None:
+        """Draw the schedule of the next ``K`` steps and lay out the held-value changes per step."""
+        prev = self.sched.held.copy()
+        k0 = self.sched.k
+        ch = self.sched.advance(K)
+        # A copy drawn now is read on arrival from the ring: keep that many steps of the senders.
+        self._grow(self.sched.last_max_delay_steps + 1, k0)
+        c, r = ch.changes(prev)
+        m = ch.held[r, c]
+        self._chunk_k0 = k0
+        self._bounds = np.searchsorted(c, np.arange(K + 1))
+        self._rows = r
+        self._msg = m
+        self._src_idx = (m % self.L) * (self.N * self.B) + self._row_sender[r]
+        if self.noise_dim:
+            noise = np.zeros((len(r), self.W))
+            noise[:, : self.noise_dim] = draw_noise(self.tab, r, m, self.noise_dim)
+            self._noise = noise
+        self.active = ch.active
+
+    def _grow(self, need: int, k: int) -> None:
+        """Make the ring at least ``need`` steps long, keeping the steps before ``k`` that it holds."""
+        if need <= self.L:
+            return
+        L_new = max(need, 2 * self.L)
+        NB = self.N * self.B
+        old = self.ring.reshape(self.L, NB, self.W)
+        new = np.zeros((L_new, NB, self.W))
+        s = np.arange(max(0, k - self.L), k)
+        new[s % L_new] = old[s % self.L]
+        self.L, self.ring = L_new, new.reshape(L_new * NB, self.W)
+
+    def feed(self, c: int, k: int, values: NDArray) -> tuple[NDArray, NDArray]:
+        """Publish step ``k``'s values (shape (N, B, width)) and return (held values (R, width), active (R,)).
+
+        ``c`` is the step's offset in the current chunk.
+        """
+        L, NB = self.L, self.N * self.B
+        base = (k % L) * NB
+        self.ring[base : base + NB] = values.reshape(NB, self.W)
+        lo, hi = self._bounds[c], self._bounds[c + 1]
+        if hi > lo:
+            rows = self._rows[lo:hi]
+            vals = self.ring.take(self._src_idx[lo:hi], axis=0)
+            if self.noise_dim:
+                vals = vals + self._noise[lo:hi]
+            self.held[rows] = vals
+        return self.held, self.active[:, c]
+
+    @property
+    def counts(self) -> LinkCounts:
+        """What happened on every row so far."""
+        return self.sched.counts
+
+
+__all__ = ["LinkFeed"]
