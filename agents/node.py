@@ -77,7 +77,7 @@ import numpy as np
 from agents import messages as wire
 from agents.agent import AgentStepper
 from agents.spec import TIME_MODES, AgentSpec
-from agents.transport import Delivery, Inbox, Transport
+from agents.transport import Delivery, Inbox, Security, Transport
 
 SESSION_MODES = ("client", "peer")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
@@ -123,6 +123,8 @@ class NodeSettings:
     connect, listen : tuple of str
         Zenoh endpoints (``tcp/127.0.0.1:7447``).
     session_mode : {"client", "peer"}
+    security : Security or None
+        Credentials and certificates for the Zenoh session (None: a plain session).
     resend_s : float
         Lockstep: republish the last two messages after waiting this long.
     start_margin_s : float
@@ -141,6 +143,7 @@ class NodeSettings:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     session_mode: str = "client"
+    security: Security | None = None
     resend_s: float = 0.25
     start_margin_s: float = 0.25
 
@@ -803,7 +806,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
         for sig in (signal.SIGTERM, signal.SIGINT):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        conf = zenoh_config(settings.session_mode, settings.connect, settings.listen)
+        conf = zenoh_config(settings.session_mode, settings.connect, settings.listen, security=settings.security)
         try:
             session_cm = zenoh.open(conf)
         except zenoh.ZError as exc:

@@ -27,6 +27,7 @@ import struct
 import threading
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 _STAMP = struct.Struct("<d")
@@ -266,12 +267,82 @@ class MemoryTransport:
 
 
 # --------------------------------------------------------------------------- Zenoh
+@dataclass(frozen=True)
+class Security:
+    """How one process authenticates on a Zenoh network; the default authenticates nothing.
+
+    Paths are strings (they go into the Zenoh configuration as they are). What is
+    set is what is used: ``user`` and ``password`` are sent on every link this
+    process opens (zenoh's ``transport/auth/usrpwd``: the accepting side checks them,
+    the opening side checks nothing); ``users_file`` is the ``user:password``
+    dictionary that links this process accepts are checked against (the router,
+    and peers, which accept their peers' links); the TLS files make every ``tls/``
+    link mutually authenticated: the certificate is shown on links this process
+    opens and on those it accepts, and the other side's must be signed by ``tls_ca``.
+
+    Attributes
+    ----------
+    user, password : str or None
+    users_file : str or None
+    tls_ca, tls_cert, tls_key : str or None
+        The CA's certificate, and this process's certificate and private key (PEM).
+    """
+
+    user: str | None = None
+    # Settings end up in logs and tracebacks: their repr never shows the password.
+    password: str | None = field(default=None, repr=False)
+    users_file: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    @property
+    def tls(self) -> bool:
+        """Whether TLS files are given."""
+        return self.tls_ca is not None
+
+
+def apply_security(conf: Any, security: Security | None) -> Any:
+    """Write ``security`` into the ``zenoh.Config`` ``conf`` (in place) and return it.
+
+    Used for the agents', recorder's and launcher's sessions (:func:`zenoh_config`)
+    and the router's (``router.server.router_config``), so every process states its
+    credentials in the same keys.
+    """
+    import json
+
+    if security is None:
+        return conf
+
+    def put(key: str, value: object) -> None:
+        conf.insert_json5(key, json.dumps(value))
+
+    if security.user is not None:
+        put("transport/auth/usrpwd/user", security.user)
+        put("transport/auth/usrpwd/password", security.password or "")
+    if security.users_file is not None:
+        put("transport/auth/usrpwd/dictionary_file", security.users_file)
+    if security.tls_ca is not None:
+        put("transport/link/tls/root_ca_certificate", security.tls_ca)
+        # One certificate for both ends: a peer both opens and accepts links. With
+        # enable_mtls a listener asks for the other side's certificate and an opener
+        # sends its own (without it, zenoh 1.10's opener sends none and is refused).
+        for side in ("connect", "listen"):
+            if security.tls_cert is not None:
+                put(f"transport/link/tls/{side}_certificate", security.tls_cert)
+            if security.tls_key is not None:
+                put(f"transport/link/tls/{side}_private_key", security.tls_key)
+        put("transport/link/tls/enable_mtls", True)
+    return conf
+
+
 def zenoh_config(
     mode: str = "client",
     connect: Iterable[str] = (),
     listen: Iterable[str] = (),
     base: Any = None,
     lowlatency: bool = True,
+    security: Security | None = None,
 ) -> Any:
     """Build a ``zenoh.Config`` for an agent, recorder or router: explicit endpoints, no multicast scouting.
 
@@ -279,11 +350,13 @@ def zenoh_config(
     ----------
     mode : {"client", "peer", "router"}
     connect, listen : iterable of str
-        Endpoints such as ``tcp/127.0.0.1:7447``.
+        Endpoints such as ``tcp/127.0.0.1:7447`` or ``tls/127.0.0.1:7447``.
     base : zenoh.Config, optional
         Configuration to start from (e.g. read from a file); modified in place.
     lowlatency : bool
         Ask for zenoh's low-latency links (clients and peers only; see below).
+    security : Security, optional
+        Credentials and certificates (:func:`apply_security`); default none.
     """
     import json
 
@@ -310,7 +383,7 @@ def zenoh_config(
         # a node that does not (the recorder) negotiates the ordinary transport with us.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
-    return conf
+    return apply_security(conf, security)
 
 
 _WAKE = b"hetdat-wake"
