@@ -366,22 +366,40 @@ def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
             pick = np.minimum((uniforms(key, base, mm) * n).astype(np.int64), n - 1)
             val = np.take_along_axis(table, pick, axis=1)
         else:  # normal, truncated at 0: the first non-negative of up to 2 * _MAX_TRIES candidates
-            mean, std = col("mean"), col("std")
-            val = np.full(mm.shape, np.nan)
-            todo = np.ones(mm.shape, dtype=bool)
-            for t in range(_MAX_TRIES):
-                if not todo.any():
-                    break
-                rr, cc = np.nonzero(todo)
-                z1, z2 = _normal_pair(key[rr, 0], base + 2 * t, mm[rr, cc])
-                for z in (z1, z2):
-                    cand = mean[rr, 0] + std[rr, 0] * z
-                    ok = todo[rr, cc] & (cand >= 0)
-                    val[rr[ok], cc[ok]] = cand[ok]
-                    todo[rr[ok], cc[ok]] = False
-            val[todo] = 0.0  # probability below 2^-32 for a mean >= 0
+            val = _truncated_normal(key, mm, col("mean"), col("std"), base)
         out[rows] = val
     return out
+
+
+def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, base: int) -> NDArray:
+    """``mean + std z`` for the first candidate z >= -mean / std of Box-Muller pairs ``(cos, sin)``, try by try.
+
+    ``key``, ``mean`` and ``std`` have shape (R, 1), ``m`` (R, K); 0 where every candidate is negative
+    (probability below 2^-32 for a mean >= 0). Only the draws still negative are redrawn, so the cost
+    is that of one normal per message unless the mean is near 0.
+    """
+    shape = m.shape
+    key, m = np.broadcast_to(key, shape).ravel(), m.ravel()
+    mean, std = np.broadcast_to(mean, shape).ravel(), np.broadcast_to(std, shape).ravel()
+    val = np.zeros(m.shape)
+    todo = np.arange(m.size)
+    for t in range(_MAX_TRIES):
+        if not todo.size:
+            break
+        u1 = uniforms(key[todo], base + 2 * t, m[todo])
+        u2 = uniforms(key[todo], base + 2 * t + 1, m[todo])
+        rad = np.sqrt(-2.0 * np.log1p(-u1))
+        ang = 2.0 * np.pi * u2
+        cand = mean[todo] + std[todo] * (rad * np.cos(ang))
+        ok = cand >= 0
+        val[todo[ok]] = cand[ok]
+        bad = ~ok
+        todo, rad, ang = todo[bad], rad[bad], ang[bad]
+        cand = mean[todo] + std[todo] * (rad * np.sin(ang))
+        ok = cand >= 0
+        val[todo[ok]] = cand[ok]
+        todo = todo[~ok]
+    return val.reshape(shape)
 
 
 def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
@@ -459,14 +477,19 @@ def gilbert_elliott_states(
 
 
 # --------------------------------------------------------------------------- the schedule
-def delay_histogram(d: NDArray) -> NDArray:
-    """Counts of delays (seconds) in :data:`HIST_BINS` bins: an exact 0 bin, then log bins from 1 us."""
+def delay_bins(d: NDArray) -> NDArray:
+    """Bin of each delay (seconds) of :func:`delay_histogram`: 0 for exactly 0, then log bins from 1 us."""
     d = np.asarray(d, dtype=float).ravel()
     idx = np.zeros(d.shape, dtype=np.int64)
     pos = d > 0
     lg = np.floor((np.log10(np.maximum(d[pos], _HIST_LO)) - math.log10(_HIST_LO)) * _HIST_PER_DECADE).astype(np.int64)
     idx[pos] = 1 + np.clip(lg, 0, HIST_BINS - 2)
-    return np.bincount(idx, minlength=HIST_BINS)
+    return idx
+
+
+def delay_histogram(d: NDArray) -> NDArray:
+    """Counts of delays (seconds) in :data:`HIST_BINS` bins: an exact 0 bin, then log bins from 1 us."""
+    return np.bincount(delay_bins(d), minlength=HIST_BINS)
 
 
 def histogram_quantile(hist: NDArray, q: float) -> float | None:
@@ -482,7 +505,12 @@ def histogram_quantile(hist: NDArray, q: float) -> float | None:
 
 @dataclass
 class LinkCounts:
-    """What happened on each row so far (arrays of shape (R,), delay histogram (R, bins))."""
+    """What happened on each row so far (arrays of shape (R,), delay histogram (R, bins)).
+
+    ``delay_sum_ns`` is an integer sum of the delays rounded to nanoseconds, so it does
+    not depend on the order of the additions (the engine and an agent add in different
+    chunks); ``delay_max`` is in seconds.
+    """
 
     offered: NDArray
     lost: NDArray
@@ -491,7 +519,7 @@ class LinkCounts:
     discarded_old: NDArray
     stale_intervals: NDArray
     stale_steps: NDArray
-    delay_sum: NDArray
+    delay_sum_ns: NDArray
     delay_max: NDArray
     delay_hist: NDArray
 
@@ -500,8 +528,8 @@ class LinkCounts:
         """All zero, for ``n`` rows."""
         z = np.zeros(n, dtype=np.int64)
         return cls(
-            z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
-            np.zeros(n), np.zeros(n), np.zeros((n, HIST_BINS), dtype=np.int64),
+            z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
+            np.zeros(n), np.zeros((n, HIST_BINS), dtype=np.int64),
         )  # fmt: skip
 
 
@@ -513,7 +541,7 @@ class LinkCounts:
         "discarded_old",
         "stale_intervals",
         "stale_steps",
-        "delay_sum",
+        "delay_sum_ns",
         "delay_max",
         "delay_hist",
     )
@@ -598,17 +626,21 @@ class Schedule:
         self._any_dup = bool((tab.duplicate > 0).any())
         self._any_delay = any(not lk.model.delay.zero for lk in tab.links)
         self._any_loss = any(not lk.model.loss.zero for lk in tab.links)
+        timing: dict[tuple[int, int, int], list[int]] = {}
+        for r, key in enumerate(zip(tab.period.tolist(), tab.offset.tolist(), tab.every.tolist(), strict=True)):
+            timing.setdefault(key, []).append(r)
+        self._timing = {k: np.array(v, dtype=np.int64) for k, v in timing.items()}
         self.last_max_delay_steps = 0
 
     def offered(self, m: NDArray) -> NDArray:
         """Whether each row's sender offers a message at step m, shape (R, K)."""
         t = self.tab
-        mm = np.asarray(m)[None, :]
-        return (
-            ((mm - t.offset[:, None]) % t.period[:, None] == 0)
-            & (mm >= t.offset[:, None])
-            & (mm % t.every[:, None] == 0)
-        )
+        m = np.asarray(m)
+        out = np.empty((t.n, len(m)), dtype=bool)
+        # Rows share a handful of (period, offset, every): one pattern each.
+        for (per, off, ev), rows in self._timing.items():
+            out[rows] = ((m - off) % per == 0) & (m >= off) & (m % ev == 0)
+        return out
 
     def advance(self, K: int) -> ScheduleChunk:
         """The schedule of the next ``K`` steps (from ``self.k``), and the counts updated by it."""
@@ -652,14 +684,17 @@ class Schedule:
         ea = em + steps
         # Copies that become usable within the run are delivered: count them (and their delays) as they are sent.
         inrun = ea < self.n_steps
-        np.add.at(cnt.delivered, er[inrun & ~edup], 1)
-        np.add.at(cnt.duplicated, er[inrun & edup], 1)
-        np.add.at(cnt.delay_sum, er[inrun], ed[inrun])
-        np.maximum.at(cnt.delay_max, er[inrun], ed[inrun])
-        if inrun.any():
-            for row in np.unique(er[inrun]):
-                sel = inrun & (er == row)
-                cnt.delay_hist[row] += delay_histogram(ed[sel])
+        er_in, ed_in = er[inrun], ed[inrun]
+        cnt.delivered += np.bincount(er[inrun & ~edup], minlength=R)
+        cnt.duplicated += np.bincount(er[inrun & edup], minlength=R)
+        if self._any_delay:
+            np.add.at(cnt.delay_sum_ns, er_in, np.rint(ed_in * 1e9).astype(np.int64))
+            np.maximum.at(cnt.delay_max, er_in, ed_in)
+            cnt.delay_hist += np.bincount(er_in * HIST_BINS + delay_bins(ed_in), minlength=R * HIST_BINS).reshape(
+                R, HIST_BINS
+            )
+        else:
+            cnt.delay_hist[:, 0] += np.bincount(er_in, minlength=R)
         keep = inrun
         # The sender's state of step m must be kept this long for a copy drawn now to be read on arrival.
         self.last_max_delay_steps = int(steps[keep].max()) if keep.any() else 0

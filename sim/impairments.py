@@ -28,7 +28,7 @@ def _delay_stats(counts: LinkCounts, rows: NDArray) -> dict[str, float | None]:
         return {"mean": None, "p50": None, "p99": None, "max": None}
     hist = counts.delay_hist[rows].sum(axis=0)
     return {
-        "mean": float(counts.delay_sum[rows].sum()) / n,
+        "mean": int(counts.delay_sum_ns[rows].sum()) * 1e-9 / n,
         "p50": histogram_quantile(hist, 0.5),
         "p99": histogram_quantile(hist, 0.99),
         "max": float(counts.delay_max[rows].max()),
