@@ -40,6 +40,7 @@ from sim.scenario import Scenario, from_dict, load
 
 TARGETS = {
     "single_run_wall_s": ("<=", 3.0),
+    "impaired_over_clean_engine": ("<=", 1.5),
     "batch_agent_steps_per_s": (">=", 2e7),
     "large_graph_agent_steps_per_s": (">=", 1e7),
 }
@@ -119,6 +120,8 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         med, times = _median_time(lambda s=scn: simulate(s), rep)
         out[key], out[f"{key}_runs"] = med, times
 
+    out.update(bench_impaired(single_T, rep, say))
+
     n_batch, batch_T = (100, 0.2) if quick else (1000, 2.0)
     for key, path, distinct in (
         ("batch_agent_steps_per_s", "paper.toml", False),
@@ -148,6 +151,55 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
     out["quick"] = quick
     out["repeats"] = rep
     out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__}
+    return out
+
+
+# The impaired workload: each algorithm with the impairments of the channel it reads. Algorithm 2
+# (comm): a normal delay and Gilbert-Elliott loss. Algorithm 1 (sensing): Gilbert-Elliott loss and
+# sensing noise, with a boundary layer of 0.5 (clean and impaired alike): at the automatic width
+# (0.0625) any sensing noise, even 0.001, makes the Euler-Lagrange agents' adaptation drift until the
+# run diverges (42 s at 0.001, 2.8 s at 0.05), which would time nothing. Both stay bounded over 100 s.
+IMPAIRMENTS = {
+    1: [
+        "network.sensing.loss.kind=gilbert-elliott",
+        "network.sensing.loss.p=0.01",
+        "network.sensing.loss.r=0.3",
+        "network.sensing.noise.std=0.01",
+    ],
+    2: [
+        "network.comm.delay.kind=normal",
+        "network.comm.delay.mean=0.02",
+        "network.comm.delay.std=0.005",
+        "network.comm.loss.kind=gilbert-elliott",
+        "network.comm.loss.p=0.01",
+        "network.comm.loss.r=0.3",
+    ],
+}
+
+
+def bench_impaired(T: float, repeats: int, say: Callable[[str], None]) -> dict[str, Any]:
+    """The paper example with and without impairments, runs interleaved; medians and their ratio.
+
+    ``impaired_over_clean_engine`` is the larger of the two algorithms' time ratios.
+    """
+    out: dict[str, Any] = {}
+    workloads = ((1, "paper.toml", ["algorithm.mode=robust", "algorithm.eps=0.5"]), (2, "paper-filter.toml", []))
+    for alg, path, sets in workloads:
+        base = sets + [f"run.T={T}", f"run.tail_from={0.6 * T}"]
+        clean, impaired = load(_EXAMPLES / path, base), load(_EXAMPLES / path, base + IMPAIRMENTS[alg])
+        say(f"impaired_alg{alg}: {path}, T = {T:g} s, clean and impaired interleaved, {repeats} run(s) each")
+        t_clean, t_imp = [], []
+        for _ in range(repeats):
+            for scn, times in ((clean, t_clean), (impaired, t_imp)):
+                t0 = time.perf_counter()
+                res = simulate(scn)
+                times.append(time.perf_counter() - t0)
+                assert not res.diverged, f"impaired_alg{alg}: the benchmark run diverged at {res.diverged_at} s"
+        key = f"impaired_wall_s_alg{alg}"
+        out[key], out[f"{key}_runs"] = statistics.median(t_imp), t_imp
+        out[f"clean_wall_s_alg{alg}"] = statistics.median(t_clean)
+        out[f"impaired_over_clean_engine_alg{alg}"] = statistics.median(t_imp) / statistics.median(t_clean)
+    out["impaired_over_clean_engine"] = max(out[f"impaired_over_clean_engine_alg{a}"] for a in (1, 2))
     return out
 
 
