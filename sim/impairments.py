@@ -151,4 +151,49 @@ def write_links_csv(path: str | Path, links: Sequence[Link], counts: LinkCounts,
             w.writerow({k: "" if v is None or (isinstance(v, float) and math.isnan(v)) else v for k, v in row.items()})
 
 
-__all__ = ["LINK_COLUMNS", "channel_stats", "impairments_block", "link_rows", "write_links_csv"]
+def links_from_agent_files(scn: Any, files: dict[int, dict[str, Any]]) -> tuple[tuple[Link, ...], LinkCounts, NDArray]:
+    """Every link of a networked run, with the counts and stale intervals its receivers wrote.
+
+    Parameters
+    ----------
+    scn : Scenario
+    files : dict
+        Agent id -> the arrays of its ``agent-<id>.npz`` (``link_*`` counts of its
+        incoming links, in its neighbours' order, and ``link_stale_log``); an agent
+        without a file, or a file without counts, contributes zero counts.
+
+    Returns
+    -------
+    links : tuple of Link
+        In :meth:`Scenario.links` order (receivers in file order, senders ascending).
+    counts : LinkCounts
+    stale_log : ndarray, shape (n, 3)
+        Rows renumbered to ``links``.
+    """
+    links = tuple(scn.links())
+    parts: list[LinkCounts] = []
+    logs: list[NDArray] = []
+    row = 0
+    for a in scn.agents:
+        n = len(a.neighbours)
+        f = files.get(a.id)
+        if f is not None and "link_offered" in f and len(f["link_offered"]) == n:
+            parts.append(LinkCounts.from_arrays(f))
+            log = np.asarray(f.get("link_stale_log", np.zeros((0, 3), dtype=np.int64)), dtype=np.int64).reshape(-1, 3)
+            logs.append(log + np.array([row, 0, 0]))
+        else:
+            parts.append(LinkCounts.zeros(n))
+        row += n
+    counts = LinkCounts(**{fld: np.concatenate([getattr(p, fld) for p in parts]) for fld in LinkCounts.FIELDS})
+    stale_log = np.concatenate(logs) if logs else np.zeros((0, 3), dtype=np.int64)
+    return links, counts, stale_log[np.lexsort((stale_log[:, 0], stale_log[:, 1]))] if len(stale_log) else stale_log
+
+
+__all__ = [
+    "LINK_COLUMNS",
+    "channel_stats",
+    "impairments_block",
+    "link_rows",
+    "links_from_agent_files",
+    "write_links_csv",
+]
