@@ -12,12 +12,15 @@ WORKDIR /app
 COPY . .
 RUN pip install . \
  && useradd --create-home --uid 1000 hetdat \
- && mkdir -p /out \
- && chown hetdat /out
+ && mkdir -p /out /secrets \
+ && chown hetdat /out /secrets \
+ && chmod 700 /secrets
 
 USER hetdat
 # Scenario paths such as examples/paper-filter.toml are relative to /app; outputs go to /out.
-VOLUME ["/out"]
+# /secrets: what `hetdat secrets` writes for a run (docker-compose.yml); owned by hetdat, 0700, so a
+# named volume mounted there starts with that owner and mode.
+VOLUME ["/out", "/secrets"]
 EXPOSE 7447
 ENTRYPOINT ["hetdat"]
 CMD ["--help"]

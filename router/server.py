@@ -1,4 +1,4 @@
-"""The Zenoh router, from Python: ``hetdat router [--listen ENDPOINT] [--config FILE]``.
+"""The Zenoh router, from Python: ``hetdat router [--listen ENDPOINT] [--config FILE] [--users FILE --acl FILE]``.
 
 A Zenoh session opened in router mode is a complete router (eclipse-zenoh
 ships it inside the Python wheel), so no separate ``zenohd`` binary is needed.
@@ -6,6 +6,15 @@ The router listens on explicit endpoints (default ``tcp/127.0.0.1:7447``), with
 multicast scouting off, logs every session that connects or disconnects (from a
 queued transport-events listener read by the main loop), and stops cleanly on
 SIGINT or SIGTERM, closing its session.
+
+With ``--users FILE`` it admits only sessions that present one of the file's
+``user:password`` credentials; with ``--acl FILE`` (an ``access_control``
+block, as ``hetdat secrets`` writes it) it forwards only what each user is
+granted; with ``--tls-ca/--tls-cert/--tls-key`` its ``tls/`` endpoints require
+a client certificate signed by the CA (:mod:`router.security`). Once it
+listens it prints ``listening on``: the launcher waits for that line from its
+own router, which is how it knows that the router it started, and not another
+process on the same port, is the one listening.
 """
 
 from __future__ import annotations
@@ -18,12 +27,23 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from router.security import SecurityError, read_acl, security_from_args
+
+if TYPE_CHECKING:
+    from agents.transport import Security
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+LISTENING = "listening on"  # the launcher waits for this word from its router's log
 
 
-def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | Path | None = None) -> Any:
+def router_config(
+    listen: Sequence[str] = (DEFAULT_LISTEN,),
+    config_file: str | Path | None = None,
+    security: Security | None = None,
+    acl: str | None = None,
+) -> Any:
     """Build the router's ``zenoh.Config``: router mode, ``listen`` endpoints, no multicast scouting.
 
     Parameters
@@ -33,8 +53,14 @@ def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | 
     config_file : str or Path, optional
         A Zenoh JSON5 configuration to start from (ACL, TLS, ...). Its transport
         settings are kept; without one the router asks for low-latency links.
+    security : agents.transport.Security, optional
+        ``users_file`` (who may connect) and the TLS files.
+    acl : str, optional
+        The JSON5 text of an ``access_control`` block (it replaces the file's).
     """
     import zenoh
+
+    from agents.transport import apply_security
 
     conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
     conf.insert_json5("mode", '"router"')
@@ -52,7 +78,9 @@ def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: str | 
         # recorder) still connects, over the ordinary transport.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
-    return conf
+    if acl is not None:
+        conf.insert_json5("access_control", acl)
+    return apply_security(conf, security)
 
 
 def serve(conf: Any, stop: threading.Event, log: Any = None) -> None:
@@ -79,7 +107,7 @@ def serve(conf: Any, stop: threading.Event, log: Any = None) -> None:
         # "listening" line below before connecting if the log must show it.
         events = session.info.declare_transport_events_listener(zenoh.handlers.FifoChannel(256), history=False)
         listen = json.loads(conf.get_json("listen/endpoints") or "[]")
-        say(f"zid {session.info.zid()} listening on {', '.join(map(str, listen)) or '(config default)'}")
+        say(f"zid {session.info.zid()} {LISTENING} {', '.join(map(str, listen)) or '(config default)'}")
         try:
             while not stop.is_set():
                 ev = events.try_recv()
@@ -104,7 +132,11 @@ def router_command(args: argparse.Namespace) -> int:
     if args.config is not None and not Path(args.config).is_file():
         return _bad(f"--config {args.config!r}: no such file")
     try:
-        conf = router_config(listen, args.config)
+        security, acl = router_security(args)
+    except SecurityError as exc:
+        return _bad(str(exc))
+    try:
+        conf = router_config(listen, args.config, security, acl)
     except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
         return _bad(f"not a valid Zenoh configuration ({exc})")
     stop = threading.Event()
@@ -117,6 +149,23 @@ def router_command(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
     return 0
+
+
+def router_security(args: argparse.Namespace) -> tuple[Security | None, str | None]:
+    """The router's :class:`~agents.transport.Security` and ACL text from ``--users``, ``--acl`` and ``--tls-*``.
+
+    Raises
+    ------
+    SecurityError
+        For a missing or unreadable file, a users file others can read, an ACL
+        without users or certificates to name its subjects, or an incomplete TLS set.
+    """
+    security = security_from_args(args)
+    acl = read_acl(args.acl) if getattr(args, "acl", None) is not None else None
+    if acl is not None and (security is None or (security.users_file is None and not security.tls)):
+        # Subjects are user names (or certificate names): without either nobody matches and all is denied.
+        raise SecurityError("--acl needs --users (or --tls-*): its subjects are user names")
+    return security, acl
 
 
 def _bad(msg: str) -> int:

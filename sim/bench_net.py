@@ -17,6 +17,12 @@ one invocation are comparable with each other. Workloads:
   dt = 1e-3 would take at that rate.
 - ``lockstep_steps_per_s_32``: 32 agents (a third of each kind) on a random
   connected graph of mean degree 4, over the router.
+- ``lockstep_steps_per_s_router_plain`` and ``secure_over_plain``: the paper's
+  example through the router again, as ``hetdat run --insecure`` (no
+  authentication, no access control), and the authenticated run's rate over it.
+  The two alternate within each repeat (which goes first alternates too), so
+  the machine's drift falls on both; the runs above are ``hetdat run``'s default
+  (:data:`sim.launch.SECURE_DEFAULT`), the message pattern below is plain.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
   alone, with no dynamics, no checks and no bookkeeping (:func:`pattern_rate`):
@@ -51,7 +57,16 @@ from typing import Any
 
 import numpy as np
 
-from sim.launch import CLIENT_ZENOH_RUNTIME, Child, free_port, launch, spawn, stop_children, wait_listening
+from sim.launch import (
+    CLIENT_ZENOH_RUNTIME,
+    SECURE_DEFAULT,
+    Child,
+    free_port,
+    launch,
+    spawn,
+    stop_children,
+    wait_listening,
+)
 from sim.scenario import load
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -62,6 +77,7 @@ TARGETS = {
     "lockstep_step_over_rtt": ("<=", 1.5),
     "agent_rss_mb": ("<=", 60.0),
     "paper_100s_wall_s": ("<=", 50.0),
+    "secure_over_plain": (">=", 0.9),  # what secure-by-default may cost: at most 10 % of lockstep steps/s
 }
 _RTT_PAYLOAD = 64
 _STAMP = struct.Struct("<d")  # the agents' attachment: their send time
@@ -109,10 +125,17 @@ def _toml(name: str, agents: list[tuple[str, tuple[float, float], float]], graph
 
 
 # --------------------------------------------------------------------------- measurements
-def lockstep_rate(scenario: Path, overrides: list[str], topology: str, work: Path) -> tuple[float, float]:
-    """One networked lockstep run: (median agent steps per second, median agent peak RSS in MB)."""
+def lockstep_rate(
+    scenario: Path, overrides: list[str], topology: str, work: Path, secure: bool | None = None
+) -> tuple[float, float]:
+    """One networked lockstep run: (median agent steps per second, median agent peak RSS in MB).
+
+    ``secure`` as :func:`sim.launch.launch` takes it (None: the default).
+    """
     out = Path(tempfile.mkdtemp(dir=work, prefix="run-"))
-    summ = launch(scenario, overrides, out=out, topology=topology, record=False, figure=False, log=lambda m: None)
+    summ = launch(
+        scenario, overrides, out=out, topology=topology, record=False, figure=False, log=lambda m: None, secure=secure
+    )
     if not summ["complete"]:
         raise RuntimeError(f"benchmark run {scenario.name} ({topology}) did not complete: {summ['processes']}")
     rates, rss = [], []
@@ -167,19 +190,25 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         scn32 = load(s32)
         g32 = {i: list(scn32.agent(i).neighbours) for i in scn32.ids}
         runs: dict[str, list[float]] = {
-            k: [] for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32")
+            k: []
+            for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32", "secure", "plain")
         }
         for r in range(rep):
             say(f"[{r + 1}/{rep}] raw round trip through the router ...")
             runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
             say(f"[{r + 1}/{rep}] 2 agents, lockstep, router, T = {T2:g} s ...")
             runs["2"].append(lockstep_rate(s2, [f"run.T={T2}"], "router", work)[0])
+            paper = _EXAMPLES / "paper-filter.toml"
+            sets6 = [f"run.T={T6}", "run.tail_from=0"]
             for topo in ("router", "peer"):
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, {topo}, T = {T6:g} s ...")
-                paper = _EXAMPLES / "paper-filter.toml"
-                rate, rss = lockstep_rate(paper, [f"run.T={T6}", "run.tail_from=0"], topo, work)
+                rate, rss = lockstep_rate(paper, sets6, topo, work)
                 runs[topo].append(rate)
                 runs["rss"].append(rss)
+            for secure in (True, False) if r % 2 == 0 else (False, True):
+                what = "secure" if secure else "plain"
+                say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, {what}, T = {T6:g} s ...")
+                runs[what].append(lockstep_rate(paper, sets6, "router", work, secure=secure)[0])
             say(f"[{r + 1}/{rep}] 32 agents, random graph of mean degree 4, lockstep, router, T = {T32:g} s ...")
             runs["32"].append(lockstep_rate(s32, [f"run.T={T32}"], "router", work)[0])
             for key, n, topo, steps, nb in (
@@ -205,6 +234,10 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     out["lockstep_over_pattern_router"] = med["router"] / med["p_router"]
     out["lockstep_over_pattern_peer"] = med["peer"] / med["p_peer"]
     out["lockstep_over_pattern_32"] = med["32"] / med["p_32"]
+    out["lockstep_steps_per_s_router_secure"] = med["secure"]
+    out["lockstep_steps_per_s_router_plain"] = med["plain"]
+    out["secure_over_plain"] = med["secure"] / med["plain"]
+    out["secure_default"] = SECURE_DEFAULT
     sources = {
         "raw_rtt_s": "raw_rtt_s",
         "lockstep_steps_per_s_2": "2",
@@ -215,6 +248,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         "pattern_steps_per_s_router": "p_router",
         "pattern_steps_per_s_peer": "p_peer",
         "pattern_steps_per_s_32": "p_32",
+        "lockstep_steps_per_s_router_secure": "secure",
+        "lockstep_steps_per_s_router_plain": "plain",
     }
     for k, src in sources.items():
         out[f"{k}_runs"] = runs[src]

@@ -1,4 +1,4 @@
-"""The ``hetdat`` command line: ``sim | run | router | agent | record | view | bench | demo``.
+"""The ``hetdat`` command line: ``sim | run | router | agent | secrets | record | view | bench | demo``.
 
 Every command line of the project lives here; the work is done by the module
 each subcommand names, imported only when that subcommand runs (so ``hetdat
@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+
+from router.security import add_security_args
 
 EXIT_BAD_INPUT = 2
 
@@ -63,6 +65,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", default=None, help="key prefix hetdat/<run-id>/... (default: a fresh id)")
     p.add_argument("--router-listen", default="tcp/127.0.0.1:0", help="router endpoint (port 0 picks a free port)")
     p.add_argument("--no-record", action="store_true", help="do not start the rerun recorder")
+    sec = p.add_mutually_exclusive_group()
+    sec.add_argument(
+        "--secure",
+        dest="secure",
+        action="store_true",
+        default=None,
+        help="the default: every process logs in with its own generated credentials and the router lets each do "
+        "only what its role needs (peer to peer, with no router: every link authenticated, no access control)",
+    )
+    sec.add_argument("--insecure", dest="secure", action="store_false", help="no authentication, no access control")
+    p.add_argument("--tls", action="store_true", help="mutual TLS on every link too (generated CA and certificates)")
     p.set_defaults(func=_lazy("sim.launch", "run_command"))
 
     p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
@@ -74,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)",
     )
     p.add_argument("--config", default=None, help="Zenoh JSON5 configuration file to start from")
+    add_security_args(p, credentials=False, users=True)
+    p.add_argument("--acl", default=None, metavar="FILE", help="access_control block (JSON5), e.g. from hetdat secrets")
     p.set_defaults(func=_lazy("router.server", "router_command"))
 
     p = sub.add_parser("agent", help="run one agent of a scenario as this process")
@@ -92,7 +107,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
     p.add_argument("--run", dest="run_id", default="default", help="run id: keys are hetdat/<run>/...")
     p.add_argument("--out", default=None, help="folder for this agent's own trajectory file")
+    add_security_args(p, credentials=True, users=True)
     p.set_defaults(func=_lazy("sim.launch", "agent_command"))
+
+    p = sub.add_parser("secrets", help="write a run's credentials, users file and access control (and certificates)")
+    _scenario_args(p)
+    p.add_argument("--run", dest="run_id", default="default", help="run id the access control is for")
+    p.add_argument("--out", required=True, help="folder for the secrets (created, mode 0700)")
+    p.add_argument("--tls", action="store_true", help="also a CA and a certificate per process")
+    p.add_argument(
+        "--host",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="with --tls: a name or address clients reach the router by (default 127.0.0.1; repeatable)",
+    )
+    p.set_defaults(func=_lazy("sim.launch", "secrets_command"))
 
     p = sub.add_parser("record", help="write recording.rrd for a finished run folder (sim or run)")
     p.add_argument("dir", help="run folder holding trajectory.npz or the agents' files")

@@ -22,9 +22,34 @@ within 2 s (SIGTERM to each group, SIGKILL after a grace period) and still
 writes what was run, marked incomplete. Children also get SIGTERM if the
 launcher itself dies (``PR_SET_PDEATHSIG`` on Linux), so no process outlives a run.
 
+The router is confirmed by its own log line (:func:`wait_router`), not by a
+connection to its port: a fixed ``--router-listen`` port that another process
+holds (another run's router, say) is one line and exit 2, where it used to let
+the agents join that other router; port 0 picks a free port and retries.
+
+**Authenticated runs** (``--secure``, the default; ``--insecure`` turns it off):
+:func:`write_secrets` writes, per run, in ``OUT/secrets`` (0700, files 0600),
+one ``user:password`` credential per agent (``agent-<i>``), one for the
+recorder and one for the launcher's own sessions (progress line, recorder
+wait), the router's users file and its access control (:func:`run_grants`).
+The router admits only those users and forwards only what each is granted:
+agent ``i`` publishes only under ``hetdat/<run>/agent/<i>/**``, declares only
+``hetdat/<run>/alive/<i>``, hears only its neighbours' data and the statuses;
+the recorder and the launcher only listen. Passwords travel as file paths on
+command lines, never as values. ``--tls`` adds mutual TLS on every link: a CA
+made for the run signs a certificate per process, the router listens on
+``tls/``, and each ACL subject needs the user name and the certificate of the
+same name. **Peer to peer** there is no router to enforce an ACL: ``--secure``
+then means user/password (and with ``--tls`` mutual TLS) on every link, each
+agent admitting the run's users, so an outsider cannot join, but an agent's
+credentials can publish anything; use the router where that matters.
+
 ``hetdat agent SCENARIO --id I`` (:func:`agent_command`) is the agent's own
 command line: it resolves the agent's spec here, in ``sim/``, and hands it to
-:func:`agents.node.main`.
+:func:`agents.node.main`. ``hetdat secrets SCENARIO --run RUN --out DIR``
+(:func:`secrets_command`) writes the same files for processes started by hand
+(docker-compose.yml): ``hetdat router --users DIR/users --acl DIR/acl.json5``,
+``hetdat agent ... --credentials DIR/agent-<i>.cred``.
 """
 
 from __future__ import annotations
@@ -45,13 +70,21 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from agents import messages as wire
 from sim.scenario import Scenario, ScenarioError, load
 
+if TYPE_CHECKING:
+    from agents.transport import Security
+    from router.security import Certificate, Grant
+
 TOPOLOGIES = ("router", "peer")
+# Authenticated runs with the router's access control, unless --insecure: measured to cost
+# at most 10 % of lockstep steps per second (``hetdat bench net``: secure_over_plain).
+SECURE_DEFAULT = True
 STOP_GRACE_S = 1.2  # SIGTERM -> SIGKILL for agents and recorder; the router gets the rest of the 2 s
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
@@ -72,6 +105,7 @@ def node_settings(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     session_mode: str = "client",
+    security: Security | None = None,
 ) -> Any:
     """Build the :class:`agents.node.NodeSettings` shared by every agent of ``scn``.
 
@@ -97,11 +131,17 @@ def node_settings(
         connect=tuple(connect),
         listen=tuple(listen),
         session_mode=session_mode,
+        security=security,
     )
 
 
 def agent_command(args: argparse.Namespace) -> int:
-    """``hetdat agent SCENARIO --id I``: run one agent of the scenario as this process."""
+    """``hetdat agent SCENARIO --id I``: run one agent of the scenario as this process.
+
+    ``--credentials FILE`` (and, for a peer that others connect to, ``--users
+    FILE``; for TLS, ``--tls-ca/--tls-cert/--tls-key``) are read here, so a
+    password never appears on a command line.
+    """
     from agents import node
 
     scn = load(args.scenario, args.overrides)
@@ -110,8 +150,19 @@ def agent_command(args: argparse.Namespace) -> int:
     listen = [check_endpoint(e, "--listen") for e in (args.listen or [])]
     if not connect and not listen:
         connect = ["tcp/127.0.0.1:7447"]
-    settings = node_settings(scn, args.run_id, args.out, connect, listen, args.mode)
+    security = _security_of(args)
+    settings = node_settings(scn, args.run_id, args.out, connect, listen, args.mode, security)
     return node.main(spec, settings)
+
+
+def _security_of(args: argparse.Namespace) -> Security | None:
+    """The :class:`~agents.transport.Security` the security flags name; bad files are a ScenarioError (exit 2)."""
+    from router.security import SecurityError, security_from_args
+
+    try:
+        return security_from_args(args)
+    except SecurityError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 def check_endpoint(ep: str, where: str) -> str:
@@ -126,6 +177,185 @@ def check_run_id(run_id: str, flag: str = "--run-id") -> str:
     if not _RUN_ID.match(run_id or ""):
         raise ScenarioError(f"{flag} {run_id!r}: use letters, digits, '_', '.' or '-' (it is one key chunk)")
     return run_id
+
+
+# --------------------------------------------------------------------------- credentials and access control
+RECORDER_USER = "recorder"
+LAUNCHER_USER = "launcher"
+ROUTER_NAME = "router"  # a certificate, not a user: the router authenticates others, nobody logs in as it
+
+
+def agent_user(agent_id: int) -> str:
+    """User name of agent ``agent_id``: ``agent-<id>``."""
+    return f"agent-{agent_id}"
+
+
+def data_channel(algorithm: int) -> str:
+    """The key chunk an agent's neighbour data goes on, as :class:`agents.node.Node` chooses it (``channel``)."""
+    return "pos" if algorithm == 1 else "filter"
+
+
+def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
+    """What each process of a run may do through the router (:class:`router.security.Grant`, least privilege).
+
+    Agent ``i`` may publish only under ``hetdat/<run>/agent/<i>/**``, declare
+    only the token ``hetdat/<run>/alive/<i>``, subscribe only to its neighbours'
+    data keys (``pos`` or ``filter``, the one its algorithm uses) and to every
+    agent's status, and ask which ``alive`` tokens exist; the router forwards
+    it only those keys. The recorder may subscribe to ``hetdat/<run>/**``,
+    watch the ``alive`` tokens and declare its own token; the launcher may
+    subscribe to telemetry (the progress line) and look for the recorder's
+    token. Neither may publish.
+
+    Every agent is also told of every subscription within the run (an egress
+    ``declare_subscriber`` on ``hetdat/<run>/**``): a declared publisher sends
+    only to subscriptions the router has told it of, and the recorder's
+    ``hetdat/<run>/**`` is one of them. It learns what is subscribed, never data.
+    """
+    from router.security import Grant
+    from sim.record import recorder_token_key
+
+    check_run_id(run_id)
+    root = f"{wire.KEY_ROOT}/{run_id}"
+    status = wire.key(run_id, "*", "status")
+    alive = wire.alive_key(run_id, "*")
+    channel = data_channel(scn.algorithm)
+    grants = []
+    for i in scn.ids:
+        data = tuple(wire.key(run_id, j, channel) for j in scn.agent(i).neighbours)
+        grants.append(
+            Grant(
+                agent_user(i),
+                ingress={
+                    "put": (wire.key(run_id, i, "**"),),
+                    "declare_subscriber": (*data, status),
+                    "liveliness_token": (wire.alive_key(run_id, i),),
+                    "liveliness_query": (alive,),
+                },
+                egress={
+                    "put": (*data, status),
+                    "declare_subscriber": (f"{root}/**",),
+                    "liveliness_token": (alive,),
+                },
+            )
+        )
+    token = recorder_token_key(run_id)
+    grants.append(
+        Grant(
+            RECORDER_USER,
+            ingress={
+                "declare_subscriber": (f"{root}/**",),
+                "declare_liveliness_subscriber": (alive,),
+                "liveliness_token": (token,),
+            },
+            egress={"put": (f"{root}/**",), "liveliness_token": (alive,)},
+        )
+    )
+    telemetry = wire.key(run_id, "*", "telemetry")
+    grants.append(
+        Grant(
+            LAUNCHER_USER,
+            ingress={"declare_subscriber": (telemetry,), "liveliness_query": (token,)},
+            egress={"put": (telemetry,), "liveliness_token": (token,)},
+        )
+    )
+    return grants
+
+
+@dataclass(frozen=True)
+class RunSecrets:
+    """The files of one authenticated run, all mode 0600 in a 0700 folder (:func:`write_secrets`).
+
+    Attributes
+    ----------
+    folder : Path
+    users : Path
+        ``user:password`` of every process: the router's dictionary (and a peer's).
+    acl : Path
+        The router's ``access_control`` block (JSON5).
+    credentials : dict of str to Path
+        User name -> its ``user:password`` file (``<user>.cred``).
+    certificates : dict of str to Certificate, or None
+        Name (user names and ``router``) -> certificate files, with ``--tls``.
+    """
+
+    folder: Path
+    users: Path
+    acl: Path
+    credentials: dict[str, Path]
+    certificates: dict[str, Certificate] | None = None
+
+    def _tls_args(self, name: str) -> list[str]:
+        if self.certificates is None:
+            return []
+        c = self.certificates[name]
+        return ["--tls-ca", str(c.ca), "--tls-cert", str(c.cert), "--tls-key", str(c.key)]
+
+    def args(self, user: str, admits: bool = False) -> list[str]:
+        """Command-line flags of the process ``user``: its credentials file, and the users file if it ``admits``."""
+        extra = ["--users", str(self.users)] if admits else []
+        return ["--credentials", str(self.credentials[user]), *extra, *self._tls_args(user)]
+
+    def router_args(self) -> list[str]:
+        """The router's flags: ``--users``, ``--acl`` and its certificate."""
+        return ["--users", str(self.users), "--acl", str(self.acl), *self._tls_args(ROUTER_NAME)]
+
+    def security(self, user: str) -> Security:
+        """The :class:`~agents.transport.Security` of an in-process session of ``user`` (the launcher's)."""
+        from agents.transport import Security
+        from router.security import read_credential
+
+        cred = read_credential(self.credentials[user])
+        c = self.certificates[user] if self.certificates is not None else None
+        return Security(
+            user=cred.user,
+            password=cred.password,
+            tls_ca=str(c.ca) if c else None,
+            tls_cert=str(c.cert) if c else None,
+            tls_key=str(c.key) if c else None,
+        )
+
+
+def write_secrets(
+    scn: Scenario, run_id: str, folder: str | Path, tls: bool = False, hosts: Sequence[str] = ("127.0.0.1",)
+) -> RunSecrets:
+    """Write a run's credentials (one per agent, the recorder and the launcher), users file and ACL to ``folder``.
+
+    Passwords are fresh and random; an old folder's files are replaced. With
+    ``tls`` a CA and a certificate per process (and the router) are made too,
+    valid for ``hosts`` (what clients connect to: ``127.0.0.1``, or the router's
+    and agents' host names across machines); the subjects of the ACL then
+    require both the user name and the certificate of the same name.
+    """
+    from router.security import access_control, make_certificates, new_credential, secret_dir, write_acl, write_secret
+
+    folder = secret_dir(folder)
+    grants = run_grants(scn, run_id)
+    creds = [new_credential(g.user) for g in grants]
+    paths = {c.user: write_secret(folder / f"{c.user}.cred", c.line()) for c in creds}
+    users = write_secret(folder / "users", "".join(c.line() for c in creds))
+    acl = write_acl(folder / "acl.json5", access_control(grants, cert_common_names=tls))
+    certs = make_certificates(folder / "tls", [*paths, ROUTER_NAME], hosts) if tls else None
+    return RunSecrets(folder, users, acl, paths, certs)
+
+
+def secrets_command(args: argparse.Namespace) -> int:
+    """``hetdat secrets SCENARIO --run RUN --out DIR``: write a run's secrets for processes started by hand."""
+    scn = load(args.scenario, args.overrides)
+    check_run_id(args.run_id, "--run")
+    from router.security import SecurityError
+
+    try:
+        sec = write_secrets(scn, args.run_id, args.out, tls=args.tls, hosts=args.host or ["127.0.0.1"])
+    except SecurityError as exc:
+        raise ScenarioError(str(exc)) from None
+    except OSError as exc:
+        raise ScenarioError(f"--out {args.out!r}: {exc.strerror or exc}") from None
+    print(f"wrote {sec.folder}: users, acl.json5, {len(sec.credentials)} credentials" + (", tls/" if args.tls else ""))
+    print(f"  hetdat router {' '.join(sec.router_args())}")
+    i = scn.ids[0]
+    print(f"  hetdat agent {args.scenario} --id {i} --run {args.run_id} {' '.join(sec.args(agent_user(i)))}")
+    return 0
 
 
 # --------------------------------------------------------------------------- ports and children
@@ -249,6 +479,70 @@ def wait_listening(ep: str, child: Child, timeout: float) -> None:
             time.sleep(0.02)
 
 
+class PortTaken(ScenarioError):
+    """The router could not listen: another process holds the port."""
+
+
+def wait_router(ep: str, child: Child, timeout: float) -> None:
+    """Wait until the router ``child`` says it listens on ``ep``; PortTaken or ScenarioError if it cannot.
+
+    A TCP connection to the port is no proof: with the port taken, it reaches the
+    process that holds it (another run's router, say) while ours has exited with
+    "address in use". So the proof is our own router's log line, printed once
+    zenoh has bound its listeners (``router.server.LISTENING``).
+    """
+    from router.server import LISTENING
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            text = child.log.read_text(errors="replace")
+        except OSError:
+            text = ""
+        if LISTENING in text:
+            return
+        if not child.alive:
+            if "in use" in text.lower():  # zenoh: "Address already in use (os error 98)"
+                raise PortTaken(f"--router-listen {ep}: the port is taken")
+            raise ScenarioError(
+                f"{child.name} exited ({child.proc.returncode}) before listening on {ep}: {child.tail()}"
+            )
+        if time.monotonic() > deadline:
+            raise ScenarioError(f"{child.name} is not listening on {ep} after {timeout:g} s: {child.tail()}")
+        time.sleep(0.02)
+
+
+def start_router(
+    router_listen: str, log_dir: Path, extra: Sequence[str] = (), tls: bool = False, attempts: int = 3
+) -> tuple[Child, str]:
+    """Start ``hetdat router`` and confirm it is the one listening; return it and its endpoint.
+
+    Port 0 picks a free port, and another if it is taken by the time the router
+    binds it (up to ``attempts``); a fixed port that is taken is a ScenarioError
+    (exit 2) naming it.
+    """
+    resolve_endpoint(router_listen)  # a malformed endpoint is a ScenarioError before anything starts
+    fixed = _host_port(router_listen)[1] != 0
+    for attempt in range(attempts):
+        ep = resolve_endpoint(router_listen)
+        if tls:
+            ep = "tls/" + ep.split("/", 1)[1]
+        router = spawn("router", _cli("router", "--listen", ep, *extra), log_dir)
+        try:
+            wait_router(ep, router, timeout=15.0)
+            return router, ep
+        except ScenarioError as exc:
+            stop_children([router], 0.5)
+            if isinstance(exc, PortTaken) and fixed:
+                raise PortTaken(
+                    f"{exc} (another process listens there, perhaps another run's router); "
+                    "choose another port, or 0 for a free one"
+                ) from None
+            if attempt == attempts - 1 or fixed:
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 # --------------------------------------------------------------------------- a run
 @dataclass
 class RunHandle:
@@ -276,6 +570,8 @@ def launch(
     on_start: Callable[[RunHandle], None] | None = None,
     log: Callable[[str], None] | None = None,
     progress: bool = False,
+    secure: bool | None = None,
+    tls: bool = False,
 ) -> dict[str, Any]:
     """Run ``scenario`` as one process per agent over Zenoh; write the outputs; return the summary.
 
@@ -303,6 +599,14 @@ def launch(
         Show the slowest agent's step on stderr while the run goes (:mod:`sim.progress`).
     log : callable, optional
         Progress and warnings (default: stderr).
+    secure : bool, optional
+        Authenticate every process and, through the router, enforce the run's
+        access control (:func:`write_secrets`, secrets in ``out/secrets``).
+        Default :data:`SECURE_DEFAULT`. Peer to peer there is no router to
+        enforce it: every link is authenticated (each agent admits the run's
+        users), and any agent may publish anything.
+    tls : bool
+        Mutual TLS on every link as well (implies ``secure``).
 
     Returns
     -------
@@ -313,6 +617,9 @@ def launch(
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
     if topology not in TOPOLOGIES:
         raise ScenarioError(f"--topology {topology!r}: allowed: {', '.join(TOPOLOGIES)}")
+    if tls and secure is False:
+        raise ScenarioError("--tls: not with --insecure (TLS runs authenticate every process)")
+    secure = tls or (SECURE_DEFAULT if secure is None else secure)
     scn = load(scenario, list(overrides))
     run_id = check_run_id(run_id or f"run-{secrets.token_hex(4)}")
     out_dir = Path(out) if out is not None else Path("out") / f"{scn.name}-run"
@@ -332,39 +639,43 @@ def launch(
     close_progress: Callable[[], None] | None = None
     sets = [a for o in overrides for a in ("--set", o)]
     scenario_path = str(Path(scenario).resolve())
+    sec: RunSecrets | None = None
+    if secure:
+        from router.security import SecurityError
+
+        try:
+            sec = write_secrets(scn, run_id, out_dir / "secrets", tls=tls)
+        except SecurityError as exc:  # cryptography missing for --tls
+            raise ScenarioError(str(exc)) from None
+    launcher_security = sec.security(LAUNCHER_USER) if sec is not None else None
+    proto = "tls" if tls else "tcp"
     try:
         if topology == "router":
-            router_ep = ""
-            for _attempt in range(3):
-                router_ep = resolve_endpoint(router_listen)
-                router = spawn("router", _cli("router", "--listen", router_ep), log_dir)
-                try:
-                    wait_listening(router_ep, router, timeout=15.0)
-                    break
-                except ScenarioError:
-                    stop_children([router], 0.5)
-                    if _attempt == 2 or _host_port(router_listen)[1] != 0:
-                        raise
-            handle.children.append(router)  # type: ignore[arg-type]
+            router, router_ep = start_router(router_listen, log_dir, sec.router_args() if sec else (), tls)
+            handle.children.append(router)
             agent_eps: dict[int, tuple[list[str], list[str]]] = {i: ([router_ep], []) for i in scn.ids}
             recorder_eps = [router_ep]
             mode = "client"
         else:
-            listen = {i: f"tcp/127.0.0.1:{free_port()}" for i in scn.ids}
+            listen = {i: f"{proto}/127.0.0.1:{free_port()}" for i in scn.ids}
             order = list(scn.ids)
             agent_eps = {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}
             recorder_eps = [listen[i] for i in order]
             mode = "peer"
+        recorder_args = sec.args(RECORDER_USER) if sec is not None else []
         if record and topology == "router":
-            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say)
+            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say, recorder_args)
             if recorder is not None:
                 handle.children.append(recorder)
-                _wait_recorder(run_id, recorder_eps[0], recorder, stop, say)
+                _wait_recorder(run_id, recorder_eps[0], recorder, stop, say, launcher_security)
         for i in scn.ids:
             connect, listen_eps = agent_eps[i]
             cmd = _cli(
                 "agent", scenario_path, *sets, "--id", str(i), "--run", run_id, "--out", str(agent_dir), "--mode", mode
             )
+            if sec is not None:
+                # A peer admits the run's users on the links the others open to it.
+                cmd += sec.args(agent_user(i), admits=mode == "peer")
             for ep in connect:
                 cmd += ["--connect", ep]
             for ep in listen_eps:
@@ -378,13 +689,14 @@ def launch(
             for i, ep in zip(scn.ids, recorder_eps, strict=True):
                 wait_listening(ep, agents[i], timeout=30.0)
         if record and topology == "peer":
-            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say)
+            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say, recorder_args)
             if recorder is not None:
                 handle.children.append(recorder)
         if progress:
             from sim.progress import watch
 
-            close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, f"{scn.name}, slowest agent")
+            label = f"{scn.name}, slowest agent"
+            close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, label, launcher_security)
         if on_start is not None:
             on_start(handle)
         interrupted = _wait_agents(agents, stop, scn.run.timeout_s)
@@ -414,7 +726,9 @@ def launch(
     from sim.report import summary, write_outputs
 
     res, extra = assemble(scn, agent_dir, wall, interrupted)
-    extra["network"].update({"topology": topology, "run_id": run_id})
+    # What protected the run: user/password on every link, mutual TLS, and the router's access control.
+    parts = ["usrpwd"] * bool(secure) + ["mtls"] * tls + ["acl"] * (bool(secure) and topology == "router")
+    extra["network"].update({"topology": topology, "run_id": run_id, "security": "+".join(parts) or "none"})
     extra["processes"] = {
         str(i): {**extra["processes"].get(str(i), {}), "exit_code": agents[i].proc.returncode} for i in agents
     }
@@ -424,7 +738,13 @@ def launch(
 
 
 def _start_recorder(
-    run_id: str, eps: list[str], out_dir: Path, log_dir: Path, n_agents: int, say: Callable[[str], None]
+    run_id: str,
+    eps: list[str],
+    out_dir: Path,
+    log_dir: Path,
+    n_agents: int,
+    say: Callable[[str], None],
+    security_args: Sequence[str] = (),
 ) -> Child | None:
     import importlib.util
 
@@ -439,6 +759,7 @@ def _start_recorder(
     cmd += ["--agents", str(n_agents)]
     for ep in eps:
         cmd += ["--connect", ep]
+    cmd += list(security_args)
     try:
         return spawn("recorder", cmd, log_dir)
     except OSError as exc:
@@ -446,7 +767,14 @@ def _start_recorder(
         return None
 
 
-def _wait_recorder(run_id: str, ep: str, recorder: Child, stop: threading.Event, say: Callable[[str], None]) -> None:
+def _wait_recorder(
+    run_id: str,
+    ep: str,
+    recorder: Child,
+    stop: threading.Event,
+    say: Callable[[str], None],
+    security: Security | None = None,
+) -> None:
     """Wait (at most 30 s) for the recorder's liveliness token, so it misses no message; warn if it never shows."""
     import zenoh
 
@@ -455,7 +783,7 @@ def _wait_recorder(run_id: str, ep: str, recorder: Child, stop: threading.Event,
 
     key = recorder_token_key(run_id)
     deadline = time.monotonic() + 30.0
-    with zenoh.open(zenoh_config("client", [ep])) as session:
+    with zenoh.open(zenoh_config("client", [ep], security=security)) as session:
         while not stop.is_set():
             if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
                 return
@@ -649,6 +977,8 @@ def run_command(args: argparse.Namespace) -> int:
             record=not args.no_record,
             stop=stop,
             progress=not args.json,
+            secure=args.secure,
+            tls=args.tls,
         )
     finally:
         for s, h in previous.items():

@@ -12,9 +12,12 @@ from __future__ import annotations
 import sys
 import threading
 from collections.abc import Callable, Sequence
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from agents import messages as wire
+
+if TYPE_CHECKING:
+    from agents.transport import Security
 
 
 class RunProgress(threading.Thread):
@@ -32,6 +35,8 @@ class RunProgress(threading.Thread):
         Shown before the percentage.
     stream : text stream, optional
         Default ``sys.stderr``.
+    security : agents.transport.Security, optional
+        The launcher's credentials, in an authenticated run.
     """
 
     def __init__(
@@ -42,6 +47,7 @@ class RunProgress(threading.Thread):
         n_steps: int,
         label: str,
         stream: TextIO | None = None,
+        security: Security | None = None,
     ) -> None:
         super().__init__(name="hetdat-progress", daemon=True)
         self.run_id, self.endpoints, self.ids, self.n_steps, self.label = (
@@ -52,6 +58,7 @@ class RunProgress(threading.Thread):
             label,
         )
         self.stream = stream or sys.stderr
+        self.security = security
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.steps: dict[int, int] = {}
         self.rejected = 0
@@ -93,7 +100,7 @@ class RunProgress(threading.Thread):
 
             from agents.transport import zenoh_config
 
-            with zenoh.open(zenoh_config("client", self.endpoints)) as session:
+            with zenoh.open(zenoh_config("client", self.endpoints, security=self.security)) as session:
                 key = f"{wire.KEY_ROOT}/{self.run_id}/agent/*/telemetry"
                 with session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024)) as sub:
                     while not self._halt.is_set():
@@ -114,8 +121,15 @@ class RunProgress(threading.Thread):
             self._show(final=True)
 
 
-def watch(run_id: str, endpoints: Sequence[str], ids: Sequence[int], n_steps: int, label: str) -> Callable[[], None]:
+def watch(
+    run_id: str,
+    endpoints: Sequence[str],
+    ids: Sequence[int],
+    n_steps: int,
+    label: str,
+    security: Security | None = None,
+) -> Callable[[], None]:
     """Start a :class:`RunProgress` and return the function that stops it."""
-    prog = RunProgress(run_id, endpoints, ids, n_steps, label)
+    prog = RunProgress(run_id, endpoints, ids, n_steps, label, security=security)
     prog.start()
     return prog.close

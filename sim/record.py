@@ -4,10 +4,12 @@ Three entry points, one set of logging functions:
 
 - ``hetdat record DIR`` (:func:`record_command`) turns ``DIR/trajectory.npz``
   into ``DIR/recording.rrd``;
-- ``python -m sim.record live --run RUN --connect ENDPOINT --out DIR``
+- ``python -m sim.record live --run RUN --connect ENDPOINT --out DIR
+  [--credentials FILE] [--tls-ca/--tls-cert/--tls-key FILE]``
   (:func:`main`, :func:`live`) subscribes to ``hetdat/<run>/**`` during a
   networked run and streams what the agents' telemetry says into
-  ``DIR/recording.rrd``;
+  ``DIR/recording.rrd`` (in an authenticated run, as the user ``recorder``,
+  which may only listen);
 - ``hetdat view DIR`` (:func:`view_command`) opens the recording in the rerun
   viewer, or says how to when there is no display.
 
@@ -72,7 +74,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents import messages as msg
-from agents.transport import zenoh_config
+from agents.transport import Security, zenoh_config
+from router.security import SecurityError, add_security_args, security_from_args
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -696,6 +699,8 @@ class LiveSettings:
         Number of agents; when given, "all done" needs at least that many.
     mode : {"client", "peer"}
         Zenoh session mode.
+    security : agents.transport.Security, optional
+        Its credentials (``--credentials``, ``--tls-*``), in an authenticated run.
     """
 
     run: str
@@ -703,6 +708,7 @@ class LiveSettings:
     out: Path
     expected: int | None = None
     mode: str = "client"
+    security: Security | None = None
 
 
 def recorder_token_key(run: str) -> str:
@@ -742,7 +748,8 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     try:
         # The ordinary transport, with its transmit queue: a recorder that falls behind
         # should not push back on the routing of the agents' messages sooner than it must.
-        session = zenoh.open(zenoh_config(settings.mode, settings.connect, lowlatency=False))
+        conf = zenoh_config(settings.mode, settings.connect, lowlatency=False, security=settings.security)
+        session = zenoh.open(conf)
     except zenoh.ZError as exc:
         print(f"hetdat recorder: cannot open a Zenoh session to {', '.join(settings.connect)}: {exc}", file=sys.stderr)
         _write_json(out / STATS_NAME, {"run": settings.run, "stopped_by": "error", "error": str(exc)})
@@ -817,6 +824,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for recording.rrd and recorder-stats.json")
     p.add_argument("--agents", type=int, default=None, help="number of agents to wait for before stopping on 'done'")
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
+    add_security_args(p, credentials=True)
     return parser
 
 
@@ -828,9 +836,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_signal(signum: int, frame: Any) -> None:
         stop.set()
 
+    try:
+        security = security_from_args(args)
+    except SecurityError as exc:
+        print(f"hetdat recorder: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        return live(LiveSettings(args.run, tuple(args.connect), Path(args.out), args.agents, args.mode), stop)
+        settings = LiveSettings(args.run, tuple(args.connect), Path(args.out), args.agents, args.mode, security)
+        return live(settings, stop)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -21,6 +21,7 @@ from sim.cli import build_parser
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
 PORT = 7447
+SECRETS = "/secrets"
 
 
 def _scalar(text: str) -> Any:
@@ -95,6 +96,10 @@ def test_router_listens_on_every_interface(compose: dict[str, Any]) -> None:
     assert args.command == "router" and args.listen == [f"tcp/0.0.0.0:{PORT}"]
     assert "entrypoint" not in router and str(PORT) in [str(p) for p in router["expose"]]
     assert "healthcheck" in router
+    # It admits only the run's users and enforces the run's access control, once the secrets are written.
+    assert args.users == f"{SECRETS}/users" and args.acl == f"{SECRETS}/acl.json5"
+    assert router["depends_on"]["secrets"]["condition"] == "service_completed_successfully"
+    assert f"secrets:{SECRETS}:ro" in router["volumes"]
 
 
 def test_one_agent_service_per_agent_of_the_papers_example(compose: dict[str, Any]) -> None:
@@ -111,7 +116,8 @@ def test_one_agent_service_per_agent_of_the_papers_example(compose: dict[str, An
         assert args.run_id == "compose"
         assert args.out.startswith("/out/")
         assert svc["depends_on"]["router"]["condition"] == "service_healthy"
-        assert "out:/out" in svc["volumes"]
+        assert "out:/out" in svc["volumes"] and f"secrets:{SECRETS}:ro" in svc["volumes"]
+        assert args.credentials == f"{SECRETS}/agent-{args.id}.cred"  # its own, nobody else's
     assert sorted(ids) == [1, 2, 3, 4, 5, 6] == sorted(scenario.load(ROOT / "examples/paper-filter.toml").ids)
 
 
@@ -122,11 +128,12 @@ def test_recorder_service_records_the_compose_run(compose: dict[str, Any]) -> No
     assert args.run == "compose" and args.connect == [f"tcp/router:{PORT}"]
     assert args.agents == len(agents_of(compose)) and args.out.startswith("/out/")
     assert "out:/out" in rec["volumes"]
+    assert args.credentials == f"{SECRETS}/recorder.cred" and f"secrets:{SECRETS}:ro" in rec["volumes"]
 
 
 def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[str, Any]) -> None:
     services = compose["services"]
-    assert set(services) == {"router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
+    assert set(services) == {"secrets", "router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
     for name, svc in services.items():
         assert svc["image"] == "hetdat:latest" and svc["build"] == ".", name
         assert all(isinstance(c, str) for c in svc["command"]), name
@@ -137,7 +144,37 @@ def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[
         for dep in svc.get("depends_on", {}):
             assert dep in services, name
     # Agents reach the router by its service name.
-    assert all(f"tcp/router:{PORT}" in svc["command"] for n, svc in services.items() if n != "router")
+    assert all(f"tcp/router:{PORT}" in svc["command"] for n, svc in services.items() if n not in ("router", "secrets"))
+
+
+def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict[str, Any], tmp_path: Path) -> None:
+    """Run the one-shot ``hetdat secrets`` as the file says, into a folder standing in for the volume."""
+    from router.server import router_security
+    from sim.cli import main
+    from sim.launch import _security_of
+
+    svc = compose["services"]["secrets"]
+    args = build_parser().parse_args(svc["command"])
+    assert args.command == "secrets" and args.out == SECRETS and svc["volumes"] == [f"secrets:{SECRETS}"]
+    assert "depends_on" not in svc and not args.tls
+    here = lambda argv: [a.replace(SECRETS, str(tmp_path)) for a in argv]  # noqa: E731
+    assert main(here(svc["command"])) == 0
+    scn = scenario.load(ROOT / args.scenario, args.overrides)
+    acl = json.loads((tmp_path / "acl.json5").read_text())
+    router = build_parser().parse_args(here(compose["services"]["router"]["command"]))
+    security, acl_text = router_security(router)
+    assert security is not None and security.users_file == str(tmp_path / "users") and json.loads(acl_text) == acl
+    for name, agent in agents_of(compose).items():
+        a = build_parser().parse_args(here(agent["command"]))
+        # The access control is for the run the agents are in, and the agent logs in as itself.
+        assert a.run_id == args.run_id and a.scenario == args.scenario
+        assert _security_of(a).user == name
+        own = f"hetdat/{a.run_id}/agent/{a.id}/**"
+        assert any(r["key_exprs"] == [own] and r["id"] == f"{name}/ingress/put" for r in acl["rules"])
+    rec = record.build_parser().parse_args(here(compose["services"]["recorder"]["command"]))
+    assert record.security_from_args(rec).user == "recorder" and rec.run == args.run_id
+    assert {s["id"] for s in acl["subjects"]} == {*agents_of(compose), "recorder", "launcher"}
+    assert len(scn.ids) == len(agents_of(compose))
 
 
 def test_dockerfile_installs_the_project_with_hetdat_as_entrypoint() -> None:
@@ -150,6 +187,8 @@ def test_dockerfile_installs_the_project_with_hetdat_as_entrypoint() -> None:
     assert ["ENTRYPOINT", '["hetdat"]'] in instructions
     assert any(kw == "RUN" and "pip install ." in rest for kw, rest in instructions)
     assert keywords.index("COPY") < keywords.index("RUN") < keywords.index("ENTRYPOINT")
+    # The secrets volume starts owned by the image's user, private (hetdat secrets writes into it).
+    assert "chown hetdat /out /secrets" in logical and "chmod 700 /secrets" in logical
     ignored = (ROOT / ".dockerignore").read_text().split()
     for needed in ("pyproject.toml", "agents", "sim", "router", "examples"):
         assert needed not in ignored and (ROOT / needed).exists()

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -108,3 +110,82 @@ def test_spawn_env_defaults_yield_to_the_callers_environment(tmp_path: Path, mon
     child = spawn("c", cmd, tmp_path, defaults)
     assert child.proc.wait(timeout=30) == 0
     assert child.log.read_text().strip() == "(rx: (worker_threads: 2))"
+
+
+@pytest.fixture
+def taken_port() -> Iterator[int]:
+    """A loopback port some other process listens on (as another run's router would)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield int(s.getsockname()[1])
+
+
+@pytest.mark.multiprocess
+def test_a_taken_router_port_is_one_line_and_exit_2(
+    tmp_path: Path, taken_port: int, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sim.cli import main
+
+    ep = f"tcp/127.0.0.1:{taken_port}"
+    argv = ["run", str(EXAMPLES / "paper-filter.toml"), "--set", "run.T=0.1", "--set", "run.tail_from=0"]
+    rc = main([*argv, "--out", str(tmp_path), "--router-listen", ep, "--no-record", "--json"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(lines) == 1 and lines[0].startswith(f"hetdat run: --router-listen {ep}: the port is taken"), lines
+    assert not list((tmp_path / "agents").glob("*.npz"))  # no agent was started to join someone else's router
+
+
+@pytest.mark.multiprocess
+def test_port_zero_takes_another_port_when_the_chosen_one_is_taken(
+    tmp_path: Path, taken_port: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sim.launch as launch_mod
+
+    real = launch_mod.free_port
+    first = iter([taken_port])  # the free port it picks is taken by the time the router binds it
+    monkeypatch.setattr(launch_mod, "free_port", lambda host="127.0.0.1": next(first, None) or real(host))
+    router, ep = launch_mod.start_router("tcp/127.0.0.1:0", tmp_path)
+    try:
+        assert router.alive and ep != f"tcp/127.0.0.1:{taken_port}"
+        assert f"listening on {ep}" in router.log.read_text()
+    finally:
+        launch_mod.stop_children([router], 1.0)
+
+
+def test_security_flags_reach_the_agents_settings(tmp_path: Path) -> None:
+    from sim.cli import build_parser
+    from sim.launch import _security_of, write_secrets
+
+    sec = write_secrets(load(EXAMPLES / "paper-filter.toml"), "r", tmp_path / "s", tls=False)
+    args = build_parser().parse_args(["agent", "x.toml", "--id", "2", *sec.args("agent-2", admits=True)])
+    security = _security_of(args)
+    assert security is not None and security.user == "agent-2" and security.users_file == str(sec.users)
+    conf = zenoh_config("peer", [], ["tcp/127.0.0.1:1"], security=security)
+    auth = json.loads(conf.get_json("transport/auth/usrpwd"))
+    assert auth["user"] == "agent-2" and auth["password"] == security.password
+    assert auth["dictionary_file"] == str(sec.users)
+    assert _security_of(build_parser().parse_args(["agent", "x.toml", "--id", "2"])) is None
+    with pytest.raises(ScenarioError, match="go together"):
+        _security_of(build_parser().parse_args(["agent", "x.toml", "--id", "2", "--tls-ca", str(sec.users)]))
+
+
+def test_router_config_takes_the_users_file_the_acl_and_certificates(tmp_path: Path) -> None:
+    from router.security import SecurityError
+    from router.server import router_config, router_security
+    from sim.cli import build_parser
+    from sim.launch import write_secrets
+
+    sec = write_secrets(load(EXAMPLES / "paper-filter.toml"), "r", tmp_path / "s", tls=True)
+    args = build_parser().parse_args(["router", *sec.router_args()])
+    security, acl = router_security(args)
+    conf = router_config(["tls/127.0.0.1:7447"], None, security, acl)
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == str(sec.users)
+    assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["listen_certificate"].endswith("router.pem")
+    assert tls["root_ca_certificate"].endswith("ca.pem")
+    assert json.loads(conf.get_json("transport/unicast/lowlatency")) is True  # as fast as a plain router
+    with pytest.raises(SecurityError, match="--acl needs --users"):
+        router_security(build_parser().parse_args(["router", "--acl", str(sec.acl)]))
+    assert router_security(build_parser().parse_args(["router"])) == (None, None)
