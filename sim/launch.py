@@ -834,6 +834,7 @@ def assemble(
     """
     from agents.references import bank_of, evaluate_bank
     from sim.engine import Result
+    from sim.impairments import links_from_agent_files
 
     t = sample_times(scn)
     S, N, P = len(t), len(scn.agents), scn.dim
@@ -878,6 +879,7 @@ def assemble(
     else:
         steps_done = min(steps, default=0)  # of the agents that wrote a file
     r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
+    links, link_counts, stale_log = links_from_agent_files(scn, files)
     res = Result(
         t=t,
         x=x,
@@ -894,6 +896,9 @@ def assemble(
         wall_time_s=wall_time_s,
         ids=scn.ids,
         kinds=tuple(a.kind for a in scn.agents),
+        links=links,
+        link_counts=link_counts,
+        stale_log=stale_log,
     )
     extra: dict[str, Any] = {
         "network": network_stats(scn, files),
