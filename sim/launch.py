@@ -75,6 +75,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents import messages as wire
+from sim.budget import check as check_budget
+from sim.paths import default_out, output_dir
 from sim.scenario import Scenario, ScenarioError, load
 
 if TYPE_CHECKING:
@@ -622,7 +624,8 @@ def launch(
     secure = tls or (SECURE_DEFAULT if secure is None else secure)
     scn = load(scenario, list(overrides))
     run_id = check_run_id(run_id or f"run-{secrets.token_hex(4)}")
-    out_dir = Path(out) if out is not None else Path("out") / f"{scn.name}-run"
+    check_budget(scn, mode="run", figure=figure)
+    out_dir = output_dir(out, scn.name, "-run")
     agent_dir = out_dir / "agents"
     log_dir = out_dir / "logs"
     for d in (agent_dir, log_dir):
@@ -988,7 +991,7 @@ def run_command(args: argparse.Namespace) -> int:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-    out = Path(args.out) if args.out else Path("out") / f"{summ['scenario']}-run"
+    out = Path(args.out) if args.out else default_out(summ["scenario"], "-run")
     if args.json:
         print(json.dumps(summ, indent=2))
     else:

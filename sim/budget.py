@@ -1,0 +1,372 @@
+"""What a run will cost before it starts: memory it allocates and steps it takes; refuse what cannot run.
+
+A scenario can be valid and still impossible on this machine: ``T = 1e9, dt = 1e-6``
+records 1e10 samples, and the engine would allocate them (terabytes) up front;
+a networked run would have each agent grow its sample lists until the machine
+swaps. :func:`estimate` counts, from the scenario alone, the arrays the run
+allocates (the formula is in its docstring), and :func:`check` compares the
+total with the memory available now and refuses, with one line naming the
+largest part and the fix, before anything is allocated or started.
+
+The estimate counts what the code allocates (checked against ``tracemalloc`` on
+the examples, ``tests/test_bad_input.py``); it leaves out the interpreter and
+libraries of the process that is already running (they are already out of the
+available memory) and allocations that do not grow with the run.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from agents.channel import Delay
+from sim.scenario import Scenario, ScenarioError
+
+MODES = ("sim", "run")
+# A new OS process of a networked run (an agent, the router, the recorder): Python, numpy and a
+# Zenoh session, measured at about 60 MB resident.
+PROCESS_BASELINE_BYTES = 60 * 2**20
+# One small ndarray in an agent's per-sample lists: its object header and the list's slot
+# (measured 120 bytes with numpy 2 on CPython 3.11-3.12, on top of 8 bytes per value).
+SAMPLE_OBJECT_BYTES = 120
+# A received message that waits for its drawn delay in an agent's receiver, with its bookkeeping.
+MESSAGE_BYTES = 512
+# No step of the engine or of an agent process takes less than this: each makes several numpy
+# calls of about a microsecond each (the engine takes about 70 us a step for one agent).
+STEP_FLOOR_S = 1e-6
+# A run that cannot end within this even at STEP_FLOOR_S a step is refused.
+MAX_RUN_S = 30 * 86400.0
+# The engine's chunk of reference values, as sim.engine._CHUNK_ELEMENTS.
+_CHUNK_ELEMENTS = 1 << 20
+
+_FIX = {
+    "samples": "raise run.sample_dt or shorten run.T",
+    "steps": "shorten run.T or raise run.dt",
+    "delays": "shorten the network delays or raise run.dt",
+    "agents": "run fewer agents, or in process (hetdat sim)",
+}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The memory a run allocates, by part and by phase.
+
+    Attributes
+    ----------
+    parts : dict of str to int
+        Bytes per part, e.g. ``"recorded samples"``.
+    phases : dict of str to tuple of str
+        The parts alive at once in each phase of the run (``"stepping"``,
+        ``"results"``, ...); the run needs the largest phase.
+    fixes : dict of str to str
+        For each part, what makes it smaller (``"raise run.sample_dt or shorten run.T"``).
+    n_steps : int
+    n_samples : int
+    """
+
+    parts: dict[str, int]
+    phases: dict[str, tuple[str, ...]]
+    fixes: dict[str, str]
+    n_steps: int
+    n_samples: int
+
+    def phase_bytes(self, phase: str) -> int:
+        """Bytes alive at once in ``phase``."""
+        return sum(self.parts[p] for p in self.phases[phase])
+
+    @property
+    def peak_phase(self) -> str:
+        """The phase that needs the most memory."""
+        return max(self.phases, key=self.phase_bytes)
+
+    @property
+    def total(self) -> int:
+        """Bytes the run needs: those of its largest phase."""
+        return self.phase_bytes(self.peak_phase)
+
+    @property
+    def largest(self) -> str:
+        """The largest part of the largest phase."""
+        return max(self.phases[self.peak_phase], key=lambda k: self.parts[k])
+
+
+def n_steps_float(scn: Scenario) -> float:
+    """``T / dt`` as a float: finite or ``inf``, never the OverflowError of ``round(inf)``."""
+    return scn.run.T / scn.run.dt
+
+
+def n_samples(n_steps: int, every: int) -> int:
+    """Samples the engine records: every ``every`` steps from 0, plus the final state (as ``simulate_batch``)."""
+    return n_steps // every + 1 + (1 if n_steps % every else 0)
+
+
+def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = True) -> Estimate:
+    """Estimate the bytes a run of ``scn`` allocates.
+
+    With ``S`` samples, ``N`` agents, ``B`` variants, position dimension ``P``,
+    ``H`` the longest ``theta_hat``, ``F = 2P + H (+ 2P under Algorithm 2)`` the
+    recorded values per agent per sample (``x, v, theta_hat (, p, q)``), ``M``
+    directed edges and 8-byte floats:
+
+    ``mode="sim"`` (the engine, :func:`sim.engine.simulate_batch`), parts:
+
+    - recorded samples: ``8 S N B F``, the ``rec_*`` arrays allocated up front;
+    - result arrays: ``8 S N B (F + 2P) + 8 S``, the reordered copies of the
+      samples and the references at the sample times (and their copy);
+    - result temporaries: ``8 S N B max(7P - (F + 2P), 2P)``, what building the
+      results adds at its peak: the references evaluated at the sample times
+      (``r, vr, ar``, sines, cosines, arguments, products: 7P) before the copies,
+      or ``ar`` and one reordering copy during them;
+    - step chunks: ``8 K B (3 N P (+ N (P + 1) + M P))`` for the references of a
+      chunk of ``K`` steps (and Algorithm 2's filter gains), which stay alive
+      until the run ends, with ``K = min(n_steps, 2**20 // (B N P + 2 M B))`` as
+      the engine takes it (``3 N P`` more when ``B > 1``: the references repeated
+      over the batch);
+    - chunk temporaries: ``8 K B 3 N P`` while a chunk is evaluated, and
+      ``160 K M B`` of link schedule under impairments;
+    - state: ``8 N B (30 P + 10) + 8 M B (4 P + 4)``, states, gains and edge terms;
+    - delay ring (impaired links only): ``3 x 8 L N B (P + 1)``, the senders'
+      values kept for the longest delay ``L`` steps (it grows by doubling);
+    - writing the outputs, per variant, the largest of: the metrics'
+      temporaries ``24 S N P``, the trajectory file's buffers
+      ``5 min(8 S N max(P, H), 16 MiB)`` and matplotlib's copies of the plotted
+      lines ``48 S N min(P, 2)``;
+
+    and phases: stepping (recorded samples, step chunks and their temporaries,
+    state, delay ring), results (recorded samples, result arrays and their
+    temporaries, step chunks, state), outputs (result arrays, writing them).
+
+    ``mode="run"`` (one OS process per agent, :func:`sim.launch.launch`), B = 1, parts:
+
+    - agent processes: ``(N + 2) x 60 MB`` (the agents, the router and the recorder);
+    - agent samples: per agent ``S (32 + n (120 + 16 w))`` over its ``n`` (3 or 5)
+      per-sample arrays of ``w`` values: Python lists of small arrays, then one copy;
+    - agent step logs: per agent ``12 n_steps d`` for the latency of each of its
+      ``d`` neighbours' messages (and ``18 n_steps (2 + d)`` more in realtime:
+      step lateness, start error and data ages), kept as float64, written as float32;
+    - messages in flight (impaired links only): ``512`` bytes per message waiting
+      for its delay, ``M L`` of them;
+    - launcher samples: ``8 S N (2F + 7P)``, the arrays it assembles, the agents'
+      files it holds and the references, and writing the outputs as above;
+    - launcher step logs: ``20`` bytes per logged value it reads and sums;
+
+    and phases: running (the agents' parts), assembling (the launcher's, once
+    the agents have exited).
+
+    Parameters
+    ----------
+    scn : Scenario
+    batch : int
+        Variants run at once (``mode="sim"`` only).
+    mode : {"sim", "run"}
+    figure : bool
+        Whether ``trajectories.png`` is drawn.
+
+    Raises
+    ------
+    ValueError
+        For an unknown mode, a batch below 1, or a step count that is not finite.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode: got {mode!r}; allowed: {', '.join(MODES)}")
+    if batch < 1 or (mode == "run" and batch != 1):
+        raise ValueError(f"batch: must be >= 1 (1 for a networked run), got {batch}")
+    if not math.isfinite(n_steps_float(scn)):
+        raise ValueError("run.T / run.dt is not finite")
+    run = scn.run
+    steps, every = run.n_steps, run.sample_every
+    S = n_samples(steps, every)
+    N, B, P = len(scn.agents), batch, scn.dim
+    alg2 = scn.algorithm == 2
+    H = max((len(a.theta_hat0) for a in scn.agents), default=0) or 1
+    F = 2 * P + H + (2 * P if alg2 else 0)
+    M = sum(len(a.neighbours) for a in scn.agents)
+    impaired = not all(lk.ideal for lk in scn.links())
+    value = 8 * S * N * B  # bytes of one recorded value of every agent and variant over the run
+    writing = B * max(24 * S * N * P, 5 * min(8 * S * N * max(P, H), 16 * 2**20), 48 * S * N * min(P, 2) * figure)
+    parts: dict[str, int] = {}
+    fixes: dict[str, str] = {}
+
+    def add(name: str, nbytes: float, fix: str) -> str:
+        parts[name] = int(nbytes)
+        fixes[name] = _FIX[fix]
+        return name
+
+    ring = _max_delay_steps(scn) + 1 if impaired else 0
+    if mode == "sim":
+        rec = add("recorded samples", value * F, "samples")
+        res = add("result arrays", value * (F + 2 * P) + 8 * S, "samples")
+        res_tmp = add("result temporaries", value * max(7 * P - (F + 2 * P), 2 * P), "samples")
+        out = add("writing the outputs", writing, "samples")
+        per_step = B * N * P + (2 * M * B if impaired else 0)
+        K = max(1, min(steps, _CHUNK_ELEMENTS // max(1, per_step)))
+        refs = (3 if B == 1 else 6) * N * P
+        filt = N * (P + 1) + (M * P if scn.options.coupling == "edge" and not impaired else 0) if alg2 else 0
+        chunk = add("step chunks", 8 * K * B * (refs + filt), "agents")
+        chunk_tmp = add("chunk temporaries", 8 * K * B * 3 * N * P + (160 * K * M * B if impaired else 0), "agents")
+        state = add("state", 8 * N * B * (30 * P + 10) + 8 * M * B * (4 * P + 4), "agents")
+        stepping = (rec, chunk, chunk_tmp, state)
+        if impaired:
+            stepping += (add("delay ring", 3 * 8 * ring * N * B * (P + 1), "delays"),)
+        phases = {"stepping": stepping, "results": (rec, res, res_tmp, chunk, state), "outputs": (res, out)}
+        return Estimate(parts, phases, fixes, steps, S)
+
+    realtime = run.mode == "realtime"
+    agent_samples = agent_logs = logged = 0
+    for a in scn.agents:
+        widths = [P, P, len(a.theta_hat0)] + ([P, P] if alg2 else [])
+        agent_samples += S * (32 + sum(SAMPLE_OBJECT_BYTES + 16 * w for w in widths))
+        d = len(a.neighbours)
+        values = steps * d + (steps * (2 + d) if realtime else 0)
+        agent_logs += 12 * values + (6 * steps * (2 + d) if realtime else 0)
+        logged += values
+    running = (
+        add("agent processes", (N + 2) * PROCESS_BASELINE_BYTES, "agents"),
+        add("agent samples", agent_samples, "samples"),
+        add("agent step logs", agent_logs, "steps"),
+    )
+    if impaired:
+        running += (add("messages in flight", MESSAGE_BYTES * M * ring, "delays"),)
+    assembling = (
+        add("launcher samples", 8 * S * N * (2 * F + 7 * P) + writing, "samples"),
+        add("launcher step logs", 20 * logged, "steps"),
+    )
+    return Estimate(parts, {"running": running, "assembling": assembling}, fixes, steps, S)
+
+
+def estimate_bytes(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = True) -> int:
+    """Total bytes of :func:`estimate`."""
+    return estimate(scn, batch, mode, figure).total
+
+
+def _max_delay_steps(scn: Scenario) -> int:
+    """Steps of the longest delay a run is likely to draw on any link, at most the run's length.
+
+    Bounded kinds give their bound; a normal delay ``mean + std sqrt(2 ln n)`` and an
+    uncapped Pareto ``scale n ** (1 / shape)``, about the largest of its ``n`` draws
+    (one per message of the link). A copy that would arrive after the run is never kept.
+    """
+    run = scn.run
+    n = max(2.0, float(run.n_steps))
+    longest = 0.0
+    for lk in scn.links():
+        longest = max(longest, _delay_bound(lk.model.delay, n))
+    return int(min(longest, run.T) / run.dt)
+
+
+def _delay_bound(d: Delay, n: float) -> float:
+    if d.kind == "constant":
+        return d.value
+    if d.kind == "uniform":
+        return d.high
+    if d.kind == "empirical":
+        return max(d.samples, default=0.0)
+    if d.kind == "normal":
+        return d.mean + d.std * math.sqrt(2.0 * math.log(n))
+    return min(d.cap, d.scale * n ** (1.0 / d.shape))  # pareto
+
+
+def available_bytes() -> int | None:
+    """Memory available to a new allocation now: ``MemAvailable``, within the cgroup's limit; None if unknown.
+
+    ``MemAvailable`` counts the page cache the kernel can drop, which the free page count
+    (``SC_AVPHYS_PAGES``, the fallback) does not; in a container the cgroup's limit is
+    what the kernel enforces, whatever the host has.
+    """
+    avail: int | None = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+                break
+    except (OSError, ValueError, IndexError):
+        pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            avail = None
+    room = _cgroup_room()
+    if room is not None:
+        avail = room if avail is None else min(avail, room)
+    return avail
+
+
+def _cgroup_room() -> int | None:
+    """The cgroup v2 ``memory.max`` less what the group uses that the kernel cannot reclaim; None without a limit."""
+    base = Path("/sys/fs/cgroup")
+    try:
+        limit = (base / "memory.max").read_text().strip()
+        if limit == "max":
+            return None
+        used = int((base / "memory.current").read_text())
+        stat = dict(line.split() for line in (base / "memory.stat").read_text().splitlines() if line.count(" ") == 1)
+        used -= int(stat.get("inactive_file", 0))
+        return max(0, int(limit) - used)
+    except (OSError, ValueError):
+        return None
+
+
+def human(n: float) -> str:
+    """Bytes in binary units: ``'74.5 GiB'``."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"  # pragma: no cover - the loop returns
+
+
+def check(
+    scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = True, available: int | None = None
+) -> Estimate:
+    """Refuse a run this machine cannot hold in memory, or that could not end in ``MAX_RUN_S``.
+
+    Parameters
+    ----------
+    scn : Scenario
+    batch, mode, figure
+        As :func:`estimate`.
+    available : int, optional
+        Bytes available; default :func:`available_bytes` (the memory check is
+        skipped when that is unknown).
+
+    Returns
+    -------
+    Estimate
+        The estimate of a run that may go ahead.
+
+    Raises
+    ------
+    ScenarioError
+        One line: the estimate, what is available and the fix; or the step count
+        and the least time it takes.
+    """
+    run = scn.run
+    steps = n_steps_float(scn)
+    if not math.isfinite(steps):
+        raise ScenarioError(
+            f"run.dt: T / dt = {run.T!r} / {run.dt!r} is too many steps to count; shorten run.T or raise run.dt"
+        )
+    est = estimate(scn, batch, mode, figure)
+    avail = available_bytes() if available is None else available
+    if avail is not None and est.total > avail:
+        big = est.largest
+        raise ScenarioError(
+            f"run: needs about {human(est.total)} of memory ({big} {human(est.parts[big])}: {est.n_samples:.3g} "
+            f"samples of {len(scn.agents)} agents, {est.n_steps:.3g} steps) but {human(avail)} is available; "
+            f"{est.fixes[big]}"
+        )
+    least = est.n_steps * STEP_FLOOR_S
+    if least > MAX_RUN_S:
+        raise ScenarioError(
+            f"run.dt: T / dt = {est.n_steps:.3g} steps would take at least {_duration(least)} even at "
+            f"{STEP_FLOOR_S * 1e6:g} us a step (the engine takes about 70 us); shorten run.T or raise run.dt"
+        )
+    return est
+
+
+def _duration(s: float) -> str:
+    days = s / 86400.0
+    return f"{days / 365.25:.3g} years" if days > 365.25 else f"{days:.3g} days"
