@@ -353,10 +353,12 @@ def make_certificates(folder: str | Path, names: Iterable[str], hosts: Sequence[
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"hetdat CA {secrets.token_hex(4)}")])
-    usage = dict(
-        content_commitment=False, key_encipherment=False, data_encipherment=False, key_agreement=False,
-        encipher_only=False, decipher_only=False,
-    )  # fmt: skip
+    # KeyUsage wants every flag named; only signing (and, for the CA, signing certificates) is used.
+    usage = {
+        k: False
+        for k in ("content_commitment", "key_encipherment", "data_encipherment", "key_agreement")
+        + ("encipher_only", "decipher_only")
+    }
     ca = (
         x509.CertificateBuilder()
         .subject_name(ca_name)

@@ -452,7 +452,8 @@ def test_a_tls_run_completes(tmp_path: Path) -> None:
 
 
 @pytest.mark.multiprocess
-def test_peer_to_peer_secure_authenticates_every_link(tmp_path: Path) -> None:
+@pytest.mark.parametrize("tls", [False, True])
+def test_peer_to_peer_secure_authenticates_every_link(tmp_path: Path, tls: bool) -> None:
     import zenoh
 
     probes: dict[str, bool] = {}
@@ -461,9 +462,12 @@ def test_peer_to_peer_secure_authenticates_every_link(tmp_path: Path) -> None:
         # Agent 1's own endpoint (the launcher has waited for it to listen): the run's users only.
         args = next(c for c in h.children if c.name == "agent-1").proc.args
         ep = args[args.index("--listen") + 1]
-        probes["stranger"] = refused(zenoh, ep, None)
-        probes["launcher"] = refused(zenoh, ep, creds(h.out / "secrets", LAUNCHER_USER))
+        launcher = creds(h.out / "secrets", LAUNCHER_USER, tls=tls)
+        probes["stranger"] = refused(zenoh, ep, Security(tls_ca=launcher.tls_ca) if tls else None)
+        probes["launcher"] = refused(zenoh, ep, launcher)
 
-    summ = launch(FILTER, SHORT, out=tmp_path / "peer", topology="peer", figure=False, log=quiet, on_start=probe)
-    assert summ["complete"] and summ["network"]["security"] == "usrpwd"  # no router, so no access control
+    out = tmp_path / "peer"
+    summ = launch(FILTER, SHORT, out=out, topology="peer", figure=False, log=quiet, on_start=probe, tls=tls)
+    # No router, so no access control: what --secure means peer to peer is authentication on every link.
+    assert summ["complete"] and summ["network"]["security"] == ("usrpwd+mtls" if tls else "usrpwd")
     assert probes == {"stranger": True, "launcher": False}
