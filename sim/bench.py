@@ -212,6 +212,10 @@ def bench_command(args: argparse.Namespace) -> int:
     log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.json else None
     if args.what == "engine":
         res = bench_engine(args.repeats, args.quick, log)
+    elif args.what == "sweep":
+        from sim.bench_sweep import bench_sweep_command
+
+        res = bench_sweep_command(args)
     else:
         from sim.bench_net import bench_net
 

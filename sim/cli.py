@@ -132,8 +132,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="run folder holding recording.rrd")
     p.set_defaults(func=_lazy("sim.record", "view_command"))
 
+    p = sub.add_parser("sweep", help="run a grid of experiments in process (batched, parallel, resumable)")
+    _scenario_args(p)
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="a grid key (any --set key) and its values, e.g. --grid network.comm.loss.p=0,0.1,0.3 (repeatable; "
+        "replaces the scenario's [sweep] grid key of that name)",
+    )
+    p.add_argument("--repeat", type=int, default=None, help="seeds per cell: run.seed + 0..K-1 (default 1)")
+    p.add_argument("--jobs", type=int, default=None, help="processes for the batches (default: all cores)")
+    p.add_argument("--batch-size", type=int, default=64, help="distinct runs per engine batch, at most (default 64)")
+    p.add_argument(
+        "--networked", action="store_true", help="each cell as a lockstep multi-process run, checked against its twin"
+    )
+    p.add_argument(
+        "--cluster", default=None, metavar="ADDRESS", help="Dask scheduler to run the batches on (tcp://host:8786)"
+    )
+    p.add_argument("--out", default=None, help="sweep folder (default: out/<scenario name>-sweep)")
+    p.add_argument("--force", action="store_true", help="start over a folder that holds another sweep")
+    p.set_defaults(func=_lazy("sim.sweep", "sweep_command"))
+
+    p = sub.add_parser("report", help="write report.md and its figures for one or more sweep folders")
+    p.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folder(s); the report goes into the first")
+    p.add_argument("--out", default=None, help="folder for report.md and the figures (default: the first DIR)")
+    p.set_defaults(func=_lazy("sim.study", "report_command"))
+
     p = sub.add_parser("bench", help="benchmarks: medians of several runs, as JSON or a table")
-    p.add_argument("what", choices=("engine", "net"), help="engine: in-process simulator; net: Zenoh runtime")
+    p.add_argument(
+        "what",
+        choices=("engine", "net", "sweep"),
+        help="engine: in-process simulator; net: Zenoh runtime; sweep: an in-process 48-cell sweep",
+    )
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median reported)")
     p.add_argument("--quick", action="store_true", help="shorter workloads, for a smoke test")

@@ -1,0 +1,83 @@
+"""``hetdat bench sweep``: how many cells a minute an in-process sweep runs.
+
+The workload is the issue's: the paper's example (``examples/paper.toml``, mode
+``robust``, 100 s at dt = 1e-3) over 4 comm delays x 3 comm losses x 2
+algorithms x 2 sensing noises = 48 cells, one seed each, on all cores, into a
+fresh folder each time. ``cells_per_minute`` is the median over the repeats of
+48 / wall time x 60, the wall time covering the whole sweep (planning, process
+start, batches, writing the results).
+
+The sweep simulates a run once for all the cells it stands for: Algorithm 1
+reads only the sensing channel, so its 24 cells are 2 distinct runs (one per
+sensing noise), and Algorithm 2's are 12 (one per delay and loss). So that the
+figure is not mistaken for the engine's speed on 48 runs,
+``cells_per_minute_every_cell_simulated`` times the same sweep with every cell
+simulated (one repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from sim.sweep import make_plan, run_sweep
+
+TARGET = (">=", 200.0)
+GRID = {
+    "network.comm.delay.value": [0.0, 0.005, 0.02, 0.05],
+    "network.comm.loss.p": [0.0, 0.1, 0.3],
+    "algorithm.id": [1, 2],
+    "network.sensing.noise.std": [0.0005, 0.001],
+}
+_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _one(T: float, jobs: int, dedup: bool) -> dict[str, Any]:
+    plan = make_plan(
+        _EXAMPLES / "paper.toml", ["algorithm.mode=robust", f"run.T={T}", f"run.tail_from={0.6 * T}"], GRID
+    )
+    with tempfile.TemporaryDirectory(prefix="hetdat-bench-sweep-") as tmp:
+        res = run_sweep(plan, Path(tmp) / "sweep", jobs=jobs, progress=False, dedup=dedup)
+    assert not res.interrupted and len(res.rows) == len(plan.cells), "the benchmark sweep did not finish"
+    return {"wall_s": res.wall_s, "cells": len(plan.cells), "simulated": res.distinct_runs, "batches": res.tasks}
+
+
+def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
+    """Time the sweep of the module docstring; see there for the keys."""
+    T = 10.0 if quick else 100.0
+    jobs = os.cpu_count() or 1
+    rep = 1 if quick else repeats
+    runs = [_one(T, jobs, True) for _ in range(rep)]
+    walls = [r["wall_s"] for r in runs]
+    cells = runs[0]["cells"]
+    every = _one(T, jobs, False)
+    med = statistics.median(walls)
+    cpm = 60.0 * cells / med
+    op, target = TARGET
+    return {
+        "cells_per_minute": cpm,
+        "cells_per_minute_runs": [60.0 * cells / w for w in walls],
+        "wall_s": med,
+        "cells": cells,
+        "simulated_runs": runs[0]["simulated"],
+        "batches": runs[0]["batches"],
+        "cells_per_minute_every_cell_simulated": 60.0 * cells / every["wall_s"],
+        "every_cell_wall_s": every["wall_s"],
+        "every_cell_batches": every["batches"],
+        "T": T,
+        "dt": 1e-3,
+        "jobs": jobs,
+        "repeats": rep,
+        "quick": quick,
+        # A quick run's cells are 10 s long, so it judges nothing.
+        "targets": {"cells_per_minute": {"op": op, "value": target, "met": None if quick else cpm >= target}},
+    }
+
+
+def bench_sweep_command(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``bench sweep`` result for ``hetdat bench``'s arguments (``--repeats``, ``--quick``)."""
+    return bench_sweep(min(args.repeats, 3), args.quick)
