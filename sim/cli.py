@@ -9,6 +9,7 @@ code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from collections.abc import Callable, Sequence
 
@@ -194,11 +195,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ScenarioError as exc:
-        print(f"hetdat {args.command}: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(args.command, str(exc))
+    except MemoryError:
+        # sim.budget refuses what it expects not to fit; this is what it did not foresee.
+        return _fail(args.command, "run: out of memory; raise run.sample_dt or shorten run.T (or run fewer agents)")
+    except OSError as exc:
+        # A file the command could not read or write (disk full, permission, a folder gone): its path and
+        # errno, not a traceback. The writers name their files themselves; this is the rest.
+        where = f"{exc.filename!r}: " if exc.filename is not None else ""
+        code = errno.errorcode.get(exc.errno or 0)
+        text = exc.strerror or str(exc) or type(exc).__name__
+        return _fail(args.command, f"{where}{text}{f', {code}' if code else ''}")
     except KeyboardInterrupt:
         print(f"hetdat {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _fail(command: str, message: str) -> int:
+    """Print ``message`` as one line on stderr; return the exit code of bad input."""
+    print(f"hetdat {command}: {' '.join(message.splitlines())}", file=sys.stderr)
+    return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -17,15 +17,17 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sim import budget
 from sim.engine import Result, simulate
 from sim.impairments import impairments_block, write_links_csv
 from sim.metrics import summarise
+from sim.paths import output_dir, write_error
 from sim.scenario import Scenario, load
 
 SCHEMA = 1
@@ -74,9 +76,29 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
 
 
 def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool = True) -> None:
-    """Write ``summary.json``, ``trajectory.npz``, ``links.csv`` and (optionally) ``trajectories.png``."""
+    """Write ``summary.json``, ``trajectory.npz``, ``links.csv`` and (optionally) ``trajectories.png``.
+
+    Raises
+    ------
+    sim.paths.OutputError
+        On any OSError (disk full, permission): one line naming the file and the
+        errno; each file is replaced atomically, so those written before it are whole.
+    """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    target = out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for target, write in _output_writers(out, scn, res, summ, figure):
+            with _atomic(target) as tmp:
+                write(tmp)
+    except OSError as exc:
+        raise write_error(target, exc) from None
+
+
+def _output_writers(
+    out: Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool
+) -> Iterator[tuple[Path, Callable[[str], None]]]:
+    """Each output file and the function that writes it to a temporary path, summary.json last."""
     arrays: dict[str, Any] = {
         "t": res.t,
         "x": res.x,
@@ -89,17 +111,19 @@ def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[st
     }
     if res.p is not None:
         arrays["p"], arrays["q"] = res.p, res.q
-    with _atomic(out / "trajectory.npz") as tmp:
+
+    def npz(tmp: str) -> None:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
+
+    yield out / "trajectory.npz", npz
     if figure:
-        with _atomic(out / "trajectories.png") as tmp:
-            plot_trajectories(res, scn, tmp)
+        yield out / "trajectories.png", lambda tmp: plot_trajectories(res, scn, tmp)
     if res.link_counts is not None and res.links:
-        with _atomic(out / "links.csv") as tmp:
-            write_links_csv(tmp, res.links, res.link_counts, scn.run.dt)
-    with _atomic(out / "summary.json") as tmp:
-        Path(tmp).write_text(json.dumps(summ, indent=2) + "\n")
+        counts = res.link_counts
+        yield out / "links.csv", lambda tmp: write_links_csv(tmp, res.links, counts, scn.run.dt)
+    # Last, so a summary.json that is there always describes the files beside it.
+    yield out / "summary.json", lambda tmp: Path(tmp).write_text(json.dumps(summ, indent=2) + "\n")
 
 
 def plot_trajectories(res: Result, scn: Scenario, path: str | Path) -> None:
@@ -132,7 +156,9 @@ def plot_trajectories(res: Result, scn: Scenario, path: str | Path) -> None:
     opts = scn.options
     eps = f", eps = {opts.eps:.3g}" if opts.sign == "sat" else ""
     coupling = f", coupling {opts.coupling}" if scn.algorithm == 2 else ""
-    title = f"{scn.name}: Algorithm {scn.algorithm}, mode {scn.mode} (sign {opts.sign}{eps}{coupling})"
+    # The name is a label the user wrote: a "$" in it must not start matplotlib's mathtext.
+    name = scn.name.replace("$", r"\$")
+    title = f"{name}: Algorithm {scn.algorithm}, mode {scn.mode} (sign {opts.sign}{eps}{coupling})"
     if res.diverged:
         title += f"; DIVERGED at t = {res.diverged_at:.3g} s"
     fig.suptitle(title, fontsize=10)
@@ -183,7 +209,8 @@ def _atomic(path: Path) -> Iterator[str]:
         yield tmp
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        # A failed cleanup must not hide the error that made it necessary.
+        with suppress(OSError):
             os.unlink(tmp)
 
 
@@ -217,9 +244,14 @@ def run_in_process(scn: Scenario, out: Path | None, figure: bool = True) -> dict
 
 
 def sim_command(args: argparse.Namespace) -> int:
-    """``hetdat sim``: simulate in process, write the outputs, print the summary."""
+    """``hetdat sim``: simulate in process, write the outputs, print the summary.
+
+    The run's memory and length are checked (:func:`sim.budget.check`) and its output
+    folder created and probed (:func:`sim.paths.output_dir`) before anything runs.
+    """
     scn = load(args.scenario, args.overrides)
-    out = Path(args.out) if args.out else Path("out") / scn.name
+    budget.check(scn, mode="sim", figure=not args.no_figure)
+    out = output_dir(args.out, scn.name)
     summ = run_in_process(scn, out, figure=not args.no_figure)
     if args.json:
         print(json.dumps(summ, indent=2))
@@ -239,12 +271,13 @@ DEMO_CASES = (
 
 def demo_command(args: argparse.Namespace) -> int:
     """``hetdat demo``: the paper's example under both algorithms, each as written and corrected."""
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out, "demo")
+    scns = [(label, load(_example(path), sets)) for label, path, sets in DEMO_CASES]
+    for _, scn in scns:
+        budget.check(scn, mode="sim")
     rows = []
     start = time.perf_counter()
-    for label, path, sets in DEMO_CASES:
-        scn = load(_example(path), sets)
+    for label, scn in scns:
         print(f"[{len(rows) + 1}/{len(DEMO_CASES)}] {label}: in process ...", file=sys.stderr, flush=True)
         summ = run_in_process(scn, out / label)
         rows.append((label, "in-process", summ))
@@ -252,7 +285,7 @@ def demo_command(args: argparse.Namespace) -> int:
     rows += extra
     table = comparison_table(rows)
     report = out / "report.md"
-    report.write_text(
+    text = (
         "# hetdat demo: the paper's example\n\n"
         "Six agents (2 single-integrators, 2 double-integrators, 2 Euler-Lagrange point masses) on the\n"
         "ring 1-2-3-4-5-6-1, the paper's references and initial states, T = 100 s, dt = 1e-3, tail t >= 60 s.\n"
@@ -260,6 +293,11 @@ def demo_command(args: argparse.Namespace) -> int:
         'form (boundary layer of automatic width, edge-wise coupling). See README, "What the equations\n'
         'really do".\n\n' + table + "\n\nEach run's folder holds summary.json, trajectory.npz and trajectories.png.\n"
     )
+    try:
+        with _atomic(report) as tmp:
+            Path(tmp).write_text(text)
+    except OSError as exc:
+        raise write_error(report, exc) from None
     print(table)
     print(f"\nwrote {report} and one folder per run under {out}/ in {time.perf_counter() - start:.1f} s")
     return 0

@@ -288,7 +288,8 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
     Parameters
     ----------
     path : str or Path
-        TOML file. Files it names (an empirical delay's ``file``) are relative to its folder.
+        TOML file (UTF-8, as TOML requires). Files it names (an empirical delay's ``file``) are relative
+        to its folder.
     overrides : list of str
         ``key=value`` items as given to ``--set``: a dotted key (``run.dt``,
         ``algorithm.mode``, ``agents.5.beta`` for the agent with id 5,
@@ -300,9 +301,20 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
     """
     p = Path(path)
     try:
-        text = p.read_text()
+        data = p.read_bytes()
+    except IsADirectoryError:
+        raise ScenarioError(
+            f"{path}: is a folder, not a scenario file; give a TOML file, e.g. examples/paper.toml"
+        ) from None
     except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
+        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror or type(exc).__name__})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            f"{path}: not a text file (byte {data[exc.start]:#04x} at offset {exc.start} is not UTF-8); "
+            "a scenario is a UTF-8 TOML file, e.g. examples/paper.toml"
+        ) from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

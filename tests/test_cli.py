@@ -107,6 +107,12 @@ def test_diverged_run_is_reported_as_such(tmp_path: Path, capsys: pytest.Capture
         (["sim", PAPER, "--set", "run.dt=-1"], "run.dt: must be > 0"),
         (["sim", PAPER, "--set", "algorithm.mode=fast"], "algorithm.mode: got 'fast'; allowed: paper, robust"),
         (["sim", PAPER, "--set", "agents.9.beta=3"], "no agent with id 9"),
+        (["sim", str(ROOT / "examples")], "is a folder, not a scenario file; give a TOML file"),
+        (["sim", PAPER, "--out", PAPER], "is a file, not a folder; give --out a folder you can write to"),
+        (["sim", PAPER, "--out", "/proc/hetdat-test"], "cannot create the folder"),
+        (["sim", PAPER, "--set", "run.T=1e9", "--set", "run.dt=1e-6"], "raise run.sample_dt or shorten run.T"),
+        (["run", PAPER, "--out", PAPER], "is a file, not a folder"),
+        (["demo", "--out", PAPER + "/x"], "is a file, so no folder can be made in it"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
