@@ -15,7 +15,18 @@ of stepper-per-agent reproduces the engine to rounding:
 - Algorithm 2: z = p + q, ``beta_i = filter_gain(r_i, vr_i, ar_i, eta_i, gamma_i)``
   at t_k; the edge-wise coupling ``sum_j edge_gain(beta_i, beta_j) switch(z_i - z_j)``
   takes beta_j from neighbour j's filter message of step k; the node-wise one is
-  ``beta_i switch(sum_j (z_i - z_j))``; filter p(0) = x(0), q(0) = 0.
+  ``beta_i switch(sum_j (z_i - z_j))``; filter p(0) = x(0), q(0) = 0;
+- a neighbour given as None (its link is not active: nothing held yet, or stale)
+  contributes a term of zeros, in its place in the sum.
+
+Control period (``spec.period`` P, ``spec.offset`` O): the law runs only at the
+update steps k >= O, (k - O) % P == 0, from the state and the neighbour values of
+that step; its input u (a single integrator's velocity command, a double
+integrator's acceleration, an Euler-Lagrange agent's torque) is held until the
+next update (0 before the first), and the controller states (theta_hat, the
+filter p, q) advance by ``h = P dt`` times their rates at each update only. The
+plant integrates every step with dt and the held input. With P = 1, O = 0 this is
+the plain Euler step of every state (``1.0 * dt == dt``).
 
 The reference and the filter gain are evaluated in chunks of steps with the same
 vectorised functions the engine uses (:func:`agents.references.evaluate_bank`).
@@ -78,7 +89,13 @@ class AgentStepper:
     p, q : list of float, length p, or None
         Algorithm 2's filter; None under Algorithm 1.
     last_e : list of float, length p
-        Algorithm 1's ``e_i`` of the last step (what the agent's sensor saw).
+        Algorithm 1's ``e_i`` of the last update (what the agent's sensor saw).
+    u : list of float, length p
+        The input held since the last update (zeros before the first).
+    h : float
+        The controller's step ``period * dt``.
+    updates : bool
+        Whether the control updates (and the agent publishes) at the current step.
     """
 
     def __init__(self, spec: AgentSpec, dt: float) -> None:
@@ -104,6 +121,10 @@ class AgentStepper:
         self._AR: list = []
         self._BT: list = []
         self.last_e = [0.0] * len(self.x)
+        self.u = [0.0] * len(self.x)
+        self.h = float(spec.period) * self.dt
+        self._every_step = spec.period == 1 and spec.offset == 0
+        self.updates = spec.updates_at(0)
         # An Euler-Lagrange plant with float methods (the point mass) is stepped on floats
         # like the integrators; any other (the two-link arm) on small numpy arrays.
         plant = spec.plant
@@ -154,49 +175,49 @@ class AgentStepper:
         return any(not math.isfinite(c) or abs(c) > limit for arr in states for c in arr)  # type: ignore[union-attr]
 
     # ------------------------------------------------------------------ steps
-    def _advance(self, x: list[float], v: list[float], rate: list[float], theta_dot: list[float] | None = None) -> None:
-        """Euler step of the plant from step k's values: ``x' = rate`` (single) or ``x' = v, v' = rate``.
-
-        Parameters
-        ----------
-        x, v : list of float
-            The state at t_k.
-        rate : list of float
-            A single integrator's input, or the acceleration of the others.
-        theta_dot : list of float, optional
-            An Euler-Lagrange agent's adaptation rate.
-        """
-        dt = self.dt
-        if self.spec.kind == "single":
-            self.v = rate  # a single integrator's velocity is its input
-            self.x = [a + dt * b for a, b in zip(x, rate)]
+    def _integrate(self) -> None:
+        """One Euler step of the plant with dt and the held input, from step k's state."""
+        dt, x, v, u = self.dt, self.x, self.v, self.u
+        kind = self.spec.kind
+        if kind == "single":
+            self.v = u  # a single integrator's velocity is its input
+            self.x = [a + dt * b for a, b in zip(x, u)]
+            return
+        if kind == "double":
+            acc = u
+        elif self._floats_plant:
+            acc = self.spec.plant.acceleration_floats(v, u)  # type: ignore[union-attr]
         else:
-            self.x = [a + dt * b for a, b in zip(x, v)]
-            self.v = [a + dt * b for a, b in zip(v, rate)]
-        if theta_dot is not None:
-            self.theta_hat = [a + dt * b for a, b in zip(self.theta_hat, theta_dot)]
+            acc = self.spec.plant.acceleration(np.array(x), np.array(v), np.array(u)).tolist()  # type: ignore[union-attr]
+        self.x = [a + dt * b for a, b in zip(x, v)]
+        self.v = [a + dt * b for a, b in zip(v, acc)]
 
-    def _advance_point_mass(
-        self, x: list[float], v: list[float], u: list[float], chi: list[float], psi: list[float], s: list[float]
-    ) -> None:
-        """Euler step of a point mass on floats: input ``u``, adaptation ``theta_hat' = -Y(chi, psi)^T s``."""
-        plant = self.spec.plant
-        thd = [-c for c in plant.Yt_s_floats(chi, psi, s)]  # type: ignore[union-attr]
-        self._advance(x, v, plant.acceleration_floats(v, u), thd)  # type: ignore[union-attr]
+    def _adapt(self, theta_dot: Sequence[float]) -> None:
+        """Advance an Euler-Lagrange agent's estimate by one controller step: ``theta_hat + h theta_hat'``."""
+        h = self.h
+        self.theta_hat = [a + h * b for a, b in zip(self.theta_hat, theta_dot)]
 
-    def step_alg1(self, neighbour_x: Sequence[Sequence[float]]) -> None:
-        """One Euler step of Algorithm 1 from the neighbours' positions at t_k.
+    def step_alg1(self, neighbour_x: Sequence[Sequence[float] | None] = ()) -> None:
+        """One base step under Algorithm 1: the law if the agent updates now, then the plant.
 
         Parameters
         ----------
-        neighbour_x : sequence of sequence of float
-            ``x_j(t_k)`` for each neighbour, in ascending id order.
+        neighbour_x : sequence of (sequence of float or None)
+            What the agent holds of each neighbour's position at t_k (measurement
+            noise included), in ascending id order; None for a neighbour whose link
+            is not active. Read only at an update step.
         """
+        if self.updates:
+            self._law_alg1(neighbour_x)
+        self._integrate()
+        self._next()
+
+    def _law_alg1(self, neighbour_x: Sequence[Sequence[float] | None]) -> None:
         x, v = self.x, self.v
         r, vr, ar = self.reference()
         e: list[float] | None = None
         for xj in neighbour_x:
-            d = [a - b for a, b in zip(x, xj)]
+            d = [0.0] * len(x) if xj is None else [a - b for a, b in zip(x, xj)]
             e = d if e is None else [a + b for a, b in zip(e, d)]
         if e is None:
             e = [0.0] * len(x)
@@ -204,22 +225,20 @@ class AgentStepper:
         kind, beta, sw = self.spec.kind, self._beta, self._ssw
         if kind == "single":
             f = law.alg1_single
-            self._advance(x, v, [f(*c, beta, sw) for c in zip(x, e, r, vr)])
+            self.u = [f(*c, beta, sw) for c in zip(x, e, r, vr)]
         elif kind == "double":
             f = law.alg1_double
-            self._advance(x, v, [f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)])
+            self.u = [f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)]
         elif self._floats_plant:
             plant, f = self.spec.plant, law.alg1_el_signals
             ups, nu, s = (list(c) for c in zip(*[f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)]))
             inp, alpha = law.alg1_el_input, self._alpha
-            u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(ups, nu, self.theta_hat), s, e)]
-            self._advance_point_mass(x, v, u, ups, nu, s)
+            self.u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(ups, nu, self.theta_hat), s, e)]
+            self._adapt([-c for c in plant.Yt_s_floats(ups, nu, s)])  # type: ignore[union-attr]
         else:
-            plant = self.spec.plant
-            xa, va = np.array(x), np.array(v)
             ua, thd_a = law.alg1_euler_lagrange(
-                xa,
-                va,
+                np.array(x),
+                np.array(v),
                 np.array(e),
                 np.array(r),
                 np.array(vr),
@@ -228,21 +247,38 @@ class AgentStepper:
                 beta,
                 self._alpha,
                 self._sw,
-                plant,  # type: ignore[arg-type]
+                self.spec.plant,  # type: ignore[arg-type]
             )
-            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd_a.tolist())  # type: ignore[union-attr]
-        self.k += 1
+            self.u = ua.tolist()
+            self._adapt(thd_a.tolist())
 
-    def step_alg2(self, neighbours: Sequence[NeighbourFilter]) -> None:
-        """One Euler step of Algorithm 2 (filter and tracking law) from the neighbours' filters at t_k.
+    def step_alg2(self, neighbours: Sequence[NeighbourFilter | None] = ()) -> None:
+        """One base step under Algorithm 2: filter and tracking law if the agent updates now, then the plant.
 
         Parameters
         ----------
-        neighbours : sequence of NeighbourFilter
-            ``(p_j, q_j, beta_j)(t_k)`` for each neighbour, in ascending id order (any
-            object with those attributes, e.g. a :class:`agents.messages.FilterState`).
+        neighbours : sequence of (NeighbourFilter or None)
+            ``(p_j, q_j, beta_j)`` of the message the agent holds of each neighbour
+            at t_k, in ascending id order (any object with those attributes, e.g. a
+            :class:`agents.messages.FilterRecord`); None for a neighbour whose link
+            is not active. Read only at an update step.
         """
-        x, v, pf, qf, dt = self.x, self.v, self.p, self.q, self.dt
+        if self.updates:
+            p_new, q_new = self._law_alg2(neighbours)
+            self._integrate()
+            self.p, self.q = p_new, q_new
+        else:
+            self._integrate()
+        self._next()
+
+    def _next(self) -> None:
+        self.k += 1
+        if not self._every_step:
+            self.updates = self.spec.updates_at(self.k)
+
+    def _law_alg2(self, neighbours: Sequence[NeighbourFilter | None]) -> tuple[list[float], list[float]]:
+        """Set the held input and adapt; return the filter after one controller step."""
+        x, v, pf, qf, h = self.x, self.v, self.p, self.q, self.h
         assert pf is not None and qf is not None
         r, vr, ar = self.reference()
         sw = self._ssw
@@ -252,13 +288,16 @@ class AgentStepper:
             bi = self.filter_gain()
             gain, term = law.edge_gain_scalar, law.edge_coupling_terms
             for nb in neighbours:
-                bij = gain(bi, nb.beta)
-                t = [term(zc - (a + b), bij, sw) for zc, a, b in zip(z, nb.p, nb.q)]
+                if nb is None:
+                    t = [0.0] * len(z)
+                else:
+                    bij = gain(bi, nb.beta)
+                    t = [term(zc - (a + b), bij, sw) for zc, a, b in zip(z, nb.p, nb.q)]
                 coupling = t if coupling is None else [a + b for a, b in zip(coupling, t)]
         elif neighbours:
             dz: list[float] | None = None
             for nb in neighbours:
-                d = [zc - (a + b) for zc, a, b in zip(z, nb.p, nb.q)]
+                d = [0.0] * len(z) if nb is None else [zc - (a + b) for zc, a, b in zip(z, nb.p, nb.q)]
                 dz = d if dz is None else [a + b for a, b in zip(dz, d)]
             bi, node = self.filter_gain(), law.node_coupling
             coupling = [node(d, bi, sw) for d in dz]  # type: ignore[union-attr]
@@ -269,31 +308,28 @@ class AgentStepper:
         kind, eta = self.spec.kind, self._eta
         if kind == "single":
             f = law.alg2_single
-            self._advance(x, v, [f(*c, eta, sw) for c in zip(x, pf, qf)])
+            self.u = [f(*c, eta, sw) for c in zip(x, pf, qf)]
         elif kind == "double":
             f = law.alg2_double
-            self._advance(x, v, [f(*c, eta, sw) for c in zip(x, v, pf, qf, qd)])
+            self.u = [f(*c, eta, sw) for c in zip(x, v, pf, qf, qd)]
         elif self._floats_plant:
             plant, f, mu = self.spec.plant, law.alg2_el_signals, self._mu
             s, chi, psi = (list(c) for c in zip(*[f(*c, mu) for c in zip(x, v, pf, qf, qd)]))
             inp, alpha = law.alg2_el_input, self._alpha
-            u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(chi, psi, self.theta_hat), s)]
-            self._advance_point_mass(x, v, u, chi, psi, s)
+            self.u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(chi, psi, self.theta_hat), s)]
+            self._adapt([-c for c in plant.Yt_s_floats(chi, psi, s)])  # type: ignore[union-attr]
         else:
-            plant = self.spec.plant
-            xa, va = np.array(x), np.array(v)
             ua, thd_a = law.alg2_euler_lagrange(
-                xa,
-                va,
+                np.array(x),
+                np.array(v),
                 np.array(pf),
                 np.array(qf),
                 np.array(qd),
                 np.array(self.theta_hat),
                 self._mu,
                 self._alpha,
-                plant,  # type: ignore[arg-type]
+                self.spec.plant,  # type: ignore[arg-type]
             )
-            self._advance(x, v, plant.acceleration(xa, va, ua).tolist(), thd_a.tolist())  # type: ignore[union-attr]
-        self.p = [a + dt * b for a, b in zip(pf, qf)]
-        self.q = [a + dt * b for a, b in zip(qf, qd)]
-        self.k += 1
+            self.u = ua.tolist()
+            self._adapt(thd_a.tolist())
+        return [a + h * b for a, b in zip(pf, qf)], [a + h * b for a, b in zip(qf, qd)]

@@ -7,9 +7,10 @@ session:``), wraps it in a :class:`agents.transport.ZenohTransport` and runs a
 What goes on the wire (keys of :mod:`agents.messages`):
 
 - ``hetdat/<run>/agent/<i>/pos``: :class:`~agents.messages.Position`, published
-  every step under Algorithm 1 only (what a neighbour's sensor sees);
+  at every update step (every ``period`` steps from ``offset``) under Algorithm 1
+  only (what a neighbour's sensor sees);
 - ``hetdat/<run>/agent/<i>/filter``: :class:`~agents.messages.FilterState`
-  (p_i, q_i, beta_i), every step under Algorithm 2 only;
+  (p_i, q_i, beta_i), at every update step under Algorithm 2 only;
 - ``hetdat/<run>/agent/<i>/telemetry``: :class:`~agents.messages.Telemetry` every
   ``telemetry_every`` steps, for the recorder. Its ``tracking_error`` is the
   agent's own view, the only one it has: ``|x_i - p_i|`` (distance to its filter,
@@ -32,21 +33,36 @@ are alive (a token is declared after its agent's subscriptions, so seeing it
 means the agent hears what is published). An agent still missing after
 ``timeout_s`` is named in the error.
 
+Neighbour data enters only through the agent's :class:`~agents.receiver.Receiver`,
+which decodes and checks every delivery and knows, from the channel model of
+each incoming link (:mod:`agents.channel`: delay, loss, duplication, reordering,
+sensing noise, staleness, the sender's period), which message of each neighbour
+the agent holds at each step; a link that is not active (nothing usable yet, or
+too old) contributes a zero term. With ideal links this is every neighbour's
+message of the current step.
+
 Time modes:
 
-- ``lockstep``: step k waits for every neighbour's message of step k, so the run
-  is deterministic and equal to the in-process engine. A neighbour silent for
-  ``timeout_s`` stops the agent with an error naming it. While it waits longer
-  than ``resend_s`` an agent republishes its last two messages (a neighbour is
-  never more than one step apart), which only matters if a message was lost.
-- ``realtime``: every agent steps at 1/dt Hz on its own monotonic clock from a
-  common epoch (the latest "ready" time of all agents plus a margin) with the
-  latest message of each neighbour (zero-order hold); it records, per step, how
-  late the step started, the age of each neighbour's data it used, and counts
-  deadline misses (a step that ends after the next one was due).
+- ``lockstep``: the channel model runs in steps, on the same counter-based draws
+  as the in-process engine, so the run is deterministic and equal to the engine
+  (impairments included). Step k waits for every message it holds and for every
+  neighbour's latest publication at or before k, which keeps neighbours in step
+  whatever the link does; a neighbour silent for ``timeout_s`` stops the agent
+  with an error naming it. While it waits longer than ``resend_s`` an agent
+  republishes its last two messages, which only matters if the transport lost one.
+- ``realtime``: every agent steps on its own monotonic clock from a common epoch
+  (the latest "ready" time of all agents plus a margin): its step k is due at
+  ``k dt / (1 + clock_skew)`` and starts a normal draw of standard deviation
+  ``jitter`` later or earlier (seeded by run seed, agent and step; never before
+  the previous step). A message is held back by its drawn delay in seconds after
+  its send time, and the latest usable one is held (zero-order hold). The agent
+  records per step how late it started (``lateness``, against its jittered
+  target; ``start_error``, against the unjittered clock), the age of each
+  neighbour value it used, its update rate and the deadline misses (a step that
+  ends after the next one was due).
 
 A payload that fails to decode, has the wrong version or non-finite numbers is
-dropped and counted as malformed; a stale, duplicate, foreign or far-future
+dropped and counted as malformed; a foreign, far-future (stale) or duplicate
 message is dropped and counted too. Neither is ever fatal. Latency is measured
 per received message from the sender's publication to the moment this agent's
 step loop takes it (see :class:`agents.transport.Delivery`).
@@ -67,8 +83,8 @@ import tempfile
 import threading
 import time
 from array import array
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -76,12 +92,16 @@ import numpy as np
 
 from agents import messages as wire
 from agents.agent import AgentStepper
+from agents.channel import link_keys, uniforms
+from agents.receiver import Counters, Receiver, link_ends, receiver_for
 from agents.spec import TIME_MODES, AgentSpec
 from agents.transport import Delivery, Inbox, Security, Transport
 
 SESSION_MODES = ("client", "peer")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
+_BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at
+_CLOCK_CHANNEL = -1  # not a channel: the key of an agent's clock jitter draws (links use 0 and 1)
 
 
 class NodeError(RuntimeError):
@@ -129,6 +149,8 @@ class NodeSettings:
         Lockstep: republish the last two messages after waiting this long.
     start_margin_s : float
         Realtime: the common epoch is the latest ready time plus this margin.
+    seed : int
+        The run's seed (``run.seed``): realtime clock jitter is drawn from it.
     """
 
     run_id: str
@@ -146,6 +168,7 @@ class NodeSettings:
     security: Security | None = None
     resend_s: float = 0.25
     start_margin_s: float = 0.25
+    seed: int = 0
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""
@@ -163,25 +186,6 @@ class NodeSettings:
     def agent_file(self, agent_id: int) -> Path | None:
         """Path of agent ``agent_id``'s trajectory file, or None."""
         return None if self.out_dir is None else Path(self.out_dir) / f"agent-{agent_id}.npz"
-
-
-@dataclass
-class Counters:
-    """Message statistics of one agent."""
-
-    sent: int = 0
-    bytes_sent: int = 0
-    received: int = 0
-    malformed: int = 0
-    stale: int = 0
-    foreign: int = 0
-    resent: int = 0
-    latency: array = field(default_factory=lambda: array("d"))
-
-    @property
-    def dropped(self) -> int:
-        """Every payload that was dropped: malformed (bad bytes, version, non-finite), stale or foreign."""
-        return self.malformed + self.stale + self.foreign
 
 
 @dataclass(frozen=True)
@@ -213,10 +217,91 @@ class _Stopped(Exception):
     pass
 
 
+class _GiveUp(Exception):
+    """The farewell waited long enough."""
+
+
+def _give_up() -> None:
+    raise _GiveUp
+
+
 class _Diverged(Exception):
     def __init__(self, who: int, step: int) -> None:
         super().__init__(f"agent {who} diverged at step {step}")
         self.who, self.step = who, step
+
+
+class ClockJitter:
+    """Realtime start-time jitter of one agent's steps: a normal draw per (run seed, agent, step), seconds.
+
+    Counter-based like the link draws (:func:`agents.channel.uniforms` on a key
+    of the seed and the agent), so a rerun jitters the same way; drawn in chunks.
+
+    Parameters
+    ----------
+    seed, agent_id : int
+    std : float
+        Standard deviation, seconds (0: no jitter).
+    chunk : int
+        Steps drawn at once.
+    """
+
+    def __init__(self, seed: int, agent_id: int, std: float, chunk: int = 4096) -> None:
+        self.std, self.chunk = float(std), int(chunk)
+        self._key = link_keys(np.int64(seed), np.int64(_CLOCK_CHANNEL), np.int64(agent_id), np.int64(agent_id))
+        self._k0 = 0
+        self._vals: list[float] = []
+
+    def __call__(self, k: int) -> float:
+        """The jitter of step k, seconds."""
+        if self.std == 0:
+            return 0.0
+        c = k - self._k0
+        if not 0 <= c < len(self._vals):
+            self._vals = self.draw(k, self.chunk).tolist()
+            self._k0, c = k, 0
+        return self._vals[c]
+
+    def draw(self, k0: int, K: int) -> np.ndarray:
+        """The jitter of steps ``k0 .. k0 + K - 1``, shape (K,): Box-Muller on two uniform streams."""
+        ks = np.arange(k0, k0 + K, dtype=np.int64)
+        u1, u2 = uniforms(self._key, 0, ks), uniforms(self._key, 1, ks)
+        return self.std * (np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2))
+
+
+class StepClock:
+    """Realtime: when an agent's step k is due on its own clock and when it is meant to start.
+
+    The agent's clock runs ``1 + skew`` times as fast as real time, so step k is
+    due ``k dt / (1 + skew)`` seconds after the common epoch; it is meant to start
+    ``jitter(k)`` later (earlier if negative), but never before the previous step.
+
+    Parameters
+    ----------
+    epoch : float
+        Monotonic time of step 0.
+    dt : float
+    skew : float
+    jitter : callable, optional
+        Seconds of jitter of step k (:class:`ClockJitter`); none by default.
+    """
+
+    def __init__(
+        self, epoch: float, dt: float, skew: float = 0.0, jitter: Callable[[int], float] | None = None
+    ) -> None:
+        self.epoch, self.tick = epoch, dt / (1.0 + skew)
+        self._jitter = jitter
+        self._last = -math.inf
+
+    def due(self, k: int) -> float:
+        """When step k is due (unjittered)."""
+        return self.epoch + k * self.tick
+
+    def target(self, k: int) -> float:
+        """When step k is meant to start; call for k = 0, 1, 2, ... in order."""
+        t = self.due(k) + (self._jitter(k) if self._jitter is not None else 0.0)
+        self._last = t = max(t, self._last)
+        return t
 
 
 def _say_on_stderr(line: str) -> None:
@@ -224,7 +309,13 @@ def _say_on_stderr(line: str) -> None:
 
 
 class Node:
-    """One agent's step loop on a :class:`~agents.transport.Transport`.
+    """One agent's event loop on a :class:`~agents.transport.Transport`.
+
+    Everything the agent waits for (the start barrier, a lockstep step's
+    neighbour data, a realtime neighbour's first message, the neighbours'
+    farewells) goes through one wait, :meth:`_wait`, which reads the inboxes,
+    handles statuses and checks the stop flag and the timeout in one place;
+    neighbour data enters only through the agent's :class:`~agents.receiver.Receiver`.
 
     Parameters
     ----------
@@ -255,11 +346,6 @@ class Node:
         self.stepper = AgentStepper(spec, settings.dt)
         self.alg = spec.algorithm
         self.channel = "pos" if self.alg == 1 else "filter"
-        self.msg_type: type = wire.Position if self.alg == 1 else wire.FilterState
-        # What a neighbour's message is decoded to on the hot path: a named tuple, not the dataclass.
-        self.rec_type: type = wire.PositionRecord if self.alg == 1 else wire.FilterRecord
-        self._lockstep_mode = settings.time_mode == "lockstep"
-        self._dim = len(spec.x0)
         run = settings.run_id
         self.own_key = wire.key(run, spec.id, self.channel)
         self.nbr_of_key = {wire.key(run, j, self.channel): j for j in spec.neighbours}
@@ -267,11 +353,12 @@ class Node:
         self.tel_key = wire.key(run, spec.id, "telemetry")
         self.inboxes: dict[int, Inbox] = {}
         self.status_inbox: Inbox | None = None
-        self.buffers: dict[int, dict[int, Any]] = {j: {} for j in spec.neighbours}
-        self.latest: dict[int, tuple[Any, float, float]] = {}  # j -> (msg, sent, received)
+        self._data: list[tuple[int, Inbox]] = []  # (neighbour, inbox), neighbours ascending
+        self._owner: dict[int, int | None] = {}  # id(inbox) -> neighbour, None for the statuses
         self.statuses: dict[int, wire.Status] = {}
         self.ready_at: dict[int, float] = {}
         self.counters = Counters()
+        self.rx: Receiver = receiver_for(spec, settings.dt, settings.n_steps, settings.time_mode, self.counters)
         self._last_sent: list[bytes] = []
         # recorded samples
         self.t_s: list[float] = []
@@ -281,12 +368,18 @@ class Node:
         self.p_s: list[np.ndarray] = []
         self.q_s: list[np.ndarray] = []
         self.lateness = array("d")
-        self.ages = array("d")
+        self.start_error = array("d")
         self.deadline_misses = 0
+        self.updates_done = 0
         self.diverged_at = math.nan
         self.wall_start = math.nan
         self.wall_time_s = 0.0
         self.cpu_time_s = 0.0
+
+    @property
+    def ages(self) -> array:
+        """Realtime: the age (seconds) of every neighbour value a step used."""
+        return self.rx.ages
 
     # ------------------------------------------------------------------ entry
     def run(self) -> Outcome:
@@ -308,6 +401,7 @@ class Node:
             finally:
                 self.wall_time_s = time.perf_counter() - t0
                 self.cpu_time_s = _cpu_time() - cpu0
+                self.rx.finish()
             self._publish_status("done")
             self._farewell()
         except _Stopped as exc:
@@ -328,185 +422,255 @@ class Node:
         path = self._write(status, detail)
         return Outcome(status, self.stepper.k, detail, path)
 
+    # ------------------------------------------------------------------ the one wait
+    def _wait(
+        self,
+        pending: Callable[[], Inbox | None],
+        on_timeout: Callable[[], None],
+        timeout_s: float,
+        *,
+        since: float | None = None,
+        resend: bool = False,
+        slice_s: float = _WAIT_SLICE,
+    ) -> None:
+        """Read the inboxes until ``pending()`` returns None; the one place the agent waits.
+
+        Parameters
+        ----------
+        pending : callable
+            The inbox to block on next (the one whose delivery is awaited), or None
+            once there is nothing left to wait for.
+        on_timeout : callable
+            Called once ``timeout_s`` has passed (from ``since``, default now) at
+            every idle slice; it raises to give up, or returns to go on waiting.
+        resend : bool
+            Lockstep: republish the last two messages every ``resend_s`` of waiting.
+        slice_s : float
+            Longest single blocking read: a stop request, a status or the timeout is
+            seen within it.
+        """
+        box = pending()
+        if box is None:
+            return
+        start = time.monotonic() if since is None else since
+        give_up, resend_at = start + timeout_s, start + self.s.resend_s
+        busy = 0
+        while box is not None:
+            d = box.recv(slice_s)
+            if d is not None:
+                self._dispatch(box, d)
+                busy += 1
+                if busy < _BUSY_CHECK:  # a steady stream still lets the stop flag and the clock be seen
+                    box = pending()
+                    continue
+            busy = 0
+            self._drain()
+            if self._should_stop():
+                raise _Stopped
+            now = time.monotonic()
+            if now >= give_up:
+                on_timeout()
+            if resend and now >= resend_at:
+                self._resend()
+                resend_at = now + self.s.resend_s
+            box = pending()
+
+    def _dispatch(self, box: Inbox, d: Delivery) -> None:
+        j = self._owner[id(box)]
+        if j is None:
+            self._handle(d)
+        else:
+            self.rx.take(j, d, self.stepper.k)
+
+    def _drain(self) -> None:
+        """Take everything queued now: every neighbour's data (so no FIFO fills), then the statuses."""
+        take, k = self.rx.take, self.stepper.k
+        for j, box in self._data:
+            while (d := box.poll()) is not None:
+                take(j, d, k)
+        self._poll_statuses()
+
     # ------------------------------------------------------------------ setup
     def _subscribe(self) -> None:
         for key, j in self.nbr_of_key.items():
-            self.inboxes[j] = self.tr.subscribe(key)
+            box = self.tr.subscribe(key)
+            self.inboxes[j] = box
+            self._owner[id(box)] = j
+        self._data = [(j, self.inboxes[j]) for j in self.spec.neighbours]
         self.status_inbox = self.tr.subscribe(wire.key(self.s.run_id, "*", "status"))
+        self._owner[id(self.status_inbox)] = None
         self.tr.declare_token(wire.alive_key(self.s.run_id, self.spec.id))
 
     def _barrier(self) -> None:
         """Wait for every agent's token; in realtime also agree a common epoch from their ready times."""
         run, s = self.s.run_id, self.s
         expected = {wire.alive_key(run, j): j for j in s.all_ids}
-        deadline = time.monotonic() + s.timeout_s
+        start = time.monotonic()
         seen: set[int] = set()
-        while True:
+        up: set[int] = set()
+
+        def tokens() -> Inbox | None:
             alive = self.tr.alive(wire.alive_key(run, "*"))
-            up = {j for k, j in expected.items() if k in alive}
-            seen |= up
-            if len(up) == len(expected):
-                break
-            if time.monotonic() > deadline:
-                never, gone = sorted(set(s.all_ids) - seen), sorted(seen - up)
-                left = f"; agent(s) {gone} came up and left" if gone else ""
-                raise NeighbourTimeout(
-                    f"agent {self.spec.id}: start barrier: agent(s) {never} did not come up within "
-                    f"{s.timeout_s:g} s (run {run!r}){left}"
-                )
-            self._drain(until=time.monotonic() + 0.02)
+            up.clear()
+            up.update(j for k, j in expected.items() if k in alive)
+            seen.update(up)
+            return None if len(up) == len(expected) else self.status_inbox
+
+        def no_tokens() -> None:
+            never, gone = sorted(set(s.all_ids) - seen), sorted(seen - up)
+            left = f"; agent(s) {gone} came up and left" if gone else ""
+            raise NeighbourTimeout(
+                f"agent {self.spec.id}: start barrier: agent(s) {never} did not come up within "
+                f"{s.timeout_s:g} s (run {run!r}){left}"
+            )
+
+        self._wait(tokens, no_tokens, s.timeout_s, since=start, slice_s=0.02)
         if s.time_mode != "realtime":
             return
         mine = time.time()
         self.ready_at[self.spec.id] = mine
         detail = repr(mine)
-        next_pub = 0.0
-        epoch = math.inf
-        while True:
+        next_pub = [0.0]
+
+        def everyone_ready() -> bool:
+            return len(self.ready_at) == len(s.all_ids)
+
+        def not_yet() -> Inbox | None:
             now = time.monotonic()
-            if now >= next_pub:
+            if now >= next_pub[0]:
                 self._publish_status("ready", detail)
-                next_pub = now + 0.05
-            if len(self.ready_at) == len(s.all_ids):
-                epoch = max(self.ready_at.values()) + s.start_margin_s
-                if time.time() >= epoch - 0.01:
-                    break
-            elif now > deadline:
-                missing = sorted(set(s.all_ids) - set(self.ready_at))
-                raise NodeError(f"agent {self.spec.id}: start barrier: no ready from agent(s) {missing}")
-            self._drain(until=now + 0.01)
-        self.epoch_wall = epoch
+                next_pub[0] = now + 0.05
+            if everyone_ready() and time.time() >= max(self.ready_at.values()) + s.start_margin_s - 0.01:
+                return None
+            return self.status_inbox
+
+        def no_ready() -> None:
+            if everyone_ready():
+                return  # the epoch is set: only its margin is left to wait
+            missing = sorted(set(s.all_ids) - set(self.ready_at))
+            raise NodeError(f"agent {self.spec.id}: start barrier: no ready from agent(s) {missing}")
+
+        self._wait(not_yet, no_ready, s.timeout_s, since=start, slice_s=0.01)
+        self.epoch_wall = max(self.ready_at.values()) + s.start_margin_s
 
     # ------------------------------------------------------------------ loops
     def _lockstep(self) -> None:
-        s = self.s
-        nbrs = self.spec.neighbours
+        s, st, rx = self.s, self.stepper, self.rx
         every, tel = s.sample_every, s.telemetry_every
         for k in range(s.n_steps):
             if self._should_stop():
                 raise _Stopped
             if k % every == 0:
                 self._sample()
-            self._publish_step(k)
+            upd = st.updates
+            if upd:
+                self._publish_step(k)
             if k % tel == 0:
                 self._telemetry()
-            self._await_step(k)
-            vals = [self.buffers[j].pop(k) for j in nbrs]
-            self._step(vals)
+            rx.begin(k)
+            self._drain()
+            if rx.waiting_for(k) is not None:
+                self._wait(self._lockstep_pending, self._lockstep_timeout, s.timeout_s, resend=True)
+            if upd:
+                self._step(rx.values(k))
+                self.updates_done += 1
+            else:
+                self._step(())
 
-    def _await_step(self, k: int) -> None:
-        """Block until every neighbour's message of step k is buffered (or fail naming the silent ones)."""
-        bufs = self.buffers
-        start = resend_at = give_up = 0.0
-        for j in self.spec.neighbours:
-            buf = bufs[j]
-            inbox = self.inboxes[j]
-            while k not in buf:
-                d = inbox.recv(_WAIT_SLICE)
-                if d is not None:
-                    self._take(j, d, k)
-                    continue
-                # A wait slice passed with nothing from j: look at the statuses, the clock, the stop flag.
-                now = time.monotonic()
-                if not start:
-                    start = now
-                    resend_at, give_up = now + self.s.resend_s, now + self.s.timeout_s
-                self._poll_statuses()
-                if self._should_stop():
-                    raise _Stopped
-                if now >= give_up:
-                    for i, box in self.inboxes.items():  # what the others sent meanwhile
-                        while (d := box.poll()) is not None:
-                            self._take(i, d, k)
-                    missing = [i for i in self.spec.neighbours if k not in bufs[i]]
-                    raise NeighbourTimeout(
-                        f"agent {self.spec.id}: lockstep timeout: no message from neighbour(s) {missing} "
-                        f"for step {k} (t = {k * self.s.dt:g} s) within {self.s.timeout_s:g} s"
-                    )
-                if now >= resend_at:
-                    for payload in self._last_sent:
-                        self.tr.publish(self.own_key, payload)
-                        self.counters.resent += 1
-                    resend_at = now + self.s.resend_s
+    def _lockstep_pending(self) -> Inbox | None:
+        j = self.rx.waiting_for(self.stepper.k)
+        return None if j is None else self.inboxes[j]
+
+    def _lockstep_timeout(self) -> None:
+        k = self.stepper.k
+        self._drain()  # what the others sent meanwhile
+        missing = self.rx.missing(k)
+        if missing:
+            raise NeighbourTimeout(
+                f"agent {self.spec.id}: lockstep timeout: no message from neighbour(s) {missing} "
+                f"for step {k} (t = {k * self.s.dt:g} s) within {self.s.timeout_s:g} s"
+            )
 
     def _realtime(self) -> None:
-        s = self.s
-        nbrs = self.spec.neighbours
-        dt, every, tel = s.dt, s.sample_every, s.telemetry_every
+        s, st, rx, spec = self.s, self.stepper, self.rx, self.spec
+        every, tel = s.sample_every, s.telemetry_every
         epoch = time.monotonic() + (self.epoch_wall - time.time())
-        inboxes = [(j, self.inboxes[j]) for j in nbrs]
+        clock = StepClock(epoch, s.dt, spec.clock_skew, ClockJitter(s.seed, spec.id, spec.jitter))
         for k in range(s.n_steps):
-            due = epoch + k * dt
-            while True:
-                if self._should_stop():
-                    raise _Stopped
-                wait = due - time.monotonic()
-                if wait <= 0:
-                    break
-                time.sleep(min(wait, _WAIT_SLICE))
-            self.lateness.append(time.monotonic() - due)
+            due, target = clock.due(k), clock.target(k)
+            self._sleep_until(target)
+            started = time.monotonic()
+            self.start_error.append(started - due)
+            self.lateness.append(started - target)
             if k % every == 0:
                 self._sample()
-            self._publish_step(k)
+            upd = st.updates
+            if upd:
+                self._publish_step(k)
             if k % tel == 0:
                 self._telemetry()
-            for j, inbox in inboxes:
-                while (d := inbox.poll()) is not None:
-                    self._take(j, d, k)
-            self._poll_statuses()
-            if len(self.latest) < len(nbrs):
-                self._await_first(k)
+            self._drain()
+            self._wait(self._realtime_pending, self._realtime_timeout, s.timeout_s)
             now = time.time()
-            vals = []
-            for j in nbrs:
-                msg, sent, received = self.latest[j]
-                if now - received > s.timeout_s:
-                    raise NeighbourTimeout(
-                        f"agent {self.spec.id}: realtime: neighbour {j} silent for {now - received:.3g} s "
-                        f"(last step {msg.step}), more than timeout {s.timeout_s:g} s"
-                    )
-                self.ages.append(now - sent)
-                vals.append(msg)
-            self._step(vals)
-            if time.monotonic() > due + dt:
+            quiet = rx.silent(now, s.timeout_s)
+            if quiet is not None:
+                j, age, last = quiet
+                raise NeighbourTimeout(
+                    f"agent {spec.id}: realtime: neighbour {j} silent for {age:.3g} s "
+                    f"(last step {last}), more than timeout {s.timeout_s:g} s"
+                )
+            rx.begin(k, now)
+            if upd:
+                self._step(rx.values(k, now))
+                self.updates_done += 1
+            else:
+                self._step(())
+            if time.monotonic() > clock.due(k + 1):
                 self.deadline_misses += 1
 
-    def _await_first(self, k: int) -> None:
-        """Realtime: before the first step, wait for one message of every neighbour."""
-        give_up = time.monotonic() + self.s.timeout_s
-        for j in self.spec.neighbours:
-            while j not in self.latest:
-                d = self.inboxes[j].recv(_WAIT_SLICE)
-                if d is not None:
-                    self._take(j, d, k)
-                    continue
-                self._poll_statuses()
-                if self._should_stop():
-                    raise _Stopped
-                if time.monotonic() > give_up:
-                    missing = sorted(set(self.spec.neighbours) - set(self.latest))
-                    raise NeighbourTimeout(
-                        f"agent {self.spec.id}: realtime: no message from neighbour(s) {missing} "
-                        f"within {self.s.timeout_s:g} s"
-                    )
+    def _sleep_until(self, target: float) -> None:
+        """Realtime: sleep until the monotonic time ``target``, checking for a stop request."""
+        while True:
+            if self._should_stop():
+                raise _Stopped
+            wait = target - time.monotonic()
+            if wait <= 0:
+                return
+            time.sleep(min(wait, _WAIT_SLICE))
+
+    def _realtime_pending(self) -> Inbox | None:
+        """Realtime: a neighbour that should have published by now and was never heard is waited for."""
+        unheard = self.rx.unheard(self.stepper.k)  # type: ignore[attr-defined]
+        return self.inboxes[unheard[0]] if unheard else None
+
+    def _realtime_timeout(self) -> None:
+        missing = self.rx.unheard(self.stepper.k)  # type: ignore[attr-defined]
+        raise NeighbourTimeout(
+            f"agent {self.spec.id}: realtime: no message from neighbour(s) {missing} within {self.s.timeout_s:g} s"
+        )
 
     # ------------------------------------------------------------------ one step
-    def _step(self, msgs: list[Any]) -> None:
+    def _step(self, vals: Sequence[Any]) -> None:
         if self.alg == 1:
-            self.stepper.step_alg1([m.x for m in msgs])
+            self.stepper.step_alg1(vals)
         else:
-            self.stepper.step_alg2(msgs)  # FilterState has the p, q, beta a NeighbourFilter has
-
-    def _outgoing(self, k: int) -> bytes:
-        """The encoded message of step k (the bytes of ``wire.encode`` of a Position or FilterState)."""
-        st = self.stepper
-        t = k * self.s.dt
-        if self.alg == 1:
-            return wire.encode_position(self.spec.id, k, t, st.x)
-        return wire.encode_filter(self.spec.id, k, t, st.p, st.q, st.filter_gain(k))
+            self.stepper.step_alg2(vals)  # a FilterRecord has the p, q, beta a NeighbourFilter has
 
     def _publish_step(self, k: int) -> None:
-        payload = self._outgoing(k)
+        """Publish the message of step k: Algorithm 1's position or Algorithm 2's filter and gain."""
+        st, fin = self.stepper, math.isfinite
+        t = k * self.s.dt
+        # A sum is finite if every term is (one test per message); the exact test only when it is not.
+        if self.alg == 1:
+            x = st.x
+            if not fin(sum(x)) and not all(map(fin, x)):
+                self._diverged_between_samples(k)
+            payload = wire.encode_position(self.spec.id, k, t, x)
+        else:
+            p, q, b = st.p, st.q, st.filter_gain(k)
+            if not fin(sum(p) + sum(q) + b) and not all(map(fin, (*p, *q, b))):  # type: ignore[arg-type]
+                self._diverged_between_samples(k)
+            payload = wire.encode_filter(self.spec.id, k, t, p, q, b)
         self.tr.publish(self.own_key, payload)
         c = self.counters
         c.sent += 1
@@ -515,6 +679,12 @@ class Node:
         last.append(payload)
         if len(last) > 2:
             del last[0]
+
+    def _resend(self) -> None:
+        """Republish the last two messages published: what a neighbour left waiting most likely lacks."""
+        for payload in self._last_sent:
+            self.tr.publish(self.own_key, payload)
+            self.counters.resent += 1
 
     def _telemetry(self) -> None:
         st, c = self.stepper, self.counters
@@ -559,6 +729,19 @@ class Node:
         p = st.p if st.p is not None else None
         self._record(st.t, st.x, st.v, st.theta_hat, p, st.q)
 
+    def _diverged_between_samples(self, k: int) -> None:
+        """The state went non-finite since the last sample: its message would be dropped, and the neighbours hang.
+
+        The engine finds it at the next sample (a non-finite state stays so), so that
+        sample is the divergence time recorded; the agent stops now, at step k.
+        """
+        st, every, n = self.stepper, self.s.sample_every, self.s.n_steps
+        t = min((k // every + 1) * every, n) * self.s.dt
+        self.diverged_at = t
+        nan = np.full(st.dim, np.nan)
+        self._record(t, nan, nan, np.full(len(st.theta_hat), np.nan), nan, nan)
+        raise _Diverged(self.spec.id, k)
+
     def _record(self, t: float, x: Any, v: Any, th: Any, p: Any, q: Any) -> None:
         self.t_s.append(t)
         self.x_s.append(np.array(x, dtype=float))
@@ -575,19 +758,6 @@ class Node:
         while (d := self.status_inbox.poll()) is not None:
             self._handle(d)
 
-    def _drain(self, until: float) -> None:
-        """Handle status messages until ``until`` (monotonic), checking for a stop request."""
-        assert self.status_inbox is not None
-        while True:
-            left = until - time.monotonic()
-            if left <= 0:
-                return
-            d = self.status_inbox.recv(min(left, _WAIT_SLICE))
-            if d is not None:
-                self._handle(d)
-            elif self._should_stop():
-                raise _Stopped
-
     def _handle(self, d: Delivery) -> None:
         """Decode one delivery of the status subscription; act on a status, count and drop everything else."""
         c = self.counters
@@ -602,41 +772,6 @@ class Node:
             self._on_status(msg)
             return
         c.foreign += 1
-
-    def _take(self, j: int, d: Delivery, k: int) -> None:
-        """A delivery on neighbour ``j``'s data key, at step k: decode, check, buffer; count and drop the bad."""
-        c = self.counters
-        msg = wire.decode_record(d.payload, self.msg_type)
-        if type(msg) is not self.rec_type:
-            if isinstance(msg, wire.Rejected):
-                c.malformed += 1
-            else:
-                c.foreign += 1
-            return
-        if msg.sender != j:
-            c.foreign += 1
-            return
-        dim = self._dim
-        # A vector of another dimension would break the step, or be cut short.
-        if (len(msg.p) != dim or len(msg.q) != dim) if self.alg == 2 else len(msg.x) != dim:
-            c.malformed += 1
-            return
-        c.received += 1
-        sent = d.sent
-        if math.isfinite(sent):  # the sender stamped it
-            c.latency.append(d.received - sent)
-        if self._lockstep_mode:
-            step, buf = msg.step, self.buffers[j]
-            if step < k or step > k + 2 or step in buf:
-                c.stale += 1
-                return
-            buf[step] = msg
-        else:
-            prev = self.latest.get(j)
-            if prev is not None and msg.step <= prev[0].step:
-                c.stale += 1
-                return
-            self.latest[j] = (msg, sent, d.received)
 
     def _on_status(self, msg: wire.Status) -> None:
         who = msg.sender
@@ -668,16 +803,17 @@ class Node:
 
     def _farewell(self) -> None:
         """Stay until every neighbour is finished, so none waits for a message this session still holds."""
-        give_up = time.monotonic() + min(self.s.timeout_s, 10.0)
-        while any(self.statuses.get(j) is None or self.statuses[j].state not in TERMINAL for j in self.spec.neighbours):
-            if time.monotonic() > give_up or self._should_stop():
-                return
-            d = self.status_inbox.recv(_WAIT_SLICE)  # type: ignore[union-attr]
-            if d is not None:
-                try:
-                    self._handle(d)
-                except (NodeError, _Diverged):
-                    return
+        nbrs = self.spec.neighbours
+
+        def unfinished() -> Inbox | None:
+            st = self.statuses
+            done = all(j in st and st[j].state in TERMINAL for j in nbrs)
+            return None if done else self.status_inbox
+
+        try:
+            self._wait(unfinished, _give_up, min(self.s.timeout_s, 10.0))
+        except (NodeError, _Diverged, _Stopped, _GiveUp):
+            return
 
     # ------------------------------------------------------------------ output
     def arrays(self, status: str, detail: str) -> dict[str, Any]:
@@ -715,7 +851,16 @@ class Node:
             "lateness": np.frombuffer(self.lateness, dtype=float).astype(np.float32),
             "ages": np.frombuffer(self.ages, dtype=float).astype(np.float32),
             "deadline_misses": np.int64(self.deadline_misses),
+            "duplicate": np.int64(c.duplicate),
+            "period": np.int64(self.spec.period),
+            "offset": np.int64(self.spec.offset),
+            "update_rate_hz": np.float64(self.updates_done / self.wall_time_s if self.wall_time_s > 0 else math.nan),
+            "start_error": np.frombuffer(self.start_error, dtype=float).astype(np.float32),
         }
+        src, dst = link_ends(self.rx.links)
+        out["link_src"], out["link_dst"] = src, dst
+        out.update(self.rx.counts.as_arrays("link_"))
+        out["link_stale_log"] = self.rx.stale_log()
         if self.alg == 2:
             out["p"] = np.array(self.p_s, dtype=float).reshape(n_s, p_dim)
             out["q"] = np.array(self.q_s, dtype=float).reshape(n_s, p_dim)

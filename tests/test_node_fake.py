@@ -5,18 +5,22 @@ from __future__ import annotations
 import math
 import re
 import threading
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from equivalence import STATES, check_equivalent
 
 from agents import messages as wire
+from agents import receiver
+from agents.channel import ChannelModel, Delay, Link, Loss
 from agents.node import Node, NodeError, NodeSettings, Outcome
 from agents.transport import MemoryBus, MemoryTransport, key_matches
 from sim.engine import simulate
 from sim.launch import assemble, node_settings
-from sim.scenario import Scenario, load
+from sim.scenario import Scenario, load, with_options
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 SHORT = ["run.T=0.5", "run.tail_from=0.0", "run.sample_dt=0.01", "run.timeout_s=5"]
@@ -24,6 +28,11 @@ SHORT = ["run.T=0.5", "run.tail_from=0.0", "run.sample_dt=0.01", "run.timeout_s=
 
 def scenario(name: str, *sets: str) -> Scenario:
     return load(EXAMPLES / name, [*SHORT, *sets])
+
+
+def settings_for(scn: Scenario, out: Path, **changes: object) -> NodeSettings:
+    """The run's node settings; by default no resends, so that every counter is exact."""
+    return replace(node_settings(scn, "t", out_dir=str(out)), **{"resend_s": 3600.0, **changes})
 
 
 def run_nodes(
@@ -34,15 +43,16 @@ def run_nodes(
     only: list[int] | None = None,
     stop: threading.Event | None = None,
     before: dict[int, list[tuple[str, bytes]]] | None = None,
+    transport: dict[int, Callable[[MemoryBus], MemoryTransport]] | None = None,
 ) -> dict[int, Outcome]:
     """Run one Node per agent (or per id in ``only``), each in a thread, on one bus."""
     bus = bus or MemoryBus()
-    settings = settings or node_settings(scn, "t", out_dir=str(out))
+    settings = settings or settings_for(scn, out)
     outcomes: dict[int, Outcome] = {}
     errors: list[BaseException] = []
 
     def one(i: int) -> None:
-        tr = bus.transport()
+        tr = (transport or {}).get(i, MemoryTransport)(bus)
         for key, payload in (before or {}).get(i, []):
             tr.inject(key, payload)
         try:
@@ -86,7 +96,8 @@ def test_lockstep_nodes_reproduce_the_engine(tmp_path: Path, name: str, sets: li
     net = extra["network"]
     deg = sum(len(a.neighbours) for a in scn.agents)
     assert net["messages_received"] == deg * scn.run.n_steps
-    assert net["messages_dropped"] == net["malformed"] == 0
+    assert net["malformed"] == net["stale"] == 0
+    assert net["messages_dropped"] == 0  # without resends (timing) every counter is exact
 
 
 @pytest.mark.parametrize(
@@ -143,6 +154,7 @@ def test_bad_messages_are_dropped_counted_and_harmless(tmp_path: Path, monkeypat
         assert int(f["malformed"]) == 9
         assert int(f["foreign"]) == 2
         assert int(f["stale"]) == 1
+        assert int(f["duplicate"]) == 0
         assert int(f["dropped"]) == 12
     assert extra["network"]["malformed"] == 9
     assert extra["network"]["messages_dropped"] == 12
@@ -233,7 +245,7 @@ def test_key_matching() -> None:
     assert not key_matches("hetdat/r/alive/*", "hetdat/r/alive")
 
 
-def test_a_duplicate_message_is_dropped_as_stale_and_changes_nothing(tmp_path: Path) -> None:
+def test_a_duplicate_message_is_dropped_as_duplicate_and_changes_nothing(tmp_path: Path) -> None:
     from agents.agent import AgentStepper, NeighbourFilter
 
     scn = scenario("paper-filter.toml")
@@ -243,18 +255,20 @@ def test_a_duplicate_message_is_dropped_as_stale_and_changes_nothing(tmp_path: P
     two.step_alg2([at0[j] for j in scn.agent(2).neighbours])
     step1 = wire.encode_filter(2, 1, two.t, two.p, two.q, two.filter_gain())  # what agent 2 will send at step 1
     # Agent 1 finds two copies of agent 2's step-1 message queued before anything else. While it
-    # waits for step 0 it buffers the first and drops the second (that step is already held); the
-    # one agent 2 then really sends comes after step 1 was used, and is dropped too.
+    # waits for step 0 it buffers the first and drops the second (that step has arrived already); the
+    # one agent 2 then really sends is a third arrival of step 1, and is dropped too.
     k12 = wire.key("t", 2, "filter")
     outcomes = run_nodes(scn, tmp_path, before={1: [(k12, step1), (k12, step1)]})
     assert {o.status for o in outcomes.values()} == {"done"}
     res, _ = assemble(scn, tmp_path, 0.0)
     np.testing.assert_array_equal(res.x, simulate(scn).x)  # the copies were the real message: no change
     with np.load(tmp_path / "agent-1.npz") as f:
-        assert int(f["stale"]) == 2
-        assert int(f["malformed"]) == int(f["foreign"]) == 0
+        assert int(f["duplicate"]) == 2
+        assert int(f["stale"]) == int(f["malformed"]) == int(f["foreign"]) == 0
+        assert int(f["received"]) == 2 * scn.run.n_steps  # each step of each neighbour once
     with np.load(tmp_path / "agent-3.npz") as f:
         assert int(f["stale"]) == 0  # nobody else saw a copy
+        assert int(f["received"]) == 2 * scn.run.n_steps
 
 
 def test_node_error_is_a_runtime_error() -> None:
@@ -300,3 +314,220 @@ def test_decode_record_decides_as_decode() -> None:
     # finite components whose sum overflows are still valid
     huge = wire.FilterState(2, 0, 0.0, (1e308, 1e308), (0.0, 0.0), 1.0)
     assert wire.decode_record(wire.encode(huge), wire.FilterState).p == (1e308, 1e308)
+
+
+# --------------------------------------------------------------------------- impairments and control periods
+def impaired(
+    scn: Scenario,
+    model: ChannelModel,
+    period: dict[int, int],
+    offset: dict[int, int],
+    own: dict[tuple[int, int], ChannelModel] | None = None,
+    seed: int = 7,
+) -> Scenario:
+    """``scn`` with every incoming link under ``model`` (``own``: per (from, to)) and control periods, by hand.
+
+    The boundary layer is widened by the slowest period: an update every P steps is a step of P dt.
+    """
+    scn = with_options(scn, eps=scn.options.eps * max(period.values(), default=1))
+    agents = []
+    for a in scn.agents:
+        links = tuple(
+            Link(a.channel, j, a.id, (own or {}).get((j, a.id), model), seed, period.get(j, 1), offset.get(j, 0))
+            for j in a.neighbours
+        )
+        agents.append(replace(a, incoming=links, period=period.get(a.id, 1), offset=offset.get(a.id, 0)))
+    return replace(scn, agents=tuple(agents))
+
+
+PERIOD, OFFSET = {2: 2, 3: 2, 6: 3}, {2: 1, 3: 4, 6: 2}
+IMPAIRED = {
+    "alg2-edge": (
+        "paper-filter.toml",
+        [],
+        ChannelModel(
+            delay=Delay("uniform", low=0.0, high=0.01),
+            loss=Loss("gilbert-elliott", p=0.05, r=0.3),
+            duplicate=0.2,
+            reorder=True,
+            stale_after=0.008,
+        ),
+    ),
+    "alg2-node": (
+        "paper-filter.toml",
+        ["algorithm.coupling=node"],
+        ChannelModel(delay=Delay("normal", mean=0.003, std=0.002), loss=Loss("bernoulli", p=0.1), duplicate=0.1),
+    ),
+    "alg1": (
+        "paper.toml",
+        ["algorithm.mode=robust"],
+        ChannelModel(
+            delay=Delay("constant", value=0.004),
+            loss=Loss("bernoulli", p=0.1),
+            noise_std=0.05,
+            every=5,  # coprime to the senders' periods: every link measures
+            stale_after=0.01,
+        ),
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(IMPAIRED))
+def test_impaired_lockstep_nodes_reproduce_the_engine(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    name, sets, model = IMPAIRED[case]
+    half = replace(model, loss=Loss("bernoulli", p=0.5), stale_after=math.inf)
+    scn = impaired(scenario(name, *sets, "run.T=2", "run.timeout_s=20"), model, PERIOD, OFFSET, {(3, 4): half})
+    if case == "alg2-edge":
+        monkeypatch.setattr(receiver, "CHUNK", 333)  # schedule chunks of their own, unlike the engine's
+    eq = check_equivalent(scn)
+    assert eq.result.complete and not eq.reference.diverged
+    for field in STATES:
+        a, b = getattr(eq.result, field), getattr(eq.reference, field)
+        if b is not None:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9, err_msg=field)
+    assert eq.max_diff <= 1e-9
+    assert eq.counts_equal, eq.counts_diff()
+    c = eq.counts
+    assert c.lost.sum() > 0 and (c.offered > 0).all()  # the impairments did something, on every link
+    if case != "alg1":  # random delays: copies overtake each other
+        assert c.discarded_old.sum() > 0
+    if case != "alg2-node":
+        assert c.stale_steps.sum() > 0
+    assert all(int(f["malformed"]) == int(f["stale"]) == int(f["foreign"]) == 0 for f in eq.files.values())
+
+
+@pytest.mark.parametrize(("name", "sets"), [("paper.toml", ["algorithm.mode=robust"]), ("paper-filter.toml", [])])
+def test_every_impairment_at_zero_is_todays_run_bit_for_bit(tmp_path: Path, name: str, sets: list[str]) -> None:
+    zero = ChannelModel(
+        delay=Delay("uniform", low=0.0, high=0.0),
+        loss=Loss("gilbert-elliott", p=0.0, r=1.0, loss_bad=1.0, loss_good=0.0),
+        duplicate=0.0,
+        reorder=True,
+        stale_after=1e9,  # finite: not the ideal model, so both sides take their impaired paths
+    )
+    assert not zero.ideal
+    plain = scenario(name, *sets)
+    scn = impaired(plain, zero, {}, {})
+    assert not any(lk.ideal for lk in scn.links())
+    outcomes = run_nodes(scn, tmp_path)
+    assert {o.status for o in outcomes.values()} == {"done"}
+    res, _ = assemble(scn, tmp_path, 0.0)
+    today = simulate(plain)  # the engine's ideal path, untouched by impairments
+    for field in STATES:
+        if getattr(today, field) is not None:
+            np.testing.assert_array_equal(getattr(res, field), getattr(today, field), err_msg=field)
+    n = scn.run.n_steps
+    for i in scn.ids:
+        with np.load(tmp_path / f"agent-{i}.npz") as f:
+            assert (f["link_offered"] == n).all() and (f["link_delivered"] == n).all()
+            assert (f["link_lost"] == 0).all() and (f["link_stale_steps"] == 0).all()
+            assert (f["link_delay_hist"][:, 0] == n).all()
+
+
+def test_the_agent_file_holds_the_links_and_the_timing(tmp_path: Path) -> None:
+    from agents.channel import HIST_BINS
+
+    scn = impaired(scenario("paper-filter.toml", "run.T=0.1"), IMPAIRED["alg2-edge"][2], PERIOD, OFFSET)
+    run_nodes(scn, tmp_path)
+    for a in scn.agents:
+        with np.load(tmp_path / f"agent-{a.id}.npz") as f:
+            deg = len(a.neighbours)
+            assert f["link_src"].dtype == f["link_dst"].dtype == np.int64
+            assert f["link_src"].tolist() == list(a.neighbours) and f["link_dst"].tolist() == [a.id] * deg
+            for name in ("offered", "lost", "delivered", "duplicated", "discarded_old", "stale_intervals"):
+                assert f[f"link_{name}"].shape == (deg,) and f[f"link_{name}"].dtype == np.int64
+            assert f["link_stale_steps"].dtype == f["link_delay_sum_ns"].dtype == np.int64
+            assert f["link_delay_max"].shape == (deg,) and f["link_delay_max"].dtype == np.float64
+            assert f["link_delay_hist"].shape == (deg, HIST_BINS)
+            assert f["duplicate"].dtype == f["period"].dtype == f["offset"].dtype == np.int64
+            assert (int(f["period"]), int(f["offset"])) == (a.period, a.offset)
+            assert f["update_rate_hz"].dtype == np.float64 and float(f["update_rate_hz"]) > 0
+            assert f["start_error"].dtype == np.float32 and f["start_error"].shape == (0,)  # lockstep
+            assert f["link_stale_log"].dtype == np.int64 and f["link_stale_log"].shape[1:] == (3,)
+
+
+class LossyTransport(MemoryTransport):
+    """Drops one publication: agent 4's filter message of step 50, the first time it is sent."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        super().__init__(bus)
+        self.dropped = False
+
+    def publish(self, key: str, payload: bytes) -> None:
+        if not self.dropped and key.endswith("/4/filter") and wire.decode(payload).step == 50:
+            self.dropped = True
+            return
+        super().publish(key, payload)
+
+
+def test_a_message_the_transport_lost_is_resent_and_the_run_is_unchanged(tmp_path: Path) -> None:
+    scn = scenario("paper-filter.toml", "run.T=0.2")
+    settings = settings_for(scn, tmp_path, resend_s=0.05)
+    outcomes = run_nodes(scn, tmp_path, settings=settings, transport={4: LossyTransport})
+    assert {o.status for o in outcomes.values()} == {"done"}
+    res, _ = assemble(scn, tmp_path, 0.0)
+    np.testing.assert_array_equal(res.x, simulate(scn).x)
+    files = {i: dict(np.load(tmp_path / f"agent-{i}.npz")) for i in scn.ids}
+    assert int(files[4]["resent"]) >= 2  # its last two: steps 50 and 51
+    for i in (3, 5):  # the neighbours that waited for step 50
+        assert int(files[i]["received"]) == 2 * scn.run.n_steps
+        assert int(files[i]["duplicate"]) >= 1  # the resent step 51 had come already
+        assert int(files[i]["stale"]) == 0
+
+
+def test_realtime_nodes_apply_delays_loss_periods_skew_and_jitter(tmp_path: Path) -> None:
+    scn = scenario("paper-filter.toml", "run.mode=realtime", "run.T=0.4", "run.dt=1e-2", "run.sample_dt=1e-2")
+    model = ChannelModel(delay=Delay("constant", value=0.02), loss=Loss("bernoulli", p=0.2), stale_after=0.2)
+    scn = impaired(scn, model, {2: 2}, {})
+    scn = replace(
+        scn,
+        agents=tuple(
+            replace(a, clock_skew={3: 0.5}.get(a.id, 0.0), jitter={4: 0.002}.get(a.id, 0.0)) for a in scn.agents
+        ),
+    )
+    outcomes = run_nodes(scn, tmp_path)
+    assert {o.status for o in outcomes.values()} == {"done"}
+    res, extra = assemble(scn, tmp_path, 0.0)
+    assert res.complete and np.isfinite(res.x).all()
+    n = scn.run.n_steps
+    files = {i: dict(np.load(tmp_path / f"agent-{i}.npz")) for i in scn.ids}
+    for f in files.values():
+        assert f["start_error"].shape == (n,) and f["start_error"].dtype == np.float32
+        assert len(f["lateness"]) == n
+        offered, lost = f["link_offered"], f["link_lost"]
+        delivered = f["link_delivered"]
+        assert (lost + delivered <= offered).all()
+        # every copy used was held back by its 20 ms, on top of the transport's latency
+        copies = delivered + f["link_duplicated"]
+        assert (f["link_delay_sum_ns"] == copies * 20_000_000).all()
+        assert np.isclose(f["link_delay_max"][copies > 0], 0.02).all()
+        assert (f["ages"] >= 0.02 - 1e-6).all()
+        for src, off in zip(f["link_src"].tolist(), offered.tolist(), strict=True):
+            # a neighbour's messages arrive up to the end of this agent's run: about n / period of them
+            assert off <= -(-n // (2 if src == 2 else 1))
+    offered = sum(int(f["link_offered"].sum()) for f in files.values())
+    lost = sum(int(f["link_lost"].sum()) for f in files.values())
+    assert offered > 100 and 0.05 < lost / offered < 0.4  # p = 0.2
+    assert files[2]["period"] == 2
+    # Agent 2 updates every other step (half the updates of the others in as much time, whatever the
+    # load); how fast agent 3's and how jittered agent 4's clock run depends on the load of the machine,
+    # so StepClock is tested on its own.
+    assert int(files[2]["steps_done"]) == n
+    assert all(math.isfinite(float(f["update_rate_hz"])) and float(f["update_rate_hz"]) > 0 for f in files.values())
+
+
+def test_the_realtime_clock_runs_skewed_and_jittered_but_never_backwards() -> None:
+    from agents.node import ClockJitter, StepClock
+
+    plain = StepClock(100.0, 0.01)
+    assert [plain.target(k) for k in range(3)] == [100.0, 100.01, 100.02]
+    fast = StepClock(100.0, 0.01, skew=0.25)
+    assert fast.due(10) == 100.0 + 10 * (0.01 / 1.25)  # its clock runs 1.25 times as fast as real time
+    jit = ClockJitter(3, 4, 0.004)
+    shaky = StepClock(100.0, 0.01, jitter=jit)
+    targets = [shaky.target(k) for k in range(2000)]
+    assert all(b >= a for a, b in zip(targets, targets[1:], strict=False))  # never before the previous step
+    late = np.array(targets) - np.array([shaky.due(k) for k in range(2000)])
+    drawn = np.array([jit(k) for k in range(2000)])
+    assert np.mean(np.isclose(late, drawn, rtol=0, atol=1e-12)) > 0.9  # but a step drawn before the previous one
+    assert 0.0035 < drawn.std() < 0.0045

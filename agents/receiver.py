@@ -1,0 +1,698 @@
+"""Where neighbour data enters an agent's step: decode, check, and what the agent holds of each neighbour.
+
+An agent process has one receiver. Every delivery on a neighbour's data key goes
+through :meth:`Receiver.take`, which decodes it (:func:`agents.messages.decode_record`),
+checks it and counts what it drops; what is left is a message of step m from
+neighbour j. What the agent then holds of j at its step k is decided by the
+channel model of the link j -> i (:mod:`agents.channel`), exactly as the
+in-process engine decides it:
+
+- **lockstep** (:class:`Receiver`): the :class:`agents.channel.Schedule` of the
+  agent's incoming links, advanced in chunks, names the message held at each step
+  and whether it is active; the receiver keeps the messages that can still become
+  held and answers :meth:`~Receiver.waiting_for` (a step must wait until it has
+  them, and until every neighbour's latest publication at or before the step has
+  arrived) and :meth:`~Receiver.values`. The draws are counter-based, so this is
+  the schedule the engine computes for the same links, and the run is the engine's.
+- **realtime** (:class:`RealtimeReceiver`): the same draws, in wall-clock seconds:
+  a message is held back until its send time plus its drawn delay, a duplicate
+  copy has its own delay, lost and unoffered messages are never used, and a held
+  message older than ``stale_after`` seconds leaves the sums.
+
+Checks on every delivery, in order (each counted in :class:`Counters`): it must
+decode to the algorithm's record (else ``malformed``, or ``foreign`` for another
+message type), come from the key's owner (``foreign``), have the agent's
+dimension (``malformed``), a step within the run and not beyond what the sender
+can have published yet (``stale``), a step at which the sender publishes
+(``foreign``: no message of the run has it), and not be a second arrival of a
+step (``duplicate``: a resend, or a copy of a step already buffered or used). In
+lockstep each of these is a property of the bytes on the wire and of the
+schedule, not of timing, except ``duplicate`` (resends depend on timing) and the
+latencies.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from array import array
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents import messages as wire
+from agents.channel import (  # the private names: the draw purposes and rounding that Schedule.advance uses
+    _P_DUP,
+    _P_LOSS,
+    _P_STATE,
+    _STEP_TOL,
+    STALE_LOG_MAX,
+    Link,
+    LinkCounts,
+    LinkTable,
+    Schedule,
+    _loss_params,
+    delay_histogram,
+    draw_delays,
+    draw_noise,
+    gilbert_elliott_states,
+    link_table,
+    uniforms,
+)
+from agents.spec import AgentSpec
+from agents.transport import Delivery
+
+CHUNK = 4096  # steps of schedule (and messages of fates) drawn at once
+
+
+@dataclass
+class Counters:
+    """Message statistics of one agent.
+
+    ``received`` counts the neighbour messages accepted (valid, new, within the
+    run), whatever the channel model then does with them; every dropped payload
+    is counted once, in ``malformed``, ``stale``, ``foreign`` or ``duplicate``.
+    """
+
+    sent: int = 0
+    bytes_sent: int = 0
+    received: int = 0
+    malformed: int = 0
+    stale: int = 0
+    foreign: int = 0
+    duplicate: int = 0
+    resent: int = 0
+    latency: array = field(default_factory=lambda: array("d"))
+
+    @property
+    def dropped(self) -> int:
+        """Every payload that was dropped: malformed (bad bytes, version, non-finite), stale, foreign or duplicate."""
+        return self.malformed + self.stale + self.foreign + self.duplicate
+
+
+# --------------------------------------------------------------------------- message fates
+@dataclass(frozen=True)
+class Fates:
+    """What the channel does to messages ``m0 .. m0 + K - 1`` of every row, drawn as :meth:`Schedule.advance` draws.
+
+    Attributes
+    ----------
+    m0 : int
+    offered, lost : ndarray of bool, shape (R, K)
+        Whether the sender offers message m (it updates then and, on the sensing
+        channel, ``m % every == 0``), and whether the channel loses it.
+    delay, dup_delay : ndarray of float, shape (R, K)
+        Delay in seconds of the message and of its duplicate (0 where there is none).
+    usable, dup_usable : ndarray of int64, shape (R, K)
+        Step from which that copy is usable, ``m + ceil(delay / dt)`` (-1 where there is none).
+    duplicate : ndarray of bool, shape (R, K)
+        Whether a second copy arrives.
+    bad : ndarray of bool, shape (R,)
+        Gilbert-Elliott state after message ``m0 + K - 1`` (pass it to the next call).
+    """
+
+    m0: int
+    offered: NDArray
+    lost: NDArray
+    delay: NDArray
+    usable: NDArray
+    duplicate: NDArray
+    dup_delay: NDArray
+    dup_usable: NDArray
+    bad: NDArray
+
+
+def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | None = None) -> Fates:
+    """Loss, delay and duplication of messages ``m0 .. m0 + K - 1`` on every row of ``tab``.
+
+    The draws of :meth:`agents.channel.Schedule.advance`, message by message
+    rather than step by step: for the same rows and steps the two agree (a
+    Gilbert-Elliott chain must be drawn in order from message 0, passing ``bad``
+    on from one call to the next, as the schedule carries it).
+
+    Parameters
+    ----------
+    tab : LinkTable
+    m0, K : int
+        First message step and number of steps.
+    dt : float
+        Step size (for the usable-from steps).
+    bad : ndarray of bool, shape (R,), optional
+        Gilbert-Elliott state before ``m0`` (default: every chain good, as at step 0).
+    """
+    R = tab.n
+    m = np.arange(m0, m0 + K, dtype=np.int64)
+    mm = m[None, :]
+    bad0 = np.zeros(R, dtype=bool) if bad is None else np.asarray(bad, dtype=bool)
+    offered = (
+        ((mm - tab.offset[:, None]) % tab.period[:, None] == 0)
+        & (mm >= tab.offset[:, None])
+        & (mm % tab.every[:, None] == 0)
+    )
+    none = np.zeros((R, K), dtype=bool)
+    bad_end = bad0
+    if any(not lk.model.loss.zero for lk in tab.links):
+        ge, p, r, lb, lg = _loss_params(tab)
+        if ge.any():
+            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], _P_STATE, mm), offered, p, r, bad0)
+        else:
+            state = none.copy()
+        state &= ge[:, None]
+        p_loss = np.where(state, lb[:, None], lg[:, None])
+        lost = offered & (uniforms(tab.key[:, None], _P_LOSS, mm) < p_loss)
+    else:
+        lost = none
+    sent = offered & ~lost
+    any_delay = any(not lk.model.delay.zero for lk in tab.links)
+    zero = np.zeros((R, K))
+
+    def usable_from(d: NDArray, has: NDArray) -> NDArray:
+        steps = np.maximum(np.ceil(d / dt - _STEP_TOL), 0).astype(np.int64)
+        return np.where(has, mm + steps, -1)
+
+    delay = np.where(sent, draw_delays(tab, m), 0.0) if any_delay else zero
+    if bool((tab.duplicate > 0).any()):
+        dup = sent & (uniforms(tab.key[:, None], _P_DUP, mm) < tab.duplicate[:, None])
+    else:
+        dup = none
+    dup_delay = np.where(dup, draw_delays(tab, m, copy=1), 0.0) if any_delay and dup.any() else zero
+    return Fates(
+        m0, offered, lost, delay, usable_from(delay, sent), dup, dup_delay, usable_from(dup_delay, dup), bad_end
+    )
+
+
+class _FateStream:
+    """The fates of one link's messages in increasing message order, drawn chunk by chunk as messages come.
+
+    The current and the previous chunk are kept, as plain lists: a message is
+    looked up once, when it arrives.
+    """
+
+    def __init__(self, link: Link, dt: float, chunk: int, full: bool) -> None:
+        self.tab = link_table([link], dt)
+        self.dt, self.chunk, self.full = dt, chunk, full
+        self.bad = np.zeros(1, dtype=bool)
+        self.m_end = 0
+        self._chunks: list[tuple[int, list[tuple[Any, ...]], list[int]]] = []
+        self._m0, self._until = 0, []  # the newest chunk's keep-until steps, for the hot path
+
+    def _draw(self) -> None:
+        f = message_fates(self.tab, self.m_end, self.chunk, self.dt, self.bad)
+        self.bad = f.bad
+        rows: list[tuple[Any, ...]] = []
+        if self.full:  # realtime reads every fate; lockstep only how long to keep a message
+            rows = list(
+                zip(
+                    f.offered[0].tolist(),
+                    f.lost[0].tolist(),
+                    f.delay[0].tolist(),
+                    f.usable[0].tolist(),
+                    f.duplicate[0].tolist(),
+                    f.dup_delay[0].tolist(),
+                    f.dup_usable[0].tolist(),
+                    strict=True,
+                )
+            )
+        until = np.where(f.offered[0] & ~f.lost[0], np.maximum(f.usable[0], f.dup_usable[0]), -1).tolist()
+        self._chunks = [*self._chunks[-1:], (self.m_end, rows, until)]
+        self._m0, self._until = self.m_end, until
+        self.m_end += self.chunk
+
+    def get(self, m: int) -> tuple[bool, bool, float, int, bool, float, int] | None:
+        """(offered, lost, delay, usable, duplicate, dup_delay, dup_usable) of message m; None if no longer kept."""
+        assert self.full
+        while m >= self.m_end:
+            self._draw()
+        for m0, rows, _ in reversed(self._chunks):
+            if m >= m0:
+                return rows[m - m0]
+        return None
+
+    def keep_until(self, m: int) -> int:
+        """Last step at which a copy of message m becomes usable (-1: lost, not offered or no longer known)."""
+        i = m - self._m0
+        if 0 <= i < len(self._until):
+            return self._until[i]
+        while m >= self.m_end:
+            self._draw()
+        for m0, _, until in reversed(self._chunks):
+            if m >= m0:
+                return until[m - m0]
+        return -1
+
+
+# --------------------------------------------------------------------------- one incoming link
+class _Row:
+    """One incoming link, at its receiver: who publishes when, what arrived, what is kept."""
+
+    __slots__ = (
+        "r",
+        "j",
+        "link",
+        "period",
+        "offset",
+        "noisy",
+        "floor",
+        "seen",
+        "newest",
+        "last_arrival",
+        "buf",
+        "held_m",
+        "act",
+        "fates",
+        # realtime
+        "queue",
+        "held_sent",
+        "held_value",
+        "was_stale",
+        "stale_after",
+        "reorder",
+        "delays",
+    )
+
+    def __init__(self, r: int, link: Link, dt: float, chunk: int, realtime: bool) -> None:
+        self.r = r
+        self.j = link.src
+        self.link = link
+        self.period, self.offset = link.src_period, link.src_offset
+        self.noisy = link.model.noise_std > 0
+        # Every publication of j up to ``floor`` has arrived; ``seen``: those after it that have too.
+        self.floor = -1
+        self.seen: set[int] = set()
+        self.newest = -1
+        self.last_arrival = math.nan
+        self.buf: dict[int, tuple[Any, int]] = {}  # message step -> (record, last step it can become usable)
+        self.held_m = -1  # the message held at the current step (-1: none)
+        self.act = False  # whether it is active (enters the sums)
+        self.fates = _FateStream(link, dt, chunk, full=realtime)
+        self.queue: list[tuple[Any, ...]] = []
+        self.held_sent = math.nan
+        self.held_value: Any = None
+        self.was_stale = False
+        self.stale_after = link.model.stale_after
+        self.reorder = link.model.reorder
+        self.delays: list[float] = []
+
+    def last_pub(self, k: int) -> int:
+        """The sender's last publication step at or before k (-1: none yet)."""
+        off = self.offset
+        return -1 if k < off else k - (k - off) % self.period
+
+    def mark(self, m: int) -> None:
+        """Record the arrival of publication m (not seen before)."""
+        nxt = self.offset if self.floor < self.offset else self.floor + self.period
+        if m != nxt:
+            self.seen.add(m)
+            return
+        self.floor = m
+        seen = self.seen
+        while seen:
+            nxt = self.floor + self.period
+            if nxt not in seen:
+                break
+            seen.discard(nxt)
+            self.floor = nxt
+
+
+# --------------------------------------------------------------------------- lockstep
+class Receiver:
+    """What one agent receives from its neighbours, and what it holds of each at its step k (lockstep).
+
+    Parameters
+    ----------
+    spec : AgentSpec
+        The receiving agent; ``spec.links()`` are its incoming links, one per
+        neighbour, in ``neighbours`` order.
+    dt : float
+    n_steps : int
+    counters : Counters, optional
+        Where the receiver counts (the agent's own; a new one by default).
+    chunk : int
+        Steps of schedule drawn at once.
+
+    Attributes
+    ----------
+    links : tuple of Link
+    counters : Counters
+    ages : array of float
+        Realtime: the age (seconds) of every neighbour value used; empty in lockstep.
+    """
+
+    realtime = False
+
+    def __init__(
+        self, spec: AgentSpec, dt: float, n_steps: int, counters: Counters | None = None, chunk: int = CHUNK
+    ) -> None:
+        links = spec.links()
+        if [lk.src for lk in links] != list(spec.neighbours) or any(lk.dst != spec.id for lk in links):
+            raise ValueError(
+                f"agent {spec.id}: incoming links {[(lk.src, lk.dst) for lk in links]} do not match its "
+                f"neighbours {list(spec.neighbours)}"
+            )
+        self.spec = spec
+        self.links = links
+        self.dt, self.n_steps, self.chunk = float(dt), int(n_steps), int(chunk)
+        self.counters = counters if counters is not None else Counters()
+        self.tab = link_table(links, dt)
+        self.rows = [_Row(r, lk, self.dt, self.chunk, self.realtime) for r, lk in enumerate(links)]
+        self._row_of = {row.j: row for row in self.rows}
+        self._alg = spec.algorithm
+        self._msg_type: type = wire.Position if spec.algorithm == 1 else wire.FilterState
+        self._rec_type: type = wire.PositionRecord if spec.algorithm == 1 else wire.FilterRecord
+        self._dim = spec.dim
+        self._period, self._offset = spec.period, spec.offset
+        self._open = True
+        self.ages = array("d")
+        self._hz_k, self._hz = 0, self._horizon(0)  # the horizon of the step begun last
+        self._init_mode()
+
+    def _init_mode(self) -> None:
+        self.sched = Schedule(self.tab, self.dt, self.n_steps)
+        self._k0, self._K = 0, 0
+        self._cols: list[tuple[_Row, list[int], list[bool]]] = []  # each row's held and active of this chunk
+        self._noise: dict[tuple[int, int], list[float]] = {}
+
+    # ------------------------------------------------------------------ intake
+    def take(self, j: int, d: Delivery, k: int) -> None:
+        """A delivery on neighbour ``j``'s data key while the agent is at step ``k``: check it, keep it or count it."""
+        # Once per neighbour and step: the checks are written out rather than called.
+        c = self.counters
+        msg = wire.decode_record(d.payload, self._msg_type)
+        if type(msg) is not self._rec_type:
+            if isinstance(msg, wire.Rejected):
+                c.malformed += 1
+            else:
+                c.foreign += 1
+            return
+        if msg.sender != j:
+            c.foreign += 1
+            return
+        dim = self._dim
+        # A vector of another dimension would break the step, or be cut short.
+        if (len(msg.p) != dim or len(msg.q) != dim) if self._alg == 2 else len(msg.x) != dim:
+            c.malformed += 1
+            return
+        row = self._row_of[j]
+        m = msg.step
+        if m < 0 or m >= self.n_steps or m > (self._hz if k == self._hz_k else self._horizon(k)):
+            c.stale += 1
+            return
+        off, per, floor = row.offset, row.period, row.floor
+        if m < off or (m - off) % per:  # no message of the run has this step
+            c.foreign += 1
+            return
+        if m <= floor or m in row.seen:
+            c.duplicate += 1
+            return
+        if m == (off if floor < off else floor + per) and not row.seen:
+            row.floor = m  # the next publication, in order: the usual case
+        else:
+            row.mark(m)
+        c.received += 1
+        sent = d.sent
+        if sent == sent:  # the sender stamped it (not NaN)
+            c.latency.append(d.received - sent)
+        row.last_arrival = d.received
+        if m > row.newest:
+            row.newest = m
+        if not self._open:
+            return
+        if not self.realtime:
+            until = row.fates.keep_until(m)
+            # Keep what can still become held (it may arrive before step k is begun) or is held.
+            if until >= k or m == row.held_m:
+                row.buf[m] = (msg, until)
+        else:
+            self._accept(row, m, msg, d, k)
+
+    def _horizon(self, k: int) -> int:
+        """The latest step a neighbour can have published while this agent is at step k.
+
+        A neighbour finishes its step m only once it has this agent's latest
+        publication at or before m, so it is at most at this agent's next update
+        step after k (one step of margin).
+        """
+        off, per = self._offset, self._period
+        return (off if k < off else k + per - (k - off) % per) + 1
+
+    def _accept(self, row: _Row, m: int, msg: Any, d: Delivery, k: int) -> None:
+        """Realtime: what the channel does with an accepted message (lockstep's is written into :meth:`take`)."""
+        raise NotImplementedError
+
+    def finish(self) -> None:
+        """The run is over: go on counting deliveries, but hold and count nothing more on the links."""
+        self._open = False
+
+    # ------------------------------------------------------------------ lockstep steps
+    def begin(self, k: int, now: float = math.nan) -> None:
+        """Enter step k (steps in order from 0): its held messages, and drop the messages no step needs any more."""
+        c = k - self._k0
+        if c >= self._K:
+            ch = self.sched.advance(self.chunk)
+            if ch.k0 != k:
+                raise ValueError(f"steps must be begun in order: step {k} after the schedule reached {ch.k0}")
+            self._k0, self._K, c = ch.k0, ch.held.shape[1], 0
+            self._cols = list(zip(self.rows, ch.held.tolist(), ch.active.tolist(), strict=True))
+            self._chunk_noise(ch.held)
+        self._hz_k, self._hz = k, self._horizon(k)
+        for row, held, active in self._cols:
+            h = held[c]
+            row.held_m, row.act = h, active[c]
+            buf = row.buf
+            # A message whose last copy became usable by k is held now or never again.
+            if len(buf) == 1:  # the usual case: the message held at the step before
+                ((m, (_, until)),) = buf.items()
+                if until <= k and m != h:
+                    del buf[m]
+            elif buf:
+                for m in [m for m, (_, until) in buf.items() if until <= k and m != h]:
+                    del buf[m]
+
+    def _chunk_noise(self, held: NDArray) -> None:
+        """Sensing noise of every message a noisy row holds in this chunk, drawn at once."""
+        self._noise = {}
+        rows = [r for r, row in enumerate(self.rows) if row.noisy]
+        if not rows:
+            return
+        rr, mm = [], []
+        for r in rows:
+            ms = np.unique(held[r])
+            ms = ms[ms >= 0]
+            rr.append(np.full(len(ms), r, dtype=np.int64))
+            mm.append(ms)
+        r_all, m_all = np.concatenate(rr), np.concatenate(mm)
+        noise = draw_noise(self.tab, r_all, m_all, self._dim).tolist()
+        self._noise = dict(zip(zip(r_all.tolist(), m_all.tolist(), strict=True), noise, strict=True))
+
+    def waiting_for(self, k: int) -> int | None:
+        """The first neighbour (id) whose data step k (begun) still needs, or None when the step can go.
+
+        Step k needs, of every neighbour, the message it holds at k if the link is
+        active, and the neighbour's latest publication at or before k (which keeps
+        neighbours in step, and is how a lost message is told from a late one).
+        """
+        for row in self.rows:
+            off = row.offset
+            if k >= off and row.floor < k - (k - off) % row.period:
+                return row.j
+            if row.act and row.held_m not in row.buf:
+                return row.j
+        return None
+
+    def missing(self, k: int) -> list[int]:
+        """Every neighbour whose data step k still needs (see :meth:`waiting_for`)."""
+        return [row.j for row in self.rows if row.floor < row.last_pub(k) or (row.act and row.held_m not in row.buf)]
+
+    def values(self, k: int, now: float = math.nan) -> list[Any]:
+        """What the agent holds of each neighbour at step k (begun), None where the link is not active.
+
+        Algorithm 1: the held position plus its sensing noise, as a list of
+        floats; Algorithm 2: the held :class:`~agents.messages.FilterRecord`.
+        """
+        out: list[Any] = []
+        alg2 = self._alg == 2
+        for row in self.rows:
+            if not row.act:
+                out.append(None)
+                continue
+            msg = row.buf[row.held_m][0]
+            if alg2:
+                out.append(msg)
+            elif row.noisy:
+                out.append([a + n for a, n in zip(msg.x, self._noise[(row.r, row.held_m)], strict=True)])
+            else:
+                out.append(msg.x)
+        return out
+
+    @property
+    def counts(self) -> LinkCounts:
+        """What happened on each incoming link: the schedule's counts (whole chunks drawn so far)."""
+        return self.sched.counts
+
+    def stale_log(self) -> NDArray:
+        """Stale intervals, shape (n, 3): row, first stale step, first fresh step (-1: still stale); the first few."""
+        return self.sched.stale_log_array()
+
+
+# --------------------------------------------------------------------------- realtime
+class RealtimeReceiver(Receiver):
+    """What one agent holds of each neighbour in realtime: the channel model's draws in wall-clock seconds.
+
+    A message of step m sent at ``sent`` (the sender's stamp) is usable from
+    ``sent + delay`` (its drawn delay, on top of the transport's own latency);
+    a duplicate copy from ``sent + dup_delay``. At each step the agent holds, per
+    neighbour, the newest usable message (with ``reorder``: the one released
+    last), and uses it while ``now - sent <= stale_after``. Counts as
+    :class:`agents.channel.LinkCounts`, with ``stale_steps`` the agent steps
+    during which a link's held message was too old.
+    """
+
+    realtime = True
+
+    def _init_mode(self) -> None:
+        self._counts = LinkCounts.zeros(len(self.rows))
+        self._seq = itertools.count()
+        self._stale_log: list[list[int]] = []
+        self._open_stale: dict[int, int] = {}
+
+    def _horizon(self, k: int) -> int:
+        """On their own clocks the neighbours may be any number of steps ahead: only the run bounds a step."""
+        return self.n_steps
+
+    def _accept(self, row: _Row, m: int, msg: Any, d: Delivery, k: int) -> None:
+        f = row.fates.get(m)
+        if f is None or not f[0]:  # no longer known, or not an offered step (a measurement not taken)
+            return
+        r = row.r
+        cnt = self._counts
+        cnt.offered[r] += 1
+        if f[1]:
+            cnt.lost[r] += 1
+            return
+        sent = d.sent if math.isfinite(d.sent) else d.received
+        heapq.heappush(row.queue, (sent + f[2], next(self._seq), m, 0, f[2], sent, msg))
+        if f[4]:
+            heapq.heappush(row.queue, (sent + f[5], next(self._seq), m, 1, f[5], sent, msg))
+
+    def begin(self, k: int, now: float = math.nan) -> None:
+        """Enter step k at wall-clock time ``now``: release the copies due, hold, and judge freshness."""
+        cnt = self._counts
+        for r, row in enumerate(self.rows):
+            q = row.queue
+            if q and q[0][0] <= now:
+                n, best = 0, None
+                while q and q[0][0] <= now:
+                    _, _, m, copy, delay, sent, msg = heapq.heappop(q)
+                    n += 1
+                    if copy:
+                        cnt.duplicated[r] += 1
+                    else:
+                        cnt.delivered[r] += 1
+                    cnt.delay_sum_ns[r] += round(delay * 1e9)  # as the schedule sums them: whole nanoseconds
+                    if delay > cnt.delay_max[r]:
+                        cnt.delay_max[r] = delay
+                    row.delays.append(delay)
+                    if best is None or m > best[0]:
+                        best = (m, sent, msg)
+                assert best is not None
+                used = 0
+                if row.reorder or best[0] > row.held_m:
+                    self._hold(r, row, *best)
+                    used = 1
+                cnt.discarded_old[r] += n - used
+                if len(row.delays) >= self.chunk:
+                    self._flush(r, row)
+            if row.held_m >= 0:
+                fresh = now - row.held_sent <= row.stale_after
+                if not fresh:
+                    cnt.stale_steps[r] += 1
+                    if not row.was_stale:
+                        cnt.stale_intervals[r] += 1
+                        if len(self._stale_log) < STALE_LOG_MAX:
+                            self._open_stale[r] = len(self._stale_log)
+                            self._stale_log.append([r, k, -1])
+                elif row.was_stale and r in self._open_stale:
+                    self._stale_log[self._open_stale.pop(r)][2] = k
+                row.was_stale = not fresh
+                row.act = fresh
+
+    def _hold(self, r: int, row: _Row, m: int, sent: float, msg: Any) -> None:
+        row.held_m, row.held_sent = m, sent
+        if self._alg == 2:
+            row.held_value = msg
+        elif row.noisy:
+            noise = draw_noise(self.tab, np.array([r]), np.array([m]), self._dim)[0].tolist()
+            row.held_value = [a + n for a, n in zip(msg.x, noise, strict=True)]
+        else:
+            row.held_value = msg.x
+
+    def _flush(self, r: int, row: _Row) -> None:
+        if row.delays:
+            self._counts.delay_hist[r] += delay_histogram(np.array(row.delays))
+            row.delays.clear()
+
+    def values(self, k: int, now: float = math.nan) -> list[Any]:
+        """What the agent uses of each neighbour at step k (None where not active); records the data's ages."""
+        out: list[Any] = []
+        ages = self.ages
+        for row in self.rows:
+            if row.act:
+                out.append(row.held_value)
+                ages.append(now - row.held_sent)
+            else:
+                out.append(None)
+        return out
+
+    def unheard(self, k: int) -> list[int]:
+        """Neighbours that publish by step k (from their offset on) and from which nothing has come yet."""
+        return [row.j for row in self.rows if row.newest < 0 and k >= row.offset]
+
+    def silent(self, now: float, timeout_s: float) -> tuple[int, float, int] | None:
+        """(neighbour, seconds since its last message, its last step) of the first one silent beyond ``timeout_s``."""
+        for row in self.rows:
+            if row.newest >= 0 and now - row.last_arrival > timeout_s:
+                return row.j, now - row.last_arrival, row.newest
+        return None
+
+    @property
+    def counts(self) -> LinkCounts:
+        """What happened on each incoming link so far."""
+        for r, row in enumerate(self.rows):
+            self._flush(r, row)
+        return self._counts
+
+    def stale_log(self) -> NDArray:
+        """Stale intervals, shape (n, 3): row, first stale step, first fresh step (-1: still stale); the first few."""
+        return np.array(self._stale_log, dtype=np.int64).reshape(-1, 3)
+
+
+def receiver_for(
+    spec: AgentSpec, dt: float, n_steps: int, time_mode: str, counters: Counters | None = None
+) -> Receiver:
+    """The receiver of ``time_mode`` (``lockstep`` or ``realtime``), drawing :data:`CHUNK` steps at a time."""
+    cls = RealtimeReceiver if time_mode == "realtime" else Receiver
+    return cls(spec, dt, n_steps, counters, chunk=CHUNK)  # read now, so a test can shorten it
+
+
+def link_ends(links: Sequence[Link]) -> tuple[NDArray, NDArray]:
+    """``(src, dst)`` of each link, int64 arrays (the agent file's ``link_src``, ``link_dst``)."""
+    return (
+        np.array([lk.src for lk in links], dtype=np.int64),
+        np.array([lk.dst for lk in links], dtype=np.int64),
+    )
+
+
+__all__ = [
+    "CHUNK",
+    "Counters",
+    "Fates",
+    "RealtimeReceiver",
+    "Receiver",
+    "link_ends",
+    "message_fates",
+    "receiver_for",
+]
