@@ -26,7 +26,7 @@ from sim.scenario import Scenario, ScenarioError
 
 MODES = ("sim", "run")
 # A new OS process of a networked run (an agent, the router, the recorder): Python, numpy and a
-# Zenoh session, measured at about 60 MB resident.
+# Zenoh session; an agent of the paper's example peaks at 54 MB resident (its max_rss_mb).
 PROCESS_BASELINE_BYTES = 60 * 2**20
 # One small ndarray in an agent's per-sample lists: its object header and the list's slot
 # (measured 120 bytes with numpy 2 on CPython 3.11-3.12, on top of 8 bytes per value).
@@ -354,17 +354,22 @@ def check(
     if avail is not None and est.total > avail:
         big = est.largest
         raise ScenarioError(
-            f"run: needs about {human(est.total)} of memory ({big} {human(est.parts[big])}: {est.n_samples:.3g} "
-            f"samples of {len(scn.agents)} agents, {est.n_steps:.3g} steps) but {human(avail)} is available; "
-            f"{est.fixes[big]}"
+            f"run: needs about {human(est.total)} of memory for {_count(est.n_samples)} samples of "
+            f"{len(scn.agents)} agents over {_count(est.n_steps)} steps (the largest part, {big}: "
+            f"{human(est.parts[big])}) but {human(avail)} is available; {est.fixes[big]}"
         )
     least = est.n_steps * STEP_FLOOR_S
     if least > MAX_RUN_S:
         raise ScenarioError(
-            f"run.dt: T / dt = {est.n_steps:.3g} steps would take at least {_duration(least)} even at "
+            f"run.dt: T / dt = {_count(est.n_steps)} steps would take at least {_duration(least)} even at "
             f"{STEP_FLOOR_S * 1e6:g} us a step (the engine takes about 70 us); shorten run.T or raise run.dt"
         )
     return est
+
+
+def _count(n: int) -> str:
+    """``1001`` as is, ``10000000001`` as ``1e10``."""
+    return str(n) if n < 10**6 else f"{n:.3g}".replace("e+", "e")
 
 
 def _duration(s: float) -> str:
