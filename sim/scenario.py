@@ -638,6 +638,8 @@ def _run(tab: Mapping[str, Any]) -> RunConfig:
     if not 0 <= tail <= T:
         raise ScenarioError(f"run.tail_from: must lie in [0, T] = [0, {T!r}], got {tail!r}")
     seed = _int(tab.get("seed", d.seed), "run.seed")
+    if not 0 <= seed < 2**63:
+        raise ScenarioError(f"run.seed: must lie in [0, 2^63), got {seed}")
     sample_dt = _num(tab.get("sample_dt", max(d.sample_dt, dt) if T >= 1 else dt), "run.sample_dt")
     if not sample_dt >= dt:
         raise ScenarioError(f"run.sample_dt: must be >= run.dt = {dt!r}, got {sample_dt!r}")
@@ -746,11 +748,15 @@ def _plant(p: Any, where: str) -> PointMass | TwoLinkArm:
     return TwoLinkArm(**vals)
 
 
+REF_LIMIT = 1e12  # |value| of any reference number: r, vr = a w and ar = a w^2 then stay far from overflow
+
+
 def _reference(r: Any, where: str) -> Reference:
     if not isinstance(r, dict):
         raise ScenarioError(f'{where}: expected a table like {{ kind = "constant", value = [0.0, 0.0] }}')
     kind = _choice(r.get("kind"), f"{where}.kind", REF_KINDS)
     _keys(r, _REF_KEYS[kind], where)
+    _check_magnitudes(r, where)
     try:
         if kind == "constant":
             return constant(_vector(_need(r, "value", where), f"{where}.value"))
@@ -778,6 +784,18 @@ def _reference(r: Any, where: str) -> Reference:
         if isinstance(exc, ScenarioError):
             raise
         raise ScenarioError(f"{where}: {exc}; all components of a reference share one dimension") from None
+
+
+def _check_magnitudes(val: Any, where: str) -> None:
+    """Every number in a reference table is at most :data:`REF_LIMIT` in magnitude."""
+    if isinstance(val, dict):
+        for k, v in val.items():
+            _check_magnitudes(v, f"{where}.{k}")
+    elif isinstance(val, list):
+        for n, v in enumerate(val):
+            _check_magnitudes(v, f"{where}[{n}]")
+    elif isinstance(val, int | float) and not isinstance(val, bool) and math.isfinite(val) and abs(val) > REF_LIMIT:
+        raise ScenarioError(f"{where}: {val!r} is too large; reference numbers must be at most {REF_LIMIT:g} in size")
 
 
 def _graph(g: Mapping[str, Any], ids: list[int], seed: int) -> tuple[tuple[int, int], ...]:
