@@ -67,6 +67,14 @@ message is dropped and counted too. Neither is ever fatal. Latency is measured
 per received message from the sender's publication to the moment this agent's
 step loop takes it (see :class:`agents.transport.Delivery`).
 
+Router loss: a client's session reconnects to its router by itself
+(:func:`agents.transport.zenoh_config`), and lockstep's resends bring through what
+was lost meanwhile, so an outage shorter than ``timeout_s`` costs only time. An
+agent that gives up waiting while it has no router names the router (``router
+tcp/... unreachable since t = ... s``, :class:`RouterLost`) rather than the
+neighbours it cannot hear; one whose router came back less than ``timeout_s`` ago
+waits on. Its file holds the intervals it had no router (``router_outages``).
+
 Each agent writes its own trajectory file ``agent-<id>.npz`` (atomically:
 temporary file, then ``os.replace``) when it finishes, fails or is stopped by
 SIGTERM/SIGINT, so a run's result never depends on the recorder.
@@ -115,6 +123,10 @@ class NeighbourTimeout(NodeError):
     neighbours, which block theirs, so every blocked agent times out on its own
     and names its own silent neighbours; the agents next to the culprit name it.
     """
+
+
+class RouterLost(NeighbourTimeout):
+    """A client waited ``timeout_s`` while it had no router: the router is named, not the neighbours it cannot hear."""
 
 
 @dataclass(frozen=True)
@@ -375,6 +387,7 @@ class Node:
         self.wall_start = math.nan
         self.wall_time_s = 0.0
         self.cpu_time_s = 0.0
+        self.created = time.time()
 
     @property
     def ages(self) -> array:
@@ -517,6 +530,8 @@ class Node:
             return None if len(up) == len(expected) else self.status_inbox
 
         def no_tokens() -> None:
+            if self._router_check("start barrier"):
+                return
             never, gone = sorted(set(s.all_ids) - seen), sorted(seen - up)
             left = f"; agent(s) {gone} came up and left" if gone else ""
             raise NeighbourTimeout(
@@ -547,6 +562,8 @@ class Node:
         def no_ready() -> None:
             if everyone_ready():
                 return  # the epoch is set: only its margin is left to wait
+            if self._router_check("start barrier"):
+                return
             missing = sorted(set(s.all_ids) - set(self.ready_at))
             raise NodeError(f"agent {self.spec.id}: start barrier: no ready from agent(s) {missing}")
 
@@ -585,7 +602,7 @@ class Node:
         k = self.stepper.k
         self._drain()  # what the others sent meanwhile
         missing = self.rx.missing(k)
-        if missing:
+        if missing and not self._router_check(f"lockstep step {k}"):
             raise NeighbourTimeout(
                 f"agent {self.spec.id}: lockstep timeout: no message from neighbour(s) {missing} "
                 f"for step {k} (t = {k * self.s.dt:g} s) within {self.s.timeout_s:g} s"
@@ -613,7 +630,7 @@ class Node:
             self._wait(self._realtime_pending, self._realtime_timeout, s.timeout_s)
             now = time.time()
             quiet = rx.silent(now, s.timeout_s)
-            if quiet is not None:
+            if quiet is not None and not self._router_check(f"realtime step {k}"):
                 j, age, last = quiet
                 raise NeighbourTimeout(
                     f"agent {spec.id}: realtime: neighbour {j} silent for {age:.3g} s "
@@ -644,10 +661,35 @@ class Node:
         return self.inboxes[unheard[0]] if unheard else None
 
     def _realtime_timeout(self) -> None:
+        if self._router_check(f"realtime step {self.stepper.k}"):
+            return
         missing = self.rx.unheard(self.stepper.k)  # type: ignore[attr-defined]
         raise NeighbourTimeout(
             f"agent {self.spec.id}: realtime: no message from neighbour(s) {missing} within {self.s.timeout_s:g} s"
         )
+
+    # ------------------------------------------------------------------ the router
+    def _origin(self) -> float:
+        """Wall-clock origin of the agent's times: when it started stepping (before that, when it was made)."""
+        return self.wall_start if math.isfinite(self.wall_start) else self.created
+
+    def _router_check(self, where: str) -> bool:
+        """Before naming silent agents: raise RouterLost if this client has no router; say whether to wait on.
+
+        True (wait on) when the router came back less than ``timeout_s`` ago: what was
+        published without it was lost, and the resends need the time to come through.
+        """
+        if self.s.session_mode != "client":
+            return False
+        since, now = self.tr.link_down_since(), time.time()
+        if since is not None:
+            ep = ", ".join(self.s.connect) or "(default)"
+            raise RouterLost(
+                f"agent {self.spec.id}: {where}: router {ep} unreachable since t = {since - self._origin():.3f} s "
+                f"({now - since:.3g} s ago); gave up after waiting {self.s.timeout_s:g} s"
+            )
+        back = [b for _, b in self.tr.link_outages() if math.isfinite(b)]
+        return bool(back) and now - max(back) < self.s.timeout_s
 
     # ------------------------------------------------------------------ one step
     def _step(self, vals: Sequence[Any]) -> None:
@@ -861,6 +903,12 @@ class Node:
         out["link_src"], out["link_dst"] = src, dst
         out.update(self.rx.counts.as_arrays("link_"))
         out["link_stale_log"] = self.rx.stale_log()
+        # Intervals without a router, (n, 2), seconds since router_outages_origin (wall clock: when stepping
+        # began); an end is NaN for one that lasted to the end. Peers have no router to lose.
+        origin = self._origin()
+        gaps = self.tr.link_outages() if self.s.session_mode == "client" else []
+        out["router_outages"] = np.array([(a - origin, b - origin) for a, b in gaps], dtype=float).reshape(-1, 2)
+        out["router_outages_origin"] = np.float64(origin)
         if self.alg == 2:
             out["p"] = np.array(self.p_s, dtype=float).reshape(n_s, p_dim)
             out["q"] = np.array(self.q_s, dtype=float).reshape(n_s, p_dim)

@@ -17,6 +17,14 @@ name a silent neighbour instead of hanging, is done without polling: see
 Each publication carries the sender's wall-clock time as an 8-byte attachment,
 so a receiver can measure the message's latency and, in realtime mode, the age of
 the data it uses; the payload itself is the msgpack message, untouched.
+
+Router loss: a client session (:func:`zenoh_config`) reconnects to its router by
+itself, retrying every 100-500 ms for as long as the session is open, and zenoh
+re-declares its subscriptions and liveliness tokens on the new link. What was
+published while it had no router is lost (the publication is dropped at once, it
+does not block). :class:`LinkWatch` tells a process whether it has its router and
+since when it has not; :meth:`Transport.link_down_since` and
+:meth:`Transport.link_outages` pass that on to the agent.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
@@ -88,6 +96,14 @@ class Transport(Protocol):
 
     def close(self) -> None:
         """Withdraw tokens and subscriptions; idempotent."""
+        ...
+
+    def link_down_since(self) -> float | None:
+        """Wall-clock time (``time.time()``) since which this process has had no link (its router), or None."""
+        ...
+
+    def link_outages(self) -> list[tuple[float, float]]:
+        """Every interval without a link so far, ``(start, end)`` in wall-clock seconds; end NaN while it lasts."""
         ...
 
 
@@ -154,6 +170,8 @@ class MemoryBus:
         self._subs: list[tuple[MemoryInbox, MemoryTransport]] = []
         self._tokens: dict[str, int] = {}
         self.log: list[tuple[str, bytes]] = []
+        self._down_at: float | None = None
+        self._outages: list[tuple[float, float]] = []
 
     def transport(self) -> MemoryTransport:
         """Make a new endpoint on this bus."""
@@ -165,8 +183,32 @@ class MemoryBus:
         with self._lock:
             return [box.key_expr for box, _ in self._subs]
 
+    def set_link(self, up: bool) -> None:
+        """Take the bus's router away (``up=False``) or bring it back, for every endpoint at once.
+
+        While it is away a publication is lost and no token is seen, as a Zenoh
+        client sees it; subscriptions and tokens come back with it.
+        """
+        with self._lock:
+            now = time.time()
+            if not up and self._down_at is None:
+                self._down_at = now
+            elif up and self._down_at is not None:
+                self._outages.append((self._down_at, now))
+                self._down_at = None
+
+    def _link_down_since(self) -> float | None:
+        with self._lock:
+            return self._down_at
+
+    def _link_outages(self) -> list[tuple[float, float]]:
+        with self._lock:
+            return [*self._outages, *([(self._down_at, math.nan)] if self._down_at is not None else [])]
+
     def _publish(self, key: str, payload: bytes, sent: float) -> None:
         with self._lock:
+            if self._down_at is not None:
+                return
             self.log.append((key, payload))
             targets = [box for box, _ in self._subs if key_matches(box.key_expr, key)]
         now = time.time()
@@ -191,6 +233,8 @@ class MemoryBus:
 
     def _alive(self, expr: str) -> set[str]:
         with self._lock:
+            if self._down_at is not None:
+                return set()
             return {k for k in self._tokens if key_matches(expr, k)}
 
 
@@ -265,6 +309,14 @@ class MemoryTransport:
         self._tokens.clear()
         self._bus._unsubscribe(self)
 
+    def link_down_since(self) -> float | None:
+        """When the bus's router went away (:meth:`MemoryBus.set_link`), or None."""
+        return self._bus._link_down_since()
+
+    def link_outages(self) -> list[tuple[float, float]]:
+        """The bus's router outages so far (see :meth:`Transport.link_outages`)."""
+        return self._bus._link_outages()
+
 
 # --------------------------------------------------------------------------- Zenoh
 @dataclass(frozen=True)
@@ -336,6 +388,13 @@ def apply_security(conf: Any, security: Security | None) -> Any:
     return conf
 
 
+# A client's reconnection to its router (zenoh's connect/retry): after the link drops, zenoh tries at once,
+# then after 100, 200, 400, 500, 500, ... ms, until the session is closed. The default (1 s doubling to
+# 4 s) measured 0.3-3.9 s from a restarted router listening to the clients being back; this, 0.08-0.47 s.
+# A try costs one refused TCP connection on loopback, nothing worth saving.
+CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
+
+
 def zenoh_config(
     mode: str = "client",
     connect: Iterable[str] = (),
@@ -357,6 +416,15 @@ def zenoh_config(
         Ask for zenoh's low-latency links (clients and peers only; see below).
     security : Security, optional
         Credentials and certificates (:func:`apply_security`); default none.
+
+    Notes
+    -----
+    A client opens with one attempt to reach its router (``connect/timeout_ms``
+    0, ``connect/exit_on_failure`` true: ``zenoh.open`` fails at once for a
+    wrong endpoint or refused credentials, rather than retrying them), and once
+    open it never gives its router up: when the link drops, zenoh retries it
+    every :data:`CLIENT_RETRY` period until the session closes, and re-declares
+    the session's subscriptions and liveliness tokens on the new link.
     """
     import json
 
@@ -375,6 +443,11 @@ def zenoh_config(
         # A client or peer given no endpoint to listen on listens nowhere,
         # rather than on zenoh's default of every interface.
         conf.insert_json5("listen/endpoints", "[]")
+    if mode == "client":
+        # Stated rather than left to zenoh's defaults, which are mode-dependent and were these in 1.10.
+        conf.insert_json5("connect/timeout_ms", "0")
+        conf.insert_json5("connect/exit_on_failure", "true")
+        conf.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     if mode != "router" and lowlatency:
         # The low-latency transport (without QoS priorities, which it cannot have) sends
         # from the publishing thread instead of waking zenoh's transmission task: fewer
@@ -384,6 +457,84 @@ def zenoh_config(
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
     return apply_security(conf, security)
+
+
+class LinkWatch:
+    """Whether a Zenoh session has a link to the network (a client: to its router), and when it had none.
+
+    A transport-events listener with a callback (it only notes the time under a
+    lock, so nothing of the step loop runs there) follows the session's
+    transports; the session is *down* while it has none. Losing the router is
+    seen at once on a host where its process dies (the kernel closes its
+    sockets); a router host that vanishes without closing them is seen after
+    zenoh's lease (10 s by default).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    clock : callable
+        Wall clock, seconds (``time.time``): outages of different processes are compared.
+    """
+
+    def __init__(self, session: Any, clock: Callable[[], float] = time.time) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._links: set[str] = set()
+        self._down_at: float | None = None
+        self._outages: list[tuple[float, float]] = []
+        self._closed = False
+        # history=False: zenoh 1.10 panics listing existing low-latency transports from a thread
+        # outside its runtime (router/server.py); the links open now are listed here instead.
+        self._listener = session.info.declare_transport_events_listener(self._event, history=False)
+        now = [str(z) for z in (*session.info.routers_zid(), *session.info.peers_zid())]
+        with self._lock:
+            self._links.update(now)
+            if not self._links:
+                self._down_at = clock()
+
+    def _event(self, ev: Any) -> None:
+        import zenoh
+
+        zid, up = str(ev.transport.zid), ev.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if self._closed:
+                return
+            if up:
+                self._links.add(zid)
+                if self._down_at is not None:
+                    self._outages.append((self._down_at, self._clock()))
+                    self._down_at = None
+            else:
+                self._links.discard(zid)
+                if not self._links and self._down_at is None:
+                    self._down_at = self._clock()
+
+    @property
+    def up(self) -> bool:
+        """Whether the session has a link now."""
+        return self.down_since() is None
+
+    def down_since(self) -> float | None:
+        """When the session lost its last link (clock seconds), or None while it has one."""
+        with self._lock:
+            return self._down_at
+
+    def outages(self) -> list[tuple[float, float]]:
+        """Every interval without a link so far, ``(start, end)``; end NaN for one that lasts."""
+        with self._lock:
+            ongoing = [(self._down_at, math.nan)] if self._down_at is not None else []
+            return [*self._outages, *ongoing]
+
+    def close(self) -> None:
+        """Stop following the session (before it closes: its own closing is no outage)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            self._listener.undeclare()
+        except Exception:  # noqa: BLE001, S110 - the session may already be closing
+            pass
 
 
 _WAKE = b"hetdat-wake"
@@ -460,6 +611,11 @@ class ZenohTransport:
     session : zenoh.Session
     capacity : int
         Capacity of each subscriber's FIFO channel.
+
+    Attributes
+    ----------
+    link : LinkWatch
+        Whether the session has its router (:meth:`link_down_since`, :meth:`link_outages`).
     """
 
     def __init__(self, session: Any, capacity: int = 4096) -> None:
@@ -468,6 +624,7 @@ class ZenohTransport:
         self._zenoh = zenoh
         self._session = session
         self._capacity = capacity
+        self.link = LinkWatch(session)
         self._publishers: dict[str, Any] = {}
         self._subscribers: list[Any] = []
         self._tokens: list[Any] = []
@@ -506,11 +663,20 @@ class ZenohTransport:
                 out.add(str(reply.ok.key_expr))
         return out
 
+    def link_down_since(self) -> float | None:
+        """Wall-clock time since which the session has had no link (its router), or None."""
+        return self.link.down_since()
+
+    def link_outages(self) -> list[tuple[float, float]]:
+        """The session's intervals without a link, wall-clock seconds (see :class:`LinkWatch`)."""
+        return self.link.outages()
+
     def close(self) -> None:
         """Stop the watchdog; undeclare tokens, subscribers and publishers (the session is the caller's)."""
         if self._closed:
             return
         self._closed = True
+        self.link.close()
         self._stop.set()
         self._watchdog.join(timeout=1.0)
         for ent in [*self._tokens, *self._subscribers, *self._publishers.values()]:
