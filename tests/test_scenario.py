@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 
 import pytest
@@ -501,3 +502,20 @@ def test_two_link_arms_must_share_gravity() -> None:
     }
     with pytest.raises(ScenarioError, match=r"agents\[1\]\.plant\.g0: 1\.62 differs from agents\[0\]\.plant\.g0"):
         _from_dict(raw)
+
+
+@pytest.mark.parametrize(
+    "item,field",
+    [
+        ("run.seed=-1", "run.seed"),
+        ("run.seed=9223372036854775807", None),
+        ("agents.1.reference.amplitude=[1e300, 1.0]", "agents[0].reference.amplitude[0]"),
+        ("agents.1.reference.omega=[1e13, 1.0]", "agents[0].reference.omega[0]"),
+    ],
+)
+def test_seeds_and_reference_sizes_that_would_overflow_are_refused(item, field):
+    if field is None:
+        assert load(PAPER, [item]).run.seed == 2**63 - 1
+        return
+    with pytest.raises(ScenarioError, match=rf"^{re.escape(field)}: "):
+        load(PAPER, [item])
