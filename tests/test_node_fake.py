@@ -1,4 +1,9 @@
-"""The agent node's step loop on the in-memory transport: equivalence, wire discipline, bad input, failures."""
+"""The agent node on the in-memory transport: equivalence with the engine, wire discipline, bad input, failures.
+
+Equivalence covers ideal links, impaired ones (delay, loss, bursts, duplicates, reordering, noise,
+sampling, staleness) and control periods and offsets, through :func:`equivalence.check_equivalent`;
+counters are asserted exactly where they do not depend on timing (resends are off unless tested).
+"""
 
 from __future__ import annotations
 

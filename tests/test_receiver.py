@@ -148,6 +148,7 @@ def run_lockstep(spec: AgentSpec, seed: int, chunk: int = 97, twice: float = 0.0
                 assert list(val) == [a + n for a, n in zip((float(lk.src), float(m)), noise_at[r, k], strict=True)]
         stats["max_buf"] = max(stats["max_buf"], *(len(row.buf) for row in rx.rows))
     rc, sc = rx.counts, sched.counts
+    assert (sc.offered > 0).all()  # every link has messages to hold
     for f in LinkCounts.FIELDS:
         np.testing.assert_array_equal(getattr(rc, f), getattr(sc, f), err_msg=f)
     return rx, stats
@@ -160,7 +161,8 @@ def test_the_receiver_holds_what_the_schedule_says(name: str, algorithm: int) ->
     if algorithm == 2 and name == "ideal":
         pytest.skip("the same as algorithm 1")
     if algorithm == 1:
-        model = replace(model, duplicate=0.0, reorder=False, noise_std=0.05, every=3)  # sensing has no copies
+        # sensing has no copies; a measurement every 5 steps, coprime to the senders' periods
+        model = replace(model, duplicate=0.0, reorder=False, noise_std=0.05, every=5)
     spec = agent(algorithm, links_for(model, algorithm, period=3, offset=2), period=2, offset=1)
     rx, stats = run_lockstep(spec, seed=zlib.crc32(name.encode()))
     c = rx.counters
