@@ -50,6 +50,8 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     """Time the sweep of the module docstring; see there for the keys."""
     T = 10.0 if quick else 100.0
     jobs = os.cpu_count() or 1
+    # The machine may be shared: the load says how much of it the sweep had.
+    load_before = os.getloadavg()[0]
     rep = 1 if quick else repeats
     runs = [_one(T, jobs, True) for _ in range(rep)]
     walls = [r["wall_s"] for r in runs]
@@ -73,6 +75,7 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
         "jobs": jobs,
         "repeats": rep,
         "quick": quick,
+        "machine": {"cpus": jobs, "load_avg_1min_before": load_before, "load_avg_1min_after": os.getloadavg()[0]},
         # A quick run's cells are 10 s long, so it judges nothing.
         "targets": {"cells_per_minute": {"op": op, "value": target, "met": None if quick else cpm >= target}},
     }

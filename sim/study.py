@@ -571,10 +571,11 @@ def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
     fig, axes = plt.subplots(1, 2, figsize=(10, 0.6 + 0.45 * max(2, len(entries))))
     y = np.arange(len(entries))
     for ax, kind in zip(axes, ("msgs", "bytes"), strict=True):
-        vals = [e[2][f"sensing_{kind}_per_agent_s"] + e[2][f"comm_{kind}_per_agent_s"] for e in entries]
+        unit = 1.0 if kind == "msgs" else 1e3  # kB: byte counts in the 1e5 crowd the axis
+        vals = [(e[2][f"sensing_{kind}_per_agent_s"] + e[2][f"comm_{kind}_per_agent_s"]) / unit for e in entries]
         ax.barh(y, vals, color=[ALG_COLOURS.get(e[1], "grey") for e in entries])
         ax.set_yticks(y, [e[0] for e in entries], fontsize=7)
-        ax.set_xlabel("messages per agent per second" if kind == "msgs" else "bytes per agent per second (payload)")
+        ax.set_xlabel("messages per agent per second" if kind == "msgs" else "kB per agent per second (payload)")
         ax.grid(alpha=0.3, axis="x")
     axes[1].set_yticks(y, [""] * len(entries))
     fig.suptitle("Cost: what each agent takes in (sensing) or sends (comm)", fontsize=9)

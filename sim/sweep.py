@@ -781,13 +781,13 @@ class Progress:
         """``n`` more runs done; ``current`` names the latest."""
         self.n += n
         if self.bar is not None:
-            self.bar.set_postfix_str(current[:60], refresh=False)
+            self.bar.set_postfix_str("last: " + current[:60], refresh=False)
             self.bar.update(n)
             return
         elapsed = time.perf_counter() - self.start
         rate = (self.n - self.initial) / elapsed if elapsed > 0 else None
         meter = self._tqdm.format_meter(self.n, self.total, elapsed, rate=rate, unit="run")
-        print(f"{meter} {current}", file=self.stream, flush=True)
+        print(f"{meter} last: {current}", file=self.stream, flush=True)
 
     def close(self) -> None:
         """End the bar."""

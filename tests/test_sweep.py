@@ -166,7 +166,8 @@ def test_parallel_sweep_equals_sequential(tmp_path):
     par = run_sweep(plan, tmp_path / "par", jobs=2, batch_size=3, progress=False)
     assert par.tasks > 2
     assert _model_view(par.rows) == _model_view(seq.rows)
-    assert len({r["worker"] for r in par.rows}) >= 2
+    # run by the pool's processes, not this one (how many of them got work depends on the machine's load)
+    assert str(os.getpid()) not in {r["worker"].rsplit(":", 1)[1] for r in par.rows}
 
 
 def test_files_agree_and_seeds_and_intervals(tmp_path):
