@@ -58,7 +58,7 @@ from agents.spec import TIME_MODES, AgentSpec, Gains, Options
 GRAPH_KINDS = ("ring", "path", "star", "complete", "random")
 GAIN_KEYS = ("beta", "alpha", "eta", "kappa", "gamma", "mu")
 
-_TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network")
+_TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network", "sweep")
 _RUN_KEYS = ("T", "dt", "tail_from", "seed", "sample_dt", "mode", "timeout_s", "telemetry_every")
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
 _GRAPH_KEYS = ("edges", "kind", "n", "mean_degree", "seed")
@@ -397,6 +397,8 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     ScenarioError
     """
     _keys(raw, _TOP_KEYS, "scenario")
+    if "sweep" in raw:
+        sweep_table(raw["sweep"])  # validated here too: `hetdat sim` and `run` of a study file ignore it
     name = raw.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise ScenarioError(f"name: expected a non-empty string, got {name!r}")
@@ -422,6 +424,44 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         warnings=tuple(warnings),
         network=network,
     )
+
+
+def sweep_table(tab: Any) -> tuple[dict[str, list[Any]], int | None]:
+    """The ``[sweep]`` table's grid (dotted key -> values) and repeat (None if not given).
+
+    ``hetdat sweep`` runs it; every other command only checks it. Grid values are
+    checked against the scenario by the sweep, cell by cell.
+
+    Raises
+    ------
+    ScenarioError
+    """
+    if not isinstance(tab, dict):
+        raise ScenarioError(f"sweep: expected a table [sweep] with grid = {{...}} and repeat, got {tab!r}")
+    _keys(tab, ("grid", "repeat"), "sweep")
+    grid_tab = tab.get("grid", {})
+    if not isinstance(grid_tab, dict):
+        example = '{ "network.comm.loss.p" = [0, 0.1] }'
+        raise ScenarioError(f"sweep.grid: expected a table like {example}, got {grid_tab!r}")
+    repeat = tab.get("repeat")
+    if repeat is not None and (isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1):
+        raise ScenarioError(f"sweep.repeat: expected an integer >= 1, got {repeat!r}")
+    return _flatten_grid(grid_tab, ""), repeat
+
+
+def _flatten_grid(tab: Mapping[str, Any], prefix: str) -> dict[str, list[Any]]:
+    out: dict[str, list[Any]] = {}
+    for k, v in tab.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten_grid(v, f"{key}."))
+        elif isinstance(v, list):
+            if not v:
+                raise ScenarioError(f'sweep.grid."{key}": an empty list; give at least one value')
+            out[key] = v
+        else:
+            raise ScenarioError(f'sweep.grid."{key}": expected a list of values, e.g. [0, 0.1], got {v!r}')
+    return out
 
 
 def with_options(scn: Scenario, **changes: Any) -> Scenario:

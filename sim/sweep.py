@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from agents.channel import CHANNELS
-from sim.scenario import Scenario, ScenarioError, apply_override, from_dict
+from sim.scenario import Scenario, ScenarioError, apply_override, from_dict, sweep_table
 
 SCHEMA = 1
 MANIFEST = "sweep.json"
@@ -208,21 +208,6 @@ def parse_grid_args(items: Sequence[str]) -> dict[str, list[Any]]:
     return grid
 
 
-def _flatten(tab: Mapping[str, Any], prefix: str, where: str) -> dict[str, list[Any]]:
-    out: dict[str, list[Any]] = {}
-    for k, v in tab.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{key}.", where))
-        elif isinstance(v, list):
-            if not v:
-                raise SweepError(f'{where}."{key}": an empty list; give at least one value')
-            out[key] = v
-        else:
-            raise SweepError(f'{where}."{key}": expected a list of values, e.g. [0, 0.1], got {v!r}')
-    return out
-
-
 def read_scenario(path: str | Path) -> tuple[dict[str, Any], dict[str, list[Any]], int | None, bool]:
     """The scenario file without its ``[sweep]`` table; the table's grid, repeat (None if not given), presence."""
     p = Path(path)
@@ -233,19 +218,8 @@ def read_scenario(path: str | Path) -> tuple[dict[str, Any], dict[str, list[Any]
     except tomllib.TOMLDecodeError as exc:
         raise SweepError(f"{path}: not valid TOML: {exc}") from None
     had = "sweep" in raw
-    tab = raw.pop("sweep", {})
-    if not isinstance(tab, dict):
-        raise SweepError(f"sweep: expected a table [sweep] with grid = {{...}} and repeat, got {tab!r}")
-    for k in tab:
-        if k not in ("grid", "repeat"):
-            raise SweepError(f"sweep: unknown key {k!r}; allowed: grid, repeat")
-    grid_tab = tab.get("grid", {})
-    if not isinstance(grid_tab, dict):
-        raise SweepError(f'sweep.grid: expected a table like {{ "network.comm.loss.p" = [0, 0.1] }}, got {grid_tab!r}')
-    repeat = tab.get("repeat")
-    if repeat is not None and (isinstance(repeat, bool) or not isinstance(repeat, int)):
-        raise SweepError(f"sweep.repeat: expected an integer >= 1, got {repeat!r}")
-    return raw, _flatten(grid_tab, "", "sweep.grid"), repeat, had
+    grid, repeat = sweep_table(raw.pop("sweep", {}))
+    return raw, grid, repeat, had
 
 
 # --------------------------------------------------------------------------- plan
