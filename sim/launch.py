@@ -22,6 +22,17 @@ within 2 s (SIGTERM to each group, SIGKILL after a grace period) and still
 writes what was run, marked incomplete. Children also get SIGTERM if the
 launcher itself dies (``PR_SET_PDEATHSIG`` on Linux), so no process outlives a run.
 
+**Router loss.** Every client (agents, recorder, the launcher's own sessions)
+reconnects to its router by itself (:func:`agents.transport.zenoh_config`). If the
+router the launcher started dies during the run, :class:`RouterSupervisor`
+restarts it once (``router_restarts``) on the same endpoint with the same
+credentials and ACL, and says so on stderr. The summary's ``faults`` block lists
+``router_outages`` (merged from the agents' own records, :func:`merge_router_outages`)
+and ``router_restarts``; a realtime run with an outage is ``degraded``, a lockstep
+run that completed is not (it waited the outage out: its result is the
+in-process one). ``recording`` says how much of the run's telemetry the live
+recording holds (:func:`recording_block`), with a warning when it is short.
+
 The router is confirmed by its own log line (:func:`wait_router`), not by a
 connection to its port: a fixed ``--router-listen`` port that another process
 holds (another run's router, say) is one line and exit 2, where it used to let
@@ -515,13 +526,18 @@ def wait_router(ep: str, child: Child, timeout: float) -> None:
 
 
 def start_router(
-    router_listen: str, log_dir: Path, extra: Sequence[str] = (), tls: bool = False, attempts: int = 3
+    router_listen: str,
+    log_dir: Path,
+    extra: Sequence[str] = (),
+    tls: bool = False,
+    attempts: int = 3,
+    name: str = "router",
 ) -> tuple[Child, str]:
     """Start ``hetdat router`` and confirm it is the one listening; return it and its endpoint.
 
     Port 0 picks a free port, and another if it is taken by the time the router
     binds it (up to ``attempts``); a fixed port that is taken is a ScenarioError
-    (exit 2) naming it.
+    (exit 2) naming it. ``name`` names the child and its log (``<name>.log``).
     """
     resolve_endpoint(router_listen)  # a malformed endpoint is a ScenarioError before anything starts
     fixed = _host_port(router_listen)[1] != 0
@@ -529,7 +545,7 @@ def start_router(
         ep = resolve_endpoint(router_listen)
         if tls:
             ep = "tls/" + ep.split("/", 1)[1]
-        router = spawn("router", _cli("router", "--listen", ep, *extra), log_dir)
+        router = spawn(name, _cli("router", "--listen", ep, *extra), log_dir)
         try:
             wait_router(ep, router, timeout=15.0)
             return router, ep
@@ -555,6 +571,128 @@ class RunHandle:
     children: list[Child] = field(default_factory=list)
 
 
+class RouterSupervisor:
+    """Watch the run's router; if it dies while the run goes on, restart it on the same endpoint.
+
+    The new router gets the same command line (endpoint, users file, ACL and
+    certificates of a secure run), so every client reconnects to it by itself
+    and logs in with the credentials it has (:func:`agents.transport.zenoh_config`).
+    Each death is one entry of :attr:`events`, restarted or not. The watching
+    thread lives until :meth:`close`: a child gets ``PR_SET_PDEATHSIG`` from the
+    thread that started it, so a restarted router would be sent SIGTERM the
+    moment that thread ended.
+
+    Parameters
+    ----------
+    router : Child
+        The router started first.
+    endpoint : str
+        Its endpoint (``tcp/127.0.0.1:PORT``, port resolved).
+    log_dir : Path
+    extra : sequence of str
+        The router's flags (:meth:`RunSecrets.router_args`).
+    tls : bool
+    restarts : int
+        How many deaths to restart (0: none).
+    handle : RunHandle
+        Its ``children`` follow the restarts, so whoever stops them stops the router that runs.
+    say : callable
+        Where the lines on the restart go (stderr).
+
+    Attributes
+    ----------
+    events : list of dict
+        ``died_wall`` (``time.time()``), ``exit_code``, ``restarted_wall`` (None if not restarted).
+    """
+
+    PORT_RETRY_S = 10.0  # the dead router's port can stay taken a moment (sockets closing)
+
+    def __init__(
+        self,
+        router: Child,
+        endpoint: str,
+        log_dir: Path,
+        extra: Sequence[str],
+        tls: bool,
+        restarts: int,
+        handle: RunHandle,
+        say: Callable[[str], None],
+    ) -> None:
+        self.router, self.endpoint, self.log_dir, self.extra, self.tls = router, endpoint, log_dir, list(extra), tls
+        self.restarts, self.handle, self.say = restarts, handle, say
+        self.events: list[dict[str, Any]] = []
+        self._closing = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="hetdat-router-watch", daemon=True)
+        self._thread.start()
+
+    @property
+    def gone(self) -> bool:
+        """Whether the router is dead and will not be restarted."""
+        return not self.router.alive and len(self.events) > self.restarts
+
+    def report(self, origin: float) -> list[dict[str, Any]]:
+        """The summary's ``faults.router_restarts``: each death, seconds since ``origin`` (wall clock).
+
+        Entries are ``died_s``, ``exit_code``, ``restarted_s`` (None: not restarted) and ``endpoint``.
+        """
+        return [
+            {
+                "died_s": _since(e["died_wall"], origin),
+                "exit_code": e["exit_code"],
+                "restarted_s": _since(e["restarted_wall"], origin),
+                "endpoint": self.endpoint,
+            }
+            for e in self.events
+        ]
+
+    def close(self) -> Child:
+        """Stop watching (a restart under way finishes first); return the router that runs now, or ran last."""
+        self._closing.set()
+        self._thread.join(timeout=2 * self.PORT_RETRY_S + 15.0)
+        return self.router
+
+    def _watch(self) -> None:
+        while not self._closing.wait(0.05):
+            if self.router.alive:
+                continue
+            died, code = time.time(), self.router.proc.returncode
+            event: dict[str, Any] = {"died_wall": died, "exit_code": code, "restarted_wall": None}
+            self.events.append(event)
+            ep = self.endpoint
+            if len(self.events) > self.restarts:
+                more = f"restarted {self.restarts} time(s) already" if self.restarts else "restarts are off"
+                self.say(f"hetdat run: the router on {ep} died (exit {code}); not restarting it ({more})")
+                break
+            self.say(f"hetdat run: the router on {ep} died (exit {code}); restarting it on the same endpoint")
+            new = self._restart(len(self.events))
+            if new is None:
+                break
+            children = self.handle.children
+            if self.router in children:
+                children[children.index(self.router)] = new
+            else:
+                children.append(new)
+            self.router = new
+            event["restarted_wall"] = time.time()
+            self.say(f"hetdat run: the router is back on {ep}, {event['restarted_wall'] - died:.1f} s after it died")
+        self._closing.wait()
+
+    def _restart(self, n: int) -> Child | None:
+        deadline = time.monotonic() + self.PORT_RETRY_S
+        while not self._closing.is_set():
+            try:
+                return start_router(self.endpoint, self.log_dir, self.extra, self.tls, 1, f"router-restart-{n}")[0]
+            except PortTaken:
+                if time.monotonic() > deadline:
+                    self.say(f"hetdat run: cannot restart the router: {self.endpoint} stayed taken")
+                    return None
+                self._closing.wait(0.2)
+            except ScenarioError as exc:
+                self.say(f"hetdat run: cannot restart the router: {exc}")
+                return None
+        return None
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "sim.cli", *args]
 
@@ -574,6 +712,7 @@ def launch(
     progress: bool = False,
     secure: bool | None = None,
     tls: bool = False,
+    router_restarts: int = 1,
 ) -> dict[str, Any]:
     """Run ``scenario`` as one process per agent over Zenoh; write the outputs; return the summary.
 
@@ -609,12 +748,17 @@ def launch(
         users), and any agent may publish anything.
     tls : bool
         Mutual TLS on every link as well (implies ``secure``).
+    router_restarts : int
+        How many times a router that dies during the run is restarted on the
+        same endpoint with the same configuration (:class:`RouterSupervisor`); 0: never.
 
     Returns
     -------
     dict
         The summary (also written to ``out/summary.json``), with ``network``
-        (and ``realtime``) blocks and ``processes`` (each agent's status).
+        (and ``realtime``) blocks, ``processes`` (each agent's status),
+        ``faults`` (``router_outages``: :func:`merge_router_outages`; ``router_restarts``),
+        ``degraded`` and, with a recording, ``recording`` (:func:`recording_block`).
     """
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
     if topology not in TOPOLOGIES:
@@ -635,6 +779,7 @@ def launch(
     stop = stop or threading.Event()
     handle = RunHandle(run_id, out_dir)
     router: Child | None = None
+    supervisor: RouterSupervisor | None = None
     recorder: Child | None = None
     agents: dict[int, Child] = {}
     start = time.perf_counter()
@@ -654,8 +799,10 @@ def launch(
     proto = "tls" if tls else "tcp"
     try:
         if topology == "router":
-            router, router_ep = start_router(router_listen, log_dir, sec.router_args() if sec else (), tls)
+            router_args = sec.router_args() if sec else ()
+            router, router_ep = start_router(router_listen, log_dir, router_args, tls)
             handle.children.append(router)
+            supervisor = RouterSupervisor(router, router_ep, log_dir, router_args, tls, router_restarts, handle, say)
             agent_eps: dict[int, tuple[list[str], list[str]]] = {i: ([router_ep], []) for i in scn.ids}
             recorder_eps = [router_ep]
             mode = "client"
@@ -704,9 +851,14 @@ def launch(
             on_start(handle)
         interrupted = _wait_agents(agents, stop, scn.run.timeout_s)
     except BaseException:
+        if supervisor is not None:
+            supervisor.close()  # before the router is stopped, or it would be restarted
         stop_children(handle.children, STOP_GRACE_S)
         raise
     finally:
+        router_gone = supervisor is not None and supervisor.gone
+        if supervisor is not None:
+            router = supervisor.close()
         if close_progress is not None:
             close_progress()
         if interrupted:
@@ -714,7 +866,8 @@ def launch(
             if router is not None:
                 stop_children([router], 0.5)
         elif handle.children:
-            if recorder is not None and recorder.alive:
+            # Without its router the recorder cannot hear the agents finish: stop it now.
+            if recorder is not None and recorder.alive and not router_gone:
                 try:
                     recorder.proc.wait(timeout=5.0)  # it stops by itself once every agent is done
                 except subprocess.TimeoutExpired:
@@ -735,7 +888,17 @@ def launch(
     extra["processes"] = {
         str(i): {**extra["processes"].get(str(i), {}), "exit_code": agents[i].proc.returncode} for i in agents
     }
+    origin = run_start_wall(agent_dir, scn.ids)
+    faults = extra.setdefault("faults", {})
+    faults["router_restarts"] = supervisor.report(origin) if supervisor is not None else []
+    notes: list[str] = []
+    if record and recorder is not None:
+        extra["recording"] = recording_block(scn, out_dir, run_id, extra["processes"], origin)
+        notes += recording_warnings(extra["recording"])
+    degraded, fault_notes = degradation(scn, res.complete, faults)
+    extra["degraded"] = bool(extra.get("degraded")) or degraded
     summ = summary(scn, res, extra)
+    summ["warnings"] = [*summ.get("warnings", []), *fault_notes, *notes]
     write_outputs(out_dir, scn, res, summ, figure=figure)
     return summ
 
@@ -920,7 +1083,173 @@ def assemble(
     }
     if scn.run.mode == "realtime":
         extra["realtime"] = realtime_stats(scn, files)
+    extra.setdefault("faults", {})["router_outages"] = merge_router_outages(files)
     return res, extra
+
+
+# --------------------------------------------------------------------------- router loss
+OUTAGE_JOIN_S = 0.5  # agents see one router death a few ms apart (up to a lease apart across hosts)
+COVERAGE_WARN = 0.99
+
+
+def _since(wall: float | None, origin: float) -> float | None:
+    return None if wall is None or not math.isfinite(wall) else round(wall - origin, 3)
+
+
+def _wall_start(f: dict[str, Any]) -> float:
+    return float(f.get("wall_start", math.nan))
+
+
+def run_start_wall(agent_dir: Path, ids: Sequence[int]) -> float:
+    """The run's time origin: the wall-clock time the first agent started stepping (now, if none did)."""
+    starts = []
+    for i in ids:
+        try:
+            with np.load(agent_dir / f"agent-{i}.npz", allow_pickle=False) as z:
+                starts.append(float(z["wall_start"]))
+        except (OSError, ValueError, KeyError):
+            continue
+    starts = [w for w in starts if math.isfinite(w)]
+    return min(starts) if starts else time.time()
+
+
+def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The summary's ``faults.router_outages``: every agent's intervals without a router, merged.
+
+    Each agent's file holds ``router_outages`` (shape (n, 2), seconds since
+    ``router_outages_origin``, wall clock; end NaN for one that lasted to its
+    end). Intervals that overlap, or lie within :data:`OUTAGE_JOIN_S` of each
+    other, are one outage.
+
+    Returns
+    -------
+    list of dict
+        ``start_s``, ``end_s`` (None: the router never came back), ``duration_s``
+        (for one that never came back, until the last of its agents stopped
+        stepping: a lower bound) and ``agents`` (ids that saw it), in seconds
+        since the first agent started stepping.
+    """
+    spans: list[tuple[float, float, int, float]] = []  # start, end (inf: open), agent, last time it was seen
+    for i, f in files.items():
+        ivs = np.asarray(f.get("router_outages", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+        origin = float(f.get("router_outages_origin", _wall_start(f)))
+        if not math.isfinite(origin):
+            continue
+        # An outage that lasted to the agent's end lasted at least until it stopped stepping.
+        stopped = _wall_start(f) + float(f.get("wall_time_s", math.nan))
+        for a, b in ivs:
+            a, b = origin + a, origin + b
+            last = b if math.isfinite(b) else (stopped if math.isfinite(stopped) and stopped > a else a)
+            spans.append((a, b if math.isfinite(b) else math.inf, int(i), last))
+    starts = [_wall_start(f) for f in files.values()]
+    t0 = min((w for w in starts if math.isfinite(w)), default=min((s[0] for s in spans), default=0.0))
+    groups: list[list[Any]] = []
+    for a, b, who, last in sorted(spans):
+        if groups and a <= groups[-1][1] + OUTAGE_JOIN_S:
+            g = groups[-1]
+            g[1], g[3] = max(g[1], b), max(g[3], last)
+            g[2].add(who)
+        else:
+            groups.append([a, b, {who}, last])
+    return [
+        {
+            "start_s": round(a - t0, 3),
+            "end_s": round(b - t0, 3) if math.isfinite(b) else None,
+            "duration_s": round((b if math.isfinite(b) else last) - a, 3),
+            "agents": sorted(who),
+        }
+        for a, b, who, last in groups
+    ]
+
+
+def degradation(scn: Scenario, complete: bool, faults: dict[str, Any]) -> tuple[bool, list[str]]:
+    """Whether a run's router outages degraded it, and a warning for each outage and restart.
+
+    A realtime run that had an outage is degraded: its agents went on stepping
+    with what they last heard. A lockstep run that completed waited the outage
+    out and is not (it equals the in-process result); one that did not complete
+    is.
+    """
+    outages = faults.get("router_outages", [])
+    realtime = scn.run.mode == "realtime"
+    notes = []
+    for o in outages:
+        if o["end_s"] is not None:
+            span = f"to {o['end_s']:g} s ({o['duration_s']:g} s)"
+        else:
+            span = f"on, for at least {o['duration_s']:g} s (it never came back)"
+        what = f"router outage from t = {o['start_s']:g} s {span}, agents {o['agents']}"
+        if realtime:
+            notes.append(f"{what}: their realtime steps went on with the neighbour data they last had")
+        elif complete:
+            notes.append(f"{what}: lockstep waited it out; the result is unaffected")
+        else:
+            notes.append(what)
+    for r in faults.get("router_restarts", []):
+        back = f"restarted at t = {r['restarted_s']:g} s" if r["restarted_s"] is not None else "not restarted"
+        notes.append(f"the router on {r['endpoint']} died (exit {r['exit_code']}) at t = {r['died_s']:g} s; {back}")
+    return bool(outages) and (realtime or not complete), notes
+
+
+def expected_telemetry(scn: Scenario, processes: dict[str, Any]) -> int:
+    """Telemetry samples the agents published: every ``telemetry_every`` steps from 0, of the steps they reached."""
+    every, n = scn.run.telemetry_every, scn.run.n_steps
+    total = 0
+    for p in processes.values():
+        k = int(p.get("steps_done", 0))
+        # An agent that finished published at steps 0 .. n-1; one stopped at step k published at k too.
+        reached = n if p.get("status") in ("done", "diverged") else min(n, k + 1)
+        total += -(-reached // every)
+    return total
+
+
+def recording_block(
+    scn: Scenario, out_dir: Path, run_id: str, processes: dict[str, Any], origin: float
+) -> dict[str, Any]:
+    """The summary's ``recording``: how much of the run the live recording covers, from ``recorder-stats.json``.
+
+    Keys: ``samples`` (telemetry samples recorded), ``expected`` (published:
+    :func:`expected_telemetry`), ``coverage`` (their ratio, None if nothing was
+    expected), ``stopped_by`` and ``router_outages`` (the recorder's own
+    intervals without a router, ``[start_s, end_s]`` in seconds since the run's
+    start, end None if it never came back); ``samples`` is None when the recorder
+    left no statistics of this run.
+    """
+    expected = expected_telemetry(scn, processes)
+    try:
+        stats = json.loads((out_dir / "recorder-stats.json").read_text())
+    except (OSError, ValueError):
+        stats = {}
+    block: dict[str, Any] = {"samples": None, "expected": expected, "coverage": None}
+    block.update({"stopped_by": stats.get("stopped_by"), "router_outages": []})
+    if stats.get("run") != run_id or "telemetry_samples" not in stats:
+        return block
+    samples = int(stats["telemetry_samples"])
+    w0 = float(stats.get("wall_start", origin))
+    spans = stats["router_outages"]
+    outages = [[_since(w0 + a, origin), _since(None if b is None else w0 + b, origin)] for a, b in spans]
+    block.update(samples=samples, router_outages=outages)
+    block["coverage"] = round(min(1.0, samples / expected), 4) if expected else None
+    return block
+
+
+def recording_warnings(rec: dict[str, Any]) -> list[str]:
+    """A warning when the recording is short of the run, saying why if the recorder knows."""
+    if rec["samples"] is None:
+        return ["the recorder left no statistics: the recording's coverage of the run is unknown"]
+    c = rec["coverage"]
+    if c is None or c >= COVERAGE_WARN:
+        return []
+    why = ""
+    if rec["router_outages"]:
+        spans = ", ".join(
+            f"t = {a:g}-{b:g} s" if b is not None else f"from t = {a:g} s on" for a, b in rec["router_outages"]
+        )
+        why = f"; the recorder had no router at {spans}"
+    elif rec["stopped_by"] != "all-done":
+        why = f"; the recorder stopped by {rec['stopped_by']}"
+    n = f"{rec['samples']} of {rec['expected']} telemetry samples"
+    return [f"the recording covers {100 * c:.0f} % of the run ({n}){why}"]
 
 
 def _dist(a: np.ndarray) -> dict[str, float | None]:

@@ -50,6 +50,14 @@ has reported ``done``, ``diverged``, ``stopped`` or ``error`` (or lost its
 liveliness token), 1 when the
 Zenoh session cannot be opened. It imports rerun, zenoh, numpy and msgpack
 only.
+
+When its router goes away the recorder waits for it (its client session
+reconnects by itself, :func:`agents.transport.zenoh_config`) and goes on
+recording: every agent's token vanishes with the router, so a token that went
+away counts as an agent gone only once the recorder has had its router for
+:attr:`LiveRecorder.LOST_GRACE_S` and the token has not come back. It notes its
+own outages, and counts the telemetry samples it recorded, so the launcher can
+say how much of the run the recording covers.
 """
 
 from __future__ import annotations
@@ -74,7 +82,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents import messages as msg
-from agents.transport import Security, zenoh_config
+from agents.transport import LinkWatch, Security, zenoh_config
 from router.security import SecurityError, add_security_args, security_from_args
 
 if TYPE_CHECKING:
@@ -489,6 +497,7 @@ class _AgentBuffer:
     status: list[str] = field(default_factory=list)
     trail: Trail = field(default_factory=Trail)
     last_t: float = 0.0
+    last_step: int = -1
 
 
 class LiveRecorder:
@@ -503,11 +512,21 @@ class LiveRecorder:
         Number of agents to wait for before :meth:`finished` can be true.
     clock : callable
         Wall clock, seconds (``time.monotonic``).
+
+    Attributes
+    ----------
+    telemetry_samples : int
+        Telemetry messages recorded, one per agent and step.
+    outages : list of (float, float)
+        Intervals without a router, seconds since the recorder started (:meth:`on_link`).
     """
 
     RATE_PERIOD_S = 1.0
     FLUSH_PERIOD_S = 0.25
     MAX_PENDING_STEPS = 10_000
+    # Longer than zenoh takes to re-declare tokens on a new link (tens of ms on loopback), and than the
+    # few ms between a token's going and the link's going, in either order, when a router dies.
+    LOST_GRACE_S = 1.0
 
     def __init__(
         self,
@@ -518,9 +537,15 @@ class LiveRecorder:
     ) -> None:
         self.rec, self.run, self.expected, self.clock = rec, run, expected, clock
         self.start = clock()
+        self.wall_start = time.time()
         self.agents: dict[int, _AgentBuffer] = {}
         self.alive: set[int] = set()
         self.lost: set[int] = set()
+        self._lost_at: dict[int, float] = {}
+        self.link_up = True
+        self._link_since = self.start
+        self.outages: list[tuple[float, float]] = []
+        self.telemetry_samples = 0
         self.final: dict[int, str] = {}
         self.by_key: dict[str, int] = defaultdict(int)
         self.by_type: dict[str, int] = defaultdict(int)
@@ -573,6 +598,22 @@ class LiveRecorder:
         elif agent in self.alive:
             self.alive.discard(agent)
             self.lost.add(agent)
+            self._lost_at[agent] = self.clock()
+
+    def on_link(self, up: bool, at: float | None = None) -> None:
+        """Take note that the recorder's session lost its router (``up`` False) or has it again.
+
+        ``at`` is when that happened, on :attr:`clock` (default: now).
+        """
+        if up == self.link_up:
+            return
+        now = self.clock() if at is None else at
+        if not up:
+            self._link_since = now
+        else:
+            self.outages.append((self._link_since - self.start, now - self.start))
+            self._link_since = now
+        self.link_up = up
 
     def _parse(self, key: str) -> tuple[int | None, str]:
         parts = key[len(self._prefix) :].split("/") if key.startswith(self._prefix) else []
@@ -592,6 +633,9 @@ class LiveRecorder:
             log_agent_style(self.rec, m.sender, m.kind, rank, len(m.theta_hat))
             log_series_names(self.rec, f"network/{m.sender}", ("sent", "received", "dropped"))
             log_series_names(self.rec, f"agent_error/{m.sender}", (f"{m.sender}: own error estimate",))
+        if m.step > buf.last_step:
+            self.telemetry_samples += 1
+            buf.last_step = m.step
         buf.t.append(m.t)
         buf.x.append(m.x)
         buf.own_err.append(m.tracking_error)
@@ -663,7 +707,16 @@ class LiveRecorder:
         known = self.known()
         if not known or len(known) < (self.expected or 0):
             return False
-        return known <= (set(self.final) | self.lost)
+        return known <= (set(self.final) | self._gone())
+
+    def _gone(self) -> set[int]:
+        """The agents whose tokens went away and stayed away while the recorder had its router."""
+        if not self.lost or not self.link_up:
+            return set()
+        now = self.clock()
+        if now - self._link_since < self.LOST_GRACE_S:
+            return set()
+        return {a for a in self.lost if now - self._lost_at.get(a, -math.inf) >= self.LOST_GRACE_S}
 
     def stats(self, stopped_by: str) -> dict[str, Any]:
         """Return the summary written to ``recorder-stats.json``."""
@@ -679,8 +732,15 @@ class LiveRecorder:
             "final": {str(k): v for k, v in sorted(self.final.items())},
             "lost": sorted(self.lost),
             "wall_time_s": round(self.clock() - self.start, 3),
+            "wall_start": self.wall_start,
+            "telemetry_samples": self.telemetry_samples,
+            "router_outages": [[round(a, 3), None if b is None else round(b, 3)] for a, b in self._outages_now()],
             "rrd": RRD_NAME,
         }
+
+    def _outages_now(self) -> list[tuple[float, float | None]]:
+        ongoing = [] if self.link_up else [(self._link_since - self.start, None)]
+        return [*self.outages, *ongoing]  # type: ignore[list-item]
 
 
 @dataclass(frozen=True)
@@ -730,6 +790,8 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     ``run``, ``stopped_by`` ("signal", "all-done" or "error"), ``received``,
     ``rejected_total``, ``rejected`` (by reason), ``by_type``, ``by_key``,
     ``agents``, ``final`` (id -> its last state: "done", "diverged", "stopped" or "error"), ``lost``, ``wall_time_s``,
+    ``wall_start`` (``time.time()`` at its start), ``telemetry_samples`` (one per agent and step),
+    ``router_outages`` (``[start, end]`` seconds since its start, end null if it never came back),
     ``rrd``; and ``error`` when the session could not be opened.
 
     Returns
@@ -761,11 +823,13 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
         session.liveliness().declare_subscriber(alive_keys, zenoh.handlers.FifoChannel(1024), history=True) as lsub,
         session.liveliness().declare_token(recorder_token_key(settings.run)),
     ):
+        link = LinkWatch(session, clock=time.monotonic)  # LiveRecorder's clock
         rec = open_recording(out / RRD_NAME, live=True)
         recorder = LiveRecorder(rec, settings.run, settings.expected)
         print(f"hetdat recorder: subscribed to {key}, writing {out / RRD_NAME}", file=sys.stderr, flush=True)
         try:
             while not stop.is_set():
+                _follow_link(link, recorder, settings.connect)
                 got = _drain(sub, lsub, recorder, budget=10_000)
                 recorder.tick()
                 if recorder.finished():
@@ -777,10 +841,26 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
             while _drain(sub, lsub, recorder, budget=10_000) and time.monotonic() < deadline:
                 pass
         finally:
+            link.close()
             recorder.tick(force=True)
             close_recording(rec)
             _write_json(out / STATS_NAME, recorder.stats(stopped_by))
     return 0
+
+
+def _follow_link(link: LinkWatch, recorder: LiveRecorder, connect: Sequence[str]) -> None:
+    """Pass the link's new outages on to the recorder (each at the time the link saw it); say so on stderr.
+
+    An outage that began and ended between two looks is passed on too.
+    """
+    where = ", ".join(connect)
+    for a, b in link.outages()[len(recorder.outages) :]:
+        if recorder.link_up:
+            recorder.on_link(False, at=a)
+            print(f"hetdat recorder: lost {where}; waiting for it", file=sys.stderr, flush=True)
+        if math.isfinite(b):
+            recorder.on_link(True, at=b)
+            print(f"hetdat recorder: {where} is back after {b - a:.2f} s; recording on", file=sys.stderr, flush=True)
 
 
 def _drain(sub: Any, lsub: Any, recorder: LiveRecorder, budget: int) -> int:
