@@ -626,6 +626,8 @@ class Schedule:
         self._any_dup = bool((tab.duplicate > 0).any())
         self._any_delay = any(not lk.model.delay.zero for lk in tab.links)
         self._any_loss = any(not lk.model.loss.zero for lk in tab.links)
+        self._any_stale = bool(np.isfinite(tab.stale_steps).any())
+        self._arrived = np.zeros(R, dtype=np.int64)
         timing: dict[tuple[int, int, int], list[int]] = {}
         for r, key in enumerate(zip(tab.period.tolist(), tab.offset.tolist(), tab.every.tolist(), strict=True)):
             timing.setdefault(key, []).append(r)
@@ -645,7 +647,7 @@ class Schedule:
     def advance(self, K: int) -> ScheduleChunk:
         """The schedule of the next ``K`` steps (from ``self.k``), and the counts updated by it."""
         t, cnt = self.tab, self.counts
-        R, k0, dt = t.n, self.k, self.dt
+        R, k0 = t.n, self.k
         K = max(0, min(K, self.n_steps - k0))
         m = np.arange(k0, k0 + K, dtype=np.int64)
         offered = self.offered(m)
@@ -667,52 +669,21 @@ class Schedule:
         sent = offered & ~lost
         cnt.offered += offered.sum(axis=1)
         cnt.lost += lost.sum(axis=1)
-        # Copies: (row, usable from, message step, delay).
-        rr, cc = np.nonzero(sent)
-        ev_r, ev_m = [rr], [m[cc]]
-        d0 = draw_delays(t, m)[rr, cc] if self._any_delay else np.zeros(len(rr))
-        ev_d, ev_dup = [d0], [np.zeros(len(rr), dtype=bool)]
-        if self._any_dup:
-            dup = sent & (uniforms(t.key[:, None], _P_DUP, m[None, :]) < t.duplicate[:, None])
-            dr, dc = np.nonzero(dup)
-            ev_r.append(dr)
-            ev_m.append(m[dc])
-            ev_d.append(draw_delays(t, m, copy=1)[dr, dc] if self._any_delay else np.zeros(len(dr)))
-            ev_dup.append(np.ones(len(dr), dtype=bool))
-        er, em, ed, edup = (np.concatenate(a) for a in (ev_r, ev_m, ev_d, ev_dup))
-        steps = np.maximum(np.ceil(ed / dt - _STEP_TOL), 0).astype(np.int64)
-        ea = em + steps
-        # Copies that become usable within the run are delivered: count them (and their delays) as they are sent.
-        inrun = ea < self.n_steps
-        er_in, ed_in = er[inrun], ed[inrun]
-        cnt.delivered += np.bincount(er[inrun & ~edup], minlength=R)
-        cnt.duplicated += np.bincount(er[inrun & edup], minlength=R)
-        if self._any_delay:
-            np.add.at(cnt.delay_sum_ns, er_in, np.rint(ed_in * 1e9).astype(np.int64))
-            np.maximum.at(cnt.delay_max, er_in, ed_in)
-            cnt.delay_hist += np.bincount(er_in * HIST_BINS + delay_bins(ed_in), minlength=R * HIST_BINS).reshape(
-                R, HIST_BINS
-            )
+        if self._any_delay or self._any_dup:
+            best = self._arrivals(sent, m, k0, K)
         else:
-            cnt.delay_hist[:, 0] += np.bincount(er_in, minlength=R)
-        keep = inrun
-        # The sender's state of step m must be kept this long for a copy drawn now to be read on arrival.
-        self.last_max_delay_steps = int(steps[keep].max()) if keep.any() else 0
-        ar = np.concatenate([self._pend_r, er[keep]])
-        aa = np.concatenate([self._pend_a, ea[keep]])
-        am = np.concatenate([self._pend_m, em[keep]])
-        now = aa < k0 + K
-        self._pend_r, self._pend_a, self._pend_m = ar[~now], aa[~now], am[~now]
-        ar, aa, am = ar[now], aa[now], am[now]
-        # The newest copy usable at each (row, step); then hold it.
-        best = np.full((R, K), -1, dtype=np.int64)
-        np.maximum.at(best, (ar, aa - k0), am)
+            # Every copy is usable at its own step and is the newest there: nothing pends or is discarded.
+            n_sent = sent.sum(axis=1)
+            cnt.delivered += n_sent
+            cnt.delay_hist[:, 0] += n_sent
+            self.last_max_delay_steps = 0
+            best = np.where(sent, m[None, :], -1)
         slot_has = best >= 0
         held = np.empty((R, K), dtype=np.int64)
         used = np.zeros(R, dtype=np.int64)
         ro = t.reorder
         if (~ro).any():
-            nr = ~ro
+            nr = ~ro if ro.any() else slice(None)
             h = np.maximum.accumulate(np.concatenate([self.held[nr, None], best[nr]], axis=1), axis=1)
             held[nr] = h[:, 1:]
             used[nr] = (best[nr] > h[:, :-1]).sum(axis=1)
@@ -721,25 +692,78 @@ class Schedule:
             fill = np.take_along_axis(best[ro], np.maximum(cols, 0), axis=1)
             held[ro] = np.where(cols >= 0, fill, self.held[ro, None])
             used[ro] = slot_has[ro].sum(axis=1)
-        arrived = np.bincount(ar, minlength=R)
-        cnt.discarded_old += arrived - used
+        cnt.discarded_old += self._arrived - used if self._any_delay or self._any_dup else 0
         # Freshness.
-        age = m[None, :] - held
         has = held >= 0
-        active = has & (age <= t.stale_steps[:, None])
-        stale = has & ~active
-        prev = np.concatenate([self.was_stale[:, None], stale], axis=1)
-        rise = prev[:, 1:] & ~prev[:, :-1]
-        cnt.stale_intervals += rise.sum(axis=1)
-        fall = ~prev[:, 1:] & prev[:, :-1]
-        if rise.any() or fall.any():
-            self._log_intervals(rise, fall, k0)
-        cnt.stale_steps += stale.sum(axis=1)
+        if self._any_stale:
+            active = has & ((m[None, :] - held) <= t.stale_steps[:, None])
+            stale = has & ~active
+            prev = np.concatenate([self.was_stale[:, None], stale], axis=1)
+            rise = prev[:, 1:] & ~prev[:, :-1]
+            cnt.stale_intervals += rise.sum(axis=1)
+            fall = ~prev[:, 1:] & prev[:, :-1]
+            if rise.any() or fall.any():
+                self._log_intervals(rise, fall, k0)
+            cnt.stale_steps += stale.sum(axis=1)
+            if K:
+                self.was_stale = stale[:, -1].copy()
+        else:
+            active = has
         if K:
-            self.was_stale = stale[:, -1].copy()
             self.held = held[:, -1].copy()
         self.k = k0 + K
         return ScheduleChunk(k0, held, active)
+
+    def _arrivals(self, sent: NDArray, m: NDArray, k0: int, K: int) -> NDArray:
+        """Draw the delays (and duplicates) of this chunk's sent messages; the newest copy usable at each step.
+
+        Counts the copies delivered within the run and their delays; copies usable after
+        this chunk pend. Returns ``best`` (R, K): the largest message step of the copies
+        that become usable at each step (-1: none); ``self._arrived`` their number per row.
+        """
+        t, cnt, R, dt = self.tab, self.counts, self.tab.n, self.dt
+        # Per copy (original, duplicate): delays, usable-from steps and what counts, as (R, K) matrices;
+        # the counts are sums along the steps, which do not depend on how the run is chunked.
+        copies = [(sent, draw_delays(t, m) if self._any_delay else np.zeros(sent.shape))]
+        if self._any_dup:
+            dup = sent & (uniforms(t.key[:, None], _P_DUP, m[None, :]) < t.duplicate[:, None])
+            copies.append((dup, draw_delays(t, m, copy=1) if self._any_delay else np.zeros(sent.shape)))
+        ev_r, ev_a, ev_m, ev_s = [], [], [], []
+        for n, (mask, d) in enumerate(copies):
+            steps_m = np.maximum(np.ceil(d / dt - _STEP_TOL), 0).astype(np.int64)
+            a = m[None, :] + steps_m
+            keep_m = mask & (a < self.n_steps)
+            n_kept = keep_m.sum(axis=1)
+            if n == 0:
+                cnt.delivered += n_kept
+            else:
+                cnt.duplicated += n_kept
+            rr, cc = np.nonzero(keep_m)
+            if self._any_delay:
+                # Whole nanoseconds add exactly in float64 (below 2^53 ns per row and chunk), in any order.
+                cnt.delay_sum_ns += np.where(keep_m, np.rint(d * 1e9), 0.0).sum(axis=1).astype(np.int64)
+                np.maximum(cnt.delay_max, np.where(keep_m, d, 0.0).max(axis=1, initial=0.0), out=cnt.delay_max)
+                hist = np.bincount(rr * HIST_BINS + delay_bins(d[rr, cc]), minlength=R * HIST_BINS)
+                cnt.delay_hist += hist.reshape(R, HIST_BINS)
+            else:
+                cnt.delay_hist[:, 0] += n_kept
+            ev_r.append(rr)
+            ev_a.append(a[rr, cc])
+            ev_m.append(m[cc])
+            ev_s.append(steps_m[rr, cc])
+        er_in, ea_in, em_in, steps_in = (np.concatenate(v) for v in (ev_r, ev_a, ev_m, ev_s))
+        # The sender's state of step m must be kept this long for a copy drawn now to be read on arrival.
+        self.last_max_delay_steps = int(steps_in.max()) if len(steps_in) else 0
+        ar = np.concatenate([self._pend_r, er_in])
+        aa = np.concatenate([self._pend_a, ea_in])
+        am = np.concatenate([self._pend_m, em_in])
+        now = aa < k0 + K
+        self._pend_r, self._pend_a, self._pend_m = ar[~now], aa[~now], am[~now]
+        ar, aa, am = ar[now], aa[now], am[now]
+        best = np.full(R * K, -1, dtype=np.int64)
+        np.maximum.at(best, ar * K + (aa - k0), am)
+        self._arrived = np.bincount(ar, minlength=R)
+        return best.reshape(R, K)
 
     def _log_intervals(self, rise: NDArray, fall: NDArray, k0: int) -> None:
         """Record where stale intervals open and close (rises and falls of shape (R, K)), in step order."""

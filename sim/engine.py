@@ -302,7 +302,6 @@ def simulate_batch(
     else:
         step2 = _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_wise, dt, hold)
     neighbours = _neighbour_terms(alg, edge_wise, sw, x, pf, qf, src, dst, nsum, edge_diff, feed, B, P)
-    BE = None
     # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule).
     per_step = B * N * P + (2 * len(src) * B if feed is not None else 0)
     chunk = max(1, min(n_steps, _CHUNK_ELEMENTS // max(1, per_step)))
@@ -321,9 +320,15 @@ def simulate_batch(
                     R, VR, AR = (np.repeat(a, B, axis=2) for a in (R, VR, AR))
                 if alg == 2:
                     bt1 = law.filter_gain(R, VR, AR, eta1, gamma1)  # (kk, N, B, 1)
+                    # What the coupling multiplies: the edge gains (ideal, edge-wise), the receivers' own
+                    # gains per edge (impaired, edge-wise: the sender's comes with its message), or the
+                    # node-wise gains.
                     if edge_wise and feed is None:
-                        BE = _spread(law.edge_gain(bt1[:, src], bt1[:, dst]), P)  # (kk, M, B, P)
-                    BT = _spread(bt1, P)
+                        G = _spread(law.edge_gain(bt1[:, src], bt1[:, dst]), P)  # (kk, M, B, P)
+                    elif edge_wise:
+                        G = bt1[:, src]  # (kk, M, B, 1)
+                    else:
+                        G = _spread(bt1, P)
                 if feed is not None:
                     feed.start_chunk(kk)
                 for c in range(kk):
@@ -337,7 +342,7 @@ def simulate_batch(
                     if alg == 1:
                         step1(R[c], VR[c], AR[c], neighbours(c, k, None, None), upd)
                     else:
-                        coupling = neighbours(c, k, bt1[c], BT[c] if BE is None else BE[c])
+                        coupling = neighbours(c, k, bt1[c], G[c])
                         step2(R[c], VR[c], AR[c], coupling, upd)
                     k += 1
                     if progress is not None and k % 1024 == 0 and time.perf_counter() - last_progress > 0.25:
@@ -560,13 +565,14 @@ def _neighbour_terms(
         return sensed
 
     def communicated(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
+        # gain: the receiver's beta_i per edge (M, B, 1) edge-wise, its node-wise gain (N, B, P) otherwise.
         z = pf + qf  # type: ignore[operator]
-        held, active = feed.feed(c, k, np.concatenate([z, bt], axis=-1))  # type: ignore[list-item]
+        held, active = feed.feed(c, k, z, bt)  # type: ignore[arg-type]
         h3 = held.reshape(M, B, P + 1)
         dz = own(z) - h3[..., :P]
         mask = active.reshape(M, B, 1)
         if edge_wise:
-            bij = _spread(law.edge_gain(own(bt), h3[..., P:]), P)  # type: ignore[arg-type]
+            bij = _spread(law.edge_gain(gain, h3[..., P:]), P)  # type: ignore[arg-type]
             return nsum(np.where(mask, law.edge_coupling_terms(dz, bij, sw), 0.0))
         return law.node_coupling(nsum(np.where(mask, dz, 0.0)), gain, sw)
 

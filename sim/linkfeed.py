@@ -70,7 +70,7 @@ class LinkFeed:
         self._src_idx = np.zeros(0, dtype=np.int64)
         self._msg = np.zeros(0, dtype=np.int64)
         self._noise = np.zeros((0, width))
-        self.active = np.zeros((R, 0), dtype=bool)
+        self.active = np.zeros((0, R), dtype=bool)
 
     def start_chunk(self, K: int) -> None:
         """Draw the schedule of the next ``K`` steps and lay out the held-value changes per step."""
@@ -90,7 +90,7 @@ class LinkFeed:
             noise = np.zeros((len(r), self.W))
             noise[:, : self.noise_dim] = draw_noise(self.tab, r, m, self.noise_dim)
             self._noise = noise
-        self.active = ch.active
+        self.active = np.ascontiguousarray(ch.active.T)  # one contiguous row per step
 
     def _grow(self, need: int, k: int) -> None:
         """Make the ring at least ``need`` steps long, keeping the steps before ``k`` that it holds."""
@@ -104,14 +104,21 @@ class LinkFeed:
         new[s % L_new] = old[s % self.L]
         self.L, self.ring = L_new, new.reshape(L_new * NB, self.W)
 
-    def feed(self, c: int, k: int, values: NDArray) -> tuple[NDArray, NDArray]:
-        """Publish step ``k``'s values (shape (N, B, width)) and return (held values (R, width), active (R,)).
+    def feed(self, c: int, k: int, *values: NDArray) -> tuple[NDArray, NDArray]:
+        """Publish step ``k``'s values and return (held values (R, width), active (R,)).
 
-        ``c`` is the step's offset in the current chunk.
+        ``values`` are arrays of shape (N, B, w) whose widths add up to ``width``,
+        written side by side (Algorithm 2: z, then beta); ``c`` is the step's offset
+        in the current chunk.
         """
         L, NB = self.L, self.N * self.B
         base = (k % L) * NB
-        self.ring[base : base + NB] = values.reshape(NB, self.W)
+        row = self.ring[base : base + NB]
+        col = 0
+        for v in values:
+            w = v.shape[-1]
+            row[:, col : col + w] = v.reshape(NB, w)
+            col += w
         lo, hi = self._bounds[c], self._bounds[c + 1]
         if hi > lo:
             rows = self._rows[lo:hi]
@@ -119,7 +126,7 @@ class LinkFeed:
             if self.noise_dim:
                 vals = vals + self._noise[lo:hi]
             self.held[rows] = vals
-        return self.held, self.active[:, c]
+        return self.held, self.active[c]
 
     @property
     def counts(self) -> LinkCounts:
