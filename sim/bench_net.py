@@ -23,6 +23,10 @@ one invocation are comparable with each other. Workloads:
   The two alternate within each repeat (which goes first alternates too), so
   the machine's drift falls on both; the runs above are ``hetdat run``'s default
   (:data:`sim.launch.SECURE_DEFAULT`), the message pattern below is plain.
+- ``lockstep_steps_per_s_router_impaired`` and ``..._clean``, ``impaired_over_clean_net``:
+  the paper's example through the router with and without the comm impairments of
+  ``hetdat bench engine`` (a normal delay of 20 +- 5 ms and Gilbert-Elliott loss,
+  :data:`sim.bench.IMPAIRMENTS`), alternating as above; the ratio of steps per second.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
   alone, with no dynamics, no checks and no bookkeeping (:func:`pattern_rate`):
@@ -57,6 +61,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.bench import IMPAIRMENTS
 from sim.launch import (
     CLIENT_ZENOH_RUNTIME,
     SECURE_DEFAULT,
@@ -78,6 +83,7 @@ TARGETS = {
     "agent_rss_mb": ("<=", 60.0),
     "paper_100s_wall_s": ("<=", 50.0),
     "secure_over_plain": (">=", 0.9),  # what secure-by-default may cost: at most 10 % of lockstep steps/s
+    "impaired_over_clean_net": (">=", 0.9),  # what applying the comm impairments may cost an agent
 }
 _RTT_PAYLOAD = 64
 _STAMP = struct.Struct("<d")  # the agents' attachment: their send time
@@ -191,7 +197,10 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         g32 = {i: list(scn32.agent(i).neighbours) for i in scn32.ids}
         runs: dict[str, list[float]] = {
             k: []
-            for k in ("raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32", "secure", "plain")
+            for k in (
+                "raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32", "secure", "plain",
+                "clean", "impaired",
+            )  # fmt: skip
         }
         for r in range(rep):
             say(f"[{r + 1}/{rep}] raw round trip through the router ...")
@@ -209,6 +218,11 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
                 what = "secure" if secure else "plain"
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, {what}, T = {T6:g} s ...")
                 runs[what].append(lockstep_rate(paper, sets6, "router", work, secure=secure)[0])
+            for impaired in (True, False) if r % 2 == 0 else (False, True):
+                what = "impaired" if impaired else "clean"
+                say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, {what} comm, T = {T6:g} s ...")
+                sets = sets6 + (IMPAIRMENTS[2] if impaired else [])
+                runs[what].append(lockstep_rate(paper, sets, "router", work)[0])
             say(f"[{r + 1}/{rep}] 32 agents, random graph of mean degree 4, lockstep, router, T = {T32:g} s ...")
             runs["32"].append(lockstep_rate(s32, [f"run.T={T32}"], "router", work)[0])
             for key, n, topo, steps, nb in (
@@ -238,6 +252,9 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     out["lockstep_steps_per_s_router_plain"] = med["plain"]
     out["secure_over_plain"] = med["secure"] / med["plain"]
     out["secure_default"] = SECURE_DEFAULT
+    out["lockstep_steps_per_s_router_impaired"] = med["impaired"]
+    out["lockstep_steps_per_s_router_clean"] = med["clean"]
+    out["impaired_over_clean_net"] = med["impaired"] / med["clean"]
     sources = {
         "raw_rtt_s": "raw_rtt_s",
         "lockstep_steps_per_s_2": "2",
@@ -250,6 +267,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         "pattern_steps_per_s_32": "p_32",
         "lockstep_steps_per_s_router_secure": "secure",
         "lockstep_steps_per_s_router_plain": "plain",
+        "lockstep_steps_per_s_router_impaired": "impaired",
+        "lockstep_steps_per_s_router_clean": "clean",
     }
     for k, src in sources.items():
         out[f"{k}_runs"] = runs[src]
