@@ -79,6 +79,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls", action="store_true", help="mutual TLS on every link too (generated CA and certificates)")
     p.set_defaults(func=_lazy("sim.launch", "run_command"))
 
+    p = sub.add_parser(
+        "assemble", help="rebuild a networked run's summary.json, trajectory.npz and figure from its agent files"
+    )
+    p.add_argument("dir", help="run folder (holding agents/agent-<id>.npz and run.json), or a folder of agent files")
+    p.add_argument("--scenario", default=None, help="scenario file, when the folder has no run.json")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override, as for run"
+    )
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+    p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
+    p.set_defaults(func=_lazy("sim.launch", "assemble_command"))
+
     p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
     p.add_argument(
         "--listen",

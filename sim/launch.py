@@ -776,6 +776,7 @@ def launch(
         d.mkdir(parents=True, exist_ok=True)
     for old in agent_dir.glob("agent-*.npz"):
         old.unlink()
+    write_run_manifest(out_dir, scenario, overrides, run_id, topology)
     stop = stop or threading.Event()
     handle = RunHandle(run_id, out_dir)
     router: Child | None = None
@@ -901,6 +902,76 @@ def launch(
     summ["warnings"] = [*summ.get("warnings", []), *fault_notes, *notes]
     write_outputs(out_dir, scn, res, summ, figure=figure)
     return summ
+
+
+RUN_MANIFEST = "run.json"
+
+
+def write_run_manifest(
+    out_dir: Path, scenario: str | Path, overrides: Sequence[str], run_id: str, topology: str
+) -> None:
+    """Write ``run.json``: what ``hetdat assemble`` needs to rebuild the outputs if the launcher dies."""
+    from sim.report import _atomic
+
+    body = {
+        "scenario": str(Path(scenario).resolve()),
+        "overrides": list(overrides),
+        "run_id": run_id,
+        "topology": topology,
+        "started": time.time(),
+    }
+    with _atomic(out_dir / RUN_MANIFEST) as tmp:
+        Path(tmp).write_text(json.dumps(body, indent=2) + "\n")
+
+
+def assemble_command(args: argparse.Namespace) -> int:
+    """``hetdat assemble DIR``: summary.json, trajectory.npz and the figure from whatever agent files exist.
+
+    The scenario and its overrides come from ``DIR/run.json`` (written by ``hetdat
+    run`` when it starts), or from ``--scenario`` and ``--set`` for agents started by
+    hand. What no agent file covers is NaN, the run is marked incomplete, and the
+    metrics are those of what was run. Exit 0 for a complete run, 1 otherwise.
+    """
+    from sim.report import print_summary, summary, write_outputs
+
+    out_dir = Path(args.dir)
+    manifest = out_dir / RUN_MANIFEST
+    if args.scenario is not None:
+        scenario, overrides = args.scenario, list(args.overrides)
+    elif manifest.is_file():
+        try:
+            body = json.loads(manifest.read_text())
+            scenario, overrides = body["scenario"], [*body.get("overrides", []), *args.overrides]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ScenarioError(f"{manifest}: not a run manifest ({exc}); give --scenario FILE") from None
+    else:
+        raise ScenarioError(f"{args.dir}: no {RUN_MANIFEST} here; give --scenario FILE (and --set) for this run")
+    agent_dir = out_dir / "agents" if (out_dir / "agents").is_dir() else out_dir
+    if not any(agent_dir.glob("agent-*.npz")):
+        raise ScenarioError(f"{agent_dir}: no agent-<id>.npz files to assemble")
+    scn = load(scenario, overrides)
+    walls = []
+    for f in agent_dir.glob("agent-*.npz"):
+        try:
+            with np.load(f) as z:
+                walls.append(float(z["wall_time_s"]))
+        except (OSError, ValueError, KeyError):
+            continue
+    res, extra = assemble(scn, agent_dir, max(walls, default=math.nan))
+    degraded, notes = degradation(scn, res.complete, extra.setdefault("faults", {}))
+    extra["degraded"] = bool(extra.get("degraded")) or degraded
+    extra["assembled"] = {"by": "hetdat assemble", "agent_files": len(walls), "agents": len(scn.agents)}
+    summ = summary(scn, res, extra)
+    summ["warnings"] = [*summ.get("warnings", []), *notes]
+    if len(walls) < len(scn.agents):
+        summ["warnings"].append(f"assembled from {len(walls)} of {len(scn.agents)} agent files")
+    write_outputs(out_dir, scn, res, summ, figure=not args.no_figure)
+    if args.json:
+        print(json.dumps(summ, indent=2))
+    else:
+        print_summary(summ)
+        print(f"  wrote {out_dir}/summary.json, trajectory.npz" + ("" if args.no_figure else ", trajectories.png"))
+    return 0 if summ["complete"] else 1
 
 
 def _start_recorder(
