@@ -497,7 +497,9 @@ class _Hold:
 
     def __init__(self, groups: list[_Group], x: NDArray, period: NDArray, offset: NDArray, dt: float) -> None:
         self.period, self.offset = period, offset
-        self.h = _spread((period.astype(float) * dt)[:, :, None], x.shape[-1])  # (N, B, P)
+        h1 = (period.astype(float) * dt)[:, :, None]
+        self.h = _spread(h1, x.shape[-1])  # (N, B, P), for the filter
+        self.h1 = h1  # (N, B, 1), for theta_hat (of any length)
         self.u = {g.sl.start: np.zeros_like(x[g.sl]) for g in groups if g.kind != "single"}
 
     def at(self, k: int) -> NDArray:
@@ -623,7 +625,7 @@ def _build_alg1(
                     ths += dt * thd
                 else:
                     updates.append((vs, plant.acceleration(xs, vs, hold.input(sl, upd, u))))  # type: ignore[union-attr]
-                    ths[...] = np.where(upd[sl], ths + hold.h[sl] * thd, ths)  # type: ignore[union-attr]
+                    ths[...] = np.where(upd[sl], ths + hold.h1[sl] * thd, ths)  # type: ignore[union-attr]
         np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
         for vs, acc in updates:
             vs += dt * acc
@@ -678,7 +680,7 @@ def _build_alg2(
                     ths += dt * thd
                 else:
                     updates.append((vs, plant.acceleration(xs, vs, hold.input(sl, upd, u))))  # type: ignore[union-attr]
-                    ths[...] = np.where(upd[sl], ths + hold.h[sl] * thd, ths)  # type: ignore[union-attr]
+                    ths[...] = np.where(upd[sl], ths + hold.h1[sl] * thd, ths)  # type: ignore[union-attr]
         np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
         for vs, acc in updates:
             vs += dt * acc

@@ -145,6 +145,7 @@ def node_settings(
         listen=tuple(listen),
         session_mode=session_mode,
         security=security,
+        seed=r.seed,
     )
 
 

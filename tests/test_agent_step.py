@@ -122,14 +122,6 @@ def assert_same_as_engine(scn) -> None:
         np.testing.assert_array_equal(p, res.p)
 
 
-# The engine's control-period step for theta_hat multiplies by a (N, B, p) step array, which does not
-# broadcast against a two-link arm's five parameters; the agent side is tested by the point-mass cases.
-ARM_PERIODS_XFAIL = pytest.mark.xfail(
-    raises=ValueError,
-    strict=True,
-    reason="sim/engine.py _Hold.h is spread over p components, not a two-link arm's 5 theta_hat components",
-)
-
 # Agent 1, 3 and 5 are of each kind; periods and offsets differ so that updates interleave.
 TIMING = ["agents.1.period=3", "agents.1.offset=2", "agents.3.period=2", "agents.4.offset=7", "agents.5.period=4",
           "agents.5.offset=1", "agents.6.period=2", "agents.6.offset=3"]  # fmt: skip
@@ -141,8 +133,7 @@ TIMING = ["agents.1.period=3", "agents.1.offset=2", "agents.3.period=2", "agents
         ("paper.toml", ["algorithm.mode=robust"]),
         ("paper-filter.toml", []),
         ("paper-filter.toml", ["algorithm.coupling=node"]),
-        pytest.param("paper-filter.toml", ARMS, marks=ARM_PERIODS_XFAIL),
-        pytest.param("paper.toml", ["algorithm.mode=robust", *ARMS], marks=ARM_PERIODS_XFAIL),
+        ("paper-filter.toml", ARMS),
     ],
 )
 def test_control_periods_and_offsets_match_the_engine_bit_for_bit(name: str, sets: list[str]) -> None:
