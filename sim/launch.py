@@ -1365,6 +1365,14 @@ def realtime_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str,
         "data_age_s": _dist(ages),
         "step_lateness_s": _dist(late),
         "per_agent_deadline_misses": {str(i): int(f["deadline_misses"]) for i, f in files.items()},
+        # Achieved control updates per second of wall time, and how far each step started from when it was
+        # meant to (including the injected jitter), per agent.
+        "per_agent_update_rate_hz": {
+            str(i): float(f["update_rate_hz"]) for i, f in files.items() if "update_rate_hz" in f
+        },
+        "per_agent_start_error_s": {
+            str(i): _dist(f["start_error"].astype(float)) for i, f in files.items() if "start_error" in f
+        },
     }
 
 

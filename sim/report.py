@@ -69,6 +69,12 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
         "wall_time_s": res.wall_time_s,
         "warnings": list(scn.warnings),
         "impairments": impairments_block(res.links, res.link_counts, scn.run.dt, res.stale_log),
+        # Each agent's control period and offset, and its update rate in model time (a realtime run's
+        # achieved rate in wall time is in its realtime block).
+        "control": {
+            str(a.id): {"period": a.period, "offset": a.offset, "update_rate_hz": 1.0 / (a.period * scn.run.dt)}
+            for a in scn.agents
+        },
     }
     if extra:
         out.update(extra)
