@@ -897,7 +897,7 @@ def launch(
     if record and recorder is not None:
         extra["recording"] = recording_block(scn, out_dir, run_id, extra["processes"], origin)
         notes += recording_warnings(extra["recording"])
-    degraded, fault_notes = degradation(scn, res.complete, faults)
+    degraded, fault_notes = degradation(scn, res.complete, faults, extra.get("realtime"))
     extra["degraded"] = bool(extra.get("degraded")) or degraded
     summ = summary(scn, res, extra)
     summ["warnings"] = [*summ.get("warnings", []), *fault_notes, *notes]
@@ -959,7 +959,7 @@ def assemble_command(args: argparse.Namespace) -> int:
         except (OSError, ValueError, KeyError):
             continue
     res, extra = assemble(scn, agent_dir, max(walls, default=math.nan))
-    degraded, notes = degradation(scn, res.complete, extra.setdefault("faults", {}))
+    degraded, notes = degradation(scn, res.complete, extra.setdefault("faults", {}), extra.get("realtime"))
     extra["degraded"] = bool(extra.get("degraded")) or degraded
     extra["assembled"] = {"by": "hetdat assemble", "agent_files": len(walls), "agents": len(scn.agents)}
     summ = summary(scn, res, extra)
@@ -1234,14 +1234,29 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
     ]
 
 
-def degradation(scn: Scenario, complete: bool, faults: dict[str, Any]) -> tuple[bool, list[str]]:
-    """Whether a run's router outages degraded it, and a warning for each outage and restart.
+def degradation(
+    scn: Scenario, complete: bool, faults: dict[str, Any], realtime_block: dict[str, Any] | None = None
+) -> tuple[bool, list[str]]:
+    """Whether router outages or missed deadlines degraded a run, and a warning for each.
 
     A realtime run that had an outage is degraded: its agents went on stepping
     with what they last heard. A lockstep run that completed waited the outage
     out and is not (it equals the in-process result); one that did not complete
-    is.
+    is. A realtime run whose agents missed more than ``run.max_miss_fraction`` of
+    their deadlines is degraded too: its steps used data older than the model says.
     """
+    missed = False
+    miss_notes: list[str] = []
+    rt = realtime_block or {}
+    frac = rt.get("deadline_miss_fraction")
+    if frac is not None and frac > scn.run.max_miss_fraction:
+        missed = True
+        rates = rt.get("per_agent_update_rate_hz", {})
+        held = f"; the slowest agent held {min(rates.values()):.0f} Hz" if rates else ""
+        miss_notes.append(
+            f"realtime: {100 * frac:.1f} % of step deadlines missed at {1 / scn.run.dt:g} Hz, more than "
+            f"run.max_miss_fraction = {scn.run.max_miss_fraction:g}{held}: the result is degraded"
+        )
     outages = faults.get("router_outages", [])
     realtime = scn.run.mode == "realtime"
     notes = []
@@ -1260,7 +1275,7 @@ def degradation(scn: Scenario, complete: bool, faults: dict[str, Any]) -> tuple[
     for r in faults.get("router_restarts", []):
         back = f"restarted at t = {r['restarted_s']:g} s" if r["restarted_s"] is not None else "not restarted"
         notes.append(f"the router on {r['endpoint']} died (exit {r['exit_code']}) at t = {r['died_s']:g} s; {back}")
-    return bool(outages) and (realtime or not complete), notes
+    return (bool(outages) and (realtime or not complete)) or missed, notes + miss_notes
 
 
 def expected_telemetry(scn: Scenario, processes: dict[str, Any]) -> int:
@@ -1418,6 +1433,11 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"  wrote {out}/summary.json, trajectory.npz, trajectories.png")
     if stop.is_set():
         return 130
+    if summ.get("degraded"):
+        # Complete, but not to be trusted as is: the warnings say why (a router outage, missed deadlines).
+        if not args.json:
+            print("  degraded: " + "; ".join(w for w in summ["warnings"] if "degraded" in w or "outage" in w))
+        return 1
     return 0 if summ["complete"] else 1
 
 

@@ -59,7 +59,7 @@ GRAPH_KINDS = ("ring", "path", "star", "complete", "random")
 GAIN_KEYS = ("beta", "alpha", "eta", "kappa", "gamma", "mu")
 
 _TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network", "sweep")
-_RUN_KEYS = ("T", "dt", "tail_from", "seed", "sample_dt", "mode", "timeout_s", "telemetry_every")
+_RUN_KEYS = ("T", "dt", "tail_from", "seed", "sample_dt", "mode", "timeout_s", "telemetry_every", "max_miss_fraction")
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
 _GRAPH_KEYS = ("edges", "kind", "n", "mean_degree", "seed")
 # An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
@@ -139,6 +139,9 @@ class RunConfig:
         How long a networked agent waits for a neighbour before naming it and stopping.
     telemetry_every : int
         Steps between an agent's telemetry messages in a networked run.
+    max_miss_fraction : float
+        A realtime run whose agents miss more than this fraction of their step
+        deadlines is marked ``degraded``.
     """
 
     T: float = 100.0
@@ -149,6 +152,7 @@ class RunConfig:
     mode: str = "lockstep"
     timeout_s: float = 10.0
     telemetry_every: int = 100
+    max_miss_fraction: float = 0.01
 
     @property
     def n_steps(self) -> int:
@@ -690,7 +694,10 @@ def _run(tab: Mapping[str, Any]) -> RunConfig:
     tel = _int(tab.get("telemetry_every", d.telemetry_every), "run.telemetry_every")
     if tel < 1:
         raise ScenarioError(f"run.telemetry_every: must be >= 1 step, got {tel}")
-    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel)
+    miss = _num(tab.get("max_miss_fraction", d.max_miss_fraction), "run.max_miss_fraction")
+    if not 0 <= miss <= 1:
+        raise ScenarioError(f"run.max_miss_fraction: must lie in [0, 1], got {miss!r}")
+    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss)
 
 
 def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:

@@ -278,12 +278,21 @@ def test_realtime_run_of_the_paper_filter_example_tracks_the_average(tmp_path: P
     assert summ["complete"]
     m = summ["metrics"]
     assert not m["diverged"]
-    assert m["tracking_error_max_tail"] < 1.0
     rt = summ["realtime"]
     assert rt["steps"] == 6 * 20_000
     assert rt["data_age_s"]["p50"] > 0 and rt["step_lateness_s"]["max"] is not None
-    assert isinstance(rt["deadline_misses"], int)  # how many is the machine's business, not the test's
     assert summ["network"]["mode"] == "realtime"
+    # Whether this machine held 1 kHz is its business; that the summary says so is ours. A run that
+    # missed more than run.max_miss_fraction of its deadlines is degraded and names the figure; one
+    # that did not must track the average within the bound above.
+    missed = rt["deadline_miss_fraction"] > 0.01
+    assert summ["degraded"] is missed
+    named = [w for w in summ["warnings"] if "of step deadlines missed" in w]
+    assert bool(named) is missed
+    if missed:
+        assert f"{100 * rt['deadline_miss_fraction']:.1f} %" in named[0]
+    else:
+        assert m["tracking_error_max_tail"] < 1.0
 
 
 @pytest.mark.parametrize("topology", ["router", "peer"])

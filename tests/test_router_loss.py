@@ -178,6 +178,21 @@ def test_a_realtime_outage_degrades_the_run_and_a_completed_lockstep_one_does_no
     assert degradation(rt, True, {"router_outages": [], "router_restarts": []}) == (False, [])
 
 
+def test_a_realtime_run_that_missed_its_deadlines_is_degraded_and_says_by_how_much() -> None:
+    none = {"router_outages": [], "router_restarts": []}
+    rt = load(FILTER, ["run.mode=realtime", "run.max_miss_fraction=0.01"])
+    block = {"deadline_miss_fraction": 0.099, "per_agent_update_rate_hz": {"1": 930.0, "2": 910.4}}
+    degraded, notes = degradation(rt, True, none, block)
+    assert degraded
+    assert notes == [
+        "realtime: 9.9 % of step deadlines missed at 1000 Hz, more than run.max_miss_fraction = 0.01; "
+        "the slowest agent held 910 Hz: the result is degraded"
+    ]
+    assert degradation(rt, True, none, {**block, "deadline_miss_fraction": 0.01}) == (False, [])
+    loose = load(FILTER, ["run.mode=realtime", "run.max_miss_fraction=0.2"])
+    assert degradation(loose, True, none, block) == (False, [])
+
+
 def test_the_recording_coverage_counts_what_the_agents_published(tmp_path: Path) -> None:
     scn = load(FILTER, ["run.T=1", "run.tail_from=0", "run.telemetry_every=100"])  # 10 samples per agent
     procs = {str(i): {"status": "done", "steps_done": 1000} for i in scn.ids}
