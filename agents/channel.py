@@ -291,6 +291,10 @@ class LinkTable:
     stale_steps: NDArray  # float: inf for never
     duplicate: NDArray
     noise_std: NDArray
+    delay_groups: tuple[tuple[str, NDArray, dict[str, NDArray]], ...] = ()
+    loss: tuple[NDArray, ...] = ()  # (is_ge, p, r, loss_bad, loss_good) per row
+    any_loss: bool = False
+    timing: tuple[tuple[tuple[int, int, int], NDArray], ...] = ()  # ((period, offset, every), rows)
 
     @property
     def n(self) -> int:
@@ -328,6 +332,10 @@ def link_table(links: Sequence[Link], dt: float) -> LinkTable:
         stale_steps=stale,
         duplicate=arr(lambda lk: lk.model.duplicate),
         noise_std=arr(lambda lk: lk.model.noise_std),
+        delay_groups=_delay_groups(ls),
+        loss=_loss_params(ls),
+        any_loss=any(not lk.model.loss.zero for lk in ls),
+        timing=_timing(ls),
     )
 
 
@@ -339,36 +347,45 @@ def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
     m2 = np.broadcast_to(np.asarray(m), (tab.n, np.shape(m)[-1]))
     out = np.zeros(m2.shape)
     base = _P_DELAY if copy == 0 else _P_DUP_DELAY
-    by_kind: dict[str, list[int]] = {}
-    for r, lk in enumerate(tab.links):
-        if not lk.model.delay.zero:
-            by_kind.setdefault(lk.model.delay.kind, []).append(r)
-    for kind, rows_l in by_kind.items():
-        rows = np.array(rows_l)
+    for kind, rows, col in tab.delay_groups:
         key, mm = tab.key[rows, None], m2[rows]
-        ds = [tab.links[r].model.delay for r in rows_l]
-
-        def col(name: str, ds: list[Delay] = ds) -> NDArray:
-            return np.array([getattr(d, name) for d in ds])[:, None]
-
         if kind == "constant":
-            val = np.broadcast_to(col("value"), mm.shape)
+            val = np.broadcast_to(col["value"], mm.shape)
         elif kind == "uniform":
-            lo, hi = col("low"), col("high")
+            lo, hi = col["low"], col["high"]
             val = lo + (hi - lo) * uniforms(key, base, mm)
         elif kind == "pareto":
             u = uniforms(key, base, mm)
-            val = np.minimum(col("scale") / (1.0 - u) ** (1.0 / col("shape")), col("cap"))
+            val = np.minimum(col["scale"] / (1.0 - u) ** (1.0 / col["shape"]), col["cap"])
         elif kind == "empirical":
-            width = max(len(d.samples) for d in ds)
-            table = np.array([list(d.samples) + [0.0] * (width - len(d.samples)) for d in ds])
-            n = np.array([len(d.samples) for d in ds])[:, None]
+            n = col["n_samples"]
             pick = np.minimum((uniforms(key, base, mm) * n).astype(np.int64), n - 1)
-            val = np.take_along_axis(table, pick, axis=1)
+            val = np.take_along_axis(col["table"], pick, axis=1)
         else:  # normal, truncated at 0: the first non-negative of up to 2 * _MAX_TRIES candidates
-            val = _truncated_normal(key, mm, col("mean"), col("std"), base)
+            val = _truncated_normal(key, mm, col["mean"], col["std"], base)
         out[rows] = val
     return out
+
+
+def _delay_groups(links: Sequence[Link]) -> tuple[tuple[str, NDArray, dict[str, NDArray]], ...]:
+    """Rows with a non-zero delay, by kind, with their parameters as (rows, 1) columns (built once per table)."""
+    by_kind: dict[str, list[int]] = {}
+    for r, lk in enumerate(links):
+        if not lk.model.delay.zero:
+            by_kind.setdefault(lk.model.delay.kind, []).append(r)
+    out = []
+    for kind, rows_l in by_kind.items():
+        ds = [links[r].model.delay for r in rows_l]
+        col = {
+            name: np.array([getattr(d, name) for d in ds])[:, None]
+            for name in ("value", "low", "high", "mean", "std", "scale", "shape", "cap")
+        }
+        if kind == "empirical":
+            width = max(len(d.samples) for d in ds)
+            col["table"] = np.array([list(d.samples) + [0.0] * (width - len(d.samples)) for d in ds])
+            col["n_samples"] = np.array([len(d.samples) for d in ds])[:, None]
+        out.append((kind, np.array(rows_l, dtype=np.int64), col))
+    return tuple(out)
 
 
 def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, base: int) -> NDArray:
@@ -421,16 +438,31 @@ def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
 
 
 # --------------------------------------------------------------------------- losses
-def _loss_params(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+def _loss_params(links: Sequence[Link]) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """(is_ge, p, r, loss_bad, loss_good) per row; Bernoulli rows have loss_good = p and never go bad."""
-    ge = np.array([lk.model.loss.kind == "gilbert-elliott" for lk in tab.links], dtype=bool)
-    p = np.array([lk.model.loss.p for lk in tab.links])
-    r = np.array([lk.model.loss.r for lk in tab.links])
-    lb = np.array([lk.model.loss.loss_bad for lk in tab.links])
-    lg = np.array(
-        [lk.model.loss.loss_good if lk.model.loss.kind == "gilbert-elliott" else lk.model.loss.p for lk in tab.links]
-    )
+    ge = np.array([lk.model.loss.kind == "gilbert-elliott" for lk in links], dtype=bool)
+    p = np.array([lk.model.loss.p for lk in links])
+    r = np.array([lk.model.loss.r for lk in links])
+    lb = np.array([lk.model.loss.loss_bad for lk in links])
+    lg = np.array([lk.model.loss.loss_good if ge[n] else lk.model.loss.p for n, lk in enumerate(links)])
     return ge, p, r, lb, lg
+
+
+def _timing(links: Sequence[Link]) -> tuple[tuple[tuple[int, int, int], NDArray], ...]:
+    """Rows by (sender period, sender offset, every): rows share a handful, one pattern each."""
+    timing: dict[tuple[int, int, int], list[int]] = {}
+    for r, lk in enumerate(links):
+        timing.setdefault((lk.src_period, lk.src_offset, lk.model.every), []).append(r)
+    return tuple((k, np.array(v, dtype=np.int64)) for k, v in timing.items())
+
+
+def offered_steps(tab: LinkTable, m: NDArray) -> NDArray:
+    """Whether each row's sender offers a message at steps ``m``, shape (R, K)."""
+    m = np.asarray(m)
+    out = np.empty((tab.n, len(m)), dtype=bool)
+    for (per, off, ev), rows in tab.timing:
+        out[rows] = ((m - off) % per == 0) & (m >= off) & (m % ev == 0)
+    return out
 
 
 def gilbert_elliott_states(
@@ -474,6 +506,92 @@ def gilbert_elliott_states(
     after = base ^ ((tog - tog_at_set) % 2 == 1)  # state after each step's transition
     before = np.concatenate([bad0[:, None], after[:, :-1]], axis=1)
     return before, after[:, -1] if K else bad0
+
+
+@dataclass(frozen=True)
+class Fates:
+    """What the channel does to messages ``m0 .. m0 + K - 1`` of every row, drawn as :meth:`Schedule.advance` draws.
+
+    Attributes
+    ----------
+    m0 : int
+    offered, lost : ndarray of bool, shape (R, K)
+        Whether the sender offers message m (it updates then and, on the sensing
+        channel, ``m % every == 0``), and whether the channel loses it.
+    delay, dup_delay : ndarray of float, shape (R, K)
+        Delay in seconds of the message and of its duplicate (0 where there is none).
+    usable, dup_usable : ndarray of int64, shape (R, K)
+        Step from which that copy is usable, ``m + ceil(delay / dt)`` (-1 where there is none).
+    duplicate : ndarray of bool, shape (R, K)
+        Whether a second copy arrives.
+    bad : ndarray of bool, shape (R,)
+        Gilbert-Elliott state after message ``m0 + K - 1`` (pass it to the next call).
+    """
+
+    m0: int
+    offered: NDArray
+    lost: NDArray
+    delay: NDArray
+    usable: NDArray
+    duplicate: NDArray
+    dup_delay: NDArray
+    dup_usable: NDArray
+    bad: NDArray
+
+
+def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | None = None) -> Fates:
+    """Loss, delay and duplication of messages ``m0 .. m0 + K - 1`` on every row of ``tab``.
+
+    The one place the channel's per-message draws are made: :meth:`Schedule.advance`
+    turns them into what is held at each step, and an agent's realtime receiver
+    applies them in wall-clock time (a Gilbert-Elliott chain must be drawn in
+    order from message 0, passing ``bad`` on from one call to the next).
+
+    Parameters
+    ----------
+    tab : LinkTable
+    m0, K : int
+        First message step and number of steps.
+    dt : float
+        Step size (for the usable-from steps).
+    bad : ndarray of bool, shape (R,), optional
+        Gilbert-Elliott state before ``m0`` (default: every chain good, as at step 0).
+    """
+    R = tab.n
+    m = np.arange(m0, m0 + K, dtype=np.int64)
+    mm = m[None, :]
+    bad0 = np.zeros(R, dtype=bool) if bad is None else np.asarray(bad, dtype=bool)
+    offered = offered_steps(tab, m)
+    none = np.zeros((R, K), dtype=bool)
+    bad_end = bad0
+    if tab.any_loss:
+        ge, p, r, lb, lg = tab.loss
+        if ge.any():
+            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], _P_STATE, mm), offered, p, r, bad0)
+        else:
+            state = none.copy()
+        state &= ge[:, None]
+        p_loss = np.where(state, lb[:, None], lg[:, None])
+        lost = offered & (uniforms(tab.key[:, None], _P_LOSS, mm) < p_loss)
+    else:
+        lost = none
+    sent = offered & ~lost
+    any_delay = bool(tab.delay_groups)
+    zero = np.zeros((R, K))
+
+    def usable_from(d: NDArray, has: NDArray) -> NDArray:
+        steps = np.maximum(np.ceil(d / dt - _STEP_TOL), 0).astype(np.int64)
+        return np.where(has, mm + steps, -1)
+
+    delay = np.where(sent, draw_delays(tab, m), 0.0) if any_delay else zero
+    if bool((tab.duplicate > 0).any()):
+        dup = sent & (uniforms(tab.key[:, None], _P_DUP, mm) < tab.duplicate[:, None])
+    else:
+        dup = none
+    dup_delay = np.where(dup, draw_delays(tab, m, copy=1), 0.0) if any_delay and dup.any() else zero
+    return Fates(
+        m0, offered, lost, delay, usable_from(delay, sent), dup, dup_delay, usable_from(dup_delay, dup), bad_end
+    )
 
 
 # --------------------------------------------------------------------------- the schedule
@@ -622,27 +740,11 @@ class Schedule:
         self._pend_r = np.zeros(0, dtype=np.int64)
         self._pend_a = np.zeros(0, dtype=np.int64)
         self._pend_m = np.zeros(0, dtype=np.int64)
-        self._ge, self._p, self._r, self._lb, self._lg = _loss_params(tab)
         self._any_dup = bool((tab.duplicate > 0).any())
-        self._any_delay = any(not lk.model.delay.zero for lk in tab.links)
-        self._any_loss = any(not lk.model.loss.zero for lk in tab.links)
+        self._any_delay = bool(tab.delay_groups)
         self._any_stale = bool(np.isfinite(tab.stale_steps).any())
         self._arrived = np.zeros(R, dtype=np.int64)
-        timing: dict[tuple[int, int, int], list[int]] = {}
-        for r, key in enumerate(zip(tab.period.tolist(), tab.offset.tolist(), tab.every.tolist(), strict=True)):
-            timing.setdefault(key, []).append(r)
-        self._timing = {k: np.array(v, dtype=np.int64) for k, v in timing.items()}
         self.last_max_delay_steps = 0
-
-    def offered(self, m: NDArray) -> NDArray:
-        """Whether each row's sender offers a message at step m, shape (R, K)."""
-        t = self.tab
-        m = np.asarray(m)
-        out = np.empty((t.n, len(m)), dtype=bool)
-        # Rows share a handful of (period, offset, every): one pattern each.
-        for (per, off, ev), rows in self._timing.items():
-            out[rows] = ((m - off) % per == 0) & (m >= off) & (m % ev == 0)
-        return out
 
     def advance(self, K: int) -> ScheduleChunk:
         """The schedule of the next ``K`` steps (from ``self.k``), and the counts updated by it."""
@@ -650,27 +752,14 @@ class Schedule:
         R, k0 = t.n, self.k
         K = max(0, min(K, self.n_steps - k0))
         m = np.arange(k0, k0 + K, dtype=np.int64)
-        offered = self.offered(m)
-        # Losses: the Gilbert-Elliott chain moves once per offered message.
-        if self._any_loss:
-            u_loss = uniforms(t.key[:, None], _P_LOSS, m[None, :])
-            bad, self.bad = (
-                gilbert_elliott_states(
-                    uniforms(t.key[:, None], _P_STATE, m[None, :]), offered, self._p, self._r, self.bad
-                )
-                if self._ge.any()
-                else (np.zeros((R, K), dtype=bool), self.bad)
-            )
-            bad &= self._ge[:, None]
-            p_loss = np.where(bad, self._lb[:, None], self._lg[:, None])
-            lost = offered & (u_loss < p_loss)
-        else:
-            lost = np.zeros((R, K), dtype=bool)
+        fates = message_fates(t, k0, K, self.dt, self.bad)
+        self.bad = fates.bad
+        offered, lost = fates.offered, fates.lost
         sent = offered & ~lost
         cnt.offered += offered.sum(axis=1)
         cnt.lost += lost.sum(axis=1)
         if self._any_delay or self._any_dup:
-            best = self._arrivals(sent, m, k0, K)
+            best = self._arrivals(fates, m, k0, K)
         else:
             # Every copy is usable at its own step and is the newest there: nothing pends or is discarded.
             n_sent = sent.sum(axis=1)
@@ -714,24 +803,20 @@ class Schedule:
         self.k = k0 + K
         return ScheduleChunk(k0, held, active)
 
-    def _arrivals(self, sent: NDArray, m: NDArray, k0: int, K: int) -> NDArray:
-        """Draw the delays (and duplicates) of this chunk's sent messages; the newest copy usable at each step.
+    def _arrivals(self, fates: Fates, m: NDArray, k0: int, K: int) -> NDArray:
+        """The newest copy usable at each step of this chunk, from the messages' fates.
 
         Counts the copies delivered within the run and their delays; copies usable after
         this chunk pend. Returns ``best`` (R, K): the largest message step of the copies
         that become usable at each step (-1: none); ``self._arrived`` their number per row.
         """
-        t, cnt, R, dt = self.tab, self.counts, self.tab.n, self.dt
-        # Per copy (original, duplicate): delays, usable-from steps and what counts, as (R, K) matrices;
-        # the counts are sums along the steps, which do not depend on how the run is chunked.
-        copies = [(sent, draw_delays(t, m) if self._any_delay else np.zeros(sent.shape))]
-        if self._any_dup:
-            dup = sent & (uniforms(t.key[:, None], _P_DUP, m[None, :]) < t.duplicate[:, None])
-            copies.append((dup, draw_delays(t, m, copy=1) if self._any_delay else np.zeros(sent.shape)))
+        cnt, R = self.counts, self.tab.n
+        sent = fates.offered & ~fates.lost
+        # Per copy (original, duplicate): what counts, as (R, K) matrices; the counts are sums along
+        # the steps, which do not depend on how the run is chunked.
+        copies = [(sent, fates.delay, fates.usable), (fates.duplicate, fates.dup_delay, fates.dup_usable)]
         ev_r, ev_a, ev_m, ev_s = [], [], [], []
-        for n, (mask, d) in enumerate(copies):
-            steps_m = np.maximum(np.ceil(d / dt - _STEP_TOL), 0).astype(np.int64)
-            a = m[None, :] + steps_m
+        for n, (mask, d, a) in enumerate(copies):
             keep_m = mask & (a < self.n_steps)
             n_kept = keep_m.sum(axis=1)
             if n == 0:
@@ -750,7 +835,7 @@ class Schedule:
             ev_r.append(rr)
             ev_a.append(a[rr, cc])
             ev_m.append(m[cc])
-            ev_s.append(steps_m[rr, cc])
+            ev_s.append(a[rr, cc] - m[cc])
         er_in, ea_in, em_in, steps_in = (np.concatenate(v) for v in (ev_r, ev_a, ev_m, ev_s))
         # The sender's state of step m must be kept this long for a copy drawn now to be read on arrival.
         self.last_max_delay_steps = int(steps_in.max()) if len(steps_in) else 0
@@ -799,6 +884,7 @@ __all__ = [
     "LOSS_KINDS",
     "ChannelModel",
     "Delay",
+    "Fates",
     "Link",
     "LinkCounts",
     "LinkTable",
@@ -810,5 +896,7 @@ __all__ = [
     "gilbert_elliott_states",
     "link_keys",
     "link_table",
+    "message_fates",
+    "offered_steps",
     "uniforms",
 ]

@@ -45,23 +45,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents import messages as wire
-from agents.channel import (  # the private names: the draw purposes and rounding that Schedule.advance uses
-    _P_DUP,
-    _P_LOSS,
-    _P_STATE,
-    _STEP_TOL,
+from agents.channel import (
     STALE_LOG_MAX,
     Link,
     LinkCounts,
-    LinkTable,
     Schedule,
-    _loss_params,
     delay_histogram,
-    draw_delays,
     draw_noise,
-    gilbert_elliott_states,
     link_table,
-    uniforms,
+    message_fates,
 )
 from agents.spec import AgentSpec
 from agents.transport import Delivery
@@ -95,96 +87,6 @@ class Counters:
 
 
 # --------------------------------------------------------------------------- message fates
-@dataclass(frozen=True)
-class Fates:
-    """What the channel does to messages ``m0 .. m0 + K - 1`` of every row, drawn as :meth:`Schedule.advance` draws.
-
-    Attributes
-    ----------
-    m0 : int
-    offered, lost : ndarray of bool, shape (R, K)
-        Whether the sender offers message m (it updates then and, on the sensing
-        channel, ``m % every == 0``), and whether the channel loses it.
-    delay, dup_delay : ndarray of float, shape (R, K)
-        Delay in seconds of the message and of its duplicate (0 where there is none).
-    usable, dup_usable : ndarray of int64, shape (R, K)
-        Step from which that copy is usable, ``m + ceil(delay / dt)`` (-1 where there is none).
-    duplicate : ndarray of bool, shape (R, K)
-        Whether a second copy arrives.
-    bad : ndarray of bool, shape (R,)
-        Gilbert-Elliott state after message ``m0 + K - 1`` (pass it to the next call).
-    """
-
-    m0: int
-    offered: NDArray
-    lost: NDArray
-    delay: NDArray
-    usable: NDArray
-    duplicate: NDArray
-    dup_delay: NDArray
-    dup_usable: NDArray
-    bad: NDArray
-
-
-def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | None = None) -> Fates:
-    """Loss, delay and duplication of messages ``m0 .. m0 + K - 1`` on every row of ``tab``.
-
-    The draws of :meth:`agents.channel.Schedule.advance`, message by message
-    rather than step by step: for the same rows and steps the two agree (a
-    Gilbert-Elliott chain must be drawn in order from message 0, passing ``bad``
-    on from one call to the next, as the schedule carries it).
-
-    Parameters
-    ----------
-    tab : LinkTable
-    m0, K : int
-        First message step and number of steps.
-    dt : float
-        Step size (for the usable-from steps).
-    bad : ndarray of bool, shape (R,), optional
-        Gilbert-Elliott state before ``m0`` (default: every chain good, as at step 0).
-    """
-    R = tab.n
-    m = np.arange(m0, m0 + K, dtype=np.int64)
-    mm = m[None, :]
-    bad0 = np.zeros(R, dtype=bool) if bad is None else np.asarray(bad, dtype=bool)
-    offered = (
-        ((mm - tab.offset[:, None]) % tab.period[:, None] == 0)
-        & (mm >= tab.offset[:, None])
-        & (mm % tab.every[:, None] == 0)
-    )
-    none = np.zeros((R, K), dtype=bool)
-    bad_end = bad0
-    if any(not lk.model.loss.zero for lk in tab.links):
-        ge, p, r, lb, lg = _loss_params(tab)
-        if ge.any():
-            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], _P_STATE, mm), offered, p, r, bad0)
-        else:
-            state = none.copy()
-        state &= ge[:, None]
-        p_loss = np.where(state, lb[:, None], lg[:, None])
-        lost = offered & (uniforms(tab.key[:, None], _P_LOSS, mm) < p_loss)
-    else:
-        lost = none
-    sent = offered & ~lost
-    any_delay = any(not lk.model.delay.zero for lk in tab.links)
-    zero = np.zeros((R, K))
-
-    def usable_from(d: NDArray, has: NDArray) -> NDArray:
-        steps = np.maximum(np.ceil(d / dt - _STEP_TOL), 0).astype(np.int64)
-        return np.where(has, mm + steps, -1)
-
-    delay = np.where(sent, draw_delays(tab, m), 0.0) if any_delay else zero
-    if bool((tab.duplicate > 0).any()):
-        dup = sent & (uniforms(tab.key[:, None], _P_DUP, mm) < tab.duplicate[:, None])
-    else:
-        dup = none
-    dup_delay = np.where(dup, draw_delays(tab, m, copy=1), 0.0) if any_delay and dup.any() else zero
-    return Fates(
-        m0, offered, lost, delay, usable_from(delay, sent), dup, dup_delay, usable_from(dup_delay, dup), bad_end
-    )
-
-
 class _FateStream:
     """The fates of one link's messages in increasing message order, drawn chunk by chunk as messages come.
 
@@ -689,10 +591,8 @@ def link_ends(links: Sequence[Link]) -> tuple[NDArray, NDArray]:
 __all__ = [
     "CHUNK",
     "Counters",
-    "Fates",
     "RealtimeReceiver",
     "Receiver",
     "link_ends",
-    "message_fates",
     "receiver_for",
 ]

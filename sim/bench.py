@@ -41,6 +41,7 @@ from sim.scenario import Scenario, from_dict, load
 TARGETS = {
     "single_run_wall_s": ("<=", 3.0),
     "impaired_over_clean_engine": ("<=", 1.5),
+    "complete_graph_impaired_peak_mb": ("<=", 500.0),
     "batch_agent_steps_per_s": (">=", 2e7),
     "large_graph_agent_steps_per_s": (">=", 1e7),
 }
@@ -121,6 +122,8 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         out[key], out[f"{key}_runs"] = med, times
 
     out.update(bench_impaired(single_T, rep, say))
+    say("complete_graph_impaired_peak_mb: 200 agents on a complete graph (39,800 links), impaired comm, 5 s")
+    out.update(bench_memory(40 if quick else 200, 0.5 if quick else 5.0))
 
     n_batch, batch_T = (100, 0.2) if quick else (1000, 2.0)
     for key, path, distinct in (
@@ -201,6 +204,56 @@ def bench_impaired(T: float, repeats: int, say: Callable[[str], None]) -> dict[s
         out[f"impaired_over_clean_engine_alg{alg}"] = statistics.median(t_imp) / statistics.median(t_clean)
     out["impaired_over_clean_engine"] = max(out[f"impaired_over_clean_engine_alg{a}"] for a in (1, 2))
     return out
+
+
+def complete_graph_impaired(n: int = 200, T: float = 5.0) -> Scenario:
+    """``n`` single integrators on a complete graph (n (n - 1) directed links), comm delay and loss, Algorithm 2."""
+    agents = [
+        {
+            "id": i + 1,
+            "kind": "single",
+            "x0": [float(i), 0.0],
+            "reference": {"kind": "sinusoid", "amplitude": [1.0 + i % 7, 2.0], "omega": [0.1, 0.2]},
+        }
+        for i in range(n)
+    ]
+    raw = {
+        "name": f"complete-{n}",
+        "run": {"T": T, "dt": 1e-3, "tail_from": T / 2, "sample_dt": 0.1},
+        "algorithm": {"id": 2, "mode": "robust"},
+        "graph": {"kind": "complete"},
+        "network": {
+            "comm": {
+                "delay": {"kind": "normal", "mean": 0.02, "std": 0.005},
+                "loss": {"kind": "gilbert-elliott", "p": 0.01, "r": 0.3},
+                "stale_after": 0.5,
+            }
+        },
+        "agents": agents,
+    }
+    return from_dict(raw)
+
+
+def _peak_rss_of(n: int, T: float, queue: Any) -> None:  # pragma: no cover - runs in a spawned process
+    import resource
+
+    simulate(complete_graph_impaired(n, T))
+    queue.put(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+
+
+def bench_memory(n: int = 200, T: float = 5.0) -> dict[str, Any]:
+    """Peak resident memory of one impaired run of ``n`` agents on a complete graph, in a fresh process."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    t0 = time.perf_counter()
+    proc = ctx.Process(target=_peak_rss_of, args=(n, T, q))
+    proc.start()
+    peak = q.get(timeout=3600)
+    proc.join()
+    return {"complete_graph_impaired_peak_mb": peak, "complete_graph_impaired_wall_s": time.perf_counter() - t0,
+            "complete_graph_impaired_links": n * (n - 1)}  # fmt: skip
 
 
 def _met(val: float, op: str, target: float) -> bool:

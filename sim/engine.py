@@ -513,6 +513,31 @@ class _Hold:
         return held
 
 
+def _el_update(
+    plant: PointMass | TwoLinkArm,
+    xs: NDArray,
+    vs: NDArray,
+    ths: NDArray,
+    u: NDArray,
+    thd: NDArray,
+    sl: slice,
+    upd: NDArray | None,
+    hold: _Hold | None,
+    dt: float,
+) -> NDArray:
+    """An Euler-Lagrange group's adaptation step (in place) and its plant's acceleration under the input applied.
+
+    Without control periods (``upd`` None) the input is the law's and theta_hat moves by
+    ``dt`` times its rate; with them, the held input and ``period dt`` at the group's updates.
+    """
+    if upd is None:
+        ths += dt * thd
+        return plant.acceleration(xs, vs, u)
+    assert hold is not None
+    ths[...] = np.where(upd[sl], ths + hold.h1[sl] * thd, ths)
+    return plant.acceleration(xs, vs, hold.input(sl, upd, u))
+
+
 def _neighbour_terms(
     alg: int,
     edge_wise: bool,
@@ -620,12 +645,7 @@ def _build_alg1(
                 updates.append((vs, u if upd is None else hold.input(sl, upd, u)))  # type: ignore[union-attr]
             else:
                 u, thd = law.alg1_euler_lagrange(xs, vs, e[sl], r[sl], vr[sl], ar[sl], ths, bs, als, sw, plant)
-                if upd is None:
-                    updates.append((vs, plant.acceleration(xs, vs, u)))
-                    ths += dt * thd
-                else:
-                    updates.append((vs, plant.acceleration(xs, vs, hold.input(sl, upd, u))))  # type: ignore[union-attr]
-                    ths[...] = np.where(upd[sl], ths + hold.h1[sl] * thd, ths)  # type: ignore[union-attr]
+                updates.append((vs, _el_update(plant, xs, vs, ths, u, thd, sl, upd, hold, dt)))
         np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
         for vs, acc in updates:
             vs += dt * acc
@@ -675,12 +695,7 @@ def _build_alg2(
                 updates.append((vs, u if upd is None else hold.input(sl, upd, u)))  # type: ignore[union-attr]
             else:
                 u, thd = law.alg2_euler_lagrange(xs, vs, ps, qs, qd[sl], ths, g1, g2, plant)
-                if upd is None:
-                    updates.append((vs, plant.acceleration(xs, vs, u)))
-                    ths += dt * thd
-                else:
-                    updates.append((vs, plant.acceleration(xs, vs, hold.input(sl, upd, u))))  # type: ignore[union-attr]
-                    ths[...] = np.where(upd[sl], ths + hold.h1[sl] * thd, ths)  # type: ignore[union-attr]
+                updates.append((vs, _el_update(plant, xs, vs, ths, u, thd, sl, upd, hold, dt)))
         np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
         for vs, acc in updates:
             vs += dt * acc

@@ -31,6 +31,7 @@ from sim.cli import main
 from sim.engine import simulate
 from sim.paths import default_out, output_dir, safe_name
 from sim.scenario import ScenarioError, load
+from sim.sweep import toml_value
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "examples" / "paper.toml")
@@ -269,34 +270,9 @@ def test_any_other_os_error_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None
 
 
 # --------------------------------------------------------------------------- mutated examples (Hypothesis)
-_BARE = re.compile(r"[A-Za-z0-9_-]+")
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        return ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a TOML basic string
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(type(v))
-
-
-def _toml_key(k: str) -> str:
-    return k if _BARE.fullmatch(k) else json.dumps(k)
-
-
 def to_toml(raw: dict[str, Any]) -> str:
     """A scenario dict as TOML, every top-level value inline (tomllib reads it back as the same dict)."""
-    return "".join(f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in raw.items())
+    return "".join(f"{json.dumps(k)} = {toml_value(v)}\n" for k, v in raw.items())
 
 
 RAWS = {p.name: tomllib.loads(p.read_text()) for p in EXAMPLES}

@@ -28,29 +28,7 @@ PAPER = ROOT / "examples" / "paper.toml"
 FILTER = ROOT / "examples" / "paper-filter.toml"
 SHORT = ["run.T=2", "run.tail_from=1", "run.timeout_s=20"]
 
-pytestmark = pytest.mark.multiprocess
-
-
-def children() -> list[psutil.Process]:
-    """Live (non-zombie) descendants of this test process."""
-    out = []
-    for p in psutil.Process().children(recursive=True):
-        try:
-            if p.status() != psutil.STATUS_ZOMBIE:
-                out.append(p)
-        except psutil.NoSuchProcess:
-            pass
-    return out
-
-
-@pytest.fixture(autouse=True)
-def no_process_left_behind() -> object:
-    before = {p.pid for p in children()}
-    yield
-    left = [p for p in children() if p.pid not in before]
-    for p in left:  # clean up before failing, so one failure does not poison the next test
-        p.kill()
-    assert not left, f"processes left behind: {[p.cmdline() for p in left]}"
+pytestmark = [pytest.mark.multiprocess, pytest.mark.usefixtures("no_process_left_behind")]
 
 
 def quiet(_msg: str) -> None:

@@ -29,9 +29,10 @@ from agents.channel import (
     Schedule,
     draw_noise,
     link_table,
+    message_fates,
 )
 from agents.node import ClockJitter
-from agents.receiver import RealtimeReceiver, Receiver, message_fates
+from agents.receiver import RealtimeReceiver, Receiver
 from agents.spec import AgentSpec
 from agents.transport import Delivery
 from sim.scenario import load

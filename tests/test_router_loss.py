@@ -21,7 +21,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import psutil
 import pytest
 
 from agents.node import Node, NodeSettings, Outcome
@@ -240,25 +239,6 @@ def test_the_recorder_does_not_take_a_router_outage_for_every_agent_gone(tmp_pat
 
 
 # --------------------------------------------------------------------------- real processes
-def children() -> list[psutil.Process]:
-    out = []
-    for p in psutil.Process().children(recursive=True):
-        try:
-            if p.status() != psutil.STATUS_ZOMBIE:
-                out.append(p)
-        except psutil.NoSuchProcess:
-            pass
-    return out
-
-
-@pytest.fixture
-def no_process_left_behind() -> object:
-    before = {p.pid for p in children()}
-    yield
-    left = [p for p in children() if p.pid not in before]
-    for p in left:
-        p.kill()
-    assert not left, f"processes left behind: {[p.cmdline() for p in left]}"
 
 
 def kill_router_once_stepping(delay: float, killed: list[float]) -> object:

@@ -15,12 +15,10 @@ import stat
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import psutil
 import pytest
 
 from agents import messages as wire
@@ -58,30 +56,11 @@ PAPER = ROOT / "examples" / "paper.toml"
 SHORT = ["run.T=0.5", "run.tail_from=0", "run.timeout_s=20"]
 RUN = "sec"
 
+pytestmark = pytest.mark.usefixtures("no_process_left_behind")
+
 
 def quiet(_msg: str) -> None:
     pass
-
-
-def children() -> list[psutil.Process]:
-    out = []
-    for p in psutil.Process().children(recursive=True):
-        try:
-            if p.status() != psutil.STATUS_ZOMBIE:
-                out.append(p)
-        except psutil.NoSuchProcess:
-            pass
-    return out
-
-
-@pytest.fixture(autouse=True)
-def no_process_left_behind() -> Iterator[None]:
-    before = {p.pid for p in children()}
-    yield
-    left = [p for p in children() if p.pid not in before]
-    for p in left:
-        p.kill()
-    assert not left, f"processes left behind: {[p.cmdline() for p in left]}"
 
 
 # --------------------------------------------------------------------------- files
