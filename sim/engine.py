@@ -727,9 +727,8 @@ def _links_by_variant(
     """
     M = len(recv)
     by_ends = {(int(perm[recv[e]]), int(perm[send[e]])): e for e in range(M)}
-    order = [
-        by_ends[(i, base.ids.index(j))] for i, a in enumerate(base.agents) for j in a.neighbours
-    ]  # internal edge of each scenario-ordered link
+    index = {agent_id: n for n, agent_id in enumerate(base.ids)}
+    order = [by_ends[(i, index[j])] for i, a in enumerate(base.agents) for j in a.neighbours]  # internal edges
     rows = np.array([e * B + b for b in range(B) for e in order], dtype=np.int64)
     links = tuple(row_links[r] for r in rows)
     if feed is not None:
