@@ -43,7 +43,16 @@ def _one(T: float, jobs: int, dedup: bool) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="hetdat-bench-sweep-") as tmp:
         res = run_sweep(plan, Path(tmp) / "sweep", jobs=jobs, progress=False, dedup=dedup)
     assert not res.interrupted and len(res.rows) == len(plan.cells), "the benchmark sweep did not finish"
-    return {"wall_s": res.wall_s, "cells": len(plan.cells), "simulated": res.distinct_runs, "batches": res.tasks}
+    rows = res.rows.values() if isinstance(res.rows, dict) else res.rows
+    # A diverged run stops early and costs less: say how many cells did not run their 100 s.
+    diverged = sum(bool(r.get("diverged")) for r in rows)
+    return {
+        "wall_s": res.wall_s,
+        "cells": len(plan.cells),
+        "simulated": res.distinct_runs,
+        "batches": res.tasks,
+        "diverged": diverged,
+    }
 
 
 def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
@@ -66,6 +75,7 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
         "wall_s": med,
         "cells": cells,
         "simulated_runs": runs[0]["simulated"],
+        "diverged_cells": runs[0]["diverged"],
         "batches": runs[0]["batches"],
         "cells_per_minute_every_cell_simulated": 60.0 * cells / every["wall_s"],
         "every_cell_wall_s": every["wall_s"],
