@@ -53,8 +53,9 @@ _P_DUP_DELAY = 48  # the duplicate copy's delay draws
 _P_NOISE = 96  # + 2 * component (+1)
 _MAX_TRIES = 16
 _STEP_TOL = 1e-9  # d / dt within this of an integer counts as that integer (0.02 / 1e-3 = 20.000000000000004)
-# Delay histogram for p50 / p99: an exact zero bin, then 100 bins per decade from 1 us to 1000 s.
-_HIST_LO, _HIST_DECADES, _HIST_PER_DECADE = 1e-6, 9, 100
+# Delay histogram for p50 / p99: an exact zero bin, then 50 bins per decade from 1 us to 1000 s (a
+# quantile within 4.7 %); int32 counts. One histogram per link: 39,800 links hold 72 MB of them.
+_HIST_LO, _HIST_DECADES, _HIST_PER_DECADE = 1e-6, 9, 50
 HIST_BINS = 2 + _HIST_DECADES * _HIST_PER_DECADE
 
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
@@ -647,7 +648,7 @@ class LinkCounts:
         z = np.zeros(n, dtype=np.int64)
         return cls(
             z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
-            np.zeros(n), np.zeros((n, HIST_BINS), dtype=np.int64),
+            np.zeros(n), np.zeros((n, HIST_BINS), dtype=np.int32),
         )  # fmt: skip
 
 
@@ -828,8 +829,8 @@ class Schedule:
                 # Whole nanoseconds add exactly in float64 (below 2^53 ns per row and chunk), in any order.
                 cnt.delay_sum_ns += np.where(keep_m, np.rint(d * 1e9), 0.0).sum(axis=1).astype(np.int64)
                 np.maximum(cnt.delay_max, np.where(keep_m, d, 0.0).max(axis=1, initial=0.0), out=cnt.delay_max)
-                hist = np.bincount(rr * HIST_BINS + delay_bins(d[rr, cc]), minlength=R * HIST_BINS)
-                cnt.delay_hist += hist.reshape(R, HIST_BINS)
+                # Only the bins hit: a dense (R, bins) update would cost R x bins per chunk.
+                np.add.at(cnt.delay_hist, (rr, delay_bins(d[rr, cc])), 1)
             else:
                 cnt.delay_hist[:, 0] += n_kept
             ev_r.append(rr)

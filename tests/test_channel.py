@@ -265,6 +265,6 @@ def test_delay_histogram_quantiles_within_a_bin():
     for q in (0.5, 0.99):
         exact = float(np.quantile(d, q))
         est = histogram_quantile(hist, q)
-        assert est is not None and abs(est / exact - 1) < 0.025
+        assert est is not None and abs(est / exact - 1) < 0.047  # within a bin: 50 per decade
     assert histogram_quantile(delay_histogram(np.zeros(10)), 0.5) == 0.0
     assert histogram_quantile(np.zeros_like(hist), 0.5) is None
