@@ -587,7 +587,7 @@ def _neighbour_terms(
         def sensed(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
             held, active = feed.feed(c, k, x)
             terms = own(x) - held.reshape(M, B, P)
-            return nsum(np.where(active.reshape(M, B, 1), terms, 0.0))
+            return nsum(terms if active is None else np.where(active.reshape(M, B, 1), terms, 0.0))
 
         return sensed
 
@@ -597,11 +597,14 @@ def _neighbour_terms(
         held, active = feed.feed(c, k, z, bt)  # type: ignore[arg-type]
         h3 = held.reshape(M, B, P + 1)
         dz = own(z) - h3[..., :P]
-        mask = active.reshape(M, B, 1)
+
+        def masked(terms: NDArray) -> NDArray:  # an inactive link's term is 0 on the receiver's side
+            return terms if active is None else np.where(active.reshape(M, B, 1), terms, 0.0)
+
         if edge_wise:
             bij = _spread(law.edge_gain(gain, h3[..., P:]), P)  # type: ignore[arg-type]
-            return nsum(np.where(mask, law.edge_coupling_terms(dz, bij, sw), 0.0))
-        return law.node_coupling(nsum(np.where(mask, dz, 0.0)), gain, sw)
+            return nsum(masked(law.edge_coupling_terms(dz, bij, sw)))
+        return law.node_coupling(nsum(masked(dz)), gain, sw)
 
     return communicated
 

@@ -71,6 +71,7 @@ class LinkFeed:
         self._msg = np.zeros(0, dtype=np.int64)
         self._noise = np.zeros((0, width))
         self.active = np.zeros((0, R), dtype=bool)
+        self.all_active: list[bool] = []
 
     def start_chunk(self, K: int) -> None:
         """Draw the schedule of the next ``K`` steps and lay out the held-value changes per step."""
@@ -91,6 +92,7 @@ class LinkFeed:
             noise[:, : self.noise_dim] = draw_noise(self.tab, r, m, self.noise_dim)
             self._noise = noise
         self.active = np.ascontiguousarray(ch.active.T)  # one contiguous row per step
+        self.all_active = self.active.all(axis=1).tolist()  # steps at which no link needs masking
 
     def _grow(self, need: int, k: int) -> None:
         """Make the ring at least ``need`` steps long, keeping the steps before ``k`` that it holds."""
@@ -104,8 +106,8 @@ class LinkFeed:
         new[s % L_new] = old[s % self.L]
         self.L, self.ring = L_new, new.reshape(L_new * NB, self.W)
 
-    def feed(self, c: int, k: int, *values: NDArray) -> tuple[NDArray, NDArray]:
-        """Publish step ``k``'s values and return (held values (R, width), active (R,)).
+    def feed(self, c: int, k: int, *values: NDArray) -> tuple[NDArray, NDArray | None]:
+        """Publish step ``k``'s values and return (held values (R, width), active (R,), or None if all are).
 
         ``values`` are arrays of shape (N, B, w) whose widths add up to ``width``,
         written side by side (Algorithm 2: z, then beta); ``c`` is the step's offset
@@ -126,7 +128,7 @@ class LinkFeed:
             if self.noise_dim:
                 vals = vals + self._noise[lo:hi]
             self.held[rows] = vals
-        return self.held, self.active[c]
+        return self.held, None if self.all_active[c] else self.active[c]
 
     @property
     def counts(self) -> LinkCounts:
