@@ -83,11 +83,20 @@ def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path) -> None:
 
 
 def test_a_killed_agent_is_named_by_its_neighbours_and_the_run_ends(tmp_path: Path) -> None:
-    overrides = ["run.T=1000", "run.tail_from=0", "run.timeout_s=1.5"]
+    overrides = ["run.T=1000", "run.tail_from=0", "run.timeout_s=4"]
 
     def kill_agent_4(handle: RunHandle) -> None:
         victim = next(c for c in handle.children if c.name == "agent-4")
-        threading.Timer(2.0, lambda: os.killpg(victim.proc.pid, signal.SIGKILL)).start()
+
+        # Once every agent is stepping (a fixed delay raced the 1.5 s start barrier on a loaded machine).
+        def kill_when_stepping() -> None:
+            deadline = time.monotonic() + 60
+            while not _stepping(handle.out) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+            os.killpg(victim.proc.pid, signal.SIGKILL)
+
+        threading.Thread(target=kill_when_stepping, daemon=True).start()
 
     summ = launch(FILTER, overrides, out=tmp_path, record=False, on_start=kill_agent_4, log=quiet)
     procs = summ["processes"]
