@@ -85,4 +85,5 @@ def test_a_realtime_run_holds_messages_for_the_injected_delay(tmp_path):
     # a step of waiting for the next step to start.
     assert age["p50"] >= delay
     assert age["p50"] <= delay + latency["p99"] + 2 * 1e-3 + 0.01
-    assert summ["impairments"]["comm"]["delay_s"]["p50"] == pytest.approx(delay, rel=0.03)
+    # The applied delays' median, from the summary's log histogram: the upper edge of its bin (50 a decade).
+    assert delay <= summ["impairments"]["comm"]["delay_s"]["p50"] <= delay * 10 ** (1 / 50)
