@@ -933,7 +933,7 @@ def assemble_command(args: argparse.Namespace) -> int:
     hand. What no agent file covers is NaN, the run is marked incomplete, and the
     metrics are those of what was run. Exit 0 for a complete run, 1 otherwise.
     """
-    from sim.report import print_summary, summary, write_outputs
+    from sim.report import show_summary, summary, write_outputs
 
     out_dir = Path(args.dir)
     manifest = out_dir / RUN_MANIFEST
@@ -967,11 +967,7 @@ def assemble_command(args: argparse.Namespace) -> int:
     if len(walls) < len(scn.agents):
         summ["warnings"].append(f"assembled from {len(walls)} of {len(scn.agents)} agent files")
     write_outputs(out_dir, scn, res, summ, figure=not args.no_figure)
-    if args.json:
-        print(json.dumps(summ, indent=2))
-    else:
-        print_summary(summ)
-        print(f"  wrote {out_dir}/summary.json, trajectory.npz" + ("" if args.no_figure else ", trajectories.png"))
+    show_summary(summ, out_dir, figure=not args.no_figure, as_json=args.json)
     return 0 if summ["complete"] else 1
 
 

@@ -259,12 +259,17 @@ def sim_command(args: argparse.Namespace) -> int:
     budget.check(scn, mode="sim", figure=not args.no_figure)
     out = output_dir(args.out, scn.name)
     summ = run_in_process(scn, out, figure=not args.no_figure)
-    if args.json:
+    show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
+    return 0 if summ["complete"] else 130
+
+
+def show_summary(summ: dict[str, Any], out: str | Path, figure: bool, as_json: bool) -> None:
+    """Print a written run's summary: its JSON, or the table and the files written to ``out``."""
+    if as_json:
         print(json.dumps(summ, indent=2))
     else:
         print_summary(summ)
-        print(f"  wrote {out}/summary.json, trajectory.npz" + ("" if args.no_figure else ", trajectories.png"))
-    return 0 if summ["complete"] else 130
+        print(f"  wrote {out}/summary.json, trajectory.npz" + (", trajectories.png" if figure else ""))
 
 
 DEMO_CASES = (
