@@ -1,4 +1,4 @@
-"""``hetdat bench``: speed of the in-process engine (``engine``) and of the Zenoh runtime (``net``).
+"""``hetdat bench``: speed of the in-process engine (``engine``) and of the Zenoh runtime (``net``, ``load``).
 
 Benchmarks report medians of several runs measured in the same invocation, and
 the targets they are held to; tests never time anything. Workloads:
@@ -261,7 +261,7 @@ def _met(val: float, op: str, target: float) -> bool:
 
 
 def bench_command(args: argparse.Namespace) -> int:
-    """``hetdat bench engine|net``: print a table, or JSON with ``--json``."""
+    """``hetdat bench engine|net|sweep|load``: print a table, or JSON with ``--json``."""
     log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.json else None
     if args.what == "engine":
         res = bench_engine(args.repeats, args.quick, log)
@@ -269,6 +269,10 @@ def bench_command(args: argparse.Namespace) -> int:
         from sim.bench_sweep import bench_sweep_command
 
         res = bench_sweep_command(args)
+    elif args.what == "load":
+        from sim.bench_load import bench_load
+
+        res = bench_load(args)
     else:
         from sim.bench_net import bench_net
 
@@ -277,7 +281,7 @@ def bench_command(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
         return 0
     for key, val in res.items():
-        if key.endswith("_runs") or key in ("targets", "machine"):
+        if key.endswith(("_runs", "_probes")) or key in ("targets", "machine", "links_with_loss", "processes"):
             continue
         print(f"  {key:<44} {val:.4g}" if isinstance(val, float) else f"  {key:<44} {val}")
     for key, t in res.get("targets", {}).items():

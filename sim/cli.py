@@ -176,12 +176,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: medians of several runs, as JSON or a table")
     p.add_argument(
         "what",
-        choices=("engine", "net", "sweep"),
-        help="engine: in-process simulator; net: Zenoh runtime; sweep: an in-process 48-cell sweep",
+        choices=("engine", "net", "sweep", "load"),
+        help="engine: in-process simulator; net: Zenoh runtime; sweep: an in-process 48-cell sweep; "
+        "load: realtime deadlines, losses and capacity of many agents through one router",
     )
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median reported)")
     p.add_argument("--quick", action="store_true", help="shorter workloads, for a smoke test")
+    g = p.add_argument_group("bench load")
+    g.add_argument("--agents", type=int, default=32, help="agents of the generated scenario (default 32)")
+    g.add_argument("--seconds", type=float, default=60.0, help="length of the main run, s (default 60)")
+    g.add_argument("--rate", type=float, default=100.0, help="step rate of the main run, Hz (default 100)")
+    g.add_argument("--probe-seconds", type=float, default=5.0, help="length of each capacity probe, s (default 5)")
+    g.add_argument("--probes", type=int, default=6, help="capacity probes per search, at most (default 6; 0: none)")
     p.set_defaults(func=_lazy("sim.bench", "bench_command"))
 
     p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
