@@ -75,19 +75,21 @@ tcp/... unreachable since t = ... s``, :class:`RouterLost`) rather than the
 neighbours it cannot hear; one whose router came back less than ``timeout_s`` ago
 waits on. Its file holds the intervals it had no router (``router_outages``).
 
-Each agent writes its own trajectory file ``agent-<id>.npz`` (atomically:
-temporary file, then ``os.replace``) when it finishes, fails or is stopped by
-SIGTERM/SIGINT, so a run's result never depends on the recorder.
+Each agent keeps its own trajectory file, so a run's result never depends on the
+recorder (:mod:`agents.agentfile`): every ``flush_s`` (1 s) of stepping it
+flushes what it recorded since to a part file, and when it finishes, fails or is
+stopped by SIGTERM/SIGINT it writes the whole ``agent-<id>.npz`` (atomically:
+temporary file, then ``os.replace``). A SIGKILL loses what came after the last
+flush; a failed write (a full disk) is one line naming the file, and the parts
+already written stay readable.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import resource
 import signal
 import sys
-import tempfile
 import threading
 import time
 from array import array
@@ -100,6 +102,7 @@ import numpy as np
 
 from agents import messages as wire
 from agents.agent import AgentStepper
+from agents.agentfile import RUNNING, SERIES, describe_write_error, part_path, write_part, write_whole
 from agents.channel import link_keys, uniforms
 from agents.receiver import Counters, Receiver, link_ends, receiver_for
 from agents.spec import TIME_MODES, AgentSpec
@@ -163,6 +166,9 @@ class NodeSettings:
         Realtime: the common epoch is the latest ready time plus this margin.
     seed : int
         The run's seed (``run.seed``): realtime clock jitter is drawn from it.
+    flush_s : float
+        Wall-clock seconds between flushes of the agent's recording to a part
+        file (:mod:`agents.agentfile`): what a SIGKILL can lose.
     """
 
     run_id: str
@@ -181,6 +187,7 @@ class NodeSettings:
     resend_s: float = 0.25
     start_margin_s: float = 0.25
     seed: int = 0
+    flush_s: float = 1.0
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""
@@ -192,6 +199,8 @@ class NodeSettings:
             raise ValueError("dt must be > 0, n_steps >= 0, sample_every >= 1 and telemetry_every >= 1")
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s!r}")
+        if not self.flush_s > 0:
+            raise ValueError(f"flush_s must be > 0, got {self.flush_s!r}")
         if not self.run_id or any(c in self.run_id for c in "/*$?#"):
             raise ValueError(f"run_id must be a non-empty key chunk without / * $ ? #, got {self.run_id!r}")
 
@@ -388,6 +397,11 @@ class Node:
         self.wall_time_s = 0.0
         self.cpu_time_s = 0.0
         self.created = time.time()
+        self.epoch_wall = math.nan
+        self.write_error: str | None = None  # the last failed write of the agent's file, one line
+        self._flushed: dict[str, int] = {}  # series rows already in part files
+        self._n_parts = 0
+        self._flush_at = time.monotonic() + settings.flush_s
 
     @property
     def ages(self) -> array:
@@ -433,6 +447,9 @@ class Node:
             self._write(status, detail)
             raise
         path = self._write(status, detail)
+        if self.write_error is not None and path is None:
+            after = f" (after: {detail})" if detail else ""
+            status, detail = "error", f"agent {self.spec.id}: {self.write_error}{after}"
         return Outcome(status, self.stepper.k, detail, path)
 
     # ------------------------------------------------------------------ the one wait
@@ -579,6 +596,7 @@ class Node:
                 raise _Stopped
             if k % every == 0:
                 self._sample()
+            self._maybe_flush()
             upd = st.updates
             if upd:
                 self._publish_step(k)
@@ -621,6 +639,7 @@ class Node:
             self.lateness.append(started - target)
             if k % every == 0:
                 self._sample()
+            self._maybe_flush()
             upd = st.updates
             if upd:
                 self._publish_step(k)
@@ -858,11 +877,25 @@ class Node:
             return
 
     # ------------------------------------------------------------------ output
-    def arrays(self, status: str, detail: str) -> dict[str, Any]:
-        """Everything the agent's file holds (see :func:`write_agent_file`)."""
+    def arrays(self, status: str, detail: str, since: dict[str, int] | None = None) -> dict[str, Any]:
+        """Everything the agent's file holds: its series from row ``since[key]`` on (default 0), and a snapshot.
+
+        The series (:data:`agents.agentfile.SERIES`) are the samples and the
+        per-message and per-step logs; everything else (counters, link counts,
+        status) is the state now. A part file holds the rows since the last flush.
+        """
         c = self.counters
         st = self.stepper
-        n_s, p_dim, n_th = len(self.t_s), st.dim, len(st.theta_hat)
+        frm = since or {}
+        p_dim, n_th = st.dim, len(st.theta_hat)
+
+        def rows(seq: list[np.ndarray], key: str, width: int) -> np.ndarray:
+            new = seq[frm.get(key, 0) :]
+            return np.array(new, dtype=float).reshape(len(new), width)
+
+        def log(buf: array, key: str) -> np.ndarray:
+            return np.frombuffer(buf, dtype=float)[frm.get(key, 0) :].astype(np.float32)
+
         out: dict[str, Any] = {
             "id": np.int64(self.spec.id),
             "kind": np.str_(self.spec.kind),
@@ -874,13 +907,13 @@ class Node:
             "n_steps": np.int64(self.s.n_steps),
             "diverged_at": np.float64(self.diverged_at),
             "wall_start": np.float64(self.wall_start),
-            "wall_time_s": np.float64(self.wall_time_s),
+            "wall_time_s": np.float64(self.wall_time_s if status != RUNNING else self._elapsed()),
             "cpu_time_s": np.float64(self.cpu_time_s),
             "max_rss_mb": np.float64(_max_rss_mb()),
-            "t": np.array(self.t_s, dtype=float),
-            "x": np.array(self.x_s, dtype=float).reshape(n_s, p_dim),
-            "v": np.array(self.v_s, dtype=float).reshape(n_s, p_dim),
-            "theta_hat": np.array(self.th_s, dtype=float).reshape(n_s, n_th),
+            "t": np.array(self.t_s[frm.get("t", 0) :], dtype=float),
+            "x": rows(self.x_s, "x", p_dim),
+            "v": rows(self.v_s, "v", p_dim),
+            "theta_hat": rows(self.th_s, "theta_hat", n_th),
             "sent": np.int64(c.sent),
             "bytes_sent": np.int64(c.bytes_sent),
             "received": np.int64(c.received),
@@ -889,15 +922,16 @@ class Node:
             "stale": np.int64(c.stale),
             "foreign": np.int64(c.foreign),
             "resent": np.int64(c.resent),
-            "latency": np.frombuffer(c.latency, dtype=float).astype(np.float32),
-            "lateness": np.frombuffer(self.lateness, dtype=float).astype(np.float32),
-            "ages": np.frombuffer(self.ages, dtype=float).astype(np.float32),
+            "latency": log(c.latency, "latency"),
+            "lateness": log(self.lateness, "lateness"),
+            "ages": log(self.ages, "ages"),
             "deadline_misses": np.int64(self.deadline_misses),
             "duplicate": np.int64(c.duplicate),
             "period": np.int64(self.spec.period),
             "offset": np.int64(self.spec.offset),
             "update_rate_hz": np.float64(self.updates_done / self.wall_time_s if self.wall_time_s > 0 else math.nan),
-            "start_error": np.frombuffer(self.start_error, dtype=float).astype(np.float32),
+            "start_error": log(self.start_error, "start_error"),
+            "epoch_wall": np.float64(self.epoch_wall),
         }
         src, dst = link_ends(self.rx.links)
         out["link_src"], out["link_dst"] = src, dst
@@ -910,16 +944,42 @@ class Node:
         out["router_outages"] = np.array([(a - origin, b - origin) for a, b in gaps], dtype=float).reshape(-1, 2)
         out["router_outages_origin"] = np.float64(origin)
         if self.alg == 2:
-            out["p"] = np.array(self.p_s, dtype=float).reshape(n_s, p_dim)
-            out["q"] = np.array(self.q_s, dtype=float).reshape(n_s, p_dim)
+            out["p"] = rows(self.p_s, "p", p_dim)
+            out["q"] = rows(self.q_s, "q", p_dim)
         return out
 
+    def _elapsed(self) -> float:
+        return time.time() - self.wall_start if math.isfinite(self.wall_start) else 0.0
+
+    def _maybe_flush(self) -> None:
+        """Flush what was recorded since the last flush to a part file, once ``flush_s`` has passed."""
+        if time.monotonic() < self._flush_at:
+            return
+        self._flush_at = time.monotonic() + self.s.flush_s
+        if self.s.out_dir is None:
+            return
+        part = self.arrays(RUNNING, "", self._flushed)
+        try:
+            write_part(part_path(self.s.out_dir, self.spec.id, self._n_parts), part)
+        except OSError as exc:
+            if self.write_error is None:  # said once; the next flush tries again
+                self._say(f"agent {self.spec.id}: {describe_write_error(exc)}")
+            self.write_error = describe_write_error(exc)
+            return
+        self._n_parts += 1
+        for key in SERIES:
+            if key in part:
+                self._flushed[key] = self._flushed.get(key, 0) + len(part[key])
+
     def _write(self, status: str, detail: str) -> Path | None:
-        path = self.s.agent_file(self.spec.id)
-        if path is None:
+        """Write the whole file (and remove the parts); None, with ``write_error`` set, if that fails."""
+        if self.s.out_dir is None:
             return None
-        write_agent_file(path, self.arrays(status, detail))
-        return path
+        try:
+            return write_whole(self.s.out_dir, self.spec.id, self.arrays(status, detail))
+        except OSError as exc:
+            self.write_error = describe_write_error(exc)
+            return None
 
 
 def _cpu_time() -> float:
@@ -931,19 +991,6 @@ def _cpu_time() -> float:
 def _max_rss_mb() -> float:
     """Peak resident memory of this process, in MB (Linux reports kB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def write_agent_file(path: Path, arrays: dict[str, Any]) -> None:
-    """Write an agent's arrays to ``path`` (``.npz``) atomically: a temporary file, then ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def await_peer_links(

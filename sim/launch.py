@@ -86,6 +86,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents import messages as wire
+from agents.agentfile import agent_ids, load_agent_file
 from sim.budget import check as check_budget
 from sim.paths import default_out, output_dir
 from sim.scenario import Scenario, ScenarioError, load
@@ -775,7 +776,7 @@ def launch(
     log_dir = out_dir / "logs"
     for d in (agent_dir, log_dir):
         d.mkdir(parents=True, exist_ok=True)
-    for old in agent_dir.glob("agent-*.npz"):
+    for old in [*agent_dir.glob("agent-*.npz"), *agent_dir.glob("agent-*.part-*")]:
         old.unlink()
     write_run_manifest(out_dir, scenario, overrides, run_id, topology)
     stop = stop or threading.Event()
@@ -948,16 +949,10 @@ def assemble_command(args: argparse.Namespace) -> int:
     else:
         raise ScenarioError(f"{args.dir}: no {RUN_MANIFEST} here; give --scenario FILE (and --set) for this run")
     agent_dir = out_dir / "agents" if (out_dir / "agents").is_dir() else out_dir
-    if not any(agent_dir.glob("agent-*.npz")):
-        raise ScenarioError(f"{agent_dir}: no agent-<id>.npz files to assemble")
+    if not agent_ids(agent_dir):
+        raise ScenarioError(f"{agent_dir}: no agent-<id>.npz files (or parts) to assemble")
     scn = load(scenario, overrides)
-    walls = []
-    for f in agent_dir.glob("agent-*.npz"):
-        try:
-            with np.load(f) as z:
-                walls.append(float(z["wall_time_s"]))
-        except (OSError, ValueError, KeyError):
-            continue
+    walls = [float(f["wall_time_s"]) for i in scn.ids if (f := load_agent_file(agent_dir, i)) is not None]
     res, extra = assemble(scn, agent_dir, max(walls, default=math.nan))
     degraded, notes = degradation(scn, res.complete, extra.setdefault("faults", {}), extra.get("realtime"))
     extra["degraded"] = bool(extra.get("degraded")) or degraded
@@ -1081,11 +1076,8 @@ def assemble(
     qf = np.full_like(x, np.nan) if alg2 else None
     files: dict[int, dict[str, Any]] = {}
     for n, a in enumerate(scn.agents):
-        path = agent_dir / f"agent-{a.id}.npz"
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                f = {k: z[k] for k in z.files}
-        except (OSError, ValueError):
+        f = load_agent_file(agent_dir, a.id)
+        if f is None:
             continue
         files[a.id] = f
         m = min(S, len(f["t"]))
@@ -1170,13 +1162,7 @@ def _wall_start(f: dict[str, Any]) -> float:
 
 def run_start_wall(agent_dir: Path, ids: Sequence[int]) -> float:
     """The run's time origin: the wall-clock time the first agent started stepping (now, if none did)."""
-    starts = []
-    for i in ids:
-        try:
-            with np.load(agent_dir / f"agent-{i}.npz", allow_pickle=False) as z:
-                starts.append(float(z["wall_start"]))
-        except (OSError, ValueError, KeyError):
-            continue
+    starts = [_wall_start(f) for i in ids if (f := load_agent_file(agent_dir, i)) is not None]
     starts = [w for w in starts if math.isfinite(w)]
     return min(starts) if starts else time.time()
 

@@ -86,3 +86,33 @@ def summarise(t: NDArray, x: NDArray, r: NDArray, r_avg: NDArray, tail_from: flo
         "settling_time": None if diverged else settling_time(t, te, SETTLING_FRACTION * scale),
         "diverged": bool(diverged),
     }
+
+
+def covered_samples(x: NDArray) -> int:
+    """How many leading samples have every agent's state finite (what a stopped run covered)."""
+    ok = np.isfinite(x).all(axis=tuple(range(1, x.ndim)))
+    return len(ok) if ok.all() else int(np.argmin(ok))
+
+
+def run_metrics(
+    t: NDArray, x: NDArray, r: NDArray, r_avg: NDArray, tail_from: float, diverged: bool, complete: bool
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``metrics`` block of a run, and ``metrics_over``: the samples the metrics cover.
+
+    A complete (or diverged) run is measured over all its samples, as
+    :func:`summarise` does. One that stopped early (interrupted, an agent lost or
+    failed) is measured over the leading samples at which every agent's state is
+    known, and ``metrics_over`` says so: ``samples`` of ``of``, ``until_s`` (the
+    last covered sample time) and ``partial``. Its tail statistics are None if
+    those samples do not reach ``tail_from``.
+    """
+    S = len(t) if complete or diverged else covered_samples(x)
+    over = {"samples": S, "of": len(t), "until_s": float(t[S - 1]) if S else None, "partial": S < len(t)}
+    if S == len(t):
+        return summarise(t, x, r, r_avg, tail_from, diverged), over
+    if S == 0:
+        empty = dict.fromkeys(
+            ("tracking_error_max_tail", "tracking_error_rms_tail", "mean_error_max_tail", "consensus_error_max_tail")
+        )
+        return {**empty, "settling_time": None, "diverged": False}, over
+    return summarise(t[:S], x[:S], r[:S], r_avg[:S], tail_from, False), over

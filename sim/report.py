@@ -26,7 +26,7 @@ import numpy as np
 from sim import budget
 from sim.engine import Result, simulate
 from sim.impairments import impairments_block, write_links_csv
-from sim.metrics import summarise
+from sim.metrics import run_metrics
 from sim.paths import output_dir, write_error
 from sim.scenario import Scenario, load
 
@@ -45,6 +45,9 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
     extra : dict, optional
         Blocks merged at the top level (the launcher's ``network``, ``realtime``).
     """
+    metrics, over = run_metrics(
+        res.t, res.x, res.r, res.r_avg, scn.run.tail_from, bool(res.diverged), bool(res.complete)
+    )
     out: dict[str, Any] = {
         "schema": SCHEMA,
         "scenario": scn.name,
@@ -62,7 +65,8 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
         "seed": scn.run.seed,
         "n_agents": len(scn.agents),
         "kinds": {k: sum(a.kind == k for a in scn.agents) for k in KIND_COLOURS},
-        "metrics": summarise(res.t, res.x, res.r, res.r_avg, scn.run.tail_from, bool(res.diverged)),
+        "metrics": metrics,
+        "metrics_over": over,
         "diverged_at": res.diverged_at,
         "complete": res.complete,
         "steps_done": res.steps_done,
@@ -190,7 +194,9 @@ def print_summary(summ: dict[str, Any], file: Any = None) -> None:
     if m["diverged"]:
         print(f"  DIVERGED at t = {summ['diverged_at']:.4g} s", file=f)
     if not summ.get("complete", True):
-        print(f"  INCOMPLETE: interrupted after {summ['steps_done']} steps", file=f)
+        over = summ.get("metrics_over") or {}
+        upto = f"; metrics over t <= {over['until_s']:g} s only" if over.get("partial") and over.get("until_s") else ""
+        print(f"  INCOMPLETE: stopped after {summ['steps_done']} steps{upto}", file=f)
     rows = [
         ("tracking error, max over tail", m["tracking_error_max_tail"]),
         ("tracking error, RMS over tail", m["tracking_error_rms_tail"]),

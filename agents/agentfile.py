@@ -1,0 +1,179 @@
+"""An agent's own trajectory file, written as the agent goes and readable after it was killed.
+
+While it runs, an agent flushes what it recorded since its last flush to a part
+file ``agent-<id>.part-<n>.msgpack`` (at least once a second of wall time): the
+new samples and log entries (:data:`SERIES`), and a snapshot of everything else
+it knows (counters, link counts, status ``running``). Each part is written
+atomically (temporary file, then ``os.replace``), so a SIGKILL loses at most what
+was recorded since the last flush. A part is msgpack, not ``.npz``: it is
+written in the step loop, and an ``.npz`` of the agent's fifty arrays costs
+milliseconds (a zip entry per array), a realtime step's whole budget. When the agent ends it writes the whole file
+``agent-<id>.npz`` and removes its parts.
+
+:func:`load_agent_file` reads either: the whole file if there is one, else the
+parts joined, with status ``lost`` when the last part still says ``running``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+# Arrays that grow along their first axis as the agent runs: a part holds only its new rows.
+SERIES = ("t", "x", "v", "theta_hat", "p", "q", "latency", "lateness", "ages", "start_error")
+RUNNING = "running"  # the status of a part: the agent had not ended when it was written
+LOST = "lost"  # what a reader makes of a run that ended without its whole file
+_PART = re.compile(r"agent-(-?\d+)\.part-(\d+)\.msgpack$")
+_WHOLE = re.compile(r"agent-(-?\d+)\.npz$")
+
+
+def agent_path(agent_dir: str | Path, agent_id: int) -> Path:
+    """The whole file of agent ``agent_id``."""
+    return Path(agent_dir) / f"agent-{agent_id}.npz"
+
+
+def part_path(agent_dir: str | Path, agent_id: int, n: int) -> Path:
+    """Part ``n`` of agent ``agent_id``'s file."""
+    return Path(agent_dir) / f"agent-{agent_id}.part-{n:06d}.msgpack"
+
+
+def parts_of(agent_dir: str | Path, agent_id: int) -> list[tuple[int, Path]]:
+    """Agent ``agent_id``'s part files, (number, path) in order."""
+    out = []
+    for p in Path(agent_dir).glob(f"agent-{agent_id}.part-*.msgpack"):
+        m = _PART.match(p.name)
+        if m and int(m.group(1)) == agent_id:
+            out.append((int(m.group(2)), p))
+    return sorted(out)
+
+
+def agent_ids(agent_dir: str | Path) -> list[int]:
+    """Ids of the agents with a whole file or a part in ``agent_dir``, ascending."""
+    ids = set()
+    for p in Path(agent_dir).glob("agent-*"):
+        m = _WHOLE.match(p.name) or _PART.match(p.name)
+        if m:
+            ids.add(int(m.group(1)))
+    return sorted(ids)
+
+
+def _atomic_write(path: Path, write: Any) -> None:
+    """Call ``write(fh)`` on a temporary file beside ``path``, then ``os.replace`` it onto ``path``.
+
+    Raises
+    ------
+    OSError
+        The write failed (disk full, permission); its ``filename`` is ``path``,
+        and ``path`` is as it was before.
+    """
+    tmp = ""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except OSError as exc:  # named after the file meant, not the temporary one
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+    finally:
+        if tmp and os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_npz(path: Path, arrays: dict[str, Any]) -> None:
+    """Write ``arrays`` to ``path`` (``.npz``) atomically (see :func:`_atomic_write` for errors)."""
+    _atomic_write(path, lambda fh: np.savez(fh, **arrays))
+
+
+def pack(arrays: dict[str, Any]) -> bytes:
+    """``arrays`` (numpy arrays and scalars) as msgpack: each value as [dtype, shape, bytes]."""
+    body = {}
+    for k, v in arrays.items():
+        a = np.asarray(v)  # tobytes() is C order whatever the layout; ascontiguousarray would make 0-d 1-d
+        body[k] = [a.dtype.str, list(a.shape), a.tobytes()]
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def unpack(data: bytes) -> dict[str, Any]:
+    """The arrays of :func:`pack`, 0-d ones as numpy scalars; ValueError if ``data`` is not such a part."""
+    try:
+        body = msgpack.unpackb(data, raw=False)
+        out = {}
+        for k, (dtype, shape, raw) in body.items():
+            a = np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape)
+            out[k] = a[()] if a.ndim == 0 else a
+        return out
+    except (msgpack.UnpackException, ValueError, TypeError, AttributeError) as exc:
+        raise ValueError(f"not an agent part file: {exc}") from None
+
+
+def write_part(path: Path, arrays: dict[str, Any]) -> None:
+    """Write one part (:func:`pack`) atomically (see :func:`_atomic_write` for errors)."""
+    data = pack(arrays)
+    _atomic_write(path, lambda fh: fh.write(data))
+
+
+def describe_write_error(exc: OSError) -> str:
+    """One line for a failed write: ``cannot write PATH: REASON``."""
+    return f"cannot write {exc.filename or 'the agent file'}: {exc.strerror or exc}"
+
+
+def write_whole(agent_dir: str | Path, agent_id: int, arrays: dict[str, Any]) -> Path:
+    """Write agent ``agent_id``'s whole file, then remove its parts (the whole file holds all they held)."""
+    path = agent_path(agent_dir, agent_id)
+    write_npz(path, arrays)
+    for _, p in parts_of(agent_dir, agent_id):
+        p.unlink(missing_ok=True)
+    return path
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    try:
+        if path.suffix == ".msgpack":
+            return unpack(path.read_bytes())
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+
+
+def join_parts(parts: Iterable[dict[str, Any]]) -> dict[str, Any] | None:
+    """One agent file from its parts in order: the series joined, everything else from the last part."""
+    parts = list(parts)
+    if not parts:
+        return None
+    out = dict(parts[-1])
+    for key in SERIES:
+        pieces = [p[key] for p in parts if key in p]
+        if pieces:
+            out[key] = np.concatenate(pieces, axis=0)
+    return out
+
+
+def load_agent_file(agent_dir: str | Path, agent_id: int) -> dict[str, Any] | None:
+    """Agent ``agent_id``'s arrays: its whole file, else its parts joined, else None.
+
+    An agent that ended without its whole file (it was killed, or the write
+    failed) is read from its parts; if the last of them says ``running``, its
+    status is :data:`LOST` and ``detail`` says up to when it is covered.
+    Unreadable parts are skipped.
+    """
+    whole = _read(agent_path(agent_dir, agent_id))
+    if whole is not None:
+        return whole
+    f = join_parts(p for _, path in parts_of(agent_dir, agent_id) if (p := _read(path)) is not None)
+    if f is None:
+        return None
+    if str(f.get("status")) == RUNNING:
+        t = f.get("t", np.zeros(0))
+        upto = f"t = {float(t[-1]):g} s" if len(t) else "no sample"
+        f["status"] = np.str_(LOST)
+        f["detail"] = np.str_(f"the agent ended without writing its file; its samples up to its last flush ({upto})")
+    return f
