@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.agentfile import agent_ids, load_agent_file
 from agents.channel import link_table, offered_steps
 from sim.bench_net import _toml
 from sim.launch import launch
@@ -94,12 +95,8 @@ def realtime_overrides(rate_hz: float, seconds: float) -> list[str]:
 
 # --------------------------------------------------------------------------- accounting
 def _agent_files(agent_dir: Path) -> dict[int, dict[str, Any]]:
-    files: dict[int, dict[str, Any]] = {}
-    for f in sorted(agent_dir.glob("agent-*.npz")):
-        with np.load(f) as z:
-            d = {k: z[k] for k in z.files}
-        files[int(d["id"])] = d
-    return files
+    """Every agent's file in ``agent_dir`` (the whole file, or the parts a killed agent left), by id."""
+    return {i: f for i in agent_ids(agent_dir) if (f := load_agent_file(agent_dir, i)) is not None}
 
 
 def loss_accounting(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
