@@ -67,6 +67,15 @@ message is dropped and counted too. Neither is ever fatal. Latency is measured
 per received message from the sender's publication to the moment this agent's
 step loop takes it (see :class:`agents.transport.Delivery`).
 
+Agent loss: every agent follows the run's liveliness tokens. A token that goes
+while the run steps, from an agent that had not announced its end, is a lost
+agent (a SIGKILL, a crash, a pulled cable once the lease ends): with
+``on_agent_loss = "continue"`` its neighbours drop its link from their sums (its
+edges leave the run on both ends, the lost one computing nothing more) and stop
+waiting for it; with ``"stop"`` every agent stops with an error naming it. The
+agent's file lists the agents it saw lost (``lost``: id, step, when noticed, when
+last heard from).
+
 Router loss: a client's session reconnects to its router by itself
 (:func:`agents.transport.zenoh_config`), and lockstep's resends bring through what
 was lost meanwhile, so an outage shorter than ``timeout_s`` costs only time. An
@@ -106,9 +115,10 @@ from agents.agentfile import RUNNING, SERIES, describe_write_error, part_path, w
 from agents.channel import link_keys, uniforms
 from agents.receiver import Counters, Receiver, link_ends, receiver_for
 from agents.spec import TIME_MODES, AgentSpec
-from agents.transport import Delivery, Inbox, Security, Transport
+from agents.transport import TOKEN_UP, Delivery, Inbox, Security, Transport
 
 SESSION_MODES = ("client", "peer")
+ON_AGENT_LOSS = ("continue", "stop")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
 _BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at
@@ -126,6 +136,10 @@ class NeighbourTimeout(NodeError):
     neighbours, which block theirs, so every blocked agent times out on its own
     and names its own silent neighbours; the agents next to the culprit name it.
     """
+
+
+class AgentLost(NodeError):
+    """Another agent's liveliness token went while the run stepped, and ``on_agent_loss`` is ``stop``."""
 
 
 class RouterLost(NeighbourTimeout):
@@ -169,6 +183,9 @@ class NodeSettings:
     flush_s : float
         Wall-clock seconds between flushes of the agent's recording to a part
         file (:mod:`agents.agentfile`): what a SIGKILL can lose.
+    on_agent_loss : {"continue", "stop"}
+        When another agent's liveliness token goes while the run steps and it
+        had not said it ended: go on without it, or stop with an error naming it.
     """
 
     run_id: str
@@ -188,6 +205,7 @@ class NodeSettings:
     start_margin_s: float = 0.25
     seed: int = 0
     flush_s: float = 1.0
+    on_agent_loss: str = "continue"
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""
@@ -201,6 +219,8 @@ class NodeSettings:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s!r}")
         if not self.flush_s > 0:
             raise ValueError(f"flush_s must be > 0, got {self.flush_s!r}")
+        if self.on_agent_loss not in ON_AGENT_LOSS:
+            raise ValueError(f"on_agent_loss must be one of {ON_AGENT_LOSS}, got {self.on_agent_loss!r}")
         if not self.run_id or any(c in self.run_id for c in "/*$?#"):
             raise ValueError(f"run_id must be a non-empty key chunk without / * $ ? #, got {self.run_id!r}")
 
@@ -374,6 +394,11 @@ class Node:
         self.tel_key = wire.key(run, spec.id, "telemetry")
         self.inboxes: dict[int, Inbox] = {}
         self.status_inbox: Inbox | None = None
+        self.token_inbox: Inbox | None = None
+        self._token_of = {wire.alive_key(run, j): j for j in settings.all_ids if j != spec.id}
+        self.gone: set[int] = set()  # agents whose token went (for whatever reason) and has not come back
+        # Agents lost while this one stepped: (id, step, wall time noticed, wall time last heard from).
+        self.lost: list[tuple[int, int, float, float]] = []
         self._data: list[tuple[int, Inbox]] = []  # (neighbour, inbox), neighbours ascending
         self._owner: dict[int, int | None] = {}  # id(inbox) -> neighbour, None for the statuses
         self.statuses: dict[int, wire.Status] = {}
@@ -513,12 +538,44 @@ class Node:
             self.rx.take(j, d, self.stepper.k)
 
     def _drain(self) -> None:
-        """Take everything queued now: every neighbour's data (so no FIFO fills), then the statuses."""
+        """Take everything queued now: every neighbour's data (so no FIFO fills), the statuses, then the tokens.
+
+        Statuses before tokens: an agent says it ended before its token goes, so a
+        token that goes with no end said is a lost agent.
+        """
         take, k = self.rx.take, self.stepper.k
         for j, box in self._data:
             while (d := box.poll()) is not None:
                 take(j, d, k)
         self._poll_statuses()
+        if self.token_inbox is not None:
+            while (d := self.token_inbox.poll()) is not None:
+                self._on_token(d)
+
+    def _on_token(self, d: Delivery) -> None:
+        """A liveliness token came or went: an agent that goes mid-run without saying it ended is lost."""
+        j = self._token_of.get(d.key)
+        if j is None:
+            return
+        if d.payload == TOKEN_UP:
+            self.gone.discard(j)
+            return
+        self.gone.add(j)
+        st = self.statuses.get(j)
+        stepping = math.isfinite(self.wall_start) and self.stepper.k < self.s.n_steps
+        if not stepping or (st is not None and st.state in TERMINAL) or any(x[0] == j for x in self.lost):
+            return
+        k = self.stepper.k
+        row = self.rx._row_of.get(j)
+        self.lost.append((j, k, d.received, row.last_arrival if row is not None else math.nan))
+        if self.s.on_agent_loss == "stop":
+            raise AgentLost(
+                f"agent {self.spec.id}: agent {j} lost at step {k} (t = {k * self.s.dt:g} s): its liveliness "
+                "token went without a status; run.on_agent_loss = 'stop'"
+            )
+        if row is not None:
+            self.rx.drop(j)
+            self._say(f"agent {self.spec.id}: neighbour {j} lost at step {k}; going on without it")
 
     # ------------------------------------------------------------------ setup
     def _subscribe(self) -> None:
@@ -529,6 +586,7 @@ class Node:
         self._data = [(j, self.inboxes[j]) for j in self.spec.neighbours]
         self.status_inbox = self.tr.subscribe(wire.key(self.s.run_id, "*", "status"))
         self._owner[id(self.status_inbox)] = None
+        self.token_inbox = self.tr.watch_tokens(wire.alive_key(self.s.run_id, "*"))
         self.tr.declare_token(wire.alive_key(self.s.run_id, self.spec.id))
 
     def _barrier(self) -> None:
@@ -867,8 +925,8 @@ class Node:
         nbrs = self.spec.neighbours
 
         def unfinished() -> Inbox | None:
-            st = self.statuses
-            done = all(j in st and st[j].state in TERMINAL for j in nbrs)
+            st, gone = self.statuses, self.gone
+            done = all((j in st and st[j].state in TERMINAL) or j in gone for j in nbrs)
             return None if done else self.status_inbox
 
         try:
@@ -932,6 +990,9 @@ class Node:
             "update_rate_hz": np.float64(self.updates_done / self.wall_time_s if self.wall_time_s > 0 else math.nan),
             "start_error": log(self.start_error, "start_error"),
             "epoch_wall": np.float64(self.epoch_wall),
+            # Agents lost while this one stepped: id, step, wall time noticed, wall time last heard from (NaN:
+            # not a neighbour).
+            "lost": np.array(self.lost, dtype=float).reshape(-1, 4),
         }
         src, dst = link_ends(self.rx.links)
         out["link_src"], out["link_dst"] = src, dst

@@ -166,6 +166,7 @@ class _Row:
         "held_m",
         "act",
         "fates",
+        "lost",
         # realtime
         "queue",
         "held_sent",
@@ -191,6 +192,7 @@ class _Row:
         self.held_m = -1  # the message held at the current step (-1: none)
         self.act = False  # whether it is active (enters the sums)
         self.fates = _FateStream(link, dt, chunk, full=realtime)
+        self.lost = False  # the sender is gone (its liveliness token went): out of the sums, not waited for
         self.queue: list[tuple[Any, ...]] = []
         self.held_sent = math.nan
         self.held_value: Any = None
@@ -363,7 +365,7 @@ class Receiver:
         self._hz_k, self._hz = k, self._horizon(k)
         for row, held, active in self._cols:
             h = held[c]
-            row.held_m, row.act = h, active[c]
+            row.held_m, row.act = h, active[c] and not row.lost
             buf = row.buf
             # A message whose last copy became usable by k is held now or never again.
             if len(buf) == 1:  # the usual case: the message held at the step before
@@ -398,6 +400,8 @@ class Receiver:
         neighbours in step, and is how a lost message is told from a late one).
         """
         for row in self.rows:
+            if row.lost:
+                continue
             off = row.offset
             if k >= off and row.floor < k - (k - off) % row.period:
                 return row.j
@@ -407,7 +411,11 @@ class Receiver:
 
     def missing(self, k: int) -> list[int]:
         """Every neighbour whose data step k still needs (see :meth:`waiting_for`)."""
-        return [row.j for row in self.rows if row.floor < row.last_pub(k) or (row.act and row.held_m not in row.buf)]
+        return [
+            row.j
+            for row in self.rows
+            if not row.lost and (row.floor < row.last_pub(k) or (row.act and row.held_m not in row.buf))
+        ]
 
     def values(self, k: int, now: float = math.nan) -> list[Any]:
         """What the agent holds of each neighbour at step k (begun), None where the link is not active.
@@ -429,6 +437,23 @@ class Receiver:
             else:
                 out.append(msg.x)
         return out
+
+    def drop(self, j: int) -> None:
+        """Neighbour ``j`` is gone: from the step under way on its link is out of the sums and never waited for.
+
+        The link's counts go on as the channel model says (they describe the
+        link, not the sender); the agent's file says when ``j`` was dropped.
+        """
+        row = self._row_of[j]
+        row.lost, row.act = True, False  # the step under way too: it may be waiting for j's message
+
+    def readmit(self, j: int) -> None:
+        """Neighbour ``j`` is back: its link counts again from its next usable message."""
+        self._row_of[j].lost = False
+
+    def lost(self) -> list[int]:
+        """The neighbours dropped now."""
+        return [row.j for row in self.rows if row.lost]
 
     @property
     def counts(self) -> LinkCounts:
@@ -520,7 +545,7 @@ class RealtimeReceiver(Receiver):
                 elif row.was_stale and r in self._open_stale:
                     self._stale_log[self._open_stale.pop(r)][2] = k
                 row.was_stale = not fresh
-                row.act = fresh
+                row.act = fresh and not row.lost
 
     def _hold(self, r: int, row: _Row, m: int, sent: float, msg: Any) -> None:
         row.held_m, row.held_sent = m, sent
@@ -551,12 +576,12 @@ class RealtimeReceiver(Receiver):
 
     def unheard(self, k: int) -> list[int]:
         """Neighbours that publish by step k (from their offset on) and from which nothing has come yet."""
-        return [row.j for row in self.rows if row.newest < 0 and k >= row.offset]
+        return [row.j for row in self.rows if row.newest < 0 and k >= row.offset and not row.lost]
 
     def silent(self, now: float, timeout_s: float) -> tuple[int, float, int] | None:
         """(neighbour, seconds since its last message, its last step) of the first one silent beyond ``timeout_s``."""
         for row in self.rows:
-            if row.newest >= 0 and now - row.last_arrival > timeout_s:
+            if row.newest >= 0 and now - row.last_arrival > timeout_s and not row.lost:
                 return row.j, now - row.last_arrival, row.newest
         return None
 

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 _STAMP = struct.Struct("<d")
+TOKEN_UP, TOKEN_DOWN = b"+", b"-"  # payloads of :meth:`Transport.watch_tokens` deliveries
 
 
 class Delivery(NamedTuple):
@@ -92,6 +93,15 @@ class Transport(Protocol):
 
     def alive(self, key_expr: str) -> set[str]:
         """Return the keys of the liveliness tokens matching ``key_expr`` that are alive now."""
+        ...
+
+    def watch_tokens(self, key_expr: str) -> Inbox:
+        """Follow the liveliness tokens matching ``key_expr``: a delivery per change, from now on.
+
+        Each delivery's ``key`` is the token's and its payload :data:`TOKEN_UP` or
+        :data:`TOKEN_DOWN`; a process that dies, however, has its tokens withdrawn
+        by the network (zenoh: when its session's link closes or its lease ends).
+        """
         ...
 
     def close(self) -> None:
@@ -169,6 +179,7 @@ class MemoryBus:
         self._lock = threading.Lock()
         self._subs: list[tuple[MemoryInbox, MemoryTransport]] = []
         self._tokens: dict[str, int] = {}
+        self._watchers: list[tuple[MemoryInbox, MemoryTransport]] = []
         self.log: list[tuple[str, bytes]] = []
         self._down_at: float | None = None
         self._outages: list[tuple[float, float]] = []
@@ -222,14 +233,25 @@ class MemoryBus:
     def _unsubscribe(self, t: MemoryTransport) -> None:
         with self._lock:
             self._subs = [(b, s) for b, s in self._subs if s is not t]
+            self._watchers = [(b, s) for b, s in self._watchers if s is not t]
+
+    def _watch(self, box: MemoryInbox, t: MemoryTransport) -> None:
+        with self._lock:
+            self._watchers.append((box, t))
 
     def _token(self, key: str, delta: int) -> None:
         with self._lock:
-            n = self._tokens.get(key, 0) + delta
+            before = self._tokens.get(key, 0)
+            n = before + delta
             if n > 0:
                 self._tokens[key] = n
             else:
                 self._tokens.pop(key, None)
+            change = TOKEN_UP if before == 0 and n > 0 else TOKEN_DOWN if before > 0 and n <= 0 else None
+            targets = [b for b, _ in self._watchers if key_matches(b.key_expr, key)] if change else []
+        now = time.time()
+        for box in targets:
+            box.put(Delivery(key, change, now, now))  # type: ignore[arg-type]
 
     def _alive(self, expr: str) -> set[str]:
         with self._lock:
@@ -285,6 +307,15 @@ class MemoryTransport:
     def alive(self, key_expr: str) -> set[str]:
         """Return the live tokens matching ``key_expr``."""
         return self._bus._alive(key_expr)
+
+    def watch_tokens(self, key_expr: str) -> MemoryInbox:
+        """Follow the bus's tokens matching ``key_expr`` (see :meth:`Transport.watch_tokens`)."""
+        box = MemoryInbox(key_expr)
+        self._bus._watch(box, self)  # the tokens alive now are reported too, as zenoh's history=True does
+        now = time.time()
+        for key in sorted(self._bus._alive(key_expr)):
+            box.put(Delivery(key, TOKEN_UP, now, now))
+        return box
 
     def inject(self, key: str, payload: bytes, sent: float | None = None) -> None:
         """Deliver ``payload`` on ``key`` to this endpoint alone, as if from the wire (tests of bad input).
@@ -394,6 +425,25 @@ def apply_security(conf: Any, security: Security | None) -> Any:
 # A try costs one refused TCP connection on loopback, nothing worth saving.
 CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
 
+# How a peer opens (zenoh_config, mode "peer"). zenoh 1.10's default lets zenoh.open return at once and
+# connects to the peers from background tasks on its one "net" runtime thread, which take the routing
+# lock (ctrl_lock) for each new link and the start-conditions mutex after it; meanwhile a receiving
+# thread handling a new link's initial declarations holds ctrl_lock and blocks on that same mutex
+# (hat/peer/interests.rs route_declare_final, gossip.rs link_states: block_in_place). When the mutex is
+# handed to a net task that the blocked net thread cannot run, the session wedges for good: every
+# declaration waits for ctrl_lock (zenoh issue 2581, fixed upstream after 1.10.2; zenoh-c 1308). It hung
+# 1-2 of 50 peer-to-peer starts of the paper's example, and 3 of 40 starts of six bare peers.
+# Gossip's autoconnect tasks are the other net tasks on that mutex, and redundant links besides: a
+# launched mesh is explicit (each peer connects to every one before it), so gossip only adds churn.
+# So a peer gossips nothing and connects inside zenoh.open, in order, retrying every PEER_RETRY
+# period while the peer it connects to is not listening yet: no net task ever takes the mutex, and
+# open returns with every link up. A peer still unreachable after PEER_CONNECT_TIMEOUT_MS fails the
+# open (one line, not a hang). Gossip off alone still lost declarations (10 of 40 starts);
+# connecting inside open with gossip on could not open (gossip connects first, then open's own
+# attempt is refused); both: 0 of 100 (sim/bench_starts.py, tests/test_bench_starts.py).
+PEER_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2.0}
+PEER_CONNECT_TIMEOUT_MS = 60_000
+
 
 def zenoh_config(
     mode: str = "client",
@@ -425,6 +475,13 @@ def zenoh_config(
     open it never gives its router up: when the link drops, zenoh retries it
     every :data:`CLIENT_RETRY` period until the session closes, and re-declares
     the session's subscriptions and liveliness tokens on the new link.
+
+    A peer connects to every ``connect`` endpoint inside ``zenoh.open``, one
+    after the other, retrying each every :data:`PEER_RETRY` period until it
+    listens; ``zenoh.open`` returns with every link up, or fails once
+    :data:`PEER_CONNECT_TIMEOUT_MS` has passed. Peers gossip nothing: the mesh
+    is the one their endpoints name. Both keep zenoh 1.10's peers out of a
+    start-up deadlock (see :data:`PEER_RETRY`).
     """
     import json
 
@@ -448,6 +505,12 @@ def zenoh_config(
         conf.insert_json5("connect/timeout_ms", "0")
         conf.insert_json5("connect/exit_on_failure", "true")
         conf.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
+    elif mode == "peer":
+        # Connect inside zenoh.open, every endpoint in turn, and gossip nothing (see PEER_RETRY).
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("connect/timeout_ms", json.dumps(PEER_CONNECT_TIMEOUT_MS))
+        conf.insert_json5("connect/exit_on_failure", "true")
+        conf.insert_json5("connect/retry", json.dumps(PEER_RETRY))
     if mode != "router" and lowlatency:
         # The low-latency transport (without QoS priorities, which it cannot have) sends
         # from the publishing thread instead of waking zenoh's transmission task: fewer
@@ -596,6 +659,15 @@ class ZenohInbox:
         return Delivery(key, sample.payload.to_bytes(), sent, now)
 
 
+class ZenohTokenInbox(ZenohInbox):
+    """The inbox of a liveliness subscriber: a delivery per token that appears (``+``) or goes (``-``)."""
+
+    def _delivery(self, sample: Any) -> Delivery | None:
+        now = time.time()
+        gone = sample.kind == self._t._zenoh.SampleKind.DELETE
+        return Delivery(str(sample.key_expr), TOKEN_DOWN if gone else TOKEN_UP, now, now)
+
+
 class ZenohTransport:
     """A :class:`Transport` on an open ``zenoh.Session`` (which the caller opens and closes).
 
@@ -654,6 +726,17 @@ class ZenohTransport:
     def declare_token(self, key: str) -> None:
         """Declare a liveliness token."""
         self._tokens.append(self._session.liveliness().declare_token(key))
+
+    def watch_tokens(self, key_expr: str) -> ZenohTokenInbox:
+        """A liveliness subscriber with a FIFO channel (see :meth:`Transport.watch_tokens`); to poll, not block on."""
+        # history: the tokens alive now are reported too. Without it a session is never told of a token
+        # declared before its subscriber, and so never of that token going (measured: one agent in six
+        # missed a SIGKILLed agent's loss).
+        sub = self._session.liveliness().declare_subscriber(
+            key_expr, self._zenoh.handlers.FifoChannel(256), history=True
+        )
+        self._subscribers.append(sub)
+        return ZenohTokenInbox(self, key_expr, sub)
 
     def alive(self, key_expr: str) -> set[str]:
         """Return the live tokens matching ``key_expr``, from a liveliness query (at most 1 s)."""

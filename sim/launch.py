@@ -88,6 +88,7 @@ import numpy as np
 from agents import messages as wire
 from agents.agentfile import agent_ids, load_agent_file
 from sim.budget import check as check_budget
+from sim.faults import agents_lost, loss_warnings, remaining_block
 from sim.paths import default_out, output_dir
 from sim.scenario import Scenario, ScenarioError, load
 
@@ -147,6 +148,7 @@ def node_settings(
         session_mode=session_mode,
         security=security,
         seed=r.seed,
+        on_agent_loss=r.on_agent_loss,
     )
 
 
@@ -216,7 +218,7 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
     Agent ``i`` may publish only under ``hetdat/<run>/agent/<i>/**``, declare
     only the token ``hetdat/<run>/alive/<i>``, subscribe only to its neighbours'
     data keys (``pos`` or ``filter``, the one its algorithm uses) and to every
-    agent's status, and ask which ``alive`` tokens exist; the router forwards
+    agent's status, and ask which ``alive`` tokens exist and follow them; the router forwards
     it only those keys. The recorder may subscribe to ``hetdat/<run>/**``,
     watch the ``alive`` tokens and declare its own token; the launcher may
     subscribe to telemetry (the progress line) and look for the recorder's
@@ -246,6 +248,7 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
                     "declare_subscriber": (*data, status),
                     "liveliness_token": (wire.alive_key(run_id, i),),
                     "liveliness_query": (alive,),
+                    "declare_liveliness_subscriber": (alive,),  # agent loss: a dead agent's token goes
                 },
                 egress={
                     "put": (*data, status),
@@ -413,6 +416,11 @@ class Child:
     name: str
     proc: subprocess.Popen
     log: Path
+    exited_at: float = math.nan  # wall-clock time it ended, as its reaper saw it
+
+    def _reap(self) -> None:
+        self.proc.wait()
+        self.exited_at = time.time()
 
     @property
     def alive(self) -> bool:
@@ -446,7 +454,10 @@ def spawn(name: str, cmd: list[str], log_dir: Path, env_defaults: dict[str, str]
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,  # noqa: PLW1509
             env=env,
         )
-    return Child(name, proc, log)
+    child = Child(name, proc, log)
+    # Waited on at once, so the time an agent died is known to the millisecond (agent loss is timed from it).
+    threading.Thread(target=child._reap, name=f"reap-{name}", daemon=True).start()
+    return child
 
 
 def stop_children(children: Sequence[Child], grace: float) -> None:
@@ -852,7 +863,7 @@ def launch(
             close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, label, launcher_security)
         if on_start is not None:
             on_start(handle)
-        interrupted = _wait_agents(agents, stop, scn.run.timeout_s)
+        interrupted = _wait_agents(agents, stop, scn.run.timeout_s, agent_dir, scn.run.on_agent_loss == "continue")
     except BaseException:
         if supervisor is not None:
             supervisor.close()  # before the router is stopped, or it would be restarted
@@ -884,7 +895,8 @@ def launch(
 
     from sim.report import summary, write_outputs
 
-    res, extra = assemble(scn, agent_dir, wall, interrupted)
+    exited = {i: c.exited_at for i, c in agents.items()}
+    res, extra = assemble(scn, agent_dir, wall, interrupted, exited)
     # What protected the run: user/password on every link, mutual TLS, and the router's access control.
     parts = ["usrpwd"] * bool(secure) + ["mtls"] * tls + ["acl"] * (bool(secure) and topology == "router")
     extra["network"].update({"topology": topology, "run_id": run_id, "security": "+".join(parts) or "none"})
@@ -1025,16 +1037,40 @@ def _wait_recorder(
             time.sleep(0.05)
 
 
-def _wait_agents(agents: dict[int, Child], stop: threading.Event, timeout_s: float) -> bool:
-    """Wait for every agent to exit; True if stopped by ``stop``. Agents left hanging after a failure are ended."""
+def _wait_agents(
+    agents: dict[int, Child], stop: threading.Event, timeout_s: float, agent_dir: Path, go_on: bool = False
+) -> bool:
+    """Wait for every agent to exit; True if stopped by ``stop``. Agents left hanging after a failure are ended.
+
+    After an agent failed, the others are given ``timeout_s`` (plus 5 s) to end
+    by themselves; with ``go_on`` (``run.on_agent_loss = "continue"``) they go on
+    without it, and are ended only once none of them has flushed its file (about
+    once a second while it steps) for that long.
+    """
     failed_at: float | None = None
     while any(c.alive for c in agents.values()):
         if stop.wait(0.05):
             return True
+        now = time.monotonic()
         if failed_at is None and any(c.proc.returncode not in (None, 0) for c in agents.values()):
-            failed_at = time.monotonic()
-        if failed_at is not None and time.monotonic() - failed_at > timeout_s + 5.0:
+            failed_at = now
+        if failed_at is not None and now - failed_at > timeout_s + 5.0:
+            if go_on and _flushed_within(agent_dir, timeout_s + 5.0):
+                failed_at = now - 5.0  # still stepping: look again in a while
+                continue
             stop_children([c for c in agents.values() if c.alive], STOP_GRACE_S)
+    return False
+
+
+def _flushed_within(agent_dir: Path, seconds: float) -> bool:
+    """Whether any agent file in ``agent_dir`` was written in the last ``seconds``."""
+    cutoff = time.time() - seconds
+    for p in agent_dir.glob("agent-*"):
+        try:
+            if p.stat().st_mtime > cutoff:
+                return True
+        except OSError:
+            continue
     return False
 
 
@@ -1047,7 +1083,11 @@ def sample_times(scn: Scenario) -> np.ndarray:
 
 
 def assemble(
-    scn: Scenario, agent_dir: Path, wall_time_s: float, interrupted: bool = False
+    scn: Scenario,
+    agent_dir: Path,
+    wall_time_s: float,
+    interrupted: bool = False,
+    exited_at: dict[int, float] | None = None,
 ) -> tuple[Any, dict[str, Any]]:
     """Build a :class:`sim.engine.Result` and the summary's extra blocks from the agents' own files.
 
@@ -1055,11 +1095,16 @@ def assemble(
     NaN. If an agent diverged, every sample from its divergence time on is NaN
     for every agent, as in the engine.
 
+    ``exited_at`` (agent id -> wall time its process ended, the launcher's) times
+    the detection of lost agents (:func:`sim.faults.agents_lost`).
+
     Returns
     -------
     result : Result
     extra : dict
-        ``network``, ``processes`` and, in realtime mode, ``realtime``.
+        ``network``, ``processes``, ``faults`` (``router_outages``,
+        ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.faults`) and,
+        in realtime mode, ``realtime``.
     """
     from agents.references import bank_of, evaluate_bank
     from sim.engine import Result
@@ -1143,7 +1188,11 @@ def assemble(
     }
     if scn.run.mode == "realtime":
         extra["realtime"] = realtime_stats(scn, files)
-    extra.setdefault("faults", {})["router_outages"] = merge_router_outages(files)
+    faults = extra.setdefault("faults", {})
+    faults["router_outages"] = merge_router_outages(files)
+    faults["agents_lost"] = agents_lost(scn, files, exited_at)
+    if faults["agents_lost"]:
+        faults["remaining"] = remaining_block(scn, res, faults["agents_lost"])
     return res, extra
 
 
@@ -1219,7 +1268,7 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
 def degradation(
     scn: Scenario, complete: bool, faults: dict[str, Any], realtime_block: dict[str, Any] | None = None
 ) -> tuple[bool, list[str]]:
-    """Whether router outages or missed deadlines degraded a run, and a warning for each.
+    """Whether router outages, lost agents or missed deadlines degraded a run, and a warning for each.
 
     A realtime run that had an outage is degraded: its agents went on stepping
     with what they last heard. A lockstep run that completed waited the outage
@@ -1257,7 +1306,9 @@ def degradation(
     for r in faults.get("router_restarts", []):
         back = f"restarted at t = {r['restarted_s']:g} s" if r["restarted_s"] is not None else "not restarted"
         notes.append(f"the router on {r['endpoint']} died (exit {r['exit_code']}) at t = {r['died_s']:g} s; {back}")
-    return (bool(outages) and (realtime or not complete)) or missed, notes + miss_notes
+    lost = faults.get("agents_lost", [])
+    notes += loss_warnings(lost, faults.get("remaining"))
+    return (bool(outages) and (realtime or not complete)) or missed or bool(lost), notes + miss_notes
 
 
 def expected_telemetry(scn: Scenario, processes: dict[str, Any]) -> int:

@@ -59,7 +59,19 @@ GRAPH_KINDS = ("ring", "path", "star", "complete", "random")
 GAIN_KEYS = ("beta", "alpha", "eta", "kappa", "gamma", "mu")
 
 _TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network", "sweep")
-_RUN_KEYS = ("T", "dt", "tail_from", "seed", "sample_dt", "mode", "timeout_s", "telemetry_every", "max_miss_fraction")
+_RUN_KEYS = (
+    "T",
+    "dt",
+    "tail_from",
+    "seed",
+    "sample_dt",
+    "mode",
+    "timeout_s",
+    "telemetry_every",
+    "max_miss_fraction",
+    "on_agent_loss",
+)
+ON_AGENT_LOSS = ("continue", "stop")
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
 _GRAPH_KEYS = ("edges", "kind", "n", "mean_degree", "seed")
 # An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
@@ -142,6 +154,10 @@ class RunConfig:
     max_miss_fraction : float
         A realtime run whose agents miss more than this fraction of their step
         deadlines is marked ``degraded``.
+    on_agent_loss : {"continue", "stop"}
+        What a networked run does when an agent process dies (its liveliness
+        token goes): its neighbours go on without it, or every agent stops at
+        once with an error naming it.
     """
 
     T: float = 100.0
@@ -153,6 +169,7 @@ class RunConfig:
     timeout_s: float = 10.0
     telemetry_every: int = 100
     max_miss_fraction: float = 0.01
+    on_agent_loss: str = "continue"
 
     @property
     def n_steps(self) -> int:
@@ -697,7 +714,8 @@ def _run(tab: Mapping[str, Any]) -> RunConfig:
     miss = _num(tab.get("max_miss_fraction", d.max_miss_fraction), "run.max_miss_fraction")
     if not 0 <= miss <= 1:
         raise ScenarioError(f"run.max_miss_fraction: must lie in [0, 1], got {miss!r}")
-    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss)
+    loss = _choice(tab.get("on_agent_loss", d.on_agent_loss), "run.on_agent_loss", ON_AGENT_LOSS)
+    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss)
 
 
 def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:

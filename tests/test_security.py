@@ -192,6 +192,10 @@ class RecordingTransport(MemoryTransport):
         self.requests.append(("liveliness_query", key_expr))
         return super().alive(key_expr)
 
+    def watch_tokens(self, key_expr: str) -> Any:
+        self.requests.append(("declare_liveliness_subscriber", key_expr))
+        return super().watch_tokens(key_expr)
+
 
 @pytest.mark.parametrize(("name", "sets"), [("paper-filter.toml", []), ("paper.toml", ["algorithm.mode=robust"])])
 def test_the_acl_grants_everything_real_nodes_do(tmp_path: Path, name: str, sets: list[str]) -> None:
@@ -216,7 +220,13 @@ def test_the_acl_grants_everything_real_nodes_do(tmp_path: Path, name: str, sets
     assert status == {i: "done" for i in scn.ids}
     for i, tr in transports.items():
         user = agent_user(i)
-        assert {m for m, _ in tr.requests} == {"put", "declare_subscriber", "liveliness_token", "liveliness_query"}
+        assert {m for m, _ in tr.requests} == {
+            "put",
+            "declare_subscriber",
+            "liveliness_token",
+            "liveliness_query",
+            "declare_liveliness_subscriber",
+        }
         for message, key in set(tr.requests):
             assert ok(acl, user, "ingress", message, key), (user, message, key)
         # What the router forwards to it: every publication matching one of its subscriptions.

@@ -1,0 +1,173 @@
+"""Agent loss: an agent that dies mid-run is noticed from its liveliness token; the others go on or stop.
+
+On the memory bus an agent "dies" by leaving its thread with an exception the
+node does not catch (no status, no whole file: as SIGKILL leaves it) and its
+transport closing (its token goes, as the router withdraws a dead session's).
+Over Zenoh the agent process is SIGKILLed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.agentfile import LOST, load_agent_file
+from agents.node import Node, Outcome
+from agents.transport import MemoryBus
+from sim.launch import RunHandle, assemble, degradation, launch, node_settings
+from sim.report import summary
+from sim.scenario import ScenarioError, load
+
+ROOT = Path(__file__).resolve().parent.parent
+FILTER = ROOT / "examples" / "paper-filter.toml"
+PAPER = ROOT / "examples" / "paper.toml"
+SETS = ["run.T=0.6", "run.tail_from=0.2", "run.sample_dt=0.01"]
+VICTIM, AT_STEP = 3, 200
+
+
+class _Killed(BaseException):
+    """Not an Exception: the node's handlers do not see it, as they would not see SIGKILL."""
+
+
+def run_with_a_death(scn_path: Path, out: Path, on_loss: str, sets: list[str] = SETS) -> dict[int, Outcome]:
+    """A memory-bus run in which agent VICTIM dies at step AT_STEP; the others' outcomes."""
+    scn = load(scn_path, [*sets, f"run.on_agent_loss={on_loss}"])
+    settings = dataclasses.replace(node_settings(scn, "loss", out_dir=str(out)), flush_s=0.05)
+    assert settings.on_agent_loss == on_loss
+    bus = MemoryBus()
+    outcomes: dict[int, Outcome] = {}
+
+    def one(i: int) -> None:
+        tr = bus.transport()
+        node = Node(scn.agent(i), settings, tr)
+        if i == VICTIM:
+            step = node._step
+
+            def dying(vals: object) -> None:
+                if node.stepper.k == AT_STEP:
+                    raise _Killed
+                step(vals)  # type: ignore[arg-type]
+
+            node._step = dying  # type: ignore[method-assign]
+        try:
+            outcomes[i] = node.run()
+        except _Killed:
+            pass
+        finally:
+            tr.close()
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in scn.ids]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    assert not any(th.is_alive() for th in threads)
+    return outcomes
+
+
+def test_the_others_go_on_without_a_lost_agent(tmp_path: Path) -> None:
+    outcomes = run_with_a_death(FILTER, tmp_path, "continue")
+    assert VICTIM not in outcomes
+    assert {i: o.status for i, o in outcomes.items()} == dict.fromkeys((1, 2, 4, 5, 6), "done")
+    scn = load(FILTER, SETS)
+    files = {i: load_agent_file(tmp_path, i) for i in scn.ids}
+    # Every agent noticed, at the step it was at. Its neighbours (2 and 4 on the ring) had its message of the
+    # step it died in (published before the step's maths) and were waiting for the next one.
+    for i in (1, 2, 4, 5, 6):
+        lost = files[i]["lost"]  # type: ignore[index]
+        assert lost.shape == (1, 4) and int(lost[0, 0]) == VICTIM
+    for i in (2, 4):
+        assert int(files[i]["lost"][0, 1]) == AT_STEP + 1  # type: ignore[index]
+        assert np.isfinite(files[i]["lost"][0, 3])  # type: ignore[index]  # heard from it before
+    victim = files[VICTIM]
+    assert victim is not None and str(victim["status"]) == LOST
+    res, extra = assemble(scn, tmp_path, 0.0)
+    assert not res.complete
+    assert extra["processes"][str(VICTIM)]["status"] == LOST
+    # Its column keeps what it flushed; the others run to the end.
+    n = len(victim["t"])
+    assert 0 < n <= AT_STEP // 10 + 1
+    assert np.isfinite(res.x[:n, 2]).all() and np.isnan(res.x[n:, 2]).all()
+    others = [0, 1, 3, 4, 5]
+    assert np.isfinite(res.x[:, others]).all()
+    (entry,) = extra["faults"]["agents_lost"]
+    assert entry["id"] == VICTIM and entry["noticed_by"] == [1, 2, 4, 5, 6]
+    # The first to notice may be one a few steps behind (lockstep keeps neighbours within a step or two).
+    assert (AT_STEP - 10) * scn.run.dt <= entry["t"] <= (AT_STEP + 1) * scn.run.dt
+    assert entry["detected_from"] == "last message" and 0 <= entry["detected_after_s"] < 1.0
+    rem = extra["faults"]["remaining"]
+    assert rem["agents"] == [1, 2, 4, 5, 6] and rem["connected"] is True
+    assert [2, 3] not in rem["edges"] and [3, 4] not in rem["edges"]
+    assert rem["metrics"]["tracking_error_max_tail"] is not None
+    degraded, notes = degradation(scn, res.complete, extra["faults"])
+    assert degraded and any(f"agent {VICTIM} lost at t = " in w for w in notes)
+    summ = summary(scn, res, extra)
+    assert summ["metrics_over"]["partial"] is True and summ["metrics_over"]["samples"] == n
+    json.dumps(summ)  # every number a plain one
+
+
+def test_on_agent_loss_stop_ends_every_agent_naming_the_lost_one(tmp_path: Path) -> None:
+    outcomes = run_with_a_death(PAPER, tmp_path, "stop", [*SETS, "algorithm.mode=robust"])
+    assert set(outcomes) == {1, 2, 4, 5, 6}
+    for o in outcomes.values():
+        assert o.status == "error" and f"agent {VICTIM} lost at step" in o.detail and "on_agent_loss" in o.detail
+
+
+def test_on_agent_loss_is_checked() -> None:
+    with pytest.raises(ScenarioError, match=r"run.on_agent_loss: got 'pause'; allowed: continue, stop"):
+        load(FILTER, ["run.on_agent_loss=pause"])
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_sigkilled_agent_process_is_noticed_within_a_second(tmp_path: Path, mode: str) -> None:
+    sets = ["run.T=4", "run.tail_from=2", f"run.mode={mode}", "run.timeout_s=5"]
+    killed: dict[str, float] = {}
+
+    def kill_after_a_while(h: RunHandle) -> None:
+        def go() -> None:
+            agent = next(c for c in h.children if c.name == f"agent-{VICTIM}")
+            deadline = time.monotonic() + 60
+            # Once it has flushed a part (it has stepped for a second or so), kill it.
+            while not list((h.out / "agents").glob(f"agent-{VICTIM}.part-*")) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            killed["at"] = time.time()
+            os.kill(agent.proc.pid, signal.SIGKILL)
+
+        threading.Thread(target=go, daemon=True).start()
+
+    summ = launch(
+        FILTER, sets, out=tmp_path, record=False, figure=False, log=lambda m: None, on_start=kill_after_a_while
+    )
+    assert "at" in killed
+    assert summ["complete"] is False and summ["degraded"] is True
+    assert summ["processes"][str(VICTIM)]["status"] == LOST
+    assert summ["processes"][str(VICTIM)]["exit_code"] == -signal.SIGKILL
+    for i in (1, 2, 4, 5, 6):
+        assert summ["processes"][str(i)]["status"] == "done", summ["processes"]
+    (entry,) = summ["faults"]["agents_lost"]
+    assert entry["id"] == VICTIM and entry["detected_from"] == "process exit"
+    assert entry["noticed_by"] == [1, 2, 4, 5, 6]  # every agent, including those that met it after its token
+    # From the launcher seeing the process end (its reaper thread, scheduled late on a loaded machine: a few
+    # ms either way) to the first notice.
+    assert -0.1 < entry["detected_after_s"] < 1.0
+    # From the SIGKILL itself to each agent's notice: within a second.
+    for i in (1, 2, 4, 5, 6):
+        noticed = load_agent_file(tmp_path / "agents", i)["lost"][0, 2]  # type: ignore[index]
+        assert 0 < noticed - killed["at"] < 1.0, (i, noticed - killed["at"])
+    assert entry["samples_until_s"] is not None and entry["samples_until_s"] > 0
+    assert summ["faults"]["remaining"]["connected"] is True
+    x = np.load(tmp_path / "trajectory.npz")["x"]
+    col = np.isfinite(x[:, 2, 0])
+    n = int(col.sum())
+    assert col[:n].all() and n >= 1  # its samples up to its last flush, then nothing
+    assert np.isfinite(x[:, [0, 1, 3, 4, 5]]).all()
+    assert any("lost" in w for w in summ["warnings"])
