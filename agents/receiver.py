@@ -59,6 +59,15 @@ from agents.spec import AgentSpec
 from agents.transport import Delivery
 
 CHUNK = 4096  # steps of schedule (and messages of fates) drawn at once
+# Realtime: delays binned into a link's histogram at once (integer counts: the same totals in any batching);
+# a few hundred cost a few dozen microseconds, where a chunk's worth, in the step that draws the next chunk, costs ms.
+_DELAY_FLUSH = 512
+# The realtime receiver's per-row tally: the LinkCounts fields it counts, in this order (the last is a float).
+_TALLY = ("offered", "lost", "delivered", "duplicated", "discarded_old", "stale_intervals", "stale_steps",
+          "delay_sum_ns", "delay_max")  # fmt: skip
+_OFFERED, _LOST, _DELIVERED, _DUPLICATED, _DISCARDED_OLD, _STALE_INTERVALS, _STALE_STEPS, _DELAY_SUM_NS, _DELAY_MAX = (
+    range(len(_TALLY))
+)
 
 
 @dataclass
@@ -91,7 +100,10 @@ class _FateStream:
     """The fates of one link's messages in increasing message order, drawn chunk by chunk as messages come.
 
     The current and the previous chunk are kept, as plain lists: a message is
-    looked up once, when it arrives.
+    looked up once, when it arrives. Realtime (``full``) keeps the seven fates as
+    seven lists and builds a message's tuple when it is looked up: a tuple per
+    message of the chunk, built at once, cost several times the draw itself, a
+    pause of milliseconds in one step every ``chunk`` messages.
     """
 
     def __init__(self, link: Link, dt: float, chunk: int, full: bool) -> None:
@@ -99,28 +111,20 @@ class _FateStream:
         self.dt, self.chunk, self.full = dt, chunk, full
         self.bad = np.zeros(1, dtype=bool)
         self.m_end = 0
-        self._chunks: list[tuple[int, list[tuple[Any, ...]], list[int]]] = []
+        self._chunks: list[tuple[int, tuple[list[Any], ...], list[int]]] = []
         self._m0, self._until = 0, []  # the newest chunk's keep-until steps, for the hot path
 
     def _draw(self) -> None:
         f = message_fates(self.tab, self.m_end, self.chunk, self.dt, self.bad)
         self.bad = f.bad
-        rows: list[tuple[Any, ...]] = []
+        cols: tuple[list[Any], ...] = ()
+        until: list[int] = []
         if self.full:  # realtime reads every fate; lockstep only how long to keep a message
-            rows = list(
-                zip(
-                    f.offered[0].tolist(),
-                    f.lost[0].tolist(),
-                    f.delay[0].tolist(),
-                    f.usable[0].tolist(),
-                    f.duplicate[0].tolist(),
-                    f.dup_delay[0].tolist(),
-                    f.dup_usable[0].tolist(),
-                    strict=True,
-                )
-            )
-        until = np.where(f.offered[0] & ~f.lost[0], np.maximum(f.usable[0], f.dup_usable[0]), -1).tolist()
-        self._chunks = [*self._chunks[-1:], (self.m_end, rows, until)]
+            cols = tuple(a[0].tolist() for a in (f.offered, f.lost, f.delay, f.usable, f.duplicate, f.dup_delay,
+                                                 f.dup_usable))  # fmt: skip
+        else:
+            until = np.where(f.offered[0] & ~f.lost[0], np.maximum(f.usable[0], f.dup_usable[0]), -1).tolist()
+        self._chunks = [*self._chunks[-1:], (self.m_end, cols, until)]
         self._m0, self._until = self.m_end, until
         self.m_end += self.chunk
 
@@ -129,13 +133,16 @@ class _FateStream:
         assert self.full
         while m >= self.m_end:
             self._draw()
-        for m0, rows, _ in reversed(self._chunks):
+        for m0, cols, _ in reversed(self._chunks):
             if m >= m0:
-                return rows[m - m0]
+                i = m - m0
+                offered, lost, delay, usable, dup, dup_delay, dup_usable = cols
+                return offered[i], lost[i], delay[i], usable[i], dup[i], dup_delay[i], dup_usable[i]
         return None
 
     def keep_until(self, m: int) -> int:
         """Last step at which a copy of message m becomes usable (-1: lost, not offered or no longer known)."""
+        assert not self.full
         i = m - self._m0
         if 0 <= i < len(self._until):
             return self._until[i]
@@ -482,6 +489,9 @@ class RealtimeReceiver(Receiver):
 
     def _init_mode(self) -> None:
         self._counts = LinkCounts.zeros(len(self.rows))
+        # The counts as Python numbers, one list per row (:data:`_TALLY`), copied into ``_counts`` when read:
+        # an element of a numpy array costs about half a microsecond to add to, and there are a few per message.
+        self._tally = [[0] * (len(_TALLY) - 1) + [0.0] for _ in self.rows]
         self._seq = itertools.count()
         self._stale_log: list[list[int]] = []
         self._open_stale: dict[int, int] = {}
@@ -494,11 +504,10 @@ class RealtimeReceiver(Receiver):
         f = row.fates.get(m)
         if f is None or not f[0]:  # no longer known, or not an offered step (a measurement not taken)
             return
-        r = row.r
-        cnt = self._counts
-        cnt.offered[r] += 1
+        tally = self._tally[row.r]
+        tally[_OFFERED] += 1
         if f[1]:
-            cnt.lost[r] += 1
+            tally[_LOST] += 1
             return
         sent = d.sent if math.isfinite(d.sent) else d.received
         heapq.heappush(row.queue, (sent + f[2], next(self._seq), m, 0, f[2], sent, msg))
@@ -507,21 +516,19 @@ class RealtimeReceiver(Receiver):
 
     def begin(self, k: int, now: float = math.nan) -> None:
         """Enter step k at wall-clock time ``now``: release the copies due, hold, and judge freshness."""
-        cnt = self._counts
+        tallies = self._tally
         for r, row in enumerate(self.rows):
             q = row.queue
             if q and q[0][0] <= now:
                 n, best = 0, None
+                tally = tallies[r]
                 while q and q[0][0] <= now:
                     _, _, m, copy, delay, sent, msg = heapq.heappop(q)
                     n += 1
-                    if copy:
-                        cnt.duplicated[r] += 1
-                    else:
-                        cnt.delivered[r] += 1
-                    cnt.delay_sum_ns[r] += round(delay * 1e9)  # as the schedule sums them: whole nanoseconds
-                    if delay > cnt.delay_max[r]:
-                        cnt.delay_max[r] = delay
+                    tally[_DUPLICATED if copy else _DELIVERED] += 1
+                    tally[_DELAY_SUM_NS] += round(delay * 1e9)  # as the schedule sums them: whole nanoseconds
+                    if delay > tally[_DELAY_MAX]:
+                        tally[_DELAY_MAX] = delay
                     row.delays.append(delay)
                     if best is None or m > best[0]:
                         best = (m, sent, msg)
@@ -530,15 +537,16 @@ class RealtimeReceiver(Receiver):
                 if row.reorder or best[0] > row.held_m:
                     self._hold(r, row, *best)
                     used = 1
-                cnt.discarded_old[r] += n - used
-                if len(row.delays) >= self.chunk:
+                tally[_DISCARDED_OLD] += n - used
+                if len(row.delays) >= _DELAY_FLUSH:
                     self._flush(r, row)
             if row.held_m >= 0:
                 fresh = now - row.held_sent <= row.stale_after
                 if not fresh:
-                    cnt.stale_steps[r] += 1
+                    tally = tallies[r]
+                    tally[_STALE_STEPS] += 1
                     if not row.was_stale:
-                        cnt.stale_intervals[r] += 1
+                        tally[_STALE_INTERVALS] += 1
                         if len(self._stale_log) < STALE_LOG_MAX:
                             self._open_stale[r] = len(self._stale_log)
                             self._stale_log.append([r, k, -1])
@@ -588,9 +596,12 @@ class RealtimeReceiver(Receiver):
     @property
     def counts(self) -> LinkCounts:
         """What happened on each incoming link so far."""
+        cnt = self._counts
         for r, row in enumerate(self.rows):
             self._flush(r, row)
-        return self._counts
+            for name, val in zip(_TALLY, self._tally[r], strict=True):
+                getattr(cnt, name)[r] = val
+        return cnt
 
     def stale_log(self) -> NDArray:
         """Stale intervals, shape (n, 3): row, first stale step, first fresh step (-1: still stale); the first few."""
