@@ -169,6 +169,23 @@ class AgentStepper:
         return 0
 
     # ------------------------------------------------------------------ state
+    def restore(
+        self,
+        k: int,
+        x: Sequence[float],
+        v: Sequence[float],
+        theta_hat: Sequence[float],
+        p: Sequence[float] | None = None,
+        q: Sequence[float] | None = None,
+    ) -> None:
+        """Put the agent at step ``k`` with the given state (a rejoining agent resumes from its last sample)."""
+        self.k = int(k)
+        self.x, self.v, self.theta_hat = [float(c) for c in x], [float(c) for c in v], [float(c) for c in theta_hat]
+        if self.spec.algorithm == 2:
+            self.p = [float(c) for c in (p if p is not None else x)]
+            self.q = [float(c) for c in (q if q is not None else [0.0] * len(self.x))]
+        self.updates = self.spec.updates_at(self.k)
+
     def diverged(self, limit: float = DIVERGED_ABS) -> bool:
         """Whether any state is non-finite or above ``limit`` in magnitude (the engine's test)."""
         states = [self.x, self.v, self.theta_hat] + ([self.p, self.q] if self.p is not None else [])

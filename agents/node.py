@@ -111,7 +111,17 @@ import numpy as np
 
 from agents import messages as wire
 from agents.agent import AgentStepper
-from agents.agentfile import RUNNING, SERIES, describe_write_error, part_path, write_part, write_whole
+from agents.agentfile import (
+    RUNNING,
+    SERIES,
+    agent_path,
+    describe_write_error,
+    load_agent_file,
+    part_path,
+    parts_of,
+    write_part,
+    write_whole,
+)
 from agents.channel import link_keys, uniforms
 from agents.receiver import Counters, Receiver, link_ends, receiver_for
 from agents.spec import TIME_MODES, AgentSpec
@@ -186,6 +196,9 @@ class NodeSettings:
     on_agent_loss : {"continue", "stop"}
         When another agent's liveliness token goes while the run steps and it
         had not said it ended: go on without it, or stop with an error naming it.
+    rejoin : bool
+        Realtime: come back into a run under way (see :meth:`Node._resume`)
+        instead of passing the start barrier.
     """
 
     run_id: str
@@ -206,6 +219,7 @@ class NodeSettings:
     seed: int = 0
     flush_s: float = 1.0
     on_agent_loss: str = "continue"
+    rejoin: bool = False
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""
@@ -219,6 +233,8 @@ class NodeSettings:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s!r}")
         if not self.flush_s > 0:
             raise ValueError(f"flush_s must be > 0, got {self.flush_s!r}")
+        if self.rejoin and (self.time_mode != "realtime" or self.out_dir is None):
+            raise ValueError("rejoin needs a realtime run and the folder of the agent's earlier file (out_dir)")
         if self.on_agent_loss not in ON_AGENT_LOSS:
             raise ValueError(f"on_agent_loss must be one of {ON_AGENT_LOSS}, got {self.on_agent_loss!r}")
         if not self.run_id or any(c in self.run_id for c in "/*$?#"):
@@ -399,6 +415,7 @@ class Node:
         self.gone: set[int] = set()  # agents whose token went (for whatever reason) and has not come back
         # Agents lost while this one stepped: (id, step, wall time noticed, wall time last heard from).
         self.lost: list[tuple[int, int, float, float]] = []
+        self.rejoined: list[tuple[int, int, float]] = []  # lost agents back (realtime): id, step, wall time
         self._data: list[tuple[int, Inbox]] = []  # (neighbour, inbox), neighbours ascending
         self._owner: dict[int, int | None] = {}  # id(inbox) -> neighbour, None for the statuses
         self.statuses: dict[int, wire.Status] = {}
@@ -439,8 +456,12 @@ class Node:
         status, detail = "error", ""
         try:
             self._subscribe()
-            self._barrier()
-            self._say(f"agent {self.spec.id}: all {len(self.s.all_ids)} agents up; stepping ({self.s.time_mode})")
+            if self.s.rejoin:
+                self._resume()
+            else:
+                self._barrier()
+            if not self.s.rejoin:
+                self._say(f"agent {self.spec.id}: all {len(self.s.all_ids)} agents up; stepping ({self.s.time_mode})")
             self.wall_start = time.time()
             t0, cpu0 = time.perf_counter(), _cpu_time()
             try:
@@ -559,11 +580,18 @@ class Node:
             return
         if d.payload == TOKEN_UP:
             self.gone.discard(j)
+            if self.s.time_mode == "realtime" and any(x[0] == j for x in self.lost):
+                if not any(x[0] == j and x[1] >= self.stepper.k for x in self.rejoined):
+                    self.rejoined.append((j, self.stepper.k, d.received))
+                if j in self.rx._row_of:
+                    self.rx.readmit(j, d.received)
+                    self._say(f"agent {self.spec.id}: neighbour {j} is back at step {self.stepper.k}")
             return
         self.gone.add(j)
         st = self.statuses.get(j)
         stepping = math.isfinite(self.wall_start) and self.stepper.k < self.s.n_steps
-        if not stepping or (st is not None and st.state in TERMINAL) or any(x[0] == j for x in self.lost):
+        again = sum(x[0] == j for x in self.lost) > sum(x[0] == j for x in self.rejoined)  # already lost, not back
+        if not stepping or (st is not None and st.state in TERMINAL) or again:
             return
         k = self.stepper.k
         row = self.rx._row_of.get(j)
@@ -645,6 +673,45 @@ class Node:
         self._wait(not_yet, no_ready, s.timeout_s, since=start, slice_s=0.01)
         self.epoch_wall = max(self.ready_at.values()) + s.start_margin_s
 
+    def _resume(self) -> None:
+        """Rejoin a realtime run under way: the epoch and last state from this agent's earlier file.
+
+        The agent takes up its last flushed sample's state at the first step due
+        after a short margin on the run's clock (the plant is where it was when
+        last recorded: the time between is lost), keeps its earlier samples (its
+        file then holds both lives, with the gap between) and starts publishing
+        at once; its neighbours take it back when its token reappears.
+        """
+        assert self.s.out_dir is not None
+        f = load_agent_file(self.s.out_dir, self.spec.id)
+        where = f"agent {self.spec.id}: --rejoin"
+        if f is None or not len(f.get("t", ())):
+            raise NodeError(f"{where}: no earlier file or sample of this agent in {self.s.out_dir}")
+        epoch = float(f.get("epoch_wall", math.nan))
+        if not math.isfinite(epoch):
+            raise NodeError(f"{where}: its earlier file has no realtime epoch (was that run realtime?)")
+        x, v, th = f["x"][-1], f["v"][-1], f["theta_hat"][-1]
+        p, q = (f["p"][-1], f["q"][-1]) if self.alg == 2 and "p" in f else (None, None)
+        if not all(np.isfinite(a).all() for a in (x, v, th) if a is not None):
+            raise NodeError(f"{where}: its last sample is not finite (it diverged); nothing to resume from")
+        tick = self.s.dt / (1.0 + self.spec.clock_skew)
+        k = max(int(f["steps_done"]), math.ceil((time.time() + self.s.start_margin_s - epoch) / tick))
+        if k >= self.s.n_steps:
+            raise NodeError(f"{where}: the run's clock is past its end (step {k} of {self.s.n_steps})")
+        self.epoch_wall = epoch
+        self.stepper.restore(k, x, v, th, p, q)
+        samples = ("t", "x", "v", "theta_hat", "p", "q") if self.alg == 2 and "p" in f else ("t", "x", "v", "theta_hat")
+        self.t_s.extend(float(t) for t in f["t"])
+        for lst, key in zip((self.x_s, self.v_s, self.th_s, self.p_s, self.q_s), samples[1:], strict=False):
+            lst.extend(np.asarray(f[key], dtype=float))
+        self._flushed = {key: len(f[key]) for key in samples}  # the earlier life's samples are on disk already
+        whole = agent_path(self.s.out_dir, self.spec.id)
+        if whole.exists():  # it ended with a whole file: keep that as a part, or it would hide the new parts
+            write_part(part_path(self.s.out_dir, self.spec.id, 0), {**f, "status": np.str_(RUNNING)})
+            whole.unlink()
+        self._n_parts = max((n for n, _ in parts_of(self.s.out_dir, self.spec.id)), default=-1) + 1
+        self._say(f"agent {self.spec.id}: rejoining at step {k} from its sample at t = {float(f['t'][-1]):g} s")
+
     # ------------------------------------------------------------------ loops
     def _lockstep(self) -> None:
         s, st, rx = self.s, self.stepper, self.rx
@@ -689,7 +756,7 @@ class Node:
         every, tel = s.sample_every, s.telemetry_every
         epoch = time.monotonic() + (self.epoch_wall - time.time())
         clock = StepClock(epoch, s.dt, spec.clock_skew, ClockJitter(s.seed, spec.id, spec.jitter))
-        for k in range(s.n_steps):
+        for k in range(st.k, s.n_steps):
             due, target = clock.due(k), clock.target(k)
             self._sleep_until(target)
             started = time.monotonic()
@@ -993,6 +1060,7 @@ class Node:
             # Agents lost while this one stepped: id, step, wall time noticed, wall time last heard from (NaN:
             # not a neighbour).
             "lost": np.array(self.lost, dtype=float).reshape(-1, 4),
+            "rejoined": np.array(self.rejoined, dtype=float).reshape(-1, 3),  # id, step, wall time
         }
         src, dst = link_ends(self.rx.links)
         out["link_src"], out["link_dst"] = src, dst

@@ -454,9 +454,16 @@ class Receiver:
         row = self._row_of[j]
         row.lost, row.act = True, False  # the step under way too: it may be waiting for j's message
 
-    def readmit(self, j: int) -> None:
-        """Neighbour ``j`` is back: its link counts again from its next usable message."""
-        self._row_of[j].lost = False
+    def readmit(self, j: int, now: float) -> None:
+        """Neighbour ``j`` is back (at wall time ``now``): its link counts again from its next usable message.
+
+        What it held from before the loss is let go (a rejoined agent's state is
+        not the one it had), and its silence is counted from now.
+        """
+        row = self._row_of[j]
+        row.lost, row.act = False, False
+        row.held_m, row.held_value, row.held_sent = -1, None, math.nan
+        row.last_arrival = now
 
     def lost(self) -> list[int]:
         """The neighbours dropped now."""

@@ -120,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
     p.add_argument("--run", dest="run_id", default="default", help="run id: keys are hetdat/<run>/...")
     p.add_argument("--out", default=None, help="folder for this agent's own trajectory file")
+    p.add_argument(
+        "--rejoin",
+        action="store_true",
+        help="come back into a realtime run under way (after this agent was lost): resume from its last "
+        "sample in its --out folder, on the run's clock; its neighbours take it back",
+    )
     add_security_args(p, credentials=True, users=True)
     p.set_defaults(func=_lazy("sim.launch", "agent_command"))
 
@@ -176,25 +182,46 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: medians of several runs, as JSON or a table")
     p.add_argument(
         "what",
-        choices=("engine", "net", "sweep", "load"),
+        choices=("engine", "net", "sweep", "starts", "load"),
         help="engine: in-process simulator; net: Zenoh runtime; sweep: an in-process 48-cell sweep; "
+        "starts: K consecutive short networked starts, each judged (does every one come up?); "
         "load: realtime deadlines, losses and capacity of many agents through one router",
     )
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median reported)")
     p.add_argument("--quick", action="store_true", help="shorter workloads, for a smoke test")
+    g = p.add_argument_group("bench starts")
+    g.add_argument("--runs", type=int, default=50, help="consecutive starts (default 50)")
+    g.add_argument("--topology", choices=("peer", "router"), default="peer", help="default peer")
+    g.add_argument("--workload", choices=("agents", "pattern"), default="agents", help="agents (default): the "
+                   "scenario's agents; pattern: bench net's 6 message-pattern processes")  # fmt: skip
+    g.add_argument("--scenario", default=None, help="scenario file (default examples/paper-filter.toml)")
+    g.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override")
+    g.add_argument("--T", type=float, default=0.5, help="run.T of each start, s (default 0.5)")
+    g.add_argument("--hang-after", type=float, default=8.0, help="s before an agent not up is dumped (default 8)")
+    g.add_argument("--no-dump", action="store_true", help="no stack dumps of hung agents")
+    g.add_argument("--no-retry", action="store_true", help="do not retry a start that failed")
+    g.add_argument("--out", default=None, help="folder for the runs (default: temporary; failed ones are kept)")
+    g.add_argument("--keep", action="store_true", help="keep the folders of the starts that came up too")
     g = p.add_argument_group("bench load")
     g.add_argument("--agents", type=int, default=32, help="agents of the generated scenario (default 32)")
     g.add_argument("--seconds", type=float, default=60.0, help="length of the main run, s (default 60)")
     g.add_argument("--rate", type=float, default=100.0, help="step rate of the main run, Hz (default 100)")
     g.add_argument("--probe-seconds", type=float, default=5.0, help="length of each capacity probe, s (default 5)")
     g.add_argument("--probes", type=int, default=6, help="capacity probes per search, at most (default 6; 0: none)")
-    p.set_defaults(func=_lazy("sim.bench", "bench_command"))
+    p.set_defaults(func=_bench)
 
     p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=_lazy("sim.report", "demo_command"))
     return parser
+
+
+def _bench(args: argparse.Namespace) -> int:
+    """``hetdat bench``: ``starts`` has its own command (:mod:`sim.bench_starts`), the others :mod:`sim.bench`'s."""
+    if args.what == "starts":
+        return _lazy("sim.bench_starts", "starts_command")(args)
+    return _lazy("sim.bench", "bench_command")(args)
 
 
 def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:

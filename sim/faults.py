@@ -43,13 +43,18 @@ def agents_lost(
         milliseconds late, so this can be slightly negative) or, with
         ``detected_from = "last message"``, from the last message a neighbour had
         from it, to the first notice; ``samples_until_s``, the last sample of the
-        lost agent's own file (None if it left none).
+        lost agent's own file (None if it left none); ``rejoined_t``, the model
+        time at which the first agent took it back (realtime ``--rejoin``; None
+        if it never came back).
     """
     seen: dict[int, list[tuple[int, int, float, float]]] = {}
+    back: dict[int, list[int]] = {}
     for i, f in files.items():
         rows = np.asarray(f.get("lost", np.zeros((0, 4))), dtype=float).reshape(-1, 4)
         for j, k, noticed, heard in rows:
             seen.setdefault(int(j), []).append((int(i), int(k), float(noticed), float(heard)))
+        for j, k, _ in np.asarray(f.get("rejoined", np.zeros((0, 3))), dtype=float).reshape(-1, 3):
+            back.setdefault(int(j), []).append(int(k))
     out = []
     for j, rows in sorted(seen.items()):
         noticed = min(r[2] for r in rows)
@@ -68,6 +73,7 @@ def agents_lost(
                 "detected_after_s": round(noticed - died, 4) if math.isfinite(died) else None,
                 "detected_from": basis,
                 "samples_until_s": float(t_own[-1]) if t_own is not None and len(t_own) else None,
+                "rejoined_t": round(min(back[j]) * scn.run.dt, 9) if j in back else None,
             }
         )
     return out

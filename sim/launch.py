@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import json
 import math
 import os
@@ -86,7 +87,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents import messages as wire
-from agents.agentfile import agent_ids, load_agent_file
+from agents.agentfile import agent_ids, agent_path, load_agent_file, parts_of
 from sim.budget import check as check_budget
 from sim.faults import agents_lost, loss_warnings, remaining_block
 from sim.paths import default_out, output_dir
@@ -169,6 +170,14 @@ def agent_command(args: argparse.Namespace) -> int:
         connect = ["tcp/127.0.0.1:7447"]
     security = _security_of(args)
     settings = node_settings(scn, args.run_id, args.out, connect, listen, args.mode, security)
+    if getattr(args, "rejoin", False):
+        if scn.run.mode != "realtime":
+            raise ScenarioError("--rejoin: only a realtime run can be rejoined (run.mode is lockstep)")
+        if args.out is None or load_agent_file(args.out, args.id) is None:
+            raise ScenarioError(
+                f"--rejoin: no earlier file of agent {args.id} in --out {args.out!r}: give the folder it wrote to"
+            )
+        settings = dataclasses.replace(settings, rejoin=True)
     return node.main(spec, settings)
 
 
@@ -864,6 +873,8 @@ def launch(
         if on_start is not None:
             on_start(handle)
         interrupted = _wait_agents(agents, stop, scn.run.timeout_s, agent_dir, scn.run.on_agent_loss == "continue")
+        if not interrupted:
+            _wait_rejoined(agent_dir, scn, stop)
     except BaseException:
         if supervisor is not None:
             supervisor.close()  # before the router is stopped, or it would be restarted
@@ -1062,16 +1073,37 @@ def _wait_agents(
     return False
 
 
+def _wait_rejoined(agent_dir: Path, scn: Scenario, stop: threading.Event) -> None:
+    """Wait (up to ``run.timeout_s``) for the whole files of agents not started here that still flush parts.
+
+    An agent that rejoined a realtime run (``hetdat agent --rejoin``) is not a
+    child of the launcher; it ends with the others, and its whole file follows.
+    """
+    deadline = time.monotonic() + scn.run.timeout_s
+    while not stop.is_set() and time.monotonic() < deadline:
+        busy = [
+            i
+            for i in scn.ids
+            if not agent_path(agent_dir, i).exists()
+            and any(time.time() - _mtime(p) < 2.0 for _, p in parts_of(agent_dir, i))
+        ]
+        if not busy:
+            return
+        time.sleep(0.1)
+
+
 def _flushed_within(agent_dir: Path, seconds: float) -> bool:
     """Whether any agent file in ``agent_dir`` was written in the last ``seconds``."""
     cutoff = time.time() - seconds
-    for p in agent_dir.glob("agent-*"):
-        try:
-            if p.stat().st_mtime > cutoff:
-                return True
-        except OSError:
-            continue
-    return False
+    return any(_mtime(p) > cutoff for p in agent_dir.glob("agent-*"))
+
+
+def _mtime(p: Path) -> float:
+    """When ``p`` was last written; 0 if it is gone (an agent's parts go when its whole file is written)."""
+    try:
+        return p.stat().st_mtime
+    except OSError:
+        return 0.0
 
 
 # --------------------------------------------------------------------------- assembling the result
@@ -1125,15 +1157,19 @@ def assemble(
         if f is None:
             continue
         files[a.id] = f
-        m = min(S, len(f["t"]))
-        x[:m, n] = f["x"][:m]
-        v[:m, n] = f["v"][:m]
+        # Each sample at its time: a rejoined agent's file has a gap, a lost one's stops early.
+        at = np.searchsorted(t, f["t"] - 1e-9 * scn.run.dt)
+        ok = at < S
+        ok[ok] = np.abs(t[at[ok]] - f["t"][ok]) <= 1e-6 * scn.run.dt
+        at = at[ok]
+        x[at, n] = f["x"][ok]
+        v[at, n] = f["v"][ok]
         k = f["theta_hat"].shape[1]
         if k:
-            th[:m, n, :k] = f["theta_hat"][:m]
+            th[at, n, :k] = f["theta_hat"][ok]
         if alg2 and "p" in f:
-            pf[:m, n] = f["p"][:m]  # type: ignore[index]
-            qf[:m, n] = f["q"][:m]  # type: ignore[index]
+            pf[at, n] = f["p"][ok]  # type: ignore[index]
+            qf[at, n] = f["q"][ok]  # type: ignore[index]
     div_times = [float(f["diverged_at"]) for f in files.values() if math.isfinite(float(f["diverged_at"]))]
     diverged = bool(div_times)
     diverged_at = min(div_times) if diverged else None
@@ -1193,6 +1229,8 @@ def assemble(
     faults["agents_lost"] = agents_lost(scn, files, exited_at)
     if faults["agents_lost"]:
         faults["remaining"] = remaining_block(scn, res, faults["agents_lost"])
+        # Even if every agent ended well (a lost one rejoined), the run is not the scenario's.
+        res = dataclasses.replace(res, complete=False)
     return res, extra
 
 

@@ -12,9 +12,11 @@ import dataclasses
 import json
 import os
 import signal
+import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -171,3 +173,54 @@ def test_a_sigkilled_agent_process_is_noticed_within_a_second(tmp_path: Path, mo
     assert col[:n].all() and n >= 1  # its samples up to its last flush, then nothing
     assert np.isfinite(x[:, [0, 1, 3, 4, 5]]).all()
     assert any("lost" in w for w in summ["warnings"])
+
+
+@pytest.mark.multiprocess
+def test_a_lost_agent_rejoins_a_realtime_run(tmp_path: Path) -> None:
+    """SIGKILL agent 3, start it again with --rejoin (its own command line): it is back in the run to the end."""
+    # Long enough for a fresh agent process to start (imports, a session) on a loaded machine.
+    sets = ["run.T=12", "run.tail_from=8", "run.mode=realtime", "run.timeout_s=5"]
+    procs: list[subprocess.Popen] = []
+    logs: list[Any] = []
+
+    def kill_and_rejoin(h: RunHandle) -> None:
+        def go() -> None:
+            agent = next(c for c in h.children if c.name == f"agent-{VICTIM}")
+            deadline = time.monotonic() + 60
+            while not list((h.out / "agents").glob(f"agent-{VICTIM}.part-*")) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.5)
+            os.kill(agent.proc.pid, signal.SIGKILL)
+            agent.proc.wait()
+            time.sleep(1.0)
+            log = open(h.out / "logs" / "rejoin.log", "wb")  # noqa: SIM115 - closed once the process ends
+            logs.append(log)
+            procs.append(subprocess.Popen([*agent.proc.args, "--rejoin"], stdout=log, stderr=subprocess.STDOUT))
+
+        threading.Thread(target=go, daemon=True).start()
+
+    try:
+        summ = launch(
+            FILTER, sets, out=tmp_path, record=False, figure=False, log=lambda m: None, on_start=kill_and_rejoin
+        )
+    finally:
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for log in logs:
+            log.close()
+    assert procs and procs[0].returncode == 0, (tmp_path / "logs" / "rejoin.log").read_text()
+    assert summ["processes"][str(VICTIM)]["status"] == "done"
+    (entry,) = summ["faults"]["agents_lost"]
+    assert entry["id"] == VICTIM and entry["rejoined_t"] is not None and entry["rejoined_t"] > entry["t"]
+    for i in (2, 4):  # its neighbours took it back
+        f = load_agent_file(tmp_path / "agents", i)
+        assert f is not None and int(f["rejoined"][0, 0]) == VICTIM  # type: ignore[index]
+    x = np.load(tmp_path / "trajectory.npz")["x"][:, 2, 0]
+    have = np.isfinite(x)
+    first_gap = int(np.argmin(have))
+    assert have[0] and not have[first_gap] and have[-1]  # before, a gap, and back to the end
+    assert summ["complete"] is False and summ["degraded"] is True  # a run with a loss is not the scenario's
