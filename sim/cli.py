@@ -66,6 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", default=None, help="key prefix hetdat/<run-id>/... (default: a fresh id)")
     p.add_argument("--router-listen", default="tcp/127.0.0.1:0", help="router endpoint (port 0 picks a free port)")
     p.add_argument("--no-record", action="store_true", help="do not start the rerun recorder")
+    p.add_argument(
+        "--record-max-mb",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="the recording's size budget (default 1024 MB); the recorder also stops with 256 MB left on the disk",
+    )
     sec = p.add_mutually_exclusive_group()
     sec.add_argument(
         "--secure",

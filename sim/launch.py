@@ -735,6 +735,7 @@ def launch(
     secure: bool | None = None,
     tls: bool = False,
     router_restarts: int = 1,
+    record_max_mb: float | None = None,
 ) -> dict[str, Any]:
     """Run ``scenario`` as one process per agent over Zenoh; write the outputs; return the summary.
 
@@ -773,6 +774,10 @@ def launch(
     router_restarts : int
         How many times a router that dies during the run is restarted on the
         same endpoint with the same configuration (:class:`RouterSupervisor`); 0: never.
+    record_max_mb : float, optional
+        The recording's size budget (the recorder's ``--max-mb``; default 1024):
+        it stops recording there, or when the disk is nearly full, and the
+        summary's ``recording`` says so.
 
     Returns
     -------
@@ -836,6 +841,8 @@ def launch(
             recorder_eps = [listen[i] for i in order]
             mode = "peer"
         recorder_args = sec.args(RECORDER_USER) if sec is not None else []
+        if record_max_mb is not None:
+            recorder_args += ["--max-mb", repr(float(record_max_mb))]
         if record and topology == "router":
             recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say, recorder_args)
             if recorder is not None:
@@ -1380,6 +1387,8 @@ def recording_block(
         stats = {}
     block: dict[str, Any] = {"samples": None, "expected": expected, "coverage": None}
     block.update({"stopped_by": stats.get("stopped_by"), "router_outages": []})
+    if stats.get("budget"):
+        block["budget"] = stats["budget"]
     if stats.get("run") != run_id or "telemetry_samples" not in stats:
         return block
     samples = int(stats["telemetry_samples"])
@@ -1404,6 +1413,8 @@ def recording_warnings(rec: dict[str, Any]) -> list[str]:
             f"t = {a:g}-{b:g} s" if b is not None else f"from t = {a:g} s on" for a, b in rec["router_outages"]
         )
         why = f"; the recorder had no router at {spans}"
+    elif rec.get("budget"):
+        why = f"; the recorder stopped at its disk budget: {rec['budget']}"
     elif rec["stopped_by"] != "all-done":
         why = f"; the recorder stopped by {rec['stopped_by']}"
     n = f"{rec['samples']} of {rec['expected']} telemetry samples"
@@ -1482,6 +1493,7 @@ def run_command(args: argparse.Namespace) -> int:
             progress=not args.json,
             secure=args.secure,
             tls=args.tls,
+            record_max_mb=args.record_max_mb,
         )
     finally:
         for s, h in previous.items():

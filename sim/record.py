@@ -66,6 +66,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -761,6 +762,10 @@ class LiveSettings:
         Zenoh session mode.
     security : agents.transport.Security, optional
         Its credentials (``--credentials``, ``--tls-*``), in an authenticated run.
+    max_bytes : int
+        The recording's size budget: at this size the recorder stops recording.
+    reserve_bytes : int
+        Free disk space kept for the run's results: with less left, it stops too.
     """
 
     run: str
@@ -769,6 +774,43 @@ class LiveSettings:
     expected: int | None = None
     mode: str = "client"
     security: Security | None = None
+    max_bytes: int = 1 << 30
+    reserve_bytes: int = 256 << 20
+
+
+@dataclass
+class DiskBudget:
+    """When a recording must stop: its file at its size budget, or the disk near too full for the results.
+
+    Looked at every ``period_s`` (a ``stat`` and a ``statvfs``); the file is the
+    recording as flushed so far, so it may overshoot by what rerun buffers (a
+    fraction of a second of samples).
+    """
+
+    path: Path
+    max_bytes: int
+    reserve_bytes: int
+    period_s: float = 0.5
+    _next: float = 0.0
+
+    def exceeded(self, now: float) -> str | None:
+        """Why the recording must stop now, or None."""
+        if now < self._next:
+            return None
+        self._next = now + self.period_s
+        try:
+            size = self.path.stat().st_size if self.path.exists() else 0
+            free = shutil.disk_usage(self.path.parent).free
+        except OSError as exc:
+            return f"cannot check {self.path} ({exc.strerror or exc})"
+        if size >= self.max_bytes:
+            return f"{self.path.name} reached its budget of {self.max_bytes / 1e6:.3g} MB"
+        if free <= self.reserve_bytes:
+            return (
+                f"{free / 1e6:.0f} MB left on the disk of {self.path.parent}, less than the "
+                f"{self.reserve_bytes / 1e6:.0f} MB kept for the run's results"
+            )
+        return None
 
 
 def recorder_token_key(run: str) -> str:
@@ -792,7 +834,8 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     ``agents``, ``final`` (id -> its last state: "done", "diverged", "stopped" or "error"), ``lost``, ``wall_time_s``,
     ``wall_start`` (``time.time()`` at its start), ``telemetry_samples`` (one per agent and step),
     ``router_outages`` (``[start, end]`` seconds since its start, end null if it never came back),
-    ``rrd``; and ``error`` when the session could not be opened.
+    ``rrd``; ``budget`` (why) when it stopped at its disk budget (``stopped_by`` "disk-budget",
+    :class:`DiskBudget`); and ``error`` when the session could not be opened.
 
     Returns
     -------
@@ -826,6 +869,8 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
         link = LinkWatch(session, clock=time.monotonic)  # LiveRecorder's clock
         rec = open_recording(out / RRD_NAME, live=True)
         recorder = LiveRecorder(rec, settings.run, settings.expected)
+        disk = DiskBudget(out / RRD_NAME, settings.max_bytes, settings.reserve_bytes)
+        budget_note: str | None = None
         print(f"hetdat recorder: subscribed to {key}, writing {out / RRD_NAME}", file=sys.stderr, flush=True)
         try:
             while not stop.is_set():
@@ -834,6 +879,11 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
                 recorder.tick()
                 if recorder.finished():
                     stopped_by = "all-done"
+                    break
+                budget_note = disk.exceeded(time.monotonic())
+                if budget_note is not None:
+                    stopped_by = "disk-budget"
+                    print(f"hetdat recorder: stopped recording: {budget_note}", file=sys.stderr, flush=True)
                     break
                 if not got:
                     stop.wait(0.01)
@@ -844,7 +894,10 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
             link.close()
             recorder.tick(force=True)
             close_recording(rec)
-            _write_json(out / STATS_NAME, recorder.stats(stopped_by))
+            stats = recorder.stats(stopped_by)
+            if budget_note is not None:
+                stats["budget"] = budget_note
+            _write_json(out / STATS_NAME, stats)
     return 0
 
 
@@ -904,6 +957,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for recording.rrd and recorder-stats.json")
     p.add_argument("--agents", type=int, default=None, help="number of agents to wait for before stopping on 'done'")
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
+    p.add_argument(
+        "--max-mb", type=float, default=1024.0, help="stop recording once recording.rrd is this large (default 1024)"
+    )
+    p.add_argument(
+        "--reserve-mb",
+        type=float,
+        default=256.0,
+        help="stop recording once the disk has less than this free, kept for the results (default 256)",
+    )
     add_security_args(p, credentials=True)
     return parser
 
@@ -923,7 +985,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        settings = LiveSettings(args.run, tuple(args.connect), Path(args.out), args.agents, args.mode, security)
+        settings = LiveSettings(
+            args.run,
+            tuple(args.connect),
+            Path(args.out),
+            args.agents,
+            args.mode,
+            security,
+            max_bytes=int(args.max_mb * 1e6),
+            reserve_bytes=int(args.reserve_mb * 1e6),
+        )
         return live(settings, stop)
     finally:
         for s, handler in previous.items():

@@ -371,3 +371,29 @@ def test_recorder_imports_nothing_heavy() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert out.stdout.strip() == "[]", out.stderr
+
+
+def test_disk_budget_stops_at_the_size_or_the_disk_reserve(tmp_path: Path) -> None:
+    rrd = tmp_path / "recording.rrd"
+    assert record.DiskBudget(rrd, max_bytes=100, reserve_bytes=0).exceeded(0.0) is None  # no file yet
+    rrd.write_bytes(b"x" * 200)
+    budget = record.DiskBudget(rrd, max_bytes=100, reserve_bytes=0, period_s=10.0)
+    assert "reached its budget of 0.0001 MB" in (budget.exceeded(1.0) or "")
+    assert budget.exceeded(2.0) is None  # looked at again only after period_s
+    huge = record.DiskBudget(rrd, max_bytes=1 << 40, reserve_bytes=1 << 60)
+    assert "kept for the run's results" in (huge.exceeded(0.0) or "")
+
+
+@pytest.mark.multiprocess
+def test_a_recording_over_its_budget_stops_and_the_summary_says_so(tmp_path: Path) -> None:
+    from sim.launch import launch
+
+    filt = Path(__file__).resolve().parent.parent / "examples" / "paper-filter.toml"
+    sets = ["run.T=3", "run.tail_from=1", "run.telemetry_every=10"]
+    summ = launch(filt, sets, out=tmp_path, figure=False, log=lambda m: None, record_max_mb=0.001)
+    rec = summ["recording"]
+    assert rec["stopped_by"] == "disk-budget" and "reached its budget" in rec["budget"]
+    assert rec["coverage"] is not None and rec["coverage"] < 0.99
+    assert any("disk budget" in w for w in summ["warnings"]), summ["warnings"]
+    assert summ["complete"] is True  # the result is the agents' own files: whole; only the recording is short
+    assert read_rrd(tmp_path / "recording.rrd")  # what was recorded reads back
