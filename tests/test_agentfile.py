@@ -124,3 +124,14 @@ def test_an_incomplete_run_is_measured_over_what_it_covered(killed: tuple[Path, 
 
     expect = summarise(res_full.t[:n], res_full.x[:n], res_full.r[:n], res_full.r_avg[:n], scn.run.tail_from, False)
     assert s_cut["metrics"] == expect
+
+
+def test_an_agent_that_cannot_write_its_file_says_so_in_one_line(tmp_path: Path) -> None:
+    scn = load(FILTER, ["run.T=0.05", "run.tail_from=0.0", "run.sample_dt=0.01"])
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a file where the agents' folder should be: every write fails
+    out = blocker / "agents"
+    outcomes = run_memory_nodes(scn, out, node_settings(scn, "eq", out_dir=str(out)))
+    for i, o in outcomes.items():
+        assert o.status == "error" and o.exit_code == 1 and o.path is None
+        assert o.detail == f"agent {i}: cannot write {out / f'agent-{i}.npz'}: Not a directory", o.detail
