@@ -149,7 +149,10 @@ class AgentStepper:
     def reference(self, k: int | None = None) -> tuple[list[float], list[float], list[float]]:
         """``(r, vr, ar)`` at t_k (default: the current step), each a list of p floats."""
         c = self._locate(self.k if k is None else k)
-        return self._R[c], self._VR[c], self._AR[c]
+        R, VR, AR = self._R, self._VR, self._AR
+        if len(R) == 2:  # the plane: no comprehension (a third of the cost)
+            return [R[0][c], R[1][c]], [VR[0][c], VR[1][c]], [AR[0][c], AR[1][c]]
+        return [a[c] for a in R], [a[c] for a in VR], [a[c] for a in AR]
 
     def filter_gain(self, k: int | None = None) -> float:
         """Algorithm 2's state-based gain beta_i at t_k (default: the current step)."""
@@ -162,7 +165,9 @@ class AgentStepper:
             return c
         tc = (k + np.arange(_CHUNK)) * self.dt
         R, VR, AR = evaluate_bank(self._bank, tc)  # (CHUNK, 1, p), as the engine evaluates its bank
-        self._R, self._VR, self._AR = R[:, 0].tolist(), VR[:, 0].tolist(), AR[:, 0].tolist()
+        # One list of CHUNK floats per component: a list per step (3 CHUNK small lists, kept for the chunk) cost
+        # four times as much to build, and the garbage collector's full passes went through them all.
+        self._R, self._VR, self._AR = R[:, 0].T.tolist(), VR[:, 0].T.tolist(), AR[:, 0].T.tolist()
         if self.spec.algorithm == 2:
             self._BT = law.filter_gain(R, VR, AR, self._eta, self._gamma)[:, 0, 0].tolist()
         self._chunk_start, self._chunk_len = k, _CHUNK
