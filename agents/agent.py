@@ -134,6 +134,9 @@ class AgentStepper:
             and np.ndim(plant.m) == 0  # type: ignore[union-attr]
             and np.ndim(plant.c) == 0  # type: ignore[union-attr]
         )
+        # The first chunk of reference now, not in the first step: a realtime agent's step 0 has one period
+        # for its work like any other (the values are the same whenever a chunk is evaluated).
+        self._locate(0)
 
     # ------------------------------------------------------------------ reference
     @property

@@ -113,6 +113,8 @@ class _FateStream:
         self.m_end = 0
         self._chunks: list[tuple[int, tuple[list[Any], ...], list[int]]] = []
         self._m0, self._until = 0, []  # the newest chunk's keep-until steps, for the hot path
+        if full:  # realtime: the first chunk before the run starts, not in its first step (the same draws)
+            self._draw()
 
     def _draw(self) -> None:
         f = message_fates(self.tab, self.m_end, self.chunk, self.dt, self.bad)
