@@ -431,16 +431,18 @@ CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_fa
 # thread handling a new link's initial declarations holds ctrl_lock and blocks on that same mutex
 # (hat/peer/interests.rs route_declare_final, gossip.rs link_states: block_in_place). When the mutex is
 # handed to a net task that the blocked net thread cannot run, the session wedges for good: every
-# declaration waits for ctrl_lock (zenoh issue 2581, fixed upstream after 1.10.2; zenoh-c 1308). It hung
-# 1-2 of 50 peer-to-peer starts of the paper's example, and 3 of 40 starts of six bare peers.
-# Gossip's autoconnect tasks are the other net tasks on that mutex, and redundant links besides: a
-# launched mesh is explicit (each peer connects to every one before it), so gossip only adds churn.
-# So a peer gossips nothing and connects inside zenoh.open, in order, retrying every PEER_RETRY
-# period while the peer it connects to is not listening yet: no net task ever takes the mutex, and
-# open returns with every link up. A peer still unreachable after PEER_CONNECT_TIMEOUT_MS fails the
-# open (one line, not a hang). Gossip off alone still lost declarations (10 of 40 starts);
-# connecting inside open with gossip on could not open (gossip connects first, then open's own
-# attempt is refused); both: 0 of 100 (sim/bench_starts.py, tests/test_bench_starts.py).
+# declaration waits for ctrl_lock (zenoh issue 2581, fixed upstream after 1.10.2; zenoh-c 1308).
+# Gossip's autoconnect tasks are the other net tasks on that mutex, and redundant links besides (a
+# peer also lost the others' tokens for good: "came up and left"); a launched mesh is explicit (each
+# peer connects to every one before it), so gossip only adds churn. So a peer gossips nothing and
+# connects inside zenoh.open, in order, retrying every PEER_RETRY period while the peer it connects
+# to is not listening yet: no net task ever takes the mutex, and open returns with every link up.
+# A peer still unreachable after PEER_CONNECT_TIMEOUT_MS fails the open (one line, not a hang).
+# Measured on two shared cores (load 6-16), starts that did not come up: zenoh's defaults, 1 of 50
+# starts of the paper's example (agent 6 hung in its first declare_subscriber) and 5 of 100 starts
+# of six bare peers (3 hung, 2 lost tokens); gossip off alone, 10 of 40 (lost tokens); connecting
+# inside open with gossip on, every start (the connects timed out); both, 0 of 100 of the paper's
+# example and 0 of 170 of the bare peers (`hetdat bench starts`, sim/bench_starts.py).
 PEER_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2.0}
 PEER_CONNECT_TIMEOUT_MS = 60_000
 

@@ -41,6 +41,11 @@ one invocation are comparable with each other. Workloads:
 A run's rate is its agents' median of steps over wall time, from passing the
 start barrier to the last step (process start-up is excluded); each key is the
 median over ``--repeats`` runs.
+
+A run whose processes do not all pass the start barrier (:class:`StartFailed`) is
+started again, once (:func:`retry_start`); each such retry is listed in
+``start_retries`` with what failed. A second failure, or a run that fails after
+its start, ends the benchmark with the error.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +78,7 @@ from sim.launch import (
     stop_children,
     wait_listening,
 )
+from sim.ports import free_ports
 from sim.scenario import load
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -87,6 +94,24 @@ TARGETS = {
 }
 _RTT_PAYLOAD = 64
 _STAMP = struct.Struct("<d")  # the agents' attachment: their send time
+PATTERN_UP = "all {n} up"  # what a pattern process says on stderr once past its start barrier
+
+
+class StartFailed(RuntimeError):
+    """A benchmark run whose processes did not all pass the start barrier (they never stepped)."""
+
+
+def retry_start(what: str, run: Callable[[], Any], retries: list[dict[str, str]], say: Callable[[str], None]) -> Any:
+    """Call ``run()``; if its start fails (:class:`StartFailed`), say so, note it in ``retries`` and call it once more.
+
+    A second failure is raised: a start that fails twice in a row is a fault to look into, not bad luck.
+    """
+    try:
+        return run()
+    except StartFailed as exc:
+        retries.append({"run": what, "error": str(exc)})
+        say(f"    start failed ({exc}); starting it again, once")
+        return run()
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -137,13 +162,26 @@ def lockstep_rate(
     """One networked lockstep run: (median agent steps per second, median agent peak RSS in MB).
 
     ``secure`` as :func:`sim.launch.launch` takes it (None: the default).
+    Raises :class:`StartFailed` when an agent never passed the start barrier (its
+    file has no ``wall_start``, or it wrote none), RuntimeError for a run that
+    started and did not complete.
     """
     out = Path(tempfile.mkdtemp(dir=work, prefix="run-"))
     summ = launch(
         scenario, overrides, out=out, topology=topology, record=False, figure=False, log=lambda m: None, secure=secure
     )
     if not summ["complete"]:
-        raise RuntimeError(f"benchmark run {scenario.name} ({topology}) did not complete: {summ['processes']}")
+        stepped = set()
+        for f in (out / "agents").glob("agent-*.npz"):
+            with np.load(f) as z:
+                if np.isfinite(float(z["wall_start"])):
+                    stepped.add(f.stem.removeprefix("agent-"))
+        never = sorted(set(summ["processes"]) - stepped, key=int)
+        what = f"benchmark run {scenario.name} ({topology})"
+        if never:
+            details = "; ".join(f"{i}: {summ['processes'][i].get('detail', '')}" for i in never)
+            raise StartFailed(f"{what}: agent(s) {', '.join(never)} never passed the start barrier ({details}); {out}")
+        raise RuntimeError(f"{what} did not complete: {summ['processes']}")
     rates, rss = [], []
     for f in sorted((out / "agents").glob("agent-*.npz")):
         with np.load(f) as z:
@@ -187,6 +225,11 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     rep = 1 if quick else max(1, int(args.repeats))
     T6, T2, T32 = (1.0, 1.0, 0.3) if quick else (5.0, 5.0, 2.0)
     out: dict[str, Any] = {}
+    retries: list[dict[str, str]] = []
+
+    def rate(what: str, run: Callable[[], Any]) -> Any:
+        return retry_start(what, run, retries, say)
+
     with tempfile.TemporaryDirectory(prefix="hetdat-bench-net-") as tmp:
         work = Path(tmp)
         s2 = work / "bench-2.toml"
@@ -206,25 +249,28 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
             say(f"[{r + 1}/{rep}] raw round trip through the router ...")
             runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
             say(f"[{r + 1}/{rep}] 2 agents, lockstep, router, T = {T2:g} s ...")
-            runs["2"].append(lockstep_rate(s2, [f"run.T={T2}"], "router", work)[0])
+            runs["2"].append(rate("2 agents, router", partial(lockstep_rate, s2, [f"run.T={T2}"], "router", work))[0])
             paper = _EXAMPLES / "paper-filter.toml"
             sets6 = [f"run.T={T6}", "run.tail_from=0"]
             for topo in ("router", "peer"):
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, {topo}, T = {T6:g} s ...")
-                rate, rss = lockstep_rate(paper, sets6, topo, work)
-                runs[topo].append(rate)
+                steps_per_s, rss = rate(f"paper, {topo}", partial(lockstep_rate, paper, sets6, topo, work))
+                runs[topo].append(steps_per_s)
                 runs["rss"].append(rss)
             for secure in (True, False) if r % 2 == 0 else (False, True):
                 what = "secure" if secure else "plain"
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, {what}, T = {T6:g} s ...")
-                runs[what].append(lockstep_rate(paper, sets6, "router", work, secure=secure)[0])
+                one = partial(lockstep_rate, paper, sets6, "router", work, secure=secure)
+                runs[what].append(rate(f"paper, router, {what}", one)[0])
             for impaired in (True, False) if r % 2 == 0 else (False, True):
                 what = "impaired" if impaired else "clean"
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, {what} comm, T = {T6:g} s ...")
                 sets = sets6 + (IMPAIRMENTS[2] if impaired else [])
-                runs[what].append(lockstep_rate(paper, sets, "router", work)[0])
+                one = partial(lockstep_rate, paper, sets, "router", work)
+                runs[what].append(rate(f"paper, router, {what}", one)[0])
             say(f"[{r + 1}/{rep}] 32 agents, random graph of mean degree 4, lockstep, router, T = {T32:g} s ...")
-            runs["32"].append(lockstep_rate(s32, [f"run.T={T32}"], "router", work)[0])
+            one = partial(lockstep_rate, s32, [f"run.T={T32}"], "router", work)
+            runs["32"].append(rate("32 agents, router", one)[0])
             for key, n, topo, steps, nb in (
                 ("p_router", 6, "router", T6, None),
                 ("p_peer", 6, "peer", T6, None),
@@ -232,7 +278,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
             ):
                 shape = "the 32 agents' graph" if nb else "a ring"
                 say(f"[{r + 1}/{rep}] message pattern alone, {n} processes on {shape}, {topo} ...")
-                runs[key].append(pattern_rate(n, topo, round(steps * 1000), work, nb))
+                one = partial(pattern_rate, n, topo, round(steps * 1000), work, nb)
+                runs[key].append(rate(f"pattern, {n} processes, {topo}", one))
     med = {k: statistics.median(v) for k, v in runs.items()}
     out["raw_rtt_s"] = med["raw_rtt_s"]
     out["lockstep_steps_per_s_2"] = med["2"]
@@ -276,6 +323,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         k: {"op": op, "value": v, "met": None if quick else (out[k] <= v if op == "<=" else out[k] >= v)}
         for k, (op, v) in TARGETS.items()
     }
+    out["start_retries"] = retries
     out["quick"] = quick
     out["repeats"] = rep
     out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version()}
@@ -283,11 +331,36 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
 
 
 def pattern_rate(
-    n: int, topology: str, steps: int, work: Path, neighbours: dict[int, list[int]] | None = None
+    n: int,
+    topology: str,
+    steps: int,
+    work: Path,
+    neighbours: dict[int, list[int]] | None = None,
+    barrier_s: float = 60.0,
+    on_start: Callable[[list[Child]], None] | None = None,
 ) -> float:
     """The message pattern alone: ``n`` processes, lockstep; their median steps per second.
 
-    ``neighbours`` maps each id 1..n to whom it waits for (default: the ring).
+    Parameters
+    ----------
+    n : int
+    topology : {"router", "peer"}
+    steps : int
+    work : Path
+        Folder for the processes' logs (``pattern-*/p<i>.log``).
+    neighbours : dict, optional
+        Maps each id 1..n to whom it waits for (default: the ring).
+    barrier_s : float
+        How long a process waits for the others' tokens before it gives up.
+    on_start : callable, optional
+        Called with the pattern processes once they are all started.
+
+    Raises
+    ------
+    StartFailed
+        A process never passed the start barrier (it never said :data:`PATTERN_UP`).
+    RuntimeError
+        A run that started and then failed or stalled.
     """
     nbrs = neighbours or {i: sorted({(i - 2) % n + 1, i % n + 1} - {i}) for i in range(1, n + 1)}
     log_dir = Path(tempfile.mkdtemp(dir=work, prefix="pattern-"))
@@ -301,31 +374,45 @@ def pattern_rate(
             wait_listening(ep, router, timeout=20.0)
             eps = {i: ([ep], []) for i in range(1, n + 1)}
         else:
-            own = {i: f"tcp/127.0.0.1:{free_port()}" for i in range(1, n + 1)}
+            own = {i: f"tcp/127.0.0.1:{port}" for i, port in enumerate(free_ports(n), 1)}
             eps = {i: ([own[j] for j in range(1, i)], [own[i]]) for i in own}
         mode = "client" if topology == "router" else "peer"
         env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
         procs: list[Child] = []
         for i in eps:
-            procs.append(
-                spawn(f"p{i}", [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps)], log_dir, env)
-            )
+            args = [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps), str(barrier_s)]
+            procs.append(spawn(f"p{i}", args, log_dir, env))
             kids.append(procs[-1])  # stopped in the finally clause even if a later spawn fails
-        deadline = time.monotonic() + 120
+        if on_start is not None:
+            on_start(procs)
+        deadline = time.monotonic() + 60 + barrier_s
         while any(c.alive for c in procs):
             failed = [c for c in procs if not c.alive and c.proc.returncode != 0]
             if failed:  # its neighbours would wait for it for ever
-                raise RuntimeError(f"pattern process {failed[0].name} ({topology}) failed: {failed[0].tail()}")
+                raise _pattern_failure(procs, failed[0], n, topology)
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the message pattern ({n}, {topology}) did not finish within 120 s")
+                raise _pattern_failure(procs, None, n, topology)
             time.sleep(0.05)
         if any(c.proc.returncode != 0 for c in procs):
-            bad = next(c for c in procs if c.proc.returncode != 0)
-            raise RuntimeError(f"pattern process {bad.name} ({topology}) failed: {bad.tail()}")
+            raise _pattern_failure(procs, next(c for c in procs if c.proc.returncode != 0), n, topology)
         rates = [_rate_line(c) for c in procs]
         return statistics.median(rates)
     finally:
         stop_children(kids, 1.0)
+
+
+def _pattern_failure(procs: list[Child], failed: Child | None, n: int, topology: str) -> RuntimeError:
+    """The error of a pattern run that went wrong: :class:`StartFailed` if a process never passed its barrier."""
+    up = PATTERN_UP.format(n=n)
+    never = [c.name for c in procs if up not in c.log.read_text(errors="replace")]
+    what = (
+        f"pattern process {failed.name} ({topology}) failed: {failed.tail()}"
+        if failed is not None
+        else f"the message pattern ({n}, {topology}) did not finish in time"
+    )
+    if never:
+        return StartFailed(f"{what}; never up: {', '.join(never)}")
+    return RuntimeError(what)
 
 
 def _rate_line(c: Child) -> float:
@@ -336,11 +423,12 @@ def _rate_line(c: Child) -> float:
     raise RuntimeError(f"pattern process {c.name} printed no rate: {c.tail()}")
 
 
-def _pattern(i: int, n: int, mode: str, eps: str, steps: int) -> int:
+def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0) -> int:
     """One process of the bare message pattern: publish a filter message per step, wait for every neighbour's.
 
-    The entry point of ``python -m sim.bench_net pattern I N MODE ENDPOINTS STEPS``,
+    The entry point of ``python -m sim.bench_net pattern I N MODE ENDPOINTS STEPS [BARRIER_S]``,
     which :func:`pattern_rate` starts; ``ENDPOINTS`` is the JSON ``[connect, listen, neighbours]``.
+    Once every process's token is seen it says :data:`PATTERN_UP` on stderr.
     """
     import threading
 
@@ -360,12 +448,17 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int) -> int:
         )
         subs = [session.declare_subscriber(f"bench/pattern/{j}", zenoh.handlers.FifoChannel(1024)) for j in nbrs]
         token = session.liveliness().declare_token(f"bench/pattern-alive/{i}")
-        deadline = time.monotonic() + 60  # 32 interpreters starting on two cores take a while
-        while sum(r.ok is not None for r in session.liveliness().get("bench/pattern-alive/*", timeout=1.0)) < n:
+        deadline = time.monotonic() + barrier_s  # 32 interpreters starting on two cores take a while
+        seen: set[str] = set()
+        while len(seen) < n:
+            replies = session.liveliness().get("bench/pattern-alive/*", timeout=1.0)
+            seen = {str(r.ok.key_expr) for r in replies if r.ok is not None}
             if time.monotonic() > deadline:
-                print("the other pattern processes did not come up", file=sys.stderr)
+                missing = sorted(set(range(1, n + 1)) - {int(k.rsplit("/", 1)[1]) for k in seen})
+                print(f"the other pattern processes did not come up: {missing} within {barrier_s:g} s", file=sys.stderr)
                 return 1
             time.sleep(0.02)
+        print(f"pattern {i}: {PATTERN_UP.format(n=n)}", file=sys.stderr, flush=True)
         # Seeing every token does not mean our session has heard of every subscriber yet, and a
         # publication nobody is known to want is not sent: with no resend (the agents have one),
         # the first step could wait for ever. Let the declarations settle.
@@ -431,5 +524,6 @@ def _pingpong(role: str, ep: str, n: int) -> int:
 
 if __name__ == "__main__":
     if sys.argv[1] == "pattern":
-        sys.exit(_pattern(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6])))
+        barrier = float(sys.argv[7]) if len(sys.argv) > 7 else 60.0
+        sys.exit(_pattern(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6]), barrier))
     sys.exit(_pingpong(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0))

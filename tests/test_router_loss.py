@@ -66,7 +66,7 @@ def test_a_client_keeps_retrying_its_router_and_opens_with_one_attempt() -> None
     assert 100 <= CLIENT_RETRY["period_init_ms"] <= CLIENT_RETRY["period_max_ms"] <= 500
     assert conf["timeout_ms"] == 0 and conf["exit_on_failure"] is True
     peer = json.loads(zenoh_config("peer", ["tcp/127.0.0.1:1"]).get_json("connect"))
-    assert peer.get("retry") is None  # peers keep zenoh's own connection policy
+    assert peer["retry"] != CLIENT_RETRY  # peers connect inside zenoh.open (tests/test_bench_starts.py)
 
 
 # --------------------------------------------------------------------------- agents on the memory bus
