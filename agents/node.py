@@ -68,7 +68,8 @@ per received message from the sender's publication to the moment this agent's
 step loop takes it (see :class:`agents.transport.Delivery`).
 
 Agent loss: every agent follows the run's liveliness tokens. A token that goes
-while the run steps, from an agent that had not announced its end, is a lost
+while the run steps, from an agent that had not announced its end, and stays
+away :data:`LOSS_GRACE_S` (0.5 s; a client's own outage does not count) is a lost
 agent (a SIGKILL, a crash, a pulled cable once the lease ends): with
 ``on_agent_loss = "continue"`` its neighbours drop its link from their sums (its
 edges leave the run on both ends, the lost one computing nothing more) and stop
@@ -132,6 +133,9 @@ ON_AGENT_LOSS = ("continue", "stop")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
 _BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at
+# A token gone for less than this is a link that dropped and came back (a client reconnects within
+# 0.1-0.5 s), not a lost agent; counted from this client's own link coming back, if it went too.
+LOSS_GRACE_S = 0.5
 _CLOCK_CHANNEL = -1  # not a channel: the key of an agent's clock jitter draws (links use 0 and 1)
 
 
@@ -416,6 +420,7 @@ class Node:
         # Agents lost while this one stepped: (id, step, wall time noticed, wall time last heard from).
         self.lost: list[tuple[int, int, float, float]] = []
         self.rejoined: list[tuple[int, int, float]] = []  # lost agents back (realtime): id, step, wall time
+        self._going: dict[int, float] = {}  # tokens gone and not back, not judged yet: id -> when they went
         self._data: list[tuple[int, Inbox]] = []  # (neighbour, inbox), neighbours ascending
         self._owner: dict[int, int | None] = {}  # id(inbox) -> neighbour, None for the statuses
         self.statuses: dict[int, wire.Status] = {}
@@ -572,6 +577,8 @@ class Node:
         if self.token_inbox is not None:
             while (d := self.token_inbox.poll()) is not None:
                 self._on_token(d)
+            if self._going:
+                self._judge_going(time.time())
 
     def _on_token(self, d: Delivery) -> None:
         """A liveliness token came or went: an agent that goes mid-run without saying it ended is lost."""
@@ -580,6 +587,8 @@ class Node:
             return
         if d.payload == TOKEN_UP:
             self.gone.discard(j)
+            if self._going.pop(j, None) is not None:
+                return  # back within the grace: a link that dropped and came back, not a lost agent
             if self.s.time_mode == "realtime" and any(x[0] == j for x in self.lost):
                 if not any(x[0] == j and x[1] >= self.stepper.k for x in self.rejoined):
                     self.rejoined.append((j, self.stepper.k, d.received))
@@ -588,6 +597,24 @@ class Node:
                     self._say(f"agent {self.spec.id}: neighbour {j} is back at step {self.stepper.k}")
             return
         self.gone.add(j)
+        self._going.setdefault(j, d.received)
+
+    def _judge_going(self, now: float) -> None:
+        """Tokens gone for :data:`LOSS_GRACE_S` (counted from this client's own link coming back) are lost agents.
+
+        A client's tokens all go with its own link to the router and come back with
+        it (a router restart, a link cut by the network): that is no agent lost.
+        """
+        if self.s.session_mode == "client" and self.tr.link_down_since() is not None:
+            return
+        back = max((b for _, b in self.tr.link_outages() if math.isfinite(b)), default=-math.inf)
+        for j, went in list(self._going.items()):
+            if now - max(went, back) >= LOSS_GRACE_S:
+                del self._going[j]
+                self._lose(j, now)
+
+    def _lose(self, j: int, now: float) -> None:
+        """Agent ``j``'s token went and stayed away: a lost agent, unless it said it ended."""
         st = self.statuses.get(j)
         stepping = math.isfinite(self.wall_start) and self.stepper.k < self.s.n_steps
         again = sum(x[0] == j for x in self.lost) > sum(x[0] == j for x in self.rejoined)  # already lost, not back
@@ -595,7 +622,7 @@ class Node:
             return
         k = self.stepper.k
         row = self.rx._row_of.get(j)
-        self.lost.append((j, k, d.received, row.last_arrival if row is not None else math.nan))
+        self.lost.append((j, k, now, row.last_arrival if row is not None else math.nan))
         if self.s.on_agent_loss == "stop":
             raise AgentLost(
                 f"agent {self.spec.id}: agent {j} lost at step {k} (t = {k * self.s.dt:g} s): its liveliness "
@@ -964,7 +991,6 @@ class Node:
         if who not in self.s.all_ids:
             self.counters.foreign += 1
             return
-        self.statuses[who] = msg
         if msg.state == "ready":
             try:
                 when = float(msg.detail)
@@ -976,7 +1002,11 @@ class Node:
                 self.counters.malformed += 1
                 return
             self.ready_at.setdefault(who, when)
+            # A late "ready" (a resend) never hides an end already said: the farewell waits for ends.
+            if who not in self.statuses or self.statuses[who].state not in TERMINAL:
+                self.statuses[who] = msg
             return
+        self.statuses[who] = msg
         if who == self.spec.id:
             return
         if msg.state == "diverged":

@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 LISTENING = "listening on"  # the launcher waits for this word from its router's log
+MAX_PUT_BYTES = 45056  # the largest payload forwarded under hetdat/**: 4 kB under a link's batch (router_config)
 
 
 def router_config(
@@ -78,6 +79,24 @@ def router_config(
         # recorder) still connects, over the ordinary transport.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
+    # Every message of a run is well under a kilobyte. A low-latency link cannot carry one above its
+    # batch (49152 bytes; zenoh 1.10 does not fragment there): the receiving session closes its link
+    # and loses the message, so one large put on a status key every agent subscribes to would cut
+    # every agent off. The router drops any put whose payload is above MAX_PUT_BYTES under hetdat/** instead.
+    conf.insert_json5(
+        "low_pass_filter",
+        json.dumps(
+            [
+                {
+                    "id": "hetdat-max-put",
+                    "flows": ["ingress"],
+                    "messages": ["put"],
+                    "key_exprs": ["hetdat/**"],
+                    "size_limit": MAX_PUT_BYTES,
+                }
+            ]
+        ),
+    )
     if acl is not None:
         conf.insert_json5("access_control", acl)
     return apply_security(conf, security)

@@ -1443,6 +1443,8 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
         "bytes_sent": total("bytes_sent"),
         "malformed": total("malformed"),
         "stale": total("stale"),
+        "foreign": total("foreign"),
+        "duplicate": total("duplicate"),
         "resent": total("resent"),
         "latency_s": _dist(lat),
     }

@@ -499,6 +499,7 @@ class _AgentBuffer:
     trail: Trail = field(default_factory=Trail)
     last_t: float = 0.0
     last_step: int = -1
+    shape: tuple[int, int] | None = None  # (dimension, theta_hat width) of its first telemetry
 
 
 class LiveRecorder:
@@ -574,6 +575,17 @@ class LiveRecorder:
         if isinstance(decoded, msg.Rejected):
             self.rejected[decoded.reason] += 1
             return
+        # Only an agent's own key speaks for it, with that key's message type (as the agents judge it).
+        if agent != decoded.sender or channel != decoded.TYPE:
+            self.rejected["foreign"] += 1
+            return
+        if isinstance(decoded, msg.Telemetry):
+            # One shape per agent: a telemetry of another dimension would break every later flush.
+            shape = (len(decoded.x), len(decoded.theta_hat))
+            known = self.agents[agent].shape if agent in self.agents else None
+            if {len(decoded.v), len(decoded.r)} != {shape[0]} or (known is not None and shape != known):
+                self.rejected["malformed"] += 1
+                return
         self.by_type[decoded.TYPE] += 1
         sender = decoded.sender
         buf = self._buffer(sender)
@@ -628,6 +640,8 @@ class LiveRecorder:
         return self.agents[agent]
 
     def _on_telemetry(self, buf: _AgentBuffer, m: msg.Telemetry) -> None:
+        if buf.shape is None:
+            buf.shape = (len(m.x), len(m.theta_hat))
         if not buf.kind:
             buf.kind = m.kind
             rank = sum(1 for other in self.agents.values() if other is not buf and other.kind == m.kind)

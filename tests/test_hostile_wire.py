@@ -35,18 +35,16 @@ each has then read all the router forwarded to it before that message). A
 duplicate may also come from the agents' own lockstep resends: the assertions
 allow for as many as their ``resent`` counts.
 
-The 10 MB payload reaches the agents only in the secure run, where the router
-refuses it. Through to an agent, no payload larger than about 48 kB arrives
-intact: the agents' links to the router use zenoh 1.10's low-latency
-transport, which does not fragment, and a receiver closes a link on which a
-message larger than the negotiated batch (49152 bytes) arrives. The message is
-lost with the link, the client reconnects, and sometimes the reconnected
-session is routed nothing more, which stops a lockstep run at its
-``run.timeout_s``. :func:`test_an_agents_link_carries_a_payload_larger_than_its_batch`
-pins that (strict xfail) on the agents' own transport configuration; what an
-agent does with a 10 MB payload that does arrive is
-:func:`test_a_10_mb_payload_is_counted_malformed_by_the_receiver`; the insecure
-runs publish everything else, up to 40 kB.
+The 10 MB payloads never reach an agent: the router drops every put above
+:data:`router.server.MAX_PUT_BYTES` (44 kB) under ``hetdat/**``. The agents'
+links to the router use zenoh 1.10's low-latency transport, which does not
+fragment, and a receiver closes a link on which a message larger than the
+negotiated batch (49152 bytes) arrives; before the router dropped them, one
+such message on a status key cut every agent's link, and the run split on
+"lost" agents. :func:`test_the_router_drops_a_payload_an_agents_link_cannot_carry`
+shows the filter on the agents' own transport configuration; what an agent does
+with a 10 MB payload that does arrive (peer to peer) is
+:func:`test_a_10_mb_payload_is_counted_malformed_by_the_receiver`.
 """
 
 from __future__ import annotations
@@ -332,6 +330,8 @@ def expected_counts(scn: Scenario, run_id: str, sent: list[Hostile]) -> dict[int
     for h in sent:
         got = recipients(scn, run_id, h.key)
         assert (h.reason is None) == (not got), f"{h.what}: reason {h.reason!r} but recipients {got}"
+        if h.reason == "refused":
+            continue  # the router lets it reach nobody
         for i in got:
             out[i][h.reason] += 1  # type: ignore[index]
     return out
@@ -555,8 +555,15 @@ def assert_network_block(summ: dict[str, Any], scn: Scenario, files: dict[int, d
 
 # --------------------------------------------------------------------------- the tests
 def insecure_build(scn: Scenario, run_id: str, now: int) -> list[Hostile]:
-    """:func:`hostile_messages`, with fixed random bytes."""
-    return hostile_messages(scn, run_id, now, random.Random("hostile-wire"))
+    """:func:`hostile_messages`, with fixed random bytes, and 10 MB on agent 3's status key.
+
+    The router drops it (its ``low_pass_filter``, :data:`router.server.MAX_PUT_BYTES`):
+    every agent subscribes to the status keys, and such a message reaching
+    them would cut their low-latency links.
+    """
+    big = Hostile("10 MB on agent 3's status key", wire.key(run_id, TARGET, "status"), big_payload(scn, now), "refused")
+    out = hostile_messages(scn, run_id, now, random.Random("hostile-wire"))
+    return [big, *out]  # not last: the last message is the observer's marker, and this one reaches nobody
 
 
 @pytest.mark.multiprocess
@@ -570,7 +577,7 @@ def test_hostile_messages_in_an_insecure_run_are_dropped_counted_and_change_noth
     assert_equals_the_engine(summ, tmp_path, case)
     sent = injector.sent
     assert len(sent) > 50 and injector.start >= START_STEP
-    assert {h.reason for h in sent} == {*REASONS, None}
+    assert {h.reason for h in sent} == {*REASONS, None, "refused"}
     want = expected_counts(scn, injector.run_id, sent)
     files = agent_files(tmp_path, scn)
     assert_counts(scn, files, want)
@@ -682,14 +689,14 @@ def test_a_10_mb_payload_is_counted_malformed_by_the_receiver() -> None:
 
 
 @pytest.mark.multiprocess
-@pytest.mark.xfail(
-    strict=True,
-    reason="zenoh 1.10's low-latency transport, which the agents ask for (agents.transport.zenoh_config), does not "
-    "fragment: the subscriber closes its link when a message above the negotiated batch (49152 bytes) arrives, and "
-    "the message is lost with it",
-)
-def test_an_agents_link_carries_a_payload_larger_than_its_batch(tmp_path: Path) -> None:
-    """A 10 MB publication through the router reaches a session configured as an agent's, whose link stays up."""
+def test_the_router_drops_a_payload_an_agents_link_cannot_carry(tmp_path: Path) -> None:
+    """A 10 MB publication is dropped by the router; the agent-like session's link stays up and hears what follows.
+
+    Zenoh 1.10's low-latency transport, which the agents ask for, does not fragment:
+    a session closes its link when a message above the negotiated batch (49152
+    bytes) arrives. The router's ``low_pass_filter`` (:data:`router.server.MAX_PUT_BYTES`)
+    keeps such a message from ever reaching an agent.
+    """
     import zenoh
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -711,17 +718,17 @@ def test_an_agents_link_carries_a_payload_larger_than_its_batch(tmp_path: Path) 
                         break
                     assert time.monotonic() < deadline, "the subscription never reached the router"
                 injector.put(key, big, congestion_control=zenoh.CongestionControl.BLOCK)
-                got = None
+                injector.put(key, b"after")
+                got: list[bytes] = []
                 deadline = time.monotonic() + 3.0
-                while got is None and time.monotonic() < deadline:
+                while b"after" not in got and time.monotonic() < deadline:
                     d = box.recv(0.1)
                     if d is not None and d.payload != b"hello":
-                        got = d.payload
+                        got.append(d.payload)
                 outages = tr.link_outages()
             finally:
                 tr.close()
-        arrived = got == big
-        assert arrived, f"the 10 MB payload did not arrive (got {None if got is None else len(got)} bytes)"
+        assert got == [b"after"], f"expected only the message after the 10 MB one, got {[len(g) for g in got]} bytes"
         assert outages == [], f"the subscriber's link to the router broke: {outages}"
     finally:
         stop_children([router], 1.0)
