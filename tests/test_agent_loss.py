@@ -224,3 +224,23 @@ def test_a_lost_agent_rejoins_a_realtime_run(tmp_path: Path) -> None:
     first_gap = int(np.argmin(have))
     assert have[0] and not have[first_gap] and have[-1]  # before, a gap, and back to the end
     assert summ["complete"] is False and summ["degraded"] is True  # a run with a loss is not the scenario's
+
+
+@pytest.mark.parametrize(
+    ("sets", "needle"),
+    [
+        ([], "--rejoin: only a realtime run can be rejoined (run.mode is lockstep)"),
+        (["run.mode=realtime"], "--rejoin: no earlier file of agent 3 in --out"),
+    ],
+)
+def test_rejoin_without_what_it_needs_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], sets: list[str], needle: str
+) -> None:
+    from sim.cli import main
+
+    argv = ["agent", str(FILTER), "--id", "3", "--out", str(tmp_path), "--rejoin"]
+    for s in sets:
+        argv += ["--set", s]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
