@@ -96,6 +96,7 @@ already written stay readable.
 
 from __future__ import annotations
 
+import gc
 import math
 import resource
 import signal
@@ -467,6 +468,10 @@ class Node:
                 self._barrier()
             if not self.s.rejoin:
                 self._say(f"agent {self.spec.id}: all {len(self.s.all_ids)} agents up; stepping ({self.s.time_mode})")
+            # What start-up made (modules, the session, the barrier's replies) is never scanned again: a full
+            # collection in the step loop would otherwise go through all of it, a pause of milliseconds.
+            gc.collect()
+            gc.freeze()
             self.wall_start = time.time()
             t0, cpu0 = time.perf_counter(), _cpu_time()
             try:
@@ -783,6 +788,8 @@ class Node:
         every, tel = s.sample_every, s.telemetry_every
         epoch = time.monotonic() + (self.epoch_wall - time.time())
         clock = StepClock(epoch, s.dt, spec.clock_skew, ClockJitter(s.seed, spec.id, spec.jitter))
+        if st.k % tel == 0:
+            self._telemetry()
         for k in range(st.k, s.n_steps):
             due, target = clock.due(k), clock.target(k)
             self._sleep_until(target)
@@ -791,12 +798,9 @@ class Node:
             self.lateness.append(started - target)
             if k % every == 0:
                 self._sample()
-            self._maybe_flush()
             upd = st.updates
             if upd:
                 self._publish_step(k)
-            if k % tel == 0:
-                self._telemetry()
             self._drain()
             self._wait(self._realtime_pending, self._realtime_timeout, s.timeout_s)
             now = time.time()
@@ -815,6 +819,11 @@ class Node:
                 self._step(())
             if time.monotonic() > clock.due(k + 1):
                 self.deadline_misses += 1
+            # In the step's slack, after its message went out and its state was stepped: the telemetry of
+            # step k + 1 (the state it starts from, as step k + 1 sent it before) and the part file.
+            if (k + 1) % tel == 0 and k + 1 < s.n_steps:
+                self._telemetry()
+            self._maybe_flush()
 
     def _sleep_until(self, target: float) -> None:
         """Realtime: sleep until the monotonic time ``target``, checking for a stop request."""

@@ -82,8 +82,12 @@ def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path) -> None:
     assert max_abs_diff(tmp_path, ref, ("x", "v", "p", "q", "theta_hat")) <= 1e-9
 
 
-def test_a_killed_agent_is_named_by_its_neighbours_and_the_run_ends(tmp_path: Path) -> None:
-    overrides = ["run.T=1000", "run.tail_from=0", "run.timeout_s=4"]
+def test_a_killed_agent_is_named_by_every_agent_and_the_run_ends(tmp_path: Path) -> None:
+    """With ``run.on_agent_loss = "stop"`` a SIGKILLed agent stops the others at once, each naming it.
+
+    (With the default, ``continue``, they go on without it: ``tests/test_agent_loss.py``.)
+    """
+    overrides = ["run.T=1000", "run.tail_from=0", "run.timeout_s=4", "run.on_agent_loss=stop"]
 
     def kill_agent_4(handle: RunHandle) -> None:
         victim = next(c for c in handle.children if c.name == "agent-4")
@@ -101,11 +105,15 @@ def test_a_killed_agent_is_named_by_its_neighbours_and_the_run_ends(tmp_path: Pa
     summ = launch(FILTER, overrides, out=tmp_path, record=False, on_start=kill_agent_4, log=quiet)
     procs = summ["processes"]
     assert not summ["complete"]
-    assert procs["4"]["status"] == "missing" and procs["4"]["exit_code"] == -signal.SIGKILL
-    for i in ("3", "5"):
+    # Its file: the parts it flushed ("lost"), or none if it was killed before its first flush.
+    assert procs["4"]["status"] in ("lost", "missing") and procs["4"]["exit_code"] == -signal.SIGKILL
+    for i in ("1", "2", "3", "5", "6"):
         assert procs[i]["status"] == "error"
-        assert "no message from neighbour(s) [4]" in procs[i]["detail"]
+        assert "agent 4 lost at step" in procs[i]["detail"], procs[i]["detail"]
     assert summ["steps_done"] > 0
+    (entry,) = summ["faults"]["agents_lost"]
+    # The first to notice stops with an error; the others may stop on its error before they notice themselves.
+    assert entry["id"] == 4 and entry["noticed_by"] and set(entry["noticed_by"]) <= {1, 2, 3, 5, 6}
 
 
 def test_sigterm_to_the_launcher_stops_every_child_and_writes_an_incomplete_run(tmp_path: Path) -> None:
