@@ -431,7 +431,10 @@ CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_fa
 # thread handling a new link's initial declarations holds ctrl_lock and blocks on that same mutex
 # (hat/peer/interests.rs route_declare_final, gossip.rs link_states: block_in_place). When the mutex is
 # handed to a net task that the blocked net thread cannot run, the session wedges for good: every
-# declaration waits for ctrl_lock (zenoh issue 2581, fixed upstream after 1.10.2; zenoh-c 1308).
+# declaration waits for ctrl_lock (zenoh issue 2581, fixed upstream after 1.10.2; zenoh-c 1308). gdb
+# showed a second form of it: the main thread in declare_subscriber (or a liveliness get) holding
+# ctrl_lock while blocked in a send over a low-latency link, and the receiving threads and the
+# acceptor of a new (redundant) link all waiting for ctrl_lock.
 # Gossip's autoconnect tasks are the other net tasks on that mutex, and redundant links besides (a
 # peer also lost the others' tokens for good: "came up and left"); a launched mesh is explicit (each
 # peer connects to every one before it), so gossip only adds churn. So a peer gossips nothing and
