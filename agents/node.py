@@ -1171,11 +1171,17 @@ def await_peer_links(
     mesh to be under way rather than for those very links. On expiry it says so
     through ``say`` and returns False; the start barrier then names who is missing.
 
-    Zenoh 1.10 can deadlock a peer that declares a subscriber while its links are
-    still being set up (routing-tables lock against ``block_in_place``: zenoh
-    issues 2581 and zenoh-c 1308); we saw it hang an agent at its first
-    subscription in about one peer-to-peer start in fifteen (5 of 80). Declaring
-    once the links are up narrows that window: 0 of 60 since.
+    Since a peer connects inside ``zenoh.open`` (:func:`agents.transport.zenoh_config`),
+    the links to the peers it connects to are up when this is called, so it returns
+    at once; it stays as a check. Declaring late did not keep agents out of zenoh
+    1.10's start-up deadlock (zenoh issue 2581, zenoh-c 1308), which is the whole
+    session's: a thread holding the routing lock blocks inside zenoh
+    (``block_in_place``: on the start-conditions mutex, or on a send over a low-latency
+    link) while the threads that would let it go on wait for that lock (the
+    receiving threads, the acceptor of a new link, the one "net" thread), so an
+    agent still hung at its first subscription, or in a liveliness query, in 1 of
+    50 starts. What keeps peers out of it is how they open: no gossip, no background
+    connects (:data:`agents.transport.PEER_RETRY`).
     """
     deadline = time.monotonic() + timeout_s
     while (have := len(session.info.peers_zid())) < n:

@@ -91,6 +91,7 @@ from agents.agentfile import agent_ids, agent_path, load_agent_file, parts_of
 from sim.budget import check as check_budget
 from sim.faults import agents_lost, loss_warnings, remaining_block
 from sim.paths import default_out, output_dir
+from sim.ports import free_ports
 from sim.scenario import Scenario, ScenarioError, load
 
 if TYPE_CHECKING:
@@ -111,6 +112,11 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 # second on two shared cores). Not for peers: a peer opening links to several others at once
 # with one receiving worker hung in about one run in six.
 CLIENT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+# Peer to peer, a start whose agents do not all pass the start barrier (zenoh 1.10 can wedge a peer
+# while its links come up: agents/transport.py PEER_RETRY; a listen port can be taken) is stopped and
+# started again this many times, on fresh ports, and reported in the summary's faults.start_retries.
+PEER_START_RETRIES = 1
+_UP_LINE = re.compile(r"agent (\d+): all \d+ agents up; stepping")  # what agents.node.Node.run says on stderr
 
 
 # --------------------------------------------------------------------------- the agent command
@@ -825,6 +831,7 @@ def launch(
             raise ScenarioError(str(exc)) from None
     launcher_security = sec.security(LAUNCHER_USER) if sec is not None else None
     proto = "tls" if tls else "tcp"
+    start_retries: list[dict[str, Any]] = []
     try:
         if topology == "router":
             router_args = sec.router_args() if sec else ()
@@ -835,7 +842,7 @@ def launch(
             recorder_eps = [router_ep]
             mode = "client"
         else:
-            listen = {i: f"{proto}/127.0.0.1:{free_port()}" for i in scn.ids}
+            listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(scn.ids, free_ports(len(scn.ids)), strict=True)}
             order = list(scn.ids)
             agent_eps = {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}
             recorder_eps = [listen[i] for i in order]
@@ -848,37 +855,72 @@ def launch(
             if recorder is not None:
                 handle.children.append(recorder)
                 _wait_recorder(run_id, recorder_eps[0], recorder, stop, say, launcher_security)
-        for i in scn.ids:
-            connect, listen_eps = agent_eps[i]
-            cmd = _cli(
-                "agent", scenario_path, *sets, "--id", str(i), "--run", run_id, "--out", str(agent_dir), "--mode", mode
-            )
-            if sec is not None:
-                # A peer admits the run's users on the links the others open to it.
-                cmd += sec.args(agent_user(i), admits=mode == "peer")
-            for ep in connect:
-                cmd += ["--connect", ep]
-            for ep in listen_eps:
-                cmd += ["--listen", ep]
-            agent_env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
-            agents[i] = spawn(f"agent-{i}", cmd, log_dir, agent_env)
-            handle.children.append(agents[i])
-        if topology == "peer" and (record or progress):
-            # The recorder and the progress line are clients of the agents' own endpoints:
-            # the agents must listen first.
-            for i, ep in zip(scn.ids, recorder_eps, strict=True):
-                wait_listening(ep, agents[i], timeout=30.0)
-        if record and topology == "peer":
-            recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say, recorder_args)
-            if recorder is not None:
-                handle.children.append(recorder)
-        if progress:
-            from sim.progress import watch
 
-            label = f"{scn.name}, slowest agent"
-            close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, label, launcher_security)
+        def start_agents() -> None:
+            nonlocal recorder, close_progress
+            for i in scn.ids:
+                connect, listen_eps = agent_eps[i]
+                cmd = _cli(
+                    "agent", scenario_path, *sets, "--id", str(i), "--run", run_id, "--out", str(agent_dir),
+                    "--mode", mode,
+                )  # fmt: skip
+                if sec is not None:
+                    # A peer admits the run's users on the links the others open to it.
+                    cmd += sec.args(agent_user(i), admits=mode == "peer")
+                for ep in connect:
+                    cmd += ["--connect", ep]
+                for ep in listen_eps:
+                    cmd += ["--listen", ep]
+                agent_env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
+                agents[i] = spawn(f"agent-{i}", cmd, log_dir, agent_env)
+                handle.children.append(agents[i])
+            if topology == "peer" and (record or progress):
+                # The recorder and the progress line are clients of the agents' own endpoints:
+                # the agents must listen first.
+                for i, ep in zip(scn.ids, recorder_eps, strict=True):
+                    wait_listening(ep, agents[i], timeout=30.0)
+            if record and topology == "peer":
+                recorder = _start_recorder(run_id, recorder_eps, out_dir, log_dir, len(scn.ids), say, recorder_args)
+                if recorder is not None:
+                    handle.children.append(recorder)
+            if progress:
+                from sim.progress import watch
+
+                label = f"{scn.name}, slowest agent"
+                close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, label, launcher_security)
+
+        start_agents()
         if on_start is not None:
-            on_start(handle)
+            on_start(handle)  # a start made again replaces handle.children
+        while topology == "peer":
+            # A start that does not come up is never left to hang: it is started again, once, and reported.
+            not_up = _await_start(agents, log_dir, stop, scn.run.timeout_s)
+            if not not_up:
+                break
+            details = _start_details(agent_dir, agents, not_up)
+            final = len(start_retries) >= PEER_START_RETRIES
+            start_retries.append({"attempt": len(start_retries) + 1, "not_up": not_up, "details": details})
+            if final:
+                say(f"hetdat run: agent(s) {not_up} did not pass the start barrier again; stopping the run")
+                stop_children([c for c in handle.children if c.alive], STOP_GRACE_S)
+                break
+            say(f"hetdat run: agent(s) {not_up} did not pass the start barrier; starting the agents again, once")
+            if close_progress is not None:
+                close_progress()
+                close_progress = None
+            stop_children(handle.children, STOP_GRACE_S)
+            attempt_dir = log_dir / f"start-{len(start_retries)}"
+            attempt_dir.mkdir(exist_ok=True)
+            for f in log_dir.glob("*.log"):
+                f.replace(attempt_dir / f.name)
+            for f in [*agent_dir.glob("agent-*.npz"), *agent_dir.glob("agent-*.part-*")]:
+                f.unlink()
+            handle.children.clear()
+            recorder = None
+            listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(scn.ids, free_ports(len(scn.ids)), strict=True)}
+            agent_eps = {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}
+            recorder_eps = [listen[i] for i in order]
+            start_agents()
         interrupted = _wait_agents(agents, stop, scn.run.timeout_s, agent_dir, scn.run.on_agent_loss == "continue")
         if not interrupted:
             _wait_rejoined(agent_dir, scn, stop)
@@ -924,7 +966,12 @@ def launch(
     origin = run_start_wall(agent_dir, scn.ids)
     faults = extra.setdefault("faults", {})
     faults["router_restarts"] = supervisor.report(origin) if supervisor is not None else []
-    notes: list[str] = []
+    faults["start_retries"] = start_retries
+    notes: list[str] = [
+        f"start {r['attempt']}: agent(s) {r['not_up']} did not pass the start barrier"
+        + ("; started again" if r["attempt"] <= PEER_START_RETRIES else "; the run was stopped")
+        for r in start_retries
+    ]
     if record and recorder is not None:
         extra["recording"] = recording_block(scn, out_dir, run_id, extra["processes"], origin)
         notes += recording_warnings(extra["recording"])
@@ -1053,6 +1100,43 @@ def _wait_recorder(
                 say("hetdat run: warning: the recorder is not subscribed after 30 s; starting the agents anyway")
                 return
             time.sleep(0.05)
+
+
+def _await_start(agents: dict[int, Child], log_dir: Path, stop: threading.Event, timeout_s: float) -> list[int]:
+    """Peer to peer: wait until every agent says it passed the start barrier; the ids of those that did not.
+
+    An agent that has not said so is given up on once another agent has failed (it
+    gives up on the barrier after ``timeout_s`` itself), or after ``timeout_s`` plus
+    15 s in all (a whole mesh that hangs, where no agent gets as far as failing).
+    Agents that ended well (a zero-step run) count as up; a stop request returns at once.
+    """
+    deadline = time.monotonic() + timeout_s + 15.0
+    up: set[int] = set()
+    while not stop.wait(0.05):
+        for i, c in agents.items():
+            if i not in up:
+                try:
+                    said = bool(_UP_LINE.search(c.log.read_text(errors="replace")))
+                except OSError:
+                    said = False
+                if said or c.proc.poll() == 0:
+                    up.add(i)
+        if len(up) == len(agents):
+            return []
+        failed = any(c.proc.poll() not in (None, 0) for c in agents.values())
+        if failed or time.monotonic() > deadline:
+            return sorted(set(agents) - up)
+    return []
+
+
+def _start_details(agent_dir: Path, agents: dict[int, Child], ids: Sequence[int]) -> dict[str, str]:
+    """What each agent of ``ids`` said of its failed start: its file's detail, or the last line of its log."""
+    out: dict[str, str] = {}
+    for i in ids:
+        f = load_agent_file(agent_dir, i)
+        detail = str(f.get("detail", "")) if f is not None else ""
+        out[str(i)] = detail or ("still running (hung)" if agents[i].alive else agents[i].tail(1))
+    return out
 
 
 def _wait_agents(

@@ -20,7 +20,6 @@ SHORT = ["run.T=0.3", "run.tail_from=0", "run.timeout_s=5"]
 pytestmark = [
     pytest.mark.multiprocess,
     pytest.mark.usefixtures("no_process_left_behind"),
-    pytest.mark.skipif(not hasattr(sl, "_await_start"), reason="sim.launch has no start retry yet"),
 ]
 
 
