@@ -466,7 +466,6 @@ class Node:
                 self._resume()
             else:
                 self._barrier()
-            if not self.s.rejoin:
                 self._say(f"agent {self.spec.id}: all {len(self.s.all_ids)} agents up; stepping ({self.s.time_mode})")
             # What start-up made (modules, the session, the barrier's replies) is never scanned again: a full
             # collection in the step loop would otherwise go through all of it, a pause of milliseconds.

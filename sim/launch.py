@@ -807,8 +807,7 @@ def launch(
     log_dir = out_dir / "logs"
     for d in (agent_dir, log_dir):
         d.mkdir(parents=True, exist_ok=True)
-    for old in [*agent_dir.glob("agent-*.npz"), *agent_dir.glob("agent-*.part-*")]:
-        old.unlink()
+    _clear_agent_files(agent_dir)
     write_run_manifest(out_dir, scenario, overrides, run_id, topology)
     stop = stop or threading.Event()
     handle = RunHandle(run_id, out_dir)
@@ -842,10 +841,7 @@ def launch(
             recorder_eps = [router_ep]
             mode = "client"
         else:
-            listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(scn.ids, free_ports(len(scn.ids)), strict=True)}
-            order = list(scn.ids)
-            agent_eps = {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}
-            recorder_eps = [listen[i] for i in order]
+            agent_eps, recorder_eps = peer_endpoints(scn.ids, proto)
             mode = "peer"
         recorder_args = sec.args(RECORDER_USER) if sec is not None else []
         if record_max_mb is not None:
@@ -913,13 +909,10 @@ def launch(
             attempt_dir.mkdir(exist_ok=True)
             for f in log_dir.glob("*.log"):
                 f.replace(attempt_dir / f.name)
-            for f in [*agent_dir.glob("agent-*.npz"), *agent_dir.glob("agent-*.part-*")]:
-                f.unlink()
+            _clear_agent_files(agent_dir)
             handle.children.clear()
             recorder = None
-            listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(scn.ids, free_ports(len(scn.ids)), strict=True)}
-            agent_eps = {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}
-            recorder_eps = [listen[i] for i in order]
+            agent_eps, recorder_eps = peer_endpoints(scn.ids, proto)
             start_agents()
         interrupted = _wait_agents(agents, stop, scn.run.timeout_s, agent_dir, scn.run.on_agent_loss == "continue")
         if not interrupted:
@@ -1162,6 +1155,23 @@ def _wait_agents(
                 continue
             stop_children([c for c in agents.values() if c.alive], STOP_GRACE_S)
     return False
+
+
+def peer_endpoints(ids: Sequence[int], proto: str) -> tuple[dict[int, tuple[list[str], list[str]]], list[str]]:
+    """Peer to peer on loopback: each agent's (connect, listen) endpoints, and every listen endpoint in order.
+
+    Agent ``ids[n]`` listens on its own free port (all distinct) and connects to
+    the agents before it, so each pair is linked once.
+    """
+    listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(ids, free_ports(len(ids)), strict=True)}
+    order = list(ids)
+    return {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}, [listen[i] for i in order]
+
+
+def _clear_agent_files(agent_dir: Path) -> None:
+    """Remove the agent files (whole and parts) of an earlier run or start in ``agent_dir``."""
+    for f in [*agent_dir.glob("agent-*.npz"), *agent_dir.glob("agent-*.part-*")]:
+        f.unlink()
 
 
 def _wait_rejoined(agent_dir: Path, scn: Scenario, stop: threading.Event) -> None:
