@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import tempfile
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -104,8 +104,12 @@ def run_memory_nodes(
     settings: NodeSettings | None = None,
     bus: MemoryBus | None = None,
     timeout: float = 120.0,
+    during: Callable[[], object] | None = None,
 ) -> dict[int, Outcome]:
-    """Run one Node per agent of ``scn`` (its own specs, as given), each in a thread, on one in-memory bus."""
+    """Run one Node per agent of ``scn`` (its own specs, as given), each in a thread, on one in-memory bus.
+
+    ``during`` is called once every thread has started (a test's fault, injected while the run goes).
+    """
     bus = bus or MemoryBus()
     settings = settings or node_settings(scn, "eq", out_dir=str(out))
     outcomes: dict[int, Outcome] = {}
@@ -123,6 +127,8 @@ def run_memory_nodes(
     threads = [threading.Thread(target=one, args=(i,), name=f"agent-{i}") for i in scn.ids]
     for th in threads:
         th.start()
+    if during is not None:
+        during()
     for th in threads:
         th.join(timeout=timeout)
     if errors:

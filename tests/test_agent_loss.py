@@ -128,6 +128,15 @@ def test_on_agent_loss_is_checked() -> None:
         load(FILTER, ["run.on_agent_loss=pause"])
 
 
+def victim_once_it_flushed(h: RunHandle) -> Any:
+    """Agent VICTIM's process, once it has flushed a part file (it has been stepping a second or so)."""
+    agent = next(c for c in h.children if c.name == f"agent-{VICTIM}")
+    deadline = time.monotonic() + 60
+    while not list((h.out / "agents").glob(f"agent-{VICTIM}.part-*")) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return agent
+
+
 @pytest.mark.multiprocess
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_sigkilled_agent_process_is_noticed_within_a_second(tmp_path: Path, mode: str) -> None:
@@ -136,11 +145,7 @@ def test_a_sigkilled_agent_process_is_noticed_within_a_second(tmp_path: Path, mo
 
     def kill_after_a_while(h: RunHandle) -> None:
         def go() -> None:
-            agent = next(c for c in h.children if c.name == f"agent-{VICTIM}")
-            deadline = time.monotonic() + 60
-            # Once it has flushed a part (it has stepped for a second or so), kill it.
-            while not list((h.out / "agents").glob(f"agent-{VICTIM}.part-*")) and time.monotonic() < deadline:
-                time.sleep(0.02)
+            agent = victim_once_it_flushed(h)
             killed["at"] = time.time()
             os.kill(agent.proc.pid, signal.SIGKILL)
 
@@ -185,10 +190,7 @@ def test_a_lost_agent_rejoins_a_realtime_run(tmp_path: Path) -> None:
 
     def kill_and_rejoin(h: RunHandle) -> None:
         def go() -> None:
-            agent = next(c for c in h.children if c.name == f"agent-{VICTIM}")
-            deadline = time.monotonic() + 60
-            while not list((h.out / "agents").glob(f"agent-{VICTIM}.part-*")) and time.monotonic() < deadline:
-                time.sleep(0.02)
+            agent = victim_once_it_flushed(h)
             time.sleep(0.5)
             os.kill(agent.proc.pid, signal.SIGKILL)
             agent.proc.wait()

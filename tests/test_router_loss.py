@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.node import Node, NodeSettings, Outcome
-from agents.transport import CLIENT_RETRY, MemoryBus, MemoryTransport, zenoh_config
+from agents.node import NodeSettings, Outcome
+from agents.transport import CLIENT_RETRY, MemoryBus, zenoh_config
 from sim.engine import simulate
 from sim.launch import (
     RunHandle,
@@ -37,6 +37,7 @@ from sim.launch import (
     recording_warnings,
 )
 from sim.scenario import Scenario, load
+from tests.equivalence import run_memory_nodes
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"
@@ -71,27 +72,8 @@ def test_a_client_keeps_retrying_its_router_and_opens_with_one_attempt() -> None
 
 # --------------------------------------------------------------------------- agents on the memory bus
 def run_on_bus(scn: Scenario, settings: NodeSettings, bus: MemoryBus, during: object = None) -> dict[int, Outcome]:
-    outcomes: dict[int, Outcome] = {}
-    errors: list[BaseException] = []
-
-    def one(i: int) -> None:
-        tr = MemoryTransport(bus)
-        try:
-            outcomes[i] = Node(scn.agent(i), settings, tr).run()
-        except BaseException as exc:  # noqa: BLE001 - surfaced below
-            errors.append(exc)
-        finally:
-            tr.close()
-
-    threads = [threading.Thread(target=one, args=(i,)) for i in scn.ids]
-    for th in threads:
-        th.start()
-    if callable(during):
-        during()
-    for th in threads:
-        th.join(timeout=60)
-    assert not errors, errors
-    return outcomes
+    """:func:`tests.equivalence.run_memory_nodes` with ``during`` (a fault) injected while the run goes."""
+    return run_memory_nodes(scn, Path(), settings, bus, timeout=60, during=during if callable(during) else None)
 
 
 def wait_stepping(bus: MemoryBus, n: int) -> None:
