@@ -596,7 +596,7 @@ class Node:
             if self.s.time_mode == "realtime" and any(x[0] == j for x in self.lost):
                 if not any(x[0] == j and x[1] >= self.stepper.k for x in self.rejoined):
                     self.rejoined.append((j, self.stepper.k, d.received))
-                if j in self.rx._row_of:
+                if j in self.spec.neighbours:
                     self.rx.readmit(j, d.received)
                     self._say(f"agent {self.spec.id}: neighbour {j} is back at step {self.stepper.k}")
             return
@@ -625,14 +625,13 @@ class Node:
         if not stepping or (st is not None and st.state in TERMINAL) or again:
             return
         k = self.stepper.k
-        row = self.rx._row_of.get(j)
-        self.lost.append((j, k, now, row.last_arrival if row is not None else math.nan))
+        self.lost.append((j, k, now, self.rx.last_heard(j)))
         if self.s.on_agent_loss == "stop":
             raise AgentLost(
                 f"agent {self.spec.id}: agent {j} lost at step {k} (t = {k * self.s.dt:g} s): its liveliness "
                 "token went without a status; run.on_agent_loss = 'stop'"
             )
-        if row is not None:
+        if j in self.spec.neighbours:
             self.rx.drop(j)
             self._say(f"agent {self.spec.id}: neighbour {j} lost at step {k}; going on without it")
 

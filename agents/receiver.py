@@ -467,9 +467,10 @@ class Receiver:
         row.held_m, row.held_value, row.held_sent = -1, None, math.nan
         row.last_arrival = now
 
-    def lost(self) -> list[int]:
-        """The neighbours dropped now."""
-        return [row.j for row in self.rows if row.lost]
+    def last_heard(self, j: int) -> float:
+        """Wall time the last message from neighbour ``j`` was taken (NaN if none, or ``j`` is no neighbour)."""
+        row = self._row_of.get(j)
+        return row.last_arrival if row is not None else math.nan
 
     @property
     def counts(self) -> LinkCounts:
