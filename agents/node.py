@@ -451,6 +451,18 @@ class Node:
         self._n_parts = 0
         self._flush_at = time.monotonic() + settings.flush_s
 
+    def _first_flush_s(self) -> float:
+        """Seconds from the start of stepping to the first flush: between half and all of ``flush_s``, by agent.
+
+        The agents of a run start stepping together; with one phase for all, every
+        one of them would write its part file in the same step each second, a
+        burst that makes a realtime step late on a machine with fewer cores than
+        agents. Spread over the second half of the period, no flush is further
+        apart than ``flush_s``.
+        """
+        ids = self.s.all_ids
+        return self.s.flush_s * (0.5 + 0.5 * ids.index(self.spec.id) / len(ids))
+
     @property
     def ages(self) -> array:
         """Realtime: the age (seconds) of every neighbour value a step used."""
@@ -462,16 +474,20 @@ class Node:
         status, detail = "error", ""
         try:
             self._subscribe()
+            # What start-up made (modules, the session) is never scanned again: a full collection in the step
+            # loop would otherwise go through all of it, a pause of milliseconds. Collected before the barrier,
+            # not after it: after it every agent of the run collects at the same instant, tens of milliseconds
+            # each, and on a machine with fewer cores than agents the first steps of a realtime run start late.
+            gc.collect()
+            gc.freeze()
             if self.s.rejoin:
                 self._resume()
             else:
                 self._barrier()
                 self._say(f"agent {self.spec.id}: all {len(self.s.all_ids)} agents up; stepping ({self.s.time_mode})")
-            # What start-up made (modules, the session, the barrier's replies) is never scanned again: a full
-            # collection in the step loop would otherwise go through all of it, a pause of milliseconds.
-            gc.collect()
-            gc.freeze()
+            gc.freeze()  # what the barrier made; a freeze alone takes microseconds
             self.wall_start = time.time()
+            self._flush_at = time.monotonic() + self._first_flush_s()
             t0, cpu0 = time.perf_counter(), _cpu_time()
             try:
                 if self.s.time_mode == "lockstep":
@@ -644,6 +660,10 @@ class Node:
         self._data = [(j, self.inboxes[j]) for j in self.spec.neighbours]
         self.status_inbox = self.tr.subscribe(wire.key(self.s.run_id, "*", "status"))
         self._owner[id(self.status_inbox)] = None
+        # Declared before the barrier: declared at the first publication, each cost a step of the run tens of
+        # milliseconds of a realtime run's first steps (step 0, and the first telemetry) with 32 agents on 2 cores.
+        for key in (self.own_key, self.tel_key, self.status_key):
+            self.tr.declare_publisher(key)
         self.token_inbox = self.tr.watch_tokens(wire.alive_key(self.s.run_id, "*"))
         self.tr.declare_token(wire.alive_key(self.s.run_id, self.spec.id))
 

@@ -83,6 +83,10 @@ class Transport(Protocol):
         """Publish ``payload`` on the concrete key ``key`` (reliably, in order per key)."""
         ...
 
+    def declare_publisher(self, key: str) -> None:
+        """Make ready to publish on ``key`` now, so that the first :meth:`publish` there costs no more than the rest."""
+        ...
+
     def subscribe(self, key_expr: str) -> Inbox:
         """Subscribe to ``key_expr``; what arrives is queued in the returned inbox."""
         ...
@@ -286,6 +290,9 @@ class MemoryTransport:
         if self._closed:
             raise RuntimeError("transport is closed")
         self._bus._publish(key, bytes(payload), time.time())
+
+    def declare_publisher(self, key: str) -> None:
+        """Nothing to make ready on the bus."""
 
     def subscribe(self, key_expr: str) -> MemoryInbox:
         """Subscribe to ``key_expr`` (injected deliveries that match are queued first)."""
@@ -715,12 +722,21 @@ class ZenohTransport:
         """Publish through a publisher declared once per key, with the send time as attachment."""
         pub = self._publishers.get(key)
         if pub is None:
-            z = self._zenoh
-            pub = self._session.declare_publisher(
-                key, congestion_control=z.CongestionControl.BLOCK, express=False, reliability=z.Reliability.RELIABLE
-            )
-            self._publishers[key] = pub
+            pub = self._declare_publisher(key)
         pub.put(payload, attachment=_STAMP.pack(time.time()))
+
+    def declare_publisher(self, key: str) -> None:
+        """Declare the publisher of ``key`` now (a client's first declaration waits on its router)."""
+        if key not in self._publishers:
+            self._declare_publisher(key)
+
+    def _declare_publisher(self, key: str) -> Any:
+        z = self._zenoh
+        pub = self._session.declare_publisher(
+            key, congestion_control=z.CongestionControl.BLOCK, express=False, reliability=z.Reliability.RELIABLE
+        )
+        self._publishers[key] = pub
+        return pub
 
     def subscribe(self, key_expr: str) -> ZenohInbox:
         """Declare a subscriber with a FIFO channel; return its inbox."""

@@ -536,3 +536,44 @@ def test_the_realtime_clock_runs_skewed_and_jittered_but_never_backwards() -> No
     drawn = np.array([jit(k) for k in range(2000)])
     assert np.mean(np.isclose(late, drawn, rtol=0, atol=1e-12)) > 0.9  # but a step drawn before the previous one
     assert 0.0035 < drawn.std() < 0.0045
+
+
+class _Declaring(MemoryTransport):
+    """Notes, in order, every publisher declared and every publication."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        super().__init__(bus)
+        self.calls: list[tuple[str, str]] = []
+
+    def declare_publisher(self, key: str) -> None:
+        self.calls.append(("declare", key))
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.calls.append(("publish", key))
+        super().publish(key, payload)
+
+
+def test_publishers_are_declared_before_the_first_publication_and_flushes_are_spread(tmp_path: Path) -> None:
+    # A publisher declared at its first publication cost a realtime run's first steps tens of milliseconds
+    # each, and agents that flush in the same step each second make a burst: neither may come back.
+    scn = scenario("paper-filter.toml")
+    made: dict[int, _Declaring] = {}
+
+    def transport(i: int) -> Callable[[MemoryBus], MemoryTransport]:
+        def make(bus: MemoryBus) -> MemoryTransport:
+            made[i] = _Declaring(bus)
+            return made[i]
+
+        return make
+
+    outcomes = run_nodes(scn, tmp_path, transport={i: transport(i) for i in scn.ids})
+    assert {o.status for o in outcomes.values()} == {"done"}
+    for i, tr in made.items():
+        declared = [k for what, k in tr.calls if what == "declare"]
+        assert set(declared) == {wire.key("t", i, "filter"), wire.key("t", i, "telemetry"), wire.key("t", i, "status")}
+        first_pub = next(n for n, (what, _) in enumerate(tr.calls) if what == "publish")
+        assert all(what == "declare" for what, _ in tr.calls[: len(declared)]) and first_pub >= len(declared)
+    settings = settings_for(scn, tmp_path)
+    firsts = [Node(scn.agent(i), settings, MemoryBus().transport())._first_flush_s() for i in scn.ids]
+    assert len(set(firsts)) == len(firsts)
+    assert all(0.5 * settings.flush_s <= f <= settings.flush_s for f in firsts)
