@@ -133,6 +133,7 @@ SESSION_MODES = ("client", "peer")
 ON_AGENT_LOSS = ("continue", "stop")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
+_READY_FIRST_S, _READY_MAX_S = 0.05, 0.8  # realtime barrier: first and longest interval between repeated readies
 _BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at
 # A token gone for less than this is a link that dropped and came back (a client reconnects within
 # 0.1-0.5 s), not a lost agent; counted from this client's own link coming back, if it went too.
@@ -698,7 +699,10 @@ class Node:
         mine = time.time()
         self.ready_at[self.spec.id] = mine
         detail = repr(mine)
-        next_pub = [0.0]
+        # Said again in case one went missing, at growing intervals: said every 50 ms by every agent until the
+        # last one is ready, n agents' readies make n^2 deliveries 20 times a second, a backlog in the router
+        # that held up a realtime run's first messages by up to 0.2 s (32 agents on 2 cores).
+        next_pub, every = [0.0], [_READY_FIRST_S]
 
         def everyone_ready() -> bool:
             return len(self.ready_at) == len(s.all_ids)
@@ -707,7 +711,8 @@ class Node:
             now = time.monotonic()
             if now >= next_pub[0]:
                 self._publish_status("ready", detail)
-                next_pub[0] = now + 0.05
+                next_pub[0] = now + every[0]
+                every[0] = min(2.0 * every[0], _READY_MAX_S)
             if everyone_ready() and time.time() >= max(self.ready_at.values()) + s.start_margin_s - 0.01:
                 return None
             return self.status_inbox
