@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import re
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -577,3 +578,43 @@ def test_publishers_are_declared_before_the_first_publication_and_flushes_are_sp
     firsts = [Node(scn.agent(i), settings, MemoryBus().transport())._first_flush_s() for i in scn.ids]
     assert len(set(firsts)) == len(firsts)
     assert all(0.5 * settings.flush_s <= f <= settings.flush_s for f in firsts)
+
+
+class _Slow(MemoryTransport):
+    """An agent that sees the others' tokens only ``after`` seconds after its first look: it is ready that late."""
+
+    after = 1.0
+
+    def __init__(self, bus: MemoryBus) -> None:
+        super().__init__(bus)
+        self._first: float | None = None
+
+    def alive(self, key_expr: str) -> set[str]:
+        self._first = self._first or time.monotonic()
+        return super().alive(key_expr) if time.monotonic() - self._first >= self.after else set()
+
+
+def test_realtime_readies_are_repeated_at_growing_intervals_while_an_agent_is_late(tmp_path: Path) -> None:
+    # Repeated every 50 ms, n agents' readies were n^2 deliveries 20 times a second until the last agent
+    # was ready: with 32 agents a router backlog that held up the run's first data by up to 0.2 s.
+    scn = scenario("paper-filter.toml", "run.mode=realtime", "run.T=0.05", "run.dt=1e-2", "run.sample_dt=1e-2")
+    bus = MemoryBus()
+    readies: dict[int, int] = {}
+    lock = threading.Lock()
+    real = bus._publish
+
+    def count(key: str, payload: bytes, sent: float) -> None:
+        msg = wire.decode(payload)
+        if isinstance(msg, wire.Status) and msg.state == "ready":
+            with lock:
+                readies[msg.sender] = readies.get(msg.sender, 0) + 1
+        real(key, payload, sent)
+
+    bus._publish = count  # type: ignore[method-assign]
+    late = scn.ids[-1]
+    outcomes = run_nodes(scn, tmp_path, bus=bus, transport={late: _Slow})
+    assert {o.status for o in outcomes.values()} == {"done"}
+    # The early agents waited about 1.25 s for the late one's ready and the margin: 0, 0.05, 0.15, 0.35
+    # and 0.75 s, then 1.55 s if the wait ran long; 25 times at a fixed 50 ms.
+    early = [readies[i] for i in scn.ids if i != late]
+    assert all(3 <= n <= 7 for n in early), readies
