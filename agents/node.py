@@ -928,7 +928,7 @@ class Node:
     def _resend(self) -> None:
         """Republish the last two messages published: what a neighbour left waiting most likely lacks."""
         for payload in self._last_sent:
-            self.tr.publish(self.own_key, payload)
+            self.tr.publish(self.own_key, payload, resend=True)
             self.counters.resent += 1
 
     def _telemetry(self) -> None:
@@ -1114,6 +1114,7 @@ class Node:
             "ages": log(self.ages, "ages"),
             "deadline_misses": np.int64(self.deadline_misses),
             "duplicate": np.int64(c.duplicate),
+            "resend_copies": np.int64(c.resend_copies),
             "period": np.int64(self.spec.period),
             "offset": np.int64(self.spec.offset),
             "update_rate_hz": np.float64(self.updates_done / self.wall_time_s if self.wall_time_s > 0 else math.nan),

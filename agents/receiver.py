@@ -25,9 +25,10 @@ message type), come from the key's owner (``foreign``), have the agent's
 dimension (``malformed``), a step within the run and not beyond what the sender
 can have published yet (``stale``), a step at which the sender publishes
 (``foreign``: no message of the run has it), and not be a second arrival of a
-step (``duplicate``: a resend, or a copy of a step already buffered or used). In
-lockstep each of these is a property of the bytes on the wire and of the
-schedule, not of timing, except ``duplicate`` (resends depend on timing) and the
+step (``duplicate``; but ``resend_copies`` when it, or the copy taken first,
+was marked a resend by its sender). In lockstep each of these is a property of
+the bytes on the wire and of the schedule, not of timing, except
+``resend_copies`` (lockstep resends after waiting ``resend_s``) and the
 latencies.
 """
 
@@ -76,7 +77,9 @@ class Counters:
 
     ``received`` counts the neighbour messages accepted (valid, new, within the
     run), whatever the channel model then does with them; every dropped payload
-    is counted once, in ``malformed``, ``stale``, ``foreign`` or ``duplicate``.
+    is counted once, in ``malformed``, ``stale``, ``foreign``, ``duplicate`` or
+    ``resend_copies`` (a second copy of a step where either copy was a resend:
+    the one count that depends on timing). ``resent`` counts the agent's own resends.
     """
 
     sent: int = 0
@@ -86,13 +89,14 @@ class Counters:
     stale: int = 0
     foreign: int = 0
     duplicate: int = 0
+    resend_copies: int = 0
     resent: int = 0
     latency: array = field(default_factory=lambda: array("d"))
 
     @property
     def dropped(self) -> int:
-        """Every payload that was dropped: malformed (bad bytes, version, non-finite), stale, foreign or duplicate."""
-        return self.malformed + self.stale + self.foreign + self.duplicate
+        """Every payload dropped: malformed (bad bytes, version, non-finite), stale, foreign, duplicate, resent copy."""
+        return self.malformed + self.stale + self.foreign + self.duplicate + self.resend_copies
 
 
 # --------------------------------------------------------------------------- message fates
@@ -169,6 +173,7 @@ class _Row:
         "noisy",
         "floor",
         "seen",
+        "from_resend",
         "newest",
         "last_arrival",
         "buf",
@@ -195,6 +200,7 @@ class _Row:
         # Every publication of j up to ``floor`` has arrived; ``seen``: those after it that have too.
         self.floor = -1
         self.seen: set[int] = set()
+        self.from_resend: set[int] = set()  # steps first taken from a resend (rare: the original went missing)
         self.newest = -1
         self.last_arrival = math.nan
         self.buf: dict[int, tuple[Any, int]] = {}  # message step -> (record, last step it can become usable)
@@ -319,8 +325,13 @@ class Receiver:
             c.foreign += 1
             return
         if m <= floor or m in row.seen:
-            c.duplicate += 1
+            if d.resend or m in row.from_resend:
+                c.resend_copies += 1
+            else:
+                c.duplicate += 1
             return
+        if d.resend:  # taken from a resend: the original may still come, as a copy that depends on timing too
+            row.from_resend.add(m)
         if m == (off if floor < off else floor + per) and not row.seen:
             row.floor = m  # the next publication, in order: the usual case
         else:

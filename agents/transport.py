@@ -39,6 +39,9 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 _STAMP = struct.Struct("<d")
+# A resend's attachment: the send time and one byte more, so a receiver counts a resent copy of a step it
+# has apart from a duplicate (resends depend on timing, duplicates only on what was put on the wire).
+_RESEND_STAMP = struct.Struct("<d?")
 TOKEN_UP, TOKEN_DOWN = b"+", b"-"  # payloads of :meth:`Transport.watch_tokens` deliveries
 
 
@@ -56,12 +59,15 @@ class Delivery(NamedTuple):
         Receiver's ``time.time()`` when its step loop took it (from a Zenoh FIFO,
         when it was read; on the memory bus, when it was queued). ``received -
         sent`` is the latency as the agent experiences it.
+    resend : bool
+        The sender marked it a resend (``publish(..., resend=True)``).
     """
 
     key: str
     payload: bytes
     sent: float
     received: float
+    resend: bool = False
 
 
 class Inbox(Protocol):
@@ -79,8 +85,8 @@ class Inbox(Protocol):
 class Transport(Protocol):
     """What an agent needs of the network."""
 
-    def publish(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on the concrete key ``key`` (reliably, in order per key)."""
+    def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
+        """Publish ``payload`` on the concrete key ``key`` (reliably, in order per key); ``resend``: marked so."""
         ...
 
     def declare_publisher(self, key: str) -> None:
@@ -220,7 +226,7 @@ class MemoryBus:
         with self._lock:
             return [*self._outages, *([(self._down_at, math.nan)] if self._down_at is not None else [])]
 
-    def _publish(self, key: str, payload: bytes, sent: float) -> None:
+    def _publish(self, key: str, payload: bytes, sent: float, resend: bool = False) -> None:
         with self._lock:
             if self._down_at is not None:
                 return
@@ -228,7 +234,7 @@ class MemoryBus:
             targets = [box for box, _ in self._subs if key_matches(box.key_expr, key)]
         now = time.time()
         for box in targets:
-            box.put(Delivery(key, payload, sent, now))
+            box.put(Delivery(key, payload, sent, now, resend))
 
     def _subscribe(self, box: MemoryInbox, t: MemoryTransport) -> None:
         with self._lock:
@@ -285,11 +291,11 @@ class MemoryTransport:
         self.subscriptions: list[str] = []
         self._closed = False
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
         """Publish to every matching subscription on the bus."""
         if self._closed:
             raise RuntimeError("transport is closed")
-        self._bus._publish(key, bytes(payload), time.time())
+        self._bus._publish(key, bytes(payload), time.time(), resend)
 
     def declare_publisher(self, key: str) -> None:
         """Nothing to make ready on the bus."""
@@ -660,15 +666,17 @@ class ZenohInbox:
     def _delivery(self, sample: Any) -> Delivery | None:
         now = time.time()
         att = sample.attachment
-        sent = math.nan
+        sent, resend = math.nan, False
         if att is not None:
             raw = att.to_bytes()
             if len(raw) == 8:
                 sent = _STAMP.unpack(raw)[0]
+            elif len(raw) == 9:
+                sent, resend = _RESEND_STAMP.unpack(raw)
             elif raw == _WAKE:
                 return None
         key = self.key_expr if self._fixed else str(sample.key_expr)
-        return Delivery(key, sample.payload.to_bytes(), sent, now)
+        return Delivery(key, sample.payload.to_bytes(), sent, now, resend)
 
 
 class ZenohTokenInbox(ZenohInbox):
@@ -718,12 +726,13 @@ class ZenohTransport:
         self._watchdog = threading.Thread(target=self._watch, name="hetdat-transport-watchdog", daemon=True)
         self._watchdog.start()
 
-    def publish(self, key: str, payload: bytes) -> None:
-        """Publish through a publisher declared once per key, with the send time as attachment."""
+    def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
+        """Publish through a publisher declared once per key, with the send time (and a resend's mark) attached."""
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._declare_publisher(key)
-        pub.put(payload, attachment=_STAMP.pack(time.time()))
+        now = time.time()
+        pub.put(payload, attachment=_RESEND_STAMP.pack(now, True) if resend else _STAMP.pack(now))
 
     def declare_publisher(self, key: str) -> None:
         """Declare the publisher of ``key`` now (a client's first declaration waits on its router)."""

@@ -1526,7 +1526,7 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
     """Sum the agents' files into the summary's ``network`` block."""
 
     def total(key: str) -> int:
-        return int(sum(int(f[key]) for f in files.values()))
+        return int(sum(int(f.get(key, 0)) for f in files.values()))  # an older agent file may lack a count
 
     lat = np.concatenate([f["latency"].astype(float) for f in files.values()]) if files else np.zeros(0)
     return {
@@ -1540,6 +1540,7 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
         "foreign": total("foreign"),
         "duplicate": total("duplicate"),
         "resent": total("resent"),
+        "resend_copies": total("resend_copies"),
         "latency_s": _dist(lat),
     }
 

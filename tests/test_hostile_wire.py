@@ -31,9 +31,10 @@ What every hostile message does in the agents is a property of the bytes and
 the key. When it is done is not: a second client of the router, the test's
 :class:`Observer`, follows every agent's step and waits, after the burst, for
 its last message and then for every agent to be a few steps further (lockstep:
-each has then read all the router forwarded to it before that message). A
-duplicate may also come from the agents' own lockstep resends: the assertions
-allow for as many as their ``resent`` counts.
+each has then read all the router forwarded to it before that message). The
+agents' own lockstep resends are marked as such and counted apart
+(``resend_copies``, at most one per resent copy and receiver), so ``duplicate``
+is asserted exactly.
 
 The 10 MB payloads never reach an agent: the router drops every put above
 :data:`router.server.MAX_PUT_BYTES` (44 kB) under ``hetdat/**``. The agents'
@@ -77,7 +78,9 @@ from sim.scenario import Scenario, load
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"
 FILTER = ROOT / "examples" / "paper-filter.toml"
-SHORT = ["run.T=1", "run.tail_from=0", "run.timeout_s=20"]
+# 3 s: on two busy cores the burst (10 MB payloads among it) can take most of a second to pass, and the
+# agents must still be well short of their last step by then.
+SHORT = ["run.T=3", "run.tail_from=0", "run.timeout_s=20"]
 CASES = {"alg1": (PAPER, ["algorithm.mode=robust", *SHORT]), "alg2": (FILTER, SHORT)}
 TARGET = 3  # the agent whose keys are attacked
 IMPOSTOR = 2  # whose credentials the secure run's impostor holds (a neighbour of TARGET)
@@ -523,7 +526,7 @@ def assert_equals_the_engine(summ: dict[str, Any], out: Path, case: str) -> None
 
 
 def assert_counts(scn: Scenario, files: dict[int, dict[str, Any]], want: dict[int, Counter[str]]) -> None:
-    """Each agent counted exactly ``want``, duplicates allowing for its neighbours' resends.
+    """Each agent counted exactly ``want``; resent copies (timing) at most one per neighbour's resend.
 
     Every accepted message is a genuine one: an agent received exactly one
     message per neighbour and step.
@@ -534,10 +537,11 @@ def assert_counts(scn: Scenario, files: dict[int, dict[str, Any]], want: dict[in
         assert got["malformed"] == want[i]["malformed"], (i, got, want[i])
         assert got["stale"] == want[i]["stale"], (i, got, want[i])
         assert got["foreign"] == want[i]["foreign"], (i, got, want[i])
-        # A resend (after 0.25 s of waiting) makes at most one duplicate per copy at each receiver.
-        natural = got["duplicate"] - want[i]["duplicate"]
-        assert 0 <= natural <= sum(resent[j] for j in scn.agent(i).neighbours), (i, got, want[i], resent)
-        assert int(f["dropped"]) == sum(got.values())
+        assert got["duplicate"] == want[i]["duplicate"], (i, got, want[i])
+        # A resend (after 0.25 s of waiting) makes at most one resent copy per copy at each receiver.
+        copies = int(f["resend_copies"])
+        assert 0 <= copies <= sum(resent[j] for j in scn.agent(i).neighbours), (i, copies, resent)
+        assert int(f["dropped"]) == sum(got.values()) + copies
         assert int(f["received"]) == len(scn.agent(i).neighbours) * scn.run.n_steps, i
 
 
@@ -545,10 +549,10 @@ def assert_network_block(summ: dict[str, Any], scn: Scenario, files: dict[int, d
     """The summary's ``network`` block adds up the agents' files."""
     net = summ["network"]
     total = {r: sum(int(f[r]) for f in files.values()) for r in REASONS}
-    # The block names malformed and stale; foreign and duplicate only in the total dropped (so far).
-    assert {"malformed", "stale"} <= net.keys()
-    assert {r: net[r] for r in REASONS if r in net} == {r: total[r] for r in REASONS if r in net}
-    assert net["messages_dropped"] == sum(total.values())
+    assert set(REASONS) | {"resend_copies"} <= net.keys()
+    assert {r: net[r] for r in REASONS} == total
+    assert net["resend_copies"] == sum(int(f["resend_copies"]) for f in files.values())
+    assert net["messages_dropped"] == sum(total.values()) + net["resend_copies"]
     assert net["messages_received"] == sum(len(a.neighbours) for a in scn.agents) * scn.run.n_steps
     assert net["mode"] == "lockstep" and net["topology"] == "router"
 

@@ -459,11 +459,11 @@ class LossyTransport(MemoryTransport):
         super().__init__(bus)
         self.dropped = False
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
         if not self.dropped and key.endswith("/4/filter") and wire.decode(payload).step == 50:
             self.dropped = True
             return
-        super().publish(key, payload)
+        super().publish(key, payload, resend)
 
 
 def test_a_message_the_transport_lost_is_resent_and_the_run_is_unchanged(tmp_path: Path) -> None:
@@ -477,7 +477,9 @@ def test_a_message_the_transport_lost_is_resent_and_the_run_is_unchanged(tmp_pat
     assert int(files[4]["resent"]) >= 2  # its last two: steps 50 and 51
     for i in (3, 5):  # the neighbours that waited for step 50
         assert int(files[i]["received"]) == 2 * scn.run.n_steps
-        assert int(files[i]["duplicate"]) >= 1  # the resent step 51 had come already
+        # The resent step 51 had come already: a resent copy, counted apart; duplicate stays exact.
+        assert int(files[i]["resend_copies"]) >= 1
+        assert int(files[i]["duplicate"]) == 0
         assert int(files[i]["stale"]) == 0
 
 
@@ -549,9 +551,9 @@ class _Declaring(MemoryTransport):
     def declare_publisher(self, key: str) -> None:
         self.calls.append(("declare", key))
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
         self.calls.append(("publish", key))
-        super().publish(key, payload)
+        super().publish(key, payload, resend)
 
 
 def test_publishers_are_declared_before_the_first_publication_and_flushes_are_spread(tmp_path: Path) -> None:
@@ -603,12 +605,12 @@ def test_realtime_readies_are_repeated_at_growing_intervals_while_an_agent_is_la
     lock = threading.Lock()
     real = bus._publish
 
-    def count(key: str, payload: bytes, sent: float) -> None:
+    def count(key: str, payload: bytes, sent: float, resend: bool = False) -> None:
         msg = wire.decode(payload)
         if isinstance(msg, wire.Status) and msg.state == "ready":
             with lock:
                 readies[msg.sender] = readies.get(msg.sender, 0) + 1
-        real(key, payload, sent)
+        real(key, payload, sent, resend)
 
     bus._publish = count  # type: ignore[method-assign]
     late = scn.ids[-1]

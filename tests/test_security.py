@@ -176,9 +176,9 @@ class RecordingTransport(MemoryTransport):
         super().__init__(bus)
         self.requests: list[tuple[str, str]] = []
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
         self.requests.append(("put", key))
-        super().publish(key, payload)
+        super().publish(key, payload, resend)
 
     def subscribe(self, key_expr: str) -> Any:
         self.requests.append(("declare_subscriber", key_expr))
