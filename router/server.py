@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -36,6 +37,10 @@ if TYPE_CHECKING:
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 LISTENING = "listening on"  # the launcher waits for this word from its router's log
+# Once asked to stop, the router gives zenoh's session close this long. Closing while every client goes at
+# once (the launcher SIGKILLed: its children get SIGTERM together) hung zenoh 1.10's close in about one
+# stop in ten, and a router left running is a process left behind.
+CLOSE_GRACE_S = 3.0
 MAX_PUT_BYTES = 45056  # the largest payload forwarded under hetdat/**: 4 kB under a link's batch (router_config)
 
 
@@ -159,7 +164,13 @@ def router_command(args: argparse.Namespace) -> int:
     except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
         return _bad(f"not a valid Zenoh configuration ({exc})")
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_signal(*_: object) -> None:
+        if not stop.is_set():
+            threading.Thread(target=_exit_after, args=(CLOSE_GRACE_S,), name="router-close-grace", daemon=True).start()
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         serve(conf, stop)
     except Exception as exc:  # noqa: BLE001 - e.g. the port is taken: one line, not a traceback
@@ -185,6 +196,14 @@ def router_security(args: argparse.Namespace) -> tuple[Security | None, str | No
         # Subjects are user names (or certificate names): without either nobody matches and all is denied.
         raise SecurityError("--acl needs --users (or --tls-*): its subjects are user names")
     return security, acl
+
+
+def _exit_after(seconds: float) -> None:
+    """End the process ``seconds`` from now, unless it has ended by then: the close it waits on hangs."""
+    time.sleep(seconds)
+    print(f"hetdat router: the Zenoh session did not close within {seconds:g} s of the stop; exiting", file=sys.stderr)
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _bad(msg: str) -> int:

@@ -243,6 +243,45 @@ def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> No
     assert "stopping" in log.read_text()
 
 
+def test_a_router_whose_close_hangs_still_exits_after_the_grace(tmp_path: Path) -> None:
+    # zenoh 1.10's session close hung in about one stop in ten when every client went at once (a SIGKILLed
+    # launcher): the router must end anyway. Here the close never returns at all.
+    hang = """
+import sys, threading
+import router.server as rs
+def serve(conf, stop, log=None):
+    print("serving", file=sys.stderr, flush=True)
+    stop.wait()
+    print(rs.LISTENING, "no more: closing", file=sys.stderr, flush=True)
+    threading.Event().wait()  # a close that never returns
+rs.serve = serve
+from sim.cli import main
+sys.exit(main(["router", "--listen", sys.argv[1]]))
+"""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", hang, ep], cwd=ROOT, start_new_session=True, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stderr is not None
+        assert proc.stderr.readline().strip() == "serving"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
+        took = time.monotonic() - t0
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+    from router.server import CLOSE_GRACE_S
+
+    assert took >= CLOSE_GRACE_S, took
+    assert f"did not close within {CLOSE_GRACE_S:g} s of the stop; exiting" in err
+
+
 def test_router_command_rejects_a_bad_endpoint(tmp_path: Path) -> None:
     res = subprocess.run(
         [sys.executable, "-m", "sim.cli", "router", "--listen", "tcp/127.0.0.1:notaport"],
