@@ -98,6 +98,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 import resource
 import signal
 import sys
@@ -133,6 +134,7 @@ SESSION_MODES = ("client", "peer")
 ON_AGENT_LOSS = ("continue", "stop")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
+CLOSE_GRACE_S = 3.0  # what a process gives zenoh's session close once its results are written
 _READY_FIRST_S, _READY_MAX_S = 0.05, 0.8  # realtime barrier: first and longest interval between repeated readies
 _BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at
 # A token gone for less than this is a link that dropped and came back (a client reconnects within
@@ -1174,6 +1176,14 @@ class Node:
             return None
 
 
+def _exit_unless_closed(closed: threading.Event, grace_s: float, code: list[int], who: str) -> None:
+    """End the process with ``code[0]`` unless ``closed`` is set within ``grace_s`` (a Zenoh close that hangs)."""
+    if not closed.wait(grace_s):
+        print(f"hetdat {who}: the Zenoh session did not close within {grace_s:g} s; exiting", file=sys.stderr)
+        sys.stderr.flush()
+        os._exit(code[0])
+
+
 def _cpu_time() -> float:
     """CPU time of this process so far (all its threads, user and system), in seconds."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -1251,20 +1261,31 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
             where = ", ".join(settings.connect or settings.listen) or "the default endpoints"
             print(f"hetdat agent {spec.id}: cannot open a Zenoh session ({where}): {exc}", file=sys.stderr)
             return 1
-        with session_cm as session:
-            if settings.session_mode == "peer":
-                await_peer_links(
-                    session,
-                    len(settings.connect),
-                    min(settings.timeout_s, 5.0),
-                    stop,
-                    lambda m: _say_on_stderr(f"agent {spec.id}: {m}"),
-                )
-            transport = ZenohTransport(session)
-            try:
-                outcome = Node(spec, settings, transport, stop.is_set, _say_on_stderr).run()
-            finally:
-                transport.close()
+        closed, code = threading.Event(), [1]
+        try:
+            with session_cm as session:
+                if settings.session_mode == "peer":
+                    await_peer_links(
+                        session,
+                        len(settings.connect),
+                        min(settings.timeout_s, 5.0),
+                        stop,
+                        lambda m: _say_on_stderr(f"agent {spec.id}: {m}"),
+                    )
+                transport = ZenohTransport(session)
+                try:
+                    outcome = Node(spec, settings, transport, stop.is_set, _say_on_stderr).run()
+                    code[0] = outcome.exit_code
+                finally:
+                    # The agent's file is written: a close that hangs (zenoh 1.10, every process of a run
+                    # stopping at once) must not keep the process alive.
+                    guard = threading.Thread(
+                        target=_exit_unless_closed, args=(closed, CLOSE_GRACE_S, code, f"agent {spec.id}"), daemon=True
+                    )
+                    guard.start()
+                    transport.close()
+        finally:
+            closed.set()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

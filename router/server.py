@@ -163,11 +163,12 @@ def router_command(args: argparse.Namespace) -> int:
         conf = router_config(listen, args.config, security, acl)
     except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
         return _bad(f"not a valid Zenoh configuration ({exc})")
-    stop = threading.Event()
+    stop, closed = threading.Event(), threading.Event()
 
     def on_signal(*_: object) -> None:
         if not stop.is_set():
-            threading.Thread(target=_exit_after, args=(CLOSE_GRACE_S,), name="router-close-grace", daemon=True).start()
+            grace = threading.Thread(target=_exit_unless, args=(closed, CLOSE_GRACE_S), name="close-grace", daemon=True)
+            grace.start()
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -176,6 +177,7 @@ def router_command(args: argparse.Namespace) -> int:
     except Exception as exc:  # noqa: BLE001 - e.g. the port is taken: one line, not a traceback
         return _bad(f"cannot serve on {', '.join(listen) or 'the configured endpoints'}: {exc}")
     finally:
+        closed.set()
         for s, h in previous.items():
             signal.signal(s, h)
     return 0
@@ -198,12 +200,12 @@ def router_security(args: argparse.Namespace) -> tuple[Security | None, str | No
     return security, acl
 
 
-def _exit_after(seconds: float) -> None:
-    """End the process ``seconds`` from now, unless it has ended by then: the close it waits on hangs."""
-    time.sleep(seconds)
-    print(f"hetdat router: the Zenoh session did not close within {seconds:g} s of the stop; exiting", file=sys.stderr)
-    sys.stderr.flush()
-    os._exit(0)
+def _exit_unless(closed: threading.Event, seconds: float) -> None:
+    """End the process unless ``closed`` is set within ``seconds``: the session close it waits on hangs."""
+    if not closed.wait(seconds):
+        msg = f"hetdat router: the Zenoh session did not close within {seconds:g} s of the stop; exiting"
+        print(msg, file=sys.stderr, flush=True)
+        os._exit(0)
 
 
 def _bad(msg: str) -> int:

@@ -282,6 +282,46 @@ sys.exit(main(["router", "--listen", sys.argv[1]]))
     assert f"did not close within {CLOSE_GRACE_S:g} s of the stop; exiting" in err
 
 
+def test_an_agent_whose_close_hangs_exits_with_its_outcome_after_the_grace(tmp_path: Path) -> None:
+    # The agent's file is written before the close: a close that hangs must not keep the process.
+    hang = """
+import sys, threading
+from pathlib import Path
+import agents.node as nm
+import agents.transport as tr
+tr.ZenohTransport.close = lambda self: threading.Event().wait()
+nm.Node.run = lambda self: nm.Outcome("stopped", 3, "", None)
+from sim.launch import node_settings
+from sim.scenario import load
+scn = load(Path(sys.argv[1]))
+print("opening", file=sys.stderr, flush=True)
+sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
+"""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    with open(log, "wb") as fh:
+        router = subprocess.Popen(
+            [sys.executable, "-m", "sim.cli", "router", "--listen", ep], cwd=ROOT, start_new_session=True, stderr=fh
+        )
+    try:
+        from sim.launch import Child
+
+        wait_listening(ep, Child("router", router, log), timeout=20)
+        t0 = time.monotonic()
+        res = subprocess.run(
+            [sys.executable, "-c", hang, str(FILTER), ep], cwd=ROOT, capture_output=True, text=True, timeout=30
+        )
+        took = time.monotonic() - t0
+    finally:
+        os.killpg(router.pid, signal.SIGKILL)
+        router.wait()
+    from agents.node import CLOSE_GRACE_S, Outcome
+
+    assert res.returncode == Outcome("stopped", 3, "", None).exit_code == 130, res.stderr
+    assert "agent 1: the Zenoh session did not close within" in res.stderr
+    assert took >= CLOSE_GRACE_S
+
+
 def test_router_command_rejects_a_bad_endpoint(tmp_path: Path) -> None:
     res = subprocess.run(
         [sys.executable, "-m", "sim.cli", "router", "--listen", "tcp/127.0.0.1:notaport"],
