@@ -1176,6 +1176,27 @@ class Node:
             return None
 
 
+def agent_zenoh_config(settings: NodeSettings) -> Any:
+    """The Zenoh configuration of an agent's session (:func:`agents.transport.zenoh_config`).
+
+    Low-latency links in lockstep, where every step waits on a round trip; the
+    ordinary, batching transport in realtime: 32 agents at 100 Hz on two cores
+    missed 0.9-2.8 % of their deadlines with it against 1.8-11.6 % over
+    low-latency links (six alternating 10 s pairs; 1.2 and 3.5 % against 6.7
+    and 4.1 % in two 60 s pairs), with less CPU and a data age p99 of 18-37 ms
+    against 25-175 ms.
+    """
+    from agents.transport import zenoh_config
+
+    return zenoh_config(
+        settings.session_mode,
+        settings.connect,
+        settings.listen,
+        lowlatency=settings.time_mode == "lockstep",
+        security=settings.security,
+    )
+
+
 def _exit_unless_closed(closed: threading.Event, grace_s: float, code: list[int], who: str) -> None:
     """End the process with ``code[0]`` unless ``closed`` is set within ``grace_s`` (a Zenoh close that hangs)."""
     if not closed.wait(grace_s):
@@ -1246,7 +1267,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
     """
     import zenoh
 
-    from agents.transport import ZenohTransport, zenoh_config
+    from agents.transport import ZenohTransport
 
     stop = stop or threading.Event()
     previous: dict[int, Any] = {}
@@ -1254,7 +1275,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
         for sig in (signal.SIGTERM, signal.SIGINT):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        conf = zenoh_config(settings.session_mode, settings.connect, settings.listen, security=settings.security)
+        conf = agent_zenoh_config(settings)
         try:
             session_cm = zenoh.open(conf)
         except zenoh.ZError as exc:

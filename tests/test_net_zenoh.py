@@ -378,3 +378,14 @@ def test_the_bare_message_pattern_benchmark_runs_and_leaves_nothing(tmp_path: Pa
     assert rate > 0
     left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before and p.is_running()]
     assert not left, left
+
+
+@pytest.mark.parametrize(("mode", "lowlatency"), [("lockstep", True), ("realtime", False)])
+def test_agents_ask_for_low_latency_links_in_lockstep_only(mode: str, lowlatency: bool) -> None:
+    # Realtime agents missed several times fewer deadlines over the ordinary, batching transport.
+    from agents.node import agent_zenoh_config
+    from sim.launch import node_settings
+
+    scn = load(FILTER, [f"run.mode={mode}"])
+    conf = agent_zenoh_config(node_settings(scn, "t", connect=["tcp/127.0.0.1:7447"]))
+    assert json.loads(conf.get_json("transport/unicast/lowlatency")) is lowlatency
