@@ -534,7 +534,7 @@ def zenoh_config(
         # from the publishing thread instead of waking zenoh's transmission task: fewer
         # context switches per message, measured at 10-30 % more lockstep steps per second
         # peer to peer on two shared cores. Our router asks for it too (router/server.py);
-        # a node that does not (the recorder, a realtime agent: agents.node.main) negotiates
+        # a node that does not (the recorder, a realtime agent: agents.node.agent_zenoh_config) negotiates
         # the ordinary transport with us.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
