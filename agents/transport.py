@@ -724,6 +724,7 @@ class ZenohTransport:
         self._closed = False
         self._armed: tuple[str, float] | None = None
         self._stop = threading.Event()
+        self._any_armed = threading.Event()  # set by an arm (and by close): the idle watchdog waits for it
         self._watchdog = threading.Thread(target=self._watch, name="hetdat-transport-watchdog", daemon=True)
         self._watchdog.start()
 
@@ -792,6 +793,7 @@ class ZenohTransport:
         self._closed = True
         self.link.close()
         self._stop.set()
+        self._any_armed.set()
         self._watchdog.join(timeout=1.0)
         for ent in [*self._tokens, *self._subscribers, *self._publishers.values()]:
             try:
@@ -805,13 +807,33 @@ class ZenohTransport:
     # A blocking recv announces its deadline here; the watchdog wakes it when it passes.
     def _arm(self, wake_key: str, deadline: float) -> None:
         self._armed = (wake_key, deadline)
+        self._any_armed.set()
 
     def _disarm(self) -> None:
         self._armed = None
 
     def _watch(self) -> None:
+        """Every :data:`_WATCH_PERIOD` while a recv is armed, wake it once its deadline has passed.
+
+        After :data:`_IDLE_TICKS` ticks in a row with nothing armed it sleeps until
+        an arm: a realtime agent's step loop never blocks in a recv once its
+        neighbours are heard, and a watchdog ticking 40 times a second in each of
+        32 agents was 1,280 wake-ups a second on the machine's two cores. Not at
+        the first idle tick: a lockstep agent arms at almost every step, and a
+        watchdog woken by each arm would wake far more often than it ticks.
+        """
         z = self._zenoh
-        while not self._stop.wait(_WATCH_PERIOD):
+        idle = 0
+        while not self._stop.is_set():
+            idle = idle + 1 if self._armed is None else 0
+            if idle >= _IDLE_TICKS:
+                self._any_armed.clear()
+                if self._armed is None:  # checked again after the clear: an arm from here on sets it anew
+                    self._any_armed.wait()
+                idle = 0
+                continue
+            if self._stop.wait(_WATCH_PERIOD):
+                return
             armed = self._armed
             if armed is not None and time.monotonic() >= armed[1]:
                 try:
@@ -821,3 +843,4 @@ class ZenohTransport:
 
 
 _WATCH_PERIOD = 0.025
+_IDLE_TICKS = 40  # a second of ticks with nothing armed: the watchdog sleeps until the next arm

@@ -389,3 +389,31 @@ def test_agents_ask_for_low_latency_links_in_lockstep_only(mode: str, lowlatency
     scn = load(FILTER, [f"run.mode={mode}"])
     conf = agent_zenoh_config(node_settings(scn, "t", connect=["tcp/127.0.0.1:7447"]))
     assert json.loads(conf.get_json("transport/unicast/lowlatency")) is lowlatency
+
+
+def test_a_blocking_recv_still_times_out_after_the_watchdog_went_idle() -> None:
+    # The watchdog that ends a blocking recv sleeps after a second with nothing armed; an arm must wake it.
+    import zenoh
+
+    from agents.transport import _IDLE_TICKS, _WATCH_PERIOD, ZenohTransport, zenoh_config
+
+    with zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"])) as session:
+        tr = ZenohTransport(session)
+        try:
+            box = tr.subscribe("hetdat/t/agent/1/filter")
+            took: list[float] = []
+
+            def waits() -> None:
+                for pause in (0.0, _IDLE_TICKS * _WATCH_PERIOD + 0.5, 0.0):
+                    time.sleep(pause)
+                    t0 = time.monotonic()
+                    assert box.recv(0.1) is None
+                    took.append(time.monotonic() - t0)
+
+            th = threading.Thread(target=waits, daemon=True)
+            th.start()
+            th.join(timeout=10)
+            assert not th.is_alive(), f"a recv never timed out (after {took})"
+            assert len(took) == 3 and all(0.1 <= t < 0.5 for t in took), took
+        finally:
+            tr.close()
