@@ -98,7 +98,6 @@ from __future__ import annotations
 
 import gc
 import math
-import os
 import resource
 import signal
 import sys
@@ -134,7 +133,6 @@ SESSION_MODES = ("client", "peer")
 ON_AGENT_LOSS = ("continue", "stop")
 TERMINAL = ("done", "diverged", "stopped", "error", "timeout")
 _WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
-CLOSE_GRACE_S = 3.0  # what a process gives zenoh's session close once its results are written
 _READY_FIRST_S, _READY_MAX_S = 0.05, 0.8  # realtime barrier: first and longest interval between repeated readies
 _BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at
 # A token gone for less than this is a link that dropped and came back (a client reconnects within
@@ -1197,14 +1195,6 @@ def agent_zenoh_config(settings: NodeSettings) -> Any:
     )
 
 
-def _exit_unless_closed(closed: threading.Event, grace_s: float, code: list[int], who: str) -> None:
-    """End the process with ``code[0]`` unless ``closed`` is set within ``grace_s`` (a Zenoh close that hangs)."""
-    if not closed.wait(grace_s):
-        print(f"hetdat {who}: the Zenoh session did not close within {grace_s:g} s; exiting", file=sys.stderr)
-        sys.stderr.flush()
-        os._exit(code[0])
-
-
 def _cpu_time() -> float:
     """CPU time of this process so far (all its threads, user and system), in seconds."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -1267,7 +1257,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
     """
     import zenoh
 
-    from agents.transport import ZenohTransport
+    from agents.transport import CLOSE_GRACE_S, ZenohTransport, exit_unless_closed
 
     stop = stop or threading.Event()
     previous: dict[int, Any] = {}
@@ -1301,7 +1291,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
                     # The agent's file is written: a close that hangs (zenoh 1.10, every process of a run
                     # stopping at once) must not keep the process alive.
                     guard = threading.Thread(
-                        target=_exit_unless_closed, args=(closed, CLOSE_GRACE_S, code, f"agent {spec.id}"), daemon=True
+                        target=exit_unless_closed, args=(closed, CLOSE_GRACE_S, code, f"agent {spec.id}"), daemon=True
                     )
                     guard.start()
                     transport.close()

@@ -30,8 +30,10 @@ since when it has not; :meth:`Transport.link_down_since` and
 from __future__ import annotations
 
 import math
+import os
 import queue
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -844,3 +846,20 @@ class ZenohTransport:
 
 _WATCH_PERIOD = 0.025
 _IDLE_TICKS = 40  # a second of ticks with nothing armed: the watchdog sleeps until the next arm
+# What a process gives zenoh's session close once its work is done: closing while every process of a run
+# stops at once (a SIGKILLed launcher's children get SIGTERM together) hung zenoh 1.10's close of the
+# router in about one stop in ten, and a process left running is a process left behind.
+CLOSE_GRACE_S = 3.0
+
+
+def exit_unless_closed(closed: threading.Event, grace_s: float, code: list[int], who: str) -> None:
+    """End the process with ``code[0]`` unless ``closed`` is set within ``grace_s``: a session close that hangs.
+
+    Run in a daemon thread started just before the close; the caller sets
+    ``closed`` once the close returned (or failed), so a process, or a test
+    running the code in-process, that closed in time is never ended by it.
+    """
+    if not closed.wait(grace_s):
+        print(f"hetdat {who}: the Zenoh session did not close within {grace_s:g} s; exiting", file=sys.stderr)
+        sys.stderr.flush()
+        os._exit(code[0])

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import threading
@@ -37,10 +36,6 @@ if TYPE_CHECKING:
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 LISTENING = "listening on"  # the launcher waits for this word from its router's log
-# Once asked to stop, the router gives zenoh's session close this long. Closing while every client goes at
-# once (the launcher SIGKILLed: its children get SIGTERM together) hung zenoh 1.10's close in about one
-# stop in ten, and a router left running is a process left behind.
-CLOSE_GRACE_S = 3.0
 MAX_PUT_BYTES = 45056  # the largest payload forwarded under hetdat/**: 4 kB under a link's batch (router_config)
 
 
@@ -163,12 +158,14 @@ def router_command(args: argparse.Namespace) -> int:
         conf = router_config(listen, args.config, security, acl)
     except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
         return _bad(f"not a valid Zenoh configuration ({exc})")
+    from agents.transport import CLOSE_GRACE_S, exit_unless_closed
+
     stop, closed = threading.Event(), threading.Event()
 
     def on_signal(*_: object) -> None:
-        if not stop.is_set():
-            grace = threading.Thread(target=_exit_unless, args=(closed, CLOSE_GRACE_S), name="close-grace", daemon=True)
-            grace.start()
+        if not stop.is_set():  # the close comes once the serving loop has seen the stop
+            args = (closed, CLOSE_GRACE_S, [0], "router")
+            threading.Thread(target=exit_unless_closed, args=args, name="close-grace", daemon=True).start()
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -198,14 +195,6 @@ def router_security(args: argparse.Namespace) -> tuple[Security | None, str | No
         # Subjects are user names (or certificate names): without either nobody matches and all is denied.
         raise SecurityError("--acl needs --users (or --tls-*): its subjects are user names")
     return security, acl
-
-
-def _exit_unless(closed: threading.Event, seconds: float) -> None:
-    """End the process unless ``closed`` is set within ``seconds``: the session close it waits on hangs."""
-    if not closed.wait(seconds):
-        msg = f"hetdat router: the Zenoh session did not close within {seconds:g} s of the stop; exiting"
-        print(msg, file=sys.stderr, flush=True)
-        os._exit(0)
 
 
 def _bad(msg: str) -> int:

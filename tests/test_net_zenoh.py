@@ -276,10 +276,10 @@ sys.exit(main(["router", "--listen", sys.argv[1]]))
             proc.wait()
         if proc.stderr is not None:
             proc.stderr.close()
-    from router.server import CLOSE_GRACE_S
+    from agents.transport import CLOSE_GRACE_S
 
     assert took >= CLOSE_GRACE_S, took
-    assert f"did not close within {CLOSE_GRACE_S:g} s of the stop; exiting" in err
+    assert f"hetdat router: the Zenoh session did not close within {CLOSE_GRACE_S:g} s; exiting" in err
 
 
 def test_an_agent_whose_close_hangs_exits_with_its_outcome_after_the_grace(tmp_path: Path) -> None:
@@ -315,7 +315,8 @@ sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
     finally:
         os.killpg(router.pid, signal.SIGKILL)
         router.wait()
-    from agents.node import CLOSE_GRACE_S, Outcome
+    from agents.node import Outcome
+    from agents.transport import CLOSE_GRACE_S
 
     assert res.returncode == Outcome("stopped", 3, "", None).exit_code == 130, res.stderr
     assert "agent 1: the Zenoh session did not close within" in res.stderr
