@@ -127,7 +127,17 @@ from agents.agentfile import (
 from agents.channel import link_keys, uniforms
 from agents.receiver import Counters, Receiver, link_ends, receiver_for
 from agents.spec import TIME_MODES, AgentSpec
-from agents.transport import TOKEN_UP, Delivery, Inbox, Security, Transport
+from agents.transport import (
+    CLOSE_GRACE_S,
+    TOKEN_UP,
+    Delivery,
+    Inbox,
+    Security,
+    Transport,
+    ZenohTransport,
+    exit_unless_closed,
+    zenoh_config,
+)
 
 SESSION_MODES = ("client", "peer")
 ON_AGENT_LOSS = ("continue", "stop")
@@ -450,7 +460,7 @@ class Node:
         self.write_error: str | None = None  # the last failed write of the agent's file, one line
         self._flushed: dict[str, int] = {}  # series rows already in part files
         self._n_parts = 0
-        self._flush_at = time.monotonic() + settings.flush_s
+        self._flush_at = math.inf  # set when stepping starts (:meth:`_first_flush_s`)
 
     def _first_flush_s(self) -> float:
         """Seconds from the start of stepping to the first flush: between half and all of ``flush_s``, by agent.
@@ -1184,8 +1194,6 @@ def agent_zenoh_config(settings: NodeSettings) -> Any:
     and 4.1 % in two 60 s pairs), with less CPU and a data age p99 of 18-37 ms
     against 25-175 ms.
     """
-    from agents.transport import zenoh_config
-
     return zenoh_config(
         settings.session_mode,
         settings.connect,
@@ -1257,8 +1265,6 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
     """
     import zenoh
 
-    from agents.transport import CLOSE_GRACE_S, ZenohTransport, exit_unless_closed
-
     stop = stop or threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
@@ -1290,10 +1296,8 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
                 finally:
                     # The agent's file is written: a close that hangs (zenoh 1.10, every process of a run
                     # stopping at once) must not keep the process alive.
-                    guard = threading.Thread(
-                        target=exit_unless_closed, args=(closed, CLOSE_GRACE_S, code, f"agent {spec.id}"), daemon=True
-                    )
-                    guard.start()
+                    args = (closed, CLOSE_GRACE_S, code, f"agent {spec.id}")
+                    threading.Thread(target=exit_unless_closed, args=args, daemon=True).start()
                     transport.close()
         finally:
             closed.set()
