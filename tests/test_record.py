@@ -389,7 +389,9 @@ def test_a_recording_over_its_budget_stops_and_the_summary_says_so(tmp_path: Pat
     from sim.launch import launch
 
     filt = Path(__file__).resolve().parent.parent / "examples" / "paper-filter.toml"
-    sets = ["run.T=3", "run.tail_from=1", "run.telemetry_every=10"]
+    # 10 s, not 3: a 3 s lockstep run could be over (every sample queued and then recorded) before the
+    # recorder, still importing rerun, first found its file over the budget; coverage then read 1.0.
+    sets = ["run.T=10", "run.tail_from=1", "run.telemetry_every=10"]
     summ = launch(filt, sets, out=tmp_path, figure=False, log=lambda m: None, record_max_mb=0.001)
     rec = summ["recording"]
     assert rec["stopped_by"] == "disk-budget" and "reached its budget" in rec["budget"]
