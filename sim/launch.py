@@ -105,13 +105,18 @@ SECURE_DEFAULT = True
 STOP_GRACE_S = 1.2  # SIGTERM -> SIGKILL for agents and recorder; the router gets the rest of the 2 s
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
-# Zenoh's thread pools for an agent that is a client of the router (unless the caller's
-# environment sets its own): one receiving worker instead of two. Its one link brings a handful
-# of small messages per step, which one thread handles; a second one only adds wake-ups between
-# the two (about 1.5 fewer voluntary context switches per agent step, 5-15 % more steps per
-# second on two shared cores). Not for peers: a peer opening links to several others at once
-# with one receiving worker hung in about one run in six.
-CLIENT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+# Zenoh's thread pools (ZENOH_RUNTIME) for the router and its clients (agents, recorder), unless the
+# caller's environment sets its own: every pool handed over to one worker thread. A client's one
+# link and the router's many carry small messages that one thread handles; zenoh's default of a
+# worker per pool (two for receiving) only adds wake-ups between them. Measured with 32 realtime
+# agents at 100 Hz on two shared cores, in alternating 10 s runs: 0.4-0.5 % deadline misses
+# against 1.1-3.3 % with one receiving worker for the agents alone and 7-12 % with zenoh's
+# defaults, and about 7 % less CPU; lockstep steps per second no lower. Not for peers: a peer
+# opening links to several others at once with one receiving worker hung in about one run in six.
+ONE_WORKER_ZENOH_RUNTIME = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
+)
+CLIENT_ZENOH_RUNTIME = ROUTER_ZENOH_RUNTIME = ONE_WORKER_ZENOH_RUNTIME
 # Peer to peer, a start whose agents do not all pass the start barrier (zenoh 1.10 can wedge a peer
 # while its links come up: agents/transport.py PEER_RETRY; a listen port can be taken) is stopped and
 # started again this many times, on fresh ports, and reported in the summary's faults.start_retries.
@@ -573,7 +578,7 @@ def start_router(
         ep = resolve_endpoint(router_listen)
         if tls:
             ep = "tls/" + ep.split("/", 1)[1]
-        router = spawn(name, _cli("router", "--listen", ep, *extra), log_dir)
+        router = spawn(name, _cli("router", "--listen", ep, *extra), log_dir, {"ZENOH_RUNTIME": ROUTER_ZENOH_RUNTIME})
         try:
             wait_router(ep, router, timeout=15.0)
             return router, ep
@@ -1060,7 +1065,7 @@ def _start_recorder(
         cmd += ["--connect", ep]
     cmd += list(security_args)
     try:
-        return spawn("recorder", cmd, log_dir)
+        return spawn("recorder", cmd, log_dir, {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME})
     except OSError as exc:
         say(f"hetdat run: warning: cannot start the recorder ({exc}); running without a recording")
         return None

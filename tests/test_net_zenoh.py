@@ -20,7 +20,7 @@ import psutil
 import pytest
 
 from sim.engine import simulate
-from sim.launch import RunHandle, free_port, launch, wait_listening
+from sim.launch import ONE_WORKER_ZENOH_RUNTIME, RunHandle, free_port, launch, wait_listening
 from sim.scenario import load
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -35,6 +35,20 @@ def quiet(_msg: str) -> None:
     pass
 
 
+def zenoh_runtimes(into: dict[str, str | None]) -> object:
+    """An ``on_start`` hook noting each child's ``ZENOH_RUNTIME`` (None: unset), by child name."""
+
+    def on_start(handle: RunHandle) -> None:
+        for c in handle.children:
+            env = dict(
+                kv.split(b"=", 1) for kv in Path(f"/proc/{c.proc.pid}/environ").read_bytes().split(b"\0") if b"=" in kv
+            )
+            rt = env.get(b"ZENOH_RUNTIME")
+            into[c.name] = rt.decode() if rt is not None else None
+
+    return on_start
+
+
 def max_abs_diff(out: Path, ref: object, fields: tuple[str, ...]) -> float:
     with np.load(out / "trajectory.npz") as z:
         return max(float(np.max(np.abs(z[f] - getattr(ref, f)))) for f in fields)
@@ -46,11 +60,18 @@ def max_abs_diff(out: Path, ref: object, fields: tuple[str, ...]) -> float:
     ids=["alg1-robust", "alg2-robust"],
 )
 def test_lockstep_over_the_router_reproduces_the_engine(
-    tmp_path: Path, path: Path, sets: list[str], channel: str, other: str
+    tmp_path: Path, path: Path, sets: list[str], channel: str, other: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Router, six agents (two of each kind) and the recorder; the trajectories equal ``hetdat sim`` to 1e-9."""
     overrides = [*sets, *SHORT]
-    summ = launch(path, overrides, out=tmp_path, topology="router", record=True, log=quiet)
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    runtimes: dict[str, str | None] = {}
+    summ = launch(
+        path, overrides, out=tmp_path, topology="router", record=True, log=quiet, on_start=zenoh_runtimes(runtimes)
+    )
+    # Router, agents and recorder each run zenoh on one worker thread (sim.launch.ONE_WORKER_ZENOH_RUNTIME).
+    assert set(runtimes) == {"router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
+    assert set(runtimes.values()) == {ONE_WORKER_ZENOH_RUNTIME}
     scn = load(path, overrides)
     ref = simulate(scn)
     assert summ["complete"] and summ["steps_done"] == scn.run.n_steps
@@ -73,9 +94,15 @@ def test_lockstep_over_the_router_reproduces_the_engine(
         assert (tmp_path / name).exists()
 
 
-def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path) -> None:
+def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     overrides = ["run.T=1", "run.tail_from=0.5", "run.timeout_s=20"]
-    summ = launch(FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet)
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    runtimes: dict[str, str | None] = {}
+    summ = launch(
+        FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet, on_start=zenoh_runtimes(runtimes)
+    )
+    # Peers keep zenoh's own pools: one opening links to several others with one receiving worker could hang.
+    assert runtimes and set(runtimes.values()) == {None}
     ref = simulate(load(FILTER, overrides))
     assert summ["complete"]
     assert summ["network"]["topology"] == "peer"
@@ -200,6 +227,43 @@ def _stepping(out: Path) -> bool:
     """Whether all six agents have passed the start barrier (each says so on its log)."""
     logs = list((out / "logs").glob("agent-*.log"))
     return len(logs) == 6 and all("agents up; stepping" in log.read_text() for log in logs)
+
+
+_THREADS_UNDER_ONE_WORKER = """
+import json, os, sys, time, zenoh
+def conf(mode, key, ep):
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5(key, json.dumps([ep]))
+    return c
+ep = sys.argv[1]
+with zenoh.open(conf("router", "listen/endpoints", ep)) as r, zenoh.open(conf("client", "connect/endpoints", ep)) as c:
+    sub = r.declare_subscriber("t/k", zenoh.handlers.FifoChannel(8))
+    time.sleep(0.3)
+    c.put("t/k", b"x")
+    assert sub.recv().payload.to_bytes() == b"x"
+    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+    print(json.dumps(names))
+"""
+
+
+def test_the_one_worker_zenoh_runtime_parses_and_hands_every_pool_to_one(tmp_path: Path) -> None:
+    """A router and a client session exchange a message with every zenoh pool handed over to one worker.
+
+    zenoh panics at the first session on a ZENOH_RUNTIME it cannot parse, so a
+    typo would stop every process of every run.
+    """
+    env = {**os.environ, "ZENOH_RUNTIME": ONE_WORKER_ZENOH_RUNTIME}
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    done = subprocess.run(
+        [sys.executable, "-c", _THREADS_UNDER_ONE_WORKER, ep], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    names = json.loads(done.stdout.strip().splitlines()[-1])
+    # The app pool's worker, and the threads tokio starts for its blocking sections (also named app-N).
+    pools = {n.split("-")[0] for n in names if n.split("-")[0] in {"app", "rx", "tx", "acc", "net"}}
+    assert pools == {"app"}, names
 
 
 def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> None:
