@@ -14,6 +14,10 @@
 # containers run as the same user, so the file modes do not keep one container from another's
 # file: on several hosts, give each its own file instead (docker secrets, or a copy per host).
 #
+# Router, agents and recorder run zenoh on one worker thread each (ZENOH_RUNTIME, as `hetdat run`
+# gives them: sim/launch.py ONE_WORKER_ZENOH_RUNTIME), which costs less CPU and misses fewer
+# realtime deadlines on few cores than zenoh's pools of workers.
+#
 # A lockstep run needs every agent: each waits (run.timeout_s) for its neighbours, so all six
 # must start; they start once the router accepts connections (its healthcheck). The recorder
 # writes /out/recording/recording.rrd and stops when all six agents report done or error; the
@@ -27,6 +31,7 @@ services:
   router:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["router", "--listen", "tcp/0.0.0.0:7447", "--users", "/secrets/users", "--acl", "/secrets/acl.json5"]
     expose: ["7447"]
     depends_on:
@@ -43,6 +48,7 @@ services:
   agent-1:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["agent", "examples/paper-filter.toml", "--id", "1", "--connect", "tcp/router:7447", "--run", "compose", "--out", "/out/agents", "--credentials", "/secrets/agent-1.cred"]
     depends_on:
       router:
@@ -51,6 +57,7 @@ services:
   agent-2:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["agent", "examples/paper-filter.toml", "--id", "2", "--connect", "tcp/router:7447", "--run", "compose", "--out", "/out/agents", "--credentials", "/secrets/agent-2.cred"]
     depends_on:
       router:
@@ -59,6 +66,7 @@ services:
   agent-3:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["agent", "examples/paper-filter.toml", "--id", "3", "--connect", "tcp/router:7447", "--run", "compose", "--out", "/out/agents", "--credentials", "/secrets/agent-3.cred"]
     depends_on:
       router:
@@ -67,6 +75,7 @@ services:
   agent-4:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["agent", "examples/paper-filter.toml", "--id", "4", "--connect", "tcp/router:7447", "--run", "compose", "--out", "/out/agents", "--credentials", "/secrets/agent-4.cred"]
     depends_on:
       router:
@@ -75,6 +84,7 @@ services:
   agent-5:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["agent", "examples/paper-filter.toml", "--id", "5", "--connect", "tcp/router:7447", "--run", "compose", "--out", "/out/agents", "--credentials", "/secrets/agent-5.cred"]
     depends_on:
       router:
@@ -83,6 +93,7 @@ services:
   agent-6:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     command: ["agent", "examples/paper-filter.toml", "--id", "6", "--connect", "tcp/router:7447", "--run", "compose", "--out", "/out/agents", "--credentials", "/secrets/agent-6.cred"]
     depends_on:
       router:
@@ -91,6 +102,7 @@ services:
   recorder:
     build: .
     image: hetdat:latest
+    environment: {"ZENOH_RUNTIME": "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"}
     entrypoint: ["python", "-m", "sim.record"]
     command: ["live", "--run", "compose", "--connect", "tcp/router:7447", "--out", "/out/recording", "--agents", "6", "--credentials", "/secrets/recorder.cred"]
     depends_on:

@@ -111,9 +111,9 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 # worker per pool (two for receiving) only adds wake-ups between them. Measured with 32 realtime
 # agents at 100 Hz on two shared cores, in alternating 10 s runs: 0.4-0.5 % deadline misses, against
 # 1.1-3.3 % with only the agents on one worker and 7-12 % with the former setting (one receiving
-# worker for each agent, zenoh's pools for the router); about 7 % less CPU; lockstep steps per
-# second no lower. Not for peers: a peer opening links to several others at once with one
-# receiving worker hung in about one run in six.
+# worker for each agent, zenoh's pools for the router), with 10-15 % less CPU; lockstep through the
+# router 16-17 % more steps per second (hetdat bench net). Not for peers: a peer opening links to
+# several others at once with one receiving worker hung in about one run in six.
 ONE_WORKER_ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
 )

@@ -147,6 +147,16 @@ def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[
     assert all(f"tcp/router:{PORT}" in svc["command"] for n, svc in services.items() if n not in ("router", "secrets"))
 
 
+def test_every_zenoh_service_runs_zenoh_on_one_worker_as_hetdat_run_does(compose: dict[str, Any]) -> None:
+    from sim.launch import CLIENT_ZENOH_RUNTIME, ROUTER_ZENOH_RUNTIME
+
+    services = compose["services"]
+    assert services["router"]["environment"] == {"ZENOH_RUNTIME": ROUTER_ZENOH_RUNTIME}
+    for name in ("recorder", *agents_of(compose)):
+        assert services[name]["environment"] == {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME}, name
+    assert "environment" not in services["secrets"]  # no zenoh session there
+
+
 def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict[str, Any], tmp_path: Path) -> None:
     """Run the one-shot ``hetdat secrets`` as the file says, into a folder standing in for the volume."""
     from router.server import router_security
