@@ -69,8 +69,7 @@ import numpy as np
 
 from sim.bench import IMPAIRMENTS
 from sim.launch import (
-    CLIENT_ZENOH_RUNTIME,
-    ROUTER_ZENOH_RUNTIME,
+    ONE_WORKER_ENV,
     SECURE_DEFAULT,
     Child,
     free_port,
@@ -81,10 +80,6 @@ from sim.launch import (
 )
 from sim.ports import free_ports
 from sim.scenario import load
-
-# The zenoh runtime `hetdat run` gives its router and clients (the caller's environment wins, as there).
-_ROUTER_ENV = {"ZENOH_RUNTIME": ROUTER_ZENOH_RUNTIME}
-_CLIENT_ENV = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME}
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TARGETS = {
@@ -200,13 +195,13 @@ def raw_rtt(work: Path, n: int = 2000) -> float:
     log_dir = Path(tempfile.mkdtemp(dir=work, prefix="rtt-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     me = [sys.executable, "-m", "sim.bench_net"]
-    router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir, _ROUTER_ENV)
+    router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir, ONE_WORKER_ENV)
     kids: list[Child] = [router]
     try:
         wait_listening(ep, router, timeout=20.0)
-        kids.append(spawn("pong", [*me, "pong", ep], log_dir, _CLIENT_ENV))
+        kids.append(spawn("pong", [*me, "pong", ep], log_dir, ONE_WORKER_ENV))
         ping = subprocess.run(
-            [*me, "ping", ep, str(n)], capture_output=True, text=True, timeout=120, env={**_CLIENT_ENV, **os.environ}
+            [*me, "ping", ep, str(n)], capture_output=True, text=True, timeout=120, env={**ONE_WORKER_ENV, **os.environ}
         )
         if ping.returncode != 0:
             raise RuntimeError(f"ping failed: {ping.stderr.strip()}")
@@ -376,7 +371,9 @@ def pattern_rate(
     try:
         if topology == "router":
             ep = f"tcp/127.0.0.1:{free_port()}"
-            router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir, _ROUTER_ENV)
+            router = spawn(
+                "router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir, ONE_WORKER_ENV
+            )
             kids.append(router)
             wait_listening(ep, router, timeout=20.0)
             eps = {i: ([ep], []) for i in range(1, n + 1)}
@@ -384,7 +381,7 @@ def pattern_rate(
             own = {i: f"tcp/127.0.0.1:{port}" for i, port in enumerate(free_ports(n), 1)}
             eps = {i: ([own[j] for j in range(1, i)], [own[i]]) for i in own}
         mode = "client" if topology == "router" else "peer"
-        env = _CLIENT_ENV if mode == "client" else None
+        env = ONE_WORKER_ENV if mode == "client" else None
         procs: list[Child] = []
         for i in eps:
             args = [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps), str(barrier_s)]

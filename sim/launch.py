@@ -117,7 +117,7 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 ONE_WORKER_ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
 )
-CLIENT_ZENOH_RUNTIME = ROUTER_ZENOH_RUNTIME = ONE_WORKER_ZENOH_RUNTIME
+ONE_WORKER_ENV = {"ZENOH_RUNTIME": ONE_WORKER_ZENOH_RUNTIME}  # spawn()'s env_defaults for those processes
 # Peer to peer, a start whose agents do not all pass the start barrier (zenoh 1.10 can wedge a peer
 # while its links come up: agents/transport.py PEER_RETRY; a listen port can be taken) is stopped and
 # started again this many times, on fresh ports, and reported in the summary's faults.start_retries.
@@ -579,7 +579,7 @@ def start_router(
         ep = resolve_endpoint(router_listen)
         if tls:
             ep = "tls/" + ep.split("/", 1)[1]
-        router = spawn(name, _cli("router", "--listen", ep, *extra), log_dir, {"ZENOH_RUNTIME": ROUTER_ZENOH_RUNTIME})
+        router = spawn(name, _cli("router", "--listen", ep, *extra), log_dir, ONE_WORKER_ENV)
         try:
             wait_router(ep, router, timeout=15.0)
             return router, ep
@@ -873,8 +873,7 @@ def launch(
                     cmd += ["--connect", ep]
                 for ep in listen_eps:
                     cmd += ["--listen", ep]
-                agent_env = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME} if mode == "client" else None
-                agents[i] = spawn(f"agent-{i}", cmd, log_dir, agent_env)
+                agents[i] = spawn(f"agent-{i}", cmd, log_dir, ONE_WORKER_ENV if mode == "client" else None)
                 handle.children.append(agents[i])
             if topology == "peer" and (record or progress):
                 # The recorder and the progress line are clients of the agents' own endpoints:
@@ -1066,7 +1065,7 @@ def _start_recorder(
         cmd += ["--connect", ep]
     cmd += list(security_args)
     try:
-        return spawn("recorder", cmd, log_dir, {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME})
+        return spawn("recorder", cmd, log_dir, ONE_WORKER_ENV)
     except OSError as exc:
         say(f"hetdat run: warning: cannot start the recorder ({exc}); running without a recording")
         return None

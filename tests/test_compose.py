@@ -148,12 +148,11 @@ def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[
 
 
 def test_every_zenoh_service_runs_zenoh_on_one_worker_as_hetdat_run_does(compose: dict[str, Any]) -> None:
-    from sim.launch import CLIENT_ZENOH_RUNTIME, ROUTER_ZENOH_RUNTIME
+    from sim.launch import ONE_WORKER_ENV
 
     services = compose["services"]
-    assert services["router"]["environment"] == {"ZENOH_RUNTIME": ROUTER_ZENOH_RUNTIME}
-    for name in ("recorder", *agents_of(compose)):
-        assert services[name]["environment"] == {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME}, name
+    for name in ("router", "recorder", *agents_of(compose)):
+        assert services[name]["environment"] == ONE_WORKER_ENV, name
     assert "environment" not in services["secrets"]  # no zenoh session there
 
 

@@ -97,12 +97,12 @@ def test_agent_command_names_an_unknown_id() -> None:
 def test_spawn_env_defaults_yield_to_the_callers_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
 
-    from sim.launch import CLIENT_ZENOH_RUNTIME, spawn
+    from sim.launch import ONE_WORKER_ENV, ONE_WORKER_ZENOH_RUNTIME, spawn
 
     cmd = [sys.executable, "-c", "import os; print(os.environ.get('ZENOH_RUNTIME'))"]
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
-    defaults = {"ZENOH_RUNTIME": CLIENT_ZENOH_RUNTIME}
-    for name, env, want in (("a", defaults, CLIENT_ZENOH_RUNTIME), ("b", None, "None")):
+    defaults = ONE_WORKER_ENV
+    for name, env, want in (("a", defaults, ONE_WORKER_ZENOH_RUNTIME), ("b", None, "None")):
         child = spawn(name, cmd, tmp_path, env)
         assert child.proc.wait(timeout=30) == 0
         assert child.log.read_text().strip() == want
