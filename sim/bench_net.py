@@ -381,11 +381,10 @@ def pattern_rate(
             own = {i: f"tcp/127.0.0.1:{port}" for i, port in enumerate(free_ports(n), 1)}
             eps = {i: ([own[j] for j in range(1, i)], [own[i]]) for i in own}
         mode = "client" if topology == "router" else "peer"
-        env = ONE_WORKER_ENV if mode == "client" else None
         procs: list[Child] = []
         for i in eps:
             args = [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps), str(barrier_s)]
-            procs.append(spawn(f"p{i}", args, log_dir, env))
+            procs.append(spawn(f"p{i}", args, log_dir, ONE_WORKER_ENV))
             kids.append(procs[-1])  # stopped in the finally clause even if a later spawn fails
         if on_start is not None:
             on_start(procs)

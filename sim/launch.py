@@ -105,15 +105,19 @@ SECURE_DEFAULT = True
 STOP_GRACE_S = 1.2  # SIGTERM -> SIGKILL for agents and recorder; the router gets the rest of the 2 s
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
-# Zenoh's thread pools (ZENOH_RUNTIME) for the router and its clients (agents, recorder), unless the
-# caller's environment sets its own: every pool handed over to one worker thread. A client's one
-# link and the router's many carry small messages that one thread handles; zenoh's default of a
-# worker per pool (two for receiving) only adds wake-ups between them. Measured with 32 realtime
-# agents at 100 Hz on two shared cores, in alternating 10 s runs: 0.4-0.5 % deadline misses, against
-# 1.1-3.3 % with only the agents on one worker and 7-12 % with the former setting (one receiving
-# worker for each agent, zenoh's pools for the router), with 10-15 % less CPU; lockstep through the
-# router 16-17 % more steps per second (hetdat bench net). Not for peers: a peer opening links to
-# several others at once with one receiving worker hung in about one run in six.
+# Zenoh's thread pools (ZENOH_RUNTIME) for every process of a run (router, agents, recorder), unless
+# the caller's environment sets its own: every pool handed over to one worker thread. A client's
+# one link, a peer's few and the router's many carry small messages that one thread handles; zenoh's
+# default of a worker per pool (two for receiving) only adds wake-ups between them. Measured with 32
+# realtime agents at 100 Hz through the router on two shared cores, in alternating 10 s runs:
+# 0.4-0.5 % deadline misses, against 1.1-3.3 % with only the agents on one worker and 7-12 % with the
+# former setting (one receiving worker for each client agent, zenoh's pools for the router), with
+# 10-15 % less CPU; lockstep 16-17 % more steps per second through the router (hetdat bench net)
+# and, in three alternating pairs, 27-39 % more for the paper's six peer to peer. Peers had kept
+# zenoh's pools because one opening links to several others with one receiving worker hung in about
+# one start in six (2026-12-13, before peers connected inside zenoh.open: agents/transport.py); with
+# one worker since, 130 consecutive peer starts (hetdat bench starts, agents and pattern) all came up
+# at the first attempt.
 ONE_WORKER_ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
 )
@@ -873,7 +877,7 @@ def launch(
                     cmd += ["--connect", ep]
                 for ep in listen_eps:
                     cmd += ["--listen", ep]
-                agents[i] = spawn(f"agent-{i}", cmd, log_dir, ONE_WORKER_ENV if mode == "client" else None)
+                agents[i] = spawn(f"agent-{i}", cmd, log_dir, ONE_WORKER_ENV)
                 handle.children.append(agents[i])
             if topology == "peer" and (record or progress):
                 # The recorder and the progress line are clients of the agents' own endpoints:

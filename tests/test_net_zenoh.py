@@ -101,8 +101,9 @@ def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path, monkeypatch
     summ = launch(
         FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet, on_start=zenoh_runtimes(runtimes)
     )
-    # Peers keep zenoh's own pools: one opening links to several others with one receiving worker could hang.
-    assert runtimes and set(runtimes.values()) == {None}
+    # Peers too run zenoh on one worker (sim.launch.ONE_WORKER_ZENOH_RUNTIME).
+    assert set(runtimes) == {f"agent-{i}" for i in range(1, 7)}
+    assert set(runtimes.values()) == {ONE_WORKER_ZENOH_RUNTIME}
     ref = simulate(load(FILTER, overrides))
     assert summ["complete"]
     assert summ["network"]["topology"] == "peer"
