@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ def quiet(_msg: str) -> None:
     pass
 
 
-def zenoh_runtimes(into: dict[str, str | None]) -> object:
+def zenoh_runtimes(into: dict[str, str | None]) -> Callable[[RunHandle], None]:
     """An ``on_start`` hook noting each child's ``ZENOH_RUNTIME`` (None: unset), by child name."""
 
     def on_start(handle: RunHandle) -> None:
