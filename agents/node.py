@@ -128,14 +128,13 @@ from agents.channel import link_keys, uniforms
 from agents.receiver import Counters, Receiver, link_ends, receiver_for
 from agents.spec import TIME_MODES, AgentSpec
 from agents.transport import (
-    CLOSE_GRACE_S,
     TOKEN_UP,
     Delivery,
     Inbox,
     Security,
     Transport,
     ZenohTransport,
-    exit_unless_closed,
+    guard_close,
     zenoh_config,
 )
 
@@ -1296,8 +1295,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
                 finally:
                     # The agent's file is written: a close that hangs (zenoh 1.10, every process of a run
                     # stopping at once) must not keep the process alive.
-                    args = (closed, CLOSE_GRACE_S, code, f"agent {spec.id}")
-                    threading.Thread(target=exit_unless_closed, args=args, daemon=True).start()
+                    guard_close(closed, code, f"agent {spec.id}")
                     transport.close()
         finally:
             closed.set()

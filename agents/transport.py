@@ -855,11 +855,17 @@ CLOSE_GRACE_S = 3.0
 def exit_unless_closed(closed: threading.Event, grace_s: float, code: list[int], who: str) -> None:
     """End the process with ``code[0]`` unless ``closed`` is set within ``grace_s``: a session close that hangs.
 
-    Run in a daemon thread started just before the close; the caller sets
-    ``closed`` once the close returned (or failed), so a process, or a test
-    running the code in-process, that closed in time is never ended by it.
+    Run in a daemon thread started just before the close (:func:`guard_close`);
+    the caller sets ``closed`` once the close returned (or failed), so a process,
+    or a test running the code in-process, that closed in time is never ended by it.
     """
     if not closed.wait(grace_s):
         print(f"hetdat {who}: the Zenoh session did not close within {grace_s:g} s; exiting", file=sys.stderr)
         sys.stderr.flush()
         os._exit(code[0])
+
+
+def guard_close(closed: threading.Event, code: list[int], who: str) -> None:
+    """Start :func:`exit_unless_closed` with :data:`CLOSE_GRACE_S` in a daemon thread: call it just before a close."""
+    guard = (closed, CLOSE_GRACE_S, code, who)
+    threading.Thread(target=exit_unless_closed, args=guard, name="close-grace", daemon=True).start()

@@ -158,14 +158,13 @@ def router_command(args: argparse.Namespace) -> int:
         conf = router_config(listen, args.config, security, acl)
     except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
         return _bad(f"not a valid Zenoh configuration ({exc})")
-    from agents.transport import CLOSE_GRACE_S, exit_unless_closed
+    from agents.transport import guard_close
 
     stop, closed = threading.Event(), threading.Event()
 
     def on_signal(*_: object) -> None:
         if not stop.is_set():  # the close comes once the serving loop has seen the stop
-            args = (closed, CLOSE_GRACE_S, [0], "router")
-            threading.Thread(target=exit_unless_closed, args=args, name="close-grace", daemon=True).start()
+            guard_close(closed, [0], "router")
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -72,6 +72,7 @@ from sim.launch import (
     ONE_WORKER_ENV,
     SECURE_DEFAULT,
     Child,
+    child_env,
     free_port,
     launch,
     spawn,
@@ -201,7 +202,7 @@ def raw_rtt(work: Path, n: int = 2000) -> float:
         wait_listening(ep, router, timeout=20.0)
         kids.append(spawn("pong", [*me, "pong", ep], log_dir, ONE_WORKER_ENV))
         ping = subprocess.run(
-            [*me, "ping", ep, str(n)], capture_output=True, text=True, timeout=120, env={**ONE_WORKER_ENV, **os.environ}
+            [*me, "ping", ep, str(n)], capture_output=True, text=True, timeout=120, env=child_env(ONE_WORKER_ENV)
         )
         if ping.returncode != 0:
             raise RuntimeError(f"ping failed: {ping.stderr.strip()}")

@@ -461,6 +461,11 @@ class Child:
         return "\n".join(lines[-n:])
 
 
+def child_env(env_defaults: dict[str, str] | None = None) -> dict[str, str]:
+    """A child's environment: ``env_defaults`` where this process's environment does not set them, unbuffered."""
+    return {**(env_defaults or {}), **os.environ, "PYTHONUNBUFFERED": "1"}
+
+
 def spawn(name: str, cmd: list[str], log_dir: Path, env_defaults: dict[str, str] | None = None) -> Child:
     """Start ``cmd`` in a new session (its own process group), output to ``log_dir/<name>.log``.
 
@@ -469,7 +474,6 @@ def spawn(name: str, cmd: list[str], log_dir: Path, env_defaults: dict[str, str]
     """
     log = log_dir / f"{name}.log"
     with open(log, "wb") as fh:
-        env = {**(env_defaults or {}), **os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,
@@ -477,7 +481,7 @@ def spawn(name: str, cmd: list[str], log_dir: Path, env_defaults: dict[str, str]
             stderr=subprocess.STDOUT,
             start_new_session=True,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,  # noqa: PLW1509
-            env=env,
+            env=child_env(env_defaults),
         )
     child = Child(name, proc, log)
     # Waited on at once, so the time an agent died is known to the millisecond (agent loss is timed from it).
