@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
-    p.set_defaults(func=_lazy("sim.report", "sim_command"))
+    p.set_defaults(func=_lazy("sim.results.outputs", "sim_command"))
 
     p = sub.add_parser("run", help="run a scenario as one OS process per agent over Zenoh")
     _scenario_args(p)
@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sec.add_argument("--insecure", dest="secure", action="store_false", help="no authentication, no access control")
     p.add_argument("--tls", action="store_true", help="mutual TLS on every link too (generated CA and certificates)")
-    p.set_defaults(func=_lazy("sim.launch", "run_command"))
+    p.set_defaults(func=_lazy("sim.net.launch", "run_command"))
 
     p = sub.add_parser(
         "assemble", help="rebuild a networked run's summary.json, trajectory.npz and figure from its agent files"
@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
-    p.set_defaults(func=_lazy("sim.launch", "assemble_command"))
+    p.set_defaults(func=_lazy("sim.net.launch", "assemble_command"))
 
     p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
     p.add_argument(
@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sample in its --out folder, on the run's clock; its neighbours take it back",
     )
     add_security_args(p, credentials=True, users=True)
-    p.set_defaults(func=_lazy("sim.launch", "agent_command"))
+    p.set_defaults(func=_lazy("sim.net.launch", "agent_command"))
 
     p = sub.add_parser("secrets", help="write a run's credentials, users file and access control (and certificates)")
     _scenario_args(p)
@@ -148,15 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="with --tls: a name or address clients reach the router by (default 127.0.0.1; repeatable)",
     )
-    p.set_defaults(func=_lazy("sim.launch", "secrets_command"))
+    p.set_defaults(func=_lazy("sim.net.launch", "secrets_command"))
 
     p = sub.add_parser("record", help="write recording.rrd for a finished run folder (sim or run)")
     p.add_argument("dir", help="run folder holding trajectory.npz or the agents' files")
-    p.set_defaults(func=_lazy("sim.record", "record_command"))
+    p.set_defaults(func=_lazy("sim.record.recorder", "record_command"))
 
     p = sub.add_parser("view", help="open a run folder's recording.rrd in the rerun viewer")
     p.add_argument("dir", help="run folder holding recording.rrd")
-    p.set_defaults(func=_lazy("sim.record", "view_command"))
+    p.set_defaults(func=_lazy("sim.record.recorder", "view_command"))
 
     p = sub.add_parser("sweep", help="run a grid of experiments in process (batched, parallel, resumable)")
     _scenario_args(p)
@@ -179,12 +179,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, help="sweep folder (default: out/<scenario name>-sweep)")
     p.add_argument("--force", action="store_true", help="start over a folder that holds another sweep")
-    p.set_defaults(func=_lazy("sim.sweep", "sweep_command"))
+    p.set_defaults(func=_lazy("sim.study.sweep", "sweep_command"))
 
     p = sub.add_parser("report", help="write report.md and its figures for one or more sweep folders")
     p.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folder(s); the report goes into the first")
     p.add_argument("--out", default=None, help="folder for report.md and the figures (default: the first DIR)")
-    p.set_defaults(func=_lazy("sim.study", "report_command"))
+    p.set_defaults(func=_lazy("sim.study.report", "report_command"))
 
     p = sub.add_parser("bench", help="benchmarks: medians of several runs, as JSON or a table")
     p.add_argument(
@@ -220,15 +220,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
     p.add_argument("--out", default="out/demo", help="output folder")
-    p.set_defaults(func=_lazy("sim.report", "demo_command"))
+    p.set_defaults(func=_lazy("sim.results.outputs", "demo_command"))
     return parser
 
 
 def _bench(args: argparse.Namespace) -> int:
-    """``hetdat bench``: ``starts`` has its own command (:mod:`sim.bench_starts`), the others :mod:`sim.bench`'s."""
+    """``hetdat bench``: ``starts`` has its own command (:mod:`sim.bench.starts`), the others go to the dispatcher."""
     if args.what == "starts":
-        return _lazy("sim.bench_starts", "starts_command")(args)
-    return _lazy("sim.bench", "bench_command")(args)
+        return _lazy("sim.bench.starts", "starts_command")(args)
+    return _lazy("sim.bench.engine", "bench_command")(args)
 
 
 def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:
@@ -242,7 +242,7 @@ def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``hetdat`` console script; returns the exit code."""
-    from sim.scenario import ScenarioError
+    from sim.scenario.model import ScenarioError
 
     args = build_parser().parse_args(argv)
     try:
@@ -250,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ScenarioError as exc:
         return _fail(args.command, str(exc))
     except MemoryError:
-        # sim.budget refuses what it expects not to fit; this is what it did not foresee.
+        # sim.scenario.budget refuses what it expects not to fit; this is what it did not foresee.
         return _fail(args.command, "run: out of memory; raise run.sample_dt or shorten run.T (or run fewer agents)")
     except OSError as exc:
         # A file the command could not read or write (disk full, permission, a folder gone): its path and

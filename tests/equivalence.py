@@ -4,7 +4,7 @@
 its own thread, on an in-memory bus (``transport="memory"``; the scenario may be
 a :class:`Scenario` built or changed by hand), or one OS process per agent over
 Zenoh (``"router"``, ``"peer"``; the scenario must then come from a file, as
-``(path, overrides)``), and :func:`sim.engine.simulate` of the same scenario. It
+``(path, overrides)``), and :func:`sim.engine.batch.simulate` of the same scenario. It
 returns both results, the largest difference of any state and both sides'
 per-link counts, for the caller to assert on: every new scenario kind and
 impairment passes the same check.
@@ -24,9 +24,9 @@ import numpy as np
 from agents.channel import Link, LinkCounts
 from agents.node import Node, NodeSettings, Outcome
 from agents.transport import MemoryBus
-from sim.engine import Result, simulate
-from sim.launch import assemble, node_settings
-from sim.scenario import Scenario, load
+from sim.engine.batch import Result, simulate
+from sim.net.launch import assemble, node_settings
+from sim.scenario.model import Scenario, load
 
 STATES = ("x", "v", "theta_hat", "p", "q")
 
@@ -177,7 +177,7 @@ def check_equivalent(
         elif transport in ("router", "peer"):
             if isinstance(scn, Scenario):
                 raise ValueError("a Zenoh run loads its scenario from a file: pass (path, overrides)")
-            from sim.launch import launch
+            from sim.net.launch import launch
 
             path, overrides = scn
             launch(path, list(overrides), out=out, topology=transport, record=False, figure=False, log=lambda m: None)

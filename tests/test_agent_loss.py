@@ -24,9 +24,9 @@ import pytest
 from agents.agentfile import LOST, load_agent_file
 from agents.node import Node, Outcome
 from agents.transport import MemoryBus
-from sim.launch import RunHandle, assemble, degradation, launch, node_settings
-from sim.report import summary
-from sim.scenario import ScenarioError, load
+from sim.net.launch import RunHandle, assemble, degradation, launch, node_settings
+from sim.results.outputs import summary
+from sim.scenario.model import ScenarioError, load
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from agents.agent import AgentStepper, NeighbourFilter
-from sim.engine import simulate
-from sim.scenario import load
+from sim.engine.batch import simulate
+from sim.scenario.model import load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

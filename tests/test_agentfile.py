@@ -22,9 +22,9 @@ from agents.agentfile import (
     write_whole,
 )
 from agents.node import Node
-from sim.launch import assemble, node_settings
-from sim.report import summary
-from sim.scenario import load
+from sim.net.launch import assemble, node_settings
+from sim.results.outputs import summary
+from sim.scenario.model import load
 from tests.equivalence import run_memory_nodes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -120,7 +120,7 @@ def test_an_incomplete_run_is_measured_over_what_it_covered(killed: tuple[Path, 
     n = len(load_agent_file(cut, 3)["t"])  # type: ignore[index]
     assert over["partial"] is True and over["samples"] == n and over["until_s"] == pytest.approx(res_cut.t[n - 1])
     # Over the covered samples the metrics are those of the whole run cut there.
-    from sim.metrics import summarise
+    from sim.results.metrics import summarise
 
     expect = summarise(res_full.t[:n], res_full.x[:n], res_full.r[:n], res_full.r_avg[:n], scn.run.tail_from, False)
     assert s_cut["metrics"] == expect

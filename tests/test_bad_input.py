@@ -26,12 +26,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sim import budget
 from sim.cli import main
-from sim.engine import simulate
-from sim.paths import default_out, output_dir, safe_name
-from sim.scenario import ScenarioError, load
-from sim.sweep import toml_value
+from sim.engine.batch import simulate
+from sim.results.paths import default_out, output_dir, safe_name
+from sim.scenario import budget
+from sim.scenario.model import ScenarioError, load
+from sim.study.sweep import toml_value
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "examples" / "paper.toml")
@@ -238,7 +238,7 @@ def test_estimate_against_what_the_engine_allocates(path: str, sets: list[str]) 
 
 # --------------------------------------------------------------------------- writing the outputs
 def test_failed_write_is_one_line_and_keeps_earlier_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import sim.report as report
+    import sim.results.outputs as report
 
     assert run_cli(["sim", PAPER, "--out", str(tmp_path), *SHORT])[0] == 0
     before = (tmp_path / "summary.json").read_text()
@@ -258,7 +258,7 @@ def test_failed_write_is_one_line_and_keeps_earlier_files(tmp_path: Path, monkey
 
 
 def test_any_other_os_error_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sim.report as report
+    import sim.results.outputs as report
 
     def gone(*_: Any, **__: Any) -> None:
         raise PermissionError(errno.EACCES, "Permission denied", "/some/file")

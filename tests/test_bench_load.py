@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.bench_load import (
+from sim.bench.load import (
     MISS_LIMIT,
     _next_rate,
     bench_load,
@@ -25,7 +25,7 @@ from sim.bench_load import (
     passed,
 )
 from sim.cli import build_parser
-from sim.scenario import load
+from sim.scenario.model import load
 
 
 def _run(rate: float, frac: float, ok: bool = True) -> dict:

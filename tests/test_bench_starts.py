@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 
 from agents.transport import PEER_RETRY, zenoh_config
-from sim import bench_starts
-from sim.bench_starts import _Watch, innermost_frame, native_wait, rust_name
-from sim.bench_starts import bench_starts as run_starts
+from sim.bench import starts as bench_starts
+from sim.bench.starts import _Watch, innermost_frame, native_wait, rust_name
+from sim.bench.starts import bench_starts as run_starts
 from sim.cli import main as cli_main
-from sim.launch import spawn, stop_children
+from sim.net.launch import spawn, stop_children
 
 # A py-spy dump of an agent hung in its first subscription (taken by this tool on zenoh 1.10.2), cut down.
 HUNG = "\n".join(
@@ -116,7 +116,7 @@ def test_two_peer_to_peer_starts_come_up_and_say_how_fast(tmp_path: Path) -> Non
 
 
 def test_free_ports_are_distinct_within_a_run() -> None:
-    from sim.ports import free_ports
+    from sim.net.ports import free_ports
 
     for _ in range(200):  # one free_port() after another drew a duplicate among six in 2 of 3,000 tries
         ports = free_ports(6)

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from agents.references import sinusoid
-from sim.engine import EdgeDiff, NeighbourSum, simulate, simulate_batch
-from sim.metrics import consensus_error, mean_error, summarise
-from sim.scenario import from_dict, generate_graph, load
+from sim.engine.batch import EdgeDiff, NeighbourSum, simulate, simulate_batch
+from sim.results.metrics import consensus_error, mean_error, summarise
+from sim.scenario.model import from_dict, generate_graph, load
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from agents.channel import ChannelModel, Delay, Link, Loss
-from sim.engine import simulate, simulate_batch
-from sim.report import summary, write_outputs
-from sim.scenario import Scenario, from_dict, load
+from sim.engine.batch import simulate, simulate_batch
+from sim.results.outputs import summary, write_outputs
+from sim.scenario.model import Scenario, from_dict, load
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"
@@ -168,7 +168,7 @@ def test_a_control_period_slows_what_the_agents_do():
 def _raw(path: Path, overrides: list[str]) -> dict:
     import tomllib
 
-    from sim.scenario import apply_override
+    from sim.scenario.model import apply_override
 
     raw = tomllib.loads(path.read_text())
     for o in overrides:

@@ -15,7 +15,7 @@ to, 40 kB of garbage and (secure run) a 10 MB payload.
   what the bytes and the key betray can be refused. Every such message must be
   dropped and counted per reason (``malformed``, ``stale``, ``foreign``,
   ``duplicate``) by exactly the agents subscribed to its key, and the run must
-  equal the in-process engine (:func:`sim.engine.simulate`) to 1e-9. A message
+  equal the in-process engine (:func:`sim.engine.batch.simulate`) to 1e-9. A message
   that is valid in every respect on agent 3's key, claiming to be agent 3 for a
   step it has not published yet, cannot be told from agent 3's own there: that
   is what the secure run is for, and it is not sent here.
@@ -71,9 +71,9 @@ from agents import messages as wire
 from agents.receiver import receiver_for
 from agents.transport import Delivery, Security, ZenohTransport, key_matches, zenoh_config
 from router.security import read_credential
-from sim.engine import simulate
-from sim.launch import RECORDER_USER, RunHandle, agent_user, free_port, launch, spawn, stop_children, wait_router
-from sim.scenario import Scenario, load
+from sim.engine.batch import simulate
+from sim.net.launch import RECORDER_USER, RunHandle, agent_user, free_port, launch, spawn, stop_children, wait_router
+from sim.scenario.model import Scenario, load
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"

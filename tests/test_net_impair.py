@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from equivalence import check_equivalent
 
-from sim.launch import launch
+from sim.net.launch import launch
 
 ROOT = Path(__file__).resolve().parent.parent
 IMPAIRED = ROOT / "examples" / "impaired.toml"

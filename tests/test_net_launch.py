@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from agents.transport import zenoh_config
-from sim.engine import simulate
-from sim.launch import agent_command, assemble, check_run_id, node_settings, resolve_endpoint, sample_times
-from sim.scenario import ScenarioError, load
+from sim.engine.batch import simulate
+from sim.net.launch import agent_command, assemble, check_run_id, node_settings, resolve_endpoint, sample_times
+from sim.scenario.model import ScenarioError, load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -97,7 +97,7 @@ def test_agent_command_names_an_unknown_id() -> None:
 def test_spawn_env_defaults_yield_to_the_callers_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
 
-    from sim.launch import ONE_WORKER_ENV, ONE_WORKER_ZENOH_RUNTIME, spawn
+    from sim.net.launch import ONE_WORKER_ENV, ONE_WORKER_ZENOH_RUNTIME, spawn
 
     cmd = [sys.executable, "-c", "import os; print(os.environ.get('ZENOH_RUNTIME'))"]
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
@@ -140,7 +140,7 @@ def test_a_taken_router_port_is_one_line_and_exit_2(
 def test_port_zero_takes_another_port_when_the_chosen_one_is_taken(
     tmp_path: Path, taken_port: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sim.launch as launch_mod
+    import sim.net.launch as launch_mod
 
     real = launch_mod.free_port
     first = iter([taken_port])  # the free port it picks is taken by the time the router binds it
@@ -155,7 +155,7 @@ def test_port_zero_takes_another_port_when_the_chosen_one_is_taken(
 
 def test_security_flags_reach_the_agents_settings(tmp_path: Path) -> None:
     from sim.cli import build_parser
-    from sim.launch import _security_of, write_secrets
+    from sim.net.launch import _security_of, write_secrets
 
     sec = write_secrets(load(EXAMPLES / "paper-filter.toml"), "r", tmp_path / "s", tls=False)
     args = build_parser().parse_args(["agent", "x.toml", "--id", "2", *sec.args("agent-2", admits=True)])
@@ -174,7 +174,7 @@ def test_router_config_takes_the_users_file_the_acl_and_certificates(tmp_path: P
     from router.security import SecurityError
     from router.server import router_config, router_security
     from sim.cli import build_parser
-    from sim.launch import write_secrets
+    from sim.net.launch import write_secrets
 
     sec = write_secrets(load(EXAMPLES / "paper-filter.toml"), "r", tmp_path / "s", tls=True)
     args = build_parser().parse_args(["router", *sec.router_args()])

@@ -20,9 +20,9 @@ import numpy as np
 import psutil
 import pytest
 
-from sim.engine import simulate
-from sim.launch import ONE_WORKER_ZENOH_RUNTIME, RunHandle, free_port, launch, wait_listening
-from sim.scenario import load
+from sim.engine.batch import simulate
+from sim.net.launch import ONE_WORKER_ZENOH_RUNTIME, RunHandle, free_port, launch, wait_listening
+from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"
@@ -70,7 +70,7 @@ def test_lockstep_over_the_router_reproduces_the_engine(
     summ = launch(
         path, overrides, out=tmp_path, topology="router", record=True, log=quiet, on_start=zenoh_runtimes(runtimes)
     )
-    # Router, agents and recorder each run zenoh on one worker thread (sim.launch.ONE_WORKER_ZENOH_RUNTIME).
+    # Router, agents and recorder each run zenoh on one worker thread (sim.net.launch.ONE_WORKER_ZENOH_RUNTIME).
     assert set(runtimes) == {"router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
     assert set(runtimes.values()) == {ONE_WORKER_ZENOH_RUNTIME}
     scn = load(path, overrides)
@@ -102,7 +102,7 @@ def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path, monkeypatch
     summ = launch(
         FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet, on_start=zenoh_runtimes(runtimes)
     )
-    # Peers too run zenoh on one worker (sim.launch.ONE_WORKER_ZENOH_RUNTIME).
+    # Peers too run zenoh on one worker (sim.net.launch.ONE_WORKER_ZENOH_RUNTIME).
     assert set(runtimes) == {f"agent-{i}" for i in range(1, 7)}
     assert set(runtimes.values()) == {ONE_WORKER_ZENOH_RUNTIME}
     ref = simulate(load(FILTER, overrides))
@@ -272,7 +272,7 @@ def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> No
     import zenoh
 
     from agents.transport import zenoh_config
-    from sim.launch import Child
+    from sim.net.launch import Child
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     log = tmp_path / "router.log"
@@ -357,8 +357,8 @@ import agents.node as nm
 import agents.transport as tr
 tr.ZenohTransport.close = lambda self: threading.Event().wait()
 nm.Node.run = lambda self: nm.Outcome("stopped", 3, "", None)
-from sim.launch import node_settings
-from sim.scenario import load
+from sim.net.launch import node_settings
+from sim.scenario.model import load
 scn = load(Path(sys.argv[1]))
 print("opening", file=sys.stderr, flush=True)
 sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
@@ -370,7 +370,7 @@ sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
             [sys.executable, "-m", "sim.cli", "router", "--listen", ep], cwd=ROOT, start_new_session=True, stderr=fh
         )
     try:
-        from sim.launch import Child
+        from sim.net.launch import Child
 
         wait_listening(ep, Child("router", router, log), timeout=20)
         t0 = time.monotonic()
@@ -438,7 +438,7 @@ def test_realtime_run_of_the_paper_filter_example_tracks_the_average(tmp_path: P
 
 @pytest.mark.parametrize("topology", ["router", "peer"])
 def test_the_bare_message_pattern_benchmark_runs_and_leaves_nothing(tmp_path: Path, topology: str) -> None:
-    from sim.bench_net import pattern_rate
+    from sim.bench.net import pattern_rate
 
     before = {p.pid for p in psutil.Process().children(recursive=True)}
     rate = pattern_rate(3, topology, 300, tmp_path)
@@ -451,7 +451,7 @@ def test_the_bare_message_pattern_benchmark_runs_and_leaves_nothing(tmp_path: Pa
 def test_agents_ask_for_low_latency_links_in_lockstep_only(mode: str, lowlatency: bool) -> None:
     # Realtime agents missed several times fewer deadlines over the ordinary, batching transport.
     from agents.node import agent_zenoh_config
-    from sim.launch import node_settings
+    from sim.net.launch import node_settings
 
     scn = load(FILTER, [f"run.mode={mode}"])
     conf = agent_zenoh_config(node_settings(scn, "t", connect=["tcp/127.0.0.1:7447"]))

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.engine import simulate
-from sim.launch import assemble
-from sim.scenario import load
+from sim.engine.batch import simulate
+from sim.net.launch import assemble
+from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"

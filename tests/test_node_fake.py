@@ -24,9 +24,9 @@ from agents import receiver
 from agents.channel import ChannelModel, Delay, Link, Loss
 from agents.node import Node, NodeError, NodeSettings, Outcome
 from agents.transport import MemoryBus, MemoryTransport, key_matches
-from sim.engine import simulate
-from sim.launch import assemble, node_settings
-from sim.scenario import Scenario, load, with_options
+from sim.engine.batch import simulate
+from sim.net.launch import assemble, node_settings
+from sim.scenario.model import Scenario, load, with_options
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 SHORT = ["run.T=0.5", "run.tail_from=0.0", "run.sample_dt=0.01", "run.timeout_s=5"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 
 from agents import messages as wire
-from sim.progress import RunProgress
+from sim.net.progress import RunProgress
 
 
 def telemetry(sender: int, step: int) -> bytes:

@@ -35,7 +35,7 @@ from agents.node import ClockJitter
 from agents.receiver import RealtimeReceiver, Receiver
 from agents.spec import AgentSpec
 from agents.transport import Delivery
-from sim.scenario import load
+from sim.scenario.model import load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 DT = 1e-3

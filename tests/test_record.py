@@ -17,8 +17,8 @@ import pytest
 
 from agents import messages as msg
 from agents.transport import zenoh_config
-from sim import record
 from sim.cli import main as cli_main
+from sim.record import recorder as record
 
 ROOT = Path(__file__).resolve().parents[1]
 RRD_MAGIC = b"RRF2"
@@ -366,7 +366,8 @@ def test_live_recorder_without_a_router_fails_cleanly(tmp_path: Path) -> None:
 
 def test_recorder_imports_nothing_heavy() -> None:
     code = (
-        "import sys, sim.record; heavy = [m for m in ('matplotlib', 'sim.engine', 'sim.report', 'zenoh', 'rerun') "
+        "import sys, sim.record.recorder; heavy = [m for m in ('matplotlib', 'sim.engine.batch', "
+        "'sim.results.outputs', 'zenoh', 'rerun') "
         "if m in sys.modules]; print(heavy)"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
@@ -386,7 +387,7 @@ def test_disk_budget_stops_at_the_size_or_the_disk_reserve(tmp_path: Path) -> No
 
 @pytest.mark.multiprocess
 def test_a_recording_over_its_budget_stops_and_the_summary_says_so(tmp_path: Path) -> None:
-    from sim.launch import launch
+    from sim.net.launch import launch
 
     filt = Path(__file__).resolve().parent.parent / "examples" / "paper-filter.toml"
     # 10 s, not 3: a 3 s lockstep run could be over (every sample queued and then recorded) before the

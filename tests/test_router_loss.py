@@ -25,8 +25,8 @@ import pytest
 
 from agents.node import NodeSettings, Outcome
 from agents.transport import CLIENT_RETRY, MemoryBus, zenoh_config
-from sim.engine import simulate
-from sim.launch import (
+from sim.engine.batch import simulate
+from sim.net.launch import (
     RunHandle,
     assemble,
     degradation,
@@ -36,7 +36,7 @@ from sim.launch import (
     recording_block,
     recording_warnings,
 )
-from sim.scenario import Scenario, load
+from sim.scenario.model import Scenario, load
 from tests.equivalence import run_memory_nodes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -189,8 +189,7 @@ def test_the_recording_coverage_counts_what_the_agents_published(tmp_path: Path)
 
 
 def test_the_recorder_does_not_take_a_router_outage_for_every_agent_gone(tmp_path: Path) -> None:
-    from sim import record
-
+    from sim.record import recorder as record
     now = [0.0]
     rec = record.open_recording(tmp_path / "r.rrd", live=True)
     try:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.scenario import (
+from sim.scenario.model import (
     RunConfig,
     Scenario,
     ScenarioError,
@@ -478,7 +478,7 @@ def test_cli_malformed_set_exits_2_with_one_line(tmp_path, capsys):
 
 
 def test_two_link_arms_must_share_gravity() -> None:
-    from sim.scenario import from_dict as _from_dict
+    from sim.scenario.model import from_dict as _from_dict
 
     arm = {"model": "two-link-arm", "g0": 9.81}
     raw = {

@@ -11,8 +11,8 @@ import pytest
 
 from agents.channel import IDEAL, ChannelModel, Delay, Link, Loss
 from agents.spec import AgentSpec
-from sim import scenario as S
-from sim.scenario import LinkOverride, NetworkConfig, ScenarioError, apply_override, from_dict, load
+from sim.scenario import model as S
+from sim.scenario.model import LinkOverride, NetworkConfig, ScenarioError, apply_override, from_dict, load
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper.toml"

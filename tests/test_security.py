@@ -34,7 +34,7 @@ from router.security import (
     write_secret,
 )
 from sim.cli import main as cli_main
-from sim.launch import (
+from sim.net.launch import (
     LAUNCHER_USER,
     RECORDER_USER,
     Child,
@@ -48,7 +48,7 @@ from sim.launch import (
     wait_router,
     write_secrets,
 )
-from sim.scenario import load
+from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"

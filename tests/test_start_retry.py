@@ -1,4 +1,4 @@
-"""Peer to peer, a start that does not come up is started again, once, and reported (``sim.launch``).
+"""Peer to peer, a start that does not come up is started again, once, and reported (``sim.net.launch``).
 
 Skipped until ``sim/launch.py`` has the start retry (issue 9 item 10: the proposed
 ``PEER_START_RETRIES``, ``_await_start`` and ``faults.start_retries``).
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-import sim.launch as sl
-from sim.launch import RunHandle, launch
+import sim.net.launch as sl
+from sim.net.launch import RunHandle, launch
 
 FILTER = Path(__file__).resolve().parent.parent / "examples" / "paper-filter.toml"
 SHORT = ["run.T=0.3", "run.tail_from=0", "run.timeout_s=5"]

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from sim.cli import main
-from sim.study import figures_named, fmt, write_report
-from sim.sweep import make_plan, read_results, run_sweep
+from sim.study.report import figures_named, fmt, write_report
+from sim.study.sweep import make_plan, read_results, run_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"

@@ -16,9 +16,9 @@ import pytest
 
 from agents.messages import encode_filter
 from sim.cli import main
-from sim.engine import simulate, simulate_batch
-from sim.report import summary
-from sim.sweep import (
+from sim.engine.batch import simulate, simulate_batch
+from sim.results.outputs import summary
+from sim.study.sweep import (
     TIMING_COLUMNS,
     SweepError,
     make_plan,
@@ -323,8 +323,8 @@ def test_dask_local_cluster_sweep_equals_the_local_one(tmp_path):
 
 def test_cluster_that_cannot_be_reached_is_one_line(tmp_path, monkeypatch):
     pytest.importorskip("distributed", reason="Dask's distributed is not installed (hetdat[cluster])")
-    from sim import sweep
-    from sim.launch import free_port
+    from sim.net.launch import free_port
+    from sim.study import sweep
 
     monkeypatch.setattr(sweep, "CLUSTER_TIMEOUT_S", 2.0)
 

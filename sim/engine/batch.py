@@ -36,8 +36,8 @@ from agents.channel import Link, LinkCounts
 from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
-from sim.linkfeed import LinkFeed
-from sim.scenario import Scenario
+from sim.engine.linkfeed import LinkFeed
+from sim.scenario.model import Scenario
 
 _CHUNK_ELEMENTS = 1 << 20
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}

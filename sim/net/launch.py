@@ -13,7 +13,7 @@ group (``start_new_session=True``):
   its liveliness token, so it misses nothing; peer to peer it is a client of
   the agents' own endpoints, so it starts once they listen.
 
-It waits for the agents, then assembles a :class:`sim.engine.Result` from the
+It waits for the agents, then assembles a :class:`sim.engine.batch.Result` from the
 files the agents wrote themselves (``agents/agent-<id>.npz``) and writes the
 same outputs as ``hetdat sim`` (``summary.json``, ``trajectory.npz``,
 ``trajectories.png``) with a ``network`` block (and, in realtime mode, a
@@ -88,11 +88,11 @@ import numpy as np
 
 from agents import messages as wire
 from agents.agentfile import agent_ids, agent_path, load_agent_file, parts_of
-from sim.budget import check as check_budget
-from sim.faults import agents_lost, loss_warnings, remaining_block
-from sim.paths import default_out, output_dir
-from sim.ports import free_ports
-from sim.scenario import Scenario, ScenarioError, load
+from sim.net.faults import agents_lost, loss_warnings, remaining_block
+from sim.net.ports import free_ports
+from sim.results.paths import default_out, output_dir
+from sim.scenario.budget import check as check_budget
+from sim.scenario.model import Scenario, ScenarioError, load
 
 if TYPE_CHECKING:
     from agents.transport import Security
@@ -255,7 +255,7 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
     ``hetdat/<run>/**`` is one of them. It learns what is subscribed, never data.
     """
     from router.security import Grant
-    from sim.record import recorder_token_key
+    from sim.record.recorder import recorder_token_key
 
     check_run_id(run_id)
     root = f"{wire.KEY_ROOT}/{run_id}"
@@ -780,7 +780,7 @@ def launch(
     on_start : callable, optional
         Called with the :class:`RunHandle` once every child is started.
     progress : bool
-        Show the slowest agent's step on stderr while the run goes (:mod:`sim.progress`).
+        Show the slowest agent's step on stderr while the run goes (:mod:`sim.net.progress`).
     log : callable, optional
         Progress and warnings (default: stderr).
     secure : bool, optional
@@ -893,7 +893,7 @@ def launch(
                 if recorder is not None:
                     handle.children.append(recorder)
             if progress:
-                from sim.progress import watch
+                from sim.net.progress import watch
 
                 label = f"{scn.name}, slowest agent"
                 close_progress = watch(run_id, recorder_eps, scn.ids, scn.run.n_steps, label, launcher_security)
@@ -959,7 +959,7 @@ def launch(
     if recorder is not None and recorder.proc.returncode not in (0, None, -signal.SIGTERM):
         say(f"hetdat run: warning: the recorder exited with {recorder.proc.returncode}: {recorder.tail(3)}")
 
-    from sim.report import summary, write_outputs
+    from sim.results.outputs import summary, write_outputs
 
     exited = {i: c.exited_at for i, c in agents.items()}
     res, extra = assemble(scn, agent_dir, wall, interrupted, exited)
@@ -996,7 +996,7 @@ def write_run_manifest(
     out_dir: Path, scenario: str | Path, overrides: Sequence[str], run_id: str, topology: str
 ) -> None:
     """Write ``run.json``: what ``hetdat assemble`` needs to rebuild the outputs if the launcher dies."""
-    from sim.report import _atomic
+    from sim.results.outputs import _atomic
 
     body = {
         "scenario": str(Path(scenario).resolve()),
@@ -1017,7 +1017,7 @@ def assemble_command(args: argparse.Namespace) -> int:
     hand. What no agent file covers is NaN, the run is marked incomplete, and the
     metrics are those of what was run. Exit 0 for a complete run, 1 otherwise.
     """
-    from sim.report import show_summary, summary, write_outputs
+    from sim.results.outputs import show_summary, summary, write_outputs
 
     out_dir = Path(args.dir)
     manifest = out_dir / RUN_MANIFEST
@@ -1061,11 +1061,11 @@ def _start_recorder(
     import importlib.util
 
     try:
-        found = importlib.util.find_spec("sim.record") is not None
+        found = importlib.util.find_spec("sim.record.recorder") is not None
     except (ImportError, ValueError):
         found = False
     if not found:
-        say("hetdat run: warning: no recorder (sim.record) installed; running without a recording")
+        say("hetdat run: warning: no recorder (sim.record.recorder) installed; running without a recording")
         return None
     cmd = [sys.executable, "-m", "sim.record", "live", "--run", run_id, "--out", str(out_dir)]
     cmd += ["--agents", str(n_agents)]
@@ -1091,7 +1091,7 @@ def _wait_recorder(
     import zenoh
 
     from agents.transport import zenoh_config
-    from sim.record import recorder_token_key
+    from sim.record.recorder import recorder_token_key
 
     key = recorder_token_key(run_id)
     deadline = time.monotonic() + 30.0
@@ -1235,26 +1235,26 @@ def assemble(
     interrupted: bool = False,
     exited_at: dict[int, float] | None = None,
 ) -> tuple[Any, dict[str, Any]]:
-    """Build a :class:`sim.engine.Result` and the summary's extra blocks from the agents' own files.
+    """Build a :class:`sim.engine.batch.Result` and the summary's extra blocks from the agents' own files.
 
     Samples an agent did not reach (it stopped, failed or never wrote a file) are
     NaN. If an agent diverged, every sample from its divergence time on is NaN
     for every agent, as in the engine.
 
     ``exited_at`` (agent id -> wall time its process ended, the launcher's) times
-    the detection of lost agents (:func:`sim.faults.agents_lost`).
+    the detection of lost agents (:func:`sim.net.faults.agents_lost`).
 
     Returns
     -------
     result : Result
     extra : dict
         ``network``, ``processes``, ``faults`` (``router_outages``,
-        ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.faults`) and,
+        ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.net.faults`) and,
         in realtime mode, ``realtime``.
     """
     from agents.references import bank_of, evaluate_bank
-    from sim.engine import Result
-    from sim.impairments import links_from_agent_files
+    from sim.engine.batch import Result
+    from sim.results.impairments import links_from_agent_files
 
     t = sample_times(scn)
     S, N, P = len(t), len(scn.agents), scn.dim
@@ -1586,7 +1586,7 @@ def realtime_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str,
 # --------------------------------------------------------------------------- command line
 def run_command(args: argparse.Namespace) -> int:
     """``hetdat run SCENARIO``: the networked run; prints the summary (or its JSON)."""
-    from sim.report import print_summary
+    from sim.results.outputs import print_summary
 
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

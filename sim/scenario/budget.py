@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.channel import Delay
-from sim.scenario import Scenario, ScenarioError
+from sim.scenario.model import Scenario, ScenarioError
 
 MODES = ("sim", "run")
 # A new OS process of a networked run (an agent, the router, the recorder): Python, numpy and a
@@ -38,7 +38,7 @@ MESSAGE_BYTES = 512
 STEP_FLOOR_S = 1e-6
 # A run that cannot end within this even at STEP_FLOOR_S a step is refused.
 MAX_RUN_S = 30 * 86400.0
-# The engine's chunk of reference values, as sim.engine._CHUNK_ELEMENTS.
+# The engine's chunk of reference values, as sim.engine.batch._CHUNK_ELEMENTS.
 _CHUNK_ELEMENTS = 1 << 20
 
 _FIX = {
@@ -110,7 +110,7 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
     recorded values per agent per sample (``x, v, theta_hat (, p, q)``), ``M``
     directed edges and 8-byte floats:
 
-    ``mode="sim"`` (the engine, :func:`sim.engine.simulate_batch`), parts:
+    ``mode="sim"`` (the engine, :func:`sim.engine.batch.simulate_batch`), parts:
 
     - recorded samples: ``8 S N B F``, the ``rec_*`` arrays allocated up front;
     - result arrays: ``8 S N B (F + 2P) + 8 S``, the reordered copies of the

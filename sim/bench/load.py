@@ -51,9 +51,9 @@ import numpy as np
 
 from agents.agentfile import agent_ids, load_agent_file
 from agents.channel import link_table, offered_steps
-from sim.bench_net import _toml
-from sim.launch import launch
-from sim.scenario import Scenario, load
+from sim.bench.net import _toml
+from sim.net.launch import launch
+from sim.scenario.model import Scenario, load
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 MISS_LIMIT = 0.01  # a probe passes when its agents miss fewer than this fraction of their deadlines

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.metrics import summarise
-from sim.scenario import Scenario
+from sim.results.metrics import summarise
+from sim.scenario.model import Scenario
 
 
 def agents_lost(
@@ -107,7 +107,7 @@ def remaining_graph(scn: Scenario, lost: set[int]) -> dict[str, Any]:
 def remaining_block(scn: Scenario, res: Any, lost: list[dict[str, Any]]) -> dict[str, Any]:
     """``faults.remaining``: the graph left and how its agents tracked the average of their own references.
 
-    The metrics are :func:`sim.metrics.summarise` over the remaining agents'
+    The metrics are :func:`sim.results.metrics.summarise` over the remaining agents'
     columns for the whole run, against the mean of the remaining agents'
     references (each part of a disconnected graph is still measured against the
     mean of all remaining agents: it shows how far apart the parts drift).

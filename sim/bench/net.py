@@ -6,7 +6,7 @@ one invocation are comparable with each other. Workloads:
 
 - ``raw_rtt_s``: round-trip time of a 64-byte message between two processes
   through a Python router, median of 2,000 round trips (``python -m
-  sim.bench_net pong|ping``), published as the agents publish (reliable,
+  sim.bench.net pong|ping``), published as the agents publish (reliable,
   blocking, not express): what the message pattern costs with nothing else.
 - ``lockstep_steps_per_s_2``: two agents (a single and a double integrator,
   Algorithm 2), lockstep over the router; ``lockstep_step_over_rtt`` is one such
@@ -22,11 +22,11 @@ one invocation are comparable with each other. Workloads:
   authentication, no access control), and the authenticated run's rate over it.
   The two alternate within each repeat (which goes first alternates too), so
   the machine's drift falls on both; the runs above are ``hetdat run``'s default
-  (:data:`sim.launch.SECURE_DEFAULT`), the message pattern below is plain.
+  (:data:`sim.net.launch.SECURE_DEFAULT`), the message pattern below is plain.
 - ``lockstep_steps_per_s_router_impaired`` and ``..._clean``, ``impaired_over_clean_net``:
   the paper's example through the router with and without the comm impairments of
   ``hetdat bench engine`` (a normal delay of 20 +- 5 ms and Gilbert-Elliott loss,
-  :data:`sim.bench.IMPAIRMENTS`), alternating as above; the ratio of steps per second.
+  :data:`sim.bench.engine.IMPAIRMENTS`), alternating as above; the ratio of steps per second.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
   alone, with no dynamics, no checks and no bookkeeping (:func:`pattern_rate`):
@@ -67,8 +67,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.bench import IMPAIRMENTS
-from sim.launch import (
+from sim.bench.engine import IMPAIRMENTS
+from sim.net.launch import (
     ONE_WORKER_ENV,
     SECURE_DEFAULT,
     Child,
@@ -79,8 +79,8 @@ from sim.launch import (
     stop_children,
     wait_listening,
 )
-from sim.ports import free_ports
-from sim.scenario import load
+from sim.net.ports import free_ports
+from sim.scenario.model import load
 
 _EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TARGETS = {
@@ -195,7 +195,7 @@ def raw_rtt(work: Path, n: int = 2000) -> float:
     """Median round trip of a small message between two processes through a router."""
     log_dir = Path(tempfile.mkdtemp(dir=work, prefix="rtt-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
-    me = [sys.executable, "-m", "sim.bench_net"]
+    me = [sys.executable, "-m", "sim.bench.net"]
     router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], log_dir, ONE_WORKER_ENV)
     kids: list[Child] = [router]
     try:
@@ -367,7 +367,7 @@ def pattern_rate(
     """
     nbrs = neighbours or {i: sorted({(i - 2) % n + 1, i % n + 1} - {i}) for i in range(1, n + 1)}
     log_dir = Path(tempfile.mkdtemp(dir=work, prefix="pattern-"))
-    me = [sys.executable, "-m", "sim.bench_net", "pattern"]
+    me = [sys.executable, "-m", "sim.bench.net", "pattern"]
     kids: list[Child] = []
     try:
         if topology == "router":
@@ -430,7 +430,7 @@ def _rate_line(c: Child) -> float:
 def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0) -> int:
     """One process of the bare message pattern: publish a filter message per step, wait for every neighbour's.
 
-    The entry point of ``python -m sim.bench_net pattern I N MODE ENDPOINTS STEPS [BARRIER_S]``,
+    The entry point of ``python -m sim.bench.net pattern I N MODE ENDPOINTS STEPS [BARRIER_S]``,
     which :func:`pattern_rate` starts; ``ENDPOINTS`` is the JSON ``[connect, listen, neighbours]``.
     Once every process's token is seen it says :data:`PATTERN_UP` on stderr.
     """

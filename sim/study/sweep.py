@@ -15,7 +15,7 @@ the file's ``repeat``. Every cell is loaded and validated before anything runs; 
 bad key or value is one line, exit 2.
 
 How it runs, in process: cells whose scenarios may share one call of
-:func:`sim.engine.simulate_batch` (same agents' ids, kinds, plant models, graph,
+:func:`sim.engine.batch.simulate_batch` (same agents' ids, kinds, plant models, graph,
 algorithm, options, dt, T, sampling: what the engine's ``_check_compatible``
 compares) are batched, at most ``batch_size`` runs per batch; cells whose resolved
 scenarios are identical (Algorithm 1 does not read the comm channel, Algorithm 2
@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from agents.channel import CHANNELS
-from sim.scenario import Scenario, ScenarioError, apply_override, from_dict, sweep_table
+from sim.scenario.model import Scenario, ScenarioError, apply_override, from_dict, sweep_table
 
 SCHEMA = 1
 MANIFEST = "sweep.json"
@@ -163,7 +163,7 @@ def split_values(text: str) -> list[str]:
 
 
 def parse_value(text: str) -> Any:
-    """A ``--set`` value: TOML, and a bare word as a string (as :func:`sim.scenario.apply_override` reads it)."""
+    """A ``--set`` value: TOML, and a bare word as a string (as :func:`sim.scenario.model.apply_override` reads it)."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -372,7 +372,7 @@ def _jsonable(obj: Any) -> Any:
 
 # --------------------------------------------------------------------------- batches
 def batch_key(s: Scenario) -> tuple[Any, ...]:
-    """What :func:`sim.engine.simulate_batch` needs equal across a batch (its ``_check_compatible``)."""
+    """What :func:`sim.engine.batch.simulate_batch` needs equal across a batch (its ``_check_compatible``)."""
     return (
         s.ids,
         tuple(a.kind for a in s.agents),
@@ -439,8 +439,8 @@ def make_tasks(
 
 def run_task(task: Task, stop: threading.Event | None = None) -> list[dict[str, Any]] | None:
     """Simulate one batch; the rows of every run it stands for (None if ``stop`` ended it early)."""
-    from sim.engine import simulate_batch
-    from sim.report import summary
+    from sim.engine.batch import simulate_batch
+    from sim.results.outputs import summary
 
     res = simulate_batch(task.variants, stop=stop)
     if not res.complete:
@@ -596,7 +596,7 @@ def _csv_cell(v: Any) -> Any:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    from sim.report import _atomic
+    from sim.results.outputs import _atomic
 
     with _atomic(path) as tmp:
         Path(tmp).write_text(text)
@@ -873,8 +873,8 @@ def _run_networked(
     stop: threading.Event,
     on_rows: Callable[[list[dict[str, Any]]], None],
 ) -> None:
-    from sim.engine import simulate
-    from sim.launch import launch
+    from sim.engine.batch import simulate
+    from sim.net.launch import launch
 
     scenario_file = _plain_scenario_file(plan, out)
     for n in todo:

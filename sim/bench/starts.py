@@ -4,7 +4,7 @@ Each start is a short lockstep run of a scenario (default the paper's example,
 ``examples/paper-filter.toml``, with ``run.T`` cut to ``--T``), peer to peer by
 default, through :func:`sim.launch.launch`; ``--workload pattern`` starts the
 bare message-pattern processes of ``hetdat bench net`` instead
-(:func:`sim.bench_net.pattern_rate`). A start *came up* when every agent passed
+(:func:`sim.bench.net.pattern_rate`). A start *came up* when every agent passed
 the start barrier (its file has a finite ``wall_start``; a pattern process, when
 every process printed its rate). Reported per start: whether it came up, the
 seconds from the launch to the last agent passing the barrier, the wall time, and
@@ -261,13 +261,13 @@ class _Watch:
         self._thread: threading.Thread | None = None
 
     def follow(self, children: Sequence[Any]) -> None:
-        """Follow ``children`` (:class:`sim.launch.Child`) from a thread, from now on."""
+        """Follow ``children`` (:class:`sim.net.launch.Child`) from a thread, from now on."""
         self._thread = threading.Thread(target=self._run, args=(list(children),), name="hetdat-bench-starts")
         self._thread.daemon = True
         self._thread.start()
 
     def follow_agents(self, handle: Any) -> None:
-        """``launch``'s ``on_start``: follow the agents of ``handle`` (a :class:`sim.launch.RunHandle`)."""
+        """``launch``'s ``on_start``: follow the agents of ``handle`` (a :class:`sim.net.launch.RunHandle`)."""
         self.follow([c for c in handle.children if c.name.startswith("agent-")])
 
     def close(self) -> None:
@@ -344,7 +344,7 @@ def agents_attempt(
     scenario: Path, overrides: Sequence[str], topology: str, folder: Path, hang_after: float, dump: bool
 ) -> Attempt:
     """One short networked run of ``scenario``; judged by the agents' files and logs."""
-    from sim.launch import launch
+    from sim.net.launch import launch
 
     watch = _Watch(_UP, hang_after, dump)
     t0 = time.time()
@@ -391,7 +391,7 @@ def agents_attempt(
 
 def pattern_attempt(topology: str, folder: Path, steps: int, hang_after: float, dump: bool) -> Attempt:
     """One start of ``hetdat bench net``'s message pattern (6 processes on a ring), judged by its outcome."""
-    from sim.bench_net import PATTERN_UP, StartFailed, pattern_rate
+    from sim.bench.net import PATTERN_UP, StartFailed, pattern_rate
 
     folder.mkdir(parents=True, exist_ok=True)
     watch = _Watch(re.compile(re.escape(PATTERN_UP.format(n=6))), hang_after, dump)
@@ -572,7 +572,7 @@ def starts_command(args: argparse.Namespace) -> int:
     Prints the report as JSON with ``--json``, else a few lines; a line per start goes to
     stderr while it runs (not with ``--json``).
     """
-    from sim.scenario import ScenarioError
+    from sim.scenario.model import ScenarioError
 
     if args.runs < 1:
         raise ScenarioError(f"--runs: must be >= 1, got {args.runs}")

@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from sim.sweep import make_plan, run_sweep
+from sim.study.sweep import make_plan, run_sweep
 
 TARGET = (">=", 200.0)
 GRID = {

@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from sim import budget
-from sim.engine import Result, simulate
-from sim.impairments import impairments_block, write_links_csv
-from sim.metrics import run_metrics
-from sim.paths import output_dir, write_error
-from sim.scenario import Scenario, load
+from sim.engine.batch import Result, simulate
+from sim.results.impairments import impairments_block, write_links_csv
+from sim.results.metrics import run_metrics
+from sim.results.paths import output_dir, write_error
+from sim.scenario import budget
+from sim.scenario.model import Scenario, load
 
 SCHEMA = 1
 KIND_COLOURS = {"single": "tab:red", "double": "tab:blue", "euler-lagrange": "tab:green"}
@@ -90,7 +90,7 @@ def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[st
 
     Raises
     ------
-    sim.paths.OutputError
+    sim.results.paths.OutputError
         On any OSError (disk full, permission): one line naming the file and the
         errno; each file is replaced atomically, so those written before it are whole.
     """
@@ -258,8 +258,8 @@ def run_in_process(scn: Scenario, out: Path | None, figure: bool = True) -> dict
 def sim_command(args: argparse.Namespace) -> int:
     """``hetdat sim``: simulate in process, write the outputs, print the summary.
 
-    The run's memory and length are checked (:func:`sim.budget.check`) and its output
-    folder created and probed (:func:`sim.paths.output_dir`) before anything runs.
+    The run's memory and length are checked (:func:`sim.scenario.budget.check`) and its output
+    folder created and probed (:func:`sim.results.paths.output_dir`) before anything runs.
     """
     scn = load(args.scenario, args.overrides)
     budget.check(scn, mode="sim", figure=not args.no_figure)
@@ -323,7 +323,7 @@ def demo_command(args: argparse.Namespace) -> int:
 def _demo_networked(args: argparse.Namespace, out: Path) -> list[tuple[str, str, dict[str, Any]]]:
     """The networked part of the demo, once the Zenoh runtime is installed; empty otherwise."""
     try:
-        from sim import launch
+        from sim.net import launch
     except ImportError:
         return []
     run_demo = getattr(launch, "demo_runs", None)

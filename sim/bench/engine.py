@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from agents.references import sinusoid
-from sim.engine import simulate, simulate_batch
-from sim.scenario import Scenario, from_dict, load
+from sim.engine.batch import simulate, simulate_batch
+from sim.scenario.model import Scenario, from_dict, load
 
 TARGETS = {
     "single_run_wall_s": ("<=", 3.0),
@@ -266,15 +266,15 @@ def bench_command(args: argparse.Namespace) -> int:
     if args.what == "engine":
         res = bench_engine(args.repeats, args.quick, log)
     elif args.what == "sweep":
-        from sim.bench_sweep import bench_sweep_command
+        from sim.bench.sweep import bench_sweep_command
 
         res = bench_sweep_command(args)
     elif args.what == "load":
-        from sim.bench_load import bench_load
+        from sim.bench.load import bench_load
 
         res = bench_load(args)
     else:
-        from sim.bench_net import bench_net
+        from sim.bench.net import bench_net
 
         res = bench_net(args)
     if args.json:

@@ -1,0 +1,1 @@
+"""The benchmarks of ``hetdat bench``: one module per benchmark."""

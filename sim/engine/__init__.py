@@ -1,0 +1,1 @@
+"""The in-process engine: the vectorised simulator and the link feed it draws impairments from."""

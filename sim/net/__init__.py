@@ -1,0 +1,1 @@
+"""One networked run: the router, one OS process per agent, the recorder, their supervision and teardown."""

@@ -1,0 +1,1 @@
+"""What a run writes: the summary, trajectory files, metrics, impairment counts and output folders."""

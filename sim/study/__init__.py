@@ -1,0 +1,1 @@
+"""Studies: sweep grids, plans, the results store, executors, ``hetdat sweep`` and ``hetdat report``."""
