@@ -16,15 +16,15 @@ parts joined, with status ``lost`` when the last part still says ``running``.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
+
+from agents.atomic import atomic_path
 
 # Arrays that grow along their first axis as the agent runs: a part holds only its new rows.
 SERIES = ("t", "x", "v", "theta_hat", "p", "q", "latency", "lateness", "ages", "start_error")
@@ -65,26 +65,15 @@ def agent_ids(agent_dir: str | Path) -> list[int]:
 
 
 def _atomic_write(path: Path, write: Any) -> None:
-    """Call ``write(fh)`` on a temporary file beside ``path``, then ``os.replace`` it onto ``path``.
+    """Call ``write(fh)`` on a temporary file beside ``path``, then move it onto ``path``.
 
     Raises
     ------
     OSError
-        The write failed (disk full, permission); its ``filename`` is ``path``,
-        and ``path`` is as it was before.
+        The write failed (disk full, permission); see :func:`agents.atomic.atomic_path`.
     """
-    tmp = ""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except OSError as exc:  # named after the file meant, not the temporary one
-        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
-    finally:
-        if tmp and os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path, parents=True) as tmp, open(tmp, "wb") as fh:
+        write(fh)
 
 
 def write_npz(path: Path, arrays: dict[str, Any]) -> None:

@@ -70,7 +70,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -83,6 +82,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents import messages as msg
+from agents.atomic import atomic_path, write_atomic
 from agents.transport import LinkWatch, Security, zenoh_config
 from router.security import SecurityError, add_security_args, security_from_args
 
@@ -431,16 +431,10 @@ def record_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     start = time.perf_counter()
     out = run_dir / RRD_NAME
-    fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=f".{RRD_NAME}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(out) as tmp:
         record_arrays(
             tmp, arrays["t"], x, arrays["r_avg"], arrays["ids"].tolist(), [str(k) for k in arrays["kinds"]], theta_hat
         )
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     n_samples, n_agents = x.shape[:2]
     print(
         f"wrote {out} ({n_agents} agents, {n_samples} samples, {out.stat().st_size / 1e6:.1f} MB, "
@@ -950,9 +944,7 @@ def _drain(sub: Any, lsub: Any, recorder: LiveRecorder, budget: int) -> int:
 
 
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(obj, indent=2) + "\n", share=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,19 +10,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents.atomic import atomic_path
 from sim.engine.batch import Result, simulate
 from sim.results.impairments import impairments_block, write_links_csv
 from sim.results.metrics import run_metrics
@@ -99,7 +97,7 @@ def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[st
     try:
         out.mkdir(parents=True, exist_ok=True)
         for target, write in _output_writers(out, scn, res, summ, figure):
-            with _atomic(target) as tmp:
+            with atomic_path(target) as tmp:
                 write(tmp)
     except OSError as exc:
         raise write_error(target, exc) from None
@@ -213,17 +211,7 @@ def _fmt(val: float | None) -> str:
     return "n/a" if val is None else f"{val:.4g}"
 
 
-@contextmanager
-def _atomic(path: Path) -> Iterator[str]:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        # A failed cleanup must not hide the error that made it necessary.
-        with suppress(OSError):
-            os.unlink(tmp)
+_atomic = atomic_path  # the launcher's name for it until sim/net imports agents.atomic itself
 
 
 def progress_printer(label: str) -> Callable[[float], None] | None:
@@ -311,7 +299,7 @@ def demo_command(args: argparse.Namespace) -> int:
         'really do".\n\n' + table + "\n\nEach run's folder holds summary.json, trajectory.npz and trajectories.png.\n"
     )
     try:
-        with _atomic(report) as tmp:
+        with atomic_path(report) as tmp:
             Path(tmp).write_text(text)
     except OSError as exc:
         raise write_error(report, exc) from None

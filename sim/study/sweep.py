@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.atomic import write_atomic
 from agents.channel import CHANNELS
 from sim.scenario.model import Scenario, ScenarioError, apply_override, from_dict, sweep_table
 
@@ -596,14 +597,8 @@ def _csv_cell(v: Any) -> Any:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    from sim.results.outputs import _atomic
-
-    with _atomic(path) as tmp:
-        Path(tmp).write_text(text)
-        # mkstemp makes the file private; results are for anyone who may read the folder
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+    # results are for anyone who may read the folder
+    write_atomic(path, text, share=True)
 
 
 def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], cols: Sequence[str]) -> None:
