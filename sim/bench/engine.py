@@ -45,7 +45,7 @@ TARGETS = {
     "batch_agent_steps_per_s": (">=", 2e7),
     "large_graph_agent_steps_per_s": (">=", 1e7),
 }
-_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:

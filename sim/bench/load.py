@@ -55,7 +55,7 @@ from sim.bench.net import _toml
 from sim.net.launch import launch
 from sim.scenario.model import Scenario, load
 
-_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 MISS_LIMIT = 0.01  # a probe passes when its agents miss fewer than this fraction of their deadlines
 TARGETS = {
     "deadline_miss_fraction": ("<", MISS_LIMIT),

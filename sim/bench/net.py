@@ -82,7 +82,7 @@ from sim.net.launch import (
 from sim.net.ports import free_ports
 from sim.scenario.model import load
 
-_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 TARGETS = {
     "lockstep_steps_per_s_router": (">=", 2000.0),
     "lockstep_steps_per_s_peer": (">=", 2500.0),

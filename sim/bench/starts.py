@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 DEFAULT_SCENARIO = _EXAMPLES / "paper-filter.toml"
 _UP = re.compile(r"agent (\d+): all \d+ agents up; stepping")
 _PY_FRAME = re.compile(r"^\s+(\S+) \((\S+\.py):(\d+)\)")  # py-spy: "    name (file.py:line)"

@@ -33,7 +33,7 @@ GRID = {
     "algorithm.id": [1, 2],
     "network.sensing.noise.std": [0.0005, 0.001],
 }
-_EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _one(T: float, jobs: int, dedup: bool) -> dict[str, Any]:

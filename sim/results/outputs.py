@@ -343,4 +343,4 @@ def _example(rel: str) -> str:
     """Path of a shipped example, from the working directory or the source tree."""
     if Path(rel).exists():
         return rel
-    return str(Path(__file__).resolve().parent.parent / rel)
+    return str(Path(__file__).resolve().parents[2] / rel)
