@@ -31,7 +31,7 @@ from sim.engine.batch import simulate
 from sim.results.paths import default_out, output_dir, safe_name
 from sim.scenario import budget
 from sim.scenario.model import ScenarioError, load
-from sim.study.sweep import toml_value
+from sim.study.grid import toml_value
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "examples" / "paper.toml")

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from sim.cli import main
+from sim.study.plan import make_plan
 from sim.study.report import figures_named, fmt, write_report
-from sim.study.sweep import make_plan, read_results, run_sweep
+from sim.study.store import read_results
+from sim.study.sweep import run_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"

@@ -18,19 +18,12 @@ from agents.messages import encode_filter
 from sim.cli import main
 from sim.engine.batch import simulate, simulate_batch
 from sim.results.outputs import summary
-from sim.study.sweep import (
-    TIMING_COLUMNS,
-    SweepError,
-    make_plan,
-    make_tasks,
-    mean_ci,
-    parse_grid_args,
-    read_results,
-    run_sweep,
-    split_values,
-    t_quantile_975,
-    toml_value,
-)
+from sim.study.columns import TIMING_COLUMNS
+from sim.study.grid import SweepError, parse_grid_args, split_values, toml_value
+from sim.study.plan import make_plan, make_tasks
+from sim.study.stats import mean_ci, t_quantile_975
+from sim.study.store import read_results
+from sim.study.sweep import run_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper.toml"
@@ -324,9 +317,9 @@ def test_dask_local_cluster_sweep_equals_the_local_one(tmp_path):
 def test_cluster_that_cannot_be_reached_is_one_line(tmp_path, monkeypatch):
     pytest.importorskip("distributed", reason="Dask's distributed is not installed (hetdat[cluster])")
     from sim.net.launch import free_port
-    from sim.study import sweep
+    from sim.study import executors
 
-    monkeypatch.setattr(sweep, "CLUSTER_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(executors, "CLUSTER_TIMEOUT_S", 2.0)
 
     addr = f"tcp://127.0.0.1:{free_port('127.0.0.1')}"
     plan = make_plan(PAPER, SHORT, {"algorithm.id": [1]})

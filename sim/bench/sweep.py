@@ -24,7 +24,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from sim.study.sweep import make_plan, run_sweep
+from sim.study.plan import make_plan
+from sim.study.sweep import run_sweep
 
 TARGET = (">=", 200.0)
 GRID = {

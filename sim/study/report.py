@@ -1,6 +1,6 @@
 """``hetdat report DIR [DIR ...]``: the sensing-versus-communication report of one or more sweep folders.
 
-It reads each folder's ``sweep.json`` and ``results.json`` (:mod:`sim.study.sweep`) and
+It reads each folder's ``sweep.json`` and ``results.json`` (:mod:`sim.study.store`) and
 writes ``report.md`` and PNG figures (matplotlib) into the first folder, or
 ``--out``. Every number in the text is computed here from those results; a
 figure whose grid keys no folder has is skipped, and the report says so. The
@@ -13,7 +13,7 @@ grid keys it looks for:
 - the algorithm from the ``algorithm`` column.
 
 Each point is the mean over a cell's seeds with a 95 % Student-t interval
-(:func:`sim.study.sweep.mean_ci`); keys a figure does not plot are held at their first
+(:func:`sim.study.stats.mean_ci`); keys a figure does not plot are held at their first
 grid value, which the caption names. A cell any of whose seeds diverged has no
 tail error: it is drawn as a gap (lines) or marked (map) and counted in the text.
 """
@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from sim.study.sweep import MANIFEST, SweepError, mean_ci, read_results, toml_value
+from sim.study.grid import SweepError, toml_value
+from sim.study.stats import mean_ci
+from sim.study.store import MANIFEST, read_results
 
 TRACK, MEAN = "tracking_error_max_tail", "mean_error_max_tail"
 METRIC_NAMES = {TRACK: "tail tracking error (max)", MEAN: "tail mean error (max)"}

@@ -1,0 +1,243 @@
+"""Where a sweep's runs go: in-process batches in this process or a pool, a Dask cluster, or networked runs.
+
+Each executor calls ``on_rows`` with the rows of every batch as it finishes and
+raises :class:`Interrupted` when ``stop`` is set. Networked runs (``--networked``)
+are lockstep runs of one OS process per agent (:func:`sim.net.launch.launch`), one
+at a time, each checked against its in-process twin.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import queue
+import re
+import signal
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.study.columns import summary_row
+from sim.study.grid import SweepError
+from sim.study.plan import Plan, Task
+from sim.study.store import write_shared
+
+CLUSTER_TIMEOUT_S = 20.0  # to reach a Dask scheduler
+
+
+def _worker_init() -> None:  # pragma: no cover - runs in the pool's processes
+    # The parent decides what a Ctrl-C means (write what finished, stop the pool);
+    # a worker must not die of the terminal's SIGINT on its own, nor outlive the parent.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class Interrupted(Exception):
+    """The sweep was stopped (``stop`` set, or a batch ended early): what finished is written, the rest is not."""
+
+
+def _drain(
+    n_tasks: int,
+    q: queue.Queue,
+    stop: threading.Event,
+    on_rows: Callable[[list[dict[str, Any]]], None],
+    resolve: Callable[[Any], Any] | None = None,
+) -> None:
+    """Take finished batches off ``q`` until all ``n_tasks`` are in, or ``stop`` is set."""
+    done = 0
+    while done < n_tasks:
+        if stop.is_set():
+            raise Interrupted
+        try:
+            _, payload = q.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if resolve is not None:
+            payload = resolve(payload)  # raises the task's exception, if it had one
+        if isinstance(payload, BaseException):
+            raise payload
+        done += 1
+        on_rows(payload)
+
+
+def run_local(
+    tasks: list[Task], jobs: int, stop: threading.Event, on_rows: Callable[[list[dict[str, Any]]], None]
+) -> None:
+    """Run ``tasks`` in this process (``jobs`` 1, or one task) or a pool of ``jobs`` spawned processes."""
+    if jobs <= 1 or len(tasks) <= 1:
+        for task in tasks:
+            rows = run_task(task, stop)
+            if rows is None or stop.is_set():
+                raise Interrupted
+            on_rows(rows)
+        return
+    # spawn, not fork: the parent may have threads (tqdm's monitor, a Dask client), and
+    # a forked copy of a threaded process can deadlock.
+    ctx = multiprocessing.get_context("spawn")
+    q: queue.Queue = queue.Queue()
+    pool = ctx.Pool(min(jobs, len(tasks)), initializer=_worker_init)
+    try:
+        for i, task in enumerate(tasks):
+            pool.apply_async(
+                run_task, (task,), callback=lambda r, i=i: q.put((i, r)), error_callback=lambda e, i=i: q.put((i, e))
+            )
+        pool.close()
+        _drain(len(tasks), q, stop, on_rows)
+    finally:
+        pool.terminate()  # the batches in flight, if any, are lost: they were never written
+        pool.join()
+
+
+def run_cluster(
+    tasks: list[Task], address: str, stop: threading.Event, on_rows: Callable[[list[dict[str, Any]]], None]
+) -> None:
+    """Send ``tasks`` to the Dask scheduler at ``address``; a missing client or scheduler is a :class:`SweepError`."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise SweepError(
+            "--cluster: needs Dask's distributed scheduler client; pip install 'hetdat[cluster]'"
+        ) from None
+    try:
+        client = Client(address, timeout=CLUSTER_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise SweepError(f"--cluster {address}: cannot reach the Dask scheduler ({exc})") from None
+    q: queue.Queue = queue.Queue()
+    try:
+        futures = [client.submit(run_task, t, pure=False) for t in tasks]
+        for i, fut in enumerate(futures):
+            # Dask runs done-callbacks in a thread of its own: hand the future to the main
+            # thread, which fetches the rows (or the task's exception) with the client.
+            fut.add_done_callback(lambda f, i=i: q.put((i, f)))
+        try:
+            _drain(len(tasks), q, stop, on_rows, resolve=lambda f: f.result())
+        finally:
+            if stop.is_set():
+                client.cancel(futures)
+    finally:
+        client.close()
+
+
+def run_networked(
+    plan: Plan,
+    todo: list[int],
+    out: Path,
+    stop: threading.Event,
+    on_rows: Callable[[list[dict[str, Any]]], None],
+) -> None:
+    """Run the runs ``todo`` of ``plan`` networked, one at a time into ``out/cells``, each against its twin."""
+    from sim.engine.batch import simulate
+    from sim.net.launch import launch
+
+    scenario_file = _plain_scenario_file(plan, out)
+    for n in todo:
+        cell, scn = plan.cells[n], plan.scenarios[n]
+        if scn.run.mode != "lockstep":
+            raise SweepError(
+                f"--networked: cell {cell.cell} has run.mode = {scn.run.mode!r}; only lockstep runs have an exact "
+                "in-process twin (--set run.mode=lockstep)"
+            )
+        cdir = out / "cells" / f"{cell.cell:05d}-{cell.rep}"
+        t0 = time.perf_counter()
+        summ = launch(
+            scenario_file,
+            list(cell.overrides),
+            out=cdir,
+            topology="router",
+            record=False,
+            figure=False,
+            stop=stop,
+            log=lambda msg: None,
+        )
+        wall = time.perf_counter() - t0
+        if stop.is_set() or not summ.get("complete", False):
+            raise Interrupted
+        twin = simulate(scn)
+        with np.load(cdir / "trajectory.npz") as z:
+            xn = z["x"]
+        diff = _max_abs_diff(xn, twin.x)
+        row = summary_row(cell, scn, {**summ, "engine": "networked"})
+        row.update(
+            twin_max_abs_diff=diff, wall_time_s=wall, batch_wall_time_s=wall, batch_runs=1,
+            worker=f"{os.uname().nodename}:{os.getpid()}",
+        )  # fmt: skip
+        on_rows([row])
+
+
+def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest |a - b|, NaN where exactly one is NaN counting as infinite; inf if the shapes differ."""
+    if a.shape != b.shape:
+        return math.inf
+    both = np.isnan(a) & np.isnan(b)
+    d = np.where(both, 0.0, np.abs(a - b))
+    return float(np.nan_to_num(d, nan=math.inf).max()) if d.size else 0.0
+
+
+_SWEEP_HEADER = re.compile(r"^\s*\[\s*sweep\s*(\.|\])")
+_HEADER = re.compile(r"^\s*\[")
+
+
+def _plain_scenario_file(plan: Plan, out: Path) -> Path:
+    """A scenario file the agents can load: the original, or (if it has a [sweep] table) a copy without it.
+
+    The copy drops the lines of the ``[sweep]`` tables and is checked to parse to the
+    same scenario; relative file names in it would then point into ``out``, so a
+    scenario that names files must keep its grid on the command line instead.
+    """
+    if not plan.had_sweep_table:
+        return plan.scenario
+    keep, skipping = [], False
+    for line in plan.scenario.read_text().splitlines():
+        if _HEADER.match(line):
+            skipping = bool(_SWEEP_HEADER.match(line))
+        if not skipping:
+            keep.append(line)
+    text = "\n".join(keep) + "\n"
+    try:
+        same = tomllib.loads(text) == plan.raw
+    except tomllib.TOMLDecodeError:
+        same = False
+    if not same:
+        raise SweepError(
+            f"--networked: cannot separate the [sweep] table of {plan.scenario} from the scenario (is it an inline "
+            "table before the others?); give the grid with --grid instead"
+        )
+    if '"file"' in json.dumps(plan.raw) or "'file'" in repr(plan.raw):
+        raise SweepError(
+            f"--networked: {plan.scenario} names a file relative to its folder and has a [sweep] table; "
+            "give the grid with --grid instead"
+        )
+    path = out / "scenario.toml"
+    write_shared(path, text)
+    return path
+
+
+def run_task(task: Task, stop: threading.Event | None = None) -> list[dict[str, Any]] | None:
+    """Simulate one batch; the rows of every run it stands for (None if ``stop`` ended it early)."""
+    from sim.engine.batch import simulate_batch
+    from sim.results.outputs import summary
+
+    res = simulate_batch(task.variants, stop=stop)
+    if not res.complete:
+        return None
+    worker = f"{os.uname().nodename}:{os.getpid()}"
+    share = res.wall_time_s / len(task.variants)
+    rows = []
+    for b, cell, scn in task.runs:
+        summ = summary(scn, res.variant(b), {"engine": "in-process"})
+        row = summary_row(cell, scn, summ)
+        row.update(wall_time_s=share, batch_wall_time_s=res.wall_time_s, batch_runs=len(task.variants), worker=worker)
+        rows.append(row)
+    return rows

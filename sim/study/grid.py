@@ -1,0 +1,102 @@
+"""The grid of a sweep: ``--grid`` items, the scenario file's ``[sweep]`` table, values written back as TOML.
+
+Grid keys are the keys ``--set`` accepts; a value may be any TOML value (an array
+too, whose commas :func:`split_values` leaves alone). :func:`toml_value` writes a
+value back so that the overrides of a cell parse to the value the grid holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from sim.scenario.model import ScenarioError, sweep_table
+
+
+class SweepError(ScenarioError):
+    """A sweep that cannot run; one line, exit 2 (the CLI treats it as bad input)."""
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``v1,v2,...`` on the commas outside brackets, braces and quotes (a value may be a TOML array)."""
+    out, depth, quote, cur = [], 0, "", []
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append("".join(cur))
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur))
+    return [v.strip() for v in out]
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: TOML, and a bare word as a string (as :func:`sim.scenario.model.apply_override` reads it)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text.strip()
+
+
+def toml_value(v: Any) -> str:
+    """``v`` as a TOML value, so that ``parse_value(toml_value(v)) == v``."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{ " + ", ".join(f"{json.dumps(str(k))} = {toml_value(x)}" for k, x in v.items()) + " }"
+    raise SweepError(f"grid: cannot write {v!r} ({type(v).__name__}) as a scenario value")
+
+
+def parse_grid_args(items: Sequence[str]) -> dict[str, list[Any]]:
+    """``--grid KEY=V1,V2,...`` items to ``{key: [values]}``, in the order given."""
+    grid: dict[str, list[Any]] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        key = key.strip()
+        if not eq or not key:
+            raise SweepError(f"--grid {item!r}: expected KEY=V1,V2,..., e.g. --grid network.comm.loss.p=0,0.1,0.3")
+        if key in grid:
+            raise SweepError(f"--grid {key}: given twice; give all its values in one --grid")
+        parts = split_values(text)
+        if any(p == "" for p in parts):
+            raise SweepError(f"--grid {item!r}: an empty value; give values separated by commas")
+        grid[key] = [parse_value(p) for p in parts]
+    return grid
+
+
+def read_scenario(path: str | Path) -> tuple[dict[str, Any], dict[str, list[Any]], int | None, bool]:
+    """The scenario file without its ``[sweep]`` table; the table's grid, repeat (None if not given), presence."""
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise SweepError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"{path}: not valid TOML: {exc}") from None
+    had = "sweep" in raw
+    grid, repeat = sweep_table(raw.pop("sweep", {}))
+    return raw, grid, repeat, had
