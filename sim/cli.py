@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sec.add_argument("--insecure", dest="secure", action="store_false", help="no authentication, no access control")
     p.add_argument("--tls", action="store_true", help="mutual TLS on every link too (generated CA and certificates)")
-    p.set_defaults(func=_lazy("sim.net.launch", "run_command"))
+    p.set_defaults(func=_lazy("sim.net.commands", "run_command"))
 
     p = sub.add_parser(
         "assemble", help="rebuild a networked run's summary.json, trajectory.npz and figure from its agent files"
@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
-    p.set_defaults(func=_lazy("sim.net.launch", "assemble_command"))
+    p.set_defaults(func=_lazy("sim.net.commands", "assemble_command"))
 
     p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
     p.add_argument(
@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sample in its --out folder, on the run's clock; its neighbours take it back",
     )
     add_security_args(p, credentials=True, users=True)
-    p.set_defaults(func=_lazy("sim.net.launch", "agent_command"))
+    p.set_defaults(func=_lazy("sim.net.commands", "agent_command"))
 
     p = sub.add_parser("secrets", help="write a run's credentials, users file and access control (and certificates)")
     _scenario_args(p)
@@ -148,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="with --tls: a name or address clients reach the router by (default 127.0.0.1; repeatable)",
     )
-    p.set_defaults(func=_lazy("sim.net.launch", "secrets_command"))
+    p.set_defaults(func=_lazy("sim.net.commands", "secrets_command"))
 
     p = sub.add_parser("record", help="write recording.rrd for a finished run folder (sim or run)")
     p.add_argument("dir", help="run folder holding trajectory.npz or the agents' files")

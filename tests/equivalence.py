@@ -25,7 +25,8 @@ from agents.channel import Link, LinkCounts
 from agents.node import Node, NodeSettings, Outcome
 from agents.transport import MemoryBus
 from sim.engine.batch import Result, simulate
-from sim.net.launch import assemble, node_settings
+from sim.net.assemble import assemble
+from sim.net.cmdline import node_settings
 from sim.scenario.model import Scenario, load
 
 STATES = ("x", "v", "theta_hat", "p", "q")

@@ -24,7 +24,10 @@ import pytest
 from agents.agentfile import LOST, load_agent_file
 from agents.node import Node, Outcome
 from agents.transport import MemoryBus
-from sim.net.launch import RunHandle, assemble, degradation, launch, node_settings
+from sim.net.assemble import assemble, degradation
+from sim.net.cmdline import node_settings
+from sim.net.launch import launch
+from sim.net.processes import RunHandle
 from sim.results.outputs import summary
 from sim.scenario.model import ScenarioError, load
 

@@ -22,7 +22,8 @@ from agents.agentfile import (
     write_whole,
 )
 from agents.node import Node
-from sim.net.launch import assemble, node_settings
+from sim.net.assemble import assemble
+from sim.net.cmdline import node_settings
 from sim.results.outputs import summary
 from sim.scenario.model import load
 from tests.equivalence import run_memory_nodes

@@ -16,7 +16,7 @@ from sim.bench import starts as bench_starts
 from sim.bench.starts import _Watch, innermost_frame, native_wait, rust_name
 from sim.bench.starts import bench_starts as run_starts
 from sim.cli import main as cli_main
-from sim.net.launch import spawn, stop_children
+from sim.net.processes import spawn, stop_children
 
 # A py-spy dump of an agent hung in its first subscription (taken by this tool on zenoh 1.10.2), cut down.
 HUNG = "\n".join(

@@ -149,7 +149,7 @@ def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[
 
 
 def test_every_zenoh_service_runs_zenoh_on_one_worker_as_hetdat_run_does(compose: dict[str, Any]) -> None:
-    from sim.net.launch import ONE_WORKER_ENV
+    from sim.net.processes import ONE_WORKER_ENV
 
     services = compose["services"]
     for name in ("router", "recorder", *agents_of(compose)):
@@ -161,7 +161,7 @@ def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict
     """Run the one-shot ``hetdat secrets`` as the file says, into a folder standing in for the volume."""
     from router.server import router_security
     from sim.cli import main
-    from sim.net.launch import _security_of
+    from sim.net.commands import security_of as _security_of
 
     svc = compose["services"]["secrets"]
     args = build_parser().parse_args(svc["command"])

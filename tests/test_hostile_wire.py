@@ -72,7 +72,11 @@ from agents.receiver import receiver_for
 from agents.transport import Delivery, Security, ZenohTransport, key_matches, zenoh_config
 from router.security import read_credential
 from sim.engine.batch import simulate
-from sim.net.launch import RECORDER_USER, RunHandle, agent_user, free_port, launch, spawn, stop_children, wait_router
+from sim.net.credentials import RECORDER_USER, agent_user
+from sim.net.launch import launch
+from sim.net.ports import free_port
+from sim.net.processes import RunHandle, spawn, stop_children
+from sim.net.router import wait_router
 from sim.scenario.model import Scenario, load
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,7 +13,11 @@ import pytest
 
 from agents.transport import zenoh_config
 from sim.engine.batch import simulate
-from sim.net.launch import agent_command, assemble, check_run_id, node_settings, resolve_endpoint, sample_times
+from sim.net.assemble import assemble, sample_times
+from sim.net.cmdline import node_settings
+from sim.net.commands import agent_command
+from sim.net.options import check_run_id
+from sim.net.ports import resolve_endpoint
 from sim.scenario.model import ScenarioError, load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -97,7 +101,7 @@ def test_agent_command_names_an_unknown_id() -> None:
 def test_spawn_env_defaults_yield_to_the_callers_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
 
-    from sim.net.launch import ONE_WORKER_ENV, ONE_WORKER_ZENOH_RUNTIME, spawn
+    from sim.net.processes import ONE_WORKER_ENV, ONE_WORKER_ZENOH_RUNTIME, spawn
 
     cmd = [sys.executable, "-c", "import os; print(os.environ.get('ZENOH_RUNTIME'))"]
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
@@ -140,22 +144,25 @@ def test_a_taken_router_port_is_one_line_and_exit_2(
 def test_port_zero_takes_another_port_when_the_chosen_one_is_taken(
     tmp_path: Path, taken_port: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sim.net.launch as launch_mod
+    import sim.net.ports as ports_mod
+    from sim.net.processes import stop_children
+    from sim.net.router import start_router
 
-    real = launch_mod.free_port
+    real = ports_mod.free_port
     first = iter([taken_port])  # the free port it picks is taken by the time the router binds it
-    monkeypatch.setattr(launch_mod, "free_port", lambda host="127.0.0.1": next(first, None) or real(host))
-    router, ep = launch_mod.start_router("tcp/127.0.0.1:0", tmp_path)
+    monkeypatch.setattr(ports_mod, "free_port", lambda host="127.0.0.1": next(first, None) or real(host))
+    router, ep = start_router("tcp/127.0.0.1:0", tmp_path)
     try:
         assert router.alive and ep != f"tcp/127.0.0.1:{taken_port}"
         assert f"listening on {ep}" in router.log.read_text()
     finally:
-        launch_mod.stop_children([router], 1.0)
+        stop_children([router], 1.0)
 
 
 def test_security_flags_reach_the_agents_settings(tmp_path: Path) -> None:
     from sim.cli import build_parser
-    from sim.net.launch import _security_of, write_secrets
+    from sim.net.commands import security_of as _security_of
+    from sim.net.credentials import write_secrets
 
     sec = write_secrets(load(EXAMPLES / "paper-filter.toml"), "r", tmp_path / "s", tls=False)
     args = build_parser().parse_args(["agent", "x.toml", "--id", "2", *sec.args("agent-2", admits=True)])
@@ -174,7 +181,7 @@ def test_router_config_takes_the_users_file_the_acl_and_certificates(tmp_path: P
     from router.security import SecurityError
     from router.server import router_config, router_security
     from sim.cli import build_parser
-    from sim.net.launch import write_secrets
+    from sim.net.credentials import write_secrets
 
     sec = write_secrets(load(EXAMPLES / "paper-filter.toml"), "r", tmp_path / "s", tls=True)
     args = build_parser().parse_args(["router", *sec.router_args()])

@@ -21,7 +21,9 @@ import psutil
 import pytest
 
 from sim.engine.batch import simulate
-from sim.net.launch import ONE_WORKER_ZENOH_RUNTIME, RunHandle, free_port, launch, wait_listening
+from sim.net.launch import launch
+from sim.net.ports import free_port
+from sim.net.processes import ONE_WORKER_ZENOH_RUNTIME, RunHandle, wait_listening
 from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -272,7 +274,7 @@ def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> No
     import zenoh
 
     from agents.transport import zenoh_config
-    from sim.net.launch import Child
+    from sim.net.processes import Child
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     log = tmp_path / "router.log"
@@ -357,7 +359,7 @@ import agents.node as nm
 import agents.transport as tr
 tr.ZenohTransport.close = lambda self: threading.Event().wait()
 nm.Node.run = lambda self: nm.Outcome("stopped", 3, "", None)
-from sim.net.launch import node_settings
+from sim.net.cmdline import node_settings
 from sim.scenario.model import load
 scn = load(Path(sys.argv[1]))
 print("opening", file=sys.stderr, flush=True)
@@ -370,7 +372,7 @@ sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
             [sys.executable, "-m", "sim.cli", "router", "--listen", ep], cwd=ROOT, start_new_session=True, stderr=fh
         )
     try:
-        from sim.net.launch import Child
+        from sim.net.processes import Child
 
         wait_listening(ep, Child("router", router, log), timeout=20)
         t0 = time.monotonic()
@@ -451,7 +453,7 @@ def test_the_bare_message_pattern_benchmark_runs_and_leaves_nothing(tmp_path: Pa
 def test_agents_ask_for_low_latency_links_in_lockstep_only(mode: str, lowlatency: bool) -> None:
     # Realtime agents missed several times fewer deadlines over the ordinary, batching transport.
     from agents.node import agent_zenoh_config
-    from sim.net.launch import node_settings
+    from sim.net.cmdline import node_settings
 
     scn = load(FILTER, [f"run.mode={mode}"])
     conf = agent_zenoh_config(node_settings(scn, "t", connect=["tcp/127.0.0.1:7447"]))

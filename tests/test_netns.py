@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from sim.engine.batch import simulate
-from sim.net.launch import assemble
+from sim.net.assemble import assemble
 from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent

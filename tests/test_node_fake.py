@@ -25,7 +25,8 @@ from agents.channel import ChannelModel, Delay, Link, Loss
 from agents.node import Node, NodeError, NodeSettings, Outcome
 from agents.transport import MemoryBus, MemoryTransport, key_matches
 from sim.engine.batch import simulate
-from sim.net.launch import assemble, node_settings
+from sim.net.assemble import assemble
+from sim.net.cmdline import node_settings
 from sim.scenario.model import Scenario, load, with_options
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

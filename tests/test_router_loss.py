@@ -26,16 +26,11 @@ import pytest
 from agents.node import NodeSettings, Outcome
 from agents.transport import CLIENT_RETRY, MemoryBus, zenoh_config
 from sim.engine.batch import simulate
-from sim.net.launch import (
-    RunHandle,
-    assemble,
-    degradation,
-    launch,
-    merge_router_outages,
-    node_settings,
-    recording_block,
-    recording_warnings,
-)
+from sim.net.assemble import assemble, degradation, merge_router_outages
+from sim.net.cmdline import node_settings
+from sim.net.launch import launch
+from sim.net.processes import RunHandle
+from sim.net.recording import recording_block, recording_warnings
 from sim.scenario.model import Scenario, load
 from tests.equivalence import run_memory_nodes
 

@@ -34,20 +34,12 @@ from router.security import (
     write_secret,
 )
 from sim.cli import main as cli_main
-from sim.net.launch import (
-    LAUNCHER_USER,
-    RECORDER_USER,
-    Child,
-    RunHandle,
-    agent_user,
-    free_port,
-    launch,
-    node_settings,
-    spawn,
-    stop_children,
-    wait_router,
-    write_secrets,
-)
+from sim.net.cmdline import node_settings
+from sim.net.credentials import LAUNCHER_USER, RECORDER_USER, agent_user, write_secrets
+from sim.net.launch import launch
+from sim.net.ports import free_port
+from sim.net.processes import Child, RunHandle, spawn, stop_children
+from sim.net.router import wait_router
 from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-import sim.net.launch as sl
-from sim.net.launch import RunHandle, launch
+import sim.net.start as sl
+from sim.net.launch import launch
+from sim.net.processes import RunHandle
 
 FILTER = Path(__file__).resolve().parent.parent / "examples" / "paper-filter.toml"
 SHORT = ["run.T=0.3", "run.tail_from=0", "run.timeout_s=5"]
@@ -46,13 +47,13 @@ def test_a_peer_start_that_fails_is_started_again_once_and_reported(tmp_path: Pa
 def test_a_peer_start_that_fails_twice_stops_the_run_and_says_so(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    real = sl._await_start
+    real = sl.await_start
 
     def every_start_fails(agents, log_dir, stop, timeout_s):  # noqa: ANN001, ANN202
         kill_agent_3(RunHandle("", tmp_path, list(agents.values())))
         return real(agents, log_dir, stop, timeout_s)
 
-    monkeypatch.setattr(sl, "_await_start", every_start_fails)
+    monkeypatch.setattr(sl, "await_start", every_start_fails)
     summ = run(tmp_path)
     assert not summ["complete"]
     assert [r["attempt"] for r in summ["faults"]["start_retries"]] == [1, 2]

@@ -316,7 +316,7 @@ def test_dask_local_cluster_sweep_equals_the_local_one(tmp_path):
 
 def test_cluster_that_cannot_be_reached_is_one_line(tmp_path, monkeypatch):
     pytest.importorskip("distributed", reason="Dask's distributed is not installed (hetdat[cluster])")
-    from sim.net.launch import free_port
+    from sim.net.ports import free_port
     from sim.study import executors
 
     monkeypatch.setattr(executors, "CLUSTER_TIMEOUT_S", 2.0)

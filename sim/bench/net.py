@@ -68,18 +68,10 @@ from typing import Any
 import numpy as np
 
 from sim.bench.engine import IMPAIRMENTS
-from sim.net.launch import (
-    ONE_WORKER_ENV,
-    SECURE_DEFAULT,
-    Child,
-    child_env,
-    free_port,
-    launch,
-    spawn,
-    stop_children,
-    wait_listening,
-)
-from sim.net.ports import free_ports
+from sim.net.launch import launch
+from sim.net.options import SECURE_DEFAULT
+from sim.net.ports import free_port, free_ports
+from sim.net.processes import ONE_WORKER_ENV, Child, child_env, spawn, stop_children, wait_listening
 from sim.scenario.model import load
 
 _EXAMPLES = Path(__file__).resolve().parents[2] / "examples"

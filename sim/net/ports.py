@@ -1,18 +1,36 @@
-"""Free TCP ports for the processes a run starts, distinct within the run."""
+"""Free TCP ports for the processes a run starts, and the endpoints that name them.
+
+An endpoint is zenoh's ``PROTO/HOST:PORT`` (``tcp/127.0.0.1:7447``); port 0 in
+``--router-listen`` asks for a free one (:func:`resolve_endpoint`), and peer to
+peer every agent listens on a free loopback port of its own (:func:`peer_endpoints`).
+"""
 
 from __future__ import annotations
 
+import re
 import socket
+from collections.abc import Sequence
+
+from sim.scenario.model import ScenarioError
+
+ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """Return a TCP port that was free a moment ago (bound to port 0, then released)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     """Return ``n`` distinct TCP ports that were free a moment ago: bound all at once (port 0), then released.
 
     Asking for one free port after another (bind to 0, release, again) can return the
-    same port twice: 2 of 3,000 draws of six ports held a duplicate on a two-core machine,
-    and peer to peer the second agent given it then cannot listen ("Address already in
-    use"). Holding every socket until all are chosen makes the ports distinct; another
-    process may still take one before its agent binds it, which that agent reports.
+    same port twice, and peer to peer the second agent given it then cannot listen
+    ("Address already in use"). Holding every socket until all are chosen makes the
+    ports distinct; another process may still take one before its agent binds it,
+    which that agent reports.
     """
     socks: list[socket.socket] = []
     try:
@@ -24,3 +42,39 @@ def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     finally:
         for s in socks:
             s.close()
+
+
+def check_endpoint(ep: str, where: str) -> str:
+    """Return ``ep`` if it looks like ``tcp/HOST:PORT``; ScenarioError otherwise."""
+    if not ENDPOINT.match(ep):
+        raise ScenarioError(f"{where} {ep!r}: expected an endpoint like tcp/127.0.0.1:7447")
+    return ep
+
+
+def resolve_endpoint(ep: str) -> str:
+    """``ep`` with port 0 replaced by a free port (zenoh does not report the port it bound)."""
+    m = ENDPOINT.match(ep)
+    if not m:
+        raise ScenarioError(f"--router-listen {ep!r}: expected an endpoint like tcp/127.0.0.1:7447 (port 0: any)")
+    proto, host, port = m.groups()
+    if int(port) == 0:
+        port = str(free_port(host.strip("[]") if host != "localhost" else "127.0.0.1"))
+    return f"{proto}/{host}:{port}"
+
+
+def host_port(ep: str) -> tuple[str, int]:
+    """The host (brackets of an IPv6 address removed) and port of a well-formed endpoint ``ep``."""
+    m = ENDPOINT.match(ep)
+    assert m is not None
+    return m.group(2).strip("[]"), int(m.group(3))
+
+
+def peer_endpoints(ids: Sequence[int], proto: str) -> tuple[dict[int, tuple[list[str], list[str]]], list[str]]:
+    """Peer to peer on loopback: each agent's (connect, listen) endpoints, and every listen endpoint in order.
+
+    Agent ``ids[n]`` listens on its own free port (all distinct) and connects to
+    the agents before it, so each pair is linked once.
+    """
+    listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(ids, free_ports(len(ids)), strict=True)}
+    order = list(ids)
+    return {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}, [listen[i] for i in order]

@@ -1,0 +1,333 @@
+"""Assembling a networked run: the agents' own files into a :class:`sim.engine.batch.Result` and summary blocks.
+
+:func:`assemble` builds the result and the summary's ``network``, ``processes``,
+``faults`` (router outages merged from the agents' records,
+:func:`merge_router_outages`; lost agents, :mod:`sim.net.faults`) and, in
+realtime mode, ``realtime`` blocks; :func:`degradation` says whether the faults
+degraded the run. A realtime run with an outage is ``degraded``; a lockstep run
+that completed is not (it waited the outage out: its result is the in-process one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.agentfile import load_agent_file
+from sim.net.faults import agents_lost, loss_warnings, remaining_block
+from sim.scenario.model import Scenario
+
+
+def sample_times(scn: Scenario) -> np.ndarray:
+    """Return the engine's sample times: every ``sample_every`` steps from 0, plus the final state."""
+    n, every, dt = scn.run.n_steps, scn.run.sample_every, scn.run.dt
+    n_samples = n // every + 1 + (1 if n % every else 0)
+    return np.minimum(np.arange(n_samples) * every, n) * dt
+
+
+def assemble(
+    scn: Scenario,
+    agent_dir: Path,
+    wall_time_s: float,
+    interrupted: bool = False,
+    exited_at: dict[int, float] | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Build a :class:`sim.engine.batch.Result` and the summary's extra blocks from the agents' own files.
+
+    Samples an agent did not reach (it stopped, failed or never wrote a file) are
+    NaN. If an agent diverged, every sample from its divergence time on is NaN
+    for every agent, as in the engine.
+
+    ``exited_at`` (agent id -> wall time its process ended, the launcher's) times
+    the detection of lost agents (:func:`sim.net.faults.agents_lost`).
+
+    Returns
+    -------
+    result : Result
+    extra : dict
+        ``network``, ``processes``, ``faults`` (``router_outages``,
+        ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.net.faults`) and,
+        in realtime mode, ``realtime``.
+    """
+    from agents.references import bank_of, evaluate_bank
+    from sim.engine.batch import Result
+    from sim.results.impairments import links_from_agent_files
+
+    t = sample_times(scn)
+    files = {a.id: f for a in scn.agents if (f := load_agent_file(agent_dir, a.id)) is not None}
+    x, v, th, pf, qf = _sample_arrays(scn, t, files)
+    div_times = [float(f["diverged_at"]) for f in files.values() if math.isfinite(float(f["diverged_at"]))]
+    diverged = bool(div_times)
+    diverged_at = min(div_times) if diverged else None
+    if diverged:
+        bad = t >= diverged_at - 1e-12  # type: ignore[operator]
+        for arr in (x, v, th, pf, qf):
+            if arr is not None:
+                arr[bad] = np.nan
+    statuses = {i: str(f["status"]) for i, f in files.items()}
+    complete = (
+        not interrupted and len(files) == len(scn.agents) and all(s in ("done", "diverged") for s in statuses.values())
+    )
+    steps = [int(f["steps_done"]) for f in files.values()]
+    if diverged:
+        steps_done = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
+    else:
+        steps_done = min(steps, default=0)  # of the agents that wrote a file
+    r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
+    links, link_counts, stale_log = links_from_agent_files(scn, files)
+    res = Result(
+        t=t,
+        x=x,
+        v=v,
+        theta_hat=th,
+        p=pf,
+        q=qf,
+        r=r_s,
+        r_avg=r_s.mean(axis=1),
+        diverged=diverged,
+        diverged_at=diverged_at,
+        complete=complete,
+        steps_done=steps_done,
+        wall_time_s=wall_time_s,
+        ids=scn.ids,
+        kinds=tuple(a.kind for a in scn.agents),
+        links=links,
+        link_counts=link_counts,
+        stale_log=stale_log,
+    )
+    extra: dict[str, Any] = {"network": network_stats(scn, files), "processes": processes_block(scn, files)}
+    if scn.run.mode == "realtime":
+        extra["realtime"] = realtime_stats(scn, files)
+    faults = extra.setdefault("faults", {})
+    faults["router_outages"] = merge_router_outages(files)
+    faults["agents_lost"] = agents_lost(scn, files, exited_at)
+    if faults["agents_lost"]:
+        faults["remaining"] = remaining_block(scn, res, faults["agents_lost"])
+        # Even if every agent ended well (a lost one rejoined), the run is not the scenario's.
+        res = dataclasses.replace(res, complete=False)
+    return res, extra
+
+
+def _sample_arrays(
+    scn: Scenario, t: np.ndarray, files: dict[int, dict[str, Any]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``x``, ``v``, ``theta_hat`` and (Algorithm 2) ``p``, ``q`` at the times ``t``: NaN where no file has a sample."""
+    S, N, P = len(t), len(scn.agents), scn.dim
+    n_theta = max((len(a.theta_hat0) for a in scn.agents), default=0) or 1
+    x = np.full((S, N, P), np.nan)
+    v = np.full_like(x, np.nan)
+    th = np.full((S, N, n_theta), np.nan)
+    alg2 = scn.algorithm == 2
+    pf = np.full_like(x, np.nan) if alg2 else None
+    qf = np.full_like(x, np.nan) if alg2 else None
+    for n, a in enumerate(scn.agents):
+        f = files.get(a.id)
+        if f is None:
+            continue
+        # Each sample at its time: a rejoined agent's file has a gap, a lost one's stops early.
+        at = np.searchsorted(t, f["t"] - 1e-9 * scn.run.dt)
+        ok = at < S
+        ok[ok] = np.abs(t[at[ok]] - f["t"][ok]) <= 1e-6 * scn.run.dt
+        at = at[ok]
+        x[at, n] = f["x"][ok]
+        v[at, n] = f["v"][ok]
+        k = f["theta_hat"].shape[1]
+        if k:
+            th[at, n, :k] = f["theta_hat"][ok]
+        if alg2 and "p" in f:
+            pf[at, n] = f["p"][ok]  # type: ignore[index]
+            qf[at, n] = f["q"][ok]  # type: ignore[index]
+    return x, v, th, pf, qf
+
+
+def processes_block(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The summary's ``processes``: each agent's status, detail and steps done, from its file (``missing``: none)."""
+    return {
+        str(a.id): (
+            {
+                "status": str(files[a.id]["status"]),
+                "detail": str(files[a.id]["detail"]),
+                "steps_done": int(files[a.id]["steps_done"]),
+            }
+            if a.id in files
+            else {"status": "missing", "detail": "no trajectory file", "steps_done": 0}
+        )
+        for a in scn.agents
+    }
+
+
+OUTAGE_JOIN_S = 0.5  # agents see one router death a few ms apart (up to a lease apart across hosts)
+
+
+def seconds_since(wall: float | None, origin: float) -> float | None:
+    """``wall - origin`` in seconds, to the millisecond; None for a ``wall`` that is None or not finite."""
+    return None if wall is None or not math.isfinite(wall) else round(wall - origin, 3)
+
+
+def _wall_start(f: dict[str, Any]) -> float:
+    return float(f.get("wall_start", math.nan))
+
+
+def run_start_wall(agent_dir: Path, ids: Sequence[int]) -> float:
+    """The run's time origin: the wall-clock time the first agent started stepping (now, if none did)."""
+    starts = [_wall_start(f) for i in ids if (f := load_agent_file(agent_dir, i)) is not None]
+    starts = [w for w in starts if math.isfinite(w)]
+    return min(starts) if starts else time.time()
+
+
+def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The summary's ``faults.router_outages``: every agent's intervals without a router, merged.
+
+    Each agent's file holds ``router_outages`` (shape (n, 2), seconds since
+    ``router_outages_origin``, wall clock; end NaN for one that lasted to its
+    end). Intervals that overlap, or lie within :data:`OUTAGE_JOIN_S` of each
+    other, are one outage.
+
+    Returns
+    -------
+    list of dict
+        ``start_s``, ``end_s`` (None: the router never came back), ``duration_s``
+        (for one that never came back, until the last of its agents stopped
+        stepping: a lower bound) and ``agents`` (ids that saw it), in seconds
+        since the first agent started stepping.
+    """
+    spans: list[tuple[float, float, int, float]] = []  # start, end (inf: open), agent, last time it was seen
+    for i, f in files.items():
+        ivs = np.asarray(f.get("router_outages", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+        origin = float(f.get("router_outages_origin", _wall_start(f)))
+        if not math.isfinite(origin):
+            continue
+        # An outage that lasted to the agent's end lasted at least until it stopped stepping.
+        stopped = _wall_start(f) + float(f.get("wall_time_s", math.nan))
+        for a, b in ivs:
+            a, b = origin + a, origin + b
+            last = b if math.isfinite(b) else (stopped if math.isfinite(stopped) and stopped > a else a)
+            spans.append((a, b if math.isfinite(b) else math.inf, int(i), last))
+    starts = [_wall_start(f) for f in files.values()]
+    t0 = min((w for w in starts if math.isfinite(w)), default=min((s[0] for s in spans), default=0.0))
+    groups: list[list[Any]] = []
+    for a, b, who, last in sorted(spans):
+        if groups and a <= groups[-1][1] + OUTAGE_JOIN_S:
+            g = groups[-1]
+            g[1], g[3] = max(g[1], b), max(g[3], last)
+            g[2].add(who)
+        else:
+            groups.append([a, b, {who}, last])
+    return [
+        {
+            "start_s": round(a - t0, 3),
+            "end_s": round(b - t0, 3) if math.isfinite(b) else None,
+            "duration_s": round((b if math.isfinite(b) else last) - a, 3),
+            "agents": sorted(who),
+        }
+        for a, b, who, last in groups
+    ]
+
+
+def degradation(
+    scn: Scenario, complete: bool, faults: dict[str, Any], realtime_block: dict[str, Any] | None = None
+) -> tuple[bool, list[str]]:
+    """Whether router outages, lost agents or missed deadlines degraded a run, and a warning for each.
+
+    A realtime run that had an outage is degraded: its agents went on stepping
+    with what they last heard. A lockstep run that completed waited the outage
+    out and is not (it equals the in-process result); one that did not complete
+    is. A realtime run whose agents missed more than ``run.max_miss_fraction`` of
+    their deadlines is degraded too: its steps used data older than the model says.
+    """
+    missed, miss_notes = _deadline_misses(scn, realtime_block or {})
+    outages = faults.get("router_outages", [])
+    realtime = scn.run.mode == "realtime"
+    notes = []
+    for o in outages:
+        if o["end_s"] is not None:
+            span = f"to {o['end_s']:g} s ({o['duration_s']:g} s)"
+        else:
+            span = f"on, for at least {o['duration_s']:g} s (it never came back)"
+        what = f"router outage from t = {o['start_s']:g} s {span}, agents {o['agents']}"
+        if realtime:
+            notes.append(f"{what}: their realtime steps went on with the neighbour data they last had")
+        elif complete:
+            notes.append(f"{what}: lockstep waited it out; the result is unaffected")
+        else:
+            notes.append(what)
+    for r in faults.get("router_restarts", []):
+        back = f"restarted at t = {r['restarted_s']:g} s" if r["restarted_s"] is not None else "not restarted"
+        notes.append(f"the router on {r['endpoint']} died (exit {r['exit_code']}) at t = {r['died_s']:g} s; {back}")
+    lost = faults.get("agents_lost", [])
+    notes += loss_warnings(lost, faults.get("remaining"))
+    return (bool(outages) and (realtime or not complete)) or missed or bool(lost), notes + miss_notes
+
+
+def _deadline_misses(scn: Scenario, rt: dict[str, Any]) -> tuple[bool, list[str]]:
+    """Whether a realtime run missed more than ``run.max_miss_fraction`` of its deadlines, and the warning."""
+    frac = rt.get("deadline_miss_fraction")
+    if frac is None or not frac > scn.run.max_miss_fraction:  # not "<=": a NaN fraction is no miss
+        return False, []
+    rates = rt.get("per_agent_update_rate_hz", {})
+    held = f"; the slowest agent held {min(rates.values()):.0f} Hz" if rates else ""
+    return True, [
+        f"realtime: {100 * frac:.1f} % of step deadlines missed at {1 / scn.run.dt:g} Hz, more than "
+        f"run.max_miss_fraction = {scn.run.max_miss_fraction:g}{held}: the result is degraded"
+    ]
+
+
+def _dist(a: np.ndarray) -> dict[str, float | None]:
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Sum the agents' files into the summary's ``network`` block."""
+
+    def total(key: str) -> int:
+        return int(sum(int(f.get(key, 0)) for f in files.values()))  # an older agent file may lack a count
+
+    lat = np.concatenate([f["latency"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    return {
+        "mode": scn.run.mode,
+        "messages_sent": total("sent"),
+        "messages_received": total("received"),
+        "messages_dropped": total("dropped"),
+        "bytes_sent": total("bytes_sent"),
+        "malformed": total("malformed"),
+        "stale": total("stale"),
+        "foreign": total("foreign"),
+        "duplicate": total("duplicate"),
+        "resent": total("resent"),
+        "resend_copies": total("resend_copies"),
+        "latency_s": _dist(lat),
+    }
+
+
+def realtime_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Gather the summary's ``realtime`` block: data ages, step start lateness and deadline misses."""
+    ages = np.concatenate([f["ages"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    late = np.concatenate([f["lateness"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    steps = int(sum(len(f["lateness"]) for f in files.values()))
+    misses = int(sum(int(f["deadline_misses"]) for f in files.values()))
+    return {
+        "rate_hz": 1.0 / scn.run.dt,
+        "steps": steps,
+        "deadline_misses": misses,
+        "deadline_miss_fraction": misses / steps if steps else None,
+        "data_age_s": _dist(ages),
+        "step_lateness_s": _dist(late),
+        "per_agent_deadline_misses": {str(i): int(f["deadline_misses"]) for i, f in files.items()},
+        # Achieved control updates per second of wall time, and how far each step started from when it was
+        # meant to (including the injected jitter), per agent.
+        "per_agent_update_rate_hz": {
+            str(i): float(f["update_rate_hz"]) for i, f in files.items() if "update_rate_hz" in f
+        },
+        "per_agent_start_error_s": {
+            str(i): _dist(f["start_error"].astype(float)) for i, f in files.items() if "start_error" in f
+        },
+    }
