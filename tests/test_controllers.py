@@ -37,7 +37,7 @@ from agents.controllers import (
     theorem2_violations,
 )
 from agents.dynamics import PointMass, TwoLinkArm
-from sim.scenario.model import generate_graph
+from sim.scenario.graph import generate_graph
 
 # Hand-computed values are exact up to a few roundings of short decimals.
 TOL = {"rtol": 1e-13, "atol": 1e-13}

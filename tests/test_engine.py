@@ -16,7 +16,8 @@ import pytest
 from agents.references import sinusoid
 from sim.engine.batch import EdgeDiff, NeighbourSum, simulate, simulate_batch
 from sim.results.metrics import consensus_error, mean_error, summarise
-from sim.scenario.model import from_dict, generate_graph, load
+from sim.scenario.graph import generate_graph
+from sim.scenario.model import from_dict, load
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
+from sim.scenario.fields import ScenarioError
+from sim.scenario.graph import generate_graph
 from sim.scenario.model import (
     RunConfig,
     Scenario,
-    ScenarioError,
     apply_override,
     from_dict,
-    generate_graph,
     load,
 )
 

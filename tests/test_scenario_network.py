@@ -1,4 +1,4 @@
-"""The [network] table and the per-agent timing keys (sim/scenario.py): validation, resolution, --set, warnings."""
+"""The [network] table and the per-agent timing keys (sim/scenario/): validation, resolution, --set, warnings."""
 
 from __future__ import annotations
 
@@ -9,10 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from agents.channel import IDEAL, ChannelModel, Delay, Link, Loss
+from agents.channel import DELAY_KINDS, IDEAL, LOSS_KINDS, ChannelModel, Delay, Link, Loss
 from agents.spec import AgentSpec
 from sim.scenario import model as S
-from sim.scenario.model import LinkOverride, NetworkConfig, ScenarioError, apply_override, from_dict, load
+from sim.scenario import network as N
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import apply_override, from_dict, load
+from sim.scenario.network import LinkOverride, NetworkConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper.toml"
@@ -276,17 +279,17 @@ def test_timing_keys_on_run_are_unknown():
 
 # --------------------------------------------------------------------------- key lists come from the dataclasses
 def test_key_lists_match_the_dataclass_fields():
-    delay_params = {k for ks in S._DELAY_PARAMS.values() for k in ks} - {"file"}
+    delay_params = {k for ks in N.DELAY_PARAMS.values() for k in ks} - {"file"}
     assert delay_params == {f.name for f in fields(Delay)} - {"kind"}
-    assert set(S._DELAY_KEYS) == set(S.DELAY_KINDS)
-    assert set(S._LOSS_KEYS["gilbert-elliott"]) == {f.name for f in fields(Loss)}
-    assert set(S._LOSS_KEYS) == set(S.LOSS_KINDS)
-    every_channel_key = set(S._CHANNEL_KEYS["sensing"]) | set(S._CHANNEL_KEYS["comm"])
-    assert {S._MODEL_FIELD[k] for k in every_channel_key} == {f.name for f in fields(ChannelModel)}
-    assert S._CHANNEL_KEYS["sensing"] == ("delay", "loss", "noise", "every", "stale_after")
-    assert S._CHANNEL_KEYS["comm"] == ("delay", "loss", "duplicate", "reorder", "stale_after")
+    assert set(N.DELAY_KIND_KEYS) == set(DELAY_KINDS)
+    assert set(N.LOSS_KIND_KEYS["gilbert-elliott"]) == {f.name for f in fields(Loss)}
+    assert set(N.LOSS_KIND_KEYS) == set(LOSS_KINDS)
+    every_channel_key = set(N.CHANNEL_KEYS["sensing"]) | set(N.CHANNEL_KEYS["comm"])
+    assert {N.MODEL_FIELD[k] for k in every_channel_key} == {f.name for f in fields(ChannelModel)}
+    assert N.CHANNEL_KEYS["sensing"] == ("delay", "loss", "noise", "every", "stale_after")
+    assert N.CHANNEL_KEYS["comm"] == ("delay", "loss", "duplicate", "reorder", "stale_after")
     defaulted = [f.name for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"]
-    assert list(S._TIMING_KEYS) == defaulted == ["period", "offset", "clock_skew", "jitter"]
+    assert list(S.TIMING_KEYS) == defaulted == ["period", "offset", "clock_skew", "jitter"]
 
 
 # --------------------------------------------------------------------------- no [network]: today's run

@@ -37,9 +37,9 @@ from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
 from sim.engine.linkfeed import LinkFeed
+from sim.scenario.budget import CHUNK_ELEMENTS
 from sim.scenario.model import Scenario
 
-_CHUNK_ELEMENTS = 1 << 20
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
 
 
@@ -304,7 +304,7 @@ def simulate_batch(
     neighbours = _neighbour_terms(alg, edge_wise, sw, x, pf, qf, src, dst, nsum, edge_diff, feed, B, P)
     # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule).
     per_step = B * N * P + (2 * len(src) * B if feed is not None else 0)
-    chunk = max(1, min(n_steps, _CHUNK_ELEMENTS // max(1, per_step)))
+    chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step)))
     complete = True
     k = 0
     last_progress = time.perf_counter()

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.channel import Delay
-from sim.scenario.model import Scenario, ScenarioError
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import Scenario
 
 MODES = ("sim", "run")
 # A new OS process of a networked run (an agent, the router, the recorder): Python, numpy and a
@@ -38,8 +39,8 @@ MESSAGE_BYTES = 512
 STEP_FLOOR_S = 1e-6
 # A run that cannot end within this even at STEP_FLOOR_S a step is refused.
 MAX_RUN_S = 30 * 86400.0
-# The engine's chunk of reference values, as sim.engine.batch._CHUNK_ELEMENTS.
-_CHUNK_ELEMENTS = 1 << 20
+# Reference values the engine evaluates at once; the budget sizes a run's memory with the same chunk.
+CHUNK_ELEMENTS = 1 << 20
 
 _FIX = {
     "samples": "raise run.sample_dt or shorten run.T",
@@ -201,7 +202,7 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
         res_tmp = add("result temporaries", value * max(7 * P - (F + 2 * P), 2 * P), "samples")
         out = add("writing the outputs", writing, "samples")
         per_step = B * N * P + (2 * M * B if impaired else 0)
-        K = max(1, min(steps, _CHUNK_ELEMENTS // max(1, per_step)))
+        K = max(1, min(steps, CHUNK_ELEMENTS // max(1, per_step)))
         refs = (3 if B == 1 else 6) * N * P
         filt = N * (P + 1) + (M * P if scn.options.coupling == "edge" and not impaired else 0) if alg2 else 0
         chunk = add("step chunks", 8 * K * B * (refs + filt), "agents")

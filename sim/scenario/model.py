@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import CHANNELS, DELAY_KINDS, IDEAL, LOSS_KINDS, NOISE_KINDS, ChannelModel, Delay, Link, Loss
+from agents.channel import CHANNELS, IDEAL, Link
 from agents.controllers import (
     COUPLINGS,
     MODES,
@@ -54,8 +54,10 @@ from agents.dynamics import EL_MODELS, KINDS, PointMass, TwoLinkArm
 from agents.references import KINDS as REF_KINDS
 from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
 from agents.spec import TIME_MODES, AgentSpec, Gains, Options
+from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_vector, check_keys, need_key, sub_table
+from sim.scenario.graph import neighbours_of, parse_graph
+from sim.scenario.network import KINDED, NetworkConfig, parse_network
 
-GRAPH_KINDS = ("ring", "path", "star", "complete", "random")
 GAIN_KEYS = ("beta", "alpha", "eta", "kappa", "gamma", "mu")
 
 _TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network", "sweep")
@@ -73,13 +75,12 @@ _RUN_KEYS = (
 )
 ON_AGENT_LOSS = ("continue", "stop")
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
-_GRAPH_KEYS = ("edges", "kind", "n", "mean_degree", "seed")
 # An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
 _TIMING_DEFAULTS: dict[str, Any] = {
     f.name: f.default for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"
 }
-_TIMING_KEYS = tuple(_TIMING_DEFAULTS)
-_AGENT_KEYS = ("id", "kind", "x0", "v0", "plant", "theta_hat0", "reference", "beta", "eta", *_TIMING_KEYS)
+TIMING_KEYS = tuple(_TIMING_DEFAULTS)
+_AGENT_KEYS = ("id", "kind", "x0", "v0", "plant", "theta_hat0", "reference", "beta", "eta", *TIMING_KEYS)
 _POINT_MASS_KEYS = ("model", "m", "c")
 _ARM_KEYS = ("model", "m1", "m2", "l1", "lc1", "lc2", "I1", "I2", "g0")
 _REF_KEYS = {
@@ -88,45 +89,6 @@ _REF_KEYS = {
     "sum-of-sinusoids": ("kind", "terms", "offset"),
     "ramp": ("kind", "slope", "offset"),
 }
-
-_NETWORK_KEYS = (*CHANNELS, "links")
-_LINK_KEYS = ("from", "to", "channel")
-# A channel table's keys are ChannelModel's fields; noise_std is written as a noise table.
-_FILE_KEY = {"noise_std": "noise"}
-_MODEL_FIELD = {_FILE_KEY.get(f.name, f.name): f.name for f in fields(ChannelModel)}
-# Only a measurement is noisy and sampled; only a message in flight is duplicated or reordered.
-_ONLY = {"sensing": ("noise", "every"), "comm": ("duplicate", "reorder")}
-_WHY = {"sensing": "only measurements are noisy and sampled", "comm": "only messages are duplicated or reordered"}
-_CHANNEL_KEYS = {
-    ch: tuple(k for k in _MODEL_FIELD if k not in _ONLY[other])
-    for ch, other in zip(CHANNELS, reversed(CHANNELS), strict=True)
-}
-# A kind's parameters, each one of Delay's fields except ``file`` (read into ``samples``).
-_DELAY_PARAMS = {
-    "constant": ("value",),
-    "uniform": ("low", "high"),
-    "normal": ("mean", "std"),
-    "pareto": ("scale", "shape", "cap"),
-    "empirical": ("samples", "file"),
-}
-_DELAY_KEYS = {k: ("kind", *_DELAY_PARAMS[k]) for k in DELAY_KINDS}
-_LOSS_KEYS = {"bernoulli": ("kind", "p"), "gilbert-elliott": tuple(f.name for f in fields(Loss))}
-_NOISE_KEYS = {"gaussian": ("kind", "std")}
-# The tables chosen by a kind: keys per kind and the kind a table without one has.
-_KINDED: dict[str, tuple[dict[str, tuple[str, ...]], str]] = {
-    "delay": (_DELAY_KEYS, Delay().kind),
-    "loss": (_LOSS_KEYS, Loss().kind),
-    "noise": (_NOISE_KEYS, NOISE_KINDS[0]),
-}
-_EXAMPLE = {
-    "delay": '{ kind = "normal", mean = 0.02, std = 0.005 }',
-    "loss": '{ kind = "bernoulli", p = 0.01 }',
-    "noise": '{ kind = "gaussian", std = 0.05 }',
-}
-
-
-class ScenarioError(ValueError):
-    """A scenario that cannot run; the message is one line naming the field and the fix."""
 
 
 @dataclass(frozen=True)
@@ -180,60 +142,6 @@ class RunConfig:
     def sample_every(self) -> int:
         """Steps between recorded samples (at least 1)."""
         return max(1, round(self.sample_dt / self.dt))
-
-
-@dataclass(frozen=True)
-class LinkOverride:
-    """One ``[[network.links]]`` entry, resolved: the whole model of one directed link.
-
-    Parameters
-    ----------
-    channel : {"sensing", "comm"}
-    src, dst : int
-        The entry's ``from`` (sender) and ``to`` (receiver).
-    model : ChannelModel
-        The channel's model with the entry's keys replaced.
-    keys : tuple of str
-        The keys the entry gave (as written in the file: ``noise``, not ``noise_std``).
-    """
-
-    channel: str
-    src: int
-    dst: int
-    model: ChannelModel
-    keys: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class NetworkConfig:
-    """The ``[network]`` table, resolved (all ideal when the file has none).
-
-    Parameters
-    ----------
-    sensing : ChannelModel
-        ``[network.sensing]``: what Algorithm 1 measures of each neighbour.
-    comm : ChannelModel
-        ``[network.comm]``: Algorithm 2's filter messages.
-    overrides : tuple of LinkOverride
-        ``[[network.links]]`` in file order, at most one per (channel, from, to).
-    """
-
-    sensing: ChannelModel = IDEAL
-    comm: ChannelModel = IDEAL
-    overrides: tuple[LinkOverride, ...] = ()
-
-    def channel(self, name: str) -> ChannelModel:
-        """The table of channel ``name`` (``"sensing"`` or ``"comm"``)."""
-        if name not in CHANNELS:
-            raise ValueError(f"channel: got {name!r}; allowed: {', '.join(CHANNELS)}")
-        return getattr(self, name)
-
-    def model(self, channel: str, src: int, dst: int) -> ChannelModel:
-        """The model of link ``src -> dst`` on ``channel``: its override if it has one, else the channel's."""
-        for o in self.overrides:
-            if (o.channel, o.src, o.dst) == (channel, src, dst):
-                return o.model
-        return self.channel(channel)
 
 
 @dataclass(frozen=True)
@@ -395,7 +303,7 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
             node.pop(k, None)
     elif len(parts) == 4 and parts[0] == "network" and parts[1] in CHANNELS and parts[3] == "kind":
         # The old kind's parameters would be unknown keys of the new one, and --set cannot delete them.
-        kinds, default = _KINDED.get(parts[2], ({}, ""))
+        kinds, default = KINDED.get(parts[2], ({}, ""))
         if value in kinds and value != (default if old is None else old):
             for k in [k for k in node if k not in kinds[value]]:
                 del node[k]
@@ -417,19 +325,19 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     ------
     ScenarioError
     """
-    _keys(raw, _TOP_KEYS, "scenario")
+    check_keys(raw, _TOP_KEYS, "scenario")
     if "sweep" in raw:
         sweep_table(raw["sweep"])  # validated here too: `hetdat sim` and `run` of a study file ignore it
     name = raw.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise ScenarioError(f"name: expected a non-empty string, got {name!r}")
-    run = _run(_table(raw, "run"))
-    alg = _algorithm(_table(raw, "algorithm"))
+    run = _run(sub_table(raw, "run"))
+    alg = _algorithm(sub_table(raw, "algorithm"))
     specs = _agents(raw.get("agents"), alg.gains)
     ids = [s["id"] for s in specs]
-    edges = _graph(_table(raw, "graph"), ids, run.seed)
-    nbrs = _neighbours(ids, edges)
-    network = _network(_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path())
+    edges = parse_graph(sub_table(raw, "graph"), ids, run.seed)
+    nbrs = neighbours_of(ids, edges)
+    network = parse_network(sub_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path())
     stiffest, warnings = _theorem_warnings(alg, run, specs, nbrs)
     warnings += _network_warnings(network, alg.id, run, specs)
     options = _options(alg, run, stiffest, max(s.get("period", 1) for s in specs))
@@ -459,7 +367,7 @@ def sweep_table(tab: Any) -> tuple[dict[str, list[Any]], int | None]:
     """
     if not isinstance(tab, dict):
         raise ScenarioError(f"sweep: expected a table [sweep] with grid = {{...}} and repeat, got {tab!r}")
-    _keys(tab, ("grid", "repeat"), "sweep")
+    check_keys(tab, ("grid", "repeat"), "sweep")
     grid_tab = tab.get("grid", {})
     if not isinstance(grid_tab, dict):
         example = '{ "network.comm.loss.p" = [0, 0.1] }'
@@ -507,18 +415,18 @@ class _Algorithm:
 
 
 def _algorithm(alg: Mapping[str, Any]) -> _Algorithm:
-    _keys(alg, _ALG_KEYS, "algorithm")
-    algorithm = _int(alg.get("id", 1), "algorithm.id")
+    check_keys(alg, _ALG_KEYS, "algorithm")
+    algorithm = as_int(alg.get("id", 1), "algorithm.id")
     if algorithm not in (1, 2):
         raise ScenarioError(
             f"algorithm.id: got {algorithm}; allowed: 1 (neighbours' positions), 2 (communicated filter)"
         )
-    mode = _choice(alg.get("mode", "paper"), "algorithm.mode", MODES)
-    sign = _choice(alg.get("sign", "sgn" if mode == "paper" else "sat"), "algorithm.sign", SIGNS)
-    coupling = _choice(alg.get("coupling", "node" if mode == "paper" else "edge"), "algorithm.coupling", COUPLINGS)
+    mode = as_choice(alg.get("mode", "paper"), "algorithm.mode", MODES)
+    sign = as_choice(alg.get("sign", "sgn" if mode == "paper" else "sat"), "algorithm.sign", SIGNS)
+    coupling = as_choice(alg.get("coupling", "node" if mode == "paper" else "edge"), "algorithm.coupling", COUPLINGS)
     eps_raw = alg.get("eps", "auto")
     if eps_raw != "auto":
-        eps_val = _num(eps_raw, "algorithm.eps", 'a width > 0 or "auto"')
+        eps_val = as_number(eps_raw, "algorithm.eps", 'a width > 0 or "auto"')
         if not eps_val > 0:
             raise ScenarioError(f'algorithm.eps: must be > 0 or "auto", got {eps_raw!r}')
         eps_raw = eps_val
@@ -526,7 +434,7 @@ def _algorithm(alg: Mapping[str, Any]) -> _Algorithm:
     # Algorithm 1 has no filter, so its coupling option neither applies nor changes the mode's name.
     same = sign == named[0] and (algorithm == 1 or coupling == named[1])
     effective_mode = mode if same and (mode == "paper" or eps_raw == "auto") else "custom"
-    gains = Gains(**{k: _num(alg[k], f"algorithm.{k}") for k in GAIN_KEYS if k in alg})
+    gains = Gains(**{k: as_number(alg[k], f"algorithm.{k}") for k in GAIN_KEYS if k in alg})
     return _Algorithm(algorithm, mode, effective_mode, sign, coupling, eps_raw, gains)
 
 
@@ -559,19 +467,6 @@ def _agents(agents_raw: Any, gains: Gains) -> list[dict[str, Any]]:
                 "all two-link arms of a run share one gravity"
             )
     return specs
-
-
-def _neighbours(ids: list[int], edges: tuple[tuple[int, int], ...]) -> dict[int, list[int]]:
-    """Each agent's neighbours, ascending; ScenarioError if the graph is disconnected."""
-    nbrs: dict[int, list[int]] = {i: [] for i in ids}
-    for a, b in edges:
-        nbrs[a].append(b)
-        nbrs[b].append(a)
-    for v in nbrs.values():
-        v.sort()
-    if len(ids) > 1:
-        _check_connected(ids, nbrs)
-    return nbrs
 
 
 def _resolve(
@@ -616,7 +511,7 @@ def _resolve(
             algorithm=algorithm,
             options=options,
             incoming=incoming(s["id"]),
-            **{k: s[k] for k in _TIMING_KEYS},
+            **{k: s[k] for k in TIMING_KEYS},
         )
         for s in specs
     )
@@ -685,36 +580,36 @@ def _network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, sp
 
 
 def _run(tab: Mapping[str, Any]) -> RunConfig:
-    _keys(tab, _RUN_KEYS, "run")
+    check_keys(tab, _RUN_KEYS, "run")
     d = RunConfig()
-    T = _num(tab.get("T", d.T), "run.T")
-    dt = _num(tab.get("dt", d.dt), "run.dt")
+    T = as_number(tab.get("T", d.T), "run.T")
+    dt = as_number(tab.get("dt", d.dt), "run.dt")
     if not T > 0:
         raise ScenarioError(f"run.T: must be > 0, got {T!r}")
     if not dt > 0:
         raise ScenarioError(f"run.dt: must be > 0, got {dt!r}")
     if dt > T:
         raise ScenarioError(f"run.dt: {dt!r} is longer than run.T = {T!r}")
-    tail = _num(tab.get("tail_from", min(d.tail_from, 0.6 * T)), "run.tail_from")
+    tail = as_number(tab.get("tail_from", min(d.tail_from, 0.6 * T)), "run.tail_from")
     if not 0 <= tail <= T:
         raise ScenarioError(f"run.tail_from: must lie in [0, T] = [0, {T!r}], got {tail!r}")
-    seed = _int(tab.get("seed", d.seed), "run.seed")
+    seed = as_int(tab.get("seed", d.seed), "run.seed")
     if not 0 <= seed < 2**63:
         raise ScenarioError(f"run.seed: must lie in [0, 2^63), got {seed}")
-    sample_dt = _num(tab.get("sample_dt", max(d.sample_dt, dt) if T >= 1 else dt), "run.sample_dt")
+    sample_dt = as_number(tab.get("sample_dt", max(d.sample_dt, dt) if T >= 1 else dt), "run.sample_dt")
     if not sample_dt >= dt:
         raise ScenarioError(f"run.sample_dt: must be >= run.dt = {dt!r}, got {sample_dt!r}")
-    mode = _choice(tab.get("mode", d.mode), "run.mode", TIME_MODES)
-    timeout = _num(tab.get("timeout_s", d.timeout_s), "run.timeout_s")
+    mode = as_choice(tab.get("mode", d.mode), "run.mode", TIME_MODES)
+    timeout = as_number(tab.get("timeout_s", d.timeout_s), "run.timeout_s")
     if not timeout > 0:
         raise ScenarioError(f"run.timeout_s: must be > 0, got {timeout!r}")
-    tel = _int(tab.get("telemetry_every", d.telemetry_every), "run.telemetry_every")
+    tel = as_int(tab.get("telemetry_every", d.telemetry_every), "run.telemetry_every")
     if tel < 1:
         raise ScenarioError(f"run.telemetry_every: must be >= 1 step, got {tel}")
-    miss = _num(tab.get("max_miss_fraction", d.max_miss_fraction), "run.max_miss_fraction")
+    miss = as_number(tab.get("max_miss_fraction", d.max_miss_fraction), "run.max_miss_fraction")
     if not 0 <= miss <= 1:
         raise ScenarioError(f"run.max_miss_fraction: must lie in [0, 1], got {miss!r}")
-    loss = _choice(tab.get("on_agent_loss", d.on_agent_loss), "run.on_agent_loss", ON_AGENT_LOSS)
+    loss = as_choice(tab.get("on_agent_loss", d.on_agent_loss), "run.on_agent_loss", ON_AGENT_LOSS)
     return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss)
 
 
@@ -722,15 +617,15 @@ def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
     where = f"agents[{n}]"
     if not isinstance(a, dict):
         raise ScenarioError(f"{where}: expected a table, got {type(a).__name__}")
-    _keys(a, _AGENT_KEYS, where)
+    check_keys(a, _AGENT_KEYS, where)
     if "id" not in a:
         raise ScenarioError(f"{where}.id: missing; every agent needs an integer id")
-    aid = _int(a["id"], f"{where}.id")
-    kind = _choice(a.get("kind"), f"{where}.kind", KINDS)
+    aid = as_int(a["id"], f"{where}.id")
+    kind = as_choice(a.get("kind"), f"{where}.kind", KINDS)
     if "x0" not in a:
         raise ScenarioError(f"{where}.x0: missing; give the initial position, e.g. x0 = [0.0, 0.0]")
-    x0 = _vector(a["x0"], f"{where}.x0")
-    v0 = _vector(a.get("v0", [0.0] * len(x0)), f"{where}.v0")
+    x0 = as_vector(a["x0"], f"{where}.x0")
+    v0 = as_vector(a.get("v0", [0.0] * len(x0)), f"{where}.v0")
     if kind == "single" and any(v0):
         raise ScenarioError(f"{where}.v0: a single integrator has no velocity state; remove v0")
     plant = None
@@ -742,7 +637,7 @@ def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
                 'e.g. plant = { model = "point-mass", m = 1.0, c = 0.5 }'
             )
         plant = _plant(a["plant"], f"{where}.plant")
-        theta_hat0 = _vector(a.get("theta_hat0", [0.0] * plant.n_theta), f"{where}.theta_hat0")
+        theta_hat0 = as_vector(a.get("theta_hat0", [0.0] * plant.n_theta), f"{where}.theta_hat0")
         if len(theta_hat0) != plant.n_theta:
             raise ScenarioError(
                 f"{where}.theta_hat0: has {len(theta_hat0)} components; "
@@ -755,7 +650,7 @@ def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
     if "reference" not in a:
         raise ScenarioError(f'{where}.reference: missing; e.g. reference = {{ kind = "constant", value = [0.0, 0.0] }}')
     ref = _reference(a["reference"], f"{where}.reference")
-    own = {k: _num(a[k], f"{where}.{k}") for k in ("beta", "eta") if k in a}
+    own = {k: as_number(a[k], f"{where}.{k}") for k in ("beta", "eta") if k in a}
     return {
         "id": aid,
         "kind": kind,
@@ -773,22 +668,22 @@ def _timing(a: Mapping[str, Any], where: str) -> dict[str, Any]:
     """An agent's ``period``, ``offset``, ``clock_skew`` and ``jitter``, defaults where not given."""
     out = dict(_TIMING_DEFAULTS)
     if "period" in a:
-        out["period"] = _int(a["period"], f"{where}.period")
+        out["period"] = as_int(a["period"], f"{where}.period")
         if out["period"] < 1:
             raise ScenarioError(f"{where}.period: must be >= 1 step, got {out['period']}")
     if "offset" in a:
-        out["offset"] = _int(a["offset"], f"{where}.offset")
+        out["offset"] = as_int(a["offset"], f"{where}.offset")
         if out["offset"] < 0:
             raise ScenarioError(f"{where}.offset: must be >= 0 steps, got {out['offset']}")
     if "clock_skew" in a:
-        out["clock_skew"] = _num(a["clock_skew"], f"{where}.clock_skew")
+        out["clock_skew"] = as_number(a["clock_skew"], f"{where}.clock_skew")
         if not out["clock_skew"] > -1:
             raise ScenarioError(
                 f"{where}.clock_skew: must be > -1 (the clock runs at 1 + clock_skew times real time), "
                 f"got {out['clock_skew']!r}"
             )
     if "jitter" in a:
-        out["jitter"] = _num(a["jitter"], f"{where}.jitter")
+        out["jitter"] = as_number(a["jitter"], f"{where}.jitter")
         if not out["jitter"] >= 0:
             raise ScenarioError(f"{where}.jitter: must be >= 0 seconds, got {out['jitter']!r}")
     return out
@@ -797,16 +692,16 @@ def _timing(a: Mapping[str, Any], where: str) -> dict[str, Any]:
 def _plant(p: Any, where: str) -> PointMass | TwoLinkArm:
     if not isinstance(p, dict):
         raise ScenarioError(f'{where}: expected a table like {{ model = "point-mass", m = 1.0, c = 0.5 }}')
-    model = _choice(p.get("model"), f"{where}.model", EL_MODELS)
+    model = as_choice(p.get("model"), f"{where}.model", EL_MODELS)
     if model == "point-mass":
-        _keys(p, _POINT_MASS_KEYS, where)
-        m = _num(p.get("m", 1.0), f"{where}.m")
-        c = _num(p.get("c", 0.0), f"{where}.c")
+        check_keys(p, _POINT_MASS_KEYS, where)
+        m = as_number(p.get("m", 1.0), f"{where}.m")
+        c = as_number(p.get("c", 0.0), f"{where}.c")
         if not m > 0:
             raise ScenarioError(f"{where}.m: a mass must be > 0, got {m!r}")
         return PointMass(m=m, c=c)
-    _keys(p, _ARM_KEYS, where)
-    vals = {k: _num(p[k], f"{where}.{k}") for k in _ARM_KEYS[1:] if k in p}
+    check_keys(p, _ARM_KEYS, where)
+    vals = {k: as_number(p[k], f"{where}.{k}") for k in _ARM_KEYS[1:] if k in p}
     for k in ("m1", "m2", "l1"):
         if k in vals and not vals[k] > 0:
             raise ScenarioError(f"{where}.{k}: must be > 0, got {vals[k]!r}")
@@ -819,18 +714,18 @@ REF_LIMIT = 1e12  # |value| of any reference number: r, vr = a w and ar = a w^2 
 def _reference(r: Any, where: str) -> Reference:
     if not isinstance(r, dict):
         raise ScenarioError(f'{where}: expected a table like {{ kind = "constant", value = [0.0, 0.0] }}')
-    kind = _choice(r.get("kind"), f"{where}.kind", REF_KINDS)
-    _keys(r, _REF_KEYS[kind], where)
+    kind = as_choice(r.get("kind"), f"{where}.kind", REF_KINDS)
+    check_keys(r, _REF_KEYS[kind], where)
     _check_magnitudes(r, where)
     try:
         if kind == "constant":
-            return constant(_vector(_need(r, "value", where), f"{where}.value"))
+            return constant(as_vector(need_key(r, "value", where), f"{where}.value"))
         if kind == "sinusoid":
-            amp = _vector(_need(r, "amplitude", where), f"{where}.amplitude")
-            opt = {k: _vector(r[k], f"{where}.{k}") for k in ("phase", "offset") if k in r}
-            return sinusoid(amp, _vector(_need(r, "omega", where), f"{where}.omega"), **opt)
+            amp = as_vector(need_key(r, "amplitude", where), f"{where}.amplitude")
+            opt = {k: as_vector(r[k], f"{where}.{k}") for k in ("phase", "offset") if k in r}
+            return sinusoid(amp, as_vector(need_key(r, "omega", where), f"{where}.omega"), **opt)
         if kind == "sum-of-sinusoids":
-            terms = _need(r, "terms", where)
+            terms = need_key(r, "terms", where)
             if not isinstance(terms, list) or not terms:
                 raise ScenarioError(f"{where}.terms: expected a non-empty list of {{ amplitude, omega, phase }} tables")
             clean = []
@@ -838,13 +733,13 @@ def _reference(r: Any, where: str) -> Reference:
                 tw = f"{where}.terms[{k}]"
                 if not isinstance(term, dict):
                     raise ScenarioError(f"{tw}: expected a table with amplitude, omega and phase")
-                _keys(term, ("amplitude", "omega", "phase"), tw)
+                check_keys(term, ("amplitude", "omega", "phase"), tw)
                 fields = ("amplitude", "omega") + (("phase",) if "phase" in term else ())
-                clean.append({f: _vector(_need(term, f, tw), f"{tw}.{f}") for f in fields})
-            off = _vector(r["offset"], f"{where}.offset") if "offset" in r else None
+                clean.append({f: as_vector(need_key(term, f, tw), f"{tw}.{f}") for f in fields})
+            off = as_vector(r["offset"], f"{where}.offset") if "offset" in r else None
             return sum_of_sinusoids(clean, off)
-        off = _vector(r["offset"], f"{where}.offset") if "offset" in r else None
-        return ramp(_vector(_need(r, "slope", where), f"{where}.slope"), off)
+        off = as_vector(r["offset"], f"{where}.offset") if "offset" in r else None
+        return ramp(as_vector(need_key(r, "slope", where), f"{where}.slope"), off)
     except ValueError as exc:
         if isinstance(exc, ScenarioError):
             raise
@@ -861,275 +756,6 @@ def _check_magnitudes(val: Any, where: str) -> None:
             _check_magnitudes(v, f"{where}[{n}]")
     elif isinstance(val, int | float) and not isinstance(val, bool) and math.isfinite(val) and abs(val) > REF_LIMIT:
         raise ScenarioError(f"{where}: {val!r} is too large; reference numbers must be at most {REF_LIMIT:g} in size")
-
-
-def _graph(g: Mapping[str, Any], ids: list[int], seed: int) -> tuple[tuple[int, int], ...]:
-    _keys(g, _GRAPH_KEYS, "graph")
-    if "edges" in g and "kind" in g:
-        raise ScenarioError('graph: give either edges = [...] or kind = "ring" (etc.), not both')
-    known = set(ids)
-    pairs: list[tuple[int, int]] = []
-    if "edges" in g:
-        edges = g["edges"]
-        if not isinstance(edges, list):
-            raise ScenarioError("graph.edges: expected a list of [i, j] pairs")
-        for k, e in enumerate(edges):
-            if not (isinstance(e, list) and len(e) == 2):
-                raise ScenarioError(f"graph.edges[{k}]: expected a pair [i, j], got {e!r}")
-            a, b = (_int(v, f"graph.edges[{k}]") for v in e)
-            for v in (a, b):
-                if v not in known:
-                    raise ScenarioError(f"graph.edges[{k}]: agent {v} does not exist; agent ids are {sorted(known)}")
-            if a == b:
-                raise ScenarioError(f"graph.edges[{k}]: self-loop [{a}, {a}]; an edge joins two different agents")
-            pairs.append((a, b))
-    elif "kind" in g:
-        kind = _choice(g["kind"], "graph.kind", GRAPH_KINDS)
-        n = _int(g.get("n", len(ids)), "graph.n")
-        if n != len(ids):
-            raise ScenarioError(f"graph.n: is {n} but the scenario has {len(ids)} agents")
-        mean_degree = _num(g.get("mean_degree", min(4.0, n - 1.0)), "graph.mean_degree")
-        gseed = _int(g.get("seed", seed), "graph.seed")
-        order = sorted(ids)
-        pairs = [(order[a], order[b]) for a, b in generate_graph(kind, n, mean_degree, gseed)]
-    elif len(ids) > 1:
-        raise ScenarioError(
-            'graph: missing; give edges = [[1, 2], ...] or kind = "ring" (ring, path, star, complete, random)'
-        )
-    out: set[tuple[int, int]] = set()
-    for a, b in pairs:
-        key = (min(a, b), max(a, b))
-        if key in out:
-            raise ScenarioError(f"graph.edges: edge {list(key)} is listed twice")
-        out.add(key)
-    return tuple(sorted(out))
-
-
-def generate_graph(kind: str, n: int, mean_degree: float = 4.0, seed: int = 0) -> list[tuple[int, int]]:
-    """Edges of a generated graph on nodes ``0..n-1``.
-
-    Parameters
-    ----------
-    kind : {"ring", "path", "star", "complete", "random"}
-        ``random`` is connected by construction: a random spanning tree (each
-        node joined to a uniformly chosen earlier node of a random order) plus
-        uniformly drawn extra edges up to ``mean_degree``.
-    n : int
-    mean_degree : float
-        Target mean degree of ``random``.
-    seed : int
-    """
-    if n < 1:
-        raise ScenarioError(f"graph.n: must be >= 1, got {n}")
-    if kind == "ring":
-        if n < 3:
-            return [(0, 1)] if n == 2 else []
-        return [(i, (i + 1) % n) for i in range(n)]
-    if kind == "path":
-        return [(i, i + 1) for i in range(n - 1)]
-    if kind == "star":
-        return [(0, i) for i in range(1, n)]
-    if kind == "complete":
-        return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    if kind != "random":
-        raise ScenarioError(f"graph.kind: got {kind!r}; allowed: {', '.join(GRAPH_KINDS)}")
-    if not 0 <= mean_degree <= n - 1:
-        raise ScenarioError(f"graph.mean_degree: must lie in [0, n - 1] = [0, {n - 1}], got {mean_degree!r}")
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(n)
-    edges: set[tuple[int, int]] = set()
-    for k in range(1, n):
-        a, b = int(perm[k]), int(perm[rng.integers(0, k)])
-        edges.add((min(a, b), max(a, b)))
-    target = max(len(edges), round(mean_degree * n / 2))
-    while len(edges) < target:
-        need = target - len(edges)
-        a = rng.integers(0, n, size=2 * need)
-        b = rng.integers(0, n, size=2 * need)
-        for u, v in zip(a.tolist(), b.tolist(), strict=True):
-            if u != v and len(edges) < target:
-                edges.add((min(u, v), max(u, v)))
-    return sorted(edges)
-
-
-def _network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: Path) -> NetworkConfig:
-    """``[network]``: both channel tables and the per-link overrides, checked against the graph."""
-    _keys(tab, _NETWORK_KEYS, "network")
-    models: dict[str, ChannelModel] = {}
-    for ch in CHANNELS:
-        sub = tab.get(ch, {})
-        if not isinstance(sub, dict):
-            raise ScenarioError(f"network.{ch}: expected a table [network.{ch}], got {type(sub).__name__}")
-        _channel_keys(sub, ch, f"network.{ch}")
-        models[ch] = ChannelModel(**_channel_fields(sub, f"network.{ch}", base_dir))
-    entries = tab.get("links", [])
-    if not isinstance(entries, list):
-        raise ScenarioError(
-            f"network.links: expected [[network.links]] entries (a list of tables), got {type(entries).__name__}"
-        )
-    overrides: list[LinkOverride] = []
-    first: dict[tuple[str, int, int], int] = {}
-    for n, e in enumerate(entries):
-        where = f"network.links[{n}]"
-        if not isinstance(e, dict):
-            raise ScenarioError(
-                f'{where}: expected a table like {{ from = 3, to = 4, channel = "comm", ... }}, got {e!r}'
-            )
-        ch = _choice(e.get("channel"), f"{where}.channel", CHANNELS)
-        _channel_keys(e, ch, where, extra=_LINK_KEYS)
-        ends = []
-        for end in ("from", "to"):
-            if end not in e:
-                raise ScenarioError(
-                    f"{where}.{end}: missing; give the {'sending' if end == 'from' else 'receiving'} agent's id"
-                )
-            v = _int(e[end], f"{where}.{end}")
-            if v not in nbrs:
-                raise ScenarioError(f"{where}.{end}: agent {v} does not exist; agent ids are {sorted(nbrs)}")
-            ends.append(v)
-        src, dst = ends
-        if dst not in nbrs[src]:
-            have = ", ".join(f"[{src}, {j}]" for j in nbrs[src]) or "none"
-            raise ScenarioError(
-                f"{where}: [{src}, {dst}] is not an edge of the graph; the edges of agent {src}: {have}"
-            )
-        if (ch, src, dst) in first:
-            raise ScenarioError(
-                f"{where}: the {ch} link {src} -> {dst} is already overridden by network.links[{first[ch, src, dst]}]; "
-                "give each directed link once"
-            )
-        first[ch, src, dst] = n
-        given = {k: v for k, v in e.items() if k not in _LINK_KEYS}
-        model = replace(models[ch], **_channel_fields(given, where, base_dir))
-        overrides.append(LinkOverride(ch, src, dst, model, tuple(given)))
-    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides))
-
-
-def _channel_keys(tab: Mapping[str, Any], channel: str, where: str, extra: tuple[str, ...] = ()) -> None:
-    allowed = (*extra, *_CHANNEL_KEYS[channel])
-    other = "comm" if channel == "sensing" else "sensing"
-    for k in tab:
-        if k not in allowed:
-            hint = f" ({k} is a network.{other} key: {_WHY[other]})" if k in _ONLY[other] else ""
-            raise ScenarioError(
-                f"{where}: unknown key {k!r} on the {channel} channel; allowed: {', '.join(allowed)}{hint}"
-            )
-
-
-def _channel_fields(tab: Mapping[str, Any], where: str, base_dir: Path) -> dict[str, Any]:
-    """The :class:`ChannelModel` fields ``tab`` gives (keys already checked for its channel)."""
-    out: dict[str, Any] = {}
-    for k, v in tab.items():
-        w = f"{where}.{k}"
-        if k == "delay":
-            val: Any = _delay(v, w, base_dir)
-        elif k == "loss":
-            val = _loss(v, w)
-        elif k == "noise":
-            val = _noise(v, w)
-        elif k == "every":
-            val = _int(v, w)
-            if val < 1:
-                raise ScenarioError(f"{w}: must be >= 1 step (a fresh measurement every k steps), got {val}")
-        elif k == "duplicate":
-            val = _prob(v, w)
-        elif k == "reorder":
-            if not isinstance(v, bool):
-                raise ScenarioError(f"{w}: expected true or false, got {v!r}")
-            val = v
-        else:  # stale_after
-            val = math.inf if isinstance(v, float) and v == math.inf else _num(v, w, "seconds > 0 or inf")
-            if not val > 0:
-                raise ScenarioError(f"{w}: must be > 0 seconds (inf: never stale), got {val!r}")
-        out[_MODEL_FIELD[k]] = val
-    return out
-
-
-def _kinded(t: Any, where: str, what: str, kinds: tuple[str, ...]) -> str:
-    """Check ``t`` is a table with a valid kind and only that kind's keys; return the kind."""
-    if not isinstance(t, dict):
-        raise ScenarioError(f"{where}: expected a table like {_EXAMPLE[what]}, got {t!r}")
-    keys_of, default = _KINDED[what]
-    kind = _choice(t.get("kind", default), f"{where}.kind", kinds)
-    _keys(t, keys_of[kind], where)
-    return kind
-
-
-def _delay(d: Any, where: str, base_dir: Path) -> Delay:
-    kind = _kinded(d, where, "delay", DELAY_KINDS)
-    if kind == "empirical":
-        if ("samples" in d) == ("file" in d):
-            raise ScenarioError(
-                f'{where}: an empirical delay needs samples = [...] or file = "delays.csv" (one of them, not both)'
-            )
-        if "samples" in d:
-            s = d["samples"]
-            if not isinstance(s, list) or not s:
-                raise ScenarioError(f"{where}.samples: expected a non-empty list of delays in seconds, got {s!r}")
-            samples = tuple(_num(v, f"{where}.samples[{k}]") for k, v in enumerate(s))
-            for k, v in enumerate(samples):
-                if v < 0:
-                    raise ScenarioError(f"{where}.samples[{k}]: a delay must be >= 0 seconds, got {v!r}")
-        else:
-            samples = _delay_file(d["file"], f"{where}.file", base_dir)
-        return Delay(kind=kind, samples=samples)
-    vals = {k: _num(d[k], f"{where}.{k}") for k in _DELAY_PARAMS[kind] if k in d}
-    for k, v in vals.items():
-        if k in ("shape", "cap"):
-            if not v > 0:
-                raise ScenarioError(f"{where}.{k}: must be > 0, got {v!r}")
-        elif v < 0:
-            raise ScenarioError(f"{where}.{k}: must be >= 0 seconds, got {v!r}")
-    model = Delay(kind=kind, **vals)
-    if model.high < model.low:
-        raise ScenarioError(f"{where}.high: must be >= low = {model.low!r}, got {model.high!r}")
-    return model
-
-
-def _delay_file(name: Any, where: str, base_dir: Path) -> tuple[float, ...]:
-    """Delays in seconds from a text file: one number per line or comma-separated."""
-    if not isinstance(name, str) or not name:
-        raise ScenarioError(f"{where}: expected a path (a string, relative to the scenario's folder), got {name!r}")
-    path = base_dir / name
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ScenarioError(f"{where}: cannot read {str(path)!r} ({exc.strerror or type(exc).__name__})") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{where}: {str(path)!r} is not a text file of delays") from None
-    out: list[float] = []
-    for line_no, line in enumerate(text.splitlines(), start=1):
-        for tok in line.split(","):
-            tok = tok.strip()
-            if not tok:
-                continue
-            try:
-                v = float(tok)
-            except ValueError:
-                raise ScenarioError(f"{where}: {str(path)!r} line {line_no}: {tok!r} is not a number") from None
-            if not (math.isfinite(v) and v >= 0):
-                raise ScenarioError(
-                    f"{where}: {str(path)!r} line {line_no}: {tok!r}; a delay must be finite and >= 0 seconds"
-                )
-            out.append(v)
-    if not out:
-        raise ScenarioError(
-            f"{where}: {str(path)!r} holds no delays; expected one number (seconds) per line or comma-separated"
-        )
-    return tuple(out)
-
-
-def _loss(t: Any, where: str) -> Loss:
-    kind = _kinded(t, where, "loss", LOSS_KINDS)
-    return Loss(kind=kind, **{k: _prob(t[k], f"{where}.{k}") for k in _LOSS_KEYS[kind][1:] if k in t})
-
-
-def _noise(t: Any, where: str) -> float:
-    _kinded(t, where, "noise", NOISE_KINDS)
-    std = _num(t.get("std", 0.0), f"{where}.std")
-    if std < 0:
-        raise ScenarioError(f"{where}.std: must be >= 0, got {std!r}")
-    return std
 
 
 def _reference_bounds(
@@ -1154,74 +780,3 @@ def _reference_bounds(
         g = np.array(gamma[k : k + block])[:, None]
         filt = max(filt, float(filter_gain(r, vr, ar, e, g).max()))
     return r_bar, vr_bar, filt
-
-
-def _check_connected(ids: list[int], nbrs: dict[int, list[int]]) -> None:
-    seen = {ids[0]}
-    stack = [ids[0]]
-    while stack:
-        for j in nbrs[stack.pop()]:
-            if j not in seen:
-                seen.add(j)
-                stack.append(j)
-    if len(seen) != len(ids):
-        missing = sorted(set(ids) - seen)
-        shown = missing[:10] + (["..."] if len(missing) > 10 else [])
-        raise ScenarioError(
-            f"graph: disconnected; agents {shown} cannot be reached from agent {ids[0]}. "
-            "The paper's Assumption 1 needs a connected graph: add edges joining them"
-        )
-
-
-# --------------------------------------------------------------------------- primitives
-def _table(raw: Mapping[str, Any], key: str) -> Mapping[str, Any]:
-    val = raw.get(key, {})
-    if not isinstance(val, dict):
-        raise ScenarioError(f"{key}: expected a table [{key}], got {type(val).__name__}")
-    return val
-
-
-def _keys(tab: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> None:
-    for k in tab:
-        if k not in allowed:
-            raise ScenarioError(f"{where}: unknown key {k!r}; allowed: {', '.join(allowed)}")
-
-
-def _need(tab: Mapping[str, Any], key: str, where: str) -> Any:
-    if key not in tab:
-        raise ScenarioError(f"{where}.{key}: missing")
-    return tab[key]
-
-
-def _num(val: Any, where: str, what: str = "a number") -> float:
-    if isinstance(val, bool) or not isinstance(val, int | float):
-        raise ScenarioError(f"{where}: expected {what}, got {val!r}")
-    if not math.isfinite(val):
-        raise ScenarioError(f"{where}: expected a finite number, got {val!r}")
-    return float(val)
-
-
-def _int(val: Any, where: str) -> int:
-    if isinstance(val, bool) or not isinstance(val, int):
-        raise ScenarioError(f"{where}: expected an integer, got {val!r}")
-    return int(val)
-
-
-def _prob(val: Any, where: str) -> float:
-    v = _num(val, where, "a probability in [0, 1]")
-    if not 0 <= v <= 1:
-        raise ScenarioError(f"{where}: must lie in [0, 1], got {v!r}")
-    return v
-
-
-def _choice(val: Any, where: str, allowed: tuple[str, ...]) -> str:
-    if val not in allowed:
-        shown = "missing" if val is None else repr(val)
-        raise ScenarioError(f"{where}: got {shown}; allowed: {', '.join(allowed)}")
-    return val
-
-
-def _vector(val: Any, where: str) -> tuple[float, ...]:
-    if not isinstance(val, list) or not val:
-        raise ScenarioError(f"{where}: expected a non-empty list of numbers, got {val!r}")
-    return tuple(_num(v, f"{where}[{k}]") for k, v in enumerate(val))
