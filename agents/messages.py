@@ -71,9 +71,27 @@ class Telemetry:
     dropped: int
 
 
+# The states a Status carries. READY says an agent is up (its detail: its wall-clock ready time);
+# the others are ends: what the agent says once, as its run finishes or fails.
+READY = "ready"
+DONE = "done"
+DIVERGED = "diverged"
+STOPPED = "stopped"
+ERROR = "error"
+TIMEOUT = "timeout"
+TERMINAL = (DONE, DIVERGED, STOPPED, ERROR, TIMEOUT)
+"""The states that end an agent's run: after one, the agent says nothing more (see :class:`Status`)."""
+STATES = (READY, *TERMINAL)
+"""Every state a :class:`Status` carries."""
+
+
 @dataclass(frozen=True)
 class Status:
-    """Lifecycle events of an agent: ``ready``, ``done``, ``error`` (with a reason)."""
+    """Lifecycle events of an agent: :data:`READY`, then one of :data:`TERMINAL` (with a reason in ``detail``).
+
+    ``timeout`` names a silent or absent agent; the others stop on ``diverged``,
+    ``stopped`` and ``error`` but not on ``timeout`` (see :mod:`agents.node`).
+    """
 
     TYPE: ClassVar[str] = "status"
     sender: int
