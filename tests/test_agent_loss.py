@@ -54,14 +54,14 @@ def run_with_a_death(scn_path: Path, out: Path, on_loss: str, sets: list[str] = 
         tr = bus.transport()
         node = Node(scn.agent(i), settings, tr)
         if i == VICTIM:
-            step = node._step
+            step = node.step
 
             def dying(vals: object) -> None:
                 if node.stepper.k == AT_STEP:
                     raise _Killed
                 step(vals)  # type: ignore[arg-type]
 
-            node._step = dying  # type: ignore[method-assign]
+            node.step = dying  # type: ignore[method-assign]
         try:
             outcomes[i] = node.run()
         except _Killed:

@@ -526,7 +526,7 @@ def test_realtime_nodes_apply_delays_loss_periods_skew_and_jitter(tmp_path: Path
 
 
 def test_the_realtime_clock_runs_skewed_and_jittered_but_never_backwards() -> None:
-    from agents.node import ClockJitter, StepClock
+    from agents.realtime import ClockJitter, StepClock
 
     plain = StepClock(100.0, 0.01)
     assert [plain.target(k) for k in range(3)] == [100.0, 100.01, 100.02]
@@ -578,7 +578,7 @@ def test_publishers_are_declared_before_the_first_publication_and_flushes_are_sp
         first_pub = next(n for n, (what, _) in enumerate(tr.calls) if what == "publish")
         assert all(what == "declare" for what, _ in tr.calls[: len(declared)]) and first_pub >= len(declared)
     settings = settings_for(scn, tmp_path)
-    firsts = [Node(scn.agent(i), settings, MemoryBus().transport())._first_flush_s() for i in scn.ids]
+    firsts = [Node(scn.agent(i), settings, MemoryBus().transport()).trajectory.first_flush_s() for i in scn.ids]
     assert len(set(firsts)) == len(firsts)
     assert all(0.5 * settings.flush_s <= f <= settings.flush_s for f in firsts)
 

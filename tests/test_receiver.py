@@ -31,7 +31,7 @@ from agents.channel import (
     link_table,
     message_fates,
 )
-from agents.node import ClockJitter
+from agents.realtime import ClockJitter
 from agents.receiver import RealtimeReceiver, Receiver
 from agents.spec import AgentSpec
 from agents.transport import Delivery

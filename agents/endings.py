@@ -1,0 +1,46 @@
+"""How an agent's run ends early: the exceptions its loops raise and :meth:`agents.node.Node.run` turns into a status.
+
+:class:`NodeError` and its kinds end the run as ``error`` (``timeout`` for a
+:class:`NeighbourTimeout`); :class:`Stopped` as ``stopped``; :class:`Diverged` as
+``diverged``. Each message is one line naming who.
+"""
+
+from __future__ import annotations
+
+
+class NodeError(RuntimeError):
+    """A run that cannot go on (a silent or missing agent, another agent's failure); one line, naming who."""
+
+
+class NeighbourTimeout(NodeError):
+    """An agent stayed silent (or absent) for ``timeout_s``; announced as status ``timeout``.
+
+    Other agents do not stop on a ``timeout`` status: a silent agent blocks its
+    neighbours, which block theirs, so every blocked agent times out on its own
+    and names its own silent neighbours; the agents next to the culprit name it.
+    """
+
+
+class AgentLost(NodeError):
+    """Another agent's liveliness token went while the run stepped, and ``on_agent_loss`` is ``stop``."""
+
+
+class RouterLost(NeighbourTimeout):
+    """A client waited ``timeout_s`` while it had no router: the router is named, not the neighbours it cannot hear."""
+
+
+class Stopped(Exception):
+    """A stop was asked for (a signal, the caller's flag) or another agent said it stopped."""
+
+
+class Diverged(Exception):
+    """Agent ``who`` diverged at step ``step`` (this one, or another that said so).
+
+    Parameters
+    ----------
+    who, step : int
+    """
+
+    def __init__(self, who: int, step: int) -> None:
+        super().__init__(f"agent {who} diverged at step {step}")
+        self.who, self.step = who, step
