@@ -435,9 +435,9 @@ def apply_security(conf: Any, security: Security | None) -> Any:
 
 
 # A client's reconnection to its router (zenoh's connect/retry): after the link drops, zenoh tries at once,
-# then after 100, 200, 400, 500, 500, ... ms, until the session is closed. The default (1 s doubling to
-# 4 s) measured 0.3-3.9 s from a restarted router listening to the clients being back; this, 0.08-0.47 s.
-# A try costs one refused TCP connection on loopback, nothing worth saving.
+# then after 100, 200, 400, 500, 500, ... ms, until the session is closed; zenoh's default (1 s doubling to
+# 4 s) brought clients back seconds after their router (docs/decisions.md). A try costs one refused TCP
+# connection on loopback, nothing worth saving.
 CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
 
 # How a peer opens (zenoh_config, mode "peer"). zenoh 1.10's default lets zenoh.open return at once and
@@ -456,11 +456,7 @@ CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_fa
 # connects inside zenoh.open, in order, retrying every PEER_RETRY period while the peer it connects
 # to is not listening yet: no net task ever takes the mutex, and open returns with every link up.
 # A peer still unreachable after PEER_CONNECT_TIMEOUT_MS fails the open (one line, not a hang).
-# Measured on two shared cores (load 6-16), starts that did not come up: zenoh's defaults, 1 of 50
-# starts of the paper's example (agent 6 hung in its first declare_subscriber) and 5 of 100 starts
-# of six bare peers (3 hung, 2 lost tokens); gossip off alone, 10 of 40 (lost tokens); connecting
-# inside open with gossip on, every start (the connects timed out); both, 0 of 100 of the paper's
-# example and 0 of 170 of the bare peers (`hetdat bench starts`, sim/bench_starts.py).
+# Only both changes together made every start come up (`hetdat bench starts`; counts in docs/decisions.md).
 PEER_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2.0}
 PEER_CONNECT_TIMEOUT_MS = 60_000
 
@@ -534,8 +530,8 @@ def zenoh_config(
     if mode != "router" and lowlatency:
         # The low-latency transport (without QoS priorities, which it cannot have) sends
         # from the publishing thread instead of waking zenoh's transmission task: fewer
-        # context switches per message, measured at 10-30 % more lockstep steps per second
-        # peer to peer on two shared cores. Our router asks for it too (router/server.py);
+        # context switches per message, more lockstep steps per second (docs/decisions.md).
+        # Our router asks for it too (router/server.py);
         # a node that does not (the recorder, a realtime agent: agents.node.agent_zenoh_config) negotiates
         # the ordinary transport with us.
         conf.insert_json5("transport/unicast/lowlatency", "true")
@@ -696,10 +692,10 @@ class ZenohTransport:
 
     Publications are reliable and block under congestion (lockstep must not lose
     a message). They are not ``express``: on an ordinary link (to the recorder)
-    zenoh's transmission task then batches what is queued, which measured faster
-    in lockstep on two shared cores (about 10 % for the paper's example); the
-    low-latency links between agents and router send at once either way. Subscribers use
-    FIFO channels read by the step loop; nothing runs in a callback.
+    zenoh's transmission task then batches what is queued, which made lockstep
+    faster (docs/decisions.md); the low-latency links between agents and router
+    send at once either way. Subscribers use FIFO channels read by the step loop;
+    nothing runs in a callback.
 
     Parameters
     ----------
@@ -764,8 +760,7 @@ class ZenohTransport:
     def watch_tokens(self, key_expr: str) -> ZenohTokenInbox:
         """A liveliness subscriber with a FIFO channel (see :meth:`Transport.watch_tokens`); to poll, not block on."""
         # history: the tokens alive now are reported too. Without it a session is never told of a token
-        # declared before its subscriber, and so never of that token going (measured: one agent in six
-        # missed a SIGKILLed agent's loss).
+        # declared before its subscriber, and so never of that token going (some agents missed a loss).
         sub = self._session.liveliness().declare_subscriber(
             key_expr, self._zenoh.handlers.FifoChannel(256), history=True
         )
