@@ -62,9 +62,8 @@ def assemble(
     t = sample_times(scn)
     files = {a.id: f for a in scn.agents if (f := load_agent_file(agent_dir, a.id)) is not None}
     x, v, th, pf, qf = _sample_arrays(scn, t, files)
-    div_times = [float(f["diverged_at"]) for f in files.values() if math.isfinite(float(f["diverged_at"]))]
-    diverged = bool(div_times)
-    diverged_at = min(div_times) if diverged else None
+    diverged_at, steps_done = _divergence(files)
+    diverged = diverged_at is not None
     if diverged:
         bad = t >= diverged_at - 1e-12  # type: ignore[operator]
         for arr in (x, v, th, pf, qf):
@@ -74,11 +73,6 @@ def assemble(
     complete = (
         not interrupted and len(files) == len(scn.agents) and all(s in ("done", "diverged") for s in statuses.values())
     )
-    steps = [int(f["steps_done"]) for f in files.values()]
-    if diverged:
-        steps_done = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
-    else:
-        steps_done = min(steps, default=0)  # of the agents that wrote a file
     r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
     links, link_counts, stale_log = links_from_agent_files(scn, files)
     res = Result(
@@ -144,6 +138,15 @@ def _sample_arrays(
             pf[at, n] = f["p"][ok]  # type: ignore[index]
             qf[at, n] = f["q"][ok]  # type: ignore[index]
     return x, v, th, pf, qf
+
+
+def _divergence(files: dict[int, dict[str, Any]]) -> tuple[float | None, int]:
+    """When the first agent diverged (None: none did) and the steps done: of the diverged agents, or of all."""
+    div_times = [float(f["diverged_at"]) for f in files.values() if math.isfinite(float(f["diverged_at"]))]
+    if div_times:
+        steps = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
+        return min(div_times), steps
+    return None, min((int(f["steps_done"]) for f in files.values()), default=0)  # of the agents that wrote a file
 
 
 def processes_block(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -19,7 +19,7 @@ import math
 import signal
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from agents.agentfile import agent_ids, load_agent_file
 from sim.net.assemble import assemble, degradation
@@ -135,8 +135,6 @@ def assemble_command(args: argparse.Namespace) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     """``hetdat run SCENARIO``: the networked run; prints the summary (or its JSON)."""
-    from sim.results.outputs import print_summary
-
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -161,18 +159,7 @@ def run_command(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summ, indent=2))
     else:
-        print_summary(summ)
-        net = summ["network"]
-        lat = net["latency_s"]
-        p50 = "n/a" if lat["p50"] is None else f"{1e6 * lat['p50']:.0f} us"
-        print(
-            f"  network: {net['topology']}, {net['mode']}; {net['messages_sent']} sent, {net['messages_received']} "
-            f"received, {net['messages_dropped']} dropped ({net['malformed']} malformed); latency p50 {p50}"
-        )
-        for i, p in summ["processes"].items():
-            if p["status"] not in ("done", "diverged"):
-                print(f"  agent {i}: {p['status']} {p['detail']}".rstrip())
-        print(f"  wrote {out}/summary.json, trajectory.npz, trajectories.png")
+        _print_run(summ, out)
     if stop.is_set():
         return 130
     if summ.get("degraded"):
@@ -181,3 +168,21 @@ def run_command(args: argparse.Namespace) -> int:
             print("  degraded: " + "; ".join(w for w in summ["warnings"] if "degraded" in w or "outage" in w))
         return 1
     return 0 if summ["complete"] else 1
+
+
+def _print_run(summ: dict[str, Any], out: Path) -> None:
+    """The summary of ``hetdat run`` as text: the in-process lines, the network line, agents that did not end well."""
+    from sim.results.outputs import print_summary
+
+    print_summary(summ)
+    net = summ["network"]
+    lat = net["latency_s"]
+    p50 = "n/a" if lat["p50"] is None else f"{1e6 * lat['p50']:.0f} us"
+    print(
+        f"  network: {net['topology']}, {net['mode']}; {net['messages_sent']} sent, {net['messages_received']} "
+        f"received, {net['messages_dropped']} dropped ({net['malformed']} malformed); latency p50 {p50}"
+    )
+    for i, p in summ["processes"].items():
+        if p["status"] not in ("done", "diverged"):
+            print(f"  agent {i}: {p['status']} {p['detail']}".rstrip())
+    print(f"  wrote {out}/summary.json, trajectory.npz, trajectories.png")
