@@ -216,19 +216,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--rate", type=float, default=100.0, help="step rate of the main run, Hz (default 100)")
     g.add_argument("--probe-seconds", type=float, default=5.0, help="length of each capacity probe, s (default 5)")
     g.add_argument("--probes", type=int, default=6, help="capacity probes per search, at most (default 6; 0: none)")
-    p.set_defaults(func=_bench)
+    p.set_defaults(func=_lazy("sim.bench.command", "bench_command"))
 
     p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=_lazy("sim.results.outputs", "demo_command"))
     return parser
-
-
-def _bench(args: argparse.Namespace) -> int:
-    """``hetdat bench``: ``starts`` has its own command (:mod:`sim.bench.starts`), the others go to the dispatcher."""
-    if args.what == "starts":
-        return _lazy("sim.bench.starts", "starts_command")(args)
-    return _lazy("sim.bench.engine", "bench_command")(args)
 
 
 def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:

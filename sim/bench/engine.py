@@ -1,7 +1,6 @@
-"""``hetdat bench``: speed of the in-process engine (``engine``) and of the Zenoh runtime (``net``, ``load``).
+"""``hetdat bench engine``: speed of the in-process engine, medians of several runs in this process.
 
-Benchmarks report medians of several runs measured in the same invocation, and
-the targets they are held to; tests never time anything. Workloads:
+Workloads:
 
 - ``single_run_wall_s``: the paper's example, 100 s at dt = 1e-3, one run,
   under Algorithm 1 with the boundary layer (mode ``robust``). As printed
@@ -20,21 +19,18 @@ the targets they are held to; tests never time anything. Workloads:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import os
 import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agents.references import sinusoid
+from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge
 from sim.engine.batch import simulate, simulate_batch
 from sim.scenario.model import Scenario, from_dict, load
 
@@ -45,7 +41,6 @@ TARGETS = {
     "batch_agent_steps_per_s": (">=", 2e7),
     "large_graph_agent_steps_per_s": (">=", 1e7),
 }
-_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
@@ -114,7 +109,7 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         ("single_run_wall_s", "paper.toml", ["algorithm.mode=robust"]),
         ("single_run_wall_s_alg2", "paper-filter.toml", []),
     ):
-        scn = load(_EXAMPLES / path, sets + [f"run.T={single_T}", f"run.tail_from={0.6 * single_T}"])
+        scn = load(EXAMPLES / path, sets + [f"run.T={single_T}", f"run.tail_from={0.6 * single_T}"])
         say(f"{key}: {path} {' '.join(sets)}, T = {single_T:g} s, {rep} run(s)")
         res = simulate(scn)
         assert not res.diverged, f"{key}: the benchmark run diverged"
@@ -132,7 +127,7 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         ("batch_agent_steps_per_s_alg2", "paper-filter.toml", False),
     ):
         sets = [f"run.T={batch_T}", f"run.tail_from={batch_T / 2}", "run.sample_dt=0.1"]
-        base = load(_EXAMPLES / path, sets + (["algorithm.mode=robust"] if path == "paper.toml" else []))
+        base = load(EXAMPLES / path, sets + (["algorithm.mode=robust"] if path == "paper.toml" else []))
         scns = batch_variants(base, n_batch, seed=1, distinct_refs=distinct)
         say(f"{key}: {n_batch} variants x {len(base.agents)} agents x {base.run.n_steps} steps, {rep} run(s)")
         med, times = _median_time(lambda s=scns: simulate_batch(s), rep)
@@ -148,48 +143,25 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         out[key], out[f"{key}_runs"] = work / med, [work / t for t in times]
 
     # A quick run's workloads are smaller than the targets', so it judges nothing.
-    out["targets"] = {
-        k: {"op": op, "value": v, "met": None if quick else _met(out[k], op, v)} for k, (op, v) in TARGETS.items()
-    }
+    out["targets"] = judge(TARGETS, out, not quick)
     out["quick"] = quick
     out["repeats"] = rep
     out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__}
     return out
 
 
-# The impaired workload: each algorithm with the impairments of the channel it reads. Algorithm 2
-# (comm): a normal delay and Gilbert-Elliott loss. Algorithm 1 (sensing): Gilbert-Elliott loss and
-# sensing noise, with a boundary layer of 0.5 (clean and impaired alike): at the automatic width
-# (0.0625) any sensing noise, even 0.001, makes the Euler-Lagrange agents' adaptation drift until the
-# run diverges (42 s at 0.001, 2.8 s at 0.05), which would time nothing. Both stay bounded over 100 s.
-IMPAIRMENTS = {
-    1: [
-        "network.sensing.loss.kind=gilbert-elliott",
-        "network.sensing.loss.p=0.01",
-        "network.sensing.loss.r=0.3",
-        "network.sensing.noise.std=0.01",
-    ],
-    2: [
-        "network.comm.delay.kind=normal",
-        "network.comm.delay.mean=0.02",
-        "network.comm.delay.std=0.005",
-        "network.comm.loss.kind=gilbert-elliott",
-        "network.comm.loss.p=0.01",
-        "network.comm.loss.r=0.3",
-    ],
-}
-
-
 def bench_impaired(T: float, repeats: int, say: Callable[[str], None]) -> dict[str, Any]:
-    """The paper example with and without impairments, runs interleaved; medians and their ratio.
+    """The paper example with and without the impairments of :data:`sim.bench.common.IMPAIRMENTS`, interleaved.
 
     ``impaired_over_clean_engine`` is the larger of the two algorithms' time ratios.
     """
     out: dict[str, Any] = {}
+    # Algorithm 1's boundary layer is 0.5, clean and impaired alike: at the automatic width the
+    # sensing noise makes the Euler-Lagrange agents' adaptation drift until the run diverges.
     workloads = ((1, "paper.toml", ["algorithm.mode=robust", "algorithm.eps=0.5"]), (2, "paper-filter.toml", []))
     for alg, path, sets in workloads:
         base = sets + [f"run.T={T}", f"run.tail_from={0.6 * T}"]
-        clean, impaired = load(_EXAMPLES / path, base), load(_EXAMPLES / path, base + IMPAIRMENTS[alg])
+        clean, impaired = load(EXAMPLES / path, base), load(EXAMPLES / path, base + IMPAIRMENTS[alg])
         say(f"impaired_alg{alg}: {path}, T = {T:g} s, clean and impaired interleaved, {repeats} run(s) each")
         t_clean, t_imp = [], []
         for _ in range(repeats):
@@ -254,37 +226,3 @@ def bench_memory(n: int = 200, T: float = 5.0) -> dict[str, Any]:
     proc.join()
     return {"complete_graph_impaired_peak_mb": peak, "complete_graph_impaired_wall_s": time.perf_counter() - t0,
             "complete_graph_impaired_links": n * (n - 1)}  # fmt: skip
-
-
-def _met(val: float, op: str, target: float) -> bool:
-    return val <= target if op == "<=" else val >= target
-
-
-def bench_command(args: argparse.Namespace) -> int:
-    """``hetdat bench engine|net|sweep|load``: print a table, or JSON with ``--json``."""
-    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.json else None
-    if args.what == "engine":
-        res = bench_engine(args.repeats, args.quick, log)
-    elif args.what == "sweep":
-        from sim.bench.sweep import bench_sweep_command
-
-        res = bench_sweep_command(args)
-    elif args.what == "load":
-        from sim.bench.load import bench_load
-
-        res = bench_load(args)
-    else:
-        from sim.bench.net import bench_net
-
-        res = bench_net(args)
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return 0
-    for key, val in res.items():
-        if key.endswith(("_runs", "_probes")) or key in ("targets", "machine", "links_with_loss", "processes"):
-            continue
-        print(f"  {key:<44} {val:.4g}" if isinstance(val, float) else f"  {key:<44} {val}")
-    for key, t in res.get("targets", {}).items():
-        verdict = "not judged (--quick)" if t["met"] is None else ("met" if t["met"] else "NOT met")
-        print(f"  target {key} {t['op']} {t['value']:g}: {verdict}")
-    return 0

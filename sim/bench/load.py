@@ -40,7 +40,6 @@ import math
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -51,11 +50,10 @@ import numpy as np
 
 from agents.agentfile import agent_ids, load_agent_file
 from agents.channel import link_table, offered_steps
-from sim.bench.net import _toml
+from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.net.launch import launch
 from sim.scenario.model import Scenario, load
 
-_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 MISS_LIMIT = 0.01  # a probe passes when its agents miss fewer than this fraction of their deadlines
 TARGETS = {
     "deadline_miss_fraction": ("<", MISS_LIMIT),
@@ -78,7 +76,7 @@ def load_toml(n: int = 32, mean_degree: float = 4.0, seed: int = 0) -> str:
     kinds = ("single", "double")
     agents = [(kinds[i % 2], (8.0 + i, 3.0 * (i % 6)), 1.0 + (i % 6)) for i in range(n)]
     deg = min(float(mean_degree), float(n - 1))
-    return _toml(f"load-{n}", agents, f'kind = "random"\nmean_degree = {deg}\nseed = {seed}')
+    return scenario_toml(f"load-{n}", agents, f'kind = "random"\nmean_degree = {deg}\nseed = {seed}')
 
 
 def realtime_overrides(rate_hz: float, seconds: float) -> list[str]:
@@ -338,7 +336,7 @@ def bench_load(args: argparse.Namespace, log: Callable[[str], None] | None = Non
         Progress lines (default: stderr unless ``args.json``).
     """
     quiet = getattr(args, "json", False)
-    say = log or ((lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    say = log or stderr_log(quiet)
     quick = bool(getattr(args, "quick", False))
     n = int(getattr(args, "agents", 32))
     seconds = float(getattr(args, "seconds", 60.0))
@@ -376,17 +374,14 @@ def bench_load(args: argparse.Namespace, log: Callable[[str], None] | None = Non
         out["capacity_hz"], out["capacity_probes"] = capacity_search(
             probe_of(scenario, f"{n} agents"), rate, max_probes, known=(rate, passed(out))
         )
-        paper = _EXAMPLES / "paper-filter.toml"
+        paper = EXAMPLES / "paper-filter.toml"
         out["capacity_hz_6"], out["capacity_probes_6"] = capacity_search(
             probe_of(paper, "paper example (6 agents)"), rate, max_probes
         )
     out["probe_seconds"] = probe_s
     out["max_probes"] = max_probes
     out["capacity_resolution"] = RESOLUTION
-    out["targets"] = {
-        k: {"op": op, "value": v, "met": None if quick or out[k] is None else _met(out[k], op, v)}
-        for k, (op, v) in TARGETS.items()
-    }
+    out["targets"] = judge(TARGETS, out, not quick)
     out["quick"] = quick
     out["machine"] = {
         "cpus": os.cpu_count(),
@@ -395,7 +390,3 @@ def bench_load(args: argparse.Namespace, log: Callable[[str], None] | None = Non
         "load_avg_1min_after": os.getloadavg()[0],
     }
     return out
-
-
-def _met(val: float, op: str, target: float) -> bool:
-    return {"<": val < target, "<=": val <= target, ">=": val >= target, ">": val > target}[op]

@@ -26,7 +26,7 @@ one invocation are comparable with each other. Workloads:
 - ``lockstep_steps_per_s_router_impaired`` and ``..._clean``, ``impaired_over_clean_net``:
   the paper's example through the router with and without the comm impairments of
   ``hetdat bench engine`` (a normal delay of 20 +- 5 ms and Gilbert-Elliott loss,
-  :data:`sim.bench.engine.IMPAIRMENTS`), alternating as above; the ratio of steps per second.
+  :data:`sim.bench.common.IMPAIRMENTS`), alternating as above; the ratio of steps per second.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
   alone, with no dynamics, no checks and no bookkeeping (:func:`pattern_rate`):
@@ -67,14 +67,13 @@ from typing import Any
 
 import numpy as np
 
-from sim.bench.engine import IMPAIRMENTS
+from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge, scenario_toml, stderr_log
 from sim.net.launch import launch
 from sim.net.options import SECURE_DEFAULT
 from sim.net.ports import free_port, free_ports
 from sim.net.processes import ONE_WORKER_ENV, Child, child_env, spawn, stop_children, wait_listening
 from sim.scenario.model import load
 
-_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 TARGETS = {
     "lockstep_steps_per_s_router": (">=", 2000.0),
     "lockstep_steps_per_s_peer": (">=", 2500.0),
@@ -110,7 +109,7 @@ def retry_start(what: str, run: Callable[[], Any], retries: list[dict[str, str]]
 # --------------------------------------------------------------------------- scenarios
 def two_agent_toml() -> str:
     """Two agents of the paper's example (a single and a double integrator) joined by one edge."""
-    return _toml(
+    return scenario_toml(
         "bench-2",
         [("single", (8.0, 0.0), 1.0), ("double", (10.0, 6.0), 3.0)],
         "edges = [[1, 2]]",
@@ -121,31 +120,7 @@ def random_graph_toml(n: int = 32, mean_degree: float = 4.0) -> str:
     """``n`` agents, kinds in turn single, double, Euler-Lagrange, on a random connected graph."""
     kinds = ("single", "double", "euler-lagrange")
     agents = [(kinds[i % 3], (8.0 + i, 3.0 * (i % 6)), 1.0 + (i % 6)) for i in range(n)]
-    return _toml(f"bench-{n}", agents, f'kind = "random"\nmean_degree = {mean_degree}\nseed = 0')
-
-
-def _toml(name: str, agents: list[tuple[str, tuple[float, float], float]], graph: str) -> str:
-    lines = [
-        f'name = "{name}"',
-        "[run]",
-        "T = 1.0",
-        "dt = 1e-3",
-        "tail_from = 0.0",
-        "[algorithm]",
-        'id = 2\nmode = "robust"\neta = 3.0\nkappa = 2.0\ngamma = 1.0\nmu = 2.0\nalpha = 15.0',
-        "[graph]",
-        graph,
-    ]
-    w1, w2 = 0.12566370614359174, 0.06283185307179587
-    for i, (kind, x0, a) in enumerate(agents, 1):
-        lines += ["[[agents]]", f"id = {i}", f'kind = "{kind}"', f"x0 = [{x0[0]}, {x0[1]}]"]
-        if kind == "euler-lagrange":
-            lines.append(f'plant = {{ model = "point-mass", m = {1.0 + 0.1 * (i % 5)}, c = 0.5 }}')
-        lines.append(
-            f'reference = {{ kind = "sinusoid", amplitude = [{3 * a}, {4 * a}], omega = [{w1}, {w2}], '
-            "phase = [0.0, 1.5707963267948966] }"
-        )
-    return "\n".join(lines) + "\n"
+    return scenario_toml(f"bench-{n}", agents, f'kind = "random"\nmean_degree = {mean_degree}\nseed = 0')
 
 
 # --------------------------------------------------------------------------- measurements
@@ -215,7 +190,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         Progress lines (default: stderr unless ``args.json``).
     """
     quiet = getattr(args, "json", False)
-    say = log or ((lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    say = log or stderr_log(quiet)
     quick = bool(args.quick)
     rep = 1 if quick else max(1, int(args.repeats))
     T6, T2, T32 = (1.0, 1.0, 0.3) if quick else (5.0, 5.0, 2.0)
@@ -245,7 +220,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
             runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
             say(f"[{r + 1}/{rep}] 2 agents, lockstep, router, T = {T2:g} s ...")
             runs["2"].append(rate("2 agents, router", partial(lockstep_rate, s2, [f"run.T={T2}"], "router", work))[0])
-            paper = _EXAMPLES / "paper-filter.toml"
+            paper = EXAMPLES / "paper-filter.toml"
             sets6 = [f"run.T={T6}", "run.tail_from=0"]
             for topo in ("router", "peer"):
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, {topo}, T = {T6:g} s ...")
@@ -314,10 +289,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     }
     for k, src in sources.items():
         out[f"{k}_runs"] = runs[src]
-    out["targets"] = {
-        k: {"op": op, "value": v, "met": None if quick else (out[k] <= v if op == "<=" else out[k] >= v)}
-        for k, (op, v) in TARGETS.items()
-    }
+    out["targets"] = judge(TARGETS, out, not quick)
     out["start_retries"] = retries
     out["quick"] = quick
     out["repeats"] = rep

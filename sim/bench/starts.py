@@ -40,7 +40,6 @@ import shutil
 import signal
 import statistics
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -51,8 +50,9 @@ from typing import Any
 
 import numpy as np
 
-_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
-DEFAULT_SCENARIO = _EXAMPLES / "paper-filter.toml"
+from sim.bench.common import EXAMPLES, stderr_log
+
+DEFAULT_SCENARIO = EXAMPLES / "paper-filter.toml"
 _UP = re.compile(r"agent (\d+): all \d+ agents up; stepping")
 _PY_FRAME = re.compile(r"^\s+(\S+) \((\S+\.py):(\d+)\)")  # py-spy: "    name (file.py:line)"
 _FH_FRAME = re.compile(r'^\s+File "([^"]+\.py)", line (\d+) in (\S+)')  # faulthandler
@@ -581,7 +581,7 @@ def starts_command(args: argparse.Namespace) -> int:
     scenario = Path(args.scenario) if args.scenario else DEFAULT_SCENARIO
     if not scenario.is_file():
         raise ScenarioError(f"--scenario: no such file {str(scenario)!r}")
-    say = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
+    say = stderr_log(args.json)
     res = bench_starts(
         runs=args.runs,
         topology=args.topology,

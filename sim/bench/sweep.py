@@ -24,23 +24,21 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from sim.bench.common import EXAMPLES, judge
 from sim.study.plan import make_plan
 from sim.study.sweep import run_sweep
 
-TARGET = (">=", 200.0)
+TARGETS = {"cells_per_minute": (">=", 200.0)}
 GRID = {
     "network.comm.delay.value": [0.0, 0.005, 0.02, 0.05],
     "network.comm.loss.p": [0.0, 0.1, 0.3],
     "algorithm.id": [1, 2],
     "network.sensing.noise.std": [0.0005, 0.001],
 }
-_EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _one(T: float, jobs: int, dedup: bool) -> dict[str, Any]:
-    plan = make_plan(
-        _EXAMPLES / "paper.toml", ["algorithm.mode=robust", f"run.T={T}", f"run.tail_from={0.6 * T}"], GRID
-    )
+    plan = make_plan(EXAMPLES / "paper.toml", ["algorithm.mode=robust", f"run.T={T}", f"run.tail_from={0.6 * T}"], GRID)
     with tempfile.TemporaryDirectory(prefix="hetdat-bench-sweep-") as tmp:
         res = run_sweep(plan, Path(tmp) / "sweep", jobs=jobs, progress=False, dedup=dedup)
     assert not res.interrupted and len(res.rows) == len(plan.cells), "the benchmark sweep did not finish"
@@ -69,7 +67,6 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     every = _one(T, jobs, False)
     med = statistics.median(walls)
     cpm = 60.0 * cells / med
-    op, target = TARGET
     return {
         "cells_per_minute": cpm,
         "cells_per_minute_runs": [60.0 * cells / w for w in walls],
@@ -88,7 +85,7 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
         "quick": quick,
         "machine": {"cpus": jobs, "load_avg_1min_before": load_before, "load_avg_1min_after": os.getloadavg()[0]},
         # A quick run's cells are 10 s long, so it judges nothing.
-        "targets": {"cells_per_minute": {"op": op, "value": target, "met": None if quick else cpm >= target}},
+        "targets": judge(TARGETS, {"cells_per_minute": cpm}, not quick),
     }
 
 
