@@ -14,6 +14,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from router.security import add_security_args
+from sim.zenoh_args import add_zenoh_args
 
 EXIT_BAD_INPUT = 2
 
@@ -56,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
-    p.set_defaults(func=_lazy("sim.results.outputs", "sim_command"))
+    p.set_defaults(func=_lazy("sim.engine.command", "sim_command"))
 
     p = sub.add_parser("run", help="run a scenario as one OS process per agent over Zenoh")
     _scenario_args(p)
@@ -99,13 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_lazy("sim.net.commands", "assemble_command"))
 
     p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)",
-    )
+    add_zenoh_args(p, ("listen",), listen_help="endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
     p.add_argument("--config", default=None, help="Zenoh JSON5 configuration file to start from")
     add_security_args(p, credentials=False, users=True)
     p.add_argument("--acl", default=None, metavar="FILE", help="access_control block (JSON5), e.g. from hetdat secrets")
@@ -114,17 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("agent", help="run one agent of a scenario as this process")
     _scenario_args(p)
     p.add_argument("--id", type=int, required=True, help="the agent's id in the scenario")
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="router or peer endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    p.add_argument(
-        "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on (peer-to-peer runs)"
-    )
-    p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
+    add_zenoh_args(p)
     p.add_argument("--run", dest="run_id", default="default", help="run id: keys are hetdat/<run>/...")
     p.add_argument("--out", default=None, help="folder for this agent's own trajectory file")
     p.add_argument(
@@ -152,11 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("record", help="write recording.rrd for a finished run folder (sim or run)")
     p.add_argument("dir", help="run folder holding trajectory.npz or the agents' files")
-    p.set_defaults(func=_lazy("sim.record.recorder", "record_command"))
+    p.set_defaults(func=_lazy("sim.record.convert", "record_command"))
 
     p = sub.add_parser("view", help="open a run folder's recording.rrd in the rerun viewer")
     p.add_argument("dir", help="run folder holding recording.rrd")
-    p.set_defaults(func=_lazy("sim.record.recorder", "view_command"))
+    p.set_defaults(func=_lazy("sim.record.view", "view_command"))
 
     p = sub.add_parser("sweep", help="run a grid of experiments in process (batched, parallel, resumable)")
     _scenario_args(p)
@@ -220,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
     p.add_argument("--out", default="out/demo", help="output folder")
-    p.set_defaults(func=_lazy("sim.results.outputs", "demo_command"))
+    p.set_defaults(func=_lazy("sim.demo", "demo_command"))
     return parser
 
 

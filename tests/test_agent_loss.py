@@ -28,7 +28,7 @@ from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
 from sim.net.launch import launch
 from sim.net.processes import RunHandle
-from sim.results.outputs import summary
+from sim.results.summary import summary
 from sim.scenario.model import ScenarioError, load
 
 ROOT = Path(__file__).resolve().parent.parent

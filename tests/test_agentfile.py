@@ -24,7 +24,7 @@ from agents.agentfile import (
 from agents.node import Node
 from sim.net.assemble import assemble
 from sim.net.cmdline import node_settings
-from sim.results.outputs import summary
+from sim.results.summary import summary
 from sim.scenario.model import load
 from tests.equivalence import run_memory_nodes
 

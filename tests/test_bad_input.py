@@ -258,7 +258,7 @@ def test_failed_write_is_one_line_and_keeps_earlier_files(tmp_path: Path, monkey
 
 
 def test_any_other_os_error_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sim.results.outputs as report
+    import sim.engine.command as report
 
     def gone(*_: Any, **__: Any) -> None:
         raise PermissionError(errno.EACCES, "Permission denied", "/some/file")

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from sim.cli import build_parser, main
+from sim.demo import comparison_table
 from sim.results.metrics import consensus_error, mean_error, settling_time, summarise, tracking_error
-from sim.results.outputs import comparison_table
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "examples" / "paper.toml")
@@ -73,7 +73,7 @@ def test_sim_json_prints_the_summary(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_ctrl_c_ends_the_run_and_still_writes_it_marked_incomplete(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sim.results.outputs as report
+    import sim.engine.command as report
 
     real = report.simulate
 

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from sim.cli import build_parser
-from sim.record import recorder as record
+from sim.record import live as record
 from sim.scenario import model as scenario
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,8 @@ import pytest
 
 from agents.channel import ChannelModel, Delay, Link, Loss
 from sim.engine.batch import simulate, simulate_batch
-from sim.results.outputs import summary, write_outputs
+from sim.results.outputs import write_outputs
+from sim.results.summary import summary
 from sim.scenario.model import Scenario, from_dict, load
 
 ROOT = Path(__file__).resolve().parent.parent

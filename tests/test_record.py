@@ -18,7 +18,7 @@ import pytest
 from agents import messages as msg
 from agents.transport import zenoh_config
 from sim.cli import main as cli_main
-from sim.record import recorder as record
+from sim.record import convert, draw, live, view
 
 ROOT = Path(__file__).resolve().parents[1]
 RRD_MAGIC = b"RRF2"
@@ -40,7 +40,7 @@ def column(batches: list, name: str) -> list:
 
 
 def times(batches: list) -> np.ndarray:
-    return np.concatenate([b.column(record.TIMELINE).cast("int64").to_numpy() for b in batches]) * 1e-9
+    return np.concatenate([b.column(draw.TIMELINE).cast("int64").to_numpy() for b in batches]) * 1e-9
 
 
 # --------------------------------------------------------------------------- after the fact
@@ -65,7 +65,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert record.record_command(argparse.Namespace(dir=str(run_dir))) == 0
+    assert convert.record_command(argparse.Namespace(dir=str(run_dir))) == 0
     assert "recording.rrd" in capsys.readouterr().out
     rrd = run_dir / "recording.rrd"
     assert rrd.stat().st_size > 10_000
@@ -89,7 +89,7 @@ def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytes
         )
         trail = column(ents[f"/world/trails/{agent}"], "LineStrips2D:strips")
         assert len(trail) == len(t)
-        assert all(1 <= len(row[0]) <= record.TRAIL_POINTS + 1 for row in trail)
+        assert all(1 <= len(row[0]) <= draw.TRAIL_POINTS + 1 for row in trail)
         np.testing.assert_allclose(trail[-1][0][-1], x[-1, i, :2], rtol=1e-6)  # the trail ends at the agent
     np.testing.assert_allclose(
         np.array(column(ents["/world/average"], "Points2D:positions"))[:, 0, :], r_avg, rtol=1e-6
@@ -121,7 +121,7 @@ def test_record_plots_the_first_two_components(tmp_path: Path, p: int) -> None:
         ids=np.array([1, 2, 3]),
         kinds=np.array(["single", "double", "euler-lagrange"]),
     )
-    assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 0
+    assert convert.record_command(argparse.Namespace(dir=str(tmp_path))) == 0
     ents = read_rrd(tmp_path / "recording.rrd")
     pos = np.array(column(ents["/world/agents/2"], "Points2D:positions"))[:, 0, :]
     expect = x[:, 1, :2] if p >= 2 else np.concatenate([x[:, 1, :], np.zeros((S, 1))], axis=1)
@@ -135,16 +135,16 @@ def test_record_plots_the_first_two_components(tmp_path: Path, p: int) -> None:
 
 
 def test_record_without_a_trajectory_is_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 2
+    assert convert.record_command(argparse.Namespace(dir=str(tmp_path))) == 2
     assert "trajectory.npz not found" in capsys.readouterr().err
     (tmp_path / "trajectory.npz").write_bytes(b"not a zip")
-    assert record.record_command(argparse.Namespace(dir=str(tmp_path))) == 2
+    assert convert.record_command(argparse.Namespace(dir=str(tmp_path))) == 2
     assert "not a trajectory file" in capsys.readouterr().err
     assert not (tmp_path / "recording.rrd").exists()
 
 
 def test_trail_is_bounded_evenly_spaced_and_ends_at_the_point() -> None:
-    trail = record.Trail(max_points=16)
+    trail = draw.Trail(max_points=16)
     pts = np.stack([np.arange(1000.0), np.zeros(1000)], axis=1)
     for k in range(1000):
         strip = trail.push(pts[k])
@@ -160,7 +160,7 @@ def test_trail_is_bounded_evenly_spaced_and_ends_at_the_point() -> None:
 def test_view_without_display_prints_the_hint_and_spawns_nothing(
     run_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    record.record_command(argparse.Namespace(dir=str(run_dir)))
+    convert.record_command(argparse.Namespace(dir=str(run_dir)))
     capsys.readouterr()
     monkeypatch.setattr(sys, "platform", "linux")
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -171,23 +171,23 @@ def test_view_without_display_prints_the_hint_and_spawns_nothing(
 
     monkeypatch.setattr(subprocess, "call", no_spawn)
     monkeypatch.setattr(subprocess, "Popen", no_spawn)
-    assert record.view_command(argparse.Namespace(dir=str(run_dir))) == 0
+    assert view.view_command(argparse.Namespace(dir=str(run_dir))) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1
     assert f"`rerun {run_dir / 'recording.rrd'}`" in out
 
 
 def test_view_with_a_display_runs_the_viewer_on_the_file(run_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    record.record_command(argparse.Namespace(dir=str(run_dir)))
+    convert.record_command(argparse.Namespace(dir=str(run_dir)))
     monkeypatch.setattr(sys, "platform", "linux")
     monkeypatch.setenv("DISPLAY", ":0")
     calls: list[list[str]] = []
-    assert record.view_command(argparse.Namespace(dir=str(run_dir)), spawn=lambda cmd: calls.append(cmd) or 0) == 0
+    assert view.view_command(argparse.Namespace(dir=str(run_dir)), spawn=lambda cmd: calls.append(cmd) or 0) == 0
     assert calls == [[sys.executable, "-m", "rerun", str(run_dir / "recording.rrd")]]
 
 
 def test_view_without_a_recording_is_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert record.view_command(argparse.Namespace(dir=str(tmp_path)), spawn=lambda cmd: 1 / 0) == 2
+    assert view.view_command(argparse.Namespace(dir=str(tmp_path)), spawn=lambda cmd: 1 / 0) == 2
     assert "recording.rrd not found" in capsys.readouterr().err
 
 
@@ -253,7 +253,7 @@ def wait_recorder(session: object, run: str, timeout: float = 10.0) -> None:
 
     deadline = time.monotonic() + timeout
     with session.liveliness().declare_subscriber(  # type: ignore[attr-defined]
-        record.recorder_token_key(run), zenoh.handlers.FifoChannel(16), history=True
+        live.recorder_token_key(run), zenoh.handlers.FifoChannel(16), history=True
     ) as sub:
         while (sample := sub.try_recv()) is None or sample.kind != zenoh.SampleKind.PUT:
             assert time.monotonic() < deadline, "the recorder never subscribed"
@@ -302,7 +302,7 @@ def test_live_recorder_records_counts_rejects_and_stops_on_sigterm(tmp_path: Pat
     assert np.array(column(ents["/network/1"], "Scalars:scalars")).shape == (20, 3)
     assert len(column(ents["/world/average"], "Points2D:positions")) == 20
     rates = ents["/messages/1/telemetry"]
-    assert record.WALL_TIMELINE in rates[0].schema.names
+    assert draw.WALL_TIMELINE in rates[0].schema.names
     assert sum(v[0] for v in column(rates, "Scalars:scalars")) > 0
     assert "/messages/1/pos" in ents
 
@@ -366,7 +366,7 @@ def test_live_recorder_without_a_router_fails_cleanly(tmp_path: Path) -> None:
 
 def test_recorder_imports_nothing_heavy() -> None:
     code = (
-        "import sys, sim.record.recorder; heavy = [m for m in ('matplotlib', 'sim.engine.batch', "
+        "import sys, sim.record.live; heavy = [m for m in ('matplotlib', 'sim.engine.batch', "
         "'sim.results.outputs', 'zenoh', 'rerun') "
         "if m in sys.modules]; print(heavy)"
     )
@@ -376,12 +376,12 @@ def test_recorder_imports_nothing_heavy() -> None:
 
 def test_disk_budget_stops_at_the_size_or_the_disk_reserve(tmp_path: Path) -> None:
     rrd = tmp_path / "recording.rrd"
-    assert record.DiskBudget(rrd, max_bytes=100, reserve_bytes=0).exceeded(0.0) is None  # no file yet
+    assert live.DiskBudget(rrd, max_bytes=100, reserve_bytes=0).exceeded(0.0) is None  # no file yet
     rrd.write_bytes(b"x" * 200)
-    budget = record.DiskBudget(rrd, max_bytes=100, reserve_bytes=0, period_s=10.0)
+    budget = live.DiskBudget(rrd, max_bytes=100, reserve_bytes=0, period_s=10.0)
     assert "reached its budget of 0.0001 MB" in (budget.exceeded(1.0) or "")
     assert budget.exceeded(2.0) is None  # looked at again only after period_s
-    huge = record.DiskBudget(rrd, max_bytes=1 << 40, reserve_bytes=1 << 60)
+    huge = live.DiskBudget(rrd, max_bytes=1 << 40, reserve_bytes=1 << 60)
     assert "kept for the run's results" in (huge.exceeded(0.0) or "")
 
 

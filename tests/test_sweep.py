@@ -17,7 +17,7 @@ import pytest
 from agents.messages import encode_filter
 from sim.cli import main
 from sim.engine.batch import simulate, simulate_batch
-from sim.results.outputs import summary
+from sim.results.summary import summary
 from sim.study.columns import TIMING_COLUMNS
 from sim.study.grid import SweepError, parse_grid_args, split_values, toml_value
 from sim.study.plan import make_plan, make_tasks

@@ -1,7 +1,7 @@
-"""``python -m sim.record``: the recorder's own entry point (the live recorder and offline conversion)."""
+"""``python -m sim.record``: the recorder's own entry point (the live recorder, :mod:`sim.record.live`)."""
 
 import sys
 
-from sim.record.recorder import main
+from sim.record.live import main
 
 sys.exit(main())

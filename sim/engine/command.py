@@ -1,0 +1,61 @@
+"""``hetdat sim``: simulate a scenario in process, write its outputs, print its summary."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sim.engine.batch import simulate
+from sim.results.outputs import write_outputs
+from sim.results.paths import output_dir
+from sim.results.summary import show_summary, summary
+from sim.scenario import budget
+from sim.scenario.model import Scenario, load
+
+
+def progress_printer(label: str) -> Callable[[float], None] | None:
+    """A progress callback that redraws one stderr line, or None when stderr is not a terminal."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(frac: float) -> None:
+        print(f"\r  {label}: {100 * frac:5.1f} %", end="", file=sys.stderr, flush=True)
+
+    return show
+
+
+def run_in_process(scn: Scenario, out: Path | None, figure: bool = True) -> dict[str, Any]:
+    """Simulate ``scn`` in process, write its outputs (if ``out``), return the summary."""
+    show = progress_printer(f"simulating {scn.name}")
+    stop = threading.Event()
+    # Ctrl-C ends the run between two steps; what was run is still written, marked incomplete.
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        res = simulate(scn, show, stop)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if show is not None:
+        print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
+    summ = summary(scn, res, {"engine": "in-process"})
+    if out is not None:
+        write_outputs(out, scn, res, summ, figure)
+    return summ
+
+
+def sim_command(args: argparse.Namespace) -> int:
+    """``hetdat sim``: simulate in process, write the outputs, print the summary.
+
+    The run's memory and length are checked (:func:`sim.scenario.budget.check`) and its output
+    folder created and probed (:func:`sim.results.paths.output_dir`) before anything runs.
+    """
+    scn = load(args.scenario, args.overrides)
+    budget.check(scn, mode="sim", figure=not args.no_figure)
+    out = output_dir(args.out, scn.name)
+    summ = run_in_process(scn, out, figure=not args.no_figure)
+    show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
+    return 0 if summ["complete"] else 130
