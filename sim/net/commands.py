@@ -101,7 +101,8 @@ def assemble_command(args: argparse.Namespace) -> int:
     hand. What no agent file covers is NaN, the run is marked incomplete, and the
     metrics are those of what was run. Exit 0 for a complete run, 1 otherwise.
     """
-    from sim.results.outputs import show_summary, summary, write_outputs
+    from sim.results.outputs import write_outputs
+    from sim.results.summary import show_summary, summary
 
     out_dir = Path(args.dir)
     manifest = out_dir / RUN_MANIFEST
@@ -172,7 +173,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 def _print_run(summ: dict[str, Any], out: Path) -> None:
     """The summary of ``hetdat run`` as text: the in-process lines, the network line, agents that did not end well."""
-    from sim.results.outputs import print_summary
+    from sim.results.summary import print_summary
 
     print_summary(summ)
     net = summ["network"]

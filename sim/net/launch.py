@@ -106,7 +106,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
 
 def summarise(scn: Scenario, opts: RunOptions, folder: RunFolder, procs: RunProcesses, wall: float) -> dict[str, Any]:
     """Assemble the agents' files, add what the launcher knows (security, exit codes, faults), write the outputs."""
-    from sim.results.outputs import summary, write_outputs
+    from sim.results.outputs import write_outputs
+    from sim.results.summary import summary
 
     agents = procs.agents
     exited = {i: c.exited_at for i, c in agents.items()}
