@@ -66,7 +66,7 @@ if TYPE_CHECKING:
 
 STATS_NAME = "recorder-stats.json"
 # Unlike agents.messages.TERMINAL, not "timeout": an agent that timed out counts as finished once its token is gone.
-FINAL_STATES = ("done", "diverged", "stopped", "error")
+FINAL_STATES = (msg.DONE, msg.DIVERGED, msg.STOPPED, msg.ERROR)
 
 
 @dataclass
@@ -111,8 +111,7 @@ class LiveRecorder:
     RATE_PERIOD_S = 1.0
     FLUSH_PERIOD_S = 0.25
     MAX_PENDING_STEPS = 10_000
-    # Longer than zenoh takes to re-declare tokens on a new link (tens of ms on loopback), and than the
-    # few ms between a token's going and the link's going, in either order, when a router dies.
+    # Longer than zenoh takes to re-declare tokens on a new link, and than a token's going precedes its link's.
     LOST_GRACE_S = 1.0
 
     def __init__(
@@ -412,6 +411,22 @@ class DiskBudget:
         return None
 
 
+@dataclass
+class Ending:
+    """Why the live recorder stopped, as far as it got: what ``recorder-stats.json`` says of it.
+
+    Attributes
+    ----------
+    stopped_by : str
+        "signal" (until another reason is known), "all-done" or "disk-budget".
+    budget_note : str, optional
+        Why the disk budget stopped it (:meth:`DiskBudget.exceeded`).
+    """
+
+    stopped_by: str = "signal"
+    budget_note: str | None = None
+
+
 def recorder_token_key(run: str) -> str:
     """Return the key of the token the live recorder holds once subscribed: ``hetdat/<run>/recorder/alive``."""
     return f"{msg.KEY_ROOT}/{run}/recorder/alive"
@@ -424,8 +439,8 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     when :meth:`LiveRecorder.finished`. Once subscribed it declares the
     liveliness token :func:`recorder_token_key`: a launcher that waits for it
     before starting the agents loses no message (samples queue while rerun is
-    imported). A publisher's matching status is no substitute: it turned true
-    before the recorder had subscribed in our tests.
+    imported); a publisher's matching status is no substitute (it can turn true
+    before the recorder has subscribed).
 
     ``recorder-stats.json`` is a JSON object (see :meth:`LiveRecorder.stats`):
     ``run``, ``stopped_by`` ("signal", "all-done" or "error"), ``received``,
@@ -448,7 +463,6 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     key = f"{msg.KEY_ROOT}/{settings.run}/**"
     alive_keys = f"{msg.KEY_ROOT}/{settings.run}/alive/*"
-    stopped_by = "signal"
     try:
         # The ordinary transport, with its transmit queue: a recorder that falls behind
         # should not push back on the routing of the agents' messages sooner than it must.
@@ -469,35 +483,52 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
         rec = open_recording(out / RRD_NAME, live=True)
         recorder = LiveRecorder(rec, settings.run, settings.expected)
         disk = DiskBudget(out / RRD_NAME, settings.max_bytes, settings.reserve_bytes)
-        budget_note: str | None = None
+        ending = Ending()
         print(f"hetdat recorder: subscribed to {key}, writing {out / RRD_NAME}", file=sys.stderr, flush=True)
         try:
-            while not stop.is_set():
-                _follow_link(link, recorder, settings.connect)
-                got = _drain(sub, lsub, recorder, budget=10_000)
-                recorder.tick()
-                if recorder.finished():
-                    stopped_by = "all-done"
-                    break
-                budget_note = disk.exceeded(time.monotonic())
-                if budget_note is not None:
-                    stopped_by = "disk-budget"
-                    print(f"hetdat recorder: stopped recording: {budget_note}", file=sys.stderr, flush=True)
-                    break
-                if not got:
-                    stop.wait(0.01)
-            deadline = time.monotonic() + 0.5
-            while _drain(sub, lsub, recorder, budget=10_000) and time.monotonic() < deadline:
-                pass
+            _record_until_stopped(sub, lsub, recorder, link, disk, settings.connect, stop, ending)
         finally:
             link.close()
             recorder.tick(force=True)
             close_recording(rec)
-            stats = recorder.stats(stopped_by)
-            if budget_note is not None:
-                stats["budget"] = budget_note
+            stats = recorder.stats(ending.stopped_by)
+            if ending.budget_note is not None:
+                stats["budget"] = ending.budget_note
             _write_json(out / STATS_NAME, stats)
     return 0
+
+
+def _record_until_stopped(
+    sub: Any,
+    lsub: Any,
+    recorder: LiveRecorder,
+    link: LinkWatch,
+    disk: DiskBudget,
+    connect: Sequence[str],
+    stop: threading.Event,
+    ending: Ending,
+) -> None:
+    """Feed the samples and tokens to ``recorder`` until stopped, noting in ``ending`` why it stopped.
+
+    What is still queued is drained for at most half a second after.
+    """
+    while not stop.is_set():
+        _follow_link(link, recorder, connect)
+        got = _drain(sub, lsub, recorder, budget=10_000)
+        recorder.tick()
+        if recorder.finished():
+            ending.stopped_by = "all-done"
+            break
+        ending.budget_note = disk.exceeded(time.monotonic())
+        if ending.budget_note is not None:
+            ending.stopped_by = "disk-budget"
+            print(f"hetdat recorder: stopped recording: {ending.budget_note}", file=sys.stderr, flush=True)
+            break
+        if not got:
+            stop.wait(0.01)
+    deadline = time.monotonic() + 0.5
+    while _drain(sub, lsub, recorder, budget=10_000) and time.monotonic() < deadline:
+        pass
 
 
 def _follow_link(link: LinkWatch, recorder: LiveRecorder, connect: Sequence[str]) -> None:
