@@ -89,6 +89,39 @@ _STAMP = struct.Struct("<d")  # the agents' attachment: their send time
 PATTERN_UP = "all {n} up"  # what a pattern process says on stderr once past its start barrier
 
 
+# What bench_net measures, one list of runs each; ``{key}_runs`` lists the runs of each figure key.
+SERIES = (
+    "raw_rtt_s",
+    "2",
+    "router",
+    "peer",
+    "32",
+    "rss",
+    "p_router",
+    "p_peer",
+    "p_32",
+    "secure",
+    "plain",
+    "clean",
+    "impaired",
+)
+RUNS_OF = {
+    "raw_rtt_s": "raw_rtt_s",
+    "lockstep_steps_per_s_2": "2",
+    "lockstep_steps_per_s_router": "router",
+    "lockstep_steps_per_s_peer": "peer",
+    "lockstep_steps_per_s_32": "32",
+    "agent_rss_mb": "rss",
+    "pattern_steps_per_s_router": "p_router",
+    "pattern_steps_per_s_peer": "p_peer",
+    "pattern_steps_per_s_32": "p_32",
+    "lockstep_steps_per_s_router_secure": "secure",
+    "lockstep_steps_per_s_router_plain": "plain",
+    "lockstep_steps_per_s_router_impaired": "impaired",
+    "lockstep_steps_per_s_router_clean": "clean",
+}
+
+
 class StartFailed(RuntimeError):
     """A benchmark run whose processes did not all pass the start barrier (they never stepped)."""
 
@@ -178,6 +211,36 @@ def raw_rtt(work: Path, n: int = 2000) -> float:
         stop_children(kids, 1.0)
 
 
+def figures(runs: dict[str, list[float]]) -> dict[str, Any]:
+    """The figures of the module docstring from every run of each series (:data:`SERIES`): medians and ratios."""
+    out: dict[str, Any] = {}
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    out["raw_rtt_s"] = med["raw_rtt_s"]
+    out["lockstep_steps_per_s_2"] = med["2"]
+    out["lockstep_step_over_rtt"] = (1.0 / med["2"]) / med["raw_rtt_s"]
+    out["lockstep_steps_per_s_router"] = med["router"]
+    out["lockstep_steps_per_s_peer"] = med["peer"]
+    out["paper_100s_wall_s"] = 100_000 / med["router"]
+    out["lockstep_steps_per_s_32"] = med["32"]
+    out["agent_rss_mb"] = med["rss"]
+    out["pattern_steps_per_s_router"] = med["p_router"]
+    out["pattern_steps_per_s_peer"] = med["p_peer"]
+    out["pattern_steps_per_s_32"] = med["p_32"]
+    out["lockstep_over_pattern_router"] = med["router"] / med["p_router"]
+    out["lockstep_over_pattern_peer"] = med["peer"] / med["p_peer"]
+    out["lockstep_over_pattern_32"] = med["32"] / med["p_32"]
+    out["lockstep_steps_per_s_router_secure"] = med["secure"]
+    out["lockstep_steps_per_s_router_plain"] = med["plain"]
+    out["secure_over_plain"] = med["secure"] / med["plain"]
+    out["secure_default"] = SECURE_DEFAULT
+    out["lockstep_steps_per_s_router_impaired"] = med["impaired"]
+    out["lockstep_steps_per_s_router_clean"] = med["clean"]
+    out["impaired_over_clean_net"] = med["impaired"] / med["clean"]
+    for k, src in RUNS_OF.items():
+        out[f"{k}_runs"] = runs[src]
+    return out
+
+
 def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the workloads of the module docstring; medians, targets and the machine.
 
@@ -194,7 +257,6 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     quick = bool(args.quick)
     rep = 1 if quick else max(1, int(args.repeats))
     T6, T2, T32 = (1.0, 1.0, 0.3) if quick else (5.0, 5.0, 2.0)
-    out: dict[str, Any] = {}
     retries: list[dict[str, str]] = []
 
     def rate(what: str, run: Callable[[], Any]) -> Any:
@@ -208,13 +270,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         s32.write_text(random_graph_toml())
         scn32 = load(s32)
         g32 = {i: list(scn32.agent(i).neighbours) for i in scn32.ids}
-        runs: dict[str, list[float]] = {
-            k: []
-            for k in (
-                "raw_rtt_s", "2", "router", "peer", "32", "rss", "p_router", "p_peer", "p_32", "secure", "plain",
-                "clean", "impaired",
-            )  # fmt: skip
-        }
+        runs: dict[str, list[float]] = {k: [] for k in SERIES}
         for r in range(rep):
             say(f"[{r + 1}/{rep}] raw round trip through the router ...")
             runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
@@ -250,45 +306,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
                 say(f"[{r + 1}/{rep}] message pattern alone, {n} processes on {shape}, {topo} ...")
                 one = partial(pattern_rate, n, topo, round(steps * 1000), work, nb)
                 runs[key].append(rate(f"pattern, {n} processes, {topo}", one))
-    med = {k: statistics.median(v) for k, v in runs.items()}
-    out["raw_rtt_s"] = med["raw_rtt_s"]
-    out["lockstep_steps_per_s_2"] = med["2"]
-    out["lockstep_step_over_rtt"] = (1.0 / med["2"]) / med["raw_rtt_s"]
-    out["lockstep_steps_per_s_router"] = med["router"]
-    out["lockstep_steps_per_s_peer"] = med["peer"]
-    out["paper_100s_wall_s"] = 100_000 / med["router"]
-    out["lockstep_steps_per_s_32"] = med["32"]
-    out["agent_rss_mb"] = med["rss"]
-    out["pattern_steps_per_s_router"] = med["p_router"]
-    out["pattern_steps_per_s_peer"] = med["p_peer"]
-    out["pattern_steps_per_s_32"] = med["p_32"]
-    out["lockstep_over_pattern_router"] = med["router"] / med["p_router"]
-    out["lockstep_over_pattern_peer"] = med["peer"] / med["p_peer"]
-    out["lockstep_over_pattern_32"] = med["32"] / med["p_32"]
-    out["lockstep_steps_per_s_router_secure"] = med["secure"]
-    out["lockstep_steps_per_s_router_plain"] = med["plain"]
-    out["secure_over_plain"] = med["secure"] / med["plain"]
-    out["secure_default"] = SECURE_DEFAULT
-    out["lockstep_steps_per_s_router_impaired"] = med["impaired"]
-    out["lockstep_steps_per_s_router_clean"] = med["clean"]
-    out["impaired_over_clean_net"] = med["impaired"] / med["clean"]
-    sources = {
-        "raw_rtt_s": "raw_rtt_s",
-        "lockstep_steps_per_s_2": "2",
-        "lockstep_steps_per_s_router": "router",
-        "lockstep_steps_per_s_peer": "peer",
-        "lockstep_steps_per_s_32": "32",
-        "agent_rss_mb": "rss",
-        "pattern_steps_per_s_router": "p_router",
-        "pattern_steps_per_s_peer": "p_peer",
-        "pattern_steps_per_s_32": "p_32",
-        "lockstep_steps_per_s_router_secure": "secure",
-        "lockstep_steps_per_s_router_plain": "plain",
-        "lockstep_steps_per_s_router_impaired": "impaired",
-        "lockstep_steps_per_s_router_clean": "clean",
-    }
-    for k, src in sources.items():
-        out[f"{k}_runs"] = runs[src]
+    out = figures(runs)
     out["targets"] = judge(TARGETS, out, not quick)
     out["start_retries"] = retries
     out["quick"] = quick
