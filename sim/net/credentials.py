@@ -55,7 +55,7 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
     ``hetdat/<run>/**`` is one of them. It learns what is subscribed, never data.
     """
     from router.security import Grant
-    from sim.record.recorder import recorder_token_key
+    from sim.record.live import recorder_token_key
 
     check_run_id(run_id)
     root = f"{wire.KEY_ROOT}/{run_id}"

@@ -43,11 +43,11 @@ def start_recorder(
     import importlib.util
 
     try:
-        found = importlib.util.find_spec("sim.record.recorder") is not None
+        found = importlib.util.find_spec("sim.record.live") is not None
     except (ImportError, ValueError):
         found = False
     if not found:
-        say("hetdat run: warning: no recorder (sim.record.recorder) installed; running without a recording")
+        say("hetdat run: warning: no recorder (sim.record.live) installed; running without a recording")
         return None
     cmd = [sys.executable, "-m", "sim.record", "live", "--run", run_id, "--out", str(out_dir)]
     cmd += ["--agents", str(n_agents)]
@@ -73,7 +73,7 @@ def wait_recorder(
     import zenoh
 
     from agents.transport import zenoh_config
-    from sim.record.recorder import recorder_token_key
+    from sim.record.live import recorder_token_key
 
     key = recorder_token_key(run_id)
     deadline = time.monotonic() + 30.0
