@@ -1,8 +1,10 @@
 """The ``hetdat`` command line: ``sim | run | router | agent | secrets | record | view | bench | demo``.
 
-Every command line of the project lives here; the work is done by the module
-each subcommand names, imported only when that subcommand runs (so ``hetdat
-sim`` never imports Zenoh or rerun). Bad input is one line on stderr and exit
+Every command line of the project lives here, one function per subcommand
+(:data:`COMMANDS`, in the order ``--help`` lists them); the work is done by the
+module each subcommand names, imported only when that subcommand runs (so
+``hetdat sim`` never imports Zenoh or rerun, and building the parser imports
+none of them). Bad input is one line on stderr and exit
 code 2, never a traceback.
 """
 
@@ -17,6 +19,7 @@ from router.security import add_security_args
 from sim.zenoh_args import add_zenoh_args
 
 EXIT_BAD_INPUT = 2
+Subparsers = argparse._SubParsersAction  # what add_subparsers returns
 
 _EPILOG = """\
 examples:
@@ -51,7 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in COMMANDS:
+        add(sub)
+    return parser
 
+
+def _add_sim(sub: Subparsers) -> None:
+    """``hetdat sim``, run by :func:`sim.engine.command.sim_command`."""
     p = sub.add_parser("sim", help="simulate a scenario in process (the vectorised engine)")
     _scenario_args(p)
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>)")
@@ -59,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
     p.set_defaults(func=_lazy("sim.engine.command", "sim_command"))
 
+
+def _add_run(sub: Subparsers) -> None:
+    """``hetdat run``, run by :func:`sim.net.commands.run_command`."""
     p = sub.add_parser("run", help="run a scenario as one OS process per agent over Zenoh")
     _scenario_args(p)
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>-run)")
@@ -87,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls", action="store_true", help="mutual TLS on every link too (generated CA and certificates)")
     p.set_defaults(func=_lazy("sim.net.commands", "run_command"))
 
+
+def _add_assemble(sub: Subparsers) -> None:
+    """``hetdat assemble``, run by :func:`sim.net.commands.assemble_command`."""
     p = sub.add_parser(
         "assemble", help="rebuild a networked run's summary.json, trajectory.npz and figure from its agent files"
     )
@@ -99,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
     p.set_defaults(func=_lazy("sim.net.commands", "assemble_command"))
 
+
+def _add_router(sub: Subparsers) -> None:
+    """``hetdat router``, run by :func:`router.server.router_command`."""
     p = sub.add_parser("router", help="run a Zenoh router (Python, router mode)")
     add_zenoh_args(p, ("listen",), listen_help="endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
     p.add_argument("--config", default=None, help="Zenoh JSON5 configuration file to start from")
@@ -106,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--acl", default=None, metavar="FILE", help="access_control block (JSON5), e.g. from hetdat secrets")
     p.set_defaults(func=_lazy("router.server", "router_command"))
 
+
+def _add_agent(sub: Subparsers) -> None:
+    """``hetdat agent``, run by :func:`sim.net.commands.agent_command`."""
     p = sub.add_parser("agent", help="run one agent of a scenario as this process")
     _scenario_args(p)
     p.add_argument("--id", type=int, required=True, help="the agent's id in the scenario")
@@ -121,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_security_args(p, credentials=True, users=True)
     p.set_defaults(func=_lazy("sim.net.commands", "agent_command"))
 
+
+def _add_secrets(sub: Subparsers) -> None:
+    """``hetdat secrets``, run by :func:`sim.net.commands.secrets_command`."""
     p = sub.add_parser("secrets", help="write a run's credentials, users file and access control (and certificates)")
     _scenario_args(p)
     p.add_argument("--run", dest="run_id", default="default", help="run id the access control is for")
@@ -135,14 +159,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_lazy("sim.net.commands", "secrets_command"))
 
+
+def _add_record(sub: Subparsers) -> None:
+    """``hetdat record``, run by :func:`sim.record.convert.record_command`."""
     p = sub.add_parser("record", help="write recording.rrd for a finished run folder (sim or run)")
     p.add_argument("dir", help="run folder holding trajectory.npz or the agents' files")
     p.set_defaults(func=_lazy("sim.record.convert", "record_command"))
 
+
+def _add_view(sub: Subparsers) -> None:
+    """``hetdat view``, run by :func:`sim.record.view.view_command`."""
     p = sub.add_parser("view", help="open a run folder's recording.rrd in the rerun viewer")
     p.add_argument("dir", help="run folder holding recording.rrd")
     p.set_defaults(func=_lazy("sim.record.view", "view_command"))
 
+
+def _add_sweep(sub: Subparsers) -> None:
+    """``hetdat sweep``, run by :func:`sim.study.sweep.sweep_command`."""
     p = sub.add_parser("sweep", help="run a grid of experiments in process (batched, parallel, resumable)")
     _scenario_args(p)
     p.add_argument(
@@ -166,11 +199,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="start over a folder that holds another sweep")
     p.set_defaults(func=_lazy("sim.study.sweep", "sweep_command"))
 
+
+def _add_report(sub: Subparsers) -> None:
+    """``hetdat report``, run by :func:`sim.study.report.report_command`."""
     p = sub.add_parser("report", help="write report.md and its figures for one or more sweep folders")
     p.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folder(s); the report goes into the first")
     p.add_argument("--out", default=None, help="folder for report.md and the figures (default: the first DIR)")
     p.set_defaults(func=_lazy("sim.study.report", "report_command"))
 
+
+def _add_bench(sub: Subparsers) -> None:
+    """``hetdat bench``, run by :func:`sim.bench.command.bench_command`."""
     p = sub.add_parser("bench", help="benchmarks: medians of several runs, as JSON or a table")
     p.add_argument(
         "what",
@@ -203,10 +242,29 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--probes", type=int, default=6, help="capacity probes per search, at most (default 6; 0: none)")
     p.set_defaults(func=_lazy("sim.bench.command", "bench_command"))
 
+
+def _add_demo(sub: Subparsers) -> None:
+    """``hetdat demo``, run by :func:`sim.demo.demo_command`."""
     p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=_lazy("sim.demo", "demo_command"))
-    return parser
+
+
+COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
+    _add_sim,
+    _add_run,
+    _add_assemble,
+    _add_router,
+    _add_agent,
+    _add_secrets,
+    _add_record,
+    _add_view,
+    _add_sweep,
+    _add_report,
+    _add_bench,
+    _add_demo,
+)
+"""Each subcommand's parser, in the order ``hetdat --help`` lists them."""
 
 
 def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:
