@@ -81,6 +81,8 @@ ERROR = "error"
 TIMEOUT = "timeout"
 TERMINAL = (DONE, DIVERGED, STOPPED, ERROR, TIMEOUT)
 """The states that end an agent's run: after one, the agent says nothing more (see :class:`Status`)."""
+FINISHED = (DONE, DIVERGED)
+"""The ends of a run that went its course (exit code 0): the agent took its steps, or its run diverged."""
 STATES = (READY, *TERMINAL)
 """Every state a :class:`Status` carries."""
 

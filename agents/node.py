@@ -122,7 +122,7 @@ class Outcome:
     @property
     def exit_code(self) -> int:
         """0 for a finished (or diverged) run, 130 when stopped, 1 on error."""
-        return {wire.DONE: 0, wire.DIVERGED: 0, wire.STOPPED: 130}.get(self.status, 1)
+        return 0 if self.status in wire.FINISHED else 130 if self.status == wire.STOPPED else 1
 
 
 class _GiveUp(Exception):
