@@ -72,32 +72,14 @@ from agents import messages as wire
 from agents.agent import AgentStepper
 from agents.endings import Diverged, NeighbourTimeout, NodeError, Stopped
 from agents.executor import Executor
-from agents.liveliness import LOSS_GRACE_S, Liveliness
+from agents.liveliness import Liveliness
 from agents.lockstep import Lockstep
-from agents.realtime import ClockJitter, Realtime, agree_epoch
+from agents.realtime import Realtime, agree_epoch
 from agents.receiver import Counters, receiver_for
-from agents.settings import ON_AGENT_LOSS, SESSION_MODES, NodeSettings
+from agents.settings import NodeSettings
 from agents.spec import AgentSpec
 from agents.trajectory import Trajectory, cpu_time
 from agents.transport import Delivery, Inbox, Transport, ZenohTransport, guard_close, zenoh_config
-
-TERMINAL = wire.TERMINAL  # the states that end an agent's run, under the name the launcher knew
-
-__all__ = [
-    "LOSS_GRACE_S",
-    "ON_AGENT_LOSS",
-    "SESSION_MODES",
-    "TERMINAL",
-    "ClockJitter",
-    "NeighbourTimeout",
-    "Node",
-    "NodeError",
-    "NodeSettings",
-    "Outcome",
-    "agent_zenoh_config",
-    "await_peer_links",
-    "main",
-]
 
 
 @dataclass(frozen=True)

@@ -228,7 +228,8 @@ class MemoryBus:
         with self._lock:
             return [*self._outages, *([(self._down_at, math.nan)] if self._down_at is not None else [])]
 
-    def _publish(self, key: str, payload: bytes, sent: float, resend: bool = False) -> None:
+    def deliver(self, key: str, payload: bytes, sent: float, resend: bool = False) -> None:
+        """Hand ``payload`` to every subscriber whose key expression matches ``key`` (nothing while the bus is down)."""
         with self._lock:
             if self._down_at is not None:
                 return
@@ -297,7 +298,7 @@ class MemoryTransport:
         """Publish to every matching subscription on the bus."""
         if self._closed:
             raise RuntimeError("transport is closed")
-        self._bus._publish(key, bytes(payload), time.time(), resend)
+        self._bus.deliver(key, bytes(payload), time.time(), resend)
 
     def declare_publisher(self, key: str) -> None:
         """Nothing to make ready on the bus."""
@@ -810,9 +811,9 @@ class ZenohTransport:
         self._armed = None
 
     def _watch(self) -> None:
-        """Every :data:`_WATCH_PERIOD` while a recv is armed, wake it once its deadline has passed.
+        """Every :data:`WATCH_PERIOD` while a recv is armed, wake it once its deadline has passed.
 
-        After :data:`_IDLE_TICKS` ticks in a row with nothing armed it sleeps until
+        After :data:`IDLE_TICKS` ticks in a row with nothing armed it sleeps until
         an arm: a realtime agent's step loop never blocks in a recv once its
         neighbours are heard, and a watchdog ticking 40 times a second in each of
         32 agents was 1,280 wake-ups a second on the machine's two cores. Not at
@@ -823,13 +824,13 @@ class ZenohTransport:
         idle = 0
         while not self._stop.is_set():
             idle = idle + 1 if self._armed is None else 0
-            if idle >= _IDLE_TICKS:
+            if idle >= IDLE_TICKS:
                 self._any_armed.clear()
                 if self._armed is None:  # checked again after the clear: an arm from here on sets it anew
                     self._any_armed.wait()
                 idle = 0
                 continue
-            if self._stop.wait(_WATCH_PERIOD):
+            if self._stop.wait(WATCH_PERIOD):
                 return
             armed = self._armed
             if armed is not None and time.monotonic() >= armed[1]:
@@ -839,8 +840,8 @@ class ZenohTransport:
                     return
 
 
-_WATCH_PERIOD = 0.025
-_IDLE_TICKS = 40  # a second of ticks with nothing armed: the watchdog sleeps until the next arm
+WATCH_PERIOD = 0.025
+IDLE_TICKS = 40  # a second of ticks with nothing armed: the watchdog sleeps until the next arm
 # What a process gives zenoh's session close once its work is done: closing while every process of a run
 # stops at once (a SIGKILLed launcher's children get SIGTERM together) hung zenoh 1.10's close of the
 # router in about one stop in ten, and a process left running is a process left behind.

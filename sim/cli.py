@@ -278,7 +278,7 @@ def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``hetdat`` console script; returns the exit code."""
-    from sim.scenario.model import ScenarioError
+    from sim.scenario.fields import ScenarioError
 
     args = build_parser().parse_args(argv)
     try:

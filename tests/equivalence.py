@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from agents.channel import Link, LinkCounts
-from agents.node import Node, NodeSettings, Outcome
+from agents.node import Node, Outcome
+from agents.settings import NodeSettings
 from agents.transport import MemoryBus
 from sim.engine.batch import Result, simulate
 from sim.net.assemble import assemble

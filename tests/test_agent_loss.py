@@ -29,7 +29,8 @@ from sim.net.cmdline import node_settings
 from sim.net.launch import launch
 from sim.net.processes import RunHandle
 from sim.results.summary import summary
-from sim.scenario.model import ScenarioError, load
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"

@@ -30,7 +30,8 @@ from sim.cli import main
 from sim.engine.batch import simulate
 from sim.results.paths import default_out, output_dir, safe_name
 from sim.scenario import budget
-from sim.scenario.model import ScenarioError, load
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import load
 from sim.study.grid import toml_value
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -17,11 +17,11 @@ import pytest
 
 from sim.bench.load import (
     MISS_LIMIT,
-    _next_rate,
     bench_load,
     capacity_search,
     load_toml,
     loss_accounting,
+    next_rate,
     passed,
 )
 from sim.cli import build_parser
@@ -54,7 +54,7 @@ def test_the_capacity_search_halves_when_the_start_fails_and_gives_none_below_th
     cap, probes = capacity_search(lambda r: _run(r, 0.0 if r <= 30 else 0.5), 100.0, 10)
     assert [p["rate_hz"] for p in probes][:3] == [100.0, 50.0, 25.0] and cap is not None and 25 <= cap <= 30
     assert capacity_search(lambda r: _run(r, 0.5), 40.0, 10)[0] is None
-    assert _next_rate(100.0, 120.0, 1.25) is None and _next_rate(None, 15.0, 1.25) is None
+    assert next_rate(100.0, 120.0, 1.25) is None and next_rate(None, 15.0, 1.25) is None
 
 
 def test_a_probe_passes_only_complete_undiverged_and_under_the_miss_limit() -> None:

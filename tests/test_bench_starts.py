@@ -13,7 +13,7 @@ import pytest
 
 from agents.transport import PEER_RETRY, zenoh_config
 from sim.bench import starts as bench_starts
-from sim.bench.starts import _Watch, innermost_frame, native_wait, rust_name
+from sim.bench.starts import StartWatch, innermost_frame, native_wait, rust_name
 from sim.bench.starts import bench_starts as run_starts
 from sim.cli import main as cli_main
 from sim.net.processes import spawn, stop_children
@@ -49,8 +49,8 @@ def test_a_dump_names_where_the_main_thread_hangs() -> None:
     assert innermost_frame(HUNG) == "ZenohTransport.subscribe (transport.py:650)"
     assert native_wait(HUNG) == "Mutex::lock_contended <- Primitives::send_declare"
     assert rust_name("not_mangled") == "not_mangled"
-    assert not bench_starts._waiting_in_barrier(HUNG)
-    assert bench_starts._waiting_in_barrier(WAITING)
+    assert not bench_starts.waiting_in_barrier(HUNG)
+    assert bench_starts.waiting_in_barrier(WAITING)
     fh = 'Current thread 0x00007f (most recent call first):\n  File "/x/hang.py", line 4 in stuck\n\n'
     assert innermost_frame(fh) == "stuck (hang.py:4)"
 
@@ -68,7 +68,7 @@ def test_a_process_that_never_comes_up_is_named_with_its_stack(
         spawn("agent-1", [sys.executable, str(script)], tmp_path, {"PYTHONFAULTHANDLER": "1"}),
         spawn("agent-2", [sys.executable, str(up)], tmp_path),
     ]
-    watch = _Watch(bench_starts._UP, hang_after=1.0, dump=True)
+    watch = StartWatch(bench_starts._UP, hang_after=1.0, dump=True)
     try:
         watch.follow(kids)
         time.sleep(1.5)

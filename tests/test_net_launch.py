@@ -18,7 +18,8 @@ from sim.net.cmdline import node_settings
 from sim.net.commands import agent_command
 from sim.net.options import check_run_id
 from sim.net.ports import resolve_endpoint
-from sim.scenario.model import ScenarioError, load
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -17,7 +17,8 @@ from sim.net.lifecycle import RunProcesses
 from sim.net.options import SECURE_DEFAULT, RunOptions
 from sim.net.processes import Child, spawn
 from sim.net.start import PEER_START_RETRIES, retry_peer_start, start_retry_notes
-from sim.scenario.model import ScenarioError, load
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"

@@ -464,7 +464,7 @@ def test_a_blocking_recv_still_times_out_after_the_watchdog_went_idle() -> None:
     # The watchdog that ends a blocking recv sleeps after a second with nothing armed; an arm must wake it.
     import zenoh
 
-    from agents.transport import _IDLE_TICKS, _WATCH_PERIOD, ZenohTransport, zenoh_config
+    from agents.transport import IDLE_TICKS, WATCH_PERIOD, ZenohTransport, zenoh_config
 
     with zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"])) as session:
         tr = ZenohTransport(session)
@@ -473,7 +473,7 @@ def test_a_blocking_recv_still_times_out_after_the_watchdog_went_idle() -> None:
             took: list[float] = []
 
             def waits() -> None:
-                for pause in (0.0, _IDLE_TICKS * _WATCH_PERIOD + 0.5, 0.0):
+                for pause in (0.0, IDLE_TICKS * WATCH_PERIOD + 0.5, 0.0):
                     time.sleep(pause)
                     t0 = time.monotonic()
                     assert box.recv(0.1) is None

@@ -22,7 +22,9 @@ from equivalence import STATES, check_equivalent
 from agents import messages as wire
 from agents import receiver
 from agents.channel import ChannelModel, Delay, Link, Loss
-from agents.node import Node, NodeError, NodeSettings, Outcome
+from agents.endings import NodeError
+from agents.node import Node, Outcome
+from agents.settings import NodeSettings
 from agents.transport import MemoryBus, MemoryTransport, key_matches
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble
@@ -604,7 +606,7 @@ def test_realtime_readies_are_repeated_at_growing_intervals_while_an_agent_is_la
     bus = MemoryBus()
     readies: dict[int, int] = {}
     lock = threading.Lock()
-    real = bus._publish
+    real = bus.deliver
 
     def count(key: str, payload: bytes, sent: float, resend: bool = False) -> None:
         msg = wire.decode(payload)
@@ -613,7 +615,7 @@ def test_realtime_readies_are_repeated_at_growing_intervals_while_an_agent_is_la
                 readies[msg.sender] = readies.get(msg.sender, 0) + 1
         real(key, payload, sent, resend)
 
-    bus._publish = count  # type: ignore[method-assign]
+    bus.deliver = count  # type: ignore[method-assign]
     late = scn.ids[-1]
     outcomes = run_nodes(scn, tmp_path, bus=bus, transport={late: _Slow})
     assert {o.status for o in outcomes.values()} == {"done"}

@@ -293,7 +293,7 @@ def capacity_search(
     probes: list[dict[str, Any]] = []
     rate = start_hz
     if known is not None:
-        rate = _next_rate(lo, hi, resolution)  # type: ignore[assignment]
+        rate = next_rate(lo, hi, resolution)  # type: ignore[assignment]
     while len(probes) < max_probes and rate is not None:
         run = probe(rate)
         ok = passed(run)
@@ -304,11 +304,11 @@ def capacity_search(
             lo = rate if lo is None else max(lo, rate)
         else:
             hi = rate if hi is None else min(hi, rate)
-        rate = _next_rate(lo, hi, resolution)
+        rate = next_rate(lo, hi, resolution)
     return lo, probes
 
 
-def _next_rate(lo: float | None, hi: float | None, resolution: float) -> float | None:
+def next_rate(lo: float | None, hi: float | None, resolution: float) -> float | None:
     """The next rate to probe between the highest pass ``lo`` and the lowest fail ``hi`` (None: done)."""
     if hi is None:
         nxt = 2.0 * lo  # type: ignore[operator]

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.messages import FINISHED
 from sim.bench.common import EXAMPLES, stderr_log
 
 DEFAULT_SCENARIO = EXAMPLES / "paper-filter.toml"
@@ -225,7 +226,7 @@ def native_wait(text: str) -> str:
     return " <- ".join(names[:2])
 
 
-def _waiting_in_barrier(text: str) -> bool:
+def waiting_in_barrier(text: str) -> bool:
     """Whether a dump's main thread is in the start barrier's wait (a process waiting for others, not hung).
 
     py-spy shows the Python frames (``Node._barrier``, the pattern's wait); gdb alone, only that the
@@ -239,7 +240,7 @@ def _waiting_in_barrier(text: str) -> bool:
 
 
 # --------------------------------------------------------------------------- one start
-class _Watch:
+class StartWatch:
     """Follows a start's processes by their logs; dumps the stacks of those not up after ``hang_after`` s.
 
     Parameters
@@ -305,7 +306,7 @@ class _Watch:
                 }
                 texts = {n: text for n, (_, text) in dumps.items()}
                 for n in self.not_up:
-                    if dumps[n][0] != "none" and not _waiting_in_barrier(texts[n]):
+                    if dumps[n][0] != "none" and not waiting_in_barrier(texts[n]):
                         self.hung.append(n)
                         if dumps[n][0] == "py-spy" and shutil.which("gdb") is not None:
                             texts[n] = self._dump(pending[n], native=True)[1]
@@ -346,7 +347,7 @@ def agents_attempt(
     """One short networked run of ``scenario``; judged by the agents' files and logs."""
     from sim.net.launch import launch
 
-    watch = _Watch(_UP, hang_after, dump)
+    watch = StartWatch(_UP, hang_after, dump)
     t0 = time.time()
     try:
         summ = launch(
@@ -366,7 +367,7 @@ def agents_attempt(
     for f in sorted((folder / "agents").glob("agent-*.npz")):
         with np.load(f) as z:
             starts[f.stem] = float(z["wall_start"])
-            if str(z["status"]) not in ("done", "diverged"):
+            if str(z["status"]) not in FINISHED:
                 errors[f.stem] = str(z["detail"])
     ids = [int(i) for i in summ["processes"]]
     for i in ids:
@@ -394,7 +395,7 @@ def pattern_attempt(topology: str, folder: Path, steps: int, hang_after: float, 
     from sim.bench.net import PATTERN_UP, StartFailed, pattern_rate
 
     folder.mkdir(parents=True, exist_ok=True)
-    watch = _Watch(re.compile(re.escape(PATTERN_UP.format(n=6))), hang_after, dump)
+    watch = StartWatch(re.compile(re.escape(PATTERN_UP.format(n=6))), hang_after, dump)
     t0 = time.time()
     err: dict[str, str] = {}
     came_up = complete = True
@@ -572,7 +573,7 @@ def starts_command(args: argparse.Namespace) -> int:
     Prints the report as JSON with ``--json``, else a few lines; a line per start goes to
     stderr while it runs (not with ``--json``).
     """
-    from sim.scenario.model import ScenarioError
+    from sim.scenario.fields import ScenarioError
 
     if args.runs < 1:
         raise ScenarioError(f"--runs: must be >= 1, got {args.runs}")

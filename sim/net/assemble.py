@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from agents.agentfile import load_agent_file
+from agents.messages import FINISHED
 from sim.net.faults import agents_lost, loss_warnings, remaining_block
 from sim.scenario.model import Scenario
 
@@ -71,7 +72,7 @@ def assemble(
                 arr[bad] = np.nan
     statuses = {i: str(f["status"]) for i, f in files.items()}
     complete = (
-        not interrupted and len(files) == len(scn.agents) and all(s in ("done", "diverged") for s in statuses.values())
+        not interrupted and len(files) == len(scn.agents) and all(s in FINISHED for s in statuses.values())
     )
     r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
     links, link_counts, stale_log = links_from_agent_files(scn, files)

@@ -35,7 +35,7 @@ def node_settings(
     ScenarioError
         For a run id that is not a single key chunk.
     """
-    from agents.node import NodeSettings
+    from agents.settings import NodeSettings
 
     check_run_id(run_id, "--run")
     r = scn.run

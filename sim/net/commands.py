@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from agents.agentfile import agent_ids, load_agent_file
+from agents.messages import FINISHED
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
 from sim.net.credentials import agent_user, write_secrets
@@ -30,7 +31,8 @@ from sim.net.launch import launch
 from sim.net.options import check_run_id
 from sim.net.ports import check_endpoint
 from sim.results.paths import default_out
-from sim.scenario.model import ScenarioError, load
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import load
 
 if TYPE_CHECKING:
     from agents.transport import Security
@@ -184,6 +186,6 @@ def _print_run(summ: dict[str, Any], out: Path) -> None:
         f"received, {net['messages_dropped']} dropped ({net['malformed']} malformed); latency p50 {p50}"
     )
     for i, p in summ["processes"].items():
-        if p["status"] not in ("done", "diverged"):
+        if p["status"] not in FINISHED:
             print(f"  agent {i}: {p['status']} {p['detail']}".rstrip())
     print(f"  wrote {out}/summary.json, trajectory.npz, trajectories.png")

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 
 from agents import messages as wire
 from sim.net.options import check_run_id
-from sim.scenario.model import Scenario, ScenarioError
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import Scenario
 
 if TYPE_CHECKING:
     from agents.transport import Security

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from agents.atomic import write_atomic
 from sim.net.options import RunOptions
 from sim.results.paths import output_dir
 from sim.scenario.model import Scenario
@@ -63,8 +64,6 @@ def write_run_manifest(
     out_dir: Path, scenario: str | Path, overrides: Sequence[str], run_id: str, topology: str
 ) -> None:
     """Write ``run.json``: what ``hetdat assemble`` needs to rebuild the outputs if the launcher dies."""
-    from sim.results.outputs import _atomic
-
     body = {
         "scenario": str(Path(scenario).resolve()),
         "overrides": list(overrides),
@@ -72,5 +71,4 @@ def write_run_manifest(
         "topology": topology,
         "started": time.time(),
     }
-    with _atomic(out_dir / RUN_MANIFEST) as tmp:
-        Path(tmp).write_text(json.dumps(body, indent=2) + "\n")
+    write_atomic(out_dir / RUN_MANIFEST, json.dumps(body, indent=2) + "\n")

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sim.scenario.model import ScenarioError
+from sim.scenario.fields import ScenarioError
 
 if TYPE_CHECKING:
     from sim.net.processes import RunHandle

@@ -11,7 +11,7 @@ import re
 import socket
 from collections.abc import Sequence
 
-from sim.scenario.model import ScenarioError
+from sim.scenario.fields import ScenarioError
 
 ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/([^/:]+|\[[0-9a-fA-F:]+\]):(\d+)$")
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sim.net.ports import host_port
-from sim.scenario.model import ScenarioError
+from sim.scenario.fields import ScenarioError
 
 STOP_GRACE_S = 1.2  # SIGTERM -> SIGKILL for agents and recorder; the router gets the rest of the 2 s
 # Zenoh's thread pools (ZENOH_RUNTIME) for every process of a run (router, agents, recorder), unless

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from agents.messages import FINISHED
 from sim.net.assemble import seconds_since
 from sim.net.processes import ONE_WORKER_ENV, Child, spawn
 from sim.scenario.model import Scenario
@@ -97,7 +98,7 @@ def expected_telemetry(scn: Scenario, processes: dict[str, Any]) -> int:
     for p in processes.values():
         k = int(p.get("steps_done", 0))
         # An agent that finished published at steps 0 .. n-1; one stopped at step k published at k too.
-        reached = n if p.get("status") in ("done", "diverged") else min(n, k + 1)
+        reached = n if p.get("status") in FINISHED else min(n, k + 1)
         total += -(-reached // every)
     return total
 

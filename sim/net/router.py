@@ -21,7 +21,7 @@ from sim.net.assemble import seconds_since
 from sim.net.cmdline import hetdat_argv
 from sim.net.ports import host_port, resolve_endpoint
 from sim.net.processes import ONE_WORKER_ENV, Child, RunHandle, spawn, stop_children
-from sim.scenario.model import ScenarioError
+from sim.scenario.fields import ScenarioError
 
 
 class PortTaken(ScenarioError):

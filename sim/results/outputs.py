@@ -19,12 +19,7 @@ from sim.engine.batch import Result
 from sim.results.figures import plot_trajectories
 from sim.results.impairments import write_links_csv
 from sim.results.paths import write_error
-from sim.results.summary import print_summary, show_summary, summary
 from sim.scenario.model import Scenario
-
-# Importable from here until sim/net and sim/study import them from sim.results.summary and agents.atomic.
-__all__ = ["write_outputs", "summary", "show_summary", "print_summary", "_atomic"]
-_atomic = atomic_path
 
 
 def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool = True) -> None:

@@ -17,7 +17,7 @@ import re
 import tempfile
 from pathlib import Path
 
-from sim.scenario.model import ScenarioError
+from sim.scenario.fields import ScenarioError
 
 DEFAULT_ROOT = Path("out")
 # Long enough for any sensible label, short enough that ``<name>-run`` fits a file name (255 bytes).

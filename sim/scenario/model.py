@@ -53,6 +53,7 @@ from agents.controllers import (
 from agents.dynamics import EL_MODELS, KINDS, PointMass, TwoLinkArm
 from agents.references import KINDS as REF_KINDS
 from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
+from agents.settings import ON_AGENT_LOSS
 from agents.spec import TIME_MODES, AgentSpec, Gains, Options
 from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_vector, check_keys, need_key, sub_table
 from sim.scenario.graph import neighbours_of, parse_graph
@@ -73,7 +74,6 @@ _RUN_KEYS = (
     "max_miss_fraction",
     "on_agent_loss",
 )
-ON_AGENT_LOSS = ("continue", "stop")
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
 # An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
 _TIMING_DEFAULTS: dict[str, Any] = {

@@ -227,7 +227,7 @@ def _plain_scenario_file(plan: Plan, out: Path) -> Path:
 def run_task(task: Task, stop: threading.Event | None = None) -> list[dict[str, Any]] | None:
     """Simulate one batch; the rows of every run it stands for (None if ``stop`` ended it early)."""
     from sim.engine.batch import simulate_batch
-    from sim.results.outputs import summary
+    from sim.results.summary import summary
 
     res = simulate_batch(task.variants, stop=stop)
     if not res.complete:

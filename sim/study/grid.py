@@ -14,7 +14,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from sim.scenario.model import ScenarioError, sweep_table
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import sweep_table
 
 
 class SweepError(ScenarioError):

@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sim.scenario.model import Scenario, ScenarioError, apply_override, from_dict
+from sim.scenario.fields import ScenarioError
+from sim.scenario.model import Scenario, apply_override, from_dict
 from sim.study.grid import SweepError, read_scenario, toml_value
 
 SCHEMA = 1
