@@ -15,7 +15,7 @@
 # file: on several hosts, give each its own file instead (docker secrets, or a copy per host).
 #
 # Router, agents and recorder run zenoh on one worker thread each (ZENOH_RUNTIME, as `hetdat run`
-# gives them: sim/launch.py ONE_WORKER_ZENOH_RUNTIME), which costs less CPU and misses fewer
+# gives them: sim/net/processes.py ONE_WORKER_ZENOH_RUNTIME), which costs less CPU and misses fewer
 # realtime deadlines on few cores than zenoh's pools of workers.
 #
 # A lockstep run needs every agent: each waits (run.timeout_s) for its neighbours, so all six

@@ -72,11 +72,8 @@ def router_config(
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if config_file is None:
-        # Low-latency links (the agents ask for them too): a publication is written to the socket
-        # by the thread that routes it instead of waking a transmission task, one wake-up less per
-        # message; measured 5 % more lockstep steps per second and 6 % less agent CPU per step for
-        # the six-agent example on two shared cores. A node that does not ask for it (the
-        # recorder) still connects, over the ordinary transport.
+        # Low-latency links (the agents ask for them too): one wake-up less per message
+        # (docs/decisions.md). A node that does not ask for it (the recorder) still connects.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
     # Every message of a run is well under a kilobyte. A low-latency link cannot carry one above its

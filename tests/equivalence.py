@@ -162,7 +162,7 @@ def check_equivalent(
         only on ``"memory"``, since the agent processes load their scenario file.
     transport : {"memory", "router", "peer"}
         Threads on an in-memory bus, or processes over Zenoh through a router or
-        peer to peer (:func:`sim.launch.launch`).
+        peer to peer (:func:`sim.net.launch.launch`).
     out : path, optional
         Where the agents write their files (a temporary folder by default).
     """

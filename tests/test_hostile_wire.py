@@ -1,7 +1,7 @@
 """Hostile wire, tested: what an outsider publishes into a real run through the router.
 
 The run tests (marked multiprocess) start a lockstep run with
-:func:`sim.launch.launch` (router and one OS process per agent, no recorder)
+:func:`sim.net.launch.launch` (router and one OS process per agent, no recorder)
 and, from its ``on_start`` hook, open an injector Zenoh client session on the
 run's router (explicit loopback endpoint, multicast scouting off,
 :func:`agents.transport.zenoh_config`). Once agent 3 is stepping (as the

@@ -72,7 +72,7 @@ def test_lockstep_over_the_router_reproduces_the_engine(
     summ = launch(
         path, overrides, out=tmp_path, topology="router", record=True, log=quiet, on_start=zenoh_runtimes(runtimes)
     )
-    # Router, agents and recorder each run zenoh on one worker thread (sim.net.launch.ONE_WORKER_ZENOH_RUNTIME).
+    # Router, agents and recorder each run zenoh on one worker thread (sim.net.processes.ONE_WORKER_ZENOH_RUNTIME).
     assert set(runtimes) == {"router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
     assert set(runtimes.values()) == {ONE_WORKER_ZENOH_RUNTIME}
     scn = load(path, overrides)
@@ -104,7 +104,7 @@ def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path, monkeypatch
     summ = launch(
         FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet, on_start=zenoh_runtimes(runtimes)
     )
-    # Peers too run zenoh on one worker (sim.net.launch.ONE_WORKER_ZENOH_RUNTIME).
+    # Peers too run zenoh on one worker (sim.net.processes.ONE_WORKER_ZENOH_RUNTIME).
     assert set(runtimes) == {f"agent-{i}" for i in range(1, 7)}
     assert set(runtimes.values()) == {ONE_WORKER_ZENOH_RUNTIME}
     ref = simulate(load(FILTER, overrides))

@@ -1,4 +1,4 @@
-"""Scenario parsing (sim/scenario.py): one-line errors naming the field, overrides, graphs, warnings, modes."""
+"""Scenario parsing (sim/scenario/): one-line errors naming the field, overrides, graphs, warnings, modes."""
 
 from __future__ import annotations
 
@@ -357,7 +357,7 @@ def test_generated_graph_in_a_scenario_maps_to_sorted_ids():
 
 
 def test_random_graph_default_mean_degree_fits_a_small_team():
-    # BUG (sim/scenario.py, _graph: mean_degree = _num(g.get("mean_degree", 4.0), ...)): with no
+    # BUG (sim/scenario/graph.py, parse_graph: mean_degree = _num(g.get("mean_degree", 4.0), ...)): with no
     # mean_degree given, the default 4.0 is passed to generate_graph, which rejects it for any team of
     # <= 4 agents ("graph.mean_degree: must lie in [0, n - 1] = [0, 2], got 4.0" for a value the user
     # never wrote). A default must be valid: e.g. min(4, n - 1), which for 3 agents is the triangle.
@@ -369,7 +369,7 @@ def test_random_graph_default_mean_degree_fits_a_small_team():
 
 
 def test_set_graph_kind_as_advertised_by_the_cli_help():
-    # BUG (sim/cli.py _EPILOG advertises "--set graph.kind=ring"; sim/scenario.py _graph rejects it):
+    # BUG (sim/cli.py _EPILOG advertises "--set graph.kind=ring"; sim/scenario/graph.py parse_graph rejects it):
     # both example files give graph.edges, so this documented override always fails with
     # "graph: give either edges = [...] or kind = ..., not both", and --set cannot delete keys, so
     # there is no way at all to put an example on a generated graph. Expected: a --set graph.kind

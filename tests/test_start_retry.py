@@ -1,7 +1,7 @@
-"""Peer to peer, a start that does not come up is started again, once, and reported (``sim.net.launch``).
+"""Peer to peer, a start that does not come up is started again, once, and reported (``sim.net.start``).
 
-Skipped until ``sim/launch.py`` has the start retry (issue 9 item 10: the proposed
-``PEER_START_RETRIES``, ``_await_start`` and ``faults.start_retries``).
+The retry is ``sim.net.start.retry_peer_start`` (``PEER_START_RETRIES``, ``await_start``), reported as
+``faults.start_retries``.
 """
 
 from __future__ import annotations

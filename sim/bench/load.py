@@ -1,6 +1,6 @@
 """``hetdat bench load``: the realtime runtime under load, N agents through one router.
 
-Every run starts its own processes (a router and the agents, :func:`sim.launch.launch`,
+Every run starts its own processes (a router and the agents, :func:`sim.net.launch.launch`,
 secure as ``hetdat run``'s default, no recorder) and ends them before the next.
 Workloads:
 

@@ -22,7 +22,7 @@ one invocation are comparable with each other. Workloads:
   authentication, no access control), and the authenticated run's rate over it.
   The two alternate within each repeat (which goes first alternates too), so
   the machine's drift falls on both; the runs above are ``hetdat run``'s default
-  (:data:`sim.net.launch.SECURE_DEFAULT`), the message pattern below is plain.
+  (:data:`sim.net.options.SECURE_DEFAULT`), the message pattern below is plain.
 - ``lockstep_steps_per_s_router_impaired`` and ``..._clean``, ``impaired_over_clean_net``:
   the paper's example through the router with and without the comm impairments of
   ``hetdat bench engine`` (a normal delay of 20 +- 5 ms and Gilbert-Elliott loss,
@@ -162,7 +162,7 @@ def lockstep_rate(
 ) -> tuple[float, float]:
     """One networked lockstep run: (median agent steps per second, median agent peak RSS in MB).
 
-    ``secure`` as :func:`sim.launch.launch` takes it (None: the default).
+    ``secure`` as :func:`sim.net.launch.launch` takes it (None: the default).
     Raises :class:`StartFailed` when an agent never passed the start barrier (its
     file has no ``wall_start``, or it wrote none), RuntimeError for a run that
     started and did not complete.

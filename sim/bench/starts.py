@@ -2,7 +2,7 @@
 
 Each start is a short lockstep run of a scenario (default the paper's example,
 ``examples/paper-filter.toml``, with ``run.T`` cut to ``--T``), peer to peer by
-default, through :func:`sim.launch.launch`; ``--workload pattern`` starts the
+default, through :func:`sim.net.launch.launch`; ``--workload pattern`` starts the
 bare message-pattern processes of ``hetdat bench net`` instead
 (:func:`sim.bench.net.pattern_rate`). A start *came up* when every agent passed
 the start barrier (its file has a finite ``wall_start``; a pattern process, when
@@ -262,13 +262,13 @@ class StartWatch:
         self._thread: threading.Thread | None = None
 
     def follow(self, children: Sequence[Any]) -> None:
-        """Follow ``children`` (:class:`sim.net.launch.Child`) from a thread, from now on."""
+        """Follow ``children`` (:class:`sim.net.processes.Child`) from a thread, from now on."""
         self._thread = threading.Thread(target=self._run, args=(list(children),), name="hetdat-bench-starts")
         self._thread.daemon = True
         self._thread.start()
 
     def follow_agents(self, handle: Any) -> None:
-        """``launch``'s ``on_start``: follow the agents of ``handle`` (a :class:`sim.net.launch.RunHandle`)."""
+        """``launch``'s ``on_start``: follow the agents of ``handle`` (a :class:`sim.net.processes.RunHandle`)."""
         self.follow([c for c in handle.children if c.name.startswith("agent-")])
 
     def close(self) -> None:

@@ -139,7 +139,7 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
     state, delay ring), results (recorded samples, result arrays and their
     temporaries, step chunks, state), outputs (result arrays, writing them).
 
-    ``mode="run"`` (one OS process per agent, :func:`sim.launch.launch`), B = 1, parts:
+    ``mode="run"`` (one OS process per agent, :func:`sim.net.launch.launch`), B = 1, parts:
 
     - agent processes: ``(N + 2) x 60 MB`` (the agents, the router and the recorder);
     - agent samples: per agent ``S (32 + n (120 + 16 w))`` over its ``n`` (3 or 5)
