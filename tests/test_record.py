@@ -177,6 +177,29 @@ def test_view_without_display_prints_the_hint_and_spawns_nothing(
     assert f"`rerun {run_dir / 'recording.rrd'}`" in out
 
 
+def test_view_names_the_installed_rerun_version(
+    run_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import importlib.metadata
+
+    import rerun as rr
+
+    convert.record_command(argparse.Namespace(dir=str(run_dir)))
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    installed = importlib.metadata.version("rerun-sdk")
+    assert installed == rr.__version__
+    assert view.view_command(argparse.Namespace(dir=str(run_dir))) == 0
+    series = ".".join(installed.split(".")[:2])
+    assert f"rerun-sdk {installed}: pip install 'rerun-sdk=={series}.*'" in capsys.readouterr().out
+    # Another installed version is named as it is, not a version written into the code.
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "9.8.7")
+    assert view.view_command(argparse.Namespace(dir=str(run_dir))) == 0
+    assert "rerun-sdk 9.8.7: pip install 'rerun-sdk==9.8.*'" in capsys.readouterr().out
+
+
 def test_view_with_a_display_runs_the_viewer_on_the_file(run_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     convert.record_command(argparse.Namespace(dir=str(run_dir)))
     monkeypatch.setattr(sys, "platform", "linux")

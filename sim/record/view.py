@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import os
 import subprocess
 import sys
@@ -18,6 +19,24 @@ def has_display() -> bool:
     if not sys.platform.startswith("linux"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def rerun_version() -> str | None:
+    """The installed rerun-sdk's version (what wrote this machine's recordings), or None if it is not installed."""
+    try:
+        return importlib.metadata.version("rerun-sdk")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def rerun_hint() -> str:
+    """How to install a viewer that reads this machine's recordings: the same major.minor as the SDK here."""
+    version = rerun_version()
+    if version is None:
+        return "pip install rerun-sdk"
+    series = ".".join(version.split(".")[:2])
+    # A viewer reads recordings of its own minor release; the SDK that wrote the file is the one installed here.
+    return f"written by rerun-sdk {version}: pip install 'rerun-sdk=={series}.*'"
 
 
 def view_command(args: argparse.Namespace, spawn: Callable[[list[str]], int] | None = None) -> int:
@@ -39,7 +58,7 @@ def view_command(args: argparse.Namespace, spawn: Callable[[list[str]], int] | N
     if not has_display():
         print(
             f"hetdat view: no display (DISPLAY and WAYLAND_DISPLAY unset); the recording is {path} - on a machine "
-            f"with a display, open it with `rerun {path}` (rerun-sdk 0.41: pip install 'rerun-sdk==0.41.*')"
+            f"with a display, open it with `rerun {path}` ({rerun_hint()})"
         )
         return 0
     run = spawn if spawn is not None else subprocess.call
