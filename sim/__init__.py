@@ -1,1 +1,4 @@
-"""Whole runs: scenario files, the in-process engine, launching, metrics, recording, the CLI."""
+"""Whole runs, one subpackage per job: scenario, engine, results, record, net, study, bench; demo and the CLI on top.
+
+The layers and what may import what: ``docs/architecture.md``.
+"""
