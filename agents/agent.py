@@ -3,9 +3,9 @@
 This is the agent process's arithmetic, with no I/O: a :class:`AgentStepper` holds
 one agent's state (x, v, theta_hat and, under Algorithm 2, the filter p, q) and
 advances it by one step from its own state, its own reference and the neighbour
-values of that step, calling the laws of :mod:`agents.controllers` and the
-plant's ``acceleration`` exactly as the in-process engine (``sim/engine.py``)
-does on its stacks of agents. Its conventions are the engine's, so a lockstep run
+values of that step, calling the laws and plant equations of :mod:`agents.laws`
+that the in-process engine (``sim/engine/``) compiles and calls on its stacks
+of agents. Its conventions are the engine's, so a lockstep run
 of stepper-per-agent reproduces the engine to rounding:
 
 - t_k = k dt; every state is updated at once from the values of step k;
@@ -32,12 +32,11 @@ The reference and the filter gain are evaluated in chunks of steps with the same
 vectorised functions the engine uses (:func:`agents.references.evaluate_bank`).
 
 The state is held as Python floats, one per component, and the laws are called
-on floats component by component; a point mass also uses its plant's float
-methods (a two-link arm calls its law and plant on small arrays built from the
-floats). Elementwise IEEE arithmetic is the same
-on a float and on an array element, so the result is bit for bit the engine's;
-the point is speed: an agent process steps once per message round trip, where a
-few dozen numpy calls on 2-vectors would cost more than the messaging itself.
+on floats component by component. The engine runs the same functions compiled,
+without fast-math, and IEEE arithmetic is the same in both, so the result is bit
+for bit the engine's; floats rather than numpy because an agent process steps
+once per message round trip, where a few dozen numpy calls on 2-vectors would
+cost more than the messaging itself.
 """
 
 from __future__ import annotations
@@ -48,7 +47,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agents import controllers as law
+from agents import controllers, laws
+from agents.dynamics import TwoLinkArm
 from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
 
@@ -110,8 +110,7 @@ class AgentStepper:
         g = spec.gains
         self._beta, self._alpha, self._eta = g.beta, g.alpha, g.eta
         self._kappa, self._gamma, self._mu = g.kappa, g.gamma, g.mu
-        self._sw = spec.options.switch
-        self._ssw = self._sw.scalar()
+        self._w = spec.options.switch.width
         self._edge = spec.options.coupling == "edge"
         self._bank = bank_of([spec.reference])
         self._chunk_start = 0
@@ -125,15 +124,14 @@ class AgentStepper:
         self.h = float(spec.period) * self.dt
         self._every_step = spec.period == 1 and spec.offset == 0
         self.updates = spec.updates_at(0)
-        # An Euler-Lagrange plant with float methods (the point mass) is stepped on floats
-        # like the integrators; any other (the two-link arm) on small numpy arrays.
+        # The plant's true parameters as floats: (m, c) of a point mass, (g0, theta_1..theta_5) of an arm.
         plant = spec.plant
-        self._floats_plant = (
-            spec.kind == "euler-lagrange"
-            and hasattr(plant, "acceleration_floats")
-            and np.ndim(plant.m) == 0  # type: ignore[union-attr]
-            and np.ndim(plant.c) == 0  # type: ignore[union-attr]
-        )
+        self._arm = isinstance(plant, TwoLinkArm)
+        self._plant: tuple[float, ...] = ()
+        if self._arm:
+            self._plant = (float(plant.g0), *plant.theta.tolist())  # type: ignore[union-attr]
+        elif plant is not None:
+            self._plant = (float(plant.m), float(plant.c))  # type: ignore[arg-type]
         # The first chunk of reference now, not in the first step: a realtime agent's step 0 has one period
         # for its work like any other (the values are the same whenever a chunk is evaluated).
         self._locate(0)
@@ -172,7 +170,7 @@ class AgentStepper:
         # four times as much to build, and the garbage collector's full passes went through them all.
         self._R, self._VR, self._AR = R[:, 0].T.tolist(), VR[:, 0].T.tolist(), AR[:, 0].T.tolist()
         if self.spec.algorithm == 2:
-            self._BT = law.filter_gain(R, VR, AR, self._eta, self._gamma)[:, 0, 0].tolist()
+            self._BT = controllers.filter_gain(R, VR, AR, self._eta, self._gamma)[:, 0, 0].tolist()
         self._chunk_start, self._chunk_len = k, _CHUNK
         return 0
 
@@ -210,12 +208,25 @@ class AgentStepper:
             return
         if kind == "double":
             acc = u
-        elif self._floats_plant:
-            acc = self.spec.plant.acceleration_floats(v, u)  # type: ignore[union-attr]
+        elif self._arm:
+            acc = list(laws.arm_acceleration(x[0], x[1], v[0], v[1], u[0], u[1], *self._plant))
         else:
-            acc = self.spec.plant.acceleration(np.array(x), np.array(v), np.array(u)).tolist()  # type: ignore[union-attr]
+            m, c = self._plant
+            f = laws.point_mass_acceleration
+            acc = [f(vc, uc, m, c) for vc, uc in zip(v, u)]
         self.x = [a + dt * b for a, b in zip(x, v)]
         self.v = [a + dt * b for a, b in zip(v, acc)]
+
+    def _regressor(self, chi: list[float], psi: list[float], s: list[float]) -> tuple[list[float], list[float]]:
+        """``Y(x, v, chi, psi) theta_hat`` and ``Y(x, v, chi, psi)^T s`` of the agent's plant."""
+        th = self.theta_hat
+        if self._arm:
+            x, v = self.x, self.v
+            args = (x[0], x[1], v[0], v[1], chi[0], chi[1], psi[0], psi[1], self._plant[0])
+            return list(laws.arm_y_theta(*args, *th)), list(laws.arm_yt_s(*args, s[0], s[1]))
+        t0, t1 = th
+        f = laws.point_mass_y_theta
+        return [f(a, b, t0, t1) for a, b in zip(chi, psi)], [laws.dot(chi, s), laws.dot(psi, s)]
 
     def _adapt(self, theta_dot: Sequence[float]) -> None:
         """Advance an Euler-Lagrange agent's estimate by one controller step: ``theta_hat + h theta_hat'``."""
@@ -247,35 +258,20 @@ class AgentStepper:
         if e is None:
             e = [0.0] * len(x)
         self.last_e = e
-        kind, beta, sw = self.spec.kind, self._beta, self._ssw
+        kind, beta, w = self.spec.kind, self._beta, self._w
         if kind == "single":
-            f = law.alg1_single
-            self.u = [f(*c, beta, sw) for c in zip(x, e, r, vr)]
+            f = laws.alg1_single
+            self.u = [f(*c, beta, w) for c in zip(x, e, r, vr)]
         elif kind == "double":
-            f = law.alg1_double
-            self.u = [f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)]
-        elif self._floats_plant:
-            plant, f = self.spec.plant, law.alg1_el_signals
-            ups, nu, s = (list(c) for c in zip(*[f(*c, beta, sw) for c in zip(x, v, e, r, vr, ar)]))
-            inp, alpha = law.alg1_el_input, self._alpha
-            self.u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(ups, nu, self.theta_hat), s, e)]
-            self._adapt([-c for c in plant.Yt_s_floats(ups, nu, s)])  # type: ignore[union-attr]
+            f = laws.alg1_double
+            self.u = [f(*c, beta, w) for c in zip(x, v, e, r, vr, ar)]
         else:
-            ua, thd_a = law.alg1_euler_lagrange(
-                np.array(x),
-                np.array(v),
-                np.array(e),
-                np.array(r),
-                np.array(vr),
-                np.array(ar),
-                np.array(self.theta_hat),
-                beta,
-                self._alpha,
-                self._sw,
-                self.spec.plant,  # type: ignore[arg-type]
-            )
-            self.u = ua.tolist()
-            self._adapt(thd_a.tolist())
+            f = laws.alg1_el_signals
+            ups, nu, s = (list(c) for c in zip(*[f(*c, beta, w) for c in zip(x, v, e, r, vr, ar)]))
+            y_theta, yt_s = self._regressor(ups, nu, s)
+            inp, alpha = laws.alg1_el_input, self._alpha
+            self.u = [inp(*c, alpha) for c in zip(y_theta, s, e)]
+            self._adapt([-c for c in yt_s])
 
     def step_alg2(self, neighbours: Sequence[NeighbourFilter | None] = ()) -> None:
         """One base step under Algorithm 2: filter and tracking law if the agent updates now, then the plant.
@@ -306,55 +302,42 @@ class AgentStepper:
         x, v, pf, qf, h = self.x, self.v, self.p, self.q, self.h
         assert pf is not None and qf is not None
         r, vr, ar = self.reference()
-        sw = self._ssw
+        w = self._w
         z = [a + b for a, b in zip(pf, qf)]
         coupling: list[float] | None = None
         if self._edge:
             bi = self.filter_gain()
-            gain, term = law.edge_gain_scalar, law.edge_coupling_terms
+            gain, term = laws.edge_gain, laws.edge_coupling_term
             for nb in neighbours:
                 if nb is None:
                     t = [0.0] * len(z)
                 else:
                     bij = gain(bi, nb.beta)
-                    t = [term(zc - (a + b), bij, sw) for zc, a, b in zip(z, nb.p, nb.q)]
+                    t = [term(zc - (a + b), bij, w) for zc, a, b in zip(z, nb.p, nb.q)]
                 coupling = t if coupling is None else [a + b for a, b in zip(coupling, t)]
         elif neighbours:
             dz: list[float] | None = None
             for nb in neighbours:
                 d = [0.0] * len(z) if nb is None else [zc - (a + b) for zc, a, b in zip(z, nb.p, nb.q)]
                 dz = d if dz is None else [a + b for a, b in zip(dz, d)]
-            bi, node = self.filter_gain(), law.node_coupling
-            coupling = [node(d, bi, sw) for d in dz]  # type: ignore[union-attr]
+            bi, node = self.filter_gain(), laws.node_coupling
+            coupling = [node(d, bi, w) for d in dz]  # type: ignore[union-attr]
         if coupling is None:
             coupling = [0.0] * len(x)
-        kappa, fd = self._kappa, law.filter_derivative
+        kappa, fd = self._kappa, laws.filter_derivative
         qd = [fd(*c, kappa)[1] for c in zip(pf, qf, coupling, r, vr, ar)]
         kind, eta = self.spec.kind, self._eta
         if kind == "single":
-            f = law.alg2_single
-            self.u = [f(*c, eta, sw) for c in zip(x, pf, qf)]
+            f = laws.alg2_single
+            self.u = [f(*c, eta, w) for c in zip(x, pf, qf)]
         elif kind == "double":
-            f = law.alg2_double
-            self.u = [f(*c, eta, sw) for c in zip(x, v, pf, qf, qd)]
-        elif self._floats_plant:
-            plant, f, mu = self.spec.plant, law.alg2_el_signals, self._mu
-            s, chi, psi = (list(c) for c in zip(*[f(*c, mu) for c in zip(x, v, pf, qf, qd)]))
-            inp, alpha = law.alg2_el_input, self._alpha
-            self.u = [inp(*c, alpha) for c in zip(plant.Y_theta_floats(chi, psi, self.theta_hat), s)]
-            self._adapt([-c for c in plant.Yt_s_floats(chi, psi, s)])  # type: ignore[union-attr]
+            f = laws.alg2_double
+            self.u = [f(*c, eta, w) for c in zip(x, v, pf, qf, qd)]
         else:
-            ua, thd_a = law.alg2_euler_lagrange(
-                np.array(x),
-                np.array(v),
-                np.array(pf),
-                np.array(qf),
-                np.array(qd),
-                np.array(self.theta_hat),
-                self._mu,
-                self._alpha,
-                self.spec.plant,  # type: ignore[arg-type]
-            )
-            self.u = ua.tolist()
-            self._adapt(thd_a.tolist())
+            f, mu = laws.alg2_el_signals, self._mu
+            s, chi, psi = (list(c) for c in zip(*[f(*c, mu) for c in zip(x, v, pf, qf, qd)]))
+            y_theta, yt_s = self._regressor(chi, psi, s)
+            inp, alpha = laws.alg2_el_input, self._alpha
+            self.u = [inp(*c, alpha) for c in zip(y_theta, s)]
+            self._adapt([-c for c in yt_s])
         return [a + h * b for a, b in zip(pf, qf)], [a + h * b for a, b in zip(qf, qd)]

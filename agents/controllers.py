@@ -1,16 +1,17 @@
-r"""The paper's control laws: Algorithm 1, Algorithm 2's filter and controllers.
+r"""The paper's control laws on stacks of agents, the switch, and the gain checks.
 
-This is the one place where the equations of Rahili and Ren, "Heterogeneous
-Distributed Average Tracking", live (equation labels in the docstrings are the
-paper's ``\label`` names). The in-process engine calls these functions on
-stacks of agents and an agent process calls them on itself, so both run the
-same arithmetic. Pure functions, no I/O.
+The equations of Rahili and Ren, "Heterogeneous Distributed Average Tracking",
+are written once, on floats, in :mod:`agents.laws`; an agent process calls those
+directly and the in-process engine compiles them. The array forms here are the
+same functions cloned (:func:`agents.laws.bind`) so that they apply a
+:class:`Switch` (or any callable of one argument) where the laws take the
+switch's width: they work on stacks of agents, for tests, figures and the
+scenario's checks. Pure functions, no I/O.
 
 Shapes: states are ``(..., p)``; per-agent gains are floats or arrays of shape
-``(..., 1)`` so they broadcast over the p components without reshaping in the
-hot loop. ``switch`` is the discontinuity in force: :class:`Switch` with
-``kind="sgn"`` is the paper's sign function, ``kind="sat"`` its boundary-layer
-replacement ``clip(z / eps, -1, 1)``.
+``(..., 1)`` so they broadcast over the p components. ``switch`` is the
+discontinuity in force: :class:`Switch` with ``kind="sgn"`` is the paper's sign
+function, ``kind="sat"`` its boundary-layer replacement ``clip(z / eps, -1, 1)``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from agents import laws
 from agents.dynamics import EulerLagrangePlant, sum_last
 
 SIGNS = ("sgn", "sat")
@@ -60,82 +62,34 @@ class Switch:
         np.maximum(out, -1.0, out=out)
         return np.minimum(out, 1.0, out=out)
 
+    @property
+    def width(self) -> float:
+        """What the float laws of :mod:`agents.laws` take as ``sw``: ``eps`` for ``sat``, 0 for ``sgn``."""
+        return float(self.eps) if self.kind == "sat" else 0.0
+
     def scalar(self) -> Callable[[float], float]:
-        """Return the switch as a function of one Python float, with the arithmetic used on arrays.
+        """Return the switch as a function of one Python float: :func:`agents.laws.switch` at this width.
 
-        An agent process steps its few components as floats (a numpy call on a
-        2-vector costs more than the arithmetic); ``sgn`` keeps a NaN and maps
-        both zeros to 0, ``sat`` bounds ``z / eps`` below by -1 and then above by 1
-        and keeps a NaN, as ``np.sign``, ``np.maximum`` and ``np.minimum`` do.
+        ``sgn`` keeps a NaN and maps both zeros to 0, ``sat`` bounds ``z / eps``
+        below by -1 and then above by 1 and keeps a NaN, as ``np.sign``,
+        ``np.maximum`` and ``np.minimum`` do.
         """
-        if self.kind == "sgn":
+        width, f = self.width, laws.switch
+        return lambda z: f(z, width)
 
-            def sgn(z: float) -> float:
-                if z > 0.0:
-                    return 1.0
-                if z < 0.0:
-                    return -1.0
-                return z if z != z else 0.0  # NaN stays NaN
 
-            return sgn
-        eps = self.eps
+def _apply(z: NDArray, switch: Callable[[NDArray], NDArray]) -> NDArray:
+    """The array laws' switch: the callable given where the float laws take a width."""
+    return switch(z)
 
-        def sat(z: float) -> float:
-            out = z / eps
-            if out < -1.0:
-                out = -1.0
-            if out > 1.0:
-                out = 1.0
-            return out
 
-        return sat
-
+_ARRAY = laws.bind(switch=_apply, math=np)
 
 # --------------------------------------------------------------------------- Algorithm 1
-def alg1_single(x: NDArray, e: NDArray, r: NDArray, vr: NDArray, beta: ArrayLike, switch: Switch) -> NDArray:
-    """Single-integrator law ``u-single-i``.
-
-    ``u = -beta sgn(e) - (x - r) + vr``, with ``e = sum_j a_ij (x_i - x_j)``.
-
-    Parameters
-    ----------
-    x, e, r, vr : ndarray, shape (..., p)
-    beta : float or ndarray, shape (..., 1)
-    switch : Switch
-
-    Returns
-    -------
-    u : ndarray, shape (..., p)
-    """
-    # vr - (a + b) is -a - b + vr to the last bit (negation is exact) and one operation fewer.
-    return vr - (beta * switch(e) + (x - r))
-
-
-def alg1_double(
-    x: NDArray,
-    v: NDArray,
-    e: NDArray,
-    r: NDArray,
-    vr: NDArray,
-    ar: NDArray,
-    beta: ArrayLike,
-    switch: Switch,
-) -> NDArray:
-    """Double-integrator law ``u-double-i``.
-
-    ``u = -beta sgn(e) - e - (x - r) - 2 (v - vr) + ar``.
-
-    Parameters
-    ----------
-    x, v, e, r, vr, ar : ndarray, shape (..., p)
-    beta : float or ndarray, shape (..., 1)
-    switch : Switch
-
-    Returns
-    -------
-    u : ndarray, shape (..., p)
-    """
-    return ar - (beta * switch(e) + e + (x - r) + 2.0 * (v - vr))  # the printed sum, negated exactly
+alg1_single = _ARRAY["alg1_single"]
+alg1_double = _ARRAY["alg1_double"]
+alg1_el_signals = _ARRAY["alg1_el_signals"]
+alg1_el_input = _ARRAY["alg1_el_input"]
 
 
 def alg1_euler_lagrange(
@@ -176,26 +130,6 @@ def alg1_euler_lagrange(
     return alg1_el_input(plant.Y_theta(x, v, ups, nu, theta_hat), s, e, alpha), -plant.Yt_s(x, v, ups, nu, s)
 
 
-def alg1_el_signals(
-    x: NDArray, v: NDArray, e: NDArray, r: NDArray, vr: NDArray, ar: NDArray, beta: ArrayLike, switch: Switch
-) -> tuple[NDArray, NDArray, NDArray]:
-    """The componentwise signals of :func:`alg1_euler_lagrange`: ``(ups, nu, s)``.
-
-    ``nu = -beta sgn(e) - (x - r) + vr``, ``ups = -(v - vr) + ar``, ``s = v - nu``.
-    Elementwise, so it works on arrays (with a :class:`Switch`) or on one
-    component's floats (with :meth:`Switch.scalar`), which is how an agent
-    process with a point-mass plant calls it.
-    """
-    nu = vr - (beta * switch(e) + (x - r))  # = -beta sgn(e) - (x - r) + vr, bit for bit
-    ups = ar - (v - vr)  # = -(v - vr) + ar exactly
-    return ups, nu, v - nu
-
-
-def alg1_el_input(y_theta: NDArray, s: NDArray, e: NDArray, alpha: ArrayLike) -> NDArray:
-    """``u = Y theta_hat - alpha s - e`` from the regressor product ``y_theta``; elementwise."""
-    return y_theta - alpha * s - e
-
-
 # --------------------------------------------------------------------------- Algorithm 2
 def filter_gain(r: NDArray, vr: NDArray, ar: NDArray, eta: ArrayLike, gamma: ArrayLike) -> NDArray:
     """State-based filter gain ``beta_i = eta |r|_1 + eta |vr|_1 + |ar|_1 + gamma``.
@@ -222,114 +156,14 @@ def edge_gain(beta_i: NDArray, beta_j: NDArray) -> NDArray:
     return np.maximum(beta_i, beta_j)
 
 
-def edge_gain_scalar(beta_i: float, beta_j: float) -> float:
-    """:func:`edge_gain` of two floats, as ``np.maximum`` computes it (a NaN on either side wins).
-
-    ``np.maximum`` on two floats costs about a microsecond, several times the
-    rest of an agent's coupling term.
-    """
-    if beta_i >= beta_j or beta_i != beta_i:
-        return beta_i
-    return beta_j
-
-
-def node_coupling(dz_sum: NDArray, beta: ArrayLike, switch: Switch) -> NDArray:
-    """The paper's node-wise term ``beta_i sgn(sum_j a_ij (z_i - z_j))``, with ``z = p + q``.
-
-    Parameters
-    ----------
-    dz_sum : ndarray, shape (..., p)
-        ``sum_j a_ij ((p_i + q_i) - (p_j + q_j))``.
-    beta : float or ndarray, shape (..., 1)
-    switch : Switch
-
-    Returns
-    -------
-    ndarray, shape (..., p)
-    """
-    return beta * switch(dz_sum)
-
-
-def edge_coupling_terms(dz: NDArray, beta_ij: ArrayLike, switch: Switch) -> NDArray:
-    """Per-edge terms ``beta_ij sgn(z_i - z_j)`` of the corrected, edge-wise coupling.
-
-    Summed over agent i's neighbours they replace :func:`node_coupling`; since
-    ``beta_ij = beta_ji`` and sgn is odd, the terms of an edge cancel and the sum
-    of all filter inputs over the team is exactly zero.
-
-    Parameters
-    ----------
-    dz : ndarray, shape (..., p)
-        ``z_i - z_j`` for each directed edge.
-    beta_ij : float or ndarray, shape (..., 1)
-    switch : Switch
-
-    Returns
-    -------
-    ndarray, shape (..., p)
-    """
-    return beta_ij * switch(dz)
-
-
-def filter_derivative(
-    p: NDArray,
-    q: NDArray,
-    coupling: NDArray,
-    r: NDArray,
-    vr: NDArray,
-    ar: NDArray,
-    kappa: ArrayLike,
-) -> tuple[NDArray, NDArray]:
-    """The filter ``filter-double-i``: ``p' = q``, ``q' = -coupling - kappa (p - r) - kappa (q - vr) + ar``.
-
-    Parameters
-    ----------
-    p, q, coupling, r, vr, ar : ndarray, shape (..., p)
-        ``coupling`` is the node-wise or the summed edge-wise term.
-    kappa : float or ndarray, shape (..., 1)
-
-    Returns
-    -------
-    p_dot, q_dot : ndarray, shape (..., p)
-    """
-    return q, -coupling - kappa * (p - r) - kappa * (q - vr) + ar
-
-
-def alg2_single(x: NDArray, p: NDArray, q: NDArray, eta: ArrayLike, switch: Switch) -> NDArray:
-    """Single-integrator tracking law ``ucontrol-single-i``: ``u = -eta sgn(x - p) + q``.
-
-    Parameters
-    ----------
-    x, p, q : ndarray, shape (..., p)
-    eta : float or ndarray, shape (..., 1)
-    switch : Switch
-
-    Returns
-    -------
-    u : ndarray, shape (..., p)
-    """
-    return q - eta * switch(x - p)
-
-
-def alg2_double(
-    x: NDArray, v: NDArray, p: NDArray, q: NDArray, q_dot: NDArray, eta: ArrayLike, switch: Switch
-) -> NDArray:
-    """Double-integrator tracking law ``ucontrol-double-i``.
-
-    ``u = -eta sgn((x - p) + (v - q)) - eta (x - p) - eta (v - q) + q'``.
-
-    Parameters
-    ----------
-    x, v, p, q, q_dot : ndarray, shape (..., p)
-    eta : float or ndarray, shape (..., 1)
-    switch : Switch
-
-    Returns
-    -------
-    u : ndarray, shape (..., p)
-    """
-    ex, ev = x - p, v - q
-    return q_dot - (eta * switch(ex + ev) + eta * ex + eta * ev)  # the printed sum, negated exactly
+node_coupling = _ARRAY["node_coupling"]
+edge_coupling_terms = _ARRAY["edge_coupling_term"]
+edge_gain_scalar = laws.edge_gain
+filter_derivative = _ARRAY["filter_derivative"]
+alg2_single = _ARRAY["alg2_single"]
+alg2_double = _ARRAY["alg2_double"]
+alg2_el_signals = _ARRAY["alg2_el_signals"]
+alg2_el_input = _ARRAY["alg2_el_input"]
 
 
 def alg2_euler_lagrange(
@@ -362,22 +196,6 @@ def alg2_euler_lagrange(
     """
     s, chi, psi = alg2_el_signals(x, v, p, q, q_dot, mu)
     return alg2_el_input(plant.Y_theta(x, v, chi, psi, theta_hat), s, alpha), -plant.Yt_s(x, v, chi, psi, s)
-
-
-def alg2_el_signals(
-    x: NDArray, v: NDArray, p: NDArray, q: NDArray, q_dot: NDArray, mu: ArrayLike
-) -> tuple[NDArray, NDArray, NDArray]:
-    """The componentwise signals of :func:`alg2_euler_lagrange`: ``(s, chi, psi)``.
-
-    ``s = mu (x - p) + (v - q)``, ``chi = mu (q - v) + q'``, ``psi = mu (p - x) + q``;
-    elementwise, so it works on arrays or on one component's floats.
-    """
-    return mu * (x - p) + (v - q), mu * (q - v) + q_dot, mu * (p - x) + q
-
-
-def alg2_el_input(y_theta: NDArray, s: NDArray, alpha: ArrayLike) -> NDArray:
-    """``u = Y theta_hat - alpha s`` from the regressor product ``y_theta``; elementwise."""
-    return y_theta - alpha * s
 
 
 # --------------------------------------------------------------------------- gain checks

@@ -1,9 +1,10 @@
-"""Plants: single-integrator, double-integrator and Euler-Lagrange agents.
+"""Plants: single-integrator, double-integrator and Euler-Lagrange agents, on stacks of agents.
 
-Pure functions and frozen parameter dataclasses; no I/O. Every function works on
-one agent (``x`` of shape ``(p,)``) or on a stack of agents (``(..., p)``), with
-plant parameters that are floats or arrays broadcasting against the leading
-axes, so the in-process engine and an agent process share the same arithmetic.
+Frozen parameter dataclasses; no I/O. The plant equations are written once, on
+floats, in :mod:`agents.laws`; the array methods here are those functions cloned
+with numpy for ``math`` (:func:`agents.laws.bind`), so they work on one agent
+(``x`` of shape ``(p,)``) or on a stack of agents (``(..., p)``), with plant
+parameters that are floats or arrays broadcasting against the leading axes.
 
 Euler-Lagrange plants implement ``M(x) x'' + C(x, v) v + g(x) = u`` behind one
 interface (``M``, ``C``, ``g``, regressor ``Y`` with
@@ -19,8 +20,12 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from agents import laws
+
 KINDS = ("single", "double", "euler-lagrange")
 EL_MODELS = ("point-mass", "two-link-arm")
+# The plant laws on arrays: component k of a vector is a[k] of its component-first view (see agents.laws).
+_ARRAY = laws.bind(math=np)
 
 
 def single_rhs(u: NDArray) -> NDArray:
@@ -125,32 +130,34 @@ class PointMass:
 
     def Y_theta(self, x: NDArray, v: NDArray, chi: NDArray, psi: NDArray, theta: NDArray) -> NDArray:
         """``chi theta_0 + psi theta_1`` (the product ``Y theta`` without forming Y)."""
-        return chi * theta[..., 0:1] + psi * theta[..., 1:2]
+        return _ARRAY["point_mass_y_theta"](chi, psi, theta[..., 0:1], theta[..., 1:2])
 
     def Yt_s(self, x: NDArray, v: NDArray, chi: NDArray, psi: NDArray, s: NDArray) -> NDArray:
-        """``[chi . s, psi . s]``, shape (..., 2)."""
-        return np.concatenate((_dot_last(chi, s), _dot_last(psi, s)), -1)
+        """``[chi . s, psi . s]``, shape (..., 2), summed in component order."""
+        dot, sc = _ARRAY["dot"], _components(s)
+        return np.stack((dot(_components(chi), sc), dot(_components(psi), sc)), -1)
 
     def acceleration(self, x: NDArray, v: NDArray, u: NDArray) -> NDArray:
         """``(u - c v) / m``, shape (..., p)."""
-        return (u - self._c1 * v) / self._m1  # type: ignore[attr-defined]
+        return _ARRAY["point_mass_acceleration"](v, u, self._m1, self._c1)  # type: ignore[attr-defined]
 
-    # One agent's plant on lists of floats: what an agent process steps with (a numpy call on a
-    # 2-vector costs more than its arithmetic). The same operations in the same order as the
-    # array methods above, so bit for bit their results; only for a plant of one agent.
+    # One agent's plant on lists of floats, with the laws of agents.laws as an agent process calls them:
+    # bit for bit the array methods' results; only for a plant of one agent.
     def Y_theta_floats(self, chi: list[float], psi: list[float], theta: list[float]) -> list[float]:
         """:meth:`Y_theta` of one agent, component by component."""
         t0, t1 = theta
-        return [a * t0 + b * t1 for a, b in zip(chi, psi, strict=True)]
+        f = laws.point_mass_y_theta
+        return [f(a, b, t0, t1) for a, b in zip(chi, psi, strict=True)]
 
     def Yt_s_floats(self, chi: list[float], psi: list[float], s: list[float]) -> list[float]:
         """:meth:`Yt_s` of one agent: ``[chi . s, psi . s]``, summed in component order."""
-        return [_dot_floats(chi, s), _dot_floats(psi, s)]
+        return [laws.dot(chi, s), laws.dot(psi, s)]
 
     def acceleration_floats(self, v: list[float], u: list[float]) -> list[float]:
         """:meth:`acceleration` of one agent, component by component."""
         m, c = self._mc_floats  # type: ignore[attr-defined]
-        return [(uc - c * vc) / m for uc, vc in zip(u, v, strict=True)]
+        f = laws.point_mass_acceleration
+        return [f(vc, uc, m, c) for uc, vc in zip(u, v, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -210,70 +217,55 @@ class TwoLinkArm:
     def M(self, x: NDArray) -> NDArray:
         """Inertia matrix, shape (..., 2, 2)."""
         th = self.theta
-        c2 = np.cos(x[..., 1])
-        m11 = th[..., 0] + 2 * th[..., 1] * c2
-        m12 = th[..., 2] + th[..., 1] * c2
-        m22 = np.broadcast_to(th[..., 2], m11.shape)
+        m11, m12, m22 = np.broadcast_arrays(*_ARRAY["arm_inertia"](x[..., 1], th[..., 0], th[..., 1], th[..., 2]))
         return np.stack([np.stack([m11, m12], -1), np.stack([m12, m22], -1)], -2)
 
     def C(self, x: NDArray, v: NDArray) -> NDArray:
         """Coriolis matrix (Christoffel form, so ``M' - 2C`` is skew), shape (..., 2, 2)."""
-        th2 = self.theta[..., 1]
-        h = th2 * np.sin(x[..., 1])
-        q1d, q2d = v[..., 0], v[..., 1]
-        zero = np.zeros_like(h * q1d)
-        return np.stack([np.stack([-h * q2d, -h * (q1d + q2d)], -1), np.stack([h * q1d, zero], -1)], -2)
+        c11, c12, c21 = np.broadcast_arrays(
+            *_ARRAY["arm_coriolis"](x[..., 1], v[..., 0], v[..., 1], self.theta[..., 1])
+        )
+        return np.stack([np.stack([c11, c12], -1), np.stack([c21, np.zeros_like(c11)], -1)], -2)
 
     def g(self, x: NDArray) -> NDArray:
         """Gravity torques, shape (..., 2)."""
         th = self.theta
-        c1 = np.cos(x[..., 0])
-        c12 = np.cos(x[..., 0] + x[..., 1])
-        return np.stack([th[..., 3] * self.g0 * c1 + th[..., 4] * self.g0 * c12, th[..., 4] * self.g0 * c12], -1)
+        return np.stack(
+            np.broadcast_arrays(*_ARRAY["arm_gravity"](x[..., 0], x[..., 1], self.g0, th[..., 3], th[..., 4])), -1
+        )
 
     def Y(self, x: NDArray, v: NDArray, chi: NDArray, psi: NDArray) -> NDArray:
         """Regressor with ``M chi + C psi + g = Y theta``, shape (..., 2, 5)."""
-        c2, s2 = np.cos(x[..., 1]), np.sin(x[..., 1])
-        c1, c12 = np.cos(x[..., 0]), np.cos(x[..., 0] + x[..., 1])
-        q1d, q2d = v[..., 0], v[..., 1]
-        a1, a2 = chi[..., 0], chi[..., 1]
-        b1, b2 = psi[..., 0], psi[..., 1]
-        zero = np.zeros_like(a1 * c2)
-        row1 = [
-            a1 + zero,
-            c2 * (2 * a1 + a2) - s2 * (q2d * b1 + (q1d + q2d) * b2),
-            a2 + zero,
-            self.g0 * c1 + zero,
-            self.g0 * c12 + zero,
-        ]
-        row2 = [zero, c2 * a1 + s2 * q1d * b1, a1 + a2 + zero, zero, self.g0 * c12 + zero]
+        y11, y12, y13, y14, y15, y22, y23, y25 = np.broadcast_arrays(
+            *_ARRAY["arm_regressor"](*self._xvab(x, v, chi, psi))
+        )
+        zero = np.zeros_like(y11)
+        row1, row2 = [y11, y12, y13, y14, y15], [zero, y22, y23, zero, y25]
         return np.stack([np.stack(row1, -1), np.stack(row2, -1)], -2)
 
     def Y_theta(self, x: NDArray, v: NDArray, chi: NDArray, psi: NDArray, theta: NDArray) -> NDArray:
         """``Y theta``, shape (..., 2)."""
-        return np.einsum("...ij,...j->...i", self.Y(x, v, chi, psi), theta)
+        out = _ARRAY["arm_y_theta"](*self._xvab(x, v, chi, psi), *_components(theta))
+        return np.stack(np.broadcast_arrays(*out), -1)
 
     def Yt_s(self, x: NDArray, v: NDArray, chi: NDArray, psi: NDArray, s: NDArray) -> NDArray:
         """``Y^T s``, shape (..., 5)."""
-        return np.einsum("...ij,...i->...j", self.Y(x, v, chi, psi), s)
+        out = _ARRAY["arm_yt_s"](*self._xvab(x, v, chi, psi), s[..., 0], s[..., 1])
+        return np.stack(np.broadcast_arrays(*out), -1)
 
     def acceleration(self, x: NDArray, v: NDArray, u: NDArray) -> NDArray:
         """Joint accelerations ``M^-1 (u - C v - g)``, shape (..., 2)."""
-        rhs = u - np.einsum("...ij,...j->...i", self.C(x, v), v) - self.g(x)
-        return np.linalg.solve(self.M(x), rhs[..., None])[..., 0]
+        xv = (x[..., 0], x[..., 1], v[..., 0], v[..., 1], u[..., 0], u[..., 1])
+        return np.stack(np.broadcast_arrays(*_ARRAY["arm_acceleration"](*xv, self.g0, *_components(self.theta))), -1)
+
+    def _xvab(self, x: NDArray, v: NDArray, chi: NDArray, psi: NDArray) -> tuple:
+        """The regressor's leading arguments: components of x, v, chi, psi, then g0."""
+        return x[..., 0], x[..., 1], v[..., 0], v[..., 1], chi[..., 0], chi[..., 1], psi[..., 0], psi[..., 1], self.g0
 
 
-def _dot_last(a: NDArray, b: NDArray) -> NDArray:
-    """``sum_k a_k b_k`` over the last axis, keeping it (shape (..., 1)), summed in component order."""
-    return sum_last(a * b)
-
-
-def _dot_floats(a: list[float], b: list[float]) -> float:
-    """:func:`_dot_last` of two lists of floats: the products summed in component order."""
-    acc = a[0] * b[0]
-    for k in range(1, len(a)):
-        acc = acc + a[k] * b[k]
-    return acc
+def _components(a: NDArray) -> NDArray:
+    """The component-first view of a stack (..., p): ``[k]`` is component k of every agent."""
+    return np.moveaxis(np.asarray(a, dtype=float), -1, 0)
 
 
 def sum_last(a: NDArray) -> NDArray:
