@@ -92,14 +92,14 @@ BAD_CASES = {
     "unknown top-level key": ({"colour": "red"}, ["scenario", "'colour'"]),
     "unknown run key": ({"run.dtt": 1e-3}, ["run", "'dtt'"]),
     "unknown algorithm key": ({"algorithm.betta": 3.0}, ["algorithm", "'betta'"]),
-    "unknown agent key": ({"agents.0.mass": 1.0}, ["agents[0]", "'mass'"]),
-    "unknown plant key": ({"agents.2.plant.k": 1.0}, ["agents[2].plant", "'k'"]),
-    "unknown reference key": ({"agents.1.reference.freq": 1.0}, ["agents[1].reference", "'freq'"]),
+    "unknown agent key": ({"agents.0.mass": 1.0}, ["agents.1", "'mass'"]),
+    "unknown plant key": ({"agents.2.plant.k": 1.0}, ["agents.3.plant", "'k'"]),
+    "unknown reference key": ({"agents.1.reference.freq": 1.0}, ["agents.2.reference", "'freq'"]),
     "unknown graph key": ({"graph.weights": [1, 2]}, ["graph", "'weights'"]),
     "string for run.dt": ({"run.dt": "1e-3"}, ["run.dt", "number"]),
     "bool for run.T": ({"run.T": True}, ["run.T", "number"]),
     "bool for a gain": ({"algorithm.beta": True}, ["algorithm.beta"]),
-    "bool for an x0 entry": ({"agents.0.x0": [True, 0.0]}, ["agents[0].x0[0]"]),
+    "bool for an x0 entry": ({"agents.0.x0": [True, 0.0]}, ["agents.1.x0[0]"]),
     "nan for a gain": ({"algorithm.alpha": float("nan")}, ["algorithm.alpha", "finite"]),
     "disconnected graph": ({"graph.edges": [[1, 2]]}, ["graph", "disconnected", "Assumption 1", "3"]),
     "edge to a missing agent": ({"graph.edges": [[1, 2], [2, 7]]}, ["graph.edges[1]", "7"]),
@@ -117,22 +117,22 @@ BAD_CASES = {
     "dt negative": ({"run.dt": -1e-3}, ["run.dt", "> 0"]),
     "dt longer than T": ({"run.dt": 2.0}, ["run.dt", "run.T"]),
     "T zero": ({"run.T": 0.0}, ["run.T"]),
-    "x0 dims differ": ({"agents.1.x0": [1.0, 0.0, 0.0]}, ["agents[1].x0", "3", "2"]),
-    "v0 dims differ": ({"agents.1.v0": [1.0]}, ["agents[1].v0"]),
+    "x0 dims differ": ({"agents.1.x0": [1.0, 0.0, 0.0]}, ["agents.2.x0", "3", "2"]),
+    "v0 dims differ": ({"agents.1.v0": [1.0]}, ["agents.2.v0"]),
     "reference dims differ": (
         {"agents.0.reference": {"kind": "constant", "value": [1.0, 2.0, 3.0]}},
-        ["agents[0].reference", "3"],
+        ["agents.1.reference", "3"],
     ),
     "reference internally inconsistent": (
         {"agents.1.reference": {"kind": "sinusoid", "amplitude": [1.0, 1.0], "omega": [1.0]}},
-        ["agents[1].reference"],
+        ["agents.2.reference"],
     ),
-    "euler-lagrange without plant": ({"agents.2.plant": DELETE}, ["agents[2].plant", "euler-lagrange"]),
-    "plant on a single": ({"agents.0.plant": {"model": "point-mass", "m": 1.0}}, ["agents[0].plant", "single"]),
-    "theta_hat0 on a double": ({"agents.1.theta_hat0": [0.0, 0.0]}, ["agents[1].theta_hat0"]),
-    "theta_hat0 wrong length": ({"agents.2.theta_hat0": [0.0, 0.0, 0.0]}, ["agents[2].theta_hat0", "2"]),
-    "unknown plant model": ({"agents.2.plant": {"model": "wheel"}}, ["agents[2].plant.model", "wheel"]),
-    "non-positive mass": ({"agents.2.plant.m": 0.0}, ["agents[2].plant.m"]),
+    "euler-lagrange without plant": ({"agents.2.plant": DELETE}, ["agents.3.plant", "euler-lagrange"]),
+    "plant on a single": ({"agents.0.plant": {"model": "point-mass", "m": 1.0}}, ["agents.1.plant", "single"]),
+    "theta_hat0 on a double": ({"agents.1.theta_hat0": [0.0, 0.0]}, ["agents.2.theta_hat0"]),
+    "theta_hat0 wrong length": ({"agents.2.theta_hat0": [0.0, 0.0, 0.0]}, ["agents.3.theta_hat0", "2"]),
+    "unknown plant model": ({"agents.2.plant": {"model": "wheel"}}, ["agents.3.plant.model", "wheel"]),
+    "non-positive mass": ({"agents.2.plant.m": 0.0}, ["agents.3.plant.m"]),
     "arm in 3-D": (
         {
             "agents.0.x0": [0.0, 0.0, 0.0],
@@ -144,13 +144,13 @@ BAD_CASES = {
             "agents.2.plant": {"model": "two-link-arm"},
             "agents.2.theta_hat0": [0.0] * 5,
         },
-        ["agents[2].plant", "two-link-arm"],
+        ["agents.3.plant", "two-link-arm"],
     ),
-    "v0 on a single": ({"agents.0.v0": [1.0, 0.0]}, ["agents[0].v0", "single"]),
-    "missing x0": ({"agents.0.x0": DELETE}, ["agents[0].x0", "missing"]),
-    "missing reference": ({"agents.0.reference": DELETE}, ["agents[0].reference", "missing"]),
-    "unknown reference kind": ({"agents.0.reference": {"kind": "chirp"}}, ["agents[0].reference.kind", "chirp"]),
-    "bad kind": ({"agents.0.kind": "triple"}, ["agents[0].kind", "triple"]),
+    "v0 on a single": ({"agents.0.v0": [1.0, 0.0]}, ["agents.1.v0", "single"]),
+    "missing x0": ({"agents.0.x0": DELETE}, ["agents.1.x0", "missing"]),
+    "missing reference": ({"agents.0.reference": DELETE}, ["agents.1.reference", "missing"]),
+    "unknown reference kind": ({"agents.0.reference": {"kind": "chirp"}}, ["agents.1.reference.kind", "chirp"]),
+    "bad kind": ({"agents.0.kind": "triple"}, ["agents.1.kind", "triple"]),
     "no agents": ({"agents": []}, ["agents"]),
     "bad algorithm id": ({"algorithm.id": 3}, ["algorithm.id", "3"]),
     "string algorithm id": ({"algorithm.id": "1"}, ["algorithm.id", "integer"]),
@@ -500,7 +500,7 @@ def test_two_link_arms_must_share_gravity() -> None:
             },
         ],
     }
-    with pytest.raises(ScenarioError, match=r"agents\[1\]\.plant\.g0: 1\.62 differs from agents\[0\]\.plant\.g0"):
+    with pytest.raises(ScenarioError, match=r"agents\.2\.plant\.g0: 1\.62 differs from agents\.1\.plant\.g0"):
         _from_dict(raw)
 
 
@@ -509,8 +509,8 @@ def test_two_link_arms_must_share_gravity() -> None:
     [
         ("run.seed=-1", "run.seed"),
         ("run.seed=9223372036854775807", None),
-        ("agents.1.reference.amplitude=[1e300, 1.0]", "agents[0].reference.amplitude[0]"),
-        ("agents.1.reference.omega=[1e13, 1.0]", "agents[0].reference.omega[0]"),
+        ("agents.1.reference.amplitude=[1e300, 1.0]", "agents.1.reference.amplitude[0]"),
+        ("agents.1.reference.omega=[1e13, 1.0]", "agents.1.reference.omega[0]"),
     ],
 )
 def test_seeds_and_reference_sizes_that_would_overflow_are_refused(item, field):

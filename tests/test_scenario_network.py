@@ -250,15 +250,15 @@ def test_network_not_a_table():
 
 # (agent key, value, substrings)
 BAD_TIMING = [
-    ("period", 0, ["agents[2].period: must be >= 1 step, got 0"]),
-    ("period", -3, ["agents[2].period: must be >= 1 step, got -3"]),
-    ("period", 1.5, ["agents[2].period: expected an integer, got 1.5"]),
-    ("offset", -1, ["agents[2].offset: must be >= 0 steps, got -1"]),
-    ("offset", "late", ["agents[2].offset: expected an integer"]),
-    ("clock_skew", -1.0, ["agents[2].clock_skew: must be > -1", "got -1.0"]),
-    ("clock_skew", "fast", ["agents[2].clock_skew: expected a number"]),
-    ("jitter", -0.001, ["agents[2].jitter: must be >= 0 seconds, got -0.001"]),
-    ("jitter", float("inf"), ["agents[2].jitter: expected a finite number"]),
+    ("period", 0, ["agents.3.period: must be >= 1 step, got 0"]),
+    ("period", -3, ["agents.3.period: must be >= 1 step, got -3"]),
+    ("period", 1.5, ["agents.3.period: expected an integer, got 1.5"]),
+    ("offset", -1, ["agents.3.offset: must be >= 0 steps, got -1"]),
+    ("offset", "late", ["agents.3.offset: expected an integer"]),
+    ("clock_skew", -1.0, ["agents.3.clock_skew: must be > -1", "got -1.0"]),
+    ("clock_skew", "fast", ["agents.3.clock_skew: expected a number"]),
+    ("jitter", -0.001, ["agents.3.jitter: must be >= 0 seconds, got -0.001"]),
+    ("jitter", float("inf"), ["agents.3.jitter: expected a finite number"]),
 ]
 
 
@@ -558,7 +558,7 @@ def test_set_agent_timing():
     assert (scn.agent(3).period, scn.agent(3).offset) == (5, 2)
     assert all(scn.agent(i).period == 1 for i in (1, 2, 4, 5, 6))
     assert (link(scn, 3, 2).src_period, link(scn, 3, 4).src_offset) == (5, 2)
-    with pytest.raises(ScenarioError, match=r"^agents\[2\]\.period: must be >= 1 step, got 0$"):
+    with pytest.raises(ScenarioError, match=r"^agents\.3\.period: must be >= 1 step, got 0$"):
         load(PAPER_FILTER, ["agents.3.period=0"])
 
 
@@ -597,7 +597,7 @@ def test_realtime_timing_in_lockstep_warns():
     raw["agents"][0]["period"] = 2  # period and offset apply in lockstep too: no warning
     scn = from_dict(raw)
     assert scn.warnings == (
-        'agents[1].clock_skew, agents[3].jitter: set, but run.mode is "lockstep"; '
+        'agents.2.clock_skew, agents.4.jitter: set, but run.mode is "lockstep"; '
         "clock_skew and jitter apply to realtime runs only",
     )
     raw["run"]["mode"] = "realtime"
@@ -609,4 +609,94 @@ def test_lockstep_timing_warning_is_short_for_many_agents():
     for a in raw["agents"]:
         a.update(clock_skew=0.01, jitter=1e-3)
     (w,) = from_dict(raw).warnings
-    assert w.startswith("agents[0].clock_skew, agents[0].jitter, agents[1].clock_skew") and "and 3 more" in w
+    assert w.startswith("agents.1.clock_skew, agents.1.jitter, agents.2.clock_skew") and "and 3 more" in w
+
+
+# --------------------------------------------------------------------------- agents named by id
+def test_errors_name_an_agent_by_its_id_not_its_place():
+    raw = base()
+    for a, new_id in zip(raw["agents"], (10, 20, 30, 40), strict=True):
+        a["id"] = new_id
+    raw["graph"] = {"edges": [[10, 20], [20, 30], [30, 40], [40, 10]]}
+    raw["agents"][2]["x0"] = [0.0, 0.0, 0.0]  # the third entry: id 30
+    msg = error_of(raw)
+    assert msg.startswith("agents.30.x0: has 3 components but agents.10.x0"), msg
+    raw["agents"][2]["x0"] = [0.0, 0.0]
+    raw["agents"][3]["jitter"] = -1.0
+    assert error_of(raw).startswith("agents.40.jitter: must be >= 0 seconds")
+    # the same name --set uses: agents.40.jitter fixes it
+    fixed = copy.deepcopy(raw)
+    apply_override(fixed, "agents.40.jitter=0.0")
+    assert from_dict(fixed).agent(40).jitter == 0.0
+
+
+def test_an_agent_without_a_usable_id_is_named_by_its_place():
+    raw = base()
+    raw["agents"][1]["id"] = "two"
+    assert error_of(raw).startswith("agents[1].id: expected an integer")
+    raw = base()
+    raw["agents"][3]["id"] = 1
+    assert error_of(raw).startswith("agents[3].id: duplicate id 1 (agents[0] has it too)")
+
+
+# --------------------------------------------------------------------------- --set into network.links
+def test_set_addresses_a_link_override_by_index():
+    raw = with_network({"links": [{"from": 1, "to": 2, "channel": "comm", "loss": {"p": 0.5}}]})
+    apply_override(raw, "network.links.0.loss.p=0.8")
+    assert link(from_dict(raw), 1, 2).model.loss.p == 0.8
+    # index len adds an entry, filled in by further items
+    for item in ("network.links.1.from=2", "network.links.1.to=3", "network.links.1.channel=comm",
+                 "network.links.1.loss.p=0.25"):  # fmt: skip
+        apply_override(raw, item)
+    scn = from_dict(raw)
+    assert link(scn, 2, 3).model.loss.p == 0.25 and link(scn, 1, 2).model.loss.p == 0.8
+    assert link(scn, 3, 2).model.loss.p == 0.0
+
+
+def test_set_into_a_list_out_of_range_or_by_name_is_one_line():
+    raw = with_network({"links": [{"from": 1, "to": 2, "channel": "comm", "loss": {"p": 0.5}}]})
+    with pytest.raises(ScenarioError, match=r"network\.links has 1 entries; give an index 0\.\.0 \(or 1 to add one\)"):
+        apply_override(raw, "network.links.5.loss.p=0.8")
+    with pytest.raises(ScenarioError, match=r"network\.links is a list; address an entry by its index"):
+        apply_override(raw, "network.links.first.loss.p=0.8")
+
+
+def test_set_replaces_the_whole_link_list():
+    raw = base()
+    apply_override(raw, 'network.links=[{from=3,to=4,channel="comm",loss={p=0.8}}]')
+    assert link(from_dict(raw), 3, 4).model.loss.p == 0.8
+
+
+# --------------------------------------------------------------------------- delay resolution
+def test_a_delay_between_steps_warns_once_naming_the_value_used():
+    raw = with_network({"comm": {"delay": {"value": 0.0035}}})
+    scn = from_dict(raw)
+    got = [w for w in scn.warnings if "whole number of steps" in w]
+    assert got == [
+        "network.comm.delay.value: 0.0035 s is not a whole number of steps of run.dt = 0.001 s; a message is "
+        "usable from the first step at or after its delay, so the run uses 0.004 s (4 steps)"
+    ]
+    # and the run does use 4 steps: the same link schedule as a delay of exactly 0.004 s
+    assert S.delay_steps(0.0035, 1e-3) == S.delay_steps(0.004, 1e-3) == 4
+
+
+@pytest.mark.parametrize("value", [0.0, 0.004, 0.02, 0.123])
+def test_a_delay_of_whole_steps_does_not_warn(value):
+    scn = from_dict(with_network({"comm": {"delay": {"value": value}}}))
+    assert not [w for w in scn.warnings if "steps of run.dt" in w]
+
+
+def test_delay_resolution_warns_for_link_overrides_and_samples_of_the_read_channel_only():
+    net = {
+        "comm": {"delay": {"kind": "empirical", "samples": [0.001, 0.0015, 0.0025]}},
+        "links": [{"from": 1, "to": 2, "channel": "comm", "delay": {"value": 0.0021}}],
+        "sensing": {"delay": {"value": 0.0005}},
+    }
+    ws = [w for w in from_dict(with_network(net)).warnings if "steps of run.dt" in w]
+    assert len(ws) == 2
+    assert ws[0].startswith("network.comm.delay.samples: 2 of 3 delays are not whole steps")
+    assert ws[1].startswith("network.links[0].delay.value: 0.0021 s") and "0.003 s (3 steps)" in ws[1]
+    # Algorithm 1 reads sensing: its 0.5 ms warns, the comm delays do not
+    ws1 = [w for w in from_dict(with_network(net, algorithm=1)).warnings if "steps of run.dt" in w]
+    assert len(ws1) == 1 and ws1[0].startswith("network.sensing.delay.value: 0.0005 s")
+    assert "0.001 s (1 steps)" in ws1[0]

@@ -256,7 +256,9 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
 def apply_override(raw: dict[str, Any], item: str) -> None:
     """Apply one ``--set key=value`` to the raw scenario dict, in place.
 
-    Missing tables on the way are created. Since ``--set`` cannot delete keys, setting
+    Missing tables on the way are created. A list is addressed by index:
+    ``network.links.0.loss.p`` is the first ``[[network.links]]`` entry's loss (index
+    ``len`` adds an entry). Since ``--set`` cannot delete keys, setting
     ``graph.kind`` drops the file's edge list (and ``graph.edges`` the generator's keys),
     and changing the kind of a ``network.<channel>.delay``, ``.loss`` or ``.noise`` table
     drops the keys the new kind does not have.
@@ -284,13 +286,17 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
             ids = [a.get("id") for a in raw.get("agents", []) if isinstance(a, dict)]
             raise ScenarioError(f"--set {item!r}: no agent with id {want}; ids are {ids}")
         node, parts, rooted = match[0], parts[2:], False
+    walked: list[str] = []
     for part in parts[:-1]:
-        nxt = node.get(part) if isinstance(node, dict) else None
-        if nxt is None:
-            nxt = node[part] = {}
-        if not isinstance(nxt, dict):
-            raise ScenarioError(f"--set {item!r}: {part!r} is not a table")
-        node = nxt
+        node = _step_into(node, part, item, ".".join(walked))
+        walked.append(part)
+    if isinstance(node, list):
+        n = _list_index(node, parts[-1], item, ".".join(walked))
+        if n == len(node):
+            node.append(value)
+        else:
+            node[n] = value
+        return
     old = node.get(parts[-1])
     node[parts[-1]] = value
     if not rooted:
@@ -307,6 +313,40 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         if value in kinds and value != (default if old is None else old):
             for k in [k for k in node if k not in kinds[value]]:
                 del node[k]
+
+
+def _list_index(node: list[Any], part: str, item: str, where: str) -> int:
+    """``part`` as an index of the list at ``where``: 0 .. len - 1, or len to append an entry."""
+    try:
+        n = int(part)
+    except ValueError:
+        raise ScenarioError(
+            f"--set {item!r}: {where} is a list; address an entry by its index 0..{len(node)}, e.g. {where}.0"
+        ) from None
+    if not 0 <= n <= len(node):
+        raise ScenarioError(
+            f"--set {item!r}: {where} has {len(node)} entries; give an index 0..{len(node) - 1} "
+            f"(or {len(node)} to add one)"
+        )
+    return n
+
+
+def _step_into(node: Any, part: str, item: str, where: str) -> Any:
+    """The table (or list) ``part`` of ``node``, created as a table when missing (``--set`` makes its path)."""
+    if isinstance(node, list):
+        n = _list_index(node, part, item, where)
+        if n == len(node):
+            node.append({})
+        nxt = node[n]
+        if not isinstance(nxt, dict):
+            raise ScenarioError(f"--set {item!r}: {where}.{part} is not a table")
+        return nxt
+    nxt = node.get(part)
+    if nxt is None:
+        nxt = node[part] = {}
+    if not isinstance(nxt, dict | list):
+        raise ScenarioError(f"--set {item!r}: {part!r} is not a table")
+    return nxt
 
 
 def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: str | Path | None = None) -> Scenario:
@@ -340,6 +380,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     network = parse_network(sub_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path())
     stiffest, warnings = _theorem_warnings(alg, run, specs, nbrs)
     warnings += _network_warnings(network, alg.id, run, specs)
+    warnings += delay_resolution_warnings(network, alg.id, run.dt)
     options = _options(alg, run, stiffest, max(s.get("period", 1) for s in specs))
     agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
     return Scenario(
@@ -438,32 +479,49 @@ def _algorithm(alg: Mapping[str, Any]) -> _Algorithm:
     return _Algorithm(algorithm, mode, effective_mode, sign, coupling, eps_raw, gains)
 
 
+def agent_where(a: Any, n: int) -> str:
+    """How an error names the agent at list position ``n``: by its id, as ``--set agents.<id>...`` does.
+
+    ``agents.5`` for the entry with ``id = 5``; ``agents[4]`` (its place in the file) only
+    while it has no usable id.
+    """
+    aid = a.get("id") if isinstance(a, dict) else None
+    if isinstance(aid, int) and not isinstance(aid, bool):
+        return f"agents.{aid}"
+    return f"agents[{n}]"
+
+
 def _agents(agents_raw: Any, gains: Gains) -> list[dict[str, Any]]:
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ScenarioError("agents: expected at least one [[agents]] entry")
     specs = [_agent(a, n, gains) for n, a in enumerate(agents_raw)]
-    seen: set[int] = set()
+    seen: dict[int, int] = {}
     for n, s in enumerate(specs):
         if s["id"] in seen:
-            raise ScenarioError(f"agents[{n}].id: duplicate id {s['id']}; every agent needs its own id")
-        seen.add(s["id"])
+            raise ScenarioError(
+                f"agents[{n}].id: duplicate id {s['id']} (agents[{seen[s['id']]}] has it too); "
+                "every agent needs its own id"
+            )
+        seen[s["id"]] = n
     dim = len(specs[0]["x0"])
-    for n, s in enumerate(specs):
+    first = f"agents.{specs[0]['id']}"
+    for s in specs:
+        where = f"agents.{s['id']}"
         for fld in ("x0", "v0"):
             if len(s[fld]) != dim:
                 raise ScenarioError(
-                    f"agents[{n}].{fld}: has {len(s[fld])} components but agents[0].x0 has {dim}; "
+                    f"{where}.{fld}: has {len(s[fld])} components but {first}.x0 (the first agent's) has {dim}; "
                     "all agents share one dimension"
                 )
         if s["reference"].dim != dim:
-            raise ScenarioError(f"agents[{n}].reference: has {s['reference'].dim} components but positions have {dim}")
+            raise ScenarioError(f"{where}.reference: has {s['reference'].dim} components but positions have {dim}")
         if isinstance(s["plant"], TwoLinkArm) and dim != 2:
-            raise ScenarioError(f"agents[{n}].plant: a two-link-arm has 2 joint angles, but positions have {dim}")
-    arms = [(n, s["plant"].g0) for n, s in enumerate(specs) if isinstance(s["plant"], TwoLinkArm)]
-    for n, g0 in arms[1:]:
+            raise ScenarioError(f"{where}.plant: a two-link-arm has 2 joint angles, but positions have {dim}")
+    arms = [(s["id"], s["plant"].g0) for s in specs if isinstance(s["plant"], TwoLinkArm)]
+    for aid, g0 in arms[1:]:
         if g0 != arms[0][1]:
             raise ScenarioError(
-                f"agents[{n}].plant.g0: {g0!r} differs from agents[{arms[0][0]}].plant.g0 = {arms[0][1]!r}; "
+                f"agents.{aid}.plant.g0: {g0!r} differs from agents.{arms[0][0]}.plant.g0 = {arms[0][1]!r}; "
                 "all two-link arms of a run share one gravity"
             )
     return specs
@@ -538,9 +596,9 @@ def _theorem_warnings(
         warnings += theorem2_violations(
             min(s["gains"].eta for s in specs), gains.kappa, gains.gamma, gains.alpha, gains.mu
         )
-    for n, r in enumerate(refs):
+    for s, r in zip(specs, refs, strict=True):
         if not r.bounded:
-            warnings.append(f"agents[{n}].reference: a ramp is unbounded, so Assumption 2 does not hold")
+            warnings.append(f"agents.{s['id']}.reference: a ramp is unbounded, so Assumption 2 does not hold")
     return stiffest, warnings
 
 
@@ -568,14 +626,57 @@ def _network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, sp
             out.append(f"network.links[{n}]: on the {unused} channel, {tail}")
     if run.mode == "lockstep":
         given = [
-            f"agents[{n}].{k}"
-            for n, s in enumerate(specs)
+            f"agents.{s['id']}.{k}"
+            for s in specs
             for k in ("clock_skew", "jitter")
             if s[k] != _TIMING_DEFAULTS[k]
         ]
         if given:
             shown = ", ".join(given[:5]) + (f" and {len(given) - 5} more" if len(given) > 5 else "")
             out.append(f'{shown}: set, but run.mode is "lockstep"; clock_skew and jitter apply to realtime runs only')
+    return out
+
+
+STEP_TOL = 1e-9  # as agents.channel: d / dt within this of an integer is that many steps
+
+
+def delay_steps(d: float, dt: float) -> int:
+    """Steps after which a message delayed ``d`` seconds is usable: ``ceil(d / dt)`` (agents.channel's rule)."""
+    return max(0, math.ceil(d / dt - STEP_TOL))
+
+
+def delay_resolution_warnings(network: NetworkConfig, algorithm: int, dt: float) -> list[str]:
+    """One warning per fixed delay of the channel the algorithm reads that is not a whole number of steps.
+
+    A message is usable from the first step at or after its delay, so such a delay acts
+    as the next whole number of steps; the warning names the value the run uses. Drawn
+    delays (uniform, normal, pareto) are rounded the same way, draw by draw, and are not
+    warned about: their values are not whole steps by nature.
+    """
+    used = "sensing" if algorithm == 1 else "comm"
+    tables = [(f"network.{used}.delay", network.channel(used))]
+    tables += [(f"network.links[{n}].delay", o.model) for n, o in enumerate(network.overrides)
+               if o.channel == used and "delay" in o.keys]  # fmt: skip
+    out: list[str] = []
+    for where, model in tables:
+        d = model.delay
+        values = [d.value] if d.kind == "constant" else list(d.samples) if d.kind == "empirical" else []
+        off = [v for v in values if abs(v / dt - round(v / dt)) > STEP_TOL]
+        if not off:
+            continue
+        v = off[0]
+        k = delay_steps(v, dt)
+        used_s = f"{k * dt:.6g} s ({k} steps)"
+        if d.kind == "constant":
+            out.append(
+                f"{where}.value: {v:g} s is not a whole number of steps of run.dt = {dt:g} s; a message is usable "
+                f"from the first step at or after its delay, so the run uses {used_s}"
+            )
+        else:
+            out.append(
+                f"{where}.samples: {len(off)} of {len(values)} delays are not whole steps of run.dt = {dt:g} s; "
+                f"each acts as the next whole step (e.g. {v:g} s as {used_s})"
+            )
     return out
 
 
@@ -614,13 +715,13 @@ def _run(tab: Mapping[str, Any]) -> RunConfig:
 
 
 def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
-    where = f"agents[{n}]"
     if not isinstance(a, dict):
-        raise ScenarioError(f"{where}: expected a table, got {type(a).__name__}")
-    check_keys(a, _AGENT_KEYS, where)
+        raise ScenarioError(f"agents[{n}]: expected a table, got {type(a).__name__}")
     if "id" not in a:
-        raise ScenarioError(f"{where}.id: missing; every agent needs an integer id")
-    aid = as_int(a["id"], f"{where}.id")
+        raise ScenarioError(f"agents[{n}].id: missing; every agent needs an integer id")
+    aid = as_int(a["id"], f"agents[{n}].id")
+    where = agent_where(a, n)
+    check_keys(a, _AGENT_KEYS, where)
     kind = as_choice(a.get("kind"), f"{where}.kind", KINDS)
     if "x0" not in a:
         raise ScenarioError(f"{where}.x0: missing; give the initial position, e.g. x0 = [0.0, 0.0]")
