@@ -1,14 +1,14 @@
-"""The in-process, vectorised simulator: forward Euler of the whole closed loop.
+"""The in-process simulator: forward Euler of the whole closed loop, stepped by compiled code.
 
 One call integrates a batch of B variants of a scenario that share the agents'
 ids, kinds, plant models, graph, algorithm, options, dt and T (gains,
-references, plant parameters and initial states may differ). State arrays are
-``(B, N, p)``; agents are permuted internally so each (kind, model) group is a
-contiguous slice, and the laws of :mod:`agents.controllers` are called once per
-group per step, on views. Neighbour sums run over a directed edge list with
-``np.add.reduceat``, so a sparse graph of 10,000 agents costs O(E) per step,
-and every sum runs in the same order (ascending neighbour id) as an agent
-process computes it.
+references, plant parameters and initial states may differ). This module lays
+out the run in numpy (state arrays ``(N, B, p)``, agents sorted by kind, the
+directed edges sorted by receiver then neighbour id), evaluates each chunk's
+references, filter gains and link schedules in numpy, and hands the chunk to
+the compiled loop of :mod:`sim.engine.compiled`, which calls the laws of
+:mod:`agents.laws` as an agent process does. Every neighbour sum runs in the
+same order (ascending neighbour id) as an agent process computes it.
 
 Conventions (those of the independent reference in ``tests/data``): every state
 (x, v, theta_hat, p, q) is updated at once from the previous step's values; the
@@ -17,7 +17,8 @@ q(0) = 0. A single integrator's recorded velocity is the input it last applied.
 
 Divergence (a non-finite state, or one above ``DIVERGED_ABS``) is checked at
 every sample; a diverged variant is frozen at NaN and reported, and the run
-stops early once every variant has diverged.
+stops early once every variant has diverged. A stop request (Ctrl-C) is seen
+between two chunks; what ran is returned, ``complete=False``.
 """
 
 from __future__ import annotations
@@ -33,14 +34,17 @@ from numpy.typing import NDArray
 from agents import controllers as law
 from agents.agent import DIVERGED_ABS
 from agents.channel import Link, LinkCounts
-from agents.dynamics import PointMass, TwoLinkArm
+from agents.dynamics import TwoLinkArm
 from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
+from sim.engine import compiled
 from sim.engine.linkfeed import LinkFeed
 from sim.scenario.budget import CHUNK_ELEMENTS
 from sim.scenario.model import Scenario
 
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
+# Steps per compiled call at most: progress and Ctrl-C are seen between calls, a few times a second at least.
+CHUNK_STEPS = 8192
 
 
 @dataclass
@@ -134,14 +138,6 @@ class Result:
         return np.arange(b * self._n_links, (b + 1) * self._n_links)
 
 
-@dataclass(frozen=True)
-class _Group:
-    kind: str
-    sl: slice
-    plant: PointMass | TwoLinkArm | None
-    n_theta: int
-
-
 def simulate(
     scn: Scenario, progress: Callable[[float], None] | None = None, stop: threading.Event | None = None
 ) -> Result:
@@ -166,10 +162,9 @@ def simulate_batch(
 ) -> Result:
     """Run B compatible variants of a scenario at once; see the module docstring.
 
-    Internally the state is laid out ``(N, B, p)``: a (kind, model) group is then
-    one contiguous block, and gathering neighbours or summing per agent moves
-    whole contiguous ``(B, p)`` rows, which is what makes large batches and
-    large graphs fast; the laws see ``(..., p)`` as everywhere else.
+    Internally the state is laid out ``(N, B, p)``; the compiled loop steps each
+    variant through a chunk in turn, so a variant's arithmetic never depends on
+    the others: a batch equals its variants run one by one, bit for bit.
 
     Raises
     ------
@@ -184,20 +179,18 @@ def simulate_batch(
     run = base.run
     dt, n_steps, every = run.dt, run.n_steps, run.sample_every
     alg = base.algorithm
-    sw = base.options.switch
     edge_wise = base.options.coupling == "edge"
 
-    # Permute agents so each (kind, model) group is contiguous; `perm[k]` is the
-    # scenario index of internal agent k, `inv[i]` the internal index of agent i.
-    def group_key(i: int) -> tuple[int, str, int]:
+    # Agents sorted by kind (then scenario order): `perm[k]` is the scenario index of internal
+    # agent k, `inv[i]` the internal index of agent i.
+    def kind_key(i: int) -> tuple[int, str, int]:
         a = base.agents[i]
         return _KIND_ORDER[a.kind], type(a.plant).__name__ if a.plant is not None else "", i
 
-    perm = np.array(sorted(range(N), key=group_key))
+    perm = np.array(sorted(range(N), key=kind_key))
     inv = np.empty(N, dtype=int)
     inv[perm] = np.arange(N)
     cols = [[s.agents[i] for s in scns] for i in perm]  # cols[k][b]: internal agent k of variant b
-    groups = _groups(cols)
 
     # Directed edges sorted by (source, neighbour id): the order of every neighbour sum.
     id_to_int = {base.agents[i].id: int(inv[i]) for i in range(N)}
@@ -208,77 +201,32 @@ def simulate_batch(
             src_l.append(k)
             dst_l.append(id_to_int[j])
     src, dst = np.array(src_l, dtype=np.intp), np.array(dst_l, dtype=np.intp)
-    nsum = NeighbourSum(src, dst, N)
-    edge_diff = EdgeDiff(src, dst)
+    first = np.r_[0, np.cumsum(np.bincount(src, minlength=N))].astype(np.int64)
 
-    gains = np.array(
-        [
-            [(a.gains.beta, a.gains.alpha, a.gains.eta, a.gains.kappa, a.gains.gamma, a.gains.mu) for a in col]
-            for col in cols
-        ],
-        dtype=float,
-    )  # (N, B, 6)
-    gain_index = {"beta": 0, "alpha": 1, "eta": 2, "kappa": 3, "gamma": 4, "mu": 5}
-
-    def per_agent(attr: str, width: int = P) -> NDArray:
-        # Gains are spread over the p components up front: a multiply against a
-        # trailing axis of length 1 broadcasts two elements at a time and costs
-        # several times a same-shape multiply on large arrays.
-        return _spread(gains[:, :, gain_index[attr], None], width)
-
-    beta, eta = per_agent("beta"), per_agent("eta")
-    alpha, kappa, mu = (per_agent(k) for k in ("alpha", "kappa", "mu"))
-    eta1, gamma1 = per_agent("eta", 1), per_agent("gamma", 1)
-
+    tables = _agent_tables(cols, P)
     x = np.array([[a.x0 for a in col] for col in cols], dtype=float)
     v = np.array([[a.v0 for a in col] for col in cols], dtype=float)
-    th = {
-        g.sl.start: np.array([[a.theta_hat0 for a in col] for col in cols[g.sl]], dtype=float)
-        for g in groups
-        if g.kind == "euler-lagrange"
-    }
-    pf = x.copy() if alg == 2 else None
-    qf = np.zeros_like(x) if alg == 2 else None
+    th = tables.theta_hat0
+    pf = x.copy() if alg == 2 else np.zeros((N, B, P))
+    qf = np.zeros_like(x)
+    state = (x, v, th, pf, qf, np.zeros_like(x))  # the last: each agent's held input
     # Variants sharing their references share one bank, broadcast over B.
     shared_refs = all(len({a.reference for a in col}) == 1 for col in cols)
     bank = bank_of([[col[0].reference] if shared_refs else [a.reference for a in col] for col in cols])
 
     n_samples = n_steps // every + 1 + (1 if n_steps % every else 0)
-    n_theta_max = max((g.n_theta for g in groups), default=0) or 1
-    rec_t = np.full(n_samples, np.nan)
+    n_theta_max = th.shape[-1]
     rec_x = np.full((n_samples, N, B, P), np.nan)  # internal layout; reordered once at the end
-    rec_v = np.full_like(rec_x, np.nan)
-    rec_th = np.full((n_samples, N, B, n_theta_max), np.nan)
-    rec_p = np.full_like(rec_x, np.nan) if alg == 2 else None
-    rec_q = np.full_like(rec_x, np.nan) if alg == 2 else None
+    rec = (
+        rec_x,
+        np.full_like(rec_x, np.nan),
+        np.full((n_samples, N, B, n_theta_max), np.nan),
+        np.full_like(rec_x, np.nan) if alg == 2 else np.zeros((1, 1, 1, 1)),
+        np.full_like(rec_x, np.nan) if alg == 2 else np.zeros((1, 1, 1, 1)),
+    )
     diverged = np.zeros(B, dtype=bool)
     diverged_at = np.full(B, np.nan)
-    s_idx = 0
-    states = [x, v, *th.values()] + ([pf, qf] if alg == 2 else [])
-
-    def record(k: int) -> None:
-        nonlocal s_idx
-        t = k * dt
-        bad = np.zeros(B, dtype=bool)
-        for arr in states:
-            flat = np.moveaxis(arr, 1, 0).reshape(B, -1)
-            bad |= ~np.isfinite(flat).all(1) | (np.abs(flat) > DIVERGED_ABS).any(1)
-        new = bad & ~diverged
-        if new.any():
-            diverged_at[new] = t
-            diverged[new] = True
-            for arr in states:
-                arr[:, new] = np.nan
-        rec_t[s_idx] = t
-        rec_x[s_idx] = x
-        rec_v[s_idx] = v
-        for g in groups:
-            if g.kind == "euler-lagrange":
-                rec_th[s_idx, g.sl, :, : g.n_theta] = th[g.sl.start]
-        if alg == 2:
-            rec_p[s_idx] = pf  # type: ignore[index]
-            rec_q[s_idx] = qf  # type: ignore[index]
-        s_idx += 1
+    stop_k = np.zeros(B, dtype=np.int64)
 
     # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
     # less often) make every receiver read a per-link held value instead of its neighbour's state.
@@ -288,77 +236,65 @@ def simulate_batch(
         for b in range(B)
     ]
     impaired = not all(lk.ideal for lk in row_links)
-    period = np.array([[a.period for a in col] for col in cols], dtype=np.int64)  # (N, B)
-    offset = np.array([[a.offset for a in col] for col in cols], dtype=np.int64)
-    asynch = bool((period != 1).any() or (offset != 0).any())
-    hold = _Hold(groups, x, period, offset, dt) if asynch else None
-    feed = (
-        LinkFeed(row_links, src, dst, N, B, P + (1 if alg == 2 else 0), P if alg == 1 else 0, dt, n_steps)
-        if impaired
-        else None
-    )
-    if alg == 1:
-        step1 = _build_alg1(x, v, th, beta, alpha, sw, groups, dt, hold)
-    else:
-        step2 = _build_alg2(x, v, th, pf, qf, eta, kappa, alpha, mu, sw, groups, edge_wise, dt, hold)
-    neighbours = _neighbour_terms(alg, edge_wise, sw, x, pf, qf, src, dst, nsum, edge_diff, feed, B, P)
-    # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule).
+    width = P + (1 if alg == 2 else 0)
+    feed = LinkFeed(row_links, src, dst, N, B, width, P if alg == 1 else 0, dt, n_steps) if impaired else None
+    no_feed = LinkFeed.idle(width)
+    # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule);
+    # a chunk is also short enough that progress and Ctrl-C are seen a few times a second.
     per_step = B * N * P + (2 * len(src) * B if feed is not None else 0)
-    chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step)))
+    chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
+    fl = np.array([dt, base.options.switch.width, DIVERGED_ABS])
+    eta1, gamma1 = tables.gains[:, :, 2:3], tables.gains[:, :, 4:5]
     complete = True
     k = 0
-    last_progress = time.perf_counter()
+    last_progress: float | None = None
+    compiled.announce()
     try:
         with np.errstate(all="ignore"):  # divergence is detected explicitly at samples
             while k < n_steps:
+                if stop is not None and stop.is_set():
+                    raise KeyboardInterrupt  # between two chunks, so the state is whole
                 kk = min(chunk, n_steps - k)
                 tc = (k + np.arange(kk)) * dt
-                R, VR, AR = evaluate_bank(bank, tc)  # (kk, N, B or 1, P)
-                if shared_refs and B > 1:
-                    # Materialised once per chunk: the laws then multiply same-shape
-                    # arrays, several times faster than broadcasting over B every step.
-                    R, VR, AR = (np.repeat(a, B, axis=2) for a in (R, VR, AR))
+                refs = tuple(np.ascontiguousarray(a) for a in evaluate_bank(bank, tc))  # (kk, N, B or 1, P)
+                bt = _NO_GAIN
                 if alg == 2:
-                    bt1 = law.filter_gain(R, VR, AR, eta1, gamma1)  # (kk, N, B, 1)
-                    # What the coupling multiplies: the edge gains (ideal, edge-wise), the receivers' own
-                    # gains per edge (impaired, edge-wise: the sender's comes with its message), or the
-                    # node-wise gains.
-                    if edge_wise and feed is None:
-                        G = _spread(law.edge_gain(bt1[:, src], bt1[:, dst]), P)  # (kk, M, B, P)
-                    elif edge_wise:
-                        G = bt1[:, src]  # (kk, M, B, 1)
-                    else:
-                        G = _spread(bt1, P)
+                    bt = np.ascontiguousarray(law.filter_gain(*refs, eta1, gamma1)[..., 0])  # (kk, N, B)
                 if feed is not None:
                     feed.start_chunk(kk)
-                for c in range(kk):
-                    if stop is not None and stop.is_set():
-                        raise KeyboardInterrupt  # between two steps, so the state is whole
-                    if k % every == 0:
-                        record(k)
-                        if diverged.all():
-                            raise _AllDiverged
-                    upd = hold.at(k) if hold is not None else None
-                    if alg == 1:
-                        step1(R[c], VR[c], AR[c], neighbours(c, k, None, None), upd)
-                    else:
-                        coupling = neighbours(c, k, bt1[c], G[c])
-                        step2(R[c], VR[c], AR[c], coupling, upd)
-                    k += 1
-                    if progress is not None and k % 1024 == 0 and time.perf_counter() - last_progress > 0.25:
-                        progress(k / n_steps)
-                        last_progress = time.perf_counter()
-            record(k)
+                arrays = (feed or no_feed).arrays()
+                ring_len = feed.L if feed is not None else 1
+                noise_on = feed is not None and feed.noise_dim > 0
+                ints = np.array([alg, edge_wise, feed is not None, noise_on, every, k, kk, shared_refs, ring_len])
+                compiled.run_chunk(
+                    ints, fl, *tables.arrays, first, dst.astype(np.int64), state, refs, bt, arrays, rec,
+                    diverged, diverged_at, stop_k,
+                )  # fmt: skip
+                if diverged.all():
+                    k = int(stop_k.max())
+                    raise _AllDiverged
+                k += kk
+                now = time.perf_counter()
+                if progress is not None and (last_progress is None or now - last_progress > 0.25):
+                    progress(k / n_steps)
+                    last_progress = now
+            compiled.record_all(n_steps, n_samples - 1, dt, DIVERGED_ABS, alg, tables.kinds, *state[:5], rec,
+                                diverged, diverged_at)  # fmt: skip
     except _AllDiverged:
         pass
     except KeyboardInterrupt:
         complete = False
-        if s_idx < n_samples and not np.isclose(rec_t[max(0, s_idx - 1)], k * dt):
-            record(k)
+    compiled.ready()
 
     # Samples never reached (early stop) stay NaN; their times are still laid out.
-    all_t = np.minimum(np.arange(n_samples) * every, n_steps) * dt
-    rec_t = np.where(np.isnan(rec_t), all_t, rec_t)
+    rec_t = np.minimum(np.arange(n_samples) * every, n_steps) * dt
+    if not complete:
+        s_idx = -(-k // every)  # the samples before step k
+        if s_idx < n_samples and not np.isclose(rec_t[max(0, s_idx - 1)], k * dt):
+            # What ran is written: the state of the interruption as one more sample.
+            compiled.record_all(k, s_idx, dt, DIVERGED_ABS, alg, tables.kinds, *state[:5], rec,
+                                diverged, diverged_at)  # fmt: skip
+            rec_t[s_idx] = k * dt
     r_s, _, _ = evaluate_bank(bank, rec_t)  # (S, N, B, P)
 
     def out(a: NDArray | None) -> NDArray | None:
@@ -369,11 +305,11 @@ def simulate_batch(
     links, counts, stale_log = _links_by_variant(base, src, dst, perm, row_links, feed, k, B)
     return Result(
         t=rec_t,
-        x=out(rec_x),
-        v=out(rec_v),
-        theta_hat=out(rec_th),
-        p=out(rec_p),
-        q=out(rec_q),
+        x=out(rec[0]),
+        v=out(rec[1]),
+        theta_hat=out(rec[2]),
+        p=out(rec[3]) if alg == 2 else None,
+        q=out(rec[4]) if alg == 2 else None,
         r=r_out,
         r_avg=r_out.mean(axis=2),
         diverged=diverged,
@@ -393,9 +329,8 @@ class _AllDiverged(Exception):
     pass
 
 
-def _spread(a: NDArray, p: int) -> NDArray:
-    """``a`` of shape (..., 1) copied out to (..., p), contiguous (np.repeat is the fastest such copy)."""
-    return np.repeat(a, p, axis=-1)
+# Algorithm 1 has no filter gains: a placeholder of the shape the compiled loop takes.
+_NO_GAIN = np.zeros((1, 1, 1))
 
 
 class NeighbourSum:
@@ -487,232 +422,6 @@ class EdgeDiff:
         return d.reshape(self.n_edges, *z.shape[1:])
 
 
-class _Hold:
-    """Control periods: which agents update at a step, each group's held input, the controller step ``period dt``.
-
-    An agent with period P and offset O updates at steps k >= O with (k - O) % P == 0;
-    between updates its input is held (zero before the first), and its controller
-    states (theta_hat, the filter) move by ``P dt`` times their rate at each update.
-    """
-
-    def __init__(self, groups: list[_Group], x: NDArray, period: NDArray, offset: NDArray, dt: float) -> None:
-        self.period, self.offset = period, offset
-        h1 = (period.astype(float) * dt)[:, :, None]
-        self.h = _spread(h1, x.shape[-1])  # (N, B, P), for the filter
-        self.h1 = h1  # (N, B, 1), for theta_hat (of any length)
-        self.u = {g.sl.start: np.zeros_like(x[g.sl]) for g in groups if g.kind != "single"}
-
-    def at(self, k: int) -> NDArray:
-        """Which agents update at step k, shape (N, B, 1)."""
-        return (((k - self.offset) % self.period == 0) & (k >= self.offset))[:, :, None]
-
-    def input(self, sl: slice, upd: NDArray, u: NDArray) -> NDArray:
-        """The input group ``sl`` applies: the law's ``u`` where it updates, the held one elsewhere (kept)."""
-        held = self.u[sl.start]
-        held[...] = np.where(upd[sl], u, held)
-        return held
-
-
-def _el_update(
-    plant: PointMass | TwoLinkArm,
-    xs: NDArray,
-    vs: NDArray,
-    ths: NDArray,
-    u: NDArray,
-    thd: NDArray,
-    sl: slice,
-    upd: NDArray | None,
-    hold: _Hold | None,
-    dt: float,
-) -> NDArray:
-    """An Euler-Lagrange group's adaptation step (in place) and its plant's acceleration under the input applied.
-
-    Without control periods (``upd`` None) the input is the law's and theta_hat moves by
-    ``dt`` times its rate; with them, the held input and ``period dt`` at the group's updates.
-    """
-    if upd is None:
-        ths += dt * thd
-        return plant.acceleration(xs, vs, u)
-    assert hold is not None
-    ths[...] = np.where(upd[sl], ths + hold.h1[sl] * thd, ths)
-    return plant.acceleration(xs, vs, hold.input(sl, upd, u))
-
-
-def _neighbour_terms(
-    alg: int,
-    edge_wise: bool,
-    sw: law.Switch,
-    x: NDArray,
-    pf: NDArray | None,
-    qf: NDArray | None,
-    recv: NDArray,
-    send: NDArray,
-    nsum: NeighbourSum,
-    edge_diff: EdgeDiff,
-    feed: LinkFeed | None,
-    B: int,
-    P: int,
-) -> Callable[[int, int, NDArray | None, NDArray | None], NDArray]:
-    """The one place neighbour data enters a step, as ``f(c, k, beta_i, gain)``.
-
-    It returns Algorithm 1's ``e_i`` or Algorithm 2's filter coupling, shape (N, B, P).
-    Without impairments the neighbours' states of step k are read directly; with
-    them, each receiver's held value of each link (``feed``), an inactive link's
-    term being 0. ``beta_i`` is the filter gain of step k, shape (N, B, 1);
-    ``gain`` the node-wise gain (N, B, P) or, unimpaired, the edge-wise one (M, B, P).
-    """
-    has_edges = edge_diff.n_edges > 0
-    M = len(recv)
-
-    if feed is None:
-        if alg == 1:
-            return lambda c, k, bt, gain: nsum.laplacian(x) if has_edges else np.zeros_like(x)
-
-        def ideal2(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
-            z = pf + qf  # type: ignore[operator]
-            if edge_wise:
-                return nsum(law.edge_coupling_terms(edge_diff(z), gain, sw))
-            return law.node_coupling(nsum.laplacian(z), gain, sw)
-
-        return ideal2
-
-    N = x.shape[0]
-
-    def own(a: NDArray) -> NDArray:
-        """Receiver-side values of every edge, shape (M, B, width)."""
-        return a.reshape(N, -1).take(recv, axis=0).reshape(M, B, a.shape[-1])
-
-    if alg == 1:
-
-        def sensed(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
-            held, active = feed.feed(c, k, x)
-            terms = own(x) - held.reshape(M, B, P)
-            return nsum(terms if active is None else np.where(active.reshape(M, B, 1), terms, 0.0))
-
-        return sensed
-
-    def communicated(c: int, k: int, bt: NDArray | None, gain: NDArray | None) -> NDArray:
-        # gain: the receiver's beta_i per edge (M, B, 1) edge-wise, its node-wise gain (N, B, P) otherwise.
-        z = pf + qf  # type: ignore[operator]
-        held, active = feed.feed(c, k, z, bt)  # type: ignore[arg-type]
-        h3 = held.reshape(M, B, P + 1)
-        dz = own(z) - h3[..., :P]
-
-        def masked(terms: NDArray) -> NDArray:  # an inactive link's term is 0 on the receiver's side
-            return terms if active is None else np.where(active.reshape(M, B, 1), terms, 0.0)
-
-        if edge_wise:
-            bij = _spread(law.edge_gain(gain, h3[..., P:]), P)  # type: ignore[arg-type]
-            return nsum(masked(law.edge_coupling_terms(dz, bij, sw)))
-        return law.node_coupling(nsum(masked(dz)), gain, sw)
-
-    return communicated
-
-
-def _build_alg1(
-    x: NDArray,
-    v: NDArray,
-    th: dict[int, NDArray],
-    beta: NDArray,
-    alpha: NDArray,
-    sw: law.Switch,
-    groups: list[_Group],
-    dt: float,
-    hold: _Hold | None,
-) -> Callable[[NDArray, NDArray, NDArray, NDArray, NDArray | None], None]:
-    """The in-place Euler step of Algorithm 1, over views sliced once (the arrays are updated in place).
-
-    ``step(r, vr, ar, e, upd)``: ``e`` is each agent's sensed ``sum_j (x_i - x_j)``;
-    ``upd`` which agents update their control (None: all, every step).
-    """
-    laws = []
-    for g in groups:
-        sl = g.sl
-        xs, vs, bs = x[sl], v[sl], beta[sl]
-        if g.kind == "single":
-            laws.append((0, sl, xs, vs, bs, None, None, None))
-        elif g.kind == "double":
-            laws.append((1, sl, xs, vs, bs, None, None, None))
-        else:
-            laws.append((2, sl, xs, vs, bs, alpha[sl], th[sl.start], g.plant))
-
-    def step(r: NDArray, vr: NDArray, ar: NDArray, e: NDArray, upd: NDArray | None) -> None:
-        updates = []
-        for code, sl, xs, vs, bs, als, ths, plant in laws:
-            if code == 0:
-                u = law.alg1_single(xs, e[sl], r[sl], vr[sl], bs, sw)
-                # a single integrator's velocity is its (held) input
-                vs[...] = u if upd is None else np.where(upd[sl], u, vs)
-            elif code == 1:
-                u = law.alg1_double(xs, vs, e[sl], r[sl], vr[sl], ar[sl], bs, sw)
-                updates.append((vs, u if upd is None else hold.input(sl, upd, u)))  # type: ignore[union-attr]
-            else:
-                u, thd = law.alg1_euler_lagrange(xs, vs, e[sl], r[sl], vr[sl], ar[sl], ths, bs, als, sw, plant)
-                updates.append((vs, _el_update(plant, xs, vs, ths, u, thd, sl, upd, hold, dt)))
-        np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
-        for vs, acc in updates:
-            vs += dt * acc
-
-    return step
-
-
-def _build_alg2(
-    x: NDArray,
-    v: NDArray,
-    th: dict[int, NDArray],
-    pf: NDArray,
-    qf: NDArray,
-    eta: NDArray,
-    kappa: NDArray,
-    alpha: NDArray,
-    mu: NDArray,
-    sw: law.Switch,
-    groups: list[_Group],
-    edge_wise: bool,
-    dt: float,
-    hold: _Hold | None,
-) -> Callable[[NDArray, NDArray, NDArray, NDArray, NDArray | None], None]:
-    """The in-place Euler step of Algorithm 2 (filter and tracking laws), over views sliced once.
-
-    ``step(r, vr, ar, coupling, upd)``: ``coupling`` is each agent's filter
-    coupling; ``upd`` which agents update (None: all, every step).
-    """
-    laws = []
-    for g in groups:
-        sl = g.sl
-        views = (x[sl], v[sl], pf[sl], qf[sl])
-        if g.kind == "euler-lagrange":
-            laws.append((2, sl, *views, mu[sl], alpha[sl], th[sl.start], g.plant))
-        else:
-            laws.append((0 if g.kind == "single" else 1, sl, *views, eta[sl], None, None, None))
-
-    def step(r: NDArray, vr: NDArray, ar: NDArray, coupling: NDArray, upd: NDArray | None) -> None:
-        _, qd = law.filter_derivative(pf, qf, coupling, r, vr, ar, kappa)
-        updates = []
-        for code, sl, xs, vs, ps, qs, g1, g2, ths, plant in laws:
-            if code == 0:
-                u = law.alg2_single(xs, ps, qs, g1, sw)
-                vs[...] = u if upd is None else np.where(upd[sl], u, vs)
-            elif code == 1:
-                u = law.alg2_double(xs, vs, ps, qs, qd[sl], g1, sw)
-                updates.append((vs, u if upd is None else hold.input(sl, upd, u)))  # type: ignore[union-attr]
-            else:
-                u, thd = law.alg2_euler_lagrange(xs, vs, ps, qs, qd[sl], ths, g1, g2, plant)
-                updates.append((vs, _el_update(plant, xs, vs, ths, u, thd, sl, upd, hold, dt)))
-        np.add(x, dt * v, out=x)  # closure over x: no augmented assignment
-        for vs, acc in updates:
-            vs += dt * acc
-        if upd is None:
-            np.add(pf, dt * qf, out=pf)
-            np.add(qf, dt * qd, out=qf)
-        else:
-            h = hold.h  # type: ignore[union-attr]
-            pf[...] = np.where(upd, pf + h * qf, pf)
-            qf[...] = np.where(upd, qf + h * qd, qf)
-
-    return step
-
-
 def _links_by_variant(
     base: Scenario,
     recv: NDArray,
@@ -747,35 +456,67 @@ def _links_by_variant(
     return links, counts, np.zeros((0, 3), dtype=np.int64)
 
 
-def _groups(cols: list[list[AgentSpec]]) -> list[_Group]:
-    """Contiguous (kind, model) groups with batched plant parameters, shape (n_g, B)."""
-    row0 = [col[0] for col in cols]
-    out: list[_Group] = []
-    k = 0
-    while k < len(row0):
-        kind, model = row0[k].kind, type(row0[k].plant)
-        j = k
-        while j < len(row0) and row0[j].kind == kind and type(row0[j].plant) is model:
-            j += 1
-        sl = slice(k, j)
-        plant = None
-        n_theta = 0
-        if kind == "euler-lagrange":
-            fields = [f for f in row0[k].plant.__dataclass_fields__ if f not in ("n_theta", "g0")]
-            params = {
-                f: np.array([[getattr(a.plant, f) for a in col] for col in cols[sl]], dtype=float) for f in fields
-            }
-            if model is TwoLinkArm:
-                g0s = {a.plant.g0 for col in cols[sl] for a in col}
-                if len(g0s) > 1:
-                    raise ValueError("two-link arms of one run must share g0")
-                plant = TwoLinkArm(**params, g0=g0s.pop())
-            else:
-                plant = PointMass(**params)
-            n_theta = plant.n_theta
-        out.append(_Group(kind, sl, plant, n_theta))
-        k = j
-    return out
+@dataclass(frozen=True)
+class AgentTables:
+    """What the compiled loop knows of every agent of every variant, internal order (see :mod:`sim.engine.compiled`).
+
+    Attributes
+    ----------
+    kinds : ndarray of int, shape (N,)
+        ``compiled.SINGLE``, ``DOUBLE``, ``POINT_MASS`` or ``ARM``.
+    gains : ndarray, shape (N, B, 6)
+        beta, alpha, eta, kappa, gamma, mu.
+    plant : ndarray, shape (N, B, 6)
+        The true plant: ``(m, c)`` of a point mass, ``(g0, theta_1, ..., theta_5)`` of an arm.
+    period, offset : ndarray of int, shape (N, B)
+    theta_hat0 : ndarray, shape (N, B, n_theta_max)
+        Initial estimates, zero-padded (NaN-free, never read beyond an agent's own length).
+    """
+
+    kinds: NDArray
+    gains: NDArray
+    plant: NDArray
+    period: NDArray
+    offset: NDArray
+    theta_hat0: NDArray
+
+    @property
+    def arrays(self) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+        """``(kinds, gains, plant, period, offset)``, as :func:`sim.engine.compiled.run_chunk` takes them."""
+        return self.kinds, self.gains, self.plant, self.period, self.offset
+
+
+def _agent_tables(cols: list[list[AgentSpec]], P: int) -> AgentTables:
+    """The tables of :class:`AgentTables` from ``cols[k][b]``, internal agent k of variant b."""
+    N, B = len(cols), len(cols[0])
+    kinds = np.zeros(N, dtype=np.int64)
+    plant = np.zeros((N, B, 6))
+    for k, col in enumerate(cols):
+        a0 = col[0]
+        if a0.kind == "double":
+            kinds[k] = compiled.DOUBLE
+        elif a0.kind == "euler-lagrange" and isinstance(a0.plant, TwoLinkArm):
+            kinds[k] = compiled.ARM
+            for b, a in enumerate(col):
+                plant[k, b] = (a.plant.g0, *a.plant.theta.tolist())  # type: ignore[union-attr]
+        elif a0.kind == "euler-lagrange":
+            kinds[k] = compiled.POINT_MASS
+            plant[k, :, :2] = [(a.plant.m, a.plant.c) for a in col]  # type: ignore[union-attr]
+    n_theta_max = max(len(a.theta_hat0) for col in cols for a in col) if kinds.max(initial=0) >= 2 else 1
+    th = np.zeros((N, B, n_theta_max))
+    for k, col in enumerate(cols):
+        for b, a in enumerate(col):
+            th[k, b, : len(a.theta_hat0)] = a.theta_hat0
+    gains = np.array(
+        [
+            [(a.gains.beta, a.gains.alpha, a.gains.eta, a.gains.kappa, a.gains.gamma, a.gains.mu) for a in col]
+            for col in cols
+        ],
+        dtype=float,
+    )
+    period = np.array([[a.period for a in col] for col in cols], dtype=np.int64)
+    offset = np.array([[a.offset for a in col] for col in cols], dtype=np.int64)
+    return AgentTables(kinds, gains, plant, period, offset, th)
 
 
 def _check_compatible(scns: Sequence[Scenario]) -> None:

@@ -8,7 +8,10 @@ link of every variant (row ``e * B + b`` for internal edge ``e``, variant
 longest delay drawn so far, and each row's held value. At each step it writes
 the senders' values of that step into the ring, then copies the value of every
 message that becomes held at that step (plus its sensing noise) into the held
-values; the laws read those, masked by the schedule's ``active``.
+values; the laws read those, masked by the schedule's ``active``. The schedule
+is drawn here in numpy, a chunk at a time; the compiled loop
+(:func:`sim.engine.compiled.run_chunk`) does the per-step copies, variant by
+variant, from :meth:`LinkFeed.arrays`.
 
 An agent process computes the same schedule for its own incoming links with
 the same functions, so both sides hold the same messages at every step.
@@ -72,6 +75,12 @@ class LinkFeed:
         self._noise = np.zeros((0, width))
         self.active = np.zeros((0, R), dtype=bool)
         self.all_active: list[bool] = []
+        self._kernel: tuple[NDArray, ...] = ()
+
+    @staticmethod
+    def idle(width: int) -> _Idle:
+        """What the compiled loop takes in place of a feed when every link is ideal (it reads none of it)."""
+        return _Idle(width)
 
     def start_chunk(self, K: int) -> None:
         """Draw the schedule of the next ``K`` steps and lay out the held-value changes per step."""
@@ -93,6 +102,32 @@ class LinkFeed:
             self._noise = noise
         self.active = np.ascontiguousarray(ch.active.T)  # one contiguous row per step
         self.all_active = self.active.all(axis=1).tolist()  # steps at which no link needs masking
+        # The compiled loop runs variant by variant: the changes ordered by (variant, step), stable.
+        b_of = r % self.B
+        order = np.argsort(b_of * (K + 1) + c, kind="stable")
+        key = (b_of * (K + 1) + c)[order]
+        starts = np.arange(self.B)[:, None] * (K + 1) + np.arange(K + 1)[None, :]
+        vbounds = np.searchsorted(key, starts).astype(np.int64)  # (B, K + 1)
+        noise = self._noise[order] if self.noise_dim else np.zeros((0, self.W))
+        self._kernel = (
+            vbounds,
+            np.ascontiguousarray(r[order], dtype=np.int64),
+            np.ascontiguousarray(self._src_idx[order], dtype=np.int64),
+            np.ascontiguousarray(noise),
+            self.active,
+            np.asarray(self.all_active, dtype=bool),
+        )
+
+    def arrays(self) -> tuple[NDArray, ...]:
+        """The chunk as :func:`sim.engine.compiled.run_chunk` takes it.
+
+        ``(ring, held, vbounds, rows, ring rows, noise, active, all_active)``: the
+        changes of variant b at chunk step c are ``vbounds[b, c]:vbounds[b, c + 1]``
+        of ``rows`` (held rows), ``ring rows`` (where their message is) and
+        ``noise`` (empty without sensing noise).
+        """
+        vbounds, rows, src, noise, active, all_active = self._kernel
+        return self.ring, self.held, vbounds, rows, src, noise, active, all_active
 
     def _grow(self, need: int, k: int) -> None:
         """Make the ring at least ``need`` steps long, keeping the steps before ``k`` that it holds."""
@@ -106,34 +141,24 @@ class LinkFeed:
         new[s % L_new] = old[s % self.L]
         self.L, self.ring = L_new, new.reshape(L_new * NB, self.W)
 
-    def feed(self, c: int, k: int, *values: NDArray) -> tuple[NDArray, NDArray | None]:
-        """Publish step ``k``'s values and return (held values (R, width), active (R,), or None if all are).
-
-        ``values`` are arrays of shape (N, B, w) whose widths add up to ``width``,
-        written side by side (Algorithm 2: z, then beta); ``c`` is the step's offset
-        in the current chunk.
-        """
-        L, NB = self.L, self.N * self.B
-        base = (k % L) * NB
-        row = self.ring[base : base + NB]
-        col = 0
-        for v in values:
-            w = v.shape[-1]
-            row[:, col : col + w] = v.reshape(NB, w)
-            col += w
-        lo, hi = self._bounds[c], self._bounds[c + 1]
-        if hi > lo:
-            rows = self._rows[lo:hi]
-            vals = self.ring.take(self._src_idx[lo:hi], axis=0)
-            if self.noise_dim:
-                vals = vals + self._noise[lo:hi]
-            self.held[rows] = vals
-        return self.held, None if self.all_active[c] else self.active[c]
-
     @property
     def counts(self) -> LinkCounts:
         """What happened on every row so far."""
         return self.sched.counts
+
+
+class _Idle:
+    """Placeholder arrays of a run whose links are all ideal, shaped as :meth:`LinkFeed.arrays`."""
+
+    def __init__(self, width: int) -> None:
+        one = np.zeros((1, width))
+        none = np.zeros(0, dtype=np.int64)
+        self._arrays = (one, one.copy(), np.zeros((1, 2), dtype=np.int64), none, none.copy(),
+                        np.zeros((0, width)), np.ones((1, 1), dtype=bool), np.ones(1, dtype=bool))  # fmt: skip
+
+    def arrays(self) -> tuple[NDArray, ...]:
+        """The placeholders."""
+        return self._arrays
 
 
 __all__ = ["LinkFeed"]
