@@ -1,14 +1,17 @@
-"""Writing a run's files: ``trajectory.npz``, ``trajectories.png``, ``links.csv`` and ``summary.json``.
+"""Writing a run's files: ``trajectory.npz``, ``trajectories.png`` and ``.pdf``, ``links.csv`` and ``summary.json``.
 
 The same writer serves the in-process engine and the networked launcher, so
 both produce the same files. Every file is written atomically (temporary file,
-then ``os.replace``), so an interrupted run never leaves a half-written output.
+then ``os.replace``), so an interrupted run never leaves a half-written output,
+with the mode the user's umask gives (0644 under 022: colleagues can read the
+results; only the run's secrets are private, and they are not written here).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +26,7 @@ from sim.scenario.model import Scenario
 
 
 def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool = True) -> None:
-    """Write ``summary.json``, ``trajectory.npz``, ``links.csv`` and (optionally) ``trajectories.png``.
+    """Write ``summary.json``, ``trajectory.npz``, ``links.csv`` and (optionally) ``trajectories.png`` and ``.pdf``.
 
     Raises
     ------
@@ -35,17 +38,21 @@ def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[st
     target = out
     try:
         out.mkdir(parents=True, exist_ok=True)
-        for target, write in _output_writers(out, scn, res, summ, figure):
-            with atomic_path(target) as tmp:
-                write(tmp)
+        for targets, write in _output_writers(out, scn, res, summ, figure):
+            target = targets[0]  # a failure is named after the first file of the group
+            with ExitStack() as stack:
+                write(*[stack.enter_context(atomic_path(t, share=True)) for t in targets])
     except OSError as exc:
         raise write_error(target, exc) from None
 
 
 def _output_writers(
     out: Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool
-) -> Iterator[tuple[Path, Callable[[str], None]]]:
-    """Each output file and the function that writes it to a temporary path, summary.json last."""
+) -> Iterator[tuple[tuple[Path, ...], Callable[..., None]]]:
+    """Each group of output files and the function that writes them to temporary paths, summary.json last.
+
+    A group (the figure's PNG and PDF, drawn once) is moved into place only when all of it is written.
+    """
     arrays: dict[str, Any] = {
         "t": res.t,
         "x": res.x,
@@ -63,11 +70,11 @@ def _output_writers(
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
 
-    yield out / "trajectory.npz", npz
+    yield (out / "trajectory.npz",), npz
     if figure:
-        yield out / "trajectories.png", lambda tmp: plot_trajectories(res, scn, tmp)
+        yield (out / "trajectories.png", out / "trajectories.pdf"), lambda *tmps: plot_trajectories(res, scn, *tmps)
     if res.link_counts is not None and res.links:
         counts = res.link_counts
-        yield out / "links.csv", lambda tmp: write_links_csv(tmp, res.links, counts, scn.run.dt)
+        yield (out / "links.csv",), lambda tmp: write_links_csv(tmp, res.links, counts, scn.run.dt)
     # Last, so a summary.json that is there always describes the files beside it.
-    yield out / "summary.json", lambda tmp: Path(tmp).write_text(json.dumps(summ, indent=2) + "\n")
+    yield (out / "summary.json",), lambda tmp: Path(tmp).write_text(json.dumps(summ, indent=2) + "\n")
