@@ -21,6 +21,10 @@ class NeighbourTimeout(NodeError):
     """
 
 
+class Conflict(NodeError):
+    """Two sessions publish as one agent (lockstep): the run stops at once, naming the agent impersonated."""
+
+
 class AgentLost(NodeError):
     """Another agent's liveliness token went while the run stepped, and ``on_agent_loss`` is ``stop``."""
 

@@ -64,6 +64,7 @@ class Executor:
         self._statuses: Inbox | None = None
         self._on_status: Callable[[Delivery], None] = lambda d: None
         self._tokens: Inbox | None = None
+        self._after_tokens: Callable[[], None] = lambda: None
 
     def add_data(self, j: int, box: Inbox) -> None:
         """Read neighbour ``j``'s data from ``box``; call in ascending neighbour order."""
@@ -75,9 +76,11 @@ class Executor:
         self._statuses, self._on_status = box, on_status
         self._owner[id(box)] = None
 
-    def add_tokens(self, box: Inbox) -> None:
-        """Read the run's liveliness tokens from ``box`` (polled, never blocked on)."""
+    def add_tokens(self, box: Inbox, after: Callable[[], None] | None = None) -> None:
+        """Read the run's liveliness tokens from ``box`` (polled, never blocked on); ``after`` each read of them."""
         self._tokens = box
+        if after is not None:
+            self._after_tokens = after
 
     def wait(
         self,
@@ -158,6 +161,7 @@ class Executor:
                 live.on_token(d)
             if live.going:
                 live.judge_going(time.time())
+            self._after_tokens()
 
 
 class DrivenNode(Protocol):

@@ -28,7 +28,11 @@ What goes on the wire (keys of :mod:`agents.messages`):
   ``done``, ``diverged``, ``stopped``, ``timeout`` (a silent or absent agent,
   named in the detail) or ``error`` (:data:`agents.messages.STATES`); an agent
   stops when another reports ``diverged``, ``stopped`` or ``error``, but not on
-  ``timeout`` (see :class:`~agents.endings.NeighbourTimeout`);
+  ``timeout`` (see :class:`~agents.endings.NeighbourTimeout`). A ``diverged`` is
+  honoured once its sender's token has gone (a diverged agent ends at once),
+  and never while the sender's data go on: a neighbour's data of the step it
+  diverged at or later, or a later status of it, make it ``inconsistent``
+  (counted, logged, the run goes on);
 - the liveliness token ``hetdat/<run>/alive/<i>``, declared once the agent's
   subscriptions are.
 
@@ -75,7 +79,7 @@ from agents.executor import Executor
 from agents.liveliness import Liveliness
 from agents.lockstep import Lockstep
 from agents.realtime import Realtime, agree_epoch
-from agents.receiver import Counters, receiver_for
+from agents.receiver import CONFLICT_LOG_MAX, INCONSISTENT, Counters, receiver_for
 from agents.settings import NodeSettings
 from agents.spec import AgentSpec
 from agents.trajectory import Trajectory, cpu_time
@@ -166,6 +170,7 @@ class Node:
         self.status_inbox: Inbox | None = None
         self.token_inbox: Inbox | None = None
         self.statuses: dict[int, wire.Status] = {}
+        self.pending_ends: dict[int, wire.Status] = {}  # ``diverged`` statuses of others, not honoured yet
         self.ready_at: dict[int, float] = {}
         self.counters = Counters()
         self.receiver = receiver_for(spec, settings.dt, settings.n_steps, settings.time_mode, self.counters)
@@ -184,6 +189,7 @@ class Node:
         settings, record = self.settings, self.trajectory
         status, detail = wire.ERROR, ""
         try:
+            record.reserve_end()  # while there is room: what a full disk at the end needs to say so
             self._subscribe()
             # What start-up made (modules, the session) is never scanned again: a full collection in the step
             # loop would otherwise go through all of it, a pause of milliseconds. Collected before the barrier,
@@ -249,7 +255,7 @@ class Node:
         for key in (self.own_key, self.telemetry_key, self.status_key):
             transport.declare_publisher(key)
         self.token_inbox = transport.watch_tokens(wire.alive_key(run, "*"))
-        executor.add_tokens(self.token_inbox)
+        executor.add_tokens(self.token_inbox, self._judge_ends)
         transport.declare_token(wire.alive_key(run, self.spec.id))
 
     def _barrier(self) -> None:
@@ -384,6 +390,30 @@ class Node:
             return
         c.foreign += 1
 
+    def _judge_ends(self) -> None:
+        """Honour a pending ``diverged`` whose sender's token went; drop one its sender's data contradict."""
+        if not self.pending_ends:
+            return
+        gone = self.liveliness.gone
+        for who, msg in list(self.pending_ends.items()):
+            if self.receiver.newest(who) >= msg.step:
+                self._inconsistent(who)
+            elif who in gone:
+                del self.pending_ends[who]
+                self.statuses[who] = msg
+                raise Diverged(who, msg.step)
+
+    def _inconsistent(self, who: int) -> None:
+        msg = self.pending_ends.pop(who)
+        self.counters.inconsistent += 1
+        self._log_inconsistent(who, msg.step)
+
+    def _log_inconsistent(self, who: int, step: int) -> None:
+        c = self.counters
+        if len(c.conflicts) < CONFLICT_LOG_MAX:
+            c.conflicts.append((who, step, INCONSISTENT))
+        self.say(f"agent {self.spec.id}: agent {who} said diverged at step {step} but goes on: not honoured")
+
     def _on_status(self, msg: wire.Status) -> None:
         who, settings = msg.sender, self.settings
         if who not in settings.all_ids:
@@ -404,11 +434,19 @@ class Node:
             if who not in self.statuses or self.statuses[who].state not in wire.TERMINAL:
                 self.statuses[who] = msg
             return
+        if who in self.pending_ends and msg.state != wire.DIVERGED:  # it says something else since: it went on
+            self._inconsistent(who)
+        if who != self.spec.id and msg.state == wire.DIVERGED:
+            if self.receiver.newest(who) >= msg.step:  # its data of that step or later came: it did not diverge
+                self.counters.inconsistent += 1
+                self._log_inconsistent(who, msg.step)
+                return
+            self.pending_ends[who] = msg
+            self._judge_ends()
+            return
         self.statuses[who] = msg
         if who == self.spec.id:
             return
-        if msg.state == wire.DIVERGED:
-            raise Diverged(who, msg.step)
         if msg.state == wire.STOPPED and self.stepper.k < settings.n_steps:
             raise Stopped(f"agent {who} stopped at step {msg.step}")
         if msg.state == wire.ERROR and self.stepper.k < settings.n_steps:

@@ -147,6 +147,7 @@ def agree_epoch(node: DrivenNode, start: float) -> None:
 
     node.executor.wait(not_yet, no_ready, settings.timeout_s, since=start, slice_s=0.01)
     node.trajectory.epoch_wall = max(ready_at.values()) + settings.start_margin_s
+    node.receiver.set_clock(node.trajectory.epoch_wall, settings.max_clock_skew, settings.max_jitter_s)
 
 
 class Realtime:
@@ -169,6 +170,7 @@ class Realtime:
         settings, stepper, receiver, spec = node.settings, node.stepper, node.receiver, node.spec
         record, executor, liveliness = node.trajectory, node.executor, node.liveliness
         every, tel = settings.sample_every, settings.telemetry_every
+        receiver.set_clock(record.epoch_wall, settings.max_clock_skew, settings.max_jitter_s)
         epoch = time.monotonic() + (record.epoch_wall - time.time())
         clock = StepClock(epoch, settings.dt, spec.clock_skew, ClockJitter(settings.seed, spec.id, spec.jitter))
         if stepper.k % tel == 0:

@@ -22,13 +22,21 @@ in-process engine decides it:
 Checks on every delivery, in order (each counted in :class:`Counters`): it must
 decode to the algorithm's record (else ``malformed``, or ``foreign`` for another
 message type), come from the key's owner (``foreign``), have the agent's
-dimension (``malformed``), a step within the run and not beyond what the sender
-can have published yet (``stale``), a step at which the sender publishes
-(``foreign``: no message of the run has it), and not be a second arrival of a
-step (``duplicate``; but ``resend_copies`` when it, or the copy taken first,
-was marked a resend by its sender). In lockstep each of these is a property of
-the bytes on the wire and of the schedule, not of timing, except
-``resend_copies`` (lockstep resends after waiting ``resend_s``) and the
+dimension (``malformed``), a step within the run (``stale``) and not beyond what
+the sender can have published yet (``implausible``: in lockstep, beyond the steps
+this agent can be waiting for; in realtime, more than a few control periods
+ahead of this agent's own clock, allowing the run's clock skew and jitter), a
+step at which the sender publishes (``foreign``: no message of the run has it),
+and not be a second arrival of a step (``duplicate``; but ``resend_copies`` when
+it, or the copy taken first, was marked a resend by its sender). Two sessions
+publishing as one agent are a ``conflict``: a message of a step already taken
+whose bytes differ from the one taken, or a new step from another session than
+the one the link's first message came from (:attr:`agents.transport.Delivery.source`).
+A conflict is dropped and logged (:attr:`Counters.conflicts`); in lockstep it
+stops the agent at once (:class:`agents.endings.Conflict`), since either message
+may be the forgery and a step may already have used it. In lockstep each of
+these is a property of the bytes on the wire and of the schedule, not of timing,
+except ``resend_copies`` (lockstep resends after waiting ``resend_s``) and the
 latencies.
 """
 
@@ -56,6 +64,7 @@ from agents.channel import (
     link_table,
     message_fates,
 )
+from agents.endings import Conflict
 from agents.spec import AgentSpec
 from agents.transport import Delivery
 
@@ -66,6 +75,17 @@ _DELAY_FLUSH = 512
 # The realtime receiver's per-row tally: the LinkCounts fields it counts, in this order (the last is a float).
 _TALLY = ("offered", "lost", "delivered", "duplicated", "discarded_old", "stale_intervals", "stale_steps",
           "delay_sum_ns", "delay_max")  # fmt: skip
+# The last publications of each link kept (step and bytes), to tell a second, different message of a step.
+_RING = 16
+_RING_MASK = _RING - 1
+# Realtime: a neighbour's step may be this many of its control periods ahead of this agent's clock...
+PLAUSIBLE_PERIODS = 4
+# ... plus this many seconds (the hosts' wall clocks may differ by a few ms) and 6 jitter deviations.
+PLAUSIBLE_S = 0.01
+CONFLICT_LOG_MAX = 16  # conflicts logged per agent (every one is counted)
+# Kinds of conflict logged: two different messages of a step; a second session; a status that its
+# sender's data, or a later status of it, contradict (the node's).
+CONTENT, SESSION, INCONSISTENT = 0, 1, 2
 _OFFERED, _LOST, _DELIVERED, _DUPLICATED, _DISCARDED_OLD, _STALE_INTERVALS, _STALE_STEPS, _DELAY_SUM_NS, _DELAY_MAX = (
     range(len(_TALLY))
 )
@@ -77,9 +97,13 @@ class Counters:
 
     ``received`` counts the neighbour messages accepted (valid, new, within the
     run), whatever the channel model then does with them; every dropped payload
-    is counted once, in ``malformed``, ``stale``, ``foreign``, ``duplicate`` or
-    ``resend_copies`` (a second copy of a step where either copy was a resend:
-    the one count that depends on timing). ``resent`` counts the agent's own resends.
+    is counted once, in ``malformed``, ``stale``, ``implausible``, ``foreign``,
+    ``duplicate``, ``conflict`` or ``resend_copies`` (a second copy of a step
+    where either copy was a resend: the one count that depends on timing).
+    ``resent`` counts the agent's own resends. ``inconsistent`` counts statuses
+    not honoured because they contradict what their sender still publishes (the
+    node's); ``conflicts`` logs the first conflicts: (sender, step, kind), kind
+    :data:`CONTENT`, :data:`SESSION` or :data:`INCONSISTENT`.
     """
 
     sent: int = 0
@@ -91,12 +115,19 @@ class Counters:
     duplicate: int = 0
     resend_copies: int = 0
     resent: int = 0
+    implausible: int = 0
+    conflict: int = 0
+    inconsistent: int = 0
     latency: array = field(default_factory=lambda: array("d"))
+    conflicts: list[tuple[int, int, int]] = field(default_factory=list)
 
     @property
     def dropped(self) -> int:
-        """Every payload dropped: malformed (bad bytes, version, non-finite), stale, foreign, duplicate, resent copy."""
-        return self.malformed + self.stale + self.foreign + self.duplicate + self.resend_copies
+        """Every payload dropped: malformed, stale, implausible, foreign, duplicate, conflict, resent copy."""
+        return (
+            self.malformed + self.stale + self.implausible + self.foreign + self.duplicate + self.conflict
+            + self.resend_copies
+        )
 
 
 # --------------------------------------------------------------------------- message fates
@@ -189,6 +220,11 @@ class _Row:
         "stale_after",
         "reorder",
         "delays",
+        # who publishes as j
+        "source",
+        "ring_m",
+        "ring_p",
+        "ahead",
     )
 
     def __init__(self, r: int, link: Link, dt: float, chunk: int, realtime: bool) -> None:
@@ -215,6 +251,10 @@ class _Row:
         self.stale_after = link.model.stale_after
         self.reorder = link.model.reorder
         self.delays: list[float] = []
+        self.source = -1  # the session identity of the link's first message (-1: none yet)
+        self.ring_m = [-1] * _RING  # the last publications taken, by publication index modulo _RING ...
+        self.ring_p: list[bytes | None] = [None] * _RING  # ... and their bytes
+        self.ahead = PLAUSIBLE_PERIODS * self.period + 1  # realtime: steps a message may be ahead of the clock
 
     def last_pub(self, k: int) -> int:
         """The sender's last publication step at or before k (-1: none yet)."""
@@ -287,6 +327,8 @@ class Receiver:
         self._open = True
         self.ages = array("d")
         self._hz_k, self._hz = 0, self._horizon(0)  # the horizon of the step begun last
+        # Realtime: this agent's clock (epoch, steps per second at the fastest skew, seconds of slack); set_clock.
+        self._epoch, self._rate, self._slack = math.nan, 1.0 / self.dt, PLAUSIBLE_S
         self._init_mode()
 
     def _init_mode(self) -> None:
@@ -294,6 +336,37 @@ class Receiver:
         self._k0, self._K = 0, 0
         self._cols: list[tuple[_Row, list[int], list[bool]]] = []  # each row's held and active of this chunk
         self._noise: dict[tuple[int, int], list[float]] = {}
+
+    def set_clock(self, epoch_wall: float, max_skew: float = 0.0, max_jitter_s: float = 0.0) -> None:
+        """Realtime: the run's epoch (wall clock) and the largest clock skew and jitter of any agent of the run.
+
+        A neighbour's step m is due ``m dt / (1 + skew)`` after the epoch and starts
+        at most a few jitter deviations early, so a message received at wall time
+        ``now`` can be of a step up to ``(now - epoch + slack) (1 + max_skew) / dt``,
+        plus :data:`PLAUSIBLE_PERIODS` of the sender's periods; later steps are ``implausible``.
+        """
+        self._epoch = float(epoch_wall)
+        self._rate = (1.0 + max(0.0, float(max_skew))) / self.dt
+        self._slack = PLAUSIBLE_S + 6.0 * max(0.0, float(max_jitter_s))
+
+    def _clock_horizon(self, row: _Row, now: float) -> int:
+        """Realtime: the latest step of ``row``'s sender that is plausible at wall time ``now``."""
+        e = self._epoch
+        base = 0 if e != e else int((now - e + self._slack) * self._rate)  # epoch unknown: the run's first steps
+        return base + row.ahead
+
+    def _conflict(self, row: _Row, m: int, kind: int) -> None:
+        """Two sessions publish as ``row``'s sender: count and log it; in lockstep, stop at once."""
+        c = self.counters
+        c.conflict += 1
+        if len(c.conflicts) < CONFLICT_LOG_MAX:
+            c.conflicts.append((row.j, m, kind))
+        if not self.realtime:
+            how = "two different messages of its step" if kind == CONTENT else "a second session's message of step"
+            raise Conflict(
+                f"agent {self.spec.id}: two sessions publish as agent {row.j} ({how} {m}); lockstep cannot tell "
+                "which is the agent's, so the run stops"
+            )
 
     # ------------------------------------------------------------------ intake
     def take(self, j: int, d: Delivery, k: int) -> None:
@@ -317,19 +390,37 @@ class Receiver:
             return
         row = self._row_of[j]
         m = msg.step
-        if m < 0 or m >= self.n_steps or m > (self._hz if k == self._hz_k else self._horizon(k)):
+        if m < 0 or m >= self.n_steps:
             c.stale += 1
+            return
+        if self.realtime:
+            if m > self._clock_horizon(row, d.received):
+                c.implausible += 1
+                return
+        elif m > (self._hz if k == self._hz_k else self._horizon(k)):
+            c.implausible += 1
             return
         off, per, floor = row.offset, row.period, row.floor
         if m < off or (m - off) % per:  # no message of the run has this step
             c.foreign += 1
             return
+        slot = (m - off) // per & _RING_MASK
         if m <= floor or m in row.seen:
+            if row.ring_m[slot] == m and row.ring_p[slot] != d.payload:
+                self._conflict(row, m, CONTENT)
+                return
             if d.resend or m in row.from_resend:
                 c.resend_copies += 1
             else:
                 c.duplicate += 1
             return
+        src = d.source
+        if src != row.source:
+            if row.source != -1:
+                self._conflict(row, m, SESSION)
+                return
+            row.source = src
+        row.ring_m[slot], row.ring_p[slot] = m, d.payload
         if d.resend:  # taken from a resend: the original may still come, as a copy that depends on timing too
             row.from_resend.add(m)
         if m == (off if floor < off else floor + per) and not row.seen:
@@ -477,6 +568,12 @@ class Receiver:
         row.lost, row.act = False, False
         row.held_m, row.held_value, row.held_sent = -1, None, math.nan
         row.last_arrival = now
+        row.source = -1  # a rejoined agent is a new session
+
+    def newest(self, j: int) -> int:
+        """The newest step taken from neighbour ``j`` (-1: none yet, or ``j`` is no neighbour)."""
+        row = self._row_of.get(j)
+        return row.newest if row is not None else -1
 
     def last_heard(self, j: int) -> float:
         """Wall time the last message from neighbour ``j`` was taken (NaN if none, or ``j`` is no neighbour)."""
@@ -518,7 +615,7 @@ class RealtimeReceiver(Receiver):
         self._open_stale: dict[int, int] = {}
 
     def _horizon(self, k: int) -> int:
-        """On their own clocks the neighbours may be any number of steps ahead: only the run bounds a step."""
+        """Unused in realtime: a step is judged against this agent's clock (:meth:`_clock_horizon`)."""
         return self.n_steps
 
     def _accept(self, row: _Row, m: int, msg: Any, d: Delivery, k: int) -> None:
@@ -647,6 +744,11 @@ def link_ends(links: Sequence[Link]) -> tuple[NDArray, NDArray]:
 
 __all__ = [
     "CHUNK",
+    "CONFLICT_LOG_MAX",
+    "CONTENT",
+    "INCONSISTENT",
+    "PLAUSIBLE_PERIODS",
+    "SESSION",
     "Counters",
     "RealtimeReceiver",
     "Receiver",

@@ -61,6 +61,10 @@ class NodeSettings:
     rejoin : bool
         Realtime: come back into a run under way (see
         :meth:`agents.trajectory.Trajectory.resume`) instead of passing the start barrier.
+    max_clock_skew, max_jitter_s : float
+        Realtime: the largest ``|clock_skew|`` and ``jitter`` of any agent of the run;
+        a neighbour's step further ahead of this agent's clock than they allow is
+        implausible (:meth:`agents.receiver.Receiver.set_clock`).
     """
 
     run_id: str
@@ -82,6 +86,8 @@ class NodeSettings:
     flush_s: float = 1.0
     on_agent_loss: str = "continue"
     rejoin: bool = False
+    max_clock_skew: float = 0.0
+    max_jitter_s: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""

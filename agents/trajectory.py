@@ -8,13 +8,24 @@ temporary file, then ``os.replace``). A SIGKILL loses what came after the last
 flush; a failed write (a full disk) is one line naming the file, and the parts
 already written stay readable.
 
+A failed write is a fault the run's summary names (``faults.write_errors``): the
+agent reserves, before it steps, a small *end record* beside its file
+(``agent-<id>.end``, :data:`END_BYTES` written in full, so that writing it again
+in place needs no new space on a full disk) and, when its whole file cannot be
+written, puts there how it ended and every write that failed (what, errno),
+so that the launcher assembles its part files as the run it was, not a lost agent
+(:func:`read_end_record`). A whole file written removes the record.
+
 A rejoining realtime agent (``--rejoin``) takes up its earlier file here
 (:meth:`Trajectory.resume`).
 """
 
 from __future__ import annotations
 
+import errno as errnos
+import json
 import math
+import os
 import resource
 import time
 from array import array
@@ -41,6 +52,36 @@ from agents.receiver import Counters, Receiver, link_ends
 from agents.settings import NodeSettings
 from agents.spec import AgentSpec
 from agents.transport import Transport
+
+END_BYTES = 4096  # the end record's fixed size: how the agent ended, and up to a few failed writes
+
+
+def end_path(agent_dir: str | Path, agent_id: int) -> Path:
+    """Where agent ``agent_id``'s end record is (see the module's docstring)."""
+    return Path(agent_dir) / f"agent-{agent_id}.end"
+
+
+def write_error_entry(exc: OSError, what: str) -> dict[str, Any]:
+    """One ``faults.write_errors`` entry of a failed write: ``what``, ``errno`` (its name) and ``reason``."""
+    code = exc.errno
+    return {
+        "what": what,
+        "errno": errnos.errorcode.get(code, str(code)) if code is not None else None,
+        "reason": exc.strerror or type(exc).__name__,
+    }
+
+
+def read_end_record(agent_dir: str | Path, agent_id: int) -> dict[str, Any] | None:
+    """The end record agent ``agent_id`` left (``status``, ``detail``, ``steps_done``, ``write_errors``), or None.
+
+    None when there is none, it is only the reservation, or it cannot be read.
+    """
+    try:
+        raw = end_path(agent_dir, agent_id).read_bytes().strip()
+        rec = json.loads(raw) if raw else None
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and "status" in rec else None
 
 
 def cpu_time() -> float:
@@ -105,6 +146,8 @@ class Trajectory:
         self.lost: list[tuple[int, int, float, float]] = []
         self.rejoined: list[tuple[int, int, float]] = []  # lost agents back (realtime): id, step, wall time
         self.write_error: str | None = None  # the last failed write of the agent's file, one line
+        self.write_errors: list[dict[str, Any]] = []  # every kind of failed write (write_error_entry), with a count
+        self._end_fd: int | None = None  # the reserved end record, open for writing in place
         self._flushed: dict[str, int] = {}  # series rows already in part files
         self._n_parts = 0
         self._flush_at = math.inf  # set when stepping starts (:meth:`start`)
@@ -215,9 +258,15 @@ class Trajectory:
             "deadline_misses": np.int64(self.deadline_misses),
             "duplicate": np.int64(c.duplicate),
             "resend_copies": np.int64(c.resend_copies),
+            "implausible": np.int64(c.implausible),
+            "conflict": np.int64(c.conflict),
+            "inconsistent": np.int64(c.inconsistent),
+            # The first conflicts and statuses not honoured: sender, step, kind (agents.receiver.CONTENT,
+            # SESSION, INCONSISTENT).
+            "conflicts": np.array(c.conflicts, dtype=np.int64).reshape(-1, 3),
             "period": np.int64(spec.period),
             "offset": np.int64(spec.offset),
-            "update_rate_hz": np.float64(self.updates_done / self.wall_time_s if self.wall_time_s > 0 else math.nan),
+            "update_rate_hz": np.float64(self._update_rate(status)),
             "start_error": log(self.start_error, "start_error"),
             "epoch_wall": np.float64(self.epoch_wall),
             # Agents lost while this one stepped: id, step, wall time noticed, wall time last heard from (NaN:
@@ -240,6 +289,11 @@ class Trajectory:
             out["q"] = rows(self.sample_q, "q", p_dim)
         return out
 
+    def _update_rate(self, status: str) -> float:
+        """Updates per second of stepping so far (a part's: until now); NaN only before the first step."""
+        wall = self.wall_time_s if status != RUNNING else self._elapsed()
+        return self.updates_done / wall if wall > 0 else math.nan
+
     def _elapsed(self) -> float:
         return time.time() - self.wall_start if math.isfinite(self.wall_start) else 0.0
 
@@ -258,6 +312,7 @@ class Trajectory:
             if self.write_error is None:  # said once; the next flush tries again
                 self._say(f"agent {self._spec.id}: {describe_write_error(exc)}")
             self.write_error = describe_write_error(exc)
+            self._note_write_error(exc, "part file")
             return
         self._n_parts += 1
         for key in SERIES:
@@ -266,13 +321,71 @@ class Trajectory:
 
     def write(self, status: str, detail: str) -> Path | None:
         """Write the whole file (and remove the parts); None, with ``write_error`` set, if that fails."""
-        if self._settings.out_dir is None:
+        out_dir = self._settings.out_dir
+        if out_dir is None:
             return None
         try:
-            return write_whole(self._settings.out_dir, self._spec.id, self.arrays(status, detail))
+            path = write_whole(out_dir, self._spec.id, self.arrays(status, detail))
         except OSError as exc:
             self.write_error = describe_write_error(exc)
+            self._note_write_error(exc, "agent file")
+            self._write_end(status, detail)
             return None
+        self._close_end()
+        end_path(out_dir, self._spec.id).unlink(missing_ok=True)
+        return path
+
+    def _note_write_error(self, exc: OSError, what: str) -> None:
+        entry = write_error_entry(exc, what)
+        for e in self.write_errors:
+            if (e["what"], e["errno"]) == (entry["what"], entry["errno"]):
+                e["count"] += 1
+                return
+        self.write_errors.append({**entry, "count": 1})
+
+    def reserve_end(self) -> None:
+        """Write the end record's :data:`END_BYTES` now, while there is room, to fill in in place if need be."""
+        out_dir = self._settings.out_dir
+        if out_dir is None or self._end_fd is not None:
+            return
+        try:
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            fd = os.open(end_path(out_dir, self._spec.id), os.O_WRONLY | os.O_CREAT, 0o600)
+        except OSError as exc:
+            self._note_write_error(exc, "end record")
+            return
+        try:
+            os.pwrite(fd, b" " * END_BYTES, 0)
+        except OSError as exc:
+            self._note_write_error(exc, "end record")
+        self._end_fd = fd
+
+    def _write_end(self, status: str, detail: str) -> None:
+        """Fill in the end record in place (no new space: its bytes were written by :meth:`reserve_end`)."""
+        fd = self._end_fd
+        if fd is None:
+            return
+        rec = {"status": status, "detail": detail[:1000], "steps_done": self._stepper.k, "write_errors": []}
+        data = b""
+        for e in self.write_errors:  # as many failed writes as fit
+            rec["write_errors"].append(e)
+            more = json.dumps(rec).encode()
+            if len(more) > END_BYTES:
+                rec["write_errors"].pop()
+                break
+            data = more
+        data = data or json.dumps({**rec, "detail": detail[:200]}).encode()[:END_BYTES]
+        try:
+            os.pwrite(fd, data.ljust(END_BYTES), 0)
+            os.fsync(fd)
+        except OSError as exc:
+            self._say(f"agent {self._spec.id}: cannot write its end record either: {exc.strerror or exc}")
+        self._close_end()
+
+    def _close_end(self) -> None:
+        if self._end_fd is not None:
+            os.close(self._end_fd)
+            self._end_fd = None
 
     # ------------------------------------------------------------------ rejoining
     def resume(self) -> None:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+import secrets
 import struct
 import sys
 import threading
@@ -44,6 +45,15 @@ _STAMP = struct.Struct("<d")
 # A resend's attachment: the send time and one byte more, so a receiver counts a resent copy of a step it
 # has apart from a duplicate (resends depend on timing, duplicates only on what was put on the wire).
 _RESEND_STAMP = struct.Struct("<d?")
+# The same with the publishing session's identity after it (a random 64-bit number per transport), so a
+# receiver tells two sessions publishing as one agent (a stolen credential, a forger) from one agent.
+_STAMP_SID = struct.Struct("<dQ")
+_RESEND_STAMP_SID = struct.Struct("<d?Q")
+
+
+def new_session_id() -> int:
+    """A random nonzero 64-bit session identity (0 is what a publication without one carries)."""
+    return secrets.randbits(64) | 1
 TOKEN_UP, TOKEN_DOWN = b"+", b"-"  # payloads of :meth:`Transport.watch_tokens` deliveries
 
 
@@ -63,6 +73,9 @@ class Delivery(NamedTuple):
         sent`` is the latency as the agent experiences it.
     resend : bool
         The sender marked it a resend (``publish(..., resend=True)``).
+    source : int
+        The publishing session's identity (:func:`new_session_id`); 0 when the
+        publication carried none (an outsider's put, an older sender).
     """
 
     key: str
@@ -70,6 +83,7 @@ class Delivery(NamedTuple):
     sent: float
     received: float
     resend: bool = False
+    source: int = 0
 
 
 class Inbox(Protocol):
@@ -228,7 +242,7 @@ class MemoryBus:
         with self._lock:
             return [*self._outages, *([(self._down_at, math.nan)] if self._down_at is not None else [])]
 
-    def deliver(self, key: str, payload: bytes, sent: float, resend: bool = False) -> None:
+    def deliver(self, key: str, payload: bytes, sent: float, resend: bool = False, source: int = 0) -> None:
         """Hand ``payload`` to every subscriber whose key expression matches ``key`` (nothing while the bus is down)."""
         with self._lock:
             if self._down_at is not None:
@@ -237,7 +251,7 @@ class MemoryBus:
             targets = [box for box, _ in self._subs if key_matches(box.key_expr, key)]
         now = time.time()
         for box in targets:
-            box.put(Delivery(key, payload, sent, now, resend))
+            box.put(Delivery(key, payload, sent, now, resend, source))
 
     def _subscribe(self, box: MemoryInbox, t: MemoryTransport) -> None:
         with self._lock:
@@ -286,19 +300,20 @@ class MemoryTransport:
         What this endpoint subscribed to, in order.
     """
 
-    def __init__(self, bus: MemoryBus) -> None:
+    def __init__(self, bus: MemoryBus, session_id: int | None = None) -> None:
         self._bus = bus
         self._tokens: list[str] = []
         self._inboxes: list[MemoryInbox] = []
         self._pending: list[Delivery] = []
         self.subscriptions: list[str] = []
         self._closed = False
+        self.session_id = new_session_id() if session_id is None else session_id
 
     def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
-        """Publish to every matching subscription on the bus."""
+        """Publish to every matching subscription on the bus, with this endpoint's session identity."""
         if self._closed:
             raise RuntimeError("transport is closed")
-        self._bus.deliver(key, bytes(payload), time.time(), resend)
+        self._bus.deliver(key, bytes(payload), time.time(), resend, self.session_id)
 
     def declare_publisher(self, key: str) -> None:
         """Nothing to make ready on the bus."""
@@ -333,13 +348,14 @@ class MemoryTransport:
             box.put(Delivery(key, TOKEN_UP, now, now))
         return box
 
-    def inject(self, key: str, payload: bytes, sent: float | None = None) -> None:
+    def inject(self, key: str, payload: bytes, sent: float | None = None, source: int = 0) -> None:
         """Deliver ``payload`` on ``key`` to this endpoint alone, as if from the wire (tests of bad input).
 
-        Before a matching subscription exists the delivery waits for it.
+        Before a matching subscription exists the delivery waits for it. ``source``
+        is the session identity it claims (0: none, as an outsider's put carries).
         """
         now = time.time()
-        d = Delivery(key, bytes(payload), now if sent is None else sent, now)
+        d = Delivery(key, bytes(payload), now if sent is None else sent, now, False, source)
         boxes = [b for b in self._inboxes if key_matches(b.key_expr, key)]
         if not boxes:
             self._pending.append(d)
@@ -666,17 +682,22 @@ class ZenohInbox:
     def _delivery(self, sample: Any) -> Delivery | None:
         now = time.time()
         att = sample.attachment
-        sent, resend = math.nan, False
+        sent, resend, source = math.nan, False, 0
         if att is not None:
             raw = att.to_bytes()
-            if len(raw) == 8:
+            n = len(raw)
+            if n == 16:
+                sent, source = _STAMP_SID.unpack(raw)
+            elif n == 17:
+                sent, resend, source = _RESEND_STAMP_SID.unpack(raw)
+            elif n == 8:
                 sent = _STAMP.unpack(raw)[0]
-            elif len(raw) == 9:
+            elif n == 9:
                 sent, resend = _RESEND_STAMP.unpack(raw)
             elif raw == _WAKE:
                 return None
         key = self.key_expr if self._fixed else str(sample.key_expr)
-        return Delivery(key, sample.payload.to_bytes(), sent, now, resend)
+        return Delivery(key, sample.payload.to_bytes(), sent, now, resend, source)
 
 
 class ZenohTokenInbox(ZenohInbox):
@@ -726,14 +747,15 @@ class ZenohTransport:
         self._any_armed = threading.Event()  # set by an arm (and by close): the idle watchdog waits for it
         self._watchdog = threading.Thread(target=self._watch, name="hetdat-transport-watchdog", daemon=True)
         self._watchdog.start()
+        self.session_id = new_session_id()
 
     def publish(self, key: str, payload: bytes, resend: bool = False) -> None:
         """Publish through a publisher declared once per key, with the send time (and a resend's mark) attached."""
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._declare_publisher(key)
-        now = time.time()
-        pub.put(payload, attachment=_RESEND_STAMP.pack(now, True) if resend else _STAMP.pack(now))
+        now, sid = time.time(), self.session_id
+        pub.put(payload, attachment=_RESEND_STAMP_SID.pack(now, True, sid) if resend else _STAMP_SID.pack(now, sid))
 
     def declare_publisher(self, key: str) -> None:
         """Declare the publisher of ``key`` now (a client's first declaration waits on its router)."""

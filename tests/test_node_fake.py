@@ -51,7 +51,7 @@ def run_nodes(
     settings: NodeSettings | None = None,
     only: list[int] | None = None,
     stop: threading.Event | None = None,
-    before: dict[int, list[tuple[str, bytes]]] | None = None,
+    before: dict[int, list[tuple[str, bytes]] | list[tuple[str, bytes, int]]] | None = None,
     transport: dict[int, Callable[[MemoryBus], MemoryTransport]] | None = None,
 ) -> dict[int, Outcome]:
     """Run one Node per agent (or per id in ``only``), each in a thread, on one bus."""
@@ -62,8 +62,8 @@ def run_nodes(
 
     def one(i: int) -> None:
         tr = (transport or {}).get(i, MemoryTransport)(bus)
-        for key, payload in (before or {}).get(i, []):
-            tr.inject(key, payload)
+        for key, payload, *source in (before or {}).get(i, []):
+            tr.inject(key, payload, source=source[0] if source else 0)
         try:
             outcomes[i] = Node(scn.agent(i), settings, tr, stop.is_set if stop else None).run()
         except BaseException as exc:  # noqa: BLE001 - surfaced below
@@ -267,7 +267,13 @@ def test_a_duplicate_message_is_dropped_as_duplicate_and_changes_nothing(tmp_pat
     # waits for step 0 it buffers the first and drops the second (that step has arrived already); the
     # one agent 2 then really sends is a third arrival of step 1, and is dropped too.
     k12 = wire.key("t", 2, "filter")
-    outcomes = run_nodes(scn, tmp_path, before={1: [(k12, step1), (k12, step1)]})
+    sid = 12345  # the copies carry agent 2's session identity, as a copy of its own publication does
+    outcomes = run_nodes(
+        scn,
+        tmp_path,
+        before={1: [(k12, step1, sid), (k12, step1, sid)]},
+        transport={2: lambda bus: MemoryTransport(bus, session_id=sid)},
+    )
     assert {o.status for o in outcomes.values()} == {"done"}
     res, _ = assemble(scn, tmp_path, 0.0)
     np.testing.assert_array_equal(res.x, simulate(scn).x)  # the copies were the real message: no change
@@ -608,12 +614,12 @@ def test_realtime_readies_are_repeated_at_growing_intervals_while_an_agent_is_la
     lock = threading.Lock()
     real = bus.deliver
 
-    def count(key: str, payload: bytes, sent: float, resend: bool = False) -> None:
+    def count(key: str, payload: bytes, sent: float, resend: bool = False, source: int = 0) -> None:
         msg = wire.decode(payload)
         if isinstance(msg, wire.Status) and msg.state == "ready":
             with lock:
                 readies[msg.sender] = readies.get(msg.sender, 0) + 1
-        real(key, payload, sent, resend)
+        real(key, payload, sent, resend, source)
 
     bus.deliver = count  # type: ignore[method-assign]
     late = scn.ids[-1]

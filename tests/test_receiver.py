@@ -236,8 +236,8 @@ def test_bad_deliveries_are_counted_by_kind() -> None:
             wire.encode_position(2, 1, 0.0, [1.0, 1.0]),  # the other algorithm's message
             wire.encode_filter(2, 2, 0.0, [1.0, 1.0], [0.0, 0.0], 1.0),  # a step at which 2 does not publish
         ],
+        "implausible": [wire.encode_filter(2, 5, 0.0, [1.0, 1.0], [0.0, 0.0], 1.0)],  # beyond what 2 can have sent
         "stale": [
-            wire.encode_filter(2, 5, 0.0, [1.0, 1.0], [0.0, 0.0], 1.0),  # beyond what 2 can have sent yet
             wire.encode_filter(2, -1, 0.0, [1.0, 1.0], [0.0, 0.0], 1.0),
             wire.encode_filter(2, 101, 0.0, [1.0, 1.0], [0.0, 0.0], 1.0),  # beyond the run
         ],
@@ -248,7 +248,7 @@ def test_bad_deliveries_are_counted_by_kind() -> None:
     rx.take(2, Delivery(key, payload(2, 2, 1), now, now), 0)
     rx.take(2, Delivery(key, payload(2, 2, 1), now, now), 0)
     c = rx.counters
-    assert (c.malformed, c.foreign, c.stale, c.duplicate, c.received) == (2, 3, 3, 1, 1)
+    assert (c.malformed, c.foreign, c.implausible, c.stale, c.duplicate, c.received) == (2, 3, 1, 2, 1, 1)
     assert c.dropped == 9
 
 
@@ -259,6 +259,7 @@ def test_realtime_holds_what_the_schedule_says_when_its_clock_ticks_in_steps(nam
     links = links_for(MODELS[name], period=3, offset=2)
     spec = agent(2, links)
     rx = RealtimeReceiver(spec, DT, N_STEPS, chunk=101)
+    rx.set_clock(0.0)  # the run's epoch: this clock's step k starts at k dt
     sched = Schedule(link_table(links, DT), DT, N_STEPS)
     ref = sched.advance(N_STEPS)
     rng = random.Random(3)

@@ -11,6 +11,7 @@ that completed is not (it waited the outage out: its result is the in-process on
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Sequence
@@ -19,9 +20,18 @@ from typing import Any
 
 import numpy as np
 
-from agents.agentfile import load_agent_file
+from agents.agentfile import LOST, load_agent_file
 from agents.messages import FINISHED
-from sim.net.faults import agents_lost, loss_warnings, remaining_block
+from agents.trajectory import read_end_record
+from sim.net.faults import (
+    agents_lost,
+    conflict_warnings,
+    conflicts,
+    loss_warnings,
+    remaining_block,
+    write_errors,
+    write_warnings,
+)
 from sim.scenario.model import Scenario
 
 
@@ -62,6 +72,8 @@ def assemble(
 
     t = sample_times(scn)
     files = {a.id: f for a in scn.agents if (f := load_agent_file(agent_dir, a.id)) is not None}
+    ends = {a.id: rec for a in scn.agents if (rec := read_end_record(agent_dir, a.id)) is not None}
+    _apply_end_records(files, ends)
     x, v, th, pf, qf = _sample_arrays(scn, t, files)
     diverged_at, steps_done = _divergence(files)
     diverged = diverged_at is not None
@@ -102,11 +114,37 @@ def assemble(
     faults = extra.setdefault("faults", {})
     faults["router_outages"] = merge_router_outages(files)
     faults["agents_lost"] = agents_lost(scn, files, exited_at)
+    faults["conflicts"] = conflicts(files)
+    faults["write_errors"] = write_errors(ends, _recorder_stats(agent_dir.parent), files)
+    if any(e["who"].startswith("agent ") for e in faults["write_errors"]):
+        res = dataclasses.replace(res, complete=False)  # what came after an agent's last part is lost
     if faults["agents_lost"]:
         faults["remaining"] = remaining_block(scn, res, faults["agents_lost"])
         # Even if every agent ended well (a lost one rejoined), the run is not the scenario's.
         res = dataclasses.replace(res, complete=False)
     return res, extra
+
+
+def _apply_end_records(files: dict[int, dict[str, Any]], ends: dict[int, dict[str, Any]]) -> None:
+    """An agent whose whole file failed ended as its end record says, not ``lost``: its parts hold its run."""
+    for i, rec in ends.items():
+        f = files.get(i)
+        if f is None or str(f.get("status")) != LOST:
+            continue
+        f["status"] = np.str_(str(rec["status"]))
+        detail = str(rec.get("detail", ""))
+        f["detail"] = np.str_(f"{detail}; " if detail else "") + np.str_(
+            "its file could not be written: assembled from its part files"
+        )
+
+
+def _recorder_stats(out: Path) -> dict[str, Any] | None:
+    """``recorder-stats.json`` of the run folder ``out``, or None."""
+    try:
+        stats = json.loads((out / "recorder-stats.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return stats if isinstance(stats, dict) else None
 
 
 def _sample_arrays(
@@ -237,7 +275,7 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
 def degradation(
     scn: Scenario, complete: bool, faults: dict[str, Any], realtime_block: dict[str, Any] | None = None
 ) -> tuple[bool, list[str]]:
-    """Whether router outages, lost agents or missed deadlines degraded a run, and a warning for each.
+    """Whether router outages, lost agents, impostors, failed writes or missed deadlines degraded a run, and why.
 
     A realtime run that had an outage is degraded: its agents went on stepping
     with what they last heard. A lockstep run that completed waited the outage
@@ -266,7 +304,10 @@ def degradation(
         notes.append(f"the router on {r['endpoint']} died (exit {r['exit_code']}) at t = {r['died_s']:g} s; {back}")
     lost = faults.get("agents_lost", [])
     notes += loss_warnings(lost, faults.get("remaining"))
-    return (bool(outages) and (realtime or not complete)) or missed or bool(lost), notes + miss_notes
+    found, failed = faults.get("conflicts", []), faults.get("write_errors", [])
+    notes += conflict_warnings(found) + write_warnings(failed)
+    spoilt = bool(found) or bool(failed)
+    return (bool(outages) and (realtime or not complete)) or missed or bool(lost) or spoilt, notes + miss_notes
 
 
 def _deadline_misses(scn: Scenario, rt: dict[str, Any]) -> tuple[bool, list[str]]:
@@ -274,8 +315,8 @@ def _deadline_misses(scn: Scenario, rt: dict[str, Any]) -> tuple[bool, list[str]
     frac = rt.get("deadline_miss_fraction")
     if frac is None or not frac > scn.run.max_miss_fraction:  # not "<=": a NaN fraction is no miss
         return False, []
-    rates = rt.get("per_agent_update_rate_hz", {})
-    held = f"; the slowest agent held {min(rates.values()):.0f} Hz" if rates else ""
+    rates = [r for r in rt.get("per_agent_update_rate_hz", {}).values() if r is not None and math.isfinite(r)]
+    held = f"; the slowest agent held {min(rates):.0f} Hz" if rates else ""
     return True, [
         f"realtime: {100 * frac:.1f} % of step deadlines missed at {1 / scn.run.dt:g} Hz, more than "
         f"run.max_miss_fraction = {scn.run.max_miss_fraction:g}{held}: the result is degraded"
@@ -308,6 +349,9 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
         "duplicate": total("duplicate"),
         "resent": total("resent"),
         "resend_copies": total("resend_copies"),
+        "implausible": total("implausible"),
+        "conflict": total("conflict"),
+        "inconsistent": total("inconsistent"),
         "latency_s": _dist(lat),
     }
 
@@ -328,8 +372,10 @@ def realtime_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str,
         "per_agent_deadline_misses": {str(i): int(f["deadline_misses"]) for i, f in files.items()},
         # Achieved control updates per second of wall time, and how far each step started from when it was
         # meant to (including the injected jitter), per agent.
-        "per_agent_update_rate_hz": {
-            str(i): float(f["update_rate_hz"]) for i, f in files.items() if "update_rate_hz" in f
+        "per_agent_update_rate_hz": {  # None for an agent that never stepped (no rate: not NaN)
+            str(i): float(f["update_rate_hz"]) if math.isfinite(float(f["update_rate_hz"])) else None
+            for i, f in files.items()
+            if "update_rate_hz" in f
         },
         "per_agent_start_error_s": {
             str(i): _dist(f["start_error"].astype(float)) for i, f in files.items() if "start_error" in f

@@ -55,6 +55,8 @@ def node_settings(
         security=security,
         seed=r.seed,
         on_agent_loss=r.on_agent_loss,
+        max_clock_skew=max((abs(a.clock_skew) for a in scn.agents), default=0.0),
+        max_jitter_s=max((a.jitter for a in scn.agents), default=0.0),
     )
 
 

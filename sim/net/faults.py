@@ -135,3 +135,102 @@ def loss_warnings(lost: list[dict[str, Any]], remaining: Mapping[str, Any] | Non
             f"the graph left after the loss is disconnected ({remaining['components']}): its parts cannot agree"
         )
     return notes
+
+
+# --------------------------------------------------------------------------- impostors and forged statuses
+_CONFLICT_KINDS = {0: "content", 1: "session", 2: "inconsistent status"}  # agents.receiver CONTENT, SESSION, ...
+
+
+def conflicts(files: Mapping[int, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The summary's ``faults.conflicts``: per agent impersonated and kind, who saw it and at which steps.
+
+    Each agent's file logs its first conflicts (``conflicts``: sender, step, kind:
+    two different messages of a step, a second session publishing as the sender,
+    or a ``diverged`` status its sender's data contradicted) and counts them all
+    (``conflict``, ``inconsistent``).
+
+    Returns
+    -------
+    list of dict
+        ``agent`` (the id published as), ``kind`` (``content``, ``session`` or
+        ``inconsistent status``), ``seen_by`` (ids) and ``steps`` (the first few, ascending).
+    """
+    seen: dict[tuple[int, int], tuple[set[int], set[int]]] = {}
+    for i, f in files.items():
+        for j, m, kind in np.asarray(f.get("conflicts", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3):
+            by, steps = seen.setdefault((int(j), int(kind)), (set(), set()))
+            by.add(int(i))
+            steps.add(int(m))
+    return [
+        {"agent": j, "kind": _CONFLICT_KINDS.get(kind, str(kind)), "seen_by": sorted(by), "steps": sorted(steps)[:5]}
+        for (j, kind), (by, steps) in sorted(seen.items())
+    ]
+
+
+def conflict_warnings(found: list[dict[str, Any]]) -> list[str]:
+    """A warning per agent impersonated, and per ``diverged`` status not honoured."""
+    notes = []
+    for e in found:
+        by = f"seen by {ids_text(e['seen_by'])}"
+        if e["kind"] == "inconsistent status":
+            notes.append(
+                f"agent {e['agent']} was said to have diverged (step {e['steps'][0]}) while its data kept coming "
+                f"({by}): a forged or inconsistent status, not honoured; the result is degraded"
+            )
+        else:
+            how = "two different messages of one step" if e["kind"] == "content" else "a second session's messages"
+            notes.append(
+                f"two sessions publish as agent {e['agent']} ({how}, {by}, from step {e['steps'][0]}): "
+                "someone impersonates it; the result is degraded"
+            )
+    return notes
+
+
+# --------------------------------------------------------------------------- failed writes
+def write_errors(
+    ends: Mapping[int, Mapping[str, Any]],
+    recorder: Mapping[str, Any] | None,
+    files: Mapping[int, Mapping[str, Any]] | None = None,
+) -> list[dict[str, Any]]:
+    """The summary's ``faults.write_errors``: ``who`` (``agent 3``, ``recorder``), ``what``, ``errno``, ``reason``.
+
+    ``ends`` are the agents' end records (:func:`agents.trajectory.read_end_record`);
+    ``recorder`` its ``recorder-stats.json`` (its ``write_errors``, the same keys);
+    ``files`` the agents' files as assembled, for ``kept_until_s``: an agent's
+    last sample on disk (None: none).
+    """
+    out = []
+    for i, rec in sorted(ends.items()):
+        t = (files or {}).get(i, {}).get("t")
+        kept = float(t[-1]) if t is not None and len(t) else None
+        for e in rec.get("write_errors", []):
+            entry = {k: e.get(k) for k in ("what", "errno", "reason", "count")}
+            out.append({"who": f"agent {i}", **entry, "kept_until_s": kept})
+    for e in (recorder or {}).get("write_errors", []) or []:
+        if isinstance(e, Mapping):
+            out.append({"who": "recorder", **{k: e.get(k) for k in ("what", "errno", "reason", "count")}})
+    return out
+
+
+def write_warnings(errors: list[dict[str, Any]]) -> list[str]:
+    """One warning per writer that failed: what it could not write, why, and what the run kept."""
+    notes = []
+    for e in errors:
+        why = f"{e['errno']}: {e['reason']}" if e.get("errno") else str(e.get("reason"))
+        kept = ""
+        if e["who"].startswith("agent ") and e["what"] == "agent file":
+            t = e.get("kept_until_s")
+            kept = (
+                f"; its part files hold its samples up to t = {t:g} s, the rest is lost"
+                if t is not None
+                else "; nothing of it was kept"
+            )
+        notes.append(f"{e['who']} could not write its {e['what']} ({why}){kept}: the result is degraded")
+    return notes
+
+
+def ids_text(ids: list[int], most: int = 5) -> str:
+    """``agents 2, 4`` for a few ids; ``agents 1, 2, 3, 4, 5 and 195 more`` beyond ``most``."""
+    shown = ", ".join(str(i) for i in ids[:most])
+    more = f" and {len(ids) - most} more" if len(ids) > most else ""
+    return f"agent{'s' if len(ids) != 1 else ''} {shown}{more}"
