@@ -184,11 +184,14 @@ def _add_sweep(sub: Subparsers) -> None:
         default=[],
         metavar="KEY=V1,V2,...",
         help="a grid key (any --set key) and its values, e.g. --grid network.comm.loss.p=0,0.1,0.3 (repeatable; "
-        "replaces the scenario's [sweep] grid key of that name)",
+        "replaces the scenario's [sweep] grid key of that name); a value may be a TOML array: "
+        "--grid 'network.links=[],[{from=3,to=4,channel=\"comm\",loss={p=0.8}}]'; new values or seeds on an "
+        "existing --out add runs to it",
     )
     p.add_argument("--repeat", type=int, default=None, help="seeds per cell: run.seed + 0..K-1 (default 1)")
     p.add_argument("--jobs", type=int, default=None, help="processes for the batches (default: all cores)")
-    p.add_argument("--batch-size", type=int, default=64, help="distinct runs per engine batch, at most (default 64)")
+    p.add_argument("--batch-size", type=int, default=None, help="distinct runs per engine batch, at most; each "
+                   "batch is written when it ends (default 4)")  # fmt: skip
     p.add_argument(
         "--networked", action="store_true", help="each cell as a lockstep multi-process run, checked against its twin"
     )

@@ -134,10 +134,10 @@ def test_impaired_batch_equals_separate_runs_bit_for_bit():
 
 def test_batched_sweep_equals_cells_run_one_by_one(tmp_path):
     plan = make_plan(PAPER, SHORT, GRID, repeat=2)
-    tasks = make_tasks(plan.cells, plan.scenarios, jobs=1)
+    tasks = make_tasks(plan.cells, plan.scenarios, batch_size=64, jobs=1)
     # 32 runs, but Algorithm 1 ignores the comm channel and Algorithm 2 sensing: 12 distinct, in 2 batches.
     assert len(plan.cells) == 32 and [len(t.variants) for t in tasks] == [8, 4]
-    res = run_sweep(plan, tmp_path / "sw", jobs=1, progress=False)
+    res = run_sweep(plan, tmp_path / "sw", jobs=1, batch_size=64, progress=False)
     assert len(res.rows) == 32 and res.distinct_runs == 12
     for row, cell, scn in zip(res.rows, plan.cells, plan.scenarios, strict=True):
         assert (row["cell"], row["rep"]) == cell.key and row["seed"] == cell.seed
@@ -246,9 +246,10 @@ def test_rerun_resumes_and_a_changed_sweep_is_refused(tmp_path, capsys):
     assert main([*args, "--grid", "algorithm.id=1,2", "--jobs", "1"]) == 0
     assert "0 run now, 2 before" in capsys.readouterr().err
     assert _json_rows(tmp_path / "sw") == first
-    assert main([*args, "--grid", "algorithm.id=1", "--jobs", "1"]) == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "grid differs" in err and "--force" in err
+    # a grid the folder already covers is no longer refused (issue 17: sweeps grow): nothing to run
+    assert main([*args, "--grid", "algorithm.id=1", "--jobs", "1"]) == 0
+    assert "0 run now, 2 before" in capsys.readouterr().err
+    assert _json_rows(tmp_path / "sw") == first
     assert main([*args, "--set", "run.T=0.5", "--grid", "algorithm.id=1,2"]) == 2
     assert "--set items differs" in capsys.readouterr().err
     assert main([*args, "--grid", "algorithm.id=1", "--force", "--jobs", "1"]) == 0
@@ -366,3 +367,137 @@ def test_impaired_networked_cell_agrees_with_its_twin(tmp_path):
     rows = run_sweep(plan, tmp_path / "n", progress=False).rows
     assert rows[0]["impairments.comm.lost"] > 0
     assert rows[0]["twin_max_abs_diff"] <= 1e-9
+
+
+# --------------------------------------------------------------------------- every finished run is kept
+TINY = [*SHORT, "run.T=0.3", "run.tail_from=0.15", "algorithm.id=2"]
+
+
+def test_each_run_is_logged_as_it_finishes_and_a_kill_loses_none_of_them(tmp_path):
+    from sim.study.store import LOG, RESULTS_JSON, Store
+
+    plan = make_plan(PAPER, TINY, {"network.comm.loss.p": [0.0, 0.1, 0.2]})
+    out = tmp_path / "sw"
+    res = run_sweep(plan, out, jobs=1, batch_size=1, progress=False)
+    rows = {(r["cell"], r["rep"]): r for r in res.rows}
+    # a sweep killed after two runs: results.json never rewritten, two lines in the log, the third torn
+    (out / RESULTS_JSON).unlink()
+    log = "".join(json.dumps(rows[k]) + "\n" for k in ((0, 0), (2, 0))) + json.dumps(rows[(1, 0)])[:40]
+    (out / LOG).write_text(log)
+    store = Store(out, plan)
+    assert sorted(store.rows) == [(0, 0), (2, 0)] and store.rows[(2, 0)] == rows[(2, 0)]
+    again = run_sweep(plan, out, jobs=1, batch_size=1, progress=False)
+    assert (again.done_before, again.added) == (2, 1)
+    assert _model_view(again.rows) == _model_view(res.rows)
+    assert not (out / LOG).exists()  # folded into results.json at the end
+
+
+def test_an_interrupt_keeps_every_run_that_finished(tmp_path):
+    import threading
+
+    plan = make_plan(PAPER, TINY, {"network.comm.loss.p": [0.0, 0.05, 0.1, 0.15, 0.2, 0.25]})
+    stop = threading.Event()
+
+    class StopAfter(io.StringIO):
+        """A progress stream that sets the stop after the third progress line (the third run)."""
+
+        def write(self, s: str) -> int:
+            if s.count("last:") and self.getvalue().count("last:") >= 2:
+                stop.set()
+            return super().write(s)
+
+    stream = StopAfter()
+    res = run_sweep(plan, tmp_path / "sw", jobs=1, batch_size=1, stop=stop, stream=stream)
+    assert res.interrupted and len(res.rows) == 3
+    assert len(_json_rows(tmp_path / "sw")) == 3  # written, not only held
+    assert "3/6" in stream.getvalue()  # progress moved run by run
+    rest = run_sweep(plan, tmp_path / "sw", jobs=1, progress=False)
+    assert (rest.done_before, rest.added, rest.interrupted) == (3, 3, False)
+
+
+def test_finished_batches_waiting_when_the_stop_comes_are_written():
+    import queue
+    import threading
+
+    from sim.study.executors import Interrupted, _drain
+
+    q: queue.Queue = queue.Queue()
+    q.put((0, [{"cell": 0}]))
+    q.put((1, [{"cell": 1}]))
+    stop = threading.Event()
+    stop.set()
+    got: list = []
+    with pytest.raises(Interrupted):
+        _drain(5, q, stop, got.extend)
+    assert got == [{"cell": 0}, {"cell": 1}]
+
+
+def test_the_default_batch_is_a_few_runs():
+    from sim.study.plan import DEFAULT_BATCH
+
+    plan = make_plan(PAPER, TINY, {"network.comm.loss.p": [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35]})
+    tasks = make_tasks(plan.cells, plan.scenarios, jobs=1)
+    assert DEFAULT_BATCH <= 8 and max(len(t.variants) for t in tasks) == DEFAULT_BATCH
+    assert len(tasks) == 8 // DEFAULT_BATCH
+
+
+# --------------------------------------------------------------------------- a sweep grows
+def test_new_grid_values_and_seeds_add_runs_without_force(tmp_path, capsys):
+    args = ["sweep", str(PAPER), *sum((["--set", s] for s in TINY), []), "--out", str(tmp_path / "sw"), "--jobs", "1"]
+    assert main([*args, "--grid", "network.comm.delay.value=0,0.002"]) == 0
+    first = {(r["network.comm.delay.value"], r["seed"]): r for r in _json_rows(tmp_path / "sw")}
+    capsys.readouterr()
+    assert main([*args, "--grid", "network.comm.delay.value=0.004,0.001"]) == 0
+    err = capsys.readouterr().err
+    assert "2 run now, 2 before" in err and "grew" in err
+    rows = _json_rows(tmp_path / "sw")
+    assert [r["network.comm.delay.value"] for r in rows] == [0, 0.001, 0.002, 0.004]  # one sorted axis
+    for r in rows:
+        old = first.get((r["network.comm.delay.value"], r["seed"]))
+        if old is not None:
+            assert _model_view([{**r, "cell": 0}]) == _model_view([{**old, "cell": 0}])  # kept, not re-run
+    assert main([*args, "--repeat", "2"]) == 0  # more seeds: every cell gets its second
+    assert "4 run now, 4 before" in capsys.readouterr().err
+    assert len(_json_rows(tmp_path / "sw")) == 8
+    manifest = json.loads((tmp_path / "sw" / "sweep.json").read_text())
+    assert manifest["identity"]["grid"] == {"network.comm.delay.value": [0, 0.001, 0.002, 0.004]}
+    assert manifest["identity"]["repeat"] == 2
+
+
+def test_a_new_grid_key_grows_the_sweep_when_the_scenario_sets_it(tmp_path, capsys):
+    scn = tmp_path / "s.toml"
+    extra = '\n[network.comm]\ndelay = { kind = "constant", value = 0.0 }\nloss = { kind = "bernoulli", p = 0.0 }\n'
+    scn.write_text(PAPER.read_text() + extra)
+    args = ["sweep", str(scn), *sum((["--set", s] for s in TINY), []), "--out", str(tmp_path / "sw"), "--jobs", "1"]
+    assert main([*args, "--grid", "network.comm.delay.value=0,0.002"]) == 0
+    capsys.readouterr()
+    assert main([*args, "--grid", "network.comm.loss.p=0.3"]) == 0
+    assert "2 run now, 2 before" in capsys.readouterr().err
+    rows = _json_rows(tmp_path / "sw")
+    got = sorted((r["network.comm.delay.value"], r["network.comm.loss.p"]) for r in rows)
+    assert got == [(0, 0.0), (0, 0.3), (0.002, 0.0), (0.002, 0.3)]
+    # a key the scenario does not set: the runs in the folder cannot be placed, one line says so
+    assert main([*args, "--grid", "network.comm.duplicate=0.1"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--grid network.comm.duplicate: the runs already in" in err
+    assert "the scenario does not set it" in err
+
+
+def test_link_overrides_in_the_grid_as_lists_or_by_index(tmp_path):
+    lossy = '[{from=3,to=4,channel="comm",loss={p=0.8}}]'
+    g = parse_grid_args([f"network.links=[],{lossy}"])
+    assert g == {"network.links": [[], [{"from": 3, "to": 4, "channel": "comm", "loss": {"p": 0.8}}]]}
+    plan = make_plan(PAPER, TINY, g)
+    assert [len(s.network.overrides) for s in plan.scenarios] == [0, 1]
+    by_index = make_plan(PAPER, [*TINY, f"network.links={lossy}"], parse_grid_args(["network.links.0.loss.p=0.2,0.5"]))
+    assert [s.network.overrides[0].model.loss.p for s in by_index.scenarios] == [0.2, 0.5]
+    res = run_sweep(by_index, tmp_path / "sw", jobs=1, progress=False)
+    assert [r["network.links.0.loss.p"] for r in res.rows] == [0.2, 0.5]
+
+
+def test_a_delay_between_steps_is_warned_about_once_per_sweep(tmp_path, capsys):
+    args = ["sweep", str(PAPER), *sum((["--set", s] for s in TINY), []), "--out", str(tmp_path / "sw"), "--jobs", "1"]
+    assert main([*args, "--grid", "network.comm.delay.value=0.002,0.0035", "--grid", "network.comm.loss.p=0,0.1"]) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if "0.0035 s is not a whole number of steps" in ln]
+    assert len(lines) == 1 and "uses 0.004 s (4 steps)" in lines[0] and "(2 of 4 runs)" in lines[0]

@@ -59,17 +59,33 @@ def _drain(
     done = 0
     while done < n_tasks:
         if stop.is_set():
-            raise Interrupted
+            # batches that finished before the stop are written; only those in flight are lost
+            while True:
+                try:
+                    _, payload = q.get_nowait()
+                except queue.Empty:
+                    raise Interrupted from None
+                rows = _payload(payload, resolve)
+                if rows is not None:
+                    on_rows(rows)
         try:
             _, payload = q.get(timeout=0.1)
         except queue.Empty:
             continue
-        if resolve is not None:
-            payload = resolve(payload)  # raises the task's exception, if it had one
-        if isinstance(payload, BaseException):
-            raise payload
+        rows = _payload(payload, resolve)
+        if rows is None:
+            raise Interrupted  # the batch saw the stop and ended early
         done += 1
-        on_rows(payload)
+        on_rows(rows)
+
+
+def _payload(payload: Any, resolve: Callable[[Any], Any] | None) -> list[dict[str, Any]] | None:
+    """A finished batch's rows (None if it ended early); the task's exception raised here."""
+    if resolve is not None:
+        payload = resolve(payload)  # raises the task's exception, if it had one
+    if isinstance(payload, BaseException):
+        raise payload
+    return payload
 
 
 def run_local(

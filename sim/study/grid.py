@@ -101,3 +101,56 @@ def read_scenario(path: str | Path) -> tuple[dict[str, Any], dict[str, list[Any]
     had = "sweep" in raw
     grid, repeat = sweep_table(raw.pop("sweep", {}))
     return raw, grid, repeat, had
+
+
+MISSING = object()  # what value_at returns for a key the scenario does not set
+
+
+def value_at(raw: Mapping[str, Any], key: str) -> Any:
+    """The value ``key`` (a ``--set`` key) has in the raw scenario, or :data:`MISSING` if it is not set there.
+
+    ``agents.<id>.field`` finds the agent by id, a number after a list (``network.links.0``)
+    is an index, as :func:`sim.scenario.model.apply_override` reads them. ``network.links``
+    not set is ``[]``: no override is the same run as an empty list of them.
+    """
+    parts = key.split(".")
+    node: Any = raw
+    if parts[0] == "agents" and len(parts) >= 3:
+        match = [a for a in raw.get("agents", []) if isinstance(a, dict) and str(a.get("id")) == parts[1]]
+        if not match:
+            return MISSING
+        node, parts = match[0], parts[2:]
+    for part in parts:
+        if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        elif isinstance(node, Mapping) and part in node:
+            node = node[part]
+        else:
+            return [] if key == "network.links" else MISSING
+    return node
+
+
+def canon(v: Any) -> Any:
+    """``v`` in a form that compares equal for equal scenario values (an int and the same float alike)."""
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if isinstance(v, int | float):
+        return float(v)
+    if isinstance(v, list | tuple):
+        return tuple(canon(x) for x in v)
+    if isinstance(v, Mapping):
+        return tuple(sorted((str(k), canon(x)) for k, x in v.items()))
+    return repr(v)
+
+
+def union_values(first: Sequence[Any], second: Sequence[Any]) -> list[Any]:
+    """The values of ``first`` then those of ``second`` it lacks; sorted when all are numbers (a grid axis)."""
+    out = list(first)
+    seen = {canon(v) for v in out}
+    for v in second:
+        if canon(v) not in seen:
+            seen.add(canon(v))
+            out.append(v)
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in out):
+        out.sort()
+    return out

@@ -22,10 +22,15 @@ from typing import Any
 
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, apply_override, from_dict
-from sim.study.grid import SweepError, read_scenario, toml_value
+from sim.study.grid import MISSING, SweepError, read_scenario, toml_value, union_values, value_at
 
 SCHEMA = 1
-DEFAULT_BATCH = 64
+# Runs per engine batch: the compiled engine runs a batch's variants one after the other, so a
+# larger batch saves almost nothing (docs/decisions.md), while each batch is what progress,
+# an interrupt and a resumed sweep count in.
+DEFAULT_BATCH = 4
+# What must match for a folder's runs to be runs of this sweep; the grid and repeat may grow.
+CORE_IDENTITY = ("schema", "scenario_sha256", "sets", "networked")
 
 
 # --------------------------------------------------------------------------- plan
@@ -75,6 +80,17 @@ class Plan:
     raw: dict[str, Any]
     had_sweep_table: bool
     identity: dict[str, Any] = field(default_factory=dict)
+
+    def raw_with_sets(self) -> dict[str, Any]:
+        """The raw scenario with the sweep's ``--set`` items applied (no grid value)."""
+        r = copy.deepcopy(dict(self.raw))
+        for item in self.sets:
+            apply_override(r, item)
+        return r
+
+    def base_value(self, key: str) -> Any:
+        """The value of ``key`` in the scenario with the sweep's ``--set`` items: what a run not varying it has."""
+        return value_at(self.raw_with_sets(), key)
 
     def describe(self, cell: Cell) -> str:
         """``key=value ...  seed N``, for progress lines and errors."""
@@ -169,6 +185,40 @@ def make_plan(
     }
     return Plan(path, name, keys, {k: list(v) for k, v in merged.items()}, reps, base_sets, networked, cells, scns,
                 raw, had_table, _jsonable(identity))  # fmt: skip
+
+
+def widen(plan: Plan, old: Mapping[str, Any]) -> Plan:
+    """``plan`` grown to hold the runs of ``old`` (an earlier identity of the same scenario and ``--set`` items).
+
+    Each key's values are the old ones and the new ones (numbers sorted); a key the new sweep
+    does not give keeps the folder's values; a new key adds the scenario's value, which the
+    folder's runs have; repeat is the larger.
+
+    Raises
+    ------
+    SweepError
+        If a key one sweep varies is not set in the scenario, so the other's runs cannot be placed.
+    """
+    old_grid: dict[str, list[Any]] = dict(old.get("grid", {}))
+    keys = [*old_grid, *(k for k in plan.grid if k not in old_grid)]
+    grid: dict[str, list[Any]] = {}
+    for k in keys:
+        if k not in plan.grid:
+            grid[k] = list(old_grid[k])  # a key not given again keeps the folder's values
+            continue
+        if k in old_grid:
+            grid[k] = union_values(old_grid[k], plan.grid[k])
+            continue
+        base = plan.base_value(k)
+        if base is MISSING:
+            raise SweepError(
+                f"--grid {k}: the runs already in the folder do not vary it and the scenario does not set it, so "
+                f"they cannot be placed in the new grid; set {k} in the scenario (or --set it and --force), "
+                "or use another --out"
+            )
+        grid[k] = union_values([base], plan.grid[k])
+    repeat = max(int(old.get("repeat", 1)), plan.repeat)
+    return make_plan(plan.scenario, plan.sets, grid, repeat, plan.networked)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -26,12 +26,16 @@ The batches go to ``jobs`` processes, or to a Dask scheduler (``--cluster``).
 (:func:`sim.net.launch.launch`), one at a time, and checks it against its in-process twin.
 
 The folder holds ``sweep.json`` (what was asked: scenario digest, grid, repeat,
-``--set`` items; a different sweep in the same folder is refused unless
-``--force``), ``results.json`` and ``results.csv`` (one row per cell and seed,
+``--set`` items), ``results.json`` and ``results.csv`` (one row per cell and seed,
 :data:`sim.study.columns.COLUMNS`), and ``cells.json`` and ``cells.csv`` (one row per cell: each
-metric's mean and 95 % Student-t interval over its seeds). They are rewritten
-atomically each time a batch finishes, so an interrupted sweep (Ctrl-C, SIGTERM)
-loses only the batches in flight, and the same command resumes it.
+metric's mean and 95 % Student-t interval over its seeds). Every finished run is
+appended to ``runs.jsonl`` at once and the result files are rebuilt every few
+seconds (:mod:`sim.study.store`), and batches are of a few runs
+(:data:`sim.study.plan.DEFAULT_BATCH`), so an interrupted sweep (Ctrl-C, SIGTERM)
+loses only the runs in flight, and the same command resumes it. The same command
+with new grid values, a new key the scenario sets, or more seeds grows the folder's
+sweep (:func:`sim.study.plan.widen`): the runs it holds are kept. A changed scenario,
+other ``--set`` items or ``--networked`` is another sweep, refused unless ``--force``.
 
 The parts live beside this module: the grid in :mod:`sim.study.grid`, the plan and
 its batches in :mod:`sim.study.plan`, the columns in :mod:`sim.study.columns`, the
@@ -53,8 +57,8 @@ from typing import Any
 
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
-from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks
-from sim.study.store import RESULTS_JSON, Store, prepare_folder
+from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
+from sim.study.store import Store, prepare_folder, read_manifest, same_sweep_family
 
 TWIN_TOL = 1e-9
 
@@ -111,6 +115,8 @@ class Outcome:
     tasks: int
     distinct_runs: int
     rows: list[dict[str, Any]]
+    plan: Plan | None = None
+    grown: bool = False
 
 
 def run_sweep(
@@ -118,7 +124,7 @@ def run_sweep(
     out: str | Path,
     jobs: int | None = None,
     cluster: str | None = None,
-    batch_size: int = DEFAULT_BATCH,
+    batch_size: int | None = DEFAULT_BATCH,
     force: bool = False,
     stop: threading.Event | None = None,
     progress: bool = True,
@@ -149,17 +155,22 @@ def run_sweep(
     start = time.perf_counter()
     out = Path(out)
     stop = stop or threading.Event()
+    batch_size = DEFAULT_BATCH if batch_size is None else batch_size
     if batch_size < 1:
         raise SweepError(f"--batch-size: must be >= 1, got {batch_size}")
     n_jobs = (os.cpu_count() or 1) if jobs is None else jobs
     if n_jobs < 1:
         raise SweepError(f"--jobs: must be >= 1, got {jobs}")
+    old = None if force else read_manifest(out)
+    grown = False
+    if old is not None and not same_sweep_family(old, plan):
+        wider = widen(plan, old.get("identity", {}))
+        grown = wider.identity["grid"] != plan.identity["grid"] or wider.repeat != plan.repeat
+        plan = wider  # the folder's runs and the new ones: one grid
     prepare_folder(out, plan, force)
-    store = Store(out, plan.keys)
-    wanted = {c.key for c in plan.cells}
-    stray = set(store.rows) - wanted
-    if stray:
-        raise SweepError(f"{out}: {len(stray)} rows are not runs of this sweep; use --force to start it over")
+    store = Store(out, plan)
+    if store.stray:
+        raise SweepError(f"{out}: {store.stray} rows are not runs of this sweep; use --force to start it over")
     todo = [n for n, c in enumerate(plan.cells) if c.key not in store.rows]
     done_before = len(plan.cells) - len(todo)
     bar = Progress(len(plan.cells), done_before, f"sweep {plan.name}", stream) if progress and todo else None
@@ -192,12 +203,28 @@ def run_sweep(
     except (Interrupted, KeyboardInterrupt):
         interrupted = True
     finally:
+        store.flush()  # every finished run into the result files (an empty folder gets empty ones)
         if bar is not None:
             bar.close()
-    if not (out / RESULTS_JSON).exists():
-        store.write()  # an empty sweep folder still has its (empty) result files
     return Outcome(out, len(plan.cells), done_before, added, interrupted, time.perf_counter() - start,
-                   len(tasks), distinct, store.sorted_rows())  # fmt: skip
+                   len(tasks), distinct, store.sorted_rows(), plan, grown)  # fmt: skip
+
+
+def plan_warnings(plan: Plan, most: int = 10) -> list[str]:
+    """The scenario warnings of the plan's runs, each once, with how many runs it concerns."""
+    count: dict[str, int] = {}
+    for scn in plan.scenarios:
+        for w in scn.warnings:
+            count[w] = count.get(w, 0) + 1
+    n = len(plan.scenarios)
+    lines = [w if c == n else f"{w} ({c} of {n} runs)" for w, c in count.items()]
+    return lines[:most] + ([f"and {len(lines) - most} more warnings"] if len(lines) > most else [])
+
+
+def _grid_text(plan: Plan | None) -> str:
+    if plan is None:
+        return "-"
+    return "; ".join(f"{k} = {len(v)} values" for k, v in plan.grid.items()) + f"; {plan.repeat} seeds"
 
 
 def sweep_command(args: argparse.Namespace) -> int:
@@ -214,6 +241,8 @@ def sweep_command(args: argparse.Namespace) -> int:
         got.append(signum)
         stop.set()
 
+    for line in plan_warnings(plan):
+        print(f"hetdat sweep: warning: {line}", file=sys.stderr)
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
@@ -221,6 +250,9 @@ def sweep_command(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
     have = len(res.rows)
+    if res.grown:
+        print(f"hetdat sweep: {out} grew to the grid {_grid_text(res.plan)}; its earlier runs are kept",
+              file=sys.stderr)  # fmt: skip
     if res.interrupted:
         print(
             f"hetdat sweep: stopped; {have} of {res.total} runs are in {out}/results.csv. "
