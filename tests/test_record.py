@@ -423,3 +423,105 @@ def test_a_recording_over_its_budget_stops_and_the_summary_says_so(tmp_path: Pat
     assert any("disk budget" in w for w in summ["warnings"]), summ["warnings"]
     assert summ["complete"] is True  # the result is the agents' own files: whole; only the recording is short
     assert read_rrd(tmp_path / "recording.rrd")  # what was recorded reads back
+
+
+# --------------------------------------------------------------------------- size, disk reserve, write errors
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_live_recorder_batches_a_30_s_run_into_few_chunks(tmp_path: Path) -> None:
+    """Six agents, 300 telemetry samples each, arriving over 30 s of wall time, as a realtime run sends them."""
+    clock = FakeClock()
+    rrd = tmp_path / "recording.rrd"
+    rec = draw.open_recording(rrd, live=True)
+    recorder = live.LiveRecorder(rec, "t-size", expected=6, clock=clock)
+    kinds = ["single", "single", "double", "double", "euler-lagrange", "euler-lagrange"]
+    for step in range(300):
+        for agent, kind in enumerate(kinds, start=1):
+            recorder.on_sample(msg.key("t-size", agent, "telemetry"), telemetry(agent, step, kind))
+        clock.now += 0.1
+        recorder.tick()
+    recorder.tick(force=True)
+    draw.close_recording(rec)
+    ents = read_rrd(rrd)
+    chunks = sum(len(v) for k, v in ents.items() if not k.startswith("static:"))
+    flushes = 30 / live.LiveRecorder.FLUSH_PERIOD_S + 1
+    # One chunk per entity and flush (the rates, too): ~7 entities of positions/trails, 4 series per agent, rates.
+    entities = len([k for k in ents if not k.startswith("static:")])
+    assert chunks <= entities * flushes, (chunks, entities)
+    for agent in range(1, 7):
+        np.testing.assert_allclose(times(ents[f"/world/agents/{agent}"]), np.arange(300) * 0.1, atol=1e-9)
+        assert len(column(ents[f"/tracking_error/{agent}"], "Scalars:scalars")) == 300
+        # One trail row per flush, each ending at the agent's position then.
+        trail = column(ents[f"/world/trails/{agent}"], "LineStrips2D:strips")
+        assert len(trail) <= flushes
+        np.testing.assert_allclose(trail[-1][0][-1], [np.cos(29.9) + agent, np.sin(29.9)], rtol=1e-5)
+    assert len(column(ents["/world/average"], "Points2D:positions")) == 300
+    rate_rows = column(ents["/messages/1/telemetry"], "Scalars:scalars")
+    assert len(rate_rows) >= 29 and len(ents["/messages/1/telemetry"]) <= flushes
+    assert rrd.stat().st_size < 1_000_000, rrd.stat().st_size
+
+
+def test_live_recorder_flushes_early_when_an_agent_has_many_rows_waiting(tmp_path: Path) -> None:
+    clock = FakeClock()
+    rec = draw.open_recording(tmp_path / "recording.rrd")
+    recorder = live.LiveRecorder(rec, "t-rows", expected=1, clock=clock)
+    recorder.tick()  # the first flush, at t = 0
+    for step in range(live.LiveRecorder.MAX_BUFFERED_ROWS):
+        recorder.on_sample(msg.key("t-rows", 1, "telemetry"), telemetry(1, step))
+    assert len(recorder.agents[1].t) == live.LiveRecorder.MAX_BUFFERED_ROWS
+    recorder.tick()  # no time has passed, but the rows are flushed
+    assert recorder.agents[1].t == []
+    draw.close_recording(rec)
+
+
+def settings(out: Path, **kw: object) -> live.LiveSettings:
+    # A peer with no endpoint: an isolated Zenoh session, no router, no process.
+    return live.LiveSettings("t-disk", (), out, mode="peer", **kw)  # type: ignore[arg-type]
+
+
+def test_below_the_reserve_from_the_start_no_byte_is_recorded(tmp_path: Path) -> None:
+    out = tmp_path / "rec"
+    stop = __import__("threading").Event()
+    stop.set()
+    assert live.live(settings(out, reserve_bytes=1 << 60), stop) == 0
+    assert not (out / "recording.rrd").exists()
+    assert [p.name for p in out.iterdir()] == ["recorder-stats.json"]
+    stats = json.loads((out / "recorder-stats.json").read_text())
+    assert stats["stopped_by"] == "disk-budget" and "kept for the run's results" in stats["budget"]
+    assert stats["telemetry_samples"] == 0 and stats["rrd"] is None and stats["run"] == "t-disk"
+
+
+def test_a_recording_that_cannot_be_written_says_who_what_and_errno(tmp_path: Path) -> None:
+    out = tmp_path / "rec"
+    (out / "recording.rrd").mkdir(parents=True)  # rerun cannot create its file where a folder is
+    stop = __import__("threading").Event()
+    stop.set()
+    assert live.live(settings(out, reserve_bytes=0), stop) == 0
+    stats = json.loads((out / "recorder-stats.json").read_text())
+    assert stats["stopped_by"] == "write-error" and stats["rrd"] is None
+    (err,) = stats["write_errors"]
+    assert err["who"] == "recorder" and err["what"] == str(out / "recording.rrd")
+    assert err["errno"] == "EISDIR" and "Is a directory" in err["error"]
+
+
+def test_write_failure_finds_the_errno_in_rerun_s_text_or_by_probing(tmp_path: Path) -> None:
+    full = live.write_failure(tmp_path / "r.rrd", RuntimeError("Failed to write: No space left on device (os error 28)"))
+    assert full == {
+        "who": "recorder",
+        "what": str(tmp_path / "r.rrd"),
+        "errno": "ENOSPC",
+        "error": "No space left on device (Failed to write: No space left on device (os error 28))",
+    }
+    # rerun's writer thread only says it stopped: the folder is probed (here it is gone: ENOENT).
+    gone = live.write_failure(tmp_path / "gone" / "r.rrd", RuntimeError("File-writer thread shut down prematurely"))
+    assert gone["errno"] == "ENOENT" and "prematurely" in gone["error"]
+    # ... and where the probe succeeds, no errno is made up.
+    fine = live.write_failure(tmp_path / "r.rrd", RuntimeError("File-writer thread shut down prematurely"))
+    assert fine["errno"] is None and fine["error"] == "File-writer thread shut down prematurely"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".hetdat-probe")]

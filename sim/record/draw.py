@@ -220,7 +220,8 @@ def _log_point_and_trail(
     strips: list[NDArray] = []
     for k in range(len(t)):
         strip = trail.push(xy[k])
-        if k % trail_every == 0 or k == len(t) - 1:
+        # Rows end at every trail_every-th sample and always at the last, so a block's trail is never stale.
+        if (k + 1) % trail_every == 0 or k == len(t) - 1:
             rows.append(k)
             strips.append(strip)
     if rows:
@@ -259,7 +260,9 @@ def log_agent(
     trail : Trail
         The agent's trail so far; the S samples are pushed onto it.
     trail_every : int
-        Log the trail at every ``trail_every``-th sample only (and the last).
+        Log the trail at every ``trail_every``-th sample only (and at the last); the live
+        recorder passes S, one trail row per block, as a trail row holds up to
+        :data:`TRAIL_POINTS` points and would otherwise be most of the recording.
     """
     t = np.asarray(t, dtype=np.float64)
     if t.size == 0:

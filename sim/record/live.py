@@ -25,11 +25,16 @@ say how much of the run the recording covers.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import json
 import math
+import os
+import re
 import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -109,7 +114,10 @@ class LiveRecorder:
     """
 
     RATE_PERIOD_S = 1.0
-    FLUSH_PERIOD_S = 0.25
+    # Each flush is one rerun chunk per entity: rarely enough that chunks hold many rows (decisions.md).
+    FLUSH_PERIOD_S = 5.0
+    # ... or sooner, once an agent has this many samples waiting (memory, and a long flush stalls the drain).
+    MAX_BUFFERED_ROWS = 2_000
     MAX_PENDING_STEPS = 10_000
     # Longer than zenoh takes to re-declare tokens on a new link, and than a token's going precedes its link's.
     LOST_GRACE_S = 1.0
@@ -138,6 +146,7 @@ class LiveRecorder:
         self.rejected: dict[str, int] = defaultdict(int)
         self.received = 0
         self._window: dict[tuple[int, str], int] = defaultdict(int)
+        self._rates: dict[tuple[int, str], list[tuple[float, float, float]]] = defaultdict(list)
         self._last_rate = self.start
         self._last_flush = self.start
         self._pending: dict[int, dict[int, tuple[float, tuple[float, ...], tuple[float, ...]]]] = {}
@@ -260,20 +269,37 @@ class LiveRecorder:
 
     # -- output
     def tick(self, force: bool = False) -> None:
-        """Flush buffered samples to rerun and log message rates when their periods have passed."""
+        """Take the message rates and flush buffered samples to rerun, each when its period has passed.
+
+        Samples are flushed every :attr:`FLUSH_PERIOD_S`, or sooner once an agent has
+        :attr:`MAX_BUFFERED_ROWS` waiting: rerun makes one chunk of every ``send_columns``,
+        so a flush of a few rows per entity makes a recording of mostly chunk headers.
+        """
         now = self.clock()
-        if force or now - self._last_flush >= self.FLUSH_PERIOD_S:
+        if force or now - self._last_rate >= self.RATE_PERIOD_S:
+            self._take_rates(now)
+        if force or now - self._last_flush >= self.FLUSH_PERIOD_S or self._buffered_rows() >= self.MAX_BUFFERED_ROWS:
             self._flush()
             self._last_flush = now
-        if force or now - self._last_rate >= self.RATE_PERIOD_S:
-            self._log_rates(now)
+
+    def discard(self) -> None:
+        """Drop what is buffered and not yet flushed (the recording must not grow any more)."""
+        for buf in self.agents.values():
+            buf.t, buf.x, buf.own_err, buf.theta, buf.counters = [], [], [], [], []
+            buf.err_t, buf.err, buf.status_t, buf.status = [], [], [], []
+        self._avg_t, self._avg_r = [], []
+        self._rates.clear()
+
+    def _buffered_rows(self) -> int:
+        return max((len(b.t) + len(b.err_t) for b in self.agents.values()), default=0)
 
     def _flush(self) -> None:
         for agent, buf in sorted(self.agents.items()):
             if buf.t:
                 widths = {len(th) for th in buf.theta}
                 theta = np.asarray(buf.theta, dtype=np.float64) if widths != {0} and len(widths) == 1 else None
-                log_agent(self.rec, agent, buf.t, np.asarray(buf.x), None, theta, buf.trail)
+                # One trail row per flush: a row is the whole path so far (up to TRAIL_POINTS points).
+                log_agent(self.rec, agent, buf.t, np.asarray(buf.x), None, theta, buf.trail, len(buf.t))
                 log_scalars(self.rec, f"agent_error/{agent}", buf.t, buf.own_err)
                 log_scalars(self.rec, f"network/{agent}", buf.t, np.asarray(buf.counters, dtype=np.float64))
                 buf.t, buf.x, buf.own_err, buf.theta, buf.counters = [], [], [], [], []
@@ -284,15 +310,21 @@ class LiveRecorder:
                 log_text(self.rec, f"status/{agent}", buf.status_t, buf.status)
                 buf.status_t, buf.status = [], []
         if self._avg_t:
-            log_average(self.rec, self._avg_t, np.asarray(self._avg_r), self._avg_trail)
+            log_average(self.rec, self._avg_t, np.asarray(self._avg_r), self._avg_trail, len(self._avg_t))
             self._avg_t, self._avg_r = [], []
+        for (agent, channel), rows in sorted(self._rates.items()):
+            if rows:
+                t, wall, rate = (list(c) for c in zip(*rows, strict=True))
+                log_scalars(self.rec, f"messages/{agent}/{channel}", t, rate, wall=wall)
+        self._rates.clear()
 
-    def _log_rates(self, now: float) -> None:
+    def _take_rates(self, now: float) -> None:
+        """Messages per second on each key since the last look, buffered for the next flush."""
         elapsed = max(now - self._last_rate, 1e-9)
         wall = now - self.start
         for (agent, channel), count in sorted(self._window.items()):
             t = self.agents[agent].last_t if agent in self.agents else 0.0
-            log_scalars(self.rec, f"messages/{agent}/{channel}", [t], [count / elapsed], wall=[wall])
+            self._rates[(agent, channel)].append((t, wall, count / elapsed))
             self._window[(agent, channel)] = 0
         self._last_rate = now
 
@@ -442,25 +474,44 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     imported); a publisher's matching status is no substitute (it can turn true
     before the recorder has subscribed).
 
+    The disk budget (:class:`DiskBudget`) is honoured from the first byte: with
+    less free space than the reserve at the start, no recording is opened (only the
+    statistics are written), and once it is exceeded nothing more is flushed.
+
     ``recorder-stats.json`` is a JSON object (see :meth:`LiveRecorder.stats`):
-    ``run``, ``stopped_by`` ("signal", "all-done" or "error"), ``received``,
+    ``run``, ``stopped_by`` ("signal", "all-done", "disk-budget", "write-error" (no file could be
+    opened) or "error"), ``received``,
     ``rejected_total``, ``rejected`` (by reason), ``by_type``, ``by_key``,
     ``agents``, ``final`` (id -> its last state: "done", "diverged", "stopped" or "error"), ``lost``, ``wall_time_s``,
     ``wall_start`` (``time.time()`` at its start), ``telemetry_samples`` (one per agent and step),
     ``router_outages`` (``[start, end]`` seconds since its start, end null if it never came back),
-    ``rrd``; ``budget`` (why) when it stopped at its disk budget (``stopped_by`` "disk-budget",
-    :class:`DiskBudget`); and ``error`` when the session could not be opened.
+    ``rrd`` (null when no recording was opened); ``budget`` (why) when it stopped at its disk budget
+    (``stopped_by`` "disk-budget"); ``write_errors``, a list of ``{who, what, errno, error}`` (who is
+    "recorder", what the file, errno its name such as "ENOSPC") when the recording could not be written;
+    and ``error`` when the session could not be opened.
 
     Returns
     -------
     int
-        0 when stopped or finished, 1 when the Zenoh session could not be opened.
+        0 when stopped or finished (a recording it could not write included: the stats say why), 1 when
+        the Zenoh session could not be opened or the folder cannot be created.
     """
     import zenoh
 
     stop = stop if stop is not None else threading.Event()
     out = Path(settings.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"hetdat recorder: cannot create {out} ({_reason(exc.errno, exc.strerror)})", file=sys.stderr)
+        return 1
+    disk = DiskBudget(out / RRD_NAME, settings.max_bytes, settings.reserve_bytes)
+    note = disk.exceeded(time.monotonic())
+    if note is not None:
+        # Not one byte of recording when the disk is already below the reserve kept for the results.
+        print(f"hetdat recorder: not recording: {note}", file=sys.stderr, flush=True)
+        _write_json(out / STATS_NAME, {**empty_stats(settings.run, "disk-budget"), "budget": note, "rrd": None})
+        return 0
     key = f"{msg.KEY_ROOT}/{settings.run}/**"
     alive_keys = f"{msg.KEY_ROOT}/{settings.run}/alive/*"
     try:
@@ -480,22 +531,98 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
         session.liveliness().declare_token(recorder_token_key(settings.run)),
     ):
         link = LinkWatch(session, clock=time.monotonic)  # LiveRecorder's clock
-        rec = open_recording(out / RRD_NAME, live=True)
+        try:
+            rec = open_recording(out / RRD_NAME, live=True)
+        except RuntimeError as exc:  # rerun's file sink could not create the file
+            link.close()
+            failed = write_failure(out / RRD_NAME, exc)
+            print(f"hetdat recorder: cannot write {out / RRD_NAME}: {failed['error']}", file=sys.stderr, flush=True)
+            stats = {**empty_stats(settings.run, "write-error"), "write_errors": [failed], "rrd": None}
+            _write_json(out / STATS_NAME, stats)
+            return 0
         recorder = LiveRecorder(rec, settings.run, settings.expected)
-        disk = DiskBudget(out / RRD_NAME, settings.max_bytes, settings.reserve_bytes)
         ending = Ending()
         print(f"hetdat recorder: subscribed to {key}, writing {out / RRD_NAME}", file=sys.stderr, flush=True)
+        write_errors: list[dict[str, Any]] = []
         try:
             _record_until_stopped(sub, lsub, recorder, link, disk, settings.connect, stop, ending)
         finally:
             link.close()
-            recorder.tick(force=True)
-            close_recording(rec)
+            if ending.stopped_by == "disk-budget":
+                recorder.discard()  # over the budget: nothing more goes to the disk (bar rerun's footer)
+            try:
+                recorder.tick(force=True)
+                close_recording(rec)
+            except RuntimeError as exc:  # rerun's file writer stopped: the disk is full, or the file went
+                write_errors.append(write_failure(out / RRD_NAME, exc))
+                print(f"hetdat recorder: {RRD_NAME} is incomplete: {write_errors[-1]['error']}", file=sys.stderr)
             stats = recorder.stats(ending.stopped_by)
             if ending.budget_note is not None:
                 stats["budget"] = ending.budget_note
+            if write_errors:
+                stats["write_errors"] = write_errors
             _write_json(out / STATS_NAME, stats)
     return 0
+
+
+def empty_stats(run: str, stopped_by: str) -> dict[str, Any]:
+    """The statistics of a recorder that recorded nothing: every key of :meth:`LiveRecorder.stats`, zero."""
+    return {
+        "run": run,
+        "stopped_by": stopped_by,
+        "received": 0,
+        "rejected_total": 0,
+        "rejected": {},
+        "by_type": {},
+        "by_key": {},
+        "agents": [],
+        "final": {},
+        "lost": [],
+        "wall_time_s": 0.0,
+        "wall_start": time.time(),
+        "telemetry_samples": 0,
+        "router_outages": [],
+        "rrd": RRD_NAME,
+    }
+
+
+def write_failure(path: Path, exc: BaseException) -> dict[str, Any]:
+    """``{who, what, errno, error}`` of a failed write of ``path`` by the recorder.
+
+    rerun reports a failed file as a ``RuntimeError`` whose text may carry ``(os error N)``;
+    when it does not (its writer thread only says it stopped), the folder is probed with a
+    small write of our own, which meets the same cause (a full disk: ENOSPC).
+    """
+    text = str(exc)
+    m = re.search(r"\(os error (\d+)\)", text)
+    code = int(m.group(1)) if m else _probe_errno(path.parent)
+    name = errno.errorcode.get(code, None) if code else None
+    why = os.strerror(code) if code else text
+    return {"who": "recorder", "what": str(path), "errno": name, "error": f"{why} ({text})" if code else text}
+
+
+def _probe_errno(folder: Path, size: int = 1 << 16) -> int | None:
+    """The errno a small write in ``folder`` fails with now, or None if it succeeds."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".hetdat-probe-")
+    except OSError as exc:
+        return exc.errno
+    try:
+        os.write(fd, b"\0" * size)
+        os.fsync(fd)
+        return None
+    except OSError as exc:
+        return exc.errno
+    finally:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(probe)
+
+
+def _reason(code: int | None, text: str | None) -> str:
+    """``No space left on device, ENOSPC``: an errno's text and name."""
+    name = errno.errorcode.get(code or 0)
+    return f"{text or 'error'}, {name}" if name else (text or "error")
 
 
 def _record_until_stopped(
@@ -515,14 +642,15 @@ def _record_until_stopped(
     while not stop.is_set():
         _follow_link(link, recorder, connect)
         got = _drain(sub, lsub, recorder, budget=10_000)
-        recorder.tick()
-        if recorder.finished():
-            ending.stopped_by = "all-done"
-            break
+        # The budget before the flush: once it is exceeded, nothing more is written.
         ending.budget_note = disk.exceeded(time.monotonic())
         if ending.budget_note is not None:
             ending.stopped_by = "disk-budget"
             print(f"hetdat recorder: stopped recording: {ending.budget_note}", file=sys.stderr, flush=True)
+            break
+        recorder.tick()
+        if recorder.finished():
+            ending.stopped_by = "all-done"
             break
         if not got:
             stop.wait(0.01)
@@ -566,7 +694,10 @@ def _drain(sub: Any, lsub: Any, recorder: LiveRecorder, budget: int) -> int:
 
 
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    write_atomic(path, json.dumps(obj, indent=2) + "\n", share=True)
+    try:
+        write_atomic(path, json.dumps(obj, indent=2) + "\n", share=True)
+    except OSError as exc:  # the stats are how the launcher learns why: failing that, stderr (its log) says it
+        print(f"hetdat recorder: cannot write {path} ({_reason(exc.errno, exc.strerror)})", file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:
