@@ -511,12 +511,13 @@ def test_a_recording_that_cannot_be_written_says_who_what_and_errno(tmp_path: Pa
 
 
 def test_write_failure_finds_the_errno_in_rerun_s_text_or_by_probing(tmp_path: Path) -> None:
-    full = live.write_failure(tmp_path / "r.rrd", RuntimeError("Failed to write: No space left on device (os error 28)"))
+    rerun_text = "Failed to write: No space left on device (os error 28)"
+    full = live.write_failure(tmp_path / "r.rrd", RuntimeError(rerun_text))
     assert full == {
         "who": "recorder",
         "what": str(tmp_path / "r.rrd"),
         "errno": "ENOSPC",
-        "error": "No space left on device (Failed to write: No space left on device (os error 28))",
+        "error": f"No space left on device ({rerun_text})",
     }
     # rerun's writer thread only says it stopped: the folder is probed (here it is gone: ENOENT).
     gone = live.write_failure(tmp_path / "gone" / "r.rrd", RuntimeError("File-writer thread shut down prematurely"))
