@@ -100,6 +100,16 @@ def _add_run(sub: Subparsers) -> None:
     p.set_defaults(func=_lazy("sim.net.commands", "run_command"))
 
 
+def _add_check(sub: Subparsers) -> None:
+    """``hetdat check``, run by :func:`sim.scenario.check.check_command`."""
+    p = sub.add_parser(
+        "check", help="validate a scenario and print it resolved (agents, graph, eps, warnings) without running it"
+    )
+    _scenario_args(p)
+    p.add_argument("--json", action="store_true", help="print the resolved scenario as JSON")
+    p.set_defaults(func=_lazy("sim.scenario.check", "check_command"))
+
+
 def _add_assemble(sub: Subparsers) -> None:
     """``hetdat assemble``, run by :func:`sim.net.commands.assemble_command`."""
     p = sub.add_parser(
@@ -254,6 +264,7 @@ def _add_demo(sub: Subparsers) -> None:
 
 
 COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
+    _add_check,
     _add_sim,
     _add_run,
     _add_assemble,
