@@ -66,6 +66,7 @@ def _add_sim(sub: Subparsers) -> None:
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
+    p.add_argument("--force", action="store_true", help="try a team this machine likely cannot hold (see README)")
     p.set_defaults(func=_lazy("sim.engine.command", "sim_command"))
 
 
@@ -73,6 +74,7 @@ def _add_run(sub: Subparsers) -> None:
     """``hetdat run``, run by :func:`sim.net.commands.run_command`."""
     p = sub.add_parser("run", help="run a scenario as one OS process per agent over Zenoh")
     _scenario_args(p)
+    p.add_argument("--force", action="store_true", help="try a team this machine likely cannot run (see README)")
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>-run)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--topology", choices=("router", "peer"), default="router", help="through a router or peer to peer")

@@ -377,3 +377,63 @@ def test_mutated_examples_run_or_fail_in_one_line_naming_a_field(data: bytes) ->
         msg = err.removeprefix("hetdat sim: ")
         assert msg != err, err
         assert msg.startswith((str(path), "--set ", "--out ")) or _FIELD.match(msg), err
+
+
+# --------------------------------------------------------------------------- a team too big for the machine
+def team_file(path: Path, n: int, graph: str = 'kind = "complete"', agent: str = "") -> Path:
+    """A scenario of ``n`` single integrators on ``graph``; ``agent``: the text of each (default: a valid one)."""
+    body = agent or 'kind = "single"\nx0 = [0.0, 0.0]\nreference = { kind = "constant", value = [1.0, 1.0] }\n'
+    head = f'name = "team"\n[run]\nT = 10.0\ndt = 1e-3\n\n[algorithm]\nid = 2\n\n[graph]\n{graph}\n\n'
+    with open(path, "w") as fh:
+        fh.write(head)
+        for i in range(1, n + 1):
+            fh.write(f"[[agents]]\nid = {i}\n{body}\n")
+    return path
+
+
+@pytest.fixture
+def this_machine(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The machine the figures of issue 19 came from: 2 CPUs, 22 GiB available."""
+    monkeypatch.setattr(budget, "cores", lambda: 2)
+    monkeypatch.setattr(budget, "available_bytes", lambda: 22 * 2**30)
+
+
+def test_200_agents_on_a_complete_graph_are_refused_before_any_process_starts(
+    tmp_path: Path, this_machine: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sim.net.launch as launch_module
+
+    path = team_file(tmp_path / "team.toml", 200)
+    monkeypatch.setattr(launch_module, "prepare_run_folder", lambda *a: pytest.fail("a run folder was made"))
+    out = tmp_path / "o"
+    code, stdout, err = run_cli(["run", str(path), "--out", str(out)])
+    assert code == 2 and stdout == "" and not out.exists()
+    assert_one_line(err, "hetdat run: run: 200 agent processes take about 35 s to start on 2 CPU(s)", "--force")
+    # Realtime, the message rate is the limit too: 39800 links at 1 kHz.
+    team = budget.prescan(path, ["run.mode=realtime", "run.timeout_s=100"])
+    assert team is not None and (team.n_agents, team.n_links) == (200, 39800)
+    with pytest.raises(ScenarioError, match=r"39800 links at 1000 Hz are 3\.98e7 messages a second"):
+        budget.check_team(team)
+    budget.check_team(budget.prescan(ROOT / "examples" / "paper-filter.toml"))  # the examples are not refused
+
+
+def test_a_million_agent_file_is_refused_without_parsing_it(
+    tmp_path: Path, this_machine: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import time
+
+    import sim.engine.command as sim_module
+    import sim.net.launch as launch_module
+
+    path = team_file(tmp_path / "million.toml", 10**6, 'kind = "ring"', agent='kind = "single"\n')
+    for module in (launch_module, sim_module):
+        monkeypatch.setattr(module, "load", lambda *a, **k: pytest.fail("the whole file was parsed"))
+    for command, needle in [
+        ("run", "hetdat run: run: 1000000 agent processes need about 57.2 TiB of memory"),
+        ("sim", "hetdat sim: run: 1000000 agents over 10001 samples need at least 373 GiB of memory"),
+    ]:
+        start = time.monotonic()
+        code, stdout, err = run_cli([command, str(path), "--out", str(tmp_path / command)])
+        assert time.monotonic() - start < 5.0
+        assert code == 2 and stdout == "", err
+        assert_one_line(err, needle, "--force")

@@ -53,6 +53,8 @@ def sim_command(args: argparse.Namespace) -> int:
     The run's memory and length are checked (:func:`sim.scenario.budget.check`) and its output
     folder created and probed (:func:`sim.results.paths.output_dir`) before anything runs.
     """
+    if not getattr(args, "force", False):  # before the file is parsed in full (budget.prescan)
+        budget.prescan_check(args.scenario, args.overrides, mode="sim")
     scn = load(args.scenario, args.overrides)
     budget.check(scn, mode="sim", figure=not args.no_figure)
     out = output_dir(args.out, scn.name)

@@ -154,6 +154,7 @@ def run_command(args: argparse.Namespace) -> int:
             secure=args.secure,
             tls=args.tls,
             record_max_mb=args.record_max_mb,
+            force=getattr(args, "force", False),
         )
     finally:
         for s, h in previous.items():

@@ -52,6 +52,7 @@ from sim.net.options import RunOptions, check_run_id
 from sim.net.recording import recording_block, recording_warnings
 from sim.net.start import retry_peer_start, start_retry_notes
 from sim.scenario.budget import check as check_budget
+from sim.scenario.budget import prescan_check
 from sim.scenario.model import Scenario, load
 
 
@@ -67,7 +68,7 @@ def launch(scenario: str | Path, overrides: Sequence[str] = (), **options: Any) 
         The other fields of :class:`~sim.net.options.RunOptions` (``out``,
         ``topology``, ``run_id``, ``router_listen``, ``record``, ``stop``,
         ``figure``, ``on_start``, ``log``, ``progress``, ``secure``, ``tls``,
-        ``router_restarts``, ``record_max_mb``).
+        ``router_restarts``, ``record_max_mb``, ``force``).
 
     Returns
     -------
@@ -83,9 +84,11 @@ def launch(scenario: str | Path, overrides: Sequence[str] = (), **options: Any) 
 
 def run(opts: RunOptions) -> dict[str, Any]:
     """:func:`launch` with its options as one :class:`~sim.net.options.RunOptions`."""
+    if not opts.force:  # before the file is parsed in full: a million agents take minutes to parse
+        prescan_check(opts.scenario, opts.overrides, mode="run")
     scn = load(opts.scenario, list(opts.overrides))
     run_id = check_run_id(opts.run_id or f"run-{secrets.token_hex(4)}")
-    check_budget(scn, mode="run", figure=opts.figure)
+    check_budget(scn, mode="run", figure=opts.figure, force=opts.force)
     folder = prepare_run_folder(opts, scn, run_id)
     stop = opts.stop or threading.Event()
     start = time.perf_counter()

@@ -91,6 +91,7 @@ class RunOptions:
     record: bool = True
     stop: threading.Event | None = None
     figure: bool = True
+    force: bool = False  # try a team the machine likely cannot run (sim.scenario.budget.check_team)
     on_start: Callable[[RunHandle], None] | None = None
     log: Callable[[str], None] | None = None
     progress: bool = False

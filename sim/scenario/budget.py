@@ -8,6 +8,12 @@ allocates (the formula is in its docstring), and :func:`check` compares the
 total with the memory available now and refuses, with one line naming the
 largest part and the fix, before anything is allocated or started.
 
+A team too big for the machine is refused earlier still: :func:`prescan` reads a
+scenario file's agent count and graph without parsing its agents (a file of a
+million agents takes minutes and gigabytes to parse), and :func:`check_team`
+weighs agents, links, processes, memory and message rate against the machine
+(its memory and cores), before any process starts. ``--force`` tries anyway.
+
 The estimate counts what the code allocates (checked against ``tracemalloc`` on
 the examples, ``tests/test_bad_input.py``); it leaves out the interpreter and
 libraries of the process that is already running (they are already out of the
@@ -18,8 +24,11 @@ from __future__ import annotations
 
 import math
 import os
+import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from agents.channel import Delay
 from sim.scenario.fields import ScenarioError
@@ -39,6 +48,11 @@ MESSAGE_BYTES = 512
 STEP_FLOOR_S = 1e-6
 # A run that cannot end within this even at STEP_FLOOR_S a step is refused.
 MAX_RUN_S = 30 * 86400.0
+# CPU seconds an agent process takes to start (Python, numpy, zenoh imported, a session opened): 0.26-0.35 s
+# measured on an idle machine (docs/decisions.md); the start barrier waits timeout_s for the last one.
+AGENT_START_CPU_S = 0.35
+# CPU seconds one message costs across the run's processes (publish, the router's forward, decode and check).
+MESSAGE_CPU_S = 20e-6
 # Reference values the engine evaluates at once; the budget sizes a run's memory with the same chunk.
 CHUNK_ELEMENTS = 1 << 20
 
@@ -320,7 +334,12 @@ def human(n: float) -> str:
 
 
 def check(
-    scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = True, available: int | None = None
+    scn: Scenario,
+    batch: int = 1,
+    mode: str = "sim",
+    figure: bool = True,
+    available: int | None = None,
+    force: bool = False,
 ) -> Estimate:
     """Refuse a run this machine cannot hold in memory, or that could not end in ``MAX_RUN_S``.
 
@@ -332,6 +351,8 @@ def check(
     available : int, optional
         Bytes available; default :func:`available_bytes` (the memory check is
         skipped when that is unknown).
+    force : bool
+        Skip :func:`check_team` (``--force``): try a team the machine likely cannot run.
 
     Returns
     -------
@@ -350,8 +371,10 @@ def check(
         raise ScenarioError(
             f"run.dt: T / dt = {run.T!r} / {run.dt!r} is too many steps to count; shorten run.T or raise run.dt"
         )
-    est = estimate(scn, batch, mode, figure)
     avail = available_bytes() if available is None else available
+    if mode == "run" and not force:
+        check_team(team_of(scn), "run", avail)
+    est = estimate(scn, batch, mode, figure)
     if avail is not None and est.total > avail:
         big = est.largest
         raise ScenarioError(
@@ -368,9 +391,163 @@ def check(
     return est
 
 
+@dataclass(frozen=True)
+class Team:
+    """What a run asks of the machine, counted without parsing its agents (:func:`prescan`) or from a scenario.
+
+    Attributes
+    ----------
+    n_agents, n_links : int
+        Agents, and directed links (each edge twice; 0 when the graph is not known yet).
+    dt, timeout_s : float
+    realtime : bool
+    n_samples : int or None
+        Samples the run records (None: not known).
+    """
+
+    n_agents: int
+    n_links: int
+    dt: float
+    timeout_s: float
+    realtime: bool
+    n_samples: int | None = None
+
+
+def cores() -> int:
+    """CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _links_of(graph: Any, n: int) -> int:
+    """Directed links of a ``[graph]`` table over ``n`` agents (0 if it cannot be told)."""
+    if not isinstance(graph, dict):
+        return 0
+    if isinstance(graph.get("edges"), list):
+        return 2 * len(graph["edges"])
+    kind = graph.get("kind")
+    if kind == "complete":
+        return n * (n - 1)
+    if kind == "ring":
+        return 2 * n if n > 2 else 2 * (n - 1)
+    if kind in ("path", "star"):
+        return 2 * max(0, n - 1)
+    if kind == "random":
+        deg = graph.get("mean_degree", min(4.0, n - 1.0))
+        return int(n * deg) if isinstance(deg, int | float) else 0
+    return 0
+
+
+def prescan(path: str | Path, overrides: Sequence[str] = ()) -> Team | None:
+    """The team of a scenario file, from its ``[[agents]]`` headers and what comes before the first of them.
+
+    Only the head of the file (``[run]``, ``[graph]``, ...) is parsed; the agents are
+    counted, not parsed. None when the file cannot be read or its head is not
+    TOML on its own (:func:`sim.scenario.model.load` then says what is wrong).
+    ``--set`` items of ``run.*`` and ``graph.*`` are applied to the head.
+    """
+    from sim.scenario.model import apply_override
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    first = data.find(b"[[agents]]")
+    head_bytes = data if first < 0 else data[:first]
+    try:
+        head = tomllib.loads(head_bytes.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    for item in overrides:
+        if item.split("=", 1)[0].split(".")[0] in ("run", "graph"):
+            try:
+                apply_override(head, item)
+            except (ScenarioError, ValueError, TypeError):
+                return None
+    n = data.count(b"[[agents]]")
+    run = head.get("run") if isinstance(head.get("run"), dict) else {}
+    dt, T = run.get("dt", 1e-3), run.get("T", 10.0)
+    timeout = run.get("timeout_s", 10.0)
+    if not all(isinstance(v, int | float) and v > 0 for v in (dt, T, timeout)):
+        return None
+    sample = run.get("sample_dt", dt)
+    every = max(1, round(sample / dt)) if isinstance(sample, int | float) and sample > 0 else 1
+    steps = T / dt
+    S = n_samples(int(steps), every) if math.isfinite(steps) and steps < 1e15 else None
+    return Team(n, _links_of(head.get("graph"), n), float(dt), float(timeout), run.get("mode") == "realtime", S)
+
+
+def team_of(scn: Scenario) -> Team:
+    """The :class:`Team` of a parsed scenario."""
+    run = scn.run
+    M = sum(len(a.neighbours) for a in scn.agents)
+    S = n_samples(run.n_steps, run.sample_every)
+    return Team(len(scn.agents), M, run.dt, run.timeout_s, run.mode == "realtime", S)
+
+
+def check_team(team: Team, mode: str = "run", available: int | None = None, n_cores: int | None = None) -> None:
+    """Refuse a team this machine cannot run, in one line with the figure; nothing for one it can.
+
+    ``mode="run"`` (one process per agent): the processes' memory (:data:`PROCESS_BASELINE_BYTES`
+    each), their start (:data:`AGENT_START_CPU_S` each, over the cores, against
+    ``run.timeout_s``, which the start barrier waits for the last agent) and, in
+    realtime, the message rate (:data:`MESSAGE_CPU_S` a message, ``n_links / dt``
+    messages a second, against the cores). ``mode="sim"``: the recorded samples'
+    memory, at least ``8 S N 5`` bytes (position, velocity and one estimate in 2-D).
+
+    Raises
+    ------
+    ScenarioError
+    """
+    avail = available_bytes() if available is None else available
+    ncpu = cores() if n_cores is None else n_cores
+    N, M = team.n_agents, team.n_links
+    if mode == "sim":
+        if team.n_samples is not None and avail is not None and 8 * team.n_samples * N * 5 > avail:
+            need = 8 * team.n_samples * N * 5
+            raise ScenarioError(
+                f"run: {N} agents over {_count(team.n_samples)} samples need at least {human(need)} of memory "
+                f"but {human(avail)} is available; run fewer agents, raise run.sample_dt or shorten run.T "
+                "(--force to try anyway)"
+            )
+        return
+    fix = "run fewer agents, or in process (hetdat sim); --force to try anyway"
+    procs = (N + 2) * PROCESS_BASELINE_BYTES
+    if avail is not None and procs > avail:
+        raise ScenarioError(
+            f"run: {N} agent processes need about {human(procs)} of memory "
+            f"({human(PROCESS_BASELINE_BYTES)} each, with the router and the recorder) but {human(avail)} is "
+            f"available; {fix}"
+        )
+    start = N * AGENT_START_CPU_S / ncpu
+    if start > team.timeout_s:
+        raise ScenarioError(
+            f"run: {N} agent processes take about {start:.3g} s to start on {ncpu} CPU(s) "
+            f"({AGENT_START_CPU_S:g} s of CPU each), more than run.timeout_s = {team.timeout_s:g} s that the start "
+            f"barrier waits; {fix}, or raise run.timeout_s"
+        )
+    if team.realtime and M:
+        need = M / team.dt * MESSAGE_CPU_S
+        if need > ncpu:
+            raise ScenarioError(
+                f"run: {M} links at {1 / team.dt:g} Hz are {_count(round(M / team.dt))} messages a second, about "
+                f"{need:.3g} CPUs of work ({MESSAGE_CPU_S * 1e6:g} us a message) on {ncpu} CPU(s); fewer agents or "
+                "links, a longer run.dt, or a lockstep run; --force to try anyway"
+            )
+
+
+def prescan_check(path: str | Path, overrides: Sequence[str] = (), mode: str = "run") -> None:
+    """:func:`prescan` and :func:`check_team`: refuse a team too big before its file is parsed in full."""
+    team = prescan(path, overrides)
+    if team is not None:
+        check_team(team, mode)
+
+
 def _count(n: int) -> str:
     """``1001`` as is, ``10000000001`` as ``1e10``."""
-    return str(n) if n < 10**6 else f"{n:.3g}".replace("e+", "e")
+    return str(n) if n < 10**6 else f"{n:.3g}".replace("e+0", "e").replace("e+", "e")
 
 
 def _duration(s: float) -> str:
