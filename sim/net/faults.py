@@ -195,7 +195,7 @@ def write_errors(
     """The summary's ``faults.write_errors``: ``who`` (``agent 3``, ``recorder``), ``what``, ``errno``, ``reason``.
 
     ``ends`` are the agents' end records (:func:`agents.trajectory.read_end_record`);
-    ``recorder`` its ``recorder-stats.json`` (its ``write_errors``, the same keys);
+    ``recorder`` its ``recorder-stats.json`` (its ``write_errors``: what, errno, error);
     ``files`` the agents' files as assembled, for ``kept_until_s``: an agent's
     last sample on disk (None: none).
     """
@@ -206,9 +206,12 @@ def write_errors(
         for e in rec.get("write_errors", []):
             entry = {k: e.get(k) for k in ("what", "errno", "reason", "count")}
             out.append({"who": f"agent {i}", **entry, "kept_until_s": kept})
-    for e in (recorder or {}).get("write_errors", []) or []:
+    for e in (recorder or {}).get("write_errors", []) or []:  # sim.record.live: who, what, errno, error
         if isinstance(e, Mapping):
-            out.append({"who": "recorder", **{k: e.get(k) for k in ("what", "errno", "reason", "count")}})
+            out.append(
+                {"who": "recorder", "what": e.get("what"), "errno": e.get("errno"), "reason": e.get("error"),
+                 "count": 1}  # fmt: skip
+            )
     return out
 
 
