@@ -7,6 +7,14 @@
 
 from __future__ import annotations
 
+SHOWN_IDS = 5  # ids an error names before it says how many more
+
+
+def few_ids(ids: list[int]) -> str:
+    """``[1, 2, 3]``, or ``[1, 2, 3, 4, 5] and 175 more`` beyond :data:`SHOWN_IDS`: an error stays one short line."""
+    more = f" and {len(ids) - SHOWN_IDS} more" if len(ids) > SHOWN_IDS else ""
+    return f"{list(ids[:SHOWN_IDS])}{more}"
+
 
 class NodeError(RuntimeError):
     """A run that cannot go on (a silent or missing agent, another agent's failure); one line, naming who."""

@@ -11,7 +11,7 @@ its last two messages, which only matters if the transport lost one.
 
 from __future__ import annotations
 
-from agents.endings import NeighbourTimeout, Stopped
+from agents.endings import NeighbourTimeout, Stopped, few_ids
 from agents.executor import DrivenNode
 from agents.transport import Inbox
 
@@ -67,6 +67,6 @@ class Lockstep:
         missing = node.receiver.missing(k)
         if missing and not node.liveliness.router_check(f"lockstep step {k}"):
             raise NeighbourTimeout(
-                f"agent {node.spec.id}: lockstep timeout: no message from neighbour(s) {missing} "
+                f"agent {node.spec.id}: lockstep timeout: no message from neighbour(s) {few_ids(missing)} "
                 f"for step {k} (t = {k * node.settings.dt:g} s) within {node.settings.timeout_s:g} s"
             )

@@ -74,7 +74,7 @@ from typing import Any
 
 from agents import messages as wire
 from agents.agent import AgentStepper
-from agents.endings import Diverged, NeighbourTimeout, NodeError, Stopped
+from agents.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids
 from agents.executor import Executor
 from agents.liveliness import Liveliness
 from agents.lockstep import Lockstep
@@ -278,9 +278,9 @@ class Node:
             if self.liveliness.router_check("start barrier"):
                 return
             never, gone = sorted(set(settings.all_ids) - seen), sorted(seen - up)
-            left = f"; agent(s) {gone} came up and left" if gone else ""
+            left = f"; agent(s) {few_ids(gone)} came up and left" if gone else ""
             raise NeighbourTimeout(
-                f"agent {self.spec.id}: start barrier: agent(s) {never} did not come up within "
+                f"agent {self.spec.id}: start barrier: agent(s) {few_ids(never)} did not come up within "
                 f"{settings.timeout_s:g} s (run {run!r}){left}"
             )
 

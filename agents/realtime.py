@@ -22,7 +22,7 @@ import numpy as np
 
 from agents import messages as wire
 from agents.channel import link_keys, uniforms
-from agents.endings import NeighbourTimeout, NodeError, Stopped
+from agents.endings import NeighbourTimeout, NodeError, Stopped, few_ids
 from agents.executor import WAIT_SLICE, DrivenNode
 from agents.transport import Inbox
 
@@ -143,7 +143,7 @@ def agree_epoch(node: DrivenNode, start: float) -> None:
         if node.liveliness.router_check("start barrier"):
             return
         missing = sorted(set(settings.all_ids) - set(ready_at))
-        raise NodeError(f"agent {me}: start barrier: no ready from agent(s) {missing}")
+        raise NodeError(f"agent {me}: start barrier: no ready from agent(s) {few_ids(missing)}")
 
     node.executor.wait(not_yet, no_ready, settings.timeout_s, since=start, slice_s=0.01)
     node.trajectory.epoch_wall = max(ready_at.values()) + settings.start_margin_s
@@ -232,6 +232,6 @@ class Realtime:
             return
         missing = node.receiver.unheard(node.stepper.k)  # type: ignore[attr-defined]
         raise NeighbourTimeout(
-            f"agent {node.spec.id}: realtime: no message from neighbour(s) {missing} "
+            f"agent {node.spec.id}: realtime: no message from neighbour(s) {few_ids(missing)} "
             f"within {node.settings.timeout_s:g} s"
         )

@@ -249,8 +249,13 @@ def test_a_full_disk_at_the_final_write_is_a_write_error_not_a_lost_agent(
     disk, mounted = small_disk
     scn = scenario("paper-filter.toml", "run.mode=realtime", "run.T=0.4", "run.dt=1e-2")
     real = trajectory_module.write_whole
+    one_at_a_time = threading.Lock()  # no other agent's write frees space while agent 3's meets the full disk
 
     def full_disk(agent_dir: Any, agent_id: int, arrays: dict[str, Any]) -> Path:
+        with one_at_a_time:
+            return _write(agent_dir, agent_id, arrays)
+
+    def _write(agent_dir: Any, agent_id: int, arrays: dict[str, Any]) -> Path:
         if agent_id != 3:
             return real(agent_dir, agent_id, arrays)
         if mounted:  # fill the disk for real: the write fails with the kernel's ENOSPC
@@ -286,3 +291,11 @@ def test_a_full_disk_at_the_final_write_is_a_write_error_not_a_lost_agent(
     assert degraded
     assert any(n.startswith("agent 3 could not write its agent file (ENOSPC: No space left on device)") for n in notes)
     assert not any("nan" in n for n in notes)
+
+
+# --------------------------------------------------------------------------- 4. a handful of ids
+def test_an_error_names_a_handful_of_ids_and_says_how_many_more() -> None:
+    from agents.endings import few_ids
+
+    assert few_ids([4]) == "[4]"
+    assert few_ids(list(range(1, 200))) == "[1, 2, 3, 4, 5] and 194 more"

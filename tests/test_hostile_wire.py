@@ -92,7 +92,7 @@ START_STEP = 20  # the injector waits for TARGET's message of this step before i
 MARGIN = 10  # steps every agent must be beyond a burst's marker before the burst counts as taken
 SHIFT = 50.0  # positions or filter states a forged message carries: far from any true value
 BIG = 10 * 2**20  # bytes of the large payload, at least
-REASONS = ("malformed", "stale", "foreign", "duplicate")
+REASONS = ("malformed", "stale", "implausible", "foreign", "duplicate")
 
 pytestmark = pytest.mark.usefixtures("no_process_left_behind")
 
@@ -241,11 +241,13 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         malformed.append(("a NaN gain", pack(spoil(good, 7, nan))))
     out = [Hostile(f"{what} on agent {TARGET}'s data key", data, p, "malformed") for what, p in malformed]
     out[0] = Hostile(out[0].what, data, out[0].payload, "malformed", b"\x01\x02\x03")  # a short attachment
-    stale = [10**9, 2**63 - 1, 2**64 - 1, -1, -(2**63), n, n - 1]
+    stale = [10**9, 2**63 - 1, 2**64 - 1, -1, -(2**63), n]
     out += [
         Hostile(f"agent {TARGET} at step {m}", data, pack(body(m)), "stale", stamp(nan) if m == 10**9 else None)
         for m in stale
     ]
+    # Within the run, but beyond any step a neighbour of agent 3 can be waiting for (issue 19).
+    out += [Hostile(f"agent {TARGET} at step {m}", data, pack(body(m)), "implausible") for m in (n - 1, now + 50)]
     foreign = [
         (f"agent {TARGET + 1}'s message on agent {TARGET}'s key", pack(body(now + 1, TARGET + 1)), stamp(1e300)),
         ("an agent not in the run (99)", pack(body(now + 1, 99)), None),
@@ -255,7 +257,10 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         ("the other algorithm's message", pack(data_body(3 - alg, now + 1, dt=dt)), None),
     ]
     out += [Hostile(what, data, p, "foreign", a) for what, p, a in foreign]
-    dups = sorted({0, 1, now // 2, now - 2})
+    # Older than the receivers' memory of agent 3's last publications (agents.receiver._RING, 16): a forged
+    # copy of a step still remembered is a conflict, which stops a lockstep run (tests/test_forgery.py).
+    assert now >= 20
+    dups = [0, 1]
     out += [
         Hostile(f"agent {TARGET} at past step {m}", data, pack(body(m)), "duplicate", stamp(-inf) if m == 0 else None)
         for m in dups

@@ -169,9 +169,13 @@ def run_command(args: argparse.Namespace) -> int:
     if summ.get("degraded"):
         # Complete, but not to be trusted as is: the warnings say why (a router outage, missed deadlines).
         if not args.json:
-            print("  degraded: " + "; ".join(w for w in summ["warnings"] if "degraded" in w or "outage" in w))
+            why = [w for w in summ["warnings"] if "degraded" in w or "outage" in w] or summ["warnings"]
+            print("  degraded: " + ("; ".join(why) or "the faults block says why (no warning was given)"))
         return 1
     return 0 if summ["complete"] else 1
+
+
+SHOWN_AGENTS = 5  # agents that did not end well printed one by one
 
 
 def _print_run(summ: dict[str, Any], out: Path) -> None:
@@ -186,7 +190,9 @@ def _print_run(summ: dict[str, Any], out: Path) -> None:
         f"  network: {net['topology']}, {net['mode']}; {net['messages_sent']} sent, {net['messages_received']} "
         f"received, {net['messages_dropped']} dropped ({net['malformed']} malformed); latency p50 {p50}"
     )
-    for i, p in summ["processes"].items():
-        if p["status"] not in FINISHED:
-            print(f"  agent {i}: {p['status']} {p['detail']}".rstrip())
+    unwell = [(i, p) for i, p in summ["processes"].items() if p["status"] not in FINISHED]
+    for i, p in unwell[:SHOWN_AGENTS]:  # a handful: 200 lines of the same failure say no more than five
+        print(f"  agent {i}: {p['status']} {p['detail']}".rstrip())
+    if len(unwell) > SHOWN_AGENTS:
+        print(f"  ... and {len(unwell) - SHOWN_AGENTS} more agents that did not end well (summary.json: processes)")
     print(f"  wrote {out}/summary.json, trajectory.npz, trajectories.png")

@@ -145,9 +145,11 @@ def recording_warnings(rec: dict[str, Any]) -> list[str]:
     why = ""
     if rec["router_outages"]:
         spans = ", ".join(
-            f"t = {a:g}-{b:g} s" if b is not None else f"from t = {a:g} s on" for a, b in rec["router_outages"]
+            (f"from t = {max(a, 0.0):g} to {b:g} s" if b is not None else f"from t = {max(a, 0.0):g} s on")
+            + (" (since before the run started)" if a < 0 else "")
+            for a, b in rec["router_outages"]
         )
-        why = f"; the recorder had no router at {spans}"
+        why = f"; the recorder had no router {spans}"
     elif rec.get("budget"):
         why = f"; the recorder stopped at its disk budget: {rec['budget']}"
     elif rec["stopped_by"] != "all-done":
