@@ -247,7 +247,7 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         for m in stale
     ]
     # Within the run, but beyond any step a neighbour of agent 3 can be waiting for (issue 19).
-    out += [Hostile(f"agent {TARGET} at step {m}", data, pack(body(m)), "implausible") for m in (n - 1, now + 50)]
+    out += [Hostile(f"agent {TARGET} at step {m}", data, pack(body(m)), "implausible") for m in (n - 1, n - 2)]
     foreign = [
         (f"agent {TARGET + 1}'s message on agent {TARGET}'s key", pack(body(now + 1, TARGET + 1)), stamp(1e300)),
         ("an agent not in the run (99)", pack(body(now + 1, 99)), None),
