@@ -1,5 +1,6 @@
-# The hetdat image: one image for the router, every agent and the recorder
-# (see docker-compose.yml). Build: docker build -t hetdat .
+# The hetdat image: one image for the router, every agent, the recorder and collect
+# (see docker-compose.yml, and `hetdat compose` for your own scenario and hosts).
+# Build: docker build -t hetdat .
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -8,16 +9,18 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
 WORKDIR /app
-# Sources, pyproject.toml, README.md and the example scenarios (see .dockerignore).
+# Sources, pyproject.toml, constraints.txt, README.md and the example scenarios (see .dockerignore).
 COPY . .
-RUN pip install . \
+# The tested versions (constraints.txt), so every host's image runs the same code.
+RUN pip install . -c constraints.txt \
  && useradd --create-home --uid 1000 hetdat \
  && mkdir -p /out /secrets \
  && chown hetdat /out /secrets \
  && chmod 700 /secrets
 
 USER hetdat
-# Scenario paths such as examples/paper-filter.toml are relative to /app; outputs go to /out.
+# Compose files mount the scenario at /scenario (read-only; the examples are also in /app/examples),
+# the run's secrets at /secrets and the outputs at /out.
 # /secrets: what `hetdat secrets` writes for a run (docker-compose.yml); owned by hetdat, 0700, so a
 # named volume mounted there starts with that owner and mode.
 VOLUME ["/out", "/secrets"]

@@ -112,6 +112,30 @@ def _add_check(sub: Subparsers) -> None:
     p.set_defaults(func=_lazy("sim.scenario.check", "check_command"))
 
 
+def _add_compose(sub: Subparsers) -> None:
+    """``hetdat compose``, run by :func:`sim.net.compose.compose_command`."""
+    p = sub.add_parser(
+        "compose",
+        help="write docker compose file(s) for a scenario: one host, or one per host of a hosts file, "
+        "each with only its own agents' credentials",
+    )
+    _scenario_args(p)
+    p.add_argument(
+        "--hosts", default=None, metavar="FILE", help="TOML: router = HOST, address = ADDR, [hosts] HOST = [ids]"
+    )
+    p.add_argument("--out", default=None, help="folder for the compose file(s) (default: out/<scenario name>-compose)")
+    p.add_argument("--run", dest="run_id", default="compose", help="run id of the deployment (default compose)")
+    p.add_argument("--image", default="hetdat:latest", help="the image every service runs (default hetdat:latest)")
+    p.add_argument("--port", type=int, default=7447, help="the router's port, published on its host (default 7447)")
+    p.add_argument("--build", default=None, metavar="CONTEXT", help="also a build: CONTEXT for the image")
+    p.add_argument(
+        "--one-shot-secrets",
+        action="store_true",
+        help="one host: a service makes fresh secrets into a named volume at each up (the shipped docker-compose.yml)",
+    )
+    p.set_defaults(func=_lazy("sim.net.compose", "compose_command"))
+
+
 def _add_assemble(sub: Subparsers) -> None:
     """``hetdat assemble``, run by :func:`sim.net.commands.assemble_command`."""
     p = sub.add_parser(
@@ -273,6 +297,7 @@ COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
     _add_router,
     _add_agent,
     _add_secrets,
+    _add_compose,
     _add_record,
     _add_view,
     _add_sweep,

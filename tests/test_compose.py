@@ -1,5 +1,8 @@
 """The container files: docker-compose.yml runs the paper's example, every command a valid hetdat invocation.
 
+The shipped file is what ``hetdat compose`` writes for the paper's example (one host); the tool's own
+tests, for other scenarios and several hosts, are in ``tests/test_compose_tool.py``.
+
 PyYAML is not a dependency, so the compose file is read by :func:`parse_yaml`, a
 parser of the small YAML subset it is written in (block mappings, ``- item``
 sequences, JSON flow sequences, plain scalars, full-line comments); anything
@@ -16,6 +19,7 @@ from typing import Any
 import pytest
 
 from sim.cli import build_parser
+from sim.net import compose as compose_mod
 from sim.record import live as record
 from sim.scenario import model as scenario
 
@@ -91,11 +95,21 @@ def agents_of(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {name: svc for name, svc in compose["services"].items() if svc.get("command", [None])[0] == "agent"}
 
 
-def test_router_listens_on_every_interface(compose: dict[str, Any]) -> None:
+def on_host(arg: str, svc: dict[str, Any], base: Path = ROOT) -> str:
+    """A container path of ``svc`` as the host sees it, through the service's bind mounts (``./x:/y``)."""
+    for vol in svc.get("volumes", []):
+        src, dst = vol.split(":")[:2]
+        if src.startswith(".") and (arg == dst or arg.startswith(dst + "/")):
+            return str(base / src) + arg[len(dst) :]
+    return arg
+
+
+def test_router_listens_on_every_interface_with_its_port_published(compose: dict[str, Any]) -> None:
     router = compose["services"]["router"]
     args = build_parser().parse_args(router["command"])
     assert args.command == "router" and args.listen == [f"tcp/0.0.0.0:{PORT}"]
-    assert "entrypoint" not in router and str(PORT) in [str(p) for p in router["expose"]]
+    # Published on the host (not only exposed to the compose network), so agents on other hosts reach it.
+    assert "entrypoint" not in router and router["ports"] == [f"{PORT}:{PORT}"]
     assert "healthcheck" in router
     # It admits only the run's users and enforces the run's access control, once the secrets are written.
     assert args.users == f"{SECRETS}/users" and args.acl == f"{SECRETS}/acl.json5"
@@ -108,7 +122,9 @@ def test_one_agent_service_per_agent_of_the_papers_example(compose: dict[str, An
     ids = []
     for name, svc in agents.items():
         args = build_parser().parse_args(svc["command"])
-        scn = scenario.load(ROOT / args.scenario, args.overrides)
+        # The scenario is mounted from the repository, not built into the image.
+        assert "./examples:/scenario:ro" in svc["volumes"] and args.scenario == "/scenario/paper-filter.toml"
+        scn = scenario.load(on_host(args.scenario, svc), args.overrides)
         assert scn.name == "paper-filter"
         scn.agent(args.id)  # the id is in the scenario
         ids.append(args.id)
@@ -132,20 +148,35 @@ def test_recorder_service_records_the_compose_run(compose: dict[str, Any]) -> No
     assert args.credentials == f"{SECRETS}/recorder.cred" and f"secrets:{SECRETS}:ro" in rec["volumes"]
 
 
+def test_collect_assembles_the_agents_files_once_they_are_done(compose: dict[str, Any]) -> None:
+    collect = compose["services"]["collect"]
+    args = build_parser().parse_args(collect["command"])
+    assert args.command == "assemble" and args.dir == "/out"
+    agent_out = {build_parser().parse_args(s["command"]).out for s in agents_of(compose).values()}
+    assert agent_out == {"/out/agents"}  # where assemble looks for agent-<id>.npz
+    assert on_host(args.scenario, collect) == str(ROOT / "examples/paper-filter.toml")
+    assert collect["depends_on"] == {
+        name: {"condition": "service_completed_successfully"} for name in agents_of(compose)
+    }
+    assert "out:/out" in collect["volumes"] and not any("secrets" in v for v in collect["volumes"])
+
+
 def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[str, Any]) -> None:
     services = compose["services"]
-    assert set(services) == {"secrets", "router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
+    assert set(services) == {"secrets", "router", "recorder", "collect", *(f"agent-{i}" for i in range(1, 7))}
     for name, svc in services.items():
         assert svc["image"] == "hetdat:latest" and svc["build"] == ".", name
         assert all(isinstance(c, str) for c in svc["command"]), name
         if "entrypoint" not in svc:
             build_parser().parse_args(svc["command"])
         for vol in svc.get("volumes", []):
-            assert vol.split(":")[0] in compose["volumes"], name
+            src = vol.split(":")[0]
+            assert src in compose["volumes"] or (src.startswith("./") and (ROOT / src).is_dir()), (name, vol)
         for dep in svc.get("depends_on", {}):
             assert dep in services, name
     # Agents reach the router by its service name.
-    assert all(f"tcp/router:{PORT}" in svc["command"] for n, svc in services.items() if n not in ("router", "secrets"))
+    talk = [n for n in services if n not in ("router", "secrets", "collect")]
+    assert all(f"tcp/router:{PORT}" in services[n]["command"] for n in talk)
 
 
 def test_every_zenoh_service_runs_zenoh_on_one_worker_as_hetdat_run_does(compose: dict[str, Any]) -> None:
@@ -154,7 +185,7 @@ def test_every_zenoh_service_runs_zenoh_on_one_worker_as_hetdat_run_does(compose
     services = compose["services"]
     for name in ("router", "recorder", *agents_of(compose)):
         assert services[name]["environment"] == ONE_WORKER_ENV, name
-    assert "environment" not in services["secrets"]  # no zenoh session there
+    assert "environment" not in services["secrets"] and "environment" not in services["collect"]  # no zenoh there
 
 
 def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict[str, Any], tmp_path: Path) -> None:
@@ -165,19 +196,23 @@ def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict
 
     svc = compose["services"]["secrets"]
     args = build_parser().parse_args(svc["command"])
-    assert args.command == "secrets" and args.out == SECRETS and svc["volumes"] == [f"secrets:{SECRETS}"]
+    assert args.command == "secrets" and args.out == SECRETS
+    assert svc["volumes"] == ["./examples:/scenario:ro", f"secrets:{SECRETS}"]
     assert "depends_on" not in svc and not args.tls
-    here = lambda argv: [a.replace(SECRETS, str(tmp_path)) for a in argv]  # noqa: E731
+
+    def here(argv: list[str], service: dict[str, Any] = svc) -> list[str]:
+        return [on_host(a, service).replace(SECRETS, str(tmp_path)) for a in argv]
+
     assert main(here(svc["command"])) == 0
-    scn = scenario.load(ROOT / args.scenario, args.overrides)
+    scn = scenario.load(on_host(args.scenario, svc), args.overrides)
     acl = json.loads((tmp_path / "acl.json5").read_text())
     router = build_parser().parse_args(here(compose["services"]["router"]["command"]))
     security, acl_text = router_security(router)
     assert security is not None and security.users_file == str(tmp_path / "users") and json.loads(acl_text) == acl
     for name, agent in agents_of(compose).items():
-        a = build_parser().parse_args(here(agent["command"]))
+        a = build_parser().parse_args(here(agent["command"], agent))
         # The access control is for the run the agents are in, and the agent logs in as itself.
-        assert a.run_id == args.run_id and a.scenario == args.scenario
+        assert a.run_id == args.run_id and a.scenario == on_host(args.scenario, svc)
         assert _security_of(a).user == name
         own = f"hetdat/{a.run_id}/agent/{a.id}/**"
         assert any(r["key_exprs"] == [own] and r["id"] == f"{name}/ingress/put" for r in acl["rules"])
@@ -185,6 +220,15 @@ def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict
     assert record.security_from_args(rec).user == "recorder" and rec.run == args.run_id
     assert {s["id"] for s in acl["subjects"]} == {*agents_of(compose), "recorder", "launcher"}
     assert len(scn.ids) == len(agents_of(compose))
+
+
+def test_the_shipped_file_is_what_hetdat_compose_writes_for_the_papers_example(tmp_path: Path) -> None:
+    scn = scenario.load(ROOT / "examples/paper-filter.toml")
+    cfg = compose_mod.ComposeSettings(Path("examples/paper-filter.toml"), build=".", one_shot_secrets=True)
+    (path,) = compose_mod.write_compose(scn, compose_mod.single_host(scn), tmp_path, cfg).values()
+    # Regenerate it with: hetdat compose examples/paper-filter.toml --one-shot-secrets --build . --out .
+    assert path.read_text() == COMPOSE.read_text()
+    assert [p.name for p in tmp_path.iterdir()] == ["docker-compose.yml"]  # nothing secret written
 
 
 def test_dockerfile_installs_the_project_with_hetdat_as_entrypoint() -> None:
@@ -195,11 +239,11 @@ def test_dockerfile_installs_the_project_with_hetdat_as_entrypoint() -> None:
     assert all(kw.isupper() for kw in keywords)
     assert instructions[0] == ["FROM", "python:3.11-slim"]
     assert ["ENTRYPOINT", '["hetdat"]'] in instructions
-    assert any(kw == "RUN" and "pip install ." in rest for kw, rest in instructions)
+    assert any(kw == "RUN" and "pip install . -c constraints.txt" in rest for kw, rest in instructions)
     assert keywords.index("COPY") < keywords.index("RUN") < keywords.index("ENTRYPOINT")
     # The secrets volume starts owned by the image's user, private (hetdat secrets writes into it).
     assert "chown hetdat /out /secrets" in logical and "chmod 700 /secrets" in logical
     ignored = (ROOT / ".dockerignore").read_text().split()
-    for needed in ("pyproject.toml", "agents", "sim", "router", "examples"):
+    for needed in ("pyproject.toml", "constraints.txt", "agents", "sim", "router", "examples"):
         assert needed not in ignored and (ROOT / needed).exists()
     assert {".venv", "out", ".git"} <= set(ignored)
