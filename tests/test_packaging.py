@@ -67,3 +67,19 @@ def test_constraints_pin_every_dependency_within_its_range() -> None:
 def test_make_installs_with_the_constraints() -> None:
     make = (ROOT / "Makefile").read_text()
     assert re.search(r"pip install [^\n]*-e '\.\[test\]' -c constraints\.txt", make)
+
+
+def test_the_repository_stands_alone() -> None:
+    """The README points at nothing outside the repository, and every file it links is there."""
+    readme = (ROOT / "README.md").read_text()
+    assert "../shared" not in readme
+    assert "(docs/ALGORITHMS.md)" in readme
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", readme)
+    local = [link for link in links if "://" not in link]
+    assert local, "the README links no file of the repository"
+    missing = [link for link in local if not (ROOT / link).exists()]
+    assert missing == [], f"the README links files that are not in the repository: {missing}"
+    algorithms = (ROOT / "docs/ALGORITHMS.md").read_text()
+    for label in ("u-single-i", "u-double-i", "u-euler-nofliter", "filter-double-i", "ucontrol-euler-nofliter"):
+        assert label in algorithms, label  # the paper's equations, by the paper's names
+    assert "../shared" not in algorithms
