@@ -526,3 +526,20 @@ def test_write_failure_finds_the_errno_in_rerun_s_text_or_by_probing(tmp_path: P
     fine = live.write_failure(tmp_path / "r.rrd", RuntimeError("File-writer thread shut down prematurely"))
     assert fine["errno"] is None and fine["error"] == "File-writer thread shut down prematurely"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".hetdat-probe")]
+
+
+def test_a_discard_takes_back_the_samples_it_drops(tmp_path: Path) -> None:
+    clock = FakeClock()
+    rec = draw.open_recording(tmp_path / "recording.rrd")
+    recorder = live.LiveRecorder(rec, "t-drop", expected=1, clock=clock)
+    for step in range(5):
+        recorder.on_sample(msg.key("t-drop", 1, "telemetry"), telemetry(1, step))
+    recorder.tick(force=True)  # flushed: recorded
+    for step in range(5, 8):
+        recorder.on_sample(msg.key("t-drop", 1, "telemetry"), telemetry(1, step))
+    assert recorder.telemetry_samples == 8
+    recorder.discard()  # the disk budget was reached: these three never reach the file
+    recorder.tick(force=True)
+    draw.close_recording(rec)
+    assert recorder.telemetry_samples == 5
+    assert len(column(read_rrd(tmp_path / "recording.rrd")["/world/agents/1"], "Points2D:positions")) == 5

@@ -140,6 +140,7 @@ class LiveRecorder:
         self._link_since = self.start
         self.outages: list[tuple[float, float]] = []
         self.telemetry_samples = 0
+        self._unflushed_samples = 0  # of telemetry_samples, those not yet flushed (a discard takes them back)
         self.final: dict[int, str] = {}
         self.by_key: dict[str, int] = defaultdict(int)
         self.by_type: dict[str, int] = defaultdict(int)
@@ -243,6 +244,7 @@ class LiveRecorder:
             log_series_names(self.rec, f"agent_error/{m.sender}", (f"{m.sender}: own error estimate",))
         if m.step > buf.last_step:
             self.telemetry_samples += 1
+            self._unflushed_samples += 1
             buf.last_step = m.step
         buf.t.append(m.t)
         buf.x.append(m.x)
@@ -289,11 +291,14 @@ class LiveRecorder:
             buf.err_t, buf.err, buf.status_t, buf.status = [], [], [], []
         self._avg_t, self._avg_r = [], []
         self._rates.clear()
+        self.telemetry_samples -= self._unflushed_samples  # they are not in the recording
+        self._unflushed_samples = 0
 
     def _buffered_rows(self) -> int:
         return max((len(b.t) + len(b.err_t) for b in self.agents.values()), default=0)
 
     def _flush(self) -> None:
+        self._unflushed_samples = 0
         for agent, buf in sorted(self.agents.items()):
             if buf.t:
                 widths = {len(th) for th in buf.theta}
