@@ -99,6 +99,12 @@ def _add_run(sub: Subparsers) -> None:
     )
     sec.add_argument("--insecure", dest="secure", action="store_false", help="no authentication, no access control")
     p.add_argument("--tls", action="store_true", help="mutual TLS on every link too (generated CA and certificates)")
+    p.add_argument(
+        "--share",
+        action="store_true",
+        help="let the umask decide who may read the run's folder (a secure run's is otherwise 0700: its recording "
+        "and logs hold the run's telemetry); secrets/, run.json and the agents' files stay 0600 either way",
+    )
     p.set_defaults(func=_lazy("sim.net.commands", "run_command"))
 
 

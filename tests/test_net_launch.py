@@ -139,6 +139,7 @@ def test_a_taken_router_port_is_one_line_and_exit_2(
     assert rc == 2
     assert len(lines) == 1 and lines[0].startswith(f"hetdat run: --router-listen {ep}: the port is taken"), lines
     assert not list((tmp_path / "agents").glob("*.npz"))  # no agent was started to join someone else's router
+    assert not list(tmp_path.iterdir())  # nothing of the refused run is left: no run.json, logs, agents or secrets
 
 
 @pytest.mark.multiprocess

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import sys
 import threading
 from pathlib import Path
@@ -12,7 +14,7 @@ import pytest
 
 import sim.net.start as start_mod
 from sim.net import launch as launch_mod
-from sim.net.folder import RUN_MANIFEST, RunFolder, prepare_run_folder
+from sim.net.folder import PRIVATE_MODE, RUN_MANIFEST, RunFolder, begin_run, prepare_run_folder
 from sim.net.lifecycle import RunProcesses
 from sim.net.options import SECURE_DEFAULT, RunOptions
 from sim.net.processes import Child, spawn
@@ -72,12 +74,74 @@ def test_the_run_folder_is_made_cleared_of_old_agent_files_and_has_a_manifest(tm
         (tmp_path / "agents" / name).write_text("old")
     opts = RunOptions(FILTER, ["run.T=1"], out=tmp_path, topology="peer")
     folder = prepare_run_folder(opts, scn, "r-1")
+    kept = ["agent-1.npz", "agent-2.part-000003.msgpack", "keep.txt"]
+    assert sorted(p.name for p in folder.agents.iterdir()) == kept  # nothing removed before the run has its router
+    assert not (tmp_path / RUN_MANIFEST).exists()
+    begin_run(folder, opts, "r-1")
     assert folder == RunFolder(tmp_path, tmp_path / "agents", tmp_path / "logs")
     assert folder.logs.is_dir() and folder.secrets == tmp_path / "secrets"
     assert sorted(p.name for p in folder.agents.iterdir()) == ["keep.txt"]
     body = json.loads((tmp_path / RUN_MANIFEST).read_text())
     assert body["scenario"] == str(FILTER.resolve()) and body["overrides"] == ["run.T=1"]
     assert body["run_id"] == "r-1" and body["topology"] == "peer"
+
+
+def mode(p: Path) -> int:
+    return stat.S_IMODE(p.stat().st_mode)
+
+
+@pytest.fixture
+def umask_027() -> Any:
+    """The process's umask set to 027 for the test (0640 files, 0750 folders), then put back."""
+    old = os.umask(0o027)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
+@pytest.mark.usefixtures("umask_027")
+@pytest.mark.parametrize(
+    ("secure", "share", "want"), [(True, False, PRIVATE_MODE), (True, True, 0o750), (False, False, 0o750)]
+)
+def test_a_secure_run_folder_is_private_unless_shared(tmp_path: Path, secure: bool, share: bool, want: int) -> None:
+    from sim.net.credentials import write_secrets
+
+    scn = load(FILTER)
+    out = tmp_path / "run"
+    opts = RunOptions(FILTER, out=out, secure=secure, share=share)
+    folder = prepare_run_folder(opts, scn, "r")
+    assert mode(out) == want and mode(folder.logs) == 0o750 and mode(folder.agents) == 0o750
+    begin_run(folder, opts, "r")
+    assert mode(out / RUN_MANIFEST) == 0o600  # private in every run
+    if secure:
+        sec = write_secrets(scn, "r", folder.secrets)
+        assert mode(sec.folder) == 0o700 and {mode(p) for p in sec.folder.iterdir()} == {0o600}
+
+
+def test_an_existing_out_folder_is_made_private_and_given_its_mode_back_when_refused(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    (out / "logs").mkdir(parents=True)
+    os.chmod(out, 0o755)
+    (out / "summary.json").write_text("an earlier run's")
+    (out / RUN_MANIFEST).write_text("an earlier run's")
+    folder = prepare_run_folder(RunOptions(FILTER, out=out), load(FILTER), "r")
+    assert mode(out) == PRIVATE_MODE and folder.mode_before == 0o755
+    (folder.logs / "router.log").write_text("Address already in use")
+    (folder.secrets).mkdir()
+    (folder.secrets / "users").write_text("x")
+    folder.discard()
+    assert mode(out) == 0o755
+    assert sorted(p.name for p in out.iterdir()) == ["logs", RUN_MANIFEST, "summary.json"]  # the earlier run's
+    assert (out / RUN_MANIFEST).read_text() == "an earlier run's" and not list((out / "logs").iterdir())
+
+
+def test_a_refused_run_in_a_new_folder_leaves_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    folder = prepare_run_folder(RunOptions(FILTER, out=out), load(FILTER), "r")
+    (folder.logs / "router.log").write_text("Address already in use")
+    folder.discard()
+    assert not out.exists() and folder.made[0] == out
 
 
 # --------------------------------------------------------------------------- the processes' teardown
@@ -160,3 +224,21 @@ def test_a_start_that_fails_every_time_is_stopped(tmp_path: Path, monkeypatch: p
     assert procs.stopped and procs.restarts == list(range(1, PEER_START_RETRIES + 1))
     assert [r["attempt"] for r in procs.start_retries] == list(range(1, PEER_START_RETRIES + 2))
     assert start_retry_notes(procs.start_retries)[-1].endswith("; the run was stopped")
+
+
+def test_hetdat_run_share_reaches_the_options(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import sim.net.commands as commands_mod
+    from sim.cli import build_parser
+
+    seen: list[dict[str, Any]] = []
+
+    def fake_launch(scenario: Any, overrides: Any, **kw: Any) -> dict[str, Any]:
+        seen.append(kw)
+        raise ScenarioError("stop here")
+
+    monkeypatch.setattr(commands_mod, "launch", fake_launch)
+    for extra, want in (([], False), (["--share"], True)):
+        args = build_parser().parse_args(["run", str(FILTER), "--out", str(tmp_path), *extra])
+        with pytest.raises(ScenarioError):
+            commands_mod.run_command(args)
+        assert seen[-1]["share"] is want

@@ -11,6 +11,7 @@ must (each denial is checked next to a control message that gets through).
 from __future__ import annotations
 
 import json
+import os
 import stat
 import sys
 import threading
@@ -422,6 +423,23 @@ def test_a_secure_run_equals_the_plain_run_and_is_recorded(tmp_path: Path) -> No
     assert stats["by_type"]["status"] >= n and stats["by_type"]["filter"] == n * 500
     assert set(stats["final"].values()) == {"done"}
     assert not (tmp_path / "plain" / "secrets").exists()
+    # Who may read them (issue 19): the secure run's folder is private, what is in it follows the umask, and
+    # secrets, run.json and the agents' own files are 0600; the plain run's folder follows the umask.
+    from agents.atomic import shared_mode
+
+    def mode(p: Path) -> int:
+        return stat.S_IMODE(p.stat().st_mode)
+
+    for name, private in (("secure", True), ("plain", False)):
+        out = tmp_path / name
+        umask = os.umask(0)
+        os.umask(umask)
+        assert mode(out) == (0o700 if private else 0o777 & ~umask), name
+        shared = ["summary.json", "trajectory.npz", *(f"logs/{p.name}" for p in (out / "logs").iterdir())]
+        shared += ["recording.rrd", "recorder-stats.json"] * private
+        assert {f: mode(out / f) for f in shared} == dict.fromkeys(shared, shared_mode()), name
+        own = ["run.json", *(f"agents/{p.name}" for p in (out / "agents").iterdir())]
+        assert {f: mode(out / f) for f in own} == dict.fromkeys(own, 0o600), name
 
 
 @pytest.mark.multiprocess

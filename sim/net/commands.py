@@ -155,6 +155,7 @@ def run_command(args: argparse.Namespace) -> int:
             tls=args.tls,
             record_max_mb=args.record_max_mb,
             force=getattr(args, "force", False),
+            share=getattr(args, "share", False),
         )
     finally:
         for s, h in previous.items():

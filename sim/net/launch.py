@@ -4,7 +4,8 @@
 
 1. the options, one :class:`~sim.net.options.RunOptions`;
 2. the run folder and secrets (:func:`~sim.net.folder.prepare_run_folder`,
-   :func:`~sim.net.credentials.prepare_secrets`);
+   :func:`~sim.net.credentials.prepare_secrets`); a secure run's folder is 0700
+   unless ``share``, and a run refused for a taken port removes what it made;
 3. the processes, a :class:`~sim.net.lifecycle.RunProcesses` whose exit is the
    teardown (router, recorder, agents; each in its own process group);
 4. peer to peer, the start with its retry (:func:`~sim.net.start.retry_peer_start`);
@@ -50,6 +51,7 @@ from sim.net.folder import RunFolder, prepare_run_folder
 from sim.net.lifecycle import RunProcesses
 from sim.net.options import RunOptions, check_run_id
 from sim.net.recording import recording_block, recording_warnings
+from sim.net.router import PortTaken
 from sim.net.start import retry_peer_start, start_retry_notes
 from sim.scenario.budget import check as check_budget
 from sim.scenario.budget import prescan_check
@@ -68,7 +70,7 @@ def launch(scenario: str | Path, overrides: Sequence[str] = (), **options: Any) 
         The other fields of :class:`~sim.net.options.RunOptions` (``out``,
         ``topology``, ``run_id``, ``router_listen``, ``record``, ``stop``,
         ``figure``, ``on_start``, ``log``, ``progress``, ``secure``, ``tls``,
-        ``router_restarts``, ``record_max_mb``, ``force``).
+        ``router_restarts``, ``record_max_mb``, ``force``, ``share``).
 
     Returns
     -------
@@ -92,14 +94,18 @@ def run(opts: RunOptions) -> dict[str, Any]:
     folder = prepare_run_folder(opts, scn, run_id)
     stop = opts.stop or threading.Event()
     start = time.perf_counter()
-    sec = prepare_secrets(scn, run_id, folder.secrets, opts.tls) if opts.authenticated else None
-    with RunProcesses(scn, opts, folder, run_id, sec, stop) as procs:
-        procs.start()
-        if opts.on_start is not None:
-            opts.on_start(procs.handle)  # a start made again replaces handle.children
-        if opts.peer:
-            retry_peer_start(procs)
-        procs.wait()
+    try:
+        sec = prepare_secrets(scn, run_id, folder.secrets, opts.tls) if opts.authenticated else None
+        with RunProcesses(scn, opts, folder, run_id, sec, stop) as procs:
+            procs.start()
+            if opts.on_start is not None:
+                opts.on_start(procs.handle)  # a start made again replaces handle.children
+            if opts.peer:
+                retry_peer_start(procs)
+            procs.wait()
+    except PortTaken:
+        folder.discard()  # nothing ran: leave --out as it was
+        raise
     wall = time.perf_counter() - start
     rec = procs.recorder
     if rec is not None and rec.proc.returncode not in (0, None, -signal.SIGTERM):

@@ -28,7 +28,7 @@ from typing import Any
 from agents.agentfile import agent_path, parts_of
 from sim.net.cmdline import agent_argv
 from sim.net.credentials import LAUNCHER_USER, RECORDER_USER, RunSecrets
-from sim.net.folder import RunFolder, clear_agent_files
+from sim.net.folder import RunFolder, begin_run, clear_agent_files
 from sim.net.options import RunOptions
 from sim.net.ports import peer_endpoints
 from sim.net.processes import ONE_WORKER_ENV, STOP_GRACE_S, Child, RunHandle, spawn, stop_children, wait_listening
@@ -94,11 +94,12 @@ class RunProcesses:
 
     # ----------------------------------------------------------------- starting
     def start(self) -> None:
-        """Start the router (and its supervisor) and the recorder, or choose the peers' ports; then the agents."""
+        """Start the router (and its supervisor), begin the run's folder, start the recorder; then the agents."""
         if not self.opts.peer:
             self._start_router()
         else:
             self.agent_eps, self.recorder_eps = peer_endpoints(self.scn.ids, self.proto)
+        begin_run(self.folder, self.opts, self.run_id)  # not before: a run refused its port leaves --out alone
         if self.opts.record and not self.opts.peer:
             self.recorder = self._start_recorder()
             if self.recorder is not None:

@@ -75,6 +75,9 @@ class RunOptions:
         The recording's size budget (the recorder's ``--max-mb``; default 1024):
         it stops recording there, or when the disk is nearly full, and the
         summary's ``recording`` says so.
+    share : bool
+        Leave the run's folder to the umask (``hetdat run --share``); otherwise a
+        secure run's folder is 0700 (:func:`sim.net.folder.prepare_run_folder`).
 
     Raises
     ------
@@ -99,6 +102,7 @@ class RunOptions:
     tls: bool = False
     router_restarts: int = 1
     record_max_mb: float | None = None
+    share: bool = False
 
     def __post_init__(self) -> None:
         """Check the topology and the security flags, as the run did before it loaded the scenario."""
