@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -78,10 +77,17 @@ def test_ctrl_c_ends_the_run_and_still_writes_it_marked_incomplete(
     real = report.simulate
 
     def interrupted(scn, progress, stop):  # noqa: ANN001, ANN202
-        # A real SIGINT to this process, once the run is under way: the handler hetdat sim installs
-        # must end the run between two steps instead of raising in the middle of one.
-        threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
-        return real(scn, progress, stop)
+        # A real SIGINT to this process, once the run is under way (at its first progress report, after
+        # the first chunk of steps; a timer could fire after a run that is over, into the next test):
+        # the handler hetdat sim installs must end the run between two steps instead of raising in one.
+        sent = []
+
+        def under_way(frac: float) -> None:
+            if not sent:
+                sent.append(frac)
+                os.kill(os.getpid(), signal.SIGINT)
+
+        return real(scn, under_way, stop)
 
     monkeypatch.setattr(report, "simulate", interrupted)
     assert main(["sim", FILTER, "--out", str(tmp_path), "--no-figure"]) == 130
