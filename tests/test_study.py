@@ -74,7 +74,8 @@ def test_every_figure_the_report_names_exists(sweeps, tmp_path):
     path = write_report([main_dir, asym_dir], tmp_path / "rep")
     text = path.read_text()
     names = figures_named(text)
-    expected = ["error_vs_delay.png", "error_vs_loss.png", "tradeoff_map.png", "asymmetric_loss.png", "cost.png"]
+    expected = ["error_vs_delay.png", "error_vs_loss.png", "tradeoff_map.png", "asymmetric_loss.png", "cost.png",
+                "map_comm_delay_value_x_comm_loss_p.png"]  # fmt: skip
     assert sorted(names) == sorted(expected)
     for n in names:
         assert (tmp_path / "rep" / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -187,4 +188,4 @@ def test_report_command_prints_what_it_wrote(sweeps, tmp_path, capsys):
     main_dir, asym_dir = _copy(sweeps, tmp_path)
     assert main(["report", str(main_dir), str(asym_dir), "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
-    assert re.search(r"wrote .*report\.md and 5 figures", out)
+    assert re.search(r"wrote .*report\.md and 6 figures", out)

@@ -419,7 +419,7 @@ def test_finished_batches_waiting_when_the_stop_comes_are_written():
     import queue
     import threading
 
-    from sim.study.executors import Interrupted, _drain
+    from sim.study.executors import Interrupted, drain
 
     q: queue.Queue = queue.Queue()
     q.put((0, [{"cell": 0}]))
@@ -428,7 +428,7 @@ def test_finished_batches_waiting_when_the_stop_comes_are_written():
     stop.set()
     got: list = []
     with pytest.raises(Interrupted):
-        _drain(5, q, stop, got.extend)
+        drain(5, q, stop, got.extend)
     assert got == [{"cell": 0}, {"cell": 1}]
 
 
@@ -476,10 +476,13 @@ def test_a_new_grid_key_grows_the_sweep_when_the_scenario_sets_it(tmp_path, caps
     rows = _json_rows(tmp_path / "sw")
     got = sorted((r["network.comm.delay.value"], r["network.comm.loss.p"]) for r in rows)
     assert got == [(0, 0.0), (0, 0.3), (0.002, 0.0), (0.002, 0.3)]
-    # a key the scenario does not set: the runs in the folder cannot be placed, one line says so
-    assert main([*args, "--grid", "network.comm.duplicate=0.1"]) == 2
+    # a channel key the scenario does not set has the ideal channel's value (no duplicates): it grows too
+    assert main([*args, "--grid", "network.comm.duplicate=0.2"]) == 0
+    assert "4 run now, 4 before" in capsys.readouterr().err
+    # a key without a known value in the folder's runs (an agent's own gain): one line says so
+    assert main([*args, "--grid", "agents.1.beta=30"]) == 2
     err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "--grid network.comm.duplicate: the runs already in" in err
+    assert len(err.strip().splitlines()) == 1 and "--grid agents.1.beta: the runs already in" in err
     assert "the scenario does not set it" in err
 
 

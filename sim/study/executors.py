@@ -48,7 +48,7 @@ class Interrupted(Exception):
     """The sweep was stopped (``stop`` set, or a batch ended early): what finished is written, the rest is not."""
 
 
-def _drain(
+def drain(
     n_tasks: int,
     q: queue.Queue,
     stop: threading.Event,
@@ -110,7 +110,7 @@ def run_local(
                 run_task, (task,), callback=lambda r, i=i: q.put((i, r)), error_callback=lambda e, i=i: q.put((i, e))
             )
         pool.close()
-        _drain(len(tasks), q, stop, on_rows)
+        drain(len(tasks), q, stop, on_rows)
     finally:
         pool.terminate()  # the batches in flight, if any, are lost: they were never written
         pool.join()
@@ -138,7 +138,7 @@ def run_cluster(
             # thread, which fetches the rows (or the task's exception) with the client.
             fut.add_done_callback(lambda f, i=i: q.put((i, f)))
         try:
-            _drain(len(tasks), q, stop, on_rows, resolve=lambda f: f.result())
+            drain(len(tasks), q, stop, on_rows, resolve=lambda f: f.result())
         finally:
             if stop.is_set():
                 client.cancel(futures)

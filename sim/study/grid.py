@@ -130,6 +130,38 @@ def value_at(raw: Mapping[str, Any], key: str) -> Any:
     return node
 
 
+def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
+    """:func:`value_at`, or where the scenario does not set ``key``, the value a run then has, if known.
+
+    Known defaults: every ``network.<channel>...`` key (an unset channel is ideal:
+    :data:`agents.channel.IDEAL`), ``algorithm.id`` and the ``run`` table's keys.
+    """
+    v = value_at(raw, key)
+    if v is not MISSING:
+        return v
+    from dataclasses import fields
+
+    from agents.channel import CHANNELS, IDEAL
+    from sim.scenario.model import RunConfig
+    from sim.scenario.network import MODEL_FIELD
+
+    parts = key.split(".")
+    if key == "algorithm.id":
+        return 1
+    if len(parts) == 2 and parts[0] == "run" and parts[1] in {f.name for f in fields(RunConfig)}:
+        return getattr(RunConfig(), parts[1])
+    if len(parts) >= 3 and parts[0] == "network" and parts[1] in CHANNELS and parts[2] in MODEL_FIELD:
+        node: Any = getattr(IDEAL, MODEL_FIELD[parts[2]])
+        if parts[2] == "noise":
+            return node if parts[3:] == ["std"] else MISSING
+        for part in parts[3:]:
+            if not hasattr(node, part):
+                return MISSING
+            node = getattr(node, part)
+        return node if isinstance(node, bool | int | float | str) else MISSING
+    return MISSING
+
+
 def canon(v: Any) -> Any:
     """``v`` in a form that compares equal for equal scenario values (an int and the same float alike)."""
     if isinstance(v, bool) or v is None or isinstance(v, str):

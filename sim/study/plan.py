@@ -22,7 +22,7 @@ from typing import Any
 
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, apply_override, from_dict
-from sim.study.grid import MISSING, SweepError, read_scenario, toml_value, union_values, value_at
+from sim.study.grid import MISSING, SweepError, read_scenario, toml_value, union_values, value_or_default
 
 SCHEMA = 1
 # Runs per engine batch: the compiled engine runs a batch's variants one after the other, so a
@@ -90,7 +90,7 @@ class Plan:
 
     def base_value(self, key: str) -> Any:
         """The value of ``key`` in the scenario with the sweep's ``--set`` items: what a run not varying it has."""
-        return value_at(self.raw_with_sets(), key)
+        return value_or_default(self.raw_with_sets(), key)
 
     def describe(self, cell: Cell) -> str:
         """``key=value ...  seed N``, for progress lines and errors."""

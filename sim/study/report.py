@@ -1,16 +1,21 @@
-"""``hetdat report DIR [DIR ...]``: the sensing-versus-communication report of one or more sweep folders.
+"""``hetdat report DIR [DIR ...]``: the report of any sweep, for the team in its folders.
 
-It reads each folder's ``sweep.json`` and ``results.json`` (:mod:`sim.study.store`) and
-writes ``report.md`` and PNG figures (matplotlib) into the first folder, or
-``--out``. Every number in the text is computed here from those results; a
-figure whose grid keys no folder has is skipped, and the report says so. The
-grid keys it looks for:
+It reads each folder's ``sweep.json`` and ``results.json`` (:mod:`sim.study.store`),
+merges the folders of one scenario into one data set (:mod:`sim.study.dataset`; the
+report names the folders it merged and those it could not, and why), and writes
+``report.md``, ``report.json`` (the same findings for other tools) and PNG figures
+(matplotlib) into the first folder, or ``--out``. Every number in the text is
+computed here from those results; a part whose grid keys the folders lack is
+skipped, and the report says so. What it finds:
 
-- comm quality: ``network.comm.delay.value`` (or ``.mean``) and ``network.comm.loss.p``;
-- sensing quality: ``network.sensing.noise.std`` and ``network.sensing.every``;
-- ``network.links`` whose values are lists of comm overrides with a loss (one
-  direction of an edge lossier than the other);
-- the algorithm from the ``algorithm`` column.
+- the crossover of the two algorithms' tail tracking errors along every comm and
+  sensing key swept, at every held combination, interpolated between grid points and
+  bounded by the seeds' 95 % intervals (:mod:`sim.study.crossover`);
+- for every pair of comm keys, a 2-D map of the winner and the ratio;
+- the trade-off map of sensing quality against comm quality (when both are swept);
+- the drift of the mean when one link is lossier than its reverse, against the
+  symmetric run (``network.links`` or ``network.links.N.loss.p`` swept);
+- lines of the errors against the comm delay and loss, and the cost in messages and bytes.
 
 Each point is the mean over a cell's seeds with a 95 % Student-t interval
 (:func:`sim.study.stats.mean_ci`); keys a figure does not plot are held at their first
@@ -32,11 +37,12 @@ from typing import Any
 
 import numpy as np
 
-from sim.study.grid import SweepError, toml_value
-from sim.study.stats import mean_ci
-from sim.study.store import MANIFEST, read_results
+from sim.study.crossover import Found, crossover_keys, crossovers
+from sim.study.dataset import Merge, Stat, Sweep, merge_sweeps, read_sweep, stat
+from sim.study.grid import MISSING, canon, toml_value
+from sim.study.store import write_shared
 
-TRACK, MEAN = "tracking_error_max_tail", "mean_error_max_tail"
+TRACK, MEAN = "tracking_error_max_tail", "mean_error_max_tail"  # what the crossovers and maps compare
 METRIC_NAMES = {TRACK: "tail tracking error (max)", MEAN: "tail mean error (max)"}
 DELAY_KEYS = ("network.comm.delay.value", "network.comm.delay.mean")
 LOSS_KEY = "network.comm.loss.p"
@@ -46,82 +52,7 @@ LINKS_KEY = "network.links"
 ALG_COLOURS = {1: "tab:orange", 2: "tab:blue"}
 
 
-# --------------------------------------------------------------------------- data
-@dataclass
-class Sweep:
-    """One sweep folder: its manifest, grid and rows."""
-
-    path: Path
-    manifest: dict[str, Any]
-    grid: dict[str, list[Any]]
-    rows: list[dict[str, Any]]
-
-    @property
-    def keys(self) -> list[str]:
-        """Grid keys in order."""
-        return list(self.grid)
-
-    def key(self, *candidates: str) -> str | None:
-        """The first of ``candidates`` that is a grid key of this sweep."""
-        return next((k for k in candidates if k in self.grid), None)
-
-    @property
-    def algorithms(self) -> list[int]:
-        """Algorithms present in the rows."""
-        return sorted({int(r["algorithm"]) for r in self.rows})
-
-    def first(self, key: str) -> Any:
-        """The first grid value of ``key``: where a figure holds a key it does not plot."""
-        return self.grid[key][0]
-
-    def select(self, alg: int | None = None, **fixed: Any) -> list[dict[str, Any]]:
-        """Rows of algorithm ``alg`` (all if None) whose grid values equal ``fixed`` (dotted keys as ``__``)."""
-        want = {k.replace("__", "."): v for k, v in fixed.items()}
-        return [
-            r
-            for r in self.rows
-            if (alg is None or r["algorithm"] == alg) and all(_same(r.get(k), v) for k, v in want.items())
-        ]
-
-    def held(self, free: Sequence[str]) -> dict[str, Any]:
-        """Every grid key but ``free`` and ``algorithm.id``, at its first value."""
-        return {k: self.first(k) for k in self.keys if k not in free and k != "algorithm.id"}
-
-
-def _same(a: Any, b: Any) -> bool:
-    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
-
-
-def read_sweep(path: str | Path) -> Sweep:
-    """Read a sweep folder; SweepError (one line) if it is not one."""
-    p = Path(path)
-    try:
-        manifest = json.loads((p / MANIFEST).read_text())
-        rows = read_results(p)
-    except FileNotFoundError as exc:
-        raise SweepError(f"{p}: not a sweep folder (no {Path(exc.filename).name}); run hetdat sweep first") from None
-    except (ValueError, KeyError) as exc:
-        raise SweepError(f"{p}: unreadable sweep results ({exc})") from None
-    grid = manifest["identity"]["grid"]
-    return Sweep(p, manifest, grid, rows)
-
-
-@dataclass(frozen=True)
-class Stat:
-    """A cell's metric over its seeds."""
-
-    mean: float | None
-    half: float | None
-    n: int
-    diverged: int
-
-
-def stat(rows: Sequence[dict[str, Any]], metric: str) -> Stat:
-    """Mean and 95 % half-width of ``metric`` over ``rows`` (a cell's seeds)."""
-    m, h = mean_ci([r[metric] for r in rows]) if rows else (None, None)
-    return Stat(m, h, len(rows), sum(bool(r["diverged"]) for r in rows))
-
-
+# --------------------------------------------------------------------------- text
 def fmt(x: float | None, digits: int = 3) -> str:
     """A result as the report writes it: ``digits`` significant digits."""
     if x is None:
@@ -131,9 +62,22 @@ def fmt(x: float | None, digits: int = 3) -> str:
     return f"{x:.{digits}g}"
 
 
+def is_delay(key: str) -> bool:
+    """Whether ``key`` is a delay in seconds (written in ms): ``network.<channel>.delay.<parameter>``."""
+    return key in DELAY_KEYS or (key.startswith("network.") and ".delay." in key and not key.endswith((".kind", ".file",
+                                 ".samples", ".shape")))  # fmt: skip
+
+
+def fmt_x(key: str, x: float | None) -> str:
+    """An interpolated value of ``key`` (three significant digits; delays in ms)."""
+    if x is None:
+        return "n/a"
+    return f"{fmt(x * 1e3)} ms" if is_delay(key) else fmt(x)
+
+
 def fmt_value(key: str, v: Any) -> str:
     """A grid value as the report writes it (delays in ms, link overrides by their loss)."""
-    if key in DELAY_KEYS:
+    if is_delay(key) and isinstance(v, int | float) and not isinstance(v, bool):
         return f"{v * 1e3:g} ms"
     if key == LINKS_KEY:
         return _links_label(v)
@@ -148,6 +92,8 @@ def _short_key(key: str) -> str:
         NOISE_KEY: "sensing noise std",
         EVERY_KEY: "sensing every (steps)",
         LINKS_KEY: "link overrides",
+        "network.sensing.delay.value": "sensing delay",
+        "network.sensing.loss.p": "sensing loss p",
     }.get(key, key)
 
 
@@ -210,6 +156,8 @@ def _line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
             pts = []
             for x in xs:
                 st = stat(sw.select(alg, **{k.replace(".", "__"): v for k, v in {**held, xkey: x}.items()}), metric)
+                if st.n == 0:
+                    continue  # not run (merged folders need not cover every combination)
                 pts.append((x * scale, st))
                 gaps += st.mean is None and metric == TRACK
             x_arr = np.array([p[0] for p in pts], dtype=float)
@@ -243,8 +191,16 @@ def _line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
     return Section(f"Tail errors against {_short_key(xkey)}", text, [name])
 
 
-def _seeds(sw: Sweep) -> int:
-    return int(sw.manifest.get("repeat", sw.manifest["identity"]["repeat"]))
+def _seeds(sw: Sweep) -> str:
+    """Seeds per cell: the folder's repeat, or the range of seeds over the cells of merged folders."""
+    per_cell: dict[tuple[Any, ...], int] = {}
+    for r in sw.rows:
+        key = tuple(canon(r.get(k)) for k in sw.keys)
+        per_cell[key] = per_cell.get(key, 0) + 1
+    counts = sorted(set(per_cell.values()))
+    if not counts:
+        return str(sw.manifest.get("repeat", sw.manifest["identity"]["repeat"]))
+    return str(counts[0]) if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
 
 
 def _combos(sw: Sweep, keys: Sequence[str]) -> list[tuple[Any, ...]]:
@@ -271,7 +227,7 @@ class MapData:
     def winner(self, i: int, j: int) -> int | None:
         """1 or 2: the algorithm with the lower error (a diverged one loses); None if neither has one."""
         a, b = self.e1[i][j], self.e2[i][j]
-        if a.mean is None and b.mean is None:
+        if a.n == 0 or b.n == 0 or (a.mean is None and b.mean is None):
             return None
         if a.mean is None:
             return 2
@@ -282,7 +238,7 @@ class MapData:
     def log_ratio(self, i: int, j: int) -> float:
         """log10(e1 / e2): > 0 where Algorithm 2 is lower; +-inf where one diverged; NaN where both did."""
         a, b = self.e1[i][j].mean, self.e2[i][j].mean
-        if a is None and b is None:
+        if (a is None and b is None) or self.e1[i][j].n == 0 or self.e2[i][j].n == 0:
             return math.nan
         if a is None:
             return math.inf
@@ -327,7 +283,9 @@ def _map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
     for i in range(S):
         for j in range(C):
             a, b = md.e1[i][j].mean, md.e2[i][j].mean
-            if np.isnan(z[i, j]):
+            if md.e1[i][j].n == 0 or md.e2[i][j].n == 0:
+                txt = "not\nrun"
+            elif np.isnan(z[i, j]):
                 txt = "both\ndiv."
             elif a is None:
                 txt = "A1\ndiv."
@@ -483,70 +441,125 @@ def _map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str |
     return Section("The trade-off map", text, [name]), None, sentences
 
 
-def _asym_section(sweeps: Sequence[Sweep], out: Path, name: str) -> tuple[Section | None, str | None, list[str]]:
-    sw = next((s for s in sweeps if LINKS_KEY in s.grid and any(_one_way_loss(v) for v in s.grid[LINKS_KEY])), None)
+def _link_key(sw: Sweep) -> str | None:
+    """The key that makes a link lossy: ``network.links`` of one-way comm losses, or ``network.links.N.loss.p``."""
+    if LINKS_KEY in sw.grid and any(_one_way_loss(v) for v in sw.grid[LINKS_KEY]):
+        return LINKS_KEY
+    return next((k for k in sw.keys if re.fullmatch(r"network\.links\.\d+\.loss\.p", k)), None)
+
+
+def _link_points(sw: Sweep, lkey: str, p_sym: Any) -> list[tuple[float, Any, str]]:
+    """(loss of the overridden direction, grid value, "symmetric" or "one-way") for each value of ``lkey``."""
+    pts = []
+    base = sw.scenario_value(LOSS_KEY)
+    p_every = p_sym if p_sym is not None else (0.0 if base is MISSING and sw.manifest.get("scenario_raw") else base)
+    for v in sw.grid[lkey]:
+        if lkey == LINKS_KEY:
+            one = _one_way_loss(v)
+            if v == []:
+                pts.append((float(p_every) if isinstance(p_every, int | float) else math.nan, v, "symmetric"))
+            elif one is not None:
+                pts.append((one[0], v, "one-way"))
+        else:
+            same = isinstance(p_every, int | float) and _same(v, p_every)
+            pts.append((float(v), v, "symmetric" if same else "one-way"))
+    return sorted(pts, key=lambda p: (math.isnan(p[0]), p[0]))
+
+
+def _link_names(sw: Sweep, lkey: str) -> str:
+    if lkey == LINKS_KEY:
+        return next(_one_way_loss(v)[1] for v in sw.grid[LINKS_KEY] if _one_way_loss(v))  # type: ignore[index]
+    n = int(lkey.split(".")[2])
+    links = sw.scenario_value(LINKS_KEY)
+    e = links[n] if isinstance(links, list) and n < len(links) and isinstance(links[n], dict) else {}
+    return f"{e.get('from', '?')}->{e.get('to', '?')}"
+
+
+def _asym_section(
+    sweeps: Sequence[Sweep], out: Path, name: str
+) -> tuple[Section | None, str | None, list[str], list[dict[str, Any]]]:
+    sw = next((s for s in sweeps if _link_key(s)), None)
     if sw is None:
-        return None, "the asymmetric-loss figure needs a network.links grid key of comm loss overrides", []
+        return None, "the lossy-link figure needs a network.links grid key of comm loss overrides", [], []
+    lkey = _link_key(sw)
+    assert lkey is not None
     plt = _plt()
     sym = sw.grid.get(LOSS_KEY, [None])
-    held = sw.held([LINKS_KEY, LOSS_KEY])
+    held = sw.held([lkey, LOSS_KEY])
     algs = [a for a in sw.algorithms if a == 2] or sw.algorithms
+    links = _link_names(sw, lkey)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    facts = []
+    facts: list[str] = []
+    drifts: list[dict[str, Any]] = []
+    missing_base = False
     for ax, metric in zip(axes, (MEAN, TRACK), strict=True):
         for alg in algs:
             for n, p_sym in enumerate(sym):
                 pts = []
-                for v in sw.grid[LINKS_KEY]:
-                    one = _one_way_loss(v)
-                    if v == [] and p_sym is not None:
-                        x, marker = float(p_sym), "symmetric"
-                    elif one is not None:
-                        x, marker = one[0], "one-way"
-                    else:
-                        continue
-                    fixed = {**held, LINKS_KEY: v} | ({LOSS_KEY: p_sym} if p_sym is not None else {})
-                    st = stat(sw.select(alg, **{k.replace(".", "__"): val for k, val in fixed.items()}), metric)
-                    pts.append((x, st, marker))
-                pts.sort(key=lambda p: p[0])
-                x_arr = np.array([p[0] for p in pts])
-                m = np.array([np.nan if p[1].mean is None else p[1].mean for p in pts])
-                h = np.array([0.0 if p[1].half is None else p[1].half for p in pts])
+                for x, v, marker in _link_points(sw, lkey, p_sym):
+                    fixed = {**held, lkey: v} | ({LOSS_KEY: p_sym} if p_sym is not None else {})
+                    st = stat(sw.where(alg, fixed), metric)
+                    if st.n:
+                        pts.append((x, st, marker, v))
                 colour = f"C{n}"
-                lab = f"Alg. {alg}, every link's loss {p_sym:g}" if p_sym is not None else f"Alg. {alg}"
-                ax.plot(x_arr, m, "-", color=colour, label=lab)
+                every = f"every link's loss {p_sym:g}" if p_sym is not None else "the scenario's loss on every link"
+                drawn = [p for p in pts if not math.isnan(p[0])]
+                x_arr = np.array([p[0] for p in drawn])
+                m = np.array([np.nan if p[1].mean is None else p[1].mean for p in drawn])
+                h = np.array([0.0 if p[1].half is None else p[1].half for p in drawn])
+                ax.plot(x_arr, m, "-", color=colour, label=f"Alg. {alg}, {every}")
                 ax.fill_between(x_arr, np.maximum(m - h, 0), m + h, color=colour, alpha=0.2, lw=0)
-                for x, st, marker in pts:
+                for x, st, marker, _ in drawn:
                     ax.plot([x], [np.nan if st.mean is None else st.mean], "o" if marker == "symmetric" else "s",
                             color=colour, mfc="white" if marker == "symmetric" else colour)  # fmt: skip
-                if metric == MEAN:
-                    sym_pt = next((p for p in pts if p[2] == "symmetric"), None)
-                    worst = max((p for p in pts if p[2] == "one-way"), key=lambda p: p[0], default=None)
-                    if sym_pt and worst:
-                        facts.append(
-                            f"Algorithm {alg}, loss {p_sym:g} on every link: the tail mean error is "
-                            f"{fmt(sym_pt[1].mean)} with both directions alike and {fmt(worst[1].mean)} "
-                            f"when one direction loses {worst[0]:g} instead."
-                        )
-        ax.set_xlabel("loss probability of the overridden direction")
+                sym_pt = next((p for p in pts if p[2] == "symmetric"), None)
+                if sym_pt is not None and sym_pt[1].mean is not None:
+                    ax.axhline(sym_pt[1].mean, color=colour, ls=":", lw=1)  # the symmetric baseline
+                if metric != MEAN:
+                    continue
+                if sym_pt is None:
+                    missing_base = True
+                for x, st, marker, v in pts:
+                    if marker != "one-way":
+                        continue
+                    base_m = sym_pt[1].mean if sym_pt else None
+                    drifts.append({
+                        "algorithm": alg, "held": held, "every_link_loss": p_sym, "link": links, "key": lkey,
+                        "value": v, "one_way_loss": x, "mean_error": st.mean, "mean_error_ci95": st.half,
+                        "baseline": base_m, "baseline_ci95": sym_pt[1].half if sym_pt else None,
+                        "drift": None if base_m is None or st.mean is None else st.mean - base_m,
+                    })  # fmt: skip
+                worst = max((p for p in pts if p[2] == "one-way"), key=lambda p: p[0], default=None)
+                if worst:
+                    base_txt = (f"{fmt(sym_pt[1].mean)} with both directions alike and " if sym_pt
+                                else "(no symmetric run in the folders) ")  # fmt: skip
+                    lead = f"loss {p_sym:g} on every link" if p_sym is not None else "the scenario's loss on every link"
+                    facts.append(
+                        f"Algorithm {alg}, {lead}: the tail mean error is {base_txt}"
+                        f"{fmt(worst[1].mean)} when one direction loses {worst[0]:g} instead."
+                    )
+        ax.set_xlabel(f"loss probability of the overridden direction ({links})")
         ax.set_ylabel(METRIC_NAMES[metric])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    links = next(_one_way_loss(v)[1] for v in sw.grid[LINKS_KEY] if _one_way_loss(v))  # type: ignore[index]
     fig.suptitle(f"One direction of {links} lossier than the other ({_held_text(held)})", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / name, dpi=110)
     plt.close(fig)
+    how = ("add network.links=[] (no override) to the grid" if lkey == LINKS_KEY
+           else "add the channel's loss to the grid of " + lkey)  # fmt: skip
     text = (
         f"![drift of the mean under asymmetric loss]({name})\n\n"
         f"Link {links} (one direction only) loses the fraction on the x axis, its reverse and every other link "
-        "the loss of the line (hollow circle: no override, the symmetric case). With the edge-wise filter "
-        "coupling, each end of an edge computes the edge's term from what it last received of the other end; "
+        "the loss of the line (hollow circle and dotted line: no override, the symmetric case). With the edge-wise "
+        "filter coupling, each end of an edge computes the edge's term from what it last received of the other end; "
         "a lost message leaves the two ends with different values, the terms no longer cancel in the sum, and "
         f"the mean of the filters drifts from the mean of the references. Held: {_held_text(held)}; "
-        f"{_seeds(sw)} seeds; sweep {sw.path}.\n\n" + "\n".join(f"- {f}" for f in facts)
+        f"{_seeds(sw)} seeds; grid key `{lkey}`.\n\n"
+        + "\n".join(f"- {f}" for f in facts)
+        + (f"\n\nThe symmetric baseline is missing for some lines: {how}." if missing_base else "")
     )
-    return Section("Drift of the mean under asymmetric loss", text, [name]), None, facts
+    return Section("Drift of the mean under asymmetric loss", text, [name]), None, facts, drifts
 
 
 def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
@@ -623,12 +636,39 @@ def _sweeps_table(sweeps: Sequence[Sweep]) -> str:
     return "\n".join(lines)
 
 
+def _team_text(sw: Sweep) -> str:
+    team = sw.team
+    kinds = team["kinds"]
+    counts = ", ".join(f"{kinds.count(k)} {k}" for k in dict.fromkeys(kinds))
+    return f"{team['n_agents']} agents ({counts}), {len(team['edges'])} edges"
+
+
+def _merge_text(mg: Merge) -> list[str]:
+    lines = []
+    if len(mg.merged) > 1:
+        lines.append(
+            "Merged into one data set (same scenario, `--set` items and mode; they differ only in grid values and "
+            "seeds): "
+            + ", ".join(f"`{m}`" for m in mg.merged)
+            + (f"; {mg.duplicates} runs present in more than one were counted once" if mg.duplicates else "")
+            + "."
+        )
+    for lo in mg.left_out:
+        lines.append(f"Not merged, and not used below: `{lo['folder']}`: {lo['why']}.")
+    return lines
+
+
 def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> Path:
-    """Write ``report.md`` and its figures for the sweep folders ``dirs``; return the report's path."""
+    """Write ``report.md``, ``report.json`` and the figures for the sweep folders ``dirs``; return the report's path.
+
+    The folders that share the first one's scenario are merged (:func:`sim.study.dataset.merge_sweeps`);
+    every finding is computed from that data set.
+    """
     sweeps = [read_sweep(d) for d in dirs]
     dest = Path(out) if out is not None else sweeps[0].path
     dest.mkdir(parents=True, exist_ok=True)
-    main = next((s for s in sweeps if s.key(*DELAY_KEYS) or LOSS_KEY in s.grid), sweeps[0])
+    mg = merge_sweeps(sweeps)
+    main = mg.data
     sections: list[Section] = []
     skipped: list[str] = []
     headline: list[str] = []
@@ -638,14 +678,24 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
             skipped.append(f"{fig}: no comm delay or loss grid key")
             continue
         sections.append(_line_figure(main, key, dest, fig))
+    found = crossovers(main)
+    sec, why, facts = _crossover_section(main, found)
+    if sec is None:
+        skipped.append(f"crossovers: {why}")
+    else:
+        sections.append(sec)
+        headline += facts
+    maps, map_json = _comm_maps(main, dest)
+    sections += maps
+    if not maps:
+        skipped.append("comm maps: they need two comm keys with two or more values each, and both algorithms")
     sec, why, sentences = _map_section(main, dest, "tradeoff_map.png")
     if sec is None:
         skipped.append(f"tradeoff_map.png: {why}")
     else:
         sections.append(sec)
-        headline += sentences
         headline += [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
-    sec, why, facts = _asym_section(sweeps, dest, "asymmetric_loss.png")
+    sec, why, facts, drifts = _asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
         skipped.append(f"asymmetric_loss.png: {why}")
     else:
@@ -658,11 +708,15 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         f"# Sensing versus communication: {main.manifest.get('name', main.path.name)}",
         "",
         "Written by `hetdat report " + " ".join(str(s.path) for s in sweeps) + f" --out {dest}`. Every number in "
-        "this report is computed from the folders' `results.json`; nothing is typed in.",
+        "this report is computed from the folders' `results.json`; nothing is typed in. The numbers are also in "
+        "`report.json`.",
         "",
         "## The sweeps",
         "",
         _sweeps_table(sweeps),
+        "",
+        f"The team: {_team_text(main)}.",
+        *(["", *_merge_text(mg)] if _merge_text(mg) else []),
         "",
         "## Findings",
         "",
@@ -673,8 +727,189 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     if skipped:
         parts += ["", "## Not drawn", "", *(f"- {s}" for s in skipped)]
     path = dest / "report.md"
-    path.write_text("\n".join(parts) + "\n")
+    write_shared(path, "\n".join(parts) + "\n")
+    summary = {
+        "schema": 1,
+        "name": main.manifest.get("name"),
+        "team": main.team,
+        "folders": [str(s.path) for s in sweeps],
+        "merged": mg.merged,
+        "not_merged": mg.left_out,
+        "duplicate_runs": mg.duplicates,
+        "grid": main.grid,
+        "metric": TRACK,
+        "crossovers": [f.as_json() for f in found],
+        "comm_maps": map_json,
+        "lossy_links": drifts,
+        "findings": headline,
+        "not_drawn": skipped,
+    }
+    write_shared(dest / "report.json", json.dumps(summary, indent=1, default=str) + "\n")
     return path
+
+
+# --------------------------------------------------------------------------- crossovers
+def _held_short(sw: Sweep, held: dict[str, Any]) -> str:
+    """The held values worth naming: keys with more than one value in the grid."""
+    shown = {k: v for k, v in held.items() if len(sw.grid.get(k, [])) > 1}
+    return _held_text(shown) if shown else "-"
+
+
+def crossing_text(f: Found) -> str:
+    """``crosses at 4.3 ms, between 4.1 and 4.6 ms`` or ``does not cross in the range swept (0 to 5 ms)``."""
+    r, k = f.result, f.key
+    if not r.crosses:
+        return f"does not cross in the range swept ({fmt_x(k, f.range[0])} to {fmt_x(k, f.range[1])})"
+    if r.value is None:
+        return f"crosses between {fmt_x(k, r.low)} and {fmt_x(k, r.high)} ({r.note})"
+    text = f"crosses at {fmt_x(k, r.value)}"
+    if r.low is not None and r.high is not None and fmt_x(k, r.low) == fmt_x(k, r.high):
+        text += " (the seeds agree: no spread to bound it)"
+    elif r.low is not None and r.high is not None:
+        lo = ("at or below " if r.low_open else "") + fmt_x(k, r.low)
+        hi = ("at or above " if r.high_open else "") + fmt_x(k, r.high)
+        text += f", between {lo} and {hi}"
+    elif r.note:
+        text += f" ({r.note})"
+    if r.crossings > 1:
+        text += f"; the order changes {r.crossings} times in the range, this is the first"
+    return text
+
+
+def _lower_text(f: Found) -> str:
+    r = f.result
+    if r.lower_first is None:
+        return "-"
+    if not r.crosses:
+        return f"Algorithm {r.lower_first} is lower throughout"
+    return f"Algorithm {r.lower_first} is lower below it"
+
+
+def _crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, str | None, list[str]]:
+    if sw.algorithms != [1, 2]:
+        return None, "a crossover needs both algorithms in the folders (--grid algorithm.id=1,2)", []
+    keys = crossover_keys(sw)
+    if not keys:
+        return None, "a crossover needs a comm or sensing grid key with two or more numbers", []
+    blocks, facts = [], []
+    for key in keys:
+        fs = [f for f in found if f.key == key]
+        if not fs:
+            blocks.append(f"### Along {_short_key(key)}\n\nNo held combination has both algorithms at two values.")
+            continue
+        first = {k: sw.first(k) for k in fs[0].held}
+        base = next((f for f in fs if all(_same(f.held[k], v) for k, v in first.items())), fs[0])
+        n_cross = sum(f.result.crosses for f in fs)
+        where = _held_short(sw, base.held)
+        facts.append(
+            f"Along {_short_key(key)}" + (f" ({where})" if where != "-" else "") + ": Algorithm 2's tail tracking "
+            f"error {crossing_text(base)}; {_lower_text(base)}. It crosses in {n_cross} of the {len(fs)} held "
+            "combinations the folders hold."
+        )
+        rows = ["| held | crossover | lower |", "|---|---|---|"]
+        rows += [f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} |" for f in fs]
+        blocks.append(f"### Along {_short_key(key)}\n\n" + "\n".join(rows))
+    text = (
+        "Where Algorithm 2's tail tracking error (mean over the seeds) crosses Algorithm 1's, along each comm and "
+        "sensing key swept, at every combination of the other keys that the folders hold with both algorithms: "
+        "interpolated linearly between grid points, and bounded by where the seeds' 95 % intervals of the two "
+        "errors overlap around it. A diverged cell counts as an infinite error.\n\n" + "\n\n".join(blocks)
+    )
+    return Section("Crossovers", text, []), None, facts
+
+
+def _same(a: Any, b: Any) -> bool:
+    return canon(a) == canon(b)
+
+
+# --------------------------------------------------------------------------- comm maps
+def _slug(key: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", key.removeprefix("network.").lower()).strip("_")
+
+
+def _comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any]]]:
+    """For every pair of comm keys: the winner and the ratio of the tail tracking errors, as a 2-D map."""
+    if sw.algorithms != [1, 2]:
+        return [], []
+    keys = [k for k in crossover_keys(sw) if k.startswith("network.comm.")]
+    sections, out = [], []
+    for xk, yk in itertools.combinations(keys, 2):
+        held = sw.held([xk, yk])
+        xs, ys = sorted(sw.grid[xk]), sorted(sw.grid[yk])
+        e1 = [[stat(sw.where(1, {**held, xk: x, yk: y}), TRACK) for x in xs] for y in ys]
+        e2 = [[stat(sw.where(2, {**held, xk: x, yk: y}), TRACK) for x in xs] for y in ys]
+        md = MapData([yk], [xk], [(y,) for y in ys], [(x,) for x in xs], e1, e2, held)
+        name = f"map_{_slug(xk)}_x_{_slug(yk)}.png"
+        _pair_figure(md, xk, yk, xs, ys, dest / name)
+        winners = [[md.winner(i, j) for j in range(len(xs))] for i in range(len(ys))]
+        ratio = [[None if not math.isfinite(md.log_ratio(i, j)) else 10 ** md.log_ratio(i, j) for j in range(len(xs))]
+                 for i in range(len(ys))]  # fmt: skip
+        head = f"| {_short_key(yk)} \\ {_short_key(xk)} | " + " | ".join(fmt_value(xk, x) for x in xs) + " |"
+        table = [head, "|---" * (len(xs) + 1) + "|"]
+        for i, y in enumerate(ys):
+            cells = []
+            for j in range(len(xs)):
+                w = winners[i][j]
+                r = ratio[i][j]
+                cells.append(
+                    "not run"
+                    if e1[i][j].n == 0 or e2[i][j].n == 0
+                    else f"A{w} ({fmt(r, 2)})"
+                    if w is not None and r is not None
+                    else f"A{w}"
+                    if w
+                    else "-"
+                )
+            table.append(f"| {fmt_value(yk, y)} | " + " | ".join(cells) + " |")
+        w2 = sum(w == 2 for row in winners for w in row)
+        w1 = sum(w == 1 for row in winners for w in row)
+        text = (
+            f"![winner and ratio over {_short_key(xk)} and {_short_key(yk)}]({name})\n\n"
+            f"The algorithm with the lower tail tracking error (mean over the seeds) at each pair, and in brackets "
+            f"the ratio of Algorithm 1's error to Algorithm 2's (> 1: Algorithm 2 lower). Algorithm 2 is lower at "
+            f"{w2} and Algorithm 1 at {w1} of the {len(xs) * len(ys)} pairs. Held: {_held_text(held)}.\n\n"
+            + "\n".join(table)
+        )
+        sections.append(Section(f"Winner over {_short_key(xk)} and {_short_key(yk)}", text, [name]))
+        out.append({"x_key": xk, "y_key": yk, "x": xs, "y": ys, "held": held, "winner": winners,
+                    "ratio_e1_over_e2": ratio, "figure": name})  # fmt: skip
+    return sections, out
+
+
+def _pair_figure(md: MapData, xk: str, yk: str, xs: list[Any], ys: list[Any], path: Path) -> None:
+    plt = _plt()
+    from matplotlib.colors import ListedColormap, TwoSlopeNorm
+
+    X, Y = len(xs), len(ys)
+    win = np.array([[np.nan if md.winner(i, j) is None else md.winner(i, j) for j in range(X)] for i in range(Y)])
+    z = np.array([[md.log_ratio(i, j) for j in range(X)] for i in range(Y)])
+    finite = np.abs(z[np.isfinite(z)])
+    lim = max(float(finite.max()) if finite.size else 1.0, 0.1)
+    shown = np.where(np.isinf(z), np.sign(z) * lim, z)
+    width = max(4.0, 1.6 + 0.7 * X)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * width, max(3.0, 1.8 + 0.45 * Y)))
+    axes[0].imshow(win, cmap=ListedColormap([ALG_COLOURS[1], ALG_COLOURS[2]]), vmin=1, vmax=2, aspect="auto",
+                   origin="lower")  # fmt: skip
+    im = axes[1].imshow(shown, cmap="RdBu", norm=TwoSlopeNorm(0.0, -lim, lim), aspect="auto", origin="lower")
+    for i in range(Y):
+        for j in range(X):
+            w = md.winner(i, j)
+            axes[0].text(j, i, "-" if w is None else f"A{w}", ha="center", va="center", fontsize=8)
+            a, b = md.e1[i][j].mean, md.e2[i][j].mean
+            txt = "-" if a is None or b is None or not np.isfinite(z[i, j]) else f"{a / b:.2g}"
+            axes[1].text(j, i, txt, ha="center", va="center", fontsize=7)
+    for ax, title in zip(axes, ("lower tail tracking error", "error of Alg. 1 / error of Alg. 2"), strict=True):
+        ax.set_xticks(range(X), [fmt_value(xk, x) for x in xs], rotation=45, ha="right", fontsize=8)
+        ax.set_yticks(range(Y), [fmt_value(yk, y) for y in ys], fontsize=8)
+        ax.set_xlabel(_short_key(xk))
+        ax.set_ylabel(_short_key(yk))
+        ax.set_title(title, fontsize=9)
+    cb = fig.colorbar(im, ax=axes[1], fraction=0.05)
+    cb.set_label("log10 ratio (blue: Algorithm 2 lower)", fontsize=7)
+    fig.suptitle(f"held: {_held_text(md.held)}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def figures_named(report: str) -> list[str]:
@@ -690,4 +925,4 @@ def report_command(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__: list[str] = ["figures_named", "map_data", "read_sweep", "report_command", "write_report"]
+__all__: list[str] = ["crossing_text", "figures_named", "map_data", "read_sweep", "report_command", "write_report"]
