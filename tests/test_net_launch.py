@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -198,3 +199,11 @@ def test_router_config_takes_the_users_file_the_acl_and_certificates(tmp_path: P
     with pytest.raises(SecurityError, match="--acl needs --users"):
         router_security(build_parser().parse_args(["router", "--acl", str(sec.acl)]))
     assert router_security(build_parser().parse_args(["router"])) == (None, None)
+
+
+def test_the_holder_of_a_taken_port_is_named(taken_port: int) -> None:
+    from sim.net.ports import free_port, port_holder
+
+    holder = port_holder(taken_port)
+    assert holder is not None and holder.startswith(f"pid {os.getpid()} (")
+    assert port_holder(free_port()) is None  # nobody listens there

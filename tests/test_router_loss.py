@@ -305,7 +305,44 @@ def test_without_a_restart_every_agent_says_its_router_is_gone(tmp_path: Path) -
         assert ROUTER_GONE.search(p["detail"]), p["detail"]
         assert "no message from neighbour" not in p["detail"]
     (restart,) = summ["faults"]["router_restarts"]
-    assert restart["restarted_s"] is None
+    assert restart["restarted_s"] is None and restart["why_not"] == "restarts are off"
     (outage,) = summ["faults"]["router_outages"]
     assert outage["end_s"] is None and outage["agents"] == [1, 3, 5] and outage["duration_s"] > 1.5
     assert summ["degraded"] is True
+
+
+@pytest.mark.multiprocess
+@pytest.mark.usefixtures("no_process_left_behind")
+def test_a_port_squatter_is_named_when_the_router_cannot_be_restarted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The router dies and another process takes its port: the summary says the port was taken, and by whom."""
+    import socket
+    import sys
+
+    from sim.net.processes import spawn, stop_children
+    from sim.net.router import RouterSupervisor
+
+    monkeypatch.setattr(RouterSupervisor, "PORT_RETRY_S", 0.5)
+    said: list[str] = []
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        ep = f"tcp/127.0.0.1:{squatter.getsockname()[1]}"
+        dead = spawn("router", [sys.executable, "-c", "raise SystemExit(9)"], tmp_path)
+        dead.proc.wait()
+        handle = RunHandle("r", tmp_path, [dead])
+        sup = RouterSupervisor(dead, ep, tmp_path, [], False, 1, handle, said.append)
+        deadline = time.monotonic() + 60.0
+        while not (sup.events and sup.events[0]["why_not"]) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sup.close()
+        stop_children(handle.children, 0.5)
+    (event,) = sup.report(0.0)
+    assert event["restarted_s"] is None and event["exit_code"] == 9
+    assert event["why_not"].startswith(f"its port was taken by pid {os.getpid()} (")
+    assert "stayed taken for 0.5 s after it died" in event["why_not"]
+    scn = load(FILTER)
+    _, notes = degradation(scn, False, {"router_restarts": [event]})
+    assert any(f"not restarted: its port was taken by pid {os.getpid()}" in n for n in notes), notes
+    assert any("cannot restart the router" in m and "taken by pid" in m for m in said), said

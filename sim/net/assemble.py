@@ -300,7 +300,10 @@ def degradation(
         else:
             notes.append(what)
     for r in faults.get("router_restarts", []):
-        back = f"restarted at t = {r['restarted_s']:g} s" if r["restarted_s"] is not None else "not restarted"
+        if r["restarted_s"] is not None:
+            back = f"restarted at t = {r['restarted_s']:g} s"
+        else:
+            back = f"not restarted: {r['why_not']}" if r.get("why_not") else "not restarted"
         notes.append(f"the router on {r['endpoint']} died (exit {r['exit_code']}) at t = {r['died_s']:g} s; {back}")
     lost = faults.get("agents_lost", [])
     notes += loss_warnings(lost, faults.get("remaining"))

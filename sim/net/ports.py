@@ -7,6 +7,7 @@ peer every agent listens on a free loopback port of its own (:func:`peer_endpoin
 
 from __future__ import annotations
 
+import os
 import re
 import socket
 from collections.abc import Sequence
@@ -78,3 +79,36 @@ def peer_endpoints(ids: Sequence[int], proto: str) -> tuple[dict[int, tuple[list
     listen = {i: f"{proto}/127.0.0.1:{port}" for i, port in zip(ids, free_ports(len(ids)), strict=True)}
     order = list(ids)
     return {i: ([listen[j] for j in order[:n]], [listen[i]]) for n, i in enumerate(order)}, [listen[i] for i in order]
+
+
+def port_holder(port: int) -> str | None:
+    """Who listens on TCP ``port`` (any address): ``pid N (command line)``, from ``/proc``; None if unknown.
+
+    Linux only, and only processes whose file descriptors this user may read (its
+    own, or any as root): elsewhere, or for another user's process, None.
+    """
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(table) as fh:
+                rows = fh.read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            cols = row.split()
+            # local address "HEX_IP:HEX_PORT", state 0A is LISTEN, the socket's inode in column 9
+            if len(cols) > 9 and cols[3] == "0A" and int(cols[1].rsplit(":", 1)[1], 16) == port:
+                inodes.add(f"socket:[{cols[9]}]")
+    if not inodes:
+        return None
+    for pid in sorted((p for p in os.listdir("/proc") if p.isdigit()), key=int):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if not any(os.readlink(f"/proc/{pid}/fd/{fd}") in inodes for fd in fds):
+                continue
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                cmd = " ".join(fh.read().decode(errors="replace").replace("\0", " ").split())
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        return f"pid {pid} ({cmd[:80] or '?'})"
+    return None

@@ -19,7 +19,7 @@ from typing import Any
 
 from sim.net.assemble import seconds_since
 from sim.net.cmdline import hetdat_argv
-from sim.net.ports import host_port, resolve_endpoint
+from sim.net.ports import host_port, port_holder, resolve_endpoint
 from sim.net.processes import ONE_WORKER_ENV, Child, RunHandle, spawn, stop_children
 from sim.scenario.fields import ScenarioError
 
@@ -124,7 +124,8 @@ class RouterSupervisor:
     Attributes
     ----------
     events : list of dict
-        ``died_wall`` (``time.time()``), ``exit_code``, ``restarted_wall`` (None if not restarted).
+        ``died_wall`` (``time.time()``), ``exit_code``, ``restarted_wall`` (None if not restarted),
+        ``why_not`` (None if restarted).
     """
 
     PORT_RETRY_S = 10.0  # the dead router's port can stay taken a moment (sockets closing)
@@ -155,13 +156,16 @@ class RouterSupervisor:
     def report(self, origin: float) -> list[dict[str, Any]]:
         """The summary's ``faults.router_restarts``: each death, seconds since ``origin`` (wall clock).
 
-        Entries are ``died_s``, ``exit_code``, ``restarted_s`` (None: not restarted) and ``endpoint``.
+        Entries are ``died_s``, ``exit_code``, ``restarted_s`` (None: not restarted), ``why_not`` (why
+        not: restarts off or used up, its port taken and by whom if this user can see it, a start that
+        failed; None if restarted) and ``endpoint``.
         """
         return [
             {
                 "died_s": seconds_since(e["died_wall"], origin),
                 "exit_code": e["exit_code"],
                 "restarted_s": seconds_since(e["restarted_wall"], origin),
+                "why_not": e.get("why_not"),
                 "endpoint": self.endpoint,
             }
             for e in self.events
@@ -178,15 +182,16 @@ class RouterSupervisor:
             if self.router.alive:
                 continue
             died, code = time.time(), self.router.proc.returncode
-            event: dict[str, Any] = {"died_wall": died, "exit_code": code, "restarted_wall": None}
+            event: dict[str, Any] = {"died_wall": died, "exit_code": code, "restarted_wall": None, "why_not": None}
             self.events.append(event)
             ep = self.endpoint
             if len(self.events) > self.restarts:
                 more = f"restarted {self.restarts} time(s) already" if self.restarts else "restarts are off"
+                event["why_not"] = more
                 self.say(f"hetdat run: the router on {ep} died (exit {code}); not restarting it ({more})")
                 break
             self.say(f"hetdat run: the router on {ep} died (exit {code}); restarting it on the same endpoint")
-            new = self._restart(len(self.events))
+            new = self._restart(len(self.events), event)
             if new is None:
                 break
             children = self.handle.children
@@ -199,17 +204,25 @@ class RouterSupervisor:
             self.say(f"hetdat run: the router is back on {ep}, {event['restarted_wall'] - died:.1f} s after it died")
         self._closing.wait()
 
-    def _restart(self, n: int) -> Child | None:
+    def _restart(self, n: int, event: dict[str, Any]) -> Child | None:
+        """Start the router again (retrying a taken port for :attr:`PORT_RETRY_S`); None, and ``why_not``, if not."""
         deadline = time.monotonic() + self.PORT_RETRY_S
         while not self._closing.is_set():
             try:
                 return start_router(self.endpoint, self.log_dir, self.extra, self.tls, 1, f"router-restart-{n}")[0]
             except PortTaken:
                 if time.monotonic() > deadline:
-                    self.say(f"hetdat run: cannot restart the router: {self.endpoint} stayed taken")
+                    holder = port_holder(host_port(self.endpoint)[1])
+                    by = f" by {holder}" if holder else " by another process (this user cannot see which)"
+                    event["why_not"] = (
+                        f"its port was taken{by} and stayed taken for {self.PORT_RETRY_S:g} s after it died"
+                    )
+                    self.say(f"hetdat run: cannot restart the router on {self.endpoint}: {event['why_not']}")
                     return None
                 self._closing.wait(0.2)
             except ScenarioError as exc:
+                event["why_not"] = f"the new router did not start: {exc}"
                 self.say(f"hetdat run: cannot restart the router: {exc}")
                 return None
+        event["why_not"] = "the run ended first"
         return None
