@@ -3,13 +3,22 @@
 Workloads:
 
 - ``single_run_wall_s``: the paper's example, 100 s at dt = 1e-3, one run,
-  under Algorithm 1 with the boundary layer (mode ``robust``). As printed
-  (mode ``paper``) it diverges at t = 2.5 s and stops, which would time nothing.
-  ``single_run_wall_s_alg2`` is ``examples/paper-filter.toml`` (Algorithm 2).
+  under Algorithm 1 with the boundary layer (mode ``robust``), the compiled
+  loop warm (loaded from its cache). As printed (mode ``paper``) it diverges
+  at t = 2.5 s and stops, which would time nothing. ``single_run_wall_s_alg2``
+  is ``examples/paper-filter.toml`` (Algorithm 2).
+- ``naive_reference_wall_s``: the same run by the naive numpy loop of
+  :mod:`sim.bench.naive`, timed once in the same invocation;
+  ``single_over_naive`` is its time over the engine's, ``naive_max_abs_diff``
+  the largest difference of their positions.
+- ``first_run_wall_s``: the same run in a fresh process whose compiled-code
+  cache is an empty folder: compilation included (``first_run_process_wall_s``
+  adds the interpreter's start and the imports).
 - ``batch_agent_steps_per_s``: 1,000 variants of the paper's example (initial
   positions and gains beta_i drawn at random, references shared), Algorithm 1.
   ``batch_distinct_refs_agent_steps_per_s`` draws every variant its own
   references, which costs the sin/cos of every agent at every step.
+  ``batch_over_naive`` is its agent-steps per second over the naive loop's.
 - ``large_graph_agent_steps_per_s``: N = 10,000 agents (a third of each kind)
   on a random connected graph of mean degree 6, Algorithm 1 with the layer,
   references ``a_i [sin(pi t / 25), cos(pi t / 50)]`` with a_i drawn per agent.
@@ -20,22 +29,31 @@ Workloads:
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
 
+import numba
 import numpy as np
 
 from agents.references import sinusoid
 from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge
+from sim.bench.naive import naive_alg1
 from sim.engine.batch import simulate, simulate_batch
 from sim.scenario.model import Scenario, from_dict, load
 
 TARGETS = {
     "single_run_wall_s": ("<=", 3.0),
+    "single_over_naive": (">=", 100.0),
+    "batch_over_naive": (">=", 1000.0),
+    "first_run_wall_s": ("<=", 30.0),
     "impaired_over_clean_engine": ("<=", 1.5),
     "complete_graph_impaired_peak_mb": ("<=", 500.0),
     "batch_agent_steps_per_s": (">=", 2e7),
@@ -115,6 +133,9 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         assert not res.diverged, f"{key}: the benchmark run diverged"
         med, times = _median_time(lambda s=scn: simulate(s), rep)
         out[key], out[f"{key}_runs"] = med, times
+        if key == "single_run_wall_s":
+            out.update(bench_naive(scn, res.x, med, say))
+            out.update(bench_first_run(sets + [f"run.T={single_T}", f"run.tail_from={0.6 * single_T}"], say))
 
     out.update(bench_impaired(single_T, rep, say))
     say("complete_graph_impaired_peak_mb: 200 agents on a complete graph (39,800 links), impaired comm, 5 s")
@@ -133,6 +154,7 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
         med, times = _median_time(lambda s=scns: simulate_batch(s), rep)
         work = n_batch * len(base.agents) * base.run.n_steps
         out[key], out[f"{key}_runs"] = work / med, [work / t for t in times]
+    out["batch_over_naive"] = out["batch_agent_steps_per_s"] / out["naive_agent_steps_per_s"]
 
     n_large, large_T = (2000, 0.2) if quick else (10_000, 1.0)
     for key, alg in (("large_graph_agent_steps_per_s", 1), ("large_graph_agent_steps_per_s_alg2", 2)):
@@ -146,8 +168,62 @@ def bench_engine(repeats: int = 5, quick: bool = False, log: Callable[[str], Non
     out["targets"] = judge(TARGETS, out, not quick)
     out["quick"] = quick
     out["repeats"] = rep
-    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__}
+    out["machine"] = {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "load_average": os.getloadavg(),
+    }
     return out
+
+
+def bench_naive(scn: Scenario, x: Any, engine_s: float, say: Callable[[str], None]) -> dict[str, Any]:
+    """The naive reference loop on ``scn``, timed once, against the engine's median ``engine_s`` and positions ``x``."""
+    say(f"naive_reference_wall_s: the same run by sim/bench/naive.py, once ({scn.run.n_steps} steps)")
+    t0 = time.perf_counter()
+    naive_x = naive_alg1(scn)
+    wall = time.perf_counter() - t0
+    return {
+        "naive_reference_wall_s": wall,
+        "naive_agent_steps_per_s": len(scn.agents) * scn.run.n_steps / wall,
+        "naive_max_abs_diff": float(np.abs(naive_x - x).max()),
+        "single_over_naive": wall / engine_s,
+    }
+
+
+def bench_first_run(sets: list[str], say: Callable[[str], None]) -> dict[str, Any]:
+    """The paper's run in a fresh process with an empty compiled-code cache: the first run after an install."""
+    say("first_run_wall_s: paper.toml in a fresh process, empty cache folder (compiles the engine)")
+    code = (
+        "import sys, time, json\n"
+        "t0 = time.perf_counter()\n"
+        "from sim.engine.batch import simulate\n"
+        "from sim.scenario.model import load\n"
+        "scn = load(sys.argv[1], sys.argv[2:])\n"
+        "t1 = time.perf_counter()\n"
+        "simulate(scn)\n"
+        "print(json.dumps({'imports_s': t1 - t0, 'run_s': time.perf_counter() - t1}))\n"
+    )
+    root = str(EXAMPLES.parent)
+    with tempfile.TemporaryDirectory(prefix="hetdat-numba-") as cache:
+        env = {
+            **os.environ,
+            "NUMBA_CACHE_DIR": cache,
+            "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]),
+        }
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-c", code, str(EXAMPLES / "paper.toml"), *sets],
+            env=env, cwd=root, capture_output=True, text=True, timeout=1800, check=True,
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {
+        "first_run_wall_s": got["run_s"],
+        "first_run_process_wall_s": wall,
+        "first_run_said_compiling": "compiling the engine" in proc.stderr,
+    }
 
 
 def bench_impaired(T: float, repeats: int, say: Callable[[str], None]) -> dict[str, Any]:

@@ -110,42 +110,43 @@ arm_acceleration = _LAW["arm_acceleration"]
 
 # --------------------------------------------------------------------------- samples
 @numba.njit(cache=True)
-def record(k, s, b, dt, lim, alg, kinds, x, v, th, pf, qf, rec_x, rec_v, rec_th, rec_p, rec_q):  # noqa: ANN001, ANN201
-    """Check variant ``b`` for divergence at step ``k`` (NaN-ing it if so), write its sample ``s``; True if diverged.
+def record(s, b, lim, alg, kinds, x, v, th, pf, qf, rec_x, rec_v, rec_th, rec_p, rec_q):  # noqa: ANN001, ANN201
+    """Check variant ``b`` for divergence (NaN-ing its state if so) and write its sample ``s``; True if diverged.
 
-    Divergence is a non-finite state or one above ``lim`` in magnitude: x, v, an
-    Euler-Lagrange agent's theta_hat, and Algorithm 2's filter.
+    ``x, v, th, pf, qf`` are the variant's state, (N, ·). Divergence is a
+    non-finite state or one above ``lim`` in magnitude: x, v, an Euler-Lagrange
+    agent's theta_hat, and Algorithm 2's filter.
     """
-    N, P = x.shape[0], x.shape[2]
+    N, P = x.shape[0], x.shape[1]
     bad = False
     for n in range(N):
         for c in range(P):
-            for a in (x[n, b, c], v[n, b, c]):
+            for a in (x[n, c], v[n, c]):
                 if not math.isfinite(a) or abs(a) > lim:
                     bad = True
             if alg == 2:
-                for a in (pf[n, b, c], qf[n, b, c]):
+                for a in (pf[n, c], qf[n, c]):
                     if not math.isfinite(a) or abs(a) > lim:
                         bad = True
         for j in range(N_THETA[kinds[n]]):
-            a = th[n, b, j]
+            a = th[n, j]
             if not math.isfinite(a) or abs(a) > lim:
                 bad = True
     if bad:
-        x[:, b, :] = np.nan
-        v[:, b, :] = np.nan
-        th[:, b, :] = np.nan
-        if alg == 2:
-            pf[:, b, :] = np.nan
-            qf[:, b, :] = np.nan
-    rec_x[s, :, b, :] = x[:, b, :]
-    rec_v[s, :, b, :] = v[:, b, :]
+        x[:] = np.nan
+        v[:] = np.nan
+        th[:] = np.nan
+        pf[:] = np.nan
+        qf[:] = np.nan
     for n in range(N):
+        for c in range(P):
+            rec_x[s, n, b, c] = x[n, c]
+            rec_v[s, n, b, c] = v[n, c]
+            if alg == 2:
+                rec_p[s, n, b, c] = pf[n, c]
+                rec_q[s, n, b, c] = qf[n, c]
         for j in range(N_THETA[kinds[n]]):
-            rec_th[s, n, b, j] = th[n, b, j]
-    if alg == 2:
-        rec_p[s, :, b, :] = pf[:, b, :]
-        rec_q[s, :, b, :] = qf[:, b, :]
+            rec_th[s, n, b, j] = th[n, j]
     return bad
 
 
@@ -155,182 +156,12 @@ def record_all(k, s, dt, lim, alg, kinds, x, v, th, pf, qf, rec, diverged, diver
     rec_x, rec_v, rec_th, rec_p, rec_q = rec
     for b in range(x.shape[1]):
         if not diverged[b]:
-            if record(k, s, b, dt, lim, alg, kinds, x, v, th, pf, qf, rec_x, rec_v, rec_th, rec_p, rec_q):
+            xs, vs, ths = x[:, b, :].copy(), v[:, b, :].copy(), th[:, b, :].copy()
+            ps, qs = pf[:, b, :].copy(), qf[:, b, :].copy()
+            if record(s, b, lim, alg, kinds, xs, vs, ths, ps, qs, rec_x, rec_v, rec_th, rec_p, rec_q):
                 diverged[b] = True
                 diverged_at[b] = k * dt
-
-
-# --------------------------------------------------------------------------- the plants
-@numba.njit(cache=True)
-def regressor(kind, n, b, x, v, th, plant, chi, psi, s, y_theta, yt_s):  # noqa: ANN001, ANN201
-    """``Y(x, v, chi, psi) theta_hat`` into ``y_theta`` and ``Y^T s`` into ``yt_s``, for agent n of variant b."""
-    if kind == POINT_MASS:
-        t0, t1 = th[n, b, 0], th[n, b, 1]
-        for c in range(len(chi)):
-            y_theta[c] = point_mass_y_theta(chi[c], psi[c], t0, t1)
-        yt_s[0] = dot(chi, s)
-        yt_s[1] = dot(psi, s)
-    else:
-        x1, x2, v1, v2, g0 = x[n, b, 0], x[n, b, 1], v[n, b, 0], v[n, b, 1], plant[n, b, 0]
-        a1, a2, b1, b2 = chi[0], chi[1], psi[0], psi[1]
-        t = th[n, b]
-        f1, f2 = arm_y_theta(x1, x2, v1, v2, a1, a2, b1, b2, g0, t[0], t[1], t[2], t[3], t[4])
-        y_theta[0] = f1
-        y_theta[1] = f2
-        w1, w2, w3, w4, w5 = arm_yt_s(x1, x2, v1, v2, a1, a2, b1, b2, g0, s[0], s[1])
-        yt_s[0] = w1
-        yt_s[1] = w2
-        yt_s[2] = w3
-        yt_s[3] = w4
-        yt_s[4] = w5
-
-
-@numba.njit(cache=True)
-def acceleration(kind, n, b, x, v, u, plant, out):  # noqa: ANN001, ANN201
-    """The plant's acceleration under input ``u`` (a row of p floats) into ``out``, for agent n of variant b."""
-    if kind == POINT_MASS:
-        m, c = plant[n, b, 0], plant[n, b, 1]
-        for j in range(len(out)):
-            out[j] = point_mass_acceleration(v[n, b, j], u[j], m, c)
-    else:
-        g0, t = plant[n, b, 0], plant[n, b]
-        x1, x2, v1, v2 = x[n, b, 0], x[n, b, 1], v[n, b, 0], v[n, b, 1]
-        a1, a2 = arm_acceleration(x1, x2, v1, v2, u[0], u[1], g0, t[1], t[2], t[3], t[4], t[5])
-        out[0] = a1
-        out[1] = a2
-
-
-@numba.njit(cache=True)
-def adapt(kind, n, b, th, h, yt_s):  # noqa: ANN001, ANN201
-    """``theta_hat + h theta_hat'`` with ``theta_hat' = -Y^T s``: one controller step of the estimate."""
-    for j in range(N_THETA[kind]):
-        th[n, b, j] = th[n, b, j] + h * -yt_s[j]
-
-
-# --------------------------------------------------------------------------- neighbours
-@numba.njit(cache=True)
-def publish_and_hold(k, c, b, vals, beta, alg, ring, L, held, vbounds, ch_rows, ch_src, ch_noise, noise_on):  # noqa: ANN001, ANN201
-    """Step k of variant b on its links: the senders' values into the ring, then each message that becomes held.
-
-    ``vals`` are the senders' published values (N, p): x under Algorithm 1, z = p + q
-    under Algorithm 2, with the sender's filter gain ``beta[n]`` beside it; a held
-    value gets its sensing noise added (``noise_on``).
-    """
-    N, B, P = vals.shape[0], ring.shape[0] // (L * vals.shape[0]), vals.shape[1]
-    base = (k % L) * N * B
-    for n in range(N):
-        row = base + n * B + b
-        for j in range(P):
-            ring[row, j] = vals[n, j]
-        if alg == 2:
-            ring[row, P] = beta[n]
-    W = ring.shape[1]
-    for i in range(vbounds[b, c], vbounds[b, c + 1]):
-        r, src = ch_rows[i], ch_src[i]
-        for j in range(W):
-            held[r, j] = ring[src, j] + ch_noise[i, j] if noise_on else ring[src, j]
-
-
-@numba.njit(cache=True)
-def neighbour_terms(c, b, B, alg, edge, impaired, w, vals, beta, first, nbr, held, active, all_active, out):  # noqa: ANN001, ANN201
-    """Algorithm 1's ``e_i`` or Algorithm 2's filter coupling of every agent of variant b into ``out`` (N, p).
-
-    Each sum runs over agent i's neighbours in ascending id order, term after term,
-    as an agent process sums its neighbours' messages. Ideal links read the
-    neighbours' values of this step (``vals``); impaired ones the value each link
-    holds, an inactive link's term being 0. ``beta`` is every agent's filter gain.
-    """
-    N, P = vals.shape[0], vals.shape[1]
-    for n in range(N):
-        lo, hi = first[n], first[n + 1]
-        bi = beta[n]
-        for j in range(P):
-            zi = vals[n, j]
-            acc = 0.0
-            for e in range(lo, hi):
-                if impaired:
-                    row = e * B + b
-                    d = zi - held[row, j]
-                    if alg == 2 and edge:
-                        d = edge_coupling_term(d, edge_gain(bi, held[row, P]), w)
-                    if not all_active[c] and not active[c, row]:
-                        d = 0.0
-                else:
-                    d = zi - vals[nbr[e], j]
-                    if alg == 2 and edge:
-                        d = edge_coupling_term(d, edge_gain(bi, beta[nbr[e]]), w)
-                acc = d if e == lo else acc + d
-            if alg == 2 and not edge:
-                acc = node_coupling(acc, bi, w)
-            out[n, j] = acc
-
-
-# --------------------------------------------------------------------------- one agent's step
-@numba.njit(cache=True)
-def agent_step(k, n, b, alg, dt, w, kinds, gains, plant, period, offset, x, v, th, pf, qf, uh, r, vr, ar, e, tmp):  # noqa: ANN001, ANN201
-    """Agent n of variant b from step k to k + 1: its law if it updates now, its plant, its controller states.
-
-    ``e`` is its row of neighbour terms (Algorithm 1's ``e_i``, Algorithm 2's
-    coupling); ``r, vr, ar`` its reference rows at step k. The input is held in
-    ``uh`` between updates (a single integrator's velocity is its input); the
-    controller states move by ``period dt`` times their rates at each update.
-    """
-    kind, per, off = kinds[n], period[n, b], offset[n, b]
-    upd = k >= off and (k - off) % per == 0
-    h = float(per) * dt
-    P = x.shape[2]
-    g = gains[n, b]
-    beta, alpha, eta, kappa, mu = g[0], g[1], g[2], g[3], g[5]
-    sig0, sig1, sig2, y_theta, acc, qd, yt_s = tmp[0], tmp[1], tmp[2], tmp[3], tmp[4], tmp[5], tmp[6]
-    if upd:
-        if alg == 1:
-            for j in range(P):
-                xj, vj, ej = x[n, b, j], v[n, b, j], e[j]
-                if kind == SINGLE:
-                    v[n, b, j] = alg1_single(xj, ej, r[j], vr[j], beta, w)
-                elif kind == DOUBLE:
-                    uh[n, b, j] = alg1_double(xj, vj, ej, r[j], vr[j], ar[j], beta, w)
-                else:
-                    ups, nu, s = alg1_el_signals(xj, vj, ej, r[j], vr[j], ar[j], beta, w)
-                    sig0[j], sig1[j], sig2[j] = ups, nu, s
-            if kind >= POINT_MASS:
-                regressor(kind, n, b, x, v, th, plant, sig0, sig1, sig2, y_theta, yt_s)
-                for j in range(P):
-                    uh[n, b, j] = alg1_el_input(y_theta[j], sig2[j], e[j], alpha)
-                adapt(kind, n, b, th, h, yt_s)
-        else:
-            for j in range(P):
-                _, qdj = filter_derivative(pf[n, b, j], qf[n, b, j], e[j], r[j], vr[j], ar[j], kappa)
-                qd[j] = qdj
-                xj, vj, pj, qj = x[n, b, j], v[n, b, j], pf[n, b, j], qf[n, b, j]
-                if kind == SINGLE:
-                    v[n, b, j] = alg2_single(xj, pj, qj, eta, w)
-                elif kind == DOUBLE:
-                    uh[n, b, j] = alg2_double(xj, vj, pj, qj, qdj, eta, w)
-                else:
-                    s, chi, psi = alg2_el_signals(xj, vj, pj, qj, qdj, mu)
-                    sig0[j], sig1[j], sig2[j] = chi, psi, s
-            if kind >= POINT_MASS:
-                regressor(kind, n, b, x, v, th, plant, sig0, sig1, sig2, y_theta, yt_s)
-                for j in range(P):
-                    uh[n, b, j] = alg2_el_input(y_theta[j], sig2[j], alpha)
-                adapt(kind, n, b, th, h, yt_s)
-    if kind == SINGLE:
-        for j in range(P):
-            x[n, b, j] = x[n, b, j] + dt * v[n, b, j]
-    else:
-        if kind == DOUBLE:
-            for j in range(P):
-                acc[j] = uh[n, b, j]
-        else:
-            acceleration(kind, n, b, x, v, uh[n, b], plant, acc)
-        for j in range(P):
-            x[n, b, j] = x[n, b, j] + dt * v[n, b, j]
-            v[n, b, j] = v[n, b, j] + dt * acc[j]
-    if alg == 2 and upd:
-        for j in range(P):
-            pf[n, b, j] = pf[n, b, j] + h * qf[n, b, j]
-            qf[n, b, j] = qf[n, b, j] + h * qd[j]
+                x[:, b, :], v[:, b, :], th[:, b, :], pf[:, b, :], qf[:, b, :] = xs, vs, ths, ps, qs
 
 
 # --------------------------------------------------------------------------- a chunk of steps
@@ -373,33 +204,181 @@ def run_chunk(  # noqa: ANN201
     ring, held, vbounds, ch_rows, ch_src, ch_noise, active, all_active = feed
     rec_x, rec_v, rec_th, rec_p, rec_q = rec
     N, B, P = x.shape[0], x.shape[1], x.shape[2]
-    vals = np.empty((N, P))
-    beta = np.zeros(N)
-    terms = np.empty((N, P))
-    tmp = np.empty((6, P))
-    scratch = (tmp[0], tmp[1], tmp[2], tmp[3], tmp[4], tmp[5], np.empty(5))
+    W = ring.shape[1]
+    vals = np.empty((N, P))  # what each agent publishes at this step: x, or z = p + q
+    beta = np.zeros(N)  # each agent's filter gain at this step (Algorithm 2)
+    terms = np.empty((N, P))  # each agent's e_i (Algorithm 1) or filter coupling (Algorithm 2)
+    sig = np.empty((3, P))  # an Euler-Lagrange agent's (ups, nu, s) or (chi, psi, s)
+    chi, psi, s_row = sig[0], sig[1], sig[2]
+    y_theta = np.empty(P)
+    yt_s = np.empty(5)
+    acc = np.empty(P)
+    qd = np.empty(P)
+    xs, vs, ps, qs, us = np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P))
+    ths, gs, pl = np.empty((N, th.shape[2])), np.empty((N, 6)), np.empty((N, 6))
+    pe, of = np.empty(N, dtype=np.int64), np.empty(N, dtype=np.int64)
+    # One body, no helper taking arrays: a helper's array arguments cost a reference count
+    # each per call, more than the arithmetic of a step.
     for b in range(B):
         if diverged[b]:
             continue
         br = 0 if shared else b
+        # Variant b's state and tables, contiguous for the chunk (in the batch they lie B rows apart).
+        for n in range(N):
+            for j in range(P):
+                xs[n, j], vs[n, j], ps[n, j], qs[n, j], us[n, j] = (
+                    x[n, b, j],
+                    v[n, b, j],
+                    pf[n, b, j],
+                    qf[n, b, j],
+                    uh[n, b, j],
+                )
+            for j in range(th.shape[2]):
+                ths[n, j] = th[n, b, j]
+            for j in range(6):
+                gs[n, j], pl[n, j] = gains[n, b, j], plant[n, b, j]
+            pe[n], of[n] = period[n, b], offset[n, b]
         for c in range(kk):
             k = k0 + c
             if k % every == 0:
-                if record(k, k // every, b, dt, lim, alg, kinds, x, v, th, pf, qf, rec_x, rec_v, rec_th, rec_p, rec_q):
+                if record(k // every, b, lim, alg, kinds, xs, vs, ths, ps, qs, rec_x, rec_v, rec_th, rec_p, rec_q):
                     diverged[b] = True
                     diverged_at[b] = k * dt
                     stop_k[b] = k
                     break
             for n in range(N):
                 for j in range(P):
-                    vals[n, j] = x[n, b, j] if alg == 1 else pf[n, b, j] + qf[n, b, j]
+                    vals[n, j] = xs[n, j] if alg == 1 else ps[n, j] + qs[n, j]
                 if alg == 2:
                     beta[n] = bt[c, n, b]
+
+            # ---- links: the senders' values of step k into the ring, then each message held from now
             if impaired:
-                publish_and_hold(k, c, b, vals, beta, alg, ring, L, held, vbounds, ch_rows, ch_src, ch_noise, noise_on)
-            neighbour_terms(c, b, B, alg, edge, impaired, w, vals, beta, first, nbr, held, active, all_active, terms)
+                base = (k % L) * N * B
+                for n in range(N):
+                    row = base + n * B + b
+                    for j in range(P):
+                        ring[row, j] = vals[n, j]
+                    if alg == 2:
+                        ring[row, P] = beta[n]
+                for i in range(vbounds[b, c], vbounds[b, c + 1]):
+                    r, src = ch_rows[i], ch_src[i]
+                    for j in range(W):
+                        held[r, j] = ring[src, j] + ch_noise[i, j] if noise_on else ring[src, j]
+
+            # ---- neighbour terms: summed over each agent's neighbours in ascending id order, term after
+            # term, as an agent process sums its messages; an inactive link's term is 0
             for n in range(N):
-                agent_step(
-                    k, n, b, alg, dt, w, kinds, gains, plant, period, offset, x, v, th, pf, qf, uh,
-                    R[c, n, br], VR[c, n, br], AR[c, n, br], terms[n], scratch,
-                )  # fmt: skip
+                lo, hi = first[n], first[n + 1]
+                bi = beta[n]
+                for j in range(P):
+                    zi = vals[n, j]
+                    tot = 0.0
+                    for e in range(lo, hi):
+                        if impaired:
+                            row = e * B + b
+                            d = zi - held[row, j]
+                            if alg == 2 and edge:
+                                d = edge_coupling_term(d, edge_gain(bi, held[row, P]), w)
+                            if not all_active[c] and not active[c, row]:
+                                d = 0.0
+                        else:
+                            d = zi - vals[nbr[e], j]
+                            if alg == 2 and edge:
+                                d = edge_coupling_term(d, edge_gain(bi, beta[nbr[e]]), w)
+                        tot = d if e == lo else tot + d
+                    if alg == 2 and not edge:
+                        tot = node_coupling(tot, bi, w)
+                    terms[n, j] = tot
+
+            # ---- each agent: its law if it updates now (the input held in uh between updates, a single
+            # integrator's velocity being its input), its plant, its controller states by period dt
+            for n in range(N):
+                kind, per, off = kinds[n], pe[n], of[n]
+                upd = k >= off and (k - off) % per == 0
+                h = float(per) * dt
+                bet, alpha, eta, kappa, mu = (
+                    gs[n, 0],
+                    gs[n, 1],
+                    gs[n, 2],
+                    gs[n, 3],
+                    gs[n, 5],
+                )
+                if upd:
+                    for j in range(P):
+                        xj, vj, ej = xs[n, j], vs[n, j], terms[n, j]
+                        r, vr, ar = R[c, n, br, j], VR[c, n, br, j], AR[c, n, br, j]
+                        if alg == 1:
+                            if kind == SINGLE:
+                                vs[n, j] = alg1_single(xj, ej, r, vr, bet, w)
+                            elif kind == DOUBLE:
+                                us[n, j] = alg1_double(xj, vj, ej, r, vr, ar, bet, w)
+                            else:
+                                chi[j], psi[j], s_row[j] = alg1_el_signals(xj, vj, ej, r, vr, ar, bet, w)
+                        else:
+                            pj, qj = ps[n, j], qs[n, j]
+                            _, qdj = filter_derivative(pj, qj, ej, r, vr, ar, kappa)
+                            qd[j] = qdj
+                            if kind == SINGLE:
+                                vs[n, j] = alg2_single(xj, pj, qj, eta, w)
+                            elif kind == DOUBLE:
+                                us[n, j] = alg2_double(xj, vj, pj, qj, qdj, eta, w)
+                            else:
+                                s_row[j], chi[j], psi[j] = alg2_el_signals(xj, vj, pj, qj, qdj, mu)
+                    if kind >= POINT_MASS:  # Y theta_hat and Y^T s of its plant
+                        if kind == POINT_MASS:
+                            t0, t1 = ths[n, 0], ths[n, 1]
+                            for j in range(P):
+                                y_theta[j] = point_mass_y_theta(chi[j], psi[j], t0, t1)
+                            yt_s[0] = dot(chi, s_row)
+                            yt_s[1] = dot(psi, s_row)
+                        else:
+                            x1, x2, v1, v2, g0 = xs[n, 0], xs[n, 1], vs[n, 0], vs[n, 1], pl[n, 0]
+                            a1, a2, b1, b2 = chi[0], chi[1], psi[0], psi[1]
+                            t1, t2, t3, t4, t5 = ths[n, 0], ths[n, 1], ths[n, 2], ths[n, 3], ths[n, 4]
+                            y_theta[0], y_theta[1] = arm_y_theta(x1, x2, v1, v2, a1, a2, b1, b2, g0, t1, t2, t3, t4, t5)
+                            yt_s[0], yt_s[1], yt_s[2], yt_s[3], yt_s[4] = arm_yt_s(
+                                x1, x2, v1, v2, a1, a2, b1, b2, g0, s_row[0], s_row[1]
+                            )
+                        for j in range(P):
+                            if alg == 1:
+                                us[n, j] = alg1_el_input(y_theta[j], s_row[j], terms[n, j], alpha)
+                            else:
+                                us[n, j] = alg2_el_input(y_theta[j], s_row[j], alpha)
+                        for j in range(N_THETA[kind]):  # theta_hat' = -Y^T s
+                            ths[n, j] = ths[n, j] + h * -yt_s[j]
+                # the plant, every step, from the state of step k and the input applied
+                if kind == SINGLE:
+                    for j in range(P):
+                        xs[n, j] = xs[n, j] + dt * vs[n, j]
+                else:
+                    if kind == DOUBLE:
+                        for j in range(P):
+                            acc[j] = us[n, j]
+                    elif kind == POINT_MASS:
+                        m, cc = pl[n, 0], pl[n, 1]
+                        for j in range(P):
+                            acc[j] = point_mass_acceleration(vs[n, j], us[n, j], m, cc)
+                    else:
+                        g0, t1, t2, t3, t4, t5 = (pl[n, 0], pl[n, 1], pl[n, 2], pl[n, 3],
+                                                  pl[n, 4], pl[n, 5])  # fmt: skip
+                        x1, x2, v1, v2 = xs[n, 0], xs[n, 1], vs[n, 0], vs[n, 1]
+                        acc[0], acc[1] = arm_acceleration(x1, x2, v1, v2, us[n, 0], us[n, 1], g0, t1, t2, t3, t4, t5)
+                    for j in range(P):
+                        xs[n, j] = xs[n, j] + dt * vs[n, j]
+                        vs[n, j] = vs[n, j] + dt * acc[j]
+                if alg == 2 and upd:
+                    for j in range(P):
+                        ps[n, j] = ps[n, j] + h * qs[n, j]
+                        qs[n, j] = qs[n, j] + h * qd[j]
+        for n in range(N):
+            for j in range(P):
+                x[n, b, j], v[n, b, j], pf[n, b, j], qf[n, b, j], uh[n, b, j] = (
+                    xs[n, j],
+                    vs[n, j],
+                    ps[n, j],
+                    qs[n, j],
+                    us[n, j],
+                )
+            for j in range(th.shape[2]):
+                th[n, b, j] = ths[n, j]
