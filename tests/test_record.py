@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -22,6 +23,12 @@ from sim.record import convert, draw, live, view
 
 ROOT = Path(__file__).resolve().parents[1]
 RRD_MAGIC = b"RRF2"
+
+
+def current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def read_rrd(path: Path) -> dict[str, list]:
@@ -71,6 +78,7 @@ def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytes
     assert rrd.stat().st_size > 10_000
     assert rrd.read_bytes()[:4] == RRD_MAGIC
     assert not list(run_dir.glob(".recording.rrd.*"))  # the temporary file is gone
+    assert stat.S_IMODE(rrd.stat().st_mode) == 0o666 & ~current_umask()  # as any result: the umask's mode
 
     data = np.load(run_dir / "trajectory.npz")
     t, x, r_avg = data["t"], data["x"], data["r_avg"]

@@ -96,7 +96,7 @@ def record_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     start = time.perf_counter()
     out = run_dir / RRD_NAME
-    with atomic_path(out) as tmp:
+    with atomic_path(out, share=True) as tmp:  # a result like the others: the umask says who may read it
         record_arrays(
             tmp, arrays["t"], x, arrays["r_avg"], arrays["ids"].tolist(), [str(k) for k in arrays["kinds"]], theta_hat
         )
