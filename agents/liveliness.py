@@ -94,7 +94,10 @@ class Liveliness:
                     rejoined.append((j, k, d.received))
                 if j in self._spec.neighbours:
                     self._receiver.readmit(j, d.received)
-                    self._say(f"agent {self._spec.id}: neighbour {j} is back at step {k}")
+                    self._say(
+                        f"agent {self._spec.id}: neighbour {j}'s token is back at step {k} of this agent; "
+                        "its data count again from its first message"
+                    )
             return
         self.gone.add(j)
         self.going.setdefault(j, d.received)

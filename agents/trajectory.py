@@ -144,7 +144,9 @@ class Trajectory:
         self.epoch_wall = math.nan
         # Agents lost while this one stepped: (id, step, wall time noticed, wall time last heard from).
         self.lost: list[tuple[int, int, float, float]] = []
-        self.rejoined: list[tuple[int, int, float]] = []  # lost agents back (realtime): id, step, wall time
+        # Lost agents back (realtime): id, this agent's step when it saw the token again, wall time.
+        self.rejoined: list[tuple[int, int, float]] = []
+        self.resumed: list[tuple[int, float]] = []  # this agent's own rejoins: the first step it took, wall time
         self.write_error: str | None = None  # the last failed write of the agent's file, one line
         self.write_errors: list[dict[str, Any]] = []  # every kind of failed write (write_error_entry), with a count
         self._end_fd: int | None = None  # the reserved end record, open for writing in place
@@ -273,6 +275,7 @@ class Trajectory:
             # not a neighbour).
             "lost": np.array(self.lost, dtype=float).reshape(-1, 4),
             "rejoined": np.array(self.rejoined, dtype=float).reshape(-1, 3),  # id, step, wall time
+            "resumed": np.array(self.resumed, dtype=float).reshape(-1, 2),  # its own first step back, wall time
         }
         src, dst = link_ends(rx.links)
         out["link_src"], out["link_dst"] = src, dst
@@ -428,4 +431,10 @@ class Trajectory:
             write_part(part_path(out_dir, spec.id, 0), {**f, "status": np.str_(RUNNING)})
             whole.unlink()
         self._n_parts = max((n for n, _ in parts_of(out_dir, spec.id)), default=-1) + 1
-        self._say(f"agent {spec.id}: rejoining at step {k} from its sample at t = {float(f['t'][-1]):g} s")
+        earlier = np.asarray(f.get("resumed", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+        self.resumed = [(int(a), float(b)) for a, b in earlier] + [(k, time.time())]
+        # Its neighbours saw its token (declared before this) a little earlier, at a step of their own clocks.
+        self._say(
+            f"agent {spec.id}: rejoining: its first step back is {k} (t = {k * settings.dt:g} s, "
+            f"{settings.start_margin_s:g} s ahead of the run's clock) from its sample at t = {float(f['t'][-1]):g} s"
+        )

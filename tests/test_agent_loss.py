@@ -222,6 +222,7 @@ def test_a_lost_agent_rejoins_a_realtime_run(tmp_path: Path) -> None:
     assert summ["processes"][str(VICTIM)]["status"] == "done"
     (entry,) = summ["faults"]["agents_lost"]
     assert entry["id"] == VICTIM and entry["rejoined_t"] is not None and entry["rejoined_t"] > entry["t"]
+    assert entry["resumed_t"] is not None and entry["resumed_t"] >= entry["rejoined_t"]  # token first, then steps
     for i in (2, 4):  # its neighbours took it back
         f = load_agent_file(tmp_path / "agents", i)
         assert f is not None and int(f["rejoined"][0, 0]) == VICTIM  # type: ignore[index]
@@ -250,3 +251,28 @@ def test_rejoin_without_what_it_needs_is_one_line(
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err, err
+
+
+def test_a_rejoined_agent_and_its_neighbours_say_what_each_step_means(tmp_path: Path) -> None:
+    """Its neighbours saw its token at a step of their own; it says the first step it took back; the summary: both."""
+    from sim.net.faults import agents_lost, loss_warnings
+
+    sets = [*SETS, "run.mode=realtime", "run.dt=1e-2", "run.T=3"]  # it dies at step 200 of 300, noticed 0.5 s later
+    outcomes = run_with_a_death(FILTER, tmp_path, "continue", sets)
+    assert VICTIM not in outcomes and len(outcomes) == 5
+    longer = load(FILTER, [*sets, "run.T=600"])  # the run's clock is still before its end when it rejoins
+    settings = dataclasses.replace(node_settings(longer, "loss", out_dir=str(tmp_path)), rejoin=True)
+    said: list[str] = []
+    node = Node(longer.agent(VICTIM), settings, MemoryBus().transport(), say=said.append)
+    node.trajectory.resume()
+    k = node.stepper.k
+    ((first, _),) = node.trajectory.resumed
+    assert first == k and any(f"its first step back is {k} (t = {k * 1e-2:g} s" in m for m in said), said
+    files = {i: load_agent_file(tmp_path, i) for i in longer.ids}
+    files[VICTIM] = node.trajectory.arrays("running", "")
+    seen_at = k - 36  # a neighbour saw its token back before it took its first step
+    files[2] = {**files[2], "rejoined": np.array([[VICTIM, seen_at, time.time()]])}  # type: ignore[dict-item]
+    (entry,) = agents_lost(longer, files)  # type: ignore[arg-type]
+    assert entry["rejoined_t"] == pytest.approx(seen_at * 1e-2) and entry["resumed_t"] == pytest.approx(k * 1e-2)
+    (note,) = loss_warnings([entry], None)
+    assert f"stepped again from t = {k * 1e-2:g} s (its token seen again at t = {seen_at * 1e-2:g} s)" in note

@@ -44,8 +44,11 @@ def agents_lost(
         ``detected_from = "last message"``, from the last message a neighbour had
         from it, to the first notice; ``samples_until_s``, the last sample of the
         lost agent's own file (None if it left none); ``rejoined_t``, the model
-        time at which the first agent took it back (realtime ``--rejoin``; None
-        if it never came back).
+        time at which the first agent saw its token again (realtime ``--rejoin``;
+        None if it never came back); ``resumed_t``, the model time of the first
+        step it took back, as its own file says (later than ``rejoined_t``: a
+        rejoining agent declares its token, then starts ``start_margin_s`` ahead
+        of the run's clock; None if its file does not say).
     """
     seen: dict[int, list[tuple[int, int, float, float]]] = {}
     back: dict[int, list[int]] = {}
@@ -65,15 +68,19 @@ def agents_lost(
             died, basis = (max(heard) if heard else math.nan), "last message"
         own = files.get(j)
         t_own = own.get("t") if own is not None else None
+        lost_k = min(r[1] for r in rows)
+        mine = np.asarray(own.get("resumed", np.zeros((0, 2))) if own is not None else np.zeros((0, 2)), dtype=float)
+        resumed = [int(k) for k, _ in mine.reshape(-1, 2) if k >= lost_k]
         out.append(
             {
                 "id": j,
-                "t": round(min(r[1] for r in rows) * scn.run.dt, 9),
+                "t": round(lost_k * scn.run.dt, 9),
                 "noticed_by": sorted(r[0] for r in rows),
                 "detected_after_s": round(noticed - died, 4) if math.isfinite(died) else None,
                 "detected_from": basis,
                 "samples_until_s": float(t_own[-1]) if t_own is not None and len(t_own) else None,
                 "rejoined_t": round(min(back[j]) * scn.run.dt, 9) if j in back else None,
+                "resumed_t": round(min(resumed) * scn.run.dt, 9) if resumed else None,
             }
         )
     return out
@@ -126,8 +133,12 @@ def loss_warnings(lost: list[dict[str, Any]], remaining: Mapping[str, Any] | Non
     for e in lost:
         took = "" if e["detected_after_s"] is None else f", noticed {e['detected_after_s']:.3g} s after its "
         took += "" if e["detected_after_s"] is None else e["detected_from"]
+        back = ""
+        if e.get("resumed_t") is not None:
+            seen = f" (its token seen again at t = {e['rejoined_t']:g} s)" if e.get("rejoined_t") is not None else ""
+            back = f"; it rejoined and stepped again from t = {e['resumed_t']:g} s{seen}"
         notes.append(
-            f"agent {e['id']} lost at t = {e['t']:g} s{took}; the others went on without it: the result is "
+            f"agent {e['id']} lost at t = {e['t']:g} s{took}; the others went on without it{back}: the result is "
             "not the scenario's"
         )
     if remaining is not None and not remaining["connected"]:
