@@ -382,7 +382,8 @@ def _map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str |
         return None, "the trade-off map needs both algorithms, a sensing key and a comm key in one sweep", []
     _map_figure(sw, md, out, name)
     S, C = len(md.sense), len(md.comm)
-    total = S * C
+    # a pair merged folders did not run is no pair: counted apart from those where both diverged
+    total = sum(md.e1[i][j].n > 0 and md.e2[i][j].n > 0 for i in range(S) for j in range(C))
     w2 = sum(md.winner(i, j) == 2 for i in range(S) for j in range(C))
     w1 = sum(md.winner(i, j) == 1 for i in range(S) for j in range(C))
     div1 = [s for i, s in enumerate(md.sense) if any(md.e1[i][j].diverged for j in range(C))]
