@@ -158,3 +158,32 @@ def test_the_same_run_gives_the_same_pdf(run, tmp_path: Path) -> None:  # noqa: 
     figures.plot_trajectories(res, scn, tmp_path / "1.png", tmp_path / "1.pdf")
     figures.plot_trajectories(res, scn, tmp_path / "2.png", tmp_path / "2.pdf")
     assert (tmp_path / "1.pdf").read_bytes() == (tmp_path / "2.pdf").read_bytes()
+
+
+def test_a_team_of_100_draws_a_stated_sample_and_errors_over_everyone(tmp_path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    agents = "".join(
+        f'[[agents]]\nid = {i}\nkind = "{"single" if i % 2 else "double"}"\nx0 = [{i % 7}.0]\n'
+        f"reference = {{ kind = \"constant\", value = [{i % 5}.0] }}\n"
+        for i in range(1, 101)
+    )
+    path = tmp_path / "big.toml"
+    path.write_text(
+        'name = "hundred"\n[run]\nT = 0.2\ndt = 1e-3\ntail_from = 0.1\nsample_dt = 0.01\n'
+        '[algorithm]\nid = 1\nmode = "robust"\n[graph]\nkind = "ring"\n' + agents
+    )
+    scn = load(path)
+    res = simulate(scn)
+    fig = figures.trajectory_figure(res, scn)
+    try:
+        top = fig.axes[0]
+        assert len(top.get_lines()) == figures.MAX_DRAWN + 1  # the sample and the average
+        labels = [t.get_text() for t in top.get_legend().get_texts()]
+        assert labels[0] == "1 (single)" and "100 (double)" in labels
+        assert labels[-1] == f"({figures.MAX_DRAWN} of 100 agents drawn)"
+        assert top.get_ylabel() == "x[0] (scenario units)" and len(fig.axes) == 2  # p = 1: one panel, errors
+        track = fig.axes[1].get_lines()[0]
+        np.testing.assert_allclose(track.get_ydata(), np.maximum(tracking_error(res.x, res.r_avg), 1e-12))
+    finally:
+        plt.close(fig)

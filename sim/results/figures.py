@@ -174,8 +174,11 @@ def error_series(x: NDArray, r_avg: NDArray) -> tuple[NDArray, NDArray]:
 def _error_panel(ax: Any, res: Result, scn: Scenario) -> None:
     """The tracking and mean errors against time (log scale), the tail window shaded."""
     track, mean = error_series(res.x, res.r_avg)
-    ax.semilogy(res.t, np.maximum(track, _ERROR_FLOOR), color="tab:purple", lw=1.2, label="tracking error  max_i |x_i - r_avg|")
-    ax.semilogy(res.t, np.maximum(mean, _ERROR_FLOOR), color="tab:orange", lw=1.2, label="mean error  |mean_i x_i - r_avg|")
+    for values, colour, label in (
+        (track, "tab:purple", "tracking error  max_i |x_i - r_avg|"),
+        (mean, "tab:orange", "mean error  |mean_i x_i - r_avg|"),
+    ):
+        ax.semilogy(res.t, np.maximum(values, _ERROR_FLOOR), color=colour, lw=1.2, label=label)
     ax.axvspan(scn.run.tail_from, float(res.t[-1]) if len(res.t) else scn.run.tail_from, color="0.9", zorder=0)
     ax.set_ylabel(f"error ({units_of(scn)})")
     ax.legend(

@@ -109,7 +109,8 @@ def show_summary(summ: dict[str, Any], out: str | Path, figure: bool, as_json: b
         print(json.dumps(summ, indent=2))
     else:
         print_summary(summ)
-        print(f"  wrote {out}/summary.json, trajectory.npz" + (", trajectories.png, trajectories.pdf" if figure else ""))
+        figures = ", trajectories.png, trajectories.pdf" if figure else ""
+        print(f"  wrote {out}/summary.json, trajectory.npz{figures}")
 
 
 def fmt_value(val: float | None) -> str:
