@@ -784,6 +784,8 @@ class ZenohTransport:
         """A liveliness subscriber with a FIFO channel (see :meth:`Transport.watch_tokens`); to poll, not block on."""
         # history: the tokens alive now are reported too. Without it a session is never told of a token
         # declared before its subscriber, and so never of that token going (some agents missed a loss).
+        # Two sessions declaring one key are merged by the router (one "+", one "-" when the last goes): a
+        # second session as an agent is found by its publications' identity, not here (docs/decisions.md).
         sub = self._session.liveliness().declare_subscriber(
             key_expr, self._zenoh.handlers.FifoChannel(256), history=True
         )

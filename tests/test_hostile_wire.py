@@ -15,10 +15,10 @@ to, 40 kB of garbage and (secure run) a 10 MB payload.
   what the bytes and the key betray can be refused. Every such message must be
   dropped and counted per reason (``malformed``, ``stale``, ``foreign``,
   ``duplicate``) by exactly the agents subscribed to its key, and the run must
-  equal the in-process engine (:func:`sim.engine.batch.simulate`) to 1e-9. A message
-  that is valid in every respect on agent 3's key, claiming to be agent 3 for a
-  step it has not published yet, cannot be told from agent 3's own there: that
-  is what the secure run is for, and it is not sent here.
+  equal the in-process engine (:func:`sim.engine.batch.simulate`) to 1e-9. Steps
+  within the run beyond any a receiver can be waiting for are ``implausible``.
+  A message valid in every respect on agent 3's key for the step it publishes
+  next is a second session publishing as agent 3, which stops lockstep (below).
 - **Secure** (the default): a client without the run's credentials cannot open a
   session at all, and an impostor holding agent 2's credentials, publishing as
   agent 3 on agent 3's keys (data for the coming steps, garbage, forged
@@ -26,6 +26,15 @@ to, 40 kB of garbage and (secure run) a 10 MB payload.
   access-control list: no agent counts any of it, and the run equals the engine.
   The impostor's publications on agent 2's own keys, which the list grants it,
   are counted: they show its session was up and heard while the rest was refused.
+
+- **Named forgeries** (issue 19): a second session holding agent 3's *own*
+  credentials (from the run's ``secrets/``) publishing as it in a secure lockstep
+  run is a ``conflict``, named in the warnings, and stops the run at once with
+  that error, blaming nobody for silence; in an insecure realtime run the run's
+  last step on agent 3's key is ``implausible`` at its neighbours (the link goes
+  on), and a forged "agent 2 diverged" is not honoured (``inconsistent``).
+- **Two liveliness tokens for one agent** cannot be seen: the router merges
+  tokens of one key (:func:`test_the_router_merges_two_tokens_of_one_agent`).
 
 What every hostile message does in the agents is a property of the bytes and
 the key. When it is done is not: a second client of the router, the test's
@@ -68,8 +77,9 @@ import numpy as np
 import pytest
 
 from agents import messages as wire
+from agents.agentfile import load_agent_file
 from agents.receiver import receiver_for
-from agents.transport import Delivery, Security, ZenohTransport, key_matches, zenoh_config
+from agents.transport import TOKEN_DOWN, TOKEN_UP, Delivery, Security, ZenohTransport, key_matches, zenoh_config
 from router.security import read_credential
 from sim.engine.batch import simulate
 from sim.net.credentials import RECORDER_USER, agent_user
@@ -743,5 +753,170 @@ def test_the_router_drops_a_payload_an_agents_link_cannot_carry(tmp_path: Path) 
                 tr.close()
         assert got == [b"after"], f"expected only the message after the 10 MB one, got {[len(g) for g in got]} bytes"
         assert outages == [], f"the subscriber's link to the router broke: {outages}"
+    finally:
+        stop_children([router], 1.0)
+
+
+# --------------------------------------------------------------------------- forgeries a real run must name (issue 19)
+def forged_data(scn: Scenario, step: int, sender: int = TARGET) -> bytes:
+    """A well-formed data message of ``sender`` at ``step``, far from any true value."""
+    return pack(data_body(scn.algorithm, step, sender, dt=scn.run.dt))
+
+
+@pytest.mark.multiprocess
+def test_a_second_session_with_an_agents_own_credentials_stops_lockstep_at_once_naming_it(tmp_path: Path) -> None:
+    """Agent 3's credentials from the run's ``secrets/``: a second session publishes as it, and is named.
+
+    The router admits the session (the credentials are agent 3's) and its ACL lets
+    it publish on agent 3's keys, so it is the receivers that must see two
+    sessions publish as agent 3: ``conflict`` in their files, ``faults.conflicts``
+    and the warning; lockstep stops at once with that error (well before
+    ``run.timeout_s``), and no agent's error blames another for silence.
+    """
+    path, sets = CASES["alg2"]
+    scn = load(path, sets)
+    ch, _ = channels(scn)
+    when: dict[str, float] = {}
+
+    def steal(h: RunHandle) -> None:
+        ep = router_endpoint(h)
+        stolen = credentials(h, agent_user(TARGET))
+        with open_client(ep, credentials(h, RECORDER_USER)) as eyes, open_client(ep, stolen) as session:
+            obs = Observer(eyes, scn, h.run_id)
+            obs.wait(lambda: obs.steps[TARGET] >= START_STEP, 60.0, f"agent {TARGET} did not reach {START_STEP}")
+            now = obs.steps[TARGET]
+            forger = ZenohTransport(session)  # publishes as an agent process does, with its own session identity
+            try:
+                when["start"] = time.monotonic()
+                for m in range(now + 1, now + 40):
+                    forger.publish(wire.key(h.run_id, TARGET, ch), forged_data(scn, m))
+            finally:
+                forger.close()
+
+    summ = launch(path, sets, out=tmp_path, record=False, figure=False, log=quiet, on_start=steal)
+    took = time.monotonic() - when["start"]
+    timeout = scn.run.timeout_s
+    assert took < timeout, f"it waited for a timeout ({took:.1f} s) instead of stopping at once"
+    assert summ["network"]["security"] == "usrpwd+acl"
+    assert not summ["complete"] and summ["degraded"] is True
+    details = {i: p["detail"] for i, p in summ["processes"].items()}
+    assert {p["status"] for p in summ["processes"].values()} == {"error"}, details
+    for i, d in details.items():  # every agent stopped on the impostor, none blamed for silence
+        assert f"two sessions publish as agent {TARGET}" in d, (i, d)
+        assert "timeout" not in d and "no message from" not in d and "did not come up" not in d, (i, d)
+    found = summ["faults"]["conflicts"]
+    assert {c["agent"] for c in found} == {TARGET}, found
+    seen = {i for c in found for i in c["seen_by"]}
+    assert seen and seen <= set(scn.agent(TARGET).neighbours), found
+    assert any(w.startswith(f"two sessions publish as agent {TARGET} (") for w in summ["warnings"]), summ["warnings"]
+    files = {i: load_agent_file(tmp_path / "agents", i) for i in scn.ids}
+    counts = {i: int(f["conflict"]) for i, f in files.items() if f is not None}
+    assert all(counts[i] >= 1 for i in seen) and all(counts[i] == 0 for i in counts if i not in seen), counts
+    assert summ["network"]["conflict"] == sum(counts.values())
+
+
+REALTIME = (FILTER, ["run.mode=realtime", "run.dt=5e-3", "run.T=3", "run.tail_from=0", "run.timeout_s=20"])
+FORGED_DIVERGED = IMPOSTOR  # whose diverged status the realtime run's forger publishes
+
+
+@pytest.mark.multiprocess
+def test_a_step_ahead_forgery_and_a_forged_diverged_status_in_a_realtime_run(tmp_path: Path) -> None:
+    """Insecure realtime: the run's last step on agent 3's key, and 'agent 2 diverged' on agent 2's status key.
+
+    The step is possible for the run but far ahead of every receiver's clock: its
+    neighbours drop it as ``implausible`` (one each) and go on holding agent 3's
+    real steps. The status is contradicted by agent 2's data, which keep coming:
+    nobody stops, its neighbours count it ``inconsistent`` and the summary names it.
+    """
+    path, sets = REALTIME
+    scn = load(path, sets)
+    ch, _ = channels(scn)
+    n = scn.run.n_steps
+    sent: dict[str, int] = {}
+
+    def forge(h: RunHandle) -> None:
+        ep = router_endpoint(h)
+        with open_client(ep) as eyes, open_client(ep) as session:
+            obs = Observer(eyes, scn, h.run_id)
+            obs.wait(lambda: min(obs.steps.values()) >= START_STEP, 60.0, f"not every agent reached {START_STEP}")
+            sent["at"] = obs.steps[TARGET]
+            put(session, Hostile("the run's last step", wire.key(h.run_id, TARGET, ch), forged_data(scn, n - 1), None))
+            # A step agent 2 has published already: its neighbours hold data of that step, so it went on.
+            sent["diverged"] = step = obs.steps[FORGED_DIVERGED] - 2
+            body = status(FORGED_DIVERGED, step, wire.DIVERGED, "forged")
+            put(session, Hostile("a forged diverged", wire.key(h.run_id, FORGED_DIVERGED, "status"), body, None))
+
+    summ = launch(path, sets, out=tmp_path, record=False, figure=False, log=quiet, secure=False, on_start=forge)
+    assert sent["at"] < n // 2, f"the run was nearly over when the forgeries were sent: step {sent['at']}"
+    details = {i: p["detail"] for i, p in summ["processes"].items()}
+    assert {p["status"] for p in summ["processes"].values()} == {"done"}, details  # nobody honoured the status
+    assert summ["steps_done"] == n
+    files = {i: load_agent_file(tmp_path / "agents", i) for i in scn.ids}
+    assert all(f is not None for f in files.values())
+    implausible = {i: int(f["implausible"]) for i, f in files.items()}  # type: ignore[index]
+    assert implausible == {i: int(i in scn.agent(TARGET).neighbours) for i in scn.ids}, implausible
+    # The link went on: every receiver of agent 3 took about one message per step of it, not one forged one.
+    for j in scn.agent(TARGET).neighbours:
+        f = files[j]
+        assert f is not None
+        delivered = int(f["link_delivered"][list(f["link_src"]).index(TARGET)])
+        assert delivered > 0.9 * n, (j, delivered)
+    inconsistent = {i: int(f["inconsistent"]) for i, f in files.items()}  # type: ignore[index]
+    for i in scn.ids:
+        want = {1} if i in scn.agent(FORGED_DIVERGED).neighbours else ({0} if i == FORGED_DIVERGED else {0, 1})
+        assert inconsistent[i] in want, (i, inconsistent)
+    found = summ["faults"]["conflicts"]
+    assert [(c["agent"], c["kind"]) for c in found] == [(FORGED_DIVERGED, "inconsistent status")], found
+    assert found[0]["steps"] == [sent["diverged"]]
+    assert set(scn.agent(FORGED_DIVERGED).neighbours) <= set(found[0]["seen_by"])
+    assert any(w.startswith(f"agent {FORGED_DIVERGED} was said to have diverged") for w in summ["warnings"])
+    assert summ["network"]["implausible"] == len(scn.agent(TARGET).neighbours)
+    assert summ["degraded"] is True
+
+
+# --------------------------------------------------------------------------- two tokens of one agent
+@pytest.mark.multiprocess
+@pytest.mark.usefixtures("no_process_left_behind")
+def test_the_router_merges_two_tokens_of_one_agent(tmp_path: Path) -> None:
+    """Why two liveliness tokens for one agent are not counted as a conflict: zenoh 1.10 cannot show them.
+
+    A second session declaring agent 3's token (``hetdat/<run>/alive/3``, which
+    agent 3's credentials allow) is merged with the first by the router: a
+    liveliness subscriber (history or not, as :meth:`agents.transport.ZenohTransport.watch_tokens`
+    declares it) sees one token appear and, only once the last of them goes, one
+    go; a liveliness query has one reply. So the second session is found by its
+    publications (its session identity), never by its token; if zenoh ever shows
+    both, this fails, and ``watch_tokens`` can count them.
+    """
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = spawn("router", [sys.executable, "-m", "sim.cli", "router", "--listen", ep], tmp_path)
+    key = wire.alive_key("two", TARGET)
+    try:
+        wait_router(ep, router, 20.0)
+        with open_client(ep) as a, open_client(ep) as b, open_client(ep) as watcher_session:
+            first = a.liveliness().declare_token(key)
+            second = b.liveliness().declare_token(key)
+            watcher = ZenohTransport(watcher_session)
+            try:
+                box = watcher.watch_tokens(wire.alive_key("two", "*"))
+
+                def changes(wait: float) -> list[bytes]:
+                    out, deadline = [], time.monotonic() + wait
+                    while time.monotonic() < deadline:
+                        d = box.poll()
+                        if d is None:
+                            time.sleep(0.02)
+                        else:
+                            out.append(d.payload)
+                    return out
+
+                assert changes(1.0) == [TOKEN_UP]  # two tokens declared, one seen
+                assert watcher.alive(wire.alive_key("two", "*")) == {key}
+                second.undeclare()
+                assert changes(1.0) == []  # one of two gone: nothing to see
+                first.undeclare()
+                assert changes(1.0) == [TOKEN_DOWN]
+            finally:
+                watcher.close()
     finally:
         stop_children([router], 1.0)
