@@ -504,3 +504,13 @@ def test_a_delay_between_steps_is_warned_about_once_per_sweep(tmp_path, capsys):
     err = capsys.readouterr().err
     lines = [ln for ln in err.splitlines() if "0.0035 s is not a whole number of steps" in ln]
     assert len(lines) == 1 and "uses 0.004 s (4 steps)" in lines[0] and "(2 of 4 runs)" in lines[0]
+
+
+def test_a_networked_run_folder_is_named_by_its_values_not_its_cell_number():
+    from sim.study.executors import cell_folder
+    from sim.study.plan import Cell
+
+    a = cell_folder(Cell(0, 0, (0.002, 2), 7, ()))
+    assert a == cell_folder(Cell(5, 1, (0.002, 2.0), 7, ()))  # renumbered by a grown grid: the same folder
+    assert a != cell_folder(Cell(0, 0, (0.004, 2), 7, ())) and a != cell_folder(Cell(0, 0, (0.002, 2), 8, ()))
+    assert a.endswith("-seed7")

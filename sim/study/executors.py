@@ -8,6 +8,7 @@ at a time, each checked against its in-process twin.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import multiprocessing
@@ -25,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from sim.study.columns import summary_row
-from sim.study.grid import SweepError
-from sim.study.plan import Plan, Task
+from sim.study.grid import SweepError, canon
+from sim.study.plan import Cell, Plan, Task
 from sim.study.store import write_shared
 
 CLUSTER_TIMEOUT_S = 20.0  # to reach a Dask scheduler
@@ -165,7 +166,7 @@ def run_networked(
                 f"--networked: cell {cell.cell} has run.mode = {scn.run.mode!r}; only lockstep runs have an exact "
                 "in-process twin (--set run.mode=lockstep)"
             )
-        cdir = out / "cells" / f"{cell.cell:05d}-{cell.rep}"
+        cdir = out / "cells" / cell_folder(cell)
         t0 = time.perf_counter()
         summ = launch(
             scenario_file,
@@ -190,6 +191,15 @@ def run_networked(
             worker=f"{os.uname().nodename}:{os.getpid()}",
         )  # fmt: skip
         on_rows([row])
+
+
+def cell_folder(cell: Cell) -> str:
+    """A networked run's folder under ``cells/``: named by its grid values and seed, not its cell number.
+
+    A grown sweep numbers its cells anew, so a number would name another run's folder.
+    """
+    digest = hashlib.sha256(json.dumps([canon(list(cell.values)), cell.seed], default=str).encode())
+    return f"{digest.hexdigest()[:12]}-seed{cell.seed}"
 
 
 def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
