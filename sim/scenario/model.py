@@ -626,10 +626,7 @@ def _network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, sp
             out.append(f"network.links[{n}]: on the {unused} channel, {tail}")
     if run.mode == "lockstep":
         given = [
-            f"agents.{s['id']}.{k}"
-            for s in specs
-            for k in ("clock_skew", "jitter")
-            if s[k] != _TIMING_DEFAULTS[k]
+            f"agents.{s['id']}.{k}" for s in specs for k in ("clock_skew", "jitter") if s[k] != _TIMING_DEFAULTS[k]
         ]
         if given:
             shown = ", ".join(given[:5]) + (f" and {len(given) - 5} more" if len(given) > 5 else "")
