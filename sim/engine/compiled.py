@@ -87,7 +87,6 @@ def _jit(fn):  # noqa: ANN001, ANN202 - numba's decorator, typed by numba
 
 
 _LAW = agents.laws.bind(_jit)
-switch = _LAW["switch"]
 alg1_single = _LAW["alg1_single"]
 alg1_double = _LAW["alg1_double"]
 alg1_el_signals = _LAW["alg1_el_signals"]
@@ -216,7 +215,7 @@ def run_chunk(  # noqa: ANN201
     qd = np.empty(P)
     xs, vs, ps, qs, us = np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P))
     ths, gs, pl = np.empty((N, th.shape[2])), np.empty((N, 6)), np.empty((N, 6))
-    pe, of = np.empty(N, dtype=np.int64), np.empty(N, dtype=np.int64)
+    nxt, hs = np.empty(N, dtype=np.int64), np.empty(N)  # each agent's next update step, its controller step
     # One body, no helper taking arrays: a helper's array arguments cost a reference count
     # each per call, more than the arithmetic of a step.
     for b in range(B):
@@ -237,10 +236,15 @@ def run_chunk(  # noqa: ANN201
                 ths[n, j] = th[n, b, j]
             for j in range(6):
                 gs[n, j], pl[n, j] = gains[n, b, j], plant[n, b, j]
-            pe[n], of[n] = period[n, b], offset[n, b]
+            per, off = period[n, b], offset[n, b]
+            # Updates at k >= off with (k - off) % per == 0: the first at or after k0 (a counter, not a modulo a step).
+            nxt[n] = off if k0 <= off else off + (k0 - off + per - 1) // per * per
+            hs[n] = float(per) * dt
+        next_sample = -(-k0 // every) * every
         for c in range(kk):
             k = k0 + c
-            if k % every == 0:
+            if k == next_sample:
+                next_sample += every
                 if record(k // every, b, lim, alg, kinds, xs, vs, ths, ps, qs, rec_x, rec_v, rec_th, rec_p, rec_q):
                     diverged[b] = True
                     diverged_at[b] = k * dt
@@ -294,9 +298,10 @@ def run_chunk(  # noqa: ANN201
             # ---- each agent: its law if it updates now (the input held in uh between updates, a single
             # integrator's velocity being its input), its plant, its controller states by period dt
             for n in range(N):
-                kind, per, off = kinds[n], pe[n], of[n]
-                upd = k >= off and (k - off) % per == 0
-                h = float(per) * dt
+                kind, h = kinds[n], hs[n]
+                upd = k == nxt[n]
+                if upd:
+                    nxt[n] += period[n, b]
                 bet, alpha, eta, kappa, mu = (
                     gs[n, 0],
                     gs[n, 1],
