@@ -82,6 +82,7 @@ from agents.realtime import Realtime, agree_epoch
 from agents.receiver import CONFLICT_LOG_MAX, INCONSISTENT, Counters, receiver_for
 from agents.settings import NodeSettings
 from agents.spec import AgentSpec
+from agents.stepprofile import StepProfile, enabled
 from agents.trajectory import Trajectory, cpu_time
 from agents.transport import Delivery, Inbox, Transport, ZenohTransport, guard_close, zenoh_config
 
@@ -204,8 +205,13 @@ class Node:
                 n, mode = len(settings.all_ids), settings.time_mode
                 self.say(f"agent {self.spec.id}: all {n} agents up; stepping ({mode})")
             gc.freeze()  # what the barrier made; a freeze alone takes microseconds
+            profile = StepProfile() if enabled() else None
+            if profile is not None:  # wrapped now: the barrier's waits are not the step's
+                profile.install(self)
             record.start()
             t0, cpu0 = time.perf_counter(), cpu_time()
+            if profile is not None:
+                profile.start()
             try:
                 (Lockstep if settings.time_mode == "lockstep" else Realtime)(self).run()
                 record.sample()
@@ -213,6 +219,9 @@ class Node:
             finally:
                 record.wall_time_s = time.perf_counter() - t0
                 record.cpu_time_s = cpu_time() - cpu0
+                if profile is not None:
+                    profile.stop()
+                    record.extra.update(profile.arrays())
                 self.receiver.finish()
             self.publish_status(wire.DONE)
             self._farewell()

@@ -320,6 +320,7 @@ class Receiver:
         self.rows = [_Row(r, lk, self.dt, self.chunk, self.realtime) for r, lk in enumerate(links)]
         self._row_of = {row.j: row for row in self.rows}
         self._alg = spec.algorithm
+        self.decode_record = wire.decode_record  # an attribute, so a step profile can time it (agents.stepprofile)
         self._msg_type: type = wire.Position if spec.algorithm == 1 else wire.FilterState
         self._rec_type: type = wire.PositionRecord if spec.algorithm == 1 else wire.FilterRecord
         self._dim = spec.dim
@@ -373,7 +374,7 @@ class Receiver:
         """A delivery on neighbour ``j``'s data key while the agent is at step ``k``: check it, keep it or count it."""
         # Once per neighbour and step: the checks are written out rather than called.
         c = self.counters
-        msg = wire.decode_record(d.payload, self._msg_type)
+        msg = self.decode_record(d.payload, self._msg_type)
         if type(msg) is not self._rec_type:
             if isinstance(msg, wire.Rejected):
                 c.malformed += 1

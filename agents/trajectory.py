@@ -153,6 +153,7 @@ class Trajectory:
         self._flushed: dict[str, int] = {}  # series rows already in part files
         self._n_parts = 0
         self._flush_at = math.inf  # set when stepping starts (:meth:`start`)
+        self.extra: dict[str, Any] = {}  # more keys of the whole file (a step profile: agents.stepprofile)
 
     def first_flush_s(self) -> float:
         """Seconds from the start of stepping to the first flush: between half and all of ``flush_s``, by agent.
@@ -290,6 +291,8 @@ class Trajectory:
         if spec.algorithm == 2:
             out["p"] = rows(self.sample_p, "p", p_dim)
             out["q"] = rows(self.sample_q, "q", p_dim)
+        if status != RUNNING:
+            out.update(self.extra)
         return out
 
     def _update_rate(self, status: str) -> float:

@@ -28,6 +28,16 @@ one invocation are comparable with each other. Workloads:
   ``hetdat bench engine`` (a normal delay of 20 +- 5 ms and Gilbert-Elliott loss,
   :data:`sim.bench.common.IMPAIRMENTS`), alternating as above; the ratio of steps per second.
 - ``agent_rss_mb``: peak resident memory of an agent process (the paper runs).
+- ``agent_cpu_per_step_us``: an agent process's CPU time (all its threads) per
+  step, median over the agents of the paper runs through the router, median
+  over the repeats; ``pattern_cpu_per_step_us`` the same of the message
+  pattern's processes (6 on a ring, router). ``agent_cpu_per_step_parts_us``
+  is where an agent's step goes, from one more paper run through the router per
+  repeat with the step profile on (:mod:`agents.stepprofile`): each part's CPU
+  time in the stepping thread per step (median over agents and repeats),
+  ``other`` the loop's own, ``threads`` zenoh's threads; the profile's timers
+  add about a microsecond per timed call, so the parts are read as shares
+  (their ``total`` is the profiled run's, above ``agent_cpu_per_step_us``).
 - ``pattern_steps_per_s_router``, ``..._peer`` and ``..._32``: the message pattern
   alone, with no dynamics, no checks and no bookkeeping (:func:`pattern_rate`):
   6 processes on a ring (router, peer to peer) and 32 on the 32 agents' graph
@@ -67,6 +77,8 @@ from typing import Any
 
 import numpy as np
 
+from agents.stepprofile import ENV as STEP_PROFILE_ENV
+from agents.stepprofile import breakdown_us
 from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge, scenario_toml, stderr_log
 from sim.net.launch import launch
 from sim.net.options import SECURE_DEFAULT
@@ -83,6 +95,10 @@ TARGETS = {
     "paper_100s_wall_s": ("<=", 50.0),
     "secure_over_plain": (">=", 0.9),  # what secure-by-default may cost: at most 10 % of lockstep steps/s
     "impaired_over_clean_net": (">=", 0.9),  # what applying the comm impairments may cost an agent
+    # Issue 20: lockstep agents close to the bare message pattern of the same invocation.
+    "lockstep_over_pattern_router": (">=", 0.8),
+    "lockstep_over_pattern_peer": (">=", 0.8),
+    "lockstep_over_pattern_32": (">=", 0.8),
 }
 _RTT_PAYLOAD = 64
 _STAMP = struct.Struct("<d")  # the agents' attachment: their send time
@@ -104,6 +120,8 @@ SERIES = (
     "plain",
     "clean",
     "impaired",
+    "cpu",
+    "p_cpu",
 )
 RUNS_OF = {
     "raw_rtt_s": "raw_rtt_s",
@@ -119,6 +137,8 @@ RUNS_OF = {
     "lockstep_steps_per_s_router_plain": "plain",
     "lockstep_steps_per_s_router_impaired": "impaired",
     "lockstep_steps_per_s_router_clean": "clean",
+    "agent_cpu_per_step_us": "cpu",
+    "pattern_cpu_per_step_us": "p_cpu",
 }
 
 
@@ -158,19 +178,39 @@ def random_graph_toml(n: int = 32, mean_degree: float = 4.0) -> str:
 
 # --------------------------------------------------------------------------- measurements
 def lockstep_rate(
-    scenario: Path, overrides: list[str], topology: str, work: Path, secure: bool | None = None
-) -> tuple[float, float]:
-    """One networked lockstep run: (median agent steps per second, median agent peak RSS in MB).
+    scenario: Path,
+    overrides: list[str],
+    topology: str,
+    work: Path,
+    secure: bool | None = None,
+    profile: bool = False,
+) -> tuple[float, float, float, dict[str, float] | None]:
+    """One networked lockstep run: median agent steps per second, peak RSS (MB), CPU per step (us), profile.
 
     ``secure`` as :func:`sim.net.launch.launch` takes it (None: the default).
+    ``profile``: the agents run with the step profile on (:data:`agents.stepprofile.ENV`),
+    and the last item is the median over agents of each part of its breakdown
+    (:func:`agents.stepprofile.breakdown_us`); None otherwise.
     Raises :class:`StartFailed` when an agent never passed the start barrier (its
     file has no ``wall_start``, or it wrote none), RuntimeError for a run that
     started and did not complete.
     """
     out = Path(tempfile.mkdtemp(dir=work, prefix="run-"))
-    summ = launch(
-        scenario, overrides, out=out, topology=topology, record=False, figure=False, log=lambda m: None, secure=secure
-    )
+    before = os.environ.get(STEP_PROFILE_ENV)
+    if profile:  # the agents inherit the launcher's environment
+        os.environ[STEP_PROFILE_ENV] = "1"
+    else:
+        os.environ.pop(STEP_PROFILE_ENV, None)
+    try:
+        summ = launch(
+            scenario, overrides, out=out, topology=topology, record=False, figure=False, log=lambda m: None,
+            secure=secure,
+        )  # fmt: skip
+    finally:
+        if before is None:
+            os.environ.pop(STEP_PROFILE_ENV, None)
+        else:
+            os.environ[STEP_PROFILE_ENV] = before
     if not summ["complete"]:
         stepped = set()
         for f in (out / "agents").glob("agent-*.npz"):
@@ -183,12 +223,23 @@ def lockstep_rate(
             details = "; ".join(f"{i}: {summ['processes'][i].get('detail', '')}" for i in never)
             raise StartFailed(f"{what}: agent(s) {', '.join(never)} never passed the start barrier ({details}); {out}")
         raise RuntimeError(f"{what} did not complete: {summ['processes']}")
-    rates, rss = [], []
+    rates, rss, cpu, parts = [], [], [], []
     for f in sorted((out / "agents").glob("agent-*.npz")):
         with np.load(f) as z:
             rates.append(int(z["steps_done"]) / float(z["wall_time_s"]))
             rss.append(float(z["max_rss_mb"]))
-    return statistics.median(rates), statistics.median(rss)
+            cpu.append(1e6 * float(z["cpu_time_s"]) / max(1, int(z["steps_done"])))
+            if profile:
+                parts.append(breakdown_us({k: z[k] for k in z.files}))
+    prof = median_parts([p for p in parts if p is not None]) if profile else None
+    return statistics.median(rates), statistics.median(rss), statistics.median(cpu), prof
+
+
+def median_parts(parts: list[dict[str, float]]) -> dict[str, float] | None:
+    """The median of each key over several breakdowns (:func:`agents.stepprofile.breakdown_us`); None for none."""
+    if not parts:
+        return None
+    return {k: statistics.median(p[k] for p in parts) for k in parts[0]}
 
 
 def raw_rtt(work: Path, n: int = 2000) -> float:
@@ -211,8 +262,11 @@ def raw_rtt(work: Path, n: int = 2000) -> float:
         stop_children(kids, 1.0)
 
 
-def figures(runs: dict[str, list[float]]) -> dict[str, Any]:
-    """The figures of the module docstring from every run of each series (:data:`SERIES`): medians and ratios."""
+def figures(runs: dict[str, list[float]], parts: list[dict[str, float]] | None = None) -> dict[str, Any]:
+    """The figures of the module docstring from every run of each series (:data:`SERIES`): medians and ratios.
+
+    ``parts``: the step profile of each repeat (:func:`lockstep_rate`'s last item).
+    """
     out: dict[str, Any] = {}
     med = {k: statistics.median(v) for k, v in runs.items()}
     out["raw_rtt_s"] = med["raw_rtt_s"]
@@ -236,6 +290,10 @@ def figures(runs: dict[str, list[float]]) -> dict[str, Any]:
     out["lockstep_steps_per_s_router_impaired"] = med["impaired"]
     out["lockstep_steps_per_s_router_clean"] = med["clean"]
     out["impaired_over_clean_net"] = med["impaired"] / med["clean"]
+    out["agent_cpu_per_step_us"] = med["cpu"]
+    out["pattern_cpu_per_step_us"] = med["p_cpu"]
+    out["agent_cpu_over_pattern"] = med["cpu"] / med["p_cpu"]
+    out["agent_cpu_per_step_parts_us"] = median_parts(parts or [])
     for k, src in RUNS_OF.items():
         out[f"{k}_runs"] = runs[src]
     return out
@@ -271,6 +329,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
         scn32 = load(s32)
         g32 = {i: list(scn32.agent(i).neighbours) for i in scn32.ids}
         runs: dict[str, list[float]] = {k: [] for k in SERIES}
+        parts: list[dict[str, float]] = []
+        cpus: list[float] = []  # a pattern run's processes' CPU per step, us
         for r in range(rep):
             say(f"[{r + 1}/{rep}] raw round trip through the router ...")
             runs["raw_rtt_s"].append(raw_rtt(work, 500 if quick else 2000))
@@ -280,9 +340,16 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
             sets6 = [f"run.T={T6}", "run.tail_from=0"]
             for topo in ("router", "peer"):
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, {topo}, T = {T6:g} s ...")
-                steps_per_s, rss = rate(f"paper, {topo}", partial(lockstep_rate, paper, sets6, topo, work))
+                steps_per_s, rss, cpu, _ = rate(f"paper, {topo}", partial(lockstep_rate, paper, sets6, topo, work))
                 runs[topo].append(steps_per_s)
                 runs["rss"].append(rss)
+                if topo == "router":
+                    runs["cpu"].append(cpu)
+            say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, step profile on, T = {T6:g} s ...")
+            one = partial(lockstep_rate, paper, sets6, "router", work, profile=True)
+            prof = rate("paper, router, profiled", one)[3]
+            if prof is not None:
+                parts.append(prof)
             for secure in (True, False) if r % 2 == 0 else (False, True):
                 what = "secure" if secure else "plain"
                 say(f"[{r + 1}/{rep}] paper example (6 agents), lockstep, router, {what}, T = {T6:g} s ...")
@@ -304,9 +371,12 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
             ):
                 shape = "the 32 agents' graph" if nb else "a ring"
                 say(f"[{r + 1}/{rep}] message pattern alone, {n} processes on {shape}, {topo} ...")
-                one = partial(pattern_rate, n, topo, round(steps * 1000), work, nb)
+                one = partial(pattern_rate, n, topo, round(steps * 1000), work, nb, cpu=cpus)
                 runs[key].append(rate(f"pattern, {n} processes, {topo}", one))
-    out = figures(runs)
+                if key == "p_router":
+                    runs["p_cpu"].append(statistics.median(cpus))
+                cpus.clear()
+    out = figures(runs, parts)
     out["targets"] = judge(TARGETS, out, not quick)
     out["start_retries"] = retries
     out["quick"] = quick
@@ -323,6 +393,7 @@ def pattern_rate(
     neighbours: dict[int, list[int]] | None = None,
     barrier_s: float = 60.0,
     on_start: Callable[[list[Child]], None] | None = None,
+    cpu: list[float] | None = None,
 ) -> float:
     """The message pattern alone: ``n`` processes, lockstep; their median steps per second.
 
@@ -339,6 +410,8 @@ def pattern_rate(
         How long a process waits for the others' tokens before it gives up.
     on_start : callable, optional
         Called with the pattern processes once they are all started.
+    cpu : list, optional
+        Each process's CPU time per step (microseconds, all its threads) is appended to it.
 
     Raises
     ------
@@ -381,8 +454,10 @@ def pattern_rate(
             time.sleep(0.05)
         if any(c.proc.returncode != 0 for c in procs):
             raise _pattern_failure(procs, next(c for c in procs if c.proc.returncode != 0), n, topology)
-        rates = [_rate_line(c) for c in procs]
-        return statistics.median(rates)
+        lines = [_rate_line(c) for c in procs]
+        if cpu is not None:
+            cpu.extend(float(ln["cpu_per_step_us"]) for ln in lines)
+        return statistics.median(float(ln["rate"]) for ln in lines)
     finally:
         stop_children(kids, 1.0)
 
@@ -401,11 +476,11 @@ def _pattern_failure(procs: list[Child], failed: Child | None, n: int, topology:
     return RuntimeError(what)
 
 
-def _rate_line(c: Child) -> float:
-    """The ``{"rate": ...}`` line a pattern process printed (its log also holds its stderr)."""
+def _rate_line(c: Child) -> dict[str, Any]:
+    """The ``{"rate": ...}`` line a pattern process printed (its log also holds its stderr), parsed."""
     for line in reversed(c.log.read_text(errors="replace").splitlines()):
         if line.startswith('{"rate"'):
-            return float(json.loads(line)["rate"])
+            return dict(json.loads(line))
     raise RuntimeError(f"pattern process {c.name} printed no rate: {c.tail()}")
 
 
@@ -453,7 +528,7 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
         time.sleep(0.3)
         bufs: list[dict[int, Any]] = [{} for _ in nbrs]
         p, q = [1.0, 2.0], [0.5, 0.25]
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), _cpu()
         for k in range(steps):
             pub.put(wire.encode_filter(i, k, k * 1e-3, p, q, 3.0), attachment=_STAMP.pack(time.time()))
             for sub, buf in zip(subs, bufs, strict=True):
@@ -461,11 +536,19 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
                     msg = msgpack.unpackb(sub.recv().payload.to_bytes(), use_list=False)
                     buf[msg[3]] = msg
                 del buf[k]
-        rate = steps / (time.perf_counter() - t0)
+        rate, cpu = steps / (time.perf_counter() - t0), (_cpu() - cpu0) / steps
         time.sleep(0.3)  # our last message reaches the slower neighbours before the session closes
         token.undeclare()
-    print(json.dumps({"rate": rate}), flush=True)
+    print(json.dumps({"rate": rate, "cpu_per_step_us": 1e6 * cpu}), flush=True)
     return 0
+
+
+def _cpu() -> float:
+    """CPU time of this process so far, all its threads (what an agent's ``cpu_time_s`` counts), seconds."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
 
 
 # --------------------------------------------------------------------------- ping-pong processes
