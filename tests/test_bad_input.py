@@ -252,9 +252,12 @@ def test_failed_write_is_one_line_and_keeps_earlier_files(tmp_path: Path, monkey
     assert code == 2
     png = str(tmp_path / "trajectories.png")
     assert_one_line(err, f"hetdat sim: {png!r}: cannot write it (No space left on device, ENOSPC)", "give --out")
-    # The new trajectory was written whole before the failure, the old summary is untouched, no temporary is left.
+    # Issue 19: the data and the summary are written before the figure, so a failed figure leaves the new run's
+    # trajectory and summary whole, no figure of the run before beside them, and no temporary.
     assert np.load(tmp_path / "trajectory.npz")["x"].shape[0] == 21  # T = 0.02 s, every step (11 before)
-    assert (tmp_path / "summary.json").read_text() == before
+    after = json.loads((tmp_path / "summary.json").read_text())
+    assert after != json.loads(before) and after["T"] == 0.02
+    assert not (tmp_path / "trajectories.png").exists() and not (tmp_path / "trajectories.pdf").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 

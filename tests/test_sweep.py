@@ -238,7 +238,7 @@ def test_sweep_table_in_the_scenario_file(tmp_path):
 
 
 # --------------------------------------------------------------------------- the folder
-def test_rerun_resumes_and_a_changed_sweep_is_refused(tmp_path, capsys):
+def test_rerun_resumes_grows_and_changed_set_items_are_refused(tmp_path, capsys):
     args = ["sweep", str(PAPER), *sum((["--set", s] for s in SHORT), []), "--out", str(tmp_path / "sw")]
     assert main([*args, "--grid", "algorithm.id=1,2", "--jobs", "1"]) == 0
     first = _json_rows(tmp_path / "sw")

@@ -26,7 +26,7 @@ from sim.scenario.model import Scenario
 
 
 def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool = True) -> None:
-    """Write ``summary.json``, ``trajectory.npz``, ``links.csv`` and (optionally) ``trajectories.png`` and ``.pdf``.
+    """Write ``trajectory.npz``, ``links.csv``, ``summary.json``, then (optionally) ``trajectories.png`` and ``.pdf``.
 
     Raises
     ------
@@ -49,7 +49,11 @@ def write_outputs(out_dir: str | Path, scn: Scenario, res: Result, summ: dict[st
 def _output_writers(
     out: Path, scn: Scenario, res: Result, summ: dict[str, Any], figure: bool
 ) -> Iterator[tuple[tuple[Path, ...], Callable[..., None]]]:
-    """Each group of output files and the function that writes them to temporary paths, summary.json last.
+    """Each group of output files and the function that writes them to temporary paths, the figure last.
+
+    The data and ``summary.json`` come before the figure, so a run whose figure cannot be
+    drawn (a disk full, a team too large, a kill while drawing) still says what it found;
+    the previous run's figure is removed first, so no figure of another run sits beside them.
 
     A group (the figure's PNG and PDF, drawn once) is moved into place only when all of it is written.
     """
@@ -70,11 +74,13 @@ def _output_writers(
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
 
+    figures = (out / "trajectories.png", out / "trajectories.pdf")
+    for f in figures:
+        f.unlink(missing_ok=True)
     yield (out / "trajectory.npz",), npz
-    if figure:
-        yield (out / "trajectories.png", out / "trajectories.pdf"), lambda *tmps: plot_trajectories(res, scn, *tmps)
     if res.link_counts is not None and res.links:
         counts = res.link_counts
         yield (out / "links.csv",), lambda tmp: write_links_csv(tmp, res.links, counts, scn.run.dt)
-    # Last, so a summary.json that is there always describes the files beside it.
     yield (out / "summary.json",), lambda tmp: Path(tmp).write_text(json.dumps(summ, indent=2) + "\n")
+    if figure:
+        yield figures, lambda *tmps: plot_trajectories(res, scn, *tmps)
