@@ -235,3 +235,21 @@ def test_to_yaml_reads_back_as_the_document() -> None:
                               "environment": {"K": "v: w"}, "deps": {"b": {"condition": "ok"}}}},
            "volumes": {"out": None}}  # fmt: skip
     assert parse_yaml(compose.to_yaml(doc)) == doc
+
+
+def test_a_file_named_through_set_is_mounted_too(tmp_path: Path) -> None:
+    # The agents get the --set items too, so a file they name must be in the folder mounted beside the scenario.
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "delays.csv").write_text("0.001\n")
+    (tmp_path / "data" / "other.csv").write_text("0.002\n")
+    path = tmp_path / "team.toml"
+    path.write_text(TEAM)
+    plain = {rel.as_posix() for _, rel in compose.scenario_files(path)}
+    overridden = {
+        rel.as_posix()
+        for _, rel in compose.scenario_files(
+            path, ["network.sensing.delay.kind=empirical", "network.sensing.delay.file=data/other.csv"]
+        )
+    }
+    assert "data/other.csv" not in plain
+    assert "data/other.csv" in overridden and "team.toml" in overridden

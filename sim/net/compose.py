@@ -55,6 +55,7 @@ import os
 import re
 import shutil
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,7 +65,7 @@ from sim.net.options import check_run_id
 from sim.net.processes import ONE_WORKER_ENV
 from sim.results.paths import default_out
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import Scenario, load
+from sim.scenario.model import Scenario, apply_override, load
 
 COMPOSE_NAME = "docker-compose.yml"
 IMAGE = "hetdat:latest"
@@ -382,7 +383,7 @@ def _host_folder(scn: Scenario, place: Placement, host: str, folder: Path, cfg: 
     from router.security import secret_dir
 
     (folder / "out" / "agents").mkdir(parents=True, exist_ok=True)
-    for src, rel in scenario_files(cfg.scenario):
+    for src, rel in scenario_files(cfg.scenario, cfg.overrides):
         dst = folder / "scenario" / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(src, dst)
@@ -404,8 +405,10 @@ def _copy_secret(src: Path, folder: Path) -> None:
     write_secret(folder / src.name, src.read_bytes())
 
 
-def scenario_files(path: Path) -> list[tuple[Path, Path]]:
+def scenario_files(path: Path, overrides: Sequence[str] = ()) -> list[tuple[Path, Path]]:
     """The scenario file and every file it names (a ``file`` key, relative to its folder): (source, relative path).
+
+    ``overrides`` are the ``--set`` items the agents get: a file named there is mounted too.
 
     Raises
     ------
@@ -414,6 +417,8 @@ def scenario_files(path: Path) -> list[tuple[Path, Path]]:
     """
     out = [(path, Path(path.name))]
     raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    for item in overrides:
+        apply_override(raw, item)
     base = path.parent.resolve()
     for value in _file_keys(raw):
         src = (path.parent / value).resolve()
