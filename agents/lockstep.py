@@ -48,8 +48,7 @@ class Lockstep:
                 node.telemetry()
             receiver.begin(k)
             executor.drain()
-            if receiver.waiting_for(k) is not None:
-                executor.wait(self._pending, self._timeout, settings.timeout_s, resend=True)
+            executor.wait(self._pending, self._timeout, settings.timeout_s, resend=True)  # at once if nothing is due
             if upd:
                 node.step(receiver.values(k))
                 record.updates_done += 1

@@ -225,6 +225,7 @@ class _Row:
         "ring_m",
         "ring_p",
         "ahead",
+        "need",
     )
 
     def __init__(self, r: int, link: Link, dt: float, chunk: int, realtime: bool) -> None:
@@ -255,6 +256,7 @@ class _Row:
         self.ring_m = [-1] * _RING  # the last publications taken, by publication index modulo _RING ...
         self.ring_p: list[bytes | None] = [None] * _RING  # ... and their bytes
         self.ahead = PLAUSIBLE_PERIODS * self.period + 1  # realtime: steps a message may be ahead of the clock
+        self.need = -1  # lockstep: the sender's last publication at or before the step begun (-1: none)
 
     def last_pub(self, k: int) -> int:
         """The sender's last publication step at or before k (-1: none yet)."""
@@ -328,6 +330,7 @@ class Receiver:
         self._open = True
         self.ages = array("d")
         self._hz_k, self._hz = 0, self._horizon(0)  # the horizon of the step begun last
+        self._need_k = -1  # the step whose rows' ``need`` is set (lockstep: the step begun last)
         # Realtime: this agent's clock (epoch, steps per second at the fastest skew, seconds of slack); set_clock.
         self._epoch, self._rate, self._slack = math.nan, 1.0 / self.dt, PLAUSIBLE_S
         self._init_mode()
@@ -475,9 +478,12 @@ class Receiver:
             self._cols = list(zip(self.rows, ch.held.tolist(), ch.active.tolist(), strict=True))
             self._chunk_noise(ch.held)
         self._hz_k, self._hz = k, self._horizon(k)
+        self._need_k = k
         for row, held, active in self._cols:
             h = held[c]
             row.held_m, row.act = h, active[c] and not row.lost
+            off = row.offset
+            row.need = -1 if k < off else k - (k - off) % row.period
             buf = row.buf
             # A message whose last copy became usable by k is held now or never again.
             if len(buf) == 1:  # the usual case: the message held at the step before
@@ -511,13 +517,12 @@ class Receiver:
         active, and the neighbour's latest publication at or before k (which keeps
         neighbours in step, and is how a lost message is told from a late one).
         """
+        if k != self._need_k:  # not the step begun last: its latest publications computed here
+            return next((j for j in self.missing(k)), None)
         for row in self.rows:
             if row.lost:
                 continue
-            off = row.offset
-            if k >= off and row.floor < k - (k - off) % row.period:
-                return row.j
-            if row.act and row.held_m not in row.buf:
+            if row.floor < row.need or (row.act and row.held_m not in row.buf):
                 return row.j
         return None
 

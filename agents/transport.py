@@ -829,7 +829,10 @@ class ZenohTransport:
     # A blocking recv announces its deadline here; the watchdog wakes it when it passes.
     def _arm(self, wake_key: str, deadline: float) -> None:
         self._armed = (wake_key, deadline)
-        self._any_armed.set()
+        # Set only when clear: a set takes the event's lock every time, and a lockstep agent arms at almost every
+        # step. The watchdog clears it, then looks at _armed again, so an arm after that clear sees it clear.
+        if not self._any_armed.is_set():
+            self._any_armed.set()
 
     def _disarm(self) -> None:
         self._armed = None

@@ -28,6 +28,14 @@ Workloads:
   ``--rate`` up. Every probe is listed (``capacity_probes``, ``capacity_probes_6``);
   a search whose probes all failed gives None.
 
+- ``pattern_capacity_hz``: the same search, in the same invocation, on the bare
+  message pattern in realtime (:func:`pattern_probe`: as many processes on the
+  same graph through a router, each publishing an Algorithm 2 filter message per
+  step on its own clock and taking what arrived, with no dynamics, checks or
+  bookkeeping, plain rather than secure); ``capacity_over_pattern`` is
+  ``capacity_hz / pattern_capacity_hz``, the agents' capacity judged against
+  what the machine gives the messages alone (``pattern_capacity_probes``).
+
 The machine's load shares every figure: ``machine`` gives the load average
 before and after. One run per workload, not a median: a 60 s run of 32 agents at
 100 Hz is 192,000 steps, and a probe is a verdict, not a figure.
@@ -51,6 +59,7 @@ import numpy as np
 from agents.agentfile import agent_ids, load_agent_file
 from agents.channel import link_table, offered_steps
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
+from sim.bench.net import pattern_rate
 from sim.net.launch import launch
 from sim.scenario.model import Scenario, load
 
@@ -245,6 +254,39 @@ def realtime_run(
     return res
 
 
+def pattern_probe(neighbours: dict[int, list[int]], rate_hz: float, seconds: float, work: Path) -> dict[str, Any]:
+    """One realtime run of the bare message pattern (:func:`sim.bench.net.pattern_rate` with ``hz``), as a probe.
+
+    Parameters
+    ----------
+    neighbours : dict
+        Each process id 1..n to the ids it hears (the agents' graph).
+    rate_hz, seconds : float
+
+    Returns
+    -------
+    dict
+        The keys :func:`capacity_search` keeps of a probe: ``rate_hz``,
+        ``deadline_miss_fraction`` (misses over steps, all processes), ``complete``,
+        ``diverged`` (False), ``update_rate_hz_min`` (the slowest process's steps per
+        second), ``messages_lost_unexplained`` (None: not counted) and ``wall_s``.
+    """
+    lines: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    steps = max(1, round(rate_hz * seconds))
+    pattern_rate(len(neighbours), "router", steps, work, neighbours, hz=rate_hz, lines=lines)
+    total = sum(int(ln["steps"]) for ln in lines)
+    return {
+        "rate_hz": float(rate_hz),
+        "deadline_miss_fraction": sum(int(ln["misses"]) for ln in lines) / total,
+        "complete": True,
+        "diverged": False,
+        "update_rate_hz_min": min(float(ln["rate"]) for ln in lines),
+        "messages_lost_unexplained": None,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
 def passed(run: dict[str, Any]) -> bool:
     """Whether a run kept up: complete, not diverged, fewer than :data:`MISS_LIMIT` of its deadlines missed."""
     frac = run.get("deadline_miss_fraction")
@@ -378,6 +420,18 @@ def bench_load(args: argparse.Namespace, log: Callable[[str], None] | None = Non
         out["capacity_hz_6"], out["capacity_probes_6"] = capacity_search(
             probe_of(paper, "paper example (6 agents)"), rate, max_probes
         )
+        scn = load(scenario)
+        graph = {i: list(scn.agent(i).neighbours) for i in scn.ids}
+
+        def pattern(r: float) -> dict[str, Any]:
+            say(f"capacity, bare message pattern ({n} processes): probe at {r:g} Hz for {probe_s:g} s ...")
+            run = pattern_probe(graph, r, probe_s, work)
+            say(f"  {'passed' if passed(run) else 'failed'}: {100 * run['deadline_miss_fraction']:.2f} % missed")
+            return run
+
+        out["pattern_capacity_hz"], out["pattern_capacity_probes"] = capacity_search(pattern, rate, max_probes)
+        cap, pat = out["capacity_hz"], out["pattern_capacity_hz"]
+        out["capacity_over_pattern"] = cap / pat if cap is not None and pat else None
     out["probe_seconds"] = probe_s
     out["max_probes"] = max_probes
     out["capacity_resolution"] = RESOLUTION

@@ -394,8 +394,10 @@ def pattern_rate(
     barrier_s: float = 60.0,
     on_start: Callable[[list[Child]], None] | None = None,
     cpu: list[float] | None = None,
+    hz: float | None = None,
+    lines: list[dict[str, Any]] | None = None,
 ) -> float:
-    """The message pattern alone: ``n`` processes, lockstep; their median steps per second.
+    """The message pattern alone: ``n`` processes, lockstep (or realtime at ``hz``); their median steps per second.
 
     Parameters
     ----------
@@ -412,6 +414,14 @@ def pattern_rate(
         Called with the pattern processes once they are all started.
     cpu : list, optional
         Each process's CPU time per step (microseconds, all its threads) is appended to it.
+    hz : float, optional
+        Realtime instead of lockstep: each process takes a step every ``1 / hz``
+        seconds on its own clock, publishes and takes what arrived without waiting
+        for it, and counts its deadline misses (a step that ends after the next
+        one was due), as an agent does (:mod:`agents.realtime`).
+    lines : list, optional
+        Each process's result line (``rate``, ``cpu_per_step_us``, ``steps``,
+        ``misses``) is appended to it.
 
     Raises
     ------
@@ -440,6 +450,8 @@ def pattern_rate(
         procs: list[Child] = []
         for i in eps:
             args = [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps), str(barrier_s)]
+            if hz is not None:
+                args.append(repr(float(hz)))
             procs.append(spawn(f"p{i}", args, log_dir, ONE_WORKER_ENV))
             kids.append(procs[-1])  # stopped in the finally clause even if a later spawn fails
         if on_start is not None:
@@ -454,10 +466,12 @@ def pattern_rate(
             time.sleep(0.05)
         if any(c.proc.returncode != 0 for c in procs):
             raise _pattern_failure(procs, next(c for c in procs if c.proc.returncode != 0), n, topology)
-        lines = [_rate_line(c) for c in procs]
+        got = [_rate_line(c) for c in procs]
         if cpu is not None:
-            cpu.extend(float(ln["cpu_per_step_us"]) for ln in lines)
-        return statistics.median(float(ln["rate"]) for ln in lines)
+            cpu.extend(float(ln["cpu_per_step_us"]) for ln in got)
+        if lines is not None:
+            lines.extend(got)
+        return statistics.median(float(ln["rate"]) for ln in got)
     finally:
         stop_children(kids, 1.0)
 
@@ -484,12 +498,15 @@ def _rate_line(c: Child) -> dict[str, Any]:
     raise RuntimeError(f"pattern process {c.name} printed no rate: {c.tail()}")
 
 
-def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0) -> int:
+def _pattern(
+    i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0, hz: float | None = None
+) -> int:
     """One process of the bare message pattern: publish a filter message per step, wait for every neighbour's.
 
-    The entry point of ``python -m sim.bench.net pattern I N MODE ENDPOINTS STEPS [BARRIER_S]``,
+    The entry point of ``python -m sim.bench.net pattern I N MODE ENDPOINTS STEPS [BARRIER_S [HZ]]``,
     which :func:`pattern_rate` starts; ``ENDPOINTS`` is the JSON ``[connect, listen, neighbours]``.
-    Once every process's token is seen it says :data:`PATTERN_UP` on stderr.
+    Once every process's token is seen it says :data:`PATTERN_UP` on stderr. With ``HZ`` it steps
+    in realtime instead (see :func:`pattern_rate`).
     """
     import threading
 
@@ -501,7 +518,8 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
     from agents.transport import zenoh_config
 
     connect, listen, nbrs = json.loads(eps)
-    with zenoh.open(zenoh_config(mode, connect, listen)) as session:
+    # Realtime on the ordinary, batching transport, as a realtime agent's session (agents.node.agent_zenoh_config).
+    with zenoh.open(zenoh_config(mode, connect, listen, lowlatency=hz is None)) as session:
         if mode == "peer":
             await_peer_links(session, len(connect), 20.0, threading.Event())
         pub = session.declare_publisher(
@@ -528,8 +546,10 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
         time.sleep(0.3)
         bufs: list[dict[int, Any]] = [{} for _ in nbrs]
         p, q = [1.0, 2.0], [0.5, 0.25]
-        t0, cpu0 = time.perf_counter(), _cpu()
-        for k in range(steps):
+        t0, cpu0, misses = time.perf_counter(), _cpu(), 0
+        if hz is not None:
+            misses = _pattern_realtime(i, pub, subs, steps, 1.0 / hz)
+        for k in range(steps if hz is None else 0):
             pub.put(wire.encode_filter(i, k, k * 1e-3, p, q, 3.0), attachment=_STAMP.pack(time.time()))
             for sub, buf in zip(subs, bufs, strict=True):
                 while k not in buf:
@@ -539,8 +559,28 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
         rate, cpu = steps / (time.perf_counter() - t0), (_cpu() - cpu0) / steps
         time.sleep(0.3)  # our last message reaches the slower neighbours before the session closes
         token.undeclare()
-    print(json.dumps({"rate": rate, "cpu_per_step_us": 1e6 * cpu}), flush=True)
+    print(json.dumps({"rate": rate, "cpu_per_step_us": 1e6 * cpu, "steps": steps, "misses": misses}), flush=True)
     return 0
+
+
+def _pattern_realtime(i: int, pub: Any, subs: list[Any], steps: int, tick: float) -> int:
+    """The realtime pattern's steps: at each due time publish, then take what arrived; the deadline misses."""
+    import msgpack
+
+    from agents import messages as wire
+
+    p, q = [1.0, 2.0], [0.5, 0.25]
+    epoch, misses = time.monotonic() + tick, 0
+    for k in range(steps):
+        while (wait := epoch + k * tick - time.monotonic()) > 0:
+            time.sleep(wait)
+        pub.put(wire.encode_filter(i, k, k * tick, p, q, 3.0), attachment=_STAMP.pack(time.time()))
+        for sub in subs:
+            while (s := sub.try_recv()) is not None:
+                msgpack.unpackb(s.payload.to_bytes(), use_list=False)
+        if time.monotonic() > epoch + (k + 1) * tick:
+            misses += 1
+    return misses
 
 
 def _cpu() -> float:
@@ -594,5 +634,6 @@ def _pingpong(role: str, ep: str, n: int) -> int:
 if __name__ == "__main__":
     if sys.argv[1] == "pattern":
         barrier = float(sys.argv[7]) if len(sys.argv) > 7 else 60.0
-        sys.exit(_pattern(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6]), barrier))
+        hz = float(sys.argv[8]) if len(sys.argv) > 8 else None
+        sys.exit(_pattern(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6]), barrier, hz))
     sys.exit(_pingpong(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0))
