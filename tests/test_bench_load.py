@@ -129,5 +129,11 @@ def test_a_tiny_load_benchmark_reports_every_key_in_range() -> None:
     # The main run counts as a verdict at 100 Hz: the search went on from there.
     assert res["capacity_probes"][0]["rate_hz"] == (200.0 if res["deadline_miss_fraction"] < MISS_LIMIT else 50.0)
     assert res["capacity_probes_6"][0]["rate_hz"] == 100.0
+    # The bare pattern's capacity, searched in the same invocation from the same rate, and the ratio.
+    (p,) = res["pattern_capacity_probes"]
+    assert p["rate_hz"] == 100.0 and 0.0 <= p["deadline_miss_fraction"] <= 1.0 and p["complete"]
+    assert res["pattern_capacity_hz"] in (None, 100.0)
+    cap, pat = res["capacity_hz"], res["pattern_capacity_hz"]
+    assert res["capacity_over_pattern"] == (cap / pat if cap is not None and pat else None)
     assert set(res["targets"]) == {"deadline_miss_fraction", "messages_lost_unexplained"}
     assert res["targets"]["messages_lost_unexplained"]["met"] is True
