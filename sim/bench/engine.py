@@ -13,7 +13,8 @@ Workloads:
   the largest difference of their positions.
 - ``first_run_wall_s``: the same run in a fresh process whose compiled-code
   cache is an empty folder: compilation included (``first_run_process_wall_s``
-  adds the interpreter's start and the imports).
+  adds the interpreter's start and the imports, ``first_run_cpu_s`` is the
+  process's CPU time for it, which a busy machine does not inflate).
 - ``batch_agent_steps_per_s``: 1,000 variants of the paper's example (initial
   positions and gains beta_i drawn at random, references shared), Algorithm 1.
   ``batch_distinct_refs_agent_steps_per_s`` draws every variant its own
@@ -201,9 +202,9 @@ def bench_first_run(sets: list[str], say: Callable[[str], None]) -> dict[str, An
         "from sim.engine.batch import simulate\n"
         "from sim.scenario.model import load\n"
         "scn = load(sys.argv[1], sys.argv[2:])\n"
-        "t1 = time.perf_counter()\n"
+        "t1, c1 = time.perf_counter(), time.process_time()\n"
         "simulate(scn)\n"
-        "print(json.dumps({'imports_s': t1 - t0, 'run_s': time.perf_counter() - t1}))\n"
+        "print(json.dumps({'run_s': time.perf_counter() - t1, 'cpu_s': time.process_time() - c1}))\n"
     )
     root = str(EXAMPLES.parent)
     with tempfile.TemporaryDirectory(prefix="hetdat-numba-") as cache:
@@ -221,6 +222,7 @@ def bench_first_run(sets: list[str], say: Callable[[str], None]) -> dict[str, An
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     return {
         "first_run_wall_s": got["run_s"],
+        "first_run_cpu_s": got["cpu_s"],  # the compilation's own work, whatever else the machine runs
         "first_run_process_wall_s": wall,
         "first_run_said_compiling": "compiling the engine" in proc.stderr,
     }
