@@ -257,7 +257,8 @@ def test_a_rejoined_agent_and_its_neighbours_say_what_each_step_means(tmp_path: 
     """Its neighbours saw its token at a step of their own; it says the first step it took back; the summary: both."""
     from sim.net.faults import agents_lost, loss_warnings
 
-    sets = [*SETS, "run.mode=realtime", "run.dt=1e-2", "run.T=3"]  # it dies at step 200 of 300, noticed 0.5 s later
+    # it dies at step 200 of 500, noticed 0.5 s later: 3 s of margin, so a loaded machine still notices before the end
+    sets = [*SETS, "run.mode=realtime", "run.dt=1e-2", "run.T=5"]
     outcomes = run_with_a_death(FILTER, tmp_path, "continue", sets)
     assert VICTIM not in outcomes and len(outcomes) == 5
     longer = load(FILTER, [*sets, "run.T=600"])  # the run's clock is still before its end when it rejoins
