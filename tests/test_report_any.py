@@ -200,3 +200,157 @@ def test_a_folder_whose_unswept_values_are_unknown_is_not_merged_and_the_reason_
         f"Not merged, and not used below: `{tmp_path / 'y'}`: {tmp_path / 'y'} does not vary {DELAY} and its "
         "sweep.json does not record the scenario's value of it." in text
     )
+
+
+# --------------------------------------------------------------------------- figures at any grid size
+EVERY = "network.sensing.every"
+RATIO_TEXT = re.compile(r"^x\d[\d,]*(\.\d+)?$")  # fmt_ratio's one format: x1.0, x0.42, x12, x1,300
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory):
+    """One tiny real sweep of the five-agent team: the manifest and a row of each algorithm to build grids from."""
+    base = tmp_path_factory.mktemp("tiny")
+    sets = ["run.T=0.2", "run.tail_from=0.1", "run.sample_dt=0.01"]
+    run_sweep(make_plan(_plain_copy(base), sets, {"algorithm.id": [1, 2]}), base / "t", jobs=1, progress=False)
+    return base / "t"
+
+
+def _synthetic(template: Path, dest: Path, delays: list[float], losses: list[float], every: list[int]) -> Path:
+    """A sweep folder of delay x loss x sensing x lossy link x algorithm with made-up errors that cross.
+
+    Algorithm 2's error grows with delay and loss, Algorithm 1's with ``every``; one cell of Algorithm 1
+    diverged when the grid is large, so the maps show that too.
+    """
+    from sim.study.columns import columns
+
+    man = json.loads((template / "sweep.json").read_text())
+    rows = read_results(template)
+    row0 = {a: next(r for r in rows if r["algorithm"] == a) for a in (1, 2)}
+    grid = {EVERY: every, DELAY: delays, LOSS: losses, LINKS: [[], LINK_23], "algorithm.id": [1, 2]}
+    man["identity"] = {**man["identity"], "grid": grid}
+    man["keys"] = list(grid)
+    cols = columns(list(grid))
+    data, cell = [], 0
+    for e in every:
+        for d in delays:
+            for p in losses:
+                for link in grid[LINKS]:
+                    for a in (1, 2):
+                        for rep in range(2):
+                            r = {**row0[a], EVERY: e, DELAY: d, LOSS: p, LINKS: link, "algorithm.id": a}
+                            r.update(cell=cell, rep=rep, seed=rep, diverged=False)
+                            err = 0.3 * e if a == 1 else 0.05 + 60.0 * d + 0.8 * p
+                            err *= 1.0 + 0.05 * rep
+                            if a == 1 and len(delays) * len(losses) > 20 and e == every[-1] and d == delays[-1]:
+                                err, r["diverged"] = None, True
+                            r["tracking_error_max_tail"] = err
+                            r["mean_error_max_tail"] = None if err is None else 0.1 * err + 0.2 * bool(link)
+                            data.append([r.get(c) for c in cols])
+                        cell += 1
+    dest.mkdir(parents=True)
+    (dest / "sweep.json").write_text(json.dumps(man))
+    (dest / "results.json").write_text(json.dumps({"schema": 1, "columns": cols, "data": data}))
+    return dest
+
+
+def _layout_problems(fig, name: str) -> list[str]:
+    """Every tick label that leaves the figure or overlaps another of its axis, and any title or label cut off."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)  # the report closed the figure; draw it again as it was saved
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    inside = fig.bbox.padded(0.5)  # half a pixel of rounding
+    problems = []
+
+    def out_of(t, what: str) -> None:
+        b = t.get_window_extent(renderer)
+        if not (inside.x0 <= b.x0 and b.x1 <= inside.x1 and inside.y0 <= b.y0 and b.y1 <= inside.y1):
+            problems.append(f"{name}: {what} {t.get_text()!r} leaves the figure")
+
+    for n, ax in enumerate(fig.axes):
+        for axis in ("x", "y"):
+            ax_ = ax.xaxis if axis == "x" else ax.yaxis
+            lo, hi = sorted(ax_.get_view_interval())
+            tol = 1e-9 * max(abs(lo), abs(hi))
+            # the labels drawn: those of ticks inside the view (the locator also places some beyond it)
+            locs = ax_.get_majorticklocs()
+            shown = [tick.label1 for x, tick in zip(locs, ax_.get_major_ticks(len(locs)), strict=True)
+                     if lo - tol <= x <= hi + tol and tick.label1.get_visible() and tick.label1.get_text()]  # fmt: skip
+            for t in shown:
+                out_of(t, f"axes {n} {axis} tick label")
+            boxes = [t.get_window_extent(renderer) for t in shown]
+            problems += [f"{name}: axes {n} {axis} tick labels {shown[i].get_text()!r} and {shown[k].get_text()!r} "
+                         "overlap" for i in range(len(boxes)) for k in range(i + 1, len(boxes))
+                         if boxes[i].overlaps(boxes[k])]  # fmt: skip
+        for t in (ax.xaxis.label, ax.yaxis.label, ax.title):
+            if t.get_text():
+                out_of(t, f"axes {n} label")
+    if fig._suptitle is not None:
+        out_of(fig._suptitle, "title")
+    for lg in fig.legends:
+        b = lg.get_window_extent(renderer)
+        if not (inside.x0 <= b.x0 and b.x1 <= inside.x1 and inside.y0 <= b.y0 and b.y1 <= inside.y1):
+            problems.append(f"{name}: the legend leaves the figure")
+    return problems
+
+
+@pytest.mark.parametrize("shape", [(1, 1, [1]), (1, 4, [1]), (4, 1, [1]), (8, 6, [1, 5])],
+                         ids=["1x1", "1x4", "4x1", "8x6"])  # fmt: skip
+def test_every_figure_has_readable_labels_and_one_ratio_format_at_any_grid_size(template, tmp_path, monkeypatch,
+                                                                                shape):  # fmt: skip
+    from sim.study import figures
+
+    n_d, n_l, every = shape
+    delays = [round(0.0005 * k, 6) for k in range(n_d)]
+    losses = [round(0.1 * k, 3) for k in range(n_l)]
+    folder = _synthetic(template, tmp_path / "sw", delays, losses, every)
+    drawn: dict[str, object] = {}
+    real = figures.save
+
+    def keep(fig, dest, name, cells=()):
+        out = real(fig, dest, name, cells)
+        drawn[name] = fig
+        return out
+
+    monkeypatch.setattr(figures, "save", keep)
+    text = write_report([folder], tmp_path / "rep").read_text()
+    names = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert sorted(drawn) == sorted(names) and "tradeoff_map.png" in names and "cost.png" in names
+    assert ("map_comm_delay_value_x_comm_loss_p.png" in names) == (n_d > 1 and n_l > 1)
+    problems = [p for n, fig in drawn.items() for p in _layout_problems(fig, n)]
+    assert problems == [], "\n".join(problems)
+    for n in names:
+        assert (tmp_path / "rep" / n).read_bytes()[:4] == b"\x89PNG"
+        assert (tmp_path / "rep" / n).with_suffix(".pdf").read_bytes()[:5] == b"%PDF-"
+    # the ratio in the map cells: one format, never "1x" or "1/1"
+    for n in ("tradeoff_map.png", "map_comm_delay_value_x_comm_loss_p.png"):
+        if n not in drawn:
+            continue
+        ax = drawn[n].axes[0 if n == "tradeoff_map.png" else 1]
+        cells = [t.get_text() for t in ax.texts]
+        ratios = [c for c in cells if c[:1].isdigit() or c.startswith("x") or "/" in c]
+        assert ratios and all(RATIO_TEXT.match(c) for c in ratios), ratios
+    assert not re.search(r"\b1/\d|\d(\.\d+)?x\b", text)
+    # axis labels carry units: ms for delays, probability for loss
+    labels = {t for fig in drawn.values() for ax in fig.axes for t in (ax.get_xlabel(), ax.get_ylabel())}
+    assert "comm delay [ms]" in labels
+    if n_l > 1:
+        assert "comm loss probability" in labels
+
+
+def test_a_one_row_map_labels_in_the_ratio_format_and_the_pdf_is_the_same_each_time(template, tmp_path):
+    folder = _synthetic(template, tmp_path / "sw", [0.0, 0.001, 0.002], [0.0], [1])
+    write_report([folder], tmp_path / "a")
+    write_report([folder], tmp_path / "b")
+    for n in ("tradeoff_map.pdf", "cost.pdf", "error_vs_delay.pdf", "asymmetric_loss.pdf"):
+        assert (tmp_path / "a" / n).read_bytes() == (tmp_path / "b" / n).read_bytes(), n
+        assert b"CreationDate" not in (tmp_path / "a" / n).read_bytes()
+
+
+def test_fmt_ratio_is_one_format():
+    from sim.study.figures import fmt_ratio
+
+    got = [fmt_ratio(r) for r in (1.0, 0.42, 0.0123, 12.0, 99.4, 1234.0, None, float("inf"), float("nan"))]
+    assert got == ["x1.0", "x0.42", "x0.012", "x12", "x99", "x1,234", "n/a", "n/a", "n/a"]

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.study import figures
 from sim.study.crossover import Found, crossover_keys, crossovers
 from sim.study.dataset import Merge, Stat, Sweep, merge_sweeps, read_sweep, stat
 from sim.study.grid import MISSING, canon, toml_value
@@ -124,16 +125,16 @@ def _links_label(v: Any) -> str:
     return f"{one[1]} loss {one[0]:g}" if one else json.dumps(v)
 
 
+def axis_label(key: str) -> str:
+    """A grid key as a figure's axis names it, with its unit: delays in ms, losses as a probability."""
+    if is_delay(key):
+        return f"{_short_key(key)} [ms]"
+    if key.endswith(".loss.p"):
+        return _short_key(key).removesuffix(" p") + " probability"
+    return _short_key(key)
+
+
 # --------------------------------------------------------------------------- figures
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 @dataclass
 class Section:
     """One part of the report: its Markdown and the figures it names."""
@@ -145,11 +146,10 @@ class Section:
 
 def _line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
     """Tail tracking and tail mean error against ``xkey``, a line per algorithm, the seeds' interval as a band."""
-    plt = _plt()
     held = sw.held([xkey])
     xs = sw.grid[xkey]
-    scale = 1e3 if xkey in DELAY_KEYS else 1.0
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    scale = 1e3 if is_delay(xkey) else 1.0
+    fig, axes = figures.new_figure(10, 3.8, ncols=2)
     notes, gaps = [], 0
     for ax, metric in zip(axes, (TRACK, MEAN), strict=True):
         for alg in sw.algorithms:
@@ -168,16 +168,15 @@ def _line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
             if metric == TRACK:
                 notes.append((alg, pts))
         ax.set_yscale("log")
-        ax.set_xlabel(_short_key(xkey) + (" [ms]" if scale != 1.0 else ""))
+        if len(xs) <= 10:  # ticks at the grid values: a single value gets no ticks off the grid (no "-0.04 ms")
+            ax.set_xticks([x * scale for x in xs], [f"{x * scale:g}" for x in xs])
+        ax.set_xlabel(axis_label(xkey))
         ax.set_ylabel(METRIC_NAMES[metric])
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    fig.suptitle(
-        f"{sw.manifest.get('name', sw.path.name)}: against {_short_key(xkey)} ({_held_text(held)})", fontsize=9
-    )
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
-    plt.close(fig)
+    title = f"{sw.manifest.get('name', sw.path.name)}: against {_short_key(xkey)} ({_held_text(held)})"
+    fig.suptitle(figures.wrapped(title, 10, 9), fontsize=9)
+    figures.save(fig, out, name)
     lines = []
     for alg, pts in notes:
         vals = ", ".join(f"{fmt_value(xkey, x / scale)}: {fmt(st.mean)}" for x, st in pts)
@@ -270,7 +269,6 @@ def map_data(sw: Sweep) -> MapData | None:
 
 
 def _map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
-    plt = _plt()
     from matplotlib.colors import TwoSlopeNorm
 
     S, C = len(md.sense), len(md.comm)
@@ -278,7 +276,7 @@ def _map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
     finite = np.abs(z[np.isfinite(z)])
     lim = max(float(finite.max()) if finite.size else 1.0, 0.1)
     shown = np.where(np.isinf(z), np.sign(z) * lim, z)
-    fig, ax = plt.subplots(figsize=(1.0 + 0.75 * C, 1.6 + 0.55 * S))
+    fig, (ax,) = figures.new_figure(2.5 + figures.CELL_W * C, 2.0 + figures.CELL_H * S)
     im = ax.imshow(shown, cmap="RdBu", norm=TwoSlopeNorm(0.0, -lim, lim), aspect="auto")
     for i in range(S):
         for j in range(C):
@@ -292,8 +290,8 @@ def _map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
             elif b is None:
                 txt = "A2\ndiv."
             else:
-                txt = f"{a / b:.2g}x" if a >= b else f"1/{b / a:.2g}"
-            ax.text(j, i, txt, ha="center", va="center", fontsize=6.5)
+                txt = figures.fmt_ratio(a / b)
+            ax.text(j, i, txt, ha="center", va="center", fontsize=6.5, color=figures.ink(shown[i, j], lim))
     # The boundary: every cell edge between two cells whose winners differ.
     for i in range(S):
         for j in range(C):
@@ -302,16 +300,14 @@ def _map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
                 ax.plot([j + 0.5, j + 0.5], [i - 0.5, i + 0.5], color="black", lw=2.2)
             if i + 1 < S and md.winner(i + 1, j) != w:
                 ax.plot([j - 0.5, j + 0.5], [i + 0.5, i + 0.5], color="black", lw=2.2)
-    ax.set_xticks(range(C), [_label(md.comm_keys, c) for c in md.comm], rotation=60, ha="right", fontsize=7)
-    ax.set_yticks(range(S), [_label(md.sense_keys, s) for s in md.sense], fontsize=7)
-    ax.set_xlabel("communication quality (Algorithm 2 reads it)")
-    ax.set_ylabel("sensing quality (Algorithm 1 reads it)")
-    cb = fig.colorbar(im, ax=ax, fraction=0.04)
-    cb.set_label("log10(error of Alg. 1 / error of Alg. 2)\nblue: Algorithm 2 lower", fontsize=7)
-    ax.set_title("Which algorithm tracks better: ratio of tail tracking errors (A1 / A2)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
-    plt.close(fig)
+    figures.cell_ticks(ax, [_label(md.comm_keys, c) for c in md.comm], [_label(md.sense_keys, s) for s in md.sense])
+    ax.set_xlabel("communication quality (Algorithm 2 reads it)", fontsize=8)
+    ax.set_ylabel("sensing quality (Algorithm 1 reads it)", fontsize=8)
+    cb = figures.colour_bar(fig, im, ax)
+    cb.set_label("log10(A1 / A2 error)\nblue: A2 lower", fontsize=7)
+    title = "Which algorithm tracks better: ratio of tail tracking errors, A1 / A2 (x > 1: Algorithm 2 lower)"
+    ax.set_title(figures.wrapped(title, fig.get_size_inches()[0] - 1.5, 9), fontsize=9)
+    figures.save(fig, out, name, cells=[(ax, C, S)])
 
 
 def _crossover(sw: Sweep, md: MapData) -> tuple[str, list[str]]:
@@ -418,12 +414,13 @@ def _map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str |
         best1, ci, cj = min(ratios)
         if best2 > 0:
             facts.append(
-                f"Algorithm 2's largest advantage (both finite): {fmt(10**best2, 2)} times lower, at "
+                "Algorithm 2's largest advantage (both finite): error ratio A1 / A2 "
+                f"{figures.fmt_ratio(10**best2)}, at "
                 f"{_label(md.sense_keys, md.sense[bi])} / {_label(md.comm_keys, md.comm[bj])}."
             )
         if best1 < 0:
             facts.append(
-                f"Algorithm 1's largest advantage: {fmt(10 ** (-best1), 2)} times lower, at "
+                f"Algorithm 1's largest advantage: error ratio A1 / A2 {figures.fmt_ratio(10**best1)}, at "
                 f"{_label(md.sense_keys, md.sense[ci])} / {_label(md.comm_keys, md.comm[cj])}."
             )
     text = (
@@ -484,12 +481,11 @@ def _asym_section(
         return None, "the lossy-link figure needs a network.links grid key of comm loss overrides", [], []
     lkey = _link_key(sw)
     assert lkey is not None
-    plt = _plt()
     sym = sw.grid.get(LOSS_KEY, [None])
     held = sw.held([lkey, LOSS_KEY])
     algs = [a for a in sw.algorithms if a == 2] or sw.algorithms
     links = _link_names(sw, lkey)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = figures.new_figure(10, 3.8, ncols=2)
     facts: list[str] = []
     drifts: list[dict[str, Any]] = []
     missing_base = False
@@ -539,14 +535,15 @@ def _asym_section(
                         f"Algorithm {alg}, {lead}: the tail mean error is {base_txt}"
                         f"{fmt(worst[1].mean)} when one direction loses {worst[0]:g} instead."
                     )
-        ax.set_xlabel(f"loss probability of the overridden direction ({links})")
+        ax.set_xlabel(figures.wrapped(f"loss probability of the overridden direction ({links})", 4.5, 10))
         ax.set_ylabel(METRIC_NAMES[metric])
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"One direction of {links} lossier than the other ({_held_text(held)})", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
-    plt.close(fig)
+    # one legend for both panels (the same lines), below them: many loss values would hide the data
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=min(3, max(1, len(labels))), fontsize=7)
+    title = f"One direction of {links} lossier than the other ({_held_text(held)})"
+    fig.suptitle(figures.wrapped(title, 10, 9), fontsize=9)
+    figures.save(fig, out, name)
     how = ("add network.links=[] (no override) to the grid" if lkey == LINKS_KEY
            else "add the channel's loss to the grid of " + lkey)  # fmt: skip
     text = (
@@ -564,7 +561,6 @@ def _asym_section(
 
 
 def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
-    plt = _plt()
     cols = ("sensing_msgs_per_agent_s", "comm_msgs_per_agent_s", "sensing_bytes_per_agent_s", "comm_bytes_per_agent_s")
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in sw.rows:
@@ -584,7 +580,7 @@ def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
         ]
         label = f"Algorithm {alg}" + "".join(f", {_short_key(k)} {fmt_value(k, rs[0][k])}" for k in label_keys)
         entries.append((label, alg, rs[0]))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 0.6 + 0.45 * max(2, len(entries))))
+    fig, axes = figures.new_figure(10, 1.4 + 0.25 * len(entries), ncols=2, sharey=True)
     y = np.arange(len(entries))
     for ax, kind in zip(axes, ("msgs", "bytes"), strict=True):
         unit = 1.0 if kind == "msgs" else 1e3  # kB: byte counts in the 1e5 crowd the axis
@@ -593,11 +589,9 @@ def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
         ax.set_yticks(y, [e[0] for e in entries], fontsize=7)
         ax.set_xlabel("messages per agent per second" if kind == "msgs" else "kB per agent per second (payload)")
         ax.grid(alpha=0.3, axis="x")
-    axes[1].set_yticks(y, [""] * len(entries))
+    axes[1].tick_params(labelleft=False)  # the same rows as the left panel, named there
     fig.suptitle("Cost: what each agent takes in (sensing) or sends (comm)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=110)
-    plt.close(fig)
+    figures.save(fig, out, name)
     table = [
         "| run | sensing measurements /agent/s | comm messages /agent/s | comm bytes /agent/s |",
         "|---|---|---|---|",
@@ -841,7 +835,7 @@ def _comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any
         e2 = [[stat(sw.where(2, {**held, xk: x, yk: y}), TRACK) for x in xs] for y in ys]
         md = MapData([yk], [xk], [(y,) for y in ys], [(x,) for x in xs], e1, e2, held)
         name = f"map_{_slug(xk)}_x_{_slug(yk)}.png"
-        _pair_figure(md, xk, yk, xs, ys, dest / name)
+        _pair_figure(md, xk, yk, xs, ys, dest, name)
         winners = [[md.winner(i, j) for j in range(len(xs))] for i in range(len(ys))]
         ratio = [[None if not math.isfinite(md.log_ratio(i, j)) else 10 ** md.log_ratio(i, j) for j in range(len(xs))]
                  for i in range(len(ys))]  # fmt: skip
@@ -855,7 +849,7 @@ def _comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any
                 cells.append(
                     "not run"
                     if e1[i][j].n == 0 or e2[i][j].n == 0
-                    else f"A{w} ({fmt(r, 2)})"
+                    else f"A{w} ({figures.fmt_ratio(r)})"
                     if w is not None and r is not None
                     else f"A{w}"
                     if w
@@ -877,8 +871,7 @@ def _comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any
     return sections, out
 
 
-def _pair_figure(md: MapData, xk: str, yk: str, xs: list[Any], ys: list[Any], path: Path) -> None:
-    plt = _plt()
+def _pair_figure(md: MapData, xk: str, yk: str, xs: list[Any], ys: list[Any], dest: Path, name: str) -> None:
     from matplotlib.colors import ListedColormap, TwoSlopeNorm
 
     X, Y = len(xs), len(ys)
@@ -887,8 +880,7 @@ def _pair_figure(md: MapData, xk: str, yk: str, xs: list[Any], ys: list[Any], pa
     finite = np.abs(z[np.isfinite(z)])
     lim = max(float(finite.max()) if finite.size else 1.0, 0.1)
     shown = np.where(np.isinf(z), np.sign(z) * lim, z)
-    width = max(4.0, 1.6 + 0.7 * X)
-    fig, axes = plt.subplots(1, 2, figsize=(2 * width, max(3.0, 1.8 + 0.45 * Y)))
+    fig, axes = figures.new_figure(2 * (2.0 + figures.CELL_W * X), 2.2 + figures.CELL_H * Y, ncols=2)
     axes[0].imshow(win, cmap=ListedColormap([ALG_COLOURS[1], ALG_COLOURS[2]]), vmin=1, vmax=2, aspect="auto",
                    origin="lower")  # fmt: skip
     im = axes[1].imshow(shown, cmap="RdBu", norm=TwoSlopeNorm(0.0, -lim, lim), aspect="auto", origin="lower")
@@ -897,20 +889,26 @@ def _pair_figure(md: MapData, xk: str, yk: str, xs: list[Any], ys: list[Any], pa
             w = md.winner(i, j)
             axes[0].text(j, i, "-" if w is None else f"A{w}", ha="center", va="center", fontsize=8)
             a, b = md.e1[i][j].mean, md.e2[i][j].mean
-            txt = "-" if a is None or b is None or not np.isfinite(z[i, j]) else f"{a / b:.2g}"
-            axes[1].text(j, i, txt, ha="center", va="center", fontsize=7)
-    for ax, title in zip(axes, ("lower tail tracking error", "error of Alg. 1 / error of Alg. 2"), strict=True):
-        ax.set_xticks(range(X), [fmt_value(xk, x) for x in xs], rotation=45, ha="right", fontsize=8)
-        ax.set_yticks(range(Y), [fmt_value(yk, y) for y in ys], fontsize=8)
-        ax.set_xlabel(_short_key(xk))
-        ax.set_ylabel(_short_key(yk))
+            txt = "-" if a is None or b is None or not np.isfinite(z[i, j]) else figures.fmt_ratio(a / b)
+            axes[1].text(j, i, txt, ha="center", va="center", fontsize=6.5, color=figures.ink(shown[i, j], lim))
+    titles = ("lower tail tracking error", "error of Alg. 1 / error of Alg. 2")
+    for ax, title in zip(axes, titles, strict=True):
+        # ticks name the values without the unit: the axis label carries it
+        figures.cell_ticks(ax, [_tick_value(xk, x) for x in xs], [_tick_value(yk, y) for y in ys])
+        ax.set_xlabel(axis_label(xk), fontsize=8)
+        ax.set_ylabel(axis_label(yk), fontsize=8)
         ax.set_title(title, fontsize=9)
-    cb = fig.colorbar(im, ax=axes[1], fraction=0.05)
-    cb.set_label("log10 ratio (blue: Algorithm 2 lower)", fontsize=7)
-    fig.suptitle(f"held: {_held_text(md.held)}", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    cb = figures.colour_bar(fig, im, axes[1])
+    cb.set_label("log10(A1 / A2 error)\nblue: A2 lower", fontsize=7)
+    fig.suptitle(figures.wrapped(f"held: {_held_text(md.held)}", fig.get_size_inches()[0], 8), fontsize=8)
+    figures.save(fig, dest, name, cells=[(ax, X, Y) for ax in axes])
+
+
+def _tick_value(key: str, v: Any) -> str:
+    """A grid value as a tick names it: in the axis label's unit (ms for delays), without the unit."""
+    if is_delay(key) and isinstance(v, int | float) and not isinstance(v, bool):
+        return f"{v * 1e3:g}"
+    return fmt_value(key, v)
 
 
 def figures_named(report: str) -> list[str]:
