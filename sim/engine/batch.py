@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -92,6 +93,16 @@ class Result:
     links: tuple[Link, ...] = ()
     link_counts: LinkCounts | None = None
     stale_log: NDArray | None = None
+
+    @classmethod
+    def of_run(cls, scn: Scenario, r: NDArray, **attrs: Any) -> Result:
+        """The one way a run's result is built, by the engine and by the launcher alike.
+
+        What follows from the scenario and the references is derived here: ``r_avg``
+        (the mean over the agent axis of ``r``, shape ``([B,] S, N, p)``), ``ids`` and
+        ``kinds`` in scenario order. ``attrs`` are the other attributes, by name.
+        """
+        return cls(r=r, r_avg=r.mean(axis=-2), ids=scn.ids, kinds=tuple(a.kind for a in scn.agents), **attrs)
 
     def variant(self, b: int) -> Result:
         """Variant ``b`` of a batch result, as a single-run result."""
@@ -303,22 +314,20 @@ def simulate_batch(
 
     r_out = out(np.broadcast_to(r_s, r_s.shape[:2] + (B, P)))
     links, counts, stale_log = _links_by_variant(base, src, dst, perm, row_links, feed, k, B)
-    return Result(
+    return Result.of_run(
+        base,
+        r_out,
         t=rec_t,
         x=out(rec[0]),
         v=out(rec[1]),
         theta_hat=out(rec[2]),
         p=out(rec[3]) if alg == 2 else None,
         q=out(rec[4]) if alg == 2 else None,
-        r=r_out,
-        r_avg=r_out.mean(axis=2),
         diverged=diverged,
         diverged_at=diverged_at,
         complete=complete,
         steps_done=k,
         wall_time_s=time.perf_counter() - start,
-        ids=base.ids,
-        kinds=tuple(a.kind for a in base.agents),
         links=links,
         link_counts=counts,
         stale_log=stale_log,

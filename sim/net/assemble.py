@@ -88,22 +88,20 @@ def assemble(
     )
     r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
     links, link_counts, stale_log = links_from_agent_files(scn, files)
-    res = Result(
+    res = Result.of_run(
+        scn,
+        r_s,
         t=t,
         x=x,
         v=v,
         theta_hat=th,
         p=pf,
         q=qf,
-        r=r_s,
-        r_avg=r_s.mean(axis=1),
         diverged=diverged,
         diverged_at=diverged_at,
         complete=complete,
         steps_done=steps_done,
         wall_time_s=wall_time_s,
-        ids=scn.ids,
-        kinds=tuple(a.kind for a in scn.agents),
         links=links,
         link_counts=link_counts,
         stale_log=stale_log,
