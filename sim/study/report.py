@@ -3,8 +3,8 @@
 It reads each folder's ``sweep.json`` and ``results.json`` (:mod:`sim.study.store`),
 merges the folders of one scenario into one data set (:mod:`sim.study.dataset`; the
 report names the folders it merged and those it could not, and why), and writes
-``report.md``, ``report.json`` (the same findings for other tools) and PNG figures
-(matplotlib) into the first folder, or ``--out``. Every number in the text is
+``report.md``, ``report.json`` (the same findings for other tools) and figures, each
+as PNG and PDF (:mod:`sim.study.figures`), into the first folder, or ``--out``. Every number in the text is
 computed here from those results; a part whose grid keys the folders lack is
 skipped, and the report says so. What it finds:
 
