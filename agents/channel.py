@@ -35,8 +35,10 @@ numpy ``uint64`` arrays.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import types
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -63,6 +65,7 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
 _TWO_M53 = 2.0**-53
+_ONE = np.uint64(1)
 STALE_LOG_MAX = 1000  # stale intervals logged per schedule (all are counted)
 
 
@@ -224,11 +227,43 @@ class Link:
 
 # --------------------------------------------------------------------------- counter-based draws
 def _mix(z: NDArray) -> NDArray:
-    """SplitMix64's output function on a uint64 array (wrapping arithmetic, meant to overflow)."""
-    with np.errstate(over="ignore"):
-        z = (z ^ (z >> _S30)) * _M1
-        z = (z ^ (z >> _S27)) * _M2
+    """SplitMix64's output function on uint64 (arrays or, compiled, scalars; wrapping arithmetic, meant to overflow)."""
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
     return z ^ (z >> _S31)
+
+
+def _stream(key: NDArray, purpose1: NDArray) -> NDArray:
+    """The stream of draws ``(key, purpose)`` of a link, ``purpose1 = purpose + 1`` as uint64."""
+    return _mix(key ^ _mix(purpose1 * _GAMMA))
+
+
+def _unit(stream: NDArray, m: NDArray) -> NDArray:
+    """The uniform in [0, 1) at counter ``m`` (uint64) of a stream: 53 bits of SplitMix64, exact in float64."""
+    return (_mix(stream + (m + _ONE) * _GAMMA) >> _S11) * _TWO_M53
+
+
+def _radius(u1: NDArray) -> NDArray:
+    """Box-Muller's radius of a uniform: 1 - u1 in (0, 1], so the log is finite."""
+    return np.sqrt(-2.0 * np.log1p(-u1))
+
+
+def _angle(u2: NDArray) -> NDArray:
+    """Box-Muller's angle of a uniform."""
+    return 2.0 * np.pi * u2
+
+
+def _delay_steps(d: NDArray, dt: float) -> NDArray:
+    """Steps from a message to its first usable step, as floats: ``ceil(d / dt)`` up to :data:`_STEP_TOL`."""
+    return np.maximum(np.ceil(d / dt - _STEP_TOL), 0.0)
+
+
+def _uniform_delay(lo: NDArray, hi: NDArray, u: NDArray) -> NDArray:
+    return lo + (hi - lo) * u
+
+
+def _pareto_delay(scale: NDArray, shape: NDArray, cap: NDArray, u: NDArray) -> NDArray:
+    return np.minimum(scale / (1.0 - u) ** (1.0 / shape), cap)
 
 
 def _zigzag(v: NDArray) -> NDArray:
@@ -260,17 +295,14 @@ def uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
         Message steps, >= 0.
     """
     with np.errstate(over="ignore"):
-        stream = _mix(key ^ _mix(np.asarray(purpose + 1, dtype=np.uint64) * _GAMMA))
-        z = _mix(stream + (np.asarray(m, dtype=np.uint64) + np.uint64(1)) * _GAMMA)
-    return (z >> _S11).astype(np.float64) * _TWO_M53
+        stream = _stream(key, np.asarray(purpose + 1, dtype=np.uint64))
+        return np.asarray(_unit(stream, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
 
 
 def _normal_pair(key: NDArray, purpose: int, m: NDArray) -> tuple[NDArray, NDArray]:
     """Two independent standard normals per (key, m) by Box-Muller, from streams ``purpose`` and ``purpose + 1``."""
-    u1 = uniforms(key, purpose, m)
-    u2 = uniforms(key, purpose + 1, m)
-    rad = np.sqrt(-2.0 * np.log1p(-u1))  # 1 - u1 in (0, 1]: the log is finite
-    ang = 2.0 * np.pi * u2
+    rad = _radius(uniforms(key, purpose, m))
+    ang = _angle(uniforms(key, purpose + 1, m))
     return rad * np.cos(ang), rad * np.sin(ang)
 
 
@@ -354,10 +386,9 @@ def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
             val = np.broadcast_to(col["value"], mm.shape)
         elif kind == "uniform":
             lo, hi = col["low"], col["high"]
-            val = lo + (hi - lo) * uniforms(key, base, mm)
+            val = _uniform_delay(lo, hi, uniforms(key, base, mm))
         elif kind == "pareto":
-            u = uniforms(key, base, mm)
-            val = np.minimum(col["scale"] / (1.0 - u) ** (1.0 / col["shape"]), col["cap"])
+            val = _pareto_delay(col["scale"], col["shape"], col["cap"], uniforms(key, base, mm))
         elif kind == "empirical":
             n = col["n_samples"]
             pick = np.minimum((uniforms(key, base, mm) * n).astype(np.int64), n - 1)
@@ -404,10 +435,8 @@ def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, bas
     for t in range(_MAX_TRIES):
         if not todo.size:
             break
-        u1 = uniforms(key[todo], base + 2 * t, m[todo])
-        u2 = uniforms(key[todo], base + 2 * t + 1, m[todo])
-        rad = np.sqrt(-2.0 * np.log1p(-u1))
-        ang = 2.0 * np.pi * u2
+        rad = _radius(uniforms(key[todo], base + 2 * t, m[todo]))
+        ang = _angle(uniforms(key[todo], base + 2 * t + 1, m[todo]))
         cand = mean[todo] + std[todo] * (rad * np.cos(ang))
         ok = cand >= 0
         val[todo[ok]] = cand[ok]
@@ -581,7 +610,7 @@ def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | Non
     zero = np.zeros((R, K))
 
     def usable_from(d: NDArray, has: NDArray) -> NDArray:
-        steps = np.maximum(np.ceil(d / dt - _STEP_TOL), 0).astype(np.int64)
+        steps = _delay_steps(d, dt).astype(np.int64)
         return np.where(has, mm + steps, -1)
 
     delay = np.where(sent, draw_delays(tab, m), 0.0) if any_delay else zero
@@ -593,6 +622,153 @@ def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | Non
     return Fates(
         m0, offered, lost, delay, usable_from(delay, sent), dup, dup_delay, usable_from(dup_delay, dup), bad_end
     )
+
+
+# --------------------------------------------------------------------------- the same draws as loops
+# The engine compiles these (see :func:`bind`): plain loops over rows and steps that call the shared
+# maths above (:func:`_mix`, :func:`_unit`, :func:`_radius`, ...) on scalars, and give what
+# :func:`message_fates` and :func:`draw_noise` give, bit for bit (tests/test_channel.py).
+_DELAY_CODE = {"constant": 0, "uniform": 1, "normal": 2, "pareto": 3, "empirical": 4}
+
+
+def delay_rows(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Per row: delay kind code (-1: no delay), parameters (R, 8), empirical samples (R, W) and their number."""
+    R = tab.n
+    code = np.full(R, -1, dtype=np.int64)
+    par = np.zeros((R, 8))
+    width = max((g[2]["table"].shape[1] for g in tab.delay_groups if g[0] == "empirical"), default=1)
+    table = np.zeros((R, width))
+    n_samples = np.ones(R, dtype=np.int64)
+    for kind, rows, col in tab.delay_groups:
+        code[rows] = _DELAY_CODE[kind]
+        for j, name in enumerate(("value", "low", "high", "mean", "std", "scale", "shape", "cap")):
+            par[rows, j] = col[name][:, 0]
+        if kind == "empirical":
+            table[rows, : col["table"].shape[1]] = col["table"]
+            n_samples[rows] = col["n_samples"][:, 0]
+    return code, par, table, n_samples
+
+
+def _delay_loop(code, par, table, n_samples, key, base, m):  # noqa: ANN001, ANN202 - compiled, numba-typed
+    """The delay of message ``m`` (uint64) of one row as :func:`draw_delays` draws it, ``base`` its first purpose."""
+    if code == 0:
+        return par[0]
+    if code == 1:
+        return _uniform_delay(par[1], par[2], _unit(_stream(key, np.uint64(base + 1)), m))
+    if code == 3:
+        return _pareto_delay(par[5], par[6], par[7], _unit(_stream(key, np.uint64(base + 1)), m))
+    if code == 4:
+        n = n_samples
+        pick = min(np.int64(_unit(_stream(key, np.uint64(base + 1)), m) * n), n - 1)
+        return table[pick]
+    if code != 2:  # a row without delay in a table with some
+        return 0.0
+    mean, std = par[3], par[4]
+    for t in range(_MAX_TRIES):
+        rad = _radius(_unit(_stream(key, np.uint64(base + 2 * t + 1)), m))
+        ang = _angle(_unit(_stream(key, np.uint64(base + 2 * t + 2)), m))
+        cand = mean + std * (rad * np.cos(ang))
+        if cand >= 0:
+            return cand
+        cand = mean + std * (rad * np.sin(ang))
+        if cand >= 0:
+            return cand
+    return 0.0
+
+
+def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_p, m0, dt, bad, out_b, out_f, out_i):  # noqa: ANN001, ANN201, E501  # fmt: skip
+    """:func:`message_fates` of messages ``m0 .. m0 + K - 1`` as a loop, into ``out_*`` (R, K) arrays.
+
+    ``loss`` = (is_ge, p, r, loss_bad, loss_good) rows (5, R); ``flags`` = (any
+    loss, any Gilbert-Elliott, any delay, any duplicate); ``bad`` (R,) the chain
+    states, updated. ``out_b`` = (offered, lost, duplicate), ``out_f`` = (delay,
+    dup delay), ``out_i`` = (usable, dup usable), each (3 | 2, R, K).
+    """
+    R, K = out_b.shape[1], out_b.shape[2]
+    any_loss, any_ge, any_delay, any_dup = flags[0], flags[1], flags[2], flags[3]
+    s_state, s_loss, s_dup = np.uint64(_P_STATE + 1), np.uint64(_P_LOSS + 1), np.uint64(_P_DUP + 1)
+    for r in range(R):
+        k = key[r]
+        st_state, st_loss, st_dup = _stream(k, s_state), _stream(k, s_loss), _stream(k, s_dup)
+        is_ge, p, rr, lb, lg = loss[0, r] != 0.0, loss[1, r], loss[2, r], loss[3, r], loss[4, r]
+        b = bad[r]
+        for c in range(K):
+            m = m0 + c
+            mu = np.uint64(m)
+            offered = (m - off[r]) % per[r] == 0 and m >= off[r] and m % ev[r] == 0
+            lost = False
+            if offered and any_loss:
+                found = b
+                if any_ge:  # every row's chain moves, as gilbert_elliott_states moves them
+                    u = _unit(st_state, mu)
+                    b = u < p if not b else not u < rr
+                p_loss = lb if found and is_ge else lg
+                lost = _unit(st_loss, mu) < p_loss
+            sent = offered and not lost
+            d = _delay_loop(code[r], par[r], table[r], n_samples[r], k, _P_DELAY, mu) if sent and any_delay else 0.0
+            dup = sent and any_dup and _unit(st_dup, mu) < dup_p[r]
+            dd = _delay_loop(code[r], par[r], table[r], n_samples[r], k, _P_DUP_DELAY, mu) if dup and any_delay else 0.0
+            out_b[0, r, c], out_b[1, r, c], out_b[2, r, c] = offered, lost, dup
+            out_f[0, r, c], out_f[1, r, c] = d, dd
+            out_i[0, r, c] = m + np.int64(_delay_steps(d, dt)) if sent else -1
+            out_i[1, r, c] = m + np.int64(_delay_steps(dd, dt)) if dup else -1
+        bad[r] = b
+
+
+def noise_loop(key, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, numba-typed
+    """:func:`draw_noise` as a loop: noise of message ``m[i]`` on row ``rows[i]`` into ``out`` (n, dim)."""
+    dim = out.shape[1]
+    for i in range(len(rows)):
+        r = rows[i]
+        sd = std[r]
+        if sd > 0:
+            mu = np.uint64(m[i])
+            for c in range(0, dim, 2):
+                rad = _radius(_unit(_stream(key[r], np.uint64(_P_NOISE + 2 * c + 1)), mu))
+                ang = _angle(_unit(_stream(key[r], np.uint64(_P_NOISE + 2 * c + 2)), mu))
+                out[i, c] = sd * (rad * np.cos(ang))
+                if c + 1 < dim:
+                    out[i, c + 1] = sd * (rad * np.sin(ang))
+        else:
+            for c in range(dim):
+                out[i, c] = 0.0
+
+
+KERNELS = (_mix, _stream, _unit, _radius, _angle, _delay_steps, _uniform_delay, _pareto_delay, _delay_loop,
+           fates_loop, noise_loop)  # fmt: skip
+"""What :func:`bind` clones, callees first."""
+
+
+def bind(wrap: Callable[[Callable[..., Any]], Any] | None = None) -> dict[str, Any]:
+    """Every function of :data:`KERNELS` cloned against new globals, each clone calling the others' clones.
+
+    ``wrap`` (``numba.njit`` in the engine) is applied to each clone; this module
+    never imports numba, so an agent process never loads it.
+    """
+    env = dict(globals())
+    for fn in KERNELS:
+        clone = types.FunctionType(fn.__code__, env, fn.__name__, fn.__defaults__, fn.__closure__)
+        clone.__doc__, clone.__qualname__ = fn.__doc__, fn.__qualname__
+        env[fn.__name__] = wrap(clone) if wrap is not None else clone
+    return {fn.__name__: env[fn.__name__] for fn in KERNELS}
+
+
+def fates_from_loop(fn: Callable[..., None], cols: tuple[NDArray, ...], tab: LinkTable, m0: int, K: int, dt: float,
+                    bad: NDArray | None = None) -> Fates:  # fmt: skip
+    """:func:`message_fates` computed by ``fn`` (``fates_loop`` or its clone), ``cols`` of :func:`loop_columns`."""
+    R = tab.n
+    b = np.zeros(R, dtype=bool) if bad is None else np.array(bad, dtype=bool)
+    out_b, out_f, out_i = np.empty((3, R, K), dtype=bool), np.empty((2, R, K)), np.empty((2, R, K), dtype=np.int64)
+    fn(*cols, int(m0), float(dt), b, out_b, out_f, out_i)
+    return Fates(int(m0), out_b[0], out_b[1], out_f[0], out_i[0], out_b[2], out_f[1], out_i[1], b)
+
+
+def loop_columns(tab: LinkTable) -> tuple[NDArray, ...]:
+    """The per-row arrays :func:`fates_loop` takes before ``m0`` (built once per table)."""
+    ge, p, r, lb, lg = tab.loss
+    flags = np.array([tab.any_loss, bool(ge.any()), bool(tab.delay_groups), bool((tab.duplicate > 0).any())])
+    loss = np.array([ge.astype(float), p, r, lb, lg]).reshape(5, tab.n)
+    return (tab.key, tab.period, tab.offset, tab.every, loss, flags, *delay_rows(tab), tab.duplicate.astype(float))
 
 
 # --------------------------------------------------------------------------- the schedule
@@ -722,10 +898,14 @@ class Schedule:
     dt : float
     n_steps : int
         Steps of the run: arrivals at or after it are never delivered.
+    fates : callable, optional
+        What draws the messages' fates, as :func:`message_fates` (the default) is
+        called; the engine passes its compiled :func:`fates_loop`, the same draws.
     """
 
-    def __init__(self, tab: LinkTable, dt: float, n_steps: int) -> None:
+    def __init__(self, tab: LinkTable, dt: float, n_steps: int, fates: Callable[..., Fates] | None = None) -> None:
         self.tab = tab
+        self._fates = fates or message_fates
         self.dt = float(dt)
         self.n_steps = int(n_steps)
         self.k = 0
@@ -753,7 +933,7 @@ class Schedule:
         R, k0 = t.n, self.k
         K = max(0, min(K, self.n_steps - k0))
         m = np.arange(k0, k0 + K, dtype=np.int64)
-        fates = message_fates(t, k0, K, self.dt, self.bad)
+        fates = self._fates(t, k0, K, self.dt, self.bad)
         self.bad = fates.bad
         offered, lost = fates.offered, fates.lost
         sent = offered & ~lost
@@ -893,11 +1073,17 @@ __all__ = [
     "Schedule",
     "ScheduleChunk",
     "draw_delays",
+    "bind",
+    "delay_rows",
     "draw_noise",
+    "fates_from_loop",
+    "fates_loop",
     "gilbert_elliott_states",
     "link_keys",
     "link_table",
+    "loop_columns",
     "message_fates",
+    "noise_loop",
     "offered_steps",
     "uniforms",
 ]

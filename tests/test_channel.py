@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agents.channel import (
+    IDEAL,
     ChannelModel,
     Delay,
     Link,
@@ -19,6 +20,7 @@ from agents.channel import (
     draw_noise,
     histogram_quantile,
     link_table,
+    message_fates,
     uniforms,
 )
 
@@ -268,3 +270,53 @@ def test_delay_histogram_quantiles_within_a_bin():
         assert est is not None and abs(est / exact - 1) < 0.047  # within a bin: 50 per decade
     assert histogram_quantile(delay_histogram(np.zeros(10)), 0.5) == 0.0
     assert histogram_quantile(np.zeros_like(hist), 0.5) is None
+
+
+def _loop_links() -> list[Link]:
+    """Rows of every delay kind, both loss models, duplicates, noise, sender periods and offsets, one ideal row."""
+    models = [
+        ChannelModel(delay=Delay("normal", mean=0.02, std=0.005), loss=Loss("gilbert-elliott", p=0.01, r=0.3)),
+        ChannelModel(delay=Delay("normal", mean=0.0, std=0.01), duplicate=0.3),
+        ChannelModel(delay=Delay("uniform", low=0.001, high=0.03), loss=Loss("bernoulli", p=0.2)),
+        ChannelModel(delay=Delay("pareto", scale=0.002, shape=1.5, cap=0.1), duplicate=0.5),
+        ChannelModel(delay=Delay("empirical", samples=(0.0, 0.004, 0.011))),
+        ChannelModel(
+            noise_std=0.01, every=3, loss=Loss("gilbert-elliott", p=0.05, r=0.2, loss_bad=0.9, loss_good=0.01)
+        ),
+    ]
+    links = [
+        Link("comm", 10 * n + i, 10 * n + i + 1, mo, seed=7, src_period=1 + n % 3, src_offset=n % 2)
+        for n, mo in enumerate(models)
+        for i in range(3)
+    ]
+    return [*links, Link("comm", 99, 98, IDEAL)]
+
+
+@pytest.mark.parametrize("compiled_loop", [False, True])
+def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
+    """The loop form of the draws (the engine compiles it) gives message_fates' and draw_noise's arrays exactly."""
+    from agents.channel import bind, fates_from_loop, loop_columns
+
+    if compiled_loop:
+        from sim.engine import compiled
+
+        fates_fn, noise_fn = compiled.fates_loop, compiled.noise_loop
+    else:
+        plain = bind()
+        fates_fn, noise_fn = plain["fates_loop"], plain["noise_loop"]
+    tab = link_table(_loop_links(), 1e-3)
+    cols = loop_columns(tab)
+    bad_a = bad_b = None
+    with np.errstate(over="ignore"):  # uncompiled, the hash overflows numpy scalars, as it is meant to
+        for m0, K in ((0, 300), (300, 1), (301, 700)):
+            a = message_fates(tab, m0, K, 1e-3, bad_a)
+            b = fates_from_loop(fates_fn, cols, tab, m0, K, 1e-3, bad_b)
+            for f in ("offered", "lost", "delay", "usable", "duplicate", "dup_delay", "dup_usable", "bad"):
+                np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f"{f} from step {m0}")
+            bad_a, bad_b = a.bad, b.bad
+        assert a.lost.any() and a.duplicate.any() and (a.delay > 0).any()
+        rows, m = np.arange(tab.n).repeat(40), np.tile(np.arange(40), tab.n)
+        out = np.empty((len(rows), 3))
+        noise_fn(tab.key, tab.noise_std, rows, m, out)
+    np.testing.assert_array_equal(out, draw_noise(tab, rows, m, 3))
+    assert (out != 0).any()

@@ -11,7 +11,8 @@ arithmetic).
 What stays in numpy, per chunk, in :mod:`sim.engine.batch`: the references and
 Algorithm 2's filter gain (numpy's ``sin`` may differ from libm's in the last
 bit, and an agent evaluates its reference with numpy too), and the link
-schedules (:mod:`sim.engine.linkfeed`). The loop runs variant by variant, each
+schedules (:mod:`sim.engine.linkfeed`), whose per-message draws are the loops of
+:mod:`agents.channel` compiled here (:data:`fates_loop`, :data:`noise_loop`). The loop runs variant by variant, each
 over the chunk's steps: per step the neighbour terms of every agent (from the
 neighbours' states, or from the values each receiver holds of its links),
 then each agent's law, plant and controller states, all from the values of
@@ -36,6 +37,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+import agents.channel
 import agents.laws
 
 # Kinds as the loop knows them.
@@ -46,7 +48,7 @@ N_THETA = (0, 0, 2, 5)
 def cache_dir() -> Path:
     """The folder of this engine's compiled code: user-wide, one sub-folder per version of its sources."""
     digest = hashlib.sha256()
-    for path in (Path(agents.laws.__file__), Path(__file__)):
+    for path in (Path(agents.laws.__file__), Path(agents.channel.__file__), Path(__file__)):
         digest.update(path.read_bytes())
     digest.update(f"{numba.__version__} {sys.version_info[:2]}".encode())
     if os.environ.get("NUMBA_CACHE_DIR"):
@@ -105,6 +107,10 @@ point_mass_acceleration = _LAW["point_mass_acceleration"]
 arm_y_theta = _LAW["arm_y_theta"]
 arm_yt_s = _LAW["arm_yt_s"]
 arm_acceleration = _LAW["arm_acceleration"]
+# The channel's draws as loops (agents/channel.py), compiled the same way: the agent's draws, bit for bit.
+_CHANNEL = agents.channel.bind(_jit)
+fates_loop = _CHANNEL["fates_loop"]
+noise_loop = _CHANNEL["noise_loop"]
 
 
 # --------------------------------------------------------------------------- samples

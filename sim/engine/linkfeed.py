@@ -9,7 +9,7 @@ longest delay drawn so far, and each row's held value. At each step it writes
 the senders' values of that step into the ring, then copies the value of every
 message that becomes held at that step (plus its sensing noise) into the held
 values; the laws read those, masked by the schedule's ``active``. The schedule
-is drawn here in numpy, a chunk at a time; the compiled loop
+is drawn here a chunk at a time (the per-message draws compiled, the rest in numpy); the compiled loop
 (:func:`sim.engine.compiled.run_chunk`) does the per-step copies, variant by
 variant, from :meth:`LinkFeed.arrays`.
 
@@ -24,7 +24,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import Link, LinkCounts, Schedule, draw_noise, link_table
+from agents.channel import Link, LinkCounts, Schedule, fates_from_loop, link_table, loop_columns
+from sim.engine import compiled
 
 
 class LinkFeed:
@@ -60,7 +61,10 @@ class LinkFeed:
     ) -> None:
         self.M, self.B, self.N, self.W = len(recv), n_variants, n_agents, width
         self.tab = link_table(links, dt)
-        self.sched = Schedule(self.tab, dt, n_steps)
+        cols = loop_columns(self.tab)
+        fn = compiled.fates_loop
+        self.sched = Schedule(self.tab, dt, n_steps, lambda tab, m0, K, dt_, bad: fates_from_loop(fn, cols, tab, m0, K,
+                                                                                                 dt_, bad))  # fmt: skip
         self.noise_dim = noise_dim if bool((self.tab.noise_std > 0).any()) else 0
         R = self.M * self.B
         self._row_sender = (np.repeat(send, self.B) * self.B + np.tile(np.arange(self.B), self.M)).astype(np.int64)
@@ -98,7 +102,9 @@ class LinkFeed:
         self._src_idx = (m % self.L) * (self.N * self.B) + self._row_sender[r]
         if self.noise_dim:
             noise = np.zeros((len(r), self.W))
-            noise[:, : self.noise_dim] = draw_noise(self.tab, r, m, self.noise_dim)
+            drawn = np.empty((len(r), self.noise_dim))
+            compiled.noise_loop(self.tab.key, self.tab.noise_std, r, m, drawn)  # draw_noise's draws, compiled
+            noise[:, : self.noise_dim] = drawn
             self._noise = noise
         self.active = np.ascontiguousarray(ch.active.T)  # one contiguous row per step
         self.all_active = self.active.all(axis=1).tolist()  # steps at which no link needs masking
