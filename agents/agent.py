@@ -122,6 +122,7 @@ class AgentStepper:
         self.last_e = [0.0] * len(self.x)
         self.u = [0.0] * len(self.x)
         self.h = float(spec.period) * self.dt
+        self._plane = len(self.x) == 2  # the plane's steps written out per component (the same operations)
         self._every_step = spec.period == 1 and spec.offset == 0
         self.updates = spec.updates_at(0)
         # The plant's true parameters as floats: (m, c) of a point mass, (g0, theta_1..theta_5) of an arm.
@@ -204,7 +205,7 @@ class AgentStepper:
         kind = self.spec.kind
         if kind == "single":
             self.v = u  # a single integrator's velocity is its input
-            self.x = [a + dt * b for a, b in zip(x, u)]
+            self.x = [x[0] + dt * u[0], x[1] + dt * u[1]] if self._plane else [a + dt * b for a, b in zip(x, u)]
             return
         if kind == "double":
             acc = u
@@ -214,6 +215,10 @@ class AgentStepper:
             m, c = self._plant
             f = laws.point_mass_acceleration
             acc = [f(vc, uc, m, c) for vc, uc in zip(v, u)]
+        if self._plane:
+            self.x = [x[0] + dt * v[0], x[1] + dt * v[1]]
+            self.v = [v[0] + dt * acc[0], v[1] + dt * acc[1]]
+            return
         self.x = [a + dt * b for a, b in zip(x, v)]
         self.v = [a + dt * b for a, b in zip(v, acc)]
 
@@ -299,6 +304,8 @@ class AgentStepper:
 
     def _law_alg2(self, neighbours: Sequence[NeighbourFilter | None]) -> tuple[list[float], list[float]]:
         """Set the held input and adapt; return the filter after one controller step."""
+        if self._plane:
+            return self._law_alg2_plane(neighbours)
         x, v, pf, qf, h = self.x, self.v, self.p, self.q, self.h
         assert pf is not None and qf is not None
         r, vr, ar = self.reference()
@@ -341,3 +348,69 @@ class AgentStepper:
             self.u = [inp(*c, alpha) for c in zip(y_theta, s)]
             self._adapt([-c for c in yt_s])
         return [a + h * b for a, b in zip(pf, qf)], [a + h * b for a, b in zip(qf, qd)]
+
+    def _law_alg2_plane(self, neighbours: Sequence[NeighbourFilter | None]) -> tuple[list[float], list[float]]:
+        """:meth:`_law_alg2` in the plane, component by component: the same operations in the same order.
+
+        No per-neighbour lists and no ``zip``: an agent takes this once per step, and the general form's
+        small lists cost more than the arithmetic.
+        """
+        pf, qf, h, w = self.p, self.q, self.h, self._w
+        assert pf is not None and qf is not None
+        c = self._locate(self.k)
+        R, VR, AR = self._R, self._VR, self._AR
+        p0, p1 = pf
+        q0, q1 = qf
+        z0, z1 = p0 + q0, p1 + q1
+        c0 = c1 = 0.0
+        if self._edge:
+            bi = self._BT[c]
+            gain, term = laws.edge_gain, laws.edge_coupling_term
+            first = True
+            for nb in neighbours:
+                if nb is None:
+                    t0 = t1 = 0.0
+                else:
+                    bij = gain(bi, nb.beta)
+                    np_, nq = nb.p, nb.q
+                    t0 = term(z0 - (np_[0] + nq[0]), bij, w)
+                    t1 = term(z1 - (np_[1] + nq[1]), bij, w)
+                if first:
+                    c0, c1, first = t0, t1, False
+                else:
+                    c0, c1 = c0 + t0, c1 + t1
+        elif neighbours:
+            d0 = d1 = 0.0
+            first = True
+            for nb in neighbours:
+                if nb is None:
+                    e0 = e1 = 0.0
+                else:
+                    np_, nq = nb.p, nb.q
+                    e0, e1 = z0 - (np_[0] + nq[0]), z1 - (np_[1] + nq[1])
+                if first:
+                    d0, d1, first = e0, e1, False
+                else:
+                    d0, d1 = d0 + e0, d1 + e1
+            bi, node = self._BT[c], laws.node_coupling
+            c0, c1 = node(d0, bi, w), node(d1, bi, w)
+        kappa, fd = self._kappa, laws.filter_derivative
+        R0, R1, VR0, VR1, AR0, AR1 = R[0], R[1], VR[0], VR[1], AR[0], AR[1]
+        qd0 = fd(p0, q0, c0, R0[c], VR0[c], AR0[c], kappa)[1]
+        qd1 = fd(p1, q1, c1, R1[c], VR1[c], AR1[c], kappa)[1]
+        kind, eta, x = self.spec.kind, self._eta, self.x
+        if kind == "single":
+            f = laws.alg2_single
+            self.u = [f(x[0], p0, q0, eta, w), f(x[1], p1, q1, eta, w)]
+        elif kind == "double":
+            f, v = laws.alg2_double, self.v
+            self.u = [f(x[0], v[0], p0, q0, qd0, eta, w), f(x[1], v[1], p1, q1, qd1, eta, w)]
+        else:
+            f, mu, v = laws.alg2_el_signals, self._mu, self.v
+            s0, chi0, psi0 = f(x[0], v[0], p0, q0, qd0, mu)
+            s1, chi1, psi1 = f(x[1], v[1], p1, q1, qd1, mu)
+            y_theta, yt_s = self._regressor([chi0, chi1], [psi0, psi1], [s0, s1])
+            inp, alpha = laws.alg2_el_input, self._alpha
+            self.u = [inp(y_theta[0], s0, alpha), inp(y_theta[1], s1, alpha)]
+            self._adapt([-c for c in yt_s])
+        return [p0 + h * q0, p1 + h * q1], [q0 + h * qd0, q1 + h * qd1]

@@ -213,3 +213,23 @@ def test_an_inactive_neighbour_is_a_zero_term_in_its_place() -> None:
     d = AgentStepper(replace(spec, neighbours=(), incoming=()), scn.run.dt)
     d.step_alg2([])
     assert c.q == d.q  # edge-wise: no active neighbour is no coupling
+
+
+@pytest.mark.parametrize("sets", [[], ["algorithm.coupling=node"], ["algorithm.mode=paper"]])
+def test_the_plane_written_out_takes_the_general_steps_bit_for_bit(sets: list[str]) -> None:
+    """Algorithm 2 in the plane (written out per component) against the general loops, inactive links too."""
+    scn = load(EXAMPLES / "paper-filter.toml", ["run.T=1", "run.tail_from=0", *sets])
+    rng = np.random.default_rng(0)
+    for spec in scn.agents:
+        fast, general = AgentStepper(spec, scn.run.dt), AgentStepper(spec, scn.run.dt)
+        general._plane = False  # noqa: SLF001 - the general form is the reference
+        for k in range(300):
+            nbs = [
+                None if rng.random() < 0.2 else NeighbourFilter(tuple(rng.normal(size=2)), tuple(rng.normal(size=2)),
+                                                                float(rng.uniform(0, 3)))
+                for _ in spec.neighbours
+            ]  # fmt: skip
+            fast.step_alg2(nbs)
+            general.step_alg2(nbs)
+            for name in ("x", "v", "p", "q", "theta_hat", "u"):
+                assert repr(getattr(fast, name)) == repr(getattr(general, name)), (spec.id, k, name)
