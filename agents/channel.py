@@ -798,6 +798,17 @@ def histogram_quantile(hist: NDArray, q: float) -> float | None:
     return _HIST_LO * 10 ** (b / _HIST_PER_DECADE)
 
 
+def _add_bins(hist: NDArray, rows: NDArray, bins: NDArray) -> None:
+    """``hist[rows[i], bins[i]] += 1`` for every i (``np.add.at`` on two indices is an order of magnitude slower)."""
+    flat = rows * hist.shape[1] + bins
+    h = hist.reshape(-1)  # a view: the counts are C-contiguous
+    if h.size <= 4 * flat.size:  # few rows (the paper's links): one dense count
+        h += np.bincount(flat, minlength=h.size).astype(h.dtype)
+    else:  # many rows: only the bins hit, a dense (R, bins) count would cost R x bins per chunk
+        hit, n = np.unique(flat, return_counts=True)
+        h[hit] += n.astype(h.dtype)
+
+
 @dataclass
 class LinkCounts:
     """What happened on each row so far (arrays of shape (R,), delay histogram (R, bins)).
@@ -1009,8 +1020,7 @@ class Schedule:
                 # Whole nanoseconds add exactly in float64 (below 2^53 ns per row and chunk), in any order.
                 cnt.delay_sum_ns += np.where(keep_m, np.rint(d * 1e9), 0.0).sum(axis=1).astype(np.int64)
                 np.maximum(cnt.delay_max, np.where(keep_m, d, 0.0).max(axis=1, initial=0.0), out=cnt.delay_max)
-                # Only the bins hit: a dense (R, bins) update would cost R x bins per chunk.
-                np.add.at(cnt.delay_hist, (rr, delay_bins(d[rr, cc])), 1)
+                _add_bins(cnt.delay_hist, rr, delay_bins(d[rr, cc]))
             else:
                 cnt.delay_hist[:, 0] += n_kept
             ev_r.append(rr)
