@@ -12,7 +12,16 @@ reads only the sensing channel, so its 24 cells are 2 distinct runs (one per
 sensing noise), and Algorithm 2's are 12 (one per delay and loss). So that the
 figure is not mistaken for the engine's speed on 48 runs,
 ``cells_per_minute_every_cell_simulated`` times the same sweep with every cell
-simulated (one repeat).
+simulated (one repeat); ``runs_per_minute`` is the same figure counted in runs
+(one seed a cell: 48 runs, every one simulated).
+
+``naive_runs_per_minute`` is what the naive reference loop of
+:mod:`sim.bench.naive` would do on the same cores: one of the sweep's runs
+(Algorithm 1, the paper's example, ideal links: the naive loop has no channel,
+and the sensing noise would only add to its cost) timed over ``NAIVE_T`` seconds of
+simulated time, scaled to the sweep's T (its cost is the same at every step), and
+one such run per core at once (perfect parallel scaling, in the naive loop's
+favour). ``runs_over_naive`` is ``runs_per_minute`` over it.
 """
 
 from __future__ import annotations
@@ -21,14 +30,19 @@ import argparse
 import os
 import statistics
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 from sim.bench.common import EXAMPLES, judge
+from sim.bench.naive import naive_alg1
+from sim.scenario.model import load
 from sim.study.plan import make_plan
 from sim.study.sweep import run_sweep
 
-TARGETS = {"cells_per_minute": (">=", 200.0)}
+TARGETS = {"cells_per_minute": (">=", 200.0), "runs_over_naive": (">=", 100.0)}
+# Simulated seconds of the naive reference's timed run (a full 100 s takes it about a minute).
+NAIVE_T = 10.0
 GRID = {
     "network.comm.delay.value": [0.0, 0.005, 0.02, 0.05],
     "network.comm.loss.p": [0.0, 0.1, 0.3],
@@ -54,6 +68,15 @@ def _one(T: float, jobs: int, dedup: bool) -> dict[str, Any]:
     }
 
 
+def naive_run_s(T: float, timed_T: float) -> float:
+    """Wall time of the naive reference on the sweep's Algorithm 1 run of ``T`` s, timed over ``timed_T`` s, scaled."""
+    timed_T = min(T, timed_T)
+    scn = load(EXAMPLES / "paper.toml", ["algorithm.mode=robust", f"run.T={timed_T}", f"run.tail_from={0.6 * timed_T}"])
+    t0 = time.perf_counter()
+    naive_alg1(scn)
+    return (time.perf_counter() - t0) * T / timed_T
+
+
 def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     """Time the sweep of the module docstring; see there for the keys."""
     T = 10.0 if quick else 100.0
@@ -67,6 +90,9 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     every = _one(T, jobs, False)
     med = statistics.median(walls)
     cpm = 60.0 * cells / med
+    rpm = 60.0 * cells / every["wall_s"]  # one seed a cell: every cell is one run
+    naive_s = naive_run_s(T, 1.0 if quick else NAIVE_T)
+    naive_rpm = 60.0 * jobs / naive_s
     return {
         "cells_per_minute": cpm,
         "cells_per_minute_runs": [60.0 * cells / w for w in walls],
@@ -78,6 +104,11 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
         "cells_per_minute_every_cell_simulated": 60.0 * cells / every["wall_s"],
         "every_cell_wall_s": every["wall_s"],
         "every_cell_batches": every["batches"],
+        "runs_per_minute": rpm,
+        "naive_run_s": naive_s,
+        "naive_timed_T": min(T, 1.0 if quick else NAIVE_T),
+        "naive_runs_per_minute": naive_rpm,
+        "runs_over_naive": rpm / naive_rpm,
         "T": T,
         "dt": 1e-3,
         "jobs": jobs,
@@ -85,7 +116,7 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
         "quick": quick,
         "machine": {"cpus": jobs, "load_avg_1min_before": load_before, "load_avg_1min_after": os.getloadavg()[0]},
         # A quick run's cells are 10 s long, so it judges nothing.
-        "targets": judge(TARGETS, {"cells_per_minute": cpm}, not quick),
+        "targets": judge(TARGETS, {"cells_per_minute": cpm, "runs_over_naive": rpm / naive_rpm}, not quick),
     }
 
 
