@@ -230,25 +230,44 @@ def theorem2_violations(eta_min: float, kappa: float, gamma: float, alpha: float
 
 
 AUTO_EPS_STEP_RATIO = 1.6
+"""``dt k / eps`` of the former step-bound width, kept for a digital controller's update interval."""
+
+LAYER_TIME_S = 1e-3 / AUTO_EPS_STEP_RATIO
+"""Time constant ``eps / k`` of the automatic boundary layer, seconds (0.625 ms: the layer relaxes at 1600 / s).
+
+The value the former rule gave at the default step dt = 1e-3, so the widths of every
+shipped scenario at that step (0.0625 for the paper's Algorithm 1, 0.291 for its
+Algorithm 2) are kept, now as properties of the algorithm, not of the step."""
+
+ACCURACY_RATIO = 0.25
+"""``dt x rate`` above which a step does not resolve a loop (the layer, an Euler-Lagrange velocity loop).
+
+Forward Euler is stable up to 2; on the study's Algorithm 1 the tail error is within
+about 5 % of its limit in dt only from ``dt k / eps`` of 0.2-0.4 (docs/ALGORITHMS.md)."""
+
+EULER_LIMIT = 2.0
+"""``dt x rate`` at which forward Euler loses a linear mode ``z' = -rate z``."""
 
 
-def auto_eps(dt: float, stiffest_gain: float) -> float:
-    """Smallest boundary-layer width that keeps the explicit Euler step stable, with a margin.
+def auto_eps(stiffest_gain: float, control_interval_s: float = 0.0) -> float:
+    """The automatic boundary-layer width: a time constant of the layer, independent of the step.
 
-    Inside the layer ``z' = -(k / eps) z`` for the stiffest sign site, whose
-    gain ``k`` includes the coupling graph's largest Laplacian eigenvalue. Forward
-    Euler multiplies that mode by ``1 - dt k / eps``, which is stable only for
-    ``dt k / eps < 2``. We take ``dt k / eps = AUTO_EPS_STEP_RATIO = 1.6``: a 25 %
-    margin for the time variation of state-based gains and the coupling between
-    sites. (On the paper's example at dt = 1e-3 the step diverges below
-    eps = 0.17-0.23 and this picks 0.29.) A narrower layer tracks more closely,
-    so the smallest stable width is the one to want.
+    Inside the layer ``z' = -(k / eps) z`` for the stiffest sign site, whose gain ``k``
+    includes the coupling graph's largest Laplacian eigenvalue. The width is
+    ``eps = k * LAYER_TIME_S``: the layer's time constant ``eps / k`` is fixed, so the
+    continuous-time system does not change with the integration step, and a step that
+    does not resolve it is warned about instead (:data:`ACCURACY_RATIO`). A controller
+    that updates every ``control_interval_s`` seconds (``period dt``) holds its input for
+    that long, an Euler step of the controller itself, so the width is widened to keep
+    ``control_interval_s k / eps = AUTO_EPS_STEP_RATIO`` (stable, 25 % margin) when that
+    needs more: only for intervals above 1 ms (a realtime agent stepping every 10 ms).
 
     Parameters
     ----------
-    dt : float
-        Step size, > 0.
     stiffest_gain : float
         ``k`` of the stiffest site, > 0.
+    control_interval_s : float
+        The slowest controller's update interval in seconds (``period dt``); at most
+        1 ms leaves the width at ``k LAYER_TIME_S``.
     """
-    return float(dt * stiffest_gain / AUTO_EPS_STEP_RATIO)
+    return float(stiffest_gain * max(LAYER_TIME_S, control_interval_s / AUTO_EPS_STEP_RATIO))

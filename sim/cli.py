@@ -67,6 +67,11 @@ def _add_sim(sub: Subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
     p.add_argument("--force", action="store_true", help="try a team this machine likely cannot hold (see README)")
+    p.add_argument(
+        "--converge",
+        action="store_true",
+        help="rerun at dt/2 and dt/4 (durations kept in seconds) and write the convergence block (as run.converge)",
+    )
     p.set_defaults(func=_lazy("sim.engine.command", "sim_command"))
 
 

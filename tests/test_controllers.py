@@ -456,12 +456,14 @@ def test_theorem2_violations():
         assert len(out) == 1 and name in out[0]
 
 
-def test_auto_eps_is_dt_times_gain_over_the_step_ratio():
-    # eps = dt k / 1.6 (the explicit step's stability limit dt k / eps < 2, with a 25 % margin):
-    # 1e-3 * 100 / 1.6 = 0.0625, 2e-4 * 100 / 1.6 = 0.0125
-    np.testing.assert_allclose(auto_eps(1e-3, 100.0), 0.0625, rtol=1e-15, atol=0)
-    np.testing.assert_allclose(auto_eps(2e-4, 100.0), 0.0125, rtol=1e-15, atol=0)
-    assert isinstance(auto_eps(1e-3, 100.0), float)
+def test_auto_eps_is_the_gain_times_the_layer_time_and_ignores_the_step():
+    # Issue 18: eps = k x 0.625 ms, whatever the integration step (the former rule's value at dt = 1e-3):
+    # 100 x 0.625e-3 = 0.0625. A digital controller holding its input 4 ms keeps its layer stable at
+    # its own rate: 100 x 4e-3 / 1.6 = 0.25.
+    np.testing.assert_allclose(auto_eps(100.0), 0.0625, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(auto_eps(100.0, 5e-4), 0.0625, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(auto_eps(100.0, 4e-3), 0.25, rtol=1e-15, atol=0)
+    assert isinstance(auto_eps(100.0), float)
 
 
 @pytest.mark.parametrize("sw", [Switch("sgn"), Switch("sat", 0.5), Switch("sat", 3e-3)])

@@ -127,9 +127,10 @@ def test_robust_alg2_tracks_the_average_at_dt_1e3() -> None:
 
 @pytest.mark.slow
 def test_robust_alg2_tracks_the_average_at_dt_2e4() -> None:
-    scn = load(FILTER, ["run.dt=2e-4"])
+    # The width the former step-bound rule gave at 2e-4, pinned: auto no longer narrows with dt (issue 18).
+    scn = load(FILTER, ["run.dt=2e-4", "algorithm.eps=0.05815"])
     m = metrics(scn, simulate(scn))
-    assert m["tracking_error_max_tail"] < 0.02  # the issue's bound; measured 0.016 with the auto eps = 0.058
+    assert m["tracking_error_max_tail"] < 0.02  # the issue's bound; measured 0.016 with eps = 0.058
     assert m["mean_error_max_tail"] < 1e-4  # measured 3e-5
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.engine.batch import simulate
+from sim.results.convergence import FACTORS, convergence, rescale
 from sim.results.outputs import write_outputs
 from sim.results.paths import output_dir
 from sim.results.summary import show_summary, summary
@@ -29,8 +30,12 @@ def progress_printer(label: str) -> Callable[[float], None] | None:
     return show
 
 
-def run_in_process(scn: Scenario, out: Path | None, figure: bool = True) -> dict[str, Any]:
-    """Simulate ``scn`` in process, write its outputs (if ``out``), return the summary."""
+def run_in_process(scn: Scenario, out: Path | None, figure: bool = True, converge: bool = False) -> dict[str, Any]:
+    """Simulate ``scn`` in process, write its outputs (if ``out``), return the summary.
+
+    With ``converge`` (or ``run.converge``) the run is redone at dt / 2 and dt / 4
+    (:func:`sim.results.convergence.convergence`) and the summary gets its ``convergence`` block.
+    """
     show = progress_printer(f"simulating {scn.name}")
     stop = threading.Event()
     # Ctrl-C ends the run between two steps; what was run is still written, marked incomplete.
@@ -42,6 +47,10 @@ def run_in_process(scn: Scenario, out: Path | None, figure: bool = True) -> dict
     if show is not None:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     summ = summary(scn, res, {"engine": "in-process"})
+    if (converge or scn.run.converge) and res.complete:
+        if show is not None:
+            print(f"  convergence: rerunning {scn.name} at dt/2 and dt/4", file=sys.stderr)
+        summ["convergence"] = convergence(scn, first=summ["metrics"])
     if out is not None:
         write_outputs(out, scn, res, summ, figure)
     return summ
@@ -57,7 +66,13 @@ def sim_command(args: argparse.Namespace) -> int:
         budget.prescan_check(args.scenario, args.overrides, mode="sim")
     scn = load(args.scenario, args.overrides)
     budget.check(scn, mode="sim", figure=not args.no_figure)
+    converge = bool(getattr(args, "converge", False)) or scn.run.converge
+    if converge and not getattr(args, "force", False):
+        budget.check(rescale(scn, max(FACTORS)), mode="sim", figure=False)  # the finest rerun
     out = output_dir(args.out, scn.name)
-    summ = run_in_process(scn, out, figure=not args.no_figure)
+    if sys.stderr.isatty():  # as the progress line: a script reads them in summary.json, a person sees them now
+        for w in scn.accuracy:
+            print(f"hetdat sim: accuracy: {w}", file=sys.stderr)
+    summ = run_in_process(scn, out, figure=not args.no_figure, converge=converge)
     show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
     return 0 if summ["complete"] else 130

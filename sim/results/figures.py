@@ -6,7 +6,10 @@ own (a shade of its kind's colour: red single, blue double, green
 Euler-Lagrange) and named in the legend by id and kind, the average of the
 references dashed; and below them the tracking error ``max_i |x_i - r_avg|``
 and the mean error ``|mean_i x_i - r_avg|`` against time, on a log scale, with
-the start of the tail window marked.
+the start of the tail window marked. A team with Euler-Lagrange agents gets a
+third panel: each such agent's parameter estimate ``theta_hat`` against time
+(symmetric log scale), its true parameters dotted, so an adaptation that drifts
+far from them is seen.
 
 The scenario file has no unit of length, so the position axes say
 "scenario units" (whatever the references and initial states are in); time is
@@ -84,8 +87,15 @@ def trajectory_figure(res: Result, scn: Scenario) -> Figure:
 
     p = res.x.shape[-1]
     n_axes = min(p, 2)
+    el = [i for i, a in enumerate(scn.agents) if a.kind == "euler-lagrange" and a.plant is not None]
+    extra = [0.9] * (2 if el else 1)
     fig, axes = plt.subplots(
-        n_axes + 1, 1, figsize=(10, 2.9 * (n_axes + 1)), sharex=True, squeeze=False, height_ratios=[1] * n_axes + [0.9]
+        n_axes + len(extra),
+        1,
+        figsize=(10, 2.9 * (n_axes + len(extra))),
+        sharex=True,
+        squeeze=False,
+        height_ratios=[1] * n_axes + extra,
     )
     drawn = drawn_agents(len(res.ids))
     colours = agent_colours(res.kinds)
@@ -104,6 +114,8 @@ def trajectory_figure(res: Result, scn: Scenario) -> Figure:
             ax.set_ylim(r_lo - 3 * pad, r_hi + 3 * pad)  # a diverging agent would flatten the rest
         ax.grid(alpha=0.3)
     _error_panel(axes[n_axes, 0], res, scn)
+    if el:
+        _adaptation_panel(axes[n_axes + 1, 0], res, scn, el, colours)
     handles, labels = axes[0, 0].get_legend_handles_labels()
     if len(drawn) < len(res.ids):
         handles.append(Line2D([], [], color="none"))
@@ -186,6 +198,29 @@ def _error_panel(ax: Any, res: Result, scn: Scenario) -> None:
         bbox_to_anchor=(1.01, 1.0),
         fontsize=8,
         title=f"tail: t >= {scn.run.tail_from:g} s (shaded)",
+        title_fontsize=8,
+    )
+    ax.grid(alpha=0.3, which="both")
+
+
+def _adaptation_panel(ax: Any, res: Result, scn: Scenario, el: list[int], colours: list[Any]) -> None:
+    """Each Euler-Lagrange agent's ``theta_hat`` against time, its true parameters dotted (symlog scale)."""
+    styles = ("-", "--", "-.", ":", (0, (5, 1)))
+    for i in el[:MAX_DRAWN]:
+        a = scn.agents[i]
+        true = np.ravel(a.plant.theta)  # type: ignore[union-attr]
+        for j in range(len(true)):
+            label = f"{a.id}: theta_hat[{j}]"
+            ax.plot(res.t, res.theta_hat[:, i, j], color=colours[i], lw=1.0, ls=styles[j % len(styles)], label=label)
+            ax.axhline(true[j], color=colours[i], lw=0.8, ls=":", alpha=0.8)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_ylabel("theta_hat")
+    ax.legend(
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        fontsize=8,
+        ncol=max(1, -(-2 * len(el) // LEGEND_ROWS)),
+        title="estimate (true: dotted)",
         title_fontsize=8,
     )
     ax.grid(alpha=0.3, which="both")

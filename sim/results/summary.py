@@ -11,6 +11,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from agents.controllers import ACCURACY_RATIO, EULER_LIMIT
+from agents.dynamics import PointMass
 from sim.engine.batch import Result
 from sim.results.colours import KINDS
 from sim.results.impairments import impairments_block
@@ -43,6 +47,7 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
             "sign": scn.options.sign,
             "eps": scn.options.eps if scn.options.sign == "sat" else None,
             "eps_auto": scn.options.eps_auto,
+            "eps_rule": scn.eps_rule or None,
             "coupling": scn.options.coupling if scn.algorithm == 2 else None,
         },
         "dt": scn.run.dt,
@@ -62,13 +67,94 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
         # Each agent's control period and offset, and its update rate in model time (a realtime run's
         # achieved rate in wall time is in its realtime block).
         "control": {
-            str(a.id): {"period": a.period, "offset": a.offset, "update_rate_hz": 1.0 / (a.period * scn.run.dt)}
+            str(a.id): {
+                "period": a.period,
+                "period_s": a.period * scn.run.dt,
+                "offset": a.offset,
+                "update_rate_hz": 1.0 / (a.period * scn.run.dt),
+            }
             for a in scn.agents
         },
+        "time_model": time_model(scn),
     }
+    adapt, late = adaptation_block(scn, res)
+    out["adaptation"] = adapt
+    out["accuracy"] = list(scn.accuracy) + late
     if extra:
         out.update(extra)
     return out
+
+
+def time_model(scn: Scenario) -> dict[str, Any]:
+    """The ``time_model`` block: the integration step, the controllers' periods and the width, kept apart.
+
+    ``model`` is ``continuous-time`` when every controller updates at every step (the
+    algorithm integrated by forward Euler at ``dt``) and ``digital`` when some hold their
+    input for several steps (a controller at a stated rate on a plant integrated at ``dt``).
+    """
+    periods = {a.period for a in scn.agents}
+    sat = scn.options.sign == "sat"
+    k = scn.stiffest_gain
+    return {
+        "model": "continuous-time" if periods == {1} else "digital",
+        "dt": scn.run.dt,
+        "control_period_s": sorted(p * scn.run.dt for p in periods),
+        "eps": scn.options.eps if sat else None,
+        "eps_rule": scn.eps_rule or None,
+        "layer_rate_per_s": k / scn.options.eps if sat and k > 0 else None,
+        "dt_k_over_eps": scn.run.dt * k / scn.options.eps if sat and k > 0 else None,
+        "accuracy_ratio": ACCURACY_RATIO,
+    }
+
+
+def adaptation_block(scn: Scenario, res: Result) -> tuple[dict[str, Any], list[str]]:
+    """Each Euler-Lagrange agent's largest ``|theta_hat|`` against its true parameters, and the warnings.
+
+    For a point mass the velocity loop's rate is ``(alpha + m_hat) / m``; the run's step
+    resolves it while ``dt (alpha + m_hat) / m <= ACCURACY_RATIO``, and forward Euler
+    loses it near ``EULER_LIMIT`` (the study's runs explode at about 2.5). The estimate
+    is read from the recorded samples (every ``run.sample_dt``), NaN samples skipped.
+
+    Returns
+    -------
+    block : dict
+        Agent id -> ``theta_true``, ``theta_hat_max_abs``, ``t_of_max`` and, for a point
+        mass, ``dt_rate_max`` (the largest ``dt (alpha + m_hat) / m``).
+    warnings : list of str
+        One per agent whose adaptation crossed the accuracy bound during the run.
+    """
+    block: dict[str, Any] = {}
+    warnings: list[str] = []
+    dt = scn.run.dt
+    for i, a in enumerate(scn.agents):
+        if a.kind != "euler-lagrange" or a.plant is None:
+            continue
+        n = a.plant.n_theta
+        th = np.asarray(res.theta_hat[:, i, :n], dtype=float)
+        absth = np.where(np.isfinite(th), np.abs(th), -np.inf)
+        finite = np.isfinite(th).all(axis=1)
+        entry: dict[str, Any] = {
+            "theta_true": [float(v) for v in np.ravel(a.plant.theta)],
+            "theta_hat_max_abs": [float(v) if np.isfinite(v) else None for v in absth.max(axis=0, initial=-np.inf)],
+            "t_of_max": float(res.t[int(np.argmax(absth.max(axis=1)))]) if finite.any() else None,
+        }
+        if isinstance(a.plant, PointMass) and finite.any():
+            m = float(np.min(a.plant.m))
+            rate = dt * (a.gains.alpha + np.maximum(th[finite, 0], 0.0)) / m
+            j = int(np.argmax(rate))
+            entry["dt_rate_max"] = float(rate[j])
+            if rate[j] > ACCURACY_RATIO:
+                m_hat = float(th[finite, 0][j])
+                first = float(res.t[finite][int(np.argmax(rate > ACCURACY_RATIO))])
+                warnings.append(
+                    f"agents.{a.id}: the adaptation raised m_hat to {m_hat:.4g} (true m = {m:g}) by "
+                    f"t = {float(res.t[finite][j]):.4g} s, so dt (alpha + m_hat) / m reached {rate[j]:.3g} "
+                    f"(above {ACCURACY_RATIO:g} from t = {first:.4g} s; Euler loses the velocity loop near "
+                    f"{EULER_LIMIT:g}-2.5); run.dt <= {ACCURACY_RATIO * m / (a.gains.alpha + m_hat):.3g} would resolve "
+                    "it at that estimate (the estimate itself may move with dt: check with --converge)"
+                )
+        block[str(a.id)] = entry
+    return block, warnings
 
 
 def print_summary(summ: dict[str, Any], file: Any = None) -> None:
@@ -85,6 +171,8 @@ def print_summary(summ: dict[str, Any], file: Any = None) -> None:
     )
     for w in summ.get("warnings", []):
         print(f"  warning: {w}", file=f)
+    for w in summ.get("accuracy", []):
+        print(f"  accuracy: {w}", file=f)
     if m["diverged"]:
         print(f"  DIVERGED at t = {summ['diverged_at']:.4g} s", file=f)
     if not summ.get("complete", True):
@@ -101,6 +189,20 @@ def print_summary(summ: dict[str, Any], file: Any = None) -> None:
     for name, val in rows:
         print(f"  {name:<34} {fmt_value(val)}", file=f)
     print(f"  tail is t >= {summ['tail_from']:g} s; wall time {summ['wall_time_s']:.2f} s", file=f)
+    for aid, ent in (summ.get("adaptation") or {}).items():
+        shown = ", ".join(
+            f"{fmt_value(h)} ({t:.3g})" for h, t in zip(ent["theta_hat_max_abs"], ent["theta_true"], strict=True)
+        )
+        print(f"  agent {aid}: largest |theta_hat| (true) {shown}", file=f)
+    conv = summ.get("convergence")
+    if conv:
+        verdict = "converged" if conv["converged"] else "NOT converged"
+        worst = conv.get("worst_relative_change")
+        print(
+            f"  convergence over dt = {', '.join(f'{d:g}' for d in conv['dt'])}: {verdict} "
+            f"(largest relative change {fmt_value(worst)}, tolerance {conv['tolerance']:g})",
+            file=f,
+        )
 
 
 def show_summary(summ: dict[str, Any], out: str | Path, figure: bool, as_json: bool) -> None:

@@ -89,6 +89,17 @@ def resolved(scn: Scenario) -> dict[str, Any]:
         },
         "memory": budget.estimate(scn, mode="sim").total,
         "warnings": list(scn.warnings),
+        # The integration step, the controllers' periods and the width kept apart (docs/ALGORITHMS.md).
+        "time_model": {
+            "dt": scn.run.dt,
+            "control_period_s": sorted({a.period * scn.run.dt for a in scn.agents}),
+            "eps": opts.eps if opts.sign == "sat" else None,
+            "eps_rule": scn.eps_rule or None,
+            "dt_k_over_eps": scn.run.dt * scn.stiffest_gain / opts.eps
+            if opts.sign == "sat" and scn.stiffest_gain > 0
+            else None,
+        },
+        "accuracy": list(scn.accuracy),
     }
 
 
@@ -102,7 +113,8 @@ def render(doc: dict[str, Any], path: str, overrides: list[str]) -> str:
         f"samples every {run['sample_dt']:g} s, seed {run['seed']}, {run['mode']} when networked"
     )
     if alg["sign"] == "sat":
-        how = "chosen automatically: dt k / eps = 1.6" if alg["eps_auto"] else "as given"
+        rule = (doc.get("time_model") or {}).get("eps_rule") or ""
+        how = f"chosen automatically: {rule.removeprefix('auto: ')}" if alg["eps_auto"] else "as given"
         sign = f"sat, eps = {alg['eps']:.4g} ({how})"
     else:
         sign = "sgn (the exact sign, as printed)"
@@ -138,6 +150,10 @@ def render(doc: dict[str, Any], path: str, overrides: list[str]) -> str:
         lines += [f"    - {w}" for w in doc["warnings"]]
     else:
         lines.append("  warnings: none")
+    acc = doc.get("accuracy") or []
+    if acc:
+        lines.append(f"  accuracy ({len(acc)}):")
+        lines += [f"    - {w}" for w in acc]
     return "\n".join(lines)
 
 

@@ -42,7 +42,11 @@ import numpy as np
 
 from agents.channel import CHANNELS, IDEAL, Link
 from agents.controllers import (
+    ACCURACY_RATIO,
+    AUTO_EPS_STEP_RATIO,
     COUPLINGS,
+    EULER_LIMIT,
+    LAYER_TIME_S,
     MODES,
     SIGNS,
     auto_eps,
@@ -73,6 +77,8 @@ _RUN_KEYS = (
     "telemetry_every",
     "max_miss_fraction",
     "on_agent_loss",
+    "converge",
+    "converge_tolerance",
 )
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
 # An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
@@ -80,7 +86,21 @@ _TIMING_DEFAULTS: dict[str, Any] = {
     f.name: f.default for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"
 }
 TIMING_KEYS = tuple(_TIMING_DEFAULTS)
-_AGENT_KEYS = ("id", "kind", "x0", "v0", "plant", "theta_hat0", "reference", "beta", "eta", *TIMING_KEYS)
+# period_s / offset_s: the same timing in seconds, a whole number of steps of run.dt.
+_AGENT_KEYS = (
+    "id",
+    "kind",
+    "x0",
+    "v0",
+    "plant",
+    "theta_hat0",
+    "reference",
+    "beta",
+    "eta",
+    *TIMING_KEYS,
+    "period_s",
+    "offset_s",
+)
 _POINT_MASS_KEYS = ("model", "m", "c")
 _ARM_KEYS = ("model", "m1", "m2", "l1", "lc1", "lc2", "I1", "I2", "g0")
 _REF_KEYS = {
@@ -120,6 +140,11 @@ class RunConfig:
         What a networked run does when an agent process dies (its liveliness
         token goes): its neighbours go on without it, or every agent stops at
         once with an error naming it.
+    converge : bool
+        ``hetdat sim`` reruns at dt / 2 and dt / 4 and writes the ``convergence`` block
+        (as ``--converge``).
+    converge_tolerance : float
+        Largest relative change of a tail metric between consecutive steps of a converged run.
     """
 
     T: float = 100.0
@@ -132,6 +157,8 @@ class RunConfig:
     telemetry_every: int = 100
     max_miss_fraction: float = 0.01
     on_agent_loss: str = "continue"
+    converge: bool = False
+    converge_tolerance: float = 0.05
 
     @property
     def n_steps(self) -> int:
@@ -167,6 +194,14 @@ class Scenario:
     network : NetworkConfig
         The ``[network]`` table, resolved; every agent's ``incoming`` links already
         carry the model of their direction.
+    eps_rule : str
+        How the boundary-layer width was chosen (the rule and its numbers), "" for ``sgn``.
+    stiffest_gain : float
+        ``k`` of the stiffest sign site (gain times the Laplacian's eigenvalue bound),
+        the rate of the boundary layer being ``k / eps``.
+    accuracy : tuple of str
+        Loops the step does not resolve (:func:`accuracy_warnings`), kept apart from
+        ``warnings``: they are about the integration, not about the scenario.
     """
 
     name: str
@@ -178,6 +213,9 @@ class Scenario:
     edges: tuple[tuple[int, int], ...]
     warnings: tuple[str, ...] = ()
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    eps_rule: str = ""
+    stiffest_gain: float = 0.0
+    accuracy: tuple[str, ...] = ()
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -229,6 +267,18 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
     ScenarioError
     """
     p = Path(path)
+    return from_dict(read_raw(p, overrides), default_name=p.stem, base_dir=p.parent)
+
+
+def read_raw(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
+    """The scenario file as parsed TOML, ``--set`` overrides applied, not yet validated.
+
+    Raises
+    ------
+    ScenarioError
+        When the file cannot be read, is not UTF-8 or not TOML, or an override is malformed.
+    """
+    p = Path(path)
     try:
         data = p.read_bytes()
     except IsADirectoryError:
@@ -250,7 +300,7 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     for item in overrides:
         apply_override(raw, item)
-    return from_dict(raw, default_name=p.stem, base_dir=p.parent)
+    return raw
 
 
 def apply_override(raw: dict[str, Any], item: str) -> None:
@@ -373,7 +423,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         raise ScenarioError(f"name: expected a non-empty string, got {name!r}")
     run = _run(sub_table(raw, "run"))
     alg = _algorithm(sub_table(raw, "algorithm"))
-    specs = _agents(raw.get("agents"), alg.gains)
+    specs = _agents(raw.get("agents"), alg.gains, run.dt)
     ids = [s["id"] for s in specs]
     edges = parse_graph(sub_table(raw, "graph"), ids, run.seed)
     nbrs = neighbours_of(ids, edges)
@@ -381,7 +431,9 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     stiffest, warnings = _theorem_warnings(alg, run, specs, nbrs)
     warnings += _network_warnings(network, alg.id, run, specs)
     warnings += delay_resolution_warnings(network, alg.id, run.dt)
-    options = _options(alg, run, stiffest, max(s.get("period", 1) for s in specs))
+    max_period = max(s.get("period", 1) for s in specs)
+    options, eps_rule = _options(alg, run, stiffest, max_period)
+    accuracy = accuracy_warnings(options, stiffest, run.dt, max_period, alg.gains.alpha, specs)
     agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
     return Scenario(
         name=name,
@@ -393,6 +445,9 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         edges=edges,
         warnings=tuple(warnings),
         network=network,
+        eps_rule=eps_rule,
+        stiffest_gain=stiffest,
+        accuracy=tuple(accuracy),
     )
 
 
@@ -438,7 +493,8 @@ def with_options(scn: Scenario, **changes: Any) -> Scenario:
     """Return ``scn`` with its options (``sign``, ``eps``, ``coupling``) replaced on every agent."""
     opts = replace(scn.options, **changes)
     agents = tuple(replace(a, options=opts) for a in scn.agents)
-    return replace(scn, options=opts, agents=agents, mode="custom")
+    rule = scn.eps_rule if opts.eps == scn.options.eps and opts.sign == scn.options.sign else _given_rule(opts)
+    return replace(scn, options=opts, agents=agents, mode="custom", eps_rule=rule)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -491,10 +547,10 @@ def agent_where(a: Any, n: int) -> str:
     return f"agents[{n}]"
 
 
-def _agents(agents_raw: Any, gains: Gains) -> list[dict[str, Any]]:
+def _agents(agents_raw: Any, gains: Gains, dt: float) -> list[dict[str, Any]]:
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ScenarioError("agents: expected at least one [[agents]] entry")
-    specs = [_agent(a, n, gains) for n, a in enumerate(agents_raw)]
+    specs = [_agent(a, n, gains, dt) for n, a in enumerate(agents_raw)]
     seen: dict[int, int] = {}
     for n, s in enumerate(specs):
         if s["id"] in seen:
@@ -602,15 +658,86 @@ def _theorem_warnings(
     return stiffest, warnings
 
 
-def _options(alg: _Algorithm, run: RunConfig, stiffest: float, max_period: int = 1) -> Options:
-    # A control updated every `period` steps is a forward-Euler step of `period dt` for the stiff
-    # sign sites, so the automatic width is chosen for the slowest controller's step.
+def _options(alg: _Algorithm, run: RunConfig, stiffest: float, max_period: int = 1) -> tuple[Options, str]:
+    """The resolved options and the rule that chose the width (docs/ALGORITHMS.md, "Time model")."""
+    # A controller holds its input for period dt seconds, the sign sites' own Euler step: the width
+    # is the layer's time constant, widened only where that interval would make it unstable.
+    interval = run.dt * max_period
+    sat = alg.sign == "sat"
     if alg.eps == "auto":
-        eps, is_auto = auto_eps(run.dt * max_period, stiffest) if stiffest > 0 else 1e-3, True
+        eps, is_auto = auto_eps(stiffest, interval) if stiffest > 0 else 1e-3, True
+        if stiffest <= 0:
+            rule = "auto: 1e-3 (no coupled sign site)"
+        elif interval / AUTO_EPS_STEP_RATIO > LAYER_TIME_S:
+            rule = (
+                f"auto: eps = k x control interval / {AUTO_EPS_STEP_RATIO:g} = {stiffest:.4g} x {interval:g} s / "
+                f"{AUTO_EPS_STEP_RATIO:g}, widened from k x {LAYER_TIME_S * 1e3:g} ms because the slowest controller "
+                f"updates only every {interval:g} s (period {max_period} x dt); k = the stiffest site's gain x 2 d_max"
+            )
+        else:
+            rule = (
+                f"auto: eps = k x tau_layer = {stiffest:.4g} x {LAYER_TIME_S * 1e3:g} ms (the layer's time constant; "
+                "the same at every step with control updates every <= 1 ms); k = the stiffest site's gain x 2 d_max"
+            )
     else:
         eps, is_auto = float(alg.eps), False
-    sat = alg.sign == "sat"
-    return Options(sign=alg.sign, eps=eps if sat else 0.0, coupling=alg.coupling, eps_auto=is_auto and sat)
+        rule = "given: algorithm.eps"
+    opts = Options(sign=alg.sign, eps=eps if sat else 0.0, coupling=alg.coupling, eps_auto=is_auto and sat)
+    return opts, rule if sat else ""
+
+
+def _given_rule(opts: Options) -> str:
+    """The rule of a width set in code (:func:`with_options`)."""
+    return "given" if opts.sign == "sat" else ""
+
+
+def accuracy_warnings(
+    options: Options, stiffest: float, dt: float, max_period: int, alpha: float, specs: list[dict[str, Any]]
+) -> list[str]:
+    """Steps that do not resolve the boundary layer or an Euler-Lagrange velocity loop, before the run.
+
+    The layer's rate is ``k / eps``; the run resolves it when ``dt k / eps <= ACCURACY_RATIO``.
+    A held input (``period`` > 1) makes ``period dt`` the sign sites' step, unstable from
+    ``EULER_LIMIT``. A point mass's velocity loop has the rate ``(alpha + m_hat) / m``
+    at its initial estimate; its adaptation can raise ``m_hat`` during the run, which the
+    summary checks (:mod:`sim.results.summary`). A ``sgn`` switch has no layer to resolve.
+    """
+    out: list[str] = []
+    if options.sign == "sgn" and stiffest > 0:
+        out.append(
+            f"algorithm.sign: sgn has no boundary layer to resolve; forward Euler chatters at every sign site "
+            f"with an amplitude of about dt k = {dt * stiffest:.3g} and the result depends on run.dt at any step "
+            '(mode "robust" replaces it with a layer)'
+        )
+    elif options.sign == "sat" and stiffest > 0:
+        ratio = dt * stiffest / options.eps
+        if ratio > ACCURACY_RATIO:
+            unstable = ratio >= EULER_LIMIT
+            edge = f", beyond Euler's stability limit {EULER_LIMIT:g}: the run may diverge" if unstable else ""
+            out.append(
+                f"run.dt: {dt:g} s does not resolve the boundary layer: dt k / eps = {ratio:.3g} > {ACCURACY_RATIO:g} "
+                f"(k = {stiffest:.4g}, eps = {options.eps:.4g}){edge}; run.dt <= "
+                f"{ACCURACY_RATIO * options.eps / stiffest:.3g} would (k is a bound: hetdat sim --converge decides)"
+            )
+        held = dt * max_period * stiffest / options.eps
+        if max_period > 1 and held >= EULER_LIMIT:
+            out.append(
+                f"agents.*.period: a controller that updates every {max_period} steps ({max_period * dt:g} s) steps "
+                f"its layer by period dt k / eps = {held:.3g} >= {EULER_LIMIT:g}, Euler's stability limit; "
+                f'give algorithm.eps >= {max_period * dt * stiffest / AUTO_EPS_STEP_RATIO:.3g} or eps = "auto"'
+            )
+    for s in specs:
+        plant = s["plant"]
+        if not isinstance(plant, PointMass):
+            continue
+        m = float(np.min(plant.m))
+        rate = (alpha + max(0.0, s["theta_hat0"][0])) / m
+        if dt * rate > ACCURACY_RATIO:
+            out.append(
+                f"agents.{s['id']}: dt (alpha + m_hat0) / m = {dt * rate:.3g} > {ACCURACY_RATIO:g}: the step does not "
+                f"resolve the Euler-Lagrange velocity loop; run.dt <= {ACCURACY_RATIO / rate:.3g} would"
+            )
+    return out
 
 
 def _network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, specs: list[dict[str, Any]]) -> list[str]:
@@ -708,10 +835,16 @@ def _run(tab: Mapping[str, Any]) -> RunConfig:
     if not 0 <= miss <= 1:
         raise ScenarioError(f"run.max_miss_fraction: must lie in [0, 1], got {miss!r}")
     loss = as_choice(tab.get("on_agent_loss", d.on_agent_loss), "run.on_agent_loss", ON_AGENT_LOSS)
-    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss)
+    converge = tab.get("converge", d.converge)
+    if not isinstance(converge, bool):
+        raise ScenarioError(f"run.converge: expected true or false, got {converge!r}")
+    tol = as_number(tab.get("converge_tolerance", d.converge_tolerance), "run.converge_tolerance")
+    if not 0 < tol < 1:
+        raise ScenarioError(f"run.converge_tolerance: a relative change in (0, 1), e.g. 0.05, got {tol!r}")
+    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol)
 
 
-def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
+def _agent(a: Any, n: int, gains: Gains, dt: float) -> dict[str, Any]:
     if not isinstance(a, dict):
         raise ScenarioError(f"agents[{n}]: expected a table, got {type(a).__name__}")
     if "id" not in a:
@@ -758,13 +891,34 @@ def _agent(a: Any, n: int, gains: Gains) -> dict[str, Any]:
         "theta_hat0": theta_hat0,
         "reference": ref,
         "gains": replace(gains, **own),
-        **_timing(a, where),
+        **_timing(a, where, dt),
     }
 
 
-def _timing(a: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """An agent's ``period``, ``offset``, ``clock_skew`` and ``jitter``, defaults where not given."""
+def _timing(a: Mapping[str, Any], where: str, dt: float) -> dict[str, Any]:
+    """An agent's ``period``, ``offset``, ``clock_skew`` and ``jitter``, defaults where not given.
+
+    ``period_s`` and ``offset_s`` give the first two in seconds; each must be a whole
+    number of steps of ``run.dt`` (so a finer step keeps the controller's rate).
+    """
     out = dict(_TIMING_DEFAULTS)
+    for key in ("period", "offset"):
+        if f"{key}_s" not in a:
+            continue
+        if key in a:
+            raise ScenarioError(f"{where}.{key}_s: {where}.{key} is given too; give the {key} in steps or in seconds")
+        sec = as_number(a[f"{key}_s"], f"{where}.{key}_s")
+        steps = round(sec / dt) if math.isfinite(sec) else 0
+        if not math.isfinite(sec) or abs(sec / dt - steps) > STEP_TOL * max(1.0, abs(sec / dt)):
+            raise ScenarioError(
+                f"{where}.{key}_s: {sec!r} s is not a whole number of steps of run.dt = {dt!r} s; "
+                f"give a multiple of run.dt (e.g. {max(1, steps) * dt:g}) or change run.dt"
+            )
+        if key == "period" and steps < 1:
+            raise ScenarioError(f"{where}.period_s: must be at least one step, run.dt = {dt!r} s, got {sec!r}")
+        if key == "offset" and steps < 0:
+            raise ScenarioError(f"{where}.offset_s: must be >= 0 seconds, got {sec!r}")
+        out[key] = steps
     if "period" in a:
         out["period"] = as_int(a["period"], f"{where}.period")
         if out["period"] < 1:

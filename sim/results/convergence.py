@@ -1,0 +1,204 @@
+"""Convergence in the step: a run redone at dt / 2 and dt / 4 with every duration kept in seconds.
+
+A finding belongs to the algorithm, not to forward Euler, when it does not move as
+the integration step shrinks. :func:`rescale` makes the same scenario at a finer
+step: ``run.dt`` divided by a whole factor and every field counted in steps (an
+agent's ``period`` and ``offset``, a sensing channel's ``every``, ``run.telemetry_every``)
+multiplied by it, so control periods, sensing holds and delays keep their durations
+in seconds and the boundary-layer width (a property of the algorithm) stays. A
+``period`` or ``every`` of 1 means "at every step" (a controller or a sensor of the
+continuous-time model, no hold) and stays 1: a 2-step hold at 1e-3 is a 4-step hold
+at 5e-4, no hold stays no hold.
+:func:`convergence` runs the finer steps and writes the ``convergence`` block of
+``summary.json``: a run is converged when every tail metric moves by at most
+:data:`TOLERANCE` (relative) from each step to the next finer one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from agents.channel import ChannelModel, Link
+from sim.engine.batch import Result, simulate
+from sim.results.metrics import run_metrics
+from sim.scenario.model import Scenario, accuracy_warnings, delay_resolution_warnings
+from sim.scenario.network import NetworkConfig
+
+TOLERANCE = 0.05
+"""Largest relative change of a tail metric between a step and the next finer one, for a converged run."""
+
+ATOL_FRACTION = 1e-4
+"""Changes are relative to ``max(|finer value|, ATOL_FRACTION x max |r_avg|)``, so a metric near zero
+(the edge-wise filter's mean error, about 1e-5) is judged against the reference's scale, not against itself."""
+
+FACTORS = (1, 2, 4)
+"""The steps compared: ``dt / f`` for each factor ``f``."""
+
+TAIL_METRICS = ("tracking_error_max_tail", "tracking_error_rms_tail", "mean_error_max_tail", "consensus_error_max_tail")
+"""The metrics judged (the settling time is reported by each run, not judged: it is a threshold crossing)."""
+
+
+def scale_count(n: int, f: int) -> int:
+    """A count of steps at a step ``f`` times finer: 1 ("every step", the continuous-time model) stays 1."""
+    return n if n == 1 else n * f
+
+
+def _model(m: ChannelModel, f: int) -> ChannelModel:
+    return replace(m, every=scale_count(m.every, f))
+
+
+def rescale(scn: Scenario, factor: int) -> Scenario:
+    """``scn`` at the step ``run.dt / factor``, every step-counted field multiplied so its duration stays.
+
+    Parameters
+    ----------
+    scn : Scenario
+    factor : int
+        A whole number >= 1: then every duration that was a whole number of steps stays one.
+
+    Raises
+    ------
+    ValueError
+        When ``factor`` is not a whole number >= 1.
+    """
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+        raise ValueError(f"factor: a whole number >= 1 keeps every step-counted duration whole, got {factor!r}")
+    if factor == 1:
+        return scn
+    f = factor
+    dt = scn.run.dt / f
+    run = replace(scn.run, dt=dt, telemetry_every=scn.run.telemetry_every * f)
+    net = scn.network
+    network = NetworkConfig(
+        sensing=_model(net.sensing, f),
+        comm=_model(net.comm, f),
+        overrides=tuple(replace(o, model=_model(o.model, f)) for o in net.overrides),
+    )
+
+    def link(lk: Link) -> Link:
+        period = scale_count(lk.src_period, f)
+        return replace(lk, model=_model(lk.model, f), src_period=period, src_offset=lk.src_offset * f)
+
+    agents = tuple(
+        replace(a, period=scale_count(a.period, f), offset=a.offset * f, incoming=tuple(link(lk) for lk in a.incoming))
+        for a in scn.agents
+    )
+    old_delay = set(delay_resolution_warnings(net, scn.algorithm, scn.run.dt))
+    warnings = [w for w in scn.warnings if w not in old_delay]
+    warnings += delay_resolution_warnings(network, scn.algorithm, dt)
+    specs = [{"id": a.id, "plant": a.plant, "theta_hat0": a.theta_hat0} for a in agents]
+    accuracy = accuracy_warnings(
+        scn.options, scn.stiffest_gain, dt, max(a.period for a in agents), scn.agents[0].gains.alpha, specs
+    )
+    return replace(scn, run=run, agents=agents, network=network, warnings=tuple(warnings), accuracy=tuple(accuracy))
+
+
+def step_notes(scn: Scenario, factors: Sequence[int] = FACTORS) -> list[str]:
+    """What differs between the levels besides the step: delays that are whole steps at one level only.
+
+    A delay that is not a whole number of steps acts as the next whole step, so at a
+    coarse step it is longer than at a finer one: the runs then differ in delay too.
+    Random impairments (loss, noise, drawn delays) are drawn per step, so the levels
+    compare different draws of the same distributions.
+    """
+    out = []
+    coarse = delay_resolution_warnings(scn.network, scn.algorithm, scn.run.dt)
+    if coarse:
+        out.append(
+            f"a delay is not a whole number of steps of dt = {scn.run.dt:g} s, so it acts longer there than at the "
+            f"finer steps: the levels differ in delay as well as in dt ({coarse[0]})"
+        )
+    finest = scn.run.dt / max(factors)
+    if delay_resolution_warnings(scn.network, scn.algorithm, finest):
+        out.append(f"a delay is not a whole number of steps even at dt = {finest:g} s")
+    if not scn.ideal_network and any(
+        lk.model.loss.p > 0 or lk.model.noise_std > 0 or lk.model.delay.kind not in ("constant",) for lk in scn.links()
+    ):
+        out.append("random impairments are drawn per step: the levels compare different draws (judge over repeats)")
+    return out
+
+
+def metrics_of(scn: Scenario, res: Result) -> dict[str, Any]:
+    """A single run's ``metrics`` block (as in ``summary.json``)."""
+    m, _ = run_metrics(res.t, res.x, res.r, res.r_avg, scn.run.tail_from, bool(res.diverged), bool(res.complete))
+    return m
+
+
+def judge(
+    dts: Sequence[float],
+    metrics: Sequence[dict[str, Any]],
+    scale: float,
+    tolerance: float = TOLERANCE,
+    notes: Sequence[str] = (),
+) -> dict[str, Any]:
+    """The ``convergence`` block from each level's ``metrics`` (coarsest first).
+
+    Parameters
+    ----------
+    dts : sequence of float
+        The steps, coarsest first.
+    metrics : sequence of dict
+        Each level's ``metrics`` block.
+    scale : float
+        The reference's scale (``max |r_avg|``), for the absolute floor of a relative change.
+    tolerance : float
+        The largest relative change allowed between consecutive levels.
+    notes : sequence of str
+        What else differs between the levels (:func:`step_notes`).
+    """
+    floor = ATOL_FRACTION * scale if math.isfinite(scale) and scale > 0 else ATOL_FRACTION
+    values = {k: [m.get(k) for m in metrics] for k in TAIL_METRICS}
+    diverged = [bool(m.get("diverged")) for m in metrics]
+    changes: dict[str, list[float | None]] = {}
+    for k, vals in values.items():
+        row: list[float | None] = []
+        for a, b in zip(vals[:-1], vals[1:], strict=True):
+            ok = a is not None and b is not None and math.isfinite(a) and math.isfinite(b)
+            row.append(abs(a - b) / max(abs(b), floor) if ok else None)  # type: ignore[operator, arg-type]
+        changes[k] = row
+    flat = [c for row in changes.values() for c in row]
+    worst = None if any(c is None for c in flat) or not flat else max(flat)  # type: ignore[type-var]
+    converged = not any(diverged) and worst is not None and worst <= tolerance
+    return {
+        "dt": list(dts),
+        "metrics": values,
+        "relative_change": changes,
+        "worst_relative_change": worst,
+        "tolerance": tolerance,
+        "atol": floor,
+        "diverged": diverged,
+        "converged": bool(converged),
+        "notes": list(notes),
+    }
+
+
+def convergence(
+    scn: Scenario, first: dict[str, Any] | None = None, tolerance: float | None = None, factors: Sequence[int] = FACTORS
+) -> dict[str, Any]:
+    """Run ``scn`` at ``dt / f`` for each of ``factors`` and judge the tail metrics.
+
+    Parameters
+    ----------
+    scn : Scenario
+    first : dict, optional
+        The ``metrics`` block of the run at ``factors[0] == 1`` when it was already done;
+        it is reused instead of run again.
+    tolerance : float, optional
+        ``run.converge_tolerance`` when None.
+    factors : sequence of int
+        Whole numbers, ascending, the first 1.
+    """
+    tol = scn.run.converge_tolerance if tolerance is None else tolerance
+    todo = [f for f in factors if not (f == 1 and first is not None)]
+    levels = [rescale(scn, f) for f in todo]
+    results = [simulate(s) for s in levels]
+    metrics = [metrics_of(s, r) for s, r in zip(levels, results, strict=True)]
+    if first is not None and 1 in factors:
+        metrics.insert(0, first)
+    scale = float(np.nanmax(np.abs(results[-1].r_avg))) if results else math.nan
+    return judge([scn.run.dt / f for f in factors], metrics, scale, tol, step_notes(scn, factors))

@@ -1,0 +1,93 @@
+"""Issue 18: ``hetdat sim --converge``: reruns at dt / 2 and dt / 4 with every duration kept in seconds."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from sim.cli import main
+from sim.results.convergence import judge, rescale
+from sim.scenario.model import load
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+STUDY, FILTER = EXAMPLES / "study-sensing-vs-comm.toml", EXAMPLES / "paper-filter.toml"
+
+
+def test_rescale_keeps_durations_in_seconds() -> None:
+    scn = load(STUDY, ["network.sensing.every=2", "agents.3.period=2", "agents.3.offset=1"])
+    fine = rescale(scn, 2)
+    assert fine.run.dt == 5e-4 and fine.run.T == scn.run.T and fine.run.sample_dt == scn.run.sample_dt
+    assert fine.network.sensing.every == 4  # a 2-step hold at 1e-3 is a 4-step hold at 5e-4
+    assert (fine.agent(3).period, fine.agent(3).offset) == (4, 2)
+    assert fine.agent(1).period == 1  # every step stays every step: no hold stays no hold
+    assert all(lk.model.every == 4 for lk in fine.links())
+    assert [lk.src_period for lk in fine.agent(4).incoming] == [4, 1]  # from 3 (held), from 5
+    assert fine.options == scn.options  # the width is the algorithm's
+    assert rescale(scn, 1) is scn
+    with pytest.raises(ValueError, match="factor"):
+        rescale(scn, 0)
+
+
+def test_rescale_equals_the_scenario_loaded_at_the_finer_step() -> None:
+    sets = ["algorithm.id=2", "network.comm.delay.value=0.002", "agents.2.period=3"]
+    fine = rescale(load(STUDY, sets), 4)
+    direct = load(STUDY, [*sets, "run.dt=2.5e-4", "agents.2.period=12", "algorithm.eps=" + repr(fine.options.eps)])
+    assert fine.options.eps == direct.options.eps and fine.run.dt == direct.run.dt
+    assert fine.agents == tuple(dataclasses.replace(a, options=fine.options) for a in direct.agents)
+
+
+def test_judge_uses_the_tolerance_a_floor_and_divergence() -> None:
+    m = {"tracking_error_max_tail": 1.0, "tracking_error_rms_tail": 0.5, "mean_error_max_tail": 1e-5,
+         "consensus_error_max_tail": 0.1, "diverged": False}  # fmt: skip
+    near = dict(m, tracking_error_max_tail=1.04, mean_error_max_tail=3e-5)
+    ok = judge([1e-3, 5e-4, 2.5e-4], [m, near, m], scale=30.0)
+    assert ok["converged"] and ok["worst_relative_change"] == pytest.approx(0.04 / 1.0)
+    far = dict(m, tracking_error_max_tail=1.2)
+    assert not judge([1e-3, 5e-4, 2.5e-4], [far, m, m], scale=30.0)["converged"]
+    gone = dict(m, diverged=True, tracking_error_max_tail=None)
+    bad = judge([1e-3, 5e-4, 2.5e-4], [gone, m, m], scale=30.0)
+    assert not bad["converged"] and bad["worst_relative_change"] is None and bad["diverged"] == [True, False, False]
+
+
+def _converge(tmp_path: Path, *sets: str) -> dict:
+    argv = ["sim", str(STUDY), "--converge", "--json", "--no-figure", "--out", str(tmp_path)]
+    for s in sets:
+        argv += ["--set", s]
+    return argv
+
+
+def test_converge_flags_algorithm_1_with_a_2_step_hold(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The study's Algorithm 1 with a 2 ms sensing hold at the former auto width, pinned: 0.251, 0.321, 0.552.
+    assert main(_converge(tmp_path, "network.sensing.every=2", "algorithm.eps=0.0625")) == 0
+    conv = json.loads(capsys.readouterr().out)["convergence"]
+    assert conv["dt"] == [1e-3, 5e-4, 2.5e-4] and conv["converged"] is False
+    err = conv["metrics"]["tracking_error_max_tail"]
+    assert err[0] == pytest.approx(0.251, abs=0.01) and err[2] > 2 * err[0]
+    assert conv["worst_relative_change"] > 0.05 == conv["tolerance"]
+    assert json.loads((tmp_path / "summary.json").read_text())["convergence"] == conv
+
+
+def test_converge_passes_algorithm_2_with_a_2_ms_delay(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(_converge(tmp_path, "algorithm.id=2", "network.comm.delay.value=0.002")) == 0
+    conv = json.loads(capsys.readouterr().out)["convergence"]
+    assert conv["converged"] is True and conv["worst_relative_change"] < 0.01
+    assert conv["metrics"]["tracking_error_max_tail"][0] == pytest.approx(0.653, abs=0.005)
+
+
+def test_the_run_table_setting_converges_too(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["sim", str(FILTER), "--json", "--no-figure", "--out", str(tmp_path)]
+    assert main([*argv, "--set", "run.T=2", "--set", "run.tail_from=1", "--set", "run.converge=true"]) == 0
+    assert "convergence" in json.loads(capsys.readouterr().out)
+    assert main([*argv, "--set", "run.T=2", "--set", "run.tail_from=1"]) == 0
+    assert "convergence" not in json.loads(capsys.readouterr().out)
+
+
+def test_a_delay_that_is_whole_steps_only_at_the_finer_step_is_noted() -> None:
+    from sim.results.convergence import step_notes
+
+    notes = step_notes(load(STUDY, ["algorithm.id=2", "network.comm.delay.value=0.0015"]))
+    assert notes and "differ in delay" in notes[0]
+    assert not step_notes(load(STUDY, ["algorithm.id=2", "network.comm.delay.value=0.002"]))
