@@ -19,7 +19,9 @@ Keys (see :func:`key`): ``hetdat/<run>/agent/<i>/pos``, ``.../filter``,
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import MISSING, dataclass, fields
+from operator import itemgetter
 from typing import Any, ClassVar, NamedTuple
 
 import msgpack
@@ -265,6 +267,14 @@ def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
     that decides, and a valid message it returns (say, integers where floats
     were expected) is turned into the record.
     """
+    if cls is FilterState:
+        lay = _FILTER2.get(len(payload))
+        if lay is not None and payload[:9] == _FILTER2_HEAD:
+            marks, want, layout = lay
+            if marks(payload) == want:
+                sender, step, t, p0, p1, q0, q1, beta = layout.unpack_from(payload)
+                if sender < 0x80 and math.isfinite(t + beta + p0 + p1 + q0 + q1):  # a positive fixint sender
+                    return _new_tuple(FilterRecord, (sender, step, t, (p0, p1), (q0, q1), beta))
     try:
         # use_list=False: the arrays arrive as tuples, the vectors as the tuples the record holds.
         body = _unpackb(payload, use_list=False)
@@ -304,6 +314,27 @@ def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
     if type(msg) is cls:
         return _RECORDS[cls](*(getattr(msg, n) for n in _FIELD_NAMES[cls]))
     return msg
+
+
+def _filter2_layout(mark: int, fmt: str, n: int) -> tuple[Any, tuple[int, ...], struct.Struct]:
+    """The bytes :func:`encode_filter` writes in the plane for a step written in ``n`` bytes after ``mark``.
+
+    ``[2, "filter", sender, step, t, [p0, p1], [q0, q1], beta]`` with a positive
+    fixint sender, every float a float64 (``0xcb``): the marker bytes at their
+    offsets (what ``marks`` reads, to compare with ``want``) and the layout of the
+    values (sender, step, t, p0, p1, q0, q1, beta).
+    """
+    i = 11 + n  # header (9), sender (1), the step's marker (1) and its n bytes
+    offsets = (10, i, i + 9, i + 10, i + 19, i + 28, i + 29, i + 38, i + 47)
+    want = (mark, 0xCB, 0x92, 0xCB, 0xCB, 0x92, 0xCB, 0xCB, 0xCB)
+    return itemgetter(*offsets), want, struct.Struct(f">9xBx{fmt}xd2xdxd2xdxdxd")
+
+
+# Algorithm 2's message in the plane, decoded by its layout (one struct, no msgpack objects) when it has
+# exactly the bytes encode_filter writes for a step from 128 on; any other payload takes the general path.
+_FILTER2_HEAD = b"\x98" + msgpack.packb(SCHEMA_VERSION) + msgpack.packb("filter")
+_new_tuple = tuple.__new__  # a record without the named tuple's __new__, a Python call of its own
+_FILTER2 = {67 + n: _filter2_layout(mark, fmt, n) for mark, fmt, n in ((0xCC, "B", 1), (0xCD, "H", 2), (0xCE, "I", 4))}
 
 
 def _floats(vec: tuple) -> bool:

@@ -108,3 +108,32 @@ def test_bytes_that_are_not_a_message_are_malformed(payload: bytes) -> None:
 def test_keys() -> None:
     assert wire.key("r1", 3, "pos") == "hetdat/r1/agent/3/pos"
     assert wire.alive_key("r1", 3) == "hetdat/r1/alive/3"
+
+
+@pytest.mark.parametrize("step", [0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32])
+@pytest.mark.parametrize("sender", [1, 127, 128])
+def test_the_plane_filter_layout_decodes_as_decode(sender: int, step: int) -> None:
+    """The fixed-layout path (a plane filter of a step from 128 on) returns decode's message, as floats."""
+    payload = wire.encode_filter(sender, step, 0.001 * step, [1.5, -2.0], [0.25, 3.0], 1.25)
+    msg = wire.decode(payload)
+    rec = wire.decode_record(payload, wire.FilterState)
+    assert type(rec) is wire.FilterRecord and tuple(rec) == (msg.sender, msg.step, msg.t, msg.p, msg.q, msg.beta)
+    assert all(type(c) is float for c in (rec.t, *rec.p, *rec.q, rec.beta))
+
+
+def test_every_byte_of_a_plane_filter_changed_decides_as_decode() -> None:
+    """Any one byte of a fixed-layout payload replaced (markers, values, header) decides as decode does."""
+    good = wire.encode_filter(3, 1000, 1.0, [1.5, -2.0], [0.25, 3.0], 1.25)
+    for i in range(len(good)):
+        for b in (0x00, 0x7F, 0x92, 0xC0, 0xCA, 0xCB, 0xCC, 0xFF):
+            payload = good[:i] + bytes([b]) + good[i + 1 :]
+            got, want = wire.decode_record(payload, wire.FilterState), wire.decode(payload)
+            if isinstance(want, wire.FilterState):
+                assert type(got) is wire.FilterRecord
+                assert tuple(got) == (want.sender, want.step, want.t, want.p, want.q, want.beta), (i, b)
+            else:
+                assert got == want, (i, b)
+    for payload in (good[:-1], good + b"\x00", memoryview(good), bytearray(good)):
+        got, want = wire.decode_record(payload, wire.FilterState), wire.decode(payload)
+        assert (tuple(got) == tuple(wire.decode_record(good, wire.FilterState))) if isinstance(want, wire.FilterState) \
+            else got == want  # fmt: skip
