@@ -247,6 +247,11 @@ def _add_sweep(sub: Subparsers) -> None:
     )
     p.add_argument("--out", default=None, help="sweep folder (default: out/<scenario name>-sweep)")
     p.add_argument("--force", action="store_true", help="start over a folder that holds another sweep")
+    p.add_argument(
+        "--converge",
+        action="store_true",
+        help="check every distinct run at dt/2 and dt/4 (as run.converge=true); fills the converged column",
+    )
     p.set_defaults(func=_lazy("sim.study.sweep", "sweep_command"))
 
 

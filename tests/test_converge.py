@@ -91,3 +91,24 @@ def test_a_delay_that_is_whole_steps_only_at_the_finer_step_is_noted() -> None:
     notes = step_notes(load(STUDY, ["algorithm.id=2", "network.comm.delay.value=0.0015"]))
     assert notes and "differ in delay" in notes[0]
     assert not step_notes(load(STUDY, ["algorithm.id=2", "network.comm.delay.value=0.002"]))
+
+
+def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    short = ["run.T=10", "run.tail_from=5"]
+    argv = ["sweep", str(STUDY), "--out", str(tmp_path / "sw"), "--jobs", "1", "--repeat", "1", "--converge"]
+    for s in short:
+        argv += ["--set", s]
+    keys = ["algorithm.id=1,2", "network.sensing.every=2", "network.comm.delay.value=0.002",
+            "network.sensing.noise.std=0", "network.comm.loss.p=0"]  # fmt: skip
+    grid = [x for k in keys for x in ("--grid", k)]
+    assert main(argv + grid) == 0
+    rows = json.loads((tmp_path / "sw" / "results.json").read_text())
+    rows = [dict(zip(rows["columns"], r, strict=True)) for r in rows["data"]]
+    by_alg = {r["algorithm"]: r for r in rows}
+    for alg, r in by_alg.items():
+        sets = [*short, f"algorithm.id={alg}", "network.sensing.every=2", "network.comm.delay.value=0.002"]
+        capsys.readouterr()
+        assert main(_converge(tmp_path / f"sim{alg}", *sets)) == 0
+        conv = json.loads(capsys.readouterr().out)["convergence"]
+        assert r["converged"] is conv["converged"]
+        assert r["converge_worst_change"] == pytest.approx(conv["worst_relative_change"], rel=1e-9)

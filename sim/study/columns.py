@@ -44,6 +44,11 @@ def _column_docs() -> dict[str, str]:
             "diverged_at": "time of the first diverged sample, s (None if it did not diverge)",
             "complete": "whether the run reached T",
             "steps_done": "Euler steps run",
+            "converged": "with --converge (run.converge): whether every tail metric moved by at most "
+            "run.converge_tolerance (5 %) from dt to dt/2 to dt/4, durations kept in seconds "
+            "(summary.json convergence.converged); None when not checked",
+            "converge_worst_change": "with --converge: the largest relative change of a tail metric between "
+            "consecutive steps (convergence.worst_relative_change)",
         }
     )
     for ch in CHANNELS:
@@ -117,6 +122,9 @@ def summary_row(cell: Cell, scn: Scenario, summ: Mapping[str, Any]) -> dict[str,
     row["diverged_at"] = summ["diverged_at"]
     row["complete"] = summ["complete"]
     row["steps_done"] = summ["steps_done"]
+    conv = summ.get("convergence")
+    row["converged"] = None if conv is None else conv["converged"]
+    row["converge_worst_change"] = None if conv is None else conv["worst_relative_change"]
     imp = summ["impairments"]
     for ch in CHANNELS:
         for c in _COUNTS:

@@ -250,6 +250,33 @@ def _plain_scenario_file(plan: Plan, out: Path) -> Path:
     return path
 
 
+def _convergence(task: Task, res: Any, stop: threading.Event | None) -> list[dict[str, Any]] | None:
+    """Each variant's ``convergence`` block when its ``run.converge`` is set ([] when none is; None if stopped).
+
+    The batch is run again at dt / 2 and dt / 4 (:func:`sim.results.convergence.rescale`),
+    as one batch per step: every distinct run of the sweep is checked.
+    """
+    from sim.engine.batch import simulate_batch
+    from sim.results.convergence import FACTORS, judge, metrics_of, rescale, step_notes
+
+    if not any(v.run.converge for v in task.variants):
+        return []
+    levels = [[metrics_of(v, res.variant(b)) for b, v in enumerate(task.variants)]]
+    scale = [math.nan] * len(task.variants)
+    for f in FACTORS[1:]:
+        finer = [rescale(v, f) for v in task.variants]
+        fres = simulate_batch(finer, stop=stop)
+        if not fres.complete:
+            return None
+        levels.append([metrics_of(s, fres.variant(b)) for b, s in enumerate(finer)])
+        scale = [float(np.nanmax(np.abs(fres.variant(b).r_avg))) for b in range(len(finer))]
+    return [
+        judge([v.run.dt / f for f in FACTORS], [lv[b] for lv in levels], scale[b], v.run.converge_tolerance,
+              step_notes(v))
+        for b, v in enumerate(task.variants)
+    ]  # fmt: skip
+
+
 def run_task(task: Task, stop: threading.Event | None = None) -> list[dict[str, Any]] | None:
     """Simulate one batch; the rows of every run it stands for (None if ``stop`` ended it early)."""
     from sim.engine.batch import simulate_batch
@@ -258,11 +285,16 @@ def run_task(task: Task, stop: threading.Event | None = None) -> list[dict[str, 
     res = simulate_batch(task.variants, stop=stop)
     if not res.complete:
         return None
+    conv = _convergence(task, res, stop)
+    if conv is None:
+        return None
     worker = f"{os.uname().nodename}:{os.getpid()}"
     share = res.wall_time_s / len(task.variants)
     rows = []
     for b, cell, scn in task.runs:
         summ = summary(scn, res.variant(b), {"engine": "in-process"})
+        if conv:
+            summ["convergence"] = conv[b]
         row = summary_row(cell, scn, summ)
         row.update(wall_time_s=share, batch_wall_time_s=res.wall_time_s, batch_runs=len(task.variants), worker=worker)
         rows.append(row)

@@ -230,7 +230,11 @@ def _grid_text(plan: Plan | None) -> str:
 def sweep_command(args: argparse.Namespace) -> int:
     """``hetdat sweep``: run (or resume) a grid of experiments; exit 130/143 when stopped by SIGINT/SIGTERM."""
     grid = parse_grid_args(args.grid)
-    plan = make_plan(args.scenario, args.overrides, grid, args.repeat, args.networked)
+    # --converge is run.converge on every run: each distinct run is redone at dt/2 and dt/4 (a sweep of its own).
+    sets = [*args.overrides, "run.converge=true"] if getattr(args, "converge", False) else args.overrides
+    if getattr(args, "converge", False) and args.networked:
+        raise SweepError("--converge and --networked: check convergence in process (the networked twin is equal)")
+    plan = make_plan(args.scenario, sets, grid, args.repeat, args.networked)
     out = Path(args.out) if args.out else Path("out") / f"{plan.name}-sweep"
     if args.networked and args.cluster:
         raise SweepError("--networked and --cluster: choose one (networked runs are started from this machine)")
