@@ -187,9 +187,11 @@ def test_memory_message_names_the_estimate_the_available_memory_and_the_fix() ->
     assert budget.check(scn, available=est.total) == est
     with pytest.raises(ScenarioError) as info:
         budget.check(scn, available=est.total // 3)
+    big = max(est.parts, key=est.parts.__getitem__)  # a per-sample part: the engine's chunk is CHUNK_STEPS at most
+    assert big in ("result arrays", "writing the outputs")
     assert str(info.value) == (
         f"run: needs about {budget.human(est.total)} of memory for 100001 samples of 6 agents over 100000 steps "
-        f"(the largest part, result arrays: {budget.human(est.parts['result arrays'])}) "
+        f"(the largest part, {big}: {budget.human(est.parts[big])}) "
         f"but {budget.human(est.total // 3)} is available; raise run.sample_dt or shorten run.T"
     )
 
@@ -198,7 +200,9 @@ def test_estimate_of_the_examples() -> None:
     paper = load(PAPER)
     sim, run = budget.estimate(paper, mode="sim"), budget.estimate(paper, mode="run")
     assert (sim.n_steps, sim.n_samples) == (100_000, 1001)
-    assert 20 * 2**20 < sim.total < 80 * 2**20  # the chunks of 2**20 reference values dominate
+    assert 2 * 2**20 < sim.total < 80 * 2**20  # chunks of budget.CHUNK_STEPS steps, the engine's
+    one_chunk = load(PAPER, [f"run.T={budget.CHUNK_STEPS * 1e-3}", "run.tail_from=4"])
+    assert sim.parts["step chunks"] == budget.estimate(one_chunk, mode="sim").parts["step chunks"]
     assert 8 * 60 * 2**20 < run.total < 600 * 2**20  # 6 agents, a router and a recorder
     huge = load(PAPER, ["run.T=1e9", "run.dt=1e-6"])
     big = budget.estimate(huge, mode="sim")

@@ -40,12 +40,10 @@ from agents.references import bank_of, evaluate_bank
 from agents.spec import AgentSpec
 from sim.engine import compiled
 from sim.engine.linkfeed import LinkFeed
-from sim.scenario.budget import CHUNK_ELEMENTS
+from sim.scenario.budget import CHUNK_ELEMENTS, CHUNK_STEPS
 from sim.scenario.model import Scenario
 
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
-# Steps per compiled call at most: progress and Ctrl-C are seen between calls, a few times a second at least.
-CHUNK_STEPS = 8192
 
 
 @dataclass

@@ -43,8 +43,8 @@ PROCESS_BASELINE_BYTES = 60 * 2**20
 SAMPLE_OBJECT_BYTES = 120
 # A received message that waits for its drawn delay in an agent's receiver, with its bookkeeping.
 MESSAGE_BYTES = 512
-# No step of the engine or of an agent process takes less than this: each makes several numpy
-# calls of about a microsecond each (the engine takes about 70 us a step for one agent).
+# A step costs at least about this: an agent process's step takes tens of microseconds, the compiled
+# engine's about 0.1-0.5 us per agent (docs/decisions.md), so a run of a few agents is near this floor.
 STEP_FLOOR_S = 1e-6
 # A run that cannot end within this even at STEP_FLOOR_S a step is refused.
 MAX_RUN_S = 30 * 86400.0
@@ -55,6 +55,8 @@ AGENT_START_CPU_S = 0.35
 MESSAGE_CPU_S = 20e-6
 # Reference values the engine evaluates at once; the budget sizes a run's memory with the same chunk.
 CHUNK_ELEMENTS = 1 << 20
+# Steps per compiled call of the engine at most: progress and Ctrl-C are seen between calls, a few times a second.
+CHUNK_STEPS = 8192
 
 _FIX = {
     "samples": "raise run.sample_dt or shorten run.T",
@@ -216,7 +218,7 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
         res_tmp = add("result temporaries", value * max(7 * P - (F + 2 * P), 2 * P), "samples")
         out = add("writing the outputs", writing, "samples")
         per_step = B * N * P + (2 * M * B if impaired else 0)
-        K = max(1, min(steps, CHUNK_ELEMENTS // max(1, per_step)))
+        K = max(1, min(steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))  # the engine's chunk
         refs = (3 if B == 1 else 6) * N * P
         filt = N * (P + 1) + (M * P if scn.options.coupling == "edge" and not impaired else 0) if alg2 else 0
         chunk = add("step chunks", 8 * K * B * (refs + filt), "agents")
@@ -386,7 +388,7 @@ def check(
     if least > MAX_RUN_S:
         raise ScenarioError(
             f"run.dt: T / dt = {_count(est.n_steps)} steps would take at least {_duration(least)} even at "
-            f"{STEP_FLOOR_S * 1e6:g} us a step (the engine takes about 70 us); shorten run.T or raise run.dt"
+            f"{STEP_FLOOR_S * 1e6:g} us a step; shorten run.T or raise run.dt"
         )
     return est
 
