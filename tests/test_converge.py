@@ -112,3 +112,13 @@ def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path
         conv = json.loads(capsys.readouterr().out)["convergence"]
         assert r["converged"] is conv["converged"]
         assert r["converge_worst_change"] == pytest.approx(conv["worst_relative_change"], rel=1e-9)
+
+
+def test_report_marks_findings_by_the_converged_column() -> None:
+    from sim.study.report import mark_convergence
+
+    f = ["Algorithm 2 wins up to 2 ms."]
+    assert "not checked" in mark_convergence([{"converged": None}], f)[0]
+    assert "[converged in dt" in mark_convergence([{"converged": True}, {"converged": True}], f)[0]
+    (bad,) = mark_convergence([{"converged": True}, {"converged": False}, {"converged": None}], f)
+    assert bad.startswith(f[0]) and "NOT converged in dt: 1 of 2 checked runs" in bad and "1 runs not checked" in bad

@@ -653,6 +653,27 @@ def _merge_text(mg: Merge) -> list[str]:
     return lines
 
 
+def mark_convergence(rows: Sequence[dict[str, Any]], findings: list[str]) -> list[str]:
+    """Each finding marked converged in dt or not, from the runs' ``converged`` column (``hetdat sweep --converge``).
+
+    A finding is drawn from many runs; it is marked converged only when every run of the
+    data set is, so no crossover or winner is stated from unconverged runs without saying so.
+    """
+    vals = [r.get("converged") for r in rows]
+    checked = [v for v in vals if v is not None]
+    if not checked:
+        note = ("[convergence in dt not checked: this belongs to forward Euler at the sweep's step until "
+                "`hetdat sweep --converge` says otherwise]")  # fmt: skip
+        return [f"{f} {note}" for f in findings]
+    bad = sum(1 for v in checked if not v)
+    missing = len(vals) - len(checked)
+    if bad == 0 and missing == 0:
+        return [f"{f} [converged in dt: every run within its tolerance at dt, dt/2, dt/4]" for f in findings]
+    note = (f"[NOT converged in dt: {bad} of {len(checked)} checked runs move by more than their tolerance between "
+            f"dt, dt/2 and dt/4{f'; {missing} runs not checked' if missing else ''}]")  # fmt: skip
+    return [f"{f} {note}" for f in findings]
+
+
 def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> Path:
     """Write ``report.md``, ``report.json`` and the figures for the sweep folders ``dirs``; return the report's path.
 
@@ -699,6 +720,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     sec, cost_facts = _cost_section(main, dest, "cost.png")
     sections.append(sec)
     headline += [f + "." for f in cost_facts]
+    headline = mark_convergence(main.rows, headline)
     parts = [
         f"# Sensing versus communication: {main.manifest.get('name', main.path.name)}",
         "",
