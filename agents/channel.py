@@ -734,8 +734,99 @@ def noise_loop(key, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, numb
                 out[i, c] = 0.0
 
 
+def schedule_loop(k0, n_steps, fb, ff, fi, reorder, stale_steps, flags, held0, was_stale, pend, cnt, dmax,  # noqa: ANN001, ANN201, E501
+                  held, active, new_pend, kept_r, kept_d, kept_n, ev):  # fmt: skip
+    """:meth:`Schedule.advance` after the draws, as a loop over rows and steps: held messages, freshness, counts.
+
+    ``fb, ff, fi`` are :func:`fates_loop`'s outputs; ``flags`` = (any delay, any
+    duplicate, any stale); ``held0, was_stale`` (R,) the schedule's state, updated;
+    ``pend`` (3, n) the copies in flight (row, usable-from, message); ``cnt`` (8, R)
+    the integer counts of :data:`LinkCounts.FIELDS` in that order, ``dmax`` their
+    maximum delay, both updated. Writes ``held, active`` (R, K), the copies still in
+    flight to ``new_pend``, the kept copies' rows and delays (any delay) or their
+    number per row (``kept_n``), and the stale rises and falls ``ev`` (3, n: row,
+    step offset, rise). Returns (copies in flight, kept delays, stale events, the
+    largest delay in steps of a copy drawn now).
+    """
+    R, K = fb.shape[1], fb.shape[2]
+    any_delay, any_dup, any_stale = flags[0], flags[1], flags[2]
+    slow = any_delay or any_dup
+    best = np.full((R, K), -1, dtype=np.int64)
+    arrived = np.zeros(R, dtype=np.int64)
+    n_pend, n_kept, n_ev, max_steps = 0, 0, 0, 0
+    end = k0 + K
+    for i in range(pend.shape[1]):  # copies drawn before this chunk
+        r, a, m = pend[0, i], pend[1, i], pend[2, i]
+        if a < end:
+            best[r, a - k0] = max(best[r, a - k0], m)
+            arrived[r] += 1
+        else:
+            new_pend[0, n_pend], new_pend[1, n_pend], new_pend[2, n_pend] = r, a, m
+            n_pend += 1
+    for r in range(R):
+        h, st = held0[r], was_stale[r]
+        used = 0
+        dsum = 0.0
+        for c in range(K):
+            m = k0 + c
+            offered, lost = fb[0, r, c], fb[1, r, c]
+            cnt[0, r] += offered
+            cnt[1, r] += lost
+            for copy in range(2):
+                has = (offered and not lost) if copy == 0 else fb[2, r, c]
+                a = fi[copy, r, c]
+                if not has or a >= n_steps:
+                    continue
+                cnt[2 + copy, r] += 1  # delivered, duplicated
+                if any_delay:
+                    d = ff[copy, r, c]
+                    dsum += np.rint(d * 1e9)
+                    dmax[r] = max(dmax[r], d)
+                    kept_r[n_kept], kept_d[n_kept] = r, d
+                    n_kept += 1
+                else:
+                    kept_n[r] += 1
+                if slow:
+                    max_steps = max(max_steps, a - m)
+                    if a < end:
+                        best[r, a - k0] = max(best[r, a - k0], m)
+                        arrived[r] += 1
+                    else:
+                        new_pend[0, n_pend], new_pend[1, n_pend], new_pend[2, n_pend] = r, a, m
+                        n_pend += 1
+                else:  # usable at its own step, the newest there
+                    best[r, c] = m
+            b = best[r, c]
+            if reorder[r]:
+                if b >= 0:
+                    h = b
+                    used += 1
+            else:
+                if b > h:
+                    used += 1
+                    h = b
+            held[r, c] = h
+            act = h >= 0
+            if any_stale:
+                stale = act and m - h > stale_steps[r]
+                act = act and not stale
+                if stale != st:
+                    ev[0, n_ev], ev[1, n_ev], ev[2, n_ev] = r, c, stale
+                    n_ev += 1
+                    cnt[5, r] += stale  # stale_intervals: the rises
+                cnt[6, r] += stale
+                st = stale
+            active[r, c] = act
+        if slow:
+            cnt[4, r] += arrived[r] - used
+        cnt[7, r] += np.int64(dsum)
+        if K:
+            held0[r], was_stale[r] = h, st
+    return n_pend, n_kept, n_ev, max_steps
+
+
 KERNELS = (_mix, _stream, _unit, _radius, _angle, _delay_steps, _uniform_delay, _pareto_delay, _delay_loop,
-           fates_loop, noise_loop)  # fmt: skip
+           fates_loop, noise_loop, schedule_loop)  # fmt: skip
 """What :func:`bind` clones, callees first."""
 
 
@@ -1068,6 +1159,66 @@ class Schedule:
         return np.bincount(self._pend_r, minlength=self.tab.n)
 
 
+class LoopSchedule(Schedule):
+    """A :class:`Schedule` advanced by the loops of :func:`bind` (compiled by the engine): the same schedule and counts.
+
+    Parameters
+    ----------
+    tab : LinkTable
+    dt : float
+    n_steps : int
+    loops : dict
+        :func:`bind`'s result (``numba.njit``-wrapped in the engine).
+    """
+
+    def __init__(self, tab: LinkTable, dt: float, n_steps: int, loops: dict[str, Any]) -> None:
+        super().__init__(tab, dt, n_steps)
+        self._loops = loops
+        self._cols = loop_columns(tab)
+        self._flags = np.array([self._any_delay, self._any_dup, self._any_stale])
+        self._pend = np.zeros((3, 0), dtype=np.int64)
+        self._dmax = self.counts.delay_max
+        self._ints = np.zeros((8, tab.n), dtype=np.int64)
+
+    def advance(self, K: int) -> ScheduleChunk:
+        """The schedule of the next ``K`` steps, as :meth:`Schedule.advance` gives it."""
+        t, cnt = self.tab, self.counts
+        R, k0 = t.n, self.k
+        K = max(0, min(K, self.n_steps - k0))
+        fb, ff, fi = np.empty((3, R, K), dtype=bool), np.empty((2, R, K)), np.empty((2, R, K), dtype=np.int64)
+        self._loops["fates_loop"](*self._cols, k0, self.dt, self.bad, fb, ff, fi)
+        n_new = 2 * R * K if self._any_delay or self._any_dup else 0
+        held, active = np.empty((R, K), dtype=np.int64), np.empty((R, K), dtype=bool)
+        new_pend = np.empty((3, self._pend.shape[1] + n_new), dtype=np.int64)
+        n_kept_max = n_new if self._any_delay else 0
+        kept_r, kept_d = np.empty(n_kept_max, dtype=np.int64), np.empty(n_kept_max)
+        kept_n = np.zeros(R, dtype=np.int64)
+        ev = np.empty((3, R * K if self._any_stale else 0), dtype=np.int64)
+        ints = self._ints
+        ints[:] = 0
+        n_pend, n_kept, n_ev, max_steps = self._loops["schedule_loop"](
+            k0, self.n_steps, fb, ff, fi, t.reorder, t.stale_steps, self._flags, self.held, self.was_stale,
+            self._pend, ints, cnt.delay_max, held, active, new_pend, kept_r, kept_d, kept_n, ev,
+        )  # fmt: skip
+        for n, name in enumerate(LinkCounts.FIELDS[:8]):
+            getattr(cnt, name)[:] += ints[n]
+        if self._any_delay:
+            _add_bins(cnt.delay_hist, kept_r[:n_kept], delay_bins(kept_d[:n_kept]))
+        else:
+            cnt.delay_hist[:, 0] += kept_n.astype(cnt.delay_hist.dtype)
+        self._pend = new_pend[:, :n_pend]
+        self._pend_r, self._pend_a, self._pend_m = self._pend
+        self.last_max_delay_steps = int(max_steps)
+        if n_ev:
+            rise, fall = np.zeros((R, K), dtype=bool), np.zeros((R, K), dtype=bool)
+            r_, c_, up = ev[0, :n_ev], ev[1, :n_ev], ev[2, :n_ev].astype(bool)
+            rise[r_[up], c_[up]] = True
+            fall[r_[~up], c_[~up]] = True
+            self._log_intervals(rise, fall, k0)
+        self.k = k0 + K
+        return ScheduleChunk(k0, held, active)
+
+
 __all__ = [
     "CHANNELS",
     "DELAY_KINDS",
@@ -1079,6 +1230,7 @@ __all__ = [
     "Link",
     "LinkCounts",
     "LinkTable",
+    "LoopSchedule",
     "Loss",
     "Schedule",
     "ScheduleChunk",
@@ -1094,6 +1246,7 @@ __all__ = [
     "loop_columns",
     "message_fates",
     "noise_loop",
+    "schedule_loop",
     "offered_steps",
     "uniforms",
 ]

@@ -320,3 +320,36 @@ def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
         noise_fn(tab.key, tab.noise_std, rows, m, out)
     np.testing.assert_array_equal(out, draw_noise(tab, rows, m, 3))
     assert (out != 0).any()
+
+
+@pytest.mark.parametrize("compiled_loop", [False, True])
+def test_loop_schedule_equals_schedule_in_any_chunking(compiled_loop: bool) -> None:
+    """LoopSchedule (the engine's, its loops compiled) holds the same messages and counts as Schedule (the agent's)."""
+    from agents.channel import LoopSchedule, bind
+
+    if compiled_loop:
+        from sim.engine import compiled
+
+        loops = compiled.CHANNEL_LOOPS
+    else:
+        loops = bind()
+    stale = [
+        Link("comm", 50 + i, 60, ChannelModel(delay=Delay("uniform", low=0.0, high=0.05), stale_after=0.01,
+                                              reorder=bool(i % 2), loss=Loss("bernoulli", p=0.5)), seed=3)
+        for i in range(4)
+    ]  # fmt: skip
+    tab = link_table(_loop_links() + stale, DT)
+    n_steps = 1500 if compiled_loop else 400
+    a, b = Schedule(tab, DT, n_steps), LoopSchedule(tab, DT, n_steps, loops)
+    with np.errstate(over="ignore"):  # uncompiled, the hash overflows numpy scalars, as it is meant to
+        for K in (300, 1, 70, 2000):
+            x, y = a.advance(K), b.advance(K)
+            np.testing.assert_array_equal(y.held, x.held)
+            np.testing.assert_array_equal(y.active, x.active)
+            for f in LinkCounts.FIELDS:
+                np.testing.assert_array_equal(getattr(b.counts, f), getattr(a.counts, f), err_msg=f)
+            assert b.last_max_delay_steps == a.last_max_delay_steps
+            np.testing.assert_array_equal(b.in_flight(), a.in_flight())
+            assert b.max_delay_steps() == a.max_delay_steps()
+    np.testing.assert_array_equal(b.stale_log_array(), a.stale_log_array())
+    assert len(a.stale_log) > 0 and a.counts.discarded_old.sum() > 0 and a.counts.duplicated.sum() > 0

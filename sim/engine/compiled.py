@@ -10,10 +10,12 @@ arithmetic).
 
 What stays in numpy, per chunk, in :mod:`sim.engine.batch`: the references and
 Algorithm 2's filter gain (numpy's ``sin`` may differ from libm's in the last
-bit, and an agent evaluates its reference with numpy too), and the link
-schedules (:mod:`sim.engine.linkfeed`), whose per-message draws are the loops of
-:mod:`agents.channel` compiled here (:data:`fates_loop`, :data:`noise_loop`). The loop runs variant by variant, each
-over the chunk's steps: per step the neighbour terms of every agent (from the
+bit, and an agent evaluates its reference with numpy too), and the layout of
+the link schedules (:mod:`sim.engine.linkfeed`). The schedules themselves (the
+draws, the held messages and counts, the sensing noise) are the loops of
+:mod:`agents.channel`, compiled here (:data:`CHANNEL_LOOPS`), the same schedules
+an agent computes in numpy. The loop runs variant by variant, each over
+the chunk's steps: per step the neighbour terms of every agent (from the
 neighbours' states, or from the values each receiver holds of its links),
 then each agent's law, plant and controller states, all from the values of
 that step.
@@ -108,9 +110,9 @@ arm_y_theta = _LAW["arm_y_theta"]
 arm_yt_s = _LAW["arm_yt_s"]
 arm_acceleration = _LAW["arm_acceleration"]
 # The channel's draws as loops (agents/channel.py), compiled the same way: the agent's draws, bit for bit.
-_CHANNEL = agents.channel.bind(_jit)
-fates_loop = _CHANNEL["fates_loop"]
-noise_loop = _CHANNEL["noise_loop"]
+CHANNEL_LOOPS = agents.channel.bind(_jit)
+fates_loop = CHANNEL_LOOPS["fates_loop"]
+noise_loop = CHANNEL_LOOPS["noise_loop"]
 
 
 # --------------------------------------------------------------------------- samples

@@ -1,7 +1,8 @@
 """What every receiver of a batch holds of its neighbours, step by step: the engine's side of the channel.
 
 The engine's one place where neighbour data enters a step under impairments.
-A :class:`LinkFeed` owns the :class:`agents.channel.Schedule` of every directed
+A :class:`LinkFeed` owns the :class:`agents.channel.LoopSchedule` (the
+:class:`agents.channel.Schedule`, its loops compiled) of every directed
 link of every variant (row ``e * B + b`` for internal edge ``e``, variant
 ``b``), a ring buffer of the senders' published values (``x`` under Algorithm
 1; ``z = p + q`` and the gain beta under Algorithm 2) long enough for the
@@ -9,7 +10,7 @@ longest delay drawn so far, and each row's held value. At each step it writes
 the senders' values of that step into the ring, then copies the value of every
 message that becomes held at that step (plus its sensing noise) into the held
 values; the laws read those, masked by the schedule's ``active``. The schedule
-is drawn here a chunk at a time (the per-message draws compiled, the rest in numpy); the compiled loop
+is drawn here a chunk at a time (the draws and the held messages compiled, the layout in numpy); the compiled loop
 (:func:`sim.engine.compiled.run_chunk`) does the per-step copies, variant by
 variant, from :meth:`LinkFeed.arrays`.
 
@@ -24,7 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import Link, LinkCounts, Schedule, fates_from_loop, link_table, loop_columns
+from agents.channel import Link, LinkCounts, LoopSchedule, link_table
 from sim.engine import compiled
 
 
@@ -61,10 +62,7 @@ class LinkFeed:
     ) -> None:
         self.M, self.B, self.N, self.W = len(recv), n_variants, n_agents, width
         self.tab = link_table(links, dt)
-        cols = loop_columns(self.tab)
-        fn = compiled.fates_loop
-        self.sched = Schedule(self.tab, dt, n_steps, lambda tab, m0, K, dt_, bad: fates_from_loop(fn, cols, tab, m0, K,
-                                                                                                 dt_, bad))  # fmt: skip
+        self.sched = LoopSchedule(self.tab, dt, n_steps, compiled.CHANNEL_LOOPS)  # Schedule's, compiled
         self.noise_dim = noise_dim if bool((self.tab.noise_std > 0).any()) else 0
         R = self.M * self.B
         self._row_sender = (np.repeat(send, self.B) * self.B + np.tile(np.arange(self.B), self.M)).astype(np.int64)
@@ -109,11 +107,15 @@ class LinkFeed:
         self.active = np.ascontiguousarray(ch.active.T)  # one contiguous row per step
         self.all_active = self.active.all(axis=1).tolist()  # steps at which no link needs masking
         # The compiled loop runs variant by variant: the changes ordered by (variant, step), stable.
-        b_of = r % self.B
-        order = np.argsort(b_of * (K + 1) + c, kind="stable")
-        key = (b_of * (K + 1) + c)[order]
-        starts = np.arange(self.B)[:, None] * (K + 1) + np.arange(K + 1)[None, :]
-        vbounds = np.searchsorted(key, starts).astype(np.int64)  # (B, K + 1)
+        if self.B == 1:  # already in step order
+            order = np.arange(len(r))
+            vbounds = self._bounds[None, :].astype(np.int64)
+        else:
+            b_of = r % self.B
+            order = np.argsort(b_of * (K + 1) + c, kind="stable")
+            key = (b_of * (K + 1) + c)[order]
+            starts = np.arange(self.B)[:, None] * (K + 1) + np.arange(K + 1)[None, :]
+            vbounds = np.searchsorted(key, starts).astype(np.int64)  # (B, K + 1)
         noise = self._noise[order] if self.noise_dim else np.zeros((0, self.W))
         self._kernel = (
             vbounds,
