@@ -114,10 +114,15 @@ class Executor:
         start = time.monotonic() if since is None else since
         give_up, resend_at = start + timeout_s, start + self._resend_s
         busy = 0
+        owner, rx, stepper = self._owner, self._receiver, self._stepper
         while box is not None:
             d = box.recv(slice_s)
             if d is not None:
-                self._dispatch(box, d)
+                j = owner[id(box)]  # _dispatch, written out: once per delivery
+                if j is None:
+                    self._on_status(d)
+                else:
+                    rx.take(j, d, stepper.k)
                 busy += 1
                 if busy < _BUSY_CHECK:  # a steady stream still lets the stop flag and the clock be seen
                     box = pending()

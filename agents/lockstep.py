@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from agents.endings import NeighbourTimeout, Stopped, few_ids
 from agents.executor import DrivenNode
-from agents.transport import Inbox
 
 
 class Lockstep:
@@ -26,8 +25,9 @@ class Lockstep:
 
     def __init__(self, node: DrivenNode) -> None:
         self._node = node
-        # What the wait asks after every delivery, looked up once.
-        self._receiver, self._stepper, self._inboxes = node.receiver, node.stepper, node.inboxes
+        # The wait asks the receiver after every delivery which inbox is awaited: it names them itself.
+        for j, box in node.inboxes.items():
+            node.receiver.attach(j, box)
 
     def run(self) -> None:
         """Take every step; raises what ends the run early (:mod:`agents.endings`)."""
@@ -35,6 +35,7 @@ class Lockstep:
         settings, stepper, receiver = node.settings, node.stepper, node.receiver
         record, executor = node.trajectory, node.executor
         every, tel = settings.sample_every, settings.telemetry_every
+        pending = receiver.pending_inbox  # the step begun's first awaited inbox; one call per delivery
         for k in range(settings.n_steps):
             if node.should_stop():
                 raise Stopped
@@ -48,16 +49,12 @@ class Lockstep:
                 node.telemetry()
             receiver.begin(k)
             executor.drain()
-            executor.wait(self._pending, self._timeout, settings.timeout_s, resend=True)  # at once if nothing is due
+            executor.wait(pending, self._timeout, settings.timeout_s, resend=True)  # at once if nothing is due
             if upd:
                 node.step(receiver.values(k))
                 record.updates_done += 1
             else:
                 node.step(())
-
-    def _pending(self) -> Inbox | None:
-        j = self._receiver.waiting_for(self._stepper.k)
-        return None if j is None else self._inboxes[j]
 
     def _timeout(self) -> None:
         node = self._node

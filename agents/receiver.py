@@ -226,6 +226,7 @@ class _Row:
         "ring_p",
         "ahead",
         "need",
+        "box",
     )
 
     def __init__(self, r: int, link: Link, dt: float, chunk: int, realtime: bool) -> None:
@@ -257,6 +258,7 @@ class _Row:
         self.ring_p: list[bytes | None] = [None] * _RING  # ... and their bytes
         self.ahead = PLAUSIBLE_PERIODS * self.period + 1  # realtime: steps a message may be ahead of the clock
         self.need = -1  # lockstep: the sender's last publication at or before the step begun (-1: none)
+        self.box: Any = None  # the inbox the sender's data arrive in (Receiver.attach), what pending_inbox names
 
     def last_pub(self, k: int) -> int:
         """The sender's last publication step at or before k (-1: none yet)."""
@@ -441,7 +443,9 @@ class Receiver:
         if not self._open:
             return
         if not self.realtime:
-            until = row.fates.keep_until(m)
+            fates = row.fates
+            i = m - fates._m0  # the newest chunk's keep-until, as keep_until reads it (one call less per message)
+            until = fates._until[i] if 0 <= i < len(fates._until) else fates.keep_until(m)
             # Keep what can still become held (it may arrive before step k is begun) or is held.
             if until >= k or m == row.held_m:
                 row.buf[m] = (msg, until)
@@ -524,6 +528,22 @@ class Receiver:
                 continue
             if row.floor < row.need or (row.act and row.held_m not in row.buf):
                 return row.j
+        return None
+
+    def attach(self, j: int, box: Any) -> None:
+        """Neighbour ``j``'s data arrive in ``box``: what :meth:`pending_inbox` names."""
+        self._row_of[j].box = box
+
+    def pending_inbox(self) -> Any:
+        """:meth:`waiting_for` of the step begun last, as the inbox :meth:`attach` gave for that neighbour (or None).
+
+        What a lockstep wait asks after every delivery, in one call.
+        """
+        for row in self.rows:
+            if row.lost:
+                continue
+            if row.floor < row.need or (row.act and row.held_m not in row.buf):
+                return row.box
         return None
 
     def missing(self, k: int) -> list[int]:

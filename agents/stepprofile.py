@@ -99,7 +99,7 @@ class StepProfile:
         """Wrap the calls of ``node``'s step loop (an :class:`agents.node.Node` before it runs)."""
         rx, st, rec, ex = node.receiver, node.stepper, node.trajectory, node.executor
         self.wrap(rx, "decode_record", "decode")
-        for name in ("take", "begin", "values", "waiting_for"):
+        for name in ("take", "begin", "values", "waiting_for", "pending_inbox"):
             self.wrap(rx, name, "receiver")
         for name in ("step_alg1", "step_alg2"):
             self.wrap(st, name, "laws")

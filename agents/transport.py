@@ -635,6 +635,7 @@ class LinkWatch:
 
 
 _WAKE = b"hetdat-wake"
+_new_tuple = tuple.__new__
 
 
 class ZenohInbox:
@@ -686,8 +687,10 @@ class ZenohInbox:
         if att is not None:
             raw = att.to_bytes()
             n = len(raw)
-            if n == 16:
+            if n == 16:  # the usual stamp: the delivery built at once (no named tuple __new__, a Python call)
                 sent, source = _STAMP_SID.unpack(raw)
+                key = self.key_expr if self._fixed else str(sample.key_expr)
+                return _new_tuple(Delivery, (key, sample.payload.to_bytes(), sent, now, False, source))
             elif n == 17:
                 sent, resend, source = _RESEND_STAMP_SID.unpack(raw)
             elif n == 8:

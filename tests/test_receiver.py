@@ -108,6 +108,14 @@ def run_lockstep(spec: AgentSpec, seed: int, chunk: int = 97, twice: float = 0.0
     rng = random.Random(seed)
     links = spec.links()
     rx = Receiver(spec, DT, N_STEPS, chunk=chunk)
+    for lk in links:
+        rx.attach(lk.src, f"inbox of {lk.src}")  # what pending_inbox names for the neighbour waiting_for names
+
+    def awaited(k: int) -> int | None:
+        j = rx.waiting_for(k)
+        assert rx.pending_inbox() == (None if j is None else f"inbox of {j}"), (k, j)
+        return j
+
     sched = Schedule(link_table(links, DT), DT, N_STEPS)
     ref = sched.advance(N_STEPS)  # one chunk: the receiver's small chunks must not matter
     pubs = {lk.src: publications(lk, N_STEPS) for lk in links}
@@ -134,10 +142,10 @@ def run_lockstep(spec: AgentSpec, seed: int, chunk: int = 97, twice: float = 0.0
                 stats["dups"] += 1
         rng.shuffle(batch)
         for n, (j, m) in enumerate(batch):
-            if n == len(batch) // 2 and rx.waiting_for(k) is not None:
+            if n == len(batch) // 2 and awaited(k) is not None:
                 stats["waited"] += 1
             deliver(rx, alg, j, m, k)
-        assert rx.waiting_for(k) is None, (k, rx.missing(k))
+        assert awaited(k) is None, (k, rx.missing(k))
         vals = rx.values(k)
         for r, (lk, val) in enumerate(zip(links, vals, strict=True)):
             if not ref.active[r, k]:
