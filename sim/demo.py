@@ -15,11 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.atomic import atomic_path
-from sim.engine.command import run_in_process
-from sim.results.paths import output_dir, write_error
-from sim.results.summary import fmt_value
-from sim.scenario import budget
-from sim.scenario.model import load
+from sim.args import Subparsers, lazy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 """The source tree's root, which holds ``examples/``."""
@@ -44,8 +40,21 @@ _INTRO = (
 )
 
 
+def register(sub: Subparsers) -> None:
+    """Add ``hetdat demo`` to ``sub`` (the work: :func:`demo_command`)."""
+    p = sub.add_parser("demo", help="the paper's example under both algorithms, with a comparison report")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.set_defaults(func=lazy("sim.demo", "demo_command"))
+
+
 def demo_command(args: argparse.Namespace) -> int:
     """``hetdat demo``: the paper's example under both algorithms, each as written and corrected."""
+    # imported here, so that registering the command (at every hetdat call) stays light
+    from sim.engine.command import run_in_process
+    from sim.results.paths import output_dir, write_error
+    from sim.scenario import budget
+    from sim.scenario.model import load
+
     out = output_dir(args.out, "demo")
     scns = [(label, load(example_path(path), sets)) for label, path, sets in DEMO_CASES]
     for _, scn in scns:
@@ -82,6 +91,8 @@ def _demo_networked(out: Path) -> list[Row]:
 
 def comparison_table(rows: list[Row]) -> str:
     """A Markdown table comparing runs by their tail metrics."""
+    from sim.results.summary import fmt_value
+
     head = (
         "| run | engine | sign | eps | coupling | diverged | tracking max | tracking RMS | mean err max "
         "| consensus max | settling [s] | wall [s] |\n"

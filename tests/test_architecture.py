@@ -35,7 +35,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     # the agent process
     ("agents",),
     # a whole run: the scenario file, then the engine, results, recording, the networked run
-    ("sim.scenario", "sim.zenoh_args"),
+    ("sim.scenario", "sim.zenoh_args", "sim.args"),
     ("sim.engine",),
     ("sim.results",),
     # ``hetdat sim`` drives the engine and writes the results
