@@ -167,8 +167,6 @@ def run_lockstep(spec: AgentSpec, seed: int, chunk: int = 97, twice: float = 0.0
 @pytest.mark.parametrize("algorithm", [1, 2])
 def test_the_receiver_holds_what_the_schedule_says(name: str, algorithm: int) -> None:
     model = MODELS[name]
-    if algorithm == 2 and name == "ideal":
-        pytest.skip("the same as algorithm 1")
     if algorithm == 1:
         # sensing has no copies; a measurement every 5 steps, coprime to the senders' periods
         model = replace(model, duplicate=0.0, reorder=False, noise_std=0.05, every=5)
