@@ -273,7 +273,8 @@ def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
             marks, want, layout = lay
             if marks(payload) == want:
                 sender, step, t, p0, p1, q0, q1, beta = layout.unpack_from(payload)
-                if sender < 0x80 and math.isfinite(t + beta + p0 + p1 + q0 + q1):  # a positive fixint sender
+                # Positive fixints: the sender's, and a step below 128 (written in its marker's place, unchecked there).
+                if sender < 0x80 and step < _STEP_FLOOR[len(payload)] and math.isfinite(t + beta + p0 + p1 + q0 + q1):
                     return _new_tuple(FilterRecord, (sender, step, t, (p0, p1), (q0, q1), beta))
     try:
         # use_list=False: the arrays arrive as tuples, the vectors as the tuples the record holds.
@@ -317,24 +318,29 @@ def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
 
 
 def _filter2_layout(mark: int, fmt: str, n: int) -> tuple[Any, tuple[int, ...], struct.Struct]:
-    """The bytes :func:`encode_filter` writes in the plane for a step written in ``n`` bytes after ``mark``.
+    """The bytes :func:`encode_filter` writes in the plane for a step in ``n`` bytes after ``mark`` (0: a fixint).
 
     ``[2, "filter", sender, step, t, [p0, p1], [q0, q1], beta]`` with a positive
     fixint sender, every float a float64 (``0xcb``): the marker bytes at their
     offsets (what ``marks`` reads, to compare with ``want``) and the layout of the
     values (sender, step, t, p0, p1, q0, q1, beta).
     """
-    i = 11 + n  # header (9), sender (1), the step's marker (1) and its n bytes
-    offsets = (10, i, i + 9, i + 10, i + 19, i + 28, i + 29, i + 38, i + 47)
-    want = (mark, 0xCB, 0x92, 0xCB, 0xCB, 0x92, 0xCB, 0xCB, 0xCB)
-    return itemgetter(*offsets), want, struct.Struct(f">9xBx{fmt}xd2xdxd2xdxdxd")
+    if n == 0:  # a step below 128 is its own marker: a positive fixint, the caller checks its value
+        i, head, lead = 11, ">9xB", ()
+    else:
+        i, head, lead = 11 + n, ">9xBx", (10,)  # header (9), sender (1), the step's marker (1) and its n bytes
+    offsets = (*lead, i, i + 9, i + 10, i + 19, i + 28, i + 29, i + 38, i + 47)
+    want = (*((mark,) if n else ()), 0xCB, 0x92, 0xCB, 0xCB, 0x92, 0xCB, 0xCB, 0xCB)
+    return itemgetter(*offsets), want, struct.Struct(f"{head}{fmt}xd2xdxd2xdxdxd")
 
 
 # Algorithm 2's message in the plane, decoded by its layout (one struct, no msgpack objects) when it has
-# exactly the bytes encode_filter writes for a step from 128 on; any other payload takes the general path.
+# exactly the bytes encode_filter writes; any other payload takes the general path.
 _FILTER2_HEAD = b"\x98" + msgpack.packb(SCHEMA_VERSION) + msgpack.packb("filter")
 _new_tuple = tuple.__new__  # a record without the named tuple's __new__, a Python call of its own
-_FILTER2 = {67 + n: _filter2_layout(mark, fmt, n) for mark, fmt, n in ((0xCC, "B", 1), (0xCD, "H", 2), (0xCE, "I", 4))}
+_STEP_LAYOUTS = ((0, "B", 0), (0xCC, "B", 1), (0xCD, "H", 2), (0xCE, "I", 4))
+_FILTER2 = {67 + n: _filter2_layout(mark, fmt, n) for mark, fmt, n in _STEP_LAYOUTS}
+_STEP_FLOOR = {67: 0x80, 68: 1 << 8, 69: 1 << 16, 71: 1 << 32}  # every step its layout can hold; below 128 a fixint
 
 
 def _floats(vec: tuple) -> bool:

@@ -113,7 +113,7 @@ def test_keys() -> None:
 @pytest.mark.parametrize("step", [0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32])
 @pytest.mark.parametrize("sender", [1, 127, 128])
 def test_the_plane_filter_layout_decodes_as_decode(sender: int, step: int) -> None:
-    """The fixed-layout path (a plane filter of a step from 128 on) returns decode's message, as floats."""
+    """The fixed-layout path (a plane filter) returns decode's message, as floats."""
     payload = wire.encode_filter(sender, step, 0.001 * step, [1.5, -2.0], [0.25, 3.0], 1.25)
     msg = wire.decode(payload)
     rec = wire.decode_record(payload, wire.FilterState)
@@ -121,9 +121,10 @@ def test_the_plane_filter_layout_decodes_as_decode(sender: int, step: int) -> No
     assert all(type(c) is float for c in (rec.t, *rec.p, *rec.q, rec.beta))
 
 
-def test_every_byte_of_a_plane_filter_changed_decides_as_decode() -> None:
+@pytest.mark.parametrize("step", [5, 200, 1000, 70000])
+def test_every_byte_of_a_plane_filter_changed_decides_as_decode(step: int) -> None:
     """Any one byte of a fixed-layout payload replaced (markers, values, header) decides as decode does."""
-    good = wire.encode_filter(3, 1000, 1.0, [1.5, -2.0], [0.25, 3.0], 1.25)
+    good = wire.encode_filter(3, step, 1.0, [1.5, -2.0], [0.25, 3.0], 1.25)
     for i in range(len(good)):
         for b in (0x00, 0x7F, 0x92, 0xC0, 0xCA, 0xCB, 0xCC, 0xFF):
             payload = good[:i] + bytes([b]) + good[i + 1 :]
