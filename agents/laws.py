@@ -79,7 +79,7 @@ def alg1_el_signals(
     ``nu = -beta sgn(e) - (x - r) + vr`` (reference velocity), ``ups = -(v - vr) + ar``
     (nu' almost everywhere), ``s = v - nu``. The input is then
     ``u = Y(x, v, ups, nu) theta_hat - alpha s - e`` (:func:`alg1_el_input`) and
-    the adaptation ``theta_hat' = -Y(x, v, ups, nu)^T s``.
+    the adaptation ``theta_hat' = -Y(x, v, ups, nu)^T s`` (:func:`adapt`).
     """
     nu = vr - (beta * switch(e, sw) + (x - r))  # = -beta sgn(e) - (x - r) + vr, bit for bit
     ups = ar - (v - vr)  # = -(v - vr) + ar exactly
@@ -151,6 +151,21 @@ def alg2_el_signals(x: float, v: float, p: float, q: float, q_dot: float, mu: fl
 def alg2_el_input(y_theta: float, s: float, alpha: float) -> float:
     """``u = Y theta_hat - alpha s`` of ``ucontrol-euler-nofliter``, from the regressor product ``y_theta``."""
     return y_theta - alpha * s
+
+
+# --------------------------------------------------------------------------- adaptation
+def adapt(theta: float, yt_s: float, theta0: float, h: float, sigma: float) -> float:
+    """One controller step ``h`` of one parameter estimate: ``theta_hat + h theta_hat'``.
+
+    ``sigma == 0`` is the paper's gradient law ``theta_hat' = -(Y^T s)``; ``sigma > 0``
+    is the fixed sigma-modification of Ioannou and Sun (Robust Adaptive Control,
+    1996, section 8.5.2), ``theta_hat' = -(Y^T s) - sigma (theta_hat - theta0)``,
+    which leaks the estimate towards its initial value ``theta0`` and so keeps it
+    bounded under bounded disturbances (at the price of a bias of order sigma).
+    """
+    if sigma > 0.0:
+        return theta + h * (-yt_s - sigma * (theta - theta0))
+    return theta + h * -yt_s  # the gradient law, the same operations as before the option existed
 
 
 # --------------------------------------------------------------------------- point mass
@@ -290,6 +305,7 @@ LAWS: tuple[Callable[..., Any], ...] = (
     alg2_double,
     alg2_el_signals,
     alg2_el_input,
+    adapt,
     dot,
     point_mass_y_theta,
     point_mass_acceleration,

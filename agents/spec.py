@@ -16,6 +16,7 @@ from agents.dynamics import PointMass, TwoLinkArm
 from agents.references import Reference
 
 TIME_MODES = ("lockstep", "realtime")
+ADAPTATIONS = ("gradient", "sigma")  # the Euler-Lagrange adaptation laws (agents.laws.adapt)
 
 
 @dataclass(frozen=True)
@@ -43,12 +44,24 @@ class Options:
         Algorithm 2's filter coupling.
     eps_auto : bool
         Whether ``eps`` was picked by :func:`agents.controllers.auto_eps`.
+    adaptation : {"gradient", "sigma"}
+        The Euler-Lagrange agents' parameter adaptation: the paper's gradient law, or
+        the fixed sigma-modification (:func:`agents.laws.adapt`).
+    sigma : float
+        The sigma-modification's leakage rate, 1/s (read only under ``"sigma"``).
     """
 
     sign: str = "sgn"
     eps: float = 0.0
     coupling: str = "node"
     eps_auto: bool = False
+    adaptation: str = "gradient"
+    sigma: float = 0.0
+
+    @property
+    def leak(self) -> float:
+        """The leakage rate the adaptation law applies: ``sigma`` under ``"sigma"``, else 0 (the gradient law)."""
+        return self.sigma if self.adaptation == "sigma" else 0.0
 
     @property
     def switch(self) -> Switch:
