@@ -105,6 +105,8 @@ class AgentStepper:
         self.x = [float(c) for c in spec.x0]
         self.v = [float(c) for c in spec.v0]
         self.theta_hat = [float(c) for c in spec.theta_hat0]
+        self._theta0 = list(self.theta_hat)  # the sigma-modification leaks towards the initial estimate
+        self._leak = spec.options.leak
         self.p = list(self.x) if spec.algorithm == 2 else None
         self.q = [0.0] * len(self.x) if spec.algorithm == 2 else None
         g = spec.gains
@@ -233,10 +235,10 @@ class AgentStepper:
         f = laws.point_mass_y_theta
         return [f(a, b, t0, t1) for a, b in zip(chi, psi)], [laws.dot(chi, s), laws.dot(psi, s)]
 
-    def _adapt(self, theta_dot: Sequence[float]) -> None:
-        """Advance an Euler-Lagrange agent's estimate by one controller step: ``theta_hat + h theta_hat'``."""
-        h = self.h
-        self.theta_hat = [a + h * b for a, b in zip(self.theta_hat, theta_dot)]
+    def _adapt(self, yt_s: Sequence[float]) -> None:
+        """Advance an Euler-Lagrange agent's estimate by one controller step from ``Y^T s`` (:func:`laws.adapt`)."""
+        h, th0, leak, f = self.h, self._theta0, self._leak, laws.adapt
+        self.theta_hat = [f(a, b, c, h, leak) for a, b, c in zip(self.theta_hat, yt_s, th0)]
 
     def step_alg1(self, neighbour_x: Sequence[Sequence[float] | None] = ()) -> None:
         """One base step under Algorithm 1: the law if the agent updates now, then the plant.
@@ -276,7 +278,7 @@ class AgentStepper:
             y_theta, yt_s = self._regressor(ups, nu, s)
             inp, alpha = laws.alg1_el_input, self._alpha
             self.u = [inp(*c, alpha) for c in zip(y_theta, s, e)]
-            self._adapt([-c for c in yt_s])
+            self._adapt(yt_s)
 
     def step_alg2(self, neighbours: Sequence[NeighbourFilter | None] = ()) -> None:
         """One base step under Algorithm 2: filter and tracking law if the agent updates now, then the plant.
@@ -346,7 +348,7 @@ class AgentStepper:
             y_theta, yt_s = self._regressor(chi, psi, s)
             inp, alpha = laws.alg2_el_input, self._alpha
             self.u = [inp(*c, alpha) for c in zip(y_theta, s)]
-            self._adapt([-c for c in yt_s])
+            self._adapt(yt_s)
         return [a + h * b for a, b in zip(pf, qf)], [a + h * b for a, b in zip(qf, qd)]
 
     def _law_alg2_plane(self, neighbours: Sequence[NeighbourFilter | None]) -> tuple[list[float], list[float]]:
@@ -412,5 +414,5 @@ class AgentStepper:
             y_theta, yt_s = self._regressor([chi0, chi1], [psi0, psi1], [s0, s1])
             inp, alpha = laws.alg2_el_input, self._alpha
             self.u = [inp(y_theta[0], s0, alpha), inp(y_theta[1], s1, alpha)]
-            self._adapt([-c for c in yt_s])
+            self._adapt(yt_s)
         return [p0 + h * q0, p1 + h * q1], [q0 + h * qd0, q1 + h * qd1]
