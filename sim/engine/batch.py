@@ -215,7 +215,7 @@ def simulate_batch(
     tables = _agent_tables(cols, P)
     x = np.array([[a.x0 for a in col] for col in cols], dtype=float)
     v = np.array([[a.v0 for a in col] for col in cols], dtype=float)
-    th = tables.theta_hat0
+    th = tables.theta_hat0.copy()  # the state; the table stays the initial estimates the adaptation may leak to
     pf = x.copy() if alg == 2 else np.zeros((N, B, P))
     qf = np.zeros_like(x)
     state = (x, v, th, pf, qf, np.zeros_like(x))  # the last: each agent's held input
@@ -252,7 +252,7 @@ def simulate_batch(
     # a chunk is also short enough that progress and Ctrl-C are seen a few times a second.
     per_step = B * N * P + (2 * len(src) * B if feed is not None else 0)
     chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
-    fl = np.array([dt, base.options.switch.width, DIVERGED_ABS])
+    fl = np.array([dt, base.options.switch.width, DIVERGED_ABS, base.options.leak])
     eta1, gamma1 = tables.gains[:, :, 2:3], tables.gains[:, :, 4:5]
     complete = True
     k = 0
@@ -488,9 +488,9 @@ class AgentTables:
     theta_hat0: NDArray
 
     @property
-    def arrays(self) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
-        """``(kinds, gains, plant, period, offset)``, as :func:`sim.engine.compiled.run_chunk` takes them."""
-        return self.kinds, self.gains, self.plant, self.period, self.offset
+    def arrays(self) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray, NDArray]:
+        """``(kinds, gains, plant, period, offset, theta_hat0)``, as :func:`compiled.run_chunk` takes them."""
+        return self.kinds, self.gains, self.plant, self.period, self.offset, self.theta_hat0
 
 
 def _agent_tables(cols: list[list[AgentSpec]], P: int) -> AgentTables:
@@ -538,6 +538,7 @@ def _check_compatible(scns: Sequence[Scenario]) -> None:
             and s.options.sign == base.options.sign
             and s.options.coupling == base.options.coupling
             and s.options.eps == base.options.eps
+            and s.options.leak == base.options.leak
             and s.run.dt == base.run.dt
             and s.run.n_steps == base.run.n_steps
             and s.run.sample_every == base.run.sample_every

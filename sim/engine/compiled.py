@@ -103,6 +103,7 @@ alg2_single = _LAW["alg2_single"]
 alg2_double = _LAW["alg2_double"]
 alg2_el_signals = _LAW["alg2_el_signals"]
 alg2_el_input = _LAW["alg2_el_input"]
+adapt = _LAW["adapt"]
 dot = _LAW["dot"]
 point_mass_y_theta = _LAW["point_mass_y_theta"]
 point_mass_acceleration = _LAW["point_mass_acceleration"]
@@ -181,6 +182,7 @@ def run_chunk(  # noqa: ANN201
     plant,  # noqa: ANN001
     period,  # noqa: ANN001
     offset,  # noqa: ANN001
+    th0,  # noqa: ANN001
     first,  # noqa: ANN001
     nbr,  # noqa: ANN001
     state,  # noqa: ANN001
@@ -195,7 +197,8 @@ def run_chunk(  # noqa: ANN201
     """Steps ``k0 .. k0 + kk - 1`` of every variant still running, variant after variant.
 
     ``ints`` = (algorithm, edge-wise, impaired, noise on, every, k0, kk, shared
-    references, ring length); ``fl`` = (dt, switch width, divergence limit).
+    references, ring length); ``fl`` = (dt, switch width, divergence limit, adaptation
+    leak sigma, 0 for the gradient law); ``th0`` the initial estimates (N, B, n_theta).
     ``state`` = (x, v, theta_hat, p, q, held input), each (N, B, ·);
     ``refs`` = (r, vr, ar), each (kk, N, B or 1, p); ``bt`` the filter gains (kk, N, B);
     ``feed`` = (ring, held, per-variant change bounds, change rows, their ring rows,
@@ -205,7 +208,7 @@ def run_chunk(  # noqa: ANN201
     alg, edge, impaired, noise_on, every, k0, kk, shared, L = (
         ints[0], ints[1], ints[2], ints[3], ints[4], ints[5], ints[6], ints[7], ints[8],
     )  # fmt: skip
-    dt, w, lim = fl[0], fl[1], fl[2]
+    dt, w, lim, leak = fl[0], fl[1], fl[2], fl[3]
     x, v, th, pf, qf, uh = state
     R, VR, AR = refs
     ring, held, vbounds, ch_rows, ch_src, ch_noise, active, all_active = feed
@@ -358,8 +361,8 @@ def run_chunk(  # noqa: ANN201
                                 us[n, j] = alg1_el_input(y_theta[j], s_row[j], terms[n, j], alpha)
                             else:
                                 us[n, j] = alg2_el_input(y_theta[j], s_row[j], alpha)
-                        for j in range(N_THETA[kind]):  # theta_hat' = -Y^T s
-                            ths[n, j] = ths[n, j] + h * -yt_s[j]
+                        for j in range(N_THETA[kind]):  # theta_hat' = -Y^T s (- sigma (theta_hat - theta_hat0))
+                            ths[n, j] = adapt(ths[n, j], yt_s[j], th0[n, b, j], h, leak)
                 # the plant, every step, from the state of step k and the input applied
                 if kind == SINGLE:
                     for j in range(P):

@@ -238,6 +238,7 @@ def batch_key(s: Scenario) -> tuple[Any, ...]:
         s.options.sign,
         s.options.coupling,
         s.options.eps,
+        s.options.leak,
         s.run.dt,
         s.run.n_steps,
         s.run.sample_every,
