@@ -47,7 +47,8 @@ def resolved(scn: Scenario) -> dict[str, Any]:
     order: ``id``, ``kind``, ``dim``, ``neighbours``, ``x0``, ``plant``, ``reference``, ``gains``
     (those that differ from the algorithm's), ``period``, ``offset``), ``network`` (``sensing``,
     ``comm``: the keys that are not ideal; ``links``: each override), ``memory`` (an in-process
-    run's estimate, bytes) and ``warnings``.
+    run's estimate, bytes), ``warnings`` and ``adaptation`` (the Euler-Lagrange agents' law and
+    sigma; None without one).
     """
     opts = scn.options
     base = _common_gains(scn)
@@ -100,7 +101,16 @@ def resolved(scn: Scenario) -> dict[str, Any]:
             else None,
         },
         "accuracy": list(scn.accuracy),
+        "adaptation": _adaptation(scn),
     }
+
+
+def _adaptation(scn: Scenario) -> dict[str, Any] | None:
+    """The Euler-Lagrange agents' adaptation law (``law``, ``sigma`` or None); None when the team has none."""
+    if not any(a.kind == "euler-lagrange" for a in scn.agents):
+        return None
+    opts = scn.options
+    return {"law": opts.adaptation, "sigma": opts.sigma if opts.adaptation == "sigma" else None}
 
 
 def render(doc: dict[str, Any], path: str, overrides: list[str]) -> str:
@@ -121,6 +131,14 @@ def render(doc: dict[str, Any], path: str, overrides: list[str]) -> str:
     coupling = f", coupling {alg['coupling']}" if alg["coupling"] else ""
     gains = ", ".join(f"{k} = {v:g}" for k, v in alg["gains"].items())
     lines.append(f"  algorithm {alg['id']}, mode {alg['mode']}: sign {sign}{coupling}; {gains}")
+    adapt = doc.get("adaptation")
+    if adapt is not None:
+        law = (
+            f"sigma-modification, sigma = {adapt['sigma']:g} 1/s (Ioannou & Sun 1996, 8.5.2)"
+            if adapt["law"] == "sigma"
+            else "gradient (as printed)"
+        )
+        lines.append(f"  adaptation of the Euler-Lagrange agents: {law}")
     edges = ", ".join(f"{a}-{b}" for a, b in graph["edges"])
     n_edges = len(graph["edges"])
     lines.append(f"  graph: {graph['agents']} agents, {n_edges} edges (max degree {graph['max_degree']}): {edges}")

@@ -58,7 +58,7 @@ from agents.dynamics import EL_MODELS, KINDS, PointMass, TwoLinkArm
 from agents.references import KINDS as REF_KINDS
 from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
 from agents.settings import ON_AGENT_LOSS
-from agents.spec import TIME_MODES, AgentSpec, Gains, Options
+from agents.spec import ADAPTATIONS, TIME_MODES, AgentSpec, Gains, Options
 from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_vector, check_keys, need_key, sub_table
 from sim.scenario.graph import neighbours_of, parse_graph
 from sim.scenario.network import KINDED, NetworkConfig, parse_network
@@ -80,7 +80,8 @@ _RUN_KEYS = (
     "converge",
     "converge_tolerance",
 )
-_ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", *GAIN_KEYS)
+_ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", "adaptation", "sigma", *GAIN_KEYS)
+DEFAULT_SIGMA = 0.1  # the sigma-modification's leakage rate, 1/s, when algorithm.sigma is not given
 # An agent's timing keys are AgentSpec's defaulted fields, bar the links this module resolves for it.
 _TIMING_DEFAULTS: dict[str, Any] = {
     f.name: f.default for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"
@@ -509,6 +510,8 @@ class _Algorithm:
     coupling: str
     eps: str | float
     gains: Gains
+    adaptation: str = "gradient"
+    sigma: float = 0.0
 
 
 def _algorithm(alg: Mapping[str, Any]) -> _Algorithm:
@@ -531,8 +534,16 @@ def _algorithm(alg: Mapping[str, Any]) -> _Algorithm:
     # Algorithm 1 has no filter, so its coupling option neither applies nor changes the mode's name.
     same = sign == named[0] and (algorithm == 1 or coupling == named[1])
     effective_mode = mode if same and (mode == "paper" or eps_raw == "auto") else "custom"
+    adaptation = as_choice(alg.get("adaptation", "gradient"), "algorithm.adaptation", ADAPTATIONS)
+    sigma = as_number(alg.get("sigma", DEFAULT_SIGMA), "algorithm.sigma", "a leakage rate > 0, 1/s")
+    if not sigma > 0:
+        raise ScenarioError(f"algorithm.sigma: must be > 0 (a leakage rate, 1/s, e.g. {DEFAULT_SIGMA}), got {sigma!r}")
+    if adaptation == "gradient":
+        sigma = 0.0  # read only by the sigma-modification: a gradient run is the same run whatever sigma says
+    elif mode == "paper":
+        effective_mode = "custom"  # the paper's adaptation is the gradient law; sigma is a robust-mode option
     gains = Gains(**{k: as_number(alg[k], f"algorithm.{k}") for k in GAIN_KEYS if k in alg})
-    return _Algorithm(algorithm, mode, effective_mode, sign, coupling, eps_raw, gains)
+    return _Algorithm(algorithm, mode, effective_mode, sign, coupling, eps_raw, gains, adaptation, sigma)
 
 
 def agent_where(a: Any, n: int) -> str:
@@ -682,7 +693,14 @@ def _options(alg: _Algorithm, run: RunConfig, stiffest: float, max_period: int =
     else:
         eps, is_auto = float(alg.eps), False
         rule = "given: algorithm.eps"
-    opts = Options(sign=alg.sign, eps=eps if sat else 0.0, coupling=alg.coupling, eps_auto=is_auto and sat)
+    opts = Options(
+        sign=alg.sign,
+        eps=eps if sat else 0.0,
+        coupling=alg.coupling,
+        eps_auto=is_auto and sat,
+        adaptation=alg.adaptation,
+        sigma=alg.sigma,
+    )
     return opts, rule if sat else ""
 
 
