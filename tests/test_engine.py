@@ -305,3 +305,19 @@ def test_large_random_graph_reaches_consensus() -> None:
     m = metrics(scn, simulate(scn))
     assert not m["diverged"]
     assert m["mean_error_max_tail"] < 1e-2
+
+
+def test_links_of_a_batch_come_in_scenario_order_for_every_variant() -> None:
+    """Receivers in file order, each one's senders in neighbour order, variant after variant (kinds sorted inside)."""
+    from sim.bench.engine import batch_variants, large_graph
+
+    base = large_graph(30, 1, 0.01, seed=3)  # kinds interleaved: the engine's internal order differs from the file's
+    res = simulate_batch(batch_variants(base, 2, seed=0, distinct_refs=False))
+    want = [(j, a.id) for a in base.agents for j in a.neighbours]
+    assert len(res.links) == 2 * len(want)
+    for b in range(2):
+        v = res.variant(b)
+        assert [(lk.src, lk.dst) for lk in v.links] == want
+        assert v.link_counts is not None and (v.link_counts.offered == res.steps_done).all()
+    one = simulate(base)
+    assert [(lk.src, lk.dst) for lk in one.links] == want and len(one.link_counts.offered) == len(want)

@@ -126,9 +126,16 @@ class Result:
             self.ids,
             self.kinds,
             self.links[b * self._n_links : (b + 1) * self._n_links] if self.links else (),
-            None if self.link_counts is None else self.link_counts.rows(self._variant_rows(b)),
+            self._variant_counts(b),
             self._variant_stale_log(b),
         )
+
+    def _variant_counts(self, b: int) -> LinkCounts | None:
+        if self.link_counts is None:
+            return None
+        if np.ndim(self.diverged) == 0 or len(self.diverged) == 1:  # type: ignore[arg-type]
+            return self.link_counts  # one variant: its rows are all of them, in order (no 100 MB copy)
+        return self.link_counts.rows(self._variant_rows(b))
 
     def _variant_stale_log(self, b: int) -> NDArray | None:
         if self.stale_log is None:
@@ -239,12 +246,11 @@ def simulate_batch(
 
     # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
     # less often) make every receiver read a per-link held value instead of its neighbour's state.
-    row_links = [
-        cols[k][b].links()[cols[k][b].neighbours.index(base.agents[perm[n]].id)]
-        for k, n in zip(src_l, dst_l, strict=True)
-        for b in range(B)
-    ]
-    impaired = not all(lk.ideal for lk in row_links)
+    # Row e * B + b: internal edge e (its n-th neighbour of agent k, in neighbour order) of variant b.
+    slot = [n for k in range(N) for n in range(len(cols[k][0].neighbours))]
+    agent_links = [[a.links() for a in col] for col in cols]  # once per agent: links() builds them all
+    row_links = [agent_links[k][b][n] for k, n in zip(src_l, slot, strict=True) for b in range(B)]
+    impaired = not _all_ideal(row_links)
     width = P + (1 if alg == 2 else 0)
     feed = LinkFeed(row_links, src, dst, N, B, width, P if alg == 1 else 0, dt, n_steps) if impaired else None
     no_feed = LinkFeed.idle(width)
@@ -334,6 +340,20 @@ def simulate_batch(
 
 class _AllDiverged(Exception):
     pass
+
+
+def _all_ideal(links: list[Link]) -> bool:
+    """Whether every link is ideal, each distinct channel model judged once (60,000 links share a few)."""
+    judged: dict[int, bool] = {}
+    for lk in links:
+        if lk.src_period != 1 or lk.src_offset != 0:
+            return False
+        ok = judged.get(id(lk.model))
+        if ok is None:
+            ok = judged[id(lk.model)] = lk.model.ideal
+        if not ok:
+            return False
+    return True
 
 
 # Algorithm 1 has no filter gains: a placeholder of the shape the compiled loop takes.
@@ -444,12 +464,15 @@ def _links_by_variant(
     Ideal links have the counts of a perfect network: every message of every step
     offered and delivered at once. The stale log's rows are renumbered to that order.
     """
-    M = len(recv)
-    by_ends = {(int(perm[recv[e]]), int(perm[send[e]])): e for e in range(M)}
+    N = len(base.agents)
     index = {agent_id: n for n, agent_id in enumerate(base.ids)}
-    order = [by_ends[(i, index[j])] for i, a in enumerate(base.agents) for j in a.neighbours]  # internal edges
-    rows = np.array([e * B + b for b in range(B) for e in order], dtype=np.int64)
-    links = tuple(row_links[r] for r in rows)
+    # Internal edge of each scenario-order edge, matched by its ends' scenario indices (vectorised: 60,000 edges).
+    internal_key = perm[recv].astype(np.int64) * N + perm[send]
+    by_key = np.argsort(internal_key, kind="stable")
+    wanted = np.array([i * N + index[j] for i, a in enumerate(base.agents) for j in a.neighbours], dtype=np.int64)
+    order = by_key[np.searchsorted(internal_key, wanted, sorter=by_key)]
+    rows = (order[None, :] * B + np.arange(B, dtype=np.int64)[:, None]).ravel()  # variant by variant
+    links = tuple(row_links[r] for r in rows.tolist())
     if feed is not None:
         log = feed.sched.stale_log_array()
         where = np.empty(len(rows), dtype=np.int64)
