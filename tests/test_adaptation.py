@@ -138,3 +138,13 @@ def test_sigma_modification_keeps_the_noisy_study_run_bounded() -> None:
     for n in el:
         m = sig.agents[n].plant.m
         assert np.max(rs.theta_hat[:, n, 0]) * sig.run.dt / m < 2.5
+
+
+@pytest.mark.multiprocess
+@pytest.mark.usefixtures("no_process_left_behind")
+def test_sigma_modification_agent_processes_over_the_router_equal_the_engine() -> None:
+    # Agent processes load the file with the overrides themselves: the option reaches them by the parser.
+    sets = [*SIGMA, *THETA0, "network.sensing.noise.std=0.001", "run.T=1", "run.tail_from=0.5"]
+    eq = check_equivalent((EXAMPLES / "paper.toml", sets), transport="router")
+    assert eq.result.complete and not eq.reference.diverged
+    assert eq.max_diff == 0.0  # bit for bit (the requirement is 1e-9)
