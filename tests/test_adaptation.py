@@ -148,3 +148,13 @@ def test_sigma_modification_agent_processes_over_the_router_equal_the_engine() -
     eq = check_equivalent((EXAMPLES / "paper.toml", sets), transport="router")
     assert eq.result.complete and not eq.reference.diverged
     assert eq.max_diff == 0.0  # bit for bit (the requirement is 1e-9)
+
+
+def test_the_summary_names_the_adaptation_law() -> None:
+    from sim.results.summary import summary
+
+    leaky = ["algorithm.adaptation=sigma", "algorithm.sigma=0.5"]
+    for sets, law, sigma in ([], "gradient", None), (leaky, "sigma", 0.5):
+        scn = load(STUDY, ["algorithm.id=1", "run.T=0.05", "run.tail_from=0", *sets])
+        opts = summary(scn, simulate(scn))["options"]
+        assert (opts["adaptation"], opts["sigma"]) == (law, sigma)

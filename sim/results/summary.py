@@ -49,6 +49,8 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
             "eps_auto": scn.options.eps_auto,
             "eps_rule": scn.eps_rule or None,
             "coupling": scn.options.coupling if scn.algorithm == 2 else None,
+            "adaptation": scn.options.adaptation,
+            "sigma": scn.options.sigma if scn.options.adaptation == "sigma" else None,
         },
         "dt": scn.run.dt,
         "T": scn.run.T,
