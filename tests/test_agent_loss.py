@@ -31,6 +31,7 @@ from sim.net.processes import RunHandle
 from sim.results.summary import summary
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import load
+from tests.npz import read_npz
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTER = ROOT / "examples" / "paper-filter.toml"
@@ -176,7 +177,7 @@ def test_a_sigkilled_agent_process_is_noticed_within_a_second(tmp_path: Path, mo
         assert 0 < noticed - killed["at"] < 1.0, (i, noticed - killed["at"])
     assert entry["samples_until_s"] is not None and entry["samples_until_s"] > 0
     assert summ["faults"]["remaining"]["connected"] is True
-    x = np.load(tmp_path / "trajectory.npz")["x"]
+    x = read_npz(tmp_path / "trajectory.npz")["x"]
     col = np.isfinite(x[:, 2, 0])
     n = int(col.sum())
     assert col[:n].all() and n >= 1  # its samples up to its last flush, then nothing
@@ -226,7 +227,7 @@ def test_a_lost_agent_rejoins_a_realtime_run(tmp_path: Path) -> None:
     for i in (2, 4):  # its neighbours took it back
         f = load_agent_file(tmp_path / "agents", i)
         assert f is not None and int(f["rejoined"][0, 0]) == VICTIM  # type: ignore[index]
-    x = np.load(tmp_path / "trajectory.npz")["x"][:, 2, 0]
+    x = read_npz(tmp_path / "trajectory.npz")["x"][:, 2, 0]
     have = np.isfinite(x)
     first_gap = int(np.argmin(have))
     assert have[0] and not have[first_gap] and have[-1]  # before, a gap, and back to the end

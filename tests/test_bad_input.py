@@ -21,7 +21,6 @@ import tracemalloc
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -33,6 +32,7 @@ from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import load
 from sim.study.grid import toml_value
+from tests.npz import read_npz
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "examples" / "paper.toml")
@@ -258,7 +258,7 @@ def test_failed_write_is_one_line_and_keeps_earlier_files(tmp_path: Path, monkey
     assert_one_line(err, f"hetdat sim: {png!r}: cannot write it (No space left on device, ENOSPC)", "give --out")
     # Issue 19: the data and the summary are written before the figure, so a failed figure leaves the new run's
     # trajectory and summary whole, no figure of the run before beside them, and no temporary.
-    assert np.load(tmp_path / "trajectory.npz")["x"].shape[0] == 21  # T = 0.02 s, every step (11 before)
+    assert read_npz(tmp_path / "trajectory.npz")["x"].shape[0] == 21  # T = 0.02 s, every step (11 before)
     after = json.loads((tmp_path / "summary.json").read_text())
     assert after != json.loads(before) and after["T"] == 0.02
     assert not (tmp_path / "trajectories.png").exists() and not (tmp_path / "trajectories.pdf").exists()

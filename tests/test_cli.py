@@ -13,6 +13,7 @@ import pytest
 from sim.cli import build_parser, main
 from sim.demo import comparison_table
 from sim.results.metrics import consensus_error, mean_error, settling_time, summarise, tracking_error
+from tests.npz import read_npz
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "examples" / "paper.toml")
@@ -52,8 +53,8 @@ def test_sim_writes_summary_trajectory_and_figure(tmp_path: Path, capsys: pytest
     assert set(summ["options"]) >= {"sign", "eps", "coupling"}
     assert summ["schema"] == 1 and summ["algorithm"] == 2 and summ["mode"] == "robust"
     assert summ["options"]["sign"] == "sat" and summ["options"]["eps"] > 0 and summ["options"]["eps_auto"]
-    traj = np.load(out / "trajectory.npz")
-    assert {"t", "x", "v", "r", "r_avg", "theta_hat"} <= set(traj.files)
+    traj = read_npz(out / "trajectory.npz")
+    assert {"t", "x", "v", "r", "r_avg", "theta_hat"} <= set(traj)
     assert traj["x"].shape == (31, 6, 2) and traj["r_avg"].shape == (31, 2)
     png = (out / "trajectories.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
@@ -93,7 +94,7 @@ def test_ctrl_c_ends_the_run_and_still_writes_it_marked_incomplete(
     assert main(["sim", FILTER, "--out", str(tmp_path), "--no-figure"]) == 130
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["complete"] is False and 0 < summ["steps_done"] < 100_000
-    x = np.load(tmp_path / "trajectory.npz")["x"]
+    x = read_npz(tmp_path / "trajectory.npz")["x"]
     done = np.isfinite(x[:, 0, 0])
     assert done[0] and not done[-1]
 

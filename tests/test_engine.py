@@ -18,6 +18,7 @@ from sim.engine.batch import EdgeDiff, NeighbourSum, simulate, simulate_batch
 from sim.results.metrics import consensus_error, mean_error, summarise
 from sim.scenario.graph import generate_graph
 from sim.scenario.model import from_dict, load
+from tests.npz import read_npz
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"
@@ -51,7 +52,7 @@ def all_double(d: dict) -> dict:
     ],
 )
 def test_reproduces_independent_sat_trajectories_to_1e9(name: str, path: str, sets: list[str]) -> None:
-    ref = np.load(DATA / f"{name}.npz")
+    ref = read_npz(DATA / f"{name}.npz")
     res = simulate(load(path, sets))
     np.testing.assert_array_equal(res.t, ref["t"])
     np.testing.assert_allclose(res.x, ref["x"], rtol=0, atol=1e-9)
@@ -60,7 +61,7 @@ def test_reproduces_independent_sat_trajectories_to_1e9(name: str, path: str, se
 
 def test_sgn_all_double_reference_tail_error_within_20_percent() -> None:
     # The sgn run is chaotic (a 1e-12 change of x(0) moves it by 0.14), so only its tail error compares.
-    ref = np.load(DATA / "paper-alg1-sgn-all-double.npz")
+    ref = read_npz(DATA / "paper-alg1-sgn-all-double.npz")
     tail = ref["t"] >= 60
     ref_err = np.linalg.norm(ref["x"] - ref["r_avg"][:, None], axis=-1).max(1)[tail].max()
     scn = from_dict(all_double(raw(PAPER)))

@@ -38,6 +38,7 @@ from sim.engine.batch import simulate
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
 from sim.scenario.model import Scenario, load
+from tests.npz import read_npz
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 SHORT = ["run.T=0.5", "run.tail_from=0.0", "run.sample_dt=0.01", "run.timeout_s=5"]
@@ -213,7 +214,7 @@ def test_a_forged_diverged_status_is_not_honoured_while_the_agents_data_keep_com
 
     outcomes = run_nodes(scn, tmp_path, MemoryBus(), during=forger)
     assert {o.status for o in outcomes.values()} == {"done"}, {i: o.detail for i, o in outcomes.items()}
-    files = {i: dict(np.load(tmp_path / f"agent-{i}.npz")) for i in scn.ids}
+    files = {i: read_npz(tmp_path / f"agent-{i}.npz") for i in scn.ids}
     for j in scn.agent(2).neighbours:  # they hold data of agent 2 after step 3: the status is contradicted
         assert int(files[j]["inconsistent"]) == 1, j
     res, extra = assemble(scn, tmp_path, 0.0)

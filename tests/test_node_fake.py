@@ -30,6 +30,7 @@ from sim.engine.batch import simulate
 from sim.net.assemble import assemble
 from sim.net.cmdline import node_settings
 from sim.scenario.model import Scenario, load, with_options
+from tests.npz import read_npz
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 SHORT = ["run.T=0.5", "run.tail_from=0.0", "run.sample_dt=0.01", "run.timeout_s=5"]
@@ -482,7 +483,7 @@ def test_a_message_the_transport_lost_is_resent_and_the_run_is_unchanged(tmp_pat
     assert {o.status for o in outcomes.values()} == {"done"}
     res, _ = assemble(scn, tmp_path, 0.0)
     np.testing.assert_array_equal(res.x, simulate(scn).x)
-    files = {i: dict(np.load(tmp_path / f"agent-{i}.npz")) for i in scn.ids}
+    files = {i: read_npz(tmp_path / f"agent-{i}.npz") for i in scn.ids}
     assert int(files[4]["resent"]) >= 2  # its last two: steps 50 and 51
     for i in (3, 5):  # the neighbours that waited for step 50
         assert int(files[i]["received"]) == 2 * scn.run.n_steps
@@ -507,7 +508,7 @@ def test_realtime_nodes_apply_delays_loss_periods_skew_and_jitter(tmp_path: Path
     res, extra = assemble(scn, tmp_path, 0.0)
     assert res.complete and np.isfinite(res.x).all()
     n = scn.run.n_steps
-    files = {i: dict(np.load(tmp_path / f"agent-{i}.npz")) for i in scn.ids}
+    files = {i: read_npz(tmp_path / f"agent-{i}.npz") for i in scn.ids}
     for f in files.values():
         assert f["start_error"].shape == (n,) and f["start_error"].dtype == np.float32
         assert len(f["lateness"]) == n

@@ -20,6 +20,7 @@ from agents import messages as msg
 from agents.transport import zenoh_config
 from sim.cli import main as cli_main
 from sim.record import convert, draw, live, view
+from tests.npz import read_npz
 
 ROOT = Path(__file__).resolve().parents[1]
 RRD_MAGIC = b"RRF2"
@@ -80,7 +81,7 @@ def test_record_writes_a_recording_rerun_reads_back(run_dir: Path, capsys: pytes
     assert not list(run_dir.glob(".recording.rrd.*"))  # the temporary file is gone
     assert stat.S_IMODE(rrd.stat().st_mode) == 0o666 & ~current_umask()  # as any result: the umask's mode
 
-    data = np.load(run_dir / "trajectory.npz")
+    data = read_npz(run_dir / "trajectory.npz")
     t, x, r_avg = data["t"], data["x"], data["r_avg"]
     ids = data["ids"].tolist()
     ents = read_rrd(rrd)
