@@ -122,3 +122,18 @@ def test_report_marks_findings_by_the_converged_column() -> None:
     assert "[converged in dt" in mark_convergence([{"converged": True}, {"converged": True}], f)[0]
     (bad,) = mark_convergence([{"converged": True}, {"converged": False}, {"converged": None}], f)
     assert bad.startswith(f[0]) and "NOT converged in dt: 1 of 2 checked runs" in bad and "1 runs not checked" in bad
+
+
+def test_ctrl_c_during_the_reruns_keeps_what_ran(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sim.engine.command as command
+
+    def interrupted(*_: object, **__: object) -> dict[str, object]:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(command, "convergence", interrupted)
+    scn = load(FILTER, ["run.T=0.05", "run.tail_from=0"])
+    with pytest.raises(KeyboardInterrupt):
+        command.run_in_process(scn, tmp_path, figure=False, converge=True)
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    assert summ["complete"] is True and summ["convergence"] == {"converged": None, "interrupted": True}
+    assert (tmp_path / "trajectory.npz").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -10,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from agents.atomic import write_atomic
 from sim.engine.batch import simulate
 from sim.results.convergence import FACTORS, convergence, rescale
 from sim.results.outputs import write_outputs
@@ -47,13 +49,26 @@ def run_in_process(scn: Scenario, out: Path | None, figure: bool = True, converg
     if show is not None:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     summ = summary(scn, res, {"engine": "in-process"})
+    # The run's own outputs first, so a Ctrl-C during the reruns still leaves what ran.
+    if out is not None:
+        write_outputs(out, scn, res, summ, figure)
     if (converge or scn.run.converge) and res.complete:
         if show is not None:
             print(f"  convergence: rerunning {scn.name} at dt/2 and dt/4", file=sys.stderr)
-        summ["convergence"] = convergence(scn, first=summ["metrics"])
-    if out is not None:
-        write_outputs(out, scn, res, summ, figure)
+        try:
+            summ["convergence"] = convergence(scn, first=summ["metrics"])
+        except KeyboardInterrupt:
+            summ["convergence"] = {"converged": None, "interrupted": True}
+            _rewrite_summary(out, summ)
+            raise
+        _rewrite_summary(out, summ)
     return summ
+
+
+def _rewrite_summary(out: Path | None, summ: dict[str, Any]) -> None:
+    """Replace ``out/summary.json`` by ``summ`` (the outputs beside it are already written)."""
+    if out is not None:
+        write_atomic(Path(out) / "summary.json", json.dumps(summ, indent=2) + "\n", share=True)
 
 
 def sim_command(args: argparse.Namespace) -> int:
