@@ -717,10 +717,11 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     else:
         sections.append(sec)
         headline += facts[:1]
+    # the findings are marked converged or not; the cost (counted, not integrated) is not a finding of the step
+    headline = mark_convergence(main.rows, headline)
     sec, cost_facts = _cost_section(main, dest, "cost.png")
     sections.append(sec)
     headline += [f + "." for f in cost_facts]
-    headline = mark_convergence(main.rows, headline)
     parts = [
         f"# Sensing versus communication: {main.manifest.get('name', main.path.name)}",
         "",
