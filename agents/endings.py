@@ -7,6 +7,11 @@
 
 from __future__ import annotations
 
+import signal
+import threading
+from collections.abc import Sequence
+from typing import Any
+
 SHOWN_IDS = 5  # ids an error names before it says how many more
 
 
@@ -56,3 +61,19 @@ class Diverged(Exception):
     def __init__(self, who: int, step: int) -> None:
         super().__init__(f"agent {who} diverged at step {step}")
         self.who, self.step = who, step
+
+
+def stop_on_signals(stop: threading.Event, signals: Sequence[int]) -> dict[int, Any]:
+    """Make each of ``signals`` set ``stop``, once; return the handlers they replaced (to put back).
+
+    The first signal ignores the rest before it sets ``stop``: a second handler run while the
+    first is inside ``Event.set`` (holding its lock, which is not reentrant) would deadlock the
+    process, as a SIGTERM arriving twice did to an agent killed with its launcher.
+    """
+
+    def handler(*_: Any) -> None:
+        for s in signals:
+            signal.signal(s, signal.SIG_IGN)
+        stop.set()
+
+    return {s: signal.signal(s, handler) for s in signals}

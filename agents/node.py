@@ -74,7 +74,7 @@ from typing import Any
 
 from agents import messages as wire
 from agents.agent import AgentStepper
-from agents.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids
+from agents.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids, stop_on_signals
 from agents.executor import Executor
 from agents.liveliness import Liveliness
 from agents.lockstep import Lockstep
@@ -533,8 +533,7 @@ def main(spec: AgentSpec, settings: NodeSettings, stop: threading.Event | None =
     stop = stop or threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+        previous = stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT))
     try:
         conf = agent_zenoh_config(settings)
         try:

@@ -220,11 +220,27 @@ def test_children_die_with_a_killed_launcher(tmp_path: Path) -> None:
         launcher.kill()
         launcher.wait()
         gone, alive = psutil.wait_procs(tree, timeout=10)
-        assert not alive, [p.pid for p in alive]
+        assert not alive, [(p.pid, _cmdline(p), _stack(p)) for p in alive]
     finally:
         for p in tree:
             if p.is_running():
                 p.kill()
+
+
+def _cmdline(p: psutil.Process) -> str:
+    try:
+        return " ".join(p.cmdline()[2:5])
+    except psutil.Error:
+        return "?"
+
+
+def _stack(p: psutil.Process) -> str:
+    """A survivor's Python stack (py-spy, if installed), so a failure says where it hung."""
+    spy = Path(sys.executable).with_name("py-spy")
+    if not spy.exists():
+        return ""
+    out = subprocess.run([str(spy), "dump", "-p", str(p.pid)], capture_output=True, text=True, timeout=20)
+    return out.stdout[-1500:]
 
 
 def _stepping(out: Path) -> bool:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from agents.agentfile import agent_ids, load_agent_file
+from agents.endings import stop_on_signals
 from agents.messages import FINISHED
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
@@ -139,7 +140,7 @@ def assemble_command(args: argparse.Namespace) -> int:
 def run_command(args: argparse.Namespace) -> int:
     """``hetdat run SCENARIO``: the networked run; prints the summary (or its JSON)."""
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
     try:
         summ = launch(
             args.scenario,
