@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.atomic import write_atomic
+from agents.endings import stop_on_signals
 from sim.engine.batch import simulate
 from sim.results.convergence import FACTORS, convergence, rescale
 from sim.results.outputs import write_outputs
@@ -41,11 +42,11 @@ def run_in_process(scn: Scenario, out: Path | None, figure: bool = True, converg
     show = progress_printer(f"simulating {scn.name}")
     stop = threading.Event()
     # Ctrl-C ends the run between two steps; what was run is still written, marked incomplete.
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    previous = stop_on_signals(stop, (signal.SIGINT,))
     try:
         res = simulate(scn, show, stop)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, previous[signal.SIGINT])
     if show is not None:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     summ = summary(scn, res, {"engine": "in-process"})
