@@ -33,6 +33,19 @@ SENSING = [
 ]
 COMM_EXTRA = ["network.comm.duplicate=0.1", "network.comm.reorder=true", "network.comm.stale_after=0.03"]
 PERIODS = [f"agents.{i}.period={p}" for i, p in zip(range(1, 7), (2, 2, 3, 3, 2, 2), strict=True)]
+# The digital time model: every controller at 1 kHz (run.control_period_s) on plants integrated at
+# dt = 0.25 ms, sub-stepped four times between updates, measuring every 2 ms (network.sensing.every_s).
+DIGITAL = [
+    "run.T=0.25",
+    "run.tail_from=0.1",
+    "run.dt=2.5e-4",
+    "run.control_period_s=0.001",
+    "algorithm.id=1",
+    "algorithm.eps=0.5",
+    "network.sensing.every_s=0.002",
+    "network.sensing.loss.p=0.1",
+    "network.sensing.noise.std=0.001",
+]
 
 pytestmark = pytest.mark.multiprocess
 
@@ -44,8 +57,9 @@ pytestmark = pytest.mark.multiprocess
         (SHORT + COMM_EXTRA, "peer"),
         (SHORT + SENSING, "router"),
         (SHORT + PERIODS + ["agents.1.offset=1", "agents.4.offset=2"], "router"),
+        (DIGITAL, "router"),
     ],
-    ids=["comm-router", "comm-dup-reorder-stale-peer", "sensing-router", "periods-router"],
+    ids=["comm-router", "comm-dup-reorder-stale-peer", "sensing-router", "periods-router", "digital-substeps-router"],
 )
 def test_impaired_lockstep_across_processes_equals_the_engine_with_equal_counts(sets, topology):
     eq = check_equivalent((IMPAIRED, sets), transport=topology)

@@ -286,7 +286,7 @@ def test_key_lists_match_the_dataclass_fields():
     assert set(N.LOSS_KIND_KEYS) == set(LOSS_KINDS)
     every_channel_key = set(N.CHANNEL_KEYS["sensing"]) | set(N.CHANNEL_KEYS["comm"])
     assert {N.MODEL_FIELD[k] for k in every_channel_key} == {f.name for f in fields(ChannelModel)}
-    assert N.CHANNEL_KEYS["sensing"] == ("delay", "loss", "noise", "every", "stale_after")
+    assert N.CHANNEL_KEYS["sensing"] == ("delay", "loss", "noise", "every", "stale_after", "every_s")
     assert N.CHANNEL_KEYS["comm"] == ("delay", "loss", "duplicate", "reorder", "stale_after")
     defaulted = [f.name for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"]
     assert list(S.TIMING_KEYS) == defaulted == ["period", "offset", "clock_skew", "jitter"]

@@ -8,9 +8,10 @@ import pytest
 
 from agents.controllers import ACCURACY_RATIO, LAYER_TIME_S
 from sim.engine.batch import simulate
-from sim.results.summary import summary
+from sim.results.convergence import rescale
+from sim.results.summary import summary, time_model
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import load
+from sim.scenario.model import from_dict, load, read_raw
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PAPER, FILTER, STUDY = EXAMPLES / "paper.toml", EXAMPLES / "paper-filter.toml", EXAMPLES / "study-sensing-vs-comm.toml"
@@ -44,8 +45,10 @@ def test_period_s_is_a_whole_number_of_steps_of_dt() -> None:
     assert load(FILTER, ["agents.3.offset_s=0.003"]).agent(3).offset == 3
     with pytest.raises(ScenarioError, match=r"^agents\.3\.period_s: 0\.0015 s is not a whole number of steps"):
         load(FILTER, ["agents.3.period_s=0.0015"])
+    raw = read_raw(FILTER)
+    next(a for a in raw["agents"] if a["id"] == 3).update(period_s=0.002, period=2)
     with pytest.raises(ScenarioError, match=r"^agents\.3\.period_s: agents\.3\.period is given too"):
-        load(FILTER, ["agents.3.period_s=0.002", "agents.3.period=2"])
+        from_dict(raw)
 
 
 def test_the_summary_keeps_dt_the_control_period_and_eps_apart() -> None:
@@ -83,3 +86,49 @@ def test_a_resolved_adaptation_does_not_warn() -> None:
     summ = summary(scn, simulate(scn))
     assert not [w for w in summ["accuracy"] if "adaptation" in w]
     assert summ["adaptation"]["5"]["dt_rate_max"] < ACCURACY_RATIO
+
+
+# --------------------------------------------------------------------------- durations given in seconds
+def test_a_run_wide_control_period_sets_every_agent_that_gives_none() -> None:
+    scn = load(FILTER, ["run.dt=2.5e-4", "run.control_period_s=0.001", "agents.3.period=2"])
+    assert {a.id: a.period for a in scn.agents} == {1: 4, 2: 4, 3: 2, 4: 4, 5: 4, 6: 4}
+    assert scn.period_in_s == frozenset({1, 2, 4, 5, 6})
+    tm = time_model(scn)
+    assert tm["model"] == "digital" and tm["control_period_s"] == [5e-4, 1e-3]
+    with pytest.raises(ScenarioError, match=r"^run\.control_period_s: 0\.0003 s is not a whole number of steps"):
+        load(FILTER, ["run.dt=2.5e-4", "run.control_period_s=0.0003"])
+
+
+def test_a_sampling_interval_in_seconds_is_a_whole_number_of_steps() -> None:
+    scn = load(PAPER, ["run.dt=2.5e-4", "network.sensing.every_s=0.002"])
+    assert scn.network.sensing.every == 8 and all(lk.model.every == 8 for lk in scn.links())
+    assert load(PAPER, ["run.dt=5e-4", "network.sensing.every_s=0.002"]).network.sensing.every == 4
+    with pytest.raises(ScenarioError, match=r"^network\.sensing\.every_s: 0\.0013 s is not a whole number"):
+        load(PAPER, ["network.sensing.every_s=0.0013"])
+    # --set replaces: the interval set last, in steps or in seconds, is the one in force
+    assert load(PAPER, ["network.sensing.every_s=0.002", "network.sensing.every=3"]).network.sensing.every == 3
+    assert load(PAPER, ["network.sensing.every=3", "network.sensing.every_s=0.002"]).network.sensing.every == 2
+    assert load(FILTER, ["agents.3.period=3", "agents.3.period_s=0.002"]).agent(3).period == 2
+    raw = read_raw(PAPER)
+    raw.setdefault("network", {})["sensing"] = {"every": 2, "every_s": 0.002}
+    with pytest.raises(ScenarioError, match=r"^network\.sensing\.every_s: network\.sensing\.every is given too"):
+        from_dict(raw)
+    with pytest.raises(ScenarioError, match=r"every_s is a network\.sensing key"):
+        load(PAPER, ["network.comm.every_s=0.002"])
+
+
+def test_a_one_step_duration_given_in_seconds_keeps_its_length_when_the_step_is_refined() -> None:
+    # 1 ms at dt = 1 ms is one step either way; given in steps it means "every step" (no hold),
+    # given in seconds it is a 1 ms hold, a 4-step hold at dt / 4.
+    in_steps = load(PAPER, ["network.sensing.every=1", "agents.1.period=1"])
+    in_s = load(PAPER, ["network.sensing.every_s=0.001", "run.control_period_s=0.001"])
+    assert in_steps.network.sensing.every == in_s.network.sensing.every == 1
+    assert [a.period for a in in_steps.agents] == [a.period for a in in_s.agents]
+    fine_steps, fine_s = rescale(in_steps, 4), rescale(in_s, 4)
+    assert fine_steps.network.sensing.every == 1 and {a.period for a in fine_steps.agents} == {1}
+    assert fine_s.network.sensing.every == 4 and {a.period for a in fine_s.agents} == {4}
+    assert {lk.model.every for lk in fine_s.links()} == {4} and {lk.src_period for lk in fine_s.links()} == {4}
+    # an override given in steps keeps its own rule on its link
+    over = load(PAPER, ["network.sensing.every_s=0.001", 'network.links=[{from=1,to=2,channel="sensing",every=1}]'])
+    fine = rescale(over, 2)
+    assert fine.network.model("sensing", 1, 2).every == 1 and fine.network.model("sensing", 2, 1).every == 2

@@ -6,9 +6,10 @@ step: ``run.dt`` divided by a whole factor and every field counted in steps (an
 agent's ``period`` and ``offset``, a sensing channel's ``every``, ``run.telemetry_every``)
 multiplied by it, so control periods, sensing holds and delays keep their durations
 in seconds and the boundary-layer width (a property of the algorithm) stays. A
-``period`` or ``every`` of 1 means "at every step" (a controller or a sensor of the
-continuous-time model, no hold) and stays 1: a 2-step hold at 1e-3 is a 4-step hold
-at 5e-4, no hold stays no hold.
+``period`` or ``every`` of 1 given in steps means "at every step" (a controller or a
+sensor of the continuous-time model, no hold) and stays 1: a 2-step hold at 1e-3 is a
+4-step hold at 5e-4, no hold stays no hold. Given in seconds (``period_s``, ``every_s``,
+``run.control_period_s``) it is a duration even when it is one step, and is kept.
 :func:`convergence` runs the finer steps and writes the ``convergence`` block of
 ``summary.json``: a run is converged when every tail metric moves by at most
 :data:`TOLERANCE` (relative) from each step to the next finer one.
@@ -27,7 +28,6 @@ from agents.channel import ChannelModel, Link
 from sim.engine.batch import Result, simulate
 from sim.results.metrics import run_metrics
 from sim.scenario.model import Scenario, accuracy_warnings, delay_resolution_warnings
-from sim.scenario.network import NetworkConfig
 
 TOLERANCE = 0.05
 """Largest relative change of a tail metric between a step and the next finer one, for a converged run."""
@@ -43,13 +43,18 @@ TAIL_METRICS = ("tracking_error_max_tail", "tracking_error_rms_tail", "mean_erro
 """The metrics judged (the settling time is reported by each run, not judged: it is a threshold crossing)."""
 
 
-def scale_count(n: int, f: int) -> int:
-    """A count of steps at a step ``f`` times finer: 1 ("every step", the continuous-time model) stays 1."""
-    return n if n == 1 else n * f
+def scale_count(n: int, f: int, in_seconds: bool = False) -> int:
+    """A count of steps at a step ``f`` times finer.
+
+    1 ("every step", the continuous-time model) stays 1 unless the count was given in
+    seconds (``period_s``, ``every_s``, ``run.control_period_s``): then it is a duration,
+    and a one-step hold at dt is an ``f``-step hold at dt / f.
+    """
+    return n * f if in_seconds or n != 1 else 1
 
 
-def _model(m: ChannelModel, f: int) -> ChannelModel:
-    return replace(m, every=scale_count(m.every, f))
+def _model(m: ChannelModel, f: int, in_seconds: bool) -> ChannelModel:
+    return replace(m, every=scale_count(m.every, f, in_seconds))
 
 
 def rescale(scn: Scenario, factor: int) -> Scenario:
@@ -74,18 +79,28 @@ def rescale(scn: Scenario, factor: int) -> Scenario:
     dt = scn.run.dt / f
     run = replace(scn.run, dt=dt, telemetry_every=scn.run.telemetry_every * f)
     net = scn.network
-    network = NetworkConfig(
-        sensing=_model(net.sensing, f),
-        comm=_model(net.comm, f),
-        overrides=tuple(replace(o, model=_model(o.model, f)) for o in net.overrides),
+    network = replace(
+        net,
+        sensing=_model(net.sensing, f, "sensing" in net.every_in_s),
+        comm=_model(net.comm, f, "comm" in net.every_in_s),
+        overrides=tuple(
+            replace(o, model=_model(o.model, f, net.every_is_duration(o.channel, o.src, o.dst))) for o in net.overrides
+        ),
     )
+    held = scn.period_in_s
 
     def link(lk: Link) -> Link:
-        period = scale_count(lk.src_period, f)
-        return replace(lk, model=_model(lk.model, f), src_period=period, src_offset=lk.src_offset * f)
+        period = scale_count(lk.src_period, f, lk.src in held)
+        model = _model(lk.model, f, net.every_is_duration(lk.channel, lk.src, lk.dst))
+        return replace(lk, model=model, src_period=period, src_offset=lk.src_offset * f)
 
     agents = tuple(
-        replace(a, period=scale_count(a.period, f), offset=a.offset * f, incoming=tuple(link(lk) for lk in a.incoming))
+        replace(
+            a,
+            period=scale_count(a.period, f, a.id in held),
+            offset=a.offset * f,
+            incoming=tuple(link(lk) for lk in a.incoming),
+        )
         for a in scn.agents
     )
     old_delay = set(delay_resolution_warnings(net, scn.algorithm, scn.run.dt))

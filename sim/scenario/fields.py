@@ -74,3 +74,29 @@ def as_vector(val: Any, where: str) -> tuple[float, ...]:
     if not isinstance(val, list) or not val:
         raise ScenarioError(f"{where}: expected a non-empty list of numbers, got {val!r}")
     return tuple(as_number(v, f"{where}[{k}]") for k, v in enumerate(val))
+
+
+STEP_TOL = 1e-9
+"""A duration within this many steps (relative) of a whole number of steps is that many steps (as agents.channel)."""
+
+
+def whole_steps(sec: Any, dt: float, where: str, least: int = 1) -> int:
+    """A duration in seconds as a whole number of steps of ``dt``, at least ``least``.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``where`` when ``sec`` is not a number, not a whole number of steps of
+        ``run.dt``, or shorter than ``least`` steps.
+    """
+    val = as_number(sec, where, "seconds")
+    steps = round(val / dt) if math.isfinite(val) else 0
+    if not math.isfinite(val) or abs(val / dt - steps) > STEP_TOL * max(1.0, abs(val / dt)):
+        raise ScenarioError(
+            f"{where}: {val!r} s is not a whole number of steps of run.dt = {dt!r} s; "
+            f"give a multiple of run.dt (e.g. {max(least, steps) * dt:g}) or change run.dt"
+        )
+    if steps < least:
+        what = "at least one step" if least == 1 else f"at least {least} steps"
+        raise ScenarioError(f"{where}: must be {what} (run.dt = {dt!r} s), got {val!r} s")
+    return steps

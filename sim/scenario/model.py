@@ -59,7 +59,18 @@ from agents.references import KINDS as REF_KINDS
 from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
 from agents.settings import ON_AGENT_LOSS
 from agents.spec import ADAPTATIONS, TIME_MODES, AgentSpec, Gains, Options
-from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_vector, check_keys, need_key, sub_table
+from sim.scenario.fields import (
+    STEP_TOL,
+    ScenarioError,
+    as_choice,
+    as_int,
+    as_number,
+    as_vector,
+    check_keys,
+    need_key,
+    sub_table,
+    whole_steps,
+)
 from sim.scenario.graph import neighbours_of, parse_graph
 from sim.scenario.network import KINDED, NetworkConfig, parse_network
 
@@ -79,6 +90,7 @@ _RUN_KEYS = (
     "on_agent_loss",
     "converge",
     "converge_tolerance",
+    "control_period_s",
 )
 _ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", "adaptation", "sigma", *GAIN_KEYS)
 DEFAULT_SIGMA = 0.1  # the sigma-modification's leakage rate, 1/s, when algorithm.sigma is not given
@@ -146,6 +158,10 @@ class RunConfig:
         (as ``--converge``).
     converge_tolerance : float
         Largest relative change of a tail metric between consecutive steps of a converged run.
+    control_period_s : float or None
+        Every agent's control period in seconds unless it gives its own ``period`` or
+        ``period_s`` (a digital controller at ``1 / control_period_s`` Hz on a plant
+        integrated at ``dt``); None: every step.
     """
 
     T: float = 100.0
@@ -160,6 +176,7 @@ class RunConfig:
     on_agent_loss: str = "continue"
     converge: bool = False
     converge_tolerance: float = 0.05
+    control_period_s: float | None = None
 
     @property
     def n_steps(self) -> int:
@@ -203,6 +220,9 @@ class Scenario:
     accuracy : tuple of str
         Loops the step does not resolve (:func:`accuracy_warnings`), kept apart from
         ``warnings``: they are about the integration, not about the scenario.
+    period_in_s : frozenset of int
+        The agents whose control period was given in seconds (``period_s`` or
+        ``run.control_period_s``): a refined step keeps its duration even when it is one step.
     """
 
     name: str
@@ -217,6 +237,7 @@ class Scenario:
     eps_rule: str = ""
     stiffest_gain: float = 0.0
     accuracy: tuple[str, ...] = ()
+    period_in_s: frozenset[int] = frozenset()
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -311,8 +332,10 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
     ``network.links.0.loss.p`` is the first ``[[network.links]]`` entry's loss (index
     ``len`` adds an entry). Since ``--set`` cannot delete keys, setting
     ``graph.kind`` drops the file's edge list (and ``graph.edges`` the generator's keys),
-    and changing the kind of a ``network.<channel>.delay``, ``.loss`` or ``.noise`` table
-    drops the keys the new kind does not have.
+    setting an interval in seconds (``every_s``, ``period_s``, ``offset_s``) drops the same
+    interval in steps beside it (and the other way round), and changing the kind of a
+    ``network.<channel>.delay``, ``.loss`` or ``.noise`` table drops the keys the new kind
+    does not have.
     """
     if "=" not in item:
         raise ScenarioError(f"--set {item!r}: expected key=value, e.g. --set run.dt=2e-4")
@@ -350,6 +373,10 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         return
     old = node.get(parts[-1])
     node[parts[-1]] = value
+    twin = _IN_SECONDS_TWIN.get(parts[-1])
+    if twin is not None:
+        # The same interval in steps and in seconds: the one set replaces the file's other one.
+        node.pop(twin, None)
     if not rooted:
         return
     if parts[0] == "graph" and len(parts) == 2 and parts[1] in ("kind", "edges"):
@@ -364,6 +391,12 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         if value in kinds and value != (default if old is None else old):
             for k in [k for k in node if k not in kinds[value]]:
                 del node[k]
+
+
+_IN_SECONDS_TWIN = {
+    **{k: f"{k}_s" for k in ("every", "period", "offset")},
+    **{f"{k}_s": k for k in ("every", "period", "offset")},
+}
 
 
 def _list_index(node: list[Any], part: str, item: str, where: str) -> int:
@@ -424,11 +457,11 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         raise ScenarioError(f"name: expected a non-empty string, got {name!r}")
     run = _run(sub_table(raw, "run"))
     alg = _algorithm(sub_table(raw, "algorithm"))
-    specs = _agents(raw.get("agents"), alg.gains, run.dt)
+    specs = _agents(raw.get("agents"), alg.gains, run.dt, run.control_period_s)
     ids = [s["id"] for s in specs]
     edges = parse_graph(sub_table(raw, "graph"), ids, run.seed)
     nbrs = neighbours_of(ids, edges)
-    network = parse_network(sub_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path())
+    network = parse_network(sub_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path(), run.dt)
     stiffest, warnings = _theorem_warnings(alg, run, specs, nbrs)
     warnings += _network_warnings(network, alg.id, run, specs)
     warnings += delay_resolution_warnings(network, alg.id, run.dt)
@@ -449,6 +482,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         eps_rule=eps_rule,
         stiffest_gain=stiffest,
         accuracy=tuple(accuracy),
+        period_in_s=frozenset(sp["id"] for sp in specs if sp["period_in_s"]),
     )
 
 
@@ -558,10 +592,10 @@ def agent_where(a: Any, n: int) -> str:
     return f"agents[{n}]"
 
 
-def _agents(agents_raw: Any, gains: Gains, dt: float) -> list[dict[str, Any]]:
+def _agents(agents_raw: Any, gains: Gains, dt: float, control_period_s: float | None = None) -> list[dict[str, Any]]:
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ScenarioError("agents: expected at least one [[agents]] entry")
-    specs = [_agent(a, n, gains, dt) for n, a in enumerate(agents_raw)]
+    specs = [_agent(a, n, gains, dt, control_period_s) for n, a in enumerate(agents_raw)]
     seen: dict[int, int] = {}
     for n, s in enumerate(specs):
         if s["id"] in seen:
@@ -779,9 +813,6 @@ def _network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, sp
     return out
 
 
-STEP_TOL = 1e-9  # as agents.channel: d / dt within this of an integer is that many steps
-
-
 def delay_steps(d: float, dt: float) -> int:
     """Steps after which a message delayed ``d`` seconds is usable: ``ceil(d / dt)`` (agents.channel's rule)."""
     return max(0, math.ceil(d / dt - STEP_TOL))
@@ -859,10 +890,13 @@ def _run(tab: Mapping[str, Any]) -> RunConfig:
     tol = as_number(tab.get("converge_tolerance", d.converge_tolerance), "run.converge_tolerance")
     if not 0 < tol < 1:
         raise ScenarioError(f"run.converge_tolerance: a relative change in (0, 1), e.g. 0.05, got {tol!r}")
-    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol)
+    control = None
+    if "control_period_s" in tab:
+        control = float(whole_steps(tab["control_period_s"], dt, "run.control_period_s")) * dt
+    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control)
 
 
-def _agent(a: Any, n: int, gains: Gains, dt: float) -> dict[str, Any]:
+def _agent(a: Any, n: int, gains: Gains, dt: float, control_period_s: float | None = None) -> dict[str, Any]:
     if not isinstance(a, dict):
         raise ScenarioError(f"agents[{n}]: expected a table, got {type(a).__name__}")
     if "id" not in a:
@@ -909,34 +943,28 @@ def _agent(a: Any, n: int, gains: Gains, dt: float) -> dict[str, Any]:
         "theta_hat0": theta_hat0,
         "reference": ref,
         "gains": replace(gains, **own),
-        **_timing(a, where, dt),
+        **_timing(a, where, dt, control_period_s),
     }
 
 
-def _timing(a: Mapping[str, Any], where: str, dt: float) -> dict[str, Any]:
+def _timing(a: Mapping[str, Any], where: str, dt: float, control_period_s: float | None = None) -> dict[str, Any]:
     """An agent's ``period``, ``offset``, ``clock_skew`` and ``jitter``, defaults where not given.
 
     ``period_s`` and ``offset_s`` give the first two in seconds; each must be a whole
-    number of steps of ``run.dt`` (so a finer step keeps the controller's rate).
+    number of steps of ``run.dt`` (so a finer step keeps the controller's rate). An
+    agent that gives neither ``period`` nor ``period_s`` takes ``run.control_period_s``
+    when the run gives one. ``period_in_s`` says whether the period is a duration (kept
+    in seconds when the step is refined) or a count of steps.
     """
     out = dict(_TIMING_DEFAULTS)
+    out["period_in_s"] = False
     for key in ("period", "offset"):
         if f"{key}_s" not in a:
             continue
         if key in a:
             raise ScenarioError(f"{where}.{key}_s: {where}.{key} is given too; give the {key} in steps or in seconds")
-        sec = as_number(a[f"{key}_s"], f"{where}.{key}_s")
-        steps = round(sec / dt) if math.isfinite(sec) else 0
-        if not math.isfinite(sec) or abs(sec / dt - steps) > STEP_TOL * max(1.0, abs(sec / dt)):
-            raise ScenarioError(
-                f"{where}.{key}_s: {sec!r} s is not a whole number of steps of run.dt = {dt!r} s; "
-                f"give a multiple of run.dt (e.g. {max(1, steps) * dt:g}) or change run.dt"
-            )
-        if key == "period" and steps < 1:
-            raise ScenarioError(f"{where}.period_s: must be at least one step, run.dt = {dt!r} s, got {sec!r}")
-        if key == "offset" and steps < 0:
-            raise ScenarioError(f"{where}.offset_s: must be >= 0 seconds, got {sec!r}")
-        out[key] = steps
+        out[key] = whole_steps(a[f"{key}_s"], dt, f"{where}.{key}_s", least=1 if key == "period" else 0)
+        out["period_in_s"] |= key == "period"
     if "period" in a:
         out["period"] = as_int(a["period"], f"{where}.period")
         if out["period"] < 1:
@@ -945,6 +973,9 @@ def _timing(a: Mapping[str, Any], where: str, dt: float) -> dict[str, Any]:
         out["offset"] = as_int(a["offset"], f"{where}.offset")
         if out["offset"] < 0:
             raise ScenarioError(f"{where}.offset: must be >= 0 steps, got {out['offset']}")
+    if control_period_s is not None and "period" not in a and "period_s" not in a:
+        out["period"] = whole_steps(control_period_s, dt, "run.control_period_s")
+        out["period_in_s"] = True
     if "clock_skew" in a:
         out["clock_skew"] = as_number(a["clock_skew"], f"{where}.clock_skew")
         if not out["clock_skew"] > -1:

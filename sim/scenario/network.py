@@ -1,7 +1,8 @@
 """The ``[network]`` table: one channel model per channel and the per-link overrides.
 
 ``[network.sensing]`` is what Algorithm 1 measures of its neighbours' positions:
-``delay``, ``loss``, ``noise``, ``every``, ``stale_after``. ``[network.comm]`` is
+``delay``, ``loss``, ``noise``, ``every`` (or ``every_s``, the same interval in
+seconds), ``stale_after``. ``[network.comm]`` is
 Algorithm 2's filter messages: ``delay``, ``loss``, ``duplicate``, ``reorder``,
 ``stale_after``. A key of the other channel is an error naming the channel and its
 keys. Each ``[[network.links]]`` entry (``from``, ``to``, ``channel``) replaces the
@@ -17,15 +18,16 @@ from pathlib import Path
 from typing import Any
 
 from agents.channel import CHANNELS, DELAY_KINDS, IDEAL, LOSS_KINDS, NOISE_KINDS, ChannelModel, Delay, Loss
-from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_prob, check_keys
+from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_prob, check_keys, whole_steps
 
 _NETWORK_KEYS = (*CHANNELS, "links")
 _LINK_KEYS = ("from", "to", "channel")
 # A channel table's keys are ChannelModel's fields; noise_std is written as a noise table.
 _FILE_KEY = {"noise_std": "noise"}
 MODEL_FIELD = {_FILE_KEY.get(f.name, f.name): f.name for f in fields(ChannelModel)}
+MODEL_FIELD["every_s"] = "every"  # the sampling interval in seconds, a whole number of steps
 # Only a measurement is noisy and sampled; only a message in flight is duplicated or reordered.
-_ONLY = {"sensing": ("noise", "every"), "comm": ("duplicate", "reorder")}
+_ONLY = {"sensing": ("noise", "every", "every_s"), "comm": ("duplicate", "reorder")}
 _WHY = {"sensing": "only measurements are noisy and sampled", "comm": "only messages are duplicated or reordered"}
 CHANNEL_KEYS = {
     ch: tuple(k for k in MODEL_FIELD if k not in _ONLY[other])
@@ -89,11 +91,25 @@ class NetworkConfig:
         ``[network.comm]``: Algorithm 2's filter messages.
     overrides : tuple of LinkOverride
         ``[[network.links]]`` in file order, at most one per (channel, from, to).
+    every_in_s : frozenset of str
+        The channels whose ``every`` was given in seconds (``every_s``).
     """
 
     sensing: ChannelModel = IDEAL
     comm: ChannelModel = IDEAL
     overrides: tuple[LinkOverride, ...] = ()
+    every_in_s: frozenset[str] = frozenset()
+
+    def every_is_duration(self, channel: str, src: int, dst: int) -> bool:
+        """Whether link ``src -> dst``'s sampling interval was given in seconds (kept when the step is refined)."""
+        for o in self.overrides:
+            if (o.channel, o.src, o.dst) == (channel, src, dst):
+                if "every_s" in o.keys:
+                    return True
+                if "every" in o.keys:
+                    return False
+                break
+        return channel in self.every_in_s
 
     def channel(self, name: str) -> ChannelModel:
         """The table of channel ``name`` (``"sensing"`` or ``"comm"``)."""
@@ -109,8 +125,12 @@ class NetworkConfig:
         return self.channel(channel)
 
 
-def parse_network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: Path) -> NetworkConfig:
-    """``[network]``: both channel tables and the per-link overrides, checked against the graph."""
+def parse_network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: Path, dt: float) -> NetworkConfig:
+    """``[network]``: both channel tables and the per-link overrides, checked against the graph.
+
+    ``dt`` is the run's step, which a sampling interval given in seconds (``every_s``) must be a
+    whole number of.
+    """
     check_keys(tab, _NETWORK_KEYS, "network")
     models: dict[str, ChannelModel] = {}
     for ch in CHANNELS:
@@ -118,7 +138,7 @@ def parse_network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: 
         if not isinstance(sub, dict):
             raise ScenarioError(f"network.{ch}: expected a table [network.{ch}], got {type(sub).__name__}")
         _channel_keys(sub, ch, f"network.{ch}")
-        models[ch] = ChannelModel(**_channel_fields(sub, f"network.{ch}", base_dir))
+        models[ch] = ChannelModel(**_channel_fields(sub, f"network.{ch}", base_dir, dt))
     entries = tab.get("links", [])
     if not isinstance(entries, list):
         raise ScenarioError(
@@ -157,9 +177,10 @@ def parse_network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: 
             )
         first[ch, src, dst] = n
         given = {k: v for k, v in e.items() if k not in _LINK_KEYS}
-        model = replace(models[ch], **_channel_fields(given, where, base_dir))
+        model = replace(models[ch], **_channel_fields(given, where, base_dir, dt))
         overrides.append(LinkOverride(ch, src, dst, model, tuple(given)))
-    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides))
+    in_s = frozenset(ch for ch in CHANNELS if "every_s" in tab.get(ch, {}))
+    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides), in_s)
 
 
 def _channel_keys(tab: Mapping[str, Any], channel: str, where: str, extra: tuple[str, ...] = ()) -> None:
@@ -173,11 +194,18 @@ def _channel_keys(tab: Mapping[str, Any], channel: str, where: str, extra: tuple
             )
 
 
-def _channel_fields(tab: Mapping[str, Any], where: str, base_dir: Path) -> dict[str, Any]:
+def _channel_fields(tab: Mapping[str, Any], where: str, base_dir: Path, dt: float) -> dict[str, Any]:
     """The :class:`ChannelModel` fields ``tab`` gives (keys already checked for its channel)."""
     out: dict[str, Any] = {}
+    if "every" in tab and "every_s" in tab:
+        raise ScenarioError(
+            f"{where}.every_s: {where}.every is given too; give the sampling interval in steps or in seconds"
+        )
     for k, v in tab.items():
         w = f"{where}.{k}"
+        if k == "every_s":
+            out["every"] = whole_steps(v, dt, w)
+            continue
         if k == "delay":
             val: Any = _delay(v, w, base_dir)
         elif k == "loss":

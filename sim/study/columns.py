@@ -37,6 +37,10 @@ def _column_docs() -> dict[str, str]:
         "algorithm": "1 (sensed positions) or 2 (communicated filter)",
         "mode": "paper, robust or custom",
         "eps": "boundary-layer width used (None for sgn)",
+        "time_model": "continuous-time (every controller updates at every step) or digital (a controller holding "
+        "its input between updates on a plant integrated at dt): summary.json time_model.model",
+        "dt": "the integration step run.dt, s",
+        "control_period_s": "the longest control period, s (time_model.control_period_s)",
     }
     docs.update({m: f"summary.json metrics.{m}" for m in METRICS})
     docs.update(
@@ -117,6 +121,10 @@ def summary_row(cell: Cell, scn: Scenario, summ: Mapping[str, Any]) -> dict[str,
     row["algorithm"] = summ["algorithm"]
     row["mode"] = summ["mode"]
     row["eps"] = summ["options"]["eps"]
+    tm = summ.get("time_model") or {}
+    row["time_model"] = tm.get("model")
+    row["dt"] = tm.get("dt", scn.run.dt)
+    row["control_period_s"] = max(tm["control_period_s"]) if tm.get("control_period_s") else None
     for m in METRICS:
         row[m] = summ["metrics"][m]
     row["diverged_at"] = summ["diverged_at"]

@@ -24,6 +24,15 @@ from sim.study.store import MANIFEST, read_results
 
 # What must be equal for two folders to hold points of one data set, and how the report names it.
 MERGE_ON = {"scenario_sha256": "scenario", "sets": "--set items", "networked": "--networked"}
+CHECK_ONLY = ("run.converge=", "run.converge_tolerance=")
+"""``--set`` items that only add a check at finer steps (``--converge``) and leave every run at dt as it is."""
+
+
+def _model_sets(ident: dict[str, Any]) -> Any:
+    sets = ident.get("sets")
+    if not isinstance(sets, list):
+        return sets
+    return [s for s in sets if not (isinstance(s, str) and s.replace(" ", "").startswith(CHECK_ONLY))]
 
 
 @dataclass
@@ -137,7 +146,11 @@ def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
     group, left_out = [first], []
     for sw in sweeps[1:]:
         other = sw.manifest["identity"]
-        diff = [name for k, name in MERGE_ON.items() if other.get(k) != ident.get(k)]
+        diff = [
+            name
+            for k, name in MERGE_ON.items()
+            if (_model_sets(other) != _model_sets(ident) if k == "sets" else other.get(k) != ident.get(k))
+        ]
         if diff:
             what = " and ".join([", ".join(diff[:-1]), diff[-1]] if len(diff) > 1 else diff)
             verb = "differ" if len(diff) > 1 else "differs"
@@ -162,7 +175,9 @@ def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
         for g in group:
             vals = union_values(vals, g.grid[k] if k in g.grid else [_base_value(g, k)])
         grid[k] = vals
-    rows, seen, dup = [], set(), 0
+    rows: list[dict[str, Any]] = []
+    seen: dict[tuple[Any, ...], int] = {}
+    dup = 0
     for g in group:
         fill = {k: _base_value(g, k) for k in keys if k not in g.grid}
         for r in g.rows:
@@ -170,8 +185,11 @@ def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
             ident_r = (tuple(canon(row.get(k)) for k in keys), row.get("seed"))
             if ident_r in seen:
                 dup += 1
+                at = seen[ident_r]
+                if rows[at].get("converged") is None and row.get("converged") is not None:
+                    rows[at] = row  # the same run at dt, with its check at dt/2 and dt/4
                 continue
-            seen.add(ident_r)
+            seen[ident_r] = len(rows)
             rows.append(row)
     manifest = {**first.manifest, "identity": {**ident, "grid": grid}}
     data = Sweep(first.path, manifest, grid, rows, [g.path for g in group])

@@ -150,6 +150,8 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
         return 1
     if len(parts) == 2 and parts[0] == "run" and parts[1] in {f.name for f in fields(RunConfig)}:
         return getattr(RunConfig(), parts[1])
+    if parts[-1] == "every_s":
+        return MISSING  # one step of the run's dt, which this table does not know
     if len(parts) >= 3 and parts[0] == "network" and parts[1] in CHANNELS and parts[2] in MODEL_FIELD:
         node: Any = getattr(IDEAL, MODEL_FIELD[parts[2]])
         if parts[2] == "noise":

@@ -49,6 +49,7 @@ DELAY_KEYS = ("network.comm.delay.value", "network.comm.delay.mean")
 LOSS_KEY = "network.comm.loss.p"
 NOISE_KEY = "network.sensing.noise.std"
 EVERY_KEY = "network.sensing.every"
+EVERY_S_KEY = "network.sensing.every_s"
 LINKS_KEY = "network.links"
 ALG_COLOURS = {1: "tab:orange", 2: "tab:blue"}
 
@@ -64,7 +65,9 @@ def fmt(x: float | None, digits: int = 3) -> str:
 
 
 def is_delay(key: str) -> bool:
-    """Whether ``key`` is a delay in seconds (written in ms): ``network.<channel>.delay.<parameter>``."""
+    """Whether ``key`` is a duration in seconds (written in ms): a delay's parameter or a sampling interval."""
+    if key == EVERY_S_KEY or (key.startswith("network.") and key.endswith(".every_s")):
+        return True
     return key in DELAY_KEYS or (key.startswith("network.") and ".delay." in key and not key.endswith((".kind", ".file",
                                  ".samples", ".shape")))  # fmt: skip
 
@@ -92,6 +95,7 @@ def _short_key(key: str) -> str:
         LOSS_KEY: "comm loss p",
         NOISE_KEY: "sensing noise std",
         EVERY_KEY: "sensing every (steps)",
+        EVERY_S_KEY: "sensing every",
         LINKS_KEY: "link overrides",
         "network.sensing.delay.value": "sensing delay",
         "network.sensing.loss.p": "sensing loss p",
@@ -207,7 +211,7 @@ def _combos(sw: Sweep, keys: Sequence[str]) -> list[tuple[Any, ...]]:
 
 
 def _label(keys: Sequence[str], combo: Sequence[Any]) -> str:
-    return ", ".join(f"{_short_key(k).split()[-1] if k != EVERY_KEY else 'every'} {fmt_value(k, v)}"
+    return ", ".join(f"{_short_key(k).split()[-1] if k not in (EVERY_KEY, EVERY_S_KEY) else 'every'} {fmt_value(k, v)}"
                      for k, v in zip(keys, combo, strict=True))  # fmt: skip
 
 
@@ -248,7 +252,7 @@ class MapData:
 
 def map_data(sw: Sweep) -> MapData | None:
     """The map's data, or None if the sweep lacks both algorithms, a sensing key or a comm key."""
-    sense_keys = [k for k in (NOISE_KEY, EVERY_KEY) if k in sw.grid]
+    sense_keys = [k for k in (NOISE_KEY, EVERY_KEY, EVERY_S_KEY) if k in sw.grid]
     comm_keys = [k for k in (sw.key(*DELAY_KEYS), LOSS_KEY) if k is not None and k in sw.grid]
     if sw.algorithms != [1, 2] or not sense_keys or not comm_keys:
         return None
@@ -617,8 +621,25 @@ def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
     return Section("Cost", text, [name]), facts
 
 
+def time_model_text(rows: Sequence[dict[str, Any]]) -> str:
+    """The time model of ``rows`` as the report names it: continuous-time, or digital at its control rate."""
+    models = {(r.get("time_model"), r.get("control_period_s")) for r in rows if r.get("time_model")}
+    if not models:
+        return "-"
+    out = []
+    for model, period in sorted(models, key=lambda m: (str(m[0]), m[1] or 0.0)):
+        if model == "digital" and period:
+            out.append(f"digital: control every {fmt(period * 1e3)} ms ({fmt(1 / period)} Hz), zero-order hold")
+        else:
+            out.append(str(model))
+    return "; ".join(out)
+
+
 def _sweeps_table(sweeps: Sequence[Sweep]) -> str:
-    lines = ["| folder | scenario | runs (cells x seeds) | grid | T, dt, tail |", "|---|---|---|---|---|"]
+    lines = [
+        "| folder | scenario | runs (cells x seeds) | grid | T, dt, tail | time model |",
+        "|---|---|---|---|---|---|",
+    ]
     for sw in sweeps:
         grid = "; ".join(f"`{k}` = " + ", ".join(fmt_value(k, v) for v in vs) for k, vs in sw.grid.items())
         run = sw.manifest.get("run", {})
@@ -626,9 +647,34 @@ def _sweeps_table(sweeps: Sequence[Sweep]) -> str:
         n_cells = len({r["cell"] for r in sw.rows})
         lines.append(
             f"| `{sw.path}` | `{sw.manifest.get('scenario')}` | {len(sw.rows)} ({n_cells} x {_seeds(sw)}) | {grid} "
-            f"| {rt} |"
+            f"| {rt} | {time_model_text(sw.rows)} |"
         )
     return "\n".join(lines)
+
+
+def _convergence_section(sw: Sweep) -> Section | None:
+    """The runs checked at dt / 2 and dt / 4: their cell, tail tracking error at dt and largest relative change."""
+    checked = [r for r in sw.rows if r.get("converged") is not None]
+    if not checked:
+        return None
+    keys = list(sw.grid)
+    cols = [*(_short_key(k) for k in keys), "seed", "tail tracking error at dt", "worst change", "converged"]
+    head = "| " + " | ".join(cols) + " |"
+    lines = [head, "|" + "---|" * (len(keys) + 4)]
+    for r in sorted(checked, key=lambda r: (r.get("_folder", ""), r["cell"], r["seed"])):
+        vals = " | ".join(fmt_value(k, r.get(k)) for k in keys)
+        worst = r.get("converge_worst_change")
+        lines.append(
+            f"| {vals} | {r['seed']} | {fmt(r.get(TRACK))} | {fmt(worst) if worst is not None else 'n/a'} "
+            f"| {'yes' if r['converged'] else '**no**'} |"
+        )
+    bad = sum(1 for r in checked if not r["converged"])
+    text = (
+        f"{len(checked)} of the {len(sw.rows)} runs were redone at dt / 2 and dt / 4 with every duration kept in "
+        f"seconds (`hetdat sweep --converge`); {bad} moved by more than their tolerance. The worst change is the "
+        "largest relative change of a tail metric between consecutive steps.\n\n" + "\n".join(lines)
+    )
+    return Section("Convergence in dt", text, [])
 
 
 def _team_text(sw: Sweep) -> str:
@@ -656,8 +702,10 @@ def _merge_text(mg: Merge) -> list[str]:
 def mark_convergence(rows: Sequence[dict[str, Any]], findings: list[str]) -> list[str]:
     """Each finding marked converged in dt or not, from the runs' ``converged`` column (``hetdat sweep --converge``).
 
-    A finding is drawn from many runs; it is marked converged only when every run of the
-    data set is, so no crossover or winner is stated from unconverged runs without saying so.
+    A finding is drawn from many runs; it is marked converged only when every checked run
+    of the data set is, and says how many were checked when only a sample was (a folder of
+    the same sweep run with ``--converge`` on part of the grid), so no crossover or winner
+    is stated from unconverged or unchecked runs without saying so.
     """
     vals = [r.get("converged") for r in rows]
     checked = [v for v in vals if v is not None]
@@ -669,6 +717,10 @@ def mark_convergence(rows: Sequence[dict[str, Any]], findings: list[str]) -> lis
     missing = len(vals) - len(checked)
     if bad == 0 and missing == 0:
         return [f"{f} [converged in dt: every run within its tolerance at dt, dt/2, dt/4]" for f in findings]
+    if bad == 0:
+        note = (f"[converged in dt where checked: all {len(checked)} checked runs (a sample of the {len(vals)}) within "
+                "their tolerance at dt, dt/2, dt/4; the others not checked]")  # fmt: skip
+        return [f"{f} {note}" for f in findings]
     note = (f"[NOT converged in dt: {bad} of {len(checked)} checked runs move by more than their tolerance between "
             f"dt, dt/2 and dt/4{f'; {missing} runs not checked' if missing else ''}]")  # fmt: skip
     return [f"{f} {note}" for f in findings]
@@ -719,6 +771,9 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         headline += facts[:1]
     # the findings are marked converged or not; the cost (counted, not integrated) is not a finding of the step
     headline = mark_convergence(main.rows, headline)
+    conv = _convergence_section(main)
+    if conv is not None:
+        sections.append(conv)
     sec, cost_facts = _cost_section(main, dest, "cost.png")
     sections.append(sec)
     headline += [f + "." for f in cost_facts]
