@@ -14,10 +14,12 @@ from sim.scenario.model import load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 STUDY, FILTER = EXAMPLES / "study-sensing-vs-comm.toml", EXAMPLES / "paper-filter.toml"
+# The study's former step (its sensor then sampled every step), whose findings moved when it was refined.
+OLD = ("run.dt=1e-3", "network.sensing.every=1")
 
 
 def test_rescale_keeps_durations_in_seconds() -> None:
-    scn = load(STUDY, ["network.sensing.every=2", "agents.3.period=2", "agents.3.offset=1"])
+    scn = load(STUDY, [*OLD, "network.sensing.every=2", "agents.3.period=2", "agents.3.offset=1"])
     fine = rescale(scn, 2)
     assert fine.run.dt == 5e-4 and fine.run.T == scn.run.T and fine.run.sample_dt == scn.run.sample_dt
     assert fine.network.sensing.every == 4  # a 2-step hold at 1e-3 is a 4-step hold at 5e-4
@@ -32,7 +34,7 @@ def test_rescale_keeps_durations_in_seconds() -> None:
 
 
 def test_rescale_equals_the_scenario_loaded_at_the_finer_step() -> None:
-    sets = ["algorithm.id=2", "network.comm.delay.value=0.002", "agents.2.period=3"]
+    sets = [*OLD, "algorithm.id=2", "network.comm.delay.value=0.002", "agents.2.period=3"]
     fine = rescale(load(STUDY, sets), 4)
     direct = load(STUDY, [*sets, "run.dt=2.5e-4", "agents.2.period=12", "algorithm.eps=" + repr(fine.options.eps)])
     assert fine.options.eps == direct.options.eps and fine.run.dt == direct.run.dt
@@ -54,7 +56,7 @@ def test_judge_uses_the_tolerance_a_floor_and_divergence() -> None:
 
 def _converge(tmp_path: Path, *sets: str) -> dict:
     argv = ["sim", str(STUDY), "--converge", "--json", "--no-figure", "--out", str(tmp_path)]
-    for s in sets:
+    for s in (*OLD, *sets):
         argv += ["--set", s]
     return argv
 
@@ -88,25 +90,25 @@ def test_the_run_table_setting_converges_too(tmp_path: Path, capsys: pytest.Capt
 def test_a_delay_that_is_whole_steps_only_at_the_finer_step_is_noted() -> None:
     from sim.results.convergence import step_notes
 
-    notes = step_notes(load(STUDY, ["algorithm.id=2", "network.comm.delay.value=0.0015"]))
+    notes = step_notes(load(STUDY, [*OLD, "algorithm.id=2", "network.comm.delay.value=0.0015"]))
     assert notes and "differ in delay" in notes[0]
-    assert not step_notes(load(STUDY, ["algorithm.id=2", "network.comm.delay.value=0.002"]))
+    assert not step_notes(load(STUDY, [*OLD, "algorithm.id=2", "network.comm.delay.value=0.002"]))
 
 
 def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path: Path, capsys) -> None:  # noqa: ANN001
-    short = ["run.T=10", "run.tail_from=5"]
+    short = ["run.T=10", "run.tail_from=5", *OLD]
     argv = ["sweep", str(STUDY), "--out", str(tmp_path / "sw"), "--jobs", "1", "--repeat", "1", "--converge"]
     for s in short:
         argv += ["--set", s]
-    keys = ["algorithm.id=1,2", "network.sensing.every=2", "network.comm.delay.value=0.002",
-            "network.sensing.noise.std=0", "network.comm.loss.p=0"]  # fmt: skip
+    keys = ["algorithm.id=1,2", "network.sensing.every_s=0.002", "network.comm.delay.value=0.002",
+            "network.sensing.noise.std=0", "network.comm.loss.p=0", "algorithm.adaptation=gradient"]  # fmt: skip
     grid = [x for k in keys for x in ("--grid", k)]
     assert main(argv + grid) == 0
     rows = json.loads((tmp_path / "sw" / "results.json").read_text())
     rows = [dict(zip(rows["columns"], r, strict=True)) for r in rows["data"]]
     by_alg = {r["algorithm"]: r for r in rows}
     for alg, r in by_alg.items():
-        sets = [*short, f"algorithm.id={alg}", "network.sensing.every=2", "network.comm.delay.value=0.002"]
+        sets = [*short, f"algorithm.id={alg}", "network.sensing.every_s=0.002", "network.comm.delay.value=0.002"]
         capsys.readouterr()
         assert main(_converge(tmp_path / f"sim{alg}", *sets)) == 0
         conv = json.loads(capsys.readouterr().out)["convergence"]

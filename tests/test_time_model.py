@@ -19,7 +19,9 @@ PAPER, FILTER, STUDY = EXAMPLES / "paper.toml", EXAMPLES / "paper-filter.toml", 
 
 @pytest.mark.parametrize("path", [PAPER, FILTER, STUDY])
 def test_eps_does_not_change_when_only_dt_changes(path: Path) -> None:
-    widths = {load(path, ["algorithm.mode=robust", f"run.dt={dt}"]).options.eps for dt in (1e-3, 5e-4, 2.5e-4, 1e-4)}
+    # the sensing interval given in steps, so that every dt is allowed (the study gives it in seconds)
+    sets = ["algorithm.mode=robust", "network.sensing.every=1"]
+    widths = {load(path, [*sets, f"run.dt={dt}"]).options.eps for dt in (1e-3, 5e-4, 2.5e-4, 1e-4)}
     assert len(widths) == 1
     scn = load(path, ["algorithm.mode=robust"])
     # the rule: the layer's time constant eps / k is fixed
@@ -27,7 +29,8 @@ def test_eps_does_not_change_when_only_dt_changes(path: Path) -> None:
     assert "tau_layer" in scn.eps_rule
 
 
-def test_auto_width_keeps_the_studys_values_at_dt_1e3() -> None:
+def test_auto_width_keeps_the_former_studys_values_at_its_finer_step() -> None:
+    assert load(STUDY).run.dt == 1.25e-4  # the former study ran at 1e-3 with these widths
     assert load(STUDY).options.eps == pytest.approx(0.0625, rel=1e-12)
     assert load(STUDY, ["algorithm.id=2"]).options.eps == pytest.approx(0.2908, rel=1e-3)
 

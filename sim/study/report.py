@@ -99,6 +99,8 @@ def _short_key(key: str) -> str:
         LINKS_KEY: "link overrides",
         "network.sensing.delay.value": "sensing delay",
         "network.sensing.loss.p": "sensing loss p",
+        "algorithm.adaptation": "adaptation",
+        "run.control_period_s": "control period",
     }.get(key, key)
 
 
