@@ -124,6 +124,32 @@ def test_report_marks_findings_by_the_converged_column() -> None:
     assert "[converged in dt" in mark_convergence([{"converged": True}, {"converged": True}], f)[0]
     (bad,) = mark_convergence([{"converged": True}, {"converged": False}, {"converged": None}], f)
     assert bad.startswith(f[0]) and "NOT converged in dt: 1 of 2 checked runs" in bad and "1 runs not checked" in bad
+    (sample,) = mark_convergence([{"converged": True}, {"converged": True}, {"converged": None}], f)
+    assert "converged in dt where checked: all 2 checked runs (a sample of the 3)" in sample
+
+
+def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path) -> None:
+    from sim.study.dataset import merge_sweeps, read_sweep
+    from sim.study.report import write_report
+
+    base = ["sweep", str(STUDY), "--jobs", "1", "--repeat", "1", "--set", "run.T=2", "--set", "run.tail_from=1"]
+    keys = ["algorithm.id=1,2", "algorithm.adaptation=gradient", "network.sensing.noise.std=0",
+            "network.comm.loss.p=0", "network.sensing.every_s=0.000125,0.002"]  # fmt: skip
+    grid = [x for k in keys for x in ("--grid", k)]
+    assert main([*base, "--out", str(tmp_path / "main"), *grid, "--grid", "network.comm.delay.value=0,0.002"]) == 0
+    check = [*base, "--out", str(tmp_path / "check"), "--converge", *grid, "--grid", "network.comm.delay.value=0.002"]
+    assert main(check) == 0
+    mg = merge_sweeps([read_sweep(tmp_path / "main"), read_sweep(tmp_path / "check")])
+    assert mg.merged == [str(tmp_path / "main"), str(tmp_path / "check")] and not mg.left_out
+    rows = mg.data.rows
+    assert len(rows) == 8 and mg.duplicates == 4  # the checked runs are the main sweep's, counted once
+    checked = [r for r in rows if r["converged"] is not None]
+    assert len(checked) == 4 and all(r["network.comm.delay.value"] == 0.002 for r in checked)
+    assert {r["_folder"] for r in checked} == {str(tmp_path / "check")}
+    text = write_report([tmp_path / "main", tmp_path / "check"], tmp_path / "report").read_text()
+    assert "## Convergence in dt" in text and "4 of the 8 runs were redone at dt / 2 and dt / 4" in text
+    assert "(a sample of the 8)" in text or "NOT converged in dt" in text
+    assert "continuous-time" in text
 
 
 def test_ctrl_c_during_the_reruns_keeps_what_ran(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -139,3 +165,12 @@ def test_ctrl_c_during_the_reruns_keeps_what_ran(tmp_path: Path, monkeypatch: py
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["complete"] is True and summ["convergence"] == {"converged": None, "interrupted": True}
     assert (tmp_path / "trajectory.npz").exists()
+
+
+def test_the_report_names_each_time_model() -> None:
+    from sim.study.report import time_model_text
+
+    assert time_model_text([{"time_model": "continuous-time", "control_period_s": 1.25e-4}]) == "continuous-time"
+    digital = time_model_text([{"time_model": "digital", "control_period_s": 1e-3}])
+    assert digital == "digital: control every 1 ms (1,000 Hz), zero-order hold"
+    assert time_model_text([{"time_model": None}]) == "-"
