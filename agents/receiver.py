@@ -125,7 +125,12 @@ class Counters:
     def dropped(self) -> int:
         """Every payload dropped: malformed, stale, implausible, foreign, duplicate, conflict, resent copy."""
         return (
-            self.malformed + self.stale + self.implausible + self.foreign + self.duplicate + self.conflict
+            self.malformed
+            + self.stale
+            + self.implausible
+            + self.foreign
+            + self.duplicate
+            + self.conflict
             + self.resend_copies
         )
 
@@ -537,12 +542,16 @@ class Receiver:
     def pending_inbox(self) -> Any:
         """:meth:`waiting_for` of the step begun last, as the inbox :meth:`attach` gave for that neighbour (or None).
 
-        What a lockstep wait asks after every delivery, in one call.
+        What a lockstep wait asks after every delivery, in one call. RuntimeError when the
+        awaited neighbour has no inbox attached (a wiring error, not a network one).
         """
         for row in self.rows:
             if row.lost:
                 continue
             if row.floor < row.need or (row.act and row.held_m not in row.buf):
+                if row.box is None:
+                    # None means "nothing awaited": an unattached row must not read as that.
+                    raise RuntimeError(f"neighbour {row.j}: awaited, but no inbox was attached for it")
                 return row.box
         return None
 

@@ -354,3 +354,15 @@ def test_clock_jitter_is_seeded_normal_and_per_agent() -> None:
     assert abs(z.mean()) < 3 * 0.002 / math.sqrt(len(z))
     assert 0.0019 < z.std() < 0.0021
     assert ClockJitter(0, 1, 0.0)(3) == 0.0
+
+
+def test_an_awaited_neighbour_without_an_inbox_is_a_wiring_error_not_nothing_awaited() -> None:
+    spec = agent(2, links_for(IDEAL))
+    rx = Receiver(spec, DT, N_STEPS, chunk=16)
+    rx.attach(2, "inbox of 2")  # 6 and 9 left unattached
+    rx.begin(0)
+    assert rx.waiting_for(0) == 2 and rx.pending_inbox() == "inbox of 2"
+    rx2 = Receiver(spec, DT, N_STEPS, chunk=16)
+    rx2.begin(0)
+    with pytest.raises(RuntimeError, match="neighbour 2: awaited, but no inbox was attached"):
+        rx2.pending_inbox()
