@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 
 from agents import messages as msg
 from agents.atomic import write_atomic
+from agents.endings import stop_on_signals
 from agents.transport import LinkWatch, Security, zenoh_config
 from router.security import SecurityError, add_security_args, security_from_args
 from sim.record import EXIT_BAD_INPUT
@@ -734,16 +735,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m sim.record``; SIGTERM and SIGINT stop the recorder cleanly."""
     args = build_parser().parse_args(argv)
     stop = threading.Event()
-
-    def on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
     try:
         security = security_from_args(args)
     except SecurityError as exc:
         print(f"hetdat recorder: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    previous = stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT))  # once: a second signal cannot deadlock set()
     try:
         settings = LiveSettings(
             args.run,
