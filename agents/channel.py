@@ -649,24 +649,29 @@ def delay_rows(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     return code, par, table, n_samples
 
 
-def _delay_loop(code, par, table, n_samples, key, base, m):  # noqa: ANN001, ANN202 - compiled, numba-typed
-    """The delay of message ``m`` (uint64) of one row as :func:`draw_delays` draws it, ``base`` its first purpose."""
+def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):  # noqa: ANN001, ANN202 - compiled, numba-typed
+    """The delay of message ``m`` (uint64) of one row as :func:`draw_delays` draws it, ``base`` its first purpose.
+
+    ``s1, s2`` are the row's streams of purposes ``base`` and ``base + 1`` (the first try's), drawn once per row.
+    """
     if code == 0:
         return par[0]
     if code == 1:
-        return _uniform_delay(par[1], par[2], _unit(_stream(key, np.uint64(base + 1)), m))
+        return _uniform_delay(par[1], par[2], _unit(s1, m))
     if code == 3:
-        return _pareto_delay(par[5], par[6], par[7], _unit(_stream(key, np.uint64(base + 1)), m))
+        return _pareto_delay(par[5], par[6], par[7], _unit(s1, m))
     if code == 4:
         n = n_samples
-        pick = min(np.int64(_unit(_stream(key, np.uint64(base + 1)), m) * n), n - 1)
+        pick = min(np.int64(_unit(s1, m) * n), n - 1)
         return table[pick]
     if code != 2:  # a row without delay in a table with some
         return 0.0
     mean, std = par[3], par[4]
     for t in range(_MAX_TRIES):
-        rad = _radius(_unit(_stream(key, np.uint64(base + 2 * t + 1)), m))
-        ang = _angle(_unit(_stream(key, np.uint64(base + 2 * t + 2)), m))
+        st1 = s1 if t == 0 else _stream(key, np.uint64(base + 2 * t + 1))
+        st2 = s2 if t == 0 else _stream(key, np.uint64(base + 2 * t + 2))
+        rad = _radius(_unit(st1, m))
+        ang = _angle(_unit(st2, m))
         cand = mean + std * (rad * np.cos(ang))
         if cand >= 0:
             return cand
@@ -687,15 +692,31 @@ def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_
     R, K = out_b.shape[1], out_b.shape[2]
     any_loss, any_ge, any_delay, any_dup = flags[0], flags[1], flags[2], flags[3]
     s_state, s_loss, s_dup = np.uint64(_P_STATE + 1), np.uint64(_P_LOSS + 1), np.uint64(_P_DUP + 1)
+    zero_steps = np.int64(_delay_steps(0.0, dt))
     for r in range(R):
         k = key[r]
         st_state, st_loss, st_dup = _stream(k, s_state), _stream(k, s_loss), _stream(k, s_dup)
+        # The first try's delay streams, and a constant delay's steps: once per row, not per message.
+        sd1, sd2 = _stream(k, np.uint64(_P_DELAY + 1)), _stream(k, np.uint64(_P_DELAY + 2))
+        su1, su2 = _stream(k, np.uint64(_P_DUP_DELAY + 1)), _stream(k, np.uint64(_P_DUP_DELAY + 2))
+        cr = code[r]
+        d_const = par[r][0] if cr == 0 else 0.0
+        steps_const = np.int64(_delay_steps(d_const, dt))
         is_ge, p, rr, lb, lg = loss[0, r] != 0.0, loss[1, r], loss[2, r], loss[3, r], loss[4, r]
         b = bad[r]
+        # Offered at m >= off with (m - off) % per == 0 and m % ev == 0: counters, not two modulos a step.
+        pr, o, e = per[r], off[r], ev[r]
+        next_pub = o if m0 <= o else o + (m0 - o + pr - 1) // pr * pr
+        next_ev = (m0 + e - 1) // e * e
         for c in range(K):
             m = m0 + c
             mu = np.uint64(m)
-            offered = (m - off[r]) % per[r] == 0 and m >= off[r] and m % ev[r] == 0
+            pub, fresh = m == next_pub, m == next_ev
+            if pub:
+                next_pub += pr
+            if fresh:
+                next_ev += e
+            offered = pub and fresh
             lost = False
             if offered and any_loss:
                 found = b
@@ -705,13 +726,25 @@ def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_
                 p_loss = lb if found and is_ge else lg
                 lost = _unit(st_loss, mu) < p_loss
             sent = offered and not lost
-            d = _delay_loop(code[r], par[r], table[r], n_samples[r], k, _P_DELAY, mu) if sent and any_delay else 0.0
+            d, ds = 0.0, zero_steps
+            if sent and any_delay:
+                if cr == 0:
+                    d, ds = d_const, steps_const
+                else:
+                    d = _delay_loop(cr, par[r], table[r], n_samples[r], k, _P_DELAY, sd1, sd2, mu)
+                    ds = np.int64(_delay_steps(d, dt))
             dup = sent and any_dup and _unit(st_dup, mu) < dup_p[r]
-            dd = _delay_loop(code[r], par[r], table[r], n_samples[r], k, _P_DUP_DELAY, mu) if dup and any_delay else 0.0
+            dd, dds = 0.0, zero_steps
+            if dup and any_delay:
+                if cr == 0:
+                    dd, dds = d_const, steps_const
+                else:
+                    dd = _delay_loop(cr, par[r], table[r], n_samples[r], k, _P_DUP_DELAY, su1, su2, mu)
+                    dds = np.int64(_delay_steps(dd, dt))
             out_b[0, r, c], out_b[1, r, c], out_b[2, r, c] = offered, lost, dup
             out_f[0, r, c], out_f[1, r, c] = d, dd
-            out_i[0, r, c] = m + np.int64(_delay_steps(d, dt)) if sent else -1
-            out_i[1, r, c] = m + np.int64(_delay_steps(dd, dt)) if dup else -1
+            out_i[0, r, c] = m + ds if sent else -1
+            out_i[1, r, c] = m + dds if dup else -1
         bad[r] = b
 
 
@@ -751,7 +784,7 @@ def schedule_loop(k0, n_steps, fb, ff, fi, reorder, stale_steps, flags, held0, w
     R, K = fb.shape[1], fb.shape[2]
     any_delay, any_dup, any_stale = flags[0], flags[1], flags[2]
     slow = any_delay or any_dup
-    best = np.full((R, K), -1, dtype=np.int64)
+    best = np.full((R, K) if slow else (1, 1), -1, dtype=np.int64)  # without delays a copy is usable at its step
     arrived = np.zeros(R, dtype=np.int64)
     n_pend, n_kept, n_ev, max_steps = 0, 0, 0, 0
     end = k0 + K
@@ -767,25 +800,32 @@ def schedule_loop(k0, n_steps, fb, ff, fi, reorder, stale_steps, flags, held0, w
         h, st = held0[r], was_stale[r]
         used = 0
         dsum = 0.0
+        dm = dmax[r]
+        # The row's counts in integers here, added to cnt once: the same sums as step by step.
+        n_off, n_lost, n_copies0, n_copies1, n_rise, n_stale, n_kept_r = 0, 0, 0, 0, 0, 0, 0
         for c in range(K):
             m = k0 + c
             offered, lost = fb[0, r, c], fb[1, r, c]
-            cnt[0, r] += offered
-            cnt[1, r] += lost
+            n_off += offered
+            n_lost += lost
+            b = -1
             for copy in range(2):
                 has = (offered and not lost) if copy == 0 else fb[2, r, c]
                 a = fi[copy, r, c]
                 if not has or a >= n_steps:
                     continue
-                cnt[2 + copy, r] += 1  # delivered, duplicated
+                if copy == 0:  # delivered, duplicated
+                    n_copies0 += 1
+                else:
+                    n_copies1 += 1
                 if any_delay:
                     d = ff[copy, r, c]
                     dsum += np.rint(d * 1e9)
-                    dmax[r] = max(dmax[r], d)
+                    dm = max(dm, d)
                     kept_r[n_kept], kept_d[n_kept] = r, d
                     n_kept += 1
                 else:
-                    kept_n[r] += 1
+                    n_kept_r += 1
                 if slow:
                     max_steps = max(max_steps, a - m)
                     if a < end:
@@ -795,8 +835,9 @@ def schedule_loop(k0, n_steps, fb, ff, fi, reorder, stale_steps, flags, held0, w
                         new_pend[0, n_pend], new_pend[1, n_pend], new_pend[2, n_pend] = r, a, m
                         n_pend += 1
                 else:  # usable at its own step, the newest there
-                    best[r, c] = m
-            b = best[r, c]
+                    b = m
+            if slow:
+                b = best[r, c]
             if reorder[r]:
                 if b >= 0:
                     h = b
@@ -813,13 +854,21 @@ def schedule_loop(k0, n_steps, fb, ff, fi, reorder, stale_steps, flags, held0, w
                 if stale != st:
                     ev[0, n_ev], ev[1, n_ev], ev[2, n_ev] = r, c, stale
                     n_ev += 1
-                    cnt[5, r] += stale  # stale_intervals: the rises
-                cnt[6, r] += stale
+                    n_rise += stale  # stale_intervals: the rises
+                n_stale += stale
                 st = stale
             active[r, c] = act
+        cnt[0, r] += n_off
+        cnt[1, r] += n_lost
+        cnt[2, r] += n_copies0
+        cnt[3, r] += n_copies1
         if slow:
             cnt[4, r] += arrived[r] - used
+        cnt[5, r] += n_rise
+        cnt[6, r] += n_stale
         cnt[7, r] += np.int64(dsum)
+        dmax[r] = dm
+        kept_n[r] += n_kept_r
         if K:
             held0[r], was_stale[r] = h, st
     return n_pend, n_kept, n_ev, max_steps
@@ -928,7 +977,6 @@ class LinkCounts:
             z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
             np.zeros(n), np.zeros((n, HIST_BINS), dtype=np.int32),
         )  # fmt: skip
-
 
     FIELDS = (
         "offered",
@@ -1179,6 +1227,9 @@ class LoopSchedule(Schedule):
         self._pend = np.zeros((3, 0), dtype=np.int64)
         self._dmax = self.counts.delay_max
         self._ints = np.zeros((8, tab.n), dtype=np.int64)
+        code, par = self._cols[6], self._cols[7]
+        # Constant delays (or none) only: a row's every copy falls in one histogram bin, judged once here.
+        self._const_bins = delay_bins(np.where(code == 0, par[:, 0], 0.0)) if bool((code <= 0).all()) else None
 
     def advance(self, K: int) -> ScheduleChunk:
         """The schedule of the next ``K`` steps, as :meth:`Schedule.advance` gives it."""
@@ -1202,7 +1253,11 @@ class LoopSchedule(Schedule):
         )  # fmt: skip
         for n, name in enumerate(LinkCounts.FIELDS[:8]):
             getattr(cnt, name)[:] += ints[n]
-        if self._any_delay:
+        if self._any_delay and self._const_bins is not None:
+            cnt.delay_hist[np.arange(R), self._const_bins] += np.bincount(kept_r[:n_kept], minlength=R).astype(
+                cnt.delay_hist.dtype
+            )
+        elif self._any_delay:
             _add_bins(cnt.delay_hist, kept_r[:n_kept], delay_bins(kept_d[:n_kept]))
         else:
             cnt.delay_hist[:, 0] += kept_n.astype(cnt.delay_hist.dtype)

@@ -273,13 +273,17 @@ def test_delay_histogram_quantiles_within_a_bin():
 
 
 def _loop_links() -> list[Link]:
-    """Rows of every delay kind, both loss models, duplicates, noise, sender periods and offsets, one ideal row."""
+    """Rows of every delay kind, both loss models, duplicates, noise, sender periods and offsets, one ideal row.
+
+    The constant delay is duplicated too: its copies take the delay's steps worked out once per row.
+    """
     models = [
         ChannelModel(delay=Delay("normal", mean=0.02, std=0.005), loss=Loss("gilbert-elliott", p=0.01, r=0.3)),
         ChannelModel(delay=Delay("normal", mean=0.0, std=0.01), duplicate=0.3),
         ChannelModel(delay=Delay("uniform", low=0.001, high=0.03), loss=Loss("bernoulli", p=0.2)),
         ChannelModel(delay=Delay("pareto", scale=0.002, shape=1.5, cap=0.1), duplicate=0.5),
         ChannelModel(delay=Delay("empirical", samples=(0.0, 0.004, 0.011))),
+        ChannelModel(delay=Delay("constant", value=0.005), loss=Loss("bernoulli", p=0.1), duplicate=0.2),
         ChannelModel(
             noise_std=0.01, every=3, loss=Loss("gilbert-elliott", p=0.05, r=0.2, loss_bad=0.9, loss_good=0.01)
         ),
@@ -353,3 +357,23 @@ def test_loop_schedule_equals_schedule_in_any_chunking(compiled_loop: bool) -> N
             assert b.max_delay_steps() == a.max_delay_steps()
     np.testing.assert_array_equal(b.stale_log_array(), a.stale_log_array())
     assert len(a.stale_log) > 0 and a.counts.discarded_old.sum() > 0 and a.counts.duplicated.sum() > 0
+
+
+def test_loop_schedule_with_constant_delays_only_counts_as_schedule() -> None:
+    """Constant delays only (the histogram bin of each row judged once): the same counts as Schedule's."""
+    from agents.channel import LoopSchedule
+    from sim.engine import compiled
+
+    models = [
+        ChannelModel(delay=Delay("constant", value=0.005), loss=Loss("bernoulli", p=0.1)),
+        ChannelModel(delay=Delay("constant", value=0.0203), duplicate=0.3),
+        ChannelModel(loss=Loss("bernoulli", p=0.3)),  # no delay, in a table with some
+    ]
+    tab = link_table([Link("comm", n, n + 1, mo, seed=5, src_period=1 + n) for n, mo in enumerate(models)], DT)
+    a, b = Schedule(tab, DT, 900), LoopSchedule(tab, DT, 900, compiled.CHANNEL_LOOPS)
+    for K in (250, 1, 700):
+        x, y = a.advance(K), b.advance(K)
+        np.testing.assert_array_equal(y.held, x.held)
+        for f in LinkCounts.FIELDS:
+            np.testing.assert_array_equal(getattr(b.counts, f), getattr(a.counts, f), err_msg=f)
+    assert (a.counts.delay_hist[:, 1:].sum(axis=1) > 0).tolist() == [True, True, False]

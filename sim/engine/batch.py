@@ -276,7 +276,7 @@ def simulate_batch(
                 if alg == 2:
                     bt = np.ascontiguousarray(law.filter_gain(*refs, eta1, gamma1)[..., 0])  # (kk, N, B)
                 if feed is not None:
-                    feed.start_chunk(kk)
+                    feed.start_chunk(kk, diverged)
                 arrays = (feed or no_feed).arrays()
                 ring_len = feed.L if feed is not None else 1
                 noise_on = feed is not None and feed.noise_dim > 0

@@ -116,6 +116,44 @@ fates_loop = CHANNEL_LOOPS["fates_loop"]
 noise_loop = CHANNEL_LOOPS["noise_loop"]
 
 
+# --------------------------------------------------------------------------- a chunk's link schedule
+@numba.njit(cache=True)
+def lay_out_chunk(held, prev, active, B, NB, L, row_sender, skip, vbounds, rows, src, msg, active_t, all_active):  # noqa: ANN001, ANN201, E501
+    """The changes of the held messages of a chunk, variant by variant, step by step, row by row; their count.
+
+    ``held, active`` (R, K) are the schedule's, ``prev`` (R,) the held messages
+    before the chunk; row ``r = e * B + b``. A variant with ``skip[b]`` (diverged:
+    the loop never steps it again) gets no changes. Writes ``vbounds`` (B, K + 1): the
+    changes of variant b at step c are ``vbounds[b, c]:vbounds[b, c + 1]`` of
+    ``rows`` (the held row), ``msg`` (its new message) and ``src`` (the ring row of
+    that message: ``(msg % L) * NB + row_sender[r]``); ``active_t`` (K, R) the
+    transposed ``active`` and ``all_active`` (K,) whether every row is active.
+    """
+    R, K = held.shape[0], held.shape[1]
+    M = R // B
+    n = 0
+    for b in range(B):
+        for c in range(K):
+            vbounds[b, c] = n
+            if skip[b]:
+                continue
+            for e in range(M):
+                r = e * B + b
+                h = held[r, c]
+                if h != (prev[r] if c == 0 else held[r, c - 1]):
+                    rows[n], msg[n], src[n] = r, h, (h % L) * NB + row_sender[r]
+                    n += 1
+        vbounds[b, K] = n
+    all_active[:] = True
+    for r in range(R):
+        for c in range(K):
+            a = active[r, c]
+            active_t[c, r] = a
+            if not a:
+                all_active[c] = False
+    return n
+
+
 # --------------------------------------------------------------------------- samples
 @numba.njit(cache=True)
 def record(s, b, lim, alg, kinds, x, v, th, pf, qf, rec_x, rec_v, rec_th, rec_p, rec_q):  # noqa: ANN001, ANN201

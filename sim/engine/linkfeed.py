@@ -10,7 +10,7 @@ longest delay drawn so far, and each row's held value. At each step it writes
 the senders' values of that step into the ring, then copies the value of every
 message that becomes held at that step (plus its sensing noise) into the held
 values; the laws read those, masked by the schedule's ``active``. The schedule
-is drawn here a chunk at a time (the draws and the held messages compiled, the layout in numpy); the compiled loop
+is drawn here a chunk at a time (the draws, the held messages and their layout compiled); the compiled loop
 (:func:`sim.engine.compiled.run_chunk`) does the per-step copies, variant by
 variant, from :meth:`LinkFeed.arrays`.
 
@@ -69,14 +69,9 @@ class LinkFeed:
         self.L = 1
         self.ring = np.zeros((self.L * self.N * self.B, width))
         self.held = np.zeros((R, width))
-        self._chunk_k0 = 0
-        self._bounds = np.zeros(1, dtype=np.int64)
         self._rows = np.zeros(0, dtype=np.int64)
         self._src_idx = np.zeros(0, dtype=np.int64)
         self._msg = np.zeros(0, dtype=np.int64)
-        self._noise = np.zeros((0, width))
-        self.active = np.zeros((0, R), dtype=bool)
-        self.all_active: list[bool] = []
         self._kernel: tuple[NDArray, ...] = ()
 
     @staticmethod
@@ -84,47 +79,39 @@ class LinkFeed:
         """What the compiled loop takes in place of a feed when every link is ideal (it reads none of it)."""
         return _Idle(width)
 
-    def start_chunk(self, K: int) -> None:
-        """Draw the schedule of the next ``K`` steps and lay out the held-value changes per step."""
+    def start_chunk(self, K: int, diverged: NDArray) -> None:
+        """Draw the schedule of the next ``K`` steps and lay out the held-value changes per variant and step.
+
+        The schedule and its counts cover every variant; a ``diverged`` variant, which the
+        compiled loop no longer steps, gets no held-value changes, so no sensing noise is drawn
+        for it (each draw is indexed by its link and message, so the others' are the same).
+        """
         prev = self.sched.held.copy()
         k0 = self.sched.k
         ch = self.sched.advance(K)
+        K = ch.held.shape[1]
         # A copy drawn now is read on arrival from the ring: keep that many steps of the senders.
         self._grow(self.sched.last_max_delay_steps + 1, k0)
-        c, r = ch.changes(prev)
-        m = ch.held[r, c]
-        self._chunk_k0 = k0
-        self._bounds = np.searchsorted(c, np.arange(K + 1))
-        self._rows = r
-        self._msg = m
-        self._src_idx = (m % self.L) * (self.N * self.B) + self._row_sender[r]
+        R = self.M * self.B
+        if len(self._rows) < R * K:  # room for a change on every row at every step; reused chunk after chunk
+            self._rows, self._src_idx, self._msg = (np.empty(R * K, dtype=np.int64) for _ in range(3))
+        vbounds = np.empty((self.B, K + 1), dtype=np.int64)
+        active = np.empty((K, R), dtype=bool)
+        all_active = np.empty(K, dtype=bool)
+        # The changes in (variant, step, row) order, each with the ring row of its message: compiled, as the
+        # numpy layout (changes, a stable sort by variant and step) took as long as the draws.
+        n = compiled.lay_out_chunk(
+            ch.held, prev, ch.active, self.B, self.N * self.B, self.L, self._row_sender, diverged,
+            vbounds, self._rows, self._src_idx, self._msg, active, all_active,
+        )  # fmt: skip
+        rows, msg = self._rows[:n], self._msg[:n]
+        noise = np.zeros((n if self.noise_dim else 0, self.W))
         if self.noise_dim:
-            noise = np.zeros((len(r), self.W))
-            drawn = np.empty((len(r), self.noise_dim))
-            compiled.noise_loop(self.tab.key, self.tab.noise_std, r, m, drawn)  # draw_noise's draws, compiled
-            noise[:, : self.noise_dim] = drawn
-            self._noise = noise
-        self.active = np.ascontiguousarray(ch.active.T)  # one contiguous row per step
-        self.all_active = self.active.all(axis=1).tolist()  # steps at which no link needs masking
-        # The compiled loop runs variant by variant: the changes ordered by (variant, step), stable.
-        if self.B == 1:  # already in step order
-            order = np.arange(len(r))
-            vbounds = self._bounds[None, :].astype(np.int64)
-        else:
-            b_of = r % self.B
-            order = np.argsort(b_of * (K + 1) + c, kind="stable")
-            key = (b_of * (K + 1) + c)[order]
-            starts = np.arange(self.B)[:, None] * (K + 1) + np.arange(K + 1)[None, :]
-            vbounds = np.searchsorted(key, starts).astype(np.int64)  # (B, K + 1)
-        noise = self._noise[order] if self.noise_dim else np.zeros((0, self.W))
-        self._kernel = (
-            vbounds,
-            np.ascontiguousarray(r[order], dtype=np.int64),
-            np.ascontiguousarray(self._src_idx[order], dtype=np.int64),
-            np.ascontiguousarray(noise),
-            self.active,
-            np.asarray(self.all_active, dtype=bool),
-        )
+            drawn = noise if self.noise_dim == self.W else np.empty((n, self.noise_dim))
+            compiled.noise_loop(self.tab.key, self.tab.noise_std, rows, msg, drawn)  # draw_noise's draws, compiled
+            if drawn is not noise:
+                noise[:, : self.noise_dim] = drawn
+        self._kernel = (vbounds, rows, self._src_idx[:n], noise, active, all_active)
 
     def arrays(self) -> tuple[NDArray, ...]:
         """The chunk as :func:`sim.engine.compiled.run_chunk` takes it.
