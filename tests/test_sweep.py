@@ -514,3 +514,28 @@ def test_a_networked_run_folder_is_named_by_its_values_not_its_cell_number():
     assert a == cell_folder(Cell(5, 1, (0.002, 2.0), 7, ()))  # renumbered by a grown grid: the same folder
     assert a != cell_folder(Cell(0, 0, (0.004, 2), 7, ())) and a != cell_folder(Cell(0, 0, (0.002, 2), 8, ()))
     assert a.endswith("-seed7")
+
+
+def test_workers_are_forked_only_from_a_process_without_other_threads():
+    """A thread in the parent (a Dask client, a progress monitor) means spawned workers; none, forked from it."""
+    import multiprocessing
+    import threading
+
+    from sim.study.executors import pool_context
+
+    task = make_tasks(*_tiny_plan_runs(), jobs=1)[0]
+    if "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
+        assert pool_context(task).get_start_method() == "fork"
+    release = threading.Event()
+    other = threading.Thread(target=release.wait)
+    other.start()
+    try:
+        assert pool_context(task).get_start_method() == "spawn"
+    finally:
+        release.set()
+        other.join()
+
+
+def _tiny_plan_runs():
+    plan = make_plan(PAPER, TINY)
+    return plan.cells, plan.scenarios

@@ -8,6 +8,7 @@ at a time, each checked against its in-process twin.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -31,12 +32,15 @@ from sim.study.plan import Cell, Plan, Task
 from sim.study.store import write_shared
 
 CLUSTER_TIMEOUT_S = 20.0  # to reach a Dask scheduler
+FORK = True  # workers forked from a parent with the engine loaded (see pool_context); False: always spawned
+WARM_STEPS = 10  # steps of the run that loads the engine in the parent
 
 
 def _worker_init() -> None:  # pragma: no cover - runs in the pool's processes
     # The parent decides what a Ctrl-C means (write what finished, stop the pool);
     # a worker must not die of the terminal's SIGINT on its own, nor outlive the parent.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # forked, it has the parent's handler: terminate() must kill
     try:
         import ctypes
 
@@ -100,9 +104,7 @@ def run_local(
                 raise Interrupted
             on_rows(rows)
         return
-    # spawn, not fork: the parent may have threads (tqdm's monitor, a Dask client), and
-    # a forked copy of a threaded process can deadlock.
-    ctx = multiprocessing.get_context("spawn")
+    ctx = pool_context(tasks[0])
     q: queue.Queue = queue.Queue()
     pool = ctx.Pool(min(jobs, len(tasks)), initializer=_worker_init)
     try:
@@ -115,6 +117,31 @@ def run_local(
     finally:
         pool.terminate()  # the batches in flight, if any, are lost: they were never written
         pool.join()
+
+
+def pool_context(task: Task) -> Any:
+    """The processes' start method: forked from this process with the engine loaded, unless a thread runs here.
+
+    A spawned worker imports numba and the engine and loads the compiled code from its cache
+    before its first run, about a second each (docs/decisions.md); forked, it has them already.
+    A forked copy of a process with other threads (a Dask client, a progress monitor) can
+    deadlock on a lock one of them held, so then the workers are spawned.
+    """
+    if FORK and "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
+        warm_engine(task)
+        if threading.active_count() == 1:  # loading the engine started none
+            return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
+def warm_engine(task: Task) -> None:
+    """Load the compiled engine in this process, from its cache, by a few steps of ``task``'s first run."""
+    import sim.results.summary  # noqa: F401 - what run_task imports, so that a forked worker has it
+    from sim.engine.batch import simulate_batch
+
+    scn = task.variants[0]
+    short = dataclasses.replace(scn.run, T=WARM_STEPS * scn.run.dt, tail_from=0.0)
+    simulate_batch([dataclasses.replace(scn, run=short)])
 
 
 def run_cluster(

@@ -64,19 +64,31 @@ TWIN_TOL = 1e-9
 
 
 # --------------------------------------------------------------------------- progress
+def _bar_class() -> type:
+    from tqdm import tqdm
+
+    class Bar(tqdm):
+        """tqdm without its monitor thread: the sweep forks its workers only from a process without other threads."""
+
+        monitor_interval = 0
+
+    return Bar
+
+
 class Progress:
     """A tqdm bar on a terminal; plain lines (tqdm's own meter text) when stderr is not one."""
 
     def __init__(self, total: int, initial: int, label: str, stream: Any = None) -> None:
         from tqdm import tqdm
 
+        bar_class = _bar_class()
         self.stream = stream or sys.stderr
         self.total, self.n, self.initial = total, initial, initial
         self.start = time.perf_counter()
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._tqdm = tqdm
         self.bar = (
-            tqdm(total=total, initial=initial, desc=label, unit="run", file=self.stream, dynamic_ncols=True)
+            bar_class(total=total, initial=initial, desc=label, unit="run", file=self.stream, dynamic_ncols=True)
             if self.tty
             else None
         )
