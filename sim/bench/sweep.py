@@ -12,8 +12,9 @@ reads only the sensing channel, so its 24 cells are 2 distinct runs (one per
 sensing noise), and Algorithm 2's are 12 (one per delay and loss). So that the
 figure is not mistaken for the engine's speed on 48 runs,
 ``cells_per_minute_every_cell_simulated`` times the same sweep with every cell
-simulated (one repeat); ``runs_per_minute`` is the same figure counted in runs
-(one seed a cell: 48 runs, every one simulated).
+simulated (one repeat, timed first, so that it counts the parent process loading the
+compiled engine, which its workers are forked with); ``runs_per_minute`` is the same
+figure counted in runs (one seed a cell: 48 runs, every one simulated).
 
 ``naive_runs_per_minute`` is what the naive reference loop of
 :mod:`sim.bench.naive` would do on the same cores: one of the sweep's runs
@@ -84,10 +85,11 @@ def bench_sweep(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     # The machine may be shared: the load says how much of it the sweep had.
     load_before = os.getloadavg()[0]
     rep = 1 if quick else repeats
+    # Every cell simulated first: its parent process loads the engine (to fork the workers from) in the time counted.
+    every = _one(T, jobs, False)
     runs = [_one(T, jobs, True) for _ in range(rep)]
     walls = [r["wall_s"] for r in runs]
     cells = runs[0]["cells"]
-    every = _one(T, jobs, False)
     med = statistics.median(walls)
     cpm = 60.0 * cells / med
     rpm = 60.0 * cells / every["wall_s"]  # one seed a cell: every cell is one run
