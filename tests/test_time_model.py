@@ -131,6 +131,9 @@ def test_a_one_step_duration_given_in_seconds_keeps_its_length_when_the_step_is_
     assert fine_steps.network.sensing.every == 1 and {a.period for a in fine_steps.agents} == {1}
     assert fine_s.network.sensing.every == 4 and {a.period for a in fine_s.agents} == {4}
     assert {lk.model.every for lk in fine_s.links()} == {4} and {lk.src_period for lk in fine_s.links()} == {4}
+    # every_s = 0: a measurement at every step, no hold, at any dt (the continuous-time sensor)
+    cont = load(PAPER, ["network.sensing.every_s=0"])
+    assert cont.network.sensing.every == 1 and rescale(cont, 4).network.sensing.every == 1
     # an override given in steps keeps its own rule on its link
     over = load(PAPER, ["network.sensing.every_s=0.001", 'network.links=[{from=1,to=2,channel="sensing",every=1}]'])
     fine = rescale(over, 2)

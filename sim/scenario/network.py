@@ -92,23 +92,24 @@ class NetworkConfig:
     overrides : tuple of LinkOverride
         ``[[network.links]]`` in file order, at most one per (channel, from, to).
     every_in_s : frozenset of str
-        The channels whose ``every`` was given in seconds (``every_s``).
+        The channels whose ``every`` was given as a duration (``every_s`` > 0).
+    every_given : tuple of ((channel, from, to), bool)
+        For each link whose override gives a sampling interval: whether the override of that link gave its interval as a
+        duration (True: ``every_s`` > 0) or as steps (False: ``every``, or ``every_s = 0``);
+        links whose override gives neither follow their channel.
     """
 
     sensing: ChannelModel = IDEAL
     comm: ChannelModel = IDEAL
     overrides: tuple[LinkOverride, ...] = ()
     every_in_s: frozenset[str] = frozenset()
+    every_given: tuple[tuple[tuple[str, int, int], bool], ...] = ()
 
     def every_is_duration(self, channel: str, src: int, dst: int) -> bool:
-        """Whether link ``src -> dst``'s sampling interval was given in seconds (kept when the step is refined)."""
-        for o in self.overrides:
-            if (o.channel, o.src, o.dst) == (channel, src, dst):
-                if "every_s" in o.keys:
-                    return True
-                if "every" in o.keys:
-                    return False
-                break
+        """Whether link ``src -> dst``'s sampling interval is a duration (kept when the step is refined)."""
+        for link, held in self.every_given:
+            if link == (channel, src, dst):
+                return held
         return channel in self.every_in_s
 
     def channel(self, name: str) -> ChannelModel:
@@ -179,8 +180,19 @@ def parse_network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: 
         given = {k: v for k, v in e.items() if k not in _LINK_KEYS}
         model = replace(models[ch], **_channel_fields(given, where, base_dir, dt))
         overrides.append(LinkOverride(ch, src, dst, model, tuple(given)))
-    in_s = frozenset(ch for ch in CHANNELS if "every_s" in tab.get(ch, {}))
-    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides), in_s)
+    in_s = frozenset(ch for ch in CHANNELS if _held_for(tab.get(ch, {})))
+    given = tuple(
+        ((o.channel, o.src, o.dst), _held_for(entries[n]))
+        for n, o in enumerate(overrides)
+        if "every" in o.keys or "every_s" in o.keys
+    )
+    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides), in_s, given)
+
+
+def _held_for(tab: Mapping[str, Any]) -> bool:
+    """Whether ``tab`` gives its sampling interval as a duration: ``every_s`` above 0 (0 is every step)."""
+    v = tab.get("every_s", 0)
+    return isinstance(v, int | float) and not isinstance(v, bool) and v > 0
 
 
 def _channel_keys(tab: Mapping[str, Any], channel: str, where: str, extra: tuple[str, ...] = ()) -> None:
@@ -204,7 +216,8 @@ def _channel_fields(tab: Mapping[str, Any], where: str, base_dir: Path, dt: floa
     for k, v in tab.items():
         w = f"{where}.{k}"
         if k == "every_s":
-            out["every"] = whole_steps(v, dt, w)
+            # 0: a measurement at every step, no hold (the continuous-time sensor)
+            out["every"] = 1 if v == 0 and not isinstance(v, bool) else whole_steps(v, dt, w)
             continue
         if k == "delay":
             val: Any = _delay(v, w, base_dir)

@@ -81,6 +81,8 @@ def fmt_x(key: str, x: float | None) -> str:
 
 def fmt_value(key: str, v: Any) -> str:
     """A grid value as the report writes it (delays in ms, link overrides by their loss)."""
+    if key.endswith(".every_s") and v == 0 and not isinstance(v, bool):
+        return "every step"
     if is_delay(key) and isinstance(v, int | float) and not isinstance(v, bool):
         return f"{v * 1e3:g} ms"
     if key == LINKS_KEY:
