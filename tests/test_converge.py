@@ -147,7 +147,8 @@ def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path
     assert len(checked) == 4 and all(r["network.comm.delay.value"] == 0.002 for r in checked)
     assert {r["_folder"] for r in checked} == {str(tmp_path / "check")}
     text = write_report([tmp_path / "main", tmp_path / "check"], tmp_path / "report").read_text()
-    assert "## Convergence in dt" in text and "4 of the 8 runs were redone at dt / 2 and dt / 4" in text
+    # 4 checked rows: two Algorithm 1 runs (one per sensing interval) and one Algorithm 2 run standing for two
+    assert "## Convergence in dt" in text and "3 distinct runs (standing for 4 of the data set's 8 rows)" in text
     assert "(a sample of the 8)" in text or "NOT converged in dt" in text
     assert "continuous-time" in text
 

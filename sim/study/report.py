@@ -656,27 +656,47 @@ def _sweeps_table(sweeps: Sequence[Sweep]) -> str:
     return "\n".join(lines)
 
 
+def _unread(key: str, algorithm: Any) -> bool:
+    """Whether ``algorithm`` ignores grid key ``key``: Algorithm 1 reads only the sensing channel, 2 only comm."""
+    other = {1: "network.comm.", 2: "network.sensing."}.get(algorithm)
+    return other is not None and key.startswith(other)
+
+
 def _convergence_section(sw: Sweep) -> Section | None:
-    """The runs checked at dt / 2 and dt / 4: their cell, tail tracking error at dt and largest relative change."""
+    """The runs checked at dt / 2 and dt / 4: their cell, tail tracking error at dt and largest relative change.
+
+    A run stands for every cell that differs from it only in a channel its algorithm does not
+    read; it is listed once, with those values as ``-``.
+    """
     checked = [r for r in sw.rows if r.get("converged") is not None]
     if not checked:
         return None
     keys = list(sw.grid)
     cols = [*(_short_key(k) for k in keys), "seed", "tail tracking error at dt", "worst change", "converged"]
-    head = "| " + " | ".join(cols) + " |"
-    lines = [head, "|" + "---|" * (len(keys) + 4)]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * (len(keys) + 4)]
+    seen: set[str] = set()
+    runs = bad = 0
     for r in sorted(checked, key=lambda r: (r.get("_folder", ""), r["cell"], r["seed"])):
-        vals = " | ".join(fmt_value(k, r.get(k)) for k in keys)
+        alg = r.get("algorithm")
+        vals = " | ".join("-" if _unread(k, alg) else fmt_value(k, r.get(k)) for k in keys)
         worst = r.get("converge_worst_change")
-        lines.append(
+        line = (
             f"| {vals} | {r['seed']} | {fmt(r.get(TRACK))} | {fmt(worst) if worst is not None else 'n/a'} "
             f"| {'yes' if r['converged'] else '**no**'} |"
         )
-    bad = sum(1 for r in checked if not r["converged"])
+        if line in seen:
+            continue
+        seen.add(line)
+        lines.append(line)
+        runs += 1
+        bad += not r["converged"]
     text = (
-        f"{len(checked)} of the {len(sw.rows)} runs were redone at dt / 2 and dt / 4 with every duration kept in "
-        f"seconds (`hetdat sweep --converge`); {bad} moved by more than their tolerance. The worst change is the "
-        "largest relative change of a tail metric between consecutive steps.\n\n" + "\n".join(lines)
+        f"{runs} distinct runs (standing for {len(checked)} of the data set's {len(sw.rows)} rows) were redone at "
+        f"dt / 2 and dt / 4 with every duration kept in seconds (`hetdat sweep --converge`); {bad} moved by more "
+        "than their tolerance. The worst change is the largest relative change of a tail metric (tracking max and "
+        "RMS, mean, consensus) between consecutive steps. Algorithm 1 reads only the sensing channel and "
+        "Algorithm 2 only the comm channel: a run is listed once, with the other channel's values as -.\n\n"
+        + "\n".join(lines)
     )
     return Section("Convergence in dt", text, [])
 
