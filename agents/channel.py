@@ -748,8 +748,21 @@ def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_
         bad[r] = b
 
 
-def noise_loop(key, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, numba-typed
-    """:func:`draw_noise` as a loop: noise of message ``m[i]`` on row ``rows[i]`` into ``out`` (n, dim)."""
+def noise_streams(key, dim):  # noqa: ANN001, ANN201 - compiled, numba-typed
+    """The streams of :func:`draw_noise`'s draws per row, (R, dim + 1) uint64: what :func:`noise_loop` takes."""
+    streams = np.zeros((len(key), dim + 1), dtype=np.uint64)
+    for r in range(len(key)):
+        for c in range(0, dim, 2):
+            streams[r, c] = _stream(key[r], np.uint64(_P_NOISE + 2 * c + 1))
+            streams[r, c + 1] = _stream(key[r], np.uint64(_P_NOISE + 2 * c + 2))
+    return streams
+
+
+def noise_loop(streams, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, numba-typed
+    """:func:`draw_noise` as a loop: noise of message ``m[i]`` on row ``rows[i]`` into ``out`` (n, dim).
+
+    ``streams`` is :func:`noise_streams` of the rows' keys, made once per table rather than per message.
+    """
     dim = out.shape[1]
     for i in range(len(rows)):
         r = rows[i]
@@ -757,8 +770,8 @@ def noise_loop(key, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, numb
         if sd > 0:
             mu = np.uint64(m[i])
             for c in range(0, dim, 2):
-                rad = _radius(_unit(_stream(key[r], np.uint64(_P_NOISE + 2 * c + 1)), mu))
-                ang = _angle(_unit(_stream(key[r], np.uint64(_P_NOISE + 2 * c + 2)), mu))
+                rad = _radius(_unit(streams[r, c], mu))
+                ang = _angle(_unit(streams[r, c + 1], mu))
                 out[i, c] = sd * (rad * np.cos(ang))
                 if c + 1 < dim:
                     out[i, c + 1] = sd * (rad * np.sin(ang))
@@ -875,7 +888,7 @@ def schedule_loop(k0, n_steps, fb, ff, fi, reorder, stale_steps, flags, held0, w
 
 
 KERNELS = (_mix, _stream, _unit, _radius, _angle, _delay_steps, _uniform_delay, _pareto_delay, _delay_loop,
-           fates_loop, noise_loop, schedule_loop)  # fmt: skip
+           fates_loop, noise_streams, noise_loop, schedule_loop)  # fmt: skip
 """What :func:`bind` clones, callees first."""
 
 
@@ -1301,6 +1314,7 @@ __all__ = [
     "loop_columns",
     "message_fates",
     "noise_loop",
+    "noise_streams",
     "schedule_loop",
     "offered_steps",
     "uniforms",

@@ -304,10 +304,10 @@ def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
     if compiled_loop:
         from sim.engine import compiled
 
-        fates_fn, noise_fn = compiled.fates_loop, compiled.noise_loop
+        fates_fn, noise_fn, streams_fn = compiled.fates_loop, compiled.noise_loop, compiled.noise_streams
     else:
         plain = bind()
-        fates_fn, noise_fn = plain["fates_loop"], plain["noise_loop"]
+        fates_fn, noise_fn, streams_fn = plain["fates_loop"], plain["noise_loop"], plain["noise_streams"]
     tab = link_table(_loop_links(), 1e-3)
     cols = loop_columns(tab)
     bad_a = bad_b = None
@@ -321,7 +321,7 @@ def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
         assert a.lost.any() and a.duplicate.any() and (a.delay > 0).any()
         rows, m = np.arange(tab.n).repeat(40), np.tile(np.arange(40), tab.n)
         out = np.empty((len(rows), 3))
-        noise_fn(tab.key, tab.noise_std, rows, m, out)
+        noise_fn(streams_fn(tab.key, 3), tab.noise_std, rows, m, out)
     np.testing.assert_array_equal(out, draw_noise(tab, rows, m, 3))
     assert (out != 0).any()
 

@@ -114,6 +114,7 @@ arm_acceleration = _LAW["arm_acceleration"]
 CHANNEL_LOOPS = agents.channel.bind(_jit)
 fates_loop = CHANNEL_LOOPS["fates_loop"]
 noise_loop = CHANNEL_LOOPS["noise_loop"]
+noise_streams = CHANNEL_LOOPS["noise_streams"]
 
 
 # --------------------------------------------------------------------------- a chunk's link schedule

@@ -64,6 +64,7 @@ class LinkFeed:
         self.tab = link_table(links, dt)
         self.sched = LoopSchedule(self.tab, dt, n_steps, compiled.CHANNEL_LOOPS)  # Schedule's, compiled
         self.noise_dim = noise_dim if bool((self.tab.noise_std > 0).any()) else 0
+        self._streams = compiled.noise_streams(self.tab.key, self.noise_dim)  # draw_noise's, once per table
         R = self.M * self.B
         self._row_sender = (np.repeat(send, self.B) * self.B + np.tile(np.arange(self.B), self.M)).astype(np.int64)
         self.L = 1
@@ -108,7 +109,7 @@ class LinkFeed:
         noise = np.zeros((n if self.noise_dim else 0, self.W))
         if self.noise_dim:
             drawn = noise if self.noise_dim == self.W else np.empty((n, self.noise_dim))
-            compiled.noise_loop(self.tab.key, self.tab.noise_std, rows, msg, drawn)  # draw_noise's draws, compiled
+            compiled.noise_loop(self._streams, self.tab.noise_std, rows, msg, drawn)  # draw_noise's draws, compiled
             if drawn is not noise:
                 noise[:, : self.noise_dim] = drawn
         self._kernel = (vbounds, rows, self._src_idx[:n], noise, active, all_active)
