@@ -27,7 +27,6 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "agents.spec",
         "agents.agent",
     ),
-
     # the wire format, files an agent writes, the transport (Zenoh or in memory)
     ("agents.messages", "agents.atomic", "agents.agentfile", "agents.transport"),
     # the router and its access control

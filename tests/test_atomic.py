@@ -54,4 +54,3 @@ def test_parents_created_on_request(tmp_path: Path) -> None:
         write_atomic(target, b"1")
     write_atomic(target, b"1", parents=True)
     assert target.read_bytes() == b"1"
-

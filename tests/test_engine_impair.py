@@ -157,9 +157,7 @@ def test_delays_and_control_periods_against_an_independent_loop():
 
 def test_a_control_period_slows_what_the_agents_do():
     scn = load(FILTER, SHORT)
-    slow = from_dict(
-        {**_raw(FILTER, SHORT), "agents": [{**a, "period": 2} for a in _raw(FILTER, SHORT)["agents"]]}
-    )
+    slow = from_dict({**_raw(FILTER, SHORT), "agents": [{**a, "period": 2} for a in _raw(FILTER, SHORT)["agents"]]})
     a, b = simulate(scn), simulate(slow)
     assert not same(a, b)
     assert not b.diverged  # the automatic width is chosen for the slower controller's step

@@ -165,7 +165,7 @@ def test_a_team_of_100_draws_a_stated_sample_and_errors_over_everyone(tmp_path: 
 
     agents = "".join(
         f'[[agents]]\nid = {i}\nkind = "{"single" if i % 2 else "double"}"\nx0 = [{i % 7}.0]\n'
-        f"reference = {{ kind = \"constant\", value = [{i % 5}.0] }}\n"
+        f'reference = {{ kind = "constant", value = [{i % 5}.0] }}\n'
         for i in range(1, 101)
     )
     path = tmp_path / "big.toml"

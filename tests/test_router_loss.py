@@ -186,6 +186,7 @@ def test_the_recording_coverage_counts_what_the_agents_published(tmp_path: Path)
 
 def test_the_recorder_does_not_take_a_router_outage_for_every_agent_gone(tmp_path: Path) -> None:
     from sim.record import live as record
+
     now = [0.0]
     rec = record.open_recording(tmp_path / "r.rrd", live=True)
     try:
