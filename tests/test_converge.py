@@ -175,3 +175,19 @@ def test_the_report_names_each_time_model() -> None:
     digital = time_model_text([{"time_model": "digital", "control_period_s": 1e-3}])
     assert digital == "digital: control every 1 ms (1,000 Hz), zero-order hold"
     assert time_model_text([{"time_model": None}]) == "-"
+
+
+def test_a_finding_is_marked_by_the_runs_it_is_drawn_from() -> None:
+    from types import SimpleNamespace
+
+    from sim.study.report import rows_at
+
+    d, e = "network.comm.delay.value", "network.sensing.every_s"
+    rows = [
+        {"algorithm": 1, e: 0, d: 0.02, "converged": True},  # Algorithm 1 does not read the comm delay
+        {"algorithm": 2, e: 0.005, d: 0.002, "converged": True},  # nor Algorithm 2 the sensing hold
+        {"algorithm": 2, e: 0, d: 0.0, "converged": False},
+        {"algorithm": 1, e: 0.002, d: 0.002, "converged": False},
+    ]
+    got = rows_at(SimpleNamespace(rows=rows), {e: 0, d: 0.002})
+    assert got == rows[:2]

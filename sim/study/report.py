@@ -82,7 +82,7 @@ def fmt_x(key: str, x: float | None) -> str:
 def fmt_value(key: str, v: Any) -> str:
     """A grid value as the report writes it (delays in ms, link overrides by their loss)."""
     if key.endswith(".every_s") and v == 0 and not isinstance(v, bool):
-        return "every step"
+        return "none"  # a measurement at every step
     if is_delay(key) and isinstance(v, int | float) and not isinstance(v, bool):
         return f"{v * 1e3:g} ms"
     if key == LINKS_KEY:
@@ -97,7 +97,7 @@ def _short_key(key: str) -> str:
         LOSS_KEY: "comm loss p",
         NOISE_KEY: "sensing noise std",
         EVERY_KEY: "sensing every (steps)",
-        EVERY_S_KEY: "sensing every",
+        EVERY_S_KEY: "sensing hold",
         LINKS_KEY: "link overrides",
         "network.sensing.delay.value": "sensing delay",
         "network.sensing.loss.p": "sensing loss p",
@@ -215,7 +215,7 @@ def _combos(sw: Sweep, keys: Sequence[str]) -> list[tuple[Any, ...]]:
 
 
 def _label(keys: Sequence[str], combo: Sequence[Any]) -> str:
-    return ", ".join(f"{_short_key(k).split()[-1] if k not in (EVERY_KEY, EVERY_S_KEY) else 'every'} {fmt_value(k, v)}"
+    return ", ".join(f"{_short_key(k).split()[-1] if k != EVERY_KEY else 'every'} {fmt_value(k, v)}"
                      for k, v in zip(keys, combo, strict=True))  # fmt: skip
 
 
@@ -786,15 +786,16 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         skipped.append(f"tradeoff_map.png: {why}")
     else:
         sections.append(sec)
-        headline += [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
+        pairs = [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
+        headline += mark_convergence(main.rows, pairs)
     sec, why, facts, drifts = _asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
         skipped.append(f"asymmetric_loss.png: {why}")
     else:
         sections.append(sec)
-        headline += facts[:1]
-    # the findings are marked converged or not; the cost (counted, not integrated) is not a finding of the step
-    headline = mark_convergence(main.rows, headline)
+        lossy = [r for r in main.rows if isinstance(r.get(LINKS_KEY), list) and r[LINKS_KEY]]
+        headline += mark_convergence(lossy, facts[:1])
+    # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
     conv = _convergence_section(main)
     if conv is not None:
         sections.append(conv)
@@ -898,11 +899,13 @@ def _crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, s
         base = next((f for f in fs if all(_same(f.held[k], v) for k, v in first.items())), fs[0])
         n_cross = sum(f.result.crosses for f in fs)
         where = _held_short(sw, base.held)
-        facts.append(
+        fact = (
             f"Along {_short_key(key)}" + (f" ({where})" if where != "-" else "") + ": Algorithm 2's tail tracking "
             f"error {crossing_text(base)}; {_lower_text(base)}. It crosses in {n_cross} of the {len(fs)} held "
             "combinations the folders hold."
         )
+        # marked by the runs it is drawn from: the base combination's, along the key
+        facts.append(mark_convergence(rows_at(sw, base.held), [fact])[0])
         rows = ["| held | crossover | lower |", "|---|---|---|"]
         rows += [f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} |" for f in fs]
         blocks.append(f"### Along {_short_key(key)}\n\n" + "\n".join(rows))
@@ -917,6 +920,11 @@ def _crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, s
 
 def _same(a: Any, b: Any) -> bool:
     return canon(a) == canon(b)
+
+
+def rows_at(sw: Sweep, held: dict[str, Any]) -> list[dict[str, Any]]:
+    """The rows at the values ``held``, each algorithm matched only on the keys it reads."""
+    return [r for r in sw.rows if all(_unread(k, r.get("algorithm")) or _same(r.get(k), v) for k, v in held.items())]
 
 
 # --------------------------------------------------------------------------- comm maps
