@@ -189,5 +189,9 @@ def test_a_finding_is_marked_by_the_runs_it_is_drawn_from() -> None:
         {"algorithm": 2, e: 0, d: 0.0, "converged": False},
         {"algorithm": 1, e: 0.002, d: 0.002, "converged": False},
     ]
-    got = rows_at(SimpleNamespace(rows=rows), {e: 0, d: 0.002})
-    assert got == rows[:2]
+    grid = {"algorithm.id": [1, 2], e: [0, 0.002, 0.005], d: [0.0, 0.002, 0.02]}
+    sw = SimpleNamespace(rows=rows, grid=grid)
+    assert rows_at(sw, {e: 0, d: 0.002}) == rows[:2]
+    same_run = {**rows[0], d: 0.0}  # the Algorithm 1 run of rows[0], in the row of another comm value
+    sw.rows = [*rows, same_run]
+    assert rows_at(sw, {e: 0}) == rows[:3]  # the Algorithm 1 run counted once

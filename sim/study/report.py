@@ -787,7 +787,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     else:
         sections.append(sec)
         pairs = [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
-        headline += mark_convergence(main.rows, pairs)
+        headline += mark_convergence(rows_at(main, {}), pairs)
     sec, why, facts, drifts = _asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
         skipped.append(f"asymmetric_loss.png: {why}")
@@ -923,8 +923,21 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def rows_at(sw: Sweep, held: dict[str, Any]) -> list[dict[str, Any]]:
-    """The rows at the values ``held``, each algorithm matched only on the keys it reads."""
-    return [r for r in sw.rows if all(_unread(k, r.get("algorithm")) or _same(r.get(k), v) for k, v in held.items())]
+    """The runs at the values ``held``, each algorithm matched only on the keys it reads, each run once.
+
+    An Algorithm 1 run stands for a row at every comm value (and an Algorithm 2 run for every
+    sensing value): such rows are one run, counted once.
+    """
+    out, seen = [], set()
+    for r in sw.rows:
+        alg = r.get("algorithm")
+        if not all(_unread(k, alg) or _same(r.get(k), v) for k, v in held.items()):
+            continue
+        run = (alg, r.get("seed"), tuple(canon(r.get(k)) for k in sw.grid if not _unread(k, alg)))
+        if run not in seen:
+            seen.add(run)
+            out.append(r)
+    return out
 
 
 # --------------------------------------------------------------------------- comm maps
