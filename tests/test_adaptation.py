@@ -159,3 +159,12 @@ def test_the_summary_names_the_adaptation_law() -> None:
         scn = load(STUDY, ["algorithm.id=1", "run.T=0.05", "run.tail_from=0", *sets])
         opts = summary(scn, simulate(scn))["options"]
         assert (opts["adaptation"], opts["sigma"]) == (law, sigma)
+
+
+def test_a_leak_faster_than_the_control_interval_is_refused() -> None:
+    sets = ["algorithm.adaptation=sigma", "run.dt=1e-3"]
+    assert load(EXAMPLES / "paper.toml", [*sets, "algorithm.sigma=999"]).options.leak == 999
+    with pytest.raises(ScenarioError, match=r"^algorithm\.sigma: 1000(\.0)? 1/s times the longest control interval"):
+        load(EXAMPLES / "paper.toml", [*sets, "algorithm.sigma=1000"])
+    with pytest.raises(ScenarioError, match=r"give algorithm\.sigma < 250 1/s"):
+        load(EXAMPLES / "paper.toml", [*sets, "algorithm.sigma=300", "agents.1.period=4"])

@@ -68,7 +68,7 @@ def test_an_unresolved_layer_warns_before_the_run_with_the_step_that_would_resol
     want = ACCURACY_RATIO * scn.options.eps / scn.stiffest_gain
     assert "dt k / eps = 1.6 > 0.25" in w and f"run.dt <= {want:.3g} would" in w
     assert not [w for w in load(PAPER, ["algorithm.mode=robust", "run.dt=1e-4"]).accuracy if w.startswith("run.dt:")]
-    assert not scn.warnings or all(w not in scn.warnings for w in scn.accuracy)  # kept apart from the scenario's
+    assert scn.accuracy and not set(scn.warnings) & set(scn.accuracy)  # kept apart from the scenario's
 
 
 def test_the_accuracy_warning_fires_on_the_paper_example_at_dt_1e3() -> None:

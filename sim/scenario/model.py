@@ -466,6 +466,14 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     warnings += _network_warnings(network, alg.id, run, specs)
     warnings += delay_resolution_warnings(network, alg.id, run.dt)
     max_period = max(s.get("period", 1) for s in specs)
+    interval = run.dt * max_period
+    if alg.sigma * interval >= 1:
+        # theta_hat moves by -h sigma (theta_hat - theta_hat(0)) per update: at h sigma >= 1 it overshoots
+        raise ScenarioError(
+            f"algorithm.sigma: {alg.sigma!r} 1/s times the longest control interval {interval:g} s is "
+            f"{alg.sigma * interval:.3g} >= 1, so each update would leak past theta_hat(0); "
+            f"give algorithm.sigma < {1 / interval:.3g} 1/s"
+        )
     options, eps_rule = _options(alg, run, stiffest, max_period)
     accuracy = accuracy_warnings(options, stiffest, run.dt, max_period, alg.gains.alpha, specs)
     agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
