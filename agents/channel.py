@@ -1064,9 +1064,20 @@ class Schedule:
     fates : callable, optional
         What draws the messages' fates, as :func:`message_fates` (the default) is
         called; the engine passes its compiled :func:`fates_loop`, the same draws.
+    log_groups : ndarray of int, shape (R,), optional
+        Each row's group (the engine's: its variant): the stale log keeps the first
+        :data:`STALE_LOG_MAX` intervals of each group, as each group's schedule alone
+        would. None: one group.
     """
 
-    def __init__(self, tab: LinkTable, dt: float, n_steps: int, fates: Callable[..., Fates] | None = None) -> None:
+    def __init__(
+        self,
+        tab: LinkTable,
+        dt: float,
+        n_steps: int,
+        fates: Callable[..., Fates] | None = None,
+        log_groups: NDArray | None = None,
+    ) -> None:
         self.tab = tab
         self._fates = fates or message_fates
         self.dt = float(dt)
@@ -1078,6 +1089,8 @@ class Schedule:
         # Stale intervals as (row, first stale step, first fresh step or -1 while open), the first STALE_LOG_MAX.
         self.stale_log: list[list[int]] = []
         self._open: dict[int, int] = {}
+        self._log_groups = None if log_groups is None else np.asarray(log_groups, dtype=np.int64).tolist()
+        self._logged: dict[int, int] = {}  # intervals logged per group (with groups)
         self.bad = np.zeros(R, dtype=bool)
         self.counts = LinkCounts.zeros(R)
         # Copies in flight: row, usable-from step, message step.
@@ -1197,9 +1210,12 @@ class Schedule:
         """Record where stale intervals open and close (rises and falls of shape (R, K)), in step order."""
         rr, cc = np.nonzero(rise | fall)
         order = np.lexsort((rr, cc))
+        groups, logged = self._log_groups, self._logged
         for r, c in zip(rr[order].tolist(), cc[order].tolist(), strict=True):
             if rise[r, c]:
-                if len(self.stale_log) < STALE_LOG_MAX:
+                g = 0 if groups is None else groups[r]
+                if (len(self.stale_log) if groups is None else logged.get(g, 0)) < STALE_LOG_MAX:
+                    logged[g] = logged.get(g, 0) + 1
                     self._open[r] = len(self.stale_log)
                     self.stale_log.append([r, k0 + c, -1])
             elif r in self._open:
@@ -1230,10 +1246,14 @@ class LoopSchedule(Schedule):
     n_steps : int
     loops : dict
         :func:`bind`'s result (``numba.njit``-wrapped in the engine).
+    log_groups : ndarray of int, shape (R,), optional
+        As :class:`Schedule`'s.
     """
 
-    def __init__(self, tab: LinkTable, dt: float, n_steps: int, loops: dict[str, Any]) -> None:
-        super().__init__(tab, dt, n_steps)
+    def __init__(
+        self, tab: LinkTable, dt: float, n_steps: int, loops: dict[str, Any], log_groups: NDArray | None = None
+    ) -> None:
+        super().__init__(tab, dt, n_steps, log_groups=log_groups)
         self._loops = loops
         self._cols = loop_columns(tab)
         self._flags = np.array([self._any_delay, self._any_dup, self._any_stale])

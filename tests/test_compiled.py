@@ -107,7 +107,7 @@ def test_a_diverging_variant_stops_alone_and_the_others_run_on() -> None:
     assert batch.diverged.tolist() == [True, False] and batch.diverged_at[0] == 0.0
     assert np.isnan(batch.x[0]).all()
     assert same(batch.variant(1).x, simulate(calm).x)
-    assert batch.steps_done == calm.run.n_steps
+    assert batch.steps_done == calm.run.n_steps and batch.variant(0).steps_done == 0  # the run's; the variant's
     alone = simulate(wild)
     assert alone.diverged and alone.steps_done == 0 and np.isnan(alone.x).all()
 

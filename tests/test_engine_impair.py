@@ -95,6 +95,61 @@ def test_a_batch_of_differently_impaired_variants_equals_the_runs_one_by_one(pat
             assert np.array_equal(getattr(one.link_counts, f), getattr(got.link_counts, f)), (n, f)
 
 
+STUDY = ROOT / "examples" / "study-sensing-vs-comm.toml"
+# Algorithm 1 at dt = 1e-3 without a hold and a fixed narrow boundary layer: sensing noise diverges it.
+DIVERGING = ["run.dt=1e-3", "run.T=12", "run.tail_from=6", "network.sensing.every=1", "algorithm.eps=0.0625"]
+LOSSY = ['network.sensing.loss={kind="bernoulli", p=0.05}', "network.sensing.stale_after=0.0015"]
+DELAYED = [*LOSSY, 'network.sensing.delay={kind="uniform", low=0.0, high=0.002}']
+
+
+def test_a_variant_diverging_in_a_batch_counts_what_it_counts_alone_and_nothing_after():
+    variants = [
+        load(STUDY, DIVERGING + DELAYED + ["network.sensing.noise.std=0.003", "run.seed=1"]),  # diverges at 8 s
+        load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.003"]),  # at 11.8 s
+        load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.003", "run.seed=1"]),  # runs to the end
+        load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.0"]),  # runs to the end
+    ]
+    batch = simulate_batch(variants)
+    assert batch.diverged.tolist() == [True, True, False, False]
+    n_steps = variants[0].run.n_steps
+    assert batch.steps_done == n_steps
+    stops = []
+    for n, v in enumerate(variants):
+        one, got = simulate(v), batch.variant(n)
+        assert same(one, got), n
+        assert one.diverged == got.diverged and one.diverged_at == got.diverged_at, n
+        assert one.steps_done == got.steps_done, n
+        for f in one.link_counts.FIELDS:
+            assert np.array_equal(getattr(one.link_counts, f), getattr(got.link_counts, f)), (n, f)
+        assert np.array_equal(one.stale_log, got.stale_log), n
+        assert len(one.stale_log) > 0, n
+        stops.append(got.steps_done)
+    # Inside a chunk, not at its end (the batch's chunks are 7,281 steps, a single run's 8,192).
+    assert 0 < stops[0] < stops[1] < n_steps and stops[2:] == [n_steps, n_steps]
+    for n in (0, 1):
+        # A run that diverged at step k counts as the run of k steps: a copy due after k is not delivered.
+        k = stops[n]
+        cut = dataclasses.replace(variants[n], run=dataclasses.replace(variants[n].run, T=k * 1e-3))
+        assert cut.run.n_steps == k
+        short, got = simulate(cut), batch.variant(n)
+        assert short.diverged_at == got.diverged_at and short.steps_done == k  # its last sample: the same state
+        for f in short.link_counts.FIELDS:
+            assert np.array_equal(getattr(short.link_counts, f), getattr(got.link_counts, f)), (n, f)
+        assert np.array_equal(short.stale_log, got.stale_log), n
+        assert (got.link_counts.offered == k).all()
+
+
+def test_the_stale_log_keeps_each_variants_first_intervals_as_its_run_alone():
+    scn = load(PAPER, SHORT)
+    model = ChannelModel(loss=Loss("bernoulli", p=0.5), stale_after=0.001)
+    variants = [with_links(scn, model, seed=n) for n in range(3)]
+    batch = simulate_batch(variants)
+    for n, v in enumerate(variants):
+        one = simulate(v)
+        assert len(one.stale_log) == 1000  # the log's cap: the batch's three variants have more than 1000 together
+        assert np.array_equal(one.stale_log, batch.variant(n).stale_log), n
+
+
 def independent_single_integrators(T: float, dt: float, delay_steps: int, periods: list[int], offsets: list[int]):
     """Three single integrators on the path 1-2-3 under Algorithm 1 (sat), written out by hand.
 

@@ -153,6 +153,22 @@ def test_batched_sweep_equals_cells_run_one_by_one(tmp_path):
     assert lossy and all(r["impairments.comm.lost"] > 0 for r in lossy)
 
 
+def test_a_diverging_cell_gives_the_same_row_in_any_batch(tmp_path):
+    study = ROOT / "examples" / "study-sensing-vs-comm.toml"
+    sets = ["run.dt=1e-3", "run.T=12", "run.tail_from=6", "network.sensing.every=1", "algorithm.eps=0.0625"]
+    sets += ['network.sensing.loss={kind="bernoulli", p=0.05}', "network.sensing.stale_after=0.0015"]
+    one = {"algorithm.id": [1], "algorithm.adaptation": ["gradient"], "network.sensing.every_s": [0]}
+    one |= {"network.comm.delay.value": [0.0], "network.comm.loss.p": [0.0]}
+    plan = make_plan(study, sets, {**one, "network.sensing.noise.std": [0.0, 0.003]}, repeat=3)
+    assert [len(t.variants) for t in make_tasks(plan.cells, plan.scenarios, batch_size=4, jobs=1)] == [4, 2]
+    alone = run_sweep(plan, tmp_path / "b1", jobs=1, batch_size=1, progress=False)
+    batched = run_sweep(plan, tmp_path / "b4", jobs=1, batch_size=4, progress=False)
+    assert [r["batch_runs"] for r in batched.rows] == [4, 4, 4, 4, 2, 2]
+    diverged = [r for r in batched.rows if r["diverged_at"] is not None]
+    assert len(diverged) == 2 and all(0 < r["steps_done"] < 12_000 for r in diverged)
+    assert _model_view(batched.rows) == _model_view(alone.rows)
+
+
 def test_parallel_sweep_equals_sequential(tmp_path):
     plan = make_plan(PAPER, SHORT, GRID)
     seq = run_sweep(plan, tmp_path / "seq", jobs=1, progress=False)

@@ -17,7 +17,9 @@ q(0) = 0. A single integrator's recorded velocity is the input it last applied.
 
 Divergence (a non-finite state, or one above ``DIVERGED_ABS``) is checked at
 every sample; a diverged variant is frozen at NaN and reported, and the run
-stops early once every variant has diverged. A stop request (Ctrl-C) is seen
+stops early once every variant has diverged. A variant that diverged at step k
+reports what it would alone: ``steps_done = k`` and the link counts and stale
+intervals of its first k steps (as the run of k steps), whatever the batch. A stop request (Ctrl-C) is seen
 between two chunks; what ran is returned, ``complete=False``.
 """
 
@@ -70,7 +72,12 @@ class Result:
     complete : bool
         False when the run was interrupted (Ctrl-C) before T.
     steps_done : int
+        Euler steps run (in a batch: by the variants that ran longest). A diverged run
+        stopped at the step whose sample it failed; its link counts and stale intervals
+        are those of its steps, nothing after.
     wall_time_s : float
+    variant_steps : ndarray of int, shape (B,), or None
+        Each variant's ``steps_done`` (batch results only).
     """
 
     t: NDArray
@@ -91,6 +98,7 @@ class Result:
     links: tuple[Link, ...] = ()
     link_counts: LinkCounts | None = None
     stale_log: NDArray | None = None
+    variant_steps: NDArray | None = None
 
     @classmethod
     def of_run(cls, scn: Scenario, r: NDArray, **attrs: Any) -> Result:
@@ -121,7 +129,7 @@ class Result:
             bool(self.diverged[b]),  # type: ignore[index]
             None if np.isnan(da) else da,
             self.complete,
-            self.steps_done,
+            self.steps_done if self.variant_steps is None else int(self.variant_steps[b]),
             self.wall_time_s,
             self.ids,
             self.kinds,
@@ -242,7 +250,7 @@ def simulate_batch(
     )
     diverged = np.zeros(B, dtype=bool)
     diverged_at = np.full(B, np.nan)
-    stop_k = np.zeros(B, dtype=np.int64)
+    stop_k = np.full(B, n_steps, dtype=np.int64)  # where each variant stopped (a diverged one: its failed sample)
 
     # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
     # less often) make every receiver read a per-link held value instead of its neighbour's state.
@@ -317,7 +325,8 @@ def simulate_batch(
         return None if a is None else np.ascontiguousarray(np.moveaxis(a[:, inv], 2, 0))
 
     r_out = out(np.broadcast_to(r_s, r_s.shape[:2] + (B, P)))
-    links, counts, stale_log = _links_by_variant(base, src, dst, perm, row_links, feed, k, B)
+    steps = np.minimum(stop_k, k)  # a variant's steps end where it diverged, or with the run's
+    links, counts, stale_log = _links_by_variant(base, src, dst, perm, row_links, feed, steps)
     return Result.of_run(
         base,
         r_out,
@@ -335,6 +344,7 @@ def simulate_batch(
         links=links,
         link_counts=counts,
         stale_log=stale_log,
+        variant_steps=steps,
     )
 
 
@@ -456,14 +466,15 @@ def _links_by_variant(
     perm: NDArray,
     row_links: list[Link],
     feed: LinkFeed | None,
-    steps_done: int,
-    B: int,
+    steps: NDArray,
 ) -> tuple[tuple[Link, ...], LinkCounts, NDArray]:
     """Every variant's links in scenario order (receivers in file order, senders ascending), counts, stale log.
 
-    Ideal links have the counts of a perfect network: every message of every step
-    offered and delivered at once. The stale log's rows are renumbered to that order.
+    Each variant is counted over its own ``steps`` (B,). Ideal links have the counts of
+    a perfect network: every message of every step offered and delivered at once. The
+    stale log's rows are renumbered to that order.
     """
+    B = len(steps)
     N = len(base.agents)
     index = {agent_id: n for n, agent_id in enumerate(base.ids)}
     # Internal edge of each scenario-order edge, matched by its ends' scenario indices (vectorised: 60,000 edges).
@@ -474,15 +485,17 @@ def _links_by_variant(
     rows = (order[None, :] * B + np.arange(B, dtype=np.int64)[:, None]).ravel()  # variant by variant
     links = tuple(row_links[r] for r in rows.tolist())
     if feed is not None:
-        log = feed.sched.stale_log_array()
+        feed.end_variants(steps)
+        log = feed.stale_log()
         where = np.empty(len(rows), dtype=np.int64)
         where[rows] = np.arange(len(rows))
         log[:, 0] = where[log[:, 0]]
         return links, feed.counts.rows(rows), log
     counts = LinkCounts.zeros(len(rows))
-    counts.offered[:] = steps_done
-    counts.delivered[:] = steps_done
-    counts.delay_hist[:, 0] = steps_done
+    per_row = np.repeat(steps, len(order))  # rows variant by variant
+    counts.offered[:] = per_row
+    counts.delivered[:] = per_row
+    counts.delay_hist[:, 0] = per_row
     return links, counts, np.zeros((0, 3), dtype=np.int64)
 
 

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from agents.channel import Link, LinkCounts, LoopSchedule, link_table
 from sim.engine import compiled
+from sim.scenario.budget import CHUNK_STEPS
 
 
 class LinkFeed:
@@ -62,7 +63,10 @@ class LinkFeed:
     ) -> None:
         self.M, self.B, self.N, self.W = len(recv), n_variants, n_agents, width
         self.tab = link_table(links, dt)
-        self.sched = LoopSchedule(self.tab, dt, n_steps, compiled.CHANNEL_LOOPS)  # Schedule's, compiled
+        self.dt = dt
+        # Schedule's, compiled; its stale log capped per variant (row e * B + b), as each variant's alone.
+        groups = np.tile(np.arange(self.B, dtype=np.int64), self.M)
+        self.sched = LoopSchedule(self.tab, dt, n_steps, compiled.CHANNEL_LOOPS, log_groups=groups)
         self.noise_dim = noise_dim if bool((self.tab.noise_std > 0).any()) else 0
         self._streams = compiled.noise_streams(self.tab.key, self.noise_dim)  # draw_noise's, once per table
         R = self.M * self.B
@@ -74,6 +78,7 @@ class LinkFeed:
         self._src_idx = np.zeros(0, dtype=np.int64)
         self._msg = np.zeros(0, dtype=np.int64)
         self._kernel: tuple[NDArray, ...] = ()
+        self._stale_log: NDArray | None = None
 
     @staticmethod
     def idle(width: int) -> _Idle:
@@ -137,9 +142,47 @@ class LinkFeed:
         new[s % L_new] = old[s % self.L]
         self.L, self.ring = L_new, new.reshape(L_new * NB, self.W)
 
+    def end_variants(self, steps: NDArray) -> None:
+        """Count each variant over its own steps: one that stopped early (diverged) as the run of that many steps.
+
+        The schedule is drawn a chunk at a time for every variant, so a variant that
+        stopped inside a chunk has counts and stale intervals past its stop. Its rows
+        are drawn again, alone, as a run of ``steps[b]`` steps (each row's draws are
+        its own, and the schedule's counts do not depend on its chunks): what a batch
+        counts of a variant is then what that variant counts run alone, whatever the
+        batch and its chunks, and nothing after its last step (a copy that would
+        arrive after it is not delivered).
+        """
+        redo = [b for b in range(self.B) if int(steps[b]) < self.sched.k]
+        if not redo:
+            return
+        cnt = self.sched.counts
+        log = self.sched.stale_log_array()
+        var = log[:, 0] % self.B
+        keep = [log[~np.isin(var, redo)]]
+        for b in redo:
+            rows = np.arange(self.M, dtype=np.int64) * self.B + b
+            k = int(steps[b])
+            alone = LoopSchedule(link_table([self.tab.links[r] for r in rows.tolist()], self.dt), self.dt, k,
+                                 compiled.CHANNEL_LOOPS)  # fmt: skip
+            while alone.k < k:
+                alone.advance(min(CHUNK_STEPS, k - alone.k))
+            for f in LinkCounts.FIELDS:
+                getattr(cnt, f)[rows] = getattr(alone.counts, f)
+            own = alone.stale_log_array()
+            own[:, 0] = rows[own[:, 0]]
+            keep.append(own)
+        merged = np.concatenate(keep)
+        # The log's order: by first stale step, then row (as the schedule logs the rises).
+        self._stale_log = merged[np.lexsort((merged[:, 0], merged[:, 1]))]
+
+    def stale_log(self) -> NDArray:
+        """The stale intervals logged, shape (n, 3): row, first stale step, first fresh step (-1: still stale)."""
+        return self._stale_log if self._stale_log is not None else self.sched.stale_log_array()
+
     @property
     def counts(self) -> LinkCounts:
-        """What happened on every row so far."""
+        """What happened on every row so far (each variant over its own steps after :meth:`end_variants`)."""
         return self.sched.counts
 
 
