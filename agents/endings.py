@@ -63,17 +63,20 @@ class Diverged(Exception):
         self.who, self.step = who, step
 
 
-def stop_on_signals(stop: threading.Event, signals: Sequence[int]) -> dict[int, Any]:
+def stop_on_signals(stop: threading.Event, signals: Sequence[int], received: list[int] | None = None) -> dict[int, Any]:
     """Make each of ``signals`` set ``stop``, once; return the handlers they replaced (to put back).
 
     The first signal ignores the rest before it sets ``stop``: a second handler run while the
     first is inside ``Event.set`` (holding its lock, which is not reentrant) would deadlock the
-    process, as a SIGTERM arriving twice did to an agent killed with its launcher.
+    process, as a SIGTERM arriving twice did to an agent killed with its launcher. The signal
+    that stopped it is appended to ``received`` when given (for an exit code that names it).
     """
 
-    def handler(*_: Any) -> None:
+    def handler(signum: int, _frame: Any) -> None:
         for s in signals:
             signal.signal(s, signal.SIG_IGN)
+        if received is not None:
+            received.append(signum)
         stop.set()
 
     return {s: signal.signal(s, handler) for s in signals}

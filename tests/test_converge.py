@@ -149,7 +149,10 @@ def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path
     text = write_report([tmp_path / "main", tmp_path / "check"], tmp_path / "report").read_text()
     # 4 checked rows: two Algorithm 1 runs (one per sensing interval) and one Algorithm 2 run standing for two
     assert "## Convergence in dt" in text and "3 distinct runs (standing for 4 of the data set's 8 rows)" in text
-    assert "(a sample of the 8)" in text or "NOT converged in dt" in text
+    # along the sensing hold at delay 0: both Algorithm 1 runs (checked in the delay-2-ms rows) and
+    # Algorithm 2's delay-0 run (not checked)
+    along_hold = next(ln for ln in text.splitlines() if ln.startswith("- Along sensing hold"))
+    assert "[converged in dt where checked: all 2 checked runs (a sample of the 3)" in along_hold
     assert "continuous-time" in text
 
 
@@ -195,3 +198,20 @@ def test_a_finding_is_marked_by_the_runs_it_is_drawn_from() -> None:
     same_run = {**rows[0], d: 0.0}  # the Algorithm 1 run of rows[0], in the row of another comm value
     sw.rows = [*rows, same_run]
     assert rows_at(sw, {e: 0}) == rows[:3]  # the Algorithm 1 run counted once
+
+
+def test_sweep_refuses_before_any_run_what_its_finest_rerun_cannot_do(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    from sim.scenario.fields import ScenarioError
+    from sim.study.plan import make_plan
+    from sim.study.sweep import check_budget
+
+    # 1e12 steps pass the time bound (30 days at 1 us a step); the rerun at dt / 4 does not
+    sets = ["run.T=1e6", "run.dt=1e-6", "run.sample_dt=1e5", "run.tail_from=0"]
+    paper, grid = EXAMPLES / "paper.toml", {"algorithm.id": [1]}
+    check_budget(make_plan(paper, sets, grid, 1, False), None)
+    with pytest.raises(ScenarioError, match=r"^--converge: the rerun at dt / 4 = 2\.5e-07 s: run\.dt: T / dt = 4e12"):
+        check_budget(make_plan(paper, [*sets, "run.converge=true"], grid, 1, False), 4)
+    argv = ["sweep", str(paper), "--grid", "algorithm.id=1", "--out", str(tmp_path / "sw"), "--converge"]
+    assert main([*argv, *(x for s in sets for x in ("--set", s))]) == 2
+    assert "--converge: the rerun at dt / 4" in capsys.readouterr().err
+    assert not (tmp_path / "sw").exists()  # refused before the folder is made

@@ -926,17 +926,20 @@ def rows_at(sw: Sweep, held: dict[str, Any]) -> list[dict[str, Any]]:
     """The runs at the values ``held``, each algorithm matched only on the keys it reads, each run once.
 
     An Algorithm 1 run stands for a row at every comm value (and an Algorithm 2 run for every
-    sensing value): such rows are one run, counted once.
+    sensing value): such rows are one run, counted once, and checked if any of its rows is.
     """
-    out, seen = [], set()
+    out: list[dict[str, Any]] = []
+    seen: dict[tuple[Any, ...], int] = {}
     for r in sw.rows:
         alg = r.get("algorithm")
         if not all(_unread(k, alg) or _same(r.get(k), v) for k, v in held.items()):
             continue
         run = (alg, r.get("seed"), tuple(canon(r.get(k)) for k in sw.grid if not _unread(k, alg)))
         if run not in seen:
-            seen.add(run)
+            seen[run] = len(out)
             out.append(r)
+        elif out[seen[run]].get("converged") is None and r.get("converged") is not None:
+            out[seen[run]] = r  # the same run, checked in another row
     return out
 
 

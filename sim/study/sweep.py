@@ -55,6 +55,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from agents.endings import stop_on_signals
+from sim.results.convergence import FACTORS, rescale
+from sim.scenario import budget
+from sim.scenario.fields import ScenarioError
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
 from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
@@ -239,6 +243,28 @@ def _grid_text(plan: Plan | None) -> str:
     return "; ".join(f"{k} = {len(v)} values" for k, v in plan.grid.items()) + f"; {plan.repeat} seeds"
 
 
+def check_budget(plan: Plan, batch_size: int | None) -> None:
+    """Refuse, before any run, a sweep whose largest run (with its finest rerun under ``--converge``) cannot fit.
+
+    Raises
+    ------
+    ScenarioError
+        As :func:`sim.scenario.budget.check`: the estimate and the fix, naming the step when
+        it is the finest rerun that does not fit.
+    """
+    if not plan.scenarios:
+        return
+    worst = max(plan.scenarios, key=lambda s: (s.run.n_steps * len(s.agents), s.run.T / s.run.sample_dt))
+    batch = min(batch_size or DEFAULT_BATCH, len(plan.scenarios))
+    budget.check(worst, batch=batch, mode="sim", figure=False)
+    if worst.run.converge:
+        finest = rescale(worst, max(FACTORS))
+        try:
+            budget.check(finest, batch=1, mode="sim", figure=False)
+        except ScenarioError as exc:
+            raise ScenarioError(f"--converge: the rerun at dt / {max(FACTORS)} = {finest.run.dt:g} s: {exc}") from None
+
+
 def sweep_command(args: argparse.Namespace) -> int:
     """``hetdat sweep``: run (or resume) a grid of experiments; exit 130/143 when stopped by SIGINT/SIGTERM."""
     grid = parse_grid_args(args.grid)
@@ -250,16 +276,13 @@ def sweep_command(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("out") / f"{plan.name}-sweep"
     if args.networked and args.cluster:
         raise SweepError("--networked and --cluster: choose one (networked runs are started from this machine)")
+    if not args.networked:
+        check_budget(plan, args.batch_size)
     stop = threading.Event()
     got: list[int] = []
-
-    def handler(signum: int, frame: Any) -> None:
-        got.append(signum)
-        stop.set()
-
     for line in plan_warnings(plan):
         print(f"hetdat sweep: warning: {line}", file=sys.stderr)
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM), got)
     try:
         res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
     finally:
