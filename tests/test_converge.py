@@ -146,6 +146,12 @@ def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path
     checked = [r for r in rows if r["converged"] is not None]
     assert len(checked) == 4 and all(r["network.comm.delay.value"] == 0.002 for r in checked)
     assert {r["_folder"] for r in checked} == {str(tmp_path / "check")}
+    # the checked copy is the same run at dt as the main folder's row it replaced
+    main_rows = {(r["algorithm"], r["network.sensing.every_s"], r["network.comm.delay.value"], r["seed"]): r
+                 for r in read_sweep(tmp_path / "main").rows}  # fmt: skip
+    for r in checked:
+        twin = main_rows[r["algorithm"], r["network.sensing.every_s"], r["network.comm.delay.value"], r["seed"]]
+        assert all(r[m] == twin[m] for m in ("tracking_error_max_tail", "mean_error_max_tail", "steps_done"))
     text = write_report([tmp_path / "main", tmp_path / "check"], tmp_path / "report").read_text()
     # 4 checked rows: two Algorithm 1 runs (one per sensing interval) and one Algorithm 2 run standing for two
     assert "## Convergence in dt" in text and "3 distinct runs (standing for 4 of the data set's 8 rows)" in text
@@ -176,8 +182,23 @@ def test_the_report_names_each_time_model() -> None:
 
     assert time_model_text([{"time_model": "continuous-time", "control_period_s": 1.25e-4}]) == "continuous-time"
     digital = time_model_text([{"time_model": "digital", "control_period_s": 1e-3}])
-    assert digital == "digital: control every 1 ms (1,000 Hz), zero-order hold"
+    assert digital == "digital: longest control period 1 ms (1,000 Hz), zero-order hold"
     assert time_model_text([{"time_model": None}]) == "-"
+    # rows at several steps, or several rates, are named once each
+    cont = [{"time_model": "continuous-time", "control_period_s": dt} for dt in (1e-3, 5e-4)]
+    assert time_model_text(cont) == "continuous-time"
+    mixed = [*cont, *({"time_model": "digital", "control_period_s": p} for p in (1e-3, 2e-3, 1e-3))]
+    want = "continuous-time; digital: longest control period 1 to 2 ms (500 to 1,000 Hz), zero-order hold"
+    assert time_model_text(mixed) == want
+
+
+def test_a_control_period_given_in_seconds_is_a_digital_controller_at_every_step() -> None:
+    from sim.results.summary import time_model
+
+    scn = load(EXAMPLES / "paper.toml", ["run.control_period_s=0.001"])
+    assert {a.period for a in scn.agents} == {1} and time_model(scn)["model"] == "digital"
+    assert time_model(rescale(scn, 4))["model"] == "digital"
+    assert time_model(load(EXAMPLES / "paper.toml"))["model"] == "continuous-time"
 
 
 def test_a_finding_is_marked_by_the_runs_it_is_drawn_from() -> None:
@@ -215,3 +236,30 @@ def test_sweep_refuses_before_any_run_what_its_finest_rerun_cannot_do(tmp_path: 
     assert main([*argv, *(x for s in sets for x in ("--set", s))]) == 2
     assert "--converge: the rerun at dt / 4" in capsys.readouterr().err
     assert not (tmp_path / "sw").exists()  # refused before the folder is made
+
+
+def test_an_interval_in_steps_and_in_seconds_have_their_defaults_from_each_other() -> None:
+    from sim.study.grid import MISSING, value_or_default
+
+    assert value_or_default({}, "network.sensing.every_s") == 0  # neither given: every step
+    assert value_or_default({}, "network.sensing.every") == 1
+    sensing = {"network": {"sensing": {"every_s": 0.002}}}
+    assert value_or_default(sensing, "network.sensing.every") is MISSING  # not known in steps without dt
+    assert value_or_default({"network": {"sensing": {"every_s": 0}}}, "network.sensing.every") == 1
+    assert value_or_default({"network": {"sensing": {"every": 1}}}, "network.sensing.every_s") == 0
+    assert value_or_default({"network": {"sensing": {"every": 2}}}, "network.sensing.every_s") is MISSING
+
+
+def test_sweep_run_dedupe_tells_a_one_step_hold_in_seconds_from_no_hold_under_converge() -> None:
+    from sim.study.plan import make_plan, make_tasks
+
+    sets = ["run.T=1", "run.tail_from=0.5", "run.dt=1e-3"]
+    one = {"network.sensing.noise.std": [0.0], "network.comm.delay.value": [0.0], "network.comm.loss.p": [0.0],
+           "algorithm.adaptation": ["gradient"], "algorithm.id": [1]}  # fmt: skip
+    grid = {**one, "network.sensing.every_s": [0, 0.001]}
+    # the same run at dt (a one-step hold is no hold) ...
+    plain = make_plan(STUDY, sets, dict(grid), 1, False)
+    assert sum(len(t.variants) for t in make_tasks(plain.cells, plain.scenarios, batch_size=4)) == 1
+    # ... but not at dt / 2 and dt / 4, so --converge checks both
+    checked = make_plan(STUDY, [*sets, "run.converge=true"], dict(grid), 1, False)
+    assert sum(len(t.variants) for t in make_tasks(checked.cells, checked.scenarios, batch_size=4)) == 2

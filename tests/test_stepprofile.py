@@ -35,11 +35,13 @@ def test_exclusive_time_of_nested_parts() -> None:
         time.sleep(0.01)
         timed_inner()
 
+    t0 = time.perf_counter_ns()
     prof.timed("receiver", outer)()
+    total = time.perf_counter_ns() - t0
     assert prof.calls["decode"] == prof.calls["receiver"] == 1
-    assert 0.018e9 < prof.wall_ns["decode"] < 0.2e9
-    # The caller's own time only: its child's 20 ms are not counted twice.
-    assert 0.008e9 < prof.wall_ns["receiver"] < 0.018e9
+    assert prof.wall_ns["decode"] >= 0.02e9 and prof.wall_ns["receiver"] >= 0.01e9  # a sleep is never shorter
+    # The caller's own time only: its child's time is not counted twice (load may stretch either sleep).
+    assert prof.wall_ns["receiver"] + prof.wall_ns["decode"] <= total
 
 
 def test_unknown_part_is_refused() -> None:

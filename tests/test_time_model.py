@@ -112,6 +112,14 @@ def test_a_sampling_interval_in_seconds_is_a_whole_number_of_steps() -> None:
     assert load(PAPER, ["network.sensing.every_s=0.002", "network.sensing.every=3"]).network.sensing.every == 3
     assert load(PAPER, ["network.sensing.every=3", "network.sensing.every_s=0.002"]).network.sensing.every == 2
     assert load(FILTER, ["agents.3.period=3", "agents.3.period_s=0.002"]).agent(3).period == 2
+    link = 'network.links=[{from=1,to=2,channel="sensing",every=3}]'
+    assert load(PAPER, [link, "network.links.0.every_s=0.002"]).network.model("sensing", 1, 2).every == 2
+    # only those intervals: an offset_s in a reference table is still an unknown key, not dropped
+    from sim.scenario.model import apply_override
+
+    raw = {"agents": [{"id": 1, "reference": {"offset_s": 1.0}}]}
+    apply_override(raw, "agents.1.reference.offset=0.5")
+    assert raw["agents"][0]["reference"] == {"offset_s": 1.0, "offset": 0.5}
     raw = read_raw(PAPER)
     raw.setdefault("network", {})["sensing"] = {"every": 2, "every_s": 0.002}
     with pytest.raises(ScenarioError, match=r"^network\.sensing\.every_s: network\.sensing\.every is given too"):

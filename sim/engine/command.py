@@ -14,7 +14,7 @@ from typing import Any
 from agents.atomic import write_atomic
 from agents.endings import stop_on_signals
 from sim.engine.batch import simulate
-from sim.results.convergence import FACTORS, convergence, rescale
+from sim.results.convergence import check_finest, convergence
 from sim.results.outputs import write_outputs
 from sim.results.paths import output_dir
 from sim.results.summary import show_summary, summary
@@ -84,7 +84,7 @@ def sim_command(args: argparse.Namespace) -> int:
     budget.check(scn, mode="sim", figure=not args.no_figure)
     converge = bool(getattr(args, "converge", False)) or scn.run.converge
     if converge and not getattr(args, "force", False):
-        budget.check(rescale(scn, max(FACTORS)), mode="sim", figure=False)  # the finest rerun
+        check_finest(scn)
     out = output_dir(args.out, scn.name)
     if sys.stderr.isatty():  # as the progress line: a script reads them in summary.json, a person sees them now
         for w in scn.accuracy:

@@ -27,6 +27,8 @@ import numpy as np
 from agents.channel import ChannelModel, Link
 from sim.engine.batch import Result, simulate
 from sim.results.metrics import run_metrics
+from sim.scenario import budget
+from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, accuracy_warnings, delay_resolution_warnings
 
 TOLERANCE = 0.05
@@ -111,6 +113,19 @@ def rescale(scn: Scenario, factor: int) -> Scenario:
         scn.options, scn.stiffest_gain, dt, max(a.period for a in agents), scn.agents[0].gains.alpha, specs
     )
     return replace(scn, run=run, agents=agents, network=network, warnings=tuple(warnings), accuracy=tuple(accuracy))
+
+
+def check_finest(scn: Scenario, batch: int = 1) -> None:
+    """Refuse (ScenarioError) a scenario whose rerun at the finest step cannot fit or end, naming that step.
+
+    As :func:`sim.scenario.budget.check` on :func:`rescale` ``(scn, max(FACTORS))``, for a batch
+    of ``batch`` variants rerun at once.
+    """
+    finest = rescale(scn, max(FACTORS))
+    try:
+        budget.check(finest, batch=batch, mode="sim", figure=False)
+    except ScenarioError as exc:
+        raise ScenarioError(f"--converge: the rerun at dt / {max(FACTORS)} = {finest.run.dt:g} s: {exc}") from None
 
 
 def step_notes(scn: Scenario, factors: Sequence[int] = FACTORS) -> list[str]:

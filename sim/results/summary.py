@@ -92,13 +92,15 @@ def time_model(scn: Scenario) -> dict[str, Any]:
 
     ``model`` is ``continuous-time`` when every controller updates at every step (the
     algorithm integrated by forward Euler at ``dt``) and ``digital`` when some hold their
-    input for several steps (a controller at a stated rate on a plant integrated at ``dt``).
+    input for several steps or give their period in seconds (a controller at a stated rate
+    on a plant integrated at ``dt``).
     """
     periods = {a.period for a in scn.agents}
     sat = scn.options.sign == "sat"
     k = scn.stiffest_gain
     return {
-        "model": "continuous-time" if periods == {1} else "digital",
+        # a period given in seconds is a controller's rate, even where it is one step of dt
+        "model": "continuous-time" if periods == {1} and not scn.period_in_s else "digital",
         "dt": scn.run.dt,
         "control_period_s": sorted(p * scn.run.dt for p in periods),
         "eps": scn.options.eps if sat else None,

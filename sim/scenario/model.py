@@ -374,7 +374,13 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
     old = node.get(parts[-1])
     node[parts[-1]] = value
     twin = _IN_SECONDS_TWIN.get(parts[-1])
-    if twin is not None:
+    whole = key.split(".")
+    # an agent's period / offset, a sensing channel's or a link entry's every: nowhere else
+    interval = (not rooted and len(parts) == 1) or (
+        parts[-1] in ("every", "every_s") and (whole[:2] == ["network", "sensing"] and len(whole) == 3
+                                               or whole[:2] == ["network", "links"] and len(whole) == 4)
+    )  # fmt: skip
+    if twin is not None and interval:
         # The same interval in steps and in seconds: the one set replaces the file's other one.
         node.pop(twin, None)
     if not rooted:

@@ -1,13 +1,15 @@
 """What a report reads: sweep folders, merged into one data set when they are runs of one scenario.
 
-Folders are merged when their scenario (its digest), ``--set`` items and
-``--networked`` are the same: they then differ only in grid values and seeds, and
+Folders are merged when their scenario (its digest), ``--set`` items (bar
+``--converge``'s, which only add a check) and ``--networked`` are the same: they then
+differ only in grid values and seeds, and
 their rows are points of one grid. A key one folder varies and another does not
 takes, in the other, the value its scenario has (``sweep.json``'s
 ``scenario_raw``, or where the scenario does not set it the value a run then has:
 :func:`sim.study.grid.value_or_default`; ``network.links`` not set is ``[]``). A folder that cannot be
 merged is named with the reason, and left out. A run present in two folders (the
-same grid values and seed) is kept once, from the first.
+same grid values and seed) is kept once: from the first, unless a later folder checked
+its convergence and the first did not.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sim.study.grid import MISSING, SweepError, canon, union_values, value_or_default
+from sim.study.grid import MISSING, SweepError, canon, twin_key, union_values, value_or_default
 from sim.study.stats import mean_ci
 from sim.study.store import MANIFEST, read_results
 
@@ -123,6 +125,9 @@ def stat(rows: Sequence[dict[str, Any]], metric: str) -> Stat:
 
 
 def _base_value(sw: Sweep, key: str) -> Any:
+    head, _, last = key.rpartition(".")
+    if last in ("every", "every_s") and f"{head}.{twin_key(last)}" in sw.grid:
+        return MISSING  # the folder varies the same interval in its other form: its rows' value here is not one
     raw = sw.manifest.get("scenario_raw")
     if raw is None:
         return [] if key == "network.links" else MISSING  # folders written before sweep.json recorded it

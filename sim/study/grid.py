@@ -130,6 +130,11 @@ def value_at(raw: Mapping[str, Any], key: str) -> Any:
     return node
 
 
+def twin_key(name: str) -> str:
+    """The same sampling interval's other form: ``every`` (steps) <-> ``every_s`` (seconds)."""
+    return name.removesuffix("_s") if name.endswith("_s") else f"{name}_s"
+
+
 def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
     """:func:`value_at`, or where the scenario does not set ``key``, the value a run then has, if known.
 
@@ -150,8 +155,14 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
         return 1
     if len(parts) == 2 and parts[0] == "run" and parts[1] in {f.name for f in fields(RunConfig)}:
         return getattr(RunConfig(), parts[1])
-    if parts[-1] == "every_s":
-        return MISSING  # one step of the run's dt, which this table does not know
+    if parts[0] == "network" and parts[-1] in ("every", "every_s"):
+        # one interval in two forms: "every step" is every = 1 or every_s = 0; any other is known in one form only
+        twin = value_at(raw, ".".join([*parts[:-1], twin_key(parts[-1])]))
+        if twin is MISSING:
+            return 1 if parts[-1] == "every" else 0
+        if parts[-1] == "every_s":
+            return 0 if twin == 1 else MISSING
+        return 1 if twin == 0 else MISSING
     if len(parts) >= 3 and parts[0] == "network" and parts[1] in CHANNELS and parts[2] in MODEL_FIELD:
         node: Any = getattr(IDEAL, MODEL_FIELD[parts[2]])
         if parts[2] == "noise":

@@ -250,9 +250,15 @@ def run_key(s: Scenario) -> tuple[Any, ...]:
     """Everything the engine reads of a scenario: two scenarios with the same key are the same run.
 
     The ``network`` table is not in it, only the links each agent resolved from it, on
-    the one channel its algorithm reads.
+    the one channel its algorithm reads (and, under ``run.converge``, which of its intervals
+    were given in seconds).
     """
-    return (s.agents, s.edges, s.run, s.algorithm, s.options)
+    if not s.run.converge:
+        return (s.agents, s.edges, s.run, s.algorithm, s.options)
+    # The reruns at dt / 2 and dt / 4 also read which intervals are durations: a one-step hold given
+    # in seconds is the no-hold run at dt, and not at the finer steps.
+    net = s.network
+    return (s.agents, s.edges, s.run, s.algorithm, s.options, s.period_in_s, net.every_in_s, net.every_given)
 
 
 @dataclass

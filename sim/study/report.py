@@ -66,7 +66,7 @@ def fmt(x: float | None, digits: int = 3) -> str:
 
 def is_delay(key: str) -> bool:
     """Whether ``key`` is a duration in seconds (written in ms): a delay's parameter or a sampling interval."""
-    if key == EVERY_S_KEY or (key.startswith("network.") and key.endswith(".every_s")):
+    if key.startswith("network.") and key.endswith(".every_s"):
         return True
     return key in DELAY_KEYS or (key.startswith("network.") and ".delay." in key and not key.endswith((".kind", ".file",
                                  ".samples", ".shape")))  # fmt: skip
@@ -431,6 +431,7 @@ def _map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str |
                 f"Algorithm 1's largest advantage: error ratio A1 / A2 {figures.fmt_ratio(10**best1)}, at "
                 f"{_label(md.sense_keys, md.sense[ci])} / {_label(md.comm_keys, md.comm[cj])}."
             )
+    facts = mark_convergence(rows_at(sw, md.held), facts)
     text = (
         f"![trade-off map]({name})\n\n"
         "Each square compares Algorithm 1 at its row's sensing quality with Algorithm 2 at its column's "
@@ -626,17 +627,16 @@ def _cost_section(sw: Sweep, out: Path, name: str) -> tuple[Section, list[str]]:
 
 
 def time_model_text(rows: Sequence[dict[str, Any]]) -> str:
-    """The time model of ``rows`` as the report names it: continuous-time, or digital at its control rate."""
-    models = {(r.get("time_model"), r.get("control_period_s")) for r in rows if r.get("time_model")}
-    if not models:
-        return "-"
-    out = []
-    for model, period in sorted(models, key=lambda m: (str(m[0]), m[1] or 0.0)):
-        if model == "digital" and period:
-            out.append(f"digital: control every {fmt(period * 1e3)} ms ({fmt(1 / period)} Hz), zero-order hold")
-        else:
-            out.append(str(model))
-    return "; ".join(out)
+    """The time model of ``rows`` as the report names it: continuous-time, or digital at its slowest control rate."""
+    cont = any(r.get("time_model") == "continuous-time" for r in rows)
+    digital = [r["control_period_s"] for r in rows if r.get("time_model") == "digital" and r.get("control_period_s")]
+    out = ["continuous-time"] if cont else []
+    if digital:
+        lo, hi = min(digital), max(digital)  # each row's longest period
+        ms = " to ".join(dict.fromkeys(fmt(p * 1e3) for p in (lo, hi)))
+        hz = " to ".join(dict.fromkeys(fmt(1 / p) for p in (hi, lo)))
+        out.append(f"digital: longest control period {ms} ms ({hz} Hz), zero-order hold")
+    return "; ".join(out) or "-"
 
 
 def _sweeps_table(sweeps: Sequence[Sweep]) -> str:
@@ -656,10 +656,18 @@ def _sweeps_table(sweeps: Sequence[Sweep]) -> str:
     return "\n".join(lines)
 
 
-def _unread(key: str, algorithm: Any) -> bool:
-    """Whether ``algorithm`` ignores grid key ``key``: Algorithm 1 reads only the sensing channel, 2 only comm."""
-    other = {1: "network.comm.", 2: "network.sensing."}.get(algorithm)
-    return other is not None and key.startswith(other)
+def _unread(key: str, algorithm: Any, value: Any = None) -> bool:
+    """Whether ``algorithm`` ignores grid key ``key``: Algorithm 1 reads only the sensing channel, 2 only comm.
+
+    A ``network.links`` value is ignored when every override in it (none, for ``[]``) is on the
+    other channel.
+    """
+    other = {1: "comm", 2: "sensing"}.get(algorithm)
+    if other is None:
+        return False
+    if key == LINKS_KEY:
+        return isinstance(value, list) and all(isinstance(e, dict) and e.get("channel") == other for e in value)
+    return key.startswith(f"network.{other}.")
 
 
 def _convergence_section(sw: Sweep) -> Section | None:
@@ -668,35 +676,29 @@ def _convergence_section(sw: Sweep) -> Section | None:
     A run stands for every cell that differs from it only in a channel its algorithm does not
     read; it is listed once, with those values as ``-``.
     """
-    checked = [r for r in sw.rows if r.get("converged") is not None]
-    if not checked:
+    n_checked = sum(1 for r in sw.rows if r.get("converged") is not None)
+    runs = [r for r in rows_at(sw, {}) if r.get("converged") is not None]  # each checked run once
+    if not runs:
         return None
     keys = list(sw.grid)
     cols = [*(_short_key(k) for k in keys), "seed", "tail tracking error at dt", "worst change", "converged"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * (len(keys) + 4)]
-    seen: set[str] = set()
-    runs = bad = 0
-    for r in sorted(checked, key=lambda r: (r.get("_folder", ""), r["cell"], r["seed"])):
+    for r in sorted(runs, key=lambda r: (r.get("_folder", ""), r["cell"], r["seed"])):
         alg = r.get("algorithm")
-        vals = " | ".join("-" if _unread(k, alg) else fmt_value(k, r.get(k)) for k in keys)
+        vals = " | ".join("-" if _unread(k, alg, r.get(k)) else fmt_value(k, r.get(k)) for k in keys)
         worst = r.get("converge_worst_change")
-        line = (
+        lines.append(
             f"| {vals} | {r['seed']} | {fmt(r.get(TRACK))} | {fmt(worst) if worst is not None else 'n/a'} "
             f"| {'yes' if r['converged'] else '**no**'} |"
         )
-        if line in seen:
-            continue
-        seen.add(line)
-        lines.append(line)
-        runs += 1
-        bad += not r["converged"]
+    bad = sum(1 for r in runs if not r["converged"])
     text = (
-        f"{runs} distinct runs (standing for {len(checked)} of the data set's {len(sw.rows)} rows) were redone at "
-        f"dt / 2 and dt / 4 with every duration kept in seconds (`hetdat sweep --converge`); {bad} moved by more "
-        "than their tolerance. The worst change is the largest relative change of a tail metric (tracking max and "
-        "RMS, mean, consensus) between consecutive steps. Algorithm 1 reads only the sensing channel and "
-        "Algorithm 2 only the comm channel: a run is listed once, with the other channel's values as -.\n\n"
-        + "\n".join(lines)
+        f"{len(runs)} distinct runs (standing for {n_checked} of the data set's {len(sw.rows)} rows) were redone "
+        f"at dt / 2 and dt / 4 with every duration kept in seconds (`hetdat sweep --converge`); {bad} moved by more "
+        "than their tolerance or diverged. The worst change is the largest relative change of a tail metric "
+        "(tracking max and RMS, mean, consensus) between consecutive steps. Algorithm 1 reads only the sensing "
+        "channel and Algorithm 2 only the comm channel: a run is listed once, with the other channel's values as -."
+        "\n\n" + "\n".join(lines)
     )
     return Section("Convergence in dt", text, [])
 
@@ -723,13 +725,25 @@ def _merge_text(mg: Merge) -> list[str]:
     return lines
 
 
+def short_mark(rows: Sequence[dict[str, Any]]) -> str:
+    """The convergence of ``rows`` in a table cell: yes, where checked (k of n), **no** (b of k), not checked."""
+    vals = [r.get("converged") for r in rows]
+    checked = [v for v in vals if v is not None]
+    bad = sum(1 for v in checked if not v)
+    if not checked:
+        return "not checked"
+    if bad:
+        return f"**no** ({bad} of {len(checked)} checked)"
+    return "yes" if len(checked) == len(vals) else f"where checked ({len(checked)} of {len(vals)})"
+
+
 def mark_convergence(rows: Sequence[dict[str, Any]], findings: list[str]) -> list[str]:
     """Each finding marked converged in dt or not, from the runs' ``converged`` column (``hetdat sweep --converge``).
 
-    A finding is drawn from many runs; it is marked converged only when every checked run
-    of the data set is, and says how many were checked when only a sample was (a folder of
-    the same sweep run with ``--converge`` on part of the grid), so no crossover or winner
-    is stated from unconverged or unchecked runs without saying so.
+    ``rows`` are the runs a finding is drawn from (:func:`rows_at`); it is marked converged
+    only when every checked one is, and says how many were checked when only a sample was (a
+    folder of the same sweep run with ``--converge`` on part of the grid), so no crossover or
+    winner is stated from unconverged or unchecked runs without saying so.
     """
     vals = [r.get("converged") for r in rows]
     checked = [v for v in vals if v is not None]
@@ -786,14 +800,14 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         skipped.append(f"tradeoff_map.png: {why}")
     else:
         sections.append(sec)
-        pairs = [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
-        headline += mark_convergence(rows_at(main, {}), pairs)
+        headline += [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
     sec, why, facts, drifts = _asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
         skipped.append(f"asymmetric_loss.png: {why}")
     else:
         sections.append(sec)
-        lossy = [r for r in main.rows if isinstance(r.get(LINKS_KEY), list) and r[LINKS_KEY]]
+        lkey = _link_key(main)
+        lossy = [r for r in rows_at(main, {}) if r.get("algorithm") == 2 and lkey in r]
         headline += mark_convergence(lossy, facts[:1])
     # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
     conv = _convergence_section(main)
@@ -901,13 +915,18 @@ def _crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, s
         where = _held_short(sw, base.held)
         fact = (
             f"Along {_short_key(key)}" + (f" ({where})" if where != "-" else "") + ": Algorithm 2's tail tracking "
-            f"error {crossing_text(base)}; {_lower_text(base)}. It crosses in {n_cross} of the {len(fs)} held "
-            "combinations the folders hold."
+            f"error {crossing_text(base)}; {_lower_text(base)}."
         )
-        # marked by the runs it is drawn from: the base combination's, along the key
-        facts.append(mark_convergence(rows_at(sw, base.held), [fact])[0])
-        rows = ["| held | crossover | lower |", "|---|---|---|"]
-        rows += [f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} |" for f in fs]
+        every = f"It crosses in {n_cross} of the {len(fs)} held combinations the folders hold."
+        # each part marked by the runs it is drawn from: the base combination's, and every combination's
+        (fact,) = mark_convergence(rows_at(sw, base.held), [fact])
+        (every,) = mark_convergence([r for f in fs for r in rows_at(sw, f.held)], [every])
+        facts.append(f"{fact} {every}")
+        rows = ["| held | crossover | lower | converged in dt |", "|---|---|---|---|"]
+        rows += [
+            f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} | {short_mark(rows_at(sw, f.held))} |"
+            for f in fs
+        ]
         blocks.append(f"### Along {_short_key(key)}\n\n" + "\n".join(rows))
     text = (
         "Where Algorithm 2's tail tracking error (mean over the seeds) crosses Algorithm 1's, along each comm and "
@@ -932,9 +951,9 @@ def rows_at(sw: Sweep, held: dict[str, Any]) -> list[dict[str, Any]]:
     seen: dict[tuple[Any, ...], int] = {}
     for r in sw.rows:
         alg = r.get("algorithm")
-        if not all(_unread(k, alg) or _same(r.get(k), v) for k, v in held.items()):
+        if not all(_unread(k, alg, r.get(k)) or _same(r.get(k), v) for k, v in held.items()):
             continue
-        run = (alg, r.get("seed"), tuple(canon(r.get(k)) for k in sw.grid if not _unread(k, alg)))
+        run = (alg, r.get("seed"), tuple(canon(r.get(k)) for k in sw.grid if not _unread(k, alg, r.get(k))))
         if run not in seen:
             seen[run] = len(out)
             out.append(r)
@@ -988,8 +1007,8 @@ def _comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any
             f"![winner and ratio over {_short_key(xk)} and {_short_key(yk)}]({name})\n\n"
             f"The algorithm with the lower tail tracking error (mean over the seeds) at each pair, and in brackets "
             f"the ratio of Algorithm 1's error to Algorithm 2's (> 1: Algorithm 2 lower). Algorithm 2 is lower at "
-            f"{w2} and Algorithm 1 at {w1} of the {len(xs) * len(ys)} pairs. Held: {_held_text(held)}.\n\n"
-            + "\n".join(table)
+            f"{w2} and Algorithm 1 at {w1} of the {len(xs) * len(ys)} pairs. Held: {_held_text(held)}. "
+            f"Convergence in dt of these runs: {short_mark(rows_at(sw, held))}.\n\n" + "\n".join(table)
         )
         sections.append(Section(f"Winner over {_short_key(xk)} and {_short_key(yk)}", text, [name]))
         out.append({"x_key": xk, "y_key": yk, "x": xs, "y": ys, "held": held, "winner": winners,

@@ -56,9 +56,8 @@ from pathlib import Path
 from typing import Any
 
 from agents.endings import stop_on_signals
-from sim.results.convergence import FACTORS, rescale
+from sim.results.convergence import check_finest
 from sim.scenario import budget
-from sim.scenario.fields import ScenarioError
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
 from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
@@ -250,7 +249,7 @@ def check_budget(plan: Plan, batch_size: int | None) -> None:
     ------
     ScenarioError
         As :func:`sim.scenario.budget.check`: the estimate and the fix, naming the step when
-        it is the finest rerun that does not fit.
+        it is the finest rerun that does not fit (:func:`sim.results.convergence.check_finest`).
     """
     if not plan.scenarios:
         return
@@ -258,11 +257,7 @@ def check_budget(plan: Plan, batch_size: int | None) -> None:
     batch = min(batch_size or DEFAULT_BATCH, len(plan.scenarios))
     budget.check(worst, batch=batch, mode="sim", figure=False)
     if worst.run.converge:
-        finest = rescale(worst, max(FACTORS))
-        try:
-            budget.check(finest, batch=1, mode="sim", figure=False)
-        except ScenarioError as exc:
-            raise ScenarioError(f"--converge: the rerun at dt / {max(FACTORS)} = {finest.run.dt:g} s: {exc}") from None
+        check_finest(worst, batch)  # a task's variants are rerun as one batch
 
 
 def sweep_command(args: argparse.Namespace) -> int:
