@@ -806,8 +806,10 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         skipped.append(f"asymmetric_loss.png: {why}")
     else:
         sections.append(sec)
-        lkey = _link_key(main)
-        lossy = [r for r in rows_at(main, {}) if r.get("algorithm") == 2 and lkey in r]
+        # its first fact: Algorithm 2 at the first value of every comm key but the link overrides
+        held = {k: main.first(k) for k in main.grid if k.startswith("network.comm.") or k.startswith("algorithm.")}
+        held.pop("algorithm.id", None)
+        lossy = [r for r in rows_at(main, held) if r.get("algorithm") == 2]
         headline += mark_convergence(lossy, facts[:1])
     # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
     conv = _convergence_section(main)
@@ -920,7 +922,7 @@ def _crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, s
         every = f"It crosses in {n_cross} of the {len(fs)} held combinations the folders hold."
         # each part marked by the runs it is drawn from: the base combination's, and every combination's
         (fact,) = mark_convergence(rows_at(sw, base.held), [fact])
-        (every,) = mark_convergence([r for f in fs for r in rows_at(sw, f.held)], [every])
+        (every,) = mark_convergence(rows_at(sw, *(f.held for f in fs)), [every])
         facts.append(f"{fact} {every}")
         rows = ["| held | crossover | lower | converged in dt |", "|---|---|---|---|"]
         rows += [
@@ -941,8 +943,8 @@ def _same(a: Any, b: Any) -> bool:
     return canon(a) == canon(b)
 
 
-def rows_at(sw: Sweep, held: dict[str, Any]) -> list[dict[str, Any]]:
-    """The runs at the values ``held``, each algorithm matched only on the keys it reads, each run once.
+def rows_at(sw: Sweep, *helds: dict[str, Any]) -> list[dict[str, Any]]:
+    """The runs at the values of any of ``helds``, each algorithm matched only on the keys it reads, each run once.
 
     An Algorithm 1 run stands for a row at every comm value (and an Algorithm 2 run for every
     sensing value): such rows are one run, counted once, and checked if any of its rows is.
@@ -951,7 +953,7 @@ def rows_at(sw: Sweep, held: dict[str, Any]) -> list[dict[str, Any]]:
     seen: dict[tuple[Any, ...], int] = {}
     for r in sw.rows:
         alg = r.get("algorithm")
-        if not all(_unread(k, alg, r.get(k)) or _same(r.get(k), v) for k, v in held.items()):
+        if not any(all(_unread(k, alg, r.get(k)) or _same(r.get(k), v) for k, v in h.items()) for h in helds or ({},)):
             continue
         run = (alg, r.get("seed"), tuple(canon(r.get(k)) for k in sw.grid if not _unread(k, alg, r.get(k))))
         if run not in seen:
