@@ -68,7 +68,12 @@ def demo_command(args: argparse.Namespace) -> int:
     rows += _demo_networked(out)
     table = comparison_table(rows)
     report = out / "report.md"
-    text = _INTRO + table + "\n\nEach run's folder holds summary.json, trajectory.npz and trajectories.png.\n"
+    text = (
+        _INTRO
+        + table
+        + "\n\nEach run's folder holds summary.json, trajectory.npz and trajectories.png.\n\n"
+        + accuracy_section(rows)
+    )
     try:
         with atomic_path(report) as tmp:
             Path(tmp).write_text(text)
@@ -110,6 +115,23 @@ def comparison_table(rows: list[Row]) -> str:
             f"{fmt_value(m['settling_time'])} | {s['wall_time_s']:.2f} |"
         )
     return head + "\n".join(lines)
+
+
+def accuracy_section(rows: list[Row]) -> str:
+    """What each run's step does not resolve (its summary's ``accuracy``): the step's numbers until checked."""
+    lines = ["## Accuracy at this step", ""]
+    for label, engine, s in rows:
+        warned = s.get("accuracy")
+        said = "; ".join(warned) or "nothing unresolved at this step" if warned is not None else "not recorded"
+        lines.append(f"- {label} ({engine}): {said}")
+    lines += [
+        "",
+        "A number from a run whose step does not resolve its loops belongs to forward Euler at that step, not to the",
+        "algorithm: `hetdat sim <example> --converge` reruns it at dt / 2 and dt / 4 and says whether it holds",
+        '(README, "Time model and convergence"; the converged study is docs/study/report.md).',
+        "",
+    ]
+    return "\n".join(lines)
 
 
 def example_path(rel: str) -> str:
