@@ -498,9 +498,7 @@ def _rate_line(c: Child) -> dict[str, Any]:
     raise RuntimeError(f"pattern process {c.name} printed no rate: {c.tail()}")
 
 
-def _pattern(
-    i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0, hz: float | None = None
-) -> int:
+def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0, hz: float | None = None) -> int:
     """One process of the bare message pattern: publish a filter message per step, wait for every neighbour's.
 
     The entry point of ``python -m sim.bench.net pattern I N MODE ENDPOINTS STEPS [BARRIER_S [HZ]]``,

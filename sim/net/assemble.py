@@ -83,9 +83,7 @@ def assemble(
             if arr is not None:
                 arr[bad] = np.nan
     statuses = {i: str(f["status"]) for i, f in files.items()}
-    complete = (
-        not interrupted and len(files) == len(scn.agents) and all(s in FINISHED for s in statuses.values())
-    )
+    complete = not interrupted and len(files) == len(scn.agents) and all(s in FINISHED for s in statuses.values())
     r_s, _, _ = evaluate_bank(bank_of([a.reference for a in scn.agents]), t)
     links, link_counts, stale_log = links_from_agent_files(scn, files)
     res = Result.of_run(

@@ -203,8 +203,13 @@ def host_services(scn: Scenario, place: Placement, host: str, cfg: ComposeSettin
         services["router"] = {
             **_base(cfg),
             "command": [
-                "router", "--listen", f"tcp/0.0.0.0:{place.port}",
-                "--users", f"{SECRETS_DIR}/users", "--acl", f"{SECRETS_DIR}/acl.json5",
+                "router",
+                "--listen",
+                f"tcp/0.0.0.0:{place.port}",
+                "--users",
+                f"{SECRETS_DIR}/users",
+                "--acl",
+                f"{SECRETS_DIR}/acl.json5",
             ],  # fmt: skip
             # Published on the host: agents on other hosts connect to address:port.
             "ports": [f"{place.port}:{place.port}"],
@@ -217,8 +222,19 @@ def host_services(scn: Scenario, place: Placement, host: str, cfg: ComposeSettin
         svc = {
             **_base(cfg),
             "command": [
-                "agent", scenario, *sets, "--id", str(i), "--connect", connect, "--run", cfg.run_id,
-                "--out", f"{OUT_DIR}/agents", "--credentials", f"{SECRETS_DIR}/{agent_user(i)}.cred",
+                "agent",
+                scenario,
+                *sets,
+                "--id",
+                str(i),
+                "--connect",
+                connect,
+                "--run",
+                cfg.run_id,
+                "--out",
+                f"{OUT_DIR}/agents",
+                "--credentials",
+                f"{SECRETS_DIR}/{agent_user(i)}.cred",
             ],  # fmt: skip
             "volumes": [mounts["out"], mounts["scenario"], mounts["secrets"]],
         }
@@ -230,8 +246,17 @@ def host_services(scn: Scenario, place: Placement, host: str, cfg: ComposeSettin
             **_base(cfg),
             "entrypoint": ["python", "-m", "sim.record"],
             "command": [
-                "live", "--run", cfg.run_id, "--connect", connect, "--out", f"{OUT_DIR}/recording",
-                "--agents", str(len(scn.agents)), "--credentials", f"{SECRETS_DIR}/{RECORDER_USER}.cred",
+                "live",
+                "--run",
+                cfg.run_id,
+                "--connect",
+                connect,
+                "--out",
+                f"{OUT_DIR}/recording",
+                "--agents",
+                str(len(scn.agents)),
+                "--credentials",
+                f"{SECRETS_DIR}/{RECORDER_USER}.cred",
             ],  # fmt: skip
             "depends_on": {"router": {"condition": "service_healthy"}},
             "volumes": [mounts["out"], mounts["secrets"]],
@@ -473,4 +498,3 @@ def compose_command(args: argparse.Namespace) -> int:
     if len(written) > 1:
         print(f"copy each folder to its host, start {place.router} first: docker compose up")
     return 0
-

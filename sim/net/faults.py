@@ -220,8 +220,13 @@ def write_errors(
     for e in (recorder or {}).get("write_errors", []) or []:  # sim.record.live: who, what, errno, error
         if isinstance(e, Mapping):
             out.append(
-                {"who": "recorder", "what": e.get("what"), "errno": e.get("errno"), "reason": e.get("error"),
-                 "count": 1}  # fmt: skip
+                {
+                    "who": "recorder",
+                    "what": e.get("what"),
+                    "errno": e.get("errno"),
+                    "reason": e.get("error"),
+                    "count": 1,
+                }  # fmt: skip
             )
     return out
 

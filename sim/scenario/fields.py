@@ -76,6 +76,12 @@ def as_vector(val: Any, where: str) -> tuple[float, ...]:
     return tuple(as_number(v, f"{where}[{k}]") for k, v in enumerate(val))
 
 
+IN_SECONDS_TWIN = {
+    **{k: f"{k}_s" for k in ("every", "period", "offset")},
+    **{f"{k}_s": k for k in ("every", "period", "offset")},
+}
+"""An interval's two forms, in steps and in seconds: ``every`` <-> ``every_s``, ``period`` <-> ``period_s``, ..."""
+
 STEP_TOL = 1e-9
 """A duration within this many steps (relative) of a whole number of steps is that many steps (as agents.channel)."""
 

@@ -60,6 +60,7 @@ from agents.references import Reference, bank_of, constant, evaluate_bank, ramp,
 from agents.settings import ON_AGENT_LOSS
 from agents.spec import ADAPTATIONS, TIME_MODES, AgentSpec, Gains, Options
 from sim.scenario.fields import (
+    IN_SECONDS_TWIN,
     STEP_TOL,
     ScenarioError,
     as_choice,
@@ -373,7 +374,7 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         return
     old = node.get(parts[-1])
     node[parts[-1]] = value
-    twin = _IN_SECONDS_TWIN.get(parts[-1])
+    twin = IN_SECONDS_TWIN.get(parts[-1])
     whole = key.split(".")
     # an agent's period / offset, a sensing channel's or a link entry's every: nowhere else
     interval = (not rooted and len(parts) == 1) or (
@@ -397,12 +398,6 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         if value in kinds and value != (default if old is None else old):
             for k in [k for k in node if k not in kinds[value]]:
                 del node[k]
-
-
-_IN_SECONDS_TWIN = {
-    **{k: f"{k}_s" for k in ("every", "period", "offset")},
-    **{f"{k}_s": k for k in ("every", "period", "offset")},
-}
 
 
 def _list_index(node: list[Any], part: str, item: str, where: str) -> int:

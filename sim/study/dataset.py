@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sim.study.grid import MISSING, SweepError, canon, twin_key, union_values, value_or_default
+from sim.scenario.fields import IN_SECONDS_TWIN
+from sim.study.grid import MISSING, SweepError, canon, union_values, value_or_default
 from sim.study.stats import mean_ci
 from sim.study.store import MANIFEST, read_results
 
@@ -126,7 +127,7 @@ def stat(rows: Sequence[dict[str, Any]], metric: str) -> Stat:
 
 def _base_value(sw: Sweep, key: str) -> Any:
     head, _, last = key.rpartition(".")
-    if last in ("every", "every_s") and f"{head}.{twin_key(last)}" in sw.grid:
+    if last in ("every", "every_s") and f"{head}.{IN_SECONDS_TWIN[last]}" in sw.grid:
         return MISSING  # the folder varies the same interval in its other form: its rows' value here is not one
     raw = sw.manifest.get("scenario_raw")
     if raw is None:

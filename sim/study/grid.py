@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from sim.scenario.fields import ScenarioError
+from sim.scenario.fields import IN_SECONDS_TWIN, ScenarioError
 from sim.scenario.model import sweep_table
 
 
@@ -130,11 +130,6 @@ def value_at(raw: Mapping[str, Any], key: str) -> Any:
     return node
 
 
-def twin_key(name: str) -> str:
-    """The same sampling interval's other form: ``every`` (steps) <-> ``every_s`` (seconds)."""
-    return name.removesuffix("_s") if name.endswith("_s") else f"{name}_s"
-
-
 def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
     """:func:`value_at`, or where the scenario does not set ``key``, the value a run then has, if known.
 
@@ -157,7 +152,7 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
         return getattr(RunConfig(), parts[1])
     if parts[0] == "network" and parts[-1] in ("every", "every_s"):
         # one interval in two forms: "every step" is every = 1 or every_s = 0; any other is known in one form only
-        twin = value_at(raw, ".".join([*parts[:-1], twin_key(parts[-1])]))
+        twin = value_at(raw, ".".join([*parts[:-1], IN_SECONDS_TWIN[parts[-1]]]))
         if twin is MISSING:
             return 1 if parts[-1] == "every" else 0
         if parts[-1] == "every_s":
