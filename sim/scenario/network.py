@@ -70,6 +70,9 @@ class LinkOverride:
         The channel's model with the entry's keys replaced.
     keys : tuple of str
         The keys the entry gave (as written in the file: ``noise``, not ``noise_std``).
+    every_in_s : bool or None
+        Whether the entry gave its sampling interval as a duration (``every_s`` > 0) or in
+        steps (``every``, or ``every_s = 0``); None when it gave none (the channel's holds).
     """
 
     channel: str
@@ -77,6 +80,7 @@ class LinkOverride:
     dst: int
     model: ChannelModel
     keys: tuple[str, ...] = ()
+    every_in_s: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -93,23 +97,18 @@ class NetworkConfig:
         ``[[network.links]]`` in file order, at most one per (channel, from, to).
     every_in_s : frozenset of str
         The channels whose ``every`` was given as a duration (``every_s`` > 0).
-    every_given : tuple of ((channel, from, to), bool)
-        For each link whose override gives a sampling interval: whether the override of that link gave its interval as a
-        duration (True: ``every_s`` > 0) or as steps (False: ``every``, or ``every_s = 0``);
-        links whose override gives neither follow their channel.
     """
 
     sensing: ChannelModel = IDEAL
     comm: ChannelModel = IDEAL
     overrides: tuple[LinkOverride, ...] = ()
     every_in_s: frozenset[str] = frozenset()
-    every_given: tuple[tuple[tuple[str, int, int], bool], ...] = ()
 
     def every_is_duration(self, channel: str, src: int, dst: int) -> bool:
         """Whether link ``src -> dst``'s sampling interval is a duration (kept when the step is refined)."""
-        for link, held in self.every_given:
-            if link == (channel, src, dst):
-                return held
+        for o in self.overrides:
+            if (o.channel, o.src, o.dst) == (channel, src, dst) and o.every_in_s is not None:
+                return o.every_in_s
         return channel in self.every_in_s
 
     def channel(self, name: str) -> ChannelModel:
@@ -179,19 +178,16 @@ def parse_network(tab: Mapping[str, Any], nbrs: dict[int, list[int]], base_dir: 
         first[ch, src, dst] = n
         given = {k: v for k, v in e.items() if k not in _LINK_KEYS}
         model = replace(models[ch], **_channel_fields(given, where, base_dir, dt))
-        overrides.append(LinkOverride(ch, src, dst, model, tuple(given)))
-    in_s = frozenset(ch for ch in CHANNELS if _held_for(tab.get(ch, {})))
-    given = tuple(
-        ((o.channel, o.src, o.dst), _held_for(entries[n]))
-        for n, o in enumerate(overrides)
-        if "every" in o.keys or "every_s" in o.keys
-    )
-    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides), in_s, given)
+        overrides.append(LinkOverride(ch, src, dst, model, tuple(given), _every_in_s(given)))
+    in_s = frozenset(ch for ch in CHANNELS if _every_in_s(tab.get(ch, {})))
+    return NetworkConfig(models["sensing"], models["comm"], tuple(overrides), in_s)
 
 
-def _held_for(tab: Mapping[str, Any]) -> bool:
-    """Whether ``tab`` gives its sampling interval as a duration: ``every_s`` above 0 (0 is every step)."""
-    v = tab.get("every_s", 0)
+def _every_in_s(tab: Mapping[str, Any]) -> bool | None:
+    """Whether ``tab`` gives its sampling interval as a duration (``every_s`` > 0; 0 is every step); None: not given."""
+    if "every_s" not in tab:
+        return False if "every" in tab else None
+    v = tab["every_s"]
     return isinstance(v, int | float) and not isinstance(v, bool) and v > 0
 
 

@@ -257,8 +257,8 @@ def run_key(s: Scenario) -> tuple[Any, ...]:
         return (s.agents, s.edges, s.run, s.algorithm, s.options)
     # The reruns at dt / 2 and dt / 4 also read which intervals are durations: a one-step hold given
     # in seconds is the no-hold run at dt, and not at the finer steps.
-    net = s.network
-    return (s.agents, s.edges, s.run, s.algorithm, s.options, s.period_in_s, net.every_in_s, net.every_given)
+    held = tuple(s.network.every_is_duration(lk.channel, lk.src, lk.dst) for lk in s.links())
+    return (s.agents, s.edges, s.run, s.algorithm, s.options, s.period_in_s, held)
 
 
 @dataclass
