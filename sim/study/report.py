@@ -725,16 +725,20 @@ def _merge_text(mg: Merge) -> list[str]:
     return lines
 
 
+def _tally(rows: Sequence[dict[str, Any]]) -> tuple[int, int, int]:
+    """Of ``rows``: how many, how many were checked at dt / 2 and dt / 4, and how many of those did not converge."""
+    checked = [r["converged"] for r in rows if r.get("converged") is not None]
+    return len(rows), len(checked), sum(1 for v in checked if not v)
+
+
 def short_mark(rows: Sequence[dict[str, Any]]) -> str:
     """The convergence of ``rows`` in a table cell: yes, where checked (k of n), **no** (b of k), not checked."""
-    vals = [r.get("converged") for r in rows]
-    checked = [v for v in vals if v is not None]
-    bad = sum(1 for v in checked if not v)
+    n, checked, bad = _tally(rows)
     if not checked:
         return "not checked"
     if bad:
-        return f"**no** ({bad} of {len(checked)} checked)"
-    return "yes" if len(checked) == len(vals) else f"where checked ({len(checked)} of {len(vals)})"
+        return f"**no** ({bad} of {checked} checked)"
+    return "yes" if checked == n else f"where checked ({checked} of {n})"
 
 
 def mark_convergence(rows: Sequence[dict[str, Any]], findings: list[str]) -> list[str]:
@@ -745,21 +749,19 @@ def mark_convergence(rows: Sequence[dict[str, Any]], findings: list[str]) -> lis
     folder of the same sweep run with ``--converge`` on part of the grid), so no crossover or
     winner is stated from unconverged or unchecked runs without saying so.
     """
-    vals = [r.get("converged") for r in rows]
-    checked = [v for v in vals if v is not None]
+    n, checked, bad = _tally(rows)
     if not checked:
         note = ("[convergence in dt not checked: this belongs to forward Euler at the sweep's step until "
                 "`hetdat sweep --converge` says otherwise]")  # fmt: skip
         return [f"{f} {note}" for f in findings]
-    bad = sum(1 for v in checked if not v)
-    missing = len(vals) - len(checked)
+    missing = n - checked
     if bad == 0 and missing == 0:
         return [f"{f} [converged in dt: every run within its tolerance at dt, dt/2, dt/4]" for f in findings]
     if bad == 0:
-        note = (f"[converged in dt where checked: all {len(checked)} checked runs (a sample of the {len(vals)}) within "
+        note = (f"[converged in dt where checked: all {checked} checked runs (a sample of the {n}) within "
                 "their tolerance at dt, dt/2, dt/4; the others not checked]")  # fmt: skip
         return [f"{f} {note}" for f in findings]
-    note = (f"[NOT converged in dt: {bad} of {len(checked)} checked runs move by more than their tolerance between "
+    note = (f"[NOT converged in dt: {bad} of {checked} checked runs move by more than their tolerance between "
             f"dt, dt/2 and dt/4{f'; {missing} runs not checked' if missing else ''}]")  # fmt: skip
     return [f"{f} {note}" for f in findings]
 
