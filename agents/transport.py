@@ -54,6 +54,8 @@ _RESEND_STAMP_SID = struct.Struct("<d?Q")
 def new_session_id() -> int:
     """A random nonzero 64-bit session identity (0 is what a publication without one carries)."""
     return secrets.randbits(64) | 1
+
+
 TOKEN_UP, TOKEN_DOWN = b"+", b"-"  # payloads of :meth:`Transport.watch_tokens` deliveries
 
 
@@ -549,7 +551,7 @@ def zenoh_config(
         # from the publishing thread instead of waking zenoh's transmission task: fewer
         # context switches per message, more lockstep steps per second (docs/decisions.md).
         # Our router asks for it too (router/server.py);
-        # a node that does not (the recorder, a realtime agent: agents.node.agent_zenoh_config) negotiates
+        # a node that does not (the recorder, a realtime agent: agents.node.process.agent_zenoh_config) negotiates
         # the ordinary transport with us.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")

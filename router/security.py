@@ -339,9 +339,7 @@ def make_certificates(folder: str | Path, names: Iterable[str], hosts: Sequence[
         from cryptography.hazmat.primitives.asymmetric import ec
         from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
     except ImportError:
-        raise SecurityError(
-            "TLS certificates need the 'cryptography' package: pip install 'hetdat[tls]'"
-        ) from None
+        raise SecurityError("TLS certificates need the 'cryptography' package: pip install 'hetdat[tls]'") from None
 
     folder = secret_dir(folder)
     now = datetime.datetime.now(datetime.UTC)

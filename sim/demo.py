@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agents.atomic import atomic_path
+from agents.wire.atomic import atomic_path
 from sim.args import Subparsers, lazy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

@@ -1,6 +1,6 @@
 """A reusable conformance check: a networked run of a scenario against the in-process engine.
 
-``check_equivalent(scn)`` runs one :class:`agents.node.Node` per agent, each in
+``check_equivalent(scn)`` runs one :class:`agents.node.process.Node` per agent, each in
 its own thread, on an in-memory bus (``transport="memory"``; the scenario may be
 a :class:`Scenario` built or changed by hand), or one OS process per agent over
 Zenoh (``"router"``, ``"peer"``; the scenario must then come from a file, as
@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 
 from agents.channel import Link, LinkCounts
-from agents.node import Node, Outcome
-from agents.settings import NodeSettings
+from agents.node.process import Node, Outcome
+from agents.node.settings import NodeSettings
 from agents.transport import MemoryBus
 from sim.engine.batch import Result, simulate
 from sim.net.assemble import assemble

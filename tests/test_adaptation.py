@@ -3,7 +3,7 @@
 ``algorithm.adaptation = "sigma"`` (Ioannou & Sun, Robust Adaptive Control, 1996,
 section 8.5.2) replaces the Euler-Lagrange agents' ``theta_hat' = -Y^T s`` by
 ``theta_hat' = -Y^T s - sigma (theta_hat - theta_hat0)``. The law is
-:func:`agents.laws.adapt`, called by the agent's stepper and by the compiled engine.
+:func:`agents.model.laws.adapt`, called by the agent's stepper and by the compiled engine.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import laws
+from agents.model import laws
 from sim.engine.batch import simulate, simulate_batch
 from sim.scenario.check import resolved
 from sim.scenario.fields import ScenarioError

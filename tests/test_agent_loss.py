@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.agentfile import LOST, load_agent_file
-from agents.node import Node, Outcome
+from agents.node.process import Node, Outcome
 from agents.transport import MemoryBus
+from agents.wire.agentfile import LOST, load_agent_file
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
 from sim.net.launch import launch

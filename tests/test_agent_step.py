@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.agent import AgentStepper, NeighbourFilter
+from agents.model.stepper import AgentStepper, NeighbourFilter
 from sim.engine.batch import simulate
 from sim.scenario.model import load
 

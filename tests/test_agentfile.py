@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.agentfile import (
+from agents.node.process import Node
+from agents.wire.agentfile import (
     LOST,
     agent_ids,
     join_parts,
@@ -21,7 +22,6 @@ from agents.agentfile import (
     write_part,
     write_whole,
 )
-from agents.node import Node
 from sim.net.assemble import assemble
 from sim.net.cmdline import node_settings
 from sim.results.summary import summary

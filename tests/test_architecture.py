@@ -17,22 +17,14 @@ PACKAGES = ("agents", "router", "sim")
 
 # The layers, lowest first: a module may import its own layer and the ones before it.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    # maths: the paper's equations, the impairment models and what one agent is; no I/O
-    (
-        "agents.laws",
-        "agents.dynamics",
-        "agents.controllers",
-        "agents.references",
-        "agents.channel",
-        "agents.spec",
-        "agents.agent",
-    ),
-    # the wire format, files an agent writes, the transport (Zenoh or in memory)
-    ("agents.messages", "agents.atomic", "agents.agentfile", "agents.transport"),
+    # maths: the paper's equations and what one agent is, and the impairment models; no I/O
+    ("agents.model", "agents.channel"),
+    # the wire format and files an agent writes, the transport (Zenoh or in memory)
+    ("agents.wire", "agents.transport"),
     # the router and its access control
     ("router",),
     # the agent process
-    ("agents",),
+    ("agents.node",),
     # a whole run: the scenario file, then the engine, results, recording, the networked run
     ("sim.scenario", "sim.zenoh_args", "sim.args"),
     ("sim.engine",),
@@ -46,8 +38,6 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim.demo",),
     ("sim.cli",),
 )
-# The maths modules import nothing of the project but each other.
-MATHS = LAYERS[0]
 # Imports that run the other way on purpose, each with the reason.
 EXCEPTIONS: dict[tuple[str, str], str] = {}
 
@@ -104,6 +94,8 @@ def imports(mod: str) -> list[tuple[str, str | None, int]]:
 def layer_of(mod: str) -> int:
     if mod == "sim":  # the package itself holds nothing but its docstring
         return layer_of("sim.scenario")
+    if mod == "agents":  # likewise
+        return 0
     best, rank = -1, -1
     for i, layer in enumerate(LAYERS):
         for prefix in layer:
@@ -170,7 +162,7 @@ def test_the_maths_modules_import_only_each_other() -> None:
         if layer_of(mod) != 0:
             continue
         for target, _name, line in imports(mod):
-            if target not in MATHS:
+            if layer_of(target) != 0:
                 bad.append(f"{MODULES[mod].relative_to(ROOT)}:{line}: {mod} imports {target}")
     assert bad == [], "maths modules importing more than maths:\n" + "\n".join(bad)
 

@@ -1,4 +1,4 @@
-"""The one atomic writer (agents.atomic): whole files or none, named errors, no temporary left."""
+"""The one atomic writer (agents.wire.atomic): whole files or none, named errors, no temporary left."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.atomic import atomic_path, shared_mode, write_atomic
+from agents.wire.atomic import atomic_path, shared_mode, write_atomic
 
 
 def _mode(p: Path) -> int:

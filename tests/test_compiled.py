@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.agent import AgentStepper
-from agents.dynamics import TwoLinkArm
+from agents.model.plants import TwoLinkArm
+from agents.model.stepper import AgentStepper
 from sim.engine import compiled
 from sim.engine.batch import simulate, simulate_batch
 from sim.scenario.model import from_dict, load
@@ -140,12 +140,12 @@ def test_an_agent_process_never_imports_numba() -> None:
     # An agent's memory budget (60 MB) has no room for numba and LLVM: it steps the laws as Python.
     code = """
 import sys
-import agents.node
-from agents.agent import AgentStepper, NeighbourFilter
-from agents.controllers import Switch
-from agents.dynamics import TwoLinkArm
-from agents.references import sinusoid
-from agents.spec import AgentSpec, Gains, Options
+import agents.node.process
+from agents.model.stepper import AgentStepper, NeighbourFilter
+from agents.model.controllers import Switch
+from agents.model.plants import TwoLinkArm
+from agents.model.references import sinusoid
+from agents.model.spec import AgentSpec, Gains, Options
 ref = sinusoid([1.0, 2.0], [0.1, 0.2])
 for alg, plant in ((1, TwoLinkArm()), (2, TwoLinkArm())):
     spec = AgentSpec(1, "euler-lagrange", (0.1, 0.2), (0.0, 0.0), plant, (0.0,) * 5, ref, Gains(), (2,), alg,

@@ -1,4 +1,4 @@
-"""Control laws of agents/controllers.py against hand-computed values, and the coupling's sum property.
+"""Control laws of agents/model/controllers.py against hand-computed values, and the coupling's sum property.
 
 Every expected number below was worked out by hand in the comment next to it (inputs are
 chosen as short binary fractions so the arithmetic is exact or nearly so); the tests never
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.controllers import (
+from agents.model.controllers import (
     Switch,
     alg1_double,
     alg1_el_input,
@@ -36,7 +36,7 @@ from agents.controllers import (
     theorem1_violations,
     theorem2_violations,
 )
-from agents.dynamics import PointMass, TwoLinkArm
+from agents.model.plants import PointMass, TwoLinkArm
 from sim.scenario.graph import generate_graph
 
 # Hand-computed values are exact up to a few roundings of short decimals.

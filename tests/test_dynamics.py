@@ -1,4 +1,4 @@
-"""Plants of agents/dynamics.py: hand-computed values, the regressor identity, skew symmetry, stacks."""
+"""Plants of agents/model/plants.py: hand-computed values, the regressor identity, skew symmetry, stacks."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.dynamics import PointMass, TwoLinkArm, double_rhs, el_plant, single_rhs
+from agents.model.plants import PointMass, TwoLinkArm, double_rhs, el_plant, single_rhs
 
 TOL = {"rtol": 1e-13, "atol": 1e-13}
 

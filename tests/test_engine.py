@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.references import sinusoid
+from agents.model.references import sinusoid
 from sim.engine.batch import EdgeDiff, NeighbourSum, simulate, simulate_batch
 from sim.results.metrics import consensus_error, mean_error, summarise
 from sim.scenario.graph import generate_graph

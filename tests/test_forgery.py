@@ -26,14 +26,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents import messages as wire
-from agents import trajectory as trajectory_module
 from agents.channel import IDEAL, Link
-from agents.endings import Conflict
-from agents.node import Node, Outcome
-from agents.receiver import CONTENT, SESSION, RealtimeReceiver, Receiver
-from agents.spec import AgentSpec
+from agents.model.spec import AgentSpec
+from agents.node import trajectory as trajectory_module
+from agents.node.endings import Conflict
+from agents.node.process import Node, Outcome
+from agents.node.receiver import CONTENT, SESSION, RealtimeReceiver, Receiver
 from agents.transport import Delivery, MemoryBus, MemoryTransport
+from agents.wire import messages as wire
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
@@ -296,7 +296,7 @@ def test_a_full_disk_at_the_final_write_is_a_write_error_not_a_lost_agent(
 
 # --------------------------------------------------------------------------- 4. a handful of ids
 def test_an_error_names_a_handful_of_ids_and_says_how_many_more() -> None:
-    from agents.endings import few_ids
+    from agents.node.endings import few_ids
 
     assert few_ids([4]) == "[4]"
     assert few_ids(list(range(1, 200))) == "[1, 2, 3, 4, 5] and 194 more"

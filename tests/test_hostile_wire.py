@@ -76,10 +76,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents import messages as wire
-from agents.agentfile import load_agent_file
-from agents.receiver import receiver_for
+from agents.node.receiver import receiver_for
 from agents.transport import TOKEN_DOWN, TOKEN_UP, Delivery, Security, ZenohTransport, key_matches, zenoh_config
+from agents.wire import messages as wire
+from agents.wire.agentfile import load_agent_file
 from router.security import read_credential
 from sim.engine.batch import simulate
 from sim.net.credentials import RECORDER_USER, agent_user
@@ -267,7 +267,7 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         ("the other algorithm's message", pack(data_body(3 - alg, now + 1, dt=dt)), None),
     ]
     out += [Hostile(what, data, p, "foreign", a) for what, p, a in foreign]
-    # Older than the receivers' memory of agent 3's last publications (agents.receiver._RING, 16): a forged
+    # Older than the receivers' memory of agent 3's last publications (agents.node.receiver._RING, 16): a forged
     # copy of a step still remembered is a conflict, which stops a lockstep run (tests/test_forgery.py).
     assert now >= 20
     dups = [0, 1]
@@ -728,7 +728,7 @@ def test_the_router_drops_a_payload_an_agents_link_cannot_carry(tmp_path: Path) 
         wait_router(ep, router, 20.0)
         key = wire.key("big", TARGET, "pos")
         big = b"\xc1" * BIG
-        # An agent's session, as agents/node.py opens it (a low-latency client), and an ordinary one.
+        # An agent's session, as agents/node/process.py opens it (a low-latency client), and an ordinary one.
         with zenoh.open(zenoh_config("client", [ep])) as agent_session, open_client(ep) as injector:
             tr = ZenohTransport(agent_session)
             try:

@@ -1,4 +1,4 @@
-"""The wire format of agents/messages.py: every message type round-trips, and every bad payload is a Rejected."""
+"""The wire format of agents/wire/messages.py: every message type round-trips, and every bad payload is a Rejected."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents import messages as wire
+from agents.wire import messages as wire
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
 vec = st.lists(finite, min_size=1, max_size=3).map(tuple)

@@ -371,7 +371,7 @@ def test_an_agent_whose_close_hangs_exits_with_its_outcome_after_the_grace(tmp_p
     hang = """
 import sys, threading
 from pathlib import Path
-import agents.node as nm
+import agents.node.process as nm
 import agents.transport as tr
 tr.ZenohTransport.close = lambda self: threading.Event().wait()
 nm.Node.run = lambda self: nm.Outcome("stopped", 3, "", None)
@@ -399,7 +399,7 @@ sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
     finally:
         os.killpg(router.pid, signal.SIGKILL)
         router.wait()
-    from agents.node import Outcome
+    from agents.node.process import Outcome
     from agents.transport import CLOSE_GRACE_S
 
     assert res.returncode == Outcome("stopped", 3, "", None).exit_code == 130, res.stderr
@@ -468,7 +468,7 @@ def test_the_bare_message_pattern_benchmark_runs_and_leaves_nothing(tmp_path: Pa
 @pytest.mark.parametrize(("mode", "lowlatency"), [("lockstep", True), ("realtime", False)])
 def test_agents_ask_for_low_latency_links_in_lockstep_only(mode: str, lowlatency: bool) -> None:
     # Realtime agents missed several times fewer deadlines over the ordinary, batching transport.
-    from agents.node import agent_zenoh_config
+    from agents.node.process import agent_zenoh_config
     from sim.net.cmdline import node_settings
 
     scn = load(FILTER, [f"run.mode={mode}"])

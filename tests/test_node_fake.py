@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 from equivalence import STATES, check_equivalent
 
-from agents import messages as wire
-from agents import receiver
 from agents.channel import ChannelModel, Delay, Link, Loss
-from agents.endings import NodeError
-from agents.node import Node, Outcome
-from agents.settings import NodeSettings
+from agents.node import receiver
+from agents.node.endings import NodeError
+from agents.node.process import Node, Outcome
+from agents.node.settings import NodeSettings
 from agents.transport import MemoryBus, MemoryTransport, key_matches
+from agents.wire import messages as wire
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble
 from sim.net.cmdline import node_settings
@@ -256,7 +256,7 @@ def test_key_matching() -> None:
 
 
 def test_a_duplicate_message_is_dropped_as_duplicate_and_changes_nothing(tmp_path: Path) -> None:
-    from agents.agent import AgentStepper, NeighbourFilter
+    from agents.model.stepper import AgentStepper, NeighbourFilter
 
     scn = scenario("paper-filter.toml")
     st = {i: AgentStepper(scn.agent(i), scn.run.dt) for i in scn.ids}
@@ -535,7 +535,7 @@ def test_realtime_nodes_apply_delays_loss_periods_skew_and_jitter(tmp_path: Path
 
 
 def test_the_realtime_clock_runs_skewed_and_jittered_but_never_backwards() -> None:
-    from agents.realtime import ClockJitter, StepClock
+    from agents.node.realtime import ClockJitter, StepClock
 
     plain = StepClock(100.0, 0.01)
     assert [plain.target(k) for k in range(3)] == [100.0, 100.01, 100.02]

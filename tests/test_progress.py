@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from agents import messages as wire
+from agents.wire import messages as wire
 from sim.net.progress import RunProgress
 
 

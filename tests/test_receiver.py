@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import messages as wire
 from agents.channel import (
     IDEAL,
     ChannelModel,
@@ -31,10 +30,11 @@ from agents.channel import (
     link_table,
     message_fates,
 )
-from agents.realtime import ClockJitter
-from agents.receiver import RealtimeReceiver, Receiver
-from agents.spec import AgentSpec
+from agents.model.spec import AgentSpec
+from agents.node.realtime import ClockJitter
+from agents.node.receiver import RealtimeReceiver, Receiver
 from agents.transport import Delivery
+from agents.wire import messages as wire
 from sim.scenario.model import load
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import messages as msg
 from agents.transport import zenoh_config
+from agents.wire import messages as msg
 from sim.cli import main as cli_main
 from sim.record import convert, draw, live, view
 from tests.npz import read_npz

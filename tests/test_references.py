@@ -1,4 +1,4 @@
-"""References of agents/references.py: closed forms, derivatives, bank evaluation, shapes."""
+"""References of agents/model/references.py: closed forms, derivatives, bank evaluation, shapes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.references import (
+from agents.model.references import (
     Reference,
     bank_of,
     constant,

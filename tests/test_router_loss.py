@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.node import Outcome
-from agents.settings import NodeSettings
+from agents.node.process import Outcome
+from agents.node.settings import NodeSettings
 from agents.transport import CLIENT_RETRY, MemoryBus, zenoh_config
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble, degradation, merge_router_outages

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents import messages as wire
-from agents.node import Node
+from agents.node.process import Node
 from agents.transport import MemoryBus, MemoryTransport, Security, key_matches, zenoh_config
+from agents.wire import messages as wire
 from router.security import (
     SecurityError,
     make_certificates,
@@ -425,7 +425,7 @@ def test_a_secure_run_equals_the_plain_run_and_is_recorded(tmp_path: Path) -> No
     assert not (tmp_path / "plain" / "secrets").exists()
     # Who may read them (issue 19): the secure run's folder is private, what is in it follows the umask, and
     # secrets, run.json and the agents' own files are 0600; the plain run's folder follows the umask.
-    from agents.atomic import shared_mode
+    from agents.wire.atomic import shared_mode
 
     def mode(p: Path) -> int:
         return stat.S_IMODE(p.stat().st_mode)

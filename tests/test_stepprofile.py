@@ -1,4 +1,4 @@
-"""The step profile (agents.stepprofile): off by default, exact when on, and its parts add up."""
+"""The step profile (agents.node.stepprofile): off by default, exact when on, and its parts add up."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from test_node_fake import run_nodes, scenario
 
-from agents import stepprofile
-from agents.agentfile import load_agent_file
-from agents.stepprofile import PARTS, StepProfile, breakdown_us, enabled
+from agents.node import stepprofile
+from agents.node.stepprofile import PARTS, StepProfile, breakdown_us, enabled
+from agents.wire.agentfile import load_agent_file
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble
 

@@ -6,7 +6,7 @@ import os
 import signal
 import threading
 
-from agents.endings import stop_on_signals
+from agents.node.endings import stop_on_signals
 
 
 def test_the_first_signal_sets_stop_and_the_next_are_ignored() -> None:

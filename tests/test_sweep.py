@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.messages import encode_filter
+from agents.wire.messages import encode_filter
 from sim.cli import main
 from sim.engine.batch import simulate, simulate_batch
 from sim.results.summary import summary
@@ -345,13 +345,6 @@ def test_cluster_that_cannot_be_reached_is_one_line(tmp_path, monkeypatch):
 
 
 # --------------------------------------------------------------------------- networked
-def _node_has_impairments() -> bool:
-    log = subprocess.run(
-        ["git", "log", "--oneline", "--", "agents/node.py"], cwd=ROOT, capture_output=True, text=True, check=False
-    ).stdout
-    return "impair" in log.lower()
-
-
 @pytest.mark.multiprocess
 def test_networked_cells_agree_with_their_in_process_twins(tmp_path, capsys):
     scn = tmp_path / "s.toml"
@@ -372,11 +365,6 @@ def test_networked_cells_agree_with_their_in_process_twins(tmp_path, capsys):
 
 
 @pytest.mark.multiprocess
-@pytest.mark.xfail(
-    not _node_has_impairments(),
-    reason="lockstep networked impairments are not in agents/node.py yet (no 'impair' commit)",
-    strict=False,
-)
 def test_impaired_networked_cell_agrees_with_its_twin(tmp_path):
     sets = ["run.T=0.3", "run.tail_from=0.1", "run.timeout_s=30"]
     plan = make_plan(IMPAIRED, sets, {"network.comm.loss.p": [0.3]}, networked=True)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.controllers import ACCURACY_RATIO, LAYER_TIME_S
+from agents.model.controllers import ACCURACY_RATIO, LAYER_TIME_S
 from sim.engine.batch import simulate
 from sim.results.convergence import rescale
 from sim.results.summary import summary, time_model

@@ -44,7 +44,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from agents.references import sinusoid
+from agents.model.references import sinusoid
 from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge
 from sim.bench.naive import naive_alg1
 from sim.engine.batch import simulate, simulate_batch

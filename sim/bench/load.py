@@ -56,8 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.agentfile import agent_ids, load_agent_file
 from agents.channel import link_table, offered_steps
+from agents.wire.agentfile import agent_ids, load_agent_file
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.bench.net import pattern_rate
 from sim.net.launch import launch

@@ -4,7 +4,7 @@ A deliberately plain numpy implementation of Algorithm 1 with the boundary
 layer, written the way the independent reference of ``tests/data`` was: one
 Python loop over steps and, inside it, over agents, each agent's reference,
 relative position, law and plant as small numpy vectors. It shares no code
-with the engine or the laws of :mod:`agents.laws` (it reads the scenario's
+with the engine or the laws of :mod:`agents.model.laws` (it reads the scenario's
 specs only), so the benchmark's ratio is between two implementations of the
 same run, and its samples are compared with the engine's.
 

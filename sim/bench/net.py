@@ -33,7 +33,7 @@ one invocation are comparable with each other. Workloads:
   over the repeats; ``pattern_cpu_per_step_us`` the same of the message
   pattern's processes (6 on a ring, router). ``agent_cpu_per_step_parts_us``
   is where an agent's step goes, from one more paper run through the router per
-  repeat with the step profile on (:mod:`agents.stepprofile`): each part's CPU
+  repeat with the step profile on (:mod:`agents.node.stepprofile`): each part's CPU
   time in the stepping thread per step (median over agents and repeats),
   ``other`` the loop's own, ``threads`` zenoh's threads; the profile's timers
   add about a microsecond per timed call, so the parts are read as shares
@@ -77,8 +77,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.stepprofile import ENV as STEP_PROFILE_ENV
-from agents.stepprofile import breakdown_us
+from agents.node.stepprofile import ENV as STEP_PROFILE_ENV
+from agents.node.stepprofile import breakdown_us
 from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge, scenario_toml, stderr_log
 from sim.net.launch import launch
 from sim.net.options import SECURE_DEFAULT
@@ -188,9 +188,9 @@ def lockstep_rate(
     """One networked lockstep run: median agent steps per second, peak RSS (MB), CPU per step (us), profile.
 
     ``secure`` as :func:`sim.net.launch.launch` takes it (None: the default).
-    ``profile``: the agents run with the step profile on (:data:`agents.stepprofile.ENV`),
+    ``profile``: the agents run with the step profile on (:data:`agents.node.stepprofile.ENV`),
     and the last item is the median over agents of each part of its breakdown
-    (:func:`agents.stepprofile.breakdown_us`); None otherwise.
+    (:func:`agents.node.stepprofile.breakdown_us`); None otherwise.
     Raises :class:`StartFailed` when an agent never passed the start barrier (its
     file has no ``wall_start``, or it wrote none), RuntimeError for a run that
     started and did not complete.
@@ -236,7 +236,7 @@ def lockstep_rate(
 
 
 def median_parts(parts: list[dict[str, float]]) -> dict[str, float] | None:
-    """The median of each key over several breakdowns (:func:`agents.stepprofile.breakdown_us`); None for none."""
+    """The median of each key over several breakdowns (:func:`agents.node.stepprofile.breakdown_us`); None for none."""
     if not parts:
         return None
     return {k: statistics.median(p[k] for p in parts) for k in parts[0]}
@@ -418,7 +418,7 @@ def pattern_rate(
         Realtime instead of lockstep: each process takes a step every ``1 / hz``
         seconds on its own clock, publishes and takes what arrived without waiting
         for it, and counts its deadline misses (a step that ends after the next
-        one was due), as an agent does (:mod:`agents.realtime`).
+        one was due), as an agent does (:mod:`agents.node.realtime`).
     lines : list, optional
         Each process's result line (``rate``, ``cpu_per_step_us``, ``steps``,
         ``misses``) is appended to it.
@@ -511,12 +511,13 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
     import msgpack
     import zenoh
 
-    from agents import messages as wire
-    from agents.node import await_peer_links
+    from agents.node.process import await_peer_links
     from agents.transport import zenoh_config
+    from agents.wire import messages as wire
 
     connect, listen, nbrs = json.loads(eps)
-    # Realtime on the ordinary, batching transport, as a realtime agent's session (agents.node.agent_zenoh_config).
+    # Realtime on the ordinary, batching transport, as a realtime agent's session
+    # (agents.node.process.agent_zenoh_config).
     with zenoh.open(zenoh_config(mode, connect, listen, lowlatency=hz is None)) as session:
         if mode == "peer":
             await_peer_links(session, len(connect), 20.0, threading.Event())
@@ -565,7 +566,7 @@ def _pattern_realtime(i: int, pub: Any, subs: list[Any], steps: int, tick: float
     """The realtime pattern's steps: at each due time publish, then take what arrived; the deadline misses."""
     import msgpack
 
-    from agents import messages as wire
+    from agents.wire import messages as wire
 
     p, q = [1.0, 2.0], [0.5, 0.25]
     epoch, misses = time.monotonic() + tick, 0

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.messages import FINISHED
+from agents.wire.messages import FINISHED
 from sim.bench.common import EXAMPLES, stderr_log
 
 DEFAULT_SCENARIO = EXAMPLES / "paper-filter.toml"

@@ -7,7 +7,7 @@ out the run in numpy (state arrays ``(N, B, p)``, agents sorted by kind, the
 directed edges sorted by receiver then neighbour id), evaluates each chunk's
 references, filter gains and link schedules in numpy, and hands the chunk to
 the compiled loop of :mod:`sim.engine.compiled`, which calls the laws of
-:mod:`agents.laws` as an agent process does. Every neighbour sum runs in the
+:mod:`agents.model.laws` as an agent process does. Every neighbour sum runs in the
 same order (ascending neighbour id) as an agent process computes it.
 
 Conventions (those of the independent reference in ``tests/data``): every state
@@ -34,12 +34,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents import controllers as law
-from agents.agent import DIVERGED_ABS
 from agents.channel import Link, LinkCounts
-from agents.dynamics import TwoLinkArm
-from agents.references import bank_of, evaluate_bank
-from agents.spec import AgentSpec
+from agents.model import controllers as law
+from agents.model.plants import TwoLinkArm
+from agents.model.references import bank_of, evaluate_bank
+from agents.model.spec import AgentSpec
+from agents.model.stepper import DIVERGED_ABS
 from sim.engine import compiled
 from sim.engine.linkfeed import LinkFeed
 from sim.scenario.budget import CHUNK_ELEMENTS, CHUNK_STEPS

@@ -11,8 +11,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from agents.atomic import write_atomic
-from agents.endings import stop_on_signals
+from agents.node.endings import stop_on_signals
+from agents.wire.atomic import write_atomic
 from sim.engine.batch import simulate
 from sim.results.convergence import check_finest, convergence
 from sim.results.outputs import write_outputs

@@ -1,6 +1,6 @@
-"""The engine's step loop, compiled: the laws of :mod:`agents.laws` under numba, one chunk of steps a call.
+"""The engine's step loop, compiled: the laws of :mod:`agents.model.laws` under numba, one chunk of steps a call.
 
-The laws are not copied here: :func:`agents.laws.bind` clones each law with
+The laws are not copied here: :func:`agents.model.laws.bind` clones each law with
 ``numba.njit`` so that a law calling another law calls its compiled twin, and
 the loop below calls those twins. It is compiled without fast-math, so every
 operation is the IEEE operation an agent process performs in Python on the same
@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 import agents.channel
-import agents.laws
+import agents.model.laws
 
 # Kinds as the loop knows them.
 SINGLE, DOUBLE, POINT_MASS, ARM = 0, 1, 2, 3
@@ -50,7 +50,7 @@ N_THETA = (0, 0, 2, 5)
 def cache_dir() -> Path:
     """The folder of this engine's compiled code: user-wide, one sub-folder per version of its sources."""
     digest = hashlib.sha256()
-    for path in (Path(agents.laws.__file__), Path(agents.channel.__file__), Path(__file__)):
+    for path in (Path(agents.model.laws.__file__), Path(agents.channel.__file__), Path(__file__)):
         digest.update(path.read_bytes())
     digest.update(f"{numba.__version__} {sys.version_info[:2]}".encode())
     if os.environ.get("NUMBA_CACHE_DIR"):
@@ -90,7 +90,7 @@ def _jit(fn):  # noqa: ANN001, ANN202 - numba's decorator, typed by numba
     return numba.njit(cache=True)(fn)
 
 
-_LAW = agents.laws.bind(_jit)
+_LAW = agents.model.laws.bind(_jit)
 alg1_single = _LAW["alg1_single"]
 alg1_double = _LAW["alg1_double"]
 alg1_el_signals = _LAW["alg1_el_signals"]

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.agentfile import LOST, load_agent_file
-from agents.messages import FINISHED
-from agents.trajectory import read_end_record
+from agents.node.trajectory import read_end_record
+from agents.wire.agentfile import LOST, load_agent_file
+from agents.wire.messages import FINISHED
 from sim.net.faults import (
     agents_lost,
     conflict_warnings,
@@ -66,7 +66,7 @@ def assemble(
         ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.net.faults`) and,
         in realtime mode, ``realtime``.
     """
-    from agents.references import bank_of, evaluate_bank
+    from agents.model.references import bank_of, evaluate_bank
     from sim.engine.batch import Result
     from sim.results.impairments import links_from_agent_files
 

@@ -28,14 +28,14 @@ def node_settings(
     session_mode: str = "client",
     security: Security | None = None,
 ) -> Any:
-    """Build the :class:`agents.node.NodeSettings` shared by every agent of ``scn``.
+    """Build the :class:`agents.node.process.NodeSettings` shared by every agent of ``scn``.
 
     Raises
     ------
     ScenarioError
         For a run id that is not a single key chunk.
     """
-    from agents.settings import NodeSettings
+    from agents.node.settings import NodeSettings
 
     check_run_id(run_id, "--run")
     r = scn.run

@@ -2,7 +2,7 @@
 
 ``hetdat agent SCENARIO --id I`` (:func:`agent_command`) is the agent's own
 command line: it resolves the agent's spec here, in ``sim/``, and hands it to
-:func:`agents.node.main`. ``hetdat secrets SCENARIO --run RUN --out DIR``
+:func:`agents.node.process.main`. ``hetdat secrets SCENARIO --run RUN --out DIR``
 (:func:`secrets_command`) writes a run's secrets for processes started by hand
 (docker-compose.yml): ``hetdat router --users DIR/users --acl DIR/acl.json5``,
 ``hetdat agent ... --credentials DIR/agent-<i>.cred``. ``hetdat assemble DIR``
@@ -21,9 +21,9 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from agents.agentfile import agent_ids, load_agent_file
-from agents.endings import stop_on_signals
-from agents.messages import FINISHED
+from agents.node.endings import stop_on_signals
+from agents.wire.agentfile import agent_ids, load_agent_file
+from agents.wire.messages import FINISHED
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings
 from sim.net.credentials import agent_user, write_secrets
@@ -46,7 +46,7 @@ def agent_command(args: argparse.Namespace) -> int:
     FILE``; for TLS, ``--tls-ca/--tls-cert/--tls-key``) are read here, so a
     password never appears on a command line.
     """
-    from agents import node
+    from agents.node import process as node
 
     scn = load(args.scenario, args.overrides)
     spec = scn.agent(args.id)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agents import messages as wire
+from agents.wire import messages as wire
 from sim.net.options import check_run_id
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario
@@ -34,7 +34,7 @@ def agent_user(agent_id: int) -> str:
 
 
 def data_channel(algorithm: int) -> str:
-    """The key chunk an agent's neighbour data goes on, as :class:`agents.node.Node` chooses it (``channel``)."""
+    """The key chunk an agent's neighbour data goes on, as :class:`~agents.node.process.Node` picks it (``channel``)."""
     return "pos" if algorithm == 1 else "filter"
 
 

@@ -1,7 +1,7 @@
 """Agents lost during a networked run: who, when, how fast it was noticed, and what team was left.
 
 Each agent's file lists the agents it saw lost (``lost``: id, step, wall time
-noticed, wall time last heard from; :mod:`agents.node`). This module merges those
+noticed, wall time last heard from; :mod:`agents.node.process`). This module merges those
 lists into the summary's ``faults.agents_lost``, describes the graph the others
 went on with (``faults.remaining``) and measures how well that team tracked the
 average of its own references, which is the best it can do without the lost
@@ -29,7 +29,7 @@ def agents_lost(
     ----------
     scn : Scenario
     files : mapping
-        Agent id -> its file's arrays (:func:`agents.agentfile.load_agent_file`).
+        Agent id -> its file's arrays (:func:`agents.wire.agentfile.load_agent_file`).
     exited_at : mapping, optional
         Agent id -> wall-clock time its process was seen to end (the launcher's);
         without it, detection is measured from the last message heard from it.
@@ -149,7 +149,7 @@ def loss_warnings(lost: list[dict[str, Any]], remaining: Mapping[str, Any] | Non
 
 
 # --------------------------------------------------------------------------- impostors and forged statuses
-_CONFLICT_KINDS = {0: "content", 1: "session", 2: "inconsistent status"}  # agents.receiver CONTENT, SESSION, ...
+_CONFLICT_KINDS = {0: "content", 1: "session", 2: "inconsistent status"}  # agents.node.receiver CONTENT, SESSION, ...
 
 
 def conflicts(files: Mapping[int, Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -205,7 +205,7 @@ def write_errors(
 ) -> list[dict[str, Any]]:
     """The summary's ``faults.write_errors``: ``who`` (``agent 3``, ``recorder``), ``what``, ``errno``, ``reason``.
 
-    ``ends`` are the agents' end records (:func:`agents.trajectory.read_end_record`);
+    ``ends`` are the agents' end records (:func:`agents.node.trajectory.read_end_record`);
     ``recorder`` its ``recorder-stats.json`` (its ``write_errors``: what, errno, error);
     ``files`` the agents' files as assembled, for ``kept_until_s``: an agent's
     last sample on disk (None: none).

@@ -4,7 +4,7 @@ Who may read it: the results follow the user's umask, as ``hetdat sim``'s do,
 but a secure run's folder is made 0700 (:data:`PRIVATE_MODE`): its recording and
 logs hold the run's telemetry, and ``secrets/`` its credentials. ``hetdat run
 --share`` leaves it to the umask. ``secrets/`` (0700, files 0600), ``run.json``
-and the agents' own files (0600, :func:`agents.atomic.write_atomic`'s private
+and the agents' own files (0600, :func:`agents.wire.atomic.write_atomic`'s private
 default) are private in every run.
 
 The folder is made before the router starts (its log goes in ``logs/``), but an
@@ -26,7 +26,7 @@ from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agents.atomic import write_atomic
+from agents.wire.atomic import write_atomic
 from sim.net.options import RunOptions
 from sim.results.paths import OutputError, default_out, output_dir
 from sim.scenario.model import Scenario

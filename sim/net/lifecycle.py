@@ -25,7 +25,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from agents.agentfile import agent_path, parts_of
+from agents.wire.agentfile import agent_path, parts_of
 from sim.net.cmdline import agent_argv
 from sim.net.credentials import LAUNCHER_USER, RECORDER_USER, RunSecrets
 from sim.net.folder import RunFolder, begin_run, clear_agent_files

@@ -14,7 +14,7 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, TextIO
 
-from agents import messages as wire
+from agents.wire import messages as wire
 
 if TYPE_CHECKING:
     from agents.transport import Security

@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from agents.messages import FINISHED
+from agents.wire.messages import FINISHED
 from sim.net.assemble import seconds_since
 from sim.net.processes import ONE_WORKER_ENV, Child, spawn
 from sim.scenario.model import Scenario

@@ -15,14 +15,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from agents.agentfile import load_agent_file
+from agents.wire.agentfile import load_agent_file
 from sim.net.processes import Child
 
 if TYPE_CHECKING:
     from sim.net.lifecycle import RunProcesses
 
 PEER_START_RETRIES = 1
-UP_LINE = re.compile(r"agent (\d+): all \d+ agents up; stepping")  # what agents.node.Node.run says on stderr
+UP_LINE = re.compile(r"agent (\d+): all \d+ agents up; stepping")  # what agents.node.process.Node.run says on stderr
 
 
 def retry_peer_start(procs: RunProcesses) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from agents.atomic import atomic_path
+from agents.wire.atomic import atomic_path
 from sim.record import EXIT_BAD_INPUT
 from sim.record.draw import (
     RRD_NAME,

@@ -46,10 +46,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents import messages as msg
-from agents.atomic import write_atomic
-from agents.endings import stop_on_signals
+from agents.node.endings import stop_on_signals
 from agents.transport import LinkWatch, Security, zenoh_config
+from agents.wire import messages as msg
+from agents.wire.atomic import write_atomic
 from router.security import SecurityError, add_security_args, security_from_args
 from sim.record import EXIT_BAD_INPUT
 from sim.record.draw import (
@@ -71,7 +71,7 @@ if TYPE_CHECKING:
     import rerun as rr
 
 STATS_NAME = "recorder-stats.json"
-# Unlike agents.messages.TERMINAL, not "timeout": an agent that timed out counts as finished once its token is gone.
+# Unlike agents.wire.messages.TERMINAL, not "timeout": an agent that timed out is finished once its token is gone.
 FINAL_STATES = (msg.DONE, msg.DIVERGED, msg.STOPPED, msg.ERROR)
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.atomic import atomic_path
+from agents.wire.atomic import atomic_path
 from sim.engine.batch import Result
 from sim.results.figures import plot_trajectories
 from sim.results.impairments import write_links_csv

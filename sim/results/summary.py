@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.controllers import ACCURACY_RATIO, EULER_LIMIT
-from agents.dynamics import PointMass
+from agents.model.controllers import ACCURACY_RATIO, EULER_LIMIT
+from agents.model.plants import PointMass
 from sim.engine.batch import Result
 from sim.results.colours import KINDS
 from sim.results.impairments import impairments_block

@@ -19,7 +19,7 @@ from dataclasses import fields, is_dataclass
 from typing import Any
 
 from agents.channel import ChannelModel
-from agents.spec import AgentSpec, Gains
+from agents.model.spec import AgentSpec, Gains
 from sim.scenario import budget
 from sim.scenario.model import Scenario, load
 

@@ -4,7 +4,7 @@ A scenario is a TOML file naming the run, the algorithm and its options, the
 graph, one entry per agent (see ``examples/paper.toml``) and, optionally, the
 impairments of the network (``examples/impaired.toml``). It is parsed once,
 here: :func:`load` returns a :class:`Scenario` whose agents are fully resolved
-:class:`agents.spec.AgentSpec` objects (boundary-layer width already chosen,
+:class:`agents.model.spec.AgentSpec` objects (boundary-layer width already chosen,
 neighbours listed, the incoming link of every neighbour with its channel model),
 which the engine and the agent processes use as they are.
 
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from agents.channel import CHANNELS, IDEAL, Link
-from agents.controllers import (
+from agents.model.controllers import (
     ACCURACY_RATIO,
     AUTO_EPS_STEP_RATIO,
     COUPLINGS,
@@ -54,11 +54,11 @@ from agents.controllers import (
     theorem1_violations,
     theorem2_violations,
 )
-from agents.dynamics import EL_MODELS, KINDS, PointMass, TwoLinkArm
-from agents.references import KINDS as REF_KINDS
-from agents.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
-from agents.settings import ON_AGENT_LOSS
-from agents.spec import ADAPTATIONS, TIME_MODES, AgentSpec, Gains, Options
+from agents.model.plants import EL_MODELS, KINDS, PointMass, TwoLinkArm
+from agents.model.references import KINDS as REF_KINDS
+from agents.model.references import Reference, bank_of, constant, evaluate_bank, ramp, sinusoid, sum_of_sinusoids
+from agents.model.spec import ADAPTATIONS, TIME_MODES, AgentSpec, Gains, Options
+from agents.node.settings import ON_AGENT_LOSS
 from sim.scenario.fields import (
     IN_SECONDS_TWIN,
     STEP_TOL,

@@ -68,7 +68,7 @@ def _column_docs() -> dict[str, str]:
             "comm_msgs_per_agent_s": "filter messages offered per agent per second: impairments.comm.offered / (N T)"
             " (one per neighbour per control update)",
             "comm_bytes_per_agent_s": "comm_msgs_per_agent_s times the mean msgpack payload of a filter message"
-            " (agents.messages.encode_filter; transport framing not counted)",
+            " (agents.wire.messages.encode_filter; transport framing not counted)",
             "net_msgs_per_agent_s": "networked runs: messages the agents sent per agent per second, as counted",
             "net_bytes_per_agent_s": "networked runs: payload bytes the agents sent per agent per second, as counted",
             "twin_max_abs_diff": "networked runs: largest |x| difference from the in-process twin",
@@ -86,7 +86,7 @@ COLUMNS = _column_docs()
 
 @lru_cache(maxsize=64)
 def _filter_bytes(ids: tuple[int, ...], dim: int, n_steps: int) -> float:
-    from agents.messages import encode_filter
+    from agents.wire.messages import encode_filter
 
     zeros = [0.0] * dim
     # msgpack writes a non-negative integer in 1, 2, 3, 5 or 9 bytes by magnitude, so the

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from agents.atomic import atomic_path
+from agents.wire.atomic import atomic_path
 
 DPI = 110
 CELL_W, CELL_H = 0.55, 0.32  # inches a map cell needs for its text ("x0.42", "not\nrun") at 6.5 pt

@@ -30,7 +30,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from agents.atomic import write_atomic
+from agents.wire.atomic import write_atomic
 from sim.study.columns import AGGREGATED, COLUMNS, columns
 from sim.study.grid import MISSING, SweepError, canon
 from sim.study.plan import CORE_IDENTITY, SCHEMA, Plan

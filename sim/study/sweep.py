@@ -55,7 +55,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from agents.endings import stop_on_signals
+from agents.node.endings import stop_on_signals
 from sim.results.convergence import check_finest
 from sim.scenario import budget
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked

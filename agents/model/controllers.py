@@ -1,9 +1,9 @@
 r"""The paper's control laws on stacks of agents, the switch, and the gain checks.
 
 The equations of Rahili and Ren, "Heterogeneous Distributed Average Tracking",
-are written once, on floats, in :mod:`agents.laws`; an agent process calls those
+are written once, on floats, in :mod:`agents.model.laws`; an agent process calls those
 directly and the in-process engine compiles them. The array forms here are the
-same functions cloned (:func:`agents.laws.bind`) so that they apply a
+same functions cloned (:func:`agents.model.laws.bind`) so that they apply a
 :class:`Switch` (or any callable of one argument) where the laws take the
 switch's width: they work on stacks of agents, for tests, figures and the
 scenario's checks. Pure functions, no I/O.
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents import laws
-from agents.dynamics import EulerLagrangePlant, sum_last
+from agents.model import laws
+from agents.model.plants import EulerLagrangePlant, sum_last
 
 SIGNS = ("sgn", "sat")
 COUPLINGS = ("node", "edge")
@@ -64,11 +64,11 @@ class Switch:
 
     @property
     def width(self) -> float:
-        """What the float laws of :mod:`agents.laws` take as ``sw``: ``eps`` for ``sat``, 0 for ``sgn``."""
+        """What the float laws of :mod:`agents.model.laws` take as ``sw``: ``eps`` for ``sat``, 0 for ``sgn``."""
         return float(self.eps) if self.kind == "sat" else 0.0
 
     def scalar(self) -> Callable[[float], float]:
-        """Return the switch as a function of one Python float: :func:`agents.laws.switch` at this width.
+        """Return the switch as a function of one Python float: :func:`agents.model.laws.switch` at this width.
 
         ``sgn`` keeps a NaN and maps both zeros to 0, ``sat`` bounds ``z / eps``
         below by -1 and then above by 1 and keeps a NaN, as ``np.sign``,

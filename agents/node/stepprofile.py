@@ -3,7 +3,7 @@
 When the environment variable :data:`ENV` is ``1`` an agent process wraps the
 few calls of its step loop in timers (:meth:`StepProfile.install`): decoding,
 the receiver's bookkeeping and channel schedule, the laws (the
-:class:`~agents.agent.AgentStepper` call, less the plant), the plant,
+:class:`~agents.model.stepper.AgentStepper` call, less the plant), the plant,
 recording, telemetry, publishing (encoding, checks), the transport's put, the
 drain of the inboxes and the wait. Each part counts its *exclusive* wall time
 and this thread's CPU time (a nested part's time is its own, not its caller's),
@@ -96,7 +96,7 @@ class StepProfile:
         setattr(obj, name, self.timed(part, getattr(obj, name)))
 
     def install(self, node: Any) -> None:
-        """Wrap the calls of ``node``'s step loop (an :class:`agents.node.Node` before it runs)."""
+        """Wrap the calls of ``node``'s step loop (an :class:`agents.node.process.Node` before it runs)."""
         rx, st, rec, ex = node.receiver, node.stepper, node.trajectory, node.executor
         self.wrap(rx, "decode_record", "decode")
         for name in ("take", "begin", "values", "waiting_for", "pending_inbox"):

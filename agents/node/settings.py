@@ -1,8 +1,8 @@
 """What every agent process of a run is told besides its own spec: :class:`NodeSettings`.
 
-The launcher builds one for the whole run; each agent's :class:`agents.node.Node`,
-its loops (:mod:`agents.lockstep`, :mod:`agents.realtime`), its liveliness
-bookkeeping (:mod:`agents.liveliness`) and its file (:mod:`agents.trajectory`)
+The launcher builds one for the whole run; each agent's :class:`agents.node.process.Node`,
+its loops (:mod:`agents.node.lockstep`, :mod:`agents.node.realtime`), its liveliness
+bookkeeping (:mod:`agents.node.liveliness`) and its file (:mod:`agents.node.trajectory`)
 read it.
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from agents.spec import TIME_MODES
+from agents.model.spec import TIME_MODES
 from agents.transport import Security
 
 SESSION_MODES = ("client", "peer")
@@ -20,7 +20,7 @@ ON_AGENT_LOSS = ("continue", "stop")
 
 @dataclass(frozen=True)
 class NodeSettings:
-    """Everything an agent process needs besides its own :class:`~agents.spec.AgentSpec`.
+    """Everything an agent process needs besides its own :class:`~agents.model.spec.AgentSpec`.
 
     Parameters
     ----------
@@ -54,17 +54,17 @@ class NodeSettings:
         The run's seed (``run.seed``): realtime clock jitter is drawn from it.
     flush_s : float
         Wall-clock seconds between flushes of the agent's recording to a part
-        file (:mod:`agents.agentfile`): what a SIGKILL can lose.
+        file (:mod:`agents.wire.agentfile`): what a SIGKILL can lose.
     on_agent_loss : {"continue", "stop"}
         When another agent's liveliness token goes while the run steps and it
         had not said it ended: go on without it, or stop with an error naming it.
     rejoin : bool
         Realtime: come back into a run under way (see
-        :meth:`agents.trajectory.Trajectory.resume`) instead of passing the start barrier.
+        :meth:`agents.node.trajectory.Trajectory.resume`) instead of passing the start barrier.
     max_clock_skew, max_jitter_s : float
         Realtime: the largest ``|clock_skew|`` and ``jitter`` of any agent of the run;
         a neighbour's step further ahead of this agent's clock than they allow is
-        implausible (:meth:`agents.receiver.Receiver.set_clock`).
+        implausible (:meth:`agents.node.receiver.Receiver.set_clock`).
     """
 
     run_id: str

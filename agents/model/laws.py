@@ -12,7 +12,7 @@ loops over components, and nothing else, so that the same code runs three ways:
 - the in-process engine compiles it (``sim/engine/compiled.py`` clones each
   function with :func:`bind`, so that a law calling another law calls its
   compiled twin, and hands the clones to numba);
-- :mod:`agents.controllers` and :mod:`agents.dynamics` clone it with numpy in
+- :mod:`agents.model.controllers` and :mod:`agents.model.plants` clone it with numpy in
   place of ``math`` for their array forms (whole stacks of agents at once).
 
 The agent process never imports numba; this module imports only ``math`` and
@@ -192,7 +192,7 @@ def point_mass_acceleration(v: float, u: float, m: float, c: float) -> float:
 
 
 # --------------------------------------------------------------------------- two-link arm
-# The planar two-link arm of agents.dynamics.TwoLinkArm, in its grouped parameters
+# The planar two-link arm of agents.model.plants.TwoLinkArm, in its grouped parameters
 # theta_1..theta_5 (t1..t5); x1, x2 joint angles, v1, v2 their rates.
 def arm_inertia(x2: float, t1: float, t2: float, t3: float) -> tuple[float, float, float]:
     """Inertia matrix ``M(x)``, as ``(m11, m12, m22)`` (it is symmetric)."""

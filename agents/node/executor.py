@@ -3,10 +3,10 @@
 Everything an agent waits for (the start barrier, a lockstep step's neighbour
 data, a realtime neighbour's first message, the neighbours' farewells) goes
 through :meth:`Executor.wait`, which reads the inboxes, hands neighbour data to
-the agent's :class:`~agents.receiver.Receiver`, statuses to the node and tokens
-to its :class:`~agents.liveliness.Liveliness`, and checks the stop flag and the
+the agent's :class:`~agents.node.receiver.Receiver`, statuses to the node and tokens
+to its :class:`~agents.node.liveliness.Liveliness`, and checks the stop flag and the
 timeout in one place. The loops that drive a node through its steps
-(:mod:`agents.lockstep`, :mod:`agents.realtime`) see the node as a
+(:mod:`agents.node.lockstep`, :mod:`agents.node.realtime`) see the node as a
 :class:`DrivenNode`.
 """
 
@@ -16,13 +16,13 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
-from agents.agent import AgentStepper
-from agents.endings import Stopped
-from agents.liveliness import Liveliness
-from agents.receiver import Receiver
-from agents.settings import NodeSettings
-from agents.spec import AgentSpec
-from agents.trajectory import Trajectory
+from agents.model.spec import AgentSpec
+from agents.model.stepper import AgentStepper
+from agents.node.endings import Stopped
+from agents.node.liveliness import Liveliness
+from agents.node.receiver import Receiver
+from agents.node.settings import NodeSettings
+from agents.node.trajectory import Trajectory
 from agents.transport import Delivery, Inbox
 
 WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
@@ -41,7 +41,7 @@ class Executor:
     liveliness : Liveliness
         Takes every token delivery.
     should_stop : callable
-        Polled at every idle slice; True raises :class:`~agents.endings.Stopped`.
+        Polled at every idle slice; True raises :class:`~agents.node.endings.Stopped`.
     resend : callable
         Republishes the agent's last messages (lockstep, while it waits).
     resend_s : float
@@ -170,7 +170,7 @@ class Executor:
 
 
 class DrivenNode(Protocol):
-    """What a time-mode loop needs of the node it drives; :class:`agents.node.Node` is one."""
+    """What a time-mode loop needs of the node it drives; :class:`agents.node.process.Node` is one."""
 
     spec: AgentSpec
     settings: NodeSettings

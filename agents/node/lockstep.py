@@ -11,8 +11,8 @@ its last two messages, which only matters if the transport lost one.
 
 from __future__ import annotations
 
-from agents.endings import NeighbourTimeout, Stopped, few_ids
-from agents.executor import DrivenNode
+from agents.node.endings import NeighbourTimeout, Stopped, few_ids
+from agents.node.executor import DrivenNode
 
 
 class Lockstep:
@@ -30,7 +30,7 @@ class Lockstep:
             node.receiver.attach(j, box)
 
     def run(self) -> None:
-        """Take every step; raises what ends the run early (:mod:`agents.endings`)."""
+        """Take every step; raises what ends the run early (:mod:`agents.node.endings`)."""
         node = self._node
         settings, stepper, receiver = node.settings, node.stepper, node.receiver
         record, executor = node.trajectory, node.executor

@@ -1,7 +1,7 @@
 """Where neighbour data enters an agent's step: decode, check, and what the agent holds of each neighbour.
 
 An agent process has one receiver. Every delivery on a neighbour's data key goes
-through :meth:`Receiver.take`, which decodes it (:func:`agents.messages.decode_record`),
+through :meth:`Receiver.take`, which decodes it (:func:`agents.wire.messages.decode_record`),
 checks it and counts what it drops; what is left is a message of step m from
 neighbour j. What the agent then holds of j at its step k is decided by the
 channel model of the link j -> i (:mod:`agents.channel`), exactly as the
@@ -33,7 +33,7 @@ publishing as one agent are a ``conflict``: a message of a step already taken
 whose bytes differ from the one taken, or a new step from another session than
 the one the link's first message came from (:attr:`agents.transport.Delivery.source`).
 A conflict is dropped and logged (:attr:`Counters.conflicts`); in lockstep it
-stops the agent at once (:class:`agents.endings.Conflict`), since either message
+stops the agent at once (:class:`agents.node.endings.Conflict`), since either message
 may be the forgery and a step may already have used it. In lockstep each of
 these is a property of the bytes on the wire and of the schedule, not of timing,
 except ``resend_copies`` (lockstep resends after waiting ``resend_s``) and the
@@ -53,7 +53,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents import messages as wire
 from agents.channel import (
     STALE_LOG_MAX,
     Link,
@@ -64,9 +63,10 @@ from agents.channel import (
     link_table,
     message_fates,
 )
-from agents.endings import Conflict
-from agents.spec import AgentSpec
+from agents.model.spec import AgentSpec
+from agents.node.endings import Conflict
 from agents.transport import Delivery
+from agents.wire import messages as wire
 
 CHUNK = 4096  # steps of schedule (and messages of fates) drawn at once
 # Realtime: delays binned into a link's histogram at once (integer counts: the same totals in any batching);
@@ -329,7 +329,7 @@ class Receiver:
         self.rows = [_Row(r, lk, self.dt, self.chunk, self.realtime) for r, lk in enumerate(links)]
         self._row_of = {row.j: row for row in self.rows}
         self._alg = spec.algorithm
-        self.decode_record = wire.decode_record  # an attribute, so a step profile can time it (agents.stepprofile)
+        self.decode_record = wire.decode_record  # an attribute, so a step profile can time it (agents.node.stepprofile)
         self._msg_type: type = wire.Position if spec.algorithm == 1 else wire.FilterState
         self._rec_type: type = wire.PositionRecord if spec.algorithm == 1 else wire.FilterRecord
         self._dim = spec.dim
@@ -567,7 +567,7 @@ class Receiver:
         """What the agent holds of each neighbour at step k (begun), None where the link is not active.
 
         Algorithm 1: the held position plus its sensing noise, as a list of
-        floats; Algorithm 2: the held :class:`~agents.messages.FilterRecord`.
+        floats; Algorithm 2: the held :class:`~agents.wire.messages.FilterRecord`.
         """
         out: list[Any] = []
         alg2 = self._alg == 2

@@ -11,12 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agents.channel import IDEAL, Link
-from agents.controllers import Switch
-from agents.dynamics import PointMass, TwoLinkArm
-from agents.references import Reference
+from agents.model.controllers import Switch
+from agents.model.plants import PointMass, TwoLinkArm
+from agents.model.references import Reference
 
 TIME_MODES = ("lockstep", "realtime")
-ADAPTATIONS = ("gradient", "sigma")  # the Euler-Lagrange adaptation laws (agents.laws.adapt)
+ADAPTATIONS = ("gradient", "sigma")  # the Euler-Lagrange adaptation laws (agents.model.laws.adapt)
 
 
 @dataclass(frozen=True)
@@ -43,10 +43,10 @@ class Options:
     coupling : {"node", "edge"}
         Algorithm 2's filter coupling.
     eps_auto : bool
-        Whether ``eps`` was picked by :func:`agents.controllers.auto_eps`.
+        Whether ``eps`` was picked by :func:`agents.model.controllers.auto_eps`.
     adaptation : {"gradient", "sigma"}
         The Euler-Lagrange agents' parameter adaptation: the paper's gradient law, or
-        the fixed sigma-modification (:func:`agents.laws.adapt`).
+        the fixed sigma-modification (:func:`agents.model.laws.adapt`).
     sigma : float
         The sigma-modification's leakage rate, 1/s (read only under ``"sigma"``).
     """

@@ -1,8 +1,8 @@
 """Plants: single-integrator, double-integrator and Euler-Lagrange agents, on stacks of agents.
 
 Frozen parameter dataclasses; no I/O. The plant equations are written once, on
-floats, in :mod:`agents.laws`; the array methods here are those functions cloned
-with numpy for ``math`` (:func:`agents.laws.bind`), so they work on one agent
+floats, in :mod:`agents.model.laws`; the array methods here are those functions cloned
+with numpy for ``math`` (:func:`agents.model.laws.bind`), so they work on one agent
 (``x`` of shape ``(p,)``) or on a stack of agents (``(..., p)``), with plant
 parameters that are floats or arrays broadcasting against the leading axes.
 
@@ -20,11 +20,11 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents import laws
+from agents.model import laws
 
 KINDS = ("single", "double", "euler-lagrange")
 EL_MODELS = ("point-mass", "two-link-arm")
-# The plant laws on arrays: component k of a vector is a[k] of its component-first view (see agents.laws).
+# The plant laws on arrays: component k of a vector is a[k] of its component-first view (see agents.model.laws).
 _ARRAY = laws.bind(math=np)
 
 
@@ -141,7 +141,7 @@ class PointMass:
         """``(u - c v) / m``, shape (..., p)."""
         return _ARRAY["point_mass_acceleration"](v, u, self._m1, self._c1)  # type: ignore[attr-defined]
 
-    # One agent's plant on lists of floats, with the laws of agents.laws as an agent process calls them:
+    # One agent's plant on lists of floats, with the laws of agents.model.laws as an agent process calls them:
     # bit for bit the array methods' results; only for a plant of one agent.
     def Y_theta_floats(self, chi: list[float], psi: list[float], theta: list[float]) -> list[float]:
         """:meth:`Y_theta` of one agent, component by component."""

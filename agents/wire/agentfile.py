@@ -24,7 +24,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from agents.atomic import atomic_path
+from agents.wire.atomic import atomic_path
 
 # Arrays that grow along their first axis as the agent runs: a part holds only its new rows.
 SERIES = ("t", "x", "v", "theta_hat", "p", "q", "latency", "lateness", "ages", "start_error")
@@ -70,7 +70,7 @@ def _atomic_write(path: Path, write: Any) -> None:
     Raises
     ------
     OSError
-        The write failed (disk full, permission); see :func:`agents.atomic.atomic_path`.
+        The write failed (disk full, permission); see :func:`agents.wire.atomic.atomic_path`.
     """
     with atomic_path(path, parents=True) as tmp, open(tmp, "wb") as fh:
         write(fh)

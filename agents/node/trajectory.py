@@ -1,7 +1,7 @@
 """One agent's record of its own run and its own file: samples, per-step logs, the periodic flush, the final write.
 
 Each agent keeps its own trajectory file, so a run's result never depends on the
-recorder (:mod:`agents.agentfile`): every ``flush_s`` (1 s) of stepping it
+recorder (:mod:`agents.wire.agentfile`): every ``flush_s`` (1 s) of stepping it
 flushes what it recorded since to a part file, and when it finishes, fails or is
 stopped by SIGTERM/SIGINT it writes the whole ``agent-<id>.npz`` (atomically:
 temporary file, then ``os.replace``). A SIGKILL loses what came after the last
@@ -35,8 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.agent import AgentStepper
-from agents.agentfile import (
+from agents.model.spec import AgentSpec
+from agents.model.stepper import AgentStepper
+from agents.node.endings import Diverged, NodeError
+from agents.node.receiver import Counters, Receiver, link_ends
+from agents.node.settings import NodeSettings
+from agents.transport import Transport
+from agents.wire.agentfile import (
     RUNNING,
     SERIES,
     agent_path,
@@ -47,11 +52,6 @@ from agents.agentfile import (
     write_part,
     write_whole,
 )
-from agents.endings import Diverged, NodeError
-from agents.receiver import Counters, Receiver, link_ends
-from agents.settings import NodeSettings
-from agents.spec import AgentSpec
-from agents.transport import Transport
 
 END_BYTES = 4096  # the end record's fixed size: how the agent ended, and up to a few failed writes
 
@@ -96,7 +96,7 @@ def max_rss_mb() -> float:
 
 
 class Trajectory:
-    """What one agent records of its run, and its file (:func:`agents.agentfile.write_whole`, part files).
+    """What one agent records of its run, and its file (:func:`agents.wire.agentfile.write_whole`, part files).
 
     Parameters
     ----------
@@ -153,7 +153,7 @@ class Trajectory:
         self._flushed: dict[str, int] = {}  # series rows already in part files
         self._n_parts = 0
         self._flush_at = math.inf  # set when stepping starts (:meth:`start`)
-        self.extra: dict[str, Any] = {}  # more keys of the whole file (a step profile: agents.stepprofile)
+        self.extra: dict[str, Any] = {}  # more keys of the whole file (a step profile: agents.node.stepprofile)
 
     def first_flush_s(self) -> float:
         """Seconds from the start of stepping to the first flush: between half and all of ``flush_s``, by agent.
@@ -214,7 +214,7 @@ class Trajectory:
     def arrays(self, status: str, detail: str, since: dict[str, int] | None = None) -> dict[str, Any]:
         """Everything the agent's file holds: its series from row ``since[key]`` on (default 0), and a snapshot.
 
-        The series (:data:`agents.agentfile.SERIES`) are the samples and the
+        The series (:data:`agents.wire.agentfile.SERIES`) are the samples and the
         per-message and per-step logs; everything else (counters, link counts,
         status) is the state now. A part file holds the rows since the last flush.
         """
@@ -264,7 +264,7 @@ class Trajectory:
             "implausible": np.int64(c.implausible),
             "conflict": np.int64(c.conflict),
             "inconsistent": np.int64(c.inconsistent),
-            # The first conflicts and statuses not honoured: sender, step, kind (agents.receiver.CONTENT,
+            # The first conflicts and statuses not honoured: sender, step, kind (agents.node.receiver.CONTENT,
             # SESSION, INCONSISTENT).
             "conflicts": np.array(c.conflicts, dtype=np.int64).reshape(-1, 3),
             "period": np.int64(spec.period),

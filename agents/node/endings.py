@@ -1,4 +1,4 @@
-"""How an agent's run ends early: the exceptions its loops raise and :meth:`agents.node.Node.run` turns into a status.
+"""How an agent's run ends early: the exceptions its loops raise, each a run status.
 
 :class:`NodeError` and its kinds end the run as ``error`` (``timeout`` for a
 :class:`NeighbourTimeout`); :class:`Stopped` as ``stopped``; :class:`Diverged` as

@@ -3,7 +3,7 @@
 This is the agent process's arithmetic, with no I/O: a :class:`AgentStepper` holds
 one agent's state (x, v, theta_hat and, under Algorithm 2, the filter p, q) and
 advances it by one step from its own state, its own reference and the neighbour
-values of that step, calling the laws and plant equations of :mod:`agents.laws`
+values of that step, calling the laws and plant equations of :mod:`agents.model.laws`
 that the in-process engine (``sim/engine/``) compiles and calls on its stacks
 of agents. Its conventions are the engine's, so a lockstep run
 of stepper-per-agent reproduces the engine to rounding:
@@ -29,7 +29,7 @@ plant integrates every step with dt and the held input. With P = 1, O = 0 this i
 the plain Euler step of every state (``1.0 * dt == dt``).
 
 The reference and the filter gain are evaluated in chunks of steps with the same
-vectorised functions the engine uses (:func:`agents.references.evaluate_bank`).
+vectorised functions the engine uses (:func:`agents.model.references.evaluate_bank`).
 
 The state is held as Python floats, one per component, and the laws are called
 on floats component by component. The engine runs the same functions compiled,
@@ -47,10 +47,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agents import controllers, laws
-from agents.dynamics import TwoLinkArm
-from agents.references import bank_of, evaluate_bank
-from agents.spec import AgentSpec
+from agents.model import controllers, laws
+from agents.model.plants import TwoLinkArm
+from agents.model.references import bank_of, evaluate_bank
+from agents.model.spec import AgentSpec
 
 _CHUNK = 4096
 DIVERGED_ABS = 1e8
@@ -288,7 +288,7 @@ class AgentStepper:
         neighbours : sequence of (NeighbourFilter or None)
             ``(p_j, q_j, beta_j)`` of the message the agent holds of each neighbour
             at t_k, in ascending id order (any object with those attributes, e.g. a
-            :class:`agents.messages.FilterRecord`); None for a neighbour whose link
+            :class:`agents.wire.messages.FilterRecord`); None for a neighbour whose link
             is not active. Read only at an update step.
         """
         if self.updates:

@@ -20,11 +20,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agents import messages as wire
 from agents.channel import link_keys, uniforms
-from agents.endings import NeighbourTimeout, NodeError, Stopped, few_ids
-from agents.executor import WAIT_SLICE, DrivenNode
+from agents.node.endings import NeighbourTimeout, NodeError, Stopped, few_ids
+from agents.node.executor import WAIT_SLICE, DrivenNode
 from agents.transport import Inbox
+from agents.wire import messages as wire
 
 _READY_FIRST_S, _READY_MAX_S = 0.05, 0.8  # first and longest interval between repeated readies
 _CLOCK_CHANNEL = -1  # not a channel: the key of an agent's clock jitter draws (links use 0 and 1)
@@ -165,7 +165,7 @@ class Realtime:
         self._receiver, self._stepper, self._inboxes = node.receiver, node.stepper, node.inboxes
 
     def run(self) -> None:
-        """Take every step when due; raises what ends the run early (:mod:`agents.endings`)."""
+        """Take every step when due; raises what ends the run early (:mod:`agents.node.endings`)."""
         node = self._node
         settings, stepper, receiver, spec = node.settings, node.stepper, node.receiver, node.spec
         record, executor, liveliness = node.trajectory, node.executor, node.liveliness

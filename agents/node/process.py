@@ -5,30 +5,30 @@ session:``), wraps it in a :class:`agents.transport.ZenohTransport` and runs a
 :class:`Node` on it; tests run the same :class:`Node` on an in-memory transport.
 
 The node is what one agent is, as a node is in rclpy: its settings, its state
-(:class:`~agents.agent.AgentStepper`), its subscriptions and publications, what
+(:class:`~agents.model.stepper.AgentStepper`), its subscriptions and publications, what
 it does with a status. How it is driven lives beside it, as rclpy's executor
-does: the one wait (:mod:`agents.executor`), the two time modes
-(:mod:`agents.lockstep`, :mod:`agents.realtime`), who is still there and whether
-the router is (:mod:`agents.liveliness`), and its own file (:mod:`agents.trajectory`).
+does: the one wait (:mod:`agents.node.executor`), the two time modes
+(:mod:`agents.node.lockstep`, :mod:`agents.node.realtime`), who is still there and whether
+the router is (:mod:`agents.node.liveliness`), and its own file (:mod:`agents.node.trajectory`).
 
-What goes on the wire (keys of :mod:`agents.messages`):
+What goes on the wire (keys of :mod:`agents.wire.messages`):
 
-- ``hetdat/<run>/agent/<i>/pos``: :class:`~agents.messages.Position`, published
+- ``hetdat/<run>/agent/<i>/pos``: :class:`~agents.wire.messages.Position`, published
   at every update step (every ``period`` steps from ``offset``) under Algorithm 1
   only (what a neighbour's sensor sees);
-- ``hetdat/<run>/agent/<i>/filter``: :class:`~agents.messages.FilterState`
+- ``hetdat/<run>/agent/<i>/filter``: :class:`~agents.wire.messages.FilterState`
   (p_i, q_i, beta_i), at every update step under Algorithm 2 only;
-- ``hetdat/<run>/agent/<i>/telemetry``: :class:`~agents.messages.Telemetry` every
+- ``hetdat/<run>/agent/<i>/telemetry``: :class:`~agents.wire.messages.Telemetry` every
   ``telemetry_every`` steps, for the recorder. Its ``tracking_error`` is the
   agent's own view, the only one it has: ``|x_i - p_i|`` (distance to its filter,
   its estimate of the average) under Algorithm 2, ``|e_i|`` (disagreement with
   its neighbours) under Algorithm 1; the recorder computes the true tracking
   error from every agent's x and r;
-- ``hetdat/<run>/agent/<i>/status``: :class:`~agents.messages.Status` ``ready``,
+- ``hetdat/<run>/agent/<i>/status``: :class:`~agents.wire.messages.Status` ``ready``,
   ``done``, ``diverged``, ``stopped``, ``timeout`` (a silent or absent agent,
-  named in the detail) or ``error`` (:data:`agents.messages.STATES`); an agent
+  named in the detail) or ``error`` (:data:`agents.wire.messages.STATES`); an agent
   stops when another reports ``diverged``, ``stopped`` or ``error``, but not on
-  ``timeout`` (see :class:`~agents.endings.NeighbourTimeout`). A ``diverged`` is
+  ``timeout`` (see :class:`~agents.node.endings.NeighbourTimeout`). A ``diverged`` is
   honoured once its sender's token has gone (a diverged agent ends at once),
   and never while the sender's data go on: a neighbour's data of the step it
   diverged at or later, or a later status of it, make it ``inconsistent``
@@ -44,7 +44,7 @@ are alive (a token is declared after its agent's subscriptions, so seeing it
 means the agent hears what is published). An agent still missing after
 ``timeout_s`` is named in the error.
 
-Neighbour data enters only through the agent's :class:`~agents.receiver.Receiver`,
+Neighbour data enters only through the agent's :class:`~agents.node.receiver.Receiver`,
 which decodes and checks every delivery and knows, from the channel model of
 each incoming link (:mod:`agents.channel`: delay, loss, duplication, reordering,
 sensing noise, staleness, the sender's period), which message of each neighbour
@@ -72,19 +72,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from agents import messages as wire
-from agents.agent import AgentStepper
-from agents.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids, stop_on_signals
-from agents.executor import Executor
-from agents.liveliness import Liveliness
-from agents.lockstep import Lockstep
-from agents.realtime import Realtime, agree_epoch
-from agents.receiver import CONFLICT_LOG_MAX, INCONSISTENT, Counters, receiver_for
-from agents.settings import NodeSettings
-from agents.spec import AgentSpec
-from agents.stepprofile import StepProfile, enabled
-from agents.trajectory import Trajectory, cpu_time
+from agents.model.spec import AgentSpec
+from agents.model.stepper import AgentStepper
+from agents.node.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids, stop_on_signals
+from agents.node.executor import Executor
+from agents.node.liveliness import Liveliness
+from agents.node.lockstep import Lockstep
+from agents.node.realtime import Realtime, agree_epoch
+from agents.node.receiver import CONFLICT_LOG_MAX, INCONSISTENT, Counters, receiver_for
+from agents.node.settings import NodeSettings
+from agents.node.stepprofile import StepProfile, enabled
+from agents.node.trajectory import Trajectory, cpu_time
 from agents.transport import Delivery, Inbox, Transport, ZenohTransport, guard_close, zenoh_config
+from agents.wire import messages as wire
 
 
 @dataclass(frozen=True)
@@ -128,10 +128,10 @@ class Node:
     """One agent on a :class:`~agents.transport.Transport`: its subscriptions, publications and state.
 
     :meth:`run` is its whole life: subscribe, pass the start barrier, be driven
-    through its steps (:class:`agents.lockstep.Lockstep` or
-    :class:`agents.realtime.Realtime`), say goodbye, write its file. Everything it
-    waits for goes through its :class:`~agents.executor.Executor`; neighbour data
-    enters only through its :class:`~agents.receiver.Receiver`.
+    through its steps (:class:`agents.node.lockstep.Lockstep` or
+    :class:`agents.node.realtime.Realtime`), say goodbye, write its file. Everything it
+    waits for goes through its :class:`~agents.node.executor.Executor`; neighbour data
+    enters only through its :class:`~agents.node.receiver.Receiver`.
 
     Parameters
     ----------
@@ -247,7 +247,7 @@ class Node:
         return Outcome(status, self.stepper.k, detail, path)
 
     def _write(self, status: str, detail: str) -> Path | None:
-        """Write the agent's whole file (:meth:`agents.trajectory.Trajectory.write`); None if that failed."""
+        """Write the agent's whole file (:meth:`agents.node.trajectory.Trajectory.write`); None if that failed."""
         return self.trajectory.write(status, detail)
 
     # ------------------------------------------------------------------ setup
@@ -376,7 +376,7 @@ class Node:
         c.bytes_sent += len(payload)
 
     def publish_status(self, state: str, detail: str = "") -> None:
-        """Say ``state`` (one of :data:`agents.messages.STATES`) on the agent's status key; best effort."""
+        """Say ``state`` (one of :data:`agents.wire.messages.STATES`) on the agent's status key; best effort."""
         try:
             payload = wire.encode(wire.Status(self.spec.id, self.stepper.k, self.stepper.t, state, detail))
             self.transport.publish(self.status_key, payload)

@@ -94,7 +94,7 @@ class Status:
     """Lifecycle events of an agent: :data:`READY`, then one of :data:`TERMINAL` (with a reason in ``detail``).
 
     ``timeout`` names a silent or absent agent; the others stop on ``diverged``,
-    ``stopped`` and ``error`` but not on ``timeout`` (see :mod:`agents.node`).
+    ``stopped`` and ``error`` but not on ``timeout`` (see :mod:`agents.node.process`).
     """
 
     TYPE: ClassVar[str] = "status"

@@ -14,7 +14,7 @@ Router loss: a client's session reconnects to its router by itself
 (:func:`agents.transport.zenoh_config`), and lockstep's resends bring through what
 was lost meanwhile, so an outage shorter than ``timeout_s`` costs only time. An
 agent that gives up waiting while it has no router names the router (``router
-tcp/... unreachable since t = ... s``, :class:`~agents.endings.RouterLost`) rather
+tcp/... unreachable since t = ... s``, :class:`~agents.node.endings.RouterLost`) rather
 than the neighbours it cannot hear; one whose router came back less than
 ``timeout_s`` ago waits on. Its file holds the intervals it had no router
 (``router_outages``).
@@ -26,14 +26,14 @@ import math
 import time
 from collections.abc import Callable
 
-from agents import messages as wire
-from agents.agent import AgentStepper
-from agents.endings import AgentLost, RouterLost
-from agents.receiver import Receiver
-from agents.settings import NodeSettings
-from agents.spec import AgentSpec
-from agents.trajectory import Trajectory
+from agents.model.spec import AgentSpec
+from agents.model.stepper import AgentStepper
+from agents.node.endings import AgentLost, RouterLost
+from agents.node.receiver import Receiver
+from agents.node.settings import NodeSettings
+from agents.node.trajectory import Trajectory
 from agents.transport import TOKEN_UP, Delivery, Transport
+from agents.wire import messages as wire
 
 # A token gone for less than this is a link that dropped and came back (a client reconnects within
 # a fraction of a second), not a lost agent; counted from this client's own link coming back, if it went too.
@@ -56,7 +56,7 @@ class Liveliness:
     trajectory : Trajectory
         Losses and rejoins are recorded there (the agent's file lists them).
     statuses : dict
-        The last :class:`~agents.messages.Status` of every agent (the node's; read
+        The last :class:`~agents.wire.messages.Status` of every agent (the node's; read
         only): an agent that said it ended is not lost when its token goes.
     say : callable
     """
