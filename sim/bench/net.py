@@ -95,7 +95,7 @@ TARGETS = {
     "paper_100s_wall_s": ("<=", 50.0),
     "secure_over_plain": (">=", 0.9),  # what secure-by-default may cost: at most 10 % of lockstep steps/s
     "impaired_over_clean_net": (">=", 0.9),  # what applying the comm impairments may cost an agent
-    # Issue 20: lockstep agents close to the bare message pattern of the same invocation.
+    # lockstep agents close to the bare message pattern of the same invocation (what the agent adds)
     "lockstep_over_pattern_router": (">=", 0.8),
     "lockstep_over_pattern_peer": (">=", 0.8),
     "lockstep_over_pattern_32": (">=", 0.8),
