@@ -16,9 +16,10 @@ import pytest
 
 from agents.model import laws
 from sim.engine.batch import simulate, simulate_batch
+from sim.scenario.algorithm import DEFAULT_SIGMA
 from sim.scenario.check import resolved
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import DEFAULT_SIGMA, load
+from sim.scenario.model import load
 from tests.equivalence import check_equivalent
 from tests.test_agent_step import ARMS, TIMING, assert_same_as_engine
 

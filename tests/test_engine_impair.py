@@ -222,7 +222,7 @@ def test_a_control_period_slows_what_the_agents_do():
 def _raw(path: Path, overrides: list[str]) -> dict:
     import tomllib
 
-    from sim.scenario.model import apply_override
+    from sim.scenario.overrides import apply_override
 
     raw = tomllib.loads(path.read_text())
     for o in overrides:

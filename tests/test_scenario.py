@@ -11,12 +11,12 @@ import pytest
 from sim.scenario.fields import ScenarioError
 from sim.scenario.graph import generate_graph
 from sim.scenario.model import (
-    RunConfig,
     Scenario,
-    apply_override,
     from_dict,
     load,
 )
+from sim.scenario.overrides import apply_override
+from sim.scenario.runconfig import RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper.toml"

@@ -11,11 +11,13 @@ import pytest
 
 from agents.channel import DELAY_KINDS, IDEAL, LOSS_KINDS, ChannelModel, Delay, Link, Loss
 from agents.model.spec import AgentSpec
-from sim.scenario import model as S
 from sim.scenario import network as N
+from sim.scenario.agents import TIMING_KEYS
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import apply_override, from_dict, load
+from sim.scenario.model import from_dict, load
 from sim.scenario.network import LinkOverride, NetworkConfig
+from sim.scenario.overrides import apply_override
+from sim.scenario.warnings import delay_steps
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper.toml"
@@ -289,7 +291,7 @@ def test_key_lists_match_the_dataclass_fields():
     assert N.CHANNEL_KEYS["sensing"] == ("delay", "loss", "noise", "every", "stale_after", "every_s")
     assert N.CHANNEL_KEYS["comm"] == ("delay", "loss", "duplicate", "reorder", "stale_after")
     defaulted = [f.name for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"]
-    assert list(S.TIMING_KEYS) == defaulted == ["period", "offset", "clock_skew", "jitter"]
+    assert list(TIMING_KEYS) == defaulted == ["period", "offset", "clock_skew", "jitter"]
 
 
 # --------------------------------------------------------------------------- no [network]: today's run
@@ -677,7 +679,7 @@ def test_a_delay_between_steps_warns_once_naming_the_value_used():
         "usable from the first step at or after its delay, so the run uses 0.004 s (4 steps)"
     ]
     # and the run does use 4 steps: the same link schedule as a delay of exactly 0.004 s
-    assert S.delay_steps(0.0035, 1e-3) == S.delay_steps(0.004, 1e-3) == 4
+    assert delay_steps(0.0035, 1e-3) == delay_steps(0.004, 1e-3) == 4
 
 
 @pytest.mark.parametrize("value", [0.0, 0.004, 0.02, 0.123])

@@ -11,7 +11,8 @@ from sim.engine.batch import simulate
 from sim.results.convergence import rescale
 from sim.results.summary import summary, time_model
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import from_dict, load, read_raw
+from sim.scenario.model import from_dict, load
+from sim.scenario.overrides import read_raw
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PAPER, FILTER, STUDY = EXAMPLES / "paper.toml", EXAMPLES / "paper-filter.toml", EXAMPLES / "study-sensing-vs-comm.toml"
@@ -115,7 +116,7 @@ def test_a_sampling_interval_in_seconds_is_a_whole_number_of_steps() -> None:
     link = 'network.links=[{from=1,to=2,channel="sensing",every=3}]'
     assert load(PAPER, [link, "network.links.0.every_s=0.002"]).network.model("sensing", 1, 2).every == 2
     # only those intervals: an offset_s in a reference table is still an unknown key, not dropped
-    from sim.scenario.model import apply_override
+    from sim.scenario.overrides import apply_override
 
     raw = {"agents": [{"id": 1, "reference": {"offset_s": 1.0}}]}
     apply_override(raw, "agents.1.reference.offset=0.5")

@@ -65,7 +65,8 @@ from sim.net.options import check_run_id
 from sim.net.processes import ONE_WORKER_ENV
 from sim.results.paths import default_out
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import Scenario, apply_override, load
+from sim.scenario.model import Scenario, load
+from sim.scenario.overrides import apply_override
 
 COMPOSE_NAME = "docker-compose.yml"
 IMAGE = "hetdat:latest"

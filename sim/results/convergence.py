@@ -29,7 +29,8 @@ from sim.engine.batch import Result, simulate
 from sim.results.metrics import run_metrics
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import Scenario, accuracy_warnings, delay_resolution_warnings
+from sim.scenario.model import Scenario
+from sim.scenario.warnings import accuracy_warnings, delay_resolution_warnings
 
 TOLERANCE = 0.05
 """Largest relative change of a tail metric between a step and the next finer one, for a converged run."""

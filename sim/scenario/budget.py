@@ -450,7 +450,7 @@ def prescan(path: str | Path, overrides: Sequence[str] = ()) -> Team | None:
     TOML on its own (:func:`sim.scenario.model.load` then says what is wrong).
     ``--set`` items of ``run.*`` and ``graph.*`` are applied to the head.
     """
-    from sim.scenario.model import apply_override
+    from sim.scenario.overrides import apply_override
 
     try:
         data = Path(path).read_bytes()

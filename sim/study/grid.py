@@ -44,7 +44,7 @@ def split_values(text: str) -> list[str]:
 
 
 def parse_value(text: str) -> Any:
-    """A ``--set`` value: TOML, and a bare word as a string (as :func:`sim.scenario.model.apply_override` reads it)."""
+    """A ``--set`` value: TOML, and a bare word as a string (as :func:`sim.scenario.overrides.apply_override` does)."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -110,7 +110,7 @@ def value_at(raw: Mapping[str, Any], key: str) -> Any:
     """The value ``key`` (a ``--set`` key) has in the raw scenario, or :data:`MISSING` if it is not set there.
 
     ``agents.<id>.field`` finds the agent by id, a number after a list (``network.links.0``)
-    is an index, as :func:`sim.scenario.model.apply_override` reads them. ``network.links``
+    is an index, as :func:`sim.scenario.overrides.apply_override` reads them. ``network.links``
     not set is ``[]``: no override is the same run as an empty list of them.
     """
     parts = key.split(".")
@@ -142,8 +142,8 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
     from dataclasses import fields
 
     from agents.channel import CHANNELS, IDEAL
-    from sim.scenario.model import RunConfig
     from sim.scenario.network import MODEL_FIELD
+    from sim.scenario.runconfig import RunConfig
 
     parts = key.split(".")
     if key == "algorithm.id":

@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import Scenario, apply_override, from_dict
+from sim.scenario.model import Scenario, from_dict
+from sim.scenario.overrides import apply_override
 from sim.study.grid import MISSING, SweepError, read_scenario, toml_value, union_values, value_or_default
 
 SCHEMA = 1

@@ -1,0 +1,163 @@
+"""What a valid scenario is warned about: broken theorem conditions, unresolved loops, settings without effect.
+
+Each function returns one line per finding, naming the field and what the run does
+instead; none of them refuses the scenario.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from agents.channel import IDEAL
+from agents.model.controllers import (
+    ACCURACY_RATIO,
+    AUTO_EPS_STEP_RATIO,
+    EULER_LIMIT,
+    theorem1_violations,
+    theorem2_violations,
+)
+from agents.model.plants import PointMass
+from agents.model.spec import Options
+from sim.scenario.agents import TIMING_DEFAULTS, reference_bounds
+from sim.scenario.algorithm import Algorithm
+from sim.scenario.fields import STEP_TOL
+from sim.scenario.network import NetworkConfig
+from sim.scenario.runconfig import RunConfig
+
+
+def theorem_warnings(
+    alg: Algorithm, run: RunConfig, specs: list[dict[str, Any]], nbrs: dict[int, list[int]]
+) -> tuple[float, list[str]]:
+    """The stiffest rate of the closed loop (for the boundary layer) and the theorems' broken conditions."""
+    refs = [s["reference"] for s in specs]
+    r_bar, vr_bar, filt = reference_bounds(
+        refs, [s["gains"].eta for s in specs], [s["gains"].gamma for s in specs], run.T
+    )
+    d_max = max((len(v) for v in nbrs.values()), default=0)
+    lam_bound = 2.0 * d_max  # Gershgorin bound on the Laplacian's largest eigenvalue
+    gains = alg.gains
+    warnings: list[str] = []
+    if alg.id == 1:
+        beta_max = max(s["gains"].beta for s in specs)
+        stiffest = beta_max * lam_bound
+        warnings += theorem1_violations(min(s["gains"].beta for s in specs), r_bar, vr_bar, gains.alpha)
+    else:
+        stiffest = max(filt * lam_bound, max(s["gains"].eta for s in specs))
+        warnings += theorem2_violations(
+            min(s["gains"].eta for s in specs), gains.kappa, gains.gamma, gains.alpha, gains.mu
+        )
+    for s, r in zip(specs, refs, strict=True):
+        if not r.bounded:
+            warnings.append(f"agents.{s['id']}.reference: a ramp is unbounded, so Assumption 2 does not hold")
+    return stiffest, warnings
+
+
+def accuracy_warnings(
+    options: Options, stiffest: float, dt: float, max_period: int, alpha: float, specs: list[dict[str, Any]]
+) -> list[str]:
+    """Steps that do not resolve the boundary layer or an Euler-Lagrange velocity loop, before the run.
+
+    The layer's rate is ``k / eps``; the run resolves it when ``dt k / eps <= ACCURACY_RATIO``.
+    A held input (``period`` > 1) makes ``period dt`` the sign sites' step, unstable from
+    ``EULER_LIMIT``. A point mass's velocity loop has the rate ``(alpha + m_hat) / m``
+    at its initial estimate; its adaptation can raise ``m_hat`` during the run, which the
+    summary checks (:mod:`sim.results.summary`). A ``sgn`` switch has no layer to resolve.
+    """
+    out: list[str] = []
+    if options.sign == "sgn" and stiffest > 0:
+        out.append(
+            f"algorithm.sign: sgn has no boundary layer to resolve; forward Euler chatters at every sign site "
+            f"with an amplitude of about dt k = {dt * stiffest:.3g} and the result depends on run.dt at any step "
+            '(mode "robust" replaces it with a layer)'
+        )
+    elif options.sign == "sat" and stiffest > 0:
+        ratio = dt * stiffest / options.eps
+        if ratio > ACCURACY_RATIO:
+            unstable = ratio >= EULER_LIMIT
+            edge = f", beyond Euler's stability limit {EULER_LIMIT:g}: the run may diverge" if unstable else ""
+            out.append(
+                f"run.dt: {dt:g} s does not resolve the boundary layer: dt k / eps = {ratio:.3g} > {ACCURACY_RATIO:g} "
+                f"(k = {stiffest:.4g}, eps = {options.eps:.4g}){edge}; run.dt <= "
+                f"{ACCURACY_RATIO * options.eps / stiffest:.3g} would (k is a bound: hetdat sim --converge decides)"
+            )
+        held = dt * max_period * stiffest / options.eps
+        if max_period > 1 and held >= EULER_LIMIT:
+            out.append(
+                f"agents.*.period: a controller that updates every {max_period} steps ({max_period * dt:g} s) steps "
+                f"its layer by period dt k / eps = {held:.3g} >= {EULER_LIMIT:g}, Euler's stability limit; "
+                f'give algorithm.eps >= {max_period * dt * stiffest / AUTO_EPS_STEP_RATIO:.3g} or eps = "auto"'
+            )
+    for s in specs:
+        plant = s["plant"]
+        if not isinstance(plant, PointMass):
+            continue
+        m = float(np.min(plant.m))
+        rate = (alpha + max(0.0, s["theta_hat0"][0])) / m
+        if dt * rate > ACCURACY_RATIO:
+            out.append(
+                f"agents.{s['id']}: dt (alpha + m_hat0) / m = {dt * rate:.3g} > {ACCURACY_RATIO:g}: the step does not "
+                f"resolve the Euler-Lagrange velocity loop; run.dt <= {ACCURACY_RATIO / rate:.3g} would"
+            )
+    return out
+
+
+def network_warnings(network: NetworkConfig, algorithm: int, run: RunConfig, specs: list[dict[str, Any]]) -> list[str]:
+    """Settings that have no effect in this run: the unread channel, realtime timing in lockstep."""
+    used = "sensing" if algorithm == 1 else "comm"
+    unused = "comm" if algorithm == 1 else "sensing"
+    out: list[str] = []
+    tail = f"but algorithm {algorithm} reads the {used} channel; it has no effect in this run"
+    if network.channel(unused) != IDEAL:
+        out.append(f"network.{unused}: set, {tail}")
+    for n, o in enumerate(network.overrides):
+        if o.channel == unused:
+            out.append(f"network.links[{n}]: on the {unused} channel, {tail}")
+    if run.mode == "lockstep":
+        given = [f"agents.{s['id']}.{k}" for s in specs for k in ("clock_skew", "jitter") if s[k] != TIMING_DEFAULTS[k]]
+        if given:
+            shown = ", ".join(given[:5]) + (f" and {len(given) - 5} more" if len(given) > 5 else "")
+            out.append(f'{shown}: set, but run.mode is "lockstep"; clock_skew and jitter apply to realtime runs only')
+    return out
+
+
+def delay_steps(d: float, dt: float) -> int:
+    """Steps after which a message delayed ``d`` seconds is usable: ``ceil(d / dt)`` (agents.channel's rule)."""
+    return max(0, math.ceil(d / dt - STEP_TOL))
+
+
+def delay_resolution_warnings(network: NetworkConfig, algorithm: int, dt: float) -> list[str]:
+    """One warning per fixed delay of the channel the algorithm reads that is not a whole number of steps.
+
+    A message is usable from the first step at or after its delay, so such a delay acts
+    as the next whole number of steps; the warning names the value the run uses. Drawn
+    delays (uniform, normal, pareto) are rounded the same way, draw by draw, and are not
+    warned about: their values are not whole steps by nature.
+    """
+    used = "sensing" if algorithm == 1 else "comm"
+    tables = [(f"network.{used}.delay", network.channel(used))]
+    tables += [(f"network.links[{n}].delay", o.model) for n, o in enumerate(network.overrides)
+               if o.channel == used and "delay" in o.keys]  # fmt: skip
+    out: list[str] = []
+    for where, model in tables:
+        d = model.delay
+        values = [d.value] if d.kind == "constant" else list(d.samples) if d.kind == "empirical" else []
+        off = [v for v in values if abs(v / dt - round(v / dt)) > STEP_TOL]
+        if not off:
+            continue
+        v = off[0]
+        k = delay_steps(v, dt)
+        used_s = f"{k * dt:.6g} s ({k} steps)"
+        if d.kind == "constant":
+            out.append(
+                f"{where}.value: {v:g} s is not a whole number of steps of run.dt = {dt:g} s; a message is usable "
+                f"from the first step at or after its delay, so the run uses {used_s}"
+            )
+        else:
+            out.append(
+                f"{where}.samples: {len(off)} of {len(values)} delays are not whole steps of run.dt = {dt:g} s; "
+                f"each acts as the next whole step (e.g. {v:g} s as {used_s})"
+            )
+    return out
