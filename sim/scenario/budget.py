@@ -35,21 +35,17 @@ from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario
 
 MODES = ("sim", "run")
-# A new OS process of a networked run (an agent, the router, the recorder): Python, numpy and a
-# Zenoh session; an agent of the paper's example peaks at 54 MB resident (its max_rss_mb).
+# Resident memory of a new OS process of a networked run (agent, router, recorder): Python, numpy, a Zenoh session.
 PROCESS_BASELINE_BYTES = 60 * 2**20
-# One small ndarray in an agent's per-sample lists: its object header and the list's slot
-# (measured 120 bytes with numpy 2 on CPython 3.11-3.12, on top of 8 bytes per value).
+# One small ndarray in an agent's per-sample lists costs its object header and the list's slot beyond its values.
 SAMPLE_OBJECT_BYTES = 120
 # A received message that waits for its drawn delay in an agent's receiver, with its bookkeeping.
 MESSAGE_BYTES = 512
-# A step costs at least about this: an agent process's step takes tens of microseconds, the compiled
-# engine's about 0.1-0.5 us per agent (docs/decisions.md), so a run of a few agents is near this floor.
+# The least a step costs (the compiled engine's, with a few agents): a run's time is at least steps x this.
 STEP_FLOOR_S = 1e-6
 # A run that cannot end within this even at STEP_FLOOR_S a step is refused.
 MAX_RUN_S = 30 * 86400.0
-# CPU seconds an agent process takes to start (Python, numpy, zenoh imported, a session opened): 0.26-0.35 s
-# measured on an idle machine (docs/decisions.md); the start barrier waits timeout_s for the last one.
+# CPU seconds an agent process takes to start (imports, a Zenoh session); the start barrier waits timeout_s for all.
 AGENT_START_CPU_S = 0.35
 # CPU seconds one message costs across the run's processes (publish, the router's forward, decode and check).
 MESSAGE_CPU_S = 20e-6
@@ -192,6 +188,35 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
         raise ValueError(f"batch: must be >= 1 (1 for a networked run), got {batch}")
     if not math.isfinite(n_steps_float(scn)):
         raise ValueError("run.T / run.dt is not finite")
+    shape = _shape_of(scn, batch, figure)
+    parts = _Parts()
+    if mode == "sim":
+        phases = _sim_phases(scn, shape, parts)
+    else:
+        phases = _run_phases(scn, shape, parts)
+    return Estimate(parts.nbytes, phases, parts.fixes, shape.steps, shape.S)
+
+
+@dataclass(frozen=True)
+class _Shape:
+    """The sizes :func:`estimate`'s formulas read, named as in its docstring."""
+
+    steps: int
+    S: int
+    N: int
+    B: int
+    P: int
+    F: int
+    M: int
+    alg2: bool
+    impaired: bool
+    ring: int  # the longest delay in steps, plus one (0 on ideal links)
+    value: int  # bytes of one recorded value of every agent and variant over the run
+    writing: int  # bytes of writing the outputs, all variants
+
+
+def _shape_of(scn: Scenario, batch: int, figure: bool) -> _Shape:
+    """The sizes of a run of ``scn`` with ``batch`` variants."""
     run = scn.run
     steps, every = run.n_steps, run.sample_every
     S = n_samples(steps, every)
@@ -201,39 +226,55 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
     F = 2 * P + H + (2 * P if alg2 else 0)
     M = sum(len(a.neighbours) for a in scn.agents)
     impaired = not all(lk.ideal for lk in scn.links())
-    value = 8 * S * N * B  # bytes of one recorded value of every agent and variant over the run
+    value = 8 * S * N * B
     writing = B * max(24 * S * N * P, 5 * min(8 * S * N * max(P, H), 16 * 2**20), 48 * S * N * min(P, 2) * figure)
-    parts: dict[str, int] = {}
-    fixes: dict[str, str] = {}
+    ring = _max_delay_steps(scn) + 1 if impaired else 0
+    return _Shape(steps, S, N, B, P, F, M, alg2, impaired, ring, value, writing)
 
-    def add(name: str, nbytes: float, fix: str) -> str:
-        parts[name] = int(nbytes)
-        fixes[name] = _FIX[fix]
+
+class _Parts:
+    """An estimate's parts as they are added: the bytes and the fix of each, in order."""
+
+    def __init__(self) -> None:
+        self.nbytes: dict[str, int] = {}
+        self.fixes: dict[str, str] = {}
+
+    def add(self, name: str, nbytes: float, fix: str) -> str:
+        """Add the part ``name`` of ``nbytes`` bytes, made smaller by ``_FIX[fix]``; return its name."""
+        self.nbytes[name] = int(nbytes)
+        self.fixes[name] = _FIX[fix]
         return name
 
-    ring = _max_delay_steps(scn) + 1 if impaired else 0
-    if mode == "sim":
-        rec = add("recorded samples", value * F, "samples")
-        res = add("result arrays", value * (F + 2 * P) + 8 * S, "samples")
-        res_tmp = add("result temporaries", value * max(7 * P - (F + 2 * P), 2 * P), "samples")
-        out = add("writing the outputs", writing, "samples")
-        per_step = B * N * P + (2 * M * B if impaired else 0)
-        K = max(1, min(steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))  # the engine's chunk
-        refs = (3 if B == 1 else 6) * N * P
-        filt = N * (P + 1) + (M * P if scn.options.coupling == "edge" and not impaired else 0) if alg2 else 0
-        chunk = add("step chunks", 8 * K * B * (refs + filt), "agents")
-        chunk_tmp = add("chunk temporaries", 8 * K * B * 3 * N * P + (160 * K * M * B if impaired else 0), "agents")
-        state = add("state", 8 * N * B * (30 * P + 10) + 8 * M * B * (4 * P + 4), "agents")
-        stepping = (rec, chunk, chunk_tmp, state)
-        if impaired:
-            stepping += (add("delay ring", 3 * 8 * ring * N * B * (P + 1), "delays"),)
-        phases = {"stepping": stepping, "results": (rec, res, res_tmp, chunk, state), "outputs": (res, out)}
-        return Estimate(parts, phases, fixes, steps, S)
 
-    realtime = run.mode == "realtime"
+def _sim_phases(scn: Scenario, sh: _Shape, parts: _Parts) -> dict[str, tuple[str, ...]]:
+    """The parts of an in-process run (:func:`estimate`, ``mode="sim"``) and the phases they are alive in."""
+    add = parts.add
+    S, N, B, P, F, M, impaired, value = sh.S, sh.N, sh.B, sh.P, sh.F, sh.M, sh.impaired, sh.value
+    rec = add("recorded samples", value * F, "samples")
+    res = add("result arrays", value * (F + 2 * P) + 8 * S, "samples")
+    res_tmp = add("result temporaries", value * max(7 * P - (F + 2 * P), 2 * P), "samples")
+    out = add("writing the outputs", sh.writing, "samples")
+    per_step = B * N * P + (2 * M * B if impaired else 0)
+    K = max(1, min(sh.steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))  # the engine's chunk
+    refs = (3 if B == 1 else 6) * N * P
+    filt = N * (P + 1) + (M * P if scn.options.coupling == "edge" and not impaired else 0) if sh.alg2 else 0
+    chunk = add("step chunks", 8 * K * B * (refs + filt), "agents")
+    chunk_tmp = add("chunk temporaries", 8 * K * B * 3 * N * P + (160 * K * M * B if impaired else 0), "agents")
+    state = add("state", 8 * N * B * (30 * P + 10) + 8 * M * B * (4 * P + 4), "agents")
+    stepping = (rec, chunk, chunk_tmp, state)
+    if impaired:
+        stepping += (add("delay ring", 3 * 8 * sh.ring * N * B * (P + 1), "delays"),)
+    return {"stepping": stepping, "results": (rec, res, res_tmp, chunk, state), "outputs": (res, out)}
+
+
+def _run_phases(scn: Scenario, sh: _Shape, parts: _Parts) -> dict[str, tuple[str, ...]]:
+    """The parts of a networked run (:func:`estimate`, ``mode="run"``) and the phases they are alive in."""
+    add = parts.add
+    steps, S, N, P, F = sh.steps, sh.S, sh.N, sh.P, sh.F
+    realtime = scn.run.mode == "realtime"
     agent_samples = agent_logs = logged = 0
     for a in scn.agents:
-        widths = [P, P, len(a.theta_hat0)] + ([P, P] if alg2 else [])
+        widths = [P, P, len(a.theta_hat0)] + ([P, P] if sh.alg2 else [])
         agent_samples += S * (32 + sum(SAMPLE_OBJECT_BYTES + 16 * w for w in widths))
         d = len(a.neighbours)
         values = steps * d + (steps * (2 + d) if realtime else 0)
@@ -244,13 +285,13 @@ def estimate(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = Tr
         add("agent samples", agent_samples, "samples"),
         add("agent step logs", agent_logs, "steps"),
     )
-    if impaired:
-        running += (add("messages in flight", MESSAGE_BYTES * M * ring, "delays"),)
+    if sh.impaired:
+        running += (add("messages in flight", MESSAGE_BYTES * sh.M * sh.ring, "delays"),)
     assembling = (
-        add("launcher samples", 8 * S * N * (2 * F + 7 * P) + writing, "samples"),
+        add("launcher samples", 8 * S * N * (2 * F + 7 * P) + sh.writing, "samples"),
         add("launcher step logs", 20 * logged, "steps"),
     )
-    return Estimate(parts, {"running": running, "assembling": assembling}, fixes, steps, S)
+    return {"running": running, "assembling": assembling}
 
 
 def estimate_bytes(scn: Scenario, batch: int = 1, mode: str = "sim", figure: bool = True) -> int:
