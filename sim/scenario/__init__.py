@@ -1,1 +1,1 @@
-"""The scenario file: its fields, network tables, graphs, and the memory budget of a run."""
+"""The scenario file: reading it, its tables (run, algorithm, agents, graph, network), warnings, memory budget."""
