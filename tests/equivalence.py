@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import Link, LinkCounts
+from agents.channel.counts import LinkCounts
+from agents.channel.models import Link
 from agents.node.process import Node, Outcome
 from agents.node.settings import NodeSettings
 from agents.transport import MemoryBus

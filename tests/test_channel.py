@@ -7,22 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from agents.channel import (
-    IDEAL,
-    ChannelModel,
-    Delay,
-    Link,
-    LinkCounts,
-    Loss,
-    Schedule,
-    delay_histogram,
-    draw_delays,
-    draw_noise,
-    histogram_quantile,
-    link_table,
-    message_fates,
-    uniforms,
-)
+from agents.channel.counts import LinkCounts, delay_histogram, histogram_quantile
+from agents.channel.draws import draw_delays, draw_noise
+from agents.channel.fates import message_fates
+from agents.channel.models import IDEAL, ChannelModel, Delay, Link, Loss
+from agents.channel.schedule import Schedule
+from agents.channel.streams import uniforms
+from agents.channel.table import link_table
 
 N_DRAWS = 200_000
 DT = 1e-3
@@ -299,7 +290,7 @@ def _loop_links() -> list[Link]:
 @pytest.mark.parametrize("compiled_loop", [False, True])
 def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
     """The loop form of the draws (the engine compiles it) gives message_fates' and draw_noise's arrays exactly."""
-    from agents.channel import bind, fates_from_loop, loop_columns
+    from agents.channel.loops import bind, fates_from_loop, loop_columns
 
     if compiled_loop:
         from sim.engine import compiled
@@ -329,7 +320,8 @@ def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
 @pytest.mark.parametrize("compiled_loop", [False, True])
 def test_loop_schedule_equals_schedule_in_any_chunking(compiled_loop: bool) -> None:
     """LoopSchedule (the engine's, its loops compiled) holds the same messages and counts as Schedule (the agent's)."""
-    from agents.channel import LoopSchedule, bind
+    from agents.channel.loops import bind
+    from agents.channel.schedule import LoopSchedule
 
     if compiled_loop:
         from sim.engine import compiled
@@ -361,7 +353,7 @@ def test_loop_schedule_equals_schedule_in_any_chunking(compiled_loop: bool) -> N
 
 def test_loop_schedule_with_constant_delays_only_counts_as_schedule() -> None:
     """Constant delays only (the histogram bin of each row judged once): the same counts as Schedule's."""
-    from agents.channel import LoopSchedule
+    from agents.channel.schedule import LoopSchedule
     from sim.engine import compiled
 
     models = [

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.channel import ChannelModel, Delay, Link, Loss
+from agents.channel.models import ChannelModel, Delay, Link, Loss
 from sim.engine.batch import simulate, simulate_batch
 from sim.results.outputs import write_outputs
 from sim.results.summary import summary

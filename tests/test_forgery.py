@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.channel import IDEAL, Link
+from agents.channel.models import IDEAL, Link
 from agents.model.spec import AgentSpec
 from agents.node import trajectory as trajectory_module
 from agents.node.endings import Conflict

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from equivalence import STATES, check_equivalent
 
-from agents.channel import ChannelModel, Delay, Link, Loss
+from agents.channel.models import ChannelModel, Delay, Link, Loss
 from agents.node import receiver
 from agents.node.endings import NodeError
 from agents.node.process import Node, Outcome
@@ -441,7 +441,7 @@ def test_every_impairment_at_zero_is_todays_run_bit_for_bit(tmp_path: Path, name
 
 
 def test_the_agent_file_holds_the_links_and_the_timing(tmp_path: Path) -> None:
-    from agents.channel import HIST_BINS
+    from agents.channel.counts import HIST_BINS
 
     scn = impaired(scenario("paper-filter.toml", "run.T=0.1"), IMPAIRED["alg2-edge"][2], PERIOD, OFFSET)
     run_nodes(scn, tmp_path)

@@ -18,18 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.channel import (
-    IDEAL,
-    ChannelModel,
-    Delay,
-    Link,
-    LinkCounts,
-    Loss,
-    Schedule,
-    draw_noise,
-    link_table,
-    message_fates,
-)
+from agents.channel.counts import LinkCounts
+from agents.channel.draws import draw_noise
+from agents.channel.fates import message_fates
+from agents.channel.models import IDEAL, ChannelModel, Delay, Link, Loss
+from agents.channel.schedule import Schedule
+from agents.channel.table import link_table
 from agents.model.spec import AgentSpec
 from agents.node.realtime import ClockJitter
 from agents.node.receiver import RealtimeReceiver, Receiver

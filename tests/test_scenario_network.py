@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.channel import DELAY_KINDS, IDEAL, LOSS_KINDS, ChannelModel, Delay, Link, Loss
+from agents.channel.models import DELAY_KINDS, IDEAL, LOSS_KINDS, ChannelModel, Delay, Link, Loss
 from agents.model.spec import AgentSpec
 from sim.scenario import model as S
 from sim.scenario import network as N

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agents.channel import IDEAL, Link
+from agents.channel.models import IDEAL, Link
 from agents.model.controllers import Switch
 from agents.model.plants import PointMass, TwoLinkArm
 from agents.model.references import Reference

@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agents.channel import link_keys, uniforms
+from agents.channel.streams import link_keys, uniforms
 from agents.node.endings import NeighbourTimeout, NodeError, Stopped, few_ids
 from agents.node.executor import WAIT_SLICE, DrivenNode
 from agents.transport import Inbox

@@ -53,16 +53,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import (
-    STALE_LOG_MAX,
-    Link,
-    LinkCounts,
-    Schedule,
-    delay_histogram,
-    draw_noise,
-    link_table,
-    message_fates,
-)
+from agents.channel.counts import LinkCounts, delay_histogram
+from agents.channel.draws import draw_noise
+from agents.channel.fates import message_fates
+from agents.channel.models import Link
+from agents.channel.schedule import STALE_LOG_MAX, Schedule
+from agents.channel.table import link_table
 from agents.model.spec import AgentSpec
 from agents.node.endings import Conflict
 from agents.transport import Delivery

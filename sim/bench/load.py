@@ -56,7 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import link_table, offered_steps
+from agents.channel.fates import offered_steps
+from agents.channel.table import link_table
 from agents.wire.agentfile import agent_ids, load_agent_file
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.bench.net import pattern_rate

@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import Link, LinkCounts
+from agents.channel.counts import LinkCounts
+from agents.channel.models import Link
 from agents.model import controllers as law
 from agents.model.plants import TwoLinkArm
 from agents.model.references import bank_of, evaluate_bank

@@ -13,7 +13,7 @@ Algorithm 2's filter gain (numpy's ``sin`` may differ from libm's in the last
 bit, and an agent evaluates its reference with numpy too), and the layout of
 the link schedules (:mod:`sim.engine.linkfeed`). The schedules themselves (the
 draws, the held messages and counts, the sensing noise) are the loops of
-:mod:`agents.channel`, compiled here (:data:`CHANNEL_LOOPS`), the same schedules
+:mod:`agents.channel.loops`, compiled here (:data:`CHANNEL_LOOPS`), the same schedules
 an agent computes in numpy. The loop runs variant by variant, each over
 the chunk's steps: per step the neighbour terms of every agent (from the
 neighbours' states, or from the values each receiver holds of its links),
@@ -29,17 +29,21 @@ a callee's file). The first run after an install compiles and says so on stderr.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import math
 import os
 import sys
 import time
+import types
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
 
-import agents.channel
+import agents.channel.loops
 import agents.model.laws
 
 # Kinds as the loop knows them.
@@ -47,17 +51,91 @@ SINGLE, DOUBLE, POINT_MASS, ARM = 0, 1, 2, 3
 N_THETA = (0, 0, 2, 5)
 
 
+def _assigned_names(path: Path) -> set[str]:
+    """The names a module's own top-level assignments bind (not the names it imports)."""
+    names = set()
+    for node in ast.parse(path.read_bytes()).body:
+        if isinstance(node, ast.Assign):
+            targets = node.targets
+        elif isinstance(node, ast.AnnAssign):
+            targets = [node.target]
+        else:
+            continue
+        names.update(n.id for target in targets for n in ast.walk(target) if isinstance(n, ast.Name))
+    return names
+
+
+def _names_read(code: types.CodeType) -> set[str]:
+    """The global (and attribute) names a code object and the code objects nested in it read."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= _names_read(const)
+    return names
+
+
+def sources_of(functions: Sequence[Callable[..., Any]]) -> list[Path]:
+    """The source files ``functions`` are compiled from: their own, and those of the project's names they read.
+
+    Numba compiles a global in as it is when the function is compiled, so each
+    one read counts: a project module (read as ``module.name``) or function with its
+    file, a constant with the file of the project module that assigns it at top
+    level (not of one that imports it). The project is the top-level packages of
+    ``functions`` (``agents``).
+    """
+    packages = {fn.__module__.partition(".")[0] for fn in functions}
+    project = [
+        m
+        for name, m in list(sys.modules.items())
+        if name.partition(".")[0] in packages and getattr(m, "__file__", None)
+    ]
+    assigned: dict[str, set[str]] = {}
+    paths = set()
+    for fn in functions:
+        paths.add(Path(fn.__code__.co_filename).resolve())
+        env = fn.__globals__
+        for name in sorted(_names_read(fn.__code__) & env.keys()):
+            value = env[name]
+            if isinstance(value, types.ModuleType) or hasattr(value, "__code__"):
+                file = value.__code__.co_filename if hasattr(value, "__code__") else getattr(value, "__file__", None)
+                owner = value.__name__ if isinstance(value, types.ModuleType) else value.__module__
+                if file and owner and owner.partition(".")[0] in packages:
+                    paths.add(Path(file).resolve())
+                continue
+            for m in project:
+                if name in vars(m) and vars(m)[name] is value:
+                    if m.__file__ not in assigned:
+                        assigned[m.__file__] = _assigned_names(Path(m.__file__))
+                    if name in assigned[m.__file__]:
+                        paths.add(Path(m.__file__).resolve())
+    return sorted(paths)
+
+
+def compiled_sources() -> list[Path]:
+    """Every source the engine's compiled code is built from: the laws and loops it binds, what they read, this file."""
+    bound = [*agents.model.laws.bind().values(), *agents.channel.loops.bind().values()]
+    return sorted({*sources_of(bound), Path(__file__).resolve()})
+
+
+def cache_key(paths: Sequence[Path]) -> str:
+    """A hash of the bytes of ``paths`` (in that order), numba's version and Python's: the name of a cache folder."""
+    digest = hashlib.sha256()
+    for path in paths:
+        data = path.read_bytes()
+        # Each file's length too: bytes moved from one file to the next change the key.
+        digest.update(f"{len(data)}:".encode())
+        digest.update(data)
+    digest.update(f"{numba.__version__} {sys.version_info[:2]}".encode())
+    return digest.hexdigest()[:16]
+
+
 def cache_dir() -> Path:
     """The folder of this engine's compiled code: user-wide, one sub-folder per version of its sources."""
-    digest = hashlib.sha256()
-    for path in (Path(agents.model.laws.__file__), Path(agents.channel.__file__), Path(__file__)):
-        digest.update(path.read_bytes())
-    digest.update(f"{numba.__version__} {sys.version_info[:2]}".encode())
     if os.environ.get("NUMBA_CACHE_DIR"):
         base = Path(os.environ["NUMBA_CACHE_DIR"]) / "hetdat"
     else:
         base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hetdat" / "numba"
-    return base / digest.hexdigest()[:16]
+    return base / cache_key(compiled_sources())
 
 
 _CACHE = cache_dir()
@@ -110,8 +188,8 @@ point_mass_acceleration = _LAW["point_mass_acceleration"]
 arm_y_theta = _LAW["arm_y_theta"]
 arm_yt_s = _LAW["arm_yt_s"]
 arm_acceleration = _LAW["arm_acceleration"]
-# The channel's draws as loops (agents/channel.py), compiled the same way: the agent's draws, bit for bit.
-CHANNEL_LOOPS = agents.channel.bind(_jit)
+# The channel's draws as loops (agents/channel/loops.py), compiled the same way: the agent's draws, bit for bit.
+CHANNEL_LOOPS = agents.channel.loops.bind(_jit)
 fates_loop = CHANNEL_LOOPS["fates_loop"]
 noise_loop = CHANNEL_LOOPS["noise_loop"]
 noise_streams = CHANNEL_LOOPS["noise_streams"]

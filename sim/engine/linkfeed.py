@@ -25,7 +25,10 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import Link, LinkCounts, LoopSchedule, link_table
+from agents.channel.counts import LinkCounts
+from agents.channel.models import Link
+from agents.channel.schedule import LoopSchedule
+from agents.channel.table import link_table
 from sim.engine import compiled
 from sim.scenario.budget import CHUNK_STEPS
 

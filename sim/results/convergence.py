@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import ChannelModel, Link
+from agents.channel.models import ChannelModel, Link
 from sim.engine.batch import Result, simulate
 from sim.results.metrics import run_metrics
 from sim.scenario import budget

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import CHANNELS, Link, LinkCounts, histogram_quantile
+from agents.channel.counts import LinkCounts, histogram_quantile
+from agents.channel.models import CHANNELS, Link
 
 STALE_SHOWN = 20  # stale intervals listed in the summary (links.csv and the counts have them all)
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from agents.channel import Delay
+from agents.channel.models import Delay
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario
 

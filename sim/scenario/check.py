@@ -18,7 +18,7 @@ import math
 from dataclasses import fields, is_dataclass
 from typing import Any
 
-from agents.channel import ChannelModel
+from agents.channel.models import ChannelModel
 from agents.model.spec import AgentSpec, Gains
 from sim.scenario import budget
 from sim.scenario.model import Scenario, load

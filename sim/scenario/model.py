@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import CHANNELS, IDEAL, Link
+from agents.channel.models import CHANNELS, IDEAL, Link
 from agents.model.controllers import (
     ACCURACY_RATIO,
     AUTO_EPS_STEP_RATIO,

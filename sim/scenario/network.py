@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from agents.channel import CHANNELS, DELAY_KINDS, IDEAL, LOSS_KINDS, NOISE_KINDS, ChannelModel, Delay, Loss
+from agents.channel.models import CHANNELS, DELAY_KINDS, IDEAL, LOSS_KINDS, NOISE_KINDS, ChannelModel, Delay, Loss
 from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, as_prob, check_keys, whole_steps
 
 _NETWORK_KEYS = (*CHANNELS, "links")

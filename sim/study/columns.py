@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 from functools import lru_cache
 from typing import Any
 
-from agents.channel import CHANNELS
+from agents.channel.models import CHANNELS
 from sim.scenario.model import Scenario
 from sim.study.plan import Cell
 

@@ -141,7 +141,7 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
         return v
     from dataclasses import fields
 
-    from agents.channel import CHANNELS, IDEAL
+    from agents.channel.models import CHANNELS, IDEAL
     from sim.scenario.model import RunConfig
     from sim.scenario.network import MODEL_FIELD
 

@@ -1,0 +1,78 @@
+"""The channel's counter-based randomness: SplitMix64 streams per link and purpose, a uniform per message step.
+
+Every draw for link (channel, j, i), purpose and message step m is SplitMix64's
+output at counter m for a key hashed from ``(seed, channel, j, i, purpose)``, so
+any subset of the draws, in any order and chunking, has the same values.
+:func:`mix`, :func:`stream` and :func:`unit` work on numpy ``uint64`` arrays and,
+compiled by the engine (:func:`agents.channel.loops.bind`), on scalars.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+# Draw purposes: each has its own stream per link. Truncated-normal delays use
+# up to MAX_TRIES Box-Muller pairs (two candidates each) before falling back to 0.
+P_LOSS, P_STATE, P_DUP = 0, 1, 2
+P_DELAY = 8  # + 2 * try (+1): the original copy's delay draws
+P_DUP_DELAY = 48  # the duplicate copy's delay draws
+P_NOISE = 96  # + 2 * component (+1)
+MAX_TRIES = 16
+
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
+_TWO_M53 = 2.0**-53
+_ONE = np.uint64(1)
+
+
+def mix(z: NDArray) -> NDArray:
+    """SplitMix64's output function on uint64 (arrays or, compiled, scalars; wrapping arithmetic, meant to overflow)."""
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+def stream(key: NDArray, purpose1: NDArray) -> NDArray:
+    """The stream of draws ``(key, purpose)`` of a link, ``purpose1 = purpose + 1`` as uint64."""
+    return mix(key ^ mix(purpose1 * _GAMMA))
+
+
+def unit(stream: NDArray, m: NDArray) -> NDArray:
+    """The uniform in [0, 1) at counter ``m`` (uint64) of a stream: 53 bits of SplitMix64, exact in float64."""
+    return (mix(stream + (m + _ONE) * _GAMMA) >> _S11) * _TWO_M53
+
+
+def _zigzag(v: NDArray) -> NDArray:
+    """Signed integers to uint64 without collisions (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...)."""
+    v = np.asarray(v, dtype=np.int64)
+    return np.where(
+        v >= 0, v.astype(np.uint64) * np.uint64(2), (-(v + 1)).astype(np.uint64) * np.uint64(2) + np.uint64(1)
+    )
+
+
+def link_keys(seed: NDArray, channel: NDArray, src: NDArray, dst: NDArray) -> NDArray:
+    """64-bit key of each link, hashed from (seed, channel index, src, dst); arrays broadcast together."""
+    h = np.zeros(np.broadcast_shapes(*(np.shape(a) for a in (seed, channel, src, dst))), dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for part in (seed, channel, src, dst):
+            h = mix(h ^ mix(_zigzag(part) + _GAMMA))
+    return h
+
+
+def uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
+    """Uniform draws in [0, 1): SplitMix64 at counter ``m`` of stream ``(key, purpose)``.
+
+    Parameters
+    ----------
+    key : ndarray of uint64
+        Link keys (:func:`link_keys`), broadcast against ``m``.
+    purpose : int
+    m : ndarray of int
+        Message steps, >= 0.
+    """
+    with np.errstate(over="ignore"):
+        drawn = stream(key, np.asarray(purpose + 1, dtype=np.uint64))
+        return np.asarray(unit(drawn, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
