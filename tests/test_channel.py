@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 import pytest
@@ -369,3 +370,46 @@ def test_loop_schedule_with_constant_delays_only_counts_as_schedule() -> None:
         for f in LinkCounts.FIELDS:
             np.testing.assert_array_equal(getattr(b.counts, f), getattr(a.counts, f), err_msg=f)
     assert (a.counts.delay_hist[:, 1:].sum(axis=1) > 0).tolist() == [True, True, False]
+
+
+def _names_read(code: types.CodeType) -> set[str]:
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= _names_read(const)
+    return names
+
+
+class _Wrapped:
+    """A stand-in for numba's dispatcher: what bind's ``wrap`` returns, holding the clone."""
+
+    def __init__(self, fn: types.FunctionType) -> None:
+        self.py_func = fn
+
+
+@pytest.mark.parametrize("form", ["plain", "wrapped", "compiled"])
+def test_bind_resolves_every_kernel_a_kernel_reads_to_its_clone(form: str) -> None:
+    """The kernels live in several modules: every clone reads its callees' clones and its own module's constants."""
+    from agents.channel.loops import KERNELS, bind
+
+    if form == "compiled":
+        from sim.engine import compiled
+
+        bound = compiled.CHANNEL_LOOPS
+    else:
+        bound = bind(_Wrapped if form == "wrapped" else None)
+    names = [fn.__name__ for fn in KERNELS]
+    assert list(bound) == names and len(set(names)) == len(names)
+    originals = {fn.__name__: fn for fn in KERNELS}
+    for i, fn in enumerate(KERNELS):
+        clone = bound[fn.__name__] if form == "plain" else bound[fn.__name__].py_func
+        assert clone is not fn and clone.__code__ is fn.__code__
+        env = clone.__globals__
+        for name in _names_read(fn.__code__) & fn.__globals__.keys():
+            value = fn.__globals__[name]
+            if name in originals:
+                assert env[name] is bound[name] and env[name] is not originals[name], (fn.__name__, name)
+                assert names.index(name) < i, f"{fn.__name__} calls {name}, listed after it in KERNELS"
+            else:
+                assert not isinstance(value, types.FunctionType), f"{fn.__name__} calls {name}, not a kernel"
+                assert env[name] is value, (fn.__name__, name)

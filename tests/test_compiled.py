@@ -122,6 +122,39 @@ def test_the_cache_folder_is_per_user_and_per_source(monkeypatch: pytest.MonkeyP
     assert compiled.cache_dir().name == got.name  # named after the sources, wherever it lives
 
 
+def test_the_cache_key_covers_every_file_the_compiled_code_reads() -> None:
+    import agents.channel.models
+    import agents.channel.streams
+    from agents.channel.loops import KERNELS
+    from agents.model.laws import LAWS
+
+    sources = compiled.compiled_sources()
+    assert compiled.cache_dir().name == compiled.cache_key(sources)
+    for fn in (*KERNELS, *LAWS):
+        assert Path(fn.__code__.co_filename).resolve() in sources, fn.__name__
+    assert Path(compiled.__file__).resolve() in sources
+    # The constants the kernels read, from the modules that assign them (a kernel's file only imports them).
+    assert Path(agents.channel.streams.__file__).resolve() in sources  # MAX_TRIES, P_*, SplitMix64's constants
+    assert Path(agents.channel.models.__file__).resolve() in sources  # STEP_TOL
+
+
+def test_the_cache_key_changes_with_any_byte_of_any_source(tmp_path: Path) -> None:
+    sources = compiled.compiled_sources()
+    copies = []
+    for n, path in enumerate(sources):
+        copy = tmp_path / f"{n}-{path.name}"
+        copy.write_bytes(path.read_bytes())
+        copies.append(copy)
+    key = compiled.cache_key(copies)
+    assert key == compiled.cache_key(sources)  # the bytes, not where they live
+    for copy in copies:
+        data = copy.read_bytes()
+        copy.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+        assert compiled.cache_key(copies) != key, copy.name
+        copy.write_bytes(data)
+    assert compiled.cache_key(copies) == key
+
+
 def test_a_second_process_loads_the_compiled_loop_from_the_cache() -> None:
     simulate(load(EXAMPLES / "paper.toml", ["algorithm.mode=robust", "run.T=0.1", "run.tail_from=0.0"]))
     code = (
