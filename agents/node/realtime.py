@@ -33,7 +33,7 @@ _CLOCK_CHANNEL = -1  # not a channel: the key of an agent's clock jitter draws (
 class ClockJitter:
     """Realtime start-time jitter of one agent's steps: a normal draw per (run seed, agent, step), seconds.
 
-    Counter-based like the link draws (:func:`agents.channel.uniforms` on a key
+    Counter-based like the link draws (:func:`agents.channel.streams.uniforms` on a key
     of the seed and the agent), so a rerun jitters the same way; drawn in chunks.
 
     Parameters

@@ -7,7 +7,7 @@ neighbour j. What the agent then holds of j at its step k is decided by the
 channel model of the link j -> i (:mod:`agents.channel`), exactly as the
 in-process engine decides it:
 
-- **lockstep** (:class:`Receiver`): the :class:`agents.channel.Schedule` of the
+- **lockstep** (:class:`Receiver`): the :class:`agents.channel.schedule.Schedule` of the
   agent's incoming links, advanced in chunks, names the message held at each step
   and whether it is active; the receiver keeps the messages that can still become
   held and answers :meth:`~Receiver.waiting_for` (a step must wait until it has
@@ -630,7 +630,7 @@ class RealtimeReceiver(Receiver):
     a duplicate copy from ``sent + dup_delay``. At each step the agent holds, per
     neighbour, the newest usable message (with ``reorder``: the one released
     last), and uses it while ``now - sent <= stale_after``. Counts as
-    :class:`agents.channel.LinkCounts`, with ``stale_steps`` the agent steps
+    :class:`agents.channel.counts.LinkCounts`, with ``stale_steps`` the agent steps
     during which a link's held message was too old.
     """
 

@@ -112,7 +112,7 @@ def loss_accounting(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str
 
     What a receiver i should have got of neighbour j: every message j published
     (one per update step of j) at a step the link offers (its period, offset and,
-    on the sensing channel, ``every``: :func:`agents.channel.offered_steps`) and
+    on the sensing channel, ``every``: :func:`agents.channel.fates.offered_steps`) and
     sent at least ``grace`` seconds before i's last intake of data. What it got:
     its link's ``offered`` count, every such message it accepted while it stepped
     (valid, new; before the channel model's loss, delay or duplication, so an

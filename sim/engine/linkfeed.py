@@ -1,8 +1,8 @@
 """What every receiver of a batch holds of its neighbours, step by step: the engine's side of the channel.
 
 The engine's one place where neighbour data enters a step under impairments.
-A :class:`LinkFeed` owns the :class:`agents.channel.LoopSchedule` (the
-:class:`agents.channel.Schedule`, its loops compiled) of every directed
+A :class:`LinkFeed` owns the :class:`agents.channel.schedule.LoopSchedule` (the
+:class:`agents.channel.schedule.Schedule`, its loops compiled) of every directed
 link of every variant (row ``e * B + b`` for internal edge ``e``, variant
 ``b``), a ring buffer of the senders' published values (``x`` under Algorithm
 1; ``z = p + q`` and the gain beta under Algorithm 2) long enough for the

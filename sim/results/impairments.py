@@ -1,7 +1,7 @@
 """The summary's ``impairments`` block and ``links.csv``: what the channels did to a run, the same in every mode.
 
 The in-process engine and the agent processes count per directed link with the
-same :class:`agents.channel.Schedule` (or, in realtime, the same draws), so a
+same :class:`agents.channel.schedule.Schedule` (or, in realtime, the same draws), so a
 run's block is built here from its links and their :class:`LinkCounts`,
 whichever mode produced them.
 """

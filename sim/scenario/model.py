@@ -19,8 +19,8 @@ of order. A key of the other channel is an error naming the channel and its
 keys. Each ``[[network.links]]`` entry (``from``, ``to``, ``channel``) replaces
 the keys it gives, whole (a ``delay`` table replaces the channel's ``delay``
 table, it is not merged into it), on that one directed link. A kind's
-parameters that are not given take :class:`agents.channel.Delay`'s and
-:class:`agents.channel.Loss`'s defaults; ``kind`` itself defaults to
+parameters that are not given take :class:`agents.channel.models.Delay`'s and
+:class:`agents.channel.models.Loss`'s defaults; ``kind`` itself defaults to
 ``constant`` (delay), ``bernoulli`` (loss) and ``gaussian`` (noise).
 
 Every problem with the input raises :class:`ScenarioError` with one line that

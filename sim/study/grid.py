@@ -134,7 +134,7 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
     """:func:`value_at`, or where the scenario does not set ``key``, the value a run then has, if known.
 
     Known defaults: every ``network.<channel>...`` key (an unset channel is ideal:
-    :data:`agents.channel.IDEAL`), ``algorithm.id`` and the ``run`` table's keys.
+    :data:`agents.channel.models.IDEAL`), ``algorithm.id`` and the ``run`` table's keys.
     """
     v = value_at(raw, key)
     if v is not MISSING:
