@@ -3,26 +3,18 @@
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 import pytest
 
-from agents.channel import (
-    IDEAL,
-    ChannelModel,
-    Delay,
-    Link,
-    LinkCounts,
-    Loss,
-    Schedule,
-    delay_histogram,
-    draw_delays,
-    draw_noise,
-    histogram_quantile,
-    link_table,
-    message_fates,
-    uniforms,
-)
+from agents.channel.counts import LinkCounts, delay_histogram, histogram_quantile
+from agents.channel.draws import draw_delays, draw_noise
+from agents.channel.fates import message_fates
+from agents.channel.models import IDEAL, ChannelModel, Delay, Link, Loss
+from agents.channel.schedule import Schedule
+from agents.channel.streams import uniforms
+from agents.channel.table import link_table
 
 N_DRAWS = 200_000
 DT = 1e-3
@@ -299,7 +291,7 @@ def _loop_links() -> list[Link]:
 @pytest.mark.parametrize("compiled_loop", [False, True])
 def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
     """The loop form of the draws (the engine compiles it) gives message_fates' and draw_noise's arrays exactly."""
-    from agents.channel import bind, fates_from_loop, loop_columns
+    from agents.channel.loops import bind, fates_from_loop, loop_columns
 
     if compiled_loop:
         from sim.engine import compiled
@@ -329,7 +321,8 @@ def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
 @pytest.mark.parametrize("compiled_loop", [False, True])
 def test_loop_schedule_equals_schedule_in_any_chunking(compiled_loop: bool) -> None:
     """LoopSchedule (the engine's, its loops compiled) holds the same messages and counts as Schedule (the agent's)."""
-    from agents.channel import LoopSchedule, bind
+    from agents.channel.loops import bind
+    from agents.channel.schedule import LoopSchedule
 
     if compiled_loop:
         from sim.engine import compiled
@@ -361,7 +354,7 @@ def test_loop_schedule_equals_schedule_in_any_chunking(compiled_loop: bool) -> N
 
 def test_loop_schedule_with_constant_delays_only_counts_as_schedule() -> None:
     """Constant delays only (the histogram bin of each row judged once): the same counts as Schedule's."""
-    from agents.channel import LoopSchedule
+    from agents.channel.schedule import LoopSchedule
     from sim.engine import compiled
 
     models = [
@@ -377,3 +370,46 @@ def test_loop_schedule_with_constant_delays_only_counts_as_schedule() -> None:
         for f in LinkCounts.FIELDS:
             np.testing.assert_array_equal(getattr(b.counts, f), getattr(a.counts, f), err_msg=f)
     assert (a.counts.delay_hist[:, 1:].sum(axis=1) > 0).tolist() == [True, True, False]
+
+
+def _names_read(code: types.CodeType) -> set[str]:
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= _names_read(const)
+    return names
+
+
+class _Wrapped:
+    """A stand-in for numba's dispatcher: what bind's ``wrap`` returns, holding the clone."""
+
+    def __init__(self, fn: types.FunctionType) -> None:
+        self.py_func = fn
+
+
+@pytest.mark.parametrize("form", ["plain", "wrapped", "compiled"])
+def test_bind_resolves_every_kernel_a_kernel_reads_to_its_clone(form: str) -> None:
+    """The kernels live in several modules: every clone reads its callees' clones and its own module's constants."""
+    from agents.channel.loops import KERNELS, bind
+
+    if form == "compiled":
+        from sim.engine import compiled
+
+        bound = compiled.CHANNEL_LOOPS
+    else:
+        bound = bind(_Wrapped if form == "wrapped" else None)
+    names = [fn.__name__ for fn in KERNELS]
+    assert list(bound) == names and len(set(names)) == len(names)
+    originals = {fn.__name__: fn for fn in KERNELS}
+    for i, fn in enumerate(KERNELS):
+        clone = bound[fn.__name__] if form == "plain" else bound[fn.__name__].py_func
+        assert clone is not fn and clone.__code__ is fn.__code__
+        env = clone.__globals__
+        for name in _names_read(fn.__code__) & fn.__globals__.keys():
+            value = fn.__globals__[name]
+            if name in originals:
+                assert env[name] is bound[name] and env[name] is not originals[name], (fn.__name__, name)
+                assert names.index(name) < i, f"{fn.__name__} calls {name}, listed after it in KERNELS"
+            else:
+                assert not isinstance(value, types.FunctionType), f"{fn.__name__} calls {name}, not a kernel"
+                assert env[name] is value, (fn.__name__, name)

@@ -7,7 +7,7 @@ neighbour j. What the agent then holds of j at its step k is decided by the
 channel model of the link j -> i (:mod:`agents.channel`), exactly as the
 in-process engine decides it:
 
-- **lockstep** (:class:`Receiver`): the :class:`agents.channel.Schedule` of the
+- **lockstep** (:class:`Receiver`): the :class:`agents.channel.schedule.Schedule` of the
   agent's incoming links, advanced in chunks, names the message held at each step
   and whether it is active; the receiver keeps the messages that can still become
   held and answers :meth:`~Receiver.waiting_for` (a step must wait until it has
@@ -53,16 +53,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import (
-    STALE_LOG_MAX,
-    Link,
-    LinkCounts,
-    Schedule,
-    delay_histogram,
-    draw_noise,
-    link_table,
-    message_fates,
-)
+from agents.channel.counts import LinkCounts, delay_histogram
+from agents.channel.draws import draw_noise
+from agents.channel.fates import message_fates
+from agents.channel.models import Link
+from agents.channel.schedule import STALE_LOG_MAX, Schedule
+from agents.channel.table import link_table
 from agents.model.spec import AgentSpec
 from agents.node.endings import Conflict
 from agents.transport import Delivery
@@ -634,7 +630,7 @@ class RealtimeReceiver(Receiver):
     a duplicate copy from ``sent + dup_delay``. At each step the agent holds, per
     neighbour, the newest usable message (with ``reorder``: the one released
     last), and uses it while ``now - sent <= stale_after``. Counts as
-    :class:`agents.channel.LinkCounts`, with ``stale_steps`` the agent steps
+    :class:`agents.channel.counts.LinkCounts`, with ``stale_steps`` the agent steps
     during which a link's held message was too old.
     """
 

@@ -56,7 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import link_table, offered_steps
+from agents.channel.fates import offered_steps
+from agents.channel.table import link_table
 from agents.wire.agentfile import agent_ids, load_agent_file
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.bench.net import pattern_rate
@@ -111,7 +112,7 @@ def loss_accounting(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str
 
     What a receiver i should have got of neighbour j: every message j published
     (one per update step of j) at a step the link offers (its period, offset and,
-    on the sensing channel, ``every``: :func:`agents.channel.offered_steps`) and
+    on the sensing channel, ``every``: :func:`agents.channel.fates.offered_steps`) and
     sent at least ``grace`` seconds before i's last intake of data. What it got:
     its link's ``offered`` count, every such message it accepted while it stepped
     (valid, new; before the channel model's loss, delay or duplication, so an

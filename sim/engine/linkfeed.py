@@ -1,8 +1,8 @@
 """What every receiver of a batch holds of its neighbours, step by step: the engine's side of the channel.
 
 The engine's one place where neighbour data enters a step under impairments.
-A :class:`LinkFeed` owns the :class:`agents.channel.LoopSchedule` (the
-:class:`agents.channel.Schedule`, its loops compiled) of every directed
+A :class:`LinkFeed` owns the :class:`agents.channel.schedule.LoopSchedule` (the
+:class:`agents.channel.schedule.Schedule`, its loops compiled) of every directed
 link of every variant (row ``e * B + b`` for internal edge ``e``, variant
 ``b``), a ring buffer of the senders' published values (``x`` under Algorithm
 1; ``z = p + q`` and the gain beta under Algorithm 2) long enough for the
@@ -25,7 +25,10 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import Link, LinkCounts, LoopSchedule, link_table
+from agents.channel.counts import LinkCounts
+from agents.channel.models import Link
+from agents.channel.schedule import LoopSchedule
+from agents.channel.table import link_table
 from sim.engine import compiled
 from sim.scenario.budget import CHUNK_STEPS
 

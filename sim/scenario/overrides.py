@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from agents.channel import CHANNELS
+from agents.channel.models import CHANNELS
 from sim.scenario.fields import IN_SECONDS_TWIN, ScenarioError
 from sim.scenario.network import KINDED
 

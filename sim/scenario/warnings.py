@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.channel import IDEAL
+from agents.channel.models import IDEAL
 from agents.model.controllers import (
     ACCURACY_RATIO,
     AUTO_EPS_STEP_RATIO,
