@@ -288,16 +288,22 @@ def test_changed_scenario_is_refused(tmp_path, capsys):
 def test_sigterm_then_the_same_command_gives_every_cell_once(tmp_path, jobs):
     sets = sum((["--set", s] for s in ["algorithm.mode=robust", "run.T=3.0", "run.tail_from=1.5"]), [])
     grid = ["--grid", "network.comm.loss.p=0,0.1,0.2,0.3", "--grid", "algorithm.id=2", "--repeat", "2"]
-    cmd = [*HETDAT, "sweep", str(PAPER), *sets, *grid, "--jobs", str(jobs), "--batch-size", "1"]
+    args = ["sweep", str(PAPER), *sets, *grid, "--jobs", str(jobs), "--batch-size", "1"]
+    cmd = [*HETDAT, *args]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "sw"
-    proc = subprocess.Popen([*cmd, "--out", str(out)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    hold = tmp_path / "hold"
+    hold.mkdir()
+    # the same sweep, but its batches after the first are held until the stop: it is running when signalled
+    held = [sys.executable, "-m", "tests.held_sweep", str(hold), *args, "--out", str(out)]
+    proc = subprocess.Popen(held, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and proc.poll() is None:
-        if (out / "results.json").exists() and _json_rows(out):
+        if any(hold.glob("held-*")) and (out / "results.json").exists() and _json_rows(out):
             break
         time.sleep(0.05)
-    assert proc.poll() is None, "the sweep ended before it could be stopped"
+    assert proc.poll() is None, f"the held sweep ended before it was stopped: {proc.communicate()[1]}"
+    assert any(hold.glob("held-*")) and _json_rows(out), "no batch finished and none was held within 240 s"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGTERM, err
