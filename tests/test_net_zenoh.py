@@ -38,16 +38,25 @@ def quiet(_msg: str) -> None:
     pass
 
 
-def zenoh_runtimes(into: dict[str, str | None]) -> Callable[[RunHandle], None]:
-    """An ``on_start`` hook noting each child's ``ZENOH_RUNTIME`` (None: unset), by child name."""
+def zenoh_runtimes(into: dict[str, str | None], monkeypatch: pytest.MonkeyPatch) -> Callable[[RunHandle], None]:
+    """An ``on_start`` hook noting the ``ZENOH_RUNTIME`` the launcher gave each child (None: unset), by child name.
+
+    The environment passed to ``Popen`` is recorded by pid: a child's ``/proc/PID/environ``
+    is its parent's until it has exec'd, so it cannot be read at once.
+    """
+    given: dict[int, dict[str, str] | None] = {}
+
+    class Recorded(subprocess.Popen):
+        def __init__(self, *args: object, env: dict[str, str] | None = None, **kwargs: object) -> None:
+            super().__init__(*args, env=env, **kwargs)  # type: ignore[call-overload]
+            given[self.pid] = env
+
+    monkeypatch.setattr(subprocess, "Popen", Recorded)  # sim.net.processes.spawn calls subprocess.Popen
 
     def on_start(handle: RunHandle) -> None:
         for c in handle.children:
-            env = dict(
-                kv.split(b"=", 1) for kv in Path(f"/proc/{c.proc.pid}/environ").read_bytes().split(b"\0") if b"=" in kv
-            )
-            rt = env.get(b"ZENOH_RUNTIME")
-            into[c.name] = rt.decode() if rt is not None else None
+            env = given[c.proc.pid]
+            into[c.name] = (os.environ if env is None else env).get("ZENOH_RUNTIME")
 
     return on_start
 
@@ -70,7 +79,13 @@ def test_lockstep_over_the_router_reproduces_the_engine(
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
     runtimes: dict[str, str | None] = {}
     summ = launch(
-        path, overrides, out=tmp_path, topology="router", record=True, log=quiet, on_start=zenoh_runtimes(runtimes)
+        path,
+        overrides,
+        out=tmp_path,
+        topology="router",
+        record=True,
+        log=quiet,
+        on_start=zenoh_runtimes(runtimes, monkeypatch),
     )
     # Router, agents and recorder each run zenoh on one worker thread (sim.net.processes.ONE_WORKER_ZENOH_RUNTIME).
     assert set(runtimes) == {"router", "recorder", *(f"agent-{i}" for i in range(1, 7))}
@@ -102,7 +117,13 @@ def test_lockstep_peer_to_peer_reproduces_the_engine(tmp_path: Path, monkeypatch
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
     runtimes: dict[str, str | None] = {}
     summ = launch(
-        FILTER, overrides, out=tmp_path, topology="peer", record=False, log=quiet, on_start=zenoh_runtimes(runtimes)
+        FILTER,
+        overrides,
+        out=tmp_path,
+        topology="peer",
+        record=False,
+        log=quiet,
+        on_start=zenoh_runtimes(runtimes, monkeypatch),
     )
     # Peers too run zenoh on one worker (sim.net.processes.ONE_WORKER_ZENOH_RUNTIME).
     assert set(runtimes) == {f"agent-{i}" for i in range(1, 7)}
