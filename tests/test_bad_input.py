@@ -427,7 +427,7 @@ def test_200_agents_on_a_complete_graph_are_refused_before_any_process_starts(
 def test_a_million_agent_file_is_refused_without_parsing_it(
     tmp_path: Path, this_machine: None, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import time
+    import tomllib
 
     import sim.engine.command as sim_module
     import sim.net.launch as launch_module
@@ -435,12 +435,26 @@ def test_a_million_agent_file_is_refused_without_parsing_it(
     path = team_file(tmp_path / "million.toml", 10**6, 'kind = "ring"', agent='kind = "single"\n')
     for module in (launch_module, sim_module):
         monkeypatch.setattr(module, "load", lambda *a, **k: pytest.fail("the whole file was parsed"))
+    # Nor parsed as TOML by any other way: only its head (what comes before the first [[agents]]) is.
+    head = path.read_bytes().split(b"[[agents]]", 1)[0].decode()
+    parsed: list[int] = []
+    loads = tomllib.loads
+
+    def counted_loads(text: str, **kw: object) -> dict:
+        parsed.append(len(text))
+        return loads(text, **kw)  # type: ignore[arg-type]
+
+    def no_file_load(*a: object, **k: object) -> dict:
+        pytest.fail("the whole file was parsed as TOML")
+
+    monkeypatch.setattr(tomllib, "loads", counted_loads)
+    monkeypatch.setattr(tomllib, "load", no_file_load)
     for command, needle in [
         ("run", "hetdat run: run: 1000000 agent processes need about 57.2 TiB of memory"),
         ("sim", "hetdat sim: run: 1000000 agents over 10001 samples need at least 373 GiB of memory"),
     ]:
-        start = time.monotonic()
+        parsed.clear()
         code, stdout, err = run_cli([command, str(path), "--out", str(tmp_path / command)])
-        assert time.monotonic() - start < 5.0
+        assert parsed and max(parsed) <= len(head), parsed
         assert code == 2 and stdout == "", err
         assert_one_line(err, needle, "--force")
