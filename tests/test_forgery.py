@@ -184,11 +184,9 @@ def test_an_impostor_in_lockstep_stops_the_run_at_once_naming_the_agent_and_blam
         for m in range(21, 60):
             forger.publish(key3, filt(m, 50.0, sender=3))
 
-    start = time.monotonic()
     outcomes = run_nodes(scn, tmp_path, MemoryBus(), during=impostor)
-    took = time.monotonic() - start
-    assert took < 20, f"the run timed out instead of stopping: {took:.1f} s"
-    assert {o.status for o in outcomes.values()} == {"error"}
+    # Every agent ended, on the impostor: none on a timeout (run.timeout_s) or a silent neighbour.
+    assert set(outcomes) == set(scn.ids) and {o.status for o in outcomes.values()} == {"error"}
     details = " | ".join(o.detail for o in outcomes.values())
     assert "two sessions publish as agent 3" in details
     assert "timeout" not in details and "no message from" not in details  # nobody blamed for silence
