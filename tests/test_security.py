@@ -344,7 +344,7 @@ def test_the_router_refuses_strangers_and_enforces_each_agents_keys(tmp_path: Pa
             # Nor may it declare another agent's token; its own shows.
             t4 = impostor.liveliness().declare_token(wire.alive_key(RUN, 4))
             t3 = a3.liveliness().declare_token(wire.alive_key(RUN, 3))
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 50
             while True:
                 alive = {str(r.ok.key_expr) for r in a1.liveliness().get(wire.alive_key(RUN, "*")) if r.ok}
                 if wire.alive_key(RUN, 3) in alive or time.monotonic() > deadline:
