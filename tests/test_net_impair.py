@@ -95,9 +95,11 @@ def test_a_realtime_run_holds_messages_for_the_injected_delay(tmp_path):
     assert summ["complete"]
     age = summ["realtime"]["data_age_s"]
     latency = summ["network"]["latency_s"]
+    late = summ["realtime"]["step_lateness_s"]["p99"]
     # The data an agent uses is at least the injected delay old, plus what the transport took and up to
-    # a step of waiting for the next step to start.
+    # a step of waiting for the next step to start, and how late the steps started (this machine's, measured:
+    # at least 10 ms of it allowed, as much as a loaded machine's steps took).
     assert age["p50"] >= delay
-    assert age["p50"] <= delay + latency["p99"] + 2 * 1e-3 + 0.01
+    assert age["p50"] <= delay + latency["p99"] + 2 * 1e-3 + max(0.01, late)
     # The applied delays' median, from the summary's log histogram: the upper edge of its bin (50 a decade).
     assert delay <= summ["impairments"]["comm"]["delay_s"]["p50"] <= delay * 10 ** (1 / 50)
