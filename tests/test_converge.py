@@ -117,7 +117,7 @@ def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path
 
 
 def test_report_marks_findings_by_the_converged_column() -> None:
-    from sim.study.report import mark_convergence
+    from sim.study.report.marks import mark_convergence
 
     f = ["Algorithm 2 wins up to 2 ms."]
     assert "not checked" in mark_convergence([{"converged": None}], f)[0]
@@ -130,7 +130,7 @@ def test_report_marks_findings_by_the_converged_column() -> None:
 
 def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path) -> None:
     from sim.study.dataset import merge_sweeps, read_sweep
-    from sim.study.report import write_report
+    from sim.study.report.write import write_report
 
     base = ["sweep", str(STUDY), "--jobs", "1", "--repeat", "1", "--set", "run.T=2", "--set", "run.tail_from=1"]
     keys = ["algorithm.id=1,2", "algorithm.adaptation=gradient", "network.sensing.noise.std=0",
@@ -178,7 +178,7 @@ def test_ctrl_c_during_the_reruns_keeps_what_ran(tmp_path: Path, monkeypatch: py
 
 
 def test_the_report_names_each_time_model() -> None:
-    from sim.study.report import time_model_text
+    from sim.study.report.sweeps import time_model_text
 
     assert time_model_text([{"time_model": "continuous-time", "control_period_s": 1.25e-4}]) == "continuous-time"
     digital = time_model_text([{"time_model": "digital", "control_period_s": 1e-3}])
@@ -204,7 +204,7 @@ def test_a_control_period_given_in_seconds_is_a_digital_controller_at_every_step
 def test_a_finding_is_marked_by_the_runs_it_is_drawn_from() -> None:
     from types import SimpleNamespace
 
-    from sim.study.report import rows_at
+    from sim.study.report.runs import rows_at
 
     d, e = "network.comm.delay.value", "network.sensing.every_s"
     rows = [

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from sim.study.plan import make_plan
-from sim.study.report import fmt, write_report
+from sim.study.report.text import fmt
+from sim.study.report.write import write_report
 from sim.study.store import read_results
 from sim.study.sweep import run_sweep
 

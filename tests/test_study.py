@@ -12,7 +12,8 @@ import pytest
 
 from sim.cli import main
 from sim.study.plan import make_plan
-from sim.study.report import figures_named, fmt, write_report
+from sim.study.report.text import fmt
+from sim.study.report.write import figures_named, write_report
 from sim.study.store import read_results
 from sim.study.sweep import run_sweep
 

@@ -49,8 +49,8 @@ def _add_sweep(sub: Subparsers) -> None:
 
 
 def _add_report(sub: Subparsers) -> None:
-    """``hetdat report``, run by :func:`sim.study.report.report_command`."""
+    """``hetdat report``, run by :func:`sim.study.report.write.report_command`."""
     p = sub.add_parser("report", help="write report.md and its figures for one or more sweep folders")
     p.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folder(s); the report goes into the first")
     p.add_argument("--out", default=None, help="folder for report.md and the figures (default: the first DIR)")
-    p.set_defaults(func=lazy("sim.study.report", "report_command"))
+    p.set_defaults(func=lazy("sim.study.report.write", "report_command"))

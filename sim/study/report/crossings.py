@@ -1,0 +1,92 @@
+"""The crossovers section: where Algorithm 2's tail tracking error crosses Algorithm 1's, along each key swept."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sim.study.crossover import Found, crossover_keys
+from sim.study.dataset import Sweep
+from sim.study.report.marks import mark_convergence, short_mark
+from sim.study.report.runs import rows_at, same_value
+from sim.study.report.text import Section, fmt_x, held_text, short_key
+
+
+def _held_short(sw: Sweep, held: dict[str, Any]) -> str:
+    """The held values worth naming: keys with more than one value in the grid."""
+    shown = {k: v for k, v in held.items() if len(sw.grid.get(k, [])) > 1}
+    return held_text(shown) if shown else "-"
+
+
+def crossing_text(f: Found) -> str:
+    """``crosses at 4.3 ms, between 4.1 and 4.6 ms`` or ``does not cross in the range swept (0 to 5 ms)``."""
+    r, k = f.result, f.key
+    if not r.crosses:
+        return f"does not cross in the range swept ({fmt_x(k, f.range[0])} to {fmt_x(k, f.range[1])})"
+    if r.value is None:
+        return f"crosses between {fmt_x(k, r.low)} and {fmt_x(k, r.high)} ({r.note})"
+    text = f"crosses at {fmt_x(k, r.value)}"
+    if r.low is not None and r.high is not None and fmt_x(k, r.low) == fmt_x(k, r.high):
+        text += " (the seeds agree: no spread to bound it)"
+    elif r.low is not None and r.high is not None:
+        lo = ("at or below " if r.low_open else "") + fmt_x(k, r.low)
+        hi = ("at or above " if r.high_open else "") + fmt_x(k, r.high)
+        text += f", between {lo} and {hi}"
+    elif r.note:
+        text += f" ({r.note})"
+    if r.crossings > 1:
+        text += f"; the order changes {r.crossings} times in the range, this is the first"
+    return text
+
+
+def _lower_text(f: Found) -> str:
+    r = f.result
+    if r.lower_first is None:
+        return "-"
+    if not r.crosses:
+        return f"Algorithm {r.lower_first} is lower throughout"
+    return f"Algorithm {r.lower_first} is lower below it"
+
+
+def crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, str | None, list[str]]:
+    """The crossovers section of ``found`` (:func:`sim.study.crossover.crossovers`), or None and why not; its findings.
+
+    Its findings are one per key: the crossover at the first held values, and in how many of the
+    held combinations it crosses, each marked by the runs it is drawn from.
+    """
+    if sw.algorithms != [1, 2]:
+        return None, "a crossover needs both algorithms in the folders (--grid algorithm.id=1,2)", []
+    keys = crossover_keys(sw)
+    if not keys:
+        return None, "a crossover needs a comm or sensing grid key with two or more numbers", []
+    blocks, facts = [], []
+    for key in keys:
+        fs = [f for f in found if f.key == key]
+        if not fs:
+            blocks.append(f"### Along {short_key(key)}\n\nNo held combination has both algorithms at two values.")
+            continue
+        first = {k: sw.first(k) for k in fs[0].held}
+        base = next((f for f in fs if all(same_value(f.held[k], v) for k, v in first.items())), fs[0])
+        n_cross = sum(f.result.crosses for f in fs)
+        where = _held_short(sw, base.held)
+        fact = (
+            f"Along {short_key(key)}" + (f" ({where})" if where != "-" else "") + ": Algorithm 2's tail tracking "
+            f"error {crossing_text(base)}; {_lower_text(base)}."
+        )
+        every = f"It crosses in {n_cross} of the {len(fs)} held combinations the folders hold."
+        # each part marked by the runs it is drawn from: the base combination's, and every combination's
+        (fact,) = mark_convergence(rows_at(sw, base.held), [fact])
+        (every,) = mark_convergence(rows_at(sw, *(f.held for f in fs)), [every])
+        facts.append(f"{fact} {every}")
+        rows = ["| held | crossover | lower | converged in dt |", "|---|---|---|---|"]
+        rows += [
+            f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} | {short_mark(rows_at(sw, f.held))} |"
+            for f in fs
+        ]
+        blocks.append(f"### Along {short_key(key)}\n\n" + "\n".join(rows))
+    text = (
+        "Where Algorithm 2's tail tracking error (mean over the seeds) crosses Algorithm 1's, along each comm and "
+        "sensing key swept, at every combination of the other keys that the folders hold with both algorithms: "
+        "interpolated linearly between grid points, and bounded by where the seeds' 95 % intervals of the two "
+        "errors overlap around it. A diverged cell counts as an infinite error.\n\n" + "\n\n".join(blocks)
+    )
+    return Section("Crossovers", text, []), None, facts

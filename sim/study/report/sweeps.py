@@ -1,0 +1,66 @@
+"""The report's opening: the table of the sweep folders, the team, and which folders were merged."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from sim.study.dataset import Merge, Sweep
+from sim.study.report.runs import seeds_per_cell
+from sim.study.report.text import fmt, fmt_value
+
+
+def time_model_text(rows: Sequence[dict[str, Any]]) -> str:
+    """The time model of ``rows`` as the report names it: continuous-time, or digital at its slowest control rate."""
+    cont = any(r.get("time_model") == "continuous-time" for r in rows)
+    digital = [r["control_period_s"] for r in rows if r.get("time_model") == "digital" and r.get("control_period_s")]
+    out = ["continuous-time"] if cont else []
+    if digital:
+        lo, hi = min(digital), max(digital)  # each row's longest period
+        ms = " to ".join(dict.fromkeys(fmt(p * 1e3) for p in (lo, hi)))
+        hz = " to ".join(dict.fromkeys(fmt(1 / p) for p in (hi, lo)))
+        out.append(f"digital: longest control period {ms} ms ({hz} Hz), zero-order hold")
+    return "; ".join(out) or "-"
+
+
+def sweeps_table(sweeps: Sequence[Sweep]) -> str:
+    """The Markdown table of the sweep folders: scenario, runs, grid, run times and time model of each."""
+    lines = [
+        "| folder | scenario | runs (cells x seeds) | grid | T, dt, tail | time model |",
+        "|---|---|---|---|---|---|",
+    ]
+    for sw in sweeps:
+        grid = "; ".join(f"`{k}` = " + ", ".join(fmt_value(k, v) for v in vs) for k, vs in sw.grid.items())
+        run = sw.manifest.get("run", {})
+        rt = f"T = {run.get('T')} s, dt = {run.get('dt')} s, tail t >= {run.get('tail_from')} s" if run else "-"
+        n_cells = len({r["cell"] for r in sw.rows})
+        lines.append(
+            f"| `{sw.path}` | `{sw.manifest.get('scenario')}` | {len(sw.rows)} ({n_cells} x {seeds_per_cell(sw)}) "
+            f"| {grid} "
+            f"| {rt} | {time_model_text(sw.rows)} |"
+        )
+    return "\n".join(lines)
+
+
+def team_text(sw: Sweep) -> str:
+    """The team in a phrase: ``6 agents (2 single, 2 double, 2 euler-lagrange), 6 edges``."""
+    team = sw.team
+    kinds = team["kinds"]
+    counts = ", ".join(f"{kinds.count(k)} {k}" for k in dict.fromkeys(kinds))
+    return f"{team['n_agents']} agents ({counts}), {len(team['edges'])} edges"
+
+
+def merge_text(mg: Merge) -> list[str]:
+    """Sentences naming the folders merged into the data set, and each folder left out with the reason."""
+    lines = []
+    if len(mg.merged) > 1:
+        lines.append(
+            "Merged into one data set (same scenario, `--set` items and mode; they differ only in grid values and "
+            "seeds): "
+            + ", ".join(f"`{m}`" for m in mg.merged)
+            + (f"; {mg.duplicates} runs present in more than one were counted once" if mg.duplicates else "")
+            + "."
+        )
+    for lo in mg.left_out:
+        lines.append(f"Not merged, and not used below: `{lo['folder']}`: {lo['why']}.")
+    return lines

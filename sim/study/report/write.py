@@ -1,0 +1,135 @@
+"""``hetdat report``: write ``report.md``, ``report.json`` and the figures of the sections, in order."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+from sim.study.crossover import crossovers
+from sim.study.dataset import merge_sweeps, read_sweep
+from sim.study.report.asymmetric import asym_section
+from sim.study.report.comm_maps import comm_maps
+from sim.study.report.convergence import convergence_section
+from sim.study.report.cost import cost_section
+from sim.study.report.crossings import crossover_section
+from sim.study.report.draw import line_figure
+from sim.study.report.marks import mark_convergence
+from sim.study.report.runs import rows_at
+from sim.study.report.sweeps import merge_text, sweeps_table, team_text
+from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
+from sim.study.report.tradeoff import map_section
+from sim.study.store import write_shared
+
+
+def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> Path:
+    """Write ``report.md``, ``report.json`` and the figures for the sweep folders ``dirs``; return the report's path.
+
+    The folders that share the first one's scenario are merged (:func:`sim.study.dataset.merge_sweeps`);
+    every finding is computed from that data set.
+    """
+    sweeps = [read_sweep(d) for d in dirs]
+    dest = Path(out) if out is not None else sweeps[0].path
+    dest.mkdir(parents=True, exist_ok=True)
+    mg = merge_sweeps(sweeps)
+    main = mg.data
+    sections: list[Section] = []
+    skipped: list[str] = []
+    headline: list[str] = []
+    dkey = main.key(*DELAY_KEYS)
+    for key, fig in ((dkey, "error_vs_delay.png"), (LOSS_KEY if LOSS_KEY in main.grid else None, "error_vs_loss.png")):
+        if key is None:
+            skipped.append(f"{fig}: no comm delay or loss grid key")
+            continue
+        sections.append(line_figure(main, key, dest, fig))
+    found = crossovers(main)
+    sec, why, facts = crossover_section(main, found)
+    if sec is None:
+        skipped.append(f"crossovers: {why}")
+    else:
+        sections.append(sec)
+        headline += facts
+    maps, map_json = comm_maps(main, dest)
+    sections += maps
+    if not maps:
+        skipped.append("comm maps: they need two comm keys with two or more values each, and both algorithms")
+    sec, why, sentences = map_section(main, dest, "tradeoff_map.png")
+    if sec is None:
+        skipped.append(f"tradeoff_map.png: {why}")
+    else:
+        sections.append(sec)
+        headline += [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
+    sec, why, facts, drifts = asym_section([main], dest, "asymmetric_loss.png")
+    if sec is None:
+        skipped.append(f"asymmetric_loss.png: {why}")
+    else:
+        sections.append(sec)
+        # its first fact: Algorithm 2 at the first value of every comm key but the link overrides
+        held = {k: main.first(k) for k in main.grid if k.startswith("network.comm.") or k.startswith("algorithm.")}
+        held.pop("algorithm.id", None)
+        lossy = [r for r in rows_at(main, held) if r.get("algorithm") == 2]
+        headline += mark_convergence(lossy, facts[:1])
+    # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
+    conv = convergence_section(main)
+    if conv is not None:
+        sections.append(conv)
+    sec, cost_facts = cost_section(main, dest, "cost.png")
+    sections.append(sec)
+    headline += [f + "." for f in cost_facts]
+    parts = [
+        f"# Sensing versus communication: {main.manifest.get('name', main.path.name)}",
+        "",
+        "Written by `hetdat report " + " ".join(str(s.path) for s in sweeps) + f" --out {dest}`. Every number in "
+        "this report is computed from the folders' `results.json`; nothing is typed in. The numbers are also in "
+        "`report.json`.",
+        "",
+        "## The sweeps",
+        "",
+        sweeps_table(sweeps),
+        "",
+        f"The team: {team_text(main)}.",
+        *(["", *merge_text(mg)] if merge_text(mg) else []),
+        "",
+        "## Findings",
+        "",
+        *(f"- {h}" for h in headline),
+    ]
+    for s in sections:
+        parts += ["", f"## {s.title}", "", s.text]
+    if skipped:
+        parts += ["", "## Not drawn", "", *(f"- {s}" for s in skipped)]
+    path = dest / "report.md"
+    write_shared(path, "\n".join(parts) + "\n")
+    summary = {
+        "schema": 1,
+        "name": main.manifest.get("name"),
+        "team": main.team,
+        "folders": [str(s.path) for s in sweeps],
+        "merged": mg.merged,
+        "not_merged": mg.left_out,
+        "duplicate_runs": mg.duplicates,
+        "grid": main.grid,
+        "metric": TRACK,
+        "crossovers": [f.as_json() for f in found],
+        "comm_maps": map_json,
+        "lossy_links": drifts,
+        "findings": headline,
+        "not_drawn": skipped,
+    }
+    write_shared(dest / "report.json", json.dumps(summary, indent=1, default=str) + "\n")
+    return path
+
+
+def figures_named(report: str) -> list[str]:
+    """The image files a report's Markdown names."""
+    return re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+
+
+def report_command(args: argparse.Namespace) -> int:
+    """``hetdat report DIR [DIR ...] [--out OUT]``."""
+    path = write_report(args.dirs, args.out)
+    names = figures_named(path.read_text())
+    print(f"hetdat report: wrote {path} and {len(names)} figures: {', '.join(names)}")
+    return 0
