@@ -7,7 +7,8 @@ streams what the agents' telemetry says into ``DIR/recording.rrd`` (in an
 authenticated run, as the user ``recorder``, which may only listen), drawn as
 :mod:`sim.record.draw` says.
 
-It writes ``DIR/recorder-stats.json`` when it stops (see :func:`live`); it
+It writes ``DIR/recorder-stats.json`` when it stops (see :func:`live`; that file
+and its disk budget: :mod:`sim.record.disk`); it
 exits 0 on SIGTERM/SIGINT and when every agent it knows of has reported
 ``done``, ``diverged``, ``stopped`` or ``error`` (or lost its liveliness
 token), 1 when the Zenoh session cannot be opened. It imports rerun, zenoh,
@@ -25,16 +26,9 @@ say how much of the run the recording covers.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import errno
-import json
 import math
-import os
-import re
-import shutil
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -49,9 +43,9 @@ from numpy.typing import NDArray
 from agents.node.endings import stop_on_signals
 from agents.transport import LinkWatch, Security, zenoh_config
 from agents.wire import messages as msg
-from agents.wire.atomic import write_atomic
 from router.security import SecurityError, add_security_args, security_from_args
 from sim.record import EXIT_BAD_INPUT
+from sim.record.disk import DiskBudget, Ending, empty_stats, reason, write_failure, write_json
 from sim.record.draw import (
     RRD_NAME,
     Trail,
@@ -414,57 +408,6 @@ class LiveSettings:
     reserve_bytes: int = 256 << 20
 
 
-@dataclass
-class DiskBudget:
-    """When a recording must stop: its file at its size budget, or the disk near too full for the results.
-
-    Looked at every ``period_s`` (a ``stat`` and a ``statvfs``); the file is the
-    recording as flushed so far, so it may overshoot by what rerun buffers (a
-    fraction of a second of samples).
-    """
-
-    path: Path
-    max_bytes: int
-    reserve_bytes: int
-    period_s: float = 0.5
-    _next: float = 0.0
-
-    def exceeded(self, now: float) -> str | None:
-        """Why the recording must stop now, or None."""
-        if now < self._next:
-            return None
-        self._next = now + self.period_s
-        try:
-            size = self.path.stat().st_size if self.path.exists() else 0
-            free = shutil.disk_usage(self.path.parent).free
-        except OSError as exc:
-            return f"cannot check {self.path} ({exc.strerror or exc})"
-        if size >= self.max_bytes:
-            return f"{self.path.name} reached its budget of {self.max_bytes / 1e6:.3g} MB"
-        if free <= self.reserve_bytes:
-            return (
-                f"{free / 1e6:.0f} MB left on the disk of {self.path.parent}, less than the "
-                f"{self.reserve_bytes / 1e6:.0f} MB kept for the run's results"
-            )
-        return None
-
-
-@dataclass
-class Ending:
-    """Why the live recorder stopped, as far as it got: what ``recorder-stats.json`` says of it.
-
-    Attributes
-    ----------
-    stopped_by : str
-        "signal" (until another reason is known), "all-done" or "disk-budget".
-    budget_note : str, optional
-        Why the disk budget stopped it (:meth:`DiskBudget.exceeded`).
-    """
-
-    stopped_by: str = "signal"
-    budget_note: str | None = None
-
-
 def recorder_token_key(run: str) -> str:
     """Return the key of the token the live recorder holds once subscribed: ``hetdat/<run>/recorder/alive``."""
     return f"{msg.KEY_ROOT}/{run}/recorder/alive"
@@ -480,7 +423,7 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     imported); a publisher's matching status is no substitute (it can turn true
     before the recorder has subscribed).
 
-    The disk budget (:class:`DiskBudget`) is honoured from the first byte: with
+    The disk budget (:class:`sim.record.disk.DiskBudget`) is honoured from the first byte: with
     less free space than the reserve at the start, no recording is opened (only the
     statistics are written), and once it is exceeded nothing more is flushed.
 
@@ -509,14 +452,14 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        print(f"hetdat recorder: cannot create {out} ({_reason(exc.errno, exc.strerror)})", file=sys.stderr)
+        print(f"hetdat recorder: cannot create {out} ({reason(exc.errno, exc.strerror)})", file=sys.stderr)
         return 1
     disk = DiskBudget(out / RRD_NAME, settings.max_bytes, settings.reserve_bytes)
     note = disk.exceeded(time.monotonic())
     if note is not None:
         # Not one byte of recording when the disk is already below the reserve kept for the results.
         print(f"hetdat recorder: not recording: {note}", file=sys.stderr, flush=True)
-        _write_json(out / STATS_NAME, {**empty_stats(settings.run, "disk-budget"), "budget": note, "rrd": None})
+        write_json(out / STATS_NAME, {**empty_stats(settings.run, "disk-budget"), "budget": note, "rrd": None})
         return 0
     key = f"{msg.KEY_ROOT}/{settings.run}/**"
     alive_keys = f"{msg.KEY_ROOT}/{settings.run}/alive/*"
@@ -527,7 +470,7 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         print(f"hetdat recorder: cannot open a Zenoh session to {', '.join(settings.connect)}: {exc}", file=sys.stderr)
-        _write_json(out / STATS_NAME, {"run": settings.run, "stopped_by": "error", "error": str(exc)})
+        write_json(out / STATS_NAME, {"run": settings.run, "stopped_by": "error", "error": str(exc)})
         return 1
     # Subscribe first: samples queue in the FIFO while rerun is imported and the file opened.
     with (
@@ -544,7 +487,7 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
             failed = write_failure(out / RRD_NAME, exc)
             print(f"hetdat recorder: cannot write {out / RRD_NAME}: {failed['error']}", file=sys.stderr, flush=True)
             stats = {**empty_stats(settings.run, "write-error"), "write_errors": [failed], "rrd": None}
-            _write_json(out / STATS_NAME, stats)
+            write_json(out / STATS_NAME, stats)
             return 0
         recorder = LiveRecorder(rec, settings.run, settings.expected)
         ending = Ending()
@@ -567,68 +510,8 @@ def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
                 stats["budget"] = ending.budget_note
             if write_errors:
                 stats["write_errors"] = write_errors
-            _write_json(out / STATS_NAME, stats)
+            write_json(out / STATS_NAME, stats)
     return 0
-
-
-def empty_stats(run: str, stopped_by: str) -> dict[str, Any]:
-    """The statistics of a recorder that recorded nothing: every key of :meth:`LiveRecorder.stats`, zero."""
-    return {
-        "run": run,
-        "stopped_by": stopped_by,
-        "received": 0,
-        "rejected_total": 0,
-        "rejected": {},
-        "by_type": {},
-        "by_key": {},
-        "agents": [],
-        "final": {},
-        "lost": [],
-        "wall_time_s": 0.0,
-        "wall_start": time.time(),
-        "telemetry_samples": 0,
-        "router_outages": [],
-        "rrd": RRD_NAME,
-    }
-
-
-def write_failure(path: Path, exc: BaseException) -> dict[str, Any]:
-    """``{who, what, errno, error}`` of a failed write of ``path`` by the recorder.
-
-    rerun reports a failed file as a ``RuntimeError`` whose text may carry ``(os error N)``;
-    when it does not (its writer thread only says it stopped), the folder is probed with a
-    small write of our own, which meets the same cause (a full disk: ENOSPC).
-    """
-    text = str(exc)
-    m = re.search(r"\(os error (\d+)\)", text)
-    code = int(m.group(1)) if m else _probe_errno(path.parent)
-    name = errno.errorcode.get(code, None) if code else None
-    why = os.strerror(code) if code else text
-    return {"who": "recorder", "what": str(path), "errno": name, "error": f"{why} ({text})" if code else text}
-
-
-def _probe_errno(folder: Path, size: int = 1 << 16) -> int | None:
-    """The errno a small write in ``folder`` fails with now, or None if it succeeds."""
-    try:
-        fd, probe = tempfile.mkstemp(dir=folder, prefix=".hetdat-probe-")
-    except OSError as exc:
-        return exc.errno
-    try:
-        os.write(fd, b"\0" * size)
-        os.fsync(fd)
-        return None
-    except OSError as exc:
-        return exc.errno
-    finally:
-        os.close(fd)
-        with contextlib.suppress(OSError):
-            os.unlink(probe)
-
-
-def _reason(code: int | None, text: str | None) -> str:
-    """``No space left on device, ENOSPC``: an errno's text and name."""
-    name = errno.errorcode.get(code or 0)
-    return f"{text or 'error'}, {name}" if name else (text or "error")
 
 
 def _record_until_stopped(
@@ -697,13 +580,6 @@ def _drain(sub: Any, lsub: Any, recorder: LiveRecorder, budget: int) -> int:
         recorder.on_sample(str(sample.key_expr), sample.payload.to_bytes())
         n += 1
     return n
-
-
-def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    try:
-        write_atomic(path, json.dumps(obj, indent=2) + "\n", share=True)
-    except OSError as exc:  # the stats are how the launcher learns why: failing that, stderr (its log) says it
-        print(f"hetdat recorder: cannot write {path} ({_reason(exc.errno, exc.strerror)})", file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:
