@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
 
 MESSAGES = (
     "put",
@@ -434,7 +434,7 @@ def add_security_args(parser: argparse.ArgumentParser, *, credentials: bool = Tr
 
 
 def security_from_args(args: argparse.Namespace) -> Security | None:
-    """Read the files the flags of :func:`add_security_args` name into a :class:`~agents.transport.Security`.
+    """Read the files the flags of :func:`add_security_args` name into a :class:`~agents.transport.session.Security`.
 
     Returns None when no flag is given (a plain session).
 
@@ -443,7 +443,7 @@ def security_from_args(args: argparse.Namespace) -> Security | None:
     SecurityError
         For a missing, malformed or world-readable file, or an incomplete TLS set.
     """
-    from agents.transport import Security
+    from agents.transport.session import Security
 
     cred_file = getattr(args, "credentials", None)
     users = getattr(args, "users", None)

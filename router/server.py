@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 from router.security import SecurityError, read_acl, security_from_args
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 LISTENING = "listening on"  # the launcher waits for this word from its router's log
@@ -54,14 +54,14 @@ def router_config(
     config_file : str or Path, optional
         A Zenoh JSON5 configuration to start from (ACL, TLS, ...). Its transport
         settings are kept; without one the router asks for low-latency links.
-    security : agents.transport.Security, optional
+    security : agents.transport.session.Security, optional
         ``users_file`` (who may connect) and the TLS files.
     acl : str, optional
         The JSON5 text of an ``access_control`` block (it replaces the file's).
     """
     import zenoh
 
-    from agents.transport import apply_security
+    from agents.transport.session import apply_security
 
     conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
     conf.insert_json5("mode", '"router"')
@@ -155,7 +155,7 @@ def router_command(args: argparse.Namespace) -> int:
         conf = router_config(listen, args.config, security, acl)
     except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
         return _bad(f"not a valid Zenoh configuration ({exc})")
-    from agents.transport import guard_close
+    from agents.transport.closing import guard_close
 
     stop, closed = threading.Event(), threading.Event()
 
@@ -177,7 +177,7 @@ def router_command(args: argparse.Namespace) -> int:
 
 
 def router_security(args: argparse.Namespace) -> tuple[Security | None, str | None]:
-    """The router's :class:`~agents.transport.Security` and ACL text from ``--users``, ``--acl`` and ``--tls-*``.
+    """The router's :class:`~agents.transport.session.Security` and ACL text, from ``--users``, ``--acl``, ``--tls-*``.
 
     Raises
     ------

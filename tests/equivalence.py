@@ -24,7 +24,7 @@ import numpy as np
 from agents.channel import Link, LinkCounts
 from agents.node.process import Node, Outcome
 from agents.node.settings import NodeSettings
-from agents.transport import MemoryBus
+from agents.transport.memory import MemoryBus
 from sim.engine.batch import Result, simulate
 from sim.net.assemble import assemble
 from sim.net.cmdline import node_settings

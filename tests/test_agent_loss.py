@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from agents.node.process import Node, Outcome
-from agents.transport import MemoryBus
+from agents.transport.memory import MemoryBus
 from agents.wire.agentfile import LOST, load_agent_file
 from sim.net.assemble import assemble, degradation
 from sim.net.cmdline import node_settings

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.transport import PEER_RETRY, zenoh_config
+from agents.transport.session import PEER_RETRY, zenoh_config
 from sim.bench import starts as bench_starts
 from sim.bench.starts import StartWatch, innermost_frame, native_wait, rust_name
 from sim.bench.starts import bench_starts as run_starts

@@ -32,7 +32,8 @@ from agents.node import trajectory as trajectory_module
 from agents.node.endings import Conflict
 from agents.node.process import Node, Outcome
 from agents.node.receiver import CONTENT, SESSION, RealtimeReceiver, Receiver
-from agents.transport import Delivery, MemoryBus, MemoryTransport
+from agents.transport.interface import Delivery
+from agents.transport.memory import MemoryBus, MemoryTransport
 from agents.wire import messages as wire
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble, degradation

@@ -4,7 +4,7 @@ The run tests (marked multiprocess) start a lockstep run with
 :func:`sim.net.launch.launch` (router and one OS process per agent, no recorder)
 and, from its ``on_start`` hook, open an injector Zenoh client session on the
 run's router (explicit loopback endpoint, multicast scouting off,
-:func:`agents.transport.zenoh_config`). Once agent 3 is stepping (as the
+:func:`agents.transport.session.zenoh_config`). Once agent 3 is stepping (as the
 test's :class:`Observer` hears it), the injector publishes what an attacker
 would: random and truncated bytes, other schema versions, wrong types and
 dimensions, NaN and inf, steps from the past and the far future, other agents'
@@ -77,7 +77,9 @@ import numpy as np
 import pytest
 
 from agents.node.receiver import receiver_for
-from agents.transport import TOKEN_DOWN, TOKEN_UP, Delivery, Security, ZenohTransport, key_matches, zenoh_config
+from agents.transport.interface import TOKEN_DOWN, TOKEN_UP, Delivery, key_matches
+from agents.transport.session import Security, zenoh_config
+from agents.transport.zenoh_transport import ZenohTransport
 from agents.wire import messages as wire
 from agents.wire.agentfile import load_agent_file
 from router.security import read_credential
@@ -882,7 +884,7 @@ def test_the_router_merges_two_tokens_of_one_agent(tmp_path: Path) -> None:
 
     A second session declaring agent 3's token (``hetdat/<run>/alive/3``, which
     agent 3's credentials allow) is merged with the first by the router: a
-    liveliness subscriber (history or not, as :meth:`agents.transport.ZenohTransport.watch_tokens`
+    liveliness subscriber (history or not, as :meth:`agents.transport.zenoh_transport.ZenohTransport.watch_tokens`
     declares it) sees one token appear and, only once the last of them goes, one
     go; a liveliness query has one reply. So the second session is found by its
     publications (its session identity), never by its token; if zenoh ever shows

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.transport import zenoh_config
+from agents.transport.session import zenoh_config
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble, sample_times
 from sim.net.cmdline import node_settings

@@ -289,7 +289,7 @@ def test_the_one_worker_zenoh_runtime_parses_and_hands_every_pool_to_one(tmp_pat
 def test_router_command_logs_sessions_and_stops_on_sigterm(tmp_path: Path) -> None:
     import zenoh
 
-    from agents.transport import zenoh_config
+    from agents.transport.session import zenoh_config
     from sim.net.processes import Child
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -360,7 +360,7 @@ sys.exit(main(["router", "--listen", sys.argv[1]]))
             proc.wait()
         if proc.stderr is not None:
             proc.stderr.close()
-    from agents.transport import CLOSE_GRACE_S
+    from agents.transport.closing import CLOSE_GRACE_S
 
     assert took >= CLOSE_GRACE_S, took
     assert f"hetdat router: the Zenoh session did not close within {CLOSE_GRACE_S:g} s; exiting" in err
@@ -372,7 +372,7 @@ def test_an_agent_whose_close_hangs_exits_with_its_outcome_after_the_grace(tmp_p
 import sys, threading
 from pathlib import Path
 import agents.node.process as nm
-import agents.transport as tr
+import agents.transport.zenoh_transport as tr
 tr.ZenohTransport.close = lambda self: threading.Event().wait()
 nm.Node.run = lambda self: nm.Outcome("stopped", 3, "", None)
 from sim.net.cmdline import node_settings
@@ -400,7 +400,7 @@ sys.exit(nm.main(scn.agent(1), node_settings(scn, "t", connect=[sys.argv[2]])))
         os.killpg(router.pid, signal.SIGKILL)
         router.wait()
     from agents.node.process import Outcome
-    from agents.transport import CLOSE_GRACE_S
+    from agents.transport.closing import CLOSE_GRACE_S
 
     assert res.returncode == Outcome("stopped", 3, "", None).exit_code == 130, res.stderr
     assert "agent 1: the Zenoh session did not close within" in res.stderr
@@ -480,7 +480,8 @@ def test_a_blocking_recv_still_times_out_after_the_watchdog_went_idle() -> None:
     # The watchdog that ends a blocking recv sleeps after a second with nothing armed; an arm must wake it.
     import zenoh
 
-    from agents.transport import IDLE_TICKS, WATCH_PERIOD, ZenohTransport, zenoh_config
+    from agents.transport.session import zenoh_config
+    from agents.transport.zenoh_transport import IDLE_TICKS, WATCH_PERIOD, ZenohTransport
 
     with zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"])) as session:
         tr = ZenohTransport(session)

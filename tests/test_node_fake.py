@@ -24,7 +24,8 @@ from agents.node import receiver
 from agents.node.endings import NodeError
 from agents.node.process import Node, Outcome
 from agents.node.settings import NodeSettings
-from agents.transport import MemoryBus, MemoryTransport, key_matches
+from agents.transport.interface import key_matches
+from agents.transport.memory import MemoryBus, MemoryTransport
 from agents.wire import messages as wire
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble

@@ -33,7 +33,7 @@ from agents.channel import (
 from agents.model.spec import AgentSpec
 from agents.node.realtime import ClockJitter
 from agents.node.receiver import RealtimeReceiver, Receiver
-from agents.transport import Delivery
+from agents.transport.interface import Delivery
 from agents.wire import messages as wire
 from sim.scenario.model import load
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.transport import zenoh_config
+from agents.transport.session import zenoh_config
 from agents.wire import messages as msg
 from sim.cli import main as cli_main
 from sim.record import convert, draw, live, view

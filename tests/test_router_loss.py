@@ -1,7 +1,7 @@
 """Router loss: clients reconnect to a restarted router, agents name a router that is gone, runs report outages.
 
 The fast tests run agents on the in-memory bus, whose router can be taken away
-(:meth:`agents.transport.MemoryBus.set_link`), and the launcher's and recorder's
+(:meth:`agents.transport.memory.MemoryBus.set_link`), and the launcher's and recorder's
 bookkeeping on made-up inputs. The multiprocess ones kill a real router with
 SIGKILL once every agent is stepping, and let the launcher restart it on the
 same loopback port (or not): they use three agents, one of each kind, to keep
@@ -25,7 +25,8 @@ import pytest
 
 from agents.node.process import Outcome
 from agents.node.settings import NodeSettings
-from agents.transport import CLIENT_RETRY, MemoryBus, zenoh_config
+from agents.transport.memory import MemoryBus
+from agents.transport.session import CLIENT_RETRY, zenoh_config
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble, degradation, merge_router_outages
 from sim.net.cmdline import node_settings

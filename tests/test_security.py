@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 
 from agents.node.process import Node
-from agents.transport import MemoryBus, MemoryTransport, Security, key_matches, zenoh_config
+from agents.transport.interface import key_matches
+from agents.transport.memory import MemoryBus, MemoryTransport
+from agents.transport.session import Security, zenoh_config
 from agents.wire import messages as wire
 from router.security import (
     SecurityError,

@@ -23,7 +23,7 @@ from agents.node.liveliness import Liveliness
 from agents.node.receiver import Receiver
 from agents.node.settings import NodeSettings
 from agents.node.trajectory import Trajectory
-from agents.transport import Delivery, Inbox
+from agents.transport.interface import Delivery, Inbox
 
 WAIT_SLICE = 0.05  # longest single wait, so a stop request is seen within it
 _BUSY_CHECK = 64  # deliveries handled in a row before the stop flag and the clock are looked at

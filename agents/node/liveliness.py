@@ -11,7 +11,7 @@ agent's file lists the agents it saw lost (``lost``: id, step, when noticed, whe
 last heard from).
 
 Router loss: a client's session reconnects to its router by itself
-(:func:`agents.transport.zenoh_config`), and lockstep's resends bring through what
+(:func:`agents.transport.session.zenoh_config`), and lockstep's resends bring through what
 was lost meanwhile, so an outage shorter than ``timeout_s`` costs only time. An
 agent that gives up waiting while it has no router names the router (``router
 tcp/... unreachable since t = ... s``, :class:`~agents.node.endings.RouterLost`) rather
@@ -32,7 +32,7 @@ from agents.node.endings import AgentLost, RouterLost
 from agents.node.receiver import Receiver
 from agents.node.settings import NodeSettings
 from agents.node.trajectory import Trajectory
-from agents.transport import TOKEN_UP, Delivery, Transport
+from agents.transport.interface import TOKEN_UP, Delivery, Transport
 from agents.wire import messages as wire
 
 # A token gone for less than this is a link that dropped and came back (a client reconnects within

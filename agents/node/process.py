@@ -1,7 +1,7 @@
 """The agent process: one agent's plant, reference and controller, and nothing else but the wire.
 
 ``main(spec, settings)`` opens a Zenoh session (``with zenoh.open(conf) as
-session:``), wraps it in a :class:`agents.transport.ZenohTransport` and runs a
+session:``), wraps it in a :class:`agents.transport.zenoh_transport.ZenohTransport` and runs a
 :class:`Node` on it; tests run the same :class:`Node` on an in-memory transport.
 
 The node is what one agent is, as a node is in rclpy: its settings, its state
@@ -56,7 +56,7 @@ A payload that fails to decode, has the wrong version or non-finite numbers is
 dropped and counted as malformed; a foreign, far-future (stale) or duplicate
 message is dropped and counted too. Neither is ever fatal. Latency is measured
 per received message from the sender's publication to the moment this agent's
-step loop takes it (see :class:`agents.transport.Delivery`).
+step loop takes it (see :class:`agents.transport.interface.Delivery`).
 """
 
 from __future__ import annotations
@@ -83,7 +83,10 @@ from agents.node.receiver import CONFLICT_LOG_MAX, INCONSISTENT, Counters, recei
 from agents.node.settings import NodeSettings
 from agents.node.stepprofile import StepProfile, enabled
 from agents.node.trajectory import Trajectory, cpu_time
-from agents.transport import Delivery, Inbox, Transport, ZenohTransport, guard_close, zenoh_config
+from agents.transport.closing import guard_close
+from agents.transport.interface import Delivery, Inbox, Transport
+from agents.transport.session import zenoh_config
+from agents.transport.zenoh_transport import ZenohTransport
 from agents.wire import messages as wire
 
 
@@ -125,7 +128,7 @@ def _say_on_stderr(line: str) -> None:
 
 
 class Node:
-    """One agent on a :class:`~agents.transport.Transport`: its subscriptions, publications and state.
+    """One agent on a :class:`~agents.transport.interface.Transport`: its subscriptions, publications and state.
 
     :meth:`run` is its whole life: subscribe, pass the start barrier, be driven
     through its steps (:class:`agents.node.lockstep.Lockstep` or
@@ -464,7 +467,7 @@ class Node:
 
 
 def agent_zenoh_config(settings: NodeSettings) -> Any:
-    """The Zenoh configuration of an agent's session (:func:`agents.transport.zenoh_config`).
+    """The Zenoh configuration of an agent's session (:func:`agents.transport.session.zenoh_config`).
 
     Low-latency links in lockstep, where every step waits on a round trip; the
     ordinary, batching transport in realtime, where it missed fewer deadlines,
@@ -489,7 +492,7 @@ def await_peer_links(
     mesh to be under way rather than for those very links. On expiry it says so
     through ``say`` and returns False; the start barrier then names who is missing.
 
-    Since a peer connects inside ``zenoh.open`` (:func:`agents.transport.zenoh_config`),
+    Since a peer connects inside ``zenoh.open`` (:func:`agents.transport.session.zenoh_config`),
     the links to the peers it connects to are up when this is called, so it returns
     at once; it stays as a check. Declaring late did not keep agents out of zenoh
     1.10's start-up deadlock (zenoh issue 2581, zenoh-c 1308), which is the whole
@@ -499,7 +502,7 @@ def await_peer_links(
     receiving threads, the acceptor of a new link, the one "net" thread), so an
     agent still hung at its first subscription, or in a liveliness query, now and
     then. What keeps peers out of it is how they open: no gossip, no background
-    connects (:data:`agents.transport.PEER_RETRY`).
+    connects (:data:`agents.transport.session.PEER_RETRY`).
     """
     deadline = time.monotonic() + timeout_s
     while (have := len(session.info.peers_zid())) < n:

@@ -23,7 +23,7 @@ import numpy as np
 from agents.channel import link_keys, uniforms
 from agents.node.endings import NeighbourTimeout, NodeError, Stopped, few_ids
 from agents.node.executor import WAIT_SLICE, DrivenNode
-from agents.transport import Inbox
+from agents.transport.interface import Inbox
 from agents.wire import messages as wire
 
 _READY_FIRST_S, _READY_MAX_S = 0.05, 0.8  # first and longest interval between repeated readies

@@ -31,7 +31,7 @@ and not be a second arrival of a step (``duplicate``; but ``resend_copies`` when
 it, or the copy taken first, was marked a resend by its sender). Two sessions
 publishing as one agent are a ``conflict``: a message of a step already taken
 whose bytes differ from the one taken, or a new step from another session than
-the one the link's first message came from (:attr:`agents.transport.Delivery.source`).
+the one the link's first message came from (:attr:`agents.transport.interface.Delivery.source`).
 A conflict is dropped and logged (:attr:`Counters.conflicts`); in lockstep it
 stops the agent at once (:class:`agents.node.endings.Conflict`), since either message
 may be the forgery and a step may already have used it. In lockstep each of
@@ -65,7 +65,7 @@ from agents.channel import (
 )
 from agents.model.spec import AgentSpec
 from agents.node.endings import Conflict
-from agents.transport import Delivery
+from agents.transport.interface import Delivery
 from agents.wire import messages as wire
 
 CHUNK = 4096  # steps of schedule (and messages of fates) drawn at once

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.model.spec import TIME_MODES
-from agents.transport import Security
+from agents.transport.session import Security
 
 SESSION_MODES = ("client", "peer")
 ON_AGENT_LOSS = ("continue", "stop")

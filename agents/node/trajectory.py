@@ -40,7 +40,7 @@ from agents.model.stepper import AgentStepper
 from agents.node.endings import Diverged, NodeError
 from agents.node.receiver import Counters, Receiver, link_ends
 from agents.node.settings import NodeSettings
-from agents.transport import Transport
+from agents.transport.interface import Transport
 from agents.wire.agentfile import (
     RUNNING,
     SERIES,

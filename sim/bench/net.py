@@ -512,7 +512,7 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
     import zenoh
 
     from agents.node.process import await_peer_links
-    from agents.transport import zenoh_config
+    from agents.transport.session import zenoh_config
     from agents.wire import messages as wire
 
     connect, listen, nbrs = json.loads(eps)
@@ -595,7 +595,7 @@ def _pingpong(role: str, ep: str, n: int) -> int:
     """``pong``: echo ``bench/ping`` to ``bench/pong`` until told to stop; ``ping``: time ``n`` round trips."""
     import zenoh
 
-    from agents.transport import zenoh_config
+    from agents.transport.session import zenoh_config
 
     mine, theirs = ("bench/ping", "bench/pong") if role == "ping" else ("bench/pong", "bench/ping")
     with zenoh.open(zenoh_config("client", [ep])) as session:

@@ -11,7 +11,7 @@ from sim.net.options import check_run_id
 from sim.scenario.model import Scenario
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
 
 
 def hetdat_argv(*args: str) -> list[str]:

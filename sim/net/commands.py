@@ -36,7 +36,7 @@ from sim.scenario.fields import ScenarioError
 from sim.scenario.model import load
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
 
 
 def agent_command(args: argparse.Namespace) -> int:
@@ -68,7 +68,10 @@ def agent_command(args: argparse.Namespace) -> int:
 
 
 def security_of(args: argparse.Namespace) -> Security | None:
-    """The :class:`~agents.transport.Security` the security flags name; bad files are a ScenarioError (exit 2)."""
+    """The :class:`~agents.transport.session.Security` the security flags name.
+
+    Bad files are a ScenarioError (exit 2).
+    """
     from router.security import SecurityError, security_from_args
 
     try:

@@ -20,7 +20,7 @@ from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
     from router.security import Certificate, Grant
 
 RECORDER_USER = "recorder"
@@ -149,8 +149,8 @@ class RunSecrets:
         return ["--users", str(self.users), "--acl", str(self.acl), *self._tls_args(ROUTER_NAME)]
 
     def security(self, user: str) -> Security:
-        """The :class:`~agents.transport.Security` of an in-process session of ``user`` (the launcher's)."""
-        from agents.transport import Security
+        """The :class:`~agents.transport.session.Security` of an in-process session of ``user`` (the launcher's)."""
+        from agents.transport.session import Security
         from router.security import read_credential
 
         cred = read_credential(self.credentials[user])

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, TextIO
 from agents.wire import messages as wire
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
 
 
 class RunProgress(threading.Thread):
@@ -35,7 +35,7 @@ class RunProgress(threading.Thread):
         Shown before the percentage.
     stream : text stream, optional
         Default ``sys.stderr``.
-    security : agents.transport.Security, optional
+    security : agents.transport.session.Security, optional
         The launcher's credentials, in an authenticated run.
     """
 
@@ -98,7 +98,7 @@ class RunProgress(threading.Thread):
         try:
             import zenoh
 
-            from agents.transport import zenoh_config
+            from agents.transport.session import zenoh_config
 
             with zenoh.open(zenoh_config("client", self.endpoints, security=self.security)) as session:
                 key = f"{wire.KEY_ROOT}/{self.run_id}/agent/*/telemetry"

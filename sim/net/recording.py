@@ -23,7 +23,7 @@ from sim.net.processes import ONE_WORKER_ENV, Child, spawn
 from sim.scenario.model import Scenario
 
 if TYPE_CHECKING:
-    from agents.transport import Security
+    from agents.transport.session import Security
 
 COVERAGE_WARN = 0.99
 
@@ -73,7 +73,7 @@ def wait_recorder(
     """Wait (at most 30 s) for the recorder's liveliness token, so it misses no message; warn if it never shows."""
     import zenoh
 
-    from agents.transport import zenoh_config
+    from agents.transport.session import zenoh_config
     from sim.record.live import recorder_token_key
 
     key = recorder_token_key(run_id)

@@ -4,7 +4,7 @@ The router is confirmed by its own log line (:func:`wait_router`), not by a
 connection to its port: a fixed ``--router-listen`` port that another process
 holds (another run's router, say) is one line and exit 2, where it used to let
 the agents join that other router; port 0 picks a free port and retries.
-Every client reconnects to its router by itself (:func:`agents.transport.zenoh_config`);
+Every client reconnects to its router by itself (:func:`agents.transport.session.zenoh_config`);
 if the router dies during the run, :class:`RouterSupervisor` restarts it on the
 same endpoint with the same credentials and ACL.
 """
@@ -98,7 +98,7 @@ class RouterSupervisor:
 
     The new router gets the same command line (endpoint, users file, ACL and
     certificates of a secure run), so every client reconnects to it by itself
-    and logs in with the credentials it has (:func:`agents.transport.zenoh_config`).
+    and logs in with the credentials it has (:func:`agents.transport.session.zenoh_config`).
     Each death is one entry of :attr:`events`, restarted or not. The watching
     thread lives until :meth:`close`: a child gets ``PR_SET_PDEATHSIG`` from the
     thread that started it, so a restarted router would be sent SIGTERM the

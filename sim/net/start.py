@@ -1,6 +1,6 @@
 """Peer to peer, the start with its retry: a start whose agents do not all pass the start barrier is made again.
 
-Zenoh can wedge a peer while its links come up (:data:`agents.transport.PEER_RETRY`),
+Zenoh can wedge a peer while its links come up (:data:`agents.transport.session.PEER_RETRY`),
 and a listen port can be taken, so a start that does not come up is never left to
 hang: it is stopped and started again, on fresh ports, :data:`PEER_START_RETRIES`
 time(s), and reported in the summary's ``faults.start_retries``.

@@ -14,7 +14,7 @@ token), 1 when the Zenoh session cannot be opened. It imports rerun, zenoh,
 numpy and msgpack only.
 
 When its router goes away the recorder waits for it (its client session
-reconnects by itself, :func:`agents.transport.zenoh_config`) and goes on
+reconnects by itself, :func:`agents.transport.session.zenoh_config`) and goes on
 recording: every agent's token vanishes with the router, so a token that went
 away counts as an agent gone only once the recorder has had its router for
 :attr:`LiveRecorder.LOST_GRACE_S` and the token has not come back. It notes its
@@ -47,7 +47,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.node.endings import stop_on_signals
-from agents.transport import LinkWatch, Security, zenoh_config
+from agents.transport.session import Security, zenoh_config
+from agents.transport.zenoh_transport import LinkWatch
 from agents.wire import messages as msg
 from agents.wire.atomic import write_atomic
 from router.security import SecurityError, add_security_args, security_from_args
@@ -396,7 +397,7 @@ class LiveSettings:
         Number of agents; when given, "all done" needs at least that many.
     mode : {"client", "peer"}
         Zenoh session mode.
-    security : agents.transport.Security, optional
+    security : agents.transport.session.Security, optional
         Its credentials (``--credentials``, ``--tls-*``), in an authenticated run.
     max_bytes : int
         The recording's size budget: at this size the recorder stops recording.
