@@ -30,8 +30,10 @@ from agents.channel import IDEAL, Link
 from agents.model.spec import AgentSpec
 from agents.node import trajectory as trajectory_module
 from agents.node.endings import Conflict
+from agents.node.incoming import CONTENT, SESSION
 from agents.node.process import Node, Outcome
-from agents.node.receiver import CONTENT, SESSION, RealtimeReceiver, Receiver
+from agents.node.realtime_receiver import RealtimeReceiver
+from agents.node.receiver import Receiver
 from agents.transport.interface import Delivery
 from agents.transport.memory import MemoryBus, MemoryTransport
 from agents.wire import messages as wire

@@ -76,7 +76,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents.node.receiver import receiver_for
+from agents.node.realtime_receiver import receiver_for
 from agents.transport.interface import TOKEN_DOWN, TOKEN_UP, Delivery, key_matches
 from agents.transport.session import Security, zenoh_config
 from agents.transport.zenoh_transport import ZenohTransport
@@ -269,7 +269,7 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         ("the other algorithm's message", pack(data_body(3 - alg, now + 1, dt=dt)), None),
     ]
     out += [Hostile(what, data, p, "foreign", a) for what, p, a in foreign]
-    # Older than the receivers' memory of agent 3's last publications (agents.node.receiver._RING, 16): a forged
+    # Older than the receivers' memory of agent 3's last publications (agents.node.incoming.RING, 16): a forged
     # copy of a step still remembered is a conflict, which stops a lockstep run (tests/test_forgery.py).
     assert now >= 20
     dups = [0, 1]

@@ -20,7 +20,7 @@ import pytest
 from equivalence import STATES, check_equivalent
 
 from agents.channel import ChannelModel, Delay, Link, Loss
-from agents.node import receiver
+from agents.node import incoming as receiver
 from agents.node.endings import NodeError
 from agents.node.process import Node, Outcome
 from agents.node.settings import NodeSettings

@@ -32,7 +32,8 @@ from agents.channel import (
 )
 from agents.model.spec import AgentSpec
 from agents.node.realtime import ClockJitter
-from agents.node.receiver import RealtimeReceiver, Receiver
+from agents.node.realtime_receiver import RealtimeReceiver
+from agents.node.receiver import Receiver
 from agents.transport.interface import Delivery
 from agents.wire import messages as wire
 from sim.scenario.model import load

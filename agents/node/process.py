@@ -76,10 +76,11 @@ from agents.model.spec import AgentSpec
 from agents.model.stepper import AgentStepper
 from agents.node.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids, stop_on_signals
 from agents.node.executor import Executor
+from agents.node.incoming import CONFLICT_LOG_MAX, INCONSISTENT, Counters
 from agents.node.liveliness import Liveliness
 from agents.node.lockstep import Lockstep
 from agents.node.realtime import Realtime, agree_epoch
-from agents.node.receiver import CONFLICT_LOG_MAX, INCONSISTENT, Counters, receiver_for
+from agents.node.realtime_receiver import receiver_for
 from agents.node.settings import NodeSettings
 from agents.node.stepprofile import StepProfile, enabled
 from agents.node.trajectory import Trajectory, cpu_time

@@ -1,11 +1,11 @@
-"""Where neighbour data enters an agent's step: decode, check, and what the agent holds of each neighbour.
+"""Where neighbour data enters an agent's step: decode, check, and what a lockstep agent holds of each neighbour.
 
-An agent process has one receiver. Every delivery on a neighbour's data key goes
-through :meth:`Receiver.take`, which decodes it (:func:`agents.wire.messages.decode_record`),
-checks it and counts what it drops; what is left is a message of step m from
-neighbour j. What the agent then holds of j at its step k is decided by the
-channel model of the link j -> i (:mod:`agents.channel`), exactly as the
-in-process engine decides it:
+An agent process has one receiver (:func:`agents.node.realtime_receiver.receiver_for`).
+Every delivery on a neighbour's data key goes through :meth:`Receiver.take`, which
+decodes it (:func:`agents.wire.messages.decode_record`), checks it and counts what
+it drops; what is left is a message of step m from neighbour j. What the agent
+then holds of j at its step k is decided by the channel model of the link j -> i
+(:mod:`agents.channel`), exactly as the in-process engine decides it:
 
 - **lockstep** (:class:`Receiver`): the :class:`agents.channel.Schedule` of the
   agent's incoming links, advanced in chunks, names the message held at each step
@@ -14,279 +14,51 @@ in-process engine decides it:
   them, and until every neighbour's latest publication at or before the step has
   arrived) and :meth:`~Receiver.values`. The draws are counter-based, so this is
   the schedule the engine computes for the same links, and the run is the engine's.
-- **realtime** (:class:`RealtimeReceiver`): the same draws, in wall-clock seconds:
+- **realtime** (:class:`agents.node.realtime_receiver.RealtimeReceiver`, a
+  :class:`Receiver` with its own steps): the same draws, in wall-clock seconds:
   a message is held back until its send time plus its drawn delay, a duplicate
   copy has its own delay, lost and unoffered messages are never used, and a held
   message older than ``stale_after`` seconds leaves the sums.
 
-Checks on every delivery, in order (each counted in :class:`Counters`): it must
-decode to the algorithm's record (else ``malformed``, or ``foreign`` for another
-message type), come from the key's owner (``foreign``), have the agent's
-dimension (``malformed``), a step within the run (``stale``) and not beyond what
-the sender can have published yet (``implausible``: in lockstep, beyond the steps
-this agent can be waiting for; in realtime, more than a few control periods
-ahead of this agent's own clock, allowing the run's clock skew and jitter), a
-step at which the sender publishes (``foreign``: no message of the run has it),
-and not be a second arrival of a step (``duplicate``; but ``resend_copies`` when
-it, or the copy taken first, was marked a resend by its sender). Two sessions
-publishing as one agent are a ``conflict``: a message of a step already taken
-whose bytes differ from the one taken, or a new step from another session than
-the one the link's first message came from (:attr:`agents.transport.interface.Delivery.source`).
-A conflict is dropped and logged (:attr:`Counters.conflicts`); in lockstep it
-stops the agent at once (:class:`agents.node.endings.Conflict`), since either message
-may be the forgery and a step may already have used it. In lockstep each of
-these is a property of the bytes on the wire and of the schedule, not of timing,
-except ``resend_copies`` (lockstep resends after waiting ``resend_s``) and the
-latencies.
+Checks on every delivery, in order (each counted in
+:class:`~agents.node.incoming.Counters`): it must decode to the algorithm's record
+(else ``malformed``, or ``foreign`` for another message type), come from the
+key's owner (``foreign``), have the agent's dimension (``malformed``), a step
+within the run (``stale``) and not beyond what the sender can have published yet
+(``implausible``: in lockstep, beyond the steps this agent can be waiting for; in
+realtime, more than a few control periods ahead of this agent's own clock,
+allowing the run's clock skew and jitter), a step at which the sender publishes
+(``foreign``: no message of the run has it), and not be a second arrival of a
+step (``duplicate``; but ``resend_copies`` when it, or the copy taken first, was
+marked a resend by its sender). Two sessions publishing as one agent are a
+``conflict``: a message of a step already taken whose bytes differ from the one
+taken, or a new step from another session than the one the link's first message
+came from (:attr:`agents.transport.interface.Delivery.source`). A conflict is
+dropped and logged (:attr:`~agents.node.incoming.Counters.conflicts`); in lockstep
+it stops the agent at once (:class:`agents.node.endings.Conflict`), since either
+message may be the forgery and a step may already have used it. In lockstep each
+of these is a property of the bytes on the wire and of the schedule, not of
+timing, except ``resend_copies`` (lockstep resends after waiting ``resend_s``) and
+the latencies.
 """
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import math
 from array import array
-from collections.abc import Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel import (
-    STALE_LOG_MAX,
-    Link,
-    LinkCounts,
-    Schedule,
-    delay_histogram,
-    draw_noise,
-    link_table,
-    message_fates,
-)
+from agents.channel import LinkCounts, Schedule, draw_noise, link_table
 from agents.model.spec import AgentSpec
 from agents.node.endings import Conflict
+from agents.node.incoming import CHUNK, CONFLICT_LOG_MAX, CONTENT, PLAUSIBLE_S, RING_MASK, SESSION, Counters, Row
 from agents.transport.interface import Delivery
 from agents.wire import messages as wire
 
-CHUNK = 4096  # steps of schedule (and messages of fates) drawn at once
-# Realtime: delays binned into a link's histogram at once (integer counts: the same totals in any batching);
-# a few hundred cost a few dozen microseconds, where a chunk's worth, in the step that draws the next chunk, costs ms.
-_DELAY_FLUSH = 512
-# The realtime receiver's per-row tally: the LinkCounts fields it counts, in this order (the last is a float).
-_TALLY = ("offered", "lost", "delivered", "duplicated", "discarded_old", "stale_intervals", "stale_steps",
-          "delay_sum_ns", "delay_max")  # fmt: skip
-# The last publications of each link kept (step and bytes), to tell a second, different message of a step.
-_RING = 16
-_RING_MASK = _RING - 1
-# Realtime: a neighbour's step may be this many of its control periods ahead of this agent's clock...
-PLAUSIBLE_PERIODS = 4
-# ... plus this many seconds (the hosts' wall clocks may differ by a few ms) and 6 jitter deviations.
-PLAUSIBLE_S = 0.01
-CONFLICT_LOG_MAX = 16  # conflicts logged per agent (every one is counted)
-# Kinds of conflict logged: two different messages of a step; a second session; a status that its
-# sender's data, or a later status of it, contradict (the node's).
-CONTENT, SESSION, INCONSISTENT = 0, 1, 2
-_OFFERED, _LOST, _DELIVERED, _DUPLICATED, _DISCARDED_OLD, _STALE_INTERVALS, _STALE_STEPS, _DELAY_SUM_NS, _DELAY_MAX = (
-    range(len(_TALLY))
-)
 
-
-@dataclass
-class Counters:
-    """Message statistics of one agent.
-
-    ``received`` counts the neighbour messages accepted (valid, new, within the
-    run), whatever the channel model then does with them; every dropped payload
-    is counted once, in ``malformed``, ``stale``, ``implausible``, ``foreign``,
-    ``duplicate``, ``conflict`` or ``resend_copies`` (a second copy of a step
-    where either copy was a resend: the one count that depends on timing).
-    ``resent`` counts the agent's own resends. ``inconsistent`` counts statuses
-    not honoured because they contradict what their sender still publishes (the
-    node's); ``conflicts`` logs the first conflicts: (sender, step, kind), kind
-    :data:`CONTENT`, :data:`SESSION` or :data:`INCONSISTENT`.
-    """
-
-    sent: int = 0
-    bytes_sent: int = 0
-    received: int = 0
-    malformed: int = 0
-    stale: int = 0
-    foreign: int = 0
-    duplicate: int = 0
-    resend_copies: int = 0
-    resent: int = 0
-    implausible: int = 0
-    conflict: int = 0
-    inconsistent: int = 0
-    latency: array = field(default_factory=lambda: array("d"))
-    conflicts: list[tuple[int, int, int]] = field(default_factory=list)
-
-    @property
-    def dropped(self) -> int:
-        """Every payload dropped: malformed, stale, implausible, foreign, duplicate, conflict, resent copy."""
-        return (
-            self.malformed
-            + self.stale
-            + self.implausible
-            + self.foreign
-            + self.duplicate
-            + self.conflict
-            + self.resend_copies
-        )
-
-
-# --------------------------------------------------------------------------- message fates
-class _FateStream:
-    """The fates of one link's messages in increasing message order, drawn chunk by chunk as messages come.
-
-    The current and the previous chunk are kept, as plain lists: a message is
-    looked up once, when it arrives. Realtime (``full``) keeps the seven fates as
-    seven lists and builds a message's tuple when it is looked up: a tuple per
-    message of the chunk, built at once, cost several times the draw itself, a
-    pause of milliseconds in one step every ``chunk`` messages.
-    """
-
-    def __init__(self, link: Link, dt: float, chunk: int, full: bool) -> None:
-        self.tab = link_table([link], dt)
-        self.dt, self.chunk, self.full = dt, chunk, full
-        self.bad = np.zeros(1, dtype=bool)
-        self.m_end = 0
-        self._chunks: list[tuple[int, tuple[list[Any], ...], list[int]]] = []
-        self._m0, self._until = 0, []  # the newest chunk's keep-until steps, for the hot path
-        if full:  # realtime: the first chunk before the run starts, not in its first step (the same draws)
-            self._draw()
-
-    def _draw(self) -> None:
-        f = message_fates(self.tab, self.m_end, self.chunk, self.dt, self.bad)
-        self.bad = f.bad
-        cols: tuple[list[Any], ...] = ()
-        until: list[int] = []
-        if self.full:  # realtime reads every fate; lockstep only how long to keep a message
-            cols = tuple(a[0].tolist() for a in (f.offered, f.lost, f.delay, f.usable, f.duplicate, f.dup_delay,
-                                                 f.dup_usable))  # fmt: skip
-        else:
-            until = np.where(f.offered[0] & ~f.lost[0], np.maximum(f.usable[0], f.dup_usable[0]), -1).tolist()
-        self._chunks = [*self._chunks[-1:], (self.m_end, cols, until)]
-        self._m0, self._until = self.m_end, until
-        self.m_end += self.chunk
-
-    def get(self, m: int) -> tuple[bool, bool, float, int, bool, float, int] | None:
-        """(offered, lost, delay, usable, duplicate, dup_delay, dup_usable) of message m; None if no longer kept."""
-        assert self.full
-        while m >= self.m_end:
-            self._draw()
-        for m0, cols, _ in reversed(self._chunks):
-            if m >= m0:
-                i = m - m0
-                offered, lost, delay, usable, dup, dup_delay, dup_usable = cols
-                return offered[i], lost[i], delay[i], usable[i], dup[i], dup_delay[i], dup_usable[i]
-        return None
-
-    def keep_until(self, m: int) -> int:
-        """Last step at which a copy of message m becomes usable (-1: lost, not offered or no longer known)."""
-        assert not self.full
-        i = m - self._m0
-        if 0 <= i < len(self._until):
-            return self._until[i]
-        while m >= self.m_end:
-            self._draw()
-        for m0, _, until in reversed(self._chunks):
-            if m >= m0:
-                return until[m - m0]
-        return -1
-
-
-# --------------------------------------------------------------------------- one incoming link
-class _Row:
-    """One incoming link, at its receiver: who publishes when, what arrived, what is kept."""
-
-    __slots__ = (
-        "r",
-        "j",
-        "link",
-        "period",
-        "offset",
-        "noisy",
-        "floor",
-        "seen",
-        "from_resend",
-        "newest",
-        "last_arrival",
-        "buf",
-        "held_m",
-        "act",
-        "fates",
-        "lost",
-        # realtime
-        "queue",
-        "held_sent",
-        "held_value",
-        "was_stale",
-        "stale_after",
-        "reorder",
-        "delays",
-        # who publishes as j
-        "source",
-        "ring_m",
-        "ring_p",
-        "ahead",
-        "need",
-        "box",
-    )
-
-    def __init__(self, r: int, link: Link, dt: float, chunk: int, realtime: bool) -> None:
-        self.r = r
-        self.j = link.src
-        self.link = link
-        self.period, self.offset = link.src_period, link.src_offset
-        self.noisy = link.model.noise_std > 0
-        # Every publication of j up to ``floor`` has arrived; ``seen``: those after it that have too.
-        self.floor = -1
-        self.seen: set[int] = set()
-        self.from_resend: set[int] = set()  # steps first taken from a resend (rare: the original went missing)
-        self.newest = -1
-        self.last_arrival = math.nan
-        self.buf: dict[int, tuple[Any, int]] = {}  # message step -> (record, last step it can become usable)
-        self.held_m = -1  # the message held at the current step (-1: none)
-        self.act = False  # whether it is active (enters the sums)
-        self.fates = _FateStream(link, dt, chunk, full=realtime)
-        self.lost = False  # the sender is gone (its liveliness token went): out of the sums, not waited for
-        self.queue: list[tuple[Any, ...]] = []
-        self.held_sent = math.nan
-        self.held_value: Any = None
-        self.was_stale = False
-        self.stale_after = link.model.stale_after
-        self.reorder = link.model.reorder
-        self.delays: list[float] = []
-        self.source = -1  # the session identity of the link's first message (-1: none yet)
-        self.ring_m = [-1] * _RING  # the last publications taken, by publication index modulo _RING ...
-        self.ring_p: list[bytes | None] = [None] * _RING  # ... and their bytes
-        self.ahead = PLAUSIBLE_PERIODS * self.period + 1  # realtime: steps a message may be ahead of the clock
-        self.need = -1  # lockstep: the sender's last publication at or before the step begun (-1: none)
-        self.box: Any = None  # the inbox the sender's data arrive in (Receiver.attach), what pending_inbox names
-
-    def last_pub(self, k: int) -> int:
-        """The sender's last publication step at or before k (-1: none yet)."""
-        off = self.offset
-        return -1 if k < off else k - (k - off) % self.period
-
-    def mark(self, m: int) -> None:
-        """Record the arrival of publication m (not seen before)."""
-        nxt = self.offset if self.floor < self.offset else self.floor + self.period
-        if m != nxt:
-            self.seen.add(m)
-            return
-        self.floor = m
-        seen = self.seen
-        while seen:
-            nxt = self.floor + self.period
-            if nxt not in seen:
-                break
-            seen.discard(nxt)
-            self.floor = nxt
-
-
-# --------------------------------------------------------------------------- lockstep
 class Receiver:
     """What one agent receives from its neighbours, and what it holds of each at its step k (lockstep).
 
@@ -326,7 +98,7 @@ class Receiver:
         self.dt, self.n_steps, self.chunk = float(dt), int(n_steps), int(chunk)
         self.counters = counters if counters is not None else Counters()
         self.tab = link_table(links, dt)
-        self.rows = [_Row(r, lk, self.dt, self.chunk, self.realtime) for r, lk in enumerate(links)]
+        self.rows = [Row(r, lk, self.dt, self.chunk, self.realtime) for r, lk in enumerate(links)]
         self._row_of = {row.j: row for row in self.rows}
         self._alg = spec.algorithm
         self.decode_record = wire.decode_record  # an attribute, so a step profile can time it (agents.node.stepprofile)
@@ -345,7 +117,7 @@ class Receiver:
     def _init_mode(self) -> None:
         self.sched = Schedule(self.tab, self.dt, self.n_steps)
         self._k0, self._K = 0, 0
-        self._cols: list[tuple[_Row, list[int], list[bool]]] = []  # each row's held and active of this chunk
+        self._cols: list[tuple[Row, list[int], list[bool]]] = []  # each row's held and active of this chunk
         self._noise: dict[tuple[int, int], list[float]] = {}
 
     def set_clock(self, epoch_wall: float, max_skew: float = 0.0, max_jitter_s: float = 0.0) -> None:
@@ -360,13 +132,13 @@ class Receiver:
         self._rate = (1.0 + max(0.0, float(max_skew))) / self.dt
         self._slack = PLAUSIBLE_S + 6.0 * max(0.0, float(max_jitter_s))
 
-    def _clock_horizon(self, row: _Row, now: float) -> int:
+    def _clock_horizon(self, row: Row, now: float) -> int:
         """Realtime: the latest step of ``row``'s sender that is plausible at wall time ``now``."""
         e = self._epoch
         base = 0 if e != e else int((now - e + self._slack) * self._rate)  # epoch unknown: the run's first steps
         return base + row.ahead
 
-    def _conflict(self, row: _Row, m: int, kind: int) -> None:
+    def _conflict(self, row: Row, m: int, kind: int) -> None:
         """Two sessions publish as ``row``'s sender: count and log it; in lockstep, stop at once."""
         c = self.counters
         c.conflict += 1
@@ -415,7 +187,7 @@ class Receiver:
         if m < off or (m - off) % per:  # no message of the run has this step
             c.foreign += 1
             return
-        slot = (m - off) // per & _RING_MASK
+        slot = (m - off) // per & RING_MASK
         if m <= floor or m in row.seen:
             if row.ring_m[slot] == m and row.ring_p[slot] != d.payload:
                 self._conflict(row, m, CONTENT)
@@ -449,8 +221,8 @@ class Receiver:
             return
         if not self.realtime:
             fates = row.fates
-            i = m - fates._m0  # the newest chunk's keep-until, as keep_until reads it (one call less per message)
-            until = fates._until[i] if 0 <= i < len(fates._until) else fates.keep_until(m)
+            i = m - fates.m0  # the newest chunk's keep-until, as keep_until reads it (one call less per message)
+            until = fates.until[i] if 0 <= i < len(fates.until) else fates.keep_until(m)
             # Keep what can still become held (it may arrive before step k is begun) or is held.
             if until >= k or m == row.held_m:
                 row.buf[m] = (msg, until)
@@ -467,7 +239,7 @@ class Receiver:
         off, per = self._offset, self._period
         return (off if k < off else k + per - (k - off) % per) + 1
 
-    def _accept(self, row: _Row, m: int, msg: Any, d: Delivery, k: int) -> None:
+    def _accept(self, row: Row, m: int, msg: Any, d: Delivery, k: int) -> None:
         """Realtime: what the channel does with an accepted message (lockstep's is written into :meth:`take`)."""
         raise NotImplementedError
 
@@ -625,168 +397,4 @@ class Receiver:
         return self.sched.stale_log_array()
 
 
-# --------------------------------------------------------------------------- realtime
-class RealtimeReceiver(Receiver):
-    """What one agent holds of each neighbour in realtime: the channel model's draws in wall-clock seconds.
-
-    A message of step m sent at ``sent`` (the sender's stamp) is usable from
-    ``sent + delay`` (its drawn delay, on top of the transport's own latency);
-    a duplicate copy from ``sent + dup_delay``. At each step the agent holds, per
-    neighbour, the newest usable message (with ``reorder``: the one released
-    last), and uses it while ``now - sent <= stale_after``. Counts as
-    :class:`agents.channel.LinkCounts`, with ``stale_steps`` the agent steps
-    during which a link's held message was too old.
-    """
-
-    realtime = True
-
-    def _init_mode(self) -> None:
-        self._counts = LinkCounts.zeros(len(self.rows))
-        # The counts as Python numbers, one list per row (:data:`_TALLY`), copied into ``_counts`` when read:
-        # an element of a numpy array costs about half a microsecond to add to, and there are a few per message.
-        self._tally = [[0] * (len(_TALLY) - 1) + [0.0] for _ in self.rows]
-        self._seq = itertools.count()
-        self._stale_log: list[list[int]] = []
-        self._open_stale: dict[int, int] = {}
-
-    def _horizon(self, k: int) -> int:
-        """Unused in realtime: a step is judged against this agent's clock (:meth:`_clock_horizon`)."""
-        return self.n_steps
-
-    def _accept(self, row: _Row, m: int, msg: Any, d: Delivery, k: int) -> None:
-        f = row.fates.get(m)
-        if f is None or not f[0]:  # no longer known, or not an offered step (a measurement not taken)
-            return
-        tally = self._tally[row.r]
-        tally[_OFFERED] += 1
-        if f[1]:
-            tally[_LOST] += 1
-            return
-        sent = d.sent if math.isfinite(d.sent) else d.received
-        heapq.heappush(row.queue, (sent + f[2], next(self._seq), m, 0, f[2], sent, msg))
-        if f[4]:
-            heapq.heappush(row.queue, (sent + f[5], next(self._seq), m, 1, f[5], sent, msg))
-
-    def begin(self, k: int, now: float = math.nan) -> None:
-        """Enter step k at wall-clock time ``now``: release the copies due, hold, and judge freshness."""
-        tallies = self._tally
-        for r, row in enumerate(self.rows):
-            q = row.queue
-            if q and q[0][0] <= now:
-                n, best = 0, None
-                tally = tallies[r]
-                while q and q[0][0] <= now:
-                    _, _, m, copy, delay, sent, msg = heapq.heappop(q)
-                    n += 1
-                    tally[_DUPLICATED if copy else _DELIVERED] += 1
-                    tally[_DELAY_SUM_NS] += round(delay * 1e9)  # as the schedule sums them: whole nanoseconds
-                    if delay > tally[_DELAY_MAX]:
-                        tally[_DELAY_MAX] = delay
-                    row.delays.append(delay)
-                    if best is None or m > best[0]:
-                        best = (m, sent, msg)
-                assert best is not None
-                used = 0
-                if row.reorder or best[0] > row.held_m:
-                    self._hold(r, row, *best)
-                    used = 1
-                tally[_DISCARDED_OLD] += n - used
-                if len(row.delays) >= _DELAY_FLUSH:
-                    self._flush(r, row)
-            if row.held_m >= 0:
-                fresh = now - row.held_sent <= row.stale_after
-                if not fresh:
-                    tally = tallies[r]
-                    tally[_STALE_STEPS] += 1
-                    if not row.was_stale:
-                        tally[_STALE_INTERVALS] += 1
-                        if len(self._stale_log) < STALE_LOG_MAX:
-                            self._open_stale[r] = len(self._stale_log)
-                            self._stale_log.append([r, k, -1])
-                elif row.was_stale and r in self._open_stale:
-                    self._stale_log[self._open_stale.pop(r)][2] = k
-                row.was_stale = not fresh
-                row.act = fresh and not row.lost
-
-    def _hold(self, r: int, row: _Row, m: int, sent: float, msg: Any) -> None:
-        row.held_m, row.held_sent = m, sent
-        if self._alg == 2:
-            row.held_value = msg
-        elif row.noisy:
-            noise = draw_noise(self.tab, np.array([r]), np.array([m]), self._dim)[0].tolist()
-            row.held_value = [a + n for a, n in zip(msg.x, noise, strict=True)]
-        else:
-            row.held_value = msg.x
-
-    def _flush(self, r: int, row: _Row) -> None:
-        if row.delays:
-            self._counts.delay_hist[r] += delay_histogram(np.array(row.delays))
-            row.delays.clear()
-
-    def values(self, k: int, now: float = math.nan) -> list[Any]:
-        """What the agent uses of each neighbour at step k (None where not active); records the data's ages."""
-        out: list[Any] = []
-        ages = self.ages
-        for row in self.rows:
-            if row.act:
-                out.append(row.held_value)
-                ages.append(now - row.held_sent)
-            else:
-                out.append(None)
-        return out
-
-    def unheard(self, k: int) -> list[int]:
-        """Neighbours that publish by step k (from their offset on) and from which nothing has come yet."""
-        return [row.j for row in self.rows if row.newest < 0 and k >= row.offset and not row.lost]
-
-    def silent(self, now: float, timeout_s: float) -> tuple[int, float, int] | None:
-        """(neighbour, seconds since its last message, its last step) of the first one silent beyond ``timeout_s``."""
-        for row in self.rows:
-            if row.newest >= 0 and now - row.last_arrival > timeout_s and not row.lost:
-                return row.j, now - row.last_arrival, row.newest
-        return None
-
-    @property
-    def counts(self) -> LinkCounts:
-        """What happened on each incoming link so far."""
-        cnt = self._counts
-        for r, row in enumerate(self.rows):
-            self._flush(r, row)
-            for name, val in zip(_TALLY, self._tally[r], strict=True):
-                getattr(cnt, name)[r] = val
-        return cnt
-
-    def stale_log(self) -> NDArray:
-        """Stale intervals, shape (n, 3): row, first stale step, first fresh step (-1: still stale); the first few."""
-        return np.array(self._stale_log, dtype=np.int64).reshape(-1, 3)
-
-
-def receiver_for(
-    spec: AgentSpec, dt: float, n_steps: int, time_mode: str, counters: Counters | None = None
-) -> Receiver:
-    """The receiver of ``time_mode`` (``lockstep`` or ``realtime``), drawing :data:`CHUNK` steps at a time."""
-    cls = RealtimeReceiver if time_mode == "realtime" else Receiver
-    return cls(spec, dt, n_steps, counters, chunk=CHUNK)  # read now, so a test can shorten it
-
-
-def link_ends(links: Sequence[Link]) -> tuple[NDArray, NDArray]:
-    """``(src, dst)`` of each link, int64 arrays (the agent file's ``link_src``, ``link_dst``)."""
-    return (
-        np.array([lk.src for lk in links], dtype=np.int64),
-        np.array([lk.dst for lk in links], dtype=np.int64),
-    )
-
-
-__all__ = [
-    "CHUNK",
-    "CONFLICT_LOG_MAX",
-    "CONTENT",
-    "INCONSISTENT",
-    "PLAUSIBLE_PERIODS",
-    "SESSION",
-    "Counters",
-    "RealtimeReceiver",
-    "Receiver",
-    "link_ends",
-    "receiver_for",
-]
+__all__ = ["Receiver"]

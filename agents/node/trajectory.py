@@ -38,7 +38,8 @@ import numpy as np
 from agents.model.spec import AgentSpec
 from agents.model.stepper import AgentStepper
 from agents.node.endings import Diverged, NodeError
-from agents.node.receiver import Counters, Receiver, link_ends
+from agents.node.incoming import Counters, link_ends
+from agents.node.receiver import Receiver
 from agents.node.settings import NodeSettings
 from agents.transport.interface import Transport
 from agents.wire.agentfile import (
@@ -264,7 +265,7 @@ class Trajectory:
             "implausible": np.int64(c.implausible),
             "conflict": np.int64(c.conflict),
             "inconsistent": np.int64(c.inconsistent),
-            # The first conflicts and statuses not honoured: sender, step, kind (agents.node.receiver.CONTENT,
+            # The first conflicts and statuses not honoured: sender, step, kind (agents.node.incoming.CONTENT,
             # SESSION, INCONSISTENT).
             "conflicts": np.array(c.conflicts, dtype=np.int64).reshape(-1, 3),
             "period": np.int64(spec.period),

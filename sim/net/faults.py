@@ -149,7 +149,7 @@ def loss_warnings(lost: list[dict[str, Any]], remaining: Mapping[str, Any] | Non
 
 
 # --------------------------------------------------------------------------- impostors and forged statuses
-_CONFLICT_KINDS = {0: "content", 1: "session", 2: "inconsistent status"}  # agents.node.receiver CONTENT, SESSION, ...
+_CONFLICT_KINDS = {0: "content", 1: "session", 2: "inconsistent status"}  # agents.node.incoming CONTENT, SESSION, ...
 
 
 def conflicts(files: Mapping[int, Mapping[str, Any]]) -> list[dict[str, Any]]:
