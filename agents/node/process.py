@@ -82,6 +82,7 @@ from agents.node.lockstep import Lockstep
 from agents.node.realtime import Realtime, agree_epoch
 from agents.node.realtime_receiver import receiver_for
 from agents.node.settings import NodeSettings
+from agents.node.startline import up_line
 from agents.node.stepprofile import StepProfile, enabled
 from agents.node.trajectory import Trajectory, cpu_time
 from agents.transport.closing import guard_close
@@ -207,7 +208,7 @@ class Node:
             else:
                 self._barrier()
                 n, mode = len(settings.all_ids), settings.time_mode
-                self.say(f"agent {self.spec.id}: all {n} agents up; stepping ({mode})")
+                self.say(up_line(self.spec.id, n, mode))
             gc.freeze()  # what the barrier made; a freeze alone takes microseconds
             profile = StepProfile() if enabled() else None
             if profile is not None:  # wrapped now: the barrier's waits are not the step's

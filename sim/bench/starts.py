@@ -50,11 +50,12 @@ from typing import Any
 
 import numpy as np
 
+from agents.node.startline import UP_LINE
 from agents.wire.messages import FINISHED
 from sim.bench.common import EXAMPLES, stderr_log
 
 DEFAULT_SCENARIO = EXAMPLES / "paper-filter.toml"
-_UP = re.compile(r"agent (\d+): all \d+ agents up; stepping")
+_UP = UP_LINE  # the agents' start line (agents.node.startline), as the launcher reads it
 _PY_FRAME = re.compile(r"^\s+(\S+) \((\S+\.py):(\d+)\)")  # py-spy: "    name (file.py:line)"
 _FH_FRAME = re.compile(r'^\s+File "([^"]+\.py)", line (\d+) in (\S+)')  # faulthandler
 

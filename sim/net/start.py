@@ -8,13 +8,13 @@ time(s), and reported in the summary's ``faults.start_retries``.
 
 from __future__ import annotations
 
-import re
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from agents.node.startline import parse_up_line
 from agents.wire.agentfile import load_agent_file
 from sim.net.processes import Child
 
@@ -22,7 +22,6 @@ if TYPE_CHECKING:
     from sim.net.lifecycle import RunProcesses
 
 PEER_START_RETRIES = 1
-UP_LINE = re.compile(r"agent (\d+): all \d+ agents up; stepping")  # what agents.node.process.Node.run says on stderr
 
 
 def retry_peer_start(procs: RunProcesses) -> None:
@@ -70,7 +69,7 @@ def await_start(agents: dict[int, Child], log_dir: Path, stop: threading.Event, 
         for i, c in agents.items():
             if i not in up:
                 try:
-                    said = bool(UP_LINE.search(c.log.read_text(errors="replace")))
+                    said = parse_up_line(c.log.read_text(errors="replace")) is not None
                 except OSError:
                     said = False
                 if said or c.proc.poll() == 0:
