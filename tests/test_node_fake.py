@@ -20,11 +20,12 @@ import pytest
 from equivalence import STATES, check_equivalent
 
 from agents.channel.models import ChannelModel, Delay, Link, Loss
-from agents.node import receiver
+from agents.node import incoming as receiver
 from agents.node.endings import NodeError
 from agents.node.process import Node, Outcome
 from agents.node.settings import NodeSettings
-from agents.transport import MemoryBus, MemoryTransport, key_matches
+from agents.transport.interface import key_matches
+from agents.transport.memory import MemoryBus, MemoryTransport
 from agents.wire import messages as wire
 from sim.engine.batch import simulate
 from sim.net.assemble import assemble

@@ -26,8 +26,9 @@ from agents.channel.schedule import Schedule
 from agents.channel.table import link_table
 from agents.model.spec import AgentSpec
 from agents.node.realtime import ClockJitter
-from agents.node.receiver import RealtimeReceiver, Receiver
-from agents.transport import Delivery
+from agents.node.realtime_receiver import RealtimeReceiver
+from agents.node.receiver import Receiver
+from agents.transport.interface import Delivery
 from agents.wire import messages as wire
 from sim.scenario.model import load
 
