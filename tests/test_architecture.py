@@ -17,10 +17,12 @@ PACKAGES = ("agents", "router", "sim")
 
 # The layers, lowest first: a module may import its own layer and the ones before it.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    # maths: the paper's equations and what one agent is, and the impairment models; no I/O
-    ("agents.model", "agents.channel"),
-    # the wire format and files an agent writes, the transport (Zenoh or in memory)
-    ("agents.wire", "agents.transport"),
+    # maths, no I/O: the impairment models and their draws, then the paper's equations and what one agent is
+    ("agents.channel",),
+    ("agents.model",),
+    # the wire format and files an agent writes, then the transport (Zenoh or in memory)
+    ("agents.wire",),
+    ("agents.transport",),
     # the router and its access control
     ("router",),
     # the agent process
@@ -38,6 +40,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim.demo",),
     ("sim.cli",),
 )
+MATHS = 2  # the first MATHS layers are the maths: they import only each other
 # Imports that run the other way on purpose, each with the reason.
 EXCEPTIONS: dict[tuple[str, str], str] = {}
 
@@ -95,7 +98,7 @@ def layer_of(mod: str) -> int:
     if mod == "sim":  # the package itself holds nothing but its docstring
         return layer_of("sim.scenario")
     if mod == "agents":  # likewise
-        return 0
+        return layer_of("agents.channel")
     best, rank = -1, -1
     for i, layer in enumerate(LAYERS):
         for prefix in layer:
@@ -159,10 +162,10 @@ def test_imports_go_down_the_layers() -> None:
 def test_the_maths_modules_import_only_each_other() -> None:
     bad = []
     for mod in MODULES:
-        if layer_of(mod) != 0:
+        if layer_of(mod) >= MATHS:
             continue
         for target, _name, line in imports(mod):
-            if layer_of(target) != 0:
+            if layer_of(target) >= MATHS:
                 bad.append(f"{MODULES[mod].relative_to(ROOT)}:{line}: {mod} imports {target}")
     assert bad == [], "maths modules importing more than maths:\n" + "\n".join(bad)
 
@@ -215,3 +218,16 @@ def test_no_import_cycle() -> None:
 )
 def test_the_cycle_finder_finds_cycles(graph: dict[str, set[str]], cycle: list[str] | None) -> None:
     assert find_cycle(graph) == cycle
+
+
+def test_every_module_is_named_in_its_row_of_docs_architecture() -> None:
+    """Each module's file name appears on a line of docs/architecture.md that names its folder."""
+    lines = (ROOT / "docs" / "architecture.md").read_text().splitlines()
+    missing = []
+    for path in MODULES.values():
+        if path.name == "__init__.py":
+            continue
+        folder = path.parent.relative_to(ROOT).as_posix()
+        if not any(f"`{folder}/" in ln and (f"`{path.name}`" in ln or f"`{folder}/{path.name}`" in ln) for ln in lines):
+            missing.append(path.relative_to(ROOT).as_posix())
+    assert missing == [], "modules docs/architecture.md does not name in their folder's row:\n" + "\n".join(missing)
