@@ -153,7 +153,7 @@ def router_command(args: argparse.Namespace) -> int:
         return _bad(str(exc))
     try:
         conf = router_config(listen, args.config, security, acl)
-    except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type for bad JSON5 or endpoints
+    except Exception as exc:
         return _bad(f"not a valid Zenoh configuration ({exc})")
     from agents.transport.closing import guard_close
 
@@ -167,7 +167,7 @@ def router_command(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         serve(conf, stop)
-    except Exception as exc:  # noqa: BLE001 - e.g. the port is taken: one line, not a traceback
+    except Exception as exc:
         return _bad(f"cannot serve on {', '.join(listen) or 'the configured endpoints'}: {exc}")
     finally:
         closed.set()

@@ -122,7 +122,7 @@ def run_memory_nodes(
         tr = bus.transport()
         try:
             outcomes[i] = Node(scn.agent(i), settings, tr).run()
-        except BaseException as exc:  # noqa: BLE001 - surfaced below
+        except BaseException as exc:
             errors.append(exc)
         finally:
             tr.close()

@@ -202,7 +202,7 @@ def test_a_lost_agent_rejoins_a_realtime_run(tmp_path: Path) -> None:
             os.kill(agent.proc.pid, signal.SIGKILL)
             agent.proc.wait()
             time.sleep(1.0)
-            log = open(h.out / "logs" / "rejoin.log", "wb")  # noqa: SIM115 - closed once the process ends
+            log = open(h.out / "logs" / "rejoin.log", "wb")
             logs.append(log)
             procs.append(subprocess.Popen([*agent.proc.args, "--rejoin"], stdout=log, stderr=subprocess.STDOUT))
 

@@ -222,7 +222,7 @@ def test_the_plane_written_out_takes_the_general_steps_bit_for_bit(sets: list[st
     rng = np.random.default_rng(0)
     for spec in scn.agents:
         fast, general = AgentStepper(spec, scn.run.dt), AgentStepper(spec, scn.run.dt)
-        general._plane = False  # noqa: SLF001 - the general form is the reference
+        general._plane = False
         for k in range(300):
             nbs = [
                 None if rng.random() < 0.2 else NeighbourFilter(tuple(rng.normal(size=2)), tuple(rng.normal(size=2)),

@@ -77,7 +77,7 @@ def test_ctrl_c_ends_the_run_and_still_writes_it_marked_incomplete(
 
     real = report.simulate
 
-    def interrupted(scn, progress, stop):  # noqa: ANN001, ANN202
+    def interrupted(scn, progress, stop):
         # A real SIGINT to this process, once the run is under way (at its first progress report, after
         # the first chunk of steps; a timer could fire after a run that is over, into the next test):
         # the handler hetdat sim installs must end the run between two steps instead of raising in one.

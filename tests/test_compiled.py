@@ -39,7 +39,7 @@ def same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
     return bool(np.array_equal(a, b, equal_nan=True))
 
 
-def lockstep_alg1(scn):  # noqa: ANN001, ANN201
+def lockstep_alg1(scn):
     """Algorithm 1 stepped by one AgentStepper per agent on ideal links; positions and estimates per sample."""
     steppers = {a.id: AgentStepper(a, scn.run.dt) for a in scn.agents}
     xs, ths = [], []

@@ -95,7 +95,7 @@ def test_a_delay_that_is_whole_steps_only_at_the_finer_step_is_noted() -> None:
     assert not step_notes(load(STUDY, [*OLD, "algorithm.id=2", "network.comm.delay.value=0.002"]))
 
 
-def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path: Path, capsys) -> None:
     short = ["run.T=10", "run.tail_from=5", *OLD]
     argv = ["sweep", str(STUDY), "--out", str(tmp_path / "sw"), "--jobs", "1", "--repeat", "1", "--converge"]
     for s in short:
@@ -221,7 +221,7 @@ def test_a_finding_is_marked_by_the_runs_it_is_drawn_from() -> None:
     assert rows_at(sw, {e: 0}) == rows[:3]  # the Algorithm 1 run counted once
 
 
-def test_sweep_refuses_before_any_run_what_its_finest_rerun_cannot_do(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_sweep_refuses_before_any_run_what_its_finest_rerun_cannot_do(tmp_path: Path, capsys) -> None:
     from sim.scenario.fields import ScenarioError
     from sim.study.plan import make_plan
     from sim.study.sweep import check_budget

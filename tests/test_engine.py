@@ -31,7 +31,7 @@ def raw(path: str) -> dict:
         return tomllib.load(fh)
 
 
-def metrics(scn, res) -> dict:  # noqa: ANN001
+def metrics(scn, res) -> dict:
     return summarise(res.t, res.x, res.r, res.r_avg, scn.run.tail_from, bool(res.diverged))
 
 
@@ -153,7 +153,7 @@ def test_auto_eps_is_wider_than_a_diverging_width_and_narrow_enough_to_track() -
 
 
 # --------------------------------------------------------------------------- batching and graph sums
-def _variants(scn, n: int, seed: int):  # noqa: ANN001, ANN202
+def _variants(scn, n: int, seed: int):
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):

@@ -46,7 +46,7 @@ def with_links(scn: Scenario, model: ChannelModel, seed: int | None = None) -> S
     return dataclasses.replace(scn, agents=agents)
 
 
-def same(a, b) -> bool:  # noqa: ANN001
+def same(a, b) -> bool:
     fields = ("x", "v", "theta_hat") + (("p", "q") if a.p is not None else ())
     return all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True) for f in fields)
 

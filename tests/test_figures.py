@@ -58,14 +58,14 @@ reference = { kind = "constant", value = [0.0, -2.0] }
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+def run(tmp_path_factory: pytest.TempPathFactory):
     path = tmp_path_factory.mktemp("team") / "team.toml"
     path.write_text(TEAM)
     scn = load(path)
     return scn, simulate(scn)
 
 
-def test_every_agent_has_its_own_colour_and_is_named_by_id_and_kind(run) -> None:  # noqa: ANN001
+def test_every_agent_has_its_own_colour_and_is_named_by_id_and_kind(run) -> None:
     import matplotlib.pyplot as plt
 
     scn, res = run
@@ -86,7 +86,7 @@ def test_every_agent_has_its_own_colour_and_is_named_by_id_and_kind(run) -> None
         plt.close(fig)
 
 
-def test_the_error_panel_plots_tracking_and_mean_error_against_time(run) -> None:  # noqa: ANN001
+def test_the_error_panel_plots_tracking_and_mean_error_against_time(run) -> None:
     import matplotlib.pyplot as plt
 
     scn, res = run
@@ -130,7 +130,7 @@ def test_a_large_team_is_drawn_as_a_sample_that_the_legend_states() -> None:
     assert len({to_rgba(c) for c in colours}) == 100
 
 
-def test_outputs_are_png_and_pdf_readable_by_others_under_the_umask(run, tmp_path: Path) -> None:  # noqa: ANN001
+def test_outputs_are_png_and_pdf_readable_by_others_under_the_umask(run, tmp_path: Path) -> None:
     scn, res = run
     old = os.umask(0o022)
     try:
@@ -153,7 +153,7 @@ def test_outputs_are_png_and_pdf_readable_by_others_under_the_umask(run, tmp_pat
     assert not (tmp_path / "b" / "trajectories.pdf").exists()
 
 
-def test_the_same_run_gives_the_same_pdf(run, tmp_path: Path) -> None:  # noqa: ANN001
+def test_the_same_run_gives_the_same_pdf(run, tmp_path: Path) -> None:
     scn, res = run
     figures.plot_trajectories(res, scn, tmp_path / "1.png", tmp_path / "1.pdf")
     figures.plot_trajectories(res, scn, tmp_path / "2.png", tmp_path / "2.pdf")

@@ -68,7 +68,7 @@ def run_nodes(
             tr.inject(key, payload, source=source[0] if source else 0)
         try:
             outcomes[i] = Node(scn.agent(i), settings, tr, stop.is_set if stop else None).run()
-        except BaseException as exc:  # noqa: BLE001 - surfaced below
+        except BaseException as exc:
             errors.append(exc)
         finally:
             tr.close()
@@ -125,7 +125,7 @@ def test_each_algorithm_uses_only_its_own_channel(tmp_path: Path, name: str, cha
     # what an agent subscribes to: its neighbours' channel and the statuses, nothing else
     tr = MemoryTransport(MemoryBus())
     spec = scn.agent(3)
-    Node(spec, node_settings(scn, "t"), tr)._subscribe()  # noqa: SLF001
+    Node(spec, node_settings(scn, "t"), tr)._subscribe()
     assert sorted(tr.subscriptions) == sorted(
         [wire.key("t", j, channel) for j in spec.neighbours] + [wire.key("t", "*", "status")]
     )

@@ -49,7 +49,7 @@ def test_a_peer_start_that_fails_twice_stops_the_run_and_says_so(
 ) -> None:
     real = sl.await_start
 
-    def every_start_fails(agents, log_dir, stop, timeout_s):  # noqa: ANN001, ANN202
+    def every_start_fails(agents, log_dir, stop, timeout_s):
         kill_agent_3(RunHandle("", tmp_path, list(agents.values())))
         return real(agents, log_dir, stop, timeout_s)
 

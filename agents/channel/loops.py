@@ -56,7 +56,7 @@ def delay_rows(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     return code, par, table, n_samples
 
 
-def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):  # noqa: ANN001, ANN202 - compiled, numba-typed
+def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):
     """The delay of message ``m`` (uint64) of one row as :func:`draw_delays` draws it, ``base`` its first purpose.
 
     ``s1, s2`` are the row's streams of purposes ``base`` and ``base + 1`` (the first try's), drawn once per row.
@@ -88,7 +88,7 @@ def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):  # noqa: ANN
     return 0.0
 
 
-def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_p, m0, dt, bad, out_b, out_f, out_i):  # noqa: ANN001, ANN201, E501  # fmt: skip
+def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_p, m0, dt, bad, out_b, out_f, out_i):  # fmt: skip
     """:func:`message_fates` of messages ``m0 .. m0 + K - 1`` as a loop, into ``out_*`` (R, K) arrays.
 
     ``loss`` = (is_ge, p, r, loss_bad, loss_good) rows (5, R); ``flags`` = (any
@@ -155,7 +155,7 @@ def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_
         bad[r] = b
 
 
-def noise_streams(key, dim):  # noqa: ANN001, ANN201 - compiled, numba-typed
+def noise_streams(key, dim):
     """The streams of :func:`draw_noise`'s draws per row, (R, dim + 1) uint64: what :func:`noise_loop` takes."""
     streams = np.zeros((len(key), dim + 1), dtype=np.uint64)
     for r in range(len(key)):
@@ -165,7 +165,7 @@ def noise_streams(key, dim):  # noqa: ANN001, ANN201 - compiled, numba-typed
     return streams
 
 
-def noise_loop(streams, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, numba-typed
+def noise_loop(streams, std, rows, m, out):
     """:func:`draw_noise` as a loop: noise of message ``m[i]`` on row ``rows[i]`` into ``out`` (n, dim).
 
     ``streams`` is :func:`noise_streams` of the rows' keys, made once per table rather than per message.
@@ -187,7 +187,7 @@ def noise_loop(streams, std, rows, m, out):  # noqa: ANN001, ANN201 - compiled, 
                 out[i, c] = 0.0
 
 
-def schedule_loop(k0, n_steps, fate_flags, fate_delays, fate_usable, reorder, stale_steps, flags, last_held, was_stale,  # noqa: ANN001, ANN201, E501
+def schedule_loop(k0, n_steps, fate_flags, fate_delays, fate_usable, reorder, stale_steps, flags, last_held, was_stale,
                   in_flight, counts, delay_max, held, active, in_flight_after, kept_rows, kept_delays, kept_per_row,
                   stale_events):  # fmt: skip
     """:meth:`Schedule.advance` after the draws, as a loop over rows and steps: held messages, freshness, counts.

@@ -50,7 +50,7 @@ def link_table(links: Sequence[Link], dt: float) -> LinkTable:
     """The arrays of ``links`` for vectorised draws at step size ``dt``."""
     ls = tuple(links)
 
-    def arr(f, dtype=float) -> NDArray:  # noqa: ANN001
+    def arr(f, dtype=float) -> NDArray:
         return np.array([f(lk) for lk in ls], dtype=dtype).reshape(len(ls))
 
     key = link_keys(

@@ -240,7 +240,7 @@ class Node:
         except NodeError as exc:
             status, detail = wire.ERROR, str(exc)
             self.publish_status(wire.TIMEOUT if isinstance(exc, NeighbourTimeout) else wire.ERROR, detail)
-        except Exception as exc:  # noqa: BLE001 - recorded, announced, then re-raised
+        except Exception as exc:
             status, detail = wire.ERROR, f"{type(exc).__name__}: {exc}"
             self.publish_status(wire.ERROR, detail)
             self._write(status, detail)
@@ -385,7 +385,7 @@ class Node:
         try:
             payload = wire.encode(wire.Status(self.spec.id, self.stepper.k, self.stepper.t, state, detail))
             self.transport.publish(self.status_key, payload)
-        except Exception:  # noqa: BLE001 - best effort on the way out; the file says what happened
+        except Exception:
             pass
 
     # ------------------------------------------------------------------ statuses

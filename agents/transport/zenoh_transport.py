@@ -106,7 +106,7 @@ class LinkWatch:
             self._closed = True
         try:
             self._listener.undeclare()
-        except Exception:  # noqa: BLE001, S110 - the session may already be closing
+        except Exception:
             pass
 
 
@@ -299,7 +299,7 @@ class ZenohTransport:
         for ent in [*self._tokens, *self._subscribers, *self._publishers.values()]:
             try:
                 ent.undeclare()
-            except Exception:  # noqa: BLE001, S110 - the session may already be closing
+            except Exception:
                 pass
         self._tokens.clear()
         self._subscribers.clear()
@@ -342,7 +342,7 @@ class ZenohTransport:
             if armed is not None and time.monotonic() >= armed[1]:
                 try:
                     self._session.put(armed[0], b"", attachment=_WAKE, allowed_destination=z.Locality.SESSION_LOCAL)
-                except Exception:  # noqa: BLE001 - the session is closing; nothing left to wake
+                except Exception:
                     return
 
 

@@ -194,7 +194,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
     """Parse a payload; a :class:`Rejected` instead of an exception for anything bad."""
     try:
         body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
-    except Exception as exc:  # noqa: BLE001 - any decoder failure means malformed
+    except Exception as exc:
         return Rejected("malformed", f"not msgpack: {type(exc).__name__}")
     if isinstance(body, dict) and "schema" in body:  # schema 1 was a map with the version under "schema"
         return Rejected(
@@ -279,7 +279,7 @@ def decode_record(payload: bytes | bytearray | memoryview, cls: type) -> Any:
     try:
         # use_list=False: the arrays arrive as tuples, the vectors as the tuples the record holds.
         body = _unpackb(payload, use_list=False)
-    except Exception:  # noqa: BLE001 - decode() names the failure
+    except Exception:
         body = None
     if type(body) is tuple and len(body) > 1 and type(body[0]) is int:
         if cls is FilterState:

@@ -96,7 +96,7 @@ def spawn(name: str, cmd: list[str], log_dir: Path, env_defaults: dict[str, str]
             stdout=fh,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,  # noqa: PLW1509
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
             env=child_env(env_defaults),
         )
     child = Child(name, proc, log)

@@ -109,7 +109,7 @@ class RunProgress(threading.Thread):
                             self._halt.wait(0.05)
                             continue
                         self.handle(sample.payload.to_bytes())
-        except Exception as exc:  # noqa: BLE001 - progress is a convenience, never a run's failure
+        except Exception as exc:
             print(f"  (no progress display: {type(exc).__name__}: {exc})", file=self.stream, flush=True)
 
     def close(self, timeout: float = 2.0) -> None:
