@@ -88,7 +88,7 @@ def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):
     return 0.0
 
 
-def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_p, m0, dt, bad, out_b, out_f, out_i):  # fmt: skip
+def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_p, m0, dt, bad, out_b, out_f, out_i):  # noqa: E501  # fmt: skip
     """:func:`message_fates` of messages ``m0 .. m0 + K - 1`` as a loop, into ``out_*`` (R, K) arrays.
 
     ``loss`` = (is_ge, p, r, loss_bad, loss_good) rows (5, R); ``flags`` = (any
