@@ -313,7 +313,7 @@ def test_fates_loop_equals_message_fates(compiled_loop: bool) -> None:
         assert a.lost.any() and a.duplicate.any() and (a.delay > 0).any()
         rows, m = np.arange(tab.n).repeat(40), np.tile(np.arange(40), tab.n)
         out = np.empty((len(rows), 3))
-        noise_fn(streams_fn(tab.key, 3), tab.noise_std, rows, m, out)
+        noise_fn(streams_fn(tab.key, 3), tab.noise_std, tab.first, tab.spacing, rows, m, out)
     np.testing.assert_array_equal(out, draw_noise(tab, rows, m, 3))
     assert (out != 0).any()
 

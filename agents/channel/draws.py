@@ -1,8 +1,12 @@
-"""The channel's numbers from its uniforms: delays, delay steps and sensing noise (Box-Muller), in numpy.
+"""The channel's numbers from its uniforms: delays, delay steps and sensing noise, in numpy and as scalars.
 
-Every transcendental step of a draw (``log1p``, ``sqrt``, ``cos``, ``sin``, powers,
-the division and ceiling of a delay into steps) is here: the array forms below and
-the scalar functions the engine's loops call (:data:`agents.channel.loops.KERNELS`).
+Every draw is made from operations IEEE 754 rounds exactly (``+ - * /``,
+``sqrt``, ``floor``, ``ceil``) and the functions of :mod:`agents.channel.exact`
+built from them, never numpy's or the C library's ``log``/``exp``/``cos``: so a
+draw is the same number in an agent (the array forms here) and in the engine
+(the scalar forms, compiled by :data:`agents.channel.loops.KERNELS`), on any CPU.
+A normal is the normal quantile of one uniform in (0, 1); a Pareto delay is
+``scale exp(-log(w) / shape)`` for a uniform w in (0, 1).
 """
 
 from __future__ import annotations
@@ -10,19 +14,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.channel.exact import exp_array, exp_scalar, log_array, log_scalar, normal_quantile_array
 from agents.channel.models import STEP_TOL
-from agents.channel.streams import MAX_TRIES, P_DELAY, P_DUP_DELAY, P_NOISE, uniforms
+from agents.channel.streams import MAX_TRIES, P_DELAY, P_DUP_DELAY, P_NOISE, open_uniforms, ordinals, uniforms
 from agents.channel.table import LinkTable
-
-
-def radius(u1: NDArray) -> NDArray:
-    """Box-Muller's radius of a uniform: 1 - u1 in (0, 1], so the log is finite."""
-    return np.sqrt(-2.0 * np.log1p(-u1))
-
-
-def angle(u2: NDArray) -> NDArray:
-    """Box-Muller's angle of a uniform."""
-    return 2.0 * np.pi * u2
 
 
 def delay_steps(d: NDArray, dt: float) -> NDArray:
@@ -35,20 +30,18 @@ def uniform_delay(lo: NDArray, hi: NDArray, u: NDArray) -> NDArray:
     return lo + (hi - lo) * u
 
 
-def pareto_delay(scale: NDArray, shape: NDArray, cap: NDArray, u: NDArray) -> NDArray:
-    """A Pareto (type I) delay from a uniform ``u`` in [0, 1): ``scale / (1 - u) ** (1 / shape)``, at most ``cap``."""
-    return np.minimum(scale / (1.0 - u) ** (1.0 / shape), cap)
+def pareto_delay(scale: NDArray, shape: NDArray, cap: NDArray, w: NDArray) -> NDArray:
+    """A Pareto (type I) delay from a uniform ``w`` in (0, 1): ``scale / w ** (1 / shape)``, at most ``cap``."""
+    return np.minimum(scale * exp_array(-log_array(w) / shape), cap)
 
 
-def _normal_pair(key: NDArray, purpose: int, m: NDArray) -> tuple[NDArray, NDArray]:
-    """Two independent standard normals per (key, m) by Box-Muller, from streams ``purpose`` and ``purpose + 1``."""
-    rad = radius(uniforms(key, purpose, m))
-    ang = angle(uniforms(key, purpose + 1, m))
-    return rad * np.cos(ang), rad * np.sin(ang)
+def pareto_delay_scalar(scale: float, shape: float, cap: float, w: float) -> float:
+    """:func:`pareto_delay` of one uniform, the same operations (what the engine's loops call)."""
+    return min(scale * exp_scalar(-log_scalar(w) / shape), cap)
 
 
 def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
-    """Delay in seconds of each row's message m, shape (R, K) for ``m`` of shape (K,) or (R, K).
+    """Delay in seconds of each row's message of ordinal m, shape (R, K) for ``m`` of shape (K,) or (R, K).
 
     ``copy`` 0 is the message itself, 1 its duplicate (independent draws).
     """
@@ -63,7 +56,7 @@ def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
             lo, hi = col["low"], col["high"]
             val = uniform_delay(lo, hi, uniforms(key, base, mm))
         elif kind == "pareto":
-            val = pareto_delay(col["scale"], col["shape"], col["cap"], uniforms(key, base, mm))
+            val = pareto_delay(col["scale"], col["shape"], col["cap"], open_uniforms(key, base, mm))
         elif kind == "empirical":
             n = col["n_samples"]
             pick = np.minimum((uniforms(key, base, mm) * n).astype(np.int64), n - 1)
@@ -75,28 +68,21 @@ def draw_delays(tab: LinkTable, m: NDArray, copy: int = 0) -> NDArray:
 
 
 def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, base: int) -> NDArray:
-    """``mean + std z`` for the first candidate z >= -mean / std of Box-Muller pairs ``(cos, sin)``, try by try.
+    """``mean + std z`` for the first candidate z >= -mean / std, candidate t drawn from purpose ``base + t``.
 
-    ``key``, ``mean`` and ``std`` have shape (R, 1), ``m`` (R, K); 0 where every candidate is negative
-    (probability below 2^-32 for a mean >= 0). Only the draws still negative are redrawn, so the cost
-    is that of one normal per message unless the mean is near 0.
+    ``key``, ``mean`` and ``std`` have shape (R, 1), ``m`` (R, K); 0 where all ``2 MAX_TRIES``
+    candidates are negative (probability below 2^-32 for a mean >= 0). Only the draws still
+    negative are redrawn, so the cost is that of one normal per message unless the mean is near 0.
     """
     shape = m.shape
     key, m = np.broadcast_to(key, shape).ravel(), m.ravel()
     mean, std = np.broadcast_to(mean, shape).ravel(), np.broadcast_to(std, shape).ravel()
     val = np.zeros(m.shape)
     todo = np.arange(m.size)
-    for t in range(MAX_TRIES):
+    for t in range(2 * MAX_TRIES):
         if not todo.size:
             break
-        rad = radius(uniforms(key[todo], base + 2 * t, m[todo]))
-        ang = angle(uniforms(key[todo], base + 2 * t + 1, m[todo]))
-        cand = mean[todo] + std[todo] * (rad * np.cos(ang))
-        ok = cand >= 0
-        val[todo[ok]] = cand[ok]
-        bad = ~ok
-        todo, rad, ang = todo[bad], rad[bad], ang[bad]
-        cand = mean[todo] + std[todo] * (rad * np.sin(ang))
+        cand = mean[todo] + std[todo] * normal_quantile_array(open_uniforms(key[todo], base + t, m[todo]))
         ok = cand >= 0
         val[todo[ok]] = cand[ok]
         todo = todo[~ok]
@@ -104,7 +90,11 @@ def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, bas
 
 
 def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
-    """Sensing noise of message m on each given row, shape (len(rows), dim); zero on noiseless rows."""
+    """Sensing noise of the message of step m on each given row, shape (len(rows), dim); zero on noiseless rows.
+
+    Component c of a row's message of ordinal j is ``std`` times the normal quantile of
+    the uniform at counter j of purpose ``P_NOISE + c``.
+    """
     rows = np.asarray(rows, dtype=np.int64)
     m = np.asarray(m, dtype=np.int64)
     out = np.zeros((len(rows), dim))
@@ -112,10 +102,8 @@ def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
     live = std > 0
     if not live.any():
         return out
-    key, mm = tab.key[rows[live]], m[live]
-    for c in range(0, dim, 2):
-        z1, z2 = _normal_pair(key, P_NOISE + 2 * c, mm)
-        out[live, c] = std[live] * z1
-        if c + 1 < dim:
-            out[live, c + 1] = std[live] * z2
+    lr = rows[live]
+    key, j = tab.key[lr], ordinals(tab.first[lr], tab.spacing[lr], m[live])
+    for c in range(dim):
+        out[live, c] = std[live] * normal_quantile_array(open_uniforms(key, P_NOISE + c, j))
     return out

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.channel.draws import delay_steps, draw_delays
-from agents.channel.streams import P_DUP, P_LOSS, P_STATE, uniforms
+from agents.channel.streams import P_DUP, P_LOSS, P_STATE, ordinals, uniforms
 from agents.channel.table import LinkTable
 
 
@@ -122,17 +122,18 @@ def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | Non
     mm = m[None, :]
     bad0 = np.zeros(R, dtype=bool) if bad is None else np.asarray(bad, dtype=bool)
     offered = offered_steps(tab, m)
+    j = ordinals(tab.first[:, None], tab.spacing[:, None], mm)  # each draw's counter: the message's ordinal
     none = np.zeros((R, K), dtype=bool)
     bad_end = bad0
     if tab.any_loss:
         ge, p, r, lb, lg = tab.loss
         if ge.any():
-            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], P_STATE, mm), offered, p, r, bad0)
+            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], P_STATE, j), offered, p, r, bad0)
         else:
             state = none.copy()
         state &= ge[:, None]
         p_loss = np.where(state, lb[:, None], lg[:, None])
-        lost = offered & (uniforms(tab.key[:, None], P_LOSS, mm) < p_loss)
+        lost = offered & (uniforms(tab.key[:, None], P_LOSS, j) < p_loss)
     else:
         lost = none
     sent = offered & ~lost
@@ -143,12 +144,12 @@ def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | Non
         steps = delay_steps(d, dt).astype(np.int64)
         return np.where(has, mm + steps, -1)
 
-    delay = np.where(sent, draw_delays(tab, m), 0.0) if any_delay else zero
+    delay = np.where(sent, draw_delays(tab, j), 0.0) if any_delay else zero
     if bool((tab.duplicate > 0).any()):
-        dup = sent & (uniforms(tab.key[:, None], P_DUP, mm) < tab.duplicate[:, None])
+        dup = sent & (uniforms(tab.key[:, None], P_DUP, j) < tab.duplicate[:, None])
     else:
         dup = none
-    dup_delay = np.where(dup, draw_delays(tab, m, copy=1), 0.0) if any_delay and dup.any() else zero
+    dup_delay = np.where(dup, draw_delays(tab, j, copy=1), 0.0) if any_delay and dup.any() else zero
     return Fates(
         m0, offered, lost, delay, usable_from(delay, sent), dup, dup_delay, usable_from(dup_delay, dup), bad_end
     )

@@ -2,7 +2,7 @@
 
 Loops over rows and steps that call the shared maths of :mod:`agents.channel.streams`
 and :mod:`agents.channel.draws` (:func:`~agents.channel.streams.unit`,
-:func:`~agents.channel.draws.radius`, ...) on scalars, and give what
+:func:`~agents.channel.exact.normal_quantile_scalar`, ...) on scalars, and give what
 :func:`~agents.channel.fates.message_fates`, :func:`~agents.channel.draws.draw_noise`
 and :meth:`~agents.channel.schedule.Schedule.advance` give, bit for bit
 (tests/test_channel.py). This package never imports numba: :func:`bind` clones the
@@ -19,7 +19,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel.draws import angle, delay_steps, pareto_delay, radius, uniform_delay
+from agents.channel.draws import delay_steps, pareto_delay_scalar, uniform_delay
+from agents.channel.exact import (
+    exp_scalar,
+    exp_series,
+    log_scalar,
+    log_series,
+    normal_central,
+    normal_quantile_scalar,
+    normal_tail_far,
+    normal_tail_near,
+)
 from agents.channel.fates import Fates
 from agents.channel.streams import (
     MAX_TRIES,
@@ -32,6 +42,7 @@ from agents.channel.streams import (
     mix,
     stream,
     unit,
+    unit_open,
 )
 from agents.channel.table import LinkTable
 
@@ -57,16 +68,17 @@ def delay_rows(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray]:
 
 
 def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):
-    """The delay of message ``m`` (uint64) of one row as :func:`draw_delays` draws it, ``base`` its first purpose.
+    """The delay of message ``m`` (its ordinal, uint64) of one row as :func:`draw_delays` draws it.
 
-    ``s1, s2`` are the row's streams of purposes ``base`` and ``base + 1`` (the first try's), drawn once per row.
+    ``base`` is its first purpose; ``s1, s2`` the row's streams of purposes ``base`` and
+    ``base + 1`` (the first two candidates'), made once per row.
     """
     if code == 0:
         return par[0]
     if code == 1:
         return uniform_delay(par[1], par[2], unit(s1, m))
     if code == 3:
-        return pareto_delay(par[5], par[6], par[7], unit(s1, m))
+        return pareto_delay_scalar(par[5], par[6], par[7], unit_open(s1, m))
     if code == 4:
         n = n_samples
         pick = min(np.int64(unit(s1, m) * n), n - 1)
@@ -74,27 +86,43 @@ def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):
     if code != 2:  # a row without delay in a table with some
         return 0.0
     mean, std = par[3], par[4]
-    for t in range(MAX_TRIES):
-        st1 = s1 if t == 0 else stream(key, np.uint64(base + 2 * t + 1))
-        st2 = s2 if t == 0 else stream(key, np.uint64(base + 2 * t + 2))
-        rad = radius(unit(st1, m))
-        ang = angle(unit(st2, m))
-        cand = mean + std * (rad * np.cos(ang))
-        if cand >= 0:
-            return cand
-        cand = mean + std * (rad * np.sin(ang))
+    for t in range(2 * MAX_TRIES):
+        st = s1 if t == 0 else (s2 if t == 1 else stream(key, np.uint64(base + t + 1)))
+        cand = mean + std * normal_quantile_scalar(unit_open(st, m))
         if cand >= 0:
             return cand
     return 0.0
 
 
-def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_p, m0, dt, bad, out_b, out_f, out_i):  # noqa: E501  # fmt: skip
+def fates_loop(
+    key,
+    per,
+    off,
+    ev,
+    first,
+    spacing,
+    loss,
+    flags,
+    code,
+    par,
+    table,
+    n_samples,
+    dup_p,
+    m0,
+    dt,
+    bad,  # fmt: skip
+    out_b,
+    out_f,
+    out_i,
+):
     """:func:`message_fates` of messages ``m0 .. m0 + K - 1`` as a loop, into ``out_*`` (R, K) arrays.
 
-    ``loss`` = (is_ge, p, r, loss_bad, loss_good) rows (5, R); ``flags`` = (any
-    loss, any Gilbert-Elliott, any delay, any duplicate); ``bad`` (R,) the chain
-    states, updated. ``out_b`` = (offered, lost, duplicate), ``out_f`` = (delay,
-    dup delay), ``out_i`` = (usable, dup usable), each (3 | 2, R, K).
+    Each draw's counter is the message's ordinal on its row (``first``, ``spacing``:
+    :func:`~agents.channel.table.message_steps`). ``loss`` = (is_ge, p, r,
+    loss_bad, loss_good) rows (5, R); ``flags`` = (any loss, any Gilbert-Elliott,
+    any delay, any duplicate); ``bad`` (R,) the chain states, updated. ``out_b`` =
+    (offered, lost, duplicate), ``out_f`` = (delay, dup delay), ``out_i`` = (usable,
+    dup usable), each (3 | 2, R, K).
     """
     R, K = out_b.shape[1], out_b.shape[2]
     any_loss, any_ge, any_delay, any_dup = flags[0], flags[1], flags[2], flags[3]
@@ -115,15 +143,19 @@ def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_
         pr, o, e = per[r], off[r], ev[r]
         next_pub = o if m0 <= o else o + (m0 - o + pr - 1) // pr * pr
         next_ev = (m0 + e - 1) // e * e
+        f0, sp = first[r], spacing[r]
+        ordinal = 0 if m0 <= f0 else (m0 - f0 + sp - 1) // sp  # of the first message at or after m0
         for c in range(K):
             m = m0 + c
-            mu = np.uint64(m)
             pub, fresh = m == next_pub, m == next_ev
             if pub:
                 next_pub += pr
             if fresh:
                 next_ev += e
             offered = pub and fresh
+            mu = np.uint64(ordinal)
+            if offered:
+                ordinal += 1
             lost = False
             if offered and any_loss:
                 found = b
@@ -156,32 +188,28 @@ def fates_loop(key, per, off, ev, loss, flags, code, par, table, n_samples, dup_
 
 
 def noise_streams(key, dim):
-    """The streams of :func:`draw_noise`'s draws per row, (R, dim + 1) uint64: what :func:`noise_loop` takes."""
-    streams = np.zeros((len(key), dim + 1), dtype=np.uint64)
+    """The streams of :func:`draw_noise`'s draws per row, (R, max(dim, 1)) uint64: what :func:`noise_loop` takes."""
+    streams = np.zeros((len(key), max(dim, 1)), dtype=np.uint64)
     for r in range(len(key)):
-        for c in range(0, dim, 2):
-            streams[r, c] = stream(key[r], np.uint64(P_NOISE + 2 * c + 1))
-            streams[r, c + 1] = stream(key[r], np.uint64(P_NOISE + 2 * c + 2))
+        for c in range(dim):
+            streams[r, c] = stream(key[r], np.uint64(P_NOISE + c + 1))
     return streams
 
 
-def noise_loop(streams, std, rows, m, out):
-    """:func:`draw_noise` as a loop: noise of message ``m[i]`` on row ``rows[i]`` into ``out`` (n, dim).
+def noise_loop(streams, std, first, spacing, rows, m, out):
+    """:func:`draw_noise` as a loop: noise of the message of step ``m[i]`` on row ``rows[i]`` into ``out`` (n, dim).
 
-    ``streams`` is :func:`noise_streams` of the rows' keys, made once per table rather than per message.
+    ``streams`` is :func:`noise_streams` of the rows' keys, made once per table rather than per message;
+    ``first`` and ``spacing`` give each message's ordinal, the draws' counter.
     """
     dim = out.shape[1]
     for i in range(len(rows)):
         r = rows[i]
         sd = std[r]
         if sd > 0:
-            mu = np.uint64(m[i])
-            for c in range(0, dim, 2):
-                rad = radius(unit(streams[r, c], mu))
-                ang = angle(unit(streams[r, c + 1], mu))
-                out[i, c] = sd * (rad * np.cos(ang))
-                if c + 1 < dim:
-                    out[i, c + 1] = sd * (rad * np.sin(ang))
+            ordinal = np.uint64(max(m[i] - first[r], 0) // spacing[r])
+            for c in range(dim):
+                out[i, c] = sd * normal_quantile_scalar(unit_open(streams[r, c], ordinal))
         else:
             for c in range(dim):
                 out[i, c] = 0.0
@@ -299,9 +327,11 @@ def schedule_loop(k0, n_steps, fate_flags, fate_delays, fate_usable, reorder, st
     return n_flying, n_kept, n_events, max_delay_steps
 
 
-KERNELS = (mix, stream, unit, radius, angle, delay_steps, uniform_delay, pareto_delay, _delay_loop,
-           fates_loop, noise_streams, noise_loop, schedule_loop)  # fmt: skip
-"""What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.draws`, here)."""
+KERNELS = (mix, stream, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar, normal_central,
+           normal_tail_near, normal_tail_far, normal_quantile_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
+           _delay_loop, fates_loop, noise_streams, noise_loop, schedule_loop)  # fmt: skip
+"""What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.exact`,
+:mod:`~agents.channel.draws` and here)."""
 
 
 def kernel_globals() -> dict[str, Any]:
@@ -355,4 +385,5 @@ def loop_columns(tab: LinkTable) -> tuple[NDArray, ...]:
     ge, p, r, lb, lg = tab.loss
     flags = np.array([tab.any_loss, bool(ge.any()), bool(tab.delay_groups), bool((tab.duplicate > 0).any())])
     loss = np.array([ge.astype(float), p, r, lb, lg]).reshape(5, tab.n)
-    return (tab.key, tab.period, tab.offset, tab.every, loss, flags, *delay_rows(tab), tab.duplicate.astype(float))
+    return (tab.key, tab.period, tab.offset, tab.every, tab.first, tab.spacing, loss, flags, *delay_rows(tab),
+            tab.duplicate.astype(float))  # fmt: skip

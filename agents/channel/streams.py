@@ -1,8 +1,11 @@
 """The channel's counter-based randomness: SplitMix64 streams per link and purpose, a uniform per message step.
 
-Every draw for link (channel, j, i), purpose and message step m is SplitMix64's
-output at counter m for a key hashed from ``(seed, channel, j, i, purpose)``, so
-any subset of the draws, in any order and chunking, has the same values.
+Every draw for link (channel, j, i), purpose and message is SplitMix64's output
+at a counter for a key hashed from ``(seed, channel, j, i, purpose)``, so any
+subset of the draws, in any order and chunking, has the same values. The counter
+is the message's ordinal on its link (0 for the sender's first message the link
+carries, then 1, 2, ...), not its step: a run at dt / 2 whose link carries the
+same messages per second draws the same realization.
 :func:`mix`, :func:`stream` and :func:`unit` work on numpy ``uint64`` arrays and,
 compiled by the engine (:func:`agents.channel.loops.bind`), on scalars.
 """
@@ -12,20 +15,23 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-# Draw purposes: each has its own stream per link. Truncated-normal delays use
-# up to MAX_TRIES Box-Muller pairs (two candidates each) before falling back to 0.
+STREAM_VERSION = 2
+"""What a draw is keyed by and how it is made; recorded in every summary and sweep row (1: by step, Box-Muller)."""
+# Draw purposes: each has its own stream per link. A truncated-normal delay tries up to
+# MAX_TRIES pairs of candidates (one uniform each) before falling back to 0.
 P_LOSS, P_STATE, P_DUP = 0, 1, 2
 P_DELAY = 8  # + 2 * try (+1): the original copy's delay draws
 P_DUP_DELAY = 48  # the duplicate copy's delay draws
-P_NOISE = 96  # + 2 * component (+1)
+P_NOISE = 96  # + component
 MAX_TRIES = 16
 
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
-_S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
+_S30, _S27, _S31, _S11, _S12 = (np.uint64(s) for s in (30, 27, 31, 11, 12))
 _TWO_M53 = 2.0**-53
 _ONE = np.uint64(1)
+_TWO = np.uint64(2)
 
 
 def mix(z: NDArray) -> NDArray:
@@ -43,6 +49,14 @@ def stream(key: NDArray, purpose1: NDArray) -> NDArray:
 def unit(stream: NDArray, m: NDArray) -> NDArray:
     """The uniform in [0, 1) at counter ``m`` (uint64) of a stream: 53 bits of SplitMix64, exact in float64."""
     return (mix(stream + (m + _ONE) * _GAMMA) >> _S11) * _TWO_M53
+
+
+def unit_open(stream: NDArray, m: NDArray) -> NDArray:
+    """The uniform in (0, 1) at counter ``m`` of a stream: ``(2 k + 1) 2^-53`` for 52 bits k, exact in float64.
+
+    Never 0 or 1, so its log and its complement's are finite; ``1 - u`` is exact too.
+    """
+    return ((mix(stream + (m + _ONE) * _GAMMA) >> _S12) * _TWO + _ONE) * _TWO_M53
 
 
 def _zigzag(v: NDArray) -> NDArray:
@@ -71,8 +85,25 @@ def uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
         Link keys (:func:`link_keys`), broadcast against ``m``.
     purpose : int
     m : ndarray of int
-        Message steps, >= 0.
+        Counters (message ordinals), >= 0.
     """
     with np.errstate(over="ignore"):
         drawn = stream(key, np.asarray(purpose + 1, dtype=np.uint64))
         return np.asarray(unit(drawn, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
+
+
+def open_uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
+    """Uniform draws in (0, 1) (:func:`unit_open`) at counters ``m`` of stream ``(key, purpose)``."""
+    with np.errstate(over="ignore"):
+        drawn = stream(key, np.asarray(purpose + 1, dtype=np.uint64))
+        return np.asarray(unit_open(drawn, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
+
+
+def ordinals(first: NDArray, spacing: NDArray, m: NDArray) -> NDArray:
+    """The ordinal on its link of the message of step ``m``: ``(m - first) // spacing`` (0 before the first).
+
+    ``first`` and ``spacing`` (:class:`~agents.channel.table.LinkTable`) broadcast against ``m``; a step
+    at which the link carries no message gets an ordinal no draw of it reads.
+    """
+    m = np.asarray(m, dtype=np.int64)
+    return (np.maximum(m - first, 0) // spacing).astype(np.uint64)

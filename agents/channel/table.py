@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +39,9 @@ class LinkTable:
     loss: tuple[NDArray, ...] = ()  # (is_ge, p, r, loss_bad, loss_good) per row
     any_loss: bool = False
     timing: tuple[tuple[tuple[int, int, int], NDArray], ...] = ()  # ((period, offset, every), rows)
+    # The steps of a row's messages are first + j * spacing, j its ordinal (first -1: it carries none).
+    first: NDArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    spacing: NDArray = field(default_factory=lambda: np.ones(0, dtype=np.int64))
 
     @property
     def n(self) -> int:
@@ -78,7 +81,24 @@ def link_table(links: Sequence[Link], dt: float) -> LinkTable:
         loss=_loss_params(ls),
         any_loss=any(not lk.model.loss.zero for lk in ls),
         timing=_timing(ls),
+        first=arr(lambda lk: message_steps(lk.src_period, lk.src_offset, lk.model.every)[0], np.int64),
+        spacing=arr(lambda lk: message_steps(lk.src_period, lk.src_offset, lk.model.every)[1], np.int64),
     )
+
+
+def message_steps(period: int, offset: int, every: int) -> tuple[int, int]:
+    """``(first, spacing)``: a link carries a message at steps ``first + j spacing``, j = 0, 1, ...
+
+    Those are the steps m >= offset with ``(m - offset) % period == 0`` (the sender
+    updates) and ``m % every == 0`` (the link carries it): one in every lcm(period,
+    every) steps from the first, or none (first -1) when the two never meet.
+    """
+    spacing = period * every // math.gcd(period, every)
+    for i in range(spacing // period):
+        m = offset + i * period
+        if m % every == 0:
+            return m, spacing
+    return -1, spacing
 
 
 def _delay_groups(links: Sequence[Link]) -> tuple[tuple[str, NDArray, dict[str, NDArray]], ...]:

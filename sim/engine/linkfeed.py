@@ -117,7 +117,9 @@ class LinkFeed:
         noise = np.zeros((n if self.noise_dim else 0, self.W))
         if self.noise_dim:
             drawn = noise if self.noise_dim == self.W else np.empty((n, self.noise_dim))
-            compiled.noise_loop(self._streams, self.tab.noise_std, rows, msg, drawn)  # draw_noise's draws, compiled
+            compiled.noise_loop(
+                self._streams, self.tab.noise_std, self.tab.first, self.tab.spacing, rows, msg, drawn
+            )  # draw_noise's draws, compiled
             if drawn is not noise:
                 noise[:, : self.noise_dim] = drawn
         self._kernel = (vbounds, rows, self._src_idx[:n], noise, active, all_active)

@@ -19,6 +19,7 @@ from sim.engine.batch import Result
 from sim.results.colours import KINDS
 from sim.results.impairments import impairments_block
 from sim.results.metrics import run_metrics
+from sim.results.provenance import provenance
 from sim.scenario.model import Scenario
 
 SCHEMA = 1
@@ -40,6 +41,7 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
     )
     out: dict[str, Any] = {
         "schema": SCHEMA,
+        "stream_version": provenance()["stream_version"],
         "scenario": scn.name,
         "algorithm": scn.algorithm,
         "mode": scn.mode,
@@ -77,6 +79,7 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
             }
             for a in scn.agents
         },
+        "provenance": provenance(),
         "time_model": time_model(scn),
     }
     adapt, late = adaptation_block(scn, res)

@@ -34,6 +34,8 @@ def _column_docs() -> dict[str, str]:
         "<grid key>": "the cell's value of that grid key, as given (one column per key, named as the key)",
         "seed": "run.seed of this run: the cell's run.seed + rep",
         "engine": "in-process or networked",
+        "stream_version": "the version of the channel's random stream the run drew its impairments from "
+        "(summary.json stream_version; 1 for runs older than the field)",
         "algorithm": "1 (sensed positions) or 2 (communicated filter)",
         "mode": "paper, robust or custom",
         "eps": "boundary-layer width used (None for sgn)",
@@ -118,6 +120,7 @@ def summary_row(cell: Cell, scn: Scenario, summ: Mapping[str, Any]) -> dict[str,
     row: dict[str, Any] = {"cell": cell.cell, "rep": cell.rep, "seed": cell.seed}
     row["_values"] = list(cell.values)
     row["engine"] = summ.get("engine", "in-process")
+    row["stream_version"] = summ.get("stream_version", 1)
     row["algorithm"] = summ["algorithm"]
     row["mode"] = summ["mode"]
     row["eps"] = summ["options"]["eps"]

@@ -143,6 +143,12 @@ class Merge:
     merged: list[str]
     left_out: list[dict[str, str]]
     duplicates: int
+    stream_versions: list[int] = field(default_factory=list)
+
+
+def stream_versions(rows: Sequence[dict[str, Any]]) -> list[int]:
+    """The random stream versions ``rows`` drew from, sorted (1 for a row older than the column)."""
+    return sorted({int(r.get("stream_version") or 1) for r in rows})
 
 
 def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
@@ -173,7 +179,7 @@ def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
             continue
         group.append(sw)
     if len(group) == 1:
-        return Merge(first, [str(first.path)], left_out, 0)
+        return Merge(first, [str(first.path)], left_out, 0, stream_versions(first.rows))
     keys = [*dict.fromkeys(k for g in group for k in g.grid)]
     grid: dict[str, list[Any]] = {}
     for k in keys:
@@ -199,7 +205,7 @@ def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
             rows.append(row)
     manifest = {**first.manifest, "identity": {**ident, "grid": grid}}
     data = Sweep(first.path, manifest, grid, rows, [g.path for g in group])
-    return Merge(data, [str(g.path) for g in group], left_out, dup)
+    return Merge(data, [str(g.path) for g in group], left_out, dup, stream_versions(rows))
 
 
-__all__ = ["MERGE_ON", "Merge", "Stat", "Sweep", "merge_sweeps", "read_sweep", "stat"]
+__all__ = ["MERGE_ON", "Merge", "Stat", "Sweep", "merge_sweeps", "read_sweep", "stat", "stream_versions"]

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.channel.streams import STREAM_VERSION
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, from_dict
 from sim.scenario.overrides import apply_override
@@ -31,7 +32,7 @@ SCHEMA = 1
 # an interrupt and a resumed sweep count in.
 DEFAULT_BATCH = 4
 # What must match for a folder's runs to be runs of this sweep; the grid and repeat may grow.
-CORE_IDENTITY = ("schema", "scenario_sha256", "sets", "networked")
+CORE_IDENTITY = ("schema", "stream_version", "scenario_sha256", "sets", "networked")
 
 
 # --------------------------------------------------------------------------- plan
@@ -178,6 +179,7 @@ def make_plan(
             scns.append(scn)
     identity = {
         "schema": SCHEMA,
+        "stream_version": STREAM_VERSION,
         "scenario_sha256": hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest(),
         "sets": list(base_sets),
         "grid": {k: list(v) for k, v in merged.items()},

@@ -223,7 +223,8 @@ def read_manifest(out: Path) -> dict[str, Any] | None:
 
 def same_sweep_family(old: Mapping[str, Any], plan: Plan) -> list[str]:
     """What differs between a folder's identity and ``plan``'s that a grown grid cannot absorb (empty: nothing)."""
-    names = {"scenario_sha256": "scenario", "sets": "--set items", "networked": "--networked", "schema": "format"}
+    names = {"scenario_sha256": "scenario", "sets": "--set items", "networked": "--networked", "schema": "format",
+             "stream_version": "random stream (its version)"}  # fmt: skip
     old_id = old.get("identity", {})
     return [names[k] for k in CORE_IDENTITY if old_id.get(k) != plan.identity.get(k)]
 

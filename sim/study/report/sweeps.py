@@ -61,6 +61,13 @@ def merge_text(mg: Merge) -> list[str]:
             + (f"; {mg.duplicates} runs present in more than one were counted once" if mg.duplicates else "")
             + "."
         )
+    if len(mg.stream_versions) > 1:
+        versions = ", ".join(str(v) for v in mg.stream_versions)
+        lines.append(
+            f"These runs drew their impairments from different random streams (versions {versions}): each run is "
+            "still a draw of its scenario's laws, but a run and its namesake (cell and seed) from another version "
+            "are different realizations, and the duplicates were counted once."
+        )
     for lo in mg.left_out:
         lines.append(f"Not merged, and not used below: `{lo['folder']}`: {lo['why']}.")
     return lines

@@ -110,6 +110,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "merged": mg.merged,
         "not_merged": mg.left_out,
         "duplicate_runs": mg.duplicates,
+        "stream_versions": mg.stream_versions,
         "grid": main.grid,
         "metric": TRACK,
         "crossovers": [f.as_json() for f in found],
