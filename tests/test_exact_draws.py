@@ -233,7 +233,8 @@ def test_bind_without_a_wrapper_gives_the_same_draws():
 
 @pytest.mark.skipif(os.environ.get("HETDAT_EMULATED_CPU") == "1", reason="this is the emulated run itself")
 def test_the_same_bits_on_an_emulated_older_cpu(tmp_path):
-    """This file and the channel's equivalences again, numpy's AVX2 and AVX-512 paths and numba's host CPU off."""
+    """This file, the channel's equivalences and the golden runs again, without numpy's AVX2 and AVX-512 paths
+    and with numba compiling for a generic CPU: a result that depends on the CPU fails here."""
     env = {
         **os.environ,
         "HETDAT_EMULATED_CPU": "1",
@@ -243,7 +244,7 @@ def test_the_same_bits_on_an_emulated_older_cpu(tmp_path):
     }
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_exact_draws.py",
-         "tests/test_channel.py", "-k", "not emulated"],
+         "tests/test_channel.py", "tests/test_golden_runs.py", "-k", "not emulated"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
