@@ -128,7 +128,8 @@ def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | Non
     if tab.any_loss:
         ge, p, r, lb, lg = tab.loss
         if ge.any():
-            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], P_STATE, j), offered, p, r, bad0)
+            state, bad_end = gilbert_elliott_states(uniforms(tab.key[:, None], P_STATE, j), offered, p, r, bad0 & ge)
+            bad_end = bad_end & ge  # only a Gilbert-Elliott row has a chain
         else:
             state = none.copy()
         state &= ge[:, None]

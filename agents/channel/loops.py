@@ -125,7 +125,7 @@ def fates_loop(
     dup usable), each (3 | 2, R, K).
     """
     R, K = out_b.shape[1], out_b.shape[2]
-    any_loss, any_ge, any_delay, any_dup = flags[0], flags[1], flags[2], flags[3]
+    any_loss, any_delay, any_dup = flags[0], flags[2], flags[3]  # flags[1]: any Gilbert-Elliott row
     s_state, s_loss, s_dup = np.uint64(P_STATE + 1), np.uint64(P_LOSS + 1), np.uint64(P_DUP + 1)
     zero_steps = np.int64(delay_steps(0.0, dt))
     for r in range(R):
@@ -138,7 +138,10 @@ def fates_loop(
         d_const = par[r][0] if cr == 0 else 0.0
         steps_const = np.int64(delay_steps(d_const, dt))
         is_ge, p, rr, lb, lg = loss[0, r] != 0.0, loss[1, r], loss[2, r], loss[3, r], loss[4, r]
-        b = bad[r]
+        # Draws only for the impairments this row has (the others' counters are untouched by skipping them).
+        row_loss = any_loss and (is_ge or lg > 0.0)
+        row_dup = any_dup and dup_p[r] > 0.0
+        b = bad[r] and is_ge
         # Offered at m >= off with (m - off) % per == 0 and m % ev == 0: counters, not two modulos a step.
         pr, o, e = per[r], off[r], ev[r]
         next_pub = o if m0 <= o else o + (m0 - o + pr - 1) // pr * pr
@@ -157,9 +160,9 @@ def fates_loop(
             if offered:
                 ordinal += 1
             lost = False
-            if offered and any_loss:
+            if offered and row_loss:
                 found = b
-                if any_ge:  # every row's chain moves, as gilbert_elliott_states moves them
+                if is_ge:
                     u = unit(st_state, mu)
                     b = u < p if not b else not u < rr
                 p_loss = lb if found and is_ge else lg
@@ -172,7 +175,7 @@ def fates_loop(
                 else:
                     d = _delay_loop(cr, par[r], table[r], n_samples[r], k, P_DELAY, sd1, sd2, mu)
                     ds = np.int64(delay_steps(d, dt))
-            dup = sent and any_dup and unit(st_dup, mu) < dup_p[r]
+            dup = sent and row_dup and unit(st_dup, mu) < dup_p[r]
             dd, dds = 0.0, zero_steps
             if dup and any_delay:
                 if cr == 0:
