@@ -42,6 +42,16 @@ from agents.model.spec import AgentSpec
 from agents.model.stepper import DIVERGED_ABS
 from sim.engine import compiled
 from sim.engine.linkfeed import LinkFeed
+from sim.engine.records import (
+    AgentTables,
+    ChunkReferences,
+    ChunkSpan,
+    Divergence,
+    Neighbours,
+    RunSettings,
+    Samples,
+    State,
+)
 from sim.scenario.budget import CHUNK_ELEMENTS, CHUNK_STEPS
 from sim.scenario.model import Scenario
 
@@ -197,16 +207,33 @@ def simulate_batch(
         parameters and initial states.
     """
     start = time.perf_counter()
-    base = scns[0]
     _check_compatible(scns)
-    B, N, P = len(scns), len(base.agents), base.dim
-    run = base.run
-    dt, n_steps, every = run.dt, run.n_steps, run.sample_every
-    alg = base.algorithm
-    edge_wise = base.options.coupling == "edge"
+    lay = _lay_out(scns)
+    batch = _Batch.of(scns, lay)
+    compiled.announce()
+    k, complete = batch.run(progress, stop)
+    compiled.ready()
+    return batch.result(scns[0], lay, k, complete, start)
 
-    # Agents sorted by kind (then scenario order): `perm[k]` is the scenario index of internal
-    # agent k, `inv[i]` the internal index of agent i.
+
+@dataclass
+class _Layout:
+    """A batch in the compiled loop's order: agents sorted by kind (then scenario order), edges by receiver."""
+
+    perm: NDArray  # perm[k]: the scenario index of internal agent k
+    inv: NDArray  # inv[i]: the internal index of scenario agent i
+    cols: list[list[AgentSpec]]  # cols[k][b]: internal agent k of variant b
+    src: NDArray  # each directed edge's agent, sorted, then by neighbour id: the order of every neighbour sum
+    dst: NDArray  # its neighbour
+    # Row e * B + b: internal edge e (its n-th neighbour of agent k, in neighbour order) of variant b.
+    row_links: list[Link]
+
+
+def _lay_out(scns: Sequence[Scenario]) -> _Layout:
+    """The internal order of the agents and edges of compatible variants, and every link row."""
+    base = scns[0]
+    B, N = len(scns), len(base.agents)
+
     def kind_key(i: int) -> tuple[int, str, int]:
         a = base.agents[i]
         return _KIND_ORDER[a.kind], type(a.plant).__name__ if a.plant is not None else "", i
@@ -214,9 +241,7 @@ def simulate_batch(
     perm = np.array(sorted(range(N), key=kind_key))
     inv = np.empty(N, dtype=int)
     inv[perm] = np.arange(N)
-    cols = [[s.agents[i] for s in scns] for i in perm]  # cols[k][b]: internal agent k of variant b
-
-    # Directed edges sorted by (source, neighbour id): the order of every neighbour sum.
+    cols = [[s.agents[i] for s in scns] for i in perm]
     id_to_int = {base.agents[i].id: int(inv[i]) for i in range(N)}
     src_l: list[int] = []
     dst_l: list[int] = []
@@ -225,126 +250,183 @@ def simulate_batch(
             src_l.append(k)
             dst_l.append(id_to_int[j])
     src, dst = np.array(src_l, dtype=np.intp), np.array(dst_l, dtype=np.intp)
-    first = np.r_[0, np.cumsum(np.bincount(src, minlength=N))].astype(np.int64)
+    slot = [n for k in range(N) for n in range(len(cols[k][0].neighbours))]
+    agent_links = [[a.links() for a in col] for col in cols]  # once per agent: links() builds them all
+    row_links = [agent_links[k][b][n] for k, n in zip(src_l, slot, strict=True) for b in range(B)]
+    return _Layout(perm, inv, cols, src, dst, row_links)
 
-    tables = _agent_tables(cols, P)
+
+@dataclass
+class _Batch:
+    """A batch laid out for the compiled loop: its records, its reference bank, its link feed."""
+
+    settings: RunSettings
+    tables: AgentTables
+    graph: Neighbours
+    state: State
+    samples: Samples
+    fate: Divergence
+    bank: Any  # the references of every agent (of every variant unless shared), as bank_of builds them
+    filter_tables: tuple[NDArray, NDArray]  # eta and gamma (N, B, 1): Algorithm 2's filter gain
+    feed: LinkFeed | None  # None when every link is ideal
+    n_steps: int
+    chunk: int
+
+    @classmethod
+    def of(cls, scns: Sequence[Scenario], lay: _Layout) -> _Batch:
+        """The records of the variants ``scns`` laid out as ``lay``, before their first step."""
+        base = scns[0]
+        B, N, P = len(scns), len(base.agents), base.dim
+        dt, n_steps, every, alg = base.run.dt, base.run.n_steps, base.run.sample_every, base.algorithm
+        tables = _agent_tables(lay.cols, P)
+        state = _initial_state(lay.cols, tables, alg)
+        # Variants sharing their references share one bank, broadcast over B.
+        shared_refs = all(len({a.reference for a in col}) == 1 for col in lay.cols)
+        bank = bank_of([[col[0].reference] if shared_refs else [a.reference for a in col] for col in lay.cols])
+        n_samples = n_steps // every + 1 + (1 if n_steps % every else 0)
+        # Where each variant stopped (a diverged one: its failed sample).
+        fate = Divergence(np.zeros(B, dtype=bool), np.full(B, np.nan), np.full(B, n_steps, dtype=np.int64))
+        # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
+        # less often) make every receiver read a per-link held value instead of its neighbour's state.
+        feed = None
+        if not _all_ideal(lay.row_links):
+            width, noise_dim = P + (1 if alg == 2 else 0), P if alg == 1 else 0
+            feed = LinkFeed(lay.row_links, lay.src, lay.dst, N, B, width, noise_dim, dt, n_steps)
+        # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule);
+        # a chunk is also short enough that progress and Ctrl-C are seen a few times a second.
+        per_step = B * N * P + (2 * len(lay.src) * B if feed is not None else 0)
+        chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
+        settings = RunSettings(
+            algorithm=int(alg),
+            edge_wise=base.options.coupling == "edge",
+            impaired=feed is not None,
+            noise_on=feed is not None and feed.noise_dim > 0,
+            shared_refs=bool(shared_refs),
+            sample_every=int(every),
+            dt=float(dt),
+            switch_width=float(base.options.switch.width),
+            limit=float(DIVERGED_ABS),
+            leak=float(base.options.leak),
+        )
+        first = np.r_[0, np.cumsum(np.bincount(lay.src, minlength=N))].astype(np.int64)
+        graph = Neighbours(first, lay.dst.astype(np.int64))
+        filter_tables = tables.gains[:, :, 2:3], tables.gains[:, :, 4:5]
+        samples = _sample_arrays(n_samples, state, alg)
+        return cls(settings, tables, graph, state, samples, fate, bank, filter_tables, feed, n_steps, chunk)
+
+    @property
+    def n_samples(self) -> int:
+        """Samples of the whole run."""
+        return len(self.samples.x)
+
+    def run(self, progress: Callable[[float], None] | None, stop: threading.Event | None) -> tuple[int, bool]:
+        """Step chunk by chunk to the end, or until every variant diverged or ``stop``: steps run, whether whole."""
+        n_steps, fate = self.n_steps, self.fate
+        k = 0
+        last_progress: float | None = None
+        no_feed = LinkFeed.idle(self.state.x.shape[2] + (1 if self.settings.algorithm == 2 else 0))
+        try:
+            with np.errstate(all="ignore"):  # divergence is detected explicitly at samples
+                while k < n_steps:
+                    if stop is not None and stop.is_set():
+                        raise KeyboardInterrupt  # between two chunks, so the state is whole
+                    kk = min(self.chunk, n_steps - k)
+                    refs = self.references(k, kk)
+                    if self.feed is not None:
+                        self.feed.start_chunk(kk, fate.diverged)
+                    links = (self.feed or no_feed).arrays()
+                    compiled.run_chunk(self.settings, ChunkSpan(k, kk), self.tables, self.graph, self.state, refs,
+                                       links, self.samples, fate)  # fmt: skip
+                    if fate.diverged.all():
+                        k = int(fate.stop_step.max())
+                        raise _AllDiverged
+                    k += kk
+                    now = time.perf_counter()
+                    if progress is not None and (last_progress is None or now - last_progress > 0.25):
+                        progress(k / n_steps)
+                        last_progress = now
+                self.record(n_steps, self.n_samples - 1)
+        except _AllDiverged:
+            pass
+        except KeyboardInterrupt:
+            return k, False
+        return k, True
+
+    def references(self, k: int, kk: int) -> ChunkReferences:
+        """The references of steps ``k .. k + kk - 1`` (kk, N, B or 1, P) and, under Algorithm 2, the filter gains."""
+        tc = (k + np.arange(kk)) * self.settings.dt
+        refs = tuple(np.ascontiguousarray(a) for a in evaluate_bank(self.bank, tc))
+        beta = _NO_GAIN
+        if self.settings.algorithm == 2:
+            beta = np.ascontiguousarray(law.filter_gain(*refs, *self.filter_tables)[..., 0])  # (kk, N, B)
+        return ChunkReferences(*refs, beta)
+
+    def record(self, k: int, sample: int) -> None:
+        """Write the state of step ``k`` as ``sample`` of every variant still running."""
+        compiled.record_all(k, sample, self.settings, self.tables.kinds, self.state, self.samples, self.fate)
+
+    def result(self, base: Scenario, lay: _Layout, k: int, complete: bool, start: float) -> Result:
+        """The batch's result after ``k`` steps (an interrupted run: its state at ``k`` as one more sample)."""
+        every, dt, n_steps, n_samples = self.settings.sample_every, self.settings.dt, self.n_steps, self.n_samples
+        # Samples never reached (early stop) stay NaN; their times are still laid out.
+        rec_t = np.minimum(np.arange(n_samples) * every, n_steps) * dt
+        if not complete:
+            s_idx = -(-k // every)  # the samples before step k
+            if s_idx < n_samples and not np.isclose(rec_t[max(0, s_idx - 1)], k * dt):
+                self.record(k, s_idx)  # what ran is written: the state of the interruption as one more sample
+                rec_t[s_idx] = k * dt
+        r_s, _, _ = evaluate_bank(self.bank, rec_t)  # (S, N, B, P)
+
+        def out(a: NDArray) -> NDArray:
+            """(S, N_internal, B, ...) -> (B, S, N_scenario, ...)."""
+            return np.ascontiguousarray(np.moveaxis(a[:, lay.inv], 2, 0))
+
+        B, P = self.state.x.shape[1], self.state.x.shape[2]
+        alg2 = self.settings.algorithm == 2
+        steps = np.minimum(self.fate.stop_step, k)  # a variant's steps end where it diverged, or with the run's
+        links, counts, stale_log = _links_by_variant(base, lay.src, lay.dst, lay.perm, lay.row_links, self.feed, steps)
+        return Result.of_run(
+            base,
+            out(np.broadcast_to(r_s, r_s.shape[:2] + (B, P))),
+            t=rec_t,
+            x=out(self.samples.x),
+            v=out(self.samples.v),
+            theta_hat=out(self.samples.theta_hat),
+            p=out(self.samples.p) if alg2 else None,
+            q=out(self.samples.q) if alg2 else None,
+            diverged=self.fate.diverged,
+            diverged_at=self.fate.at,
+            complete=complete,
+            steps_done=k,
+            wall_time_s=time.perf_counter() - start,
+            links=links,
+            link_counts=counts,
+            stale_log=stale_log,
+            variant_steps=steps,
+        )
+
+
+def _initial_state(cols: list[list[AgentSpec]], tables: AgentTables, alg: int) -> State:
+    """The state before the first step: x0, v0, theta_hat0, the filter p(0) = x(0), q(0) = 0, no input held."""
+    N, B, P = len(cols), len(cols[0]), cols[0][0].dim
     x = np.array([[a.x0 for a in col] for col in cols], dtype=float)
     v = np.array([[a.v0 for a in col] for col in cols], dtype=float)
     th = tables.theta_hat0.copy()  # the state; the table stays the initial estimates the adaptation may leak to
     pf = x.copy() if alg == 2 else np.zeros((N, B, P))
     qf = np.zeros_like(x)
-    state = (x, v, th, pf, qf, np.zeros_like(x))  # the last: each agent's held input
-    # Variants sharing their references share one bank, broadcast over B.
-    shared_refs = all(len({a.reference for a in col}) == 1 for col in cols)
-    bank = bank_of([[col[0].reference] if shared_refs else [a.reference for a in col] for col in cols])
+    return State(x, v, th, pf, qf, np.zeros_like(x))
 
-    n_samples = n_steps // every + 1 + (1 if n_steps % every else 0)
-    n_theta_max = th.shape[-1]
-    rec_x = np.full((n_samples, N, B, P), np.nan)  # internal layout; reordered once at the end
-    rec = (
+
+def _sample_arrays(n_samples: int, state: State, alg: int) -> Samples:
+    """NaN-filled samples, internal layout (S, N, B, ·), reordered once at the end; p, q only under Algorithm 2."""
+    N, B, P = state.x.shape
+    rec_x = np.full((n_samples, N, B, P), np.nan)
+    return Samples(
         rec_x,
         np.full_like(rec_x, np.nan),
-        np.full((n_samples, N, B, n_theta_max), np.nan),
+        np.full((n_samples, N, B, state.theta_hat.shape[-1]), np.nan),
         np.full_like(rec_x, np.nan) if alg == 2 else np.zeros((1, 1, 1, 1)),
         np.full_like(rec_x, np.nan) if alg == 2 else np.zeros((1, 1, 1, 1)),
-    )
-    diverged = np.zeros(B, dtype=bool)
-    diverged_at = np.full(B, np.nan)
-    stop_k = np.full(B, n_steps, dtype=np.int64)  # where each variant stopped (a diverged one: its failed sample)
-
-    # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
-    # less often) make every receiver read a per-link held value instead of its neighbour's state.
-    # Row e * B + b: internal edge e (its n-th neighbour of agent k, in neighbour order) of variant b.
-    slot = [n for k in range(N) for n in range(len(cols[k][0].neighbours))]
-    agent_links = [[a.links() for a in col] for col in cols]  # once per agent: links() builds them all
-    row_links = [agent_links[k][b][n] for k, n in zip(src_l, slot, strict=True) for b in range(B)]
-    impaired = not _all_ideal(row_links)
-    width = P + (1 if alg == 2 else 0)
-    feed = LinkFeed(row_links, src, dst, N, B, width, P if alg == 1 else 0, dt, n_steps) if impaired else None
-    no_feed = LinkFeed.idle(width)
-    # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule);
-    # a chunk is also short enough that progress and Ctrl-C are seen a few times a second.
-    per_step = B * N * P + (2 * len(src) * B if feed is not None else 0)
-    chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
-    fl = np.array([dt, base.options.switch.width, DIVERGED_ABS, base.options.leak])
-    eta1, gamma1 = tables.gains[:, :, 2:3], tables.gains[:, :, 4:5]
-    complete = True
-    k = 0
-    last_progress: float | None = None
-    compiled.announce()
-    try:
-        with np.errstate(all="ignore"):  # divergence is detected explicitly at samples
-            while k < n_steps:
-                if stop is not None and stop.is_set():
-                    raise KeyboardInterrupt  # between two chunks, so the state is whole
-                kk = min(chunk, n_steps - k)
-                tc = (k + np.arange(kk)) * dt
-                refs = tuple(np.ascontiguousarray(a) for a in evaluate_bank(bank, tc))  # (kk, N, B or 1, P)
-                bt = _NO_GAIN
-                if alg == 2:
-                    bt = np.ascontiguousarray(law.filter_gain(*refs, eta1, gamma1)[..., 0])  # (kk, N, B)
-                if feed is not None:
-                    feed.start_chunk(kk, diverged)
-                arrays = (feed or no_feed).arrays()
-                ring_len = feed.L if feed is not None else 1
-                noise_on = feed is not None and feed.noise_dim > 0
-                ints = np.array([alg, edge_wise, feed is not None, noise_on, every, k, kk, shared_refs, ring_len])
-                compiled.run_chunk(
-                    ints, fl, *tables.arrays, first, dst.astype(np.int64), state, refs, bt, arrays, rec,
-                    diverged, diverged_at, stop_k,
-                )  # fmt: skip
-                if diverged.all():
-                    k = int(stop_k.max())
-                    raise _AllDiverged
-                k += kk
-                now = time.perf_counter()
-                if progress is not None and (last_progress is None or now - last_progress > 0.25):
-                    progress(k / n_steps)
-                    last_progress = now
-            compiled.record_all(n_steps, n_samples - 1, dt, DIVERGED_ABS, alg, tables.kinds, *state[:5], rec,
-                                diverged, diverged_at)  # fmt: skip
-    except _AllDiverged:
-        pass
-    except KeyboardInterrupt:
-        complete = False
-    compiled.ready()
-
-    # Samples never reached (early stop) stay NaN; their times are still laid out.
-    rec_t = np.minimum(np.arange(n_samples) * every, n_steps) * dt
-    if not complete:
-        s_idx = -(-k // every)  # the samples before step k
-        if s_idx < n_samples and not np.isclose(rec_t[max(0, s_idx - 1)], k * dt):
-            # What ran is written: the state of the interruption as one more sample.
-            compiled.record_all(k, s_idx, dt, DIVERGED_ABS, alg, tables.kinds, *state[:5], rec,
-                                diverged, diverged_at)  # fmt: skip
-            rec_t[s_idx] = k * dt
-    r_s, _, _ = evaluate_bank(bank, rec_t)  # (S, N, B, P)
-
-    def out(a: NDArray | None) -> NDArray | None:
-        """(S, N_internal, B, ...) -> (B, S, N_scenario, ...)."""
-        return None if a is None else np.ascontiguousarray(np.moveaxis(a[:, inv], 2, 0))
-
-    r_out = out(np.broadcast_to(r_s, r_s.shape[:2] + (B, P)))
-    steps = np.minimum(stop_k, k)  # a variant's steps end where it diverged, or with the run's
-    links, counts, stale_log = _links_by_variant(base, src, dst, perm, row_links, feed, steps)
-    return Result.of_run(
-        base,
-        r_out,
-        t=rec_t,
-        x=out(rec[0]),
-        v=out(rec[1]),
-        theta_hat=out(rec[2]),
-        p=out(rec[3]) if alg == 2 else None,
-        q=out(rec[4]) if alg == 2 else None,
-        diverged=diverged,
-        diverged_at=diverged_at,
-        complete=complete,
-        steps_done=k,
-        wall_time_s=time.perf_counter() - start,
-        links=links,
-        link_counts=counts,
-        stale_log=stale_log,
-        variant_steps=steps,
     )
 
 
@@ -497,36 +579,6 @@ def _links_by_variant(
     counts.delivered[:] = per_row
     counts.delay_hist[:, 0] = per_row
     return links, counts, np.zeros((0, 3), dtype=np.int64)
-
-
-@dataclass(frozen=True)
-class AgentTables:
-    """What the compiled loop knows of every agent of every variant, internal order (see :mod:`sim.engine.compiled`).
-
-    Attributes
-    ----------
-    kinds : ndarray of int, shape (N,)
-        ``compiled.SINGLE``, ``DOUBLE``, ``POINT_MASS`` or ``ARM``.
-    gains : ndarray, shape (N, B, 6)
-        beta, alpha, eta, kappa, gamma, mu.
-    plant : ndarray, shape (N, B, 6)
-        The true plant: ``(m, c)`` of a point mass, ``(g0, theta_1, ..., theta_5)`` of an arm.
-    period, offset : ndarray of int, shape (N, B)
-    theta_hat0 : ndarray, shape (N, B, n_theta_max)
-        Initial estimates, zero-padded (NaN-free, never read beyond an agent's own length).
-    """
-
-    kinds: NDArray
-    gains: NDArray
-    plant: NDArray
-    period: NDArray
-    offset: NDArray
-    theta_hat0: NDArray
-
-    @property
-    def arrays(self) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray, NDArray]:
-        """``(kinds, gains, plant, period, offset, theta_hat0)``, as :func:`compiled.run_chunk` takes them."""
-        return self.kinds, self.gains, self.plant, self.period, self.offset, self.theta_hat0
 
 
 def _agent_tables(cols: list[list[AgentSpec]], P: int) -> AgentTables:

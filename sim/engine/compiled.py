@@ -119,35 +119,37 @@ noise_streams = CHANNEL_LOOPS["noise_streams"]
 
 # --------------------------------------------------------------------------- a chunk's link schedule
 @numba.njit(cache=True)
-def lay_out_chunk(held, prev, active, B, NB, L, row_sender, skip, vbounds, rows, src, msg, active_t, all_active):  # noqa: ANN001, ANN201, E501
+def lay_out_chunk(held, prev, active, skip, ring, out):  # noqa: ANN001, ANN201
     """The changes of the held messages of a chunk, variant by variant, step by step, row by row; their count.
 
     ``held, active`` (R, K) are the schedule's, ``prev`` (R,) the held messages
     before the chunk; row ``r = e * B + b``. A variant with ``skip[b]`` (diverged:
-    the loop never steps it again) gets no changes. Writes ``vbounds`` (B, K + 1): the
-    changes of variant b at step c are ``vbounds[b, c]:vbounds[b, c + 1]`` of
-    ``rows`` (the held row), ``msg`` (its new message) and ``src`` (the ring row of
-    that message: ``(msg % L) * NB + row_sender[r]``); ``active_t`` (K, R) the
-    transposed ``active`` and ``all_active`` (K,) whether every row is active.
+    the loop never steps it again) gets no changes. ``ring`` is the
+    :class:`sim.engine.records.RingLayout` the changes' ring rows follow; writes
+    ``out``, a :class:`sim.engine.records.HeldChanges` (its ``active`` the
+    transposed ``active``).
     """
-    R, K = held.shape[0], held.shape[1]
-    M = R // B
+    n_variants, per_step, ring_len, row_sender = ring.n_variants, ring.per_step, ring.length, ring.row_sender
+    bounds, rows, ring_rows, messages = out.bounds, out.rows, out.ring_rows, out.messages
+    n_rows, n_steps = held.shape[0], held.shape[1]
+    n_edges = n_rows // n_variants
     n = 0
-    for b in range(B):
-        for c in range(K):
-            vbounds[b, c] = n
+    for b in range(n_variants):
+        for c in range(n_steps):
+            bounds[b, c] = n
             if skip[b]:
                 continue
-            for e in range(M):
-                r = e * B + b
+            for e in range(n_edges):
+                r = e * n_variants + b
                 h = held[r, c]
                 if h != (prev[r] if c == 0 else held[r, c - 1]):
-                    rows[n], msg[n], src[n] = r, h, (h % L) * NB + row_sender[r]
+                    rows[n], messages[n], ring_rows[n] = r, h, (h % ring_len) * per_step + row_sender[r]
                     n += 1
-        vbounds[b, K] = n
+        bounds[b, n_steps] = n
+    active_t, all_active = out.active, out.all_active
     all_active[:] = True
-    for r in range(R):
-        for c in range(K):
+    for r in range(n_rows):
+        for c in range(n_steps):
             a = active[r, c]
             active_t[c, r] = a
             if not a:
@@ -157,283 +159,256 @@ def lay_out_chunk(held, prev, active, B, NB, L, row_sender, skip, vbounds, rows,
 
 # --------------------------------------------------------------------------- samples
 @numba.njit(cache=True)
-def record(s, b, lim, alg, kinds, x, v, th, pf, qf, rec_x, rec_v, rec_th, rec_p, rec_q):  # noqa: ANN001, ANN201
-    """Check variant ``b`` for divergence (NaN-ing its state if so) and write its sample ``s``; True if diverged.
+def record(sample, b, run, kinds, x, v, theta, p, q, samples):  # noqa: ANN001, ANN201
+    """Check variant ``b`` for divergence (NaN-ing its state if so) and write it as ``sample``; True if diverged.
 
-    ``x, v, th, pf, qf`` are the variant's state, (N, ·). Divergence is a
-    non-finite state or one above ``lim`` in magnitude: x, v, an Euler-Lagrange
-    agent's theta_hat, and Algorithm 2's filter.
+    ``x, v, theta, p, q`` are the variant's state, (N, ·); ``run`` the
+    :class:`sim.engine.records.RunSettings`, ``samples`` the
+    :class:`sim.engine.records.Samples` written. Divergence is a non-finite state
+    or one above ``run.limit`` in magnitude: x, v, an Euler-Lagrange agent's
+    theta_hat, and Algorithm 2's filter.
     """
+    limit, alg = run.limit, run.algorithm
     N, P = x.shape[0], x.shape[1]
     bad = False
     for n in range(N):
         for c in range(P):
             for a in (x[n, c], v[n, c]):
-                if not math.isfinite(a) or abs(a) > lim:
+                if not math.isfinite(a) or abs(a) > limit:
                     bad = True
             if alg == 2:
-                for a in (pf[n, c], qf[n, c]):
-                    if not math.isfinite(a) or abs(a) > lim:
+                for a in (p[n, c], q[n, c]):
+                    if not math.isfinite(a) or abs(a) > limit:
                         bad = True
         for j in range(N_THETA[kinds[n]]):
-            a = th[n, j]
-            if not math.isfinite(a) or abs(a) > lim:
+            a = theta[n, j]
+            if not math.isfinite(a) or abs(a) > limit:
                 bad = True
     if bad:
         x[:] = np.nan
         v[:] = np.nan
-        th[:] = np.nan
-        pf[:] = np.nan
-        qf[:] = np.nan
+        theta[:] = np.nan
+        p[:] = np.nan
+        q[:] = np.nan
+    rec_x, rec_v, rec_theta, rec_p, rec_q = samples.x, samples.v, samples.theta_hat, samples.p, samples.q
     for n in range(N):
         for c in range(P):
-            rec_x[s, n, b, c] = x[n, c]
-            rec_v[s, n, b, c] = v[n, c]
+            rec_x[sample, n, b, c] = x[n, c]
+            rec_v[sample, n, b, c] = v[n, c]
             if alg == 2:
-                rec_p[s, n, b, c] = pf[n, c]
-                rec_q[s, n, b, c] = qf[n, c]
+                rec_p[sample, n, b, c] = p[n, c]
+                rec_q[sample, n, b, c] = q[n, c]
         for j in range(N_THETA[kinds[n]]):
-            rec_th[s, n, b, j] = th[n, j]
+            rec_theta[sample, n, b, j] = theta[n, j]
     return bad
 
 
 @numba.njit(cache=True)
-def record_all(k, s, dt, lim, alg, kinds, x, v, th, pf, qf, rec, diverged, diverged_at):  # noqa: ANN001, ANN201
-    """:func:`record` of every variant still running, at step ``k`` into sample ``s``."""
-    rec_x, rec_v, rec_th, rec_p, rec_q = rec
+def record_all(k, sample, run, kinds, state, samples, fate):  # noqa: ANN001, ANN201
+    """:func:`record` of every variant still running (see ``fate``, a ``Divergence``), at step ``k`` into ``sample``."""
+    x, v, theta, p, q = state.x, state.v, state.theta_hat, state.p, state.q
     for b in range(x.shape[1]):
-        if not diverged[b]:
-            xs, vs, ths = x[:, b, :].copy(), v[:, b, :].copy(), th[:, b, :].copy()
-            ps, qs = pf[:, b, :].copy(), qf[:, b, :].copy()
-            if record(s, b, lim, alg, kinds, xs, vs, ths, ps, qs, rec_x, rec_v, rec_th, rec_p, rec_q):
-                diverged[b] = True
-                diverged_at[b] = k * dt
-                x[:, b, :], v[:, b, :], th[:, b, :], pf[:, b, :], qf[:, b, :] = xs, vs, ths, ps, qs
+        if not fate.diverged[b]:
+            x_b, v_b, theta_b = x[:, b, :].copy(), v[:, b, :].copy(), theta[:, b, :].copy()
+            p_b, q_b = p[:, b, :].copy(), q[:, b, :].copy()
+            if record(sample, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples):
+                fate.diverged[b] = True
+                fate.at[b] = k * run.dt
+                x[:, b, :], v[:, b, :], theta[:, b, :], p[:, b, :], q[:, b, :] = x_b, v_b, theta_b, p_b, q_b
 
 
 # --------------------------------------------------------------------------- a chunk of steps
 @numba.njit(cache=True)
-def run_chunk(  # noqa: ANN201
-    ints,  # noqa: ANN001
-    fl,  # noqa: ANN001
-    kinds,  # noqa: ANN001
-    gains,  # noqa: ANN001
-    plant,  # noqa: ANN001
-    period,  # noqa: ANN001
-    offset,  # noqa: ANN001
-    th0,  # noqa: ANN001
-    first,  # noqa: ANN001
-    nbr,  # noqa: ANN001
-    state,  # noqa: ANN001
-    refs,  # noqa: ANN001
-    bt,  # noqa: ANN001
-    feed,  # noqa: ANN001
-    rec,  # noqa: ANN001
-    diverged,  # noqa: ANN001
-    diverged_at,  # noqa: ANN001
-    stop_k,  # noqa: ANN001
-):
-    """Steps ``k0 .. k0 + kk - 1`` of every variant still running, variant after variant.
+def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):  # noqa: ANN001, ANN201
+    """Steps ``span.first .. span.first + span.n_steps - 1`` of every variant still running, variant after variant.
 
-    ``ints`` = (algorithm, edge-wise, impaired, noise on, every, k0, kk, shared
-    references, ring length); ``fl`` = (dt, switch width, divergence limit, adaptation
-    leak sigma, 0 for the gradient law); ``th0`` the initial estimates (N, B, n_theta).
-    ``state`` = (x, v, theta_hat, p, q, held input), each (N, B, ·);
-    ``refs`` = (r, vr, ar), each (kk, N, B or 1, p); ``bt`` the filter gains (kk, N, B);
-    ``feed`` = (ring, held, per-variant change bounds, change rows, their ring rows,
-    their noise, active, all active); ``rec`` the samples (S, N, B, ·). A variant
-    found diverged at a sample is frozen at NaN, its step written to ``stop_k``.
+    The arguments are the records of :mod:`sim.engine.records`: ``run``
+    (RunSettings), ``span`` (ChunkSpan), ``agents`` (AgentTables), ``graph``
+    (Neighbours), ``state`` (State, stepped in place), ``refs`` (ChunkReferences,
+    one row per step of the chunk), ``links`` (LinkArrays), ``samples`` (Samples,
+    written) and ``fate`` (Divergence): a variant found diverged at a sample is
+    frozen at NaN, its step written to ``fate.stop_step``.
     """
-    alg, edge, impaired, noise_on, every, k0, kk, shared, L = (
-        ints[0], ints[1], ints[2], ints[3], ints[4], ints[5], ints[6], ints[7], ints[8],
+    alg, edge_wise, impaired, noise_on = run.algorithm, run.edge_wise, run.impaired, run.noise_on
+    every, dt, w, leak = run.sample_every, run.dt, run.switch_width, run.leak
+    k0, kk = span.first, span.n_steps
+    kinds, period, theta0 = agents.kinds, agents.period, agents.theta_hat0
+    first_edge, nbr = graph.first, graph.ids
+    x, v, theta, p, q, u = state.x, state.v, state.theta_hat, state.p, state.q, state.u_held
+    R, VR, AR, beta_table = refs.r, refs.vr, refs.ar, refs.beta
+    ring, ring_len, held, ch = links.ring, links.ring_len, links.held, links.changes
+    bounds, ch_rows, ch_src, ch_noise, active, all_active = (
+        ch.bounds, ch.rows, ch.ring_rows, links.noise, ch.active, ch.all_active,
     )  # fmt: skip
-    dt, w, lim, leak = fl[0], fl[1], fl[2], fl[3]
-    x, v, th, pf, qf, uh = state
-    R, VR, AR = refs
-    ring, held, vbounds, ch_rows, ch_src, ch_noise, active, all_active = feed
-    rec_x, rec_v, rec_th, rec_p, rec_q = rec
     N, B, P = x.shape[0], x.shape[1], x.shape[2]
-    W = ring.shape[1]
-    vals = np.empty((N, P))  # what each agent publishes at this step: x, or z = p + q
+    n_theta, width = theta.shape[2], ring.shape[1]
+    published = np.empty((N, P))  # what each agent publishes at this step: x, or z = p + q
     beta = np.zeros(N)  # each agent's filter gain at this step (Algorithm 2)
-    terms = np.empty((N, P))  # each agent's e_i (Algorithm 1) or filter coupling (Algorithm 2)
+    coupling = np.empty((N, P))  # each agent's e_i (Algorithm 1) or filter coupling (Algorithm 2)
     sig = np.empty((3, P))  # an Euler-Lagrange agent's (ups, nu, s) or (chi, psi, s)
     chi, psi, s_row = sig[0], sig[1], sig[2]
     y_theta = np.empty(P)
     yt_s = np.empty(5)
     acc = np.empty(P)
-    qd = np.empty(P)
-    xs, vs, ps, qs, us = np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P))
-    ths, gs, pl = np.empty((N, th.shape[2])), np.empty((N, 6)), np.empty((N, 6))
-    nxt, hs = np.empty(N, dtype=np.int64), np.empty(N)  # each agent's next update step, its controller step
+    qdot = np.empty(P)
+    # Variant b's state and tables, contiguous for the chunk (in the batch they lie B rows apart).
+    x_b, v_b, p_b, q_b, u_b = np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P))
+    theta_b, gains_b, plant_b = np.empty((N, n_theta)), np.empty((N, 6)), np.empty((N, 6))
+    next_update, h_ctrl = np.empty(N, dtype=np.int64), np.empty(N)  # each agent's next update step, controller step
     # One body, no helper taking arrays: a helper's array arguments cost a reference count
     # each per call, more than the arithmetic of a step.
     for b in range(B):
-        if diverged[b]:
+        if fate.diverged[b]:
             continue
-        br = 0 if shared else b
-        # Variant b's state and tables, contiguous for the chunk (in the batch they lie B rows apart).
+        ref_col = 0 if run.shared_refs else b
         for n in range(N):
             for j in range(P):
-                xs[n, j], vs[n, j], ps[n, j], qs[n, j], us[n, j] = (
-                    x[n, b, j],
-                    v[n, b, j],
-                    pf[n, b, j],
-                    qf[n, b, j],
-                    uh[n, b, j],
-                )
-            for j in range(th.shape[2]):
-                ths[n, j] = th[n, b, j]
+                x_b[n, j], v_b[n, j], p_b[n, j], q_b[n, j], u_b[n, j] = (
+                    x[n, b, j], v[n, b, j], p[n, b, j], q[n, b, j], u[n, b, j],
+                )  # fmt: skip
+            for j in range(n_theta):
+                theta_b[n, j] = theta[n, b, j]
             for j in range(6):
-                gs[n, j], pl[n, j] = gains[n, b, j], plant[n, b, j]
-            per, off = period[n, b], offset[n, b]
+                gains_b[n, j], plant_b[n, j] = agents.gains[n, b, j], agents.plant[n, b, j]
+            per, off = period[n, b], agents.offset[n, b]
             # Updates at k >= off with (k - off) % per == 0: the first at or after k0 (a counter, not a modulo a step).
-            nxt[n] = off if k0 <= off else off + (k0 - off + per - 1) // per * per
-            hs[n] = float(per) * dt
+            next_update[n] = off if k0 <= off else off + (k0 - off + per - 1) // per * per
+            h_ctrl[n] = float(per) * dt
         next_sample = -(-k0 // every) * every
         for c in range(kk):
             k = k0 + c
             if k == next_sample:
                 next_sample += every
-                if record(k // every, b, lim, alg, kinds, xs, vs, ths, ps, qs, rec_x, rec_v, rec_th, rec_p, rec_q):
-                    diverged[b] = True
-                    diverged_at[b] = k * dt
-                    stop_k[b] = k
+                if record(k // every, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples):
+                    fate.diverged[b] = True
+                    fate.at[b] = k * dt
+                    fate.stop_step[b] = k
                     break
             for n in range(N):
                 for j in range(P):
-                    vals[n, j] = xs[n, j] if alg == 1 else ps[n, j] + qs[n, j]
+                    published[n, j] = x_b[n, j] if alg == 1 else p_b[n, j] + q_b[n, j]
                 if alg == 2:
-                    beta[n] = bt[c, n, b]
+                    beta[n] = beta_table[c, n, b]
 
             # ---- links: the senders' values of step k into the ring, then each message held from now
             if impaired:
-                base = (k % L) * N * B
+                base = (k % ring_len) * N * B
                 for n in range(N):
                     row = base + n * B + b
                     for j in range(P):
-                        ring[row, j] = vals[n, j]
+                        ring[row, j] = published[n, j]
                     if alg == 2:
                         ring[row, P] = beta[n]
-                for i in range(vbounds[b, c], vbounds[b, c + 1]):
-                    r, src = ch_rows[i], ch_src[i]
-                    for j in range(W):
-                        held[r, j] = ring[src, j] + ch_noise[i, j] if noise_on else ring[src, j]
+                for i in range(bounds[b, c], bounds[b, c + 1]):
+                    row, src = ch_rows[i], ch_src[i]
+                    for j in range(width):
+                        held[row, j] = ring[src, j] + ch_noise[i, j] if noise_on else ring[src, j]
 
             # ---- neighbour terms: summed over each agent's neighbours in ascending id order, term after
             # term, as an agent process sums its messages; an inactive link's term is 0
             for n in range(N):
-                lo, hi = first[n], first[n + 1]
-                bi = beta[n]
+                lo, hi = first_edge[n], first_edge[n + 1]
+                beta_n = beta[n]
                 for j in range(P):
-                    zi = vals[n, j]
-                    tot = 0.0
+                    own = published[n, j]
+                    total = 0.0
                     for e in range(lo, hi):
                         if impaired:
                             row = e * B + b
-                            d = zi - held[row, j]
-                            if alg == 2 and edge:
-                                d = edge_coupling_term(d, edge_gain(bi, held[row, P]), w)
+                            term = own - held[row, j]
+                            if alg == 2 and edge_wise:
+                                term = edge_coupling_term(term, edge_gain(beta_n, held[row, P]), w)
                             if not all_active[c] and not active[c, row]:
-                                d = 0.0
+                                term = 0.0
                         else:
-                            d = zi - vals[nbr[e], j]
-                            if alg == 2 and edge:
-                                d = edge_coupling_term(d, edge_gain(bi, beta[nbr[e]]), w)
-                        tot = d if e == lo else tot + d
-                    if alg == 2 and not edge:
-                        tot = node_coupling(tot, bi, w)
-                    terms[n, j] = tot
+                            term = own - published[nbr[e], j]
+                            if alg == 2 and edge_wise:
+                                term = edge_coupling_term(term, edge_gain(beta_n, beta[nbr[e]]), w)
+                        total = term if e == lo else total + term
+                    if alg == 2 and not edge_wise:
+                        total = node_coupling(total, beta_n, w)
+                    coupling[n, j] = total
 
-            # ---- each agent: its law if it updates now (the input held in uh between updates, a single
+            # ---- each agent: its law if it updates now (the input held in u_b between updates, a single
             # integrator's velocity being its input), its plant, its controller states by period dt
             for n in range(N):
-                kind, h = kinds[n], hs[n]
-                upd = k == nxt[n]
-                if upd:
-                    nxt[n] += period[n, b]
-                bet, alpha, eta, kappa, mu = (
-                    gs[n, 0],
-                    gs[n, 1],
-                    gs[n, 2],
-                    gs[n, 3],
-                    gs[n, 5],
-                )
-                if upd:
+                kind, h = kinds[n], h_ctrl[n]
+                updates = k == next_update[n]
+                if updates:
+                    next_update[n] += period[n, b]
+                bet, alpha, eta, kappa, mu = gains_b[n, 0], gains_b[n, 1], gains_b[n, 2], gains_b[n, 3], gains_b[n, 5]
+                if updates:
                     for j in range(P):
-                        xj, vj, ej = xs[n, j], vs[n, j], terms[n, j]
-                        r, vr, ar = R[c, n, br, j], VR[c, n, br, j], AR[c, n, br, j]
+                        xj, vj, ej = x_b[n, j], v_b[n, j], coupling[n, j]
+                        r, vr, ar = R[c, n, ref_col, j], VR[c, n, ref_col, j], AR[c, n, ref_col, j]
                         if alg == 1:
                             if kind == SINGLE:
-                                vs[n, j] = alg1_single(xj, ej, r, vr, bet, w)
+                                v_b[n, j] = alg1_single(xj, ej, r, vr, bet, w)
                             elif kind == DOUBLE:
-                                us[n, j] = alg1_double(xj, vj, ej, r, vr, ar, bet, w)
+                                u_b[n, j] = alg1_double(xj, vj, ej, r, vr, ar, bet, w)
                             else:
                                 chi[j], psi[j], s_row[j] = alg1_el_signals(xj, vj, ej, r, vr, ar, bet, w)
                         else:
-                            pj, qj = ps[n, j], qs[n, j]
+                            pj, qj = p_b[n, j], q_b[n, j]
                             _, qdj = filter_derivative(pj, qj, ej, r, vr, ar, kappa)
-                            qd[j] = qdj
+                            qdot[j] = qdj
                             if kind == SINGLE:
-                                vs[n, j] = alg2_single(xj, pj, qj, eta, w)
+                                v_b[n, j] = alg2_single(xj, pj, qj, eta, w)
                             elif kind == DOUBLE:
-                                us[n, j] = alg2_double(xj, vj, pj, qj, qdj, eta, w)
+                                u_b[n, j] = alg2_double(xj, vj, pj, qj, qdj, eta, w)
                             else:
                                 s_row[j], chi[j], psi[j] = alg2_el_signals(xj, vj, pj, qj, qdj, mu)
                     if kind >= POINT_MASS:  # Y theta_hat and Y^T s of its plant
                         if kind == POINT_MASS:
-                            t0, t1 = ths[n, 0], ths[n, 1]
+                            t0, t1 = theta_b[n, 0], theta_b[n, 1]
                             for j in range(P):
                                 y_theta[j] = point_mass_y_theta(chi[j], psi[j], t0, t1)
                             yt_s[0] = dot(chi, s_row)
                             yt_s[1] = dot(psi, s_row)
                         else:
-                            x1, x2, v1, v2, g0 = xs[n, 0], xs[n, 1], vs[n, 0], vs[n, 1], pl[n, 0]
+                            x1, x2, v1, v2, g0 = x_b[n, 0], x_b[n, 1], v_b[n, 0], v_b[n, 1], plant_b[n, 0]
                             a1, a2, b1, b2 = chi[0], chi[1], psi[0], psi[1]
-                            t1, t2, t3, t4, t5 = ths[n, 0], ths[n, 1], ths[n, 2], ths[n, 3], ths[n, 4]
+                            t1, t2, t3 = theta_b[n, 0], theta_b[n, 1], theta_b[n, 2]
+                            t4, t5 = theta_b[n, 3], theta_b[n, 4]
                             y_theta[0], y_theta[1] = arm_y_theta(x1, x2, v1, v2, a1, a2, b1, b2, g0, t1, t2, t3, t4, t5)
                             yt_s[0], yt_s[1], yt_s[2], yt_s[3], yt_s[4] = arm_yt_s(
                                 x1, x2, v1, v2, a1, a2, b1, b2, g0, s_row[0], s_row[1]
                             )
                         for j in range(P):
                             if alg == 1:
-                                us[n, j] = alg1_el_input(y_theta[j], s_row[j], terms[n, j], alpha)
+                                u_b[n, j] = alg1_el_input(y_theta[j], s_row[j], coupling[n, j], alpha)
                             else:
-                                us[n, j] = alg2_el_input(y_theta[j], s_row[j], alpha)
+                                u_b[n, j] = alg2_el_input(y_theta[j], s_row[j], alpha)
                         for j in range(N_THETA[kind]):  # theta_hat' = -Y^T s (- sigma (theta_hat - theta_hat0))
-                            ths[n, j] = adapt(ths[n, j], yt_s[j], th0[n, b, j], h, leak)
+                            theta_b[n, j] = adapt(theta_b[n, j], yt_s[j], theta0[n, b, j], h, leak)
                 # the plant, every step, from the state of step k and the input applied
                 if kind == SINGLE:
                     for j in range(P):
-                        xs[n, j] = xs[n, j] + dt * vs[n, j]
+                        x_b[n, j] = x_b[n, j] + dt * v_b[n, j]
                 else:
                     if kind == DOUBLE:
                         for j in range(P):
-                            acc[j] = us[n, j]
+                            acc[j] = u_b[n, j]
                     elif kind == POINT_MASS:
-                        m, cc = pl[n, 0], pl[n, 1]
+                        m, cc = plant_b[n, 0], plant_b[n, 1]
                         for j in range(P):
-                            acc[j] = point_mass_acceleration(vs[n, j], us[n, j], m, cc)
+                            acc[j] = point_mass_acceleration(v_b[n, j], u_b[n, j], m, cc)
                     else:
-                        g0, t1, t2, t3, t4, t5 = (pl[n, 0], pl[n, 1], pl[n, 2], pl[n, 3],
-                                                  pl[n, 4], pl[n, 5])  # fmt: skip
-                        x1, x2, v1, v2 = xs[n, 0], xs[n, 1], vs[n, 0], vs[n, 1]
-                        acc[0], acc[1] = arm_acceleration(x1, x2, v1, v2, us[n, 0], us[n, 1], g0, t1, t2, t3, t4, t5)
+                        g0, t1, t2, t3 = plant_b[n, 0], plant_b[n, 1], plant_b[n, 2], plant_b[n, 3]
+                        t4, t5 = plant_b[n, 4], plant_b[n, 5]
+                        x1, x2, v1, v2 = x_b[n, 0], x_b[n, 1], v_b[n, 0], v_b[n, 1]
+                        acc[0], acc[1] = arm_acceleration(x1, x2, v1, v2, u_b[n, 0], u_b[n, 1], g0, t1, t2, t3, t4, t5)
                     for j in range(P):
-                        xs[n, j] = xs[n, j] + dt * vs[n, j]
-                        vs[n, j] = vs[n, j] + dt * acc[j]
-                if alg == 2 and upd:
+                        x_b[n, j] = x_b[n, j] + dt * v_b[n, j]
+                        v_b[n, j] = v_b[n, j] + dt * acc[j]
+                if alg == 2 and updates:
                     for j in range(P):
-                        ps[n, j] = ps[n, j] + h * qs[n, j]
-                        qs[n, j] = qs[n, j] + h * qd[j]
+                        p_b[n, j] = p_b[n, j] + h * q_b[n, j]
+                        q_b[n, j] = q_b[n, j] + h * qdot[j]
         for n in range(N):
             for j in range(P):
-                x[n, b, j], v[n, b, j], pf[n, b, j], qf[n, b, j], uh[n, b, j] = (
-                    xs[n, j],
-                    vs[n, j],
-                    ps[n, j],
-                    qs[n, j],
-                    us[n, j],
-                )
-            for j in range(th.shape[2]):
-                th[n, b, j] = ths[n, j]
+                x[n, b, j], v[n, b, j], p[n, b, j], q[n, b, j], u[n, b, j] = (
+                    x_b[n, j], v_b[n, j], p_b[n, j], q_b[n, j], u_b[n, j],
+                )  # fmt: skip
+            for j in range(n_theta):
+                theta[n, b, j] = theta_b[n, j]

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from agents.channel import Link, LinkCounts, LoopSchedule, link_table
 from sim.engine import compiled
+from sim.engine.records import HeldChanges, LinkArrays, RingLayout
 from sim.scenario.budget import CHUNK_STEPS
 
 
@@ -77,7 +78,10 @@ class LinkFeed:
         self._rows = np.zeros(0, dtype=np.int64)
         self._src_idx = np.zeros(0, dtype=np.int64)
         self._msg = np.zeros(0, dtype=np.int64)
-        self._kernel: tuple[NDArray, ...] = ()
+        none = np.zeros(0, dtype=np.int64)  # no chunk yet: the changes of zero steps
+        self._changes = HeldChanges(np.zeros((self.B, 1), dtype=np.int64), none, none, none,
+                                    np.ones((0, R), dtype=bool), np.ones(0, dtype=bool))  # fmt: skip
+        self._noise = np.zeros((0, width))
         self._stale_log: NDArray | None = None
 
     @staticmethod
@@ -106,10 +110,9 @@ class LinkFeed:
         all_active = np.empty(K, dtype=bool)
         # The changes in (variant, step, row) order, each with the ring row of its message: compiled, as the
         # numpy layout (changes, a stable sort by variant and step) took as long as the draws.
-        n = compiled.lay_out_chunk(
-            ch.held, prev, ch.active, self.B, self.N * self.B, self.L, self._row_sender, diverged,
-            vbounds, self._rows, self._src_idx, self._msg, active, all_active,
-        )  # fmt: skip
+        ring = RingLayout(self.B, self.N * self.B, self.L, self._row_sender)
+        changes = HeldChanges(vbounds, self._rows, self._src_idx, self._msg, active, all_active)
+        n = compiled.lay_out_chunk(ch.held, prev, ch.active, diverged, ring, changes)
         rows, msg = self._rows[:n], self._msg[:n]
         noise = np.zeros((n if self.noise_dim else 0, self.W))
         if self.noise_dim:
@@ -117,18 +120,16 @@ class LinkFeed:
             compiled.noise_loop(self._streams, self.tab.noise_std, rows, msg, drawn)  # draw_noise's draws, compiled
             if drawn is not noise:
                 noise[:, : self.noise_dim] = drawn
-        self._kernel = (vbounds, rows, self._src_idx[:n], noise, active, all_active)
+        self._changes, self._noise = changes, noise
 
-    def arrays(self) -> tuple[NDArray, ...]:
-        """The chunk as :func:`sim.engine.compiled.run_chunk` takes it.
+    def arrays(self) -> LinkArrays:
+        """The chunk as :func:`sim.engine.compiled.run_chunk` takes it: the ring, the held values, their changes.
 
-        ``(ring, held, vbounds, rows, ring rows, noise, active, all_active)``: the
-        changes of variant b at chunk step c are ``vbounds[b, c]:vbounds[b, c + 1]``
-        of ``rows`` (held rows), ``ring rows`` (where their message is) and
+        The changes of variant b at chunk step c are ``changes.bounds[b, c]:changes.bounds[b, c + 1]``
+        of ``changes.rows`` (held rows), ``changes.ring_rows`` (where their message is) and
         ``noise`` (empty without sensing noise).
         """
-        vbounds, rows, src, noise, active, all_active = self._kernel
-        return self.ring, self.held, vbounds, rows, src, noise, active, all_active
+        return LinkArrays(self.ring, self.L, self.held, self._changes, self._noise)
 
     def _grow(self, need: int, k: int) -> None:
         """Make the ring at least ``need`` steps long, keeping the steps before ``k`` that it holds."""
@@ -190,12 +191,12 @@ class _Idle:
     """Placeholder arrays of a run whose links are all ideal, shaped as :meth:`LinkFeed.arrays`."""
 
     def __init__(self, width: int) -> None:
-        one = np.zeros((1, width))
         none = np.zeros(0, dtype=np.int64)
-        self._arrays = (one, one.copy(), np.zeros((1, 2), dtype=np.int64), none, none.copy(),
-                        np.zeros((0, width)), np.ones((1, 1), dtype=bool), np.ones(1, dtype=bool))  # fmt: skip
+        changes = HeldChanges(np.zeros((1, 2), dtype=np.int64), none, none.copy(), none.copy(),
+                              np.ones((1, 1), dtype=bool), np.ones(1, dtype=bool))  # fmt: skip
+        self._arrays = LinkArrays(np.zeros((1, width)), 1, np.zeros((1, width)), changes, np.zeros((0, width)))
 
-    def arrays(self) -> tuple[NDArray, ...]:
+    def arrays(self) -> LinkArrays:
         """The placeholders."""
         return self._arrays
 
