@@ -207,13 +207,14 @@ def record(sample, b, run, kinds, x, v, theta, p, q, samples):  # noqa: ANN001, 
 def record_all(k, sample, run, kinds, state, samples, fate):  # noqa: ANN001, ANN201
     """:func:`record` of every variant still running (see ``fate``, a ``Divergence``), at step ``k`` into ``sample``."""
     x, v, theta, p, q = state.x, state.v, state.theta_hat, state.p, state.q
+    diverged, diverged_at = fate.diverged, fate.at
     for b in range(x.shape[1]):
-        if not fate.diverged[b]:
+        if not diverged[b]:
             x_b, v_b, theta_b = x[:, b, :].copy(), v[:, b, :].copy(), theta[:, b, :].copy()
             p_b, q_b = p[:, b, :].copy(), q[:, b, :].copy()
             if record(sample, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples):
-                fate.diverged[b] = True
-                fate.at[b] = k * run.dt
+                diverged[b] = True
+                diverged_at[b] = k * run.dt
                 x[:, b, :], v[:, b, :], theta[:, b, :], p[:, b, :], q[:, b, :] = x_b, v_b, theta_b, p_b, q_b
 
 
@@ -232,7 +233,9 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):  # n
     alg, edge_wise, impaired, noise_on = run.algorithm, run.edge_wise, run.impaired, run.noise_on
     every, dt, w, leak = run.sample_every, run.dt, run.switch_width, run.leak
     k0, kk = span.first, span.n_steps
-    kinds, period, theta0 = agents.kinds, agents.period, agents.theta_hat0
+    kinds, gains, plant, theta0 = agents.kinds, agents.gains, agents.plant, agents.theta_hat0
+    period, offset, shared_refs = agents.period, agents.offset, run.shared_refs
+    diverged, diverged_at, stop_k = fate.diverged, fate.at, fate.stop_step
     first_edge, nbr = graph.first, graph.ids
     x, v, theta, p, q, u = state.x, state.v, state.theta_hat, state.p, state.q, state.u_held
     R, VR, AR, beta_table = refs.r, refs.vr, refs.ar, refs.beta
@@ -258,9 +261,9 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):  # n
     # One body, no helper taking arrays: a helper's array arguments cost a reference count
     # each per call, more than the arithmetic of a step.
     for b in range(B):
-        if fate.diverged[b]:
+        if diverged[b]:
             continue
-        ref_col = 0 if run.shared_refs else b
+        ref_col = 0 if shared_refs else b
         for n in range(N):
             for j in range(P):
                 x_b[n, j], v_b[n, j], p_b[n, j], q_b[n, j], u_b[n, j] = (
@@ -269,8 +272,8 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):  # n
             for j in range(n_theta):
                 theta_b[n, j] = theta[n, b, j]
             for j in range(6):
-                gains_b[n, j], plant_b[n, j] = agents.gains[n, b, j], agents.plant[n, b, j]
-            per, off = period[n, b], agents.offset[n, b]
+                gains_b[n, j], plant_b[n, j] = gains[n, b, j], plant[n, b, j]
+            per, off = period[n, b], offset[n, b]
             # Updates at k >= off with (k - off) % per == 0: the first at or after k0 (a counter, not a modulo a step).
             next_update[n] = off if k0 <= off else off + (k0 - off + per - 1) // per * per
             h_ctrl[n] = float(per) * dt
@@ -280,9 +283,9 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):  # n
             if k == next_sample:
                 next_sample += every
                 if record(k // every, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples):
-                    fate.diverged[b] = True
-                    fate.at[b] = k * dt
-                    fate.stop_step[b] = k
+                    diverged[b] = True
+                    diverged_at[b] = k * dt
+                    stop_k[b] = k
                     break
             for n in range(N):
                 for j in range(P):
