@@ -133,6 +133,7 @@ def test_the_cache_key_covers_every_file_the_compiled_code_reads() -> None:
     for fn in (*KERNELS, *LAWS):
         assert Path(fn.__code__.co_filename).resolve() in sources, fn.__name__
     assert Path(compiled.__file__).resolve() in sources
+    assert Path(compiled.__file__).resolve().with_name("records.py") in sources  # the kernels' argument types
     # The constants the kernels read, from the modules that assign them (a kernel's file only imports them).
     assert Path(agents.channel.streams.__file__).resolve() in sources  # MAX_TRIES, P_*, SplitMix64's constants
     assert Path(agents.channel.models.__file__).resolve() in sources  # STEP_TOL

@@ -114,7 +114,9 @@ def sources_of(functions: Sequence[Callable[..., Any]]) -> list[Path]:
 def compiled_sources() -> list[Path]:
     """Every source the engine's compiled code is built from: the laws and loops it binds, what they read, this file."""
     bound = [*agents.model.laws.bind().values(), *agents.channel.loops.bind().values()]
-    return sorted({*sources_of(bound), Path(__file__).resolve()})
+    # numba keys a NamedTuple argument by its field types, not their names: records.py is a source too.
+    records = Path(__file__).resolve().with_name("records.py")
+    return sorted({*sources_of(bound), Path(__file__).resolve(), records})
 
 
 def cache_key(paths: Sequence[Path]) -> str:
