@@ -67,25 +67,22 @@ def delay_rows(tab: LinkTable) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     return code, par, table, n_samples
 
 
-def _delay_loop(code, par, table, n_samples, key, base, s1, s2, m):
-    """The delay of message ``m`` (its ordinal, uint64) of one row as :func:`draw_delays` draws it.
+def _delay_loop(code, a, b, c, key, base, s1, s2, m):
+    """The delay of message ``m`` (its ordinal, uint64) of one row as :func:`draw_delays` draws it, from scalars.
 
+    ``code`` 1: uniform on [a, b]; 2: normal of mean a and deviation b, truncated at 0; 3: Pareto
+    of scale a and shape b, at most c (a constant and an empirical delay are drawn by the caller).
     ``base`` is its first purpose; ``s1, s2`` the row's streams of purposes ``base`` and
-    ``base + 1`` (the first two candidates'), made once per row.
+    ``base + 1`` (the first two candidates'), made once per row. Scalars only: an array passed
+    to a compiled callee costs two atomic reference counts a call.
     """
-    if code == 0:
-        return par[0]
     if code == 1:
-        return uniform_delay(par[1], par[2], unit(s1, m))
+        return uniform_delay(a, b, unit(s1, m))
     if code == 3:
-        return pareto_delay_scalar(par[5], par[6], par[7], unit_open(s1, m))
-    if code == 4:
-        n = n_samples
-        pick = min(np.int64(unit(s1, m) * n), n - 1)
-        return table[pick]
+        return pareto_delay_scalar(a, b, c, unit_open(s1, m))
     if code != 2:  # a row without delay in a table with some
         return 0.0
-    mean, std = par[3], par[4]
+    mean, std = a, b
     for t in range(2 * MAX_TRIES):
         st = s1 if t == 0 else (s2 if t == 1 else stream(key, np.uint64(base + t + 1)))
         cand = mean + std * normal_quantile_scalar(unit_open(st, m))
@@ -135,7 +132,14 @@ def fates_loop(
         sd1, sd2 = stream(k, np.uint64(P_DELAY + 1)), stream(k, np.uint64(P_DELAY + 2))
         su1, su2 = stream(k, np.uint64(P_DUP_DELAY + 1)), stream(k, np.uint64(P_DUP_DELAY + 2))
         cr = code[r]
-        d_const = par[r][0] if cr == 0 else 0.0
+        par_r, table_r, n_r = par[r], table[r], n_samples[r]  # views made once per row, not per message
+        d_const = par_r[0] if cr == 0 else 0.0
+        # The kind's parameters: (low, high), (mean, std) or (scale, shape, cap).
+        da, db, dc = (
+            (par_r[1], par_r[2], 0.0)
+            if cr == 1
+            else ((par_r[3], par_r[4], 0.0) if cr == 2 else (par_r[5], par_r[6], par_r[7]))
+        )
         steps_const = np.int64(delay_steps(d_const, dt))
         is_ge, p, rr, lb, lg = loss[0, r] != 0.0, loss[1, r], loss[2, r], loss[3, r], loss[4, r]
         # Draws only for the impairments this row has (the others' counters are untouched by skipping them).
@@ -173,7 +177,10 @@ def fates_loop(
                 if cr == 0:
                     d, ds = d_const, steps_const
                 else:
-                    d = _delay_loop(cr, par[r], table[r], n_samples[r], k, P_DELAY, sd1, sd2, mu)
+                    if cr == 4:
+                        d = table_r[min(np.int64(unit(sd1, mu) * n_r), n_r - 1)]
+                    else:
+                        d = _delay_loop(cr, da, db, dc, k, P_DELAY, sd1, sd2, mu)
                     ds = np.int64(delay_steps(d, dt))
             dup = sent and row_dup and unit(st_dup, mu) < dup_p[r]
             dd, dds = 0.0, zero_steps
@@ -181,7 +188,10 @@ def fates_loop(
                 if cr == 0:
                     dd, dds = d_const, steps_const
                 else:
-                    dd = _delay_loop(cr, par[r], table[r], n_samples[r], k, P_DUP_DELAY, su1, su2, mu)
+                    if cr == 4:
+                        dd = table_r[min(np.int64(unit(su1, mu) * n_r), n_r - 1)]
+                    else:
+                        dd = _delay_loop(cr, da, db, dc, k, P_DUP_DELAY, su1, su2, mu)
                     dds = np.int64(delay_steps(dd, dt))
             out_b[0, r, c], out_b[1, r, c], out_b[2, r, c] = offered, lost, dup
             out_f[0, r, c], out_f[1, r, c] = d, dd
@@ -210,7 +220,8 @@ def noise_loop(streams, std, first, spacing, rows, m, out):
         r = rows[i]
         sd = std[r]
         if sd > 0:
-            ordinal = np.uint64(max(m[i] - first[r], 0) // spacing[r])
+            since = max(m[i] - first[r], 0)
+            ordinal = np.uint64(since if spacing[r] == 1 else since // spacing[r])  # a division costs ~40 cycles
             for c in range(dim):
                 out[i, c] = sd * normal_quantile_scalar(unit_open(streams[r, c], ordinal))
         else:
