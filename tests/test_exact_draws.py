@@ -108,8 +108,13 @@ def test_the_exact_functions_match_the_c_library_to_their_stated_accuracy():
     assert max(abs(exact.exp_scalar(v) - math.exp(v)) / math.exp(v) for v in y) < 2.5e-16
     assert np.array_equal(exact.log_array(x), np.array([exact.log_scalar(v) for v in x]))
     assert np.array_equal(exact.exp_array(y), np.array([exact.exp_scalar(v) for v in y]))
-    p = np.concatenate([np.random.default_rng(3).random(20_000), [2.0**-53, 1e-12, 1 - 2.0**-53, 0.075, 0.925]])
-    assert np.array_equal(exact.normal_quantile_array(p), np.array([exact.normal_quantile_scalar(v) for v in p]))
+    from agents.channel.normal import normal_array, normal_scalar
+
+    key = np.arange(2000, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    j = np.arange(2000, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        scalar = np.array([normal_scalar(k, c) for k, c in zip(key, j, strict=True)])
+    assert np.array_equal(normal_array(key, j), scalar)  # wedge and tail draws among them
 
 
 TRANSCENDENTAL = {"log", "log1p", "log2", "log10", "exp", "expm1", "exp2", "power", "pow", "sin", "cos", "tan",
@@ -157,7 +162,7 @@ def test_the_compiled_draws_call_no_transcendental_and_contract_no_multiply_add(
     assert compiled.CHANNEL_LOOPS.keys() == loops.keys()  # the engine compiles these same kernels
     for fn in (loops["fates_loop"], loops["noise_loop"]):
         irs = list(fn.inspect_llvm().values())
-        assert irs and all(re.search(r"@\"?(llvm\.)?sqrt", ir) for ir in irs)  # the draws' IR, their one sqrt
+        assert irs and all("normal_scalar" in ir and "log_scalar" in ir for ir in irs)  # the draws' own IR
         for ir in irs:
             assert not call.search(ir), call.search(ir).group(0)
             assert "@llvm.fma" not in ir and "@llvm.fmuladd" not in ir and " contract " not in ir
@@ -186,12 +191,12 @@ MODELS = {
 GOLDEN = {
     "constant": "e0eb5bfe6a34ab3514ac7d32605ac7bc",
     "uniform": "fd85658944ad5f161de025a41074839c",
-    "normal": "bd9dd4cb6770661d3c1f80c30e5db316",
+    "normal": "65a9210b3afa64366f2cd941af95b0e5",
     "pareto": "1fa00255a8347998848b2bb8311ec10a",
     "empirical": "5dd220417ab1f02f862efaa8e5f2e031",
     "bernoulli": "b2d4b7ef3d71763e8b766b418d1221e2",
     "gilbert-elliott": "cfa13ea5aae776b81d33a09ddda2e27b",
-    "noise": "0d3b59325813cd7a8668e4d78504699b",
+    "noise": "71edd30048f6bd360f725317c44cedd3",
 }
 
 

@@ -26,9 +26,9 @@ CASES = {
     "alg2-paper": ["algorithm.id=2", "algorithm.mode=paper"],
 }
 GOLDEN = {
-    "alg1": "c27ea32559cc46ba06ae9ee820e5b876",
-    "alg2": "8b6e10bc7eefbdca8ea206d38d246a80",
-    "alg2-paper": "1f43f49044e27c1c986c9e5bac55202d",
+    "alg1": "626e51b3c25014114c97daf9ee77f869",
+    "alg2": "e56c72a1e707ae30ceee1bcf586645d0",
+    "alg2-paper": "dce03d17a4578a07df6031fa0677afed",
 }
 
 

@@ -5,7 +5,7 @@ Every draw is made from operations IEEE 754 rounds exactly (``+ - * /``,
 built from them, never numpy's or the C library's ``log``/``exp``/``cos``: so a
 draw is the same number in an agent (the array forms here) and in the engine
 (the scalar forms, compiled by :data:`agents.channel.loops.KERNELS`), on any CPU.
-A normal is the normal quantile of one uniform in (0, 1); a Pareto delay is
+A normal is the ziggurat's (:mod:`agents.channel.normal`); a Pareto delay is
 ``scale exp(-log(w) / shape)`` for a uniform w in (0, 1).
 """
 
@@ -14,9 +14,19 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel.exact import exp_array, exp_scalar, log_array, log_scalar, normal_quantile_array
+from agents.channel.exact import exp_array, exp_scalar, log_array, log_scalar
 from agents.channel.models import STEP_TOL
-from agents.channel.streams import MAX_TRIES, P_DELAY, P_DUP_DELAY, P_NOISE, open_uniforms, ordinals, uniforms
+from agents.channel.normal import normal_array
+from agents.channel.streams import (
+    MAX_TRIES,
+    P_DELAY,
+    P_DUP_DELAY,
+    P_NOISE,
+    open_uniforms,
+    ordinals,
+    purpose_stream,
+    uniforms,
+)
 from agents.channel.table import LinkTable
 
 
@@ -82,7 +92,7 @@ def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, bas
     for t in range(2 * MAX_TRIES):
         if not todo.size:
             break
-        cand = mean[todo] + std[todo] * normal_quantile_array(open_uniforms(key[todo], base + t, m[todo]))
+        cand = mean[todo] + std[todo] * normal_array(purpose_stream(key[todo], base + t), m[todo])
         ok = cand >= 0
         val[todo[ok]] = cand[ok]
         todo = todo[~ok]
@@ -92,8 +102,8 @@ def _truncated_normal(key: NDArray, m: NDArray, mean: NDArray, std: NDArray, bas
 def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
     """Sensing noise of the message of step m on each given row, shape (len(rows), dim); zero on noiseless rows.
 
-    Component c of a row's message of ordinal j is ``std`` times the normal quantile of
-    the uniform at counter j of purpose ``P_NOISE + c``.
+    Component c of a row's message of ordinal j is ``std`` times the normal of counter j
+    of purpose ``P_NOISE + c``.
     """
     rows = np.asarray(rows, dtype=np.int64)
     m = np.asarray(m, dtype=np.int64)
@@ -105,5 +115,5 @@ def draw_noise(tab: LinkTable, rows: NDArray, m: NDArray, dim: int) -> NDArray:
     lr = rows[live]
     key, j = tab.key[lr], ordinals(tab.first[lr], tab.spacing[lr], m[live])
     for c in range(dim):
-        out[live, c] = std[live] * normal_quantile_array(open_uniforms(key, P_NOISE + c, j))
+        out[live, c] = std[live] * normal_array(purpose_stream(key, P_NOISE + c), j)
     return out

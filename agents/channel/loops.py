@@ -2,7 +2,7 @@
 
 Loops over rows and steps that call the shared maths of :mod:`agents.channel.streams`
 and :mod:`agents.channel.draws` (:func:`~agents.channel.streams.unit`,
-:func:`~agents.channel.exact.normal_quantile_scalar`, ...) on scalars, and give what
+:func:`~agents.channel.normal.normal_scalar`, ...) on scalars, and give what
 :func:`~agents.channel.fates.message_fates`, :func:`~agents.channel.draws.draw_noise`
 and :meth:`~agents.channel.schedule.Schedule.advance` give, bit for bit
 (tests/test_channel.py). This package never imports numba: :func:`bind` clones the
@@ -20,17 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.channel.draws import delay_steps, pareto_delay_scalar, uniform_delay
-from agents.channel.exact import (
-    exp_scalar,
-    exp_series,
-    log_scalar,
-    log_series,
-    normal_central,
-    normal_quantile_scalar,
-    normal_tail_far,
-    normal_tail_near,
-)
+from agents.channel.exact import exp_scalar, exp_series, log_scalar, log_series
 from agents.channel.fates import Fates
+from agents.channel.normal import normal_scalar, open_unit_of, signed_unit_of, tail_scalar
 from agents.channel.streams import (
     MAX_TRIES,
     P_DELAY,
@@ -43,6 +35,7 @@ from agents.channel.streams import (
     stream,
     unit,
     unit_open,
+    word,
 )
 from agents.channel.table import LinkTable
 
@@ -85,7 +78,7 @@ def _delay_loop(code, a, b, c, key, base, s1, s2, m):
     mean, std = a, b
     for t in range(2 * MAX_TRIES):
         st = s1 if t == 0 else (s2 if t == 1 else stream(key, np.uint64(base + t + 1)))
-        cand = mean + std * normal_quantile_scalar(unit_open(st, m))
+        cand = mean + std * normal_scalar(st, m)
         if cand >= 0:
             return cand
     return 0.0
@@ -223,7 +216,7 @@ def noise_loop(streams, std, first, spacing, rows, m, out):
             since = max(m[i] - first[r], 0)
             ordinal = np.uint64(since if spacing[r] == 1 else since // spacing[r])  # a division costs ~40 cycles
             for c in range(dim):
-                out[i, c] = sd * normal_quantile_scalar(unit_open(streams[r, c], ordinal))
+                out[i, c] = sd * normal_scalar(streams[r, c], ordinal)
         else:
             for c in range(dim):
                 out[i, c] = 0.0
@@ -341,8 +334,8 @@ def schedule_loop(k0, n_steps, fate_flags, fate_delays, fate_usable, reorder, st
     return n_flying, n_kept, n_events, max_delay_steps
 
 
-KERNELS = (mix, stream, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar, normal_central,
-           normal_tail_near, normal_tail_far, normal_quantile_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
+KERNELS = (mix, stream, word, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar, signed_unit_of,
+           open_unit_of, tail_scalar, normal_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
            _delay_loop, fates_loop, noise_streams, noise_loop, schedule_loop)  # fmt: skip
 """What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.exact`,
 :mod:`~agents.channel.draws` and here)."""

@@ -46,6 +46,11 @@ def stream(key: NDArray, purpose1: NDArray) -> NDArray:
     return mix(key ^ mix(purpose1 * _GAMMA))
 
 
+def word(stream: NDArray, m: NDArray) -> NDArray:
+    """SplitMix64's 64-bit word at counter ``m`` (uint64) of a stream."""
+    return mix(stream + (m + _ONE) * _GAMMA)
+
+
 def unit(stream: NDArray, m: NDArray) -> NDArray:
     """The uniform in [0, 1) at counter ``m`` (uint64) of a stream: 53 bits of SplitMix64, exact in float64."""
     return (mix(stream + (m + _ONE) * _GAMMA) >> _S11) * _TWO_M53
@@ -97,6 +102,12 @@ def open_uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
     with np.errstate(over="ignore"):
         drawn = stream(key, np.asarray(purpose + 1, dtype=np.uint64))
         return np.asarray(unit_open(drawn, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
+
+
+def purpose_stream(key: NDArray, purpose: int) -> NDArray:
+    """The streams ``(key, purpose)`` of links ``key`` (uint64 arrays), as :func:`uniforms` makes them."""
+    with np.errstate(over="ignore"):
+        return stream(np.asarray(key, dtype=np.uint64), np.asarray(purpose + 1, dtype=np.uint64))
 
 
 def ordinals(first: NDArray, spacing: NDArray, m: NDArray) -> NDArray:
