@@ -205,7 +205,8 @@ def merge_sweeps(sweeps: Sequence[Sweep]) -> Merge:
             rows.append(row)
     manifest = {**first.manifest, "identity": {**ident, "grid": grid}}
     data = Sweep(first.path, manifest, grid, rows, [g.path for g in group])
-    return Merge(data, [str(g.path) for g in group], left_out, dup, stream_versions(rows))
+    every_row = [r for g in group for r in g.rows]  # duplicates too: a run counted once may come from either stream
+    return Merge(data, [str(g.path) for g in group], left_out, dup, stream_versions(every_row))
 
 
 __all__ = ["MERGE_ON", "Merge", "Stat", "Sweep", "merge_sweeps", "read_sweep", "stat", "stream_versions"]
