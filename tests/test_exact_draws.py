@@ -253,3 +253,20 @@ def test_the_same_bits_on_an_emulated_older_cpu(tmp_path):
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+
+def test_the_compiled_delay_bins_equal_numpys_at_every_edge():
+    from agents.channel.counts import EDGES, HIST_BINS, delay_bins
+    from sim.engine.compiled import CHANNEL_LOOPS
+
+    edges = EDGES[:-1]
+    d = np.concatenate([
+        [0.0, 1e-12, 1e-6, 1e9],
+        edges, np.nextafter(edges, 0.0), np.nextafter(edges, np.inf),
+        np.random.default_rng(4).random(10_000) * 0.2,
+    ])  # fmt: skip
+    padded = np.concatenate([edges, np.full(512 - len(edges), np.inf)])
+    out = np.empty(len(d), dtype=np.int64)
+    CHANNEL_LOOPS["delay_bins_loop"](padded, d, out)
+    assert np.array_equal(out, delay_bins(d))
+    assert delay_bins(np.array([edges[0]]))[0] == 2 and delay_bins(np.array([1e9]))[0] == HIST_BINS - 1

@@ -6,26 +6,31 @@ log histogram (:func:`delay_histogram`) read back by :func:`histogram_quantile`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.channel.exact import exp_scalar
+
 # Delay histogram for p50 / p99: an exact zero bin, then 50 bins per decade from 1 us to 1000 s (a
 # quantile within 4.7 %); int32 counts. One histogram per link: 39,800 links hold 72 MB of them.
 _HIST_LO, _HIST_DECADES, _HIST_PER_DECADE = 1e-6, 9, 50
 HIST_BINS = 2 + _HIST_DECADES * _HIST_PER_DECADE
+_LN10 = 2.302585092994046
+EDGES = np.array([_HIST_LO * exp_scalar(k * _LN10 / _HIST_PER_DECADE) for k in range(1, HIST_BINS)])
+"""Bin edges ``1 us x 10^(k / 50)``, k = 1 .. HIST_BINS - 1, from the exact :func:`exp_scalar`: the same on any CPU."""
 
 
 def delay_bins(d: NDArray) -> NDArray:
-    """Bin of each delay (seconds) of :func:`delay_histogram`: 0 for exactly 0, then log bins from 1 us."""
+    """Bin of each delay (seconds) of :func:`delay_histogram`: 0 for exactly 0, then log bins from 1 us.
+
+    Bin 1 holds every delay below the first edge, bin ``1 + k`` those from edge k, the last
+    everything above; found by comparisons with :data:`EDGES`, not a ``log10`` whose last bit
+    depends on the CPU.
+    """
     d = np.asarray(d, dtype=float).ravel()
-    idx = np.zeros(d.shape, dtype=np.int64)
-    pos = d > 0
-    lg = np.floor((np.log10(np.maximum(d[pos], _HIST_LO)) - math.log10(_HIST_LO)) * _HIST_PER_DECADE).astype(np.int64)
-    idx[pos] = 1 + np.clip(lg, 0, HIST_BINS - 2)
-    return idx
+    return np.where(d > 0, 1 + np.searchsorted(EDGES[:-1], d, side="right"), 0).astype(np.int64)
 
 
 def delay_histogram(d: NDArray) -> NDArray:
@@ -41,7 +46,7 @@ def histogram_quantile(hist: NDArray, q: float) -> float | None:
     b = int(np.searchsorted(np.cumsum(hist), q * total, side="left"))
     if b == 0:
         return 0.0
-    return _HIST_LO * 10 ** (b / _HIST_PER_DECADE)
+    return float(EDGES[b - 1])
 
 
 def add_bins(hist: NDArray, rows: NDArray, bins: NDArray) -> None:

@@ -334,11 +334,33 @@ def schedule_loop(k0, n_steps, fate_flags, fate_delays, fate_usable, reorder, st
     return n_flying, n_kept, n_events, max_delay_steps
 
 
+def delay_bins_loop(edges, d, out):
+    """:func:`~agents.channel.counts.delay_bins` as a loop into ``out``: how many of ``edges`` each delay reaches.
+
+    ``edges`` is ``EDGES[:-1]`` padded with inf to 512 entries; a binary search of nine fixed
+    halvings without a branch (a mispredicted one costs more than the search). The comparisons
+    are exact, so the bins are the numpy form's.
+    """
+    for i in range(len(d)):
+        x = d[i]
+        base = 0
+        half = 256
+        while half > 0:
+            base += half * (edges[base + half - 1] <= x)
+            half >>= 1
+        out[i] = 1 + base if x > 0.0 else 0
+
+
 KERNELS = (mix, stream, word, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar, signed_unit_of,
            open_unit_of, tail_scalar, normal_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
-           _delay_loop, fates_loop, noise_streams, noise_loop, schedule_loop)  # fmt: skip
+           _delay_loop, fates_loop, noise_streams, noise_loop, schedule_loop, delay_bins_loop)  # fmt: skip
 """What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.exact`,
 :mod:`~agents.channel.draws` and here)."""
+
+
+INLINE = ("mix", "stream", "word", "unit", "unit_open", "signed_unit_of", "open_unit_of", "normal_scalar",
+          "uniform_delay", "delay_steps", "_delay_loop")  # fmt: skip
+"""Kernels the engine inlines into their callers: a compiled call costs about as much as a normal draw."""
 
 
 def kernel_globals() -> dict[str, Any]:

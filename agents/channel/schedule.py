@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.channel.counts import LinkCounts, add_bins, delay_bins
+from agents.channel.counts import EDGES, LinkCounts, add_bins, delay_bins
 from agents.channel.fates import Fates, message_fates
 from agents.channel.loops import loop_columns
 from agents.channel.table import LinkTable
@@ -267,6 +267,7 @@ class LoopSchedule(Schedule):
         code, par = self._cols[6], self._cols[7]
         # Constant delays (or none) only: a row's every copy falls in one histogram bin, judged once here.
         self._const_bins = delay_bins(np.where(code == 0, par[:, 0], 0.0)) if bool((code <= 0).all()) else None
+        self._edges = np.concatenate([EDGES[:-1], np.full(512 - len(EDGES) + 1, np.inf)])  # delay_bins_loop's
 
     def advance(self, K: int) -> ScheduleChunk:
         """The schedule of the next ``K`` steps, as :meth:`Schedule.advance` gives it."""
@@ -296,7 +297,9 @@ class LoopSchedule(Schedule):
                 cnt.delay_hist.dtype
             )
         elif self._any_delay:
-            add_bins(cnt.delay_hist, kept_r[:n_kept], delay_bins(kept_d[:n_kept]))
+            bins = np.empty(n_kept, dtype=np.int64)
+            self._loops["delay_bins_loop"](self._edges, kept_d[:n_kept], bins)
+            add_bins(cnt.delay_hist, kept_r[:n_kept], bins)
         else:
             cnt.delay_hist[:, 0] += kept_n.astype(cnt.delay_hist.dtype)
         self._pend = new_pend[:, :n_pend]

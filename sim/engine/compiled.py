@@ -167,6 +167,8 @@ def ready() -> None:
 
 
 def _jit(fn):  # noqa: ANN001, ANN202 - numba's decorator, typed by numba
+    if fn.__name__ in agents.channel.loops.INLINE:
+        return numba.njit(cache=True, inline="always")(fn)
     return numba.njit(cache=True)(fn)
 
 
