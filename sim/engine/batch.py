@@ -53,7 +53,7 @@ from sim.engine.records import (
     Samples,
     State,
 )
-from sim.scenario.budget import CHUNK_ELEMENTS, CHUNK_STEPS
+from sim.scenario.budget import chunk_steps
 from sim.scenario.model import Scenario
 
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
@@ -295,8 +295,7 @@ class _Batch:
             feed = LinkFeed(lay.row_links, lay.src, lay.dst, N, B, width, noise_dim, dt, n_steps)
         # Chunk arrays scale with agents (references, gains) and, under impairments, with links (schedule);
         # a chunk is also short enough that progress and Ctrl-C are seen a few times a second.
-        per_step = B * N * P + (2 * len(lay.src) * B if feed is not None else 0)
-        chunk = max(1, min(n_steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
+        chunk = chunk_steps(n_steps, B, N, P, len(lay.src) if feed is not None else 0)
         settings = RunSettings(
             algorithm=int(alg),
             edge_wise=base.options.coupling == "edge",

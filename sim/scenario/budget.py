@@ -53,6 +53,15 @@ MESSAGE_CPU_S = 20e-6
 CHUNK_ELEMENTS = 1 << 20
 # Steps per compiled call of the engine at most: progress and Ctrl-C are seen between calls, a few times a second.
 CHUNK_STEPS = 8192
+# A link's schedule per step counts as this many reference values in a chunk (a larger weight, shorter chunks
+# of a large graph, costs more in calls than it saves in memory: docs/decisions.md).
+LINK_CHUNK_WEIGHT = 2
+
+
+def chunk_steps(steps: int, B: int, N: int, P: int, links: int) -> int:
+    """Steps of one engine chunk: at most :data:`CHUNK_ELEMENTS` values of references and link schedules."""
+    per_step = B * N * P + LINK_CHUNK_WEIGHT * links * B
+    return max(1, min(steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
 
 _FIX = {
     "samples": "raise run.sample_dt or shorten run.T",
@@ -254,8 +263,7 @@ def _sim_phases(scn: Scenario, sh: _Shape, parts: _Parts) -> dict[str, tuple[str
     res = add("result arrays", value * (F + 2 * P) + 8 * S, "samples")
     res_tmp = add("result temporaries", value * max(7 * P - (F + 2 * P), 2 * P), "samples")
     out = add("writing the outputs", sh.writing, "samples")
-    per_step = B * N * P + (2 * M * B if impaired else 0)
-    K = max(1, min(sh.steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))  # the engine's chunk
+    K = chunk_steps(sh.steps, B, N, P, M if impaired else 0)  # the engine's chunk
     refs = (3 if B == 1 else 6) * N * P
     filt = N * (P + 1) + (M * P if scn.options.coupling == "edge" and not impaired else 0) if sh.alg2 else 0
     chunk = add("step chunks", 8 * K * B * (refs + filt), "agents")
