@@ -34,7 +34,7 @@ N_KS = 100_000
 DT = 1e-3
 
 
-def ks_statistic(sample: np.ndarray, cdf) -> float:  # noqa: ANN001 - a scalar function
+def ks_statistic(sample: np.ndarray, cdf) -> float:
     """Kolmogorov-Smirnov distance of ``sample`` from the law with distribution function ``cdf``."""
     x = np.sort(sample)
     f = np.array([cdf(v) for v in x])

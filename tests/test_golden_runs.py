@@ -32,7 +32,7 @@ GOLDEN = {
 }
 
 
-def trajectory_digest(res) -> str:  # noqa: ANN001 - a Result
+def trajectory_digest(res) -> str:
     h = hashlib.sha256()
     for name in STATES:
         if getattr(res, name) is None:  # Algorithm 1 has no filter states

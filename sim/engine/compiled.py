@@ -166,7 +166,7 @@ def ready() -> None:
             pass  # a read-only cache compiles in every process; nothing to note
 
 
-def _jit(fn):  # noqa: ANN001, ANN202 - numba's decorator, typed by numba
+def _jit(fn):
     if fn.__name__ in agents.channel.loops.INLINE:
         return numba.njit(cache=True, inline="always")(fn)
     return numba.njit(cache=True)(fn)
@@ -201,7 +201,7 @@ noise_streams = CHANNEL_LOOPS["noise_streams"]
 
 # --------------------------------------------------------------------------- a chunk's link schedule
 @numba.njit(cache=True)
-def lay_out_chunk(held, prev, active, skip, ring, out):  # noqa: ANN001, ANN201
+def lay_out_chunk(held, prev, active, skip, ring, out):
     """The changes of the held messages of a chunk, variant by variant, step by step, row by row; their count.
 
     ``held, active`` (R, K) are the schedule's, ``prev`` (R,) the held messages
@@ -241,7 +241,7 @@ def lay_out_chunk(held, prev, active, skip, ring, out):  # noqa: ANN001, ANN201
 
 # --------------------------------------------------------------------------- samples
 @numba.njit(cache=True)
-def record(sample, b, run, kinds, x, v, theta, p, q, samples):  # noqa: ANN001, ANN201
+def record(sample, b, run, kinds, x, v, theta, p, q, samples):
     """Check variant ``b`` for divergence (NaN-ing its state if so) and write it as ``sample``; True if diverged.
 
     ``x, v, theta, p, q`` are the variant's state, (N, ·); ``run`` the
@@ -286,7 +286,7 @@ def record(sample, b, run, kinds, x, v, theta, p, q, samples):  # noqa: ANN001, 
 
 
 @numba.njit(cache=True)
-def record_all(k, sample, run, kinds, state, samples, fate):  # noqa: ANN001, ANN201
+def record_all(k, sample, run, kinds, state, samples, fate):
     """:func:`record` of every variant still running (see ``fate``, a ``Divergence``), at step ``k`` into ``sample``."""
     x, v, theta, p, q = state.x, state.v, state.theta_hat, state.p, state.q
     diverged, diverged_at = fate.diverged, fate.at
@@ -302,7 +302,7 @@ def record_all(k, sample, run, kinds, state, samples, fate):  # noqa: ANN001, AN
 
 # --------------------------------------------------------------------------- a chunk of steps
 @numba.njit(cache=True)
-def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):  # noqa: ANN001, ANN201
+def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
     """Steps ``span.first .. span.first + span.n_steps - 1`` of every variant still running, variant after variant.
 
     The arguments are the records of :mod:`sim.engine.records`: ``run``

@@ -63,6 +63,7 @@ def chunk_steps(steps: int, B: int, N: int, P: int, links: int) -> int:
     per_step = B * N * P + LINK_CHUNK_WEIGHT * links * B
     return max(1, min(steps, CHUNK_ELEMENTS // max(1, per_step), CHUNK_STEPS))
 
+
 _FIX = {
     "samples": "raise run.sample_dt or shorten run.T",
     "steps": "shorten run.T or raise run.dt",
