@@ -99,3 +99,13 @@ def test_a_report_of_folders_of_two_streams_says_so(sweep_folder, tmp_path):
     assert rep["stream_versions"] == [1, 2]
     alone = json.loads((write_report([sweep_folder], tmp_path / "one").parent / "report.json").read_text())
     assert alone["stream_versions"] == [STREAM_VERSION]
+
+
+def test_the_converge_note_says_when_the_levels_draw_the_same_realization():
+    from sim.results.convergence import step_notes
+
+    noisy = [*SHORT, "network.sensing.noise.std=0.01", "algorithm.id=1"]
+    per_step = step_notes(load(OWN, [*noisy, "network.sensing.every=1"]))
+    assert any("compare different draws" in n for n in per_step)
+    in_seconds = step_notes(load(OWN, [*noisy, "run.control_period_s=0.002", "network.sensing.every_s=0.002"]))
+    assert not any("draws" in n for n in in_seconds), in_seconds

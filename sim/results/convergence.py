@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from agents.channel.models import ChannelModel, Link
+from agents.channel.table import message_steps
 from sim.engine.batch import Result, simulate
 from sim.results.metrics import run_metrics
 from sim.scenario import budget
@@ -134,8 +135,11 @@ def step_notes(scn: Scenario, factors: Sequence[int] = FACTORS) -> list[str]:
 
     A delay that is not a whole number of steps acts as the next whole step, so at a
     coarse step it is longer than at a finer one: the runs then differ in delay too.
-    Random impairments (loss, noise, drawn delays) are drawn per step, so the levels
-    compare different draws of the same distributions.
+    Random impairments (loss, noise, drawn delays) are drawn per message, by its ordinal
+    on its link: a link whose messages keep their times at every level (its sender's
+    period and its interval given in seconds) draws the same realization at each; a
+    link that carries a message every step carries more at a finer step, so there the
+    levels compare different draws of the same distributions.
     """
     out = []
     coarse = delay_resolution_warnings(scn.network, scn.algorithm, scn.run.dt)
@@ -147,11 +151,29 @@ def step_notes(scn: Scenario, factors: Sequence[int] = FACTORS) -> list[str]:
     finest = scn.run.dt / max(factors)
     if delay_resolution_warnings(scn.network, scn.algorithm, finest):
         out.append(f"a delay is not a whole number of steps even at dt = {finest:g} s")
-    if not scn.ideal_network and any(
-        lk.model.loss.p > 0 or lk.model.noise_std > 0 or lk.model.delay.kind not in ("constant",) for lk in scn.links()
-    ):
-        out.append("random impairments are drawn per step: the levels compare different draws (judge over repeats)")
+    random = [
+        lk
+        for lk in (() if scn.ideal_network else scn.links())
+        if lk.model.loss.p > 0 or lk.model.noise_std > 0 or lk.model.delay.kind not in ("constant",)
+    ]
+    if random and not _same_messages(scn, random, max(factors)):
+        out.append(
+            "random impairments are drawn per message, and a link that carries a message every step carries more "
+            "at a finer step: the levels compare different draws (judge over repeats)"
+        )
     return out
+
+
+def _same_messages(scn: Scenario, links: Sequence[Link], factor: int) -> bool:
+    """Whether each of ``links`` carries its messages at the same times at ``dt / factor`` as at ``dt``."""
+    fine = {(lk.channel, lk.src, lk.dst): lk for lk in rescale(scn, factor).links()}
+    for lk in links:
+        f = fine[(lk.channel, lk.src, lk.dst)]
+        first, spacing = message_steps(lk.src_period, lk.src_offset, lk.model.every)
+        first_f, spacing_f = message_steps(f.src_period, f.src_offset, f.model.every)
+        if (first_f, spacing_f) != ((first * factor if first >= 0 else -1), spacing * factor):
+            return False
+    return True
 
 
 def metrics_of(scn: Scenario, res: Result) -> dict[str, Any]:
