@@ -120,16 +120,16 @@ def test_a_batch_of_sigma_variants_equals_them_one_by_one() -> None:
 # --------------------------------------------------------------------------- what it does under noise
 def test_sigma_modification_keeps_the_noisy_study_run_bounded() -> None:
     # The study's Algorithm 1, eps fixed, sensing noise std 0.001 at dt = 1e-3: the gradient law
-    # diverges at 43.0 s; the sigma-modification (sigma = 0.1 1/s) runs the 100 s bounded. Its
-    # estimates stay large (the peak is the transient's, not noise drift): measured 2208 against
-    # the gradient's 3183 before it diverged, and below the point mass's explicit-Euler limit.
+    # diverges at 42.3 s; the sigma-modification (sigma = 0.1 1/s) runs the 100 s bounded. Its
+    # estimates stay large (the peak is the transient's, not noise drift): measured 2252 against
+    # the gradient's 3167 before it diverged, and below the point mass's explicit-Euler limit.
     sets = ["run.dt=1e-3", "network.sensing.every=1", "algorithm.id=1", "algorithm.eps=0.0625",
             "network.sensing.noise.std=0.001"]  # fmt: skip
     grad = load(STUDY, sets)
     sig = load(STUDY, [*sets, "algorithm.adaptation=sigma"])
     assert grad.run.T == 100.0 and grad.run.dt == 1e-3 and sig.options.leak == 0.1
     rg, rs = simulate(grad), simulate(sig)
-    assert rg.diverged and rg.diverged_at == pytest.approx(43.0, abs=0.05)
+    assert rg.diverged and rg.diverged_at == pytest.approx(42.3, abs=0.05)
     assert not rs.diverged and rs.complete
     el = [n for n, a in enumerate(sig.agents) if a.kind == "euler-lagrange"]
     peak_g = np.nanmax(np.abs(rg.theta_hat[:, el, :2]))

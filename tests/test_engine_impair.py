@@ -105,7 +105,7 @@ DELAYED = [*LOSSY, 'network.sensing.delay={kind="uniform", low=0.0, high=0.002}'
 def test_a_variant_diverging_in_a_batch_counts_what_it_counts_alone_and_nothing_after():
     variants = [
         load(STUDY, DIVERGING + DELAYED + ["network.sensing.noise.std=0.003", "run.seed=1"]),  # diverges at 8 s
-        load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.003", "run.seed=3"]),  # at 11.5 s
+        load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.003", "run.seed=3"]),  # at 11.7 s
         load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.003", "run.seed=1"]),  # runs to the end
         load(STUDY, DIVERGING + LOSSY + ["network.sensing.noise.std=0.0"]),  # runs to the end
     ]

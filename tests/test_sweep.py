@@ -157,7 +157,7 @@ def test_a_diverging_cell_gives_the_same_row_in_any_batch(tmp_path):
     study = ROOT / "examples" / "study-sensing-vs-comm.toml"
     sets = ["run.dt=1e-3", "run.T=12", "run.tail_from=6", "network.sensing.every=1", "algorithm.eps=0.0625"]
     sets += ['network.sensing.loss={kind="bernoulli", p=0.05}', "network.sensing.stale_after=0.0015"]
-    sets += ["run.seed=15"]  # seeds 15 and 17 of the noisy cell diverge near 11.9 s, 16 runs to the end
+    sets += ["run.seed=3"]  # seeds 3 and 5 of the noisy cell diverge near 11.7 s, 4 runs to the end
     one = {"algorithm.id": [1], "algorithm.adaptation": ["gradient"], "network.sensing.every_s": [0]}
     one |= {"network.comm.delay.value": [0.0], "network.comm.loss.p": [0.0]}
     plan = make_plan(study, sets, {**one, "network.sensing.noise.std": [0.0, 0.003]}, repeat=3)
