@@ -1,6 +1,6 @@
 """Bad input, everywhere: every case is one line on stderr naming the field or path and the fix, exit code 2.
 
-The cases of issue 9 one by one (a binary or a folder for the scenario, an ``--out`` that
+The cases one by one (a binary or a folder for the scenario, an ``--out`` that
 cannot hold files, a run too large for this machine, a name that would leave ``out/``, a
 write that fails), the memory estimate against what the engine really allocates, and a
 Hypothesis test that mutates the shipped examples and asserts that ``hetdat sim`` either
@@ -256,7 +256,7 @@ def test_failed_write_is_one_line_and_keeps_earlier_files(tmp_path: Path, monkey
     assert code == 2
     png = str(tmp_path / "trajectories.png")
     assert_one_line(err, f"hetdat sim: {png!r}: cannot write it (No space left on device, ENOSPC)", "give --out")
-    # Issue 19: the data and the summary are written before the figure, so a failed figure leaves the new run's
+    # The data and the summary are written before the figure, so a failed figure leaves the new run's
     # trajectory and summary whole, no figure of the run before beside them, and no temporary.
     assert read_npz(tmp_path / "trajectory.npz")["x"].shape[0] == 21  # T = 0.02 s, every step (11 before)
     after = json.loads((tmp_path / "summary.json").read_text())
@@ -400,7 +400,7 @@ def team_file(path: Path, n: int, graph: str = 'kind = "complete"', agent: str =
 
 @pytest.fixture
 def this_machine(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The machine the figures of issue 19 came from: 2 CPUs, 22 GiB available."""
+    """A machine like the one the budget's figures came from: 2 CPUs, 22 GiB available."""
     monkeypatch.setattr(budget, "cores", lambda: 2)
     monkeypatch.setattr(budget, "available_bytes", lambda: 22 * 2**30)
 

@@ -457,7 +457,7 @@ def test_theorem2_violations():
 
 
 def test_auto_eps_is_the_gain_times_the_layer_time_and_ignores_the_step():
-    # Issue 18: eps = k x 0.625 ms, whatever the integration step (the former rule's value at dt = 1e-3):
+    # eps = k x 0.625 ms, whatever the integration step (the former rule's value at dt = 1e-3):
     # 100 x 0.625e-3 = 0.0625. A digital controller holding its input 4 ms keeps its layer stable at
     # its own rate: 100 x 4e-3 / 1.6 = 0.25.
     np.testing.assert_allclose(auto_eps(100.0), 0.0625, rtol=1e-15, atol=0)

@@ -1,4 +1,4 @@
-"""Issue 18: ``hetdat sim --converge``: reruns at dt / 2 and dt / 4 with every duration kept in seconds."""
+"""``hetdat sim --converge``: reruns at dt / 2 and dt / 4 with every duration kept in seconds."""
 
 from __future__ import annotations
 

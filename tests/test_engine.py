@@ -128,7 +128,7 @@ def test_robust_alg2_tracks_the_average_at_dt_1e3() -> None:
 
 @pytest.mark.slow
 def test_robust_alg2_tracks_the_average_at_dt_2e4() -> None:
-    # The width the former step-bound rule gave at 2e-4, pinned: auto no longer narrows with dt (issue 18).
+    # The width the former step-bound rule gave at 2e-4, pinned: auto no longer narrows with dt.
     scn = load(FILTER, ["run.dt=2e-4", "algorithm.eps=0.05815"])
     m = metrics(scn, simulate(scn))
     assert m["tracking_error_max_tail"] < 0.02  # the issue's bound; measured 0.016 with eps = 0.058

@@ -1,4 +1,4 @@
-"""Forged steps, impostors, forged statuses and a full disk at the last write, on the in-memory transport (issue 19).
+"""Forged steps, impostors, forged statuses and a full disk at the last write, on the in-memory transport.
 
 - a message of a step far ahead of the receiver's own clock (realtime) or beyond the
   steps it can wait for (lockstep) is dropped as ``implausible``: one message never

@@ -27,7 +27,7 @@ to, 40 kB of garbage and (secure run) a 10 MB payload.
   The impostor's publications on agent 2's own keys, which the list grants it,
   are counted: they show its session was up and heard while the rest was refused.
 
-- **Named forgeries** (issue 19): a second session holding agent 3's *own*
+- **Named forgeries**: a second session holding agent 3's *own*
   credentials (from the run's ``secrets/``) publishing as it in a secure lockstep
   run is a ``conflict``, named in the warnings, and stops the run at once with
   that error, blaming nobody for silence; in an insecure realtime run the run's
@@ -258,7 +258,7 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         Hostile(f"agent {TARGET} at step {m}", data, pack(body(m)), "stale", stamp(nan) if m == 10**9 else None)
         for m in stale
     ]
-    # Within the run, but beyond any step a neighbour of agent 3 can be waiting for (issue 19).
+    # Within the run, but beyond any step a neighbour of agent 3 can be waiting for.
     out += [Hostile(f"agent {TARGET} at step {m}", data, pack(body(m)), "implausible") for m in (n - 1, n - 2)]
     foreign = [
         (f"agent {TARGET + 1}'s message on agent {TARGET}'s key", pack(body(now + 1, TARGET + 1)), stamp(1e300)),
@@ -759,7 +759,7 @@ def test_the_router_drops_a_payload_an_agents_link_cannot_carry(tmp_path: Path) 
         stop_children([router], 1.0)
 
 
-# --------------------------------------------------------------------------- forgeries a real run must name (issue 19)
+# --------------------------------------------------------------------------- forgeries a real run must name
 def forged_data(scn: Scenario, step: int, sender: int = TARGET) -> bytes:
     """A well-formed data message of ``sender`` at ``step``, far from any true value."""
     return pack(data_body(scn.algorithm, step, sender, dt=scn.run.dt))

@@ -181,7 +181,7 @@ def test_the_recording_coverage_counts_what_the_agents_published(tmp_path: Path)
     assert rec["expected"] == 55 and rec["samples"] == 44 and rec["coverage"] == 0.8
     assert rec["router_outages"] == [[0.5, 2.5]]
     (w,) = recording_warnings(rec)
-    assert "80 %" in w and "no router from t = 0.5 to 2.5 s" in w  # issue 19: the wording of an outage
+    assert "80 %" in w and "no router from t = 0.5 to 2.5 s" in w  # the wording of an outage
     assert recording_block(scn, tmp_path, "another-run", procs, 0.0)["samples"] is None
 
 

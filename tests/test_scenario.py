@@ -438,7 +438,7 @@ def test_robust_mode_resolves_sat_edge_and_auto_eps(path):
     assert scn.options.eps > 0
     assert scn.agents[0].options.switch.kind == "sat"
     assert scn.agents[0].options.switch.eps == scn.options.eps
-    # issue 18: the width is the algorithm's, so a smaller step keeps it (it was narrower before)
+    # the width is the algorithm's, so a smaller step keeps it (it was narrower before)
     finer = load(path, ["algorithm.mode=robust", "run.dt=2e-4"])
     assert finer.options.eps == scn.options.eps
 

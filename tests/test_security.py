@@ -425,7 +425,7 @@ def test_a_secure_run_equals_the_plain_run_and_is_recorded(tmp_path: Path) -> No
     assert stats["by_type"]["status"] >= n and stats["by_type"]["filter"] == n * 500
     assert set(stats["final"].values()) == {"done"}
     assert not (tmp_path / "plain" / "secrets").exists()
-    # Who may read them (issue 19): the secure run's folder is private, what is in it follows the umask, and
+    # Who may read them: the secure run's folder is private, what is in it follows the umask, and
     # secrets, run.json and the agents' own files are 0600; the plain run's folder follows the umask.
     from agents.wire.atomic import shared_mode
 

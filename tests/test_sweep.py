@@ -263,7 +263,7 @@ def test_rerun_resumes_grows_and_changed_set_items_are_refused(tmp_path, capsys)
     assert main([*args, "--grid", "algorithm.id=1,2", "--jobs", "1"]) == 0
     assert "0 run now, 2 before" in capsys.readouterr().err
     assert _json_rows(tmp_path / "sw") == first
-    # a grid the folder already covers is no longer refused (issue 17: sweeps grow): nothing to run
+    # a grid the folder already covers is no longer refused (sweeps grow): nothing to run
     assert main([*args, "--grid", "algorithm.id=1", "--jobs", "1"]) == 0
     assert "0 run now, 2 before" in capsys.readouterr().err
     assert _json_rows(tmp_path / "sw") == first

@@ -1,4 +1,4 @@
-"""Issue 18: the integration step, the control period and the boundary-layer width kept apart; accuracy warnings."""
+"""The integration step, the control period and the boundary-layer width kept apart; accuracy warnings."""
 
 from __future__ import annotations
 
