@@ -270,3 +270,10 @@ def test_the_compiled_delay_bins_equal_numpys_at_every_edge():
     CHANNEL_LOOPS["delay_bins_loop"](padded, d, out)
     assert np.array_equal(out, delay_bins(d))
     assert delay_bins(np.array([edges[0]]))[0] == 2 and delay_bins(np.array([1e9]))[0] == HIST_BINS - 1
+
+
+def test_a_delay_of_a_whole_decade_opens_its_bin():
+    from agents.channel.counts import EDGES, delay_bins
+
+    assert [EDGES[k * 50 - 1] for k in range(1, 9)] == [1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0]
+    assert delay_bins(np.array([1e-3, np.nextafter(1e-3, 0.0)])).tolist() == [151, 150]

@@ -18,8 +18,20 @@ from agents.channel.exact import exp_scalar
 _HIST_LO, _HIST_DECADES, _HIST_PER_DECADE = 1e-6, 9, 50
 HIST_BINS = 2 + _HIST_DECADES * _HIST_PER_DECADE
 _LN10 = 2.302585092994046
-EDGES = np.array([_HIST_LO * exp_scalar(k * _LN10 / _HIST_PER_DECADE) for k in range(1, HIST_BINS)])
-"""Bin edges ``1 us x 10^(k / 50)``, k = 1 .. HIST_BINS - 1, from the exact :func:`exp_scalar`: the same on any CPU."""
+
+
+def _edge(k: int) -> float:
+    """``1 us x 10^(k / 50)``: the decade exact (a power of ten over 1e6), its fraction by :func:`exp_scalar`."""
+    decades, r = divmod(k, _HIST_PER_DECADE)
+    power = 1.0
+    for _ in range(decades):
+        power = power * 10.0  # exact up to 1e22
+    decade = power / 1e6  # the double nearest 10^(decades - 6), as the literal would be
+    return decade * exp_scalar(r * _LN10 / _HIST_PER_DECADE) if r else decade
+
+
+EDGES = np.array([_edge(k) for k in range(1, HIST_BINS)])
+"""Bin edges ``1 us x 10^(k / 50)``, k = 1 .. HIST_BINS - 1, by exact operations: the same on any CPU."""
 
 
 def delay_bins(d: NDArray) -> NDArray:
