@@ -22,6 +22,8 @@ import numpy as np
 import pytest
 
 from agents.channel import exact
+from agents.channel.counts import EDGES
+from agents.channel.counts import delay_bins as delay_bins_of
 from agents.channel.draws import draw_delays, draw_noise
 from agents.channel.fates import message_fates
 from agents.channel.loops import bind
@@ -30,6 +32,7 @@ from agents.channel.schedule import LoopSchedule, Schedule
 from agents.channel.table import link_table, message_steps
 
 ROOT = Path(__file__).resolve().parents[1]
+EDGES_INNER = EDGES[:-1]
 N_KS = 100_000
 DT = 1e-3
 
@@ -277,3 +280,32 @@ def test_a_delay_of_a_whole_decade_opens_its_bin():
 
     assert [EDGES[k * 50 - 1] for k in range(1, 9)] == [1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0]
     assert delay_bins(np.array([1e-3, np.nextafter(1e-3, 0.0)])).tolist() == [151, 150]
+
+
+def test_a_delay_beyond_any_run_never_arrives_in_either_form():
+    from sim.engine.compiled import CHANNEL_LOOPS
+
+    # A Pareto tail without a cap reaches 1e24 s and beyond (and inf where exp overflows).
+    heavy, heavier = (ChannelModel(delay=Delay("pareto", scale=1e-3, shape=a, cap=math.inf)) for a in (0.2, 0.02))
+    tab = link_table([link(heavy), link(heavier, seed=8)], DT)
+    with np.errstate(over="ignore"):
+        ref, loop = Schedule(tab, DT, 20_000), LoopSchedule(tab, DT, 20_000, CHANNEL_LOOPS)
+        a, b = ref.advance(20_000), loop.advance(20_000)
+    assert np.array_equal(a.held, b.held) and np.array_equal(a.active, b.active)
+    for name in ("offered", "delivered", "delay_max", "delay_hist"):
+        assert np.array_equal(getattr(ref.counts, name), getattr(loop.counts, name)), name
+    assert (ref.counts.delivered < ref.counts.offered).all()  # the far-late copies are not delivered
+    d = np.array([math.inf, 1e300])
+    out = np.empty(2, dtype=np.int64)
+    CHANNEL_LOOPS["delay_bins_loop"](np.concatenate([EDGES_INNER, np.full(512 - len(EDGES_INNER), np.inf)]), d, out)
+    assert out.tolist() == delay_bins_of(d).tolist() == [451, 451]
+
+
+def test_exp_overflows_and_underflows_alike_in_every_form():
+    from sim.engine.compiled import CHANNEL_LOOPS
+
+    x = np.array([709.78, 709.79, 710.0, 1e5, 1e300, -745.0, -745.2, -1e5, -1e300])
+    jitted = np.array([CHANNEL_LOOPS["exp_scalar"](v) for v in x])
+    plain = np.array([exact.exp_scalar(v) for v in x])
+    assert np.array_equal(exact.exp_array(x), plain) and np.array_equal(jitted, plain)
+    assert plain[1:5].tolist() == [math.inf] * 4 and plain[6:].tolist() == [0.0] * 3

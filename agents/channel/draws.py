@@ -29,10 +29,13 @@ from agents.channel.streams import (
 )
 from agents.channel.table import LinkTable
 
+MAX_DELAY_STEPS = 2.0**53
+"""A delay's steps at most: beyond any run's end (such a copy never arrives), and an int64 without overflow."""
+
 
 def delay_steps(d: NDArray, dt: float) -> NDArray:
     """Steps from a message to its first usable step, as floats: ``ceil(d / dt)`` up to :data:`STEP_TOL`."""
-    return np.maximum(np.ceil(d / dt - STEP_TOL), 0.0)
+    return np.minimum(np.maximum(np.ceil(d / dt - STEP_TOL), 0.0), MAX_DELAY_STEPS)
 
 
 def uniform_delay(lo: NDArray, hi: NDArray, u: NDArray) -> NDArray:

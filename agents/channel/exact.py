@@ -27,6 +27,10 @@ LN2_HI = 6.93147180369123816490e-01
 LN2_LO = 1.90821492927058770002e-10
 INV_LN2 = 1.44269504088896338700e00
 SQRT_HALF = 0.70710678118654752440
+# exp's range: above EXP_MAX the result overflows (log of the largest double), below EXP_MIN it is below the
+# smallest subnormal; every form returns inf and 0 there, without computing.
+EXP_MAX = 709.782712893384
+EXP_MIN = -745.1332191019412
 
 # log(m) = 2 atanh(s), s = (m - 1) / (m + 1), |s| <= 0.1716: 2 s (1 + z/3 + z^2/5 + ...), z = s^2 <= 0.0295;
 # twelve terms leave under 1e-19 relative.
@@ -71,14 +75,21 @@ def log_array(x: NDArray) -> NDArray:
 
 
 def exp_scalar(x: float) -> float:
-    """``exp(x)`` for finite ``x``: ``x = k ln 2 + r``, ``2^k exp(r)`` (inf above about 709.8, 0 far below)."""
+    """``exp(x)``: ``x = k ln 2 + r``, ``2^k exp(r)``; inf above :data:`EXP_MAX`, 0 below :data:`EXP_MIN`."""
+    if x > EXP_MAX:
+        return math.inf
+    if x < EXP_MIN:
+        return 0.0
     k = math.floor(x * INV_LN2 + 0.5)
     r = (x - k * LN2_HI) - k * LN2_LO
-    return math.ldexp(exp_series(r), max(min(k, 2000), -2000))
+    return math.ldexp(exp_series(r), k)
 
 
 def exp_array(x: NDArray) -> NDArray:
     """:func:`exp_scalar` on an array, elementwise, the same operations."""
-    k = np.floor(np.asarray(x, dtype=np.float64) * INV_LN2 + 0.5)
-    r = (x - k * LN2_HI) - k * LN2_LO
-    return np.ldexp(exp_series(r), np.clip(k, -2000, 2000).astype(np.int64))
+    x = np.asarray(x, dtype=np.float64)
+    xc = np.clip(x, EXP_MIN, EXP_MAX)  # the out-of-range arguments are replaced below; no overflow on the way
+    k = np.floor(xc * INV_LN2 + 0.5)
+    r = (xc - k * LN2_HI) - k * LN2_LO
+    out = np.ldexp(exp_series(r), k.astype(np.int64))
+    return np.where(x > EXP_MAX, np.inf, np.where(x < EXP_MIN, 0.0, out))

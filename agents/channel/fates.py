@@ -124,7 +124,7 @@ def message_fates(tab: LinkTable, m0: int, K: int, dt: float, bad: NDArray | Non
     offered = offered_steps(tab, m)
     j = ordinals(tab.first[:, None], tab.spacing[:, None], mm)  # each draw's counter: the message's ordinal
     none = np.zeros((R, K), dtype=bool)
-    bad_end = bad0
+    bad_end = bad0 & tab.loss[0] if tab.loss else bad0  # only a Gilbert-Elliott row has a chain, as in fates_loop
     if tab.any_loss:
         ge, p, r, lb, lg = tab.loss
         if ge.any():

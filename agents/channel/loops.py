@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.channel.counts import HIST_BINS
 from agents.channel.draws import delay_steps, pareto_delay_scalar, uniform_delay
 from agents.channel.exact import exp_scalar, exp_series, log_scalar, log_series
 from agents.channel.fates import Fates
@@ -348,7 +349,7 @@ def delay_bins_loop(edges, d, out):
         while half > 0:
             base += half * (edges[base + half - 1] <= x)
             half >>= 1
-        out[i] = 1 + base if x > 0.0 else 0
+        out[i] = 1 + min(base, HIST_BINS - 2) if x > 0.0 else 0  # an infinite delay reaches the pads too
 
 
 KERNELS = (mix, stream, word, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar, signed_unit_of,
