@@ -309,3 +309,13 @@ def test_exp_overflows_and_underflows_alike_in_every_form():
     plain = np.array([exact.exp_scalar(v) for v in x])
     assert np.array_equal(exact.exp_array(x), plain) and np.array_equal(jitted, plain)
     assert plain[1:5].tolist() == [math.inf] * 4 and plain[6:].tolist() == [0.0] * 3
+
+
+def test_a_realtime_clocks_jitter_is_the_exact_normal_in_any_chunking():
+    from agents.node.realtime import ClockJitter
+
+    jitter = ClockJitter(seed=3, agent_id=2, std=0.001, chunk=7)
+    whole = ClockJitter(seed=3, agent_id=2, std=0.001).draw(0, N_KS)
+    assert [jitter(k) for k in range(50)] == whole[:50].tolist()
+    assert abs(whole.mean()) < 5 * 0.001 / math.sqrt(N_KS) and abs(whole.std() / 0.001 - 1.0) < 0.01
+    assert ks_statistic(whole / 0.001, phi) < KS_CRITICAL

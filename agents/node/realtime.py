@@ -20,7 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agents.channel.streams import link_keys, uniforms
+from agents.channel.normal import normal_array
+from agents.channel.streams import link_keys, purpose_stream
 from agents.node.endings import NeighbourTimeout, NodeError, Stopped, few_ids
 from agents.node.executor import WAIT_SLICE, DrivenNode
 from agents.transport.interface import Inbox
@@ -62,10 +63,9 @@ class ClockJitter:
         return self._vals[c]
 
     def draw(self, k0: int, K: int) -> np.ndarray:
-        """The jitter of steps ``k0 .. k0 + K - 1``, shape (K,): Box-Muller on two uniform streams."""
-        ks = np.arange(k0, k0 + K, dtype=np.int64)
-        u1, u2 = uniforms(self._key, 0, ks), uniforms(self._key, 1, ks)
-        return self.std * (np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2))
+        """The jitter of steps ``k0 .. k0 + K - 1``, shape (K,): the channel's exact normal (the same on any CPU)."""
+        ks = np.arange(k0, k0 + K, dtype=np.uint64)
+        return self.std * normal_array(purpose_stream(self._key, 0), ks)
 
 
 class StepClock:
