@@ -23,7 +23,7 @@ from agents.channel.counts import HIST_BINS
 from agents.channel.draws import delay_steps, pareto_delay_scalar, uniform_delay
 from agents.channel.exact import exp_scalar, exp_series, log_scalar, log_series
 from agents.channel.fates import Fates
-from agents.channel.normal import normal_scalar, open_unit_of, signed_unit_of, tail_scalar
+from agents.channel.normal import normal_scalar, signed_unit_of, tail_scalar
 from agents.channel.streams import (
     MAX_TRIES,
     P_DELAY,
@@ -33,8 +33,10 @@ from agents.channel.streams import (
     P_NOISE,
     P_STATE,
     mix,
+    open_unit_of,
     stream,
     unit,
+    unit_of,
     unit_open,
     word,
 )
@@ -352,14 +354,14 @@ def delay_bins_loop(edges, d, out):
         out[i] = 1 + min(base, HIST_BINS - 2) if x > 0.0 else 0  # an infinite delay reaches the pads too
 
 
-KERNELS = (mix, stream, word, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar, signed_unit_of,
-           open_unit_of, tail_scalar, normal_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
+KERNELS = (mix, stream, word, unit_of, open_unit_of, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar,
+           signed_unit_of, tail_scalar, normal_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
            _delay_loop, fates_loop, noise_streams, noise_loop, schedule_loop, delay_bins_loop)  # fmt: skip
 """What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.exact`,
 :mod:`~agents.channel.draws` and here)."""
 
 
-INLINE = ("mix", "stream", "word", "unit", "unit_open", "signed_unit_of", "open_unit_of", "normal_scalar",
+INLINE = ("mix", "stream", "word", "unit_of", "open_unit_of", "unit", "unit_open", "signed_unit_of", "normal_scalar",
           "uniform_delay", "delay_steps", "_delay_loop")  # fmt: skip
 """Kernels the engine inlines into their callers: a compiled call costs about as much as a normal draw."""
 

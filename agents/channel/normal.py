@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.channel.exact import exp_array, exp_scalar, log_array, log_scalar
-from agents.channel.streams import mix, word
+from agents.channel.streams import mix, open_unit_of, unit_of, word
 
 ZIG_R = 3.654152885361009  # the base layer's edge
 ZIG_V = 0.00492867323399  # each layer's area
@@ -27,8 +27,6 @@ ZIG_TAIL_TRIES = 8
 ZIG_WORDS = 16  # counter words a draw may use: two per try
 _ZIG_TAIL_KEY = np.uint64(0xD1B54A32D192ED03)  # the tail stream of a stream: mix(stream ^ this)
 _LAYER_BITS = np.uint64(255)
-_TOP53 = np.uint64(11)
-_UNIT53 = 2.0**-53
 _ZIG_WORDS = np.uint64(ZIG_WORDS)
 
 ZIG_X = np.array(
@@ -299,12 +297,7 @@ ZIG_RATIO = ZIG_X[1:] / ZIG_X[:-1]
 
 def signed_unit_of(h: NDArray) -> NDArray:
     """A uniform in [-1, 1) from a word's top 53 bits (uint64 scalars or arrays)."""
-    return 2.0 * ((h >> _TOP53) * _UNIT53) - 1.0
-
-
-def open_unit_of(h: NDArray) -> NDArray:
-    """A uniform in (0, 1) from a word's top 52 bits: ``(2 k + 1) 2^-53`` (uint64 scalars or arrays)."""
-    return ((h >> np.uint64(12)) * np.uint64(2) + np.uint64(1)) * _UNIT53
+    return 2.0 * unit_of(h) - 1.0
 
 
 def tail_scalar(stream: np.uint64, j: np.uint64, negative: bool) -> float:
@@ -333,7 +326,7 @@ def normal_scalar(stream: np.uint64, j: np.uint64) -> float:
         x = u * ZIG_X[i]
         f0 = exp_scalar(-0.5 * (ZIG_X[i] * ZIG_X[i] - x * x))
         f1 = exp_scalar(-0.5 * (ZIG_X[i + 1] * ZIG_X[i + 1] - x * x))
-        u2 = (word(stream, c + np.uint64(1)) >> _TOP53) * _UNIT53
+        u2 = unit_of(word(stream, c + np.uint64(1)))
         if f1 + u2 * (f0 - f1) < 1.0:
             return x
     return 0.0
@@ -381,7 +374,7 @@ def normal_array(stream: NDArray, j: NDArray) -> NDArray:
             x = u * ZIG_X[i]
             f0 = exp_array(-0.5 * (ZIG_X[i] * ZIG_X[i] - x * x))
             f1 = exp_array(-0.5 * (ZIG_X[i + 1] * ZIG_X[i + 1] - x * x))
-            u2 = (word(stream[todo], c + np.uint64(1)) >> _TOP53) * _UNIT53
+            u2 = unit_of(word(stream[todo], c + np.uint64(1)))
             ok = f1 + u2 * (f0 - f1) < 1.0
             out[todo[ok]] = x[ok]
             todo = todo[~ok]

@@ -51,17 +51,27 @@ def word(stream: NDArray, m: NDArray) -> NDArray:
     return mix(stream + (m + _ONE) * _GAMMA)
 
 
-def unit(stream: NDArray, m: NDArray) -> NDArray:
-    """The uniform in [0, 1) at counter ``m`` (uint64) of a stream: 53 bits of SplitMix64, exact in float64."""
-    return (mix(stream + (m + _ONE) * _GAMMA) >> _S11) * _TWO_M53
+def unit_of(h: NDArray) -> NDArray:
+    """The uniform in [0, 1) of a word: its top 53 bits, exact in float64."""
+    return (h >> _S11) * _TWO_M53
 
 
-def unit_open(stream: NDArray, m: NDArray) -> NDArray:
-    """The uniform in (0, 1) at counter ``m`` of a stream: ``(2 k + 1) 2^-53`` for 52 bits k, exact in float64.
+def open_unit_of(h: NDArray) -> NDArray:
+    """The uniform in (0, 1) of a word: ``(2 k + 1) 2^-53`` for its top 52 bits k, exact in float64.
 
     Never 0 or 1, so its log and its complement's are finite; ``1 - u`` is exact too.
     """
-    return ((mix(stream + (m + _ONE) * _GAMMA) >> _S12) * _TWO + _ONE) * _TWO_M53
+    return ((h >> _S12) * _TWO + _ONE) * _TWO_M53
+
+
+def unit(stream: NDArray, m: NDArray) -> NDArray:
+    """The uniform in [0, 1) at counter ``m`` (uint64) of a stream (:func:`unit_of` of its word)."""
+    return unit_of(word(stream, m))
+
+
+def unit_open(stream: NDArray, m: NDArray) -> NDArray:
+    """The uniform in (0, 1) at counter ``m`` of a stream (:func:`open_unit_of` of its word)."""
+    return open_unit_of(word(stream, m))
 
 
 def _zigzag(v: NDArray) -> NDArray:
