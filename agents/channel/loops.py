@@ -87,6 +87,20 @@ def _delay_loop(code, a, b, c, key, base, s1, s2, m):
     return 0.0
 
 
+def _copy_delay(code, d_const, steps_const, a, b, c, table, n, key, base, s1, s2, m, dt):
+    """``(delay, steps)`` of one copy of message ``m`` of a row: :func:`_delay_loop`, or its constant or sample.
+
+    Inlined by the engine (:data:`INLINE`), so the row's ``table`` costs no call.
+    """
+    if code == 0:
+        return d_const, steps_const
+    if code == 4:
+        d = table[min(np.int64(unit(s1, m) * n), n - 1)]
+    else:
+        d = _delay_loop(code, a, b, c, key, base, s1, s2, m)
+    return d, np.int64(delay_steps(d, dt))
+
+
 def fates_loop(
     key,
     per,
@@ -170,25 +184,13 @@ def fates_loop(
             sent = offered and not lost
             d, ds = 0.0, zero_steps
             if sent and any_delay:
-                if cr == 0:
-                    d, ds = d_const, steps_const
-                else:
-                    if cr == 4:
-                        d = table_r[min(np.int64(unit(sd1, mu) * n_r), n_r - 1)]
-                    else:
-                        d = _delay_loop(cr, da, db, dc, k, P_DELAY, sd1, sd2, mu)
-                    ds = np.int64(delay_steps(d, dt))
+                d, ds = _copy_delay(cr, d_const, steps_const, da, db, dc, table_r, n_r, k, P_DELAY, sd1, sd2, mu, dt)
             dup = sent and row_dup and unit(st_dup, mu) < dup_p[r]
             dd, dds = 0.0, zero_steps
             if dup and any_delay:
-                if cr == 0:
-                    dd, dds = d_const, steps_const
-                else:
-                    if cr == 4:
-                        dd = table_r[min(np.int64(unit(su1, mu) * n_r), n_r - 1)]
-                    else:
-                        dd = _delay_loop(cr, da, db, dc, k, P_DUP_DELAY, su1, su2, mu)
-                    dds = np.int64(delay_steps(dd, dt))
+                dd, dds = _copy_delay(
+                    cr, d_const, steps_const, da, db, dc, table_r, n_r, k, P_DUP_DELAY, su1, su2, mu, dt
+                )
             out_b[0, r, c], out_b[1, r, c], out_b[2, r, c] = offered, lost, dup
             out_f[0, r, c], out_f[1, r, c] = d, dd
             out_i[0, r, c] = m + ds if sent else -1
@@ -356,13 +358,13 @@ def delay_bins_loop(edges, d, out):
 
 KERNELS = (mix, stream, word, unit_of, open_unit_of, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar,
            signed_unit_of, tail_scalar, normal_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
-           _delay_loop, fates_loop, noise_streams, noise_loop, schedule_loop, delay_bins_loop)  # fmt: skip
+           _delay_loop, _copy_delay, fates_loop, noise_streams, noise_loop, schedule_loop, delay_bins_loop)  # fmt: skip
 """What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.exact`,
 :mod:`~agents.channel.draws` and here)."""
 
 
 INLINE = ("mix", "stream", "word", "unit_of", "open_unit_of", "unit", "unit_open", "signed_unit_of", "normal_scalar",
-          "uniform_delay", "delay_steps", "_delay_loop")  # fmt: skip
+          "uniform_delay", "delay_steps", "_delay_loop", "_copy_delay")  # fmt: skip
 """Kernels the engine inlines into their callers: a compiled call costs about as much as a normal draw."""
 
 
