@@ -91,6 +91,12 @@ def link_keys(seed: NDArray, channel: NDArray, src: NDArray, dst: NDArray) -> ND
     return h
 
 
+def purpose_stream(key: NDArray, purpose: int) -> NDArray:
+    """The streams ``(key, purpose)`` of links ``key`` (uint64 arrays): what every draw of that purpose reads."""
+    with np.errstate(over="ignore"):
+        return stream(np.asarray(key, dtype=np.uint64), np.asarray(purpose + 1, dtype=np.uint64))
+
+
 def uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
     """Uniform draws in [0, 1): SplitMix64 at counter ``m`` of stream ``(key, purpose)``.
 
@@ -103,21 +109,13 @@ def uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
         Counters (message ordinals), >= 0.
     """
     with np.errstate(over="ignore"):
-        drawn = stream(key, np.asarray(purpose + 1, dtype=np.uint64))
-        return np.asarray(unit(drawn, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
+        return np.asarray(unit(purpose_stream(key, purpose), np.asarray(m, dtype=np.uint64)), dtype=np.float64)
 
 
 def open_uniforms(key: NDArray, purpose: int, m: NDArray) -> NDArray:
     """Uniform draws in (0, 1) (:func:`unit_open`) at counters ``m`` of stream ``(key, purpose)``."""
     with np.errstate(over="ignore"):
-        drawn = stream(key, np.asarray(purpose + 1, dtype=np.uint64))
-        return np.asarray(unit_open(drawn, np.asarray(m, dtype=np.uint64)), dtype=np.float64)
-
-
-def purpose_stream(key: NDArray, purpose: int) -> NDArray:
-    """The streams ``(key, purpose)`` of links ``key`` (uint64 arrays), as :func:`uniforms` makes them."""
-    with np.errstate(over="ignore"):
-        return stream(np.asarray(key, dtype=np.uint64), np.asarray(purpose + 1, dtype=np.uint64))
+        return np.asarray(unit_open(purpose_stream(key, purpose), np.asarray(m, dtype=np.uint64)), dtype=np.float64)
 
 
 def ordinals(first: NDArray, spacing: NDArray, m: NDArray) -> NDArray:
