@@ -263,3 +263,17 @@ def test_sweep_run_dedupe_tells_a_one_step_hold_in_seconds_from_no_hold_under_co
     # ... but not at dt / 2 and dt / 4, so --converge checks both
     checked = make_plan(STUDY, [*sets, "run.converge=true"], dict(grid), 1, False)
     assert sum(len(t.variants) for t in make_tasks(checked.cells, checked.scenarios, batch_size=4)) == 2
+
+
+def test_step_trend_extrapolates_only_first_order() -> None:
+    from sim.results.convergence import step_trend
+
+    # Algorithm 1's figures at 2.5e-4, 1.25e-4, 6.25e-5 (the issue's): ratio (0.016 / 0.007) is 2.3, first order.
+    t = step_trend([2.5e-4, 1.25e-4, 6.25e-5], [0.365, 0.349, 0.342])
+    assert t["direction"] == "falls" and t["first_order"]
+    assert t["estimate"] == pytest.approx(0.335, abs=1e-3)
+    flat_ish = step_trend([1e-3, 5e-4, 2.5e-4], [0.5, 0.3, 0.29])  # ratio 20: not first order, no estimate
+    assert not flat_ish["first_order"] and flat_ish["estimate"] is None and flat_ish["ratio"] == pytest.approx(20)
+    assert step_trend([1e-3, 5e-4, 2.5e-4], [0.1, 0.2, 0.15])["direction"] == "mixed"
+    missing = step_trend([1e-3, 5e-4], [None, 0.2])
+    assert missing["direction"] is None and missing["changes"] == [None] and missing["estimate"] is None

@@ -255,3 +255,57 @@ def convergence(
         metrics.insert(0, first)
     scale = float(np.nanmax(np.abs(results[-1].r_avg))) if results else math.nan
     return judge([scn.run.dt / f for f in factors], metrics, scale, tol, step_notes(scn, factors))
+
+
+RICHARDSON_RATIO = (1.6, 2.5)
+"""The ratio of successive differences read as first order (2 in the limit): only then is an estimate given."""
+
+
+def step_trend(dts: Sequence[float], values: Sequence[float | None]) -> dict[str, Any]:
+    """How a number moves as the step halves: its changes, their direction, and where first order, its limit.
+
+    Parameters
+    ----------
+    dts : sequence of float
+        The steps, coarsest first, each half the one before.
+    values : sequence of float or None
+        The number at each step (None or non-finite where it was not found).
+
+    Returns
+    -------
+    dict
+        ``dt`` and ``values`` as given; ``changes`` (each value minus the one before, None where
+        either is missing); ``direction`` (``"falls"``, ``"rises"``, ``"mixed"``, ``"flat"`` or None) as
+        dt shrinks; ``ratio`` of the last two changes (None with fewer than three values);
+        ``first_order`` when that ratio lies in :data:`RICHARDSON_RATIO`; and ``estimate``, the
+        Richardson extrapolation ``v_n + (v_n - v_{n-1})`` to dt = 0, only when first order.
+    """
+    vals = [float(v) if v is not None and math.isfinite(float(v)) else None for v in values]
+    changes: list[float | None] = [
+        None if a is None or b is None else b - a for a, b in zip(vals[:-1], vals[1:], strict=True)
+    ]
+    known = [c for c in changes if c is not None]
+    if not known or len(known) < len(changes):
+        direction = None
+    elif all(c == 0 for c in known):
+        direction = "flat"
+    elif all(c <= 0 for c in known):
+        direction = "falls"
+    elif all(c >= 0 for c in known):
+        direction = "rises"
+    else:
+        direction = "mixed"
+    ratio = None
+    if len(changes) >= 2 and changes[-1] is not None and changes[-2] is not None and changes[-1] != 0:
+        ratio = changes[-2] / changes[-1]  # type: ignore[operator]
+    first_order = ratio is not None and RICHARDSON_RATIO[0] <= ratio <= RICHARDSON_RATIO[1]
+    estimate = vals[-1] + changes[-1] if first_order else None  # type: ignore[operator]
+    return {
+        "dt": list(dts),
+        "values": vals,
+        "changes": changes,
+        "direction": direction,
+        "ratio": ratio,
+        "first_order": bool(first_order),
+        "estimate": estimate,
+    }
