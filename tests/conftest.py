@@ -1,11 +1,19 @@
-"""Fixtures shared by the multi-process tests."""
+"""Fixtures shared by the multi-process tests, and the suite's environment.
+
+``HETDAT_STEP_CHECK=0``: the suite calls ``hetdat sim`` hundreds of times, and its default step
+check (a rerun at dt / 2) would double each; the summaries then say the step was not checked
+and why. The tests of the check itself (tests/test_step_check.py) unset it.
+"""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import psutil
 import pytest
+
+os.environ["HETDAT_STEP_CHECK"] = "0"  # inherited by every CLI call and subprocess of the suite
 
 
 def children() -> list[psutil.Process]:

@@ -21,9 +21,15 @@ def _add_sim(sub: Subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
     p.add_argument("--force", action="store_true", help="try a team this machine likely cannot hold (see README)")
-    p.add_argument(
+    check = p.add_mutually_exclusive_group()
+    check.add_argument(
         "--converge",
         action="store_true",
-        help="rerun at dt/2 and dt/4 (durations kept in seconds) and write the convergence block (as run.converge)",
+        help="check the step down to dt/4 always (as run.converge=true; the default stops at dt/2 when it agrees)",
+    )
+    check.add_argument(
+        "--no-check",
+        action="store_true",
+        help="skip the default step check (a rerun at dt/2); the summary then says the step was not checked",
     )
     p.set_defaults(func=lazy("sim.engine.command", "sim_command"))

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,11 +35,41 @@ def progress_printer(label: str) -> Callable[[float], None] | None:
     return show
 
 
-def run_in_process(scn: Scenario, out: Path | None, figure: bool = True, converge: bool = False) -> dict[str, Any]:
+STEP_CHECK_ENV = "HETDAT_STEP_CHECK"
+"""Set to ``0`` to skip ``hetdat sim``'s default step check (the test suite does, in tests/conftest.py)."""
+
+
+def step_check_plan(args: argparse.Namespace, scn: Scenario) -> tuple[bool | str, str | None]:
+    """Which step check ``hetdat sim`` runs, and why none when none.
+
+    ``(True, None)``: down to dt / 4; ``("adaptive", None)``: dt / 4 only where dt and dt / 2
+    disagree; ``(False, why)``: skipped, with the reason.
+
+    The command line wins over the file, the file over the environment: ``--no-check``, then
+    ``run.converge = false``, then ``--converge`` or ``run.converge = true`` (the full check, as
+    before the check was the default), then ``HETDAT_STEP_CHECK=0``.
+    """
+    if getattr(args, "no_check", False):
+        return False, "--no-check was given"
+    if scn.run.converge is False:
+        return False, "run.converge = false in the scenario"
+    if getattr(args, "converge", False) or scn.run.converge:
+        return True, None
+    if os.environ.get(STEP_CHECK_ENV, "").strip() == "0":
+        return False, f"{STEP_CHECK_ENV}=0 in the environment (the test suite sets it; its own tests check the step)"
+    return "adaptive", None
+
+
+def run_in_process(
+    scn: Scenario, out: Path | None, figure: bool = True, converge: bool | str = False, skip_why: str | None = None
+) -> dict[str, Any]:
     """Simulate ``scn`` in process, write its outputs (if ``out``), return the summary.
 
-    With ``converge`` (or ``run.converge``) the run is redone at dt / 2 and dt / 4
-    (:func:`sim.results.convergence.convergence`) and the summary gets its ``convergence`` block.
+    With ``converge`` the run is redone at finer steps (:func:`sim.results.convergence.convergence`:
+    True is dt / 2 and dt / 4, ``"adaptive"`` dt / 4 only where dt and dt / 2 disagree) and the
+    summary gets its ``convergence`` block; without it, ``skip_why`` (when given) is written there
+    as ``{"checked": false, "why": skip_why}``. A diverged or interrupted run is not checked (a
+    finer step does not check a result that is not there), and says so.
     """
     show = progress_printer(f"simulating {scn.name}")
     stop = threading.Event()
@@ -50,20 +82,40 @@ def run_in_process(scn: Scenario, out: Path | None, figure: bool = True, converg
     if show is not None:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     summ = summary(scn, res, {"engine": "in-process"})
+    if converge and (res.diverged or not res.complete):
+        why = "the run diverged" if res.diverged else "the run was interrupted"
+        summ["convergence"] = {"checked": False, "why": f"{why}: there is no result at dt to check"}
+    elif not converge and skip_why is not None:
+        summ["convergence"] = {"checked": False, "why": skip_why}
     # The run's own outputs first, so a Ctrl-C during the reruns still leaves what ran.
     if out is not None:
         write_outputs(out, scn, res, summ, figure)
-    if (converge or scn.run.converge) and res.complete:
-        if show is not None:
-            print(f"  convergence: rerunning {scn.name} at dt/2 and dt/4", file=sys.stderr)
-        try:
-            summ["convergence"] = convergence(scn, first=summ["metrics"])
-        except KeyboardInterrupt:
-            summ["convergence"] = {"converged": None, "interrupted": True}
-            _rewrite_summary(out, summ)
-            raise
-        _rewrite_summary(out, summ)
+    if converge and "convergence" not in summ:
+        summ["convergence"] = _check(scn, summ, out, full=converge is True)
     return summ
+
+
+def _check(scn: Scenario, summ: dict[str, Any], out: Path | None, full: bool) -> dict[str, Any]:
+    """The step check of a written run, its cost printed before (from the run's wall time) and after."""
+    wall, dt = summ["wall_time_s"], scn.run.dt
+    later = "and" if full else "and, only if they disagree,"
+    print(
+        f"hetdat sim: checking the step: rerunning at dt/2 = {dt / 2:g} s (about {2 * wall:.1f} s) {later} at "
+        f"dt/4 = {dt / 4:g} s (about {4 * wall:.1f} s more); --no-check skips it",
+        file=sys.stderr,
+    )
+    start = time.perf_counter()
+    try:
+        conv = convergence(scn, first=summ["metrics"], adaptive=not full)
+    except KeyboardInterrupt:
+        summ["convergence"] = {"converged": None, "interrupted": True}
+        _rewrite_summary(out, summ)
+        raise
+    verdict = "converged" if conv.get("converged") else "NOT converged"
+    print(f"hetdat sim: the step check took {time.perf_counter() - start:.1f} s: {verdict}", file=sys.stderr)
+    summ["convergence"] = conv
+    _rewrite_summary(out, summ)
+    return conv
 
 
 def _rewrite_summary(out: Path | None, summ: dict[str, Any]) -> None:
@@ -76,19 +128,28 @@ def sim_command(args: argparse.Namespace) -> int:
     """``hetdat sim``: simulate in process, write the outputs, print the summary.
 
     The run's memory and length are checked (:func:`sim.scenario.budget.check`) and its output
-    folder created and probed (:func:`sim.results.paths.output_dir`) before anything runs.
+    folder created and probed (:func:`sim.results.paths.output_dir`) before anything runs. The
+    step is checked by default (:func:`step_check_plan`); a run whose check says it is not
+    converged exits 1, as a diverged one. ``run.dt = "auto"`` chooses the step first
+    (:func:`sim.engine.autostep.auto_command`).
     """
     if not getattr(args, "force", False):  # before the file is parsed in full (budget.prescan)
         budget.prescan_check(args.scenario, args.overrides, mode="sim")
     scn = load(args.scenario, args.overrides)
+    if scn.run.dt_auto:
+        from sim.engine.autostep import auto_command
+
+        return auto_command(args, scn)
     budget.check(scn, mode="sim", figure=not args.no_figure)
-    converge = bool(getattr(args, "converge", False)) or scn.run.converge
+    converge, skip_why = step_check_plan(args, scn)
     if converge and not getattr(args, "force", False):
         check_finest(scn)
     out = output_dir(args.out, scn.name)
     if sys.stderr.isatty():  # as the progress line: a script reads them in summary.json, a person sees them now
         for w in scn.accuracy:
             print(f"hetdat sim: accuracy: {w}", file=sys.stderr)
-    summ = run_in_process(scn, out, figure=not args.no_figure, converge=converge)
+    summ = run_in_process(scn, out, figure=not args.no_figure, converge=converge, skip_why=skip_why)
     show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
+    if (summ.get("convergence") or {}).get("converged") is False:
+        return 1  # not converged: a script must not take it as a result
     return 0 if summ["complete"] else 130

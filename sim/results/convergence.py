@@ -231,7 +231,11 @@ def judge(
 
 
 def convergence(
-    scn: Scenario, first: dict[str, Any] | None = None, tolerance: float | None = None, factors: Sequence[int] = FACTORS
+    scn: Scenario,
+    first: dict[str, Any] | None = None,
+    tolerance: float | None = None,
+    factors: Sequence[int] = FACTORS,
+    adaptive: bool = False,
 ) -> dict[str, Any]:
     """Run ``scn`` at ``dt / f`` for each of ``factors`` and judge the tail metrics.
 
@@ -245,16 +249,71 @@ def convergence(
         ``run.converge_tolerance`` when None.
     factors : sequence of int
         Whole numbers, ascending, the first 1.
+    adaptive : bool
+        Stop at the first finer level that agrees with the one before (``hetdat sim``'s default
+        check: dt / 4 is run only where dt and dt / 2 disagree); otherwise every factor is run.
+
+    Returns
+    -------
+    dict
+        :func:`judge`'s block over the levels run, with ``checked`` (True), ``worst_metric`` (the
+        metric that moved most, None when none could be compared) and ``step_trend`` (per metric,
+        :func:`step_trend` over the levels run).
     """
     tol = scn.run.converge_tolerance if tolerance is None else tolerance
-    todo = [f for f in factors if not (f == 1 and first is not None)]
-    levels = [rescale(scn, f) for f in todo]
-    results = [simulate(s) for s in levels]
-    metrics = [metrics_of(s, r) for s, r in zip(levels, results, strict=True)]
-    if first is not None and 1 in factors:
-        metrics.insert(0, first)
-    scale = float(np.nanmax(np.abs(results[-1].r_avg))) if results else math.nan
-    return judge([scn.run.dt / f for f in factors], metrics, scale, tol, step_notes(scn, factors))
+    notes = step_notes(scn, factors)
+    if any("different draws" in n for n in notes):
+        # said, not hidden: a bare tolerance on two different realizations can pass or fail by chance
+        notes.append(
+            "the levels are judged at the bare tolerance, not against the seeds' interval (not built): "
+            "rerun with several run.seed values to see how far the seeds alone move the metrics"
+        )
+    done: list[int] = []
+    metrics: list[dict[str, Any]] = []
+    scale = math.nan
+    for f in factors:
+        if f == 1 and first is not None:
+            m = first
+        else:
+            level = rescale(scn, f)
+            res = simulate(level)
+            m = metrics_of(level, res)
+            scale = float(np.nanmax(np.abs(res.r_avg))) if res.r_avg.size else math.nan
+        done.append(f)
+        metrics.append(m)
+        if adaptive and len(done) >= 2:
+            if judge([scn.run.dt / g for g in done], metrics, scale, tol)["converged"]:
+                break
+    block = judge([scn.run.dt / f for f in done], metrics, scale, tol, notes)
+    return {**block, "checked": True, **trends(block)}
+
+
+def trends(block: dict[str, Any]) -> dict[str, Any]:
+    """The ``worst_metric`` and per-metric ``step_trend`` of a :func:`judge` block."""
+    worst, most = None, -1.0
+    for k, row in block["relative_change"].items():
+        for c in row:
+            if c is not None and c > most:
+                worst, most = k, c
+    out = {}
+    for k, v in block["metrics"].items():
+        tr = step_trend(block["dt"], v)
+        out[k] = {**tr, "no_estimate_why": no_estimate_why(tr)}
+    return {"worst_metric": worst, "step_trend": out}
+
+
+def no_estimate_why(trend: dict[str, Any]) -> str | None:
+    """Why :func:`step_trend` gave no Richardson estimate (None when it gave one)."""
+    if trend["estimate"] is not None:
+        return None
+    if any(v is None for v in trend["values"]):
+        return "a level has no value (diverged or not found)"
+    if len(trend["values"]) < 3:
+        return "only two levels were run (dt and dt / 2 agreed): the order needs three"
+    if trend["ratio"] is None:
+        return "the last change is zero: nothing to extrapolate"
+    lo, hi = RICHARDSON_RATIO
+    return f"the ratio of successive changes is {trend['ratio']:.3g}, not near 2 ({lo:g}-{hi:g}): not first order"
 
 
 RICHARDSON_RATIO = (1.6, 2.5)

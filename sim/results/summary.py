@@ -169,6 +169,8 @@ def print_summary(summ: dict[str, Any], file: Any = None) -> None:
     f = file or sys.stdout
     m = summ["metrics"]
     o = summ["options"]
+    for line in step_lines(summ):  # the verdict on the step first: an unconverged number is said first
+        print(line, file=f)
     eps = f" eps={o['eps']:.3g}{' (auto)' if o.get('eps_auto') else ''}" if o["sign"] == "sat" else ""
     print(
         f"{summ['scenario']}: Algorithm {summ['algorithm']}, mode {summ['mode']} "
@@ -201,15 +203,34 @@ def print_summary(summ: dict[str, Any], file: Any = None) -> None:
             f"{fmt_value(h)} ({t:.3g})" for h, t in zip(ent["theta_hat_max_abs"], ent["theta_true"], strict=True)
         )
         print(f"  agent {aid}: largest |theta_hat| (true) {shown}", file=f)
+
+
+def step_lines(summ: dict[str, Any]) -> list[str]:
+    """The step check's verdict as printed first: converged or NOT, the worst metric at each dt and its way."""
     conv = summ.get("convergence")
-    if conv:
-        verdict = "converged" if conv["converged"] else "NOT converged"
-        worst = conv.get("worst_relative_change")
-        print(
-            f"  convergence over dt = {', '.join(f'{d:g}' for d in conv['dt'])}: {verdict} "
-            f"(largest relative change {fmt_value(worst)}, tolerance {conv['tolerance']:g})",
-            file=f,
-        )
+    if not conv:
+        return []
+    if conv.get("checked") is False:
+        return [f"step not checked: {conv.get('why')}"]
+    if conv.get("interrupted"):
+        return ["step check interrupted: whether the result holds at a finer step is not known"]
+    dts = ", ".join(f"{d:g}" for d in conv["dt"])
+    worst, tol = conv.get("worst_metric"), conv["tolerance"]
+    if worst is None:
+        head = "NOT converged" if not conv["converged"] else "converged"
+        return [f"{head} in dt over dt = {dts} s: no tail metric could be compared (diverged: {conv['diverged']})"]
+    trend = conv["step_trend"][worst]
+    values = ", ".join(fmt_value(v) for v in trend["values"])
+    moved = fmt_value(conv["worst_relative_change"])
+    if conv["converged"]:
+        head = f"converged in dt: every tail metric moved by at most {moved} (tolerance {tol:g})"
+    else:
+        head = f"NOT converged in dt: {worst} moved by {moved}, more than the tolerance {tol:g}"
+    est = trend["estimate"]
+    limit = f"Richardson estimate {fmt_value(est)}" if est is not None else f"no estimate: {trend['no_estimate_why']}"
+    lines = [head, f"  {worst} at dt = {dts} s: {values} ({trend['direction']} as dt shrinks; {limit})"]
+    lines += [f"  step check note: {n}" for n in conv.get("notes", [])]
+    return lines
 
 
 def show_summary(summ: dict[str, Any], out: str | Path, figure: bool, as_json: bool) -> None:

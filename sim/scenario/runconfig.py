@@ -10,6 +10,15 @@ from agents.model.spec import TIME_MODES
 from agents.node.settings import ON_AGENT_LOSS
 from sim.scenario.fields import ScenarioError, as_choice, as_int, as_number, check_keys, whole_steps
 
+AUTO_START = 1e-3
+"""The first step ``run.dt = "auto"`` tries; each next one is half the one before."""
+
+AUTO_LEVELS = 7
+"""``run.dt = "auto"`` tries ``AUTO_START / 2**k`` for k = 0 .. ``AUTO_LEVELS - 1`` (down to 1.5625e-5 s)."""
+
+AUTO_FINEST = AUTO_START / 2 ** (AUTO_LEVELS - 1)
+"""The finest step ``run.dt = "auto"`` may choose: a duration that must be whole steps is validated against it."""
+
 _RUN_KEYS = (
     "T",
     "dt",
@@ -36,7 +45,10 @@ class RunConfig:
     T : float
         Duration in seconds, > 0.
     dt : float
-        Fixed step, > 0 and <= T.
+        Fixed step, > 0 and <= T. For ``run.dt = "auto"`` it is :data:`AUTO_FINEST` until the step
+        is chosen (:mod:`sim.engine.autostep`): the finest step the search may choose, so that every
+        duration that must be a whole number of steps (``period_s``, ``every_s``, ``control_period_s``)
+        is one at every candidate that can hold it, and a default ``sample_dt`` never under-samples.
     tail_from : float
         Start of the window over which tail metrics are taken, in [0, T].
     seed : int
@@ -56,15 +68,19 @@ class RunConfig:
         What a networked run does when an agent process dies (its liveliness
         token goes): its neighbours go on without it, or every agent stops at
         once with an error naming it.
-    converge : bool
-        ``hetdat sim`` reruns at dt / 2 and dt / 4 and writes the ``convergence`` block
-        (as ``--converge``).
+    converge : bool or None
+        ``hetdat sim`` checks its step (reruns at dt / 2, and dt / 4 where the first pair
+        disagrees) unless this is false. None (the key absent) is the default check, which the
+        test suite can turn off (``HETDAT_STEP_CHECK=0``); true asks for it explicitly (as
+        ``--converge``: down to dt / 4 always); false skips it (as ``--no-check``).
     converge_tolerance : float
         Largest relative change of a tail metric between consecutive steps of a converged run.
     control_period_s : float or None
         Every agent's control period in seconds unless it gives its own ``period`` or
         ``period_s`` (a digital controller at ``1 / control_period_s`` Hz on a plant
         integrated at ``dt``); None: every step.
+    dt_auto : bool
+        ``run.dt = "auto"``: ``hetdat sim`` chooses the step (:mod:`sim.engine.autostep`).
     """
 
     T: float = 100.0
@@ -77,9 +93,10 @@ class RunConfig:
     telemetry_every: int = 100
     max_miss_fraction: float = 0.01
     on_agent_loss: str = "continue"
-    converge: bool = False
+    converge: bool | None = None
     converge_tolerance: float = 0.05
     control_period_s: float | None = None
+    dt_auto: bool = False
 
     @property
     def n_steps(self) -> int:
@@ -102,7 +119,9 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     check_keys(tab, _RUN_KEYS, "run")
     d = RunConfig()
     T = as_number(tab.get("T", d.T), "run.T")
-    dt = as_number(tab.get("dt", d.dt), "run.dt")
+    dt_auto = tab.get("dt") == "auto"
+    # "auto": every duration is validated at the finest step the search may choose (see RunConfig.dt)
+    dt = AUTO_FINEST if dt_auto else as_number(tab.get("dt", d.dt), "run.dt", 'a step in seconds or "auto"')
     if not T > 0:
         raise ScenarioError(f"run.T: must be > 0, got {T!r}")
     if not dt > 0:
@@ -130,7 +149,7 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
         raise ScenarioError(f"run.max_miss_fraction: must lie in [0, 1], got {miss!r}")
     loss = as_choice(tab.get("on_agent_loss", d.on_agent_loss), "run.on_agent_loss", ON_AGENT_LOSS)
     converge = tab.get("converge", d.converge)
-    if not isinstance(converge, bool):
+    if converge is not None and not isinstance(converge, bool):
         raise ScenarioError(f"run.converge: expected true or false, got {converge!r}")
     tol = as_number(tab.get("converge_tolerance", d.converge_tolerance), "run.converge_tolerance")
     if not 0 < tol < 1:
@@ -138,4 +157,4 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     control = None
     if "control_period_s" in tab:
         control = float(whole_steps(tab["control_period_s"], dt, "run.control_period_s")) * dt
-    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control)
+    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control, dt_auto)
