@@ -32,7 +32,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim.engine",),
     ("sim.results",),
     # ``hetdat sim`` drives the engine and writes the results
-    ("sim.engine.command",),
+    ("sim.engine.command", "sim.engine.autostep"),
     ("sim.record",),
     ("sim.net",),
     ("sim.study",),

@@ -63,7 +63,8 @@ def _converge(tmp_path: Path, *sets: str) -> dict:
 
 def test_converge_flags_algorithm_1_with_a_2_step_hold(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # The study's Algorithm 1 with a 2 ms sensing hold at the former auto width, pinned: 0.251, 0.321, 0.552.
-    assert main(_converge(tmp_path, "network.sensing.every=2", "algorithm.eps=0.0625")) == 0
+    # not converged: the run exits 1 (a script must not take it as a result), its outputs still written
+    assert main(_converge(tmp_path, "network.sensing.every=2", "algorithm.eps=0.0625")) == 1
     conv = json.loads(capsys.readouterr().out)["convergence"]
     assert conv["dt"] == [1e-3, 5e-4, 2.5e-4] and conv["converged"] is False
     err = conv["metrics"]["tracking_error_max_tail"]
@@ -84,7 +85,8 @@ def test_the_run_table_setting_converges_too(tmp_path: Path, capsys: pytest.Capt
     assert main([*argv, "--set", "run.T=2", "--set", "run.tail_from=1", "--set", "run.converge=true"]) == 0
     assert "convergence" in json.loads(capsys.readouterr().out)
     assert main([*argv, "--set", "run.T=2", "--set", "run.tail_from=1"]) == 0
-    assert "convergence" not in json.loads(capsys.readouterr().out)
+    # without it the suite's HETDAT_STEP_CHECK=0 skips the default check, and the summary says so
+    assert json.loads(capsys.readouterr().out)["convergence"]["checked"] is False
 
 
 def test_a_delay_that_is_whole_steps_only_at_the_finer_step_is_noted() -> None:
@@ -110,7 +112,7 @@ def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path
     for alg, r in by_alg.items():
         sets = [*short, f"algorithm.id={alg}", "network.sensing.every_s=0.002", "network.comm.delay.value=0.002"]
         capsys.readouterr()
-        assert main(_converge(tmp_path / f"sim{alg}", *sets)) == 0
+        assert main(_converge(tmp_path / f"sim{alg}", *sets)) == (0 if r["converged"] else 1)  # unconverged: 1
         conv = json.loads(capsys.readouterr().out)["convergence"]
         assert r["converged"] is conv["converged"]
         assert r["converge_worst_change"] == pytest.approx(conv["worst_relative_change"], rel=1e-9)

@@ -34,6 +34,7 @@ from sim.net.ports import check_endpoint
 from sim.results.paths import default_out
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import load
+from sim.scenario.runconfig import require_step
 
 if TYPE_CHECKING:
     from agents.transport.session import Security
@@ -49,6 +50,7 @@ def agent_command(args: argparse.Namespace) -> int:
     from agents.node import process as node
 
     scn = load(args.scenario, args.overrides)
+    require_step(scn.run, "hetdat agent")
     spec = scn.agent(args.id)
     connect = [check_endpoint(e, "--connect") for e in (args.connect or [])]
     listen = [check_endpoint(e, "--listen") for e in (args.listen or [])]

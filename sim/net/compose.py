@@ -67,6 +67,7 @@ from sim.results.paths import default_out
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, load
 from sim.scenario.overrides import apply_override
+from sim.scenario.runconfig import require_step
 
 COMPOSE_NAME = "docker-compose.yml"
 IMAGE = "hetdat:latest"
@@ -470,6 +471,7 @@ def _file_keys(node: Any) -> list[str]:
 def compose_command(args: argparse.Namespace) -> int:
     """``hetdat compose SCENARIO``: write the compose file(s) and say how to start them."""
     scn = load(args.scenario, args.overrides)
+    require_step(scn.run, "hetdat compose")
     place = read_hosts(args.hosts, scn, args.port) if args.hosts else single_host(scn, args.port)
     if args.one_shot_secrets and len(place.hosts) > 1:
         raise ScenarioError("--one-shot-secrets: one host only (each host needs its own credentials); drop --hosts")

@@ -56,6 +56,7 @@ from sim.net.start import retry_peer_start, start_retry_notes
 from sim.scenario.budget import check as check_budget
 from sim.scenario.budget import prescan_check
 from sim.scenario.model import Scenario, load
+from sim.scenario.runconfig import require_step
 
 
 def launch(scenario: str | Path, overrides: Sequence[str] = (), **options: Any) -> dict[str, Any]:
@@ -89,6 +90,7 @@ def run(opts: RunOptions) -> dict[str, Any]:
     if not opts.force:  # before the file is parsed in full: a million agents take minutes to parse
         prescan_check(opts.scenario, opts.overrides, mode="run")
     scn = load(opts.scenario, list(opts.overrides))
+    require_step(scn.run, "hetdat run")
     run_id = check_run_id(opts.run_id or f"run-{secrets.token_hex(4)}")
     check_budget(scn, mode="run", figure=opts.figure, force=opts.force)
     folder = prepare_run_folder(opts, scn, run_id)

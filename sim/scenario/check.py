@@ -22,6 +22,7 @@ from agents.channel.models import ChannelModel
 from agents.model.spec import AgentSpec, Gains
 from sim.scenario import budget
 from sim.scenario.model import Scenario, load
+from sim.scenario.runconfig import AUTO_PLAN
 
 # The gains each algorithm reads (the rest are printed only when an agent sets them).
 _ALGORITHM_GAINS = {1: ("beta", "alpha"), 2: ("eta", "kappa", "gamma", "mu", "alpha")}
@@ -64,6 +65,7 @@ def resolved(scn: Scenario) -> dict[str, Any]:
             "sample_dt": scn.run.sample_dt,
             "seed": scn.run.seed,
             "mode": scn.run.mode,
+            "dt_auto": scn.run.dt_auto,
         },
         "algorithm": {
             "id": scn.algorithm,
@@ -118,10 +120,13 @@ def render(doc: dict[str, Any], path: str, overrides: list[str]) -> str:
     run, alg, graph = doc["run"], doc["algorithm"], doc["graph"]
     sets = "".join(f" --set {o}" for o in overrides)
     lines = [f"{doc['name']}: {path}{sets} is valid (nothing was run)"]
+    dt = '"auto"' if run.get("dt_auto") else f"{run['dt']:g} s ({run['steps']} steps)"
     lines.append(
-        f"  run: T = {run['T']:g} s, dt = {run['dt']:g} s ({run['steps']} steps), tail t >= {run['tail_from']:g} s, "
+        f"  run: T = {run['T']:g} s, dt = {dt}, tail t >= {run['tail_from']:g} s, "
         f"samples every {run['sample_dt']:g} s, seed {run['seed']}, {run['mode']} when networked"
     )
+    if run.get("dt_auto"):
+        lines.append(f"  {AUTO_PLAN}")
     if alg["sign"] == "sat":
         rule = (doc.get("time_model") or {}).get("eps_rule") or ""
         how = f"chosen automatically: {rule.removeprefix('auto: ')}" if alg["eps_auto"] else "as given"

@@ -19,6 +19,16 @@ AUTO_LEVELS = 7
 AUTO_FINEST = AUTO_START / 2 ** (AUTO_LEVELS - 1)
 """The finest step ``run.dt = "auto"`` may choose: a duration that must be whole steps is validated against it."""
 
+AUTO_PLAN = (
+    f'run.dt = "auto": hetdat sim runs {AUTO_START:g} s and {AUTO_START / 2:g} s and compares their tail metrics; '
+    f"where they disagree (beyond run.converge_tolerance) or the coarser diverges, it goes on halving, each run "
+    f"reused, down to {AUTO_FINEST:g} s against {AUTO_FINEST / 2:g} s, and keeps the largest step that agrees with "
+    "its half (recorded in summary.json's dt_choice); when none does it stops with exit 1 and the table of every "
+    f"step tried. Durations that must be whole steps are checked at {AUTO_FINEST:g} s; the time and memory "
+    "budgets at the finest step the search may run"
+)
+"""What a ``run.dt = "auto"`` run will do, as ``hetdat check`` says it."""
+
 _RUN_KEYS = (
     "T",
     "dt",
@@ -109,6 +119,19 @@ class RunConfig:
         return max(1, round(self.sample_dt / self.dt))
 
 
+def require_step(run: RunConfig, command: str) -> None:
+    """Refuse (ScenarioError) a ``run.dt = "auto"`` scenario for ``command``, which needs a step as a number.
+
+    The choice is made in process (``hetdat sim``); a networked run must then be given the chosen
+    step, so that it is the in-process run's twin and every agent process reads the same one.
+    """
+    if run.dt_auto:
+        raise ScenarioError(
+            f'run.dt: "auto" is chosen by hetdat sim, not by {command}: run `hetdat sim SCENARIO` first, read the '
+            f"chosen step (summary.json, dt_choice.chosen), then `{command} SCENARIO --set run.dt=<that step>`"
+        )
+
+
 def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     """The ``[run]`` table validated; a key not given takes :class:`RunConfig`'s default.
 
@@ -121,7 +144,7 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     T = as_number(tab.get("T", d.T), "run.T")
     dt_auto = tab.get("dt") == "auto"
     # "auto": every duration is validated at the finest step the search may choose (see RunConfig.dt)
-    dt = AUTO_FINEST if dt_auto else as_number(tab.get("dt", d.dt), "run.dt", 'a step in seconds or "auto"')
+    dt = AUTO_FINEST if dt_auto else as_number(tab.get("dt", d.dt), "run.dt")
     if not T > 0:
         raise ScenarioError(f"run.T: must be > 0, got {T!r}")
     if not dt > 0:
