@@ -59,4 +59,6 @@ def bench_command(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
         return 0
     print_table(res)
+    # a benchmark times runs and judges no result: the step check of hetdat sim would only time itself
+    print("  step not checked: a benchmark times its runs and reports no result (hetdat sim checks the step)")
     return 0
