@@ -146,6 +146,15 @@ def test_auto_with_no_step_passing_stops_with_exit_1_and_the_table(tmp_path: Pat
     assert all(not c["agree"] for c in choice["comparisons"])
 
 
+def test_auto_starts_at_the_first_step_that_holds_a_control_period_in_seconds(tmp_path: Path, capsys) -> None:
+    sets = ("run.dt=auto", "run.control_period_s=2.5e-4", *SHORT)
+    assert main(sim(tmp_path, *sets)) == 0
+    assert "dt = 0.001 s not tried: run.control_period_s: 0.00025 s is not a whole number" in capsys.readouterr().err
+    choice = json.loads((tmp_path / "summary.json").read_text())["dt_choice"]
+    assert [s["dt"] for s in choice["not_whole_steps"]] == [1e-3, 5e-4]
+    assert choice["tried"][0]["dt"] == 2.5e-4 and choice["chosen"] is not None and choice["chosen"] <= 2.5e-4
+
+
 def test_check_says_what_auto_will_do_and_run_refuses_it(capsys) -> None:
     assert main(["check", str(ARM), "--set", "run.dt=auto"]) == 0
     out = capsys.readouterr().out

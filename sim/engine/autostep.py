@@ -102,6 +102,8 @@ def choose(
         Told one line per level run (the command prints them).
     """
     k0, base, skipped = first_level(loader)
+    for sk in skipped:
+        say(f"dt = {sk['dt']:g} s not tried: {sk['why']}")
     choice = Choice(tolerance, skipped=skipped)
     runs: dict[int, tuple[Scenario, Result]] = {}
 
@@ -166,6 +168,8 @@ def auto_command(args: argparse.Namespace, scn: Scenario) -> int:
     block = choice.block()
     if found is None:
         write_atomic(out / "dt_choice.json", json.dumps(block, indent=2) + "\n", share=True)
+        if args.json:  # a script reads the record on stdout as it would the summary
+            print(json.dumps({"dt_choice": block}, indent=2))
         print_no_step(block)
         print(f"  wrote {out}/dt_choice.json (no summary.json: there is no result)", file=sys.stderr)
         return 1
