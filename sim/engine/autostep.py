@@ -163,6 +163,8 @@ def auto_command(args: argparse.Namespace, scn: Scenario) -> int:
         print(f'hetdat sim: run.dt = "auto": {line}', file=sys.stderr, flush=True)
 
     tol = scn.run.converge_tolerance
+    if getattr(args, "no_check", False) or scn.run.converge is False:
+        say("the step check is not skipped: choosing the step is comparing each step with its half")
     say(f"trying {AUTO_START:g} s and halving until a step agrees with its half ({RULE})")
     choice, found = choose(lambda dt: load(args.scenario, [*args.overrides, f"run.dt={dt!r}"]), tol, say)
     block = choice.block()
