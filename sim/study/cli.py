@@ -43,7 +43,15 @@ def _add_sweep(sub: Subparsers) -> None:
     p.add_argument(
         "--converge",
         action="store_true",
-        help="check every distinct run at dt/2 and dt/4 (as run.converge=true); fills the converged column",
+        help="check every distinct run at dt/2 and dt/4 (not only the crossovers' runs and a sample); fills the "
+        "converged column for every run",
+    )
+    p.add_argument(
+        "--no-check",
+        action="store_true",
+        help="skip the step check (by default the runs each crossover is drawn from, and a seeded 10 %% sample of "
+        "the rest, at most 8, are rerun at dt/2, and at dt/4 where they disagree); the report then says every "
+        "finding is unchecked. HETDAT_STEP_CHECK=0 in the environment skips it too (not --converge)",
     )
     p.set_defaults(func=lazy("sim.study.sweep", "sweep_command"))
 

@@ -94,12 +94,21 @@ def _payload(payload: Any, resolve: Callable[[Any], Any] | None) -> list[dict[st
 
 
 def run_local(
-    tasks: list[Task], jobs: int, stop: threading.Event, on_rows: Callable[[list[dict[str, Any]]], None]
+    tasks: list[Task],
+    jobs: int,
+    stop: threading.Event,
+    on_rows: Callable[[list[dict[str, Any]]], None],
+    fn: Callable[..., list[dict[str, Any]] | None] | None = None,
 ) -> None:
-    """Run ``tasks`` in this process (``jobs`` 1, or one task) or a pool of ``jobs`` spawned processes."""
+    """Run ``tasks`` in this process (``jobs`` 1, or one task) or a pool of ``jobs`` spawned processes.
+
+    ``fn`` (a module-level function, default :func:`run_task`) turns a task into its rows: the
+    step check passes its own, which returns each run's metrics at the finer step.
+    """
+    fn = fn or run_task
     if jobs <= 1 or len(tasks) <= 1:
         for task in tasks:
-            rows = run_task(task, stop)
+            rows = fn(task, stop)
             if rows is None or stop.is_set():
                 raise Interrupted
             on_rows(rows)
@@ -110,7 +119,7 @@ def run_local(
     try:
         for i, task in enumerate(tasks):
             pool.apply_async(
-                run_task, (task,), callback=lambda r, i=i: q.put((i, r)), error_callback=lambda e, i=i: q.put((i, e))
+                fn, (task,), callback=lambda r, i=i: q.put((i, r)), error_callback=lambda e, i=i: q.put((i, e))
             )
         pool.close()
         drain(len(tasks), q, stop, on_rows)

@@ -58,6 +58,8 @@ from typing import Any
 from agents.node.endings import stop_on_signals
 from sim.results.convergence import check_finest
 from sim.scenario import budget
+from sim.scenario.fields import ScenarioError
+from sim.study.check import ENV, check_skipped_by_env, cost_line, skipped, step_check
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
 from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
@@ -242,8 +244,10 @@ def _grid_text(plan: Plan | None) -> str:
     return "; ".join(f"{k} = {len(v)} values" for k, v in plan.grid.items()) + f"; {plan.repeat} seeds"
 
 
-def check_budget(plan: Plan, batch_size: int | None) -> None:
-    """Refuse, before any run, a sweep whose largest run (with its finest rerun under ``--converge``) cannot fit.
+def check_budget(plan: Plan, batch_size: int | None, check: bool = False) -> None:
+    """Refuse, before any run, a sweep whose largest run (with its finest rerun when checked) cannot fit.
+
+    ``check``: the sweep's step check will rerun runs at dt / 4 (:mod:`sim.study.check`).
 
     Raises
     ------
@@ -258,21 +262,58 @@ def check_budget(plan: Plan, batch_size: int | None) -> None:
     budget.check(worst, batch=batch, mode="sim", figure=False)
     if worst.run.converge:
         check_finest(worst, batch)  # a task's variants are rerun as one batch
+    elif check:
+        try:
+            check_finest(worst, batch)
+        except ScenarioError as exc:
+            raise ScenarioError(str(exc).replace("--converge:", "the step check (--no-check skips it):", 1)) from None
+
+
+def _why_no_check(no_check: bool, every: bool, networked: bool) -> str | None:
+    """Why the sweep's step check does not run (None: it runs)."""
+    if no_check:
+        return "--no-check"
+    if networked:
+        return "--networked runs are checked against their in-process twins, not in dt"
+    if not every and check_skipped_by_env():
+        return f"{ENV}=0 in the environment"
+    return None
+
+
+def _run_check(res: Outcome, args: argparse.Namespace, stop: threading.Event, every: bool) -> dict[str, Any] | None:
+    """The step check of the sweep just run (None if stopped); its cost printed."""
+    from sim.study.executors import Interrupted as Stopped
+
+    n_jobs = (os.cpu_count() or 1) if args.jobs is None else args.jobs
+    try:
+        out = step_check(res.plan, res.out, n_jobs, stop, every, args.batch_size, res.wall_s,
+                         log=lambda m: print(f"hetdat sweep: {m}", file=sys.stderr, flush=True))  # fmt: skip
+    except (Stopped, KeyboardInterrupt):
+        return None
+    print(f"hetdat sweep: {cost_line(out)}", file=sys.stderr)
+    bad = [c for c in out["crossovers"] if c["converged"] is not True]
+    if bad:
+        print(f"hetdat sweep: {len(bad)} of {len(out['crossovers'])} crossovers not converged in dt "
+              "(see check.json and hetdat report)", file=sys.stderr)  # fmt: skip
+    return out
 
 
 def sweep_command(args: argparse.Namespace) -> int:
     """``hetdat sweep``: run (or resume) a grid of experiments; exit 130/143 when stopped by SIGINT/SIGTERM."""
     grid = parse_grid_args(args.grid)
-    # --converge is run.converge on every run: each distinct run is redone at dt/2 and dt/4 (a sweep of its own).
-    sets = [*args.overrides, "run.converge=true"] if getattr(args, "converge", False) else args.overrides
-    if getattr(args, "converge", False) and args.networked:
+    every = bool(getattr(args, "converge", False))  # every distinct run redone at dt/2 and dt/4
+    no_check = bool(getattr(args, "no_check", False))
+    if every and args.networked:
         raise SweepError("--converge and --networked: check convergence in process (the networked twin is equal)")
-    plan = make_plan(args.scenario, sets, grid, args.repeat, args.networked)
+    if every and no_check:
+        raise SweepError("--converge and --no-check: choose one (--converge checks every run, --no-check none)")
+    plan = make_plan(args.scenario, args.overrides, grid, args.repeat, args.networked)
+    why_not = _why_no_check(no_check, every, args.networked)
     out = Path(args.out) if args.out else Path("out") / f"{plan.name}-sweep"
     if args.networked and args.cluster:
         raise SweepError("--networked and --cluster: choose one (networked runs are started from this machine)")
     if not args.networked:
-        check_budget(plan, args.batch_size)
+        check_budget(plan, args.batch_size, check=why_not is None)
     stop = threading.Event()
     got: list[int] = []
     for line in plan_warnings(plan):
@@ -280,10 +321,18 @@ def sweep_command(args: argparse.Namespace) -> int:
     previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM), got)
     try:
         res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
+        checked = None
+        if not res.interrupted and why_not is None:
+            checked = _run_check(res, args, stop, every)
+            res.interrupted = checked is None
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
     have = len(res.rows)
+    if why_not is not None and not res.interrupted:
+        skipped(out, why_not)
+        print(f"hetdat sweep: step check skipped ({why_not}): every finding in its report is unchecked in dt",
+              file=sys.stderr)  # fmt: skip
     if res.grown:
         print(f"hetdat sweep: {out} grew to the grid {_grid_text(res.plan)}; its earlier runs are kept",
               file=sys.stderr)  # fmt: skip
