@@ -396,8 +396,9 @@ def cost_line(res: dict[str, Any]) -> str:
     """The check's extra cost in one line, with what it reran and how the sample was drawn."""
     c, s, r = res["cost"], res["sample"], res["reruns"]
     what = ("every distinct run" if res["how"] == "every run" else
-            f"the {res['crossover_runs']} distinct runs the crossovers are drawn from and a seeded sample of {s['drawn']} of "
-            f"the other {s['of']} distinct runs ({s['fraction']:.0%}, at most {s['cap']}, seed {s['seed']})")  # fmt: skip
+            f"the {res['crossover_runs']} distinct runs the crossovers are drawn from and a seeded sample of "
+            f"{s['drawn']} of the other {s['of']} distinct runs ({s['fraction']:.0%}, at most {s['cap']}, "
+            f"seed {s['seed']})")  # fmt: skip
     extra = f", +{c['wall_s'] / c['sweep_wall_s']:.0%} of the sweep's time" if c.get("sweep_wall_s") else ""
     return (f"step check: {what}: {r['dt/2']} distinct runs rerun at dt/2 and {r['dt/4']} at dt/4; "
             f"{c['wall_s']:.1f} s{extra}, {c['steps'] / max(1, c['sweep_steps']):.1f}x the sweep's steps")  # fmt: skip
