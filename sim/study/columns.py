@@ -50,10 +50,11 @@ def _column_docs() -> dict[str, str]:
             "diverged_at": "time of the first diverged sample, s (None if it did not diverge)",
             "complete": "whether the run reached T",
             "steps_done": "Euler steps run",
-            "converged": "with --converge (run.converge): whether every tail metric moved by at most "
-            "run.converge_tolerance (5 %) from dt to dt/2 to dt/4, durations kept in seconds "
-            "(summary.json convergence.converged); None when not checked",
-            "converge_worst_change": "with --converge: the largest relative change of a tail metric between "
+            "converged": "for a run the step check reran (by default the runs of each crossover and a seeded "
+            "sample of the rest; every run with --converge): whether every tail metric moved by at most "
+            "run.converge_tolerance (5 %) from dt to dt/2 (to dt/4 where rerun there), durations kept in seconds "
+            "(check.json; summary.json convergence.converged); None when not checked",
+            "converge_worst_change": "for a checked run: the largest relative change of a tail metric between "
             "consecutive steps (convergence.worst_relative_change)",
         }
     )

@@ -13,6 +13,7 @@ import numpy as np
 from sim.study import figures
 from sim.study.dataset import Sweep, stat
 from sim.study.grid import MISSING
+from sim.study.report.marks import mark_convergence
 from sim.study.report.runs import same_value, seeds_per_cell
 from sim.study.report.text import LINKS_KEY, LOSS_KEY, MEAN, METRIC_NAMES, TRACK, Section, fmt, held_text, one_way_loss
 
@@ -83,7 +84,7 @@ def asym_section(
                     fixed = {**held, lkey: v} | ({LOSS_KEY: p_sym} if p_sym is not None else {})
                     st = stat(sw.where(alg, fixed), metric)
                     if st.n:
-                        pts.append((x, st, marker, v))
+                        pts.append((x, st, marker, v, fixed))
                 colour = f"C{n}"
                 every = f"every link's loss {p_sym:g}" if p_sym is not None else "the scenario's loss on every link"
                 drawn = [p for p in pts if not math.isnan(p[0])]
@@ -92,7 +93,7 @@ def asym_section(
                 h = np.array([0.0 if p[1].half is None else p[1].half for p in drawn])
                 ax.plot(x_arr, m, "-", color=colour, label=f"Alg. {alg}, {every}")
                 ax.fill_between(x_arr, np.maximum(m - h, 0), m + h, color=colour, alpha=0.2, lw=0)
-                for x, st, marker, _ in drawn:
+                for x, st, marker, *_ in drawn:
                     ax.plot([x], [np.nan if st.mean is None else st.mean], "o" if marker == "symmetric" else "s",
                             color=colour, mfc="white" if marker == "symmetric" else colour)  # fmt: skip
                 sym_pt = next((p for p in pts if p[2] == "symmetric"), None)
@@ -102,7 +103,7 @@ def asym_section(
                     continue
                 if sym_pt is None:
                     missing_base = True
-                for x, st, marker, v in pts:
+                for x, st, marker, v, _ in pts:
                     if marker != "one-way":
                         continue
                     base_m = sym_pt[1].mean if sym_pt else None
@@ -117,10 +118,11 @@ def asym_section(
                     base_txt = (f"{fmt(sym_pt[1].mean)} with both directions alike and " if sym_pt
                                 else "(no symmetric run in the folders) ")  # fmt: skip
                     lead = f"loss {p_sym:g} on every link" if p_sym is not None else "the scenario's loss on every link"
-                    facts.append(
-                        f"Algorithm {alg}, {lead}: the tail mean error is {base_txt}"
-                        f"{fmt(worst[1].mean)} when one direction loses {worst[0]:g} instead."
-                    )
+                    fact = (f"Algorithm {alg}, {lead}: the tail mean error is {base_txt}"
+                            f"{fmt(worst[1].mean)} when one direction loses {worst[0]:g} instead.")  # fmt: skip
+                    # marked by the check of exactly the runs its two numbers come from
+                    own = sw.where(alg, worst[4]) + (sw.where(alg, sym_pt[4]) if sym_pt else [])
+                    facts += mark_convergence(own, [fact])
         ax.set_xlabel(figures.wrapped(f"loss probability of the overridden direction ({links})", 4.5, 10))
         ax.set_ylabel(METRIC_NAMES[metric])
         ax.grid(alpha=0.3)

@@ -31,7 +31,9 @@ def convergence_section(sw: Sweep) -> Section | None:
     bad = sum(1 for r in runs if not r["converged"])
     text = (
         f"{len(runs)} distinct runs (standing for {n_checked} of the data set's {len(sw.rows)} rows) were redone "
-        f"at dt / 2 and dt / 4 with every duration kept in seconds (`hetdat sweep --converge`); {bad} moved by more "
+        f"at dt / 2, and at dt / 4 where their pair disagreed or their crossover moved, with every duration kept in "
+        "seconds (the sweep's step check: the runs of each crossover and a seeded sample of the rest; "
+        f"`hetdat sweep --converge` redoes every run at both); {bad} moved by more "
         "than their tolerance or diverged. The worst change is the largest relative change of a tail metric "
         "(tracking max and RMS, mean, consensus) between consecutive steps. Algorithm 1 reads only the sensing "
         "channel and Algorithm 2 only the comm channel: a run is listed once, with the other channel's values as -."

@@ -6,9 +6,10 @@ from typing import Any
 
 from sim.study.crossover import Found, crossover_keys
 from sim.study.dataset import Sweep
+from sim.study.report.checked import crossover_check, crossover_mark, crossovers_mark, diverged_cells, folder_checks
 from sim.study.report.marks import mark_convergence, short_mark
 from sim.study.report.runs import rows_at, same_value
-from sim.study.report.text import Section, fmt_x, held_text, short_key
+from sim.study.report.text import Section, fmt, fmt_x, held_text, short_key
 
 
 def _held_short(sw: Sweep, held: dict[str, Any]) -> str:
@@ -38,13 +39,43 @@ def crossing_text(f: Found) -> str:
     return text
 
 
+def _cell_mark(checks: list[dict[str, Any]], f: Found, sw: Sweep) -> str:
+    """A table cell's mark: a crossover's own check; else the runs' check."""
+    if not f.result.crosses:
+        return short_mark(rows_at(sw, f.held))
+    c = crossover_check(checks, f)
+    if c is None:
+        return "not checked"
+    return "yes" if c.get("converged") is True else "**no**: " + ", ".join(fmt_x(f.key, v) for v in c["values"])
+
+
 def _lower_text(f: Found) -> str:
     r = f.result
+    if any(n == len(f.points) for n in diverged_cells(f).values()):
+        return "no winner (an algorithm diverged in every cell)"
     if r.lower_first is None:
         return "-"
     if not r.crosses:
         return f"Algorithm {r.lower_first} is lower throughout"
     return f"Algorithm {r.lower_first} is lower below it"
+
+
+def _broke_text(f: Found) -> tuple[str, bool]:
+    """What broke along ``f``, said first: ``Algorithm 1 diverged in 5 of 5 cells: ...``; and whether one always did."""
+    n = len(f.points)
+    div = diverged_cells(f)
+    every = [a for a in (1, 2) if div[a] == n]
+    some = [a for a in (1, 2) if 0 < div[a] < n]
+    if len(every) == 2:
+        return f"Both algorithms diverged in every one of the {n} cells: no crossover can be stated.", True
+    if every:
+        a, b = every[0], 3 - every[0]
+        vals = [p[f"e{b}"] for p in f.points if p[f"e{b}"] is not None]
+        rng = f" ({fmt(min(vals))} to {fmt(max(vals))})" if vals else ""
+        return (f"Algorithm {a} diverged in {n} of {n} cells: no crossover can be stated, and no winner; Algorithm "
+                f"{b}'s tail tracking error is finite in {len(vals)} of them{rng}.", True)  # fmt: skip
+    text = " ".join(f"Algorithm {a} diverged in {div[a]} of {n} cells (counted as an infinite error)." for a in some)
+    return text, False
 
 
 def crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, str | None, list[str]]:
@@ -59,6 +90,7 @@ def crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, st
     if not keys:
         return None, "a crossover needs a comm or sensing grid key with two or more numbers", []
     blocks, facts = [], []
+    checks = folder_checks(sw)
     for key in keys:
         fs = [f for f in found if f.key == key]
         if not fs:
@@ -68,18 +100,24 @@ def crossover_section(sw: Sweep, found: list[Found]) -> tuple[Section | None, st
         base = next((f for f in fs if all(same_value(f.held[k], v) for k, v in first.items())), fs[0])
         n_cross = sum(f.result.crosses for f in fs)
         where = _held_short(sw, base.held)
-        fact = (
-            f"Along {short_key(key)}" + (f" ({where})" if where != "-" else "") + ": Algorithm 2's tail tracking "
-            f"error {crossing_text(base)}; {_lower_text(base)}."
-        )
+        broke, no_stating = _broke_text(base)
+        head = f"Along {short_key(key)}" + (f" ({where})" if where != "-" else "") + ": "
+        if no_stating:
+            (fact,) = mark_convergence(rows_at(sw, base.held), [head + broke])
+        elif base.result.crosses:
+            # a crossover is checked as itself: its value at dt, dt/2 and dt/4 from its own runs
+            fact = (f"{head}{broke + ' ' if broke else ''}Algorithm 2's tail tracking error {crossing_text(base)}; "
+                    f"{_lower_text(base)}. {crossover_mark(key, crossover_check(checks, base))}")  # fmt: skip
+        else:
+            text = f"{head}{broke + ' ' if broke else ''}Algorithm 2's tail tracking error {crossing_text(base)}; "
+            (fact,) = mark_convergence(rows_at(sw, base.held), [text + f"{_lower_text(base)}."])
         every = f"It crosses in {n_cross} of the {len(fs)} held combinations the folders hold."
-        # each part marked by the runs it is drawn from: the base combination's, and every combination's
-        (fact,) = mark_convergence(rows_at(sw, base.held), [fact])
-        (every,) = mark_convergence(rows_at(sw, *(f.held for f in fs)), [every])
+        mark = crossovers_mark(checks, fs)
+        every = f"{every} {mark}" if mark else every
         facts.append(f"{fact} {every}")
         rows = ["| held | crossover | lower | converged in dt |", "|---|---|---|---|"]
         rows += [
-            f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} | {short_mark(rows_at(sw, f.held))} |"
+            f"| {_held_short(sw, f.held)} | {crossing_text(f)} | {_lower_text(f)} | {_cell_mark(checks, f, sw)} |"
             for f in fs
         ]
         blocks.append(f"### Along {short_key(key)}\n\n" + "\n".join(rows))

@@ -71,6 +71,8 @@ def _sentence(
         if e1 is not None
         else "Algorithm 1 (diverged)"
     )
+    if e1 is None:
+        return f"Algorithm 1 diverged at {combo_label(md.sense_keys, s)}: no comparison with Algorithm 2 is stated."
     if upto is None:
         return f"Algorithm 2 is above {a1} already at a comm delay of {fmt_value(dkey, delays[0])}{where}."
     j_at = md.comm.index(tuple(_reorder(md.comm_keys, {dkey: upto, **dict(zip(others, o, strict=True))})))
@@ -86,7 +88,11 @@ def _sentence(
 
 
 def map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str | None, list[str]]:
-    """The trade-off map section, drawn as ``out / name``, or None and why not; the crossover table's sentences."""
+    """The trade-off map section, drawn as ``out / name``, or None and why not; its headline finding, marked.
+
+    Its findings are marked by the check of the map's runs (every pair's); the crossover table's
+    sentences are each marked by their own row's runs.
+    """
     md = map_data(sw)
     if md is None:
         return None, "the trade-off map needs both algorithms, a sensing key and a comm key in one sweep", []
@@ -99,10 +105,18 @@ def map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str | 
     div1 = [s for i, s in enumerate(md.sense) if any(md.e1[i][j].diverged for j in range(C))]
     ratios = [(md.log_ratio(i, j), i, j) for i in range(S) for j in range(C) if np.isfinite(md.log_ratio(i, j))]
     table, sentences = _crossover(sw, md)
-    facts = [
-        f"Over the {total} (sensing, comm) pairs, Algorithm 2 has the lower tail tracking error in {w2} "
-        f"and Algorithm 1 in {w1}" + (f" ({total - w1 - w2} where both diverged)" if total - w1 - w2 else "") + "."
-    ]
+    # what broke first, in the finding's own sentence: a diverged algorithm loses its pairs by default
+    n1 = sum(md.e1[i][0].mean is None for i in range(S) if md.e1[i][0].n)
+    n2 = sum(md.e2[0][j].mean is None for j in range(C) if md.e2[0][j].n)
+    broke = "; ".join(
+        [f"Algorithm 1 diverged at {n1} of its {S} sensing qualities"] * bool(n1)
+        + [f"Algorithm 2 diverged at {n2} of its {C} comm qualities"] * bool(n2)
+    )
+    both = f" ({total - w1 - w2} where both diverged)" if total - w1 - w2 else ""
+    over = (f"Over the {total} (sensing, comm) pairs, Algorithm 2 has the lower tail tracking error in {w2} "
+            f"and Algorithm 1 in {w1}{both}")  # fmt: skip
+    facts = [f"{broke}, and a diverged run loses its pairs by default, not on its error: {over[0].lower()}{over[1:]}."
+             if broke else over + "."]  # fmt: skip
     if div1:
         facts.append(
             f"Algorithm 1 diverges (some seed of some cell) at {len(div1)} of the {S} sensing qualities: "
@@ -151,4 +165,4 @@ def map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str | 
             else ""
         )
     )
-    return Section("The trade-off map", text, [name]), None, sentences
+    return Section("The trade-off map", text, [name]), None, facts[:1]

@@ -11,13 +11,12 @@ from pathlib import Path
 from sim.study.crossover import crossovers
 from sim.study.dataset import merge_sweeps, read_sweep
 from sim.study.report.asymmetric import asym_section
+from sim.study.report.checked import broken_first, folder_checks, skipped_lead
 from sim.study.report.comm_maps import comm_maps
 from sim.study.report.convergence import convergence_section
 from sim.study.report.cost import cost_section
 from sim.study.report.crossings import crossover_section
 from sim.study.report.draw import line_figure
-from sim.study.report.marks import mark_convergence
-from sim.study.report.runs import rows_at
 from sim.study.report.sweeps import merge_text, sweeps_table, team_text
 from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
 from sim.study.report.tradeoff import map_section
@@ -55,23 +54,20 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     sections += maps
     if not maps:
         skipped.append("comm maps: they need two comm keys with two or more values each, and both algorithms")
-    sec, why, sentences = map_section(main, dest, "tradeoff_map.png")
+    sec, why, map_facts = map_section(main, dest, "tradeoff_map.png")
     if sec is None:
         skipped.append(f"tradeoff_map.png: {why}")
     else:
         sections.append(sec)
-        headline += [ln[2:] for ln in sec.text.splitlines() if ln.startswith("- Over the")]
+        headline += map_facts
     sec, why, facts, drifts = asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
         skipped.append(f"asymmetric_loss.png: {why}")
     else:
         sections.append(sec)
-        # its first fact: Algorithm 2 at the first value of every comm key but the link overrides
-        held = {k: main.first(k) for k in main.grid if k.startswith("network.comm.") or k.startswith("algorithm.")}
-        held.pop("algorithm.id", None)
-        lossy = [r for r in rows_at(main, held) if r.get("algorithm") == 2]
-        headline += mark_convergence(lossy, facts[:1])
+        headline += facts[:1]  # marked by its own runs (the symmetric run and the one-way run it compares)
     # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
+    headline = [*skipped_lead(folder_checks(main), len(main.folders) or 1), *broken_first(headline)]
     conv = convergence_section(main)
     if conv is not None:
         sections.append(conv)
