@@ -124,8 +124,10 @@ def test_report_marks_findings_by_the_converged_column() -> None:
     assert "[converged in dt" in mark_convergence([{"converged": True}, {"converged": True}], f)[0]
     (bad,) = mark_convergence([{"converged": True}, {"converged": False}, {"converged": None}], f)
     assert bad.startswith(f[0]) and "NOT converged in dt: 1 of 2 checked runs" in bad and "1 runs not checked" in bad
+    # a check of some of a finding's runs does not mark it converged: the others were not rerun
     (sample,) = mark_convergence([{"converged": True}, {"converged": True}, {"converged": None}], f)
-    assert "converged in dt where checked: all 2 checked runs (a sample of the 3)" in sample
+    assert "[not checked in dt: 1 of the 3 runs this is drawn from were not rerun at dt/2" in sample
+    assert "converged in dt" not in sample
 
 
 def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path) -> None:
@@ -158,7 +160,7 @@ def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path
     # along the sensing hold at delay 0: both Algorithm 1 runs (checked in the delay-2-ms rows) and
     # Algorithm 2's delay-0 run (not checked)
     along_hold = next(ln for ln in text.splitlines() if ln.startswith("- Along sensing hold"))
-    assert "[converged in dt where checked: all 2 checked runs (a sample of the 3)" in along_hold
+    assert "[not checked in dt: 1 of the 3 runs this is drawn from were not rerun at dt/2" in along_hold
     assert "continuous-time" in text
 
 

@@ -244,10 +244,11 @@ def _grid_text(plan: Plan | None) -> str:
     return "; ".join(f"{k} = {len(v)} values" for k, v in plan.grid.items()) + f"; {plan.repeat} seeds"
 
 
-def check_budget(plan: Plan, batch_size: int | None, check: bool = False) -> None:
+def check_budget(plan: Plan, batch_size: int | None, check: bool = False, every: bool = False) -> None:
     """Refuse, before any run, a sweep whose largest run (with its finest rerun when checked) cannot fit.
 
-    ``check``: the sweep's step check will rerun runs at dt / 4 (:mod:`sim.study.check`).
+    ``check``: the sweep's step check will rerun runs at dt / 4 (:mod:`sim.study.check`); ``every``:
+    all of them (``--converge``, which the error then names).
 
     Raises
     ------
@@ -260,7 +261,7 @@ def check_budget(plan: Plan, batch_size: int | None, check: bool = False) -> Non
     worst = max(plan.scenarios, key=lambda s: (s.run.n_steps * len(s.agents), s.run.T / s.run.sample_dt))
     batch = min(batch_size or DEFAULT_BATCH, len(plan.scenarios))
     budget.check(worst, batch=batch, mode="sim", figure=False)
-    if worst.run.converge:
+    if worst.run.converge or every:
         check_finest(worst, batch)  # a task's variants are rerun as one batch
     elif check:
         try:
@@ -313,7 +314,7 @@ def sweep_command(args: argparse.Namespace) -> int:
     if args.networked and args.cluster:
         raise SweepError("--networked and --cluster: choose one (networked runs are started from this machine)")
     if not args.networked:
-        check_budget(plan, args.batch_size, check=why_not is None)
+        check_budget(plan, args.batch_size, check=why_not is None, every=every)
     stop = threading.Event()
     got: list[int] = []
     for line in plan_warnings(plan):
