@@ -1,4 +1,4 @@
-"""``hetdat sweep``'s step check: each crossover's own runs and a stated sample rerun, the crossover checked as itself."""
+"""``hetdat sweep``'s step check: each crossover's own runs and a stated sample rerun; a crossover checked as itself."""
 
 from __future__ import annotations
 
