@@ -37,6 +37,15 @@ with new grid values, a new key the scenario sets, or more seeds grows the folde
 sweep (:func:`sim.study.plan.widen`): the runs it holds are kept. A changed scenario,
 other ``--set`` items or ``--networked`` is another sweep, refused unless ``--force``.
 
+After the runs at dt the sweep checks its step (:mod:`sim.study.check`): the runs each
+crossover is drawn from (the cells on both sides of it, both algorithms, every seed) and a
+seeded sample of the other distinct runs (10 %, at most 8) are rerun at dt / 2, and at dt / 4
+where their pair disagrees or their crossover moved; each crossover is recomputed at every
+step and is converged when its value moves by at most the tolerance. The extra cost is
+printed and ``check.json`` records it all. ``--converge`` checks every run at both steps;
+``--no-check`` (or ``HETDAT_STEP_CHECK=0`` in the environment, which the test suite sets)
+skips it, and the report then says every finding is unchecked.
+
 The parts live beside this module: the grid in :mod:`sim.study.grid`, the plan and
 its batches in :mod:`sim.study.plan`, the columns in :mod:`sim.study.columns`, the
 folder in :mod:`sim.study.store`, the executors in :mod:`sim.study.executors`.
