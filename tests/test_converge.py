@@ -138,7 +138,8 @@ def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path
     keys = ["algorithm.id=1,2", "algorithm.adaptation=gradient", "network.sensing.noise.std=0",
             "network.comm.loss.p=0", "network.sensing.every_s=0.000125,0.002"]  # fmt: skip
     grid = [x for k in keys for x in ("--grid", k)]
-    assert main([*base, "--out", str(tmp_path / "main"), *grid, "--grid", "network.comm.delay.value=0,0.002"]) == 0
+    main_sweep = [*base, "--out", str(tmp_path / "main"), "--no-check", *grid]  # unchecked: the other folder checks
+    assert main([*main_sweep, "--grid", "network.comm.delay.value=0,0.002"]) == 0
     check = [*base, "--out", str(tmp_path / "check"), "--converge", *grid, "--grid", "network.comm.delay.value=0.002"]
     assert main(check) == 0
     mg = merge_sweeps([read_sweep(tmp_path / "main"), read_sweep(tmp_path / "check")])

@@ -28,9 +28,17 @@ def crossover_check(checks: Sequence[dict[str, Any]], f: Found) -> dict[str, Any
     held = canon(f.held)
     for c in checks:
         for x in c.get("crossovers", []):
-            if x.get("key") == f.key and canon(x.get("held")) == held and x.get("values"):
+            if x.get("key") == f.key and canon(x.get("held")) == held and x.get("values") and _same(x, f):
                 return x
     return None
+
+
+def _same(x: dict[str, Any], f: Found) -> bool:
+    """Whether a check is of this crossover at dt: merged folders with more cells may move it elsewhere."""
+    a, b = x["values"][0], f.result.value
+    if a is None or b is None:
+        return a is None and b is None
+    return abs(a - b) <= 1e-9 * max(1.0, abs(b))
 
 
 def _trend_text(key: str, c: dict[str, Any]) -> str:
