@@ -37,6 +37,15 @@ with new grid values, a new key the scenario sets, or more seeds grows the folde
 sweep (:func:`sim.study.plan.widen`): the runs it holds are kept. A changed scenario,
 other ``--set`` items or ``--networked`` is another sweep, refused unless ``--force``.
 
+After the runs at dt the sweep checks its step (:mod:`sim.study.check`): the runs each
+crossover is drawn from (the cells on both sides of it, both algorithms, every seed) and a
+seeded sample of the other distinct runs (10 %, at most 8) are rerun at dt / 2, and at dt / 4
+where their pair disagrees or their crossover moved; each crossover is recomputed at every
+step and is converged when its value moves by at most the tolerance. The extra cost is
+printed and ``check.json`` records it all. ``--converge`` checks every run at both steps;
+``--no-check`` (or ``HETDAT_STEP_CHECK=0`` in the environment, which the test suite sets)
+skips it, and the report then says every finding is unchecked.
+
 The parts live beside this module: the grid in :mod:`sim.study.grid`, the plan and
 its batches in :mod:`sim.study.plan`, the columns in :mod:`sim.study.columns`, the
 folder in :mod:`sim.study.store`, the executors in :mod:`sim.study.executors`.
@@ -58,6 +67,8 @@ from typing import Any
 from agents.node.endings import stop_on_signals
 from sim.results.convergence import check_finest
 from sim.scenario import budget
+from sim.scenario.fields import ScenarioError
+from sim.study.check import ENV, check_skipped_by_env, cost_line, skipped, step_check
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
 from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
@@ -242,8 +253,11 @@ def _grid_text(plan: Plan | None) -> str:
     return "; ".join(f"{k} = {len(v)} values" for k, v in plan.grid.items()) + f"; {plan.repeat} seeds"
 
 
-def check_budget(plan: Plan, batch_size: int | None) -> None:
-    """Refuse, before any run, a sweep whose largest run (with its finest rerun under ``--converge``) cannot fit.
+def check_budget(plan: Plan, batch_size: int | None, check: bool = False, every: bool = False) -> None:
+    """Refuse, before any run, a sweep whose largest run (with its finest rerun when checked) cannot fit.
+
+    ``check``: the sweep's step check will rerun runs at dt / 4 (:mod:`sim.study.check`); ``every``:
+    all of them (``--converge``, which the error then names).
 
     Raises
     ------
@@ -256,23 +270,60 @@ def check_budget(plan: Plan, batch_size: int | None) -> None:
     worst = max(plan.scenarios, key=lambda s: (s.run.n_steps * len(s.agents), s.run.T / s.run.sample_dt))
     batch = min(batch_size or DEFAULT_BATCH, len(plan.scenarios))
     budget.check(worst, batch=batch, mode="sim", figure=False)
-    if worst.run.converge:
+    if worst.run.converge or every:
         check_finest(worst, batch)  # a task's variants are rerun as one batch
+    elif check:
+        try:
+            check_finest(worst, batch)
+        except ScenarioError as exc:
+            raise ScenarioError(str(exc).replace("--converge:", "the step check (--no-check skips it):", 1)) from None
+
+
+def _why_no_check(no_check: bool, every: bool, networked: bool) -> str | None:
+    """Why the sweep's step check does not run (None: it runs)."""
+    if no_check:
+        return "--no-check"
+    if networked:
+        return "--networked runs are checked against their in-process twins, not in dt"
+    if not every and check_skipped_by_env():
+        return f"{ENV}=0 in the environment"
+    return None
+
+
+def _run_check(res: Outcome, args: argparse.Namespace, stop: threading.Event, every: bool) -> dict[str, Any] | None:
+    """The step check of the sweep just run (None if stopped); its cost printed."""
+    from sim.study.executors import Interrupted as Stopped
+
+    n_jobs = (os.cpu_count() or 1) if args.jobs is None else args.jobs
+    try:
+        out = step_check(res.plan, res.out, n_jobs, stop, every, args.batch_size, res.wall_s,
+                         log=lambda m: print(f"hetdat sweep: {m}", file=sys.stderr, flush=True))  # fmt: skip
+    except (Stopped, KeyboardInterrupt):
+        return None
+    print(f"hetdat sweep: {cost_line(out)}", file=sys.stderr)
+    bad = [c for c in out["crossovers"] if c["converged"] is not True]
+    if bad:
+        print(f"hetdat sweep: {len(bad)} of {len(out['crossovers'])} crossovers not converged in dt "
+              "(see check.json and hetdat report)", file=sys.stderr)  # fmt: skip
+    return out
 
 
 def sweep_command(args: argparse.Namespace) -> int:
     """``hetdat sweep``: run (or resume) a grid of experiments; exit 130/143 when stopped by SIGINT/SIGTERM."""
     grid = parse_grid_args(args.grid)
-    # --converge is run.converge on every run: each distinct run is redone at dt/2 and dt/4 (a sweep of its own).
-    sets = [*args.overrides, "run.converge=true"] if getattr(args, "converge", False) else args.overrides
-    if getattr(args, "converge", False) and args.networked:
+    every = bool(getattr(args, "converge", False))  # every distinct run redone at dt/2 and dt/4
+    no_check = bool(getattr(args, "no_check", False))
+    if every and args.networked:
         raise SweepError("--converge and --networked: check convergence in process (the networked twin is equal)")
-    plan = make_plan(args.scenario, sets, grid, args.repeat, args.networked)
+    if every and no_check:
+        raise SweepError("--converge and --no-check: choose one (--converge checks every run, --no-check none)")
+    plan = make_plan(args.scenario, args.overrides, grid, args.repeat, args.networked)
+    why_not = _why_no_check(no_check, every, args.networked)
     out = Path(args.out) if args.out else Path("out") / f"{plan.name}-sweep"
     if args.networked and args.cluster:
         raise SweepError("--networked and --cluster: choose one (networked runs are started from this machine)")
     if not args.networked:
-        check_budget(plan, args.batch_size)
+        check_budget(plan, args.batch_size, check=why_not is None, every=every)
     stop = threading.Event()
     got: list[int] = []
     for line in plan_warnings(plan):
@@ -280,10 +331,18 @@ def sweep_command(args: argparse.Namespace) -> int:
     previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM), got)
     try:
         res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
+        checked = None
+        if not res.interrupted and why_not is None:
+            checked = _run_check(res, args, stop, every)
+            res.interrupted = checked is None
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
     have = len(res.rows)
+    if why_not is not None and not res.interrupted:
+        skipped(out, why_not)
+        print(f"hetdat sweep: step check skipped ({why_not}): every finding in its report is unchecked in dt",
+              file=sys.stderr)  # fmt: skip
     if res.grown:
         print(f"hetdat sweep: {out} grew to the grid {_grid_text(res.plan)}; its earlier runs are kept",
               file=sys.stderr)  # fmt: skip
