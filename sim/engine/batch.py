@@ -44,6 +44,7 @@ from agents.model.stepper import DIVERGED_ABS
 from sim.engine import compiled
 from sim.engine.linkfeed import LinkFeed
 from sim.engine.records import (
+    QUANTITIES,
     AgentTables,
     ChunkReferences,
     ChunkSpan,
@@ -57,6 +58,28 @@ from sim.scenario.budget import chunk_steps
 from sim.scenario.model import Scenario
 
 _KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
+
+
+@dataclass(frozen=True)
+class FirstBad:
+    """The first value of a run found non-finite or above the divergence bound, step by step.
+
+    Attributes
+    ----------
+    agent : int
+        The agent's id.
+    quantity : str
+        ``x``, ``v``, ``theta_hat``, or Algorithm 2's filter ``p`` or ``q``.
+    component : int
+        Its component (a joint, an axis, a parameter), from 0.
+    t : float
+        The time of the state holding it, s.
+    """
+
+    agent: int
+    quantity: str
+    component: int
+    t: float
 
 
 @dataclass
@@ -89,6 +112,12 @@ class Result:
     wall_time_s : float
     variant_steps : ndarray of int, shape (B,), or None
         Each variant's ``steps_done`` (batch results only).
+    theta_hat_max : ndarray, shape ([B,] N, n_theta_max), or None
+        The largest ``|theta_hat|`` over every step run, up to the first state beyond the divergence
+        bound (what a run sampling every step records); NaN for agents that are not Euler-Lagrange
+        and for padding; None when not known (then the samples are all there is).
+    first_bad : FirstBad or None, or tuple of them (one per variant)
+        Where a diverged run's first value beyond the bound was, found step by step.
     """
 
     t: NDArray
@@ -110,6 +139,8 @@ class Result:
     link_counts: LinkCounts | None = None
     stale_log: NDArray | None = None
     variant_steps: NDArray | None = None
+    theta_hat_max: NDArray | None = None
+    first_bad: FirstBad | tuple[FirstBad | None, ...] | None = None
 
     @classmethod
     def of_run(cls, scn: Scenario, r: NDArray, **attrs: Any) -> Result:
@@ -147,6 +178,8 @@ class Result:
             self.links[b * self._n_links : (b + 1) * self._n_links] if self.links else (),
             self._variant_counts(b),
             self._variant_stale_log(b),
+            theta_hat_max=pick(self.theta_hat_max),
+            first_bad=self.first_bad[b] if isinstance(self.first_bad, tuple) else self.first_bad,
         )
 
     def _variant_counts(self, b: int) -> LinkCounts | None:
@@ -286,7 +319,11 @@ class _Batch:
         bank = bank_of([[col[0].reference] if shared_refs else [a.reference for a in col] for col in lay.cols])
         n_samples = n_steps // every + 1 + (1 if n_steps % every else 0)
         # Where each variant stopped (a diverged one: its failed sample).
-        fate = Divergence(np.zeros(B, dtype=bool), np.full(B, np.nan), np.full(B, n_steps, dtype=np.int64))
+        none = np.full(B, -1, dtype=np.int64)
+        fate = Divergence(
+            np.zeros(B, dtype=bool), np.full(B, np.nan), np.full(B, n_steps, dtype=np.int64),
+            none.copy(), none.copy(), none.copy(), none.copy(),
+        )  # fmt: skip
         # Impairments: links that are not ideal (delay, loss, noise, hold, a sender that updates
         # less often) make every receiver read a per-link held value instead of its neighbour's state.
         feed = None
@@ -403,6 +440,30 @@ class _Batch:
             link_counts=counts,
             stale_log=stale_log,
             variant_steps=steps,
+            theta_hat_max=out(self.theta_hat_max()[None])[:, 0],
+            first_bad=self.first_bad(base, lay),
+        )
+
+    def theta_hat_max(self) -> NDArray:
+        """The running max of ``|theta_hat|``, (N, B, n_theta), NaN where an agent has no such estimate."""
+        tmax = self.state.theta_hat_max.copy()
+        n_theta = np.array(compiled.N_THETA)[self.tables.kinds]
+        padding = np.arange(tmax.shape[2])[None, :] >= n_theta[:, None]  # (N, n_theta)
+        return np.where(padding[:, None, :], np.nan, tmax)
+
+    def first_bad(self, base: Scenario, lay: _Layout) -> tuple[FirstBad | None, ...]:
+        """Each variant's first value beyond the bound (None where none was), in scenario ids."""
+        fate, dt = self.fate, self.settings.dt
+        return tuple(
+            None
+            if fate.first_step[b] < 0
+            else FirstBad(
+                agent=int(base.agents[int(lay.perm[fate.agent[b]])].id),
+                quantity=QUANTITIES[int(fate.quantity[b])],
+                component=int(fate.component[b]),
+                t=float(fate.first_step[b]) * dt,
+            )
+            for b in range(len(fate.diverged))
         )
 
 
@@ -414,7 +475,7 @@ def _initial_state(cols: list[list[AgentSpec]], tables: AgentTables, alg: int) -
     th = tables.theta_hat0.copy()  # the state; the table stays the initial estimates the adaptation may leak to
     pf = x.copy() if alg == 2 else np.zeros((N, B, P))
     qf = np.zeros_like(x)
-    return State(x, v, th, pf, qf, np.zeros_like(x))
+    return State(x, v, th, pf, qf, np.zeros_like(x), np.abs(th))
 
 
 def _sample_arrays(n_samples: int, state: State, alg: int) -> Samples:
@@ -640,4 +701,4 @@ def _check_compatible(scns: Sequence[Scenario]) -> None:
             )
 
 
-__all__ = ["Result", "simulate", "simulate_batch"]
+__all__ = ["FirstBad", "Result", "simulate", "simulate_batch"]

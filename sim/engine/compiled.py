@@ -241,12 +241,14 @@ def lay_out_chunk(held, prev, active, skip, ring, out):
 
 # --------------------------------------------------------------------------- samples
 @numba.njit(cache=True)
-def record(sample, b, run, kinds, x, v, theta, p, q, samples):
+def record(sample, k, b, run, kinds, x, v, theta, p, q, samples, fate):
     """Check variant ``b`` for divergence (NaN-ing its state if so) and write it as ``sample``; True if diverged.
 
-    ``x, v, theta, p, q`` are the variant's state, (N, ·); ``run`` the
+    ``x, v, theta, p, q`` are the variant's state at step ``k``, (N, ·); ``run`` the
     :class:`sim.engine.records.RunSettings`, ``samples`` the
-    :class:`sim.engine.records.Samples` written. Divergence is a non-finite state
+    :class:`sim.engine.records.Samples` written, ``fate`` the
+    :class:`sim.engine.records.Divergence` (where the first value beyond the bound
+    is, if the steps have not already found one). Divergence is a non-finite state
     or one above ``run.limit`` in magnitude: x, v, an Euler-Lagrange agent's
     theta_hat, and Algorithm 2's filter.
     """
@@ -255,16 +257,16 @@ def record(sample, b, run, kinds, x, v, theta, p, q, samples):
     bad = False
     for n in range(N):
         for c in range(P):
-            for a in (x[n, c], v[n, c]):
-                if not math.isfinite(a) or abs(a) > limit:
+            for qty, a in ((0, x[n, c]), (1, v[n, c]), (3, p[n, c]), (4, q[n, c])):
+                if (alg == 2 or qty < 3) and (not math.isfinite(a) or abs(a) > limit):
+                    if not bad and fate.first_step[b] < 0:
+                        fate.first_step[b], fate.agent[b], fate.quantity[b], fate.component[b] = k, n, qty, c
                     bad = True
-            if alg == 2:
-                for a in (p[n, c], q[n, c]):
-                    if not math.isfinite(a) or abs(a) > limit:
-                        bad = True
         for j in range(N_THETA[kinds[n]]):
             a = theta[n, j]
             if not math.isfinite(a) or abs(a) > limit:
+                if not bad and fate.first_step[b] < 0:
+                    fate.first_step[b], fate.agent[b], fate.quantity[b], fate.component[b] = k, n, 2, j
                 bad = True
     if bad:
         x[:] = np.nan
@@ -294,7 +296,7 @@ def record_all(k, sample, run, kinds, state, samples, fate):
         if not diverged[b]:
             x_b, v_b, theta_b = x[:, b, :].copy(), v[:, b, :].copy(), theta[:, b, :].copy()
             p_b, q_b = p[:, b, :].copy(), q[:, b, :].copy()
-            if record(sample, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples):
+            if record(sample, k, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples, fate):
                 diverged[b] = True
                 diverged_at[b] = k * run.dt
                 x[:, b, :], v[:, b, :], theta[:, b, :], p[:, b, :], q[:, b, :] = x_b, v_b, theta_b, p_b, q_b
@@ -310,7 +312,12 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
     (Neighbours), ``state`` (State, stepped in place), ``refs`` (ChunkReferences,
     one row per step of the chunk), ``links`` (LinkArrays), ``samples`` (Samples,
     written) and ``fate`` (Divergence): a variant found diverged at a sample is
-    frozen at NaN, its step written to ``fate.stop_step``.
+    frozen at NaN, its step written to ``fate.stop_step``. Every step checks each
+    agent's new state against ``run.limit`` until a value is beyond it (``fate.first_step``
+    and where: the cause, before the coupling spreads it to the others by the next
+    sample), and keeps the largest ``|theta_hat|`` of the steps before that
+(``state.theta_hat_max``, what a run sampling every step records);
+    neither touches the arithmetic of the state.
     """
     alg, edge_wise, impaired, noise_on = run.algorithm, run.edge_wise, run.impaired, run.noise_on
     every, dt, w, leak = run.sample_every, run.dt, run.switch_width, run.leak
@@ -318,8 +325,10 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
     kinds, gains, plant, theta0 = agents.kinds, agents.gains, agents.plant, agents.theta_hat0
     period, offset, shared_refs = agents.period, agents.offset, run.shared_refs
     diverged, diverged_at, stop_k = fate.diverged, fate.at, fate.stop_step
+    first_k, bad_agent, bad_qty, bad_comp, limit = fate.first_step, fate.agent, fate.quantity, fate.component, run.limit
     first_edge, nbr = graph.first, graph.ids
     x, v, theta, p, q, u = state.x, state.v, state.theta_hat, state.p, state.q, state.u_held
+    theta_max = state.theta_hat_max
     R, VR, AR, beta_table = refs.r, refs.vr, refs.ar, refs.beta
     ring, ring_len, held, ch = links.ring, links.ring_len, links.held, links.changes
     bounds, ch_rows, ch_src, ch_noise, active, all_active = (
@@ -339,6 +348,7 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
     # Variant b's state and tables, contiguous for the chunk (in the batch they lie B rows apart).
     x_b, v_b, p_b, q_b, u_b = np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P)), np.empty((N, P))
     theta_b, gains_b, plant_b = np.empty((N, n_theta)), np.empty((N, 6)), np.empty((N, 6))
+    theta_max_b = np.empty((N, n_theta))
     next_update, h_ctrl = np.empty(N, dtype=np.int64), np.empty(N)  # each agent's next update step, controller step
     # One body, no helper taking arrays: a helper's array arguments cost a reference count
     # each per call, more than the arithmetic of a step.
@@ -346,13 +356,14 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
         if diverged[b]:
             continue
         ref_col = 0 if shared_refs else b
+        watching = first_k[b] < 0  # no value beyond the bound found yet
         for n in range(N):
             for j in range(P):
                 x_b[n, j], v_b[n, j], p_b[n, j], q_b[n, j], u_b[n, j] = (
                     x[n, b, j], v[n, b, j], p[n, b, j], q[n, b, j], u[n, b, j],
                 )  # fmt: skip
             for j in range(n_theta):
-                theta_b[n, j] = theta[n, b, j]
+                theta_b[n, j], theta_max_b[n, j] = theta[n, b, j], theta_max[n, b, j]
             for j in range(6):
                 gains_b[n, j], plant_b[n, j] = gains[n, b, j], plant[n, b, j]
             per, off = period[n, b], offset[n, b]
@@ -364,7 +375,7 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
             k = k0 + c
             if k == next_sample:
                 next_sample += every
-                if record(k // every, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples):
+                if record(k // every, k, b, run, kinds, x_b, v_b, theta_b, p_b, q_b, samples, fate):
                     diverged[b] = True
                     diverged_at[b] = k * dt
                     stop_k[b] = k
@@ -490,10 +501,38 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
                     for j in range(P):
                         p_b[n, j] = p_b[n, j] + h * q_b[n, j]
                         q_b[n, j] = q_b[n, j] + h * qdot[j]
+                if watching:  # the state of step k + 1 against the bound ("not <=" catches a NaN)
+                    bad = -1
+                    for j in range(P):
+                        if not abs(x_b[n, j]) <= limit:
+                            bad = 0
+                        elif not abs(v_b[n, j]) <= limit:
+                            bad = 1
+                        elif alg == 2 and not abs(p_b[n, j]) <= limit:
+                            bad = 3
+                        elif alg == 2 and not abs(q_b[n, j]) <= limit:
+                            bad = 4
+                        if bad >= 0:
+                            bad_comp[b] = j
+                            break
+                    if bad < 0:
+                        for j in range(N_THETA[kind]):
+                            if not abs(theta_b[n, j]) <= limit:
+                                bad, bad_comp[b] = 2, j
+                                break
+                    if bad >= 0:
+                        watching = False
+                        first_k[b], bad_agent[b], bad_qty[b] = k + 1, n, bad
+            if watching:  # every state within the bound: a full-step trace's largest |theta_hat|, exactly
+                for n in range(N):
+                    for j in range(N_THETA[kinds[n]]):
+                        a = abs(theta_b[n, j])
+                        if a > theta_max_b[n, j]:
+                            theta_max_b[n, j] = a
         for n in range(N):
             for j in range(P):
                 x[n, b, j], v[n, b, j], p[n, b, j], q[n, b, j], u[n, b, j] = (
                     x_b[n, j], v_b[n, j], p_b[n, j], q_b[n, j], u_b[n, j],
                 )  # fmt: skip
             for j in range(n_theta):
-                theta[n, b, j] = theta_b[n, j]
+                theta[n, b, j], theta_max[n, b, j] = theta_b[n, j], theta_max_b[n, j]

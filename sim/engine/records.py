@@ -114,6 +114,9 @@ class State(NamedTuple):
         Algorithm 2's filter (zeros under Algorithm 1).
     u_held : ndarray, shape (N, B, p)
         The input each agent applies until its next update.
+    theta_hat_max : ndarray, shape (N, B, n_theta_max)
+        The largest ``|theta_hat|`` of every step so far (its initial value included), up to the first
+        state with a value beyond the divergence bound (:class:`Divergence` ``first_step``), excluded.
     """
 
     x: NDArray
@@ -122,6 +125,7 @@ class State(NamedTuple):
     p: NDArray
     q: NDArray
     u_held: NDArray
+    theta_hat_max: NDArray
 
 
 class ChunkReferences(NamedTuple):
@@ -230,8 +234,12 @@ class Samples(NamedTuple):
     q: NDArray
 
 
+# The quantities a divergence is found in, by their code in ``Divergence.quantity``.
+QUANTITIES = ("x", "v", "theta_hat", "p", "q")
+
+
 class Divergence(NamedTuple):
-    """Which variants diverged, when, and where each stopped.
+    """Which variants diverged, when, where each stopped, and the first value found beyond the bound.
 
     Attributes
     ----------
@@ -240,11 +248,21 @@ class Divergence(NamedTuple):
         Time of the sample found diverged (NaN when none).
     stop_step : ndarray of int64, shape (B,)
         The step of that sample (the run's steps when none).
+    first_step : ndarray of int64, shape (B,)
+        The first step whose state holds a non-finite value or one above ``RunSettings.limit``
+        (-1 when none): every state is checked after every step, the run stopped only at a sample.
+    agent, quantity, component : ndarray of int64, shape (B,)
+        Where that value is: the internal agent, the quantity's index in :data:`QUANTITIES`, its
+        component (-1 when none).
     """
 
     diverged: NDArray
     at: NDArray
     stop_step: NDArray
+    first_step: NDArray
+    agent: NDArray
+    quantity: NDArray
+    component: NDArray
 
 
 __all__ = [
@@ -255,6 +273,7 @@ __all__ = [
     "HeldChanges",
     "LinkArrays",
     "Neighbours",
+    "QUANTITIES",
     "RingLayout",
     "RunSettings",
     "Samples",
