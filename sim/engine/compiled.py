@@ -316,7 +316,7 @@ def run_chunk(run, span, agents, graph, state, refs, links, samples, fate):
     agent's new state against ``run.limit`` until a value is beyond it (``fate.first_step``
     and where: the cause, before the coupling spreads it to the others by the next
     sample), and keeps the largest ``|theta_hat|`` of the steps before that
-(``state.theta_hat_max``, what a run sampling every step records);
+    (``state.theta_hat_max``, what a run sampling every step records);
     neither touches the arithmetic of the state.
     """
     alg, edge_wise, impaired, noise_on = run.algorithm, run.edge_wise, run.impaired, run.noise_on

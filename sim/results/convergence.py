@@ -110,10 +110,10 @@ def rescale(scn: Scenario, factor: int) -> Scenario:
     old_delay = set(delay_resolution_warnings(net, scn.algorithm, scn.run.dt))
     warnings = [w for w in scn.warnings if w not in old_delay]
     warnings += delay_resolution_warnings(network, scn.algorithm, dt)
-    specs = [{"id": a.id, "plant": a.plant, "theta_hat0": a.theta_hat0} for a in agents]
-    accuracy = accuracy_warnings(
-        scn.options, scn.stiffest_gain, dt, max(a.period for a in agents), scn.agents[0].gains.alpha, specs
-    )
+    specs = [{"id": a.id, "plant": a.plant, "theta_hat0": a.theta_hat0, "gains": a.gains, "period": a.period}
+             for a in agents]  # fmt: skip
+    max_period = max(a.period for a in agents)
+    accuracy = accuracy_warnings(scn.options, scn.stiffest_gain, dt, max_period, specs, scn.algorithm)
     return replace(scn, run=run, agents=agents, network=network, warnings=tuple(warnings), accuracy=tuple(accuracy))
 
 

@@ -200,7 +200,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
             f"give algorithm.sigma < {1 / interval:.3g} 1/s"
         )
     options, eps_rule = resolve_options(alg, run, stiffest, max_period)
-    accuracy = accuracy_warnings(options, stiffest, run.dt, max_period, alg.gains.alpha, specs)
+    accuracy = accuracy_warnings(options, stiffest, run.dt, max_period, specs, alg.id)
     agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
     return Scenario(
         name=name,

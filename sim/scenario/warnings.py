@@ -7,9 +7,11 @@ instead; none of them refuses the scenario.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agents.channel.models import IDEAL
 from agents.model.controllers import (
@@ -19,7 +21,7 @@ from agents.model.controllers import (
     theorem1_violations,
     theorem2_violations,
 )
-from agents.model.plants import PointMass
+from agents.model.plants import PointMass, TwoLinkArm
 from agents.model.spec import Options
 from sim.scenario.agents import TIMING_DEFAULTS, reference_bounds
 from sim.scenario.algorithm import Algorithm
@@ -55,16 +57,119 @@ def theorem_warnings(
     return stiffest, warnings
 
 
+@dataclass(frozen=True)
+class LoopRatio:
+    """An Euler-Lagrange agent's velocity loop: its step times its rate, against the bound that resolves it.
+
+    Attributes
+    ----------
+    agent : int
+        The agent's id.
+    ratio : float
+        ``h (alpha + c M_hat) / M``: ``h`` the step the loop is stepped by (``run.dt``, or the
+        control period ``period dt`` of a controller that holds its input), ``c`` 1 under
+        Algorithm 1 and ``mu`` under Algorithm 2.
+    rate : float
+        The loop's rate, 1/s.
+    period : int
+        The controller's period in steps (1: continuous-time, the step is ``run.dt``).
+    step_s : float
+        ``h``, s.
+    """
+
+    agent: int
+    ratio: float
+    rate: float
+    period: int
+    step_s: float
+
+    @property
+    def beyond(self) -> bool:
+        """Whether the step does not resolve the loop (``ratio > ACCURACY_RATIO``)."""
+        return self.ratio > ACCURACY_RATIO
+
+    @property
+    def resolving_s(self) -> float:
+        """The step (``run.dt``, or the control period) at which the ratio is ``ACCURACY_RATIO``."""
+        return ACCURACY_RATIO / self.rate
+
+    def describe(self) -> str:
+        """The ratio, its bound and the step that would resolve it, in one clause."""
+        unstable = f", at or beyond Euler's stability limit {EULER_LIMIT:g}" if self.ratio >= EULER_LIMIT else ""
+        if self.period == 1:
+            return (
+                f"dt (alpha + M_hat) / M = {self.ratio:.3g} > {ACCURACY_RATIO:g}{unstable}: the step does not "
+                f"resolve its Euler-Lagrange velocity loop (rate {self.rate:.4g} /s); run.dt <= "
+                f"{self.resolving_s:.3g} would"
+            )
+        return (
+            f"its control period {self.step_s:g} s ({self.period} steps) steps its Euler-Lagrange velocity loop "
+            f"(rate {self.rate:.4g} /s) by period (alpha + M_hat) / M = {self.ratio:.3g} > {ACCURACY_RATIO:g}"
+            f"{unstable}; a control period <= {self.resolving_s:.3g} s (agents.{self.agent}.period_s or "
+            "run.control_period_s) would resolve it"
+        )
+
+
+def velocity_loop_rate(plant: Any, theta_hat0: Any, alpha: float, gain: float) -> float | None:
+    """An Euler-Lagrange velocity loop's rate at the initial estimate: ``(alpha + gain M_hat) / M``, 1/s.
+
+    The input holds ``-alpha v`` (from ``-alpha s``) and ``-gain M_hat v`` (from ``Y theta_hat``,
+    whose acceleration argument holds ``-gain v``: 1 under Algorithm 1, ``mu`` under Algorithm 2),
+    so ``M v' = -(alpha + gain M_hat) v + ...``. A point mass has the scalar ``m``; a two-link arm
+    the bound ``(alpha + gain lambda_max(M_hat)) / lambda_min(M)`` with ``M_hat`` the inertia its
+    initial estimate implies (a negative one counts as 0), worst over the elbow angle (``M``
+    depends on ``cos q2`` only). None for another plant.
+    """
+    if isinstance(plant, PointMass):
+        return (alpha + gain * max(0.0, float(theta_hat0[0]))) / float(np.min(plant.m))
+    if not isinstance(plant, TwoLinkArm):
+        return None
+    c2 = np.linspace(-1.0, 1.0, 401)
+    th = np.asarray(plant.theta, dtype=float).reshape(-1, 5)
+
+    def eig(t1: Any, t2: Any, t3: Any) -> NDArray:
+        m11, m12, m22 = t1 + 2.0 * t2 * c2, t3 + t2 * c2, t3 + 0.0 * c2
+        return np.linalg.eigvalsh(np.stack([np.stack([m11, m12], -1), np.stack([m12, m22], -1)], -2))
+
+    th0 = np.asarray(theta_hat0, dtype=float)
+    hat_max = np.maximum(eig(th0[0], th0[1], th0[2])[:, 1], 0.0)
+    worst = max(float(np.max((alpha + gain * hat_max) / eig(*row[:3])[:, 0])) for row in th)
+    return worst
+
+
+def velocity_loop_ratios(dt: float, specs: list[dict[str, Any]], algorithm: int = 1) -> list[LoopRatio]:
+    """Every Euler-Lagrange agent's velocity loop (:class:`LoopRatio`), from the agents' parsed specs.
+
+    ``specs`` give ``id``, ``plant``, ``theta_hat0``, ``gains`` and ``period`` (1 when absent).
+    """
+    out: list[LoopRatio] = []
+    for s in specs:
+        gains = s["gains"]
+        rate = velocity_loop_rate(s["plant"], s["theta_hat0"], gains.alpha, 1.0 if algorithm == 1 else gains.mu)
+        if rate is None:
+            continue
+        period = int(s.get("period", 1))
+        out.append(LoopRatio(int(s["id"]), period * dt * rate, rate, period, period * dt))
+    return out
+
+
 def accuracy_warnings(
-    options: Options, stiffest: float, dt: float, max_period: int, alpha: float, specs: list[dict[str, Any]]
+    options: Options,
+    stiffest: float,
+    dt: float,
+    max_period: int,
+    specs: list[dict[str, Any]],
+    algorithm: int = 1,
 ) -> list[str]:
     """Steps that do not resolve the boundary layer or an Euler-Lagrange velocity loop, before the run.
 
     The layer's rate is ``k / eps``; the run resolves it when ``dt k / eps <= ACCURACY_RATIO``.
     A held input (``period`` > 1) makes ``period dt`` the sign sites' step, unstable from
-    ``EULER_LIMIT``. A point mass's velocity loop has the rate ``(alpha + m_hat) / m``
-    at its initial estimate; its adaptation can raise ``m_hat`` during the run, which the
-    summary checks (:mod:`sim.results.summary`). A ``sgn`` switch has no layer to resolve.
+    ``EULER_LIMIT``. An Euler-Lagrange agent's velocity loop (:func:`velocity_loop_ratios`:
+    a point mass or a two-link arm, at its initial estimate) is stepped by ``run.dt``, or by
+    its control period when it holds its input; its adaptation can raise ``M_hat`` during the
+    run, which the summary checks for a point mass (:mod:`sim.results.summary`). A ``sgn``
+    switch has no layer to resolve.
     """
     out: list[str] = []
     if options.sign == "sgn" and stiffest > 0:
@@ -88,19 +193,12 @@ def accuracy_warnings(
             out.append(
                 f"agents.*.period: a controller that updates every {max_period} steps ({max_period * dt:g} s) steps "
                 f"its layer by period dt k / eps = {held:.3g} >= {EULER_LIMIT:g}, Euler's stability limit; "
-                f'give algorithm.eps >= {max_period * dt * stiffest / AUTO_EPS_STEP_RATIO:.3g} or eps = "auto"'
+                f'give algorithm.eps >= {max_period * dt * stiffest / AUTO_EPS_STEP_RATIO:.3g} or eps = "auto", '
+                f"or a control period < {EULER_LIMIT * options.eps / stiffest:.3g} s"
             )
-    for s in specs:
-        plant = s["plant"]
-        if not isinstance(plant, PointMass):
-            continue
-        m = float(np.min(plant.m))
-        rate = (alpha + max(0.0, s["theta_hat0"][0])) / m
-        if dt * rate > ACCURACY_RATIO:
-            out.append(
-                f"agents.{s['id']}: dt (alpha + m_hat0) / m = {dt * rate:.3g} > {ACCURACY_RATIO:g}: the step does not "
-                f"resolve the Euler-Lagrange velocity loop; run.dt <= {ACCURACY_RATIO / rate:.3g} would"
-            )
+    for loop in velocity_loop_ratios(dt, specs, algorithm):
+        if loop.beyond:
+            out.append(f"agents.{loop.agent}: {loop.describe()}")
     return out
 
 
