@@ -91,4 +91,4 @@ def sim_command(args: argparse.Namespace) -> int:
             print(f"hetdat sim: accuracy: {w}", file=sys.stderr)
     summ = run_in_process(scn, out, figure=not args.no_figure, converge=converge)
     show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
-    return 0 if summ["complete"] else 130
+    return 130 if not summ["complete"] else 1 if summ["metrics"]["diverged"] else 0

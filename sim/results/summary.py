@@ -15,12 +15,14 @@ import numpy as np
 
 from agents.model.controllers import ACCURACY_RATIO, EULER_LIMIT
 from agents.model.plants import PointMass
-from sim.engine.batch import Result
+from agents.model.stepper import DIVERGED_ABS
+from sim.engine.batch import FirstBad, Result
 from sim.results.colours import KINDS
 from sim.results.impairments import impairments_block
 from sim.results.metrics import run_metrics
 from sim.results.provenance import provenance
 from sim.scenario.model import Scenario
+from sim.scenario.warnings import velocity_loop_ratios
 
 SCHEMA = 1
 
@@ -85,6 +87,7 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
     adapt, late = adaptation_block(scn, res)
     out["adaptation"] = adapt
     out["accuracy"] = list(scn.accuracy) + late
+    out["divergence"] = divergence_block(scn, res, adapt) if res.diverged else None
     if extra:
         out.update(extra)
     return out
@@ -120,12 +123,15 @@ def adaptation_block(scn: Scenario, res: Result) -> tuple[dict[str, Any], list[s
     For a point mass the velocity loop's rate is ``(alpha + m_hat) / m``; the run's step
     resolves it while ``dt (alpha + m_hat) / m <= ACCURACY_RATIO``, and forward Euler
     loses it near ``EULER_LIMIT`` (the study's runs explode at about 2.5). The estimate
-    is read from the recorded samples (every ``run.sample_dt``), NaN samples skipped.
+    is read from the recorded samples (every ``run.sample_dt``), NaN samples skipped; the
+    largest ``|theta_hat|`` is the engine's over every step (``theta_hat_max_over`` is
+    ``steps``; ``samples`` where the result has no such max), up to the first state
+    beyond the divergence bound. ``t_of_max`` is the sample time of the largest sampled value.
 
     Returns
     -------
     block : dict
-        Agent id -> ``theta_true``, ``theta_hat_max_abs``, ``t_of_max`` and, for a point
+        Agent id -> ``theta_true``, ``theta_hat_max_abs``, ``theta_hat_max_over``, ``t_of_max`` and, for a point
         mass, ``dt_rate_max`` (the largest ``dt (alpha + m_hat) / m``).
     warnings : list of str
         One per agent whose adaptation crossed the accuracy bound during the run.
@@ -140,9 +146,13 @@ def adaptation_block(scn: Scenario, res: Result) -> tuple[dict[str, Any], list[s
         th = np.asarray(res.theta_hat[:, i, :n], dtype=float)
         absth = np.where(np.isfinite(th), np.abs(th), -np.inf)
         finite = np.isfinite(th).all(axis=1)
+        stepped = res.theta_hat_max is not None
+        # The engine's running max covers every step; without it (a networked run's files) the samples do.
+        largest = np.asarray(res.theta_hat_max[i, :n]) if stepped else absth.max(axis=0, initial=-np.inf)
         entry: dict[str, Any] = {
             "theta_true": [float(v) for v in np.ravel(a.plant.theta)],
-            "theta_hat_max_abs": [float(v) if np.isfinite(v) else None for v in absth.max(axis=0, initial=-np.inf)],
+            "theta_hat_max_abs": [float(v) if np.isfinite(v) else None for v in largest],
+            "theta_hat_max_over": "steps" if stepped else "samples",
             "t_of_max": float(res.t[int(np.argmax(absth.max(axis=1)))]) if finite.any() else None,
         }
         if isinstance(a.plant, PointMass) and finite.any():
@@ -164,11 +174,90 @@ def adaptation_block(scn: Scenario, res: Result) -> tuple[dict[str, Any], list[s
     return block, warnings
 
 
+def divergence_block(scn: Scenario, res: Result, adaptation: dict[str, Any]) -> dict[str, Any]:
+    """A diverged run's cause: where the first value beyond the bound was, and the ratios beyond theirs.
+
+    ``agent``, ``quantity``, ``component`` and ``t`` come from the engine's step-by-step check
+    (None where the result has none: a networked run names the agent that said it diverged);
+    ``found_at`` is the sample the run stopped at. ``ratios`` are that agent's accuracy ratios
+    beyond their bounds (:func:`sim.scenario.warnings.velocity_loop_ratios` at the initial
+    estimate, the layer's ``period dt k / eps``, the adaptation's largest ``dt (alpha + m_hat) / m``);
+    ``cause`` says them in one line, or "none known".
+    """
+    first = res.first_bad if isinstance(res.first_bad, FirstBad) else None
+    block: dict[str, Any] = {
+        "agent": first.agent if first else None,
+        "quantity": first.quantity if first else None,
+        "component": first.component if first else None,
+        "t": first.t if first else None,
+        "found_at": res.diverged_at,
+        "bound": DIVERGED_ABS,
+    }
+    ratios = cause_ratios(scn, first.agent, adaptation) if first else []
+    block["ratios"] = ratios
+    block["cause"] = "; ".join(r["text"] for r in ratios) if ratios else "none known"
+    return block
+
+
+def cause_ratios(scn: Scenario, agent_id: int, adaptation: dict[str, Any]) -> list[dict[str, Any]]:
+    """Agent ``agent_id``'s accuracy ratios beyond their bounds: each ``name``, ``ratio``, ``bound``, ``text``.
+
+    ``resolving_step`` is the step (``run.dt``, or the control period) at which the ratio is its
+    bound, None where the estimate moved during the run (no step is known to resolve it).
+    """
+    agent = scn.agent(agent_id)
+    dt = scn.run.dt
+    out: list[dict[str, Any]] = []
+
+    def beyond(name: str, ratio: float, step: float | None, text: str) -> None:
+        out.append({"name": name, "ratio": ratio, "bound": ACCURACY_RATIO, "resolving_step": step, "text": text})
+
+    spec = {"id": agent.id, "plant": agent.plant, "theta_hat0": agent.theta_hat0, "gains": agent.gains,
+            "period": agent.period}  # fmt: skip
+    for loop in velocity_loop_ratios(dt, [spec], scn.algorithm) if agent.plant is not None else []:
+        if loop.beyond:
+            name, fix = ("period", "control period") if loop.period > 1 else ("dt", "run.dt")
+            name += " (alpha + M_hat) / M"
+            text = f"its velocity loop's {name} = {loop.ratio:.3g} > {ACCURACY_RATIO:g}"
+            beyond(name, loop.ratio, loop.resolving_s, f"{text} ({fix} <= {loop.resolving_s:.3g} s would resolve it)")
+    late = (adaptation.get(str(agent_id)) or {}).get("dt_rate_max")
+    if late is not None and late > ACCURACY_RATIO:
+        name = "dt (alpha + m_hat) / m during the run"
+        beyond(name, late, None, f"its adaptation raised dt (alpha + m_hat) / m to {late:.3g} > {ACCURACY_RATIO:g}")
+    k = scn.stiffest_gain
+    if scn.options.sign == "sat" and k > 0:
+        layer = agent.period * dt * k / scn.options.eps
+        if layer > ACCURACY_RATIO:
+            name = "period dt k / eps" if agent.period > 1 else "dt k / eps"
+            text = f"the boundary layer's {name} = {layer:.3g} > {ACCURACY_RATIO:g} (a bound for every agent)"
+            beyond(name, layer, ACCURACY_RATIO * scn.options.eps / k, text)
+    return out
+
+
+def divergence_line(summ: dict[str, Any]) -> str | None:
+    """The one line a diverged run's summary opens with (None when it did not diverge)."""
+    div = summ.get("divergence")
+    if not summ["metrics"]["diverged"]:
+        return None
+    if not div or div.get("agent") is None:
+        found = summ.get("diverged_at")
+        agent = f"agent {div['agent']}" if div and div.get("agent") is not None else "an agent"
+        return f"DIVERGED at t = {fmt_value(found)} s ({agent}; which quantity is not known); cause: none known"
+    return (
+        f"DIVERGED at t = {div['t']:.4g} s: agent {div['agent']}'s {div['quantity']}[{div['component']}] went beyond "
+        f"{div['bound']:g} first (the run stopped at the sample t = {fmt_value(div['found_at'])} s); "
+        f"cause: {div['cause']}"
+    )
+
+
 def print_summary(summ: dict[str, Any], file: Any = None) -> None:
     """A readable summary of one run."""
     f = file or sys.stdout
     m = summ["metrics"]
     o = summ["options"]
+    line = divergence_line(summ)
+    if line:  # a diverged run says so before anything else
+        print(line, file=f)
     eps = f" eps={o['eps']:.3g}{' (auto)' if o.get('eps_auto') else ''}" if o["sign"] == "sat" else ""
     print(
         f"{summ['scenario']}: Algorithm {summ['algorithm']}, mode {summ['mode']} "
@@ -180,8 +269,6 @@ def print_summary(summ: dict[str, Any], file: Any = None) -> None:
         print(f"  warning: {w}", file=f)
     for w in summ.get("accuracy", []):
         print(f"  accuracy: {w}", file=f)
-    if m["diverged"]:
-        print(f"  DIVERGED at t = {summ['diverged_at']:.4g} s", file=f)
     if not summ.get("complete", True):
         over = summ.get("metrics_over") or {}
         upto = f"; metrics over t <= {over['until_s']:g} s only" if over.get("partial") and over.get("until_s") else ""
