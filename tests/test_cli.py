@@ -103,7 +103,8 @@ def test_diverged_run_is_reported_as_such(tmp_path: Path, capsys: pytest.Capture
     # A diverged run exits 1, so a script cannot take it as a result; it says so on its first line.
     assert main(["sim", PAPER, "--out", str(tmp_path), "--set", "run.T=10", "--set", "run.tail_from=5"]) == 1
     first = capsys.readouterr().out.splitlines()[0]
-    assert first.startswith("DIVERGED at t = 2.451 s: agent 5's v[1]") and "(the run stopped at the sample t = 2.5 s)" in first
+    assert first.startswith("DIVERGED at t = 2.451 s: agent 5's v[1]")
+    assert "(the run stopped at the sample t = 2.5 s)" in first
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["metrics"]["diverged"] is True and summ["diverged_at"] == pytest.approx(2.5)
     assert summ["metrics"]["tracking_error_max_tail"] is None
