@@ -21,7 +21,7 @@ from sim.scenario.model import load
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM = str(ROOT / "tests" / "data" / "arm-team.toml")
-SHORT = ["run.T=0.5", "run.tail_from=0.25"]
+SHORT = ["run.T=0.5", "run.tail_from=0.25", "run.sample_dt=0.05"]  # samples sparser than the steps
 # The arm made ten times lighter: its velocity loop's rate ten times higher (3.5 at dt = 2.5e-4).
 LIGHT_ARM = ["agents.4.plant.m1=0.1", "agents.4.plant.m2=0.08", "agents.4.plant.I1=0.002", "agents.4.plant.I2=0.001"]
 
@@ -119,4 +119,30 @@ def test_each_variant_of_a_batch_names_its_own_divergence() -> None:
     alone = simulate(ok)  # the variants beside a diverged one keep their own bits
     assert np.array_equal(alone.x, res.variant(2).x) and np.array_equal(
         alone.theta_hat_max, res.variant(0).theta_hat_max, equal_nan=True
+    )
+
+
+def test_a_networked_run_whose_agents_diverged_counts_and_names_them(tmp_path: Path) -> None:
+    from test_node_fake import run_nodes
+
+    from sim.net.assemble import assemble, degradation
+
+    scn = load(ARM, [*SHORT, "run.timeout_s=5"])
+    outcomes = run_nodes(scn, tmp_path)
+    assert "diverged" in {o.status for o in outcomes.values()}
+    res, extra = assemble(scn, tmp_path, 0.0)
+    ref = simulate(scn)
+    assert res.diverged and res.diverged_at == ref.diverged_at
+    # The arm alone diverged: it stopped when its state went non-finite (its messages would be
+    # dropped), the others when it said so; its file holds the sample time, not the quantity.
+    assert extra["faults"]["diverged"] == [{"agent": 4, "t": pytest.approx(0.05)}]
+    degraded, notes = degradation(scn, res.complete, extra["faults"])
+    assert degraded and any("1 of 8 agents diverged, the first at t = 0.05 s (agent 4)" in n for n in notes)
+    summ = summary(scn, res, extra)
+    div = summ["divergence"]
+    assert (div["agent"], div["quantity"], div["first_agents"]) == (4, None, [4])
+    assert div["ratios"][0]["name"] == "dt (alpha + M_hat) / M"
+    line = divergence_line(summ)
+    assert line is not None and line.startswith(
+        "DIVERGED at t = 0.05 s: agent 4 first (which quantity is not recorded)"
     )

@@ -63,7 +63,8 @@ def assemble(
     result : Result
     extra : dict
         ``network``, ``processes``, ``faults`` (``router_outages``,
-        ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.net.faults`) and,
+        ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.net.faults`;
+        ``diverged``: :func:`diverged_agents`) and,
         in realtime mode, ``realtime``.
     """
     from agents.model.references import bank_of, evaluate_bank
@@ -112,6 +113,7 @@ def assemble(
     faults["agents_lost"] = agents_lost(scn, files, exited_at)
     faults["conflicts"] = conflicts(files)
     faults["write_errors"] = write_errors(ends, _recorder_stats(agent_dir.parent), files)
+    faults["diverged"] = diverged_agents(files)
     if any(e["who"].startswith("agent ") for e in faults["write_errors"]):
         res = dataclasses.replace(res, complete=False)  # what came after an agent's last part is lost
     if faults["agents_lost"]:
@@ -182,6 +184,20 @@ def _divergence(files: dict[int, dict[str, Any]]) -> tuple[float | None, int]:
         steps = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
         return min(div_times), steps
     return None, min((int(f["steps_done"]) for f in files.values()), default=0)  # of the agents that wrote a file
+
+
+def diverged_agents(files: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The agents whose files say they diverged, each ``agent`` and ``t`` (its divergence time), earliest first.
+
+    An agent checks its own state at its samples, so by then a neighbour's divergence may
+    have reached it: several agents at the earliest time do not say which one began.
+    """
+    found = [
+        {"agent": int(i), "t": float(f["diverged_at"])}
+        for i, f in files.items()
+        if math.isfinite(float(f["diverged_at"]))
+    ]
+    return sorted(found, key=lambda d: (d["t"], d["agent"]))
 
 
 def processes_block(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -271,7 +287,10 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
 def degradation(
     scn: Scenario, complete: bool, faults: dict[str, Any], realtime_block: dict[str, Any] | None = None
 ) -> tuple[bool, list[str]]:
-    """Whether router outages, lost agents, impostors, failed writes or missed deadlines degraded a run, and why.
+    """Whether router outages, lost agents, impostors, failed writes, missed deadlines or divergence degraded a run.
+
+    Returns whether, and the notes that say why (a diverged agent is counted and named:
+    ``faults["diverged"]``, :func:`diverged_agents`).
 
     A realtime run that had an outage is degraded: its agents went on stepping
     with what they last heard. A lockstep run that completed waited the outage
@@ -306,6 +325,16 @@ def degradation(
     found, failed = faults.get("conflicts", []), faults.get("write_errors", [])
     notes += conflict_warnings(found) + write_warnings(failed)
     spoilt = bool(found) or bool(failed)
+    diverged = faults.get("diverged", [])
+    if diverged:
+        first = diverged[0]["t"]
+        at_first = [d["agent"] for d in diverged if d["t"] == first]
+        shown = ", ".join(str(i) for i in at_first)
+        notes.append(
+            f"{len(diverged)} of {len(scn.agents)} agents diverged, the first at t = {first:g} s "
+            f"(agent{'s' if len(at_first) > 1 else ''} {shown}): the result is degraded"
+        )
+    spoilt = spoilt or bool(diverged)
     return (bool(outages) and (realtime or not complete)) or missed or bool(lost) or spoilt, notes + miss_notes
 
 

@@ -137,7 +137,7 @@ def assemble_command(args: argparse.Namespace) -> int:
         summ["warnings"].append(f"assembled from {len(walls)} of {len(scn.agents)} agent files")
     write_outputs(out_dir, scn, res, summ, figure=not args.no_figure)
     show_summary(summ, out_dir, figure=not args.no_figure, as_json=args.json)
-    return 0 if summ["complete"] else 1
+    return 1 if not summ["complete"] or summ["metrics"]["diverged"] else 0  # a diverged run is no result
 
 
 def run_command(args: argparse.Namespace) -> int:

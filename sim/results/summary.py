@@ -87,7 +87,8 @@ def summary(scn: Scenario, res: Result, extra: dict[str, Any] | None = None) -> 
     adapt, late = adaptation_block(scn, res)
     out["adaptation"] = adapt
     out["accuracy"] = list(scn.accuracy) + late
-    out["divergence"] = divergence_block(scn, res, adapt) if res.diverged else None
+    diverged_agents = ((extra or {}).get("faults") or {}).get("diverged")  # a networked run's
+    out["divergence"] = divergence_block(scn, res, adapt, diverged_agents) if res.diverged else None
     if extra:
         out.update(extra)
     return out
@@ -174,26 +175,31 @@ def adaptation_block(scn: Scenario, res: Result) -> tuple[dict[str, Any], list[s
     return block, warnings
 
 
-def divergence_block(scn: Scenario, res: Result, adaptation: dict[str, Any]) -> dict[str, Any]:
+def divergence_block(
+    scn: Scenario, res: Result, adaptation: dict[str, Any], agents: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
     """A diverged run's cause: where the first value beyond the bound was, and the ratios beyond theirs.
 
-    ``agent``, ``quantity``, ``component`` and ``t`` come from the engine's step-by-step check
-    (None where the result has none: a networked run names the agent that said it diverged);
-    ``found_at`` is the sample the run stopped at. ``ratios`` are that agent's accuracy ratios
-    beyond their bounds (:func:`sim.scenario.warnings.velocity_loop_ratios` at the initial
-    estimate, the layer's ``period dt k / eps``, the adaptation's largest ``dt (alpha + m_hat) / m``);
-    ``cause`` says them in one line, or "none known".
+    ``agent``, ``quantity``, ``component`` and ``t`` come from the engine's step-by-step check.
+    A networked run has no such check: ``agents`` (its ``faults.diverged``, each ``agent`` and
+    ``t``) name the agent that diverged first when one alone did at the earliest time (its
+    quantity None), and ``first_agents`` lists those that did. ``found_at`` is the sample the
+    run stopped at. ``ratios`` are that agent's accuracy ratios beyond their bounds
+    (:func:`cause_ratios`); ``cause`` says them in one line, or "none known".
     """
     first = res.first_bad if isinstance(res.first_bad, FirstBad) else None
+    earliest = [d for d in agents or [] if d["t"] == agents[0]["t"]] if agents else []
+    agent = first.agent if first else earliest[0]["agent"] if len(earliest) == 1 else None
     block: dict[str, Any] = {
-        "agent": first.agent if first else None,
+        "agent": agent,
         "quantity": first.quantity if first else None,
         "component": first.component if first else None,
-        "t": first.t if first else None,
+        "t": first.t if first else earliest[0]["t"] if earliest else None,
         "found_at": res.diverged_at,
         "bound": DIVERGED_ABS,
+        "first_agents": [first.agent] if first else [d["agent"] for d in earliest],
     }
-    ratios = cause_ratios(scn, first.agent, adaptation) if first else []
+    ratios = cause_ratios(scn, agent, adaptation) if agent is not None else []
     block["ratios"] = ratios
     block["cause"] = "; ".join(r["text"] for r in ratios) if ratios else "none known"
     return block
@@ -236,18 +242,19 @@ def cause_ratios(scn: Scenario, agent_id: int, adaptation: dict[str, Any]) -> li
 
 def divergence_line(summ: dict[str, Any]) -> str | None:
     """The one line a diverged run's summary opens with (None when it did not diverge)."""
-    div = summ.get("divergence")
     if not summ["metrics"]["diverged"]:
         return None
-    if not div or div.get("agent") is None:
-        found = summ.get("diverged_at")
-        agent = f"agent {div['agent']}" if div and div.get("agent") is not None else "an agent"
-        return f"DIVERGED at t = {fmt_value(found)} s ({agent}; which quantity is not known); cause: none known"
-    return (
-        f"DIVERGED at t = {div['t']:.4g} s: agent {div['agent']}'s {div['quantity']}[{div['component']}] went beyond "
-        f"{div['bound']:g} first (the run stopped at the sample t = {fmt_value(div['found_at'])} s); "
-        f"cause: {div['cause']}"
-    )
+    div = summ.get("divergence") or {}
+    cause = f"cause: {div.get('cause') or 'none known'}"
+    stop = f"the run stopped at the sample t = {fmt_value(summ.get('diverged_at'))} s"
+    if div.get("quantity") is not None:
+        what = f"agent {div['agent']}'s {div['quantity']}[{div['component']}] went beyond {div['bound']:g} first"
+        return f"DIVERGED at t = {div['t']:.4g} s: {what} ({stop}); {cause}"
+    firsts = div.get("first_agents") or []
+    if len(firsts) == 1:
+        return f"DIVERGED at t = {div['t']:.4g} s: agent {firsts[0]} first (which quantity is not recorded); {cause}"
+    who = f"agents {', '.join(map(str, firsts))} at once (which began is not known)" if firsts else "agent not known"
+    return f"DIVERGED ({stop}): {who}; {cause}"
 
 
 def print_summary(summ: dict[str, Any], file: Any = None) -> None:
