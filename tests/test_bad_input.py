@@ -376,8 +376,9 @@ def test_mutated_examples_run_or_fail_in_one_line_naming_a_field(data: bytes) ->
         path, out = Path(d) / "scenario.toml", Path(d) / "out"
         path.write_bytes(data)
         code, _, err = run_cli(["sim", str(path), "--out", str(out), "--no-figure", *SHORT])
-        if code == 0:
-            assert json.loads((out / "summary.json").read_text())["schema"] == 1
+        if code in (0, 1):  # it ran (1: and diverged, which its summary says)
+            summ = json.loads((out / "summary.json").read_text())
+            assert summ["schema"] == 1 and summ["metrics"]["diverged"] == (code == 1)
             return
         assert code == 2, err
         assert_one_line(err)

@@ -63,8 +63,10 @@ def test_sim_writes_summary_trajectory_and_figure(tmp_path: Path, capsys: pytest
 
 
 def test_sim_json_prints_the_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["sim", PAPER, "--out", str(tmp_path), "--json", "--no-figure", *SHORT]) == 0
+    # The paper's example as printed diverges at 2.5 s: exit 1, the JSON printed all the same.
+    assert main(["sim", PAPER, "--out", str(tmp_path), "--json", "--no-figure", *SHORT]) == 1
     summ = json.loads(capsys.readouterr().out)
+    assert summ["divergence"]["agent"] == 5
     assert summ["mode"] == "paper" and summ["options"]["eps"] is None
     assert summ["warnings"] and "Theorem 1" in summ["warnings"][0]
     assert not (tmp_path / "trajectories.png").exists()
