@@ -150,6 +150,8 @@ def sim_command(args: argparse.Namespace) -> int:
             print(f"hetdat sim: accuracy: {w}", file=sys.stderr)
     summ = run_in_process(scn, out, figure=not args.no_figure, converge=converge, skip_why=skip_why)
     show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
-    if (summ.get("convergence") or {}).get("converged") is False:
-        return 1  # not converged: a script must not take it as a result
-    return 0 if summ["complete"] else 130
+    if not summ["complete"]:
+        return 130
+    if summ["metrics"]["diverged"] or (summ.get("convergence") or {}).get("converged") is False:
+        return 1  # diverged or not converged: a script must not take it as a result
+    return 0
