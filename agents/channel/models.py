@@ -108,7 +108,8 @@ class ChannelModel:
         Standard deviation of the Gaussian noise added to each measured
         component (the sensing channel's).
     every : int
-        A fresh measurement every ``every`` steps (the sensing channel's).
+        A message every ``every`` steps, held between: a fresh measurement (sensing) or a
+        published filter state (comm).
     duplicate : float
         Probability that a message arrives a second time.
     reorder : bool

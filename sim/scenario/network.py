@@ -4,7 +4,8 @@
 ``delay``, ``loss``, ``noise``, ``every`` (or ``every_s``, the same interval in
 seconds), ``stale_after``. ``[network.comm]`` is
 Algorithm 2's filter messages: ``delay``, ``loss``, ``duplicate``, ``reorder``,
-``stale_after``. A key of the other channel is an error naming the channel and its
+``every`` (or ``every_s``: a sender's filter state is carried at that interval and the
+receiver holds the last one), ``stale_after``. A key of the other channel is an error naming the channel and its
 keys. Each ``[[network.links]]`` entry (``from``, ``to``, ``channel``) replaces the
 keys it gives, whole, on that one directed link.
 """
@@ -25,10 +26,11 @@ _LINK_KEYS = ("from", "to", "channel")
 # A channel table's keys are ChannelModel's fields; noise_std is written as a noise table.
 _FILE_KEY = {"noise_std": "noise"}
 MODEL_FIELD = {_FILE_KEY.get(f.name, f.name): f.name for f in fields(ChannelModel)}
-MODEL_FIELD["every_s"] = "every"  # the sampling interval in seconds, a whole number of steps
-# Only a measurement is noisy and sampled; only a message in flight is duplicated or reordered.
-_ONLY = {"sensing": ("noise", "every", "every_s"), "comm": ("duplicate", "reorder")}
-_WHY = {"sensing": "only measurements are noisy and sampled", "comm": "only messages are duplicated or reordered"}
+MODEL_FIELD["every_s"] = "every"  # the sampling (or publishing) interval in seconds, a whole number of steps
+# Only a measurement is noisy; only a message in flight is duplicated or reordered. Both channels
+# carry their messages at an interval (every / every_s): a sensor's sampling, a sender's publishing.
+_ONLY = {"sensing": ("noise",), "comm": ("duplicate", "reorder")}
+_WHY = {"sensing": "only measurements are noisy", "comm": "only messages are duplicated or reordered"}
 CHANNEL_KEYS = {
     ch: tuple(k for k in MODEL_FIELD if k not in _ONLY[other])
     for ch, other in zip(CHANNELS, reversed(CHANNELS), strict=True)

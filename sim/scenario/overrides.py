@@ -99,9 +99,9 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
     node[parts[-1]] = value
     twin = IN_SECONDS_TWIN.get(parts[-1])
     whole = key.split(".")
-    # an agent's period / offset, a sensing channel's or a link entry's every: nowhere else
+    # an agent's period / offset, a channel's or a link entry's every: nowhere else
     interval = (not rooted and len(parts) == 1) or (
-        parts[-1] in ("every", "every_s") and (whole[:2] == ["network", "sensing"] and len(whole) == 3
+        parts[-1] in ("every", "every_s") and (whole[0] == "network" and whole[1] in CHANNELS and len(whole) == 3
                                                or whole[:2] == ["network", "links"] and len(whole) == 4)
     )  # fmt: skip
     if twin is not None and interval:
