@@ -227,6 +227,37 @@ def noise_loop(streams, std, first, spacing, rows, m, out):
                 out[i, c] = 0.0
 
 
+def ou_noise_loop(streams, std, ou_a, ou_c, first, spacing, rows, m, done, state, out):
+    """:func:`noise_loop` with the OU rows of :mod:`agents.channel.ou` (``ou_a`` not ``WHITE``) filtered.
+
+    An OU row's value at ordinal n is ``a e_{n-1} + c w_n`` (``e_0 = w_0``), ``w_n`` the
+    white draw of counter n; ``done`` (R,) and ``state`` (R, dim) hold each row's last
+    ordinal drawn and its value, carried from chunk to chunk (the ordinals of a row's
+    messages must not go back). A white row (``ou_a < 0``) is :func:`noise_loop`'s.
+    """
+    dim = out.shape[1]
+    for i in range(len(rows)):
+        r = rows[i]
+        sd = std[r]
+        since = max(m[i] - first[r], 0)
+        n = since if spacing[r] == 1 else since // spacing[r]
+        if sd > 0 and ou_a[r] < 0:
+            for c in range(dim):
+                out[i, c] = sd * normal_scalar(streams[r, c], np.uint64(n))
+        elif sd > 0:
+            a, cc = ou_a[r], ou_c[r]
+            while done[r] < n:  # the ordinals a held message skipped: the state passes through them
+                done[r] += 1
+                for c in range(dim):
+                    w = sd * normal_scalar(streams[r, c], np.uint64(done[r]))
+                    state[r, c] = w if done[r] == 0 else a * state[r, c] + cc * w
+            for c in range(dim):
+                out[i, c] = state[r, c]
+        else:
+            for c in range(dim):
+                out[i, c] = 0.0
+
+
 def schedule_loop(k0, n_steps, fate_flags, fate_delays, fate_usable, reorder, stale_steps, flags, last_held, was_stale,
                   in_flight, counts, delay_max, held, active, in_flight_after, kept_rows, kept_delays, kept_per_row,
                   stale_events):  # fmt: skip
@@ -358,7 +389,8 @@ def delay_bins_loop(edges, d, out):
 
 KERNELS = (mix, stream, word, unit_of, open_unit_of, unit, unit_open, log_series, exp_series, log_scalar, exp_scalar,
            signed_unit_of, tail_scalar, normal_scalar, delay_steps, uniform_delay, pareto_delay_scalar,
-           _delay_loop, _copy_delay, fates_loop, noise_streams, noise_loop, schedule_loop, delay_bins_loop)  # fmt: skip
+           _delay_loop, _copy_delay, fates_loop, noise_streams, noise_loop, ou_noise_loop, schedule_loop,
+           delay_bins_loop)  # fmt: skip
 """What :func:`bind` clones, callees first (from :mod:`~agents.channel.streams`, :mod:`~agents.channel.exact`,
 :mod:`~agents.channel.draws` and here)."""
 

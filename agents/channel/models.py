@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 CHANNELS = ("sensing", "comm")
 DELAY_KINDS = ("constant", "uniform", "normal", "pareto", "empirical")
 LOSS_KINDS = ("bernoulli", "gilbert-elliott")
-NOISE_KINDS = ("gaussian",)
+NOISE_KINDS = ("gaussian", "ou")
 STEP_TOL = 1e-9  # d / dt within this of an integer counts as that integer (0.02 / 1e-3 = 20.000000000000004)
 
 
@@ -106,7 +106,11 @@ class ChannelModel:
     loss : Loss
     noise_std : float
         Standard deviation of the Gaussian noise added to each measured
-        component (the sensing channel's).
+        component (the sensing channel's); an Ornstein-Uhlenbeck process's stationary one.
+    noise_tau : float
+        Seconds; > 0: the noise is an Ornstein-Uhlenbeck process of this correlation
+        time, sampled at the link's messages (band-limited: its power does not grow as
+        the step shrinks); 0: each sample's noise is drawn afresh (white per sample).
     every : int
         A message every ``every`` steps, held between: a fresh measurement (sensing) or a
         published filter state (comm).
@@ -121,6 +125,7 @@ class ChannelModel:
     delay: Delay = field(default_factory=Delay)
     loss: Loss = field(default_factory=Loss)
     noise_std: float = 0.0
+    noise_tau: float = 0.0
     every: int = 1
     duplicate: float = 0.0
     reorder: bool = False

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.channel.models import CHANNELS, STEP_TOL, Link
+from agents.channel.ou import ou_coefficients
 from agents.channel.streams import link_keys
 
 
@@ -42,6 +43,15 @@ class LinkTable:
     # The steps of a row's messages are first + j * spacing, j its ordinal (first -1: it carries none).
     first: NDArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     spacing: NDArray = field(default_factory=lambda: np.ones(0, dtype=np.int64))
+    # Sensing noise as an OU process (agents.channel.ou): correlation time (0: white), its a and c per row.
+    noise_tau: NDArray = field(default_factory=lambda: np.zeros(0))
+    ou_a: NDArray = field(default_factory=lambda: np.zeros(0))
+    ou_c: NDArray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def any_ou(self) -> bool:
+        """Whether a noisy row's noise is an OU process (its values then carry a state)."""
+        return bool(((self.noise_tau > 0) & (self.noise_std > 0)).any())
 
     @property
     def n(self) -> int:
@@ -65,6 +75,10 @@ def link_table(links: Sequence[Link], dt: float) -> LinkTable:
     stale = arr(
         lambda lk: math.floor(lk.model.stale_after / dt + STEP_TOL) if math.isfinite(lk.model.stale_after) else math.inf
     )
+    first = arr(lambda lk: message_steps(lk.src_period, lk.src_offset, lk.model.every)[0], np.int64)
+    spacing = arr(lambda lk: message_steps(lk.src_period, lk.src_offset, lk.model.every)[1], np.int64)
+    tau = arr(lambda lk: lk.model.noise_tau)
+    ou_a, ou_c = ou_coefficients(tau, spacing, float(dt))
     return LinkTable(
         links=ls,
         key=key,
@@ -81,8 +95,11 @@ def link_table(links: Sequence[Link], dt: float) -> LinkTable:
         loss=_loss_params(ls),
         any_loss=any(not lk.model.loss.zero for lk in ls),
         timing=_timing(ls),
-        first=arr(lambda lk: message_steps(lk.src_period, lk.src_offset, lk.model.every)[0], np.int64),
-        spacing=arr(lambda lk: message_steps(lk.src_period, lk.src_offset, lk.model.every)[1], np.int64),
+        first=first,
+        spacing=spacing,
+        noise_tau=tau,
+        ou_a=ou_a,
+        ou_c=ou_c,
     )
 
 

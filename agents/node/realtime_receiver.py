@@ -20,7 +20,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.channel.counts import LinkCounts, delay_histogram
-from agents.channel.draws import draw_noise
 from agents.channel.schedule import STALE_LOG_MAX
 from agents.model.spec import AgentSpec
 from agents.node import incoming
@@ -126,7 +125,7 @@ class RealtimeReceiver(Receiver):
         if self._alg == 2:
             row.held_value = msg
         elif row.noisy:
-            noise = draw_noise(self.tab, np.array([r]), np.array([m]), self._dim)[0].tolist()
+            noise = self.noise_of(np.array([r]), np.array([m]))[0].tolist()
             row.held_value = [a + n for a, n in zip(msg.x, noise, strict=True)]
         else:
             row.held_value = msg.x

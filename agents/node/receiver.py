@@ -53,7 +53,9 @@ from numpy.typing import NDArray
 
 from agents.channel.counts import LinkCounts
 from agents.channel.draws import draw_noise
+from agents.channel.ou import OUState
 from agents.channel.schedule import Schedule
+from agents.channel.streams import ordinals
 from agents.channel.table import link_table
 from agents.model.spec import AgentSpec
 from agents.node.endings import Conflict
@@ -115,6 +117,7 @@ class Receiver:
         self._need_k = -1  # the step whose rows' ``need`` is set (lockstep: the step begun last)
         # Realtime: this agent's clock (epoch, steps per second at the fastest skew, seconds of slack); set_clock.
         self._epoch, self._rate, self._slack = math.nan, 1.0 / self.dt, PLAUSIBLE_S
+        self._ou: OUState | None = None  # OU sensing noise's state (agents.channel.ou), made on first use
         self._init_mode()
 
     def _init_mode(self) -> None:
@@ -291,8 +294,26 @@ class Receiver:
             rr.append(np.full(len(ms), r, dtype=np.int64))
             mm.append(ms)
         r_all, m_all = np.concatenate(rr), np.concatenate(mm)
-        noise = draw_noise(self.tab, r_all, m_all, self._dim).tolist()
+        noise = self.noise_of(r_all, m_all).tolist()
         self._noise = dict(zip(zip(r_all.tolist(), m_all.tolist(), strict=True), noise, strict=True))
+
+    def noise_of(self, rows: NDArray, m: NDArray) -> NDArray:
+        """Sensing noise of the message of step ``m[i]`` on row ``rows[i]`` (each row's steps in order), (n, dim).
+
+        White rows draw it afresh (:func:`draw_noise`); OU rows (:mod:`agents.channel.ou`) filter
+        those draws through the state they carry from call to call, as the engine does.
+        """
+        t = self.tab
+        if not t.any_ou:
+            return draw_noise(t, rows, m, self._dim)
+        if self._ou is None:
+            self._ou = OUState(t.n, self._dim)
+        out = draw_noise(t, rows, m, self._dim)
+        ou = (t.noise_tau[rows] > 0) & (t.noise_std[rows] > 0)
+        if ou.any():
+            j = ordinals(t.first[rows[ou]], t.spacing[rows[ou]], m[ou])
+            out[ou] = self._ou.noise(t.key, t.noise_std, t.ou_a, t.ou_c, rows[ou], j)
+        return out
 
     def waiting_for(self, k: int) -> int | None:
         """The first neighbour (id) whose data step k (begun) still needs, or None when the step can go.

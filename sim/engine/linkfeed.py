@@ -73,6 +73,10 @@ class LinkFeed:
         self.sched = LoopSchedule(self.tab, dt, n_steps, compiled.CHANNEL_LOOPS, log_groups=groups)
         self.noise_dim = noise_dim if bool((self.tab.noise_std > 0).any()) else 0
         self._streams = compiled.noise_streams(self.tab.key, self.noise_dim)  # draw_noise's, once per table
+        # OU sensing noise (agents.channel.ou): each row's last ordinal drawn and its value, across chunks.
+        self._ou = self.tab.any_ou and self.noise_dim > 0
+        self._ou_done = np.full(self.tab.n, -1, dtype=np.int64)
+        self._ou_state = np.zeros((self.tab.n, max(self.noise_dim, 1)))
         R = self.M * self.B
         self._row_sender = (np.repeat(send, self.B) * self.B + np.tile(np.arange(self.B), self.M)).astype(np.int64)
         self.L = 1
@@ -120,9 +124,14 @@ class LinkFeed:
         noise = np.zeros((n if self.noise_dim else 0, self.W))
         if self.noise_dim:
             drawn = noise if self.noise_dim == self.W else np.empty((n, self.noise_dim))
-            compiled.noise_loop(
-                self._streams, self.tab.noise_std, self.tab.first, self.tab.spacing, rows, msg, drawn
-            )  # draw_noise's draws, compiled
+            t = self.tab
+            if self._ou:
+                compiled.CHANNEL_LOOPS["ou_noise_loop"](
+                    self._streams, t.noise_std, t.ou_a, t.ou_c, t.first, t.spacing, rows, msg, self._ou_done,
+                    self._ou_state, drawn,
+                )  # fmt: skip
+            else:
+                compiled.noise_loop(self._streams, t.noise_std, t.first, t.spacing, rows, msg, drawn)  # draw_noise's
             if drawn is not noise:
                 noise[:, : self.noise_dim] = drawn
         self._changes, self._noise = changes, noise

@@ -228,12 +228,21 @@ def _not_ideal(model: ChannelModel, only: tuple[str, ...] | None = None) -> dict
     ideal = ChannelModel()
     out: dict[str, Any] = {}
     for f in fields(ChannelModel):
+        if f.name == "noise_tau":
+            continue  # the noise table's tau_s
         v = getattr(model, f.name)
         key = "noise" if f.name == "noise_std" else f.name  # as the file spells it
         if (only is not None and key in only) or (only is None and v != getattr(ideal, f.name)):
-            # noise is a table in the file ({ std = ... }), one number in the model
-            out[key] = {"std": v} if key == "noise" else _changed(v, getattr(ideal, f.name))
+            # noise is a table in the file ({ std = ... }), numbers in the model
+            out[key] = _noise_table(model) if key == "noise" else _changed(v, getattr(ideal, f.name))
     return out
+
+
+def _noise_table(model: ChannelModel) -> dict[str, Any]:
+    """The noise table as the file gives it: ``{ std }``, or ``{ kind = "ou", std, tau_s }``."""
+    if model.noise_tau > 0:
+        return {"kind": "ou", "std": model.noise_std, "tau_s": model.noise_tau}
+    return {"std": model.noise_std}
 
 
 def _changed(v: Any, default: Any) -> Any:

@@ -25,7 +25,8 @@ _NETWORK_KEYS = (*CHANNELS, "links")
 _LINK_KEYS = ("from", "to", "channel")
 # A channel table's keys are ChannelModel's fields; noise_std is written as a noise table.
 _FILE_KEY = {"noise_std": "noise"}
-MODEL_FIELD = {_FILE_KEY.get(f.name, f.name): f.name for f in fields(ChannelModel)}
+# noise_tau is the noise table's tau_s, not a key of its own.
+MODEL_FIELD = {_FILE_KEY.get(f.name, f.name): f.name for f in fields(ChannelModel) if f.name != "noise_tau"}
 MODEL_FIELD["every_s"] = "every"  # the sampling (or publishing) interval in seconds, a whole number of steps
 # Only a measurement is noisy; only a message in flight is duplicated or reordered. Both channels
 # carry their messages at an interval (every / every_s): a sensor's sampling, a sender's publishing.
@@ -45,7 +46,7 @@ DELAY_PARAMS = {
 }
 DELAY_KIND_KEYS = {k: ("kind", *DELAY_PARAMS[k]) for k in DELAY_KINDS}
 LOSS_KIND_KEYS = {"bernoulli": ("kind", "p"), "gilbert-elliott": tuple(f.name for f in fields(Loss))}
-_NOISE_KEYS = {"gaussian": ("kind", "std")}
+_NOISE_KEYS = {"gaussian": ("kind", "std"), "ou": ("kind", "std", "tau_s")}
 # The tables chosen by a kind: keys per kind and the kind a table without one has.
 KINDED: dict[str, tuple[dict[str, tuple[str, ...]], str]] = {
     "delay": (DELAY_KIND_KEYS, Delay().kind),
@@ -55,7 +56,7 @@ KINDED: dict[str, tuple[dict[str, tuple[str, ...]], str]] = {
 _EXAMPLE = {
     "delay": '{ kind = "normal", mean = 0.02, std = 0.005 }',
     "loss": '{ kind = "bernoulli", p = 0.01 }',
-    "noise": '{ kind = "gaussian", std = 0.05 }',
+    "noise": '{ kind = "gaussian", std = 0.05 } or { kind = "ou", std = 0.002, tau_s = 0.01 }',
 }
 
 
@@ -222,7 +223,7 @@ def _channel_fields(tab: Mapping[str, Any], where: str, base_dir: Path, dt: floa
         elif k == "loss":
             val = _loss(v, w)
         elif k == "noise":
-            val = _noise(v, w)
+            val, out["noise_tau"] = _noise(v, w)
         elif k == "every":
             val = as_int(v, w)
             if val < 1:
@@ -320,9 +321,19 @@ def _loss(t: Any, where: str) -> Loss:
     return Loss(kind=kind, **{k: as_prob(t[k], f"{where}.{k}") for k in LOSS_KIND_KEYS[kind][1:] if k in t})
 
 
-def _noise(t: Any, where: str) -> float:
-    _kinded(t, where, "noise", NOISE_KINDS)
+def _noise(t: Any, where: str) -> tuple[float, float]:
+    """``(std, tau)``: a gaussian table's tau is 0 (drawn afresh per sample), an ``ou`` table's its ``tau_s``."""
+    kind = _kinded(t, where, "noise", NOISE_KINDS)
     std = as_number(t.get("std", 0.0), f"{where}.std")
     if std < 0:
         raise ScenarioError(f"{where}.std: must be >= 0, got {std!r}")
-    return std
+    if kind == "gaussian":
+        return std, 0.0
+    if "tau_s" not in t:
+        raise ScenarioError(
+            f"{where}.tau_s: missing; an ou noise needs its correlation time in seconds, e.g. tau_s = 0.01"
+        )
+    tau = as_number(t["tau_s"], f"{where}.tau_s", "seconds > 0")
+    if not (tau > 0 and math.isfinite(tau)):
+        raise ScenarioError(f"{where}.tau_s: must be a finite number of seconds > 0, got {tau!r}")
+    return std, tau
