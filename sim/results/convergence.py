@@ -31,7 +31,7 @@ from sim.results.metrics import run_metrics
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario
-from sim.scenario.warnings import accuracy_warnings, delay_resolution_warnings
+from sim.scenario.warnings import accuracy_warnings, delay_resolution_warnings, per_step_impairment_warnings
 
 TOLERANCE = 0.05
 """Largest relative change of a tail metric between a step and the next finer one, for a converged run."""
@@ -114,6 +114,7 @@ def rescale(scn: Scenario, factor: int) -> Scenario:
     accuracy = accuracy_warnings(
         scn.options, scn.stiffest_gain, dt, max(a.period for a in agents), scn.agents[0].gains.alpha, specs
     )
+    accuracy += per_step_impairment_warnings(network, scn.algorithm, [lk for a in agents for lk in a.links()], held)
     return replace(scn, run=run, agents=agents, network=network, warnings=tuple(warnings), accuracy=tuple(accuracy))
 
 

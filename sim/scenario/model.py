@@ -50,7 +50,13 @@ from sim.scenario.graph import neighbours_of, parse_graph
 from sim.scenario.network import NetworkConfig, parse_network
 from sim.scenario.overrides import read_raw
 from sim.scenario.runconfig import RunConfig, parse_run
-from sim.scenario.warnings import accuracy_warnings, delay_resolution_warnings, network_warnings, theorem_warnings
+from sim.scenario.warnings import (
+    accuracy_warnings,
+    delay_resolution_warnings,
+    network_warnings,
+    per_step_impairment_warnings,
+    theorem_warnings,
+)
 
 _TOP_KEYS = ("name", "run", "algorithm", "graph", "agents", "network", "sweep")
 
@@ -202,6 +208,8 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     options, eps_rule = resolve_options(alg, run, stiffest, max_period)
     accuracy = accuracy_warnings(options, stiffest, run.dt, max_period, alg.gains.alpha, specs)
     agents = _resolve(specs, nbrs, alg.id, options, network, run.seed)
+    period_in_s = frozenset(sp["id"] for sp in specs if sp["period_in_s"])
+    accuracy += per_step_impairment_warnings(network, alg.id, [lk for a in agents for lk in a.links()], period_in_s)
     return Scenario(
         name=name,
         run=run,
@@ -215,7 +223,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         eps_rule=eps_rule,
         stiffest_gain=stiffest,
         accuracy=tuple(accuracy),
-        period_in_s=frozenset(sp["id"] for sp in specs if sp["period_in_s"]),
+        period_in_s=period_in_s,
     )
 
 

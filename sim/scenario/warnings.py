@@ -7,11 +7,12 @@ instead; none of them refuses the scenario.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from agents.channel.models import IDEAL
+from agents.channel.models import IDEAL, Link
 from agents.model.controllers import (
     ACCURACY_RATIO,
     AUTO_EPS_STEP_RATIO,
@@ -24,7 +25,7 @@ from agents.model.spec import Options
 from sim.scenario.agents import TIMING_DEFAULTS, reference_bounds
 from sim.scenario.algorithm import Algorithm
 from sim.scenario.fields import STEP_TOL
-from sim.scenario.network import NetworkConfig
+from sim.scenario.network import LinkOverride, NetworkConfig
 from sim.scenario.runconfig import RunConfig
 
 
@@ -160,4 +161,52 @@ def delay_resolution_warnings(network: NetworkConfig, algorithm: int, dt: float)
                 f"{where}.samples: {len(off)} of {len(values)} delays are not whole steps of run.dt = {dt:g} s; "
                 f"each acts as the next whole step (e.g. {v:g} s as {used_s})"
             )
+    return out
+
+
+def per_step_impairment_warnings(
+    network: NetworkConfig, algorithm: int, links: Sequence[Link], period_in_s: frozenset[int] = frozenset()
+) -> list[str]:
+    """Loss or white sensing noise on links that carry a message at every step: numbers that depend on dt.
+
+    In the continuous-time model (a sender updating every step, the channel's interval
+    ``every = 1`` in steps) a link carries a message per step, so a loss probability per
+    message is a rate that grows as dt shrinks and white noise drawn per message has a
+    power that grows as dt shrinks. The run goes on as given; the line names the form
+    defined per second. An interval given in seconds (``every_s``, ``period_s``) is a
+    duration even when it is one step, and is not warned about.
+    """
+    used = "sensing" if algorithm == 1 else "comm"
+    overridden = {(o.src, o.dst): (n, o) for n, o in enumerate(network.overrides) if o.channel == used}
+    lossy: dict[str, int] = {}
+    noisy: dict[str, int] = {}
+    for lk in links:
+        every_step = lk.src_period == 1 and lk.src not in period_in_s and lk.model.every == 1
+        if lk.channel != used or not every_step or network.every_is_duration(used, lk.src, lk.dst):
+            continue
+        n, o = overridden.get((lk.src, lk.dst), (None, None))
+
+        def where(key: str, n: int | None = n, o: LinkOverride | None = o) -> str:
+            given = o is not None and (key in o.keys or (key == "every" and "every_s" in o.keys))
+            return f"network.links[{n}]" if given else f"network.{used}"
+
+        if not lk.model.loss.zero:
+            w = where("loss")
+            lossy[w] = lossy.get(w, 0) + 1
+        if used == "sensing" and lk.model.noise_std > 0 and lk.model.noise_tau == 0:
+            w = where("noise")
+            noisy[w] = noisy.get(w, 0) + 1
+    out = []
+    for w, n in lossy.items():
+        out.append(
+            f"{w}.loss: a loss per message on {n} link(s) that carry a message every step is a loss rate that "
+            "grows as run.dt shrinks, so the result depends on dt; give the interval in seconds "
+            f"(network.{used}.every_s, e.g. 0.001) to lose messages of a fixed rate"
+        )
+    for w, n in noisy.items():
+        out.append(
+            f"{w}.noise: gaussian noise drawn at every step on {n} link(s) is white noise whose power grows as "
+            'run.dt shrinks, so the result depends on dt; give noise = { kind = "ou", std = ..., tau_s = ... } '
+            "(band-limited) or network.sensing.every_s (a sample every interval)"
+        )
     return out
