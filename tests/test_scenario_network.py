@@ -67,13 +67,13 @@ BAD_NETWORK = {
     "channel not a table": ({"comm": 3}, ["network.comm", "table"]),
     "unknown comm key": (
         {"comm": {"jitter": 0.1}},
-        ["network.comm: unknown key 'jitter'", "delay, loss, duplicate, reorder, stale_after"],
+        ["network.comm: unknown key 'jitter'", "delay, loss, every, duplicate, reorder, stale_after, every_s"],
     ),
     "noise on comm": (
         {"comm": {"noise": {"std": 0.1}}},
-        ["network.comm: unknown key 'noise' on the comm channel", "allowed: delay, loss, duplicate", "network.sensing"],
+        ["network.comm: unknown key 'noise' on the comm channel", "allowed: delay, loss, every", "network.sensing"],
     ),
-    "every on comm": ({"comm": {"every": 2}}, ["network.comm: unknown key 'every'", "network.sensing"]),
+    "every on comm zero": ({"comm": {"every": 0}}, ["network.comm.every: must be >= 1 step", "got 0"]),
     "duplicate on sensing": (
         {"sensing": {"duplicate": 0.1}},
         [
@@ -222,8 +222,8 @@ BAD_NETWORK = {
         ["network.links[1]: the comm link 1 -> 2 is already overridden by network.links[0]"],
     ),
     "link key of the other channel": (
-        {"links": [{"from": 1, "to": 2, "channel": "comm", "every": 3}]},
-        ["network.links[0]: unknown key 'every' on the comm channel", "from, to, channel, delay"],
+        {"links": [{"from": 1, "to": 2, "channel": "comm", "noise": {"std": 0.1}}]},
+        ["network.links[0]: unknown key 'noise' on the comm channel", "from, to, channel, delay"],
     ),
     "link unknown key": (
         {"links": [{"from": 1, "to": 2, "channel": "sensing", "colour": "red"}]},
@@ -287,9 +287,10 @@ def test_key_lists_match_the_dataclass_fields():
     assert set(N.LOSS_KIND_KEYS["gilbert-elliott"]) == {f.name for f in fields(Loss)}
     assert set(N.LOSS_KIND_KEYS) == set(LOSS_KINDS)
     every_channel_key = set(N.CHANNEL_KEYS["sensing"]) | set(N.CHANNEL_KEYS["comm"])
-    assert {N.MODEL_FIELD[k] for k in every_channel_key} == {f.name for f in fields(ChannelModel)}
+    # noise_tau is the noise table's tau_s (an ou noise), not a channel key
+    assert {N.MODEL_FIELD[k] for k in every_channel_key} == {f.name for f in fields(ChannelModel)} - {"noise_tau"}
     assert N.CHANNEL_KEYS["sensing"] == ("delay", "loss", "noise", "every", "stale_after", "every_s")
-    assert N.CHANNEL_KEYS["comm"] == ("delay", "loss", "duplicate", "reorder", "stale_after")
+    assert N.CHANNEL_KEYS["comm"] == ("delay", "loss", "every", "duplicate", "reorder", "stale_after", "every_s")
     defaulted = [f.name for f in fields(AgentSpec) if f.default is not MISSING and f.name != "incoming"]
     assert list(TIMING_KEYS) == defaulted == ["period", "offset", "clock_skew", "jitter"]
 

@@ -125,8 +125,12 @@ def test_a_sampling_interval_in_seconds_is_a_whole_number_of_steps() -> None:
     raw.setdefault("network", {})["sensing"] = {"every": 2, "every_s": 0.002}
     with pytest.raises(ScenarioError, match=r"^network\.sensing\.every_s: network\.sensing\.every is given too"):
         from_dict(raw)
-    with pytest.raises(ScenarioError, match=r"every_s is a network\.sensing key"):
-        load(PAPER, ["network.comm.every_s=0.002"])
+    raw = read_raw(PAPER)
+    raw.setdefault("network", {})["comm"] = {"every": 2, "every_s": 0.002}
+    with pytest.raises(ScenarioError, match=r"^network\.comm\.every_s: network\.comm\.every is given too"):
+        from_dict(raw)
+    # the comm channel's interval is replaced by --set as the sensing channel's is
+    assert load(PAPER, ["network.comm.every=3", "network.comm.every_s=0.002"]).network.comm.every == 2
 
 
 def test_a_one_step_duration_given_in_seconds_keeps_its_length_when_the_step_is_refined() -> None:
