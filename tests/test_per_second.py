@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +19,12 @@ import pytest
 from equivalence import check_equivalent
 
 from agents.channel.draws import draw_noise
-from agents.channel.models import ChannelModel, Link
+from agents.channel.models import ChannelModel, Delay, Link, Loss
 from agents.channel.ou import OUState
 from agents.channel.schedule import Schedule
 from agents.channel.streams import ordinals
 from agents.channel.table import link_table
+from agents.node.realtime_receiver import RealtimeReceiver
 from sim.engine import compiled
 from sim.engine.batch import simulate, simulate_batch
 from sim.results.convergence import metrics_of, rescale
@@ -173,6 +175,39 @@ def test_the_same_ou_bits_in_the_engine_loop_and_the_agent() -> None:
                                ordinals(tab.first[rr[ou]], tab.spacing[rr[ou]], mm[ou]))  # fmt: skip
         assert np.array_equal(engine, mine), chunk
         assert not np.array_equal(engine[ou], draw_noise(tab, rr, mm, dim)[ou])  # filtered, not white
+
+
+def test_a_realtime_receiver_adds_the_same_ou_noise_to_the_message_it_holds() -> None:
+    from test_receiver import DT, N_STEPS, agent, deliver
+
+    model = ChannelModel(delay=Delay("uniform", low=0.0, high=0.004), loss=Loss("bernoulli", p=0.2),
+                         noise_std=0.01, noise_tau=0.005)  # fmt: skip
+    links = (Link("sensing", 2, 1, model, seed=4), Link("sensing", 6, 1, replace(model, every=3), seed=4))
+    rx = RealtimeReceiver(agent(1, links), DT, N_STEPS, chunk=101)
+    rx.set_clock(0.0)  # step k starts at k dt, messages sent at m dt: the schedule's holds
+    tab = link_table(links, DT)
+    ref = Schedule(tab, DT, N_STEPS).advance(N_STEPS)
+    # the engine's values of every held message, row by row in step order
+    rr, kk = np.nonzero(ref.active)
+    mm = ref.held[rr, kk]
+    want = np.empty((len(rr), 2))
+    compiled.CHANNEL_LOOPS["ou_noise_loop"](compiled.noise_streams(tab.key, 2), tab.noise_std, tab.ou_a, tab.ou_c,
+                                            tab.first, tab.spacing, rr, mm, np.full(tab.n, -1, dtype=np.int64),
+                                            np.zeros((tab.n, 2)), want)  # fmt: skip
+    at = {(r, k): w for r, k, w in zip(rr.tolist(), kk.tolist(), want.tolist(), strict=True)}
+    used = 0
+    for k in range(N_STEPS):
+        for lk in links:
+            deliver(rx, 1, lk.src, k, k)
+        rx.begin(k, k * DT)
+        for r, (lk, val) in enumerate(zip(links, rx.values(k, k * DT), strict=True)):
+            if not ref.active[r, k]:
+                assert val is None, (k, r)
+                continue
+            m = int(ref.held[r, k])
+            assert list(val) == [a + n for a, n in zip((float(lk.src), float(m)), at[r, k], strict=True)], (k, r)
+            used += 1
+    assert used > N_STEPS
 
 
 def test_ou_sensing_noise_lockstep_agents_equal_the_engine_and_a_batch_its_runs() -> None:
