@@ -155,10 +155,38 @@ def test_auto_starts_at_the_first_step_that_holds_a_control_period_in_seconds(tm
     assert choice["tried"][0]["dt"] == 2.5e-4 and choice["chosen"] is not None and choice["chosen"] <= 2.5e-4
 
 
-def test_check_says_what_auto_will_do_and_run_refuses_it(capsys) -> None:
+def test_check_says_what_auto_will_do_and_agent_refuses_it(capsys) -> None:
     assert main(["check", str(ARM), "--set", "run.dt=auto"]) == 0
     out = capsys.readouterr().out
     assert 'dt = "auto"' in out and "keeps the largest step that agrees with its half" in out
-    assert main(["run", str(ARM), "--set", "run.dt=auto"]) == 2
+    assert main(["agent", str(ARM), "--id", "1", "--set", "run.dt=auto"]) == 2
     err = capsys.readouterr().err
-    assert 'run.dt: "auto" is chosen by hetdat sim, not by hetdat run' in err and "--set run.dt=<that step>" in err
+    assert 'run.dt: "auto" is chosen by hetdat sim, not by hetdat agent' in err and "--set run.dt=<that step>" in err
+
+
+@pytest.mark.multiprocess
+def test_a_networked_run_of_auto_runs_at_the_step_chosen_in_process_and_equals_it(tmp_path: Path) -> None:
+    from sim.engine.batch import simulate
+    from sim.net.launch import launch
+    from sim.scenario.model import load
+
+    sets = ["run.dt=auto", "run.T=0.6", "run.tail_from=0.3", "run.sample_dt=0.05"]
+    said: list[str] = []
+    summ = launch(ARM, sets, out=tmp_path / "net", record=False, figure=False, log=said.append)
+    choice = summ["dt_choice"]
+    assert choice["tried"][0]["diverged"] and summ["dt"] == choice["chosen"] < 1e-3  # 1e-3 diverges: the arm
+    assert any("chose" in line for line in said)
+    twin = load(ARM, [*sets[1:], f"run.dt={summ['dt']!r}"])
+    res = simulate(twin)
+    net = np.load(tmp_path / "net" / "trajectory.npz")
+    assert not summ["metrics"]["diverged"] and np.array_equal(net["x"], res.x)
+
+
+def test_a_networked_run_of_auto_is_refused_when_a_hold_is_counted_in_steps(tmp_path: Path) -> None:
+    from sim.net.launch import launch
+    from sim.scenario.fields import ScenarioError
+
+    sets = ["run.dt=auto", "run.T=0.6", "run.tail_from=0.3", "agents.3.period=2"]
+    with pytest.raises(ScenarioError, match=r"gives a hold or an interval in steps.*period_s"):
+        launch(ARM, sets, out=tmp_path / "net", record=False, figure=False, log=lambda m: None)
+    assert not (tmp_path / "net").exists()

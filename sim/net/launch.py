@@ -42,10 +42,12 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from sim.net.assemble import assemble, degradation, run_start_wall
+from sim.net.autostep import choose_networked
 from sim.net.credentials import prepare_secrets
 from sim.net.folder import RunFolder, prepare_run_folder
 from sim.net.lifecycle import RunProcesses
@@ -90,6 +92,11 @@ def run(opts: RunOptions) -> dict[str, Any]:
     if not opts.force:  # before the file is parsed in full: a million agents take minutes to parse
         prescan_check(opts.scenario, opts.overrides, mode="run")
     scn = load(opts.scenario, list(opts.overrides))
+    dt_choice = None
+    if scn.run.dt_auto:  # chosen in process, then given to every agent as a number
+        sets, dt_choice = choose_networked(opts.scenario, opts.overrides, opts.say)
+        opts = replace(opts, overrides=tuple(sets))
+        scn = load(opts.scenario, sets)
     require_step(scn.run, "hetdat run")
     run_id = check_run_id(opts.run_id or f"run-{secrets.token_hex(4)}")
     check_budget(scn, mode="run", figure=opts.figure, force=opts.force)
@@ -112,11 +119,21 @@ def run(opts: RunOptions) -> dict[str, Any]:
     rec = procs.recorder
     if rec is not None and rec.proc.returncode not in (0, None, -signal.SIGTERM):
         opts.say(f"hetdat run: warning: the recorder exited with {rec.proc.returncode}: {rec.tail(3)}")
-    return summarise(scn, opts, folder, procs, wall)
+    return summarise(scn, opts, folder, procs, wall, dt_choice)
 
 
-def summarise(scn: Scenario, opts: RunOptions, folder: RunFolder, procs: RunProcesses, wall: float) -> dict[str, Any]:
-    """Assemble the agents' files, add what the launcher knows (security, exit codes, faults), write the outputs."""
+def summarise(
+    scn: Scenario,
+    opts: RunOptions,
+    folder: RunFolder,
+    procs: RunProcesses,
+    wall: float,
+    dt_choice: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Assemble the agents' files, add what the launcher knows (security, exit codes, faults), write the outputs.
+
+    ``dt_choice`` is the in-process search's record when the file gave ``run.dt = "auto"``.
+    """
     from sim.results.outputs import write_outputs
     from sim.results.summary import summary
 
@@ -138,6 +155,8 @@ def summarise(scn: Scenario, opts: RunOptions, folder: RunFolder, procs: RunProc
         notes += recording_warnings(extra["recording"])
     degraded, fault_notes = degradation(scn, res.complete, faults, extra.get("realtime"))
     extra["degraded"] = bool(extra.get("degraded")) or degraded
+    if dt_choice is not None:
+        extra["dt_choice"] = dt_choice
     summ = summary(scn, res, extra)
     summ["warnings"] = [*summ.get("warnings", []), *fault_notes, *notes]
     write_outputs(folder.out, scn, res, summ, figure=opts.figure)
