@@ -164,8 +164,13 @@ def summarise(
 
 
 def demo_runs(out: Path, example: Callable[[str], str]) -> list[tuple[str, str, dict[str, Any]]]:
-    """Run the networked rows of ``hetdat demo``: the corrected Algorithm 2 over a router, lockstep."""
+    """Run the networked rows of ``hetdat demo``: the corrected Algorithm 2 over a router, lockstep.
+
+    At the step ``run.dt = "auto"`` chooses in process (:mod:`sim.net.autostep`): the networked run is
+    that step's twin, so the in-process check of the same step holds for it.
+    """
     label = "alg2-robust"
     print(f"[net] {label}: 6 agent processes, router, recorder ...", file=sys.stderr, flush=True)
-    summ = launch(example("examples/paper-filter.toml"), out=out / f"{label}-zenoh", topology="router", progress=True)
+    path = example("examples/paper-filter.toml")
+    summ = launch(path, ["run.dt=auto"], out=out / f"{label}-zenoh", topology="router", progress=True)
     return [(label, "zenoh router, lockstep", summ)]
