@@ -32,4 +32,12 @@ def _add_sim(sub: Subparsers) -> None:
         action="store_true",
         help="skip the default step check (a rerun at dt/2); the summary then says the step was not checked",
     )
+    p.add_argument(
+        "--check-seeds",
+        type=int,
+        default=None,
+        metavar="R",
+        help="seeds the step check runs at each step when the steps draw different realizations "
+        "(as run.check_seeds; default 5)",
+    )
     p.set_defaults(func=lazy("sim.engine.command", "sim_command"))

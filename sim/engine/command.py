@@ -16,7 +16,7 @@ from typing import Any
 from agents.node.endings import stop_on_signals
 from agents.wire.atomic import write_atomic
 from sim.engine.batch import simulate
-from sim.results.convergence import check_finest, convergence
+from sim.results.convergence import check_finest, convergence, same_realization
 from sim.results.outputs import write_outputs
 from sim.results.paths import output_dir
 from sim.results.summary import show_summary, summary
@@ -61,7 +61,12 @@ def step_check_plan(args: argparse.Namespace, scn: Scenario) -> tuple[bool | str
 
 
 def run_in_process(
-    scn: Scenario, out: Path | None, figure: bool = True, converge: bool | str = False, skip_why: str | None = None
+    scn: Scenario,
+    out: Path | None,
+    figure: bool = True,
+    converge: bool | str = False,
+    skip_why: str | None = None,
+    reseed: Callable[[int], Scenario] | None = None,
 ) -> dict[str, Any]:
     """Simulate ``scn`` in process, write its outputs (if ``out``), return the summary.
 
@@ -69,7 +74,9 @@ def run_in_process(
     True is dt / 2 and dt / 4, ``"adaptive"`` dt / 4 only where dt and dt / 2 disagree) and the
     summary gets its ``convergence`` block; without it, ``skip_why`` (when given) is written there
     as ``{"checked": false, "why": skip_why}``. A diverged or interrupted run is not checked (a
-    finer step does not check a result that is not there), and says so.
+    finer step does not check a result that is not there), and says so. ``reseed`` (``scn`` at
+    another ``run.seed``) lets a check whose levels draw different realizations judge them over
+    ``run.check_seeds`` seeds; the outputs written stay ``scn``'s run.
     """
     show = progress_printer(f"simulating {scn.name}")
     stop = threading.Event()
@@ -91,22 +98,32 @@ def run_in_process(
     if out is not None:
         write_outputs(out, scn, res, summ, figure)
     if converge and "convergence" not in summ:
-        summ["convergence"] = _check(scn, summ, out, full=converge is True)
+        summ["convergence"] = _check(scn, summ, out, full=converge is True, reseed=reseed)
     return summ
 
 
-def _check(scn: Scenario, summ: dict[str, Any], out: Path | None, full: bool) -> dict[str, Any]:
+def _check(
+    scn: Scenario, summ: dict[str, Any], out: Path | None, full: bool, reseed: Callable[[int], Scenario] | None
+) -> dict[str, Any]:
     """The step check of a written run, its cost printed before (from the run's wall time) and after."""
     wall, dt = summ["wall_time_s"], scn.run.dt
     later = "and" if full else "and, only if they disagree,"
+    n = scn.run.check_seeds if reseed is not None and not same_realization(scn) else 1
+    if n > 1:  # R seeds at every level: R times the check, and R - 1 more runs at dt
+        print(
+            f"hetdat sim: the steps draw different realizations of the random impairments: each is run at {n} seeds "
+            f"(run.seed {scn.run.seed}..{scn.run.seed + n - 1}, run.check_seeds or --check-seeds), {n} times the "
+            f"check, plus {n - 1} more runs at dt (about {(n - 1) * wall:.1f} s); the outputs stay run.seed's run",
+            file=sys.stderr,
+        )
     print(
-        f"hetdat sim: checking the step: rerunning at dt/2 = {dt / 2:g} s (about {2 * wall:.1f} s) {later} at "
-        f"dt/4 = {dt / 4:g} s (about {4 * wall:.1f} s more); --no-check skips it",
+        f"hetdat sim: checking the step: rerunning at dt/2 = {dt / 2:g} s (about {2 * n * wall:.1f} s) {later} at "
+        f"dt/4 = {dt / 4:g} s (about {4 * n * wall:.1f} s more); --no-check skips it",
         file=sys.stderr,
     )
     start = time.perf_counter()
     try:
-        conv = convergence(scn, first=summ["metrics"], adaptive=not full)
+        conv = convergence(scn, first=summ["metrics"], adaptive=not full, reseed=reseed)
     except KeyboardInterrupt:
         summ["convergence"] = {"converged": None, "interrupted": True}
         _rewrite_summary(out, summ)
@@ -133,9 +150,13 @@ def sim_command(args: argparse.Namespace) -> int:
     converged exits 1, as a diverged one. ``run.dt = "auto"`` chooses the step first
     (:func:`sim.engine.autostep.auto_command`).
     """
+    overrides = list(args.overrides)
+    if getattr(args, "check_seeds", None) is not None:  # the flag is the key, validated where the key is
+        overrides.append(f"run.check_seeds={args.check_seeds}")
+        args.overrides = overrides
     if not getattr(args, "force", False):  # before the file is parsed in full (budget.prescan)
-        budget.prescan_check(args.scenario, args.overrides, mode="sim")
-    scn = load(args.scenario, args.overrides)
+        budget.prescan_check(args.scenario, overrides, mode="sim")
+    scn = load(args.scenario, overrides)
     if scn.run.dt_auto:
         from sim.engine.autostep import auto_command
 
@@ -148,7 +169,11 @@ def sim_command(args: argparse.Namespace) -> int:
     if sys.stderr.isatty():  # as the progress line: a script reads them in summary.json, a person sees them now
         for w in scn.accuracy:
             print(f"hetdat sim: accuracy: {w}", file=sys.stderr)
-    summ = run_in_process(scn, out, figure=not args.no_figure, converge=converge, skip_why=skip_why)
+
+    def reseed(seed: int) -> Scenario:
+        return load(args.scenario, [*overrides, f"run.seed={seed}"])
+
+    summ = run_in_process(scn, out, not args.no_figure, converge, skip_why, reseed)
     show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
     if not summ["complete"]:
         return 130

@@ -18,7 +18,7 @@ sensor of the continuous-time model, no hold) and stays 1: a 2-step hold at 1e-3
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -27,6 +27,7 @@ import numpy as np
 from agents.channel.models import ChannelModel, Link
 from agents.channel.table import message_steps
 from sim.engine.batch import Result, simulate
+from sim.results.intervals import difference_ci, mean_ci
 from sim.results.metrics import run_metrics
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
@@ -152,17 +153,35 @@ def step_notes(scn: Scenario, factors: Sequence[int] = FACTORS) -> list[str]:
     finest = scn.run.dt / max(factors)
     if delay_resolution_warnings(scn.network, scn.algorithm, finest):
         out.append(f"a delay is not a whole number of steps even at dt = {finest:g} s")
-    random = [
-        lk
-        for lk in (() if scn.ideal_network else scn.links())
-        if lk.model.loss.p > 0 or lk.model.noise_std > 0 or lk.model.delay.kind not in ("constant",)
-    ]
-    if random and not _same_messages(scn, random, max(factors)):
+    if not same_realization(scn, factors):
         out.append(
             "random impairments are drawn per message, and a link that carries a message every step carries more "
             "at a finer step: the levels compare different draws (judge over repeats)"
         )
     return out
+
+
+def random_links(scn: Scenario) -> list[Link]:
+    """The links of ``scn`` that draw anything at random: loss, noise, a drawn delay or duplicates."""
+    return [
+        lk
+        for lk in (() if scn.ideal_network else scn.links())
+        if lk.model.loss.p > 0
+        or lk.model.noise_std > 0
+        or lk.model.delay.kind not in ("constant",)
+        or lk.model.duplicate > 0
+    ]
+
+
+def same_realization(scn: Scenario, factors: Sequence[int] = FACTORS) -> bool:
+    """Whether every level ``dt / f`` draws the same realization of the random impairments as ``dt``.
+
+    True when nothing is random, or when each random link carries its messages at the same
+    times at the finest level as at ``dt`` (the draws are keyed by a message's ordinal on its
+    link, so the same messages get the same draws).
+    """
+    random = random_links(scn)
+    return not random or _same_messages(scn, random, max(factors))
 
 
 def _same_messages(scn: Scenario, links: Sequence[Link], factor: int) -> bool:
@@ -237,6 +256,7 @@ def convergence(
     tolerance: float | None = None,
     factors: Sequence[int] = FACTORS,
     adaptive: bool = False,
+    reseed: Callable[[int], Scenario] | None = None,
 ) -> dict[str, Any]:
     """Run ``scn`` at ``dt / f`` for each of ``factors`` and judge the tail metrics.
 
@@ -253,40 +273,155 @@ def convergence(
     adaptive : bool
         Stop at the first finer level that agrees with the one before (``hetdat sim``'s default
         check: dt / 4 is run only where dt and dt / 2 disagree); otherwise every factor is run.
+    reseed : callable, optional
+        ``scn`` loaded at another ``run.seed`` (at the same dt). When the levels draw different
+        realizations (:func:`same_realization`) every level is then run at ``run.check_seeds``
+        seeds and judged on the seeds' means (:func:`judge_seeds`); without it they are judged
+        run by run at the bare tolerance, and the notes say so.
 
     Returns
     -------
     dict
-        :func:`judge`'s block over the levels run, with ``checked`` (True), ``worst_metric`` (the
-        metric that moved most, None when none could be compared) and ``step_trend`` (per metric,
-        :func:`step_trend` over the levels run).
+        :func:`judge`'s (or :func:`judge_seeds`'s) block over the levels run, with ``checked``
+        (True), ``realization`` (``"same"`` or ``"different"``), ``worst_metric`` (the metric that
+        moved most, None when none could be compared) and ``step_trend`` (per metric,
+        :func:`step_trend` over the levels run, of the seeds' means where seeds were run).
     """
     tol = scn.run.converge_tolerance if tolerance is None else tolerance
     notes = step_notes(scn, factors)
-    if any("different draws" in n for n in notes):
+    same = same_realization(scn, factors)
+    over_seeds = not same and reseed is not None
+    seeds = [scn.run.seed + i for i in range(scn.run.check_seeds if over_seeds else 1)]
+    if not same and reseed is None:
         # said, not hidden: a bare tolerance on two different realizations can pass or fail by chance
         notes.append(
-            "the levels are judged at the bare tolerance, not against the seeds' interval (not built): "
-            "rerun with several run.seed values to see how far the seeds alone move the metrics"
+            "the levels are judged at the bare tolerance, not against the seeds' interval (no other seed was "
+            "given to this check): rerun with several run.seed values to see how far the seeds alone move the metrics"
         )
+    bases = [scn] + [reseed(s) for s in seeds[1:]] if reseed is not None else [scn]  # type: ignore[misc]
     done: list[int] = []
-    metrics: list[dict[str, Any]] = []
+    runs: list[list[dict[str, Any]]] = []  # per level, one metrics block per seed
     scale = math.nan
+
+    def verdict(notes: Sequence[str] = ()) -> dict[str, Any]:
+        dts = [scn.run.dt / g for g in done]
+        if len(seeds) > 1:
+            return judge_seeds(dts, runs, scale, tol, notes, seeds)
+        return judge(dts, [level[0] for level in runs], scale, tol, notes)
+
     for f in factors:
-        if f == 1 and first is not None:
-            m = first
-        else:
-            level = rescale(scn, f)
-            res = simulate(level)
-            m = metrics_of(level, res)
-            scale = float(np.nanmax(np.abs(res.r_avg))) if res.r_avg.size else math.nan
+        level: list[dict[str, Any]] = []
+        for i, base in enumerate(bases):
+            if f == 1 and i == 0 and first is not None:
+                level.append(first)
+                continue
+            scaled = rescale(base, f)
+            res = simulate(scaled)
+            level.append(metrics_of(scaled, res))
+            if i == 0:
+                scale = float(np.nanmax(np.abs(res.r_avg))) if res.r_avg.size else math.nan
         done.append(f)
-        metrics.append(m)
-        if adaptive and len(done) >= 2:
-            if judge([scn.run.dt / g for g in done], metrics, scale, tol)["converged"]:
-                break
-    block = judge([scn.run.dt / f for f in done], metrics, scale, tol, notes)
-    return {**block, "checked": True, **trends(block)}
+        runs.append(level)
+        if adaptive and len(done) >= 2 and verdict()["converged"]:
+            break
+    block = verdict(notes)
+    return {**block, "checked": True, "realization": "same" if same else "different", **trends(block)}
+
+
+SEEDS_RULE = (
+    "each tail metric's mean over the seeds; converged when the change of the mean is within the tolerance "
+    "(relative) or within the 95 % Student-t interval of the difference of the two means (pooled, the seeds' "
+    "runs at two steps taken as independent)"
+)
+"""How :func:`judge_seeds` decides, as its block says it."""
+
+
+def judge_seeds(
+    dts: Sequence[float],
+    runs: Sequence[Sequence[dict[str, Any]]],
+    scale: float,
+    tolerance: float = TOLERANCE,
+    notes: Sequence[str] = (),
+    seeds: Sequence[int] = (),
+) -> dict[str, Any]:
+    """The ``convergence`` block of levels that draw different realizations, each run at the same seeds.
+
+    Parameters
+    ----------
+    dts : sequence of float
+        The steps, coarsest first.
+    runs : sequence of sequence of dict
+        Per level, each seed's ``metrics`` block (the same seeds, in the same order, at every level).
+    scale : float
+        The reference's scale (``max |r_avg|``), for the absolute floor of a relative change.
+    tolerance : float
+        The largest relative change of a mean allowed between consecutive levels, unless the
+        change lies within the seeds' interval.
+    notes : sequence of str
+        What else differs between the levels (:func:`step_notes`).
+    seeds : sequence of int
+        The seeds run, for the record.
+
+    Returns
+    -------
+    dict
+        As :func:`judge` (``metrics`` are the seeds' means, ``relative_change`` their changes),
+        with ``seeds`` (how many), ``seed_values``, ``diverged_seeds`` (per level), ``rule``
+        (:data:`SEEDS_RULE`) and ``by_seeds``: per metric, each level's ``values`` (per seed), ``means`` and ``half_widths`` (95 %), and per
+        pair of levels the ``difference`` of the means, its ``difference_half_width`` and
+        ``decided_by`` (``"tolerance"``, ``"interval"``, ``"neither"``, or None where a level has no value).
+    """
+    floor = ATOL_FRACTION * scale if math.isfinite(scale) and scale > 0 else ATOL_FRACTION
+    diverged = [any(bool(m.get("diverged")) for m in level) for level in runs]
+    by_seeds: dict[str, dict[str, Any]] = {}
+    means: dict[str, list[float | None]] = {}
+    changes: dict[str, list[float | None]] = {}
+    for k in TAIL_METRICS:
+        vals = [[_finite(m.get(k)) for m in level] for level in runs]
+        stats = [mean_ci(v) for v in vals]
+        pairs: list[tuple[float | None, float | None, float | None, str | None]] = []  # change, diff, half, rule
+        for a, b in zip(vals[:-1], vals[1:], strict=True):
+            if any(v is None for v in [*a, *b]):
+                pairs.append((None, None, None, None))
+                continue
+            d, h = difference_ci(a, b)  # type: ignore[arg-type]
+            rel = abs(d) / max(abs(float(np.mean(b))), floor)  # type: ignore[arg-type]
+            pairs.append((rel, d, h, "tolerance" if rel <= tolerance else "interval" if abs(d) <= h else "neither"))
+        row = [p[0] for p in pairs]
+        means[k], changes[k] = [m for m, _ in stats], row
+        by_seeds[k] = {
+            "values": vals,
+            "means": means[k],
+            "half_widths": [h for _, h in stats],
+            "difference": [p[1] for p in pairs],
+            "difference_half_width": [p[2] for p in pairs],
+            "decided_by": [p[3] for p in pairs],
+        }
+    flat = [c for row in changes.values() for c in row]
+    worst = None if any(c is None for c in flat) or not flat else max(flat)  # type: ignore[type-var]
+    every = [d for v in by_seeds.values() for d in v["decided_by"]]
+    converged = not any(diverged) and bool(every) and all(d in ("tolerance", "interval") for d in every)
+    return {
+        "dt": list(dts),
+        "metrics": means,
+        "relative_change": changes,
+        "worst_relative_change": worst,
+        "tolerance": tolerance,
+        "atol": floor,
+        "diverged": diverged,
+        "converged": bool(converged),
+        "notes": list(notes),
+        "seeds": len(runs[0]) if runs else 0,
+        "seed_values": list(seeds),
+        "diverged_seeds": [[s for s, m in zip(seeds, level, strict=False) if m.get("diverged")] for level in runs],
+        "rule": SEEDS_RULE,
+        "by_seeds": by_seeds,
+    }
+
+
+def _finite(v: Any) -> float | None:
+    """``v`` as a float, None when it is missing or not finite."""
+    return float(v) if v is not None and math.isfinite(float(v)) else None
 
 
 def trends(block: dict[str, Any]) -> dict[str, Any]:

@@ -313,6 +313,8 @@ def step_lines(summ: dict[str, Any]) -> list[str]:
     if worst is None:
         head = "NOT converged" if not conv["converged"] else "converged"
         return [f"{head} in dt over dt = {dts} s: no tail metric could be compared (diverged: {conv['diverged']})"]
+    if conv.get("by_seeds"):
+        return seeds_lines(conv)
     trend = conv["step_trend"][worst]
     values = ", ".join(fmt_value(v) for v in trend["values"])
     moved = fmt_value(conv["worst_relative_change"])
@@ -325,6 +327,56 @@ def step_lines(summ: dict[str, Any]) -> list[str]:
     lines = [head, f"  {worst} at dt = {dts} s: {values} ({trend['direction']} as dt shrinks; {limit})"]
     lines += [f"  step check note: {n}" for n in conv.get("notes", [])]
     return lines
+
+
+def seeds_lines(conv: dict[str, Any]) -> list[str]:
+    """:func:`step_lines` of a check judged over seeds: the verdict, the metric that decided it, its means."""
+    dts, tol, n, by = ", ".join(f"{d:g}" for d in conv["dt"]), conv["tolerance"], conv["seeds"], conv["by_seeds"]
+
+    def largest(rule: str) -> tuple[str, int] | None:
+        """The metric and pair with the largest change among those ``rule`` decided (None when none)."""
+        hits = []
+        for key, v in by.items():
+            for i, (c, r) in enumerate(zip(conv["relative_change"][key], v["decided_by"], strict=True)):
+                if r == rule:
+                    hits.append((c, key, i))
+        return max(hits)[1:] if hits else None
+
+    failed, noise = largest("neither"), largest("interval")
+    lost = [(d, s) for d, seeds in zip(conv["dt"], conv.get("diverged_seeds", []), strict=False) for s in seeds]
+    if lost:  # a seed with no result: no mean to judge
+        k = conv["worst_metric"]
+        which = ", ".join(f"run.seed {s} at dt = {d:g} s" for d, s in lost)
+        head = f"NOT converged in dt over {n} seeds: a seed's run diverged ({which}), so a level has no mean"
+    elif failed is not None:
+        k, i = failed
+        head = (
+            f"NOT converged in dt over {n} seeds: {k}'s mean moved by {fmt_value(conv['relative_change'][k][i])}, "
+            f"more than the tolerance {tol:g} and outside the seeds' 95 % interval of the change "
+            f"({fmt_value(abs(by[k]['difference'][i]))} > {fmt_value(by[k]['difference_half_width'][i])})"
+        )
+    else:
+        k = conv["worst_metric"]
+        head = (
+            f"converged in dt over {n} seeds: every tail metric's mean moved by at most the tolerance {tol:g} or "
+            f"within the seeds' 95 % interval of the change"
+        )
+        if noise is not None:
+            k, i = noise
+            head += (
+                f"; {k}'s mean moved by {fmt_value(conv['relative_change'][k][i])}, within the interval only "
+                f"({fmt_value(abs(by[k]['difference'][i]))} <= {fmt_value(by[k]['difference_half_width'][i])}): "
+                "the seeds do not resolve that change"
+            )
+    shown = ", ".join(
+        f"{fmt_value(m)} +- {fmt_value(h)}" for m, h in zip(by[k]["means"], by[k]["half_widths"], strict=True)
+    )
+    trend = conv["step_trend"][k]
+    est = trend["estimate"]
+    limit = f"Richardson estimate {fmt_value(est)}" if est is not None else f"no estimate: {trend['no_estimate_why']}"
+    way = f"{trend['direction']} as dt shrinks; {limit}"
+    lines = [head, f"  {k}'s mean over {n} seeds (95 %) at dt = {dts} s: {shown} ({way})"]
+    return lines + [f"  step check note: {note}" for note in conv.get("notes", [])]
 
 
 def show_summary(summ: dict[str, Any], out: str | Path, figure: bool, as_json: bool) -> None:

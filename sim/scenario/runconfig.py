@@ -43,6 +43,7 @@ _RUN_KEYS = (
     "converge",
     "converge_tolerance",
     "control_period_s",
+    "check_seeds",
 )
 
 
@@ -91,6 +92,9 @@ class RunConfig:
         integrated at ``dt``); None: every step.
     dt_auto : bool
         ``run.dt = "auto"``: ``hetdat sim`` chooses the step (:mod:`sim.engine.autostep`).
+    check_seeds : int
+        Seeds (``seed`` .. ``seed + check_seeds - 1``) the step check runs at each step when the
+        steps draw different realizations of the random impairments; >= 2 (an interval needs two).
     """
 
     T: float = 100.0
@@ -107,6 +111,7 @@ class RunConfig:
     converge_tolerance: float = 0.05
     control_period_s: float | None = None
     dt_auto: bool = False
+    check_seeds: int = 5
 
     @property
     def n_steps(self) -> int:
@@ -180,4 +185,11 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     control = None
     if "control_period_s" in tab:
         control = float(whole_steps(tab["control_period_s"], dt, "run.control_period_s")) * dt
-    return RunConfig(T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control, dt_auto)
+    seeds = as_int(tab.get("check_seeds", d.check_seeds), "run.check_seeds")
+    if seeds < 2:
+        raise ScenarioError(f"run.check_seeds: the seeds' interval needs at least 2 seeds, e.g. 5; got {seeds}")
+    if seed + seeds > 2**63:
+        raise ScenarioError(f"run.check_seeds: run.seed + {seeds - 1} must stay below 2^63: lower run.seed")
+    return RunConfig(
+        T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control, dt_auto, seeds
+    )
