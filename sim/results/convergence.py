@@ -367,9 +367,10 @@ def judge_seeds(
     dict
         As :func:`judge` (``metrics`` are the seeds' means, ``relative_change`` their changes),
         with ``seeds`` (how many), ``seed_values``, ``diverged_seeds`` (per level), ``rule``
-        (:data:`SEEDS_RULE`) and ``by_seeds``: per metric, each level's ``values`` (per seed), ``means`` and ``half_widths`` (95 %), and per
-        pair of levels the ``difference`` of the means, its ``difference_half_width`` and
-        ``decided_by`` (``"tolerance"``, ``"interval"``, ``"neither"``, or None where a level has no value).
+        (:data:`SEEDS_RULE`) and ``by_seeds``: per metric, each level's ``values`` (per seed),
+        ``means`` and ``half_widths`` (95 %), and per pair of levels the ``difference`` of the
+        means, its ``difference_half_width`` and ``decided_by`` (``"tolerance"``, ``"interval"``,
+        ``"neither"``, or None where a level has no value).
     """
     floor = ATOL_FRACTION * scale if math.isfinite(scale) and scale > 0 else ATOL_FRACTION
     diverged = [any(bool(m.get("diverged")) for m in level) for level in runs]
