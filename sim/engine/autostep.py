@@ -25,7 +25,16 @@ import numpy as np
 
 from agents.wire.atomic import write_atomic
 from sim.engine.batch import Result, simulate
-from sim.results.convergence import TAIL_METRICS, judge, metrics_of, rescale, trends
+from sim.results.convergence import (
+    TAIL_METRICS,
+    judge,
+    judge_seeds,
+    metrics_of,
+    rescale,
+    same_realization,
+    step_notes,
+    trends,
+)
 from sim.results.outputs import write_outputs
 from sim.results.paths import output_dir
 from sim.results.summary import show_summary, summary
@@ -88,7 +97,10 @@ def first_level(loader: Callable[[float], Scenario]) -> tuple[int, Scenario, lis
 
 
 def choose(
-    loader: Callable[[float], Scenario], tolerance: float, say: Callable[[str], None] = lambda _: None
+    loader: Callable[[float], Scenario],
+    tolerance: float,
+    say: Callable[[str], None] = lambda _: None,
+    reload: Callable[[float, int], Scenario] | None = None,
 ) -> tuple[Choice, tuple[Scenario, Result, dict[str, Any]] | None]:
     """Search the candidates: the record, and the chosen level's scenario, run and comparison (None if none passed).
 
@@ -100,12 +112,36 @@ def choose(
         The run's ``converge_tolerance``.
     say : callable
         Told one line per level run (the command prints them).
+    reload : callable, optional
+        The scenario at a given step and ``run.seed``. Where a step and its half draw different
+        realizations (:func:`sim.results.convergence.same_realization`) both are then run at
+        ``run.check_seeds`` seeds and compared on the seeds' means
+        (:func:`sim.results.convergence.judge_seeds`); the chosen run stays ``run.seed``'s.
     """
     k0, base, skipped = first_level(loader)
     for sk in skipped:
         say(f"dt = {sk['dt']:g} s not tried: {sk['why']}")
     choice = Choice(tolerance, skipped=skipped)
     runs: dict[int, tuple[Scenario, Result]] = {}
+    seeds = [base.run.seed + i for i in range(base.run.check_seeds)]
+    reseeded: dict[int, Scenario] = {}  # the first level at each other seed, rescaled for the finer ones
+    others: dict[int, list[dict[str, Any]]] = {}  # level -> the other seeds' metrics
+
+    def other_seeds(k: int) -> list[dict[str, Any]]:
+        if k not in others and reload is not None:
+            say(
+                f"dt = {step_of(k):g} s: the steps draw different realizations, so it runs at run.seed "
+                f"{seeds[1]}..{seeds[-1]} too ({len(seeds)} times the runs; run.check_seeds or --check-seeds)"
+            )
+            out = []
+            for sd in seeds[1:]:
+                if sd not in reseeded:
+                    reseeded[sd] = reload(step_of(k0), sd)
+                scn = rescale(reseeded[sd], 2 ** (k - k0))
+                res = simulate(scn)
+                out.append(metrics_of(scn, res))
+            others[k] = out
+        return others[k]
 
     def level(k: int) -> tuple[Scenario, Result]:
         if k not in runs:
@@ -135,9 +171,16 @@ def choose(
         fine, fres = level(k + 1)
         scale = float(np.nanmax(np.abs(fres.r_avg))) if fres.r_avg.size else math.nan
         metrics = [choice.levels[j]["metrics"] | {"diverged": choice.levels[j]["diverged"]} for j in (k, k + 1)]
-        pair = judge([scn.run.dt, fine.run.dt], metrics, scale, tolerance)
+        dts = [scn.run.dt, fine.run.dt]
+        if reload is not None and not same_realization(scn, (1, 2)):
+            per = [[metrics[0], *other_seeds(k)], [metrics[1], *other_seeds(k + 1)]]
+            notes = step_notes(scn, (1, 2))
+            pair = judge_seeds(dts, per, scale, tolerance, notes, seeds) | {"realization": "different"}
+        else:
+            pair = judge(dts, metrics, scale, tolerance) | {"realization": "same"}
         choice.pairs.append(
             {"dt": pair["dt"], "worst_relative_change": pair["worst_relative_change"], "agree": pair["converged"]}
+            | ({"seeds": pair["seeds"]} if pair["realization"] == "different" else {})
         )
         if pair["converged"]:
             choice.chosen = k
@@ -166,7 +209,11 @@ def auto_command(args: argparse.Namespace, scn: Scenario) -> int:
     if getattr(args, "no_check", False) or scn.run.converge is False:
         say("the step check is not skipped: choosing the step is comparing each step with its half")
     say(f"trying {AUTO_START:g} s and halving until a step agrees with its half ({RULE})")
-    choice, found = choose(lambda dt: load(args.scenario, [*args.overrides, f"run.dt={dt!r}"]), tol, say)
+
+    def reload(dt: float, seed: int) -> Scenario:
+        return load(args.scenario, [*args.overrides, f"run.dt={dt!r}", f"run.seed={seed}"])
+
+    choice, found = choose(lambda dt: load(args.scenario, [*args.overrides, f"run.dt={dt!r}"]), tol, say, reload)
     block = choice.block()
     if found is None:
         write_atomic(out / "dt_choice.json", json.dumps(block, indent=2) + "\n", share=True)
