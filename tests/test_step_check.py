@@ -103,12 +103,13 @@ def test_trends_give_the_richardson_estimate_only_when_first_order() -> None:
     assert t["worst_metric"] == "tracking_error_max_tail"  # 0.2 / 1.2 is the largest move
 
 
-def test_a_noisy_run_on_different_draws_says_it_is_not_judged_by_the_seeds_interval(tmp_path: Path, capsys) -> None:
+def test_a_noisy_run_on_different_draws_is_judged_over_its_seeds(tmp_path: Path, capsys) -> None:
     sets = ("run.dt=2.5e-4", "run.T=2", "run.tail_from=1", "network.sensing.noise.std=0.01")
     main(sim(tmp_path, *sets, flags=("--json", "--converge")))
-    notes = json.loads(capsys.readouterr().out)["convergence"]["notes"]
-    assert any("different draws" in n for n in notes)
-    assert any("not against the seeds' interval (not built)" in n for n in notes)
+    conv = json.loads(capsys.readouterr().out)["convergence"]
+    assert any("different draws" in n for n in conv["notes"])
+    assert conv["realization"] == "different" and conv["seeds"] == 5 and "by_seeds" in conv
+    assert not any("bare tolerance" in n for n in conv["notes"])  # that is said only where no seed could be run
 
 
 def test_auto_chooses_2_5e_4_on_the_arm_team_at_its_full_length(tmp_path: Path, capsys) -> None:

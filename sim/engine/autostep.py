@@ -27,6 +27,7 @@ from agents.wire.atomic import write_atomic
 from sim.engine.batch import Result, simulate
 from sim.results.convergence import (
     TAIL_METRICS,
+    check_seeds,
     judge,
     judge_seeds,
     metrics_of,
@@ -123,7 +124,7 @@ def choose(
         say(f"dt = {sk['dt']:g} s not tried: {sk['why']}")
     choice = Choice(tolerance, skipped=skipped)
     runs: dict[int, tuple[Scenario, Result]] = {}
-    seeds = [base.run.seed + i for i in range(base.run.check_seeds)]
+    seeds = check_seeds(base)
     reseeded: dict[int, Scenario] = {}  # the first level at each other seed, rescaled for the finer ones
     others: dict[int, list[dict[str, Any]]] = {}  # level -> the other seeds' metrics
 

@@ -291,7 +291,7 @@ def convergence(
     notes = step_notes(scn, factors)
     same = same_realization(scn, factors)
     over_seeds = not same and reseed is not None
-    seeds = [scn.run.seed + i for i in range(scn.run.check_seeds if over_seeds else 1)]
+    seeds = check_seeds(scn) if over_seeds else [scn.run.seed]
     if not same and reseed is None:
         # said, not hidden: a bare tolerance on two different realizations can pass or fail by chance
         notes.append(
@@ -326,6 +326,11 @@ def convergence(
             break
     block = verdict(notes)
     return {**block, "checked": True, "realization": "same" if same else "different", **trends(block)}
+
+
+def check_seeds(scn: Scenario) -> list[int]:
+    """The seeds a check over seeds runs: ``run.seed`` and the next ``run.check_seeds - 1`` (modulo 2^63)."""
+    return [(scn.run.seed + i) % 2**63 for i in range(scn.run.check_seeds)]
 
 
 SEEDS_RULE = (

@@ -93,7 +93,7 @@ class RunConfig:
     dt_auto : bool
         ``run.dt = "auto"``: ``hetdat sim`` chooses the step (:mod:`sim.engine.autostep`).
     check_seeds : int
-        Seeds (``seed`` .. ``seed + check_seeds - 1``) the step check runs at each step when the
+        Seeds (``seed`` .. ``seed + check_seeds - 1``, modulo 2^63) the step check runs at each step when the
         steps draw different realizations of the random impairments; >= 2 (an interval needs two).
     """
 
@@ -188,8 +188,6 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     seeds = as_int(tab.get("check_seeds", d.check_seeds), "run.check_seeds")
     if seeds < 2:
         raise ScenarioError(f"run.check_seeds: the seeds' interval needs at least 2 seeds, e.g. 5; got {seeds}")
-    if seed + seeds > 2**63:
-        raise ScenarioError(f"run.check_seeds: run.seed + {seeds - 1} must stay below 2^63: lower run.seed")
     return RunConfig(
         T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control, dt_auto, seeds
     )
