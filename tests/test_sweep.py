@@ -17,11 +17,11 @@ import pytest
 from agents.wire.messages import encode_filter
 from sim.cli import main
 from sim.engine.batch import simulate, simulate_batch
+from sim.results.intervals import mean_ci, t_quantile_975
 from sim.results.summary import summary
 from sim.study.columns import TIMING_COLUMNS
 from sim.study.grid import SweepError, parse_grid_args, split_values, toml_value
 from sim.study.plan import make_plan, make_tasks
-from sim.study.stats import mean_ci, t_quantile_975
 from sim.study.store import read_results
 from sim.study.sweep import run_sweep
 

@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.results.intervals import mean_ci
 from sim.scenario.fields import IN_SECONDS_TWIN
 from sim.study.grid import MISSING, SweepError, canon, union_values, value_or_default
-from sim.study.stats import mean_ci
 from sim.study.store import MANIFEST, read_results
 
 # What must be equal for two folders to hold points of one data set, and how the report names it.
 MERGE_ON = {"scenario_sha256": "scenario", "sets": "--set items", "networked": "--networked"}
-CHECK_ONLY = ("run.converge=", "run.converge_tolerance=")
+CHECK_ONLY = ("run.converge=", "run.converge_tolerance=", "run.check_seeds=")
 """``--set`` items that only add a check at finer steps (``--converge``) and leave every run at dt as it is."""
 
 

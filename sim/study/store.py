@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from agents.wire.atomic import write_atomic
+from sim.results.intervals import mean_ci
 from sim.study.columns import AGGREGATED, COLUMNS, columns
 from sim.study.grid import MISSING, SweepError, canon
 from sim.study.plan import CORE_IDENTITY, SCHEMA, Plan
-from sim.study.stats import mean_ci
 
 MANIFEST = "sweep.json"
 RESULTS_JSON, RESULTS_CSV = "results.json", "results.csv"

@@ -26,7 +26,7 @@ report says so. What it finds, a module each:
   each finding marked by its own runs (:mod:`sim.study.report.marks`).
 
 Each point is the mean over a cell's seeds with a 95 % Student-t interval
-(:func:`sim.study.stats.mean_ci`); keys a figure does not plot are held at their first
+(:func:`sim.results.intervals.mean_ci`); keys a figure does not plot are held at their first
 grid value, which the caption names. A cell any of whose seeds diverged has no
 tail error: it is drawn as a gap (lines) or marked (map) and counted in the text.
 How numbers, values and keys are written is :mod:`sim.study.report.text`; the runs a
