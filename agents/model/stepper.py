@@ -54,6 +54,8 @@ from agents.model.spec import AgentSpec
 
 _CHUNK = 4096
 DIVERGED_ABS = 1e8
+# The quantities a divergence is found in, by their code (the engine's and the agent file's).
+QUANTITIES = ("x", "v", "theta_hat", "p", "q")
 
 
 class NeighbourFilter(NamedTuple):

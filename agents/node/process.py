@@ -322,6 +322,7 @@ class Node:
             self.stepper.step_alg1(vals)
         else:
             self.stepper.step_alg2(vals)  # a FilterRecord has the p, q, beta a NeighbourFilter has
+        self.trajectory.watch.check()  # the engine's per-step check and running max, on the new state
 
     def publish_step(self, k: int) -> None:
         """Publish the message of step k: Algorithm 1's position or Algorithm 2's filter and gain."""

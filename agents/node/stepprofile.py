@@ -4,7 +4,7 @@ When the environment variable :data:`ENV` is ``1`` an agent process wraps the
 few calls of its step loop in timers (:meth:`StepProfile.install`): decoding,
 the receiver's bookkeeping and channel schedule, the laws (the
 :class:`~agents.model.stepper.AgentStepper` call, less the plant), the plant,
-recording, telemetry, publishing (encoding, checks), the transport's put, the
+recording (the per-step state check too), telemetry, publishing (encoding, checks), the transport's put, the
 drain of the inboxes and the wait. Each part counts its *exclusive* wall time
 and this thread's CPU time (a nested part's time is its own, not its caller's),
 so the parts add up to the loop's. The agent's file then holds them
@@ -106,6 +106,7 @@ class StepProfile:
         self.wrap(st, "_integrate", "plant")
         for name in ("sample", "maybe_flush"):
             self.wrap(rec, name, "recording")
+        self.wrap(rec.watch, "check", "recording")
         self.wrap(node, "telemetry", "telemetry")
         self.wrap(node, "publish_step", "publish")
         self.wrap(node.transport, "publish", "put")

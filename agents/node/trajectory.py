@@ -41,6 +41,7 @@ from agents.node.endings import Diverged, NodeError
 from agents.node.incoming import Counters, link_ends
 from agents.node.receiver import Receiver
 from agents.node.settings import NodeSettings
+from agents.node.stepwatch import StepWatch
 from agents.transport.interface import Transport
 from agents.wire.agentfile import (
     RUNNING,
@@ -50,6 +51,7 @@ from agents.wire.agentfile import (
     load_agent_file,
     part_path,
     parts_of,
+    stepped_fields,
     write_part,
     write_whole,
 )
@@ -155,6 +157,7 @@ class Trajectory:
         self._n_parts = 0
         self._flush_at = math.inf  # set when stepping starts (:meth:`start`)
         self.extra: dict[str, Any] = {}  # more keys of the whole file (a step profile: agents.node.stepprofile)
+        self.watch = StepWatch(stepper, settings.sample_every)  # checked after every step (Node.step)
 
     def first_flush_s(self) -> float:
         """Seconds from the start of stepping to the first flush: between half and all of ``flush_s``, by agent.
@@ -292,7 +295,13 @@ class Trajectory:
         if spec.algorithm == 2:
             out["p"] = rows(self.sample_p, "p", p_dim)
             out["q"] = rows(self.sample_q, "q", p_dim)
-        if status != RUNNING:
+        # The engine's two per-step records (agents.node.stepwatch): the largest |theta_hat| over every step up
+        # to the first state beyond the bound, and where that state's first such value is (-1s: none).
+        watch = self.watch
+        out["theta_hat_max"] = np.array(watch.theta_max, dtype=float)
+        out["first_bad"] = np.array(watch.first_bad if watch.first_bad is not None else (-1, -1, -1), dtype=np.int64)
+        if status != RUNNING:  # the log of the max's rises over the last steps: the whole file only (it is long)
+            out["theta_hat_max_log"] = np.array(watch.log_rows(), dtype=float).reshape(-1, 1 + n_th)
             out.update(self.extra)
         return out
 
@@ -424,6 +433,8 @@ class Trajectory:
             raise NodeError(f"{where}: the run's clock is past its end (step {k} of {settings.n_steps})")
         self.epoch_wall = epoch
         self._stepper.restore(k, x, v, th, p, q)
+        earlier_max, earlier_bad = stepped_fields(f, len(th), len(x), spec.algorithm)[:2]
+        self.watch.resume(list(earlier_max) if earlier_max is not None else [abs(c) for c in th], earlier_bad)
         samples = ("t", "x", "v", "theta_hat", "p", "q") if alg2 and "p" in f else ("t", "x", "v", "theta_hat")
         self.sample_t.extend(float(t) for t in f["t"])
         lists = (self.sample_x, self.sample_v, self.sample_theta_hat, self.sample_p, self.sample_q)

@@ -12,18 +12,23 @@ milliseconds (a zip entry per array), a realtime step's whole budget. When the a
 
 :func:`load_agent_file` reads either: the whole file if there is one, else the
 parts joined, with status ``lost`` when the last part still says ``running``.
+:func:`stepped_fields` reads what the agent kept of every step (its largest
+``|theta_hat|``, its first value beyond the divergence bound), refusing it whole
+when malformed.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
 
+from agents.model.stepper import DIVERGED_ABS, QUANTITIES
 from agents.wire.atomic import atomic_path
 
 # Arrays that grow along their first axis as the agent runs: a part holds only its new rows.
@@ -166,3 +171,70 @@ def load_agent_file(agent_dir: str | Path, agent_id: int) -> dict[str, Any] | No
         f["status"] = np.str_(LOST)
         f["detail"] = np.str_(f"the agent ended without writing its file; its samples up to its last flush ({upto})")
     return f
+
+
+class Stepped(NamedTuple):
+    """What an agent file says of every step (:mod:`agents.node.stepwatch`), checked.
+
+    Attributes
+    ----------
+    theta_hat_max : ndarray, shape (n_theta,), or None
+        The largest ``|theta_hat|`` up to the agent's first state beyond the bound.
+    first_bad : (step, quantity, component) or None
+        Its first value beyond the bound (``quantity`` indexes :data:`agents.model.stepper.QUANTITIES`).
+    log : ndarray, shape (m, 1 + n_theta), or None
+        Rows ``[step, max...]`` where the max rose over the agent's last steps (whole files only).
+    problem : str or None
+        What is wrong with the fields, naming them; then every field is None, as for a file without them.
+    """
+
+    theta_hat_max: np.ndarray | None
+    first_bad: tuple[int, int, int] | None
+    log: np.ndarray | None
+    problem: str | None
+
+
+def stepped_fields(f: dict[str, Any], n_theta: int, dim: int, algorithm: int) -> Stepped:
+    """Agent file ``f``'s ``theta_hat_max``, ``first_bad`` and ``theta_hat_max_log``, refused whole if malformed.
+
+    A file without them (an older agent's) gives None everywhere and no problem. A
+    malformed or hostile one (a wrong type or shape, a value out of range, a log that is
+    not the running max) gives None everywhere and ``problem``: one line naming the field.
+    """
+    none = Stepped(None, None, None, None)
+    if "theta_hat_max" not in f or "first_bad" not in f:
+        return none
+    try:
+        return _checked(f, n_theta, dim, algorithm)
+    except ValueError as exc:
+        return none._replace(problem=str(exc))
+
+
+def _checked(f: dict[str, Any], n_theta: int, dim: int, algorithm: int) -> Stepped:
+    steps = np.asarray(f.get("steps_done", -1))
+    last = int(steps) if steps.shape == () and steps.dtype.kind in "iu" and steps >= 0 else math.inf
+    top = np.asarray(f["theta_hat_max"])
+    if top.dtype.kind != "f" or top.shape != (n_theta,) or not (np.isfinite(top) & (top >= 0)).all():
+        raise ValueError(f"theta_hat_max: expected {n_theta} finite values >= 0, got {top.dtype} {top.shape}")
+    bad = np.asarray(f["first_bad"])
+    if bad.dtype.kind not in "iu" or bad.shape != (3,):
+        raise ValueError(f"first_bad: expected 3 integers (step, quantity, component), got {bad.dtype} {bad.shape}")
+    step, qty, comp = (int(c) for c in bad)
+    first: tuple[int, int, int] | None = None
+    if (step, qty, comp) != (-1, -1, -1):
+        allowed = [q for q in range(len(QUANTITIES)) if (q != 2 or n_theta) and (q < 3 or algorithm == 2)]
+        width = n_theta if qty == 2 else dim
+        if not (0 <= step <= last and qty in allowed and 0 <= comp < width):
+            raise ValueError(f"first_bad: ({step}, {qty}, {comp}) is no step, quantity and component of this agent")
+        first = (step, qty, comp)
+    log = f.get("theta_hat_max_log")
+    if log is not None:
+        log = np.asarray(log)
+        if log.dtype.kind != "f" or log.ndim != 2 or log.shape[1] != 1 + n_theta or not len(log):
+            raise ValueError(f"theta_hat_max_log: expected rows of 1 + {n_theta} floats, got {log.dtype} {log.shape}")
+        k, vals = log[:, 0], log[:, 1:]
+        ok = np.isfinite(log).all() and (k >= 0).all() and (k == np.floor(k)).all() and (k <= last).all()
+        ok = ok and (np.diff(k) > 0).all() and (np.diff(vals, axis=0) >= 0).all() and (vals >= 0).all()
+        if not ok or not np.array_equal(vals[-1], top) or (vals > DIVERGED_ABS).any():
+            raise ValueError("theta_hat_max_log: not a running max ending at theta_hat_max (steps ascending)")
+    return Stepped(top.astype(float), first, None if log is None else log.astype(float), None)

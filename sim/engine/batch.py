@@ -53,11 +53,10 @@ from sim.engine.records import (
     RunSettings,
     Samples,
     State,
+    engine_order,
 )
 from sim.scenario.budget import chunk_steps
 from sim.scenario.model import Scenario
-
-_KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
 
 
 @dataclass(frozen=True)
@@ -268,11 +267,7 @@ def _lay_out(scns: Sequence[Scenario]) -> _Layout:
     base = scns[0]
     B, N = len(scns), len(base.agents)
 
-    def kind_key(i: int) -> tuple[int, str, int]:
-        a = base.agents[i]
-        return _KIND_ORDER[a.kind], type(a.plant).__name__ if a.plant is not None else "", i
-
-    perm = np.array(sorted(range(N), key=kind_key))
+    perm = np.array(engine_order(base.agents))
     inv = np.empty(N, dtype=int)
     inv[perm] = np.arange(N)
     cols = [[s.agents[i] for s in scns] for i in perm]

@@ -14,9 +14,29 @@ then neighbour id) of variant ``b``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 from numpy.typing import NDArray
+
+from agents.model.spec import AgentSpec
+from agents.model.stepper import QUANTITIES  # a divergence's quantity by its code in ``Divergence.quantity``
+
+KIND_ORDER = {"single": 0, "double": 1, "euler-lagrange": 2}
+
+
+def engine_order(agents: Sequence[AgentSpec]) -> list[int]:
+    """The compiled loop's order of the agents: by kind, then plant, then scenario order (their indices).
+
+    Within a step the loop checks the agents in this order, so of two values beyond the
+    divergence bound at one step the first found is that of the agent first here.
+    """
+
+    def key(i: int) -> tuple[int, str, int]:
+        a = agents[i]
+        return KIND_ORDER[a.kind], type(a.plant).__name__ if a.plant is not None else "", i
+
+    return sorted(range(len(agents)), key=key)
 
 
 class RunSettings(NamedTuple):
@@ -234,10 +254,6 @@ class Samples(NamedTuple):
     q: NDArray
 
 
-# The quantities a divergence is found in, by their code in ``Divergence.quantity``.
-QUANTITIES = ("x", "v", "theta_hat", "p", "q")
-
-
 class Divergence(NamedTuple):
     """Which variants diverged, when, where each stopped, and the first value found beyond the bound.
 
@@ -273,9 +289,11 @@ __all__ = [
     "HeldChanges",
     "LinkArrays",
     "Neighbours",
+    "KIND_ORDER",
     "QUANTITIES",
     "RingLayout",
     "RunSettings",
     "Samples",
     "State",
+    "engine_order",
 ]

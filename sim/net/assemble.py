@@ -64,7 +64,7 @@ def assemble(
     extra : dict
         ``network``, ``processes``, ``faults`` (``router_outages``,
         ``agents_lost`` and, after a loss, ``remaining``: :mod:`sim.net.faults`;
-        ``diverged``: :func:`diverged_agents`) and,
+        ``diverged``: :func:`diverged_agents`; ``agent_file_fields``: :func:`stepped_records`) and,
         in realtime mode, ``realtime``.
     """
     from agents.model.references import bank_of, evaluate_bank
@@ -77,6 +77,7 @@ def assemble(
     _apply_end_records(files, ends)
     x, v, th, pf, qf = _sample_arrays(scn, t, files)
     diverged_at, steps_done = _divergence(files)
+    theta_hat_max, first_bad, file_notes = stepped_records(scn, files)
     diverged = diverged_at is not None
     if diverged:
         bad = t >= diverged_at - 1e-12  # type: ignore[operator]
@@ -104,6 +105,8 @@ def assemble(
         links=links,
         link_counts=link_counts,
         stale_log=stale_log,
+        theta_hat_max=theta_hat_max,
+        first_bad=first_bad,
     )
     extra: dict[str, Any] = {"network": network_stats(scn, files), "processes": processes_block(scn, files)}
     if scn.run.mode == "realtime":
@@ -114,6 +117,7 @@ def assemble(
     faults["conflicts"] = conflicts(files)
     faults["write_errors"] = write_errors(ends, _recorder_stats(agent_dir.parent), files)
     faults["diverged"] = diverged_agents(files)
+    faults["agent_file_fields"] = file_notes
     if any(e["who"].startswith("agent ") for e in faults["write_errors"]):
         res = dataclasses.replace(res, complete=False)  # what came after an agent's last part is lost
     if faults["agents_lost"]:
@@ -184,6 +188,68 @@ def _divergence(files: dict[int, dict[str, Any]]) -> tuple[float | None, int]:
         steps = min(int(f["steps_done"]) for f in files.values() if math.isfinite(float(f["diverged_at"])))
         return min(div_times), steps
     return None, min((int(f["steps_done"]) for f in files.values()), default=0)  # of the agents that wrote a file
+
+
+def stepped_records(scn: Scenario, files: dict[int, dict[str, Any]]) -> tuple[np.ndarray | None, Any, list[str]]:
+    """The engine's two per-step records from the agents' files: the largest ``|theta_hat|``, the first bad value.
+
+    The run's first value beyond the bound is the earliest of the agents' own
+    (:mod:`agents.node.stepwatch`), of two at one step the one the engine's loop finds
+    first (:func:`sim.engine.records.engine_order`). Each Euler-Lagrange agent's largest
+    ``|theta_hat|`` is then its running max one step before that state (its log of the max's
+    rises), as the engine freezes every agent's there; over all its steps when none was.
+
+    Returns
+    -------
+    theta_hat_max : ndarray, shape (N, n_theta_max), or None
+        NaN for agents that are not Euler-Lagrange; None when some file lacks what it needs (a
+        missing, older or malformed file, or a log that does not reach that step): then the
+        summary reads the samples and says so.
+    first_bad : sim.engine.batch.FirstBad or None
+        None when no agent found one, or some file does not say.
+    notes : list of str
+        One per malformed file (the field and what is wrong) or file that cannot give the max.
+    """
+    from agents.model.stepper import QUANTITIES
+    from agents.wire.agentfile import stepped_fields
+    from sim.engine.batch import FirstBad
+    from sim.engine.records import engine_order
+
+    notes: list[str] = []
+    read = {}
+    for a in scn.agents:
+        if a.id in files:
+            got = stepped_fields(files[a.id], len(a.theta_hat0), scn.dim, scn.algorithm)
+            if got.problem is not None:
+                notes.append(f"agent {a.id}'s file: {got.problem}: refused (its samples are used instead)")
+            read[a.id] = got
+    if len(read) < len(scn.agents) or any(r.theta_hat_max is None for r in read.values()):
+        return None, None, notes
+    rank = {scn.agents[n].id: r for r, n in enumerate(engine_order(scn.agents))}
+    found = [(r.first_bad, rank[i], i) for i, r in read.items() if r.first_bad is not None]
+    first, before = None, -1
+    if found:
+        (step, qty, comp), _, who = min(found, key=lambda c: (c[0][0], c[1]))
+        first = FirstBad(agent=who, quantity=QUANTITIES[qty], component=comp, t=step * scn.run.dt)
+        before = step - 1  # the last state the engine's max takes in
+    n_theta = max((len(a.theta_hat0) for a in scn.agents), default=0) or 1
+    out = np.full((len(scn.agents), n_theta), np.nan)
+    for n, a in enumerate(scn.agents):
+        r = read[a.id]
+        if a.kind != "euler-lagrange" or not len(r.theta_hat_max):
+            continue
+        if first is None:
+            out[n, : len(r.theta_hat_max)] = r.theta_hat_max
+            continue
+        rows = r.log[r.log[:, 0] <= before] if r.log is not None else ()
+        if not len(rows) or int(files[a.id]["steps_done"]) < before:
+            notes.append(
+                f"agent {a.id}'s file does not give its largest |theta_hat| up to step {before}, the state "
+                "before the run's first value beyond the bound: the summary's is over the samples"
+            )
+            return None, first, notes
+        out[n, : len(r.theta_hat_max)] = rows[-1, 1:]
+    return out, first, notes
 
 
 def diverged_agents(files: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -335,6 +401,7 @@ def degradation(
             f"(agent{'s' if len(at_first) > 1 else ''} {shown}): the result is degraded"
         )
     spoilt = spoilt or bool(diverged)
+    notes += faults.get("agent_file_fields", [])  # named, not degrading: the samples stand in for them
     return (bool(outages) and (realtime or not complete)) or missed or bool(lost) or spoilt, notes + miss_notes
 
 
