@@ -358,9 +358,9 @@ def mutated(draw: st.DrawFn) -> bytes:
     return data
 
 
-# A message names a field when it starts with one: a dotted key or a table of the scenario, --set or
-# --out, or the scenario file's path.
-_FIELD = re.compile(r"(scenario|name|run|algorithm|graph|agents|network)(\[\d+\]|\.[\w-]+)*: ")
+# A message names a field when it starts with one: a dotted key or a table of the scenario (a sweep's
+# grid keys quoted), --set or --out, or the scenario file's path.
+_FIELD = re.compile(r'(scenario|name|run|algorithm|graph|agents|network|sweep)(\[\d+\]|\.[\w-]+|\."[^"]*")*: ')
 
 
 @settings(
@@ -385,6 +385,28 @@ def test_mutated_examples_run_or_fail_in_one_line_naming_a_field(data: bytes) ->
         msg = err.removeprefix("hetdat sim: ")
         assert msg != err, err
         assert msg.startswith((str(path), "--set ", "--out ")) or _FIELD.match(msg), err
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value", "says"),
+    [
+        ((), "extra", 1, "sweep: unknown key 'extra'; allowed: grid, repeat"),
+        (("grid",), "x0 ", 1, 'sweep.grid."x0 ": expected a list of values, e.g. [0, 0.1], got 1'),
+        (("grid",), "network", {"Dt": 1}, 'sweep.grid."network.Dt": expected a list of values, e.g. [0, 0.1], got 1'),
+    ],
+)
+def test_a_key_added_to_the_sweep_table_is_named_with_its_fix(
+    table: tuple[str, ...], key: str, value: Any, says: str, tmp_path: Path
+) -> None:
+    """The mutation the hypothesis test draws at random, made on purpose: the message names the field and the fix."""
+    raw = json.loads(json.dumps(RAWS["study-sensing-vs-comm.toml"]))
+    _get(raw["sweep"], table)[key] = value
+    path = tmp_path / "scenario.toml"
+    path.write_text(to_toml(raw))
+    code, _, err = run_cli(["sim", str(path), "--out", str(tmp_path / "out"), "--no-figure", *SHORT])
+    assert code == 2
+    assert_one_line(err, says)
+    assert _FIELD.match(err.removeprefix("hetdat sim: ")), err
 
 
 # --------------------------------------------------------------------------- a team too big for the machine
