@@ -150,6 +150,12 @@ def test_sigma_modification_agent_processes_over_the_router_equal_the_engine() -
     eq = check_equivalent((EXAMPLES / "paper.toml", sets), transport="router")
     assert eq.result.complete and not eq.reference.diverged
     assert eq.max_diff == 0.0  # bit for bit (the requirement is 1e-9)
+    # What the processes kept of every step (their files' largest |theta_hat|) is the engine's too.
+    from sim.results.summary import summary
+
+    scn = load(EXAMPLES / "paper.toml", sets)
+    net, ref = summary(scn, eq.result, eq.extra)["adaptation"], summary(scn, eq.reference)["adaptation"]
+    assert net == ref and {e["theta_hat_max_over"] for e in net.values()} == {"steps"}
 
 
 def test_the_summary_names_the_adaptation_law() -> None:

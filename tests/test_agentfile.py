@@ -136,3 +136,79 @@ def test_an_agent_that_cannot_write_its_file_says_so_in_one_line(tmp_path: Path)
     for i, o in outcomes.items():
         assert o.status == "error" and o.exit_code == 1 and o.path is None
         assert o.detail == f"agent {i}: cannot write {out / f'agent-{i}.npz'}: Not a directory", o.detail
+
+
+# --------------------------------------------------------------------------- what the agent kept of every step
+GOOD = {
+    "steps_done": np.int64(100),
+    "theta_hat_max": np.array([1.5, 0.25]),
+    "first_bad": np.array([-1, -1, -1], dtype=np.int64),
+    "theta_hat_max_log": np.array([[0.0, 1.0, 0.2], [7.0, 1.5, 0.2], [9.0, 1.5, 0.25]]),
+}
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"theta_hat_max": np.array([1.5])}, "theta_hat_max"),  # a point mass has two parameters
+        ({"theta_hat_max": np.array([1.5, np.nan])}, "theta_hat_max"),
+        ({"theta_hat_max": np.array([1.5, -0.25])}, "theta_hat_max"),
+        ({"theta_hat_max": np.array(["1.5", "0.25"])}, "theta_hat_max"),
+        ({"first_bad": np.array([3.0, 1.0, 0.0])}, "first_bad"),  # not integers
+        ({"first_bad": np.array([3, 1], dtype=np.int64)}, "first_bad"),
+        ({"first_bad": np.array([101, 1, 0], dtype=np.int64)}, "first_bad"),  # after the agent's last step
+        ({"first_bad": np.array([3, 3, 0], dtype=np.int64)}, "first_bad"),  # p under Algorithm 1
+        ({"first_bad": np.array([3, 2, 2], dtype=np.int64)}, "first_bad"),  # theta_hat[2] of two
+        ({"first_bad": np.array([3, 9, 0], dtype=np.int64)}, "first_bad"),
+        ({"first_bad": np.array([-5, 0, 0], dtype=np.int64)}, "first_bad"),
+        ({"theta_hat_max_log": np.zeros((0, 3))}, "theta_hat_max_log"),
+        ({"theta_hat_max_log": np.array([[0.0, 1.0, 0.2], [9.0, 1.5, 0.3]])}, "theta_hat_max_log"),  # ends elsewhere
+        ({"theta_hat_max_log": np.array([[9.0, 1.5, 0.25], [7.0, 1.5, 0.25]])}, "theta_hat_max_log"),  # steps back
+        ({"theta_hat_max_log": np.array([[0.0, 2.0, 0.2], [9.0, 1.5, 0.25]])}, "theta_hat_max_log"),  # a max falls
+        ({"theta_hat_max_log": np.array([[0.5, 1.5, 0.25]])}, "theta_hat_max_log"),  # not a step
+        ({"theta_hat_max_log": np.array([[200.0, 1.5, 0.25]])}, "theta_hat_max_log"),  # after the last step
+        ({"theta_hat_max_log": np.array([[0.0, 1.5, 0.25, 1.0]])}, "theta_hat_max_log"),
+    ],
+)
+def test_a_malformed_step_record_is_refused_whole_naming_its_field(change: dict, field: str) -> None:
+    from agents.wire.agentfile import stepped_fields
+
+    good = stepped_fields(GOOD, 2, 2, 1)
+    assert good.problem is None and good.first_bad is None and good.theta_hat_max.tolist() == [1.5, 0.25]
+    assert stepped_fields({**GOOD, "first_bad": np.array([3, 2, 1])}, 2, 2, 1).first_bad == (3, 2, 1)
+    assert stepped_fields({**GOOD, "first_bad": np.array([3, 4, 1])}, 2, 2, 2).first_bad == (3, 4, 1)  # q, Alg 2
+    bad = stepped_fields({**GOOD, **change}, 2, 2, 1)
+    assert bad.problem is not None and bad.problem.startswith(f"{field}: ")
+    assert (bad.theta_hat_max, bad.first_bad, bad.log) == (None, None, None)
+
+
+def test_a_file_without_step_records_is_read_from_its_samples() -> None:
+    from agents.wire.agentfile import stepped_fields
+
+    older = {k: v for k, v in GOOD.items() if k not in ("theta_hat_max", "first_bad")}
+    assert stepped_fields(older, 2, 2, 1) == (None, None, None, None)
+
+
+def test_a_tampered_agent_file_is_named_and_its_run_read_from_the_samples(
+    killed: tuple[Path, Path], tmp_path: Path
+) -> None:
+    whole, _ = killed
+    scn = load(FILTER, SETS)
+    res, extra = assemble(scn, whole, 0.0)
+    assert extra["faults"]["agent_file_fields"] == [] and res.theta_hat_max is not None
+    assert {e["theta_hat_max_over"] for e in summary(scn, res)["adaptation"].values()} == {"steps"}
+    for p in whole.glob("agent-*.npz"):
+        (tmp_path / p.name).write_bytes(p.read_bytes())
+    el = next(a.id for a in scn.agents if a.kind == "euler-lagrange")
+    f = load_agent_file(tmp_path, el)
+    assert f is not None
+    write_whole(tmp_path, el, {**f, "theta_hat_max": np.array([1e300, -1.0])})
+    res, extra = assemble(scn, tmp_path, 0.0)
+    (note,) = extra["faults"]["agent_file_fields"]
+    assert note.startswith(f"agent {el}'s file: theta_hat_max: expected 2 finite values >= 0") and "refused" in note
+    assert res.theta_hat_max is None and res.complete
+    assert {e["theta_hat_max_over"] for e in summary(scn, res)["adaptation"].values()} == {"samples"}
+    from sim.net.assemble import degradation
+
+    degraded, notes = degradation(scn, res.complete, extra["faults"])
+    assert note in notes and not degraded  # named; the run's samples are what they were

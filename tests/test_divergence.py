@@ -134,15 +134,41 @@ def test_a_networked_run_whose_agents_diverged_counts_and_names_them(tmp_path: P
     ref = simulate(scn)
     assert res.diverged and res.diverged_at == ref.diverged_at
     # The arm alone diverged: it stopped when its state went non-finite (its messages would be
-    # dropped), the others when it said so; its file holds the sample time, not the quantity.
+    # dropped), the others when it said so; its file holds the sample time and, from its
+    # per-step check, the first value beyond the bound.
     assert extra["faults"]["diverged"] == [{"agent": 4, "t": pytest.approx(0.05)}]
     degraded, notes = degradation(scn, res.complete, extra["faults"])
     assert degraded and any("1 of 8 agents diverged, the first at t = 0.05 s (agent 4)" in n for n in notes)
     summ = summary(scn, res, extra)
     div = summ["divergence"]
-    assert (div["agent"], div["quantity"], div["first_agents"]) == (4, None, [4])
+    assert (div["agent"], div["quantity"], div["component"], div["first_agents"]) == (4, "v", 0, [4])
+    assert div["t"] == pytest.approx(0.009) and div["found_at"] == pytest.approx(0.05)
     assert div["ratios"][0]["name"] == "dt (alpha + M_hat) / M"
     line = divergence_line(summ)
-    assert line is not None and line.startswith(
-        "DIVERGED at t = 0.05 s: agent 4 first (which quantity is not recorded)"
-    )
+    assert line is not None and line.startswith("DIVERGED at t = 0.009 s: agent 4's v[0] went beyond 1e+08 first")
+
+
+@pytest.mark.parametrize(("dt", "T"), [("2.5e-4", "0.2"), ("1e-3", "0.5")])
+def test_a_lockstep_networked_run_keeps_what_the_engine_keeps(dt: str, T: str) -> None:
+    """The summary's ``adaptation`` and ``divergence`` of a lockstep networked run equal ``hetdat sim``'s exactly."""
+    from tests.equivalence import check_equivalent
+
+    scn = load(ARM, [f"run.dt={dt}", f"run.T={T}", "run.tail_from=0.1", "run.sample_dt=0.05", "run.timeout_s=20"])
+    eq = check_equivalent(scn)
+    assert eq.max_diff == 0.0 and eq.reference.diverged == (dt == "1e-3") == eq.result.diverged
+    net, ref = summary(scn, eq.result, eq.extra), summary(scn, eq.reference)
+    assert net["adaptation"] == ref["adaptation"]
+    assert all(e["theta_hat_max_over"] == "steps" for e in net["adaptation"].values())
+    assert eq.extra["faults"]["agent_file_fields"] == []
+    if dt == "1e-3":
+        keys = ("agent", "quantity", "component", "t", "found_at", "first_agents", "ratios", "cause")
+        assert {k: net["divergence"][k] for k in keys} == {k: ref["divergence"][k] for k in keys}
+        assert (ref["divergence"]["agent"], ref["divergence"]["quantity"]) == (4, "v")
+        # The point mass stepped on past the arm's first bad state (its own max is larger than the
+        # engine's): the max is read from its log at the state before, where the engine froze it.
+        assert (eq.files[6]["theta_hat_max"] > eq.reference.theta_hat_max[5, :2]).all()
+    else:
+        assert net["divergence"] is None is ref["divergence"]
+        # Over every step, not over the samples: the samples' max is smaller.
+        th = eq.result.theta_hat[:, 3, :5]  # the arm's
+        assert (np.abs(th).max(axis=0) < eq.result.theta_hat_max[3, :5]).all()
