@@ -3,9 +3,11 @@
 :func:`assemble` builds the result and the summary's ``network``, ``processes``,
 ``faults`` (router outages merged from the agents' records,
 :func:`merge_router_outages`; lost agents, :mod:`sim.net.faults`) and, in
-realtime mode, ``realtime`` blocks; :func:`degradation` says whether the faults
-degraded the run. A realtime run with an outage is ``degraded``; a lockstep run
-that completed is not (it waited the outage out: its result is the in-process one).
+realtime mode, ``realtime`` blocks, and what the agents kept of every step (the run's first
+value beyond the divergence bound, the largest ``|theta_hat|``: :func:`stepped_records`);
+:func:`degradation` says whether the faults degraded the run. A realtime run with an
+outage is ``degraded``; a lockstep run that completed is not (it waited the outage out:
+its result is the in-process one).
 """
 
 from __future__ import annotations

@@ -126,8 +126,9 @@ def adaptation_block(scn: Scenario, res: Result) -> tuple[dict[str, Any], list[s
     loses it near ``EULER_LIMIT`` (the study's runs explode at about 2.5). The estimate
     is read from the recorded samples (every ``run.sample_dt``), NaN samples skipped; the
     largest ``|theta_hat|`` is the engine's over every step (``theta_hat_max_over`` is
-    ``steps``; ``samples`` where the result has no such max), up to the first state
-    beyond the divergence bound. ``t_of_max`` is the sample time of the largest sampled value.
+    ``steps``, a networked run's too, from the agents' files; ``samples`` where the result has no
+    such max), up to the first state beyond the divergence bound. ``t_of_max`` is the sample
+    time of the largest sampled value.
 
     Returns
     -------
@@ -180,11 +181,12 @@ def divergence_block(
 ) -> dict[str, Any]:
     """A diverged run's cause: where the first value beyond the bound was, and the ratios beyond theirs.
 
-    ``agent``, ``quantity``, ``component`` and ``t`` come from the engine's step-by-step check.
-    A networked run has no such check: ``agents`` (its ``faults.diverged``, each ``agent`` and
-    ``t``) name the agent that diverged first when one alone did at the earliest time (its
-    quantity None), and ``first_agents`` lists those that did. ``found_at`` is the sample the
-    run stopped at. ``ratios`` are that agent's accuracy ratios beyond their bounds
+    ``agent``, ``quantity``, ``component`` and ``t`` come from the engine's step-by-step check
+    (a networked run's: the agents', from their files, :func:`sim.net.assemble.stepped_records`).
+    A networked run whose files do not say (a missing, older or malformed one): ``agents`` (its
+    ``faults.diverged``, each ``agent`` and ``t``) name the agent that diverged first when one
+    alone did at the earliest time (its quantity None), and ``first_agents`` lists those that did.
+    ``found_at`` is the sample the run stopped at. ``ratios`` are that agent's accuracy ratios beyond their bounds
     (:func:`cause_ratios`); ``cause`` says them in one line, or "none known".
     """
     first = res.first_bad if isinstance(res.first_bad, FirstBad) else None
