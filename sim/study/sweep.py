@@ -54,6 +54,7 @@ folder in :mod:`sim.study.store`, the executors in :mod:`sim.study.executors`.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import signal
@@ -68,11 +69,13 @@ from agents.node.endings import stop_on_signals
 from sim.results.convergence import check_finest
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
-from sim.study.check import ENV, check_skipped_by_env, cost_line, skipped, step_check
+from sim.scenario.runconfig import AUTO_LEVELS
+from sim.study import autodt
+from sim.study.check import CHECK_FILE, ENV, check_skipped_by_env, cost_line, skipped, step_check
 from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
 from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
-from sim.study.store import Store, prepare_folder, read_manifest, same_sweep_family
+from sim.study.store import MANIFEST, Store, prepare_folder, read_manifest, same_sweep_family, write_shared
 
 TWIN_TOL = 1e-9
 
@@ -236,6 +239,15 @@ def run_sweep(
                    len(tasks), distinct, store.sorted_rows(), plan, grown)  # fmt: skip
 
 
+@dataclass
+class Auto:
+    """A ``run.dt = "auto"`` sweep: its ``dt_choice`` record, the last sweep run (None: none) and its check."""
+
+    block: dict[str, Any]
+    res: Outcome | None
+    checked: dict[str, Any] | None
+
+
 def plan_warnings(plan: Plan, most: int = 10) -> list[str]:
     """The scenario warnings of the plan's runs, each once, with how many runs it concerns."""
     count: dict[str, int] = {}
@@ -308,6 +320,89 @@ def _run_check(res: Outcome, args: argparse.Namespace, stop: threading.Event, ev
     return out
 
 
+def _say(line: str) -> None:
+    print(f'hetdat sweep: run.dt = "auto": {line}', file=sys.stderr, flush=True)
+
+
+def _auto_sweep(plan: Plan, args: argparse.Namespace, out: Path, stop: threading.Event, every: bool) -> Auto:
+    """Choose the step on the choice cells, run the sweep there, halve and rerun it whole until its crossovers hold."""
+    if plan.networked:
+        raise SweepError('run.dt = "auto" with --networked: run the sweep in process first, then give the step it '
+                         "chose with --set run.dt=<dt_choice.chosen in sweep.json>")  # fmt: skip
+    n_jobs = (os.cpu_count() or 1) if args.jobs is None else args.jobs
+    k0, base, skipped_steps = autodt.first_plan(plan)
+    for sk in skipped_steps:
+        _say(f"dt = {sk['dt']:g} s not tried: {sk['why']}")
+    tol = base.scenarios[0].run.converge_tolerance
+    ch = autodt.Chooser(base, k0, n_jobs, stop, _say)
+    _say(f"choosing the step on {len(ch.idx)} runs ({autodt.CELLS_RULE}), from {autodt.step_of(k0):g} s")
+    k = ch.choose(tol)
+    block = autodt.record(ch, tol, skipped_steps)
+    if k is None:
+        block["why"] = "no step passed on the choice cells: there is no result"
+        return Auto(block, None, None)
+    block["first_choice"] = autodt.step_of(k)
+    _say(f"chose dt = {autodt.step_of(k):g} s on the choice cells; now the whole sweep there")
+    force = bool(args.force)
+    while True:
+        lvl = autodt.at_level(base, k0, k, plan.identity)
+        autodt.refused_folder(out, lvl, force)
+        res = run_sweep(lvl, out, args.jobs, args.cluster, args.batch_size, force, stop)
+        if res.interrupted:
+            return Auto(block, res, None)
+        checked = _run_check(res, args, stop, every)
+        if checked is None:
+            res.interrupted = True
+            return Auto(block, res, None)
+        cx = checked["crossovers"]
+        moved = [c for c in cx if c["converged"] is not True]
+        block["refinements"].append({"dt": autodt.step_of(k), "sweep_wall_s": res.wall_s,
+                                     "check_wall_s": checked["cost"]["wall_s"], "crossovers": [
+            {f: c[f] for f in ("key", "held", "dt", "values", "converged", "why")} for c in cx]})  # fmt: skip
+        block["chosen"] = autodt.step_of(k)
+        if not moved:
+            block["converged"] = True
+            block["why"] = (f"{len(cx)} crossover(s), each moving by at most the tolerance between dt and dt/2"
+                            if cx else "no crossover in the sweep: the step is the choice cells' one")  # fmt: skip
+            _say(f"dt = {autodt.step_of(k):g} s: " + block["why"])
+            return Auto(block, res, checked)
+        if k + 1 >= AUTO_LEVELS:
+            block["converged"] = False
+            block["why"] = (f"NOT converged: {len(moved)} of {len(cx)} crossover(s) still move by more than the "
+                            f"tolerance at dt = {autodt.step_of(k):g} s, the finest candidate (k = {k}); no "
+                            "crossover is stated as converged")  # fmt: skip
+            _say(block["why"])
+            return Auto(block, res, checked)
+        _say(f"dt = {autodt.step_of(k):g} s: {len(moved)} of {len(cx)} crossover(s) move by more than the tolerance "
+             f"between dt and dt/2; rerunning the whole sweep at {autodt.step_of(k + 1):g} s")  # fmt: skip
+        k, force = k + 1, True
+
+
+def _no_auto_result(chosen: Auto, out: Path, got: list[int]) -> int:
+    """A ``run.dt = "auto"`` sweep that chose no step (exit 1, the table of each step) or was stopped choosing."""
+    if not chosen.block:
+        print('hetdat sweep: stopped while choosing the step (run.dt = "auto"); nothing was run', file=sys.stderr)
+        return 128 + (got[0] if got else signal.SIGINT)
+    out.mkdir(parents=True, exist_ok=True)
+    write_shared(out / "dt_choice.json", json.dumps(chosen.block, indent=1, default=str) + "\n")
+    b = chosen.block
+    print(f'hetdat sweep: run.dt = "auto": NO step passed: at none of the steps tried do the {len(b["cells"])} '
+          f"choice runs agree with their half within {b['tolerance']:g}; the finest tried is "
+          f"{b['tried'][-1]['dt']:g} s. There is no result (see {out}/dt_choice.json).", file=sys.stderr)  # fmt: skip
+    change = {p["dt"][0]: p for p in b["comparisons"]}
+    for lv in b["tried"]:
+        div = sum(r["diverged"] for r in lv["runs"])
+        p = change.get(lv["dt"])
+        cmp = "" if p is None else f"; worst change to its half {p['worst_relative_change']:.3g}"
+        print(f"  dt = {lv['dt']:g} s: {div} of {len(lv['runs'])} runs diverged{cmp}", file=sys.stderr)
+        for r in lv["runs"]:
+            vals = ", ".join(f"{m} {'n/a' if v is None else f'{v:.4g}'}" for m, v in r["metrics"].items())
+            print(f"    {r['cell']}: {'diverged; ' if r['diverged'] else ''}{vals}", file=sys.stderr)
+        for line in lv["accuracy"]:
+            print(f"    accuracy at {lv['dt']:g} s: {line}", file=sys.stderr)
+    return 1
+
+
 def sweep_command(args: argparse.Namespace) -> int:
     """``hetdat sweep``: run (or resume) a grid of experiments; exit 130/143 when stopped by SIGINT/SIGTERM."""
     grid = parse_grid_args(args.grid)
@@ -319,22 +414,36 @@ def sweep_command(args: argparse.Namespace) -> int:
         raise SweepError("--converge and --no-check: choose one (--converge checks every run, --no-check none)")
     plan = make_plan(args.scenario, args.overrides, grid, args.repeat, args.networked)
     why_not = _why_no_check(no_check, every, args.networked)
+    auto = autodt.is_auto(plan)
     out = Path(args.out) if args.out else Path("out") / f"{plan.name}-sweep"
     if args.networked and args.cluster:
         raise SweepError("--networked and --cluster: choose one (networked runs are started from this machine)")
     if not args.networked:
-        check_budget(plan, args.batch_size, check=why_not is None, every=every)
+        check_budget(plan, args.batch_size, check=why_not is None or auto, every=every)
     stop = threading.Event()
     got: list[int] = []
     for line in plan_warnings(plan):
         print(f"hetdat sweep: warning: {line}", file=sys.stderr)
     previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM), got)
     try:
-        res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
-        checked = None
-        if not res.interrupted and why_not is None:
-            checked = _run_check(res, args, stop, every)
-            res.interrupted = checked is None
+        if auto:
+            if why_not is not None:
+                _say(f"the step check is not skipped ({why_not}): choosing the step is comparing it with its half")
+                why_not = None
+            try:
+                chosen = _auto_sweep(plan, args, out, stop, every)
+            except (Interrupted, KeyboardInterrupt):
+                chosen = Auto({}, None, None)
+            if chosen.res is None:
+                return _no_auto_result(chosen, out, got)
+            res = chosen.res
+            if not res.interrupted:
+                for name in (MANIFEST, CHECK_FILE):
+                    autodt.add_to_folder(out, chosen.block, name)
+        else:
+            res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
+            if not res.interrupted and why_not is None:
+                res.interrupted = _run_check(res, args, stop, every) is None
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
