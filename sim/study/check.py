@@ -235,6 +235,11 @@ def _sample(runner: Runner, taken: set[Key], seed: int) -> tuple[list[Key], int,
     return [key for i in sorted(picked) for key in rest[i]], k, n
 
 
+def _distinct(runner: Runner, keys: set[Key]) -> set[int]:
+    """The distinct runs (engine runs, one per group of identical rows) that ``keys`` stand for."""
+    return {id(runner.group_of.get(k)) for k in keys}
+
+
 def moved_beyond(a: float, b: float, span: float, tol: float) -> bool:
     """Whether a crossover moved from ``a`` (coarser step) to ``b`` by more than ``tol`` of ``|b|``.
 
@@ -324,15 +329,20 @@ def step_check(
             t.evaluate(sw, lv, 1)
             tracked.append(t)
     bracket_keys = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in tracked)) if tracked else set()
+    from sim.study.findings import finding_runs  # the report's selection: imported here, not at load
+
+    found = {name: keys & set(runner.by_key) for name, keys in finding_runs(sw).items()}
+    own = bracket_keys.union(*found.values())
     seed = plan.scenarios[0].run.seed
     if every:
         sample, k, n = [c.key for c in plan.cells], 0, 0
     else:
-        sample, k, n = _sample(runner, {m for b in bracket_keys for m in runner.group_of.get(b, [b])}, seed)
+        sample, k, n = _sample(runner, {m for b in own for m in runner.group_of.get(b, [b])}, seed)
     if log:
-        log(f"checking the runs of {len(tracked)} crossover(s)" + ("" if every else
+        named = "".join(f", the {len(_distinct(runner, v))} distinct runs of the {name}" for name, v in found.items())
+        log(f"checking the runs of {len(tracked)} crossover(s){named}" + ("" if every else
             f" and a sample of {k} of the other {n} distinct runs") + " at dt/2")  # fmt: skip
-    runner.run(set(sample), 2)
+    runner.run(set(sample) | own, 2)
     if every:
         runner.run(set(sample), 4)
     _rounds(sw, tracked, lv, runner, tol, every)
@@ -346,7 +356,8 @@ def step_check(
         "tolerance": tol,
         "sample": {"fraction": SAMPLE_FRACTION, "cap": SAMPLE_CAP, "seed": seed, "drawn": k, "of": n,
                    "how": "random.Random(run.seed).sample of the distinct runs no crossover is drawn from"},
-        "crossover_runs": len({id(runner.group_of.get(b)) for b in bracket_keys}),
+        "crossover_runs": len(_distinct(runner, bracket_keys)),
+        "finding_runs": {name: len(_distinct(runner, v)) for name, v in found.items()},
         "reruns": {"dt/2": runner.distinct[2], "dt/4": runner.distinct[4]},
         "cost": {"wall_s": wall, "steps": lv.steps, "sweep_steps": sweep_steps, "sweep_wall_s": sweep_wall_s},
         "crossovers": [t.as_json(dts, tol) for t in tracked],
@@ -396,7 +407,9 @@ def cost_line(res: dict[str, Any]) -> str:
     """The check's extra cost in one line, with what it reran and how the sample was drawn."""
     c, s, r = res["cost"], res["sample"], res["reruns"]
     what = ("every distinct run" if res["how"] == "every run" else
-            f"the {res['crossover_runs']} distinct runs the crossovers are drawn from and a seeded sample of "
+            f"the {res['crossover_runs']} distinct runs the crossovers are drawn from, "
+            + "".join(f"the {n} of the {name}, " for name, n in res.get("finding_runs", {}).items())
+            + "and a seeded sample of "
             f"{s['drawn']} of the other {s['of']} distinct runs ({s['fraction']:.0%}, at most {s['cap']}, "
             f"seed {s['seed']})")  # fmt: skip
     extra = f", +{c['wall_s'] / c['sweep_wall_s']:.0%} of the sweep's time" if c.get("sweep_wall_s") else ""

@@ -1,0 +1,110 @@
+"""``run.dt = "auto"`` in ``hetdat sweep``, and every stated finding's runs checked by default."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from contextlib import redirect_stderr
+from pathlib import Path
+
+import pytest
+
+from sim.cli import main
+from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START
+from sim.study.check import ENV
+from sim.study.crossover import crossovers
+from sim.study.dataset import read_sweep
+from sim.study.report.write import write_report
+
+ARM = Path(__file__).resolve().parent / "data" / "arm-team.toml"
+DELAY = "network.comm.delay.value"
+DELAYS = f"{DELAY}=0,0.002,0.005,0.01"
+# T shortened: at 4 s (tail from 2 s) the comm-delay crossover exists (about 2.3 ms) and moves with dt
+SHORT = ("run.T=4", "run.tail_from=2")
+
+
+def _sweep(out: Path, grid: list[str], sets: tuple[str, ...], *extra: str) -> tuple[int, str]:
+    argv = ["sweep", str(ARM), "--out", str(out), "--jobs", "1", *extra]
+    argv += [x for s in sets for x in ("--set", s)] + [x for g in grid for x in ("--grid", g)]
+    err = io.StringIO()
+    with redirect_stderr(err):
+        code = main(argv)
+    return code, err.getvalue()
+
+
+def _crossover(out: Path) -> float:
+    (f,) = crossovers(read_sweep(out))
+    assert f.result.crosses and f.result.value is not None
+    return f.result.value
+
+
+def _findings(report: Path) -> list[str]:
+    block = report.read_text().split("## Findings\n\n", 1)[1].split("\n\n## ", 1)[0]
+    return [ln[2:] for ln in block.splitlines() if ln.startswith("- ")]
+
+
+def test_an_auto_sweeps_crossover_is_within_10_percent_of_the_one_at_an_eighth_of_its_step(tmp_path: Path) -> None:
+    # HETDAT_STEP_CHECK=0 (the suite's) does not skip it: choosing the step is the check
+    out = tmp_path / "auto"
+    code, err = _sweep(out, ["algorithm.id=1,2", DELAYS], (*SHORT, "run.dt=auto"))
+    assert code == 0, err
+    block = json.loads((out / "check.json").read_text())["dt_choice"]
+    assert json.loads((out / "sweep.json").read_text())["dt_choice"] == block
+    dt = block["chosen"]
+    assert dt in [AUTO_START / 2**k for k in range(AUTO_LEVELS)]
+    assert read_sweep(out).manifest["run"]["dt"] == dt  # every run at the chosen step
+    # the choice cells: each algorithm at the smallest and largest delay, first seed
+    assert sorted(block["cells"]) == sorted(f"algorithm.id={a} {DELAY}={d} seed=0" for a in (1, 2) for d in (0, 0.01))
+    first = block["comparisons"][-1]
+    assert first["agree"] and first["dt"][0] == block["first_choice"]
+    assert all(not c["agree"] for c in block["comparisons"][:-1])  # the larger steps disagreed with their halves
+    # refined while the crossover moved by more than the tolerance between dt and dt/2, then it held
+    refs = block["refinements"]
+    assert refs[0]["dt"] == block["first_choice"] and refs[-1]["dt"] == dt and block["converged"] is True
+    assert all(any(c["converged"] is not True for c in r["crossovers"]) for r in refs[:-1])
+    assert all(c["converged"] is True for c in refs[-1]["crossovers"])
+    got = _crossover(out)
+    assert got == pytest.approx(refs[-1]["crossovers"][0]["values"][0])  # the reported one is the check's at dt
+    assert "rerunning the whole sweep" in err or len(refs) == 1
+    # the same sweep at dt/8 of the chosen step, the step given as a number
+    ref = tmp_path / "ref"
+    code, err = _sweep(ref, ["algorithm.id=1,2", DELAYS], (*SHORT, f"run.dt={dt / 8!r}"), "--no-check")
+    assert code == 0, err
+    fine = _crossover(ref)
+    assert abs(got - fine) <= 0.1 * fine, (got, fine, block)
+
+
+def test_an_auto_sweep_with_no_step_that_passes_exits_1_with_each_step(tmp_path: Path) -> None:
+    out = tmp_path / "none"
+    code, err = _sweep(out, ["algorithm.id=2", f"{DELAY}=0,0.005"],
+                       ("run.T=0.2", "run.tail_from=0.1", "run.dt=auto", "run.converge_tolerance=1e-12"))  # fmt: skip
+    assert code == 1
+    assert 'run.dt = "auto": NO step passed' in err and "There is no result" in err
+    block = json.loads((out / "dt_choice.json").read_text())
+    assert [t["dt"] for t in block["tried"]] == [AUTO_START / 2**k for k in range(AUTO_LEVELS + 1)]
+    assert block["chosen"] is None and not (out / "results.json").exists()
+    assert "tracking_error_max_tail" in err  # each step's metrics are printed
+
+
+def test_a_numeric_step_stays_and_every_findings_runs_are_checked(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.delenv(ENV, raising=False)
+    out = tmp_path / "sw"
+    one_way = '[{from=3,to=4,channel="comm",loss={p=0.8}}]'
+    grid = ["algorithm.id=1,2", f"network.links=[],{one_way}", "network.sensing.noise.std=0,0.02", f"{DELAY}=0,0.005"]
+    code, err = _sweep(out, grid, ("run.T=1", "run.tail_from=0.5", "run.dt=2.5e-4"))
+    assert code == 0, err
+    check = json.loads((out / "check.json").read_text())
+    assert "dt_choice" not in check and read_sweep(out).manifest["run"]["dt"] == 2.5e-4
+    assert set(check["finding_runs"]) == {"asymmetric-loss drift", "trade-off map headline"}
+    assert "of the asymmetric-loss drift" in err and "of the trade-off map headline" in err  # and the cost line
+    rows = read_sweep(out).rows
+    # the asymmetric drift's two cells (Algorithm 2, the first delay and noise): both links values, checked
+    asym = [r for r in rows if r["algorithm"] == 2 and r[DELAY] == 0 and r["network.sensing.noise.std"] == 0]
+    assert len(asym) == 2 and all(r["converged"] is not None for r in asym)
+    findings = _findings(write_report([out], tmp_path / "r"))
+    (a,) = [f for f in findings if "when one direction loses 0.8" in f]
+    assert "not checked" not in a
+    (m,) = [f for f in findings if "(sensing, comm) pairs" in f]
+    assert "not checked" not in m
+    assert not math.isnan(check["cost"]["wall_s"])
