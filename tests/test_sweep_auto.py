@@ -11,10 +11,12 @@ from pathlib import Path
 import pytest
 
 from sim.cli import main
+from sim.results.convergence import TAIL_METRICS
 from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START
 from sim.study.check import ENV
 from sim.study.crossover import crossovers
 from sim.study.dataset import read_sweep
+from sim.study.noisy import judge_seeds, within_interval
 from sim.study.report.write import write_report
 
 ARM = Path(__file__).resolve().parent / "data" / "arm-team.toml"
@@ -108,3 +110,44 @@ def test_a_numeric_step_stays_and_every_findings_runs_are_checked(tmp_path: Path
     (m,) = [f for f in findings if "(sensing, comm) pairs" in f]
     assert "not checked" not in m
     assert not math.isnan(check["cost"]["wall_s"])
+
+
+def _seeds(values: list[float]) -> list[dict]:
+    return [{m: v for m in TAIL_METRICS} | {"diverged": False} for v in values]
+
+
+def test_a_noisy_cells_change_is_judged_on_its_seeds_means_and_their_interval() -> None:
+    tol = 0.05
+    # the means move 10 % (beyond the tolerance), but the seeds spread far wider: within the difference's interval
+    wide = judge_seeds([1e-3, 5e-4], [_seeds([0.5, 1.5, 1.0]), _seeds([0.6, 1.7, 1.0])], 1.0, tol)
+    assert wide["converged"] and wide["pairs"][0]["relative_change"] > tol
+    # the same 10 % move with seeds that agree closely: beyond both, not converged
+    tight = judge_seeds([1e-3, 5e-4], [_seeds([0.99, 1.0, 1.01]), _seeds([1.09, 1.1, 1.11])], 1.0, tol)
+    assert not tight["converged"] and tight["pairs"][0]["diff_ci95"] < 0.1
+    # one seed: no interval, the tolerance alone
+    one = judge_seeds([1e-3, 5e-4], [_seeds([0.5]), _seeds([0.6])], 1.0, tol)
+    assert not one["converged"] and one["pairs"][0]["diff_ci95"] is None
+    assert judge_seeds([1e-3, 5e-4], [_seeds([1.0]), _seeds([1.01])], 1.0, tol)["converged"]
+    # a crossover within its own interval has not moved
+    assert within_interval(2.1e-3, (1.8e-3, 2.4e-3)) and not within_interval(2.5e-3, (1.8e-3, 2.4e-3))
+    assert not within_interval(2.1e-3, (None, None))
+
+
+def test_a_sweep_with_per_step_loss_judges_its_noisy_runs_on_the_seeds(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.delenv(ENV, raising=False)
+    out = tmp_path / "noisy"
+    # a loss per message on a channel that carries one every step: dt/2 draws another realization (Algorithm 2)
+    sets = ("run.T=1", "run.tail_from=0.5", "run.dt=2.5e-4", "network.comm.loss.p=0.3")
+    code, err = _sweep(out, ["algorithm.id=1,2", f"{DELAY}=0,0.005,0.01"], sets, "--repeat", "3")
+    assert code == 0, err
+    check = json.loads((out / "check.json").read_text())
+    assert "seeds' means" in check["noisy"]["rule"] and check["noisy"]["runs_judged_on_seeds"] >= 3
+    runs = list(check["runs"].values())
+    noisy = [r for r in runs if r.get("by")]
+    # every seed of a noisy cell was rerun, and all are judged together: one verdict per cell
+    cells = {r["cell"] for r in noisy}
+    assert all(sum(r["cell"] == c for r in noisy) == 3 for c in cells)
+    assert all(len({r["converged"] for r in noisy if r["cell"] == c}) == 1 for c in cells)
+    rows = {(r["cell"], r["rep"]): r for r in read_sweep(out).rows}
+    assert all(rows[(r["cell"], r["rep"])]["algorithm"] == 2 for r in noisy)  # Algorithm 1 reads no lossy channel
+    assert all(r.get("by") is None for r in runs if rows[(r["cell"], r["rep"])]["algorithm"] == 1)

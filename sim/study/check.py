@@ -35,6 +35,8 @@ from sim.study.crossover import TRACK, Found, crossing, crossovers
 from sim.study.dataset import Stat, Sweep, read_sweep, stat
 from sim.study.executors import Interrupted, run_local
 from sim.study.grid import canon
+from sim.study.noisy import RULE as NOISY_RULE
+from sim.study.noisy import draws_differ, judge_seeds, within_interval
 from sim.study.plan import DEFAULT_BATCH, Cell, Plan, Task, make_tasks, run_key
 from sim.study.store import Store, write_shared
 
@@ -129,6 +131,8 @@ class Tracked:
         self.f, self.lo, self.hi = f, lo, hi
         self.first = (lo, hi)
         self.values: dict[int, float | None] = {}
+        self.intervals: dict[int, tuple[float | None, float | None]] = {}
+        self.noisy = False  # its runs' levels draw different realizations: a move within its interval is no move
         self.brackets: dict[int, tuple[float, float]] = {}
         self.why = ""
         self.lost = False  # the bracket left the range swept, or the order is undecided
@@ -146,6 +150,7 @@ class Tracked:
         c = crossing(xs, s1, s2)
         if c.crosses:
             self.values[factor] = c.value
+            self.intervals[factor] = (c.low, c.high)
             if c.value is None and c.low is not None and c.high is not None:
                 self.brackets[factor] = (c.low, c.high)
             return "ok"
@@ -162,6 +167,11 @@ class Tracked:
         self.hi, self.lo = (self.hi + 1, self.lo) if right else (self.hi, self.lo - 1)
         return "moved"
 
+    def moved(self, a: float, b: float, tolerance: float) -> bool:
+        """Whether it moved from ``a`` (dt) to ``b`` (dt/2): beyond the tolerance and, if noisy, its interval at dt."""
+        span = float(self.f.range[1] - self.f.range[0])
+        return moved_beyond(a, b, span, tolerance) and not (self.noisy and within_interval(b, self.intervals.get(1)))
+
     def as_json(self, dts: Sequence[float], tolerance: float) -> dict[str, Any]:
         """The crossover at each step, its trend, and whether it converged (``check.json``'s ``crossovers``)."""
         f = self.f
@@ -175,8 +185,10 @@ class Tracked:
             a, b = vals[0], vals[1]
             if a is not None and b is not None:
                 change = abs(a - b) / max(abs(b), 1e-3 * span, 1e-300)
-                converged = not moved_beyond(a, b, span, tolerance)
-                why = why or (f"moves {change:.1%} from dt to dt/2 (tolerance {tolerance:.0%})")
+                converged = not self.moved(a, b, tolerance)
+                inside = self.noisy and moved_beyond(a, b, span, tolerance) and converged
+                why = why or (f"moves {change:.1%} from dt to dt/2 (tolerance {tolerance:.0%})"
+                              + (", within its seeds' 95 % interval at dt (noisy runs)" if inside else ""))  # fmt: skip
             else:
                 same = self.brackets.get(1) == self.brackets.get(2) and 1 in self.brackets
                 converged = bool(same)
@@ -187,7 +199,8 @@ class Tracked:
         lo, hi = self.first
         return {
             "key": f.key, "held": f.held, "dt": [dts[0] / k for k in factors], "values": vals,
-            "trend": trend, "converged": converged, "why": why, "tolerance": tolerance,
+            "trend": trend, "converged": converged, "why": why, "tolerance": tolerance, "noisy": self.noisy,
+            "interval": [list(self.intervals[k]) if k in self.intervals else None for k in factors],
             "bracket": [f.points[lo]["x"], f.points[hi]["x"]],
             "cells_checked": [p["x"] for p in f.points[self.lo : self.hi + 1]],
         }  # fmt: skip
@@ -205,9 +218,23 @@ class Runner:
         self.group_of = {k: g for g in groups.values() for k in g}
         self.groups = list(groups.values())
         self.distinct = {2: 0, 4: 0}
+        self.repeat = plan.repeat
+        self._differs: dict[int, bool] = {}
+
+    def differs(self, key: Key) -> bool:
+        """Whether the run's levels draw different realizations (:func:`sim.study.noisy.draws_differ`), cached."""
+        g = id(self.group_of.get(key))
+        if g not in self._differs:
+            self._differs[g] = key in self.by_key and draws_differ(self.by_key[key][1])
+        return self._differs[g]
+
+    def seeds(self, key: Key) -> list[Key]:
+        """Every seed of ``key``'s cell."""
+        return [(key[0], r) for r in range(self.repeat)]
 
     def run(self, keys: set[Key], factor: int) -> None:
         """Rerun ``keys`` (and every run each stands for) at ``dt / factor`` where not yet done."""
+        keys = set(keys) | {s for k in keys if self.differs(k) for s in self.seeds(k)}  # noisy: judged on its seeds
         todo = sorted({m for k in keys if k not in self.lv.at[factor] for m in self.group_of.get(k, [k])})
         todo = [k for k in todo if k not in self.lv.at[factor] and k in self.by_key]
         if not todo:
@@ -248,11 +275,21 @@ def moved_beyond(a: float, b: float, span: float, tol: float) -> bool:
     return abs(a - b) > tol * max(abs(b), 1e-3 * span, 1e-300)
 
 
-def _judge_pair(lv: Levels, key: Key, tol: float) -> bool:
+def _judge_pair(lv: Levels, runner: Runner, key: Key, tol: float) -> bool:
+    if runner.differs(key):
+        got = _seed_levels(lv, runner.seeds(key), (1, 2))
+        return got is None or bool(judge_seeds([1.0, 0.5], got, lv.scale.get(key, math.nan), tol)["converged"])
     a, b = lv.at[1].get(key), lv.at[2].get(key)
     if a is None or b is None:
         return True
     return bool(judge([1.0, 0.5], [a, b], lv.scale.get(key, math.nan), tol)["converged"])
+
+
+def _seed_levels(lv: Levels, seeds: list[Key], factors: Sequence[int]) -> list[list[dict[str, Any]]] | None:
+    """Each seed's metrics at each of ``factors`` (None if a seed was not run at one)."""
+    if any(k not in lv.at[f] for f in factors for k in seeds):
+        return None
+    return [[lv.at[f][k] for k in seeds] for f in factors]
 
 
 def _rounds(sw: Sweep, tracked: list[Tracked], lv: Levels, runner: Runner, tol: float, every: bool) -> None:
@@ -260,7 +297,7 @@ def _rounds(sw: Sweep, tracked: list[Tracked], lv: Levels, runner: Runner, tol: 
     for _ in range(MAX_ROUNDS):
         need2 = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in tracked)) if tracked else set()
         runner.run(need2, 2)
-        need4 = {k for k in lv.at[2] if every or not _judge_pair(lv, k, tol)}
+        need4 = {k for k in lv.at[2] if every or not _judge_pair(lv, runner, k, tol)}
         moved = False
         for t in tracked:
             if t.lost:
@@ -268,8 +305,7 @@ def _rounds(sw: Sweep, tracked: list[Tracked], lv: Levels, runner: Runner, tol: 
             state = t.evaluate(sw, lv, 2)
             moved |= state == "moved"
             v1, v2 = t.values.get(1), t.values.get(2)
-            span = float(t.f.range[1] - t.f.range[0])
-            off = state != "ok" or v1 is None or v2 is None or moved_beyond(v1, v2, span, tol)
+            off = state != "ok" or v1 is None or v2 is None or t.moved(v1, v2, tol)
             if every or (off and state != "lost"):
                 need4 |= _keys_at(sw, t.f, t.lo, t.hi)
         if moved:
@@ -327,6 +363,7 @@ def step_check(
         if br is not None:
             t = Tracked(f, *br)
             t.evaluate(sw, lv, 1)
+            t.noisy = any(runner.differs(k) for k in _keys_at(sw, f, *br))
             tracked.append(t)
     bracket_keys = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in tracked)) if tracked else set()
     from sim.study.findings import finding_runs  # the report's selection: imported here, not at load
@@ -346,7 +383,7 @@ def step_check(
     if every:
         runner.run(set(sample), 4)
     _rounds(sw, tracked, lv, runner, tol, every)
-    runs = _fill(plan, store, lv, tol)
+    runs = _fill(plan, store, lv, tol, runner)
     dts = sorted({float(s.run.dt) for s in plan.scenarios}, reverse=True)
     wall = time.perf_counter() - t0
     sweep_steps = sum(v.run.n_steps for v in {run_key(s): s for s in plan.scenarios}.values())
@@ -361,13 +398,14 @@ def step_check(
         "reruns": {"dt/2": runner.distinct[2], "dt/4": runner.distinct[4]},
         "cost": {"wall_s": wall, "steps": lv.steps, "sweep_steps": sweep_steps, "sweep_wall_s": sweep_wall_s},
         "crossovers": [t.as_json(dts, tol) for t in tracked],
+        "noisy": {"rule": NOISY_RULE, "runs_judged_on_seeds": sum(r.get("by") is not None for r in runs.values())},
         "runs": runs,
     }  # fmt: skip
     write_shared(out / CHECK_FILE, json.dumps(result, indent=1, default=str) + "\n")
     return result
 
 
-def _fill(plan: Plan, store: Store, lv: Levels, tol: float) -> dict[str, Any]:
+def _fill(plan: Plan, store: Store, lv: Levels, tol: float, runner: Runner) -> dict[str, Any]:
     """Judge every rerun run, fill its row's ``converged`` columns; each run's levels by grid values and seed."""
     by_key = {c.key: (c, s) for c, s in zip(plan.cells, plan.scenarios, strict=True)}
     runs: dict[str, Any] = {}
@@ -378,9 +416,17 @@ def _fill(plan: Plan, store: Store, lv: Levels, tol: float) -> dict[str, Any]:
         factors = [f for f in (1, 2, 4) if key in lv.at[f]]
         j = judge([scn.run.dt / f for f in factors], [lv.at[f][key] for f in factors], lv.scale.get(key, math.nan),
                   tol, step_notes(scn, factors))  # fmt: skip
+        entry = {"cell": cell.cell, "rep": cell.rep, "dt": j["dt"], "metrics": j["metrics"],
+                 "converged": j["converged"], "notes": j["notes"]}  # fmt: skip
+        seeds = runner.seeds(key)
+        got = _seed_levels(lv, seeds, [f for f in factors if all(k in lv.at[f] for k in seeds)])
+        if runner.differs(key) and got is not None and len(got) >= 2:
+            fs = [f for f in factors if all(k in lv.at[f] for k in seeds)]
+            js = judge_seeds([scn.run.dt / f for f in fs], got, lv.scale.get(key, math.nan), tol)
+            j = {**j, "converged": js["converged"], "worst_relative_change": js["worst_relative_change"]}
+            entry.update(converged=js["converged"], by=js["by"], seeds_judged=js)
         store.rows[key].update(converged=j["converged"], converge_worst_change=j["worst_relative_change"])
-        runs[_run_id(cell)] = {"cell": cell.cell, "rep": cell.rep, "dt": j["dt"], "metrics": j["metrics"],
-                               "converged": j["converged"], "notes": j["notes"]}  # fmt: skip
+        runs[_run_id(cell)] = entry
     store.write()
     return runs
 
