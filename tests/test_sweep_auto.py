@@ -151,3 +151,35 @@ def test_a_sweep_with_per_step_loss_judges_its_noisy_runs_on_the_seeds(tmp_path:
     rows = {(r["cell"], r["rep"]): r for r in read_sweep(out).rows}
     assert all(rows[(r["cell"], r["rep"])]["algorithm"] == 2 for r in noisy)  # Algorithm 1 reads no lossy channel
     assert all(r.get("by") is None for r in runs if rows[(r["cell"], r["rep"])]["algorithm"] == 1)
+
+
+def test_an_auto_sweep_that_reaches_the_finest_step_unconverged_says_so_first(tmp_path: Path, monkeypatch) -> None:
+    import sim.study.sweep as sweep_module
+
+    # the finest candidate moved up to the step first chosen (1.25e-4 s, k = 3, measured), where the crossover
+    # still moves by more than the tolerance: the sweep stops there and states no crossover as converged
+    monkeypatch.setattr(sweep_module, "AUTO_LEVELS", 4)
+    out = tmp_path / "auto"
+    code, err = _sweep(out, ["algorithm.id=1,2", DELAYS], (*SHORT, "run.dt=auto"))
+    assert code == 0, err
+    block = json.loads((out / "check.json").read_text())["dt_choice"]
+    assert block["first_choice"] == block["chosen"] == AUTO_START / 2**3
+    assert block["converged"] is False and block["why"].startswith("NOT converged")
+    assert "no crossover is stated as converged" in err
+    (cx,) = json.loads((out / "check.json").read_text())["crossovers"]
+    assert cx["converged"] is False
+    first = _findings(write_report([out], tmp_path / "r"))[0]
+    assert "[crossover NOT converged in dt" in first
+
+
+def test_an_auto_sweep_starts_its_folder_over_and_refuses_another_sweeps(tmp_path: Path) -> None:
+    out = tmp_path / "auto"
+    sets = ("run.T=0.5", "run.tail_from=0.25", "run.dt=auto")
+    grid = ["algorithm.id=2", f"{DELAY}=0,0.005"]
+    assert _sweep(out, grid, sets)[0] == 0
+    before = {(r["cell"], r["rep"]): r["tracking_error_max_tail"] for r in read_sweep(out).rows}
+    code, err = _sweep(out, grid, sets)
+    assert code == 0 and "it is started over, its step chosen again" in err
+    assert {(r["cell"], r["rep"]): r["tracking_error_max_tail"] for r in read_sweep(out).rows} == before
+    code, err = _sweep(out, grid, ("run.T=0.4", *sets[1:]))
+    assert code == 2 and "holds another sweep" in err

@@ -30,7 +30,7 @@ from sim.study.check import check_task
 from sim.study.executors import run_local
 from sim.study.grid import SweepError, canon
 from sim.study.plan import DEFAULT_BATCH, Plan, make_plan, make_tasks
-from sim.study.store import MANIFEST, read_manifest, same_sweep_family, write_shared
+from sim.study.store import read_manifest, same_sweep_family, write_shared
 
 CELLS_RULE = (
     "for each algorithm, each swept key at its smallest and at its largest value (numbers; other values: the "
@@ -42,6 +42,9 @@ RULE = (
     "agree with the half step's within run.converge_tolerance (a diverged run fails); then the whole sweep at "
     "that step, halved and rerun whole while a crossover moves by more than the tolerance between dt and dt/2"
 )
+
+CHOSEN_TAG = "(chosen by run.dt = auto)"
+"""Ends the ``--set``-like item that names the chosen step in a folder's identity."""
 
 
 def is_auto(plan: Plan) -> bool:
@@ -105,7 +108,7 @@ def first_plan(plan: Plan) -> tuple[int, Plan, list[dict[str, Any]]]:
 def at_level(base: Plan, k0: int, k: int, identity: dict[str, Any]) -> Plan:
     """The sweep at ``step_of(k)``: every run of ``base`` (loaded at ``step_of(k0)``) rescaled, its step named."""
     scns = [rescale(s, 2 ** (k - k0)) for s in base.scenarios]
-    ident = {**identity, "sets": [*identity.get("sets", []), f"run.dt={step_of(k)!r} (chosen by run.dt = auto)"]}
+    ident = {**identity, "sets": [*identity.get("sets", []), f"run.dt={step_of(k)!r} {CHOSEN_TAG}"]}
     return dataclasses.replace(base, scenarios=scns, identity=ident)
 
 
@@ -173,12 +176,28 @@ def record(ch: Chooser, tol: float, skipped: list[dict[str, Any]]) -> dict[str, 
     }  # fmt: skip
 
 
-def refused_folder(out: Path, plan: Plan, force: bool) -> None:
-    """Refuse a folder holding another sweep (an auto sweep does not grow one: its step may differ)."""
+def start_over(out: Path, plan: Plan, force: bool) -> bool:
+    """Whether the folder must be started over for the auto sweep ``plan``; refuse one holding another sweep.
+
+    An auto sweep does not resume or grow a folder (its step is chosen again, and may differ): a
+    folder holding this sweep (the same scenario and ``--set`` items, at any step) is started over.
+
+    Raises
+    ------
+    SweepError
+        When the folder holds another sweep and ``force`` was not given.
+    """
     old = None if force else read_manifest(out)
-    if old is not None and same_sweep_family(old, plan):
-        raise SweepError(f'{out}: holds another sweep (or one at another step); a run.dt = "auto" sweep does not '
-                         "grow a folder: use --force to start it over, or another --out")  # fmt: skip
+    if old is None:
+        return force
+    ident = dict(old.get("identity", {}))
+    ident["sets"] = [x for x in ident.get("sets", []) if not str(x).endswith(CHOSEN_TAG)]
+    base = dataclasses.replace(plan, identity={**plan.identity, "sets": [
+        x for x in plan.identity.get("sets", []) if not str(x).endswith(CHOSEN_TAG)]})  # fmt: skip
+    if same_sweep_family({"identity": ident}, base):
+        raise SweepError(f'{out}: holds another sweep; use --force to start it over, or another --out (a run.dt = '
+                         '"auto" sweep does not grow a folder: its step is chosen again)')  # fmt: skip
+    return True
 
 
 def add_to_folder(out: Path, block: dict[str, Any], name: str) -> None:
@@ -189,5 +208,5 @@ def add_to_folder(out: Path, block: dict[str, Any], name: str) -> None:
     write_shared(path, json.dumps(doc, indent=1, default=str) + "\n")
 
 
-__all__ = ["CELLS_RULE", "MANIFEST", "RULE", "Chooser", "add_to_folder", "at_level", "choice_cells", "first_plan",
-           "is_auto", "record", "refused_folder", "step_of"]  # fmt: skip
+__all__ = ["CELLS_RULE", "CHOSEN_TAG", "RULE", "Chooser", "add_to_folder", "at_level", "choice_cells", "first_plan",
+           "is_auto", "record", "start_over", "step_of"]  # fmt: skip

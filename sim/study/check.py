@@ -12,7 +12,11 @@ order, its limit). Where the bracket moves to other cells, those are rerun too, 
 the range swept. Each checked run's ``converged`` column is filled as ``--converge``
 fills it, and ``check.json`` in the folder holds what was checked, how it was chosen,
 each crossover at each step, and the cost. ``every=True`` (``--converge``) checks every
-run at dt / 2 and dt / 4.
+run at dt / 2 and dt / 4. The runs of the findings that are not crossovers (the asymmetric-loss
+drift's two cells, the trade-off map's runs: :mod:`sim.study.findings`) are rerun too, outside
+the sample. Where a run's levels draw different realizations of its random impairments, every
+seed of its cell is rerun and the cell judged on the seeds' means (:mod:`sim.study.noisy`), and
+a crossover of such runs whose value at dt / 2 lies in its seeds' interval at dt has not moved.
 """
 
 from __future__ import annotations

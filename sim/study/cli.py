@@ -51,7 +51,8 @@ def _add_sweep(sub: Subparsers) -> None:
         action="store_true",
         help="skip the step check (by default the runs each crossover is drawn from, and a seeded 10 %% sample of "
         "the rest, at most 8, are rerun at dt/2, and at dt/4 where they disagree); the report then says every "
-        "finding is unchecked. HETDAT_STEP_CHECK=0 in the environment skips it too (not --converge)",
+        "finding is unchecked. HETDAT_STEP_CHECK=0 in the environment skips it too (not --converge). With "
+        'run.dt = "auto" the check always runs: it chooses the step (sweep.json and check.json say how)',
     )
     p.set_defaults(func=lazy("sim.study.sweep", "sweep_command"))
 

@@ -44,7 +44,17 @@ where their pair disagrees or their crossover moved; each crossover is recompute
 step and is converged when its value moves by at most the tolerance. The extra cost is
 printed and ``check.json`` records it all. ``--converge`` checks every run at both steps;
 ``--no-check`` (or ``HETDAT_STEP_CHECK=0`` in the environment, which the test suite sets)
-skips it, and the report then says every finding is unchecked.
+skips it, and the report then says every finding is unchecked. The check also reruns the
+runs of the findings that are not crossovers (:mod:`sim.study.findings`: the asymmetric-loss
+drift's two cells, the trade-off map's runs), and judges a noisy cell on its seeds where the
+levels draw different realizations (:mod:`sim.study.noisy`).
+
+``run.dt = "auto"`` (:mod:`sim.study.autodt`): the step is chosen once, on each algorithm at
+the smallest and largest value of every swept key (the others at their first value, first
+seed), as the largest ``1e-3 / 2**k`` at which they agree with the half step; the whole sweep
+runs there and is checked, and is rerun whole at half the step while a crossover moves by more
+than the tolerance, up to k = 6. ``check.json`` and ``sweep.json`` record it (``dt_choice``).
+Such a sweep does not resume or grow a folder: it starts it over. A dt given as a number stays.
 
 The parts live beside this module: the grid in :mod:`sim.study.grid`, the plan and
 its batches in :mod:`sim.study.plan`, the columns in :mod:`sim.study.columns`, the
@@ -343,10 +353,11 @@ def _auto_sweep(plan: Plan, args: argparse.Namespace, out: Path, stop: threading
         return Auto(block, None, None)
     block["first_choice"] = autodt.step_of(k)
     _say(f"chose dt = {autodt.step_of(k):g} s on the choice cells; now the whole sweep there")
-    force = bool(args.force)
+    force = autodt.start_over(out, plan, bool(args.force))
+    if force and not args.force:
+        _say(f"{out} holds this sweep (at some step): it is started over, its step chosen again")
     while True:
         lvl = autodt.at_level(base, k0, k, plan.identity)
-        autodt.refused_folder(out, lvl, force)
         res = run_sweep(lvl, out, args.jobs, args.cluster, args.batch_size, force, stop)
         if res.interrupted:
             return Auto(block, res, None)
