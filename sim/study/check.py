@@ -12,7 +12,11 @@ order, its limit). Where the bracket moves to other cells, those are rerun too, 
 the range swept. Each checked run's ``converged`` column is filled as ``--converge``
 fills it, and ``check.json`` in the folder holds what was checked, how it was chosen,
 each crossover at each step, and the cost. ``every=True`` (``--converge``) checks every
-run at dt / 2 and dt / 4.
+run at dt / 2 and dt / 4. The runs of the findings that are not crossovers (the asymmetric-loss
+drift's two cells, the trade-off map's runs: :mod:`sim.study.findings`) are rerun too, outside
+the sample. Where a run's levels draw different realizations of its random impairments, every
+seed of its cell is rerun and the cell judged on the seeds' means (:mod:`sim.study.noisy`), and
+a crossover of such runs whose value at dt / 2 lies in its seeds' interval at dt has not moved.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ from sim.study.crossover import TRACK, Found, crossing, crossovers
 from sim.study.dataset import Stat, Sweep, read_sweep, stat
 from sim.study.executors import Interrupted, run_local
 from sim.study.grid import canon
+from sim.study.noisy import RULE as NOISY_RULE
+from sim.study.noisy import draws_differ, judge_seeds, within_interval
 from sim.study.plan import DEFAULT_BATCH, Cell, Plan, Task, make_tasks, run_key
 from sim.study.store import Store, write_shared
 
@@ -129,6 +135,8 @@ class Tracked:
         self.f, self.lo, self.hi = f, lo, hi
         self.first = (lo, hi)
         self.values: dict[int, float | None] = {}
+        self.intervals: dict[int, tuple[float | None, float | None]] = {}
+        self.noisy = False  # its runs' levels draw different realizations: a move within its interval is no move
         self.brackets: dict[int, tuple[float, float]] = {}
         self.why = ""
         self.lost = False  # the bracket left the range swept, or the order is undecided
@@ -146,6 +154,7 @@ class Tracked:
         c = crossing(xs, s1, s2)
         if c.crosses:
             self.values[factor] = c.value
+            self.intervals[factor] = (c.low, c.high)
             if c.value is None and c.low is not None and c.high is not None:
                 self.brackets[factor] = (c.low, c.high)
             return "ok"
@@ -162,6 +171,11 @@ class Tracked:
         self.hi, self.lo = (self.hi + 1, self.lo) if right else (self.hi, self.lo - 1)
         return "moved"
 
+    def moved(self, a: float, b: float, tolerance: float) -> bool:
+        """Whether it moved from ``a`` (dt) to ``b`` (dt/2): beyond the tolerance and, if noisy, its interval at dt."""
+        span = float(self.f.range[1] - self.f.range[0])
+        return moved_beyond(a, b, span, tolerance) and not (self.noisy and within_interval(b, self.intervals.get(1)))
+
     def as_json(self, dts: Sequence[float], tolerance: float) -> dict[str, Any]:
         """The crossover at each step, its trend, and whether it converged (``check.json``'s ``crossovers``)."""
         f = self.f
@@ -175,8 +189,10 @@ class Tracked:
             a, b = vals[0], vals[1]
             if a is not None and b is not None:
                 change = abs(a - b) / max(abs(b), 1e-3 * span, 1e-300)
-                converged = not moved_beyond(a, b, span, tolerance)
-                why = why or (f"moves {change:.1%} from dt to dt/2 (tolerance {tolerance:.0%})")
+                converged = not self.moved(a, b, tolerance)
+                inside = self.noisy and moved_beyond(a, b, span, tolerance) and converged
+                why = why or (f"moves {change:.1%} from dt to dt/2 (tolerance {tolerance:.0%})"
+                              + (", within its seeds' 95 % interval at dt (noisy runs)" if inside else ""))  # fmt: skip
             else:
                 same = self.brackets.get(1) == self.brackets.get(2) and 1 in self.brackets
                 converged = bool(same)
@@ -187,7 +203,8 @@ class Tracked:
         lo, hi = self.first
         return {
             "key": f.key, "held": f.held, "dt": [dts[0] / k for k in factors], "values": vals,
-            "trend": trend, "converged": converged, "why": why, "tolerance": tolerance,
+            "trend": trend, "converged": converged, "why": why, "tolerance": tolerance, "noisy": self.noisy,
+            "interval": [list(self.intervals[k]) if k in self.intervals else None for k in factors],
             "bracket": [f.points[lo]["x"], f.points[hi]["x"]],
             "cells_checked": [p["x"] for p in f.points[self.lo : self.hi + 1]],
         }  # fmt: skip
@@ -205,9 +222,23 @@ class Runner:
         self.group_of = {k: g for g in groups.values() for k in g}
         self.groups = list(groups.values())
         self.distinct = {2: 0, 4: 0}
+        self.repeat = plan.repeat
+        self._differs: dict[int, bool] = {}
+
+    def differs(self, key: Key) -> bool:
+        """Whether the run's levels draw different realizations (:func:`sim.study.noisy.draws_differ`), cached."""
+        g = id(self.group_of.get(key))
+        if g not in self._differs:
+            self._differs[g] = key in self.by_key and draws_differ(self.by_key[key][1])
+        return self._differs[g]
+
+    def seeds(self, key: Key) -> list[Key]:
+        """Every seed of ``key``'s cell."""
+        return [(key[0], r) for r in range(self.repeat)]
 
     def run(self, keys: set[Key], factor: int) -> None:
         """Rerun ``keys`` (and every run each stands for) at ``dt / factor`` where not yet done."""
+        keys = set(keys) | {s for k in keys if self.differs(k) for s in self.seeds(k)}  # noisy: judged on its seeds
         todo = sorted({m for k in keys if k not in self.lv.at[factor] for m in self.group_of.get(k, [k])})
         todo = [k for k in todo if k not in self.lv.at[factor] and k in self.by_key]
         if not todo:
@@ -235,6 +266,11 @@ def _sample(runner: Runner, taken: set[Key], seed: int) -> tuple[list[Key], int,
     return [key for i in sorted(picked) for key in rest[i]], k, n
 
 
+def _distinct(runner: Runner, keys: set[Key]) -> set[int]:
+    """The distinct runs (engine runs, one per group of identical rows) that ``keys`` stand for."""
+    return {id(runner.group_of.get(k)) for k in keys}
+
+
 def moved_beyond(a: float, b: float, span: float, tol: float) -> bool:
     """Whether a crossover moved from ``a`` (coarser step) to ``b`` by more than ``tol`` of ``|b|``.
 
@@ -243,11 +279,21 @@ def moved_beyond(a: float, b: float, span: float, tol: float) -> bool:
     return abs(a - b) > tol * max(abs(b), 1e-3 * span, 1e-300)
 
 
-def _judge_pair(lv: Levels, key: Key, tol: float) -> bool:
+def _judge_pair(lv: Levels, runner: Runner, key: Key, tol: float) -> bool:
+    if runner.differs(key):
+        got = _seed_levels(lv, runner.seeds(key), (1, 2))
+        return got is None or bool(judge_seeds([1.0, 0.5], got, lv.scale.get(key, math.nan), tol)["converged"])
     a, b = lv.at[1].get(key), lv.at[2].get(key)
     if a is None or b is None:
         return True
     return bool(judge([1.0, 0.5], [a, b], lv.scale.get(key, math.nan), tol)["converged"])
+
+
+def _seed_levels(lv: Levels, seeds: list[Key], factors: Sequence[int]) -> list[list[dict[str, Any]]] | None:
+    """Each seed's metrics at each of ``factors`` (None if a seed was not run at one)."""
+    if any(k not in lv.at[f] for f in factors for k in seeds):
+        return None
+    return [[lv.at[f][k] for k in seeds] for f in factors]
 
 
 def _rounds(sw: Sweep, tracked: list[Tracked], lv: Levels, runner: Runner, tol: float, every: bool) -> None:
@@ -255,7 +301,7 @@ def _rounds(sw: Sweep, tracked: list[Tracked], lv: Levels, runner: Runner, tol: 
     for _ in range(MAX_ROUNDS):
         need2 = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in tracked)) if tracked else set()
         runner.run(need2, 2)
-        need4 = {k for k in lv.at[2] if every or not _judge_pair(lv, k, tol)}
+        need4 = {k for k in lv.at[2] if every or not _judge_pair(lv, runner, k, tol)}
         moved = False
         for t in tracked:
             if t.lost:
@@ -263,8 +309,7 @@ def _rounds(sw: Sweep, tracked: list[Tracked], lv: Levels, runner: Runner, tol: 
             state = t.evaluate(sw, lv, 2)
             moved |= state == "moved"
             v1, v2 = t.values.get(1), t.values.get(2)
-            span = float(t.f.range[1] - t.f.range[0])
-            off = state != "ok" or v1 is None or v2 is None or moved_beyond(v1, v2, span, tol)
+            off = state != "ok" or v1 is None or v2 is None or t.moved(v1, v2, tol)
             if every or (off and state != "lost"):
                 need4 |= _keys_at(sw, t.f, t.lo, t.hi)
         if moved:
@@ -322,21 +367,27 @@ def step_check(
         if br is not None:
             t = Tracked(f, *br)
             t.evaluate(sw, lv, 1)
+            t.noisy = any(runner.differs(k) for k in _keys_at(sw, f, *br))
             tracked.append(t)
     bracket_keys = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in tracked)) if tracked else set()
+    from sim.study.findings import finding_runs  # the report's selection: imported here, not at load
+
+    found = {name: keys & set(runner.by_key) for name, keys in finding_runs(sw).items()}
+    own = bracket_keys.union(*found.values())
     seed = plan.scenarios[0].run.seed
     if every:
         sample, k, n = [c.key for c in plan.cells], 0, 0
     else:
-        sample, k, n = _sample(runner, {m for b in bracket_keys for m in runner.group_of.get(b, [b])}, seed)
+        sample, k, n = _sample(runner, {m for b in own for m in runner.group_of.get(b, [b])}, seed)
     if log:
-        log(f"checking the runs of {len(tracked)} crossover(s)" + ("" if every else
+        named = "".join(f", the {len(_distinct(runner, v))} distinct runs of the {name}" for name, v in found.items())
+        log(f"checking the runs of {len(tracked)} crossover(s){named}" + ("" if every else
             f" and a sample of {k} of the other {n} distinct runs") + " at dt/2")  # fmt: skip
-    runner.run(set(sample), 2)
+    runner.run(set(sample) | own, 2)
     if every:
         runner.run(set(sample), 4)
     _rounds(sw, tracked, lv, runner, tol, every)
-    runs = _fill(plan, store, lv, tol)
+    runs = _fill(plan, store, lv, tol, runner)
     dts = sorted({float(s.run.dt) for s in plan.scenarios}, reverse=True)
     wall = time.perf_counter() - t0
     sweep_steps = sum(v.run.n_steps for v in {run_key(s): s for s in plan.scenarios}.values())
@@ -346,17 +397,19 @@ def step_check(
         "tolerance": tol,
         "sample": {"fraction": SAMPLE_FRACTION, "cap": SAMPLE_CAP, "seed": seed, "drawn": k, "of": n,
                    "how": "random.Random(run.seed).sample of the distinct runs no crossover is drawn from"},
-        "crossover_runs": len({id(runner.group_of.get(b)) for b in bracket_keys}),
+        "crossover_runs": len(_distinct(runner, bracket_keys)),
+        "finding_runs": {name: len(_distinct(runner, v)) for name, v in found.items()},
         "reruns": {"dt/2": runner.distinct[2], "dt/4": runner.distinct[4]},
         "cost": {"wall_s": wall, "steps": lv.steps, "sweep_steps": sweep_steps, "sweep_wall_s": sweep_wall_s},
         "crossovers": [t.as_json(dts, tol) for t in tracked],
+        "noisy": {"rule": NOISY_RULE, "runs_judged_on_seeds": sum(r.get("by") is not None for r in runs.values())},
         "runs": runs,
     }  # fmt: skip
     write_shared(out / CHECK_FILE, json.dumps(result, indent=1, default=str) + "\n")
     return result
 
 
-def _fill(plan: Plan, store: Store, lv: Levels, tol: float) -> dict[str, Any]:
+def _fill(plan: Plan, store: Store, lv: Levels, tol: float, runner: Runner) -> dict[str, Any]:
     """Judge every rerun run, fill its row's ``converged`` columns; each run's levels by grid values and seed."""
     by_key = {c.key: (c, s) for c, s in zip(plan.cells, plan.scenarios, strict=True)}
     runs: dict[str, Any] = {}
@@ -367,9 +420,17 @@ def _fill(plan: Plan, store: Store, lv: Levels, tol: float) -> dict[str, Any]:
         factors = [f for f in (1, 2, 4) if key in lv.at[f]]
         j = judge([scn.run.dt / f for f in factors], [lv.at[f][key] for f in factors], lv.scale.get(key, math.nan),
                   tol, step_notes(scn, factors))  # fmt: skip
+        entry = {"cell": cell.cell, "rep": cell.rep, "dt": j["dt"], "metrics": j["metrics"],
+                 "converged": j["converged"], "notes": j["notes"]}  # fmt: skip
+        seeds = runner.seeds(key)
+        got = _seed_levels(lv, seeds, [f for f in factors if all(k in lv.at[f] for k in seeds)])
+        if runner.differs(key) and got is not None and len(got) >= 2:
+            fs = [f for f in factors if all(k in lv.at[f] for k in seeds)]
+            js = judge_seeds([scn.run.dt / f for f in fs], got, lv.scale.get(key, math.nan), tol)
+            j = {**j, "converged": js["converged"], "worst_relative_change": js["worst_relative_change"]}
+            entry.update(converged=js["converged"], by=js["by"], seeds_judged=js)
         store.rows[key].update(converged=j["converged"], converge_worst_change=j["worst_relative_change"])
-        runs[_run_id(cell)] = {"cell": cell.cell, "rep": cell.rep, "dt": j["dt"], "metrics": j["metrics"],
-                               "converged": j["converged"], "notes": j["notes"]}  # fmt: skip
+        runs[_run_id(cell)] = entry
     store.write()
     return runs
 
@@ -396,7 +457,9 @@ def cost_line(res: dict[str, Any]) -> str:
     """The check's extra cost in one line, with what it reran and how the sample was drawn."""
     c, s, r = res["cost"], res["sample"], res["reruns"]
     what = ("every distinct run" if res["how"] == "every run" else
-            f"the {res['crossover_runs']} distinct runs the crossovers are drawn from and a seeded sample of "
+            f"the {res['crossover_runs']} distinct runs the crossovers are drawn from, "
+            + "".join(f"the {n} of the {name}, " for name, n in res.get("finding_runs", {}).items())
+            + "and a seeded sample of "
             f"{s['drawn']} of the other {s['of']} distinct runs ({s['fraction']:.0%}, at most {s['cap']}, "
             f"seed {s['seed']})")  # fmt: skip
     extra = f", +{c['wall_s'] / c['sweep_wall_s']:.0%} of the sweep's time" if c.get("sweep_wall_s") else ""
