@@ -120,13 +120,15 @@ def test_a_noisy_cells_change_is_judged_on_its_seeds_means_and_their_interval() 
     tol = 0.05
     # the means move 10 % (beyond the tolerance), but the seeds spread far wider: within the difference's interval
     wide = judge_seeds([1e-3, 5e-4], [_seeds([0.5, 1.5, 1.0]), _seeds([0.6, 1.7, 1.0])], 1.0, tol)
-    assert wide["converged"] and wide["pairs"][0]["relative_change"] > tol
+    k = "tracking_error_max_tail"
+    assert wide["converged"] and wide["relative_change"][k][0] > tol
+    assert wide["by_seeds"][k]["decided_by"] == ["interval"]
     # the same 10 % move with seeds that agree closely: beyond both, not converged
     tight = judge_seeds([1e-3, 5e-4], [_seeds([0.99, 1.0, 1.01]), _seeds([1.09, 1.1, 1.11])], 1.0, tol)
-    assert not tight["converged"] and tight["pairs"][0]["diff_ci95"] < 0.1
+    assert not tight["converged"] and tight["by_seeds"][k]["difference_half_width"][0] < 0.1
     # one seed: no interval, the tolerance alone
     one = judge_seeds([1e-3, 5e-4], [_seeds([0.5]), _seeds([0.6])], 1.0, tol)
-    assert not one["converged"] and one["pairs"][0]["diff_ci95"] is None
+    assert not one["converged"] and one["by_seeds"][k]["difference_half_width"] == [None]
     assert judge_seeds([1e-3, 5e-4], [_seeds([1.0]), _seeds([1.01])], 1.0, tol)["converged"]
     # a crossover within its own interval has not moved
     assert within_interval(2.1e-3, (1.8e-3, 2.4e-3)) and not within_interval(2.5e-3, (1.8e-3, 2.4e-3))
@@ -141,7 +143,7 @@ def test_a_sweep_with_per_step_loss_judges_its_noisy_runs_on_the_seeds(tmp_path:
     code, err = _sweep(out, ["algorithm.id=1,2", f"{DELAY}=0,0.005,0.01"], sets, "--repeat", "3")
     assert code == 0, err
     check = json.loads((out / "check.json").read_text())
-    assert "seeds' means" in check["noisy"]["rule"] and check["noisy"]["runs_judged_on_seeds"] >= 3
+    assert "mean over the seeds" in check["noisy"]["rule"] and check["noisy"]["runs_judged_on_seeds"] >= 3
     runs = list(check["runs"].values())
     noisy = [r for r in runs if r.get("by")]
     # every seed of a noisy cell was rerun, and all are judged together: one verdict per cell

@@ -336,7 +336,7 @@ def check_seeds(scn: Scenario) -> list[int]:
 SEEDS_RULE = (
     "each tail metric's mean over the seeds; converged when the change of the mean is within the tolerance "
     "(relative) or within the 95 % Student-t interval of the difference of the two means (pooled, the seeds' "
-    "runs at two steps taken as independent)"
+    "runs at two steps taken as independent; one seed has no interval: the tolerance alone)"
 )
 """How :func:`judge_seeds` decides, as its block says it."""
 
@@ -390,9 +390,13 @@ def judge_seeds(
             if any(v is None for v in [*a, *b]):
                 pairs.append((None, None, None, None))
                 continue
-            d, h = difference_ci(a, b)  # type: ignore[arg-type]
+            if min(len(a), len(b)) >= 2:
+                d, h = difference_ci(a, b)  # type: ignore[arg-type]
+            else:  # one seed has no spread: the tolerance alone decides
+                d, h = float(np.mean(a)) - float(np.mean(b)), None  # type: ignore[arg-type]
             rel = abs(d) / max(abs(float(np.mean(b))), floor)  # type: ignore[arg-type]
-            pairs.append((rel, d, h, "tolerance" if rel <= tolerance else "interval" if abs(d) <= h else "neither"))
+            rule = "tolerance" if rel <= tolerance else "interval" if h is not None and abs(d) <= h else "neither"
+            pairs.append((rel, d, h, rule))
         row = [p[0] for p in pairs]
         means[k], changes[k] = [m for m, _ in stats], row
         by_seeds[k] = {
