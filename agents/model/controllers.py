@@ -249,18 +249,18 @@ EULER_LIMIT = 2.0
 """``dt x rate`` at which forward Euler loses a linear mode ``z' = -rate z``."""
 
 
-def auto_eps(stiffest_gain: float, control_interval_s: float = 0.0) -> float:
+def auto_eps(stiffest_gain: float, control_interval_s: float = 0.0, layer_s: float = LAYER_TIME_S) -> float:
     """The automatic boundary-layer width: a time constant of the layer, independent of the step.
 
     Inside the layer ``z' = -(k / eps) z`` for the stiffest sign site, whose gain ``k``
     includes the coupling graph's largest Laplacian eigenvalue. The width is
-    ``eps = k * LAYER_TIME_S``: the layer's time constant ``eps / k`` is fixed, so the
+    ``eps = k * layer_s``: the layer's time constant ``eps / k`` is fixed, so the
     continuous-time system does not change with the integration step, and a step that
     does not resolve it is warned about instead (:data:`ACCURACY_RATIO`). A controller
     that updates every ``control_interval_s`` seconds (``period dt``) holds its input for
     that long, an Euler step of the controller itself, so the width is widened to keep
     ``control_interval_s k / eps = AUTO_EPS_STEP_RATIO`` (stable, 25 % margin) when that
-    needs more: only for intervals above 1 ms (a realtime agent stepping every 10 ms).
+    needs more: at the default layer only for intervals above 1 ms (a realtime agent stepping every 10 ms).
 
     Parameters
     ----------
@@ -268,6 +268,9 @@ def auto_eps(stiffest_gain: float, control_interval_s: float = 0.0) -> float:
         ``k`` of the stiffest site, > 0.
     control_interval_s : float
         The slowest controller's update interval in seconds (``period dt``); at most
-        1 ms leaves the width at ``k LAYER_TIME_S``.
+        1 ms leaves the width at ``k layer_s``.
+    layer_s : float
+        The layer's time constant ``eps / k`` in seconds, > 0 (``algorithm.layer_s``);
+        :data:`LAYER_TIME_S` by default.
     """
-    return float(stiffest_gain * max(LAYER_TIME_S, control_interval_s / AUTO_EPS_STEP_RATIO))
+    return float(stiffest_gain * max(layer_s, control_interval_s / AUTO_EPS_STEP_RATIO))

@@ -112,6 +112,7 @@ def time_model(scn: Scenario) -> dict[str, Any]:
         "control_period_s": sorted(p * scn.run.dt for p in periods),
         "eps": scn.options.eps if sat else None,
         "eps_rule": scn.eps_rule or None,
+        "layer_s": scn.layer_s,
         "layer_rate_per_s": k / scn.options.eps if sat and k > 0 else None,
         "dt_k_over_eps": scn.run.dt * k / scn.options.eps if sat and k > 0 else None,
         "accuracy_ratio": ACCURACY_RATIO,

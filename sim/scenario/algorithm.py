@@ -1,11 +1,13 @@
 """The ``[algorithm]`` table: its parser, and the options it resolves to (the boundary-layer width).
 
-:func:`parse_algorithm` validates the table (``eps`` stays ``"auto"`` or a number);
-:func:`resolve_options` chooses the width once the stiffest rate of the closed loop is known.
+:func:`parse_algorithm` validates the table (``eps`` stays ``"auto"`` or a number, ``layer_s`` the
+layer's time constant that ``"auto"`` uses); :func:`resolve_options` chooses the width once the
+stiffest rate of the closed loop is known.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -17,13 +19,17 @@ from sim.scenario.runconfig import RunConfig
 
 GAIN_KEYS = ("beta", "alpha", "eta", "kappa", "gamma", "mu")
 """The gains the ``[algorithm]`` table gives (:class:`agents.model.spec.Gains`'s fields)."""
-_ALG_KEYS = ("id", "mode", "sign", "eps", "coupling", "adaptation", "sigma", *GAIN_KEYS)
+_ALG_KEYS = ("id", "mode", "sign", "eps", "layer_s", "coupling", "adaptation", "sigma", *GAIN_KEYS)
 DEFAULT_SIGMA = 0.1  # the sigma-modification's leakage rate, 1/s, when algorithm.sigma is not given
 
 
 @dataclass(frozen=True)
 class Algorithm:
-    """The ``[algorithm]`` table, validated; ``eps`` is still ``"auto"`` or a number."""
+    """The ``[algorithm]`` table, validated; ``eps`` is still ``"auto"`` or a number.
+
+    ``layer_s`` is the boundary layer's time constant ``eps / k`` in seconds that ``eps = "auto"``
+    keeps; ``layer_given`` says whether the table gave it (a numeric ``eps`` then ignores it).
+    """
 
     id: int
     mode: str
@@ -34,6 +40,8 @@ class Algorithm:
     gains: Gains
     adaptation: str = "gradient"
     sigma: float = 0.0
+    layer_s: float = LAYER_TIME_S
+    layer_given: bool = False
 
 
 def parse_algorithm(alg: Mapping[str, Any]) -> Algorithm:
@@ -58,6 +66,13 @@ def parse_algorithm(alg: Mapping[str, Any]) -> Algorithm:
         if not eps_val > 0:
             raise ScenarioError(f'algorithm.eps: must be > 0 or "auto", got {eps_raw!r}')
         eps_raw = eps_val
+    layer_given = "layer_s" in alg
+    layer_s = as_number(alg.get("layer_s", LAYER_TIME_S), "algorithm.layer_s", "a time constant > 0, seconds")
+    if not (layer_s > 0 and math.isfinite(layer_s)):
+        raise ScenarioError(
+            f"algorithm.layer_s: the boundary layer's time constant must be a finite number of seconds > 0 "
+            f"(default {LAYER_TIME_S:g} s), got {alg['layer_s']!r}"
+        )
     named = {"paper": ("sgn", "node"), "robust": ("sat", "edge")}[mode]
     # Algorithm 1 has no filter, so its coupling option neither applies nor changes the mode's name.
     same = sign == named[0] and (algorithm == 1 or coupling == named[1])
@@ -71,7 +86,9 @@ def parse_algorithm(alg: Mapping[str, Any]) -> Algorithm:
     elif mode == "paper":
         effective_mode = "custom"  # the paper's adaptation is the gradient law; sigma is a robust-mode option
     gains = Gains(**{k: as_number(alg[k], f"algorithm.{k}") for k in GAIN_KEYS if k in alg})
-    return Algorithm(algorithm, mode, effective_mode, sign, coupling, eps_raw, gains, adaptation, sigma)
+    return Algorithm(
+        algorithm, mode, effective_mode, sign, coupling, eps_raw, gains, adaptation, sigma, float(layer_s), layer_given
+    )
 
 
 def resolve_options(alg: Algorithm, run: RunConfig, stiffest: float, max_period: int = 1) -> tuple[Options, str]:
@@ -81,19 +98,22 @@ def resolve_options(alg: Algorithm, run: RunConfig, stiffest: float, max_period:
     interval = run.dt * max_period
     sat = alg.sign == "sat"
     if alg.eps == "auto":
-        eps, is_auto = auto_eps(stiffest, interval) if stiffest > 0 else 1e-3, True
+        layer = alg.layer_s
+        eps, is_auto = auto_eps(stiffest, interval, layer) if stiffest > 0 else 1e-3, True
         if stiffest <= 0:
             rule = "auto: 1e-3 (no coupled sign site)"
-        elif interval / AUTO_EPS_STEP_RATIO > LAYER_TIME_S:
+        elif interval / AUTO_EPS_STEP_RATIO > layer:
             rule = (
                 f"auto: eps = k x control interval / {AUTO_EPS_STEP_RATIO:g} = {stiffest:.4g} x {interval:g} s / "
-                f"{AUTO_EPS_STEP_RATIO:g}, widened from k x {LAYER_TIME_S * 1e3:g} ms because the slowest controller "
-                f"updates only every {interval:g} s (period {max_period} x dt); k = the stiffest site's gain x 2 d_max"
+                f"{AUTO_EPS_STEP_RATIO:g}, widened from k x layer_s = k x {layer * 1e3:g} ms because the slowest "
+                f"controller updates only every {interval:g} s (period {max_period} x dt); "
+                "k = the stiffest site's gain x 2 d_max"
             )
         else:
             rule = (
-                f"auto: eps = k x tau_layer = {stiffest:.4g} x {LAYER_TIME_S * 1e3:g} ms (the layer's time constant; "
-                "the same at every step with control updates every <= 1 ms); k = the stiffest site's gain x 2 d_max"
+                f"auto: eps = k x tau_layer = {stiffest:.4g} x {layer * 1e3:g} ms (algorithm.layer_s, the layer's time "
+                f"constant; the same at every step with control updates every <= {layer * AUTO_EPS_STEP_RATIO * 1e3:g} "
+                "ms); k = the stiffest site's gain x 2 d_max"
             )
     else:
         eps, is_auto = float(alg.eps), False
@@ -107,6 +127,24 @@ def resolve_options(alg: Algorithm, run: RunConfig, stiffest: float, max_period:
         sigma=alg.sigma,
     )
     return opts, rule if sat else ""
+
+
+def layer_warnings(alg: Algorithm) -> list[str]:
+    """A given ``algorithm.layer_s`` that the run does not read: the width is a number, or there is no layer.
+
+    A warning, not an error, so that a sweep may cross ``layer_s`` with a numeric ``eps``
+    (its cells at that eps are then the same run).
+    """
+    if not alg.layer_given:
+        return []
+    if alg.sign != "sat":
+        return ['algorithm.layer_s: set, but algorithm.sign is "sgn", which has no boundary layer; it has no effect']
+    if alg.eps != "auto":
+        return [
+            f"algorithm.layer_s: set, but algorithm.eps = {alg.eps:g} is given as a number, so the width does not "
+            'come from the layer\'s time constant; it has no effect in this run (eps = "auto" reads it)'
+        ]
+    return []
 
 
 def given_rule(opts: Options) -> str:

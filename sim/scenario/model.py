@@ -44,7 +44,7 @@ from typing import Any
 from agents.channel.models import Link
 from agents.model.spec import AgentSpec, Options
 from sim.scenario.agents import TIMING_KEYS, parse_agents
-from sim.scenario.algorithm import given_rule, parse_algorithm, resolve_options
+from sim.scenario.algorithm import given_rule, layer_warnings, parse_algorithm, resolve_options
 from sim.scenario.fields import ScenarioError, check_keys, sub_table
 from sim.scenario.graph import neighbours_of, parse_graph
 from sim.scenario.network import NetworkConfig, parse_network
@@ -95,6 +95,9 @@ class Scenario:
     period_in_s : frozenset of int
         The agents whose control period was given in seconds (``period_s`` or
         ``run.control_period_s``): a refined step keeps its duration even when it is one step.
+    layer_s : float or None
+        The boundary layer's time constant ``eps / k`` in seconds that ``eps = "auto"`` kept
+        (``algorithm.layer_s``); None when the width was given or the switch is ``sgn``.
     """
 
     name: str
@@ -110,6 +113,7 @@ class Scenario:
     stiffest_gain: float = 0.0
     accuracy: tuple[str, ...] = ()
     period_in_s: frozenset[int] = frozenset()
+    layer_s: float | None = None
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -194,6 +198,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
     nbrs = neighbours_of(ids, edges)
     network = parse_network(sub_table(raw, "network"), nbrs, Path(base_dir) if base_dir is not None else Path(), run.dt)
     stiffest, warnings = theorem_warnings(alg, run, specs, nbrs)
+    warnings += layer_warnings(alg)
     warnings += network_warnings(network, alg.id, run, specs)
     warnings += delay_resolution_warnings(network, alg.id, run.dt)
     max_period = max(s.get("period", 1) for s in specs)
@@ -224,6 +229,7 @@ def from_dict(raw: Mapping[str, Any], default_name: str = "scenario", base_dir: 
         stiffest_gain=stiffest,
         accuracy=tuple(accuracy),
         period_in_s=period_in_s,
+        layer_s=alg.layer_s if options.eps_auto else None,
     )
 
 
@@ -269,8 +275,10 @@ def with_options(scn: Scenario, **changes: Any) -> Scenario:
     """Return ``scn`` with its options (``sign``, ``eps``, ``coupling``) replaced on every agent."""
     opts = replace(scn.options, **changes)
     agents = tuple(replace(a, options=opts) for a in scn.agents)
-    rule = scn.eps_rule if opts.eps == scn.options.eps and opts.sign == scn.options.sign else given_rule(opts)
-    return replace(scn, options=opts, agents=agents, mode="custom", eps_rule=rule)
+    same = opts.eps == scn.options.eps and opts.sign == scn.options.sign
+    rule = scn.eps_rule if same else given_rule(opts)
+    layer = scn.layer_s if same and opts.eps_auto else None  # a width set in code is not the layer's
+    return replace(scn, options=opts, agents=agents, mode="custom", eps_rule=rule, layer_s=layer)
 
 
 def _resolve(
