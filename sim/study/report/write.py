@@ -10,6 +10,7 @@ from pathlib import Path
 
 from sim.study.crossover import crossovers
 from sim.study.dataset import merge_sweeps, read_sweep
+from sim.study.envelope import envelope_block
 from sim.study.report.asymmetric import asym_section
 from sim.study.report.checked import broken_first, folder_checks, skipped_lead
 from sim.study.report.comm_maps import comm_maps
@@ -17,6 +18,7 @@ from sim.study.report.convergence import convergence_section
 from sim.study.report.cost import cost_section
 from sim.study.report.crossings import crossover_section
 from sim.study.report.draw import line_figure
+from sim.study.report.envelope import envelope_section
 from sim.study.report.sweeps import merge_text, sweeps_table, team_text
 from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
 from sim.study.report.tradeoff import map_section
@@ -47,6 +49,12 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     sec, why, facts = crossover_section(main, found)
     if sec is None:
         skipped.append(f"crossovers: {why}")
+    else:
+        sections.append(sec)
+        headline += facts
+    sec, why, facts = envelope_section(main)  # each algorithm at its best tuning, beside the default's
+    if sec is None:
+        skipped.append(f"envelope: {why}")
     else:
         sections.append(sec)
         headline += facts
@@ -110,6 +118,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "grid": main.grid,
         "metric": TRACK,
         "crossovers": [f.as_json() for f in found],
+        "envelope": envelope_block(main),
         "comm_maps": map_json,
         "lossy_links": drifts,
         "findings": headline,
