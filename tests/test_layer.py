@@ -210,3 +210,20 @@ def test_a_sweep_of_the_layer_gives_the_envelope_in_the_report(tmp_path):
     for cell in block["cells"]:
         for alg in ("1", "2"):
             assert cell[alg]["best"] <= cell[alg]["default"]
+
+
+def test_a_folder_without_the_layer_merges_with_one_that_sweeps_it(tmp_path):
+    # the main sweep does not vary the layer: its runs are at the default, and the report merges the two
+    short = [*ROBUST, "run.T=1.0", "run.tail_from=0.5", "run.sample_dt=0.01"]
+    plain = {"algorithm.id": [1, 2], DELAY: [0.0, 0.004], "network.comm.loss.p": [0.0, 0.2]}
+    layer = {"algorithm.id": [1, 2], DELAY: [0.0, 0.004], LAYER: [L1, L2]}
+    run_sweep(make_plan(PAPER, short, plain, repeat=1), tmp_path / "plain", jobs=1, progress=False)
+    run_sweep(make_plan(PAPER, short, layer, repeat=1), tmp_path / "layer", jobs=1, progress=False)
+    write_report([tmp_path / "plain", tmp_path / "layer"], tmp_path / "report")
+    rep = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert len(rep["merged"]) == 2 and rep["not_merged"] == []
+    assert rep["grid"][LAYER] == [L1, L2]
+    block = rep["envelope"]
+    assert block["default_tuning"]["2"] == {LAYER: L1}
+    lossy = [c for c in block["cells"] if c["cell"]["network.comm.loss.p"] == 0.2]
+    assert lossy and all(c["2"]["tunings"] == 1 and c["2"]["best"] == c["2"]["default"] for c in lossy)

@@ -134,7 +134,8 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
     """:func:`value_at`, or where the scenario does not set ``key``, the value a run then has, if known.
 
     Known defaults: every ``network.<channel>...`` key (an unset channel is ideal:
-    :data:`agents.channel.models.IDEAL`), ``algorithm.id`` and the ``run`` table's keys.
+    :data:`agents.channel.models.IDEAL`), ``algorithm.id``, ``algorithm.eps`` and ``algorithm.layer_s``
+    (the automatic width and its time constant) and the ``run`` table's keys.
     """
     v = value_at(raw, key)
     if v is not MISSING:
@@ -148,6 +149,12 @@ def value_or_default(raw: Mapping[str, Any], key: str) -> Any:
     parts = key.split(".")
     if key == "algorithm.id":
         return 1
+    if key == "algorithm.eps":
+        return "auto"
+    if key == "algorithm.layer_s":
+        from agents.model.controllers import LAYER_TIME_S
+
+        return LAYER_TIME_S
     if len(parts) == 2 and parts[0] == "run" and parts[1] in {f.name for f in fields(RunConfig)}:
         return getattr(RunConfig(), parts[1])
     if parts[0] == "network" and parts[-1] in ("every", "every_s"):

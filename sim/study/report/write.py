@@ -52,10 +52,8 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     else:
         sections.append(sec)
         headline += facts
-    sec, why, facts = envelope_section(main)  # each algorithm at its best tuning, beside the default's
-    if sec is None:
-        skipped.append(f"envelope: {why}")
-    else:
+    sec, _, facts = envelope_section(main)  # each algorithm at its best tuning; none when no tuning key is swept
+    if sec is not None:
         sections.append(sec)
         headline += facts
     maps, map_json = comm_maps(main, dest)
