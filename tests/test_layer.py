@@ -227,3 +227,15 @@ def test_a_folder_without_the_layer_merges_with_one_that_sweeps_it(tmp_path):
     assert block["default_tuning"]["2"] == {LAYER: L1}
     lossy = [c for c in block["cells"] if c["cell"]["network.comm.loss.p"] == 0.2]
     assert lossy and all(c["2"]["tunings"] == 1 and c["2"]["best"] == c["2"]["default"] for c in lossy)
+
+
+def test_a_line_with_one_tuning_is_not_an_envelope_finding():
+    from sim.study.report.envelope import envelope_section
+
+    e = _errors()
+    e = {k: v for k, v in e.items() if k[2] == L1}  # only the default layer has runs
+    sw = _sweep(e)
+    (c,) = envelope_crossings(sw)
+    assert not c.tuned and c.envelope.value == c.default.value
+    sec, _, facts = envelope_section(sw)
+    assert sec is not None and facts == []

@@ -112,12 +112,37 @@ class Best:
         }
 
 
-def _stat_of(sw: Sweep, alg: int, cell: dict[str, Any], tuning: dict[str, Any], metric: str) -> Stat:
-    return stat(sw.where(alg, {**cell, **tuning}), metric)
+class RowIndex:
+    """The rows of a data set by algorithm and every grid key's value: a cell's rows in one look-up.
+
+    A study's data set has thousands of rows and an envelope asks for hundreds of cells at every
+    tuning; :meth:`Sweep.where` scans every row each time.
+    """
+
+    def __init__(self, sw: Sweep) -> None:
+        """Index ``sw``'s rows by ``(algorithm, values of every grid key but algorithm.id)``."""
+        self.sw = sw
+        self.keys = [k for k in sw.keys if k != "algorithm.id"]
+        self.rows: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+        for r in sw.rows:
+            self.rows.setdefault(self._key(r["algorithm"], r), []).append(r)
+
+    def _key(self, alg: Any, values: dict[str, Any]) -> tuple[Any, ...]:
+        return (alg, *(canon(values.get(k)) for k in self.keys))
+
+    def where(self, alg: int, fixed: dict[str, Any]) -> list[dict[str, Any]]:
+        """:meth:`Sweep.where`: a look-up when ``fixed`` gives every key, a scan otherwise."""
+        if all(k in fixed for k in self.keys):
+            return self.rows.get(self._key(alg, fixed), [])
+        return self.sw.where(alg, fixed)
 
 
-def best_at(sw: Sweep, alg: int, cell: dict[str, Any], metric: str = TRACK) -> Best:
-    """``alg``'s envelope at ``cell`` (values of the non-tuning keys): the best non-diverged tuning."""
+def best_at(sw: Sweep, alg: int, cell: dict[str, Any], metric: str = TRACK, index: RowIndex | None = None) -> Best:
+    """``alg``'s envelope at ``cell`` (values of the non-tuning keys): the best non-diverged tuning.
+
+    ``index`` (:class:`RowIndex` of ``sw``) makes each cell a look-up; without it the rows are scanned.
+    """
+    where = (index or sw).where
     keys = tuning_keys(sw, alg)
     # a tuning key only the other algorithm reads: this one's runs are the same at each value, take the first
     fixed = {k: sw.first(k) for k in sw.keys if k in TUNING_KEYS and k not in keys and k not in cell}
@@ -126,7 +151,7 @@ def best_at(sw: Sweep, alg: int, cell: dict[str, Any], metric: str = TRACK) -> B
     seen = diverged = 0
     for combo in itertools.product(*(sw.grid[k] for k in keys)):
         tuning = dict(zip(keys, combo, strict=True))
-        s = _stat_of(sw, alg, {**cell, **fixed}, tuning, metric)
+        s = stat(where(alg, {**cell, **fixed, **tuning}), metric)
         if s.n == 0:
             continue
         seen += 1
@@ -137,7 +162,7 @@ def best_at(sw: Sweep, alg: int, cell: dict[str, Any], metric: str = TRACK) -> B
         if best is None or s.mean < best[0].mean:  # type: ignore[operator]
             best = (s, tuning)
     default = default_tuning(sw, keys)
-    dstat = None if default is None else _stat_of(sw, alg, {**cell, **fixed}, default, metric)
+    dstat = None if default is None else stat(where(alg, {**cell, **fixed, **default}), metric)
     if best is None:
         return Best(worst or Stat(None, None, 0, 0), None, dstat, seen, diverged)
     return Best(best[0], best[1], dstat, seen, diverged)
@@ -153,6 +178,7 @@ class EnvelopeCrossing:
     envelope: Crossing
     default: Crossing | None
     points: list[dict[str, Any]] = field(default_factory=list)
+    tuned: bool = True  # whether some point had two or more tunings (else the envelope is the default)
 
     def as_json(self) -> dict[str, Any]:
         """The crossover pair as report.json writes it (each as :class:`sim.study.crossover.Crossing`'s fields)."""
@@ -162,6 +188,7 @@ class EnvelopeCrossing:
             "range": [self.xs[0], self.xs[-1]],
             "envelope": vars(self.envelope),
             "default": None if self.default is None else vars(self.default),
+            "tuned": self.tuned,
             "points": self.points,
         }
 
@@ -177,6 +204,7 @@ def envelope_crossings(sw: Sweep, metric: str = TRACK) -> list[EnvelopeCrossing]
     if sw.algorithms != [1, 2]:
         return []
     keys = cell_keys(sw)
+    index = RowIndex(sw)
     out = []
     for key in [k for k in crossover_keys(sw) if k in keys]:
         others = [k for k in keys if k != key]
@@ -184,7 +212,7 @@ def envelope_crossings(sw: Sweep, metric: str = TRACK) -> list[EnvelopeCrossing]
             held = dict(zip(others, combo, strict=True))
             xs, b1, b2 = [], [], []
             for x in sorted(sw.grid[key]):
-                a, b = best_at(sw, 1, {**held, key: x}, metric), best_at(sw, 2, {**held, key: x}, metric)
+                a, b = best_at(sw, 1, {**held, key: x}, metric, index), best_at(sw, 2, {**held, key: x}, metric, index)
                 if a.best.n and b.best.n:
                     xs.append(float(x))
                     b1.append(a)
@@ -195,7 +223,8 @@ def envelope_crossings(sw: Sweep, metric: str = TRACK) -> list[EnvelopeCrossing]
             with_default = all(a.default is not None and a.default.n for a in (*b1, *b2))
             dflt = crossing(xs, [a.default for a in b1], [b.default for b in b2]) if with_default else None  # type: ignore[misc]
             pts = [{"x": x, "e1": a.as_json(), "e2": b.as_json()} for x, a, b in zip(xs, b1, b2, strict=True)]
-            out.append(EnvelopeCrossing(key, held, xs, env, dflt, pts))
+            tuned = any(b.tunings > 1 for b in (*b1, *b2))
+            out.append(EnvelopeCrossing(key, held, xs, env, dflt, pts, tuned))
     return out
 
 
@@ -209,10 +238,11 @@ def envelope_block(sw: Sweep, metric: str = TRACK) -> dict[str, Any] | None:
     if not any(per_alg.values()):
         return None
     keys = cell_keys(sw)
+    index = RowIndex(sw)
     cells = []
     for combo in itertools.product(*(sw.grid[k] for k in keys)):
         cell = dict(zip(keys, combo, strict=True))
-        by_alg = {str(a): best_at(sw, a, cell, metric) for a in sw.algorithms}
+        by_alg = {str(a): best_at(sw, a, cell, metric, index) for a in sw.algorithms}
         if any(b.best.n for b in by_alg.values()):
             cells.append({"cell": cell, **{a: b.as_json() for a, b in by_alg.items()}})
     return {
@@ -231,6 +261,7 @@ __all__ = [
     "TUNING_KEYS",
     "Best",
     "EnvelopeCrossing",
+    "RowIndex",
     "best_at",
     "cell_keys",
     "default_tuning",

@@ -14,6 +14,7 @@ from sim.study.dataset import Stat, Sweep
 from sim.study.envelope import (
     Best,
     EnvelopeCrossing,
+    RowIndex,
     best_at,
     cell_keys,
     default_tuning,
@@ -80,10 +81,11 @@ def _table(sw: Sweep, axis: str | None, held: dict[str, Any]) -> str:
     """Per algorithm and value of ``axis``: best error, its tuning, the default tuning's error, the runs' mark."""
     rows = ["| algorithm | " + (short_key(axis) if axis else "cell") + " | best error (95 %) | its tuning | "
             "default tuning's error | converged in dt |", "|---|---|---|---|---|---|"]  # fmt: skip
+    index = RowIndex(sw)
     for alg in sw.algorithms:
         for x in sw.grid[axis] if axis else [None]:
             cell = {**held, **({axis: x} if axis else {})}
-            b = best_at(sw, alg, cell)
+            b = best_at(sw, alg, cell, index=index)
             if b.best.n == 0:
                 continue
             label = fmt_value(axis, x) if axis else "-"
@@ -119,8 +121,8 @@ def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
     lines = []
     for c in envelope_crossings(sw):
         base = all(same_value(c.held[k], sw.first(k)) for k in c.held)
-        if not base:
-            continue
+        if not base or not c.tuned:
+            continue  # one tuning along the whole line: the Crossovers section has it already
         where = {k: v for k, v in c.held.items() if len(sw.grid.get(k, [])) > 1}
         lead = f"Along {short_key(c.key)}" + (f" ({held_text(where)})" if where else "")
         (fact,) = mark_convergence(rows_at(sw, c.held), [f"{lead}, {pair_text(c)}."])
@@ -134,7 +136,11 @@ def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
         "several noisy means is biased low by about their intervals' width, so each best value carries its own "
         "interval. The envelopes' crossover (the same interpolation and interval as the Crossovers section) is "
         "given beside the default tuning's.\n\n"
-        + ("\n".join(lines) if lines else "No crossover key has both algorithms at two or more cells.")
+        + (
+            "\n".join(lines)
+            if lines
+            else "No crossover key has both algorithms at two or more cells with a tuning swept."
+        )
         + ("\n\nPer algorithm" + (f", at {held_text(shown)}" if shown else "") + ":\n\n")
         + _table(sw, axis, held)
     )
