@@ -239,3 +239,13 @@ def test_a_line_with_one_tuning_is_not_an_envelope_finding():
     assert not c.tuned and c.envelope.value == c.default.value
     sec, _, facts = envelope_section(sw)
     assert sec is not None and facts == []
+
+
+def test_the_networked_agents_run_the_engine_bits_at_another_layer():
+    from equivalence import check_equivalent
+
+    scn = load(TEAM, [*CASES["alg2"], f"algorithm.layer_s={4 * LAYER_TIME_S!r}"])
+    assert scn.options.eps == pytest.approx(4 * load(TEAM, CASES["alg2"]).options.eps, rel=1e-12)
+    eq = check_equivalent(scn)
+    assert eq.max_diff == 0.0
+    assert trajectory_digest(eq.result) != GOLDEN["alg2"]  # a different layer is a different run
