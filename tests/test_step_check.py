@@ -191,3 +191,14 @@ def test_a_networked_run_of_auto_is_refused_when_a_hold_is_counted_in_steps(tmp_
     with pytest.raises(ScenarioError, match=r"gives a hold or an interval in steps.*period_s"):
         launch(ARM, sets, out=tmp_path / "net", record=False, figure=False, log=lambda m: None)
     assert not (tmp_path / "net").exists()
+
+
+def test_the_readmes_first_run_chooses_a_step_that_runs_and_converges(tmp_path: Path, capsys) -> None:
+    own = ARM.parent.parent.parent / "examples" / "own-arm-team.toml"
+    assert main(["sim", str(own), "--json", "--no-figure", "--out", str(tmp_path)]) == 0
+    summ = json.loads(capsys.readouterr().out)
+    assert summ["dt"] == 2.5e-4 and summ["convergence"]["converged"] and not summ["metrics"]["diverged"]
+    assert [lv["diverged"] for lv in summ["dt_choice"]["tried"][:2]] == [True, True]  # 1e-3, 5e-4: the arm
+    assert main(["sim", str(own), "--set", "run.dt=1e-3", "--no-figure", "--out", str(tmp_path / "coarse")]) == 1
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("DIVERGED at t = 0.009 s: agent 4's v[0]") and "velocity loop" in first

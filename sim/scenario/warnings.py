@@ -187,7 +187,7 @@ def accuracy_warnings(
             out.append(
                 f"run.dt: {dt:g} s does not resolve the boundary layer: dt k / eps = {ratio:.3g} > {ACCURACY_RATIO:g} "
                 f"(k = {stiffest:.4g}, eps = {options.eps:.4g}){edge}; run.dt <= "
-                f"{ACCURACY_RATIO * options.eps / stiffest:.3g} would (k is a bound: hetdat sim --converge decides)"
+                f"{ACCURACY_RATIO * options.eps / stiffest:.3g} would (k is a bound: the step check decides)"
             )
         held = dt * max_period * stiffest / options.eps
         if max_period > 1 and held >= EULER_LIMIT:
