@@ -123,8 +123,13 @@ def test_sigma_modification_keeps_the_noisy_study_run_bounded() -> None:
     # diverges at 42.3 s; the sigma-modification (sigma = 0.1 1/s) runs the 100 s bounded. Its
     # estimates stay large (the peak is the transient's, not noise drift): measured 2252 against
     # the gradient's 3167 before it diverged, and below the point mass's explicit-Euler limit.
-    sets = ["run.dt=1e-3", "network.sensing.every=1", "algorithm.id=1", "algorithm.eps=0.0625",
-            "network.sensing.noise.std=0.001"]  # fmt: skip
+    sets = [
+        "run.dt=1e-3",
+        "network.sensing.every=1",
+        "algorithm.id=1",
+        "algorithm.eps=0.0625",
+        'network.sensing.noise={ kind = "gaussian", std = 0.001 }',
+    ]  # fmt: skip  (white, per step, as measured)
     grad = load(STUDY, sets)
     sig = load(STUDY, [*sets, "algorithm.adaptation=sigma"])
     assert grad.run.T == 100.0 and grad.run.dt == 1e-3 and sig.options.leak == 0.1

@@ -103,7 +103,8 @@ def test_sweep_converge_fills_the_converged_column_as_sim_converge_does(tmp_path
     for s in short:
         argv += ["--set", s]
     keys = ["algorithm.id=1,2", "network.sensing.every_s=0.002", "network.comm.delay.value=0.002",
-            "network.sensing.noise.std=0", "network.comm.loss.p=0", "algorithm.adaptation=gradient"]  # fmt: skip
+            "network.sensing.noise.std=0", "network.comm.loss.p=0", "algorithm.adaptation=gradient",
+            "network.comm.every_s=0"]  # fmt: skip
     grid = [x for k in keys for x in ("--grid", k)]
     assert main(argv + grid) == 0
     rows = json.loads((tmp_path / "sw" / "results.json").read_text())
@@ -138,7 +139,7 @@ def test_a_converge_check_of_part_of_a_grid_merges_into_its_sweep(tmp_path: Path
 
     base = ["sweep", str(STUDY), "--jobs", "1", "--repeat", "1", "--set", "run.T=2", "--set", "run.tail_from=1"]
     keys = ["algorithm.id=1,2", "algorithm.adaptation=gradient", "network.sensing.noise.std=0",
-            "network.comm.loss.p=0", "network.sensing.every_s=0.000125,0.002"]  # fmt: skip
+            "network.comm.loss.p=0", "network.sensing.every_s=0.000125,0.002", "network.comm.every_s=0"]  # fmt: skip
     grid = [x for k in keys for x in ("--grid", k)]
     main_sweep = [*base, "--out", str(tmp_path / "main"), "--no-check", *grid]  # unchecked: the other folder checks
     assert main([*main_sweep, "--grid", "network.comm.delay.value=0,0.002"]) == 0

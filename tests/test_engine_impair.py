@@ -97,7 +97,8 @@ def test_a_batch_of_differently_impaired_variants_equals_the_runs_one_by_one(pat
 
 STUDY = ROOT / "examples" / "study-sensing-vs-comm.toml"
 # Algorithm 1 at dt = 1e-3 without a hold and a fixed narrow boundary layer: sensing noise diverges it.
-DIVERGING = ["run.dt=1e-3", "run.T=12", "run.tail_from=6", "network.sensing.every=1", "algorithm.eps=0.0625"]
+DIVERGING = ["run.dt=1e-3", "run.T=12", "run.tail_from=6", "network.sensing.every=1", "algorithm.eps=0.0625",
+             'network.sensing.noise={kind="gaussian", std=0.0}']  # white noise per step, as measured  # fmt: skip
 LOSSY = ['network.sensing.loss={kind="bernoulli", p=0.05}', "network.sensing.stale_after=0.0015"]
 DELAYED = [*LOSSY, 'network.sensing.delay={kind="uniform", low=0.0, high=0.002}']
 

@@ -255,10 +255,11 @@ def test_per_step_loss_and_white_noise_are_named_in_accuracy_with_the_per_second
     assert "network.comm.every_s" in loss
     assert named([*A2, "network.comm.every_s=0.001"]) == []
     assert named([*A2, "network.comm.every_s=0.000125"]) == []  # one step, but a duration
-    (noise,) = named([*A1, "network.sensing.noise.std=0.002"])
+    white = 'network.sensing.noise={kind="gaussian", std=0.002}'
+    (noise,) = named([*A1, white])
     assert noise.startswith("network.sensing.noise: gaussian noise drawn at every step on 12 link(s)")
     assert 'kind = "ou"' in noise and "network.sensing.every_s" in noise
-    assert named([*A1, "network.sensing.noise.std=0.002", "network.sensing.every_s=0.001"]) == []
+    assert named([*A1, white, "network.sensing.every_s=0.001"]) == []
     assert named([*A1, 'network.sensing.noise={kind="ou", std=0.002, tau_s=0.01}']) == []
     assert named([*A1, "network.comm.loss.p=0.3"]) == []  # the unread channel is warned about elsewhere
     # a run goes on as given: the per-step forms still load and run

@@ -157,9 +157,10 @@ def test_a_diverging_cell_gives_the_same_row_in_any_batch(tmp_path):
     study = ROOT / "examples" / "study-sensing-vs-comm.toml"
     sets = ["run.dt=1e-3", "run.T=12", "run.tail_from=6", "network.sensing.every=1", "algorithm.eps=0.0625"]
     sets += ['network.sensing.loss={kind="bernoulli", p=0.05}', "network.sensing.stale_after=0.0015"]
+    sets += ['network.sensing.noise={kind="gaussian", std=0.0}']  # white noise per step, as measured
     sets += ["run.seed=3"]  # seeds 3 and 5 of the noisy cell diverge near 11.7 s, 4 runs to the end
     one = {"algorithm.id": [1], "algorithm.adaptation": ["gradient"], "network.sensing.every_s": [0]}
-    one |= {"network.comm.delay.value": [0.0], "network.comm.loss.p": [0.0]}
+    one |= {"network.comm.delay.value": [0.0], "network.comm.loss.p": [0.0], "network.comm.every_s": [0]}
     plan = make_plan(study, sets, {**one, "network.sensing.noise.std": [0.0, 0.003]}, repeat=3)
     assert [len(t.variants) for t in make_tasks(plan.cells, plan.scenarios, batch_size=4, jobs=1)] == [4, 2]
     alone = run_sweep(plan, tmp_path / "b1", jobs=1, batch_size=1, progress=False)
