@@ -17,6 +17,8 @@ drift's two cells, the trade-off map's runs: :mod:`sim.study.findings`) are reru
 the sample. Where a run's levels draw different realizations of its random impairments, every
 seed of its cell is rerun and the cell judged on the seeds' means (:mod:`sim.study.noisy`), and
 a crossover of such runs whose value at dt / 2 lies in its seeds' interval at dt has not moved.
+Each envelope crossover (each algorithm at its best tuning, :func:`sim.study.findings.envelope_found`)
+is checked the same way on the runs of the tunings that were best at dt (``envelope_crossovers``).
 """
 
 from __future__ import annotations
@@ -112,7 +114,7 @@ class Levels:
         """Both algorithms' error at point ``i`` of ``f`` at ``dt / factor`` (None if a run was not rerun there)."""
         out = []
         for alg in (1, 2):
-            rows = sw.where(alg, {**f.held, f.key: f.points[i]["x"]})
+            rows = sw.where(alg, at_point(f, i, alg))
             got = [self.at[factor].get((r["cell"], r["rep"])) for r in rows]
             if not got or any(g is None for g in got):
                 return None
@@ -120,11 +122,16 @@ class Levels:
         return out[0], out[1]
 
 
+def at_point(f: Found, i: int, alg: int) -> dict[str, Any]:
+    """The grid values of ``alg``'s runs at point ``i`` of ``f``: held, the key, and an envelope point's tuning."""
+    return {**f.held, f.key: f.points[i]["x"], **f.points[i].get(f"t{alg}", {})}
+
+
 def _keys_at(sw: Sweep, f: Found, lo: int, hi: int) -> set[Key]:
     keys: set[Key] = set()
     for i in range(lo, hi + 1):
         for alg in (1, 2):
-            keys |= {(r["cell"], r["rep"]) for r in sw.where(alg, {**f.held, f.key: f.points[i]["x"]})}
+            keys |= {(r["cell"], r["rep"]) for r in sw.where(alg, at_point(f, i, alg))}
     return keys
 
 
@@ -201,7 +208,9 @@ class Tracked:
         elif self.lost:
             converged = False
         lo, hi = self.first
-        return {
+        pts = f.points[self.lo : self.hi + 1]
+        tunings = {"tunings": [{str(a): p.get(f"t{a}") for a in (1, 2)} for p in pts]} if "t1" in f.points[0] else {}
+        return {**tunings,
             "key": f.key, "held": f.held, "dt": [dts[0] / k for k in factors], "values": vals,
             "trend": trend, "converged": converged, "why": why, "tolerance": tolerance, "noisy": self.noisy,
             "interval": [list(self.intervals[k]) if k in self.intervals else None for k in factors],
@@ -361,16 +370,11 @@ def step_check(
     lv = Levels(store.rows)
     runner = Runner(plan, lv, jobs, stop, batch or DEFAULT_BATCH)
     tol = plan.scenarios[0].run.converge_tolerance
-    tracked = []
-    for f in crossovers(sw):
-        br = bracket(f) if f.result.crosses else None
-        if br is not None:
-            t = Tracked(f, *br)
-            t.evaluate(sw, lv, 1)
-            t.noisy = any(runner.differs(k) for k in _keys_at(sw, f, *br))
-            tracked.append(t)
-    bracket_keys = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in tracked)) if tracked else set()
-    from sim.study.findings import finding_runs  # the report's selection: imported here, not at load
+    from sim.study.findings import envelope_found, finding_runs  # the report's selection: imported here, not at load
+
+    tracked, tracked_env = _tracked(sw, lv, runner, crossovers(sw)), _tracked(sw, lv, runner, envelope_found(sw))
+    both = tracked + tracked_env
+    bracket_keys = set().union(*(_keys_at(sw, t.f, t.lo, t.hi) for t in both)) if both else set()
 
     found = {name: keys & set(runner.by_key) for name, keys in finding_runs(sw).items()}
     own = bracket_keys.union(*found.values())
@@ -381,12 +385,13 @@ def step_check(
         sample, k, n = _sample(runner, {m for b in own for m in runner.group_of.get(b, [b])}, seed)
     if log:
         named = "".join(f", the {len(_distinct(runner, v))} distinct runs of the {name}" for name, v in found.items())
-        log(f"checking the runs of {len(tracked)} crossover(s){named}" + ("" if every else
+        env = f", {len(tracked_env)} envelope crossover(s)" if tracked_env else ""
+        log(f"checking the runs of {len(tracked)} crossover(s){env}{named}" + ("" if every else
             f" and a sample of {k} of the other {n} distinct runs") + " at dt/2")  # fmt: skip
     runner.run(set(sample) | own, 2)
     if every:
         runner.run(set(sample), 4)
-    _rounds(sw, tracked, lv, runner, tol, every)
+    _rounds(sw, both, lv, runner, tol, every)
     runs = _fill(plan, store, lv, tol, runner)
     dts = sorted({float(s.run.dt) for s in plan.scenarios}, reverse=True)
     wall = time.perf_counter() - t0
@@ -402,11 +407,25 @@ def step_check(
         "reruns": {"dt/2": runner.distinct[2], "dt/4": runner.distinct[4]},
         "cost": {"wall_s": wall, "steps": lv.steps, "sweep_steps": sweep_steps, "sweep_wall_s": sweep_wall_s},
         "crossovers": [t.as_json(dts, tol) for t in tracked],
+        "envelope_crossovers": [t.as_json(dts, tol) for t in tracked_env],
         "noisy": {"rule": NOISY_RULE, "runs_judged_on_seeds": sum(r.get("by") is not None for r in runs.values())},
         "runs": runs,
     }  # fmt: skip
     write_shared(out / CHECK_FILE, json.dumps(result, indent=1, default=str) + "\n")
     return result
+
+
+def _tracked(sw: Sweep, lv: Levels, runner: Runner, found: Sequence[Found]) -> list[Tracked]:
+    """A :class:`Tracked` for each crossover of ``found`` that crosses, evaluated at dt."""
+    out = []
+    for f in found:
+        br = bracket(f) if f.result.crosses else None
+        if br is not None:
+            t = Tracked(f, *br)
+            t.evaluate(sw, lv, 1)
+            t.noisy = any(runner.differs(k) for k in _keys_at(sw, f, *br))
+            out.append(t)
+    return out
 
 
 def _fill(plan: Plan, store: Store, lv: Levels, tol: float, runner: Runner) -> dict[str, Any]:

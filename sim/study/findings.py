@@ -15,7 +15,9 @@ import math
 import re
 from typing import Any
 
+from sim.study.crossover import Found
 from sim.study.dataset import Sweep
+from sim.study.envelope import TUNING_KEYS, envelope_crossings, tuning_keys
 from sim.study.grid import MISSING
 from sim.study.report.runs import map_data, rows_at, same_value
 from sim.study.report.text import LINKS_KEY, LOSS_KEY, one_way_loss
@@ -84,4 +86,33 @@ def finding_runs(sw: Sweep) -> dict[str, set[Key]]:
     return {k: v for k, v in got.items() if v}
 
 
-__all__ = ["asymmetric_runs", "finding_runs", "link_key", "map_runs"]
+def _run_tuning(sw: Sweep, alg: int, tuning: dict[str, Any] | None) -> dict[str, Any]:
+    """The tuning keys' values of ``alg``'s runs at an envelope point, as :func:`sim.study.envelope.best_at` reads them.
+
+    A tuning key ``alg`` does not read is at its first value (its runs are the same at each);
+    a cell where every tuning diverged is checked at the first value of each key.
+    """
+    keys = tuning_keys(sw, alg)
+    fixed = {k: sw.first(k) for k in sw.keys if k in TUNING_KEYS and k not in keys}
+    return {**fixed, **(tuning if tuning is not None else {k: sw.first(k) for k in keys})}
+
+
+def envelope_found(sw: Sweep) -> list[Found]:
+    """Each envelope crossover as a :class:`Found` whose points name each algorithm's best tuning (``t1``, ``t2``).
+
+    Only the lines where a tuning was swept and the envelopes cross (the envelope findings the
+    report states); a point's ``e1``/``e2`` is the envelope's value, and its runs are those of
+    the tuning that achieved it at dt, so the check recomputes the crossover of those tunings.
+    """
+    out = []
+    for c in envelope_crossings(sw):
+        if not (c.tuned and c.envelope.crosses):
+            continue
+        pts = [{"x": p["x"], "e1": p["e1"]["best"], "e1_ci95": p["e1"]["best_ci95"], "e2": p["e2"]["best"],
+                "e2_ci95": p["e2"]["best_ci95"], "t1": _run_tuning(sw, 1, p["e1"]["tuning"]),
+                "t2": _run_tuning(sw, 2, p["e2"]["tuning"])} for p in c.points]  # fmt: skip
+        out.append(Found(c.key, c.held, (c.xs[0], c.xs[-1]), c.envelope, pts))
+    return out
+
+
+__all__ = ["asymmetric_runs", "envelope_found", "finding_runs", "link_key", "map_runs"]
