@@ -23,11 +23,14 @@ def folder_checks(sw: Sweep) -> list[dict[str, Any]]:
     return [c for c in (read_check(p) for p in sw.folders or [sw.path]) if c is not None]
 
 
-def crossover_check(checks: Sequence[dict[str, Any]], f: Found) -> dict[str, Any] | None:
-    """The check of the crossover ``f`` (same key and held values), from the first folder that has one."""
+def crossover_check(checks: Sequence[dict[str, Any]], f: Found, kind: str = "crossovers") -> dict[str, Any] | None:
+    """The check of the crossover ``f`` (same key and held values), from the first folder that has one.
+
+    ``kind`` is ``"crossovers"`` (at one tuning) or ``"envelope_crossovers"`` (each algorithm at its best).
+    """
     held = canon(f.held)
     for c in checks:
-        for x in c.get("crossovers", []):
+        for x in c.get(kind, []):
             if x.get("key") == f.key and canon(x.get("held")) == held and x.get("values") and _same(x, f):
                 return x
     return None

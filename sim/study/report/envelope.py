@@ -21,6 +21,7 @@ from sim.study.envelope import (
     envelope_crossings,
     tuning_keys,
 )
+from sim.study.report.checked import crossover_check, crossover_mark, folder_checks
 from sim.study.report.crossings import crossing_text
 from sim.study.report.marks import mark_convergence, short_mark
 from sim.study.report.runs import rows_at, same_value
@@ -108,6 +109,24 @@ def pair_text(c: EnvelopeCrossing) -> str:
     return f"at their best, Algorithm 2's tail tracking error {env}; at the default tuning it {dflt}"
 
 
+def default_found(sw: Sweep, c: EnvelopeCrossing) -> Found | None:
+    """The default tuning's crossover beside ``c`` as the Crossovers section finds it (held: the default tuning too)."""
+    keys = sorted(set(tuning_keys(sw, 1)) | set(tuning_keys(sw, 2)), key=sw.keys.index)
+    d = default_tuning(sw, keys)
+    if d is None or c.default is None:
+        return None
+    f = _as_found(c, True)
+    return Found(f.key, {**c.held, **d}, f.range, f.result)
+
+
+def envelope_mark(key: str, chk: dict[str, Any] | None) -> str:
+    """The envelope crossover's mark from its own check (:func:`sim.study.report.checked.crossover_mark`)."""
+    text = crossover_mark(key, chk)
+    if chk is not None:
+        text = text[:-1] + "; recomputed at each step on the tunings that were best at dt]"
+    return text
+
+
 def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
     """The envelope section, or None and why not; its findings (one per crossover key, at the first held values)."""
     per_alg = {a: tuning_keys(sw, a) for a in sw.algorithms}
@@ -119,13 +138,21 @@ def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
     tuned = "; ".join(f"Algorithm {a} over {_over_text(sw, ks)}" for a, ks in per_alg.items())
     facts: list[str] = []
     lines = []
+    checks = folder_checks(sw)
     for c in envelope_crossings(sw):
         base = all(same_value(c.held[k], sw.first(k)) for k in c.held)
         if not base or not c.tuned:
             continue  # one tuning along the whole line: the Crossovers section has it already
         where = {k: v for k, v in c.held.items() if len(sw.grid.get(k, [])) > 1}
         lead = f"Along {short_key(c.key)}" + (f" ({held_text(where)})" if where else "")
-        (fact,) = mark_convergence(rows_at(sw, c.held), [f"{lead}, {pair_text(c)}."])
+        if c.envelope.crosses:  # checked as itself: the best tunings' runs around it at dt/2 (dt/4)
+            chk = crossover_check(checks, _as_found(c, False), "envelope_crossovers")
+            fact = f"{lead}, {pair_text(c)}. At their best: {envelope_mark(c.key, chk)}"
+            dflt = default_found(sw, c)
+            if dflt is not None and dflt.result.crosses:
+                fact += f" At the default tuning: {crossover_mark(c.key, crossover_check(checks, dflt))}"
+        else:
+            (fact,) = mark_convergence(rows_at(sw, c.held), [f"{lead}, {pair_text(c)}."])
         facts.append(fact)
         lines.append(f"- {fact}")
     shown = {k: v for k, v in held.items() if len(sw.grid.get(k, [])) > 1}
@@ -147,4 +174,4 @@ def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
     return Section("Algorithms at their best (the envelope)", text, []), None, facts
 
 
-__all__ = ["best_text", "envelope_section", "pair_text", "tuning_text"]
+__all__ = ["best_text", "default_found", "envelope_mark", "envelope_section", "pair_text", "tuning_text"]
