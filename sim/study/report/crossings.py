@@ -18,6 +18,18 @@ def _held_short(sw: Sweep, held: dict[str, Any]) -> str:
     return held_text(shown) if shown else "-"
 
 
+def seeds_text(f: Found) -> str:
+    """Why a crossover's interval is a point: its seeds have no spread, or their intervals are narrower than shown.
+
+    Said only as it is true: "the seeds agree" would claim the two algorithms' intervals overlap,
+    which a zero-width interval does not show.
+    """
+    halves = [p.get(f"e{a}_ci95") for p in f.points for a in (1, 2)]
+    if halves and all(h == 0 for h in halves):
+        return "every seed gives the same errors: no spread to bound it"
+    return "its seeds' 95 % intervals bound it more tightly than the digits shown"
+
+
 def crossing_text(f: Found) -> str:
     """``crosses at 4.3 ms, between 4.1 and 4.6 ms`` or ``does not cross in the range swept (0 to 5 ms)``."""
     r, k = f.result, f.key
@@ -27,7 +39,7 @@ def crossing_text(f: Found) -> str:
         return f"crosses between {fmt_x(k, r.low)} and {fmt_x(k, r.high)} ({r.note})"
     text = f"crosses at {fmt_x(k, r.value)}"
     if r.low is not None and r.high is not None and fmt_x(k, r.low) == fmt_x(k, r.high):
-        text += " (the seeds agree: no spread to bound it)"
+        text += f" ({seeds_text(f)})"
     elif r.low is not None and r.high is not None:
         lo = ("at or below " if r.low_open else "") + fmt_x(k, r.low)
         hi = ("at or above " if r.high_open else "") + fmt_x(k, r.high)

@@ -99,7 +99,9 @@ def _table(sw: Sweep, axis: str | None, held: dict[str, Any]) -> str:
 
 def _as_found(c: EnvelopeCrossing, default: bool) -> Found:
     r = c.default if default else c.envelope
-    return Found(c.key, c.held, (c.xs[0], c.xs[-1]), r)  # type: ignore[arg-type]
+    v = "default" if default else "best"
+    pts = [{"x": p["x"], **{f"e{a}{s}": p[f"e{a}"][v + s] for a in (1, 2) for s in ("", "_ci95")}} for p in c.points]
+    return Found(c.key, c.held, (c.xs[0], c.xs[-1]), r, pts)  # type: ignore[arg-type]
 
 
 def pair_text(c: EnvelopeCrossing) -> str:
