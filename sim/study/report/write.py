@@ -11,6 +11,7 @@ from pathlib import Path
 from sim.study.crossover import crossovers
 from sim.study.dataset import merge_sweeps, read_sweep
 from sim.study.envelope import envelope_block
+from sim.study.report.abstract import QUESTION, abstract
 from sim.study.report.asymmetric import asym_section
 from sim.study.report.checked import broken_first, folder_checks, skipped_lead
 from sim.study.report.comm_maps import comm_maps
@@ -73,7 +74,9 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         sections.append(sec)
         headline += facts[:1]  # marked by its own runs (the symmetric run and the one-way run it compares)
     # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
-    headline = [*skipped_lead(folder_checks(main), len(main.folders) or 1), *broken_first(headline)]
+    lead = skipped_lead(folder_checks(main), len(main.folders) or 1)
+    headline = [*lead, *broken_first(headline)]
+    abs_lines, abs_json = abstract(main, found, lead)
     conv = convergence_section(main)
     if conv is not None:
         sections.append(conv)
@@ -82,6 +85,10 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     headline += [f + "." for f in cost_facts]
     parts = [
         f"# Sensing versus communication: {main.manifest.get('name', main.path.name)}",
+        "",
+        f"## Abstract: {QUESTION}",
+        "",
+        *(f"- {ln}" for ln in abs_lines),
         "",
         "Written by `hetdat report " + " ".join(str(s.path) for s in sweeps) + f" --out {dest}`. Every number in "
         "this report is computed from the folders' `results.json`; nothing is typed in. The numbers are also in "
@@ -115,6 +122,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "stream_versions": mg.stream_versions,
         "grid": main.grid,
         "metric": TRACK,
+        "abstract": abs_json,
         "crossovers": [f.as_json() for f in found],
         "envelope": envelope_block(main),
         "comm_maps": map_json,
