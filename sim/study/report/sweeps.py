@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from sim.study.check import read_check
 from sim.study.dataset import Merge, Sweep
 from sim.study.report.runs import seeds_per_cell
 from sim.study.report.text import fmt, fmt_value
@@ -40,6 +41,36 @@ def sweeps_table(sweeps: Sequence[Sweep]) -> str:
             f"| {rt} | {time_model_text(sw.rows)} |"
         )
     return "\n".join(lines)
+
+
+def check_text(sweeps: Sequence[Sweep]) -> list[str]:
+    """A line per folder: how its step was chosen (``dt_choice``), how it was checked, and the noisy rule if used."""
+    lines = []
+    for sw in sweeps:
+        chk = read_check(sw.path) or {}
+        choice = sw.manifest.get("dt_choice") or chk.get("dt_choice")
+        parts = []
+        if choice:
+            verdicts = {True: "its crossovers converged", False: "NOT converged at the finest step"}
+            ok = verdicts.get(choice.get("converged"), "not decided")
+            why = choice.get("why", "")
+            parts.append(f'dt = {choice.get("chosen")} s chosen by `run.dt = "auto"` ({ok}; {why})')
+        how = chk.get("how")
+        if how == "skipped":
+            parts.append(f"step check **skipped** ({chk.get('why')})")
+        elif how:
+            s = chk.get("sample") or {}
+            what = ("every run at dt/2 and dt/4" if how == "every run" else
+                    f"each crossover's runs, the stated findings' runs and a sample of {s.get('drawn')} of "
+                    f"{s.get('of')} other distinct runs at dt/2, at dt/4 where they disagree")  # fmt: skip
+            parts.append(f"step check: {what}")
+        else:
+            parts.append("no step check (a folder from before it)")
+        noisy = chk.get("noisy") or {}
+        if noisy.get("runs_judged_on_seeds"):
+            parts.append(f"{noisy['runs_judged_on_seeds']} noisy runs judged on their seeds: {noisy.get('rule')}")
+        lines.append(f"`{sw.path}`: " + "; ".join(parts) + ".")
+    return lines
 
 
 def team_text(sw: Sweep) -> str:

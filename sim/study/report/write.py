@@ -20,7 +20,7 @@ from sim.study.report.cost import cost_section
 from sim.study.report.crossings import crossover_section
 from sim.study.report.draw import line_figure
 from sim.study.report.envelope import envelope_section
-from sim.study.report.sweeps import merge_text, sweeps_table, team_text
+from sim.study.report.sweeps import check_text, merge_text, sweeps_table, team_text
 from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
 from sim.study.report.tradeoff import map_section
 from sim.study.store import write_shared
@@ -97,6 +97,8 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "## The sweeps",
         "",
         sweeps_table(sweeps),
+        "",
+        *(f"- {ln}" for ln in check_text(sweeps)),
         "",
         f"The team: {team_text(main)}.",
         *(["", *merge_text(mg)] if merge_text(mg) else []),
