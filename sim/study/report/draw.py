@@ -12,7 +12,10 @@ from typing import Any
 import numpy as np
 
 from sim.study import figures
-from sim.study.dataset import Sweep, stat
+from sim.study.crossover import crossing
+from sim.study.dataset import Stat, Sweep, stat
+from sim.study.envelope import default_tuning, envelope_crossings, tuning_keys
+from sim.study.grid import canon
 from sim.study.report.runs import MapData, seeds_per_cell
 from sim.study.report.text import (
     MEAN,
@@ -23,6 +26,7 @@ from sim.study.report.text import (
     combo_label,
     fmt,
     fmt_value,
+    fmt_x,
     held_text,
     is_delay,
     short_key,
@@ -31,14 +35,83 @@ from sim.study.report.text import (
 ALG_COLOURS = {1: "tab:orange", 2: "tab:blue"}
 
 
-def line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
-    """Tail tracking and tail mean error against ``xkey``, a line per algorithm, the seeds' interval as a band."""
+def figure_held(sw: Sweep, xkey: str) -> dict[str, Any]:
+    """The values a line figure holds: every other key at its first value, a tuning key swept at its default."""
     held = sw.held([xkey])
+    tkeys = [k for k in sw.keys if k in held and (k in tuning_keys(sw, 1) or k in tuning_keys(sw, 2))]
+    return {**held, **(default_tuning(sw, tkeys) or {})}
+
+
+def delay_axis(ax: Any, xs: list[float]) -> dict[str, Any]:
+    """A delay axis (in ms) readable from 0 to the largest delay: linear, or symlog when the values span decades.
+
+    Symlog is linear up to the largest value within 4x the smallest non-zero one (so 0, 0.5, 1, 1.5, 2 ms
+    are evenly spaced) and logarithmic above it (so 20 ms is shown); ticks at the grid values, in ms.
+    """
+    from matplotlib.ticker import NullLocator
+
+    pos = sorted(x for x in xs if x > 0)
+    if len(pos) >= 2 and pos[-1] > 8 * pos[0]:
+        thresh = max(x for x in pos if x <= 4 * pos[0])
+        n_lin = sum(1 for x in xs if x <= thresh)
+        ax.set_xscale("symlog", linthresh=thresh, linscale=max(1.0, 0.5 * n_lin))
+        scale = {"scale": "symlog", "linthresh": thresh}
+    else:
+        scale = {"scale": "linear"}
+    if len(xs) <= 10:  # ticks at the grid values: a single value gets no ticks off the grid (no "-0.04 ms")
+        ax.set_xticks(xs, [f"{x:g}" for x in xs])
+        ax.xaxis.set_minor_locator(NullLocator())
+    lo, hi = min(xs), max(xs)
+    if scale["scale"] == "symlog":
+        ax.set_xlim(lo - 0.1 * scale["linthresh"], hi * 1.2)  # room for the end points' markers
+    else:
+        pad = 0.05 * ((hi - lo) or 1.0)
+        ax.set_xlim(lo - pad, hi + pad)
+    return scale
+
+
+def _mark_crossing(ax: Any, key: str, value: float, scale: float, colour: str, label: str,
+                   n: int = 0) -> dict[str, Any]:  # fmt: skip
+    """A vertical line at a crossover with its value (the ``n``-th mark lower down); the record of what was drawn."""
+    x = value * scale
+    ax.axvline(x, color=colour, ls="--", lw=1.2, label=f"{label}: {fmt_x(key, value)}")
+    ax.annotate(fmt_x(key, value), (x, 1.0 - 0.4 * n), xycoords=("data", "axes fraction"), xytext=(2, -10),
+                textcoords="offset points", fontsize=7, color=colour, rotation=90, va="top")  # fmt: skip
+    return {"what": label, "key": key, "value": value, "x": x}
+
+
+def _crossings_on(sw: Sweep, xkey: str, held: dict[str, Any], pts: dict[int, list[tuple[float, Stat]]]) -> list[Any]:
+    """The plotted lines' crossover and, where a tuning was swept, the envelopes' at the same held values."""
+    out = []
+    common = sorted(set(x for x, _ in pts.get(1, [])) & set(x for x, _ in pts.get(2, [])))
+    if len(common) >= 2:
+        s1 = {x: st for x, st in pts[1]}
+        s2 = {x: st for x, st in pts[2]}
+        c = crossing(common, [s1[x] for x in common], [s2[x] for x in common])
+        if c.crosses and c.value is not None:
+            out.append(("crossover", c.value, "black"))
+    if tuning_keys(sw, 1) or tuning_keys(sw, 2):
+        for e in envelope_crossings(sw):
+            h = canon({k: held[k] for k in e.held if k in held})
+            if e.key == xkey and e.tuned and canon(e.held) == h and e.envelope.crosses and e.envelope.value is not None:
+                out.append(("envelope crossover (each at its best)", e.envelope.value, "tab:green"))
+    return out
+
+
+def line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
+    """Tail tracking and tail mean error against ``xkey``, a line per algorithm, the seeds' interval as a band.
+
+    Each crossover of the tail tracking errors (and of the envelopes, where a tuning was swept)
+    is marked by a vertical line with its value; :attr:`Section.marks` records them.
+    """
+    held = figure_held(sw, xkey)
     xs = sw.grid[xkey]
     scale = 1e3 if is_delay(xkey) else 1.0
     fig, axes = figures.new_figure(10, 3.8, ncols=2)
     notes, gaps = [], 0
+    marks: list[dict[str, Any]] = []
     for ax, metric in zip(axes, (TRACK, MEAN), strict=True):
+        by_alg: dict[int, list[tuple[float, Stat]]] = {}
         for alg in sw.algorithms:
             pts = []
             for x in xs:
@@ -47,6 +120,7 @@ def line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
                     continue  # not run (merged folders need not cover every combination)
                 pts.append((x * scale, st))
                 gaps += st.mean is None and metric == TRACK
+            by_alg[alg] = [(x / scale, st) for x, st in pts]
             x_arr = np.array([p[0] for p in pts], dtype=float)
             m = np.array([np.nan if p[1].mean is None else p[1].mean for p in pts])
             h = np.array([0.0 if p[1].half is None else p[1].half for p in pts])
@@ -55,8 +129,15 @@ def line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
             if metric == TRACK:
                 notes.append((alg, pts))
         ax.set_yscale("log")
-        if len(xs) <= 10:  # ticks at the grid values: a single value gets no ticks off the grid (no "-0.04 ms")
-            ax.set_xticks([x * scale for x in xs], [f"{x * scale:g}" for x in xs])
+        if is_delay(xkey):
+            axis = delay_axis(ax, [float(x) * scale for x in xs])
+        else:
+            axis = {"scale": "linear"}
+            if len(xs) <= 10:
+                ax.set_xticks([x * scale for x in xs], [f"{x * scale:g}" for x in xs])
+        if metric == TRACK:
+            for n, (label, value, colour) in enumerate(_crossings_on(sw, xkey, held, by_alg)):
+                marks.append({**_mark_crossing(ax, xkey, value, scale, colour, label, n), "axis": axis})
         ax.set_xlabel(axis_label(xkey))
         ax.set_ylabel(METRIC_NAMES[metric])
         ax.grid(alpha=0.3, which="both")
@@ -68,13 +149,15 @@ def line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
     for alg, pts in notes:
         vals = ", ".join(f"{fmt_value(xkey, x / scale)}: {fmt(st.mean)}" for x, st in pts)
         lines.append(f"- Algorithm {alg}, tail tracking error: {vals}.")
+    for mk in marks:
+        lines.append(f"- Marked (dashed line): the {mk['what']} at {fmt_x(xkey, mk['value'])}.")
     if gaps:
         lines.append(f"- {gaps} point(s) are missing: a seed of the cell diverged.")
     text = (
         f"![{METRIC_NAMES[TRACK]} and {METRIC_NAMES[MEAN]} against {short_key(xkey)}]({name})\n\n"
         f"Mean over {seeds_per_cell(sw)} seeds, band: 95 % interval; held: {held_text(held)}.\n\n" + "\n".join(lines)
     )
-    return Section(f"Tail errors against {short_key(xkey)}", text, [name])
+    return Section(f"Tail errors against {short_key(xkey)}", text, [name], marks)
 
 
 def map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from sim.study.grid import toml_value
@@ -124,3 +124,4 @@ class Section:
     title: str
     text: str
     figures: list[str]
+    marks: list[dict[str, Any]] = field(default_factory=list)  # what a figure marks (a crossover's line and value)
