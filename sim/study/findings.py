@@ -19,7 +19,7 @@ from sim.study.crossover import Found
 from sim.study.dataset import Sweep
 from sim.study.envelope import TUNING_KEYS, envelope_crossings, tuning_keys
 from sim.study.grid import MISSING
-from sim.study.report.runs import map_data, rows_at, same_value
+from sim.study.report.runs import map_data, map_laws, rows_at, same_value
 from sim.study.report.text import LINKS_KEY, LOSS_KEY, one_way_loss
 
 Key = tuple[int, int]
@@ -74,10 +74,12 @@ def asymmetric_runs(sw: Sweep) -> set[Key]:
 
 def map_runs(sw: Sweep) -> set[Key]:
     """The runs of the trade-off map's headline (every pair it counts): the map's runs at its held values."""
-    md = map_data(sw)
-    if md is None:
-        return set()
-    return {(r["cell"], r["rep"]) for r in rows_at(sw, md.held)}
+    keys: set[Key] = set()
+    for law in map_laws(sw):  # one map per adaptation law
+        md = map_data(sw, law)
+        if md is not None:
+            keys |= {(r["cell"], r["rep"]) for r in rows_at(sw, md.held)}
+    return keys
 
 
 def finding_runs(sw: Sweep) -> dict[str, set[Key]]:

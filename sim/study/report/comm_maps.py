@@ -13,7 +13,7 @@ from sim.study.crossover import crossover_keys
 from sim.study.dataset import Sweep, stat
 from sim.study.report.draw import pair_figure
 from sim.study.report.marks import short_mark
-from sim.study.report.runs import MapData, rows_at
+from sim.study.report.runs import LAW_KEY, MapData, map_laws, rows_at
 from sim.study.report.text import TRACK, Section, fmt_value, held_text, short_key
 
 
@@ -27,13 +27,14 @@ def comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any]
         return [], []
     keys = [k for k in crossover_keys(sw) if k.startswith("network.comm.")]
     sections, out = [], []
-    for xk, yk in itertools.combinations(keys, 2):
-        held = sw.held([xk, yk])
+    laws = map_laws(sw)
+    for (xk, yk), (n, law) in itertools.product(itertools.combinations(keys, 2), enumerate(laws)):
+        held = {**sw.held([xk, yk]), **({LAW_KEY: law} if law is not None and LAW_KEY in sw.grid else {})}
         xs, ys = sorted(sw.grid[xk]), sorted(sw.grid[yk])
         e1 = [[stat(sw.where(1, {**held, xk: x, yk: y}), TRACK) for x in xs] for y in ys]
         e2 = [[stat(sw.where(2, {**held, xk: x, yk: y}), TRACK) for x in xs] for y in ys]
         md = MapData([yk], [xk], [(y,) for y in ys], [(x,) for x in xs], e1, e2, held)
-        name = f"map_{_slug(xk)}_x_{_slug(yk)}.png"
+        name = f"map_{_slug(xk)}_x_{_slug(yk)}{f'_{law}' if n else ''}.png"  # one map per adaptation law
         pair_figure(md, xk, yk, xs, ys, dest, name)
         winners = [[md.winner(i, j) for j in range(len(xs))] for i in range(len(ys))]
         ratio = [[None if not math.isfinite(md.log_ratio(i, j)) else 10 ** md.log_ratio(i, j) for j in range(len(xs))]
@@ -64,7 +65,8 @@ def comm_maps(sw: Sweep, dest: Path) -> tuple[list[Section], list[dict[str, Any]
             f"{w2} and Algorithm 1 at {w1} of the {len(xs) * len(ys)} pairs. Held: {held_text(held)}. "
             f"Convergence in dt of these runs: {short_mark(rows_at(sw, held))}.\n\n" + "\n".join(table)
         )
-        sections.append(Section(f"Winner over {short_key(xk)} and {short_key(yk)}", text, [name]))
+        of_law = f" ({law} adaptation)" if len(laws) > 1 else ""
+        sections.append(Section(f"Winner over {short_key(xk)} and {short_key(yk)}{of_law}", text, [name]))
         out.append({"x_key": xk, "y_key": yk, "x": xs, "y": ys, "held": held, "winner": winners,
-                    "ratio_e1_over_e2": ratio, "figure": name})  # fmt: skip
+                    "ratio_e1_over_e2": ratio, "figure": name, "adaptation": law})  # fmt: skip
     return sections, out

@@ -160,8 +160,11 @@ def line_figure(sw: Sweep, xkey: str, out: Path, name: str) -> Section:
     return Section(f"Tail errors against {short_key(xkey)}", text, [name], marks)
 
 
-def map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
-    """The trade-off map as ``out / name``: the ratio A1 / A2 per (sensing, comm) pair, the boundary in black."""
+def map_figure(sw: Sweep, md: MapData, out: Path, name: str, law: Any = None) -> None:
+    """The trade-off map as ``out / name``: the ratio A1 / A2 per (sensing, comm) pair, the boundary in black.
+
+    ``law``, the adaptation law the map shows, is named in its title.
+    """
     from matplotlib.colors import TwoSlopeNorm
 
     S, C = len(md.sense), len(md.comm)
@@ -201,6 +204,8 @@ def map_figure(sw: Sweep, md: MapData, out: Path, name: str) -> None:
     cb = figures.colour_bar(fig, im, ax)
     cb.set_label("log10(A1 / A2 error)\nblue: A2 lower", fontsize=7)
     title = "Which algorithm tracks better: ratio of tail tracking errors, A1 / A2 (x > 1: Algorithm 2 lower)"
+    if law is not None:
+        title += f"; adaptation law: {law}"
     ax.set_title(figures.wrapped(title, fig.get_size_inches()[0] - 1.5, 9), fontsize=9)
     figures.save(fig, out, name, cells=[(ax, C, S)])
 

@@ -65,13 +65,24 @@ class MapData:
         return math.log10(a / b)
 
 
-def map_data(sw: Sweep) -> MapData | None:
-    """The map's data, or None if the sweep lacks both algorithms, a sensing key or a comm key."""
+LAW_KEY = "algorithm.adaptation"
+
+
+def map_laws(sw: Sweep) -> list[Any]:
+    """The adaptation laws the trade-off map is drawn for, one map each: every law swept, else the one run."""
+    return list(sw.grid.get(LAW_KEY, [None])) or [None]
+
+
+def map_data(sw: Sweep, law: Any = None) -> MapData | None:
+    """The map's data at adaptation law ``law`` (the first swept if None).
+
+    None if the sweep lacks both algorithms, a sensing key or a comm key.
+    """
     sense_keys = [k for k in (NOISE_KEY, EVERY_KEY, EVERY_S_KEY) if k in sw.grid]
     comm_keys = [k for k in (sw.key(*DELAY_KEYS), LOSS_KEY) if k is not None and k in sw.grid]
     if sw.algorithms != [1, 2] or not sense_keys or not comm_keys:
         return None
-    held = sw.held(sense_keys + comm_keys)
+    held = {**sw.held(sense_keys + comm_keys), **({LAW_KEY: law} if law is not None and LAW_KEY in sw.grid else {})}
     sense, comm = combos(sw, sense_keys), combos(sw, comm_keys)
 
     def grid_of(alg: int) -> list[list[Stat]]:

@@ -15,7 +15,7 @@ from sim.study import figures
 from sim.study.dataset import Sweep
 from sim.study.report.draw import map_figure
 from sim.study.report.marks import mark_convergence
-from sim.study.report.runs import MapData, combos, map_data, rows_at
+from sim.study.report.runs import LAW_KEY, MapData, combos, map_data, map_laws, rows_at
 from sim.study.report.text import DELAY_KEYS, Section, combo_label, fmt, fmt_value, held_text
 
 
@@ -87,16 +87,40 @@ def _sentence(
     )
 
 
-def map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str | None, list[str]]:
-    """The trade-off map section, drawn as ``out / name``, or None and why not; its headline finding, marked.
+def map_sections(sw: Sweep, out: Path, name: str) -> tuple[list[Section], str | None, list[str]]:
+    """One trade-off map per adaptation law (the first drawn as ``out / name``, each other as ``name_<law>``).
+
+    Returns the sections (none, and why not, when the sweep has no map) and each map's headline
+    finding, which names its law.
+    """
+    sections, facts = [], []
+    laws = map_laws(sw)
+    for n, law in enumerate(laws):
+        md = map_data(sw, law)
+        if md is None:
+            return [], "the trade-off map needs both algorithms, a sensing key and a comm key in one sweep", []
+        named = name if n == 0 else str(Path(name).with_stem(f"{Path(name).stem}_{law}"))
+        sec, fact = map_section(sw, md, out, named, law if law is not None else _run_law(sw))
+        sections.append(sec)
+        facts += fact
+    return sections, None, facts
+
+
+def _run_law(sw: Sweep) -> Any:
+    """The adaptation law of a sweep that does not sweep it (the scenario's, or gradient by default)."""
+    from sim.study.grid import MISSING
+
+    v = sw.scenario_value(LAW_KEY)
+    return "gradient" if v is MISSING else v
+
+
+def map_section(sw: Sweep, md: MapData, out: Path, name: str, law: Any) -> tuple[Section, list[str]]:
+    """The trade-off map section of ``md`` (at adaptation law ``law``), drawn as ``out / name``; its headline, marked.
 
     Its findings are marked by the check of the map's runs (every pair's); the crossover table's
     sentences are each marked by their own row's runs.
     """
-    md = map_data(sw)
-    if md is None:
-        return None, "the trade-off map needs both algorithms, a sensing key and a comm key in one sweep", []
-    map_figure(sw, md, out, name)
+    map_figure(sw, md, out, name, law)
     S, C = len(md.sense), len(md.comm)
     # a pair merged folders did not run is no pair: counted apart from those where both diverged
     total = sum(md.e1[i][j].n > 0 and md.e2[i][j].n > 0 for i in range(S) for j in range(C))
@@ -151,9 +175,13 @@ def map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str | 
                 f"Algorithm 1's largest advantage: error ratio A1 / A2 {figures.fmt_ratio(10**best1)}, at "
                 f"{combo_label(md.sense_keys, md.sense[ci])} / {combo_label(md.comm_keys, md.comm[cj])}."
             )
+    facts = [f"Trade-off map, adaptation law {law}: {facts[0]}", *facts[1:]]
     facts = mark_convergence(rows_at(sw, md.held), facts)
     text = (
-        f"![trade-off map]({name})\n\n"
+        f"![trade-off map, adaptation law {law}]({name})\n\n"
+        f"This map shows the **{law}** adaptation law"
+        + (" (one map per law swept)" if len(map_laws(sw)) > 1 else "")
+        + ". "
         "Each square compares Algorithm 1 at its row's sensing quality with Algorithm 2 at its column's "
         "communication quality: the ratio of their tail tracking errors (mean over seeds; Algorithm 1 over "
         "Algorithm 2, so blue > 1 means Algorithm 2 is lower). The black line is the boundary between the "
@@ -165,4 +193,4 @@ def map_section(sw: Sweep, out: Path, name: str) -> tuple[Section | None, str | 
             else ""
         )
     )
-    return Section("The trade-off map", text, [name]), None, facts[:1]
+    return Section(f"The trade-off map ({law} adaptation)", text, [name]), facts[:1]

@@ -22,7 +22,7 @@ from sim.study.report.draw import line_figure
 from sim.study.report.envelope import envelope_section
 from sim.study.report.sweeps import check_text, merge_text, sweeps_table, team_text
 from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
-from sim.study.report.tradeoff import map_section
+from sim.study.report.tradeoff import map_sections
 from sim.study.store import write_shared
 
 
@@ -61,11 +61,11 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     sections += maps
     if not maps:
         skipped.append("comm maps: they need two comm keys with two or more values each, and both algorithms")
-    sec, why, map_facts = map_section(main, dest, "tradeoff_map.png")
-    if sec is None:
+    secs, why, map_facts = map_sections(main, dest, "tradeoff_map.png")  # one map per adaptation law
+    if not secs:
         skipped.append(f"tradeoff_map.png: {why}")
     else:
-        sections.append(sec)
+        sections += secs
         headline += map_facts
     sec, why, facts, drifts = asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
