@@ -90,11 +90,11 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "",
         *(f"- {ln}" for ln in abs_lines),
         "",
+        "## The sweeps",
+        "",
         "Written by `hetdat report " + " ".join(str(s.path) for s in sweeps) + f" --out {dest}`. Every number in "
         "this report is computed from the folders' `results.json`; nothing is typed in. The numbers are also in "
         "`report.json`.",
-        "",
-        "## The sweeps",
         "",
         sweeps_table(sweeps),
         "",
