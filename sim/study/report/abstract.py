@@ -194,8 +194,8 @@ def _delay_lines(sw: Sweep, found: Sequence[Found], laws: Sequence[Any], checks:
     out["delay"] = [None if f is None else {"law": law, **f.as_json()} for law, f in zip(laws, fs, strict=True)]
     tkeys = sorted(set(tuning_keys(sw, 1)) | set(tuning_keys(sw, 2)), key=sw.keys.index)
     d = default_tuning(sw, tkeys)
-    tuning = f" ({tuning_text(d)})" if d else ""
-    lines.append(f"Along {short_key(dkey)} at the default tuning{tuning}: "
+    tuning = f"the default tuning ({tuning_text(d)})" if d else "the scenario's tuning"
+    lines.append(f"Along {short_key(dkey)} at {tuning}: "
                  + _per_law(laws, [_cross_text(sw, f, checks, marks) for f in fs]) + ".")  # fmt: skip
     if not tkeys:
         cannot.append("no tuning key swept: the algorithms are compared at one tuning, not at their best")
@@ -253,7 +253,8 @@ def abstract(sw: Sweep, found: Sequence[Found], lead: Sequence[str] = ()) -> tup
             for e in every:
                 held = {COMM_EVERY_S: e} if e is not None else None
                 text = _per_law(laws, [_along(sw, found, LOSS_KEY, law, marks, checks, held) for law in laws])
-                parts.append((f"comm interval {fmt_value(COMM_EVERY_S, e)}: " if e is not None else "") + text)
+                interval = "every step" if e == 0 else fmt_value(COMM_EVERY_S, e)
+                parts.append((f"comm interval {interval}: " if e is not None else "") + text)
             lines.append(f"Comm loss: {' | '.join(parts)}.")
         else:
             cannot.append("no comm loss swept: what loss does")

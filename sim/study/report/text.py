@@ -49,7 +49,8 @@ def fmt_x(key: str, x: float | None) -> str:
 def fmt_value(key: str, v: Any) -> str:
     """A grid value as the report writes it (delays in ms, link overrides by their loss)."""
     if key.endswith(".every_s") and v == 0 and not isinstance(v, bool):
-        return "none"  # a measurement at every step
+        # a measurement (sensing: no hold) or a filter message (comm) at every step
+        return "every step" if key.startswith("network.comm.") else "none"
     if is_delay(key) and isinstance(v, int | float) and not isinstance(v, bool):
         return f"{v * 1e3:g} ms"
     if key == LINKS_KEY:
@@ -66,6 +67,7 @@ def short_key(key: str) -> str:
         NOISE_KEY: "sensing noise std",
         EVERY_KEY: "sensing every (steps)",
         EVERY_S_KEY: "sensing hold",
+        "network.comm.every_s": "comm interval",
         LINKS_KEY: "link overrides",
         "network.sensing.delay.value": "sensing delay",
         "network.sensing.loss.p": "sensing loss p",
