@@ -253,8 +253,7 @@ def abstract(sw: Sweep, found: Sequence[Found], lead: Sequence[str] = ()) -> tup
             for e in every:
                 held = {COMM_EVERY_S: e} if e is not None else None
                 text = _per_law(laws, [_along(sw, found, LOSS_KEY, law, marks, checks, held) for law in laws])
-                interval = "every step" if e == 0 else fmt_value(COMM_EVERY_S, e)
-                parts.append((f"comm interval {interval}: " if e is not None else "") + text)
+                parts.append((f"comm interval {fmt_value(COMM_EVERY_S, e)}: " if e is not None else "") + text)
             lines.append(f"Comm loss: {' | '.join(parts)}.")
         else:
             cannot.append("no comm loss swept: what loss does")
