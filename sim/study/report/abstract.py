@@ -21,11 +21,11 @@ from sim.results.convergence import step_trend
 from sim.study.check import read_check
 from sim.study.crossover import Found
 from sim.study.dataset import Sweep, stat
-from sim.study.envelope import EnvelopeCrossing, default_tuning, envelope_crossings, tuning_keys
+from sim.study.envelope import EnvelopeCrossing, default_tuning, tuning_keys
 from sim.study.grid import canon
 from sim.study.report.checked import crossover_check, folder_checks
 from sim.study.report.crossings import crossing_text
-from sim.study.report.envelope import tuning_text
+from sim.study.report.envelope import crossings_of, tuning_text
 from sim.study.report.runs import rows_at
 from sim.study.report.text import (
     DELAY_KEYS,
@@ -200,7 +200,7 @@ def _delay_lines(sw: Sweep, found: Sequence[Found], laws: Sequence[Any], checks:
     if not tkeys:
         cannot.append("no tuning key swept: the algorithms are compared at one tuning, not at their best")
         return lines, cannot
-    env = envelope_crossings(sw)
+    env = crossings_of(sw)
     parts, js = [], []
     for law in laws:
         c = _envelope(env, dkey, _base(sw, dkey, law))

@@ -14,8 +14,9 @@ import numpy as np
 from sim.study import figures
 from sim.study.crossover import crossing
 from sim.study.dataset import Stat, Sweep, stat
-from sim.study.envelope import default_tuning, envelope_crossings, tuning_keys
+from sim.study.envelope import default_tuning, tuning_keys
 from sim.study.grid import canon
+from sim.study.report.envelope import crossings_of
 from sim.study.report.runs import MapData, seeds_per_cell
 from sim.study.report.text import (
     MEAN,
@@ -91,7 +92,7 @@ def _crossings_on(sw: Sweep, xkey: str, held: dict[str, Any], pts: dict[int, lis
         if c.crosses and c.value is not None:
             out.append(("crossover", c.value, "black"))
     if tuning_keys(sw, 1) or tuning_keys(sw, 2):
-        for e in envelope_crossings(sw):
+        for e in crossings_of(sw):
             h = canon({k: held[k] for k in e.held if k in held})
             if e.key == xkey and e.tuned and canon(e.held) == h and e.envelope.crosses and e.envelope.value is not None:
                 out.append(("envelope crossover (each at its best)", e.envelope.value, "tab:green"))

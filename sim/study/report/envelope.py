@@ -27,6 +27,17 @@ from sim.study.report.marks import mark_convergence, short_mark
 from sim.study.report.runs import rows_at, same_value
 from sim.study.report.text import DELAY_KEYS, Section, fmt, fmt_value, held_text, short_key
 
+_LAST: list[tuple[Sweep, list[EnvelopeCrossing]]] = []  # the last data set's crossings (the sections share them)
+
+
+def crossings_of(sw: Sweep) -> list[EnvelopeCrossing]:
+    """:func:`sim.study.envelope.envelope_crossings` of ``sw``, computed once per data set for the whole report."""
+    if _LAST and _LAST[0][0] is sw:
+        return _LAST[0][1]
+    got = envelope_crossings(sw)
+    _LAST[:] = [(sw, got)]
+    return got
+
 
 def tuning_text(tuning: dict[str, Any] | None) -> str:
     """A tuning as the table writes it: ``layer 1.25 ms, eta 3``; ``-`` when none."""
@@ -141,7 +152,7 @@ def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
     facts: list[str] = []
     lines = []
     checks = folder_checks(sw)
-    for c in envelope_crossings(sw):
+    for c in crossings_of(sw):
         base = all(same_value(c.held[k], sw.first(k)) for k in c.held)
         if not base or not c.tuned:
             continue  # one tuning along the whole line: the Crossovers section has it already
@@ -176,4 +187,6 @@ def envelope_section(sw: Sweep) -> tuple[Section | None, str | None, list[str]]:
     return Section("Algorithms at their best (the envelope)", text, []), None, facts
 
 
-__all__ = ["best_text", "default_found", "envelope_mark", "envelope_section", "pair_text", "tuning_text"]
+__all__ = [
+    "best_text", "crossings_of", "default_found", "envelope_mark", "envelope_section", "pair_text", "tuning_text",
+]  # fmt: skip
