@@ -165,3 +165,15 @@ def test_the_report_states_the_step_choice_and_the_check(layer_sweep: Path, tmp_
     line = next(ln for ln in text.splitlines() if ln.startswith(f"- `{dest}`:"))
     assert 'dt = 0.00025 s chosen by `run.dt = "auto"` (its crossovers converged' in line
     assert "step check: each crossover's runs" in line
+
+
+def test_a_diverged_algorithm_is_said_first_and_names_no_winner(tmp_path: Path) -> None:
+    # Algorithm 1 of the arm team diverges at dt = 5e-4 (the arm's velocity loop)
+    assert _sweep(tmp_path / "d", ["algorithm.id=1,2", f"{DELAY}=0,0.005"], "--no-check",
+                  sets=("run.T=1", "run.tail_from=0.5", "run.dt=5e-4")) == 0  # fmt: skip
+    lines = _abstract(write_report([tmp_path / "d"]).read_text())
+    assert lines[0].startswith("- The step check was skipped")
+    assert lines[1].startswith("- What broke: **Algorithm 1 diverged in 2 of 2 cells** (at every value swept)")
+    (delay,) = [ln for ln in lines if ln.startswith("- Along comm delay")]
+    assert "**Algorithm 1 diverged in every cell** along it: no crossover and no winner" in delay
+    assert "lower throughout" not in delay

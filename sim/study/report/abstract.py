@@ -23,7 +23,7 @@ from sim.study.crossover import Found
 from sim.study.dataset import Sweep, stat
 from sim.study.envelope import EnvelopeCrossing, default_tuning, tuning_keys
 from sim.study.grid import canon
-from sim.study.report.checked import crossover_check, folder_checks
+from sim.study.report.checked import crossover_check, diverged_cells, folder_checks
 from sim.study.report.crossings import crossing_text
 from sim.study.report.envelope import crossings_of, tuning_text
 from sim.study.report.runs import rows_at
@@ -133,6 +133,10 @@ def _cross_text(sw: Sweep, f: Found | None, checks: list[dict[str, Any]], marks:
     if f is None:
         return "not in the data"
     r = f.result
+    every = [a for a, n in diverged_cells(f).items() if f.points and n == len(f.points)]
+    if every:  # what broke, not a winner
+        return (f"**Algorithm {' and '.join(map(str, every))} diverged in every cell** along it: no crossover and "
+                "no winner can be stated")  # fmt: skip
     if not r.crosses:
         who = f"Algorithm {r.lower_first} is lower" if r.lower_first else "neither is lower"
         rng = f"{fmt_x(f.key, f.range[0])} to {fmt_x(f.key, f.range[1])}"
@@ -152,18 +156,36 @@ def _per_law(laws: Sequence[Any], parts: Sequence[str]) -> str:
     return "; ".join(f"{law}: {p}" for law, p in zip(laws, parts, strict=True))
 
 
+def _where(sw: Sweep, rows: Sequence[dict[str, Any]]) -> str:
+    """`` (only at sensing hold 5 ms)``: the swept values the diverged ``rows`` are confined to, if any."""
+    if not rows:
+        return ""
+    parts = []
+    for k in sw.keys:
+        grid = sw.grid.get(k, [])
+        if k == "algorithm.id" or len(grid) < 2:
+            continue
+        seen = {canon(r.get(k)) for r in rows}
+        if len(seen) < len(grid):
+            vals = [v for v in grid if canon(v) in seen]
+            parts.append(f"{short_key(k)} {' or '.join(fmt_value(k, v) for v in vals)}")
+    return f" (only at {', '.join(parts[:3])})" if parts else " (at every value swept)"
+
+
 def _diverged_line(sw: Sweep) -> str:
     """How many cells each algorithm diverged in (a seed's run diverged), over the whole data set."""
     parts = []
     for alg in sw.algorithms:
         cells: dict[Any, bool] = {}
+        bad_rows = []
         for r in sw.rows:
             if r.get("algorithm") == alg:
                 k = tuple(canon(r.get(k)) for k in sw.keys)
                 cells[k] = cells.get(k, False) or bool(r.get("diverged"))
+                bad_rows += [r] if r.get("diverged") else []
         bad = sum(cells.values())
         b = "**" if bad else ""  # a divergence in bold: said first, seen first
-        parts.append(f"{b}Algorithm {alg} diverged in {bad} of {len(cells)} cells{b}")
+        parts.append(f"{b}Algorithm {alg} diverged in {bad} of {len(cells)} cells{b}{_where(sw, bad_rows)}")
     return "What broke: " + "; ".join(parts) + "."
 
 
