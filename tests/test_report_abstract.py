@@ -177,3 +177,22 @@ def test_a_diverged_algorithm_is_said_first_and_names_no_winner(tmp_path: Path) 
     (delay,) = [ln for ln in lines if ln.startswith("- Along comm delay")]
     assert "**Algorithm 1 diverged in every cell** along it: no crossover and no winner" in delay
     assert "lower throughout" not in delay
+
+
+def test_a_merged_folders_crossover_keeps_its_own_check(layer_sweep: Path, tmp_path: Path) -> None:
+    # a folder at the default layer (checked), merged with one that sweeps another layer: the merged data set holds
+    # the layer as a key, the folder's check does not; the crossover at the default layer is still its own check's
+    mp = pytest.MonkeyPatch()
+    mp.delenv(ENV, raising=False)
+    try:
+        assert _sweep(tmp_path / "a", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01"]) == 0
+    finally:
+        mp.undo()
+    assert _sweep(tmp_path / "b", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01", "algorithm.layer_s=0.00125"],
+                  "--no-check") == 0  # fmt: skip
+    check = json.loads((tmp_path / "a" / "check.json").read_text())
+    (c,) = check["crossovers"]
+    assert c["held"] == {}
+    text = write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "rep").read_text()
+    (line,) = [ln for ln in _abstract(text) if ln.startswith("- Along comm delay at the default tuning")]
+    assert "not checked" not in line and f"{c['values'][0] * 1e3:.3g} ms at dt" in line

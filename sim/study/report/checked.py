@@ -28,12 +28,20 @@ def crossover_check(checks: Sequence[dict[str, Any]], f: Found, kind: str = "cro
 
     ``kind`` is ``"crossovers"`` (at one tuning) or ``"envelope_crossovers"`` (each algorithm at its best).
     """
-    held = canon(f.held)
     for c in checks:
         for x in c.get(kind, []):
-            if x.get("key") == f.key and canon(x.get("held")) == held and x.get("values") and _same(x, f):
+            if x.get("key") == f.key and _held_in(x.get("held") or {}, f.held) and x.get("values") and _same(x, f):
                 return x
     return None
+
+
+def _held_in(checked: dict[str, Any], held: dict[str, Any]) -> bool:
+    """Whether a folder's checked crossover was held at ``held``: every key it held agrees.
+
+    A merged data set holds more keys (one folder sweeps the layer, another does not); the keys
+    the folder did not sweep are its scenario's, and its value at dt must be this one's too (:func:`_same`).
+    """
+    return all(k in held and canon(held[k]) == canon(v) for k, v in checked.items())
 
 
 def _same(x: dict[str, Any], f: Found) -> bool:
