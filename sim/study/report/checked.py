@@ -23,14 +23,25 @@ def folder_checks(sw: Sweep) -> list[dict[str, Any]]:
     return [c for c in (read_check(p) for p in sw.folders or [sw.path]) if c is not None]
 
 
-def crossover_check(checks: Sequence[dict[str, Any]], f: Found) -> dict[str, Any] | None:
-    """The check of the crossover ``f`` (same key and held values), from the first folder that has one."""
-    held = canon(f.held)
+def crossover_check(checks: Sequence[dict[str, Any]], f: Found, kind: str = "crossovers") -> dict[str, Any] | None:
+    """The check of the crossover ``f`` (same key and held values), from the first folder that has one.
+
+    ``kind`` is ``"crossovers"`` (at one tuning) or ``"envelope_crossovers"`` (each algorithm at its best).
+    """
     for c in checks:
-        for x in c.get("crossovers", []):
-            if x.get("key") == f.key and canon(x.get("held")) == held and x.get("values") and _same(x, f):
+        for x in c.get(kind, []):
+            if x.get("key") == f.key and _held_in(x.get("held") or {}, f.held) and x.get("values") and _same(x, f):
                 return x
     return None
+
+
+def _held_in(checked: dict[str, Any], held: dict[str, Any]) -> bool:
+    """Whether a folder's checked crossover was held at ``held``: every key it held agrees.
+
+    A merged data set holds more keys (one folder sweeps the layer, another does not); the keys
+    the folder did not sweep are its scenario's, and its value at dt must be this one's too (:func:`_same`).
+    """
+    return all(k in held and canon(held[k]) == canon(v) for k, v in checked.items())
 
 
 def _same(x: dict[str, Any], f: Found) -> bool:

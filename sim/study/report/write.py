@@ -11,6 +11,7 @@ from pathlib import Path
 from sim.study.crossover import crossovers
 from sim.study.dataset import merge_sweeps, read_sweep
 from sim.study.envelope import envelope_block
+from sim.study.report.abstract import QUESTION, abstract
 from sim.study.report.asymmetric import asym_section
 from sim.study.report.checked import broken_first, folder_checks, skipped_lead
 from sim.study.report.comm_maps import comm_maps
@@ -19,9 +20,9 @@ from sim.study.report.cost import cost_section
 from sim.study.report.crossings import crossover_section
 from sim.study.report.draw import line_figure
 from sim.study.report.envelope import envelope_section
-from sim.study.report.sweeps import merge_text, sweeps_table, team_text
+from sim.study.report.sweeps import check_text, merge_text, sweeps_table, team_text
 from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
-from sim.study.report.tradeoff import map_section
+from sim.study.report.tradeoff import map_sections
 from sim.study.store import write_shared
 
 
@@ -60,11 +61,11 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     sections += maps
     if not maps:
         skipped.append("comm maps: they need two comm keys with two or more values each, and both algorithms")
-    sec, why, map_facts = map_section(main, dest, "tradeoff_map.png")
-    if sec is None:
+    secs, why, map_facts = map_sections(main, dest, "tradeoff_map.png")  # one map per adaptation law
+    if not secs:
         skipped.append(f"tradeoff_map.png: {why}")
     else:
-        sections.append(sec)
+        sections += secs
         headline += map_facts
     sec, why, facts, drifts = asym_section([main], dest, "asymmetric_loss.png")
     if sec is None:
@@ -73,7 +74,9 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         sections.append(sec)
         headline += facts[:1]  # marked by its own runs (the symmetric run and the one-way run it compares)
     # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
-    headline = [*skipped_lead(folder_checks(main), len(main.folders) or 1), *broken_first(headline)]
+    lead = skipped_lead(folder_checks(main), len(main.folders) or 1)
+    headline = [*lead, *broken_first(headline)]
+    abs_lines, abs_json = abstract(main, found, lead)
     conv = convergence_section(main)
     if conv is not None:
         sections.append(conv)
@@ -83,13 +86,19 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     parts = [
         f"# Sensing versus communication: {main.manifest.get('name', main.path.name)}",
         "",
+        f"## Abstract: {QUESTION}",
+        "",
+        *(f"- {ln}" for ln in abs_lines),
+        "",
+        "## The sweeps",
+        "",
         "Written by `hetdat report " + " ".join(str(s.path) for s in sweeps) + f" --out {dest}`. Every number in "
         "this report is computed from the folders' `results.json`; nothing is typed in. The numbers are also in "
         "`report.json`.",
         "",
-        "## The sweeps",
-        "",
         sweeps_table(sweeps),
+        "",
+        *(f"- {ln}" for ln in check_text(sweeps)),
         "",
         f"The team: {team_text(main)}.",
         *(["", *merge_text(mg)] if merge_text(mg) else []),
@@ -115,6 +124,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "stream_versions": mg.stream_versions,
         "grid": main.grid,
         "metric": TRACK,
+        "abstract": abs_json,
         "crossovers": [f.as_json() for f in found],
         "envelope": envelope_block(main),
         "comm_maps": map_json,
