@@ -27,6 +27,7 @@ import json
 import math
 import os
 import random
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -51,6 +52,7 @@ ENV = "HETDAT_STEP_CHECK"
 """``HETDAT_STEP_CHECK=0`` skips the default check (the test suite sets it); ``--converge`` still checks."""
 SAMPLE_FRACTION = 0.1
 SAMPLE_CAP = 8
+PROGRESS_EVERY_S = 20.0  # a line at most this often while the check runs
 MAX_ROUNDS = 6  # rounds of moving a crossover's bracket to the next cells before it is said to be unresolved
 
 Key = tuple[int, int]
@@ -258,10 +260,20 @@ class Runner:
         self.distinct[factor] += sum(len(t.variants) for t in tasks)
         self.lv.steps += sum(v.run.n_steps for t in tasks for v in t.variants)
 
+        total, done, start = len(todo), [0], time.perf_counter()
+        shown = [0.0]
+
         def on_rows(rows: list[dict[str, Any]]) -> None:
             for r in rows:
                 self.lv.at[factor][(r["cell"], r["rep"])] = r["metrics"]
                 self.lv.scale[(r["cell"], r["rep"])] = r["scale"]
+            done[0] += len(rows)
+            now = time.perf_counter() - start
+            if now - shown[0] >= PROGRESS_EVERY_S or done[0] == total:  # long work shows it is moving
+                shown[0] = now
+                left = now / done[0] * (total - done[0])
+                print(f"hetdat sweep: step check at dt/{factor}: {done[0]} of {total} runs ({now:.0f} s, about "
+                      f"{left:.0f} s left)", file=sys.stderr, flush=True)  # fmt: skip
 
         run_local(tasks, self.jobs, self.stop, on_rows, fn=check_task)
 
