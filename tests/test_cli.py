@@ -143,6 +143,8 @@ def test_help_explains_every_command() -> None:
 def test_comparison_table_names_mode_options_and_divergence() -> None:
     base = {
         "options": {"sign": "sat", "eps": 0.29, "coupling": "edge"},
+        "dt": 1e-3,
+        "convergence": {"checked": True, "converged": True, "worst_relative_change": 0.031, "dt": [1e-3, 5e-4]},
         "diverged_at": None,
         "wall_time_s": 1.0,
         "metrics": dict.fromkeys(METRIC_KEYS, 0.1) | {"diverged": False, "settling_time": None},
@@ -153,8 +155,9 @@ def test_comparison_table_names_mode_options_and_divergence() -> None:
         "metrics": base["metrics"] | {"diverged": True},
     }
     table = comparison_table([("a", "in-process", base), ("b", "in-process", div)])
-    assert "| a | in-process | sat | 0.29 | edge | no |" in table
-    assert "| b | in-process | sgn | - | - | yes (t=2.5) |" in table
+    # the step check first: converged (how far it moved) or DIVERGED (when), then the step and the options
+    assert "| a | in-process | converged: moved at most 3.1 % over dt, dt/2 | 0.001 | sat | 0.29 | edge |" in table
+    assert "| b | in-process | **DIVERGED** at t = 2.5 s | 0.001 | sgn | - | - |" in table
 
 
 # --------------------------------------------------------------------------- metrics by hand
