@@ -32,7 +32,7 @@ def link_key(sw: Sweep) -> str | None:
     return next((k for k in sw.keys if re.fullmatch(r"network\.links\.\d+\.loss\.p", k)), None)
 
 
-def _points(sw: Sweep, lkey: str, p_sym: Any) -> list[tuple[float, Any, str]]:
+def link_points(sw: Sweep, lkey: str, p_sym: Any) -> list[tuple[float, Any, str]]:
     """(loss of the overridden direction, grid value, ``"symmetric"`` or ``"one-way"``), as the report orders them."""
     base = sw.scenario_value(LOSS_KEY)
     p_every = p_sym if p_sym is not None else (0.0 if base is MISSING and sw.manifest.get("scenario_raw") else base)
@@ -60,7 +60,7 @@ def asymmetric_runs(sw: Sweep) -> set[Key]:
     for alg in [a for a in sw.algorithms if a == 2] or sw.algorithms:
         for p_sym in sw.grid.get(LOSS_KEY, [None]):
             found = []
-            for x, v, marker in _points(sw, lkey, p_sym):
+            for x, v, marker in link_points(sw, lkey, p_sym):
                 rows = sw.where(alg, {**held, lkey: v} | ({LOSS_KEY: p_sym} if p_sym is not None else {}))
                 if rows:
                     found.append((x, marker, rows))
@@ -117,4 +117,4 @@ def envelope_found(sw: Sweep) -> list[Found]:
     return out
 
 
-__all__ = ["asymmetric_runs", "envelope_found", "finding_runs", "link_key", "map_runs"]
+__all__ = ["asymmetric_runs", "envelope_found", "finding_runs", "link_key", "link_points", "map_runs"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -12,35 +11,10 @@ import numpy as np
 
 from sim.study import figures
 from sim.study.dataset import Sweep, stat
-from sim.study.grid import MISSING
+from sim.study.findings import link_key, link_points
 from sim.study.report.marks import mark_convergence
-from sim.study.report.runs import same_value, seeds_per_cell
+from sim.study.report.runs import seeds_per_cell
 from sim.study.report.text import LINKS_KEY, LOSS_KEY, MEAN, METRIC_NAMES, TRACK, Section, fmt, held_text, one_way_loss
-
-
-def _link_key(sw: Sweep) -> str | None:
-    """The key that makes a link lossy: ``network.links`` of one-way comm losses, or ``network.links.N.loss.p``."""
-    if LINKS_KEY in sw.grid and any(one_way_loss(v) for v in sw.grid[LINKS_KEY]):
-        return LINKS_KEY
-    return next((k for k in sw.keys if re.fullmatch(r"network\.links\.\d+\.loss\.p", k)), None)
-
-
-def _link_points(sw: Sweep, lkey: str, p_sym: Any) -> list[tuple[float, Any, str]]:
-    """(loss of the overridden direction, grid value, "symmetric" or "one-way") for each value of ``lkey``."""
-    pts = []
-    base = sw.scenario_value(LOSS_KEY)
-    p_every = p_sym if p_sym is not None else (0.0 if base is MISSING and sw.manifest.get("scenario_raw") else base)
-    for v in sw.grid[lkey]:
-        if lkey == LINKS_KEY:
-            one = one_way_loss(v)
-            if v == []:
-                pts.append((float(p_every) if isinstance(p_every, int | float) else math.nan, v, "symmetric"))
-            elif one is not None:
-                pts.append((one[0], v, "one-way"))
-        else:
-            same = isinstance(p_every, int | float) and same_value(v, p_every)
-            pts.append((float(v), v, "symmetric" if same else "one-way"))
-    return sorted(pts, key=lambda p: (math.isnan(p[0]), p[0]))
 
 
 def _link_names(sw: Sweep, lkey: str) -> str:
@@ -63,10 +37,10 @@ def asym_section(
         The section (None when no sweep overrides a link's loss), why not, its findings, and each
         one-way point's drift of the mean against the symmetric run (``report.json``'s ``lossy_links``).
     """
-    sw = next((s for s in sweeps if _link_key(s)), None)
+    sw = next((s for s in sweeps if link_key(s)), None)
     if sw is None:
         return None, "the lossy-link figure needs a network.links grid key of comm loss overrides", [], []
-    lkey = _link_key(sw)
+    lkey = link_key(sw)
     assert lkey is not None
     sym = sw.grid.get(LOSS_KEY, [None])
     held = sw.held([lkey, LOSS_KEY])
@@ -80,7 +54,7 @@ def asym_section(
         for alg in algs:
             for n, p_sym in enumerate(sym):
                 pts = []
-                for x, v, marker in _link_points(sw, lkey, p_sym):
+                for x, v, marker in link_points(sw, lkey, p_sym):
                     fixed = {**held, lkey: v} | ({LOSS_KEY: p_sym} if p_sym is not None else {})
                     st = stat(sw.where(alg, fixed), metric)
                     if st.n:
