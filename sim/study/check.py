@@ -423,7 +423,8 @@ def step_check(
         "noisy": {"rule": NOISY_RULE, "runs_judged_on_seeds": sum(r.get("by") is not None for r in runs.values())},
         "runs": runs,
     }  # fmt: skip
-    write_shared(out / CHECK_FILE, json.dumps(result, indent=1, default=str) + "\n")
+    # compact: a study's check holds every rerun's metrics at each step
+    write_shared(out / CHECK_FILE, json.dumps(result, separators=(",", ":"), default=str) + "\n")
     return result
 
 
