@@ -78,7 +78,23 @@ class Sweep:
     def where(self, alg: int, fixed: dict[str, Any]) -> list[dict[str, Any]]:
         """Rows of algorithm ``alg`` whose grid values equal ``fixed`` (dotted keys as they are)."""
         want = {k: canon(v) for k, v in fixed.items()}
+        free = [k for k in self.keys if k != "algorithm.id"]
+        if set(want) == set(free):  # a whole cell: one look-up (a merged study has thousands of held combinations)
+            return self._cells().get((alg, tuple(want[k] for k in free)), [])
         return [r for r in self.rows if r["algorithm"] == alg and all(canon(r.get(k)) == v for k, v in want.items())]
+
+    def _cells(self) -> dict[tuple[Any, ...], list[dict[str, Any]]]:
+        """The rows by (algorithm, every other grid key's value), in row order; rebuilt when the rows change."""
+        free = [k for k in self.keys if k != "algorithm.id"]
+        sig = (id(self.rows), len(self.rows), tuple(free))
+        cached = getattr(self, "_cell_index", None)
+        if cached is None or cached[0] != sig:
+            index: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+            for r in self.rows:
+                index.setdefault((r["algorithm"], tuple(canon(r.get(k)) for k in free)), []).append(r)
+            cached = (sig, index)
+            self._cell_index = cached
+        return cached[1]
 
     def held(self, free: Sequence[str]) -> dict[str, Any]:
         """Every grid key but ``free`` and ``algorithm.id``, at its first value."""
