@@ -29,6 +29,13 @@ def _sweep(out: Path, grid: list[str], *extra: str, sets: tuple[str, ...] = SHOR
     return main(argv + [x for g in grid for x in ("--grid", g)])
 
 
+def _exit_of(out: Path) -> int:
+    """The exit code a checked sweep owes: 1 when a crossover it judged (the envelopes' too) moved, else 0."""
+    check = json.loads((out / "check.json").read_text())
+    judged = [*check.get("crossovers", []), *check.get("envelope_crossovers", [])]
+    return 1 if any(c["converged"] is not True for c in judged) else 0
+
+
 def _abstract(text: str) -> list[str]:
     block = text.split("## Abstract", 1)[1].split("\n## ", 1)[0]
     return [ln for ln in block.splitlines()[1:] if ln.strip()]
@@ -42,7 +49,7 @@ def layer_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     mp.delenv(ENV, raising=False)
     try:
         grid = ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01", "algorithm.layer_s=0.0003125,0.000625"]
-        assert _sweep(out, grid) == 0
+        assert _sweep(out, grid) == _exit_of(out)
     finally:
         mp.undo()
     return out
@@ -185,7 +192,7 @@ def test_a_merged_folders_crossover_keeps_its_own_check(layer_sweep: Path, tmp_p
     mp = pytest.MonkeyPatch()
     mp.delenv(ENV, raising=False)
     try:
-        assert _sweep(tmp_path / "a", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01"]) == 0
+        assert _sweep(tmp_path / "a", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01"]) == _exit_of(tmp_path / "a")
     finally:
         mp.undo()
     assert _sweep(tmp_path / "b", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01", "algorithm.layer_s=0.00125"],

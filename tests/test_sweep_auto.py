@@ -163,7 +163,7 @@ def test_an_auto_sweep_that_reaches_the_finest_step_unconverged_says_so_first(tm
     monkeypatch.setattr(sweep_module, "AUTO_LEVELS", 4)
     out = tmp_path / "auto"
     code, err = _sweep(out, ["algorithm.id=1,2", DELAYS], (*SHORT, "run.dt=auto"))
-    assert code == 0, err
+    assert code == 1, err  # every run is there, but its crossover moves with the step: not a result to take
     block = json.loads((out / "check.json").read_text())["dt_choice"]
     assert block["first_choice"] == block["chosen"] == AUTO_START / 2**3
     assert block["converged"] is False and block["why"].startswith("NOT converged")

@@ -26,6 +26,13 @@ def _sweep(out: Path, grid: list[str], sets: tuple[str, ...] = SHORT, *extra: st
     return main(argv + [x for g in grid for x in ("--grid", g)])
 
 
+def _exit_of(out: Path) -> int:
+    """The exit code a checked sweep owes: 1 when a crossover it judged (the envelopes' too) moved, else 0."""
+    check = json.loads((out / "check.json").read_text())
+    judged = [*check.get("crossovers", []), *check.get("envelope_crossovers", [])]
+    return 1 if any(c["converged"] is not True for c in judged) else 0
+
+
 def _findings(report: Path) -> list[str]:
     text = report.read_text()
     block = text.split("## Findings\n\n", 1)[1].split("\n\n## ", 1)[0]
@@ -44,7 +51,8 @@ def delay_sweep(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     err = io.StringIO()
     try:
         with redirect_stderr(err):
-            assert _sweep(out, ["algorithm.id=1,2", f"{DELAY}=0,0.005,0.01,0.02"], SHORT, "--repeat", "2") == 0
+            code = _sweep(out, ["algorithm.id=1,2", f"{DELAY}=0,0.005,0.01,0.02"], SHORT, "--repeat", "2")
+            assert code == _exit_of(out)
     finally:
         mp.undo()
     return out, err.getvalue()
@@ -110,7 +118,7 @@ def test_the_asymmetric_mark_comes_from_its_own_runs(tmp_path: Path, monkeypatch
     out = tmp_path / "sw"
     one_way = '[{from=3,to=4,channel="comm",loss={p=0.8}}]'
     grid = ["algorithm.id=2", f"network.links=[],{one_way}", f"{DELAY}=0,0.005"]
-    assert _sweep(out, grid, ("run.T=1", "run.tail_from=0.5", "run.dt=2.5e-4")) == 0
+    assert _sweep(out, grid, ("run.T=1", "run.tail_from=0.5", "run.dt=2.5e-4")) == _exit_of(out)
     assert json.loads((out / "check.json").read_text())["how"] == "skipped"
 
     def report_with(converged: dict[float, bool | None]) -> list[str]:

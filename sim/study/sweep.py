@@ -323,11 +323,17 @@ def _run_check(res: Outcome, args: argparse.Namespace, stop: threading.Event, ev
     except (Stopped, KeyboardInterrupt):
         return None
     print(f"hetdat sweep: {cost_line(out)}", file=sys.stderr)
-    bad = [c for c in out["crossovers"] if c["converged"] is not True]
+    every_x = checked_crossovers(out)
+    bad = [c for c in every_x if c["converged"] is not True]
     if bad:
-        print(f"hetdat sweep: {len(bad)} of {len(out['crossovers'])} crossovers not converged in dt "
-              "(see check.json and hetdat report)", file=sys.stderr)  # fmt: skip
+        print(f"hetdat sweep: NOT converged in dt: {len(bad)} of {len(every_x)} crossovers (envelopes' included) "
+              "move by more than the tolerance (check.json, hetdat report); exit 1", file=sys.stderr)  # fmt: skip
     return out
+
+
+def checked_crossovers(checked: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every crossover a check judged as itself: the default tuning's and the envelopes'."""
+    return [*checked.get("crossovers", []), *checked.get("envelope_crossovers", [])]
 
 
 def _say(line: str) -> None:
@@ -365,7 +371,7 @@ def _auto_sweep(plan: Plan, args: argparse.Namespace, out: Path, stop: threading
         if checked is None:
             res.interrupted = True
             return Auto(block, res, None)
-        cx = checked["crossovers"]
+        cx = checked_crossovers(checked)
         moved = [c for c in cx if c["converged"] is not True]
         block["refinements"].append({"dt": autodt.step_of(k), "sweep_wall_s": res.wall_s,
                                      "check_wall_s": checked["cost"]["wall_s"], "crossovers": [
@@ -436,6 +442,7 @@ def sweep_command(args: argparse.Namespace) -> int:
     for line in plan_warnings(plan):
         print(f"hetdat sweep: warning: {line}", file=sys.stderr)
     previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM), got)
+    unconverged = False
     try:
         if auto:
             if why_not is not None:
@@ -448,13 +455,20 @@ def sweep_command(args: argparse.Namespace) -> int:
             if chosen.res is None:
                 return _no_auto_result(chosen, out, got)
             res = chosen.res
+            unconverged = chosen.block.get("converged") is False
             if not res.interrupted:
                 for name in (MANIFEST, CHECK_FILE):
                     autodt.add_to_folder(out, chosen.block, name)
         else:
+            for stale in (CHECK_FILE, "dt_choice.json"):  # a check is of the runs as they are at its end, or none
+                (out / stale).unlink(missing_ok=True)
             res = run_sweep(plan, out, args.jobs, args.cluster, args.batch_size, args.force, stop)
             if not res.interrupted and why_not is None:
-                res.interrupted = _run_check(res, args, stop, every) is None
+                checked = _run_check(res, args, stop, every)
+                res.interrupted = checked is None
+                unconverged = checked is not None and any(
+                    c["converged"] is not True for c in checked_crossovers(checked)
+                )
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -489,7 +503,8 @@ def sweep_command(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 1
-    return 0
+    # every run is there, but a finding's number moves with the step: a script must not take it as the result
+    return 1 if unconverged else 0
 
 
 __all__ = ["TWIN_TOL", "Outcome", "Progress", "run_sweep", "sweep_command"]
