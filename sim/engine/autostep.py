@@ -42,7 +42,7 @@ from sim.results.summary import show_summary, summary
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, load
-from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START
+from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START, step_of
 
 RULE = (
     f"the largest step {AUTO_START:g} / 2^k, k = 0..{AUTO_LEVELS - 1}, whose tail metrics agree with the half step's "
@@ -72,11 +72,6 @@ class Choice:
             "chosen": None if self.chosen is None else self.levels[self.chosen]["dt"],
             "finest_tried": tried[-1]["dt"] if tried else None,
         }
-
-
-def step_of(k: int) -> float:
-    """The k-th candidate step, ``AUTO_START / 2**k``."""
-    return AUTO_START / 2**k
 
 
 def first_level(loader: Callable[[float], Scenario]) -> tuple[int, Scenario, list[dict[str, Any]]]:

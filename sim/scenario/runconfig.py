@@ -19,6 +19,12 @@ AUTO_LEVELS = 7
 AUTO_FINEST = AUTO_START / 2 ** (AUTO_LEVELS - 1)
 """The finest step ``run.dt = "auto"`` may choose: a duration that must be whole steps is validated against it."""
 
+
+def step_of(k: int) -> float:
+    """The k-th candidate step of ``run.dt = "auto"``, ``AUTO_START / 2**k``."""
+    return AUTO_START / 2**k
+
+
 AUTO_PLAN = (
     f'run.dt = "auto": hetdat sim runs {AUTO_START:g} s and {AUTO_START / 2:g} s and compares their tail metrics; '
     f"where they disagree (beyond run.converge_tolerance) or the coarser diverges, it goes on halving, each run "

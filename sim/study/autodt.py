@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.results.convergence import TAIL_METRICS, judge, rescale
-from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START
+from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START, step_of
 from sim.study.check import check_task
 from sim.study.executors import run_local
 from sim.study.grid import SweepError, canon
@@ -59,11 +59,6 @@ def is_auto(plan: Plan) -> bool:
     if len(flags) > 1:
         raise SweepError('--grid run.dt: "auto" and numbers in one sweep; choose one (the sweep chooses one step)')
     return flags == {True}
-
-
-def step_of(k: int) -> float:
-    """The k-th candidate, ``AUTO_START / 2**k``."""
-    return AUTO_START / 2**k
 
 
 def _ends(values: list[Any]) -> list[Any]:
