@@ -30,7 +30,7 @@ DEMO_CASES = (
 
 The corrected forms choose their step (``run.dt = "auto"``) and are then checked at dt / 2 and
 dt / 4, so their numbers are the algorithm's, not forward Euler's; the forms as printed run at
-1e-3 s, where they diverge (a smaller step only delays it: no step converges with ``sgn``)."""
+1e-3 s, where they diverge (why a smaller step does not help: docs/decisions.md)."""
 
 Row = tuple[str, str, dict[str, Any]]
 
@@ -91,7 +91,7 @@ def demo_command(args: argparse.Namespace) -> int:
 def demo_run(path: str, sets: list[str], out: Path) -> dict[str, Any]:
     """One in-process row: at the step the file gives, or the one ``run.dt = "auto"`` chooses; checked at dt/2, dt/4."""
     from sim.engine.autostep import choose
-    from sim.engine.command import run_in_process
+    from sim.engine.command import rewrite_summary, run_in_process
     from sim.scenario.model import load
 
     scn = load(path, sets)
@@ -102,16 +102,8 @@ def demo_run(path: str, sets: list[str], out: Path) -> dict[str, Any]:
         raise SystemExit(f"hetdat demo: {path} {' '.join(sets)}: no step agrees with its half: {choice.block()}")
     summ = run_in_process(found[0], out, converge=True)
     summ["dt_choice"] = choice.block()
-    _rewrite(out, summ)
+    rewrite_summary(out, summ)
     return summ
-
-
-def _rewrite(out: Path, summ: dict[str, Any]) -> None:
-    import json
-
-    from agents.wire.atomic import write_atomic
-
-    write_atomic(out / "summary.json", json.dumps(summ, indent=2) + "\n", share=True)
 
 
 def twin_checked(row: Row, rows: list[Row]) -> Row:
@@ -124,8 +116,9 @@ def twin_checked(row: Row, rows: list[Row]) -> Row:
     twin = next((t for lb, _, t in rows if lb == label and t["dt"] == s["dt"]), None)
     if twin is None or s["metrics"]["diverged"]:
         return row
-    keys = ("tracking_error_max_tail", "tracking_error_rms_tail", "mean_error_max_tail", "consensus_error_max_tail")
-    same = all(s["metrics"][k] == twin["metrics"][k] for k in keys)
+    from sim.results.convergence import TAIL_METRICS
+
+    same = all(s["metrics"][k] == twin["metrics"][k] for k in TAIL_METRICS)
     if not same:
         why = "its tail metrics differ from the in-process run at the same step: the twin's check is not its own"
         return label, engine, {**s, "convergence": {"checked": False, "why": why}}

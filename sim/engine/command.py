@@ -126,16 +126,16 @@ def _check(
         conv = convergence(scn, first=summ["metrics"], adaptive=not full, reseed=reseed)
     except KeyboardInterrupt:
         summ["convergence"] = {"converged": None, "interrupted": True}
-        _rewrite_summary(out, summ)
+        rewrite_summary(out, summ)
         raise
     verdict = "converged" if conv.get("converged") else "NOT converged"
     print(f"hetdat sim: the step check took {time.perf_counter() - start:.1f} s: {verdict}", file=sys.stderr)
     summ["convergence"] = conv
-    _rewrite_summary(out, summ)
+    rewrite_summary(out, summ)
     return conv
 
 
-def _rewrite_summary(out: Path | None, summ: dict[str, Any]) -> None:
+def rewrite_summary(out: Path | None, summ: dict[str, Any]) -> None:
     """Replace ``out/summary.json`` by ``summ`` (the outputs beside it are already written)."""
     if out is not None:
         write_atomic(Path(out) / "summary.json", json.dumps(summ, indent=2) + "\n", share=True)
