@@ -16,6 +16,7 @@ from sim.study.report.abstract import MAX_LINES
 from sim.study.report.crossings import crossing_text
 from sim.study.report.draw import delay_axis, line_figure
 from sim.study.report.write import write_report
+from tests.checked import exit_owed
 
 ARM = Path(__file__).resolve().parent / "data" / "arm-team.toml"
 DELAY = "network.comm.delay.value"
@@ -27,13 +28,6 @@ def _sweep(out: Path, grid: list[str], *extra: str, sets: tuple[str, ...] = SHOR
     argv = ["sweep", str(ARM), "--out", str(out), "--jobs", "1", *extra]
     argv += [x for s in sets for x in ("--set", s)]
     return main(argv + [x for g in grid for x in ("--grid", g)])
-
-
-def _exit_of(out: Path) -> int:
-    """The exit code a checked sweep owes: 1 when a crossover it judged (the envelopes' too) moved, else 0."""
-    check = json.loads((out / "check.json").read_text())
-    judged = [*check.get("crossovers", []), *check.get("envelope_crossovers", [])]
-    return 1 if any(c["converged"] is not True for c in judged) else 0
 
 
 def _abstract(text: str) -> list[str]:
@@ -49,7 +43,7 @@ def layer_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     mp.delenv(ENV, raising=False)
     try:
         grid = ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01", "algorithm.layer_s=0.0003125,0.000625"]
-        assert _sweep(out, grid) == _exit_of(out)
+        assert _sweep(out, grid) == exit_owed(out)
     finally:
         mp.undo()
     return out
@@ -192,7 +186,7 @@ def test_a_merged_folders_crossover_keeps_its_own_check(layer_sweep: Path, tmp_p
     mp = pytest.MonkeyPatch()
     mp.delenv(ENV, raising=False)
     try:
-        assert _sweep(tmp_path / "a", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01"]) == _exit_of(tmp_path / "a")
+        assert _sweep(tmp_path / "a", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01"]) == exit_owed(tmp_path / "a")
     finally:
         mp.undo()
     assert _sweep(tmp_path / "b", ["algorithm.id=1,2", f"{DELAY}=0,0.002,0.005,0.01", "algorithm.layer_s=0.00125"],

@@ -13,6 +13,7 @@ from sim.cli import main
 from sim.study.check import ENV, SAMPLE_CAP, SAMPLE_FRACTION, moved_beyond
 from sim.study.dataset import read_sweep
 from sim.study.report.write import write_report
+from tests.checked import exit_owed
 
 ARM = Path(__file__).resolve().parent / "data" / "arm-team.toml"
 DELAY = "network.comm.delay.value"
@@ -24,13 +25,6 @@ def _sweep(out: Path, grid: list[str], sets: tuple[str, ...] = SHORT, *extra: st
     argv = ["sweep", str(ARM), "--out", str(out), "--jobs", "1", *extra]
     argv += [x for s in sets for x in ("--set", s)]
     return main(argv + [x for g in grid for x in ("--grid", g)])
-
-
-def _exit_of(out: Path) -> int:
-    """The exit code a checked sweep owes: 1 when a crossover it judged (the envelopes' too) moved, else 0."""
-    check = json.loads((out / "check.json").read_text())
-    judged = [*check.get("crossovers", []), *check.get("envelope_crossovers", [])]
-    return 1 if any(c["converged"] is not True for c in judged) else 0
 
 
 def _findings(report: Path) -> list[str]:
@@ -52,7 +46,7 @@ def delay_sweep(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     try:
         with redirect_stderr(err):
             code = _sweep(out, ["algorithm.id=1,2", f"{DELAY}=0,0.005,0.01,0.02"], SHORT, "--repeat", "2")
-            assert code == _exit_of(out)
+            assert code == exit_owed(out)
     finally:
         mp.undo()
     return out, err.getvalue()
@@ -118,7 +112,7 @@ def test_the_asymmetric_mark_comes_from_its_own_runs(tmp_path: Path, monkeypatch
     out = tmp_path / "sw"
     one_way = '[{from=3,to=4,channel="comm",loss={p=0.8}}]'
     grid = ["algorithm.id=2", f"network.links=[],{one_way}", f"{DELAY}=0,0.005"]
-    assert _sweep(out, grid, ("run.T=1", "run.tail_from=0.5", "run.dt=2.5e-4")) == _exit_of(out)
+    assert _sweep(out, grid, ("run.T=1", "run.tail_from=0.5", "run.dt=2.5e-4")) == exit_owed(out)
     assert json.loads((out / "check.json").read_text())["how"] == "skipped"
 
     def report_with(converged: dict[float, bool | None]) -> list[str]:
