@@ -112,37 +112,12 @@ class Best:
         }
 
 
-class RowIndex:
-    """The rows of a data set by algorithm and every grid key's value: a cell's rows in one look-up.
-
-    A study's data set has thousands of rows and an envelope asks for hundreds of cells at every
-    tuning; :meth:`Sweep.where` scans every row each time.
-    """
-
-    def __init__(self, sw: Sweep) -> None:
-        """Index ``sw``'s rows by ``(algorithm, values of every grid key but algorithm.id)``."""
-        self.sw = sw
-        self.keys = [k for k in sw.keys if k != "algorithm.id"]
-        self.rows: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
-        for r in sw.rows:
-            self.rows.setdefault(self._key(r["algorithm"], r), []).append(r)
-
-    def _key(self, alg: Any, values: dict[str, Any]) -> tuple[Any, ...]:
-        return (alg, *(canon(values.get(k)) for k in self.keys))
-
-    def where(self, alg: int, fixed: dict[str, Any]) -> list[dict[str, Any]]:
-        """:meth:`Sweep.where`: a look-up when ``fixed`` gives every key, a scan otherwise."""
-        if all(k in fixed for k in self.keys):
-            return self.rows.get(self._key(alg, fixed), [])
-        return self.sw.where(alg, fixed)
-
-
-def best_at(sw: Sweep, alg: int, cell: dict[str, Any], metric: str = TRACK, index: RowIndex | None = None) -> Best:
+def best_at(sw: Sweep, alg: int, cell: dict[str, Any], metric: str = TRACK) -> Best:
     """``alg``'s envelope at ``cell`` (values of the non-tuning keys): the best non-diverged tuning.
 
-    ``index`` (:class:`RowIndex` of ``sw``) makes each cell a look-up; without it the rows are scanned.
+    Each tuning's cell is one look-up in the sweep's own index of its rows (:meth:`Sweep.where`).
     """
-    where = (index or sw).where
+    where = sw.where
     keys = tuning_keys(sw, alg)
     # a tuning key only the other algorithm reads: this one's runs are the same at each value, take the first
     fixed = {k: sw.first(k) for k in sw.keys if k in TUNING_KEYS and k not in keys and k not in cell}
@@ -204,7 +179,6 @@ def envelope_crossings(sw: Sweep, metric: str = TRACK) -> list[EnvelopeCrossing]
     if sw.algorithms != [1, 2]:
         return []
     keys = cell_keys(sw)
-    index = RowIndex(sw)
     out = []
     for key in [k for k in crossover_keys(sw) if k in keys]:
         others = [k for k in keys if k != key]
@@ -212,7 +186,7 @@ def envelope_crossings(sw: Sweep, metric: str = TRACK) -> list[EnvelopeCrossing]
             held = dict(zip(others, combo, strict=True))
             xs, b1, b2 = [], [], []
             for x in sorted(sw.grid[key]):
-                a, b = best_at(sw, 1, {**held, key: x}, metric, index), best_at(sw, 2, {**held, key: x}, metric, index)
+                a, b = best_at(sw, 1, {**held, key: x}, metric), best_at(sw, 2, {**held, key: x}, metric)
                 if a.best.n and b.best.n:
                     xs.append(float(x))
                     b1.append(a)
@@ -238,11 +212,10 @@ def envelope_block(sw: Sweep, metric: str = TRACK) -> dict[str, Any] | None:
     if not any(per_alg.values()):
         return None
     keys = cell_keys(sw)
-    index = RowIndex(sw)
     cells = []
     for combo in itertools.product(*(sw.grid[k] for k in keys)):
         cell = dict(zip(keys, combo, strict=True))
-        by_alg = {str(a): best_at(sw, a, cell, metric, index) for a in sw.algorithms}
+        by_alg = {str(a): best_at(sw, a, cell, metric) for a in sw.algorithms}
         if any(b.best.n for b in by_alg.values()):
             cells.append({"cell": cell, **{a: b.as_json() for a, b in by_alg.items()}})
     return {
@@ -261,7 +234,6 @@ __all__ = [
     "TUNING_KEYS",
     "Best",
     "EnvelopeCrossing",
-    "RowIndex",
     "best_at",
     "cell_keys",
     "default_tuning",

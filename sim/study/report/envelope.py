@@ -14,7 +14,6 @@ from sim.study.dataset import Stat, Sweep
 from sim.study.envelope import (
     Best,
     EnvelopeCrossing,
-    RowIndex,
     best_at,
     cell_keys,
     default_tuning,
@@ -93,11 +92,10 @@ def _table(sw: Sweep, axis: str | None, held: dict[str, Any]) -> str:
     """Per algorithm and value of ``axis``: best error, its tuning, the default tuning's error, the runs' mark."""
     rows = ["| algorithm | " + (short_key(axis) if axis else "cell") + " | best error (95 %) | its tuning | "
             "default tuning's error | converged in dt |", "|---|---|---|---|---|---|"]  # fmt: skip
-    index = RowIndex(sw)
     for alg in sw.algorithms:
         for x in sw.grid[axis] if axis else [None]:
             cell = {**held, **({axis: x} if axis else {})}
-            b = best_at(sw, alg, cell, index=index)
+            b = best_at(sw, alg, cell)
             if b.best.n == 0:
                 continue
             label = fmt_value(axis, x) if axis else "-"
