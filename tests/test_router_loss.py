@@ -159,12 +159,22 @@ def test_a_realtime_outage_degrades_the_run_and_a_completed_lockstep_one_does_no
 def test_a_realtime_run_that_missed_its_deadlines_is_degraded_and_says_by_how_much() -> None:
     none = {"router_outages": [], "router_restarts": []}
     rt = load(FILTER, ["run.mode=realtime", "run.max_miss_fraction=0.01"])
-    block = {"deadline_miss_fraction": 0.099, "per_agent_update_rate_hz": {"1": 930.0, "2": 910.4}}
+    def agent(taken: int, missed: int, wall: float, behind: float) -> dict[str, object]:
+        rate = taken / wall
+        return {"steps_due": 1000, "steps_taken": taken, "missed": missed, "stepping_s": wall,
+                "steps_per_s": rate, "behind_at_end_s": behind}  # fmt: skip
+
+    per = {"1": agent(1000, 90, 1.075, 0.07), "2": agent(1000, 108, 1.098, 0.093)}
+    block = {"deadline_miss_fraction": 0.099, "deadline_misses": 198, "steps": 2000, "steps_due": 2000,
+             "per_agent_steps": per}  # fmt: skip
     degraded, notes = degradation(rt, True, none, block)
     assert degraded
     assert notes == [
-        "realtime: 9.9 % of step deadlines missed at 1000 Hz, more than run.max_miss_fraction = 0.01; "
-        "the slowest agent held 910 Hz: the result is degraded"
+        "realtime: 9.9 % of step deadlines missed at 1000 Hz (198 of 2000 steps taken; 2000 due in T = 100 s), "
+        "more than run.max_miss_fraction = 0.01; behind its clock an agent skips no step, it runs late (every "
+        "step taken, back to back, until it is on time again): the slowest, agent 2, took 1000 of its 1000 "
+        "steps in 1.1 s of stepping (911 steps/s), 108 of them missed, its last step 0.093 s behind its clock: "
+        "the result is degraded"
     ]
     assert degradation(rt, True, none, {**block, "deadline_miss_fraction": 0.01}) == (False, [])
     loose = load(FILTER, ["run.mode=realtime", "run.max_miss_fraction=0.2"])

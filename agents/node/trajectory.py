@@ -274,6 +274,7 @@ class Trajectory:
             "period": np.int64(spec.period),
             "offset": np.int64(spec.offset),
             "update_rate_hz": np.float64(self._update_rate(status)),
+            "updates_done": np.int64(self.updates_done),  # its data messages: one published per update
             "start_error": log(self.start_error, "start_error"),
             "epoch_wall": np.float64(self.epoch_wall),
             # Agents lost while this one stepped: id, step, wall time noticed, wall time last heard from (NaN:

@@ -115,6 +115,7 @@ def assemble(
         extra["realtime"] = realtime_stats(scn, files)
     faults = extra.setdefault("faults", {})
     faults["router_outages"] = merge_router_outages(files)
+    faults["router_outages_after_stepping"] = outages_after_stepping(files)
     faults["agents_lost"] = agents_lost(scn, files, exited_at)
     faults["conflicts"] = conflicts(files)
     faults["write_errors"] = write_errors(ends, _recorder_stats(agent_dir.parent), files)
@@ -268,14 +269,34 @@ def diverged_agents(files: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
     return sorted(found, key=lambda d: (d["t"], d["agent"]))
 
 
+def stepping_spans(files: dict[int, dict[str, Any]]) -> dict[int, list[float] | None]:
+    """Each agent's stepping, ``[start, end]`` in seconds since the first agent started (None: it never started).
+
+    From its file's ``wall_start`` for ``wall_time_s``: the run's time, outside which
+    no fault of the run is reported.
+    """
+    starts = [w for f in files.values() if math.isfinite(w := _wall_start(f))]
+    t0 = min(starts, default=math.nan)
+    out: dict[int, list[float] | None] = {}
+    for i, f in files.items():
+        a, took = seconds_since(_wall_start(f), t0), float(f.get("wall_time_s", math.nan))
+        out[i] = None if a is None or not math.isfinite(took) else [a, round(a + took, 3)]
+    return out
+
+
 def processes_block(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The summary's ``processes``: each agent's status, detail and steps done, from its file (``missing``: none)."""
+    """The summary's ``processes``: each agent's status, detail, steps done and stepping span, from its file.
+
+    ``stepping_s`` is :func:`stepping_spans`'s; an agent without a file is ``missing``.
+    """
+    spans = stepping_spans(files)
     return {
         str(a.id): (
             {
                 "status": str(files[a.id]["status"]),
                 "detail": str(files[a.id]["detail"]),
                 "steps_done": int(files[a.id]["steps_done"]),
+                "stepping_s": spans[a.id],
             }
             if a.id in files
             else {"status": "missing", "detail": "no trajectory file", "steps_done": 0}
@@ -308,8 +329,12 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
 
     Each agent's file holds ``router_outages`` (shape (n, 2), seconds since
     ``router_outages_origin``, wall clock; end NaN for one that lasted to its
-    end). Intervals that overlap, or lie within :data:`OUTAGE_JOIN_S` of each
-    other, are one outage.
+    end). Only the part of an interval inside the agent's stepping (from
+    ``wall_start`` for ``wall_time_s``) is the run's: one that began after the
+    agent's last step (its farewell, its file, the teardown) is left out
+    (:func:`outages_after_stepping` counts them), and one still on when it
+    stopped stepping never came back within the run. Intervals that overlap, or
+    lie within :data:`OUTAGE_JOIN_S` of each other, are one outage.
 
     Returns
     -------
@@ -325,10 +350,15 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
         origin = float(f.get("router_outages_origin", _wall_start(f)))
         if not math.isfinite(origin):
             continue
-        # An outage that lasted to the agent's end lasted at least until it stopped stepping.
+        # Only what the agent saw while it stepped is the run's: after its last step it waits for its neighbours'
+        # ends and writes its file, and a router that drops it then (a teardown, a congested link closed) is not.
         stopped = _wall_start(f) + float(f.get("wall_time_s", math.nan))
         for a, b in ivs:
             a, b = origin + a, origin + b
+            if math.isfinite(stopped) and a > stopped:
+                continue  # counted apart: outages_after_stepping
+            if math.isfinite(stopped) and not b <= stopped:
+                b = math.nan  # still on when the agent stopped stepping: it never came back within the run
             last = b if math.isfinite(b) else (stopped if math.isfinite(stopped) and stopped > a else a)
             spans.append((a, b if math.isfinite(b) else math.inf, int(i), last))
     starts = [_wall_start(f) for f in files.values()]
@@ -350,6 +380,17 @@ def merge_router_outages(files: dict[int, dict[str, Any]]) -> list[dict[str, Any
         }
         for a, b, who, last in groups
     ]
+
+
+def outages_after_stepping(files: dict[int, dict[str, Any]]) -> int:
+    """How many of the agents' router outages began after the agent had stopped stepping (not the run's)."""
+    n = 0
+    for f in files.values():
+        ivs = np.asarray(f.get("router_outages", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+        origin = float(f.get("router_outages_origin", _wall_start(f)))
+        stopped = _wall_start(f) + float(f.get("wall_time_s", math.nan))
+        n += int(np.sum(origin + ivs[:, 0] > stopped)) if math.isfinite(stopped) else 0
+    return n
 
 
 def degradation(
@@ -408,15 +449,51 @@ def degradation(
 
 
 def _deadline_misses(scn: Scenario, rt: dict[str, Any]) -> tuple[bool, list[str]]:
-    """Whether a realtime run missed more than ``run.max_miss_fraction`` of its deadlines, and the warning."""
+    """Whether a realtime run missed more than ``run.max_miss_fraction`` of its deadlines, and the warnings.
+
+    The warning gives the counts (steps due in the run's time, taken, missed) and what
+    an agent behind its clock does (it runs late, it skips no step), with the slowest
+    agent's steps over its stepping time; a second line says how many of the
+    neighbours' messages were received, when some were not.
+    """
+    notes = _message_notes(rt)
     frac = rt.get("deadline_miss_fraction")
     if frac is None or not frac > scn.run.max_miss_fraction:  # not "<=": a NaN fraction is no miss
-        return False, []
-    rates = [r for r in rt.get("per_agent_update_rate_hz", {}).values() if r is not None and math.isfinite(r)]
-    held = f"; the slowest agent held {min(rates):.0f} Hz" if rates else ""
+        return False, notes
+    steps, due = rt.get("steps"), rt.get("steps_due")
+    counts = f" ({rt.get('deadline_misses')} of {steps} steps taken; {due} due in T = {scn.run.T:g} s)" if due else ""
+    per = {i: a for i, a in rt.get("per_agent_steps", {}).items() if a.get("steps_per_s") is not None}
+    slow = ""
+    if per:
+        i, a = min(per.items(), key=lambda kv: kv[1]["steps_per_s"])
+        behind = a.get("behind_at_end_s")
+        end = f", its last step {behind:.3g} s behind its clock" if behind is not None else ""
+        slow = (
+            f"; behind its clock an agent skips no step, it runs late (every step taken, back to back, until it is "
+            f"on time again): the slowest, agent {i}, took {a['steps_taken']} of its {a['steps_due']} steps in "
+            f"{a['stepping_s']:.3g} s of stepping ({a['steps_per_s']:.0f} steps/s), {a['missed']} of them missed{end}"
+        )
     return True, [
-        f"realtime: {100 * frac:.1f} % of step deadlines missed at {1 / scn.run.dt:g} Hz, more than "
-        f"run.max_miss_fraction = {scn.run.max_miss_fraction:g}{held}: the result is degraded"
+        f"realtime: {100 * frac:.1f} % of step deadlines missed at {1 / scn.run.dt:g} Hz{counts}, more than "
+        f"run.max_miss_fraction = {scn.run.max_miss_fraction:g}{slow}: the result is degraded",
+        *notes,
+    ]
+
+
+MESSAGES_WARN = 0.99  # a realtime run that received fewer of its neighbours' messages than this says so
+
+
+def _message_notes(rt: dict[str, Any]) -> list[str]:
+    """A realtime note when the agents received less than :data:`MESSAGES_WARN` of what their neighbours published."""
+    m = rt.get("neighbour_messages")
+    if not m or not m["expected"] or m["received"] >= MESSAGES_WARN * m["expected"]:
+        return []
+    age = rt.get("data_age_s", {}).get("p50")
+    used = f" (data age p50 {age:.3g} s over {rt.get('data_age_values')} values used)" if age is not None else ""
+    return [
+        f"realtime: {m['received']} of the {m['expected']} messages the neighbours published reached their "
+        f"receiver before it stopped ({100 * m['received'] / m['expected']:.1f} %; {m['sent']} messages sent in all, "
+        f"telemetry included); each step used the newest it held{used}"
     ]
 
 
@@ -434,9 +511,12 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
         return int(sum(int(f.get(key, 0)) for f in files.values()))  # an older agent file may lack a count
 
     lat = np.concatenate([f["latency"].astype(float) for f in files.values()]) if files else np.zeros(0)
+    published, expected = neighbour_messages(scn, files)
     return {
         "mode": scn.run.mode,
         "messages_sent": total("sent"),
+        "data_messages_sent": published,
+        "deliveries_expected": expected,
         "messages_received": total("received"),
         "messages_dropped": total("dropped"),
         "bytes_sent": total("bytes_sent"),
@@ -453,19 +533,64 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
     }
 
 
+def neighbour_messages(scn: Scenario, files: dict[int, dict[str, Any]]) -> tuple[int | None, int | None]:
+    """Data messages the agents published (one per update) and the deliveries they owe their neighbours' links.
+
+    An agent publishes once per update, to every neighbour: link j -> i expects
+    agent j's ``updates_done``. (None, None) when a file does not say (an older one).
+    """
+    if not all("updates_done" in f for f in files.values()):
+        return None, None
+    done = {i: int(f["updates_done"]) for i, f in files.items()}
+    expected = sum(done.get(j, 0) for a in scn.agents if a.id in files for j in a.neighbours)
+    return sum(done.values()), expected
+
+
+def _agent_steps(f: dict[str, Any]) -> dict[str, Any]:
+    """One agent's realtime steps: due in the run's time, taken, missed, over how long, how far behind at the end."""
+    taken, wall = len(f["lateness"]), float(f["wall_time_s"])
+    err = f.get("start_error", ())
+    return {
+        "steps_due": int(f["n_steps"]),
+        "steps_taken": taken,
+        "missed": int(f["deadline_misses"]),
+        "stepping_s": wall,
+        "steps_per_s": taken / wall if taken and wall > 0 else None,
+        "behind_at_end_s": float(err[-1]) if len(err) else None,
+    }
+
+
+WHEN_BEHIND = "runs late: every step is taken, back to back, until the agent is on time again; none is skipped"
+
+
 def realtime_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """Gather the summary's ``realtime`` block: data ages, step start lateness and deadline misses."""
+    """Gather the summary's ``realtime`` block: steps due, taken and missed, data ages, lateness, message counts.
+
+    ``steps`` are the steps taken (one ``lateness`` entry each), ``steps_due`` those the
+    agents' clocks made due in ``run.T``; ``per_agent_steps`` (:func:`_agent_steps`) has
+    each agent's, with its steps over its stepping time (``wall_time_s``, from its start
+    to its last step's end). ``data_age_s`` is over ``data_age_values``: every neighbour
+    value used, at every step taken. ``neighbour_messages``: the data messages the
+    neighbours published to the agents' links (``expected``), those received, all sent.
+    """
     ages = np.concatenate([f["ages"].astype(float) for f in files.values()]) if files else np.zeros(0)
     late = np.concatenate([f["lateness"].astype(float) for f in files.values()]) if files else np.zeros(0)
     steps = int(sum(len(f["lateness"]) for f in files.values()))
     misses = int(sum(int(f["deadline_misses"]) for f in files.values()))
+    _, expected = neighbour_messages(scn, files)
+    received, sent = (int(sum(int(f.get(k, 0)) for f in files.values())) for k in ("received", "sent"))
     return {
         "rate_hz": 1.0 / scn.run.dt,
+        "when_behind": WHEN_BEHIND,
+        "steps_due": int(sum(int(f["n_steps"]) for f in files.values())),
         "steps": steps,
         "deadline_misses": misses,
         "deadline_miss_fraction": misses / steps if steps else None,
         "data_age_s": _dist(ages),
+        "data_age_values": len(ages),
         "step_lateness_s": _dist(late),
+        "neighbour_messages": {"expected": expected, "received": received, "sent": sent},
+        "per_agent_steps": {str(i): _agent_steps(f) for i, f in files.items()},
         "per_agent_deadline_misses": {str(i): int(f["deadline_misses"]) for i, f in files.items()},
         # Achieved control updates per second of wall time, and how far each step started from when it was
         # meant to (including the injected jitter), per agent.

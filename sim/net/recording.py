@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from agents.transport.session import Security
 
 COVERAGE_WARN = 0.99
+MEASURED_OVER = "telemetry samples recorded, of those the agents published (one per run.telemetry_every steps taken)"
 
 
 def start_recorder(
@@ -113,14 +114,18 @@ def recording_block(
     expected), ``stopped_by`` and ``router_outages`` (the recorder's own
     intervals without a router, ``[start_s, end_s]`` in seconds since the run's
     start, end None if it never came back); ``samples`` is None when the recorder
-    left no statistics of this run.
+    left no statistics of this run. ``agents_stepped_until_s`` is when the last agent
+    stopped stepping (from ``processes``' ``stepping_s``): a recorder outage after it
+    cannot have cost the recording a sample sent before it, only one still in transit.
     """
     expected = expected_telemetry(scn, processes)
     try:
         stats = json.loads((out_dir / "recorder-stats.json").read_text())
     except (OSError, ValueError):
         stats = {}
-    block: dict[str, Any] = {"samples": None, "expected": expected, "coverage": None}
+    block: dict[str, Any] = {"samples": None, "expected": expected, "coverage": None, "measured_over": MEASURED_OVER}
+    ends = [p["stepping_s"][1] for p in processes.values() if p.get("stepping_s")]
+    block["agents_stepped_until_s"] = max(ends) if ends else None
     block.update({"stopped_by": stats.get("stopped_by"), "router_outages": []})
     if stats.get("budget"):
         block["budget"] = stats["budget"]
@@ -143,10 +148,12 @@ def recording_warnings(rec: dict[str, Any]) -> list[str]:
     if c is None or c >= COVERAGE_WARN:
         return []
     why = ""
+    until = rec.get("agents_stepped_until_s")
     if rec["router_outages"]:
         spans = ", ".join(
             (f"from t = {max(a, 0.0):g} to {b:g} s" if b is not None else f"from t = {max(a, 0.0):g} s on")
             + (" (since before the run started)" if a < 0 else "")
+            + (f" (after the agents stopped stepping at t = {until:g} s)" if until is not None and a > until else "")
             for a, b in rec["router_outages"]
         )
         why = f"; the recorder had no router {spans}"
@@ -154,5 +161,5 @@ def recording_warnings(rec: dict[str, Any]) -> list[str]:
         why = f"; the recorder stopped at its disk budget: {rec['budget']}"
     elif rec["stopped_by"] != "all-done":
         why = f"; the recorder stopped by {rec['stopped_by']}"
-    n = f"{rec['samples']} of {rec['expected']} telemetry samples"
+    n = f"{rec['samples']} of the {rec['expected']} telemetry samples the agents published"
     return [f"the recording covers {100 * c:.0f} % of the run ({n}){why}"]
