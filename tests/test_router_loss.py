@@ -159,6 +159,7 @@ def test_a_realtime_outage_degrades_the_run_and_a_completed_lockstep_one_does_no
 def test_a_realtime_run_that_missed_its_deadlines_is_degraded_and_says_by_how_much() -> None:
     none = {"router_outages": [], "router_restarts": []}
     rt = load(FILTER, ["run.mode=realtime", "run.max_miss_fraction=0.01"])
+
     def agent(taken: int, missed: int, wall: float, behind: float) -> dict[str, object]:
         rate = taken / wall
         return {"steps_due": 1000, "steps_taken": taken, "missed": missed, "stepping_s": wall,

@@ -493,7 +493,7 @@ def _message_notes(rt: dict[str, Any]) -> list[str]:
     return [
         f"realtime: {m['received']} of the {m['expected']} messages the neighbours published reached their "
         f"receiver before it stopped ({100 * m['received'] / m['expected']:.1f} %; {m['sent']} messages sent in all, "
-        f"telemetry included); each step used the newest it held{used}"
+        f"telemetry included); each step used the newest it had{used}"
     ]
 
 
