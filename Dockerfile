@@ -12,13 +12,16 @@ WORKDIR /app
 # Sources, pyproject.toml, constraints.txt, README.md and the example scenarios (see .dockerignore).
 COPY . .
 # The tested versions (constraints.txt), so every host's image runs the same code.
+# An unprivileged user of a fixed uid/gid 10001 (hetdat compose's SERVICE_UID: every service's `user:`),
+# so the secrets and outputs a host's folder gives the containers can be chowned to it beforehand.
 RUN pip install . -c constraints.txt \
- && useradd --create-home --uid 1000 hetdat \
+ && groupadd --gid 10001 hetdat \
+ && useradd --create-home --uid 10001 --gid 10001 hetdat \
  && mkdir -p /out /secrets \
- && chown hetdat /out /secrets \
+ && chown hetdat:hetdat /out /secrets \
  && chmod 700 /secrets
 
-USER hetdat
+USER 10001:10001
 # Compose files mount the scenario at /scenario (read-only; the examples are also in /app/examples),
 # the run's secrets at /secrets and the outputs at /out.
 # /secrets: what `hetdat secrets` writes for a run (docker-compose.yml); owned by hetdat, 0700, so a

@@ -148,17 +148,20 @@ def test_recorder_service_records_the_compose_run(compose: dict[str, Any]) -> No
     assert args.credentials == f"{SECRETS}/recorder.cred" and f"secrets:{SECRETS}:ro" in rec["volumes"]
 
 
-def test_collect_assembles_the_agents_files_once_they_are_done(compose: dict[str, Any]) -> None:
+def test_collect_receives_the_agents_files_over_the_run_and_assembles_them(compose: dict[str, Any]) -> None:
     collect = compose["services"]["collect"]
     args = build_parser().parse_args(collect["command"])
     assert args.command == "assemble" and args.dir == "/out"
-    agent_out = {build_parser().parse_args(s["command"]).out for s in agents_of(compose).values()}
-    assert agent_out == {"/out/agents"}  # where assemble looks for agent-<id>.npz
+    agents = [build_parser().parse_args(s["command"]) for s in agents_of(compose).values()]
+    assert {a.out for a in agents} == {"/out/agents"}  # where assemble looks for agent-<id>.npz
+    # Every agent sends its files to the collector and waits for it and the recorder before step 0.
+    assert all(a.send_results and a.await_recorder for a in agents)
     assert on_host(args.scenario, collect) == str(ROOT / "examples/paper-filter.toml")
-    assert collect["depends_on"] == {
-        name: {"condition": "service_completed_successfully"} for name in agents_of(compose)
-    }
-    assert "out:/out" in collect["volumes"] and not any("secrets" in v for v in collect["volumes"])
+    # It collects over the run's own session as the user 'collector': up with the router, not after the agents.
+    assert args.run_id == "compose" and args.connect == [f"tcp/router:{PORT}"]
+    assert args.credentials == f"{SECRETS}/collector.cred"
+    assert collect["depends_on"] == {"router": {"condition": "service_healthy"}}
+    assert "out:/out" in collect["volumes"] and f"secrets:{SECRETS}:ro" in collect["volumes"]
 
 
 def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[str, Any]) -> None:
@@ -166,6 +169,7 @@ def test_every_service_runs_the_one_image_and_only_known_commands(compose: dict[
     assert set(services) == {"secrets", "router", "recorder", "collect", *(f"agent-{i}" for i in range(1, 7))}
     for name, svc in services.items():
         assert svc["image"] == "hetdat:latest" and svc["build"] == ".", name
+        assert svc["user"] == compose_mod.SERVICE_USER != "0:0", name  # never root, whoever generated it
         assert all(isinstance(c, str) for c in svc["command"]), name
         if "entrypoint" not in svc:
             build_parser().parse_args(svc["command"])
@@ -183,9 +187,9 @@ def test_every_zenoh_service_runs_zenoh_on_one_worker_as_hetdat_run_does(compose
     from sim.net.processes import ONE_WORKER_ENV
 
     services = compose["services"]
-    for name in ("router", "recorder", *agents_of(compose)):
+    for name in ("router", "recorder", "collect", *agents_of(compose)):
         assert services[name]["environment"] == ONE_WORKER_ENV, name
-    assert "environment" not in services["secrets"] and "environment" not in services["collect"]  # no zenoh there
+    assert "environment" not in services["secrets"]  # no zenoh there
 
 
 def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict[str, Any], tmp_path: Path) -> None:
@@ -214,17 +218,19 @@ def test_the_secrets_service_writes_what_every_other_service_reads(compose: dict
         # The access control is for the run the agents are in, and the agent logs in as itself.
         assert a.run_id == args.run_id and a.scenario == on_host(args.scenario, svc)
         assert _security_of(a).user == name
-        own = f"hetdat/{a.run_id}/agent/{a.id}/**"
-        assert any(r["key_exprs"] == [own] and r["id"] == f"{name}/ingress/put" for r in acl["rules"])
+        own = [f"hetdat/{a.run_id}/agent/{a.id}/**", f"hetdat/{a.run_id}/results/{a.id}"]  # its keys, its results
+        assert any(r["key_exprs"] == own and r["id"] == f"{name}/ingress/put" for r in acl["rules"])
     rec = record.build_parser().parse_args(here(compose["services"]["recorder"]["command"]))
     assert record.security_from_args(rec).user == "recorder" and rec.run == args.run_id
-    assert {s["id"] for s in acl["subjects"]} == {*agents_of(compose), "recorder", "launcher"}
+    assert {s["id"] for s in acl["subjects"]} == {*agents_of(compose), "recorder", "launcher", "collector"}
     assert len(scn.ids) == len(agents_of(compose))
 
 
 def test_the_shipped_file_is_what_hetdat_compose_writes_for_the_papers_example(tmp_path: Path) -> None:
     scn = scenario.load(ROOT / "examples/paper-filter.toml")
-    cfg = compose_mod.ComposeSettings(Path("examples/paper-filter.toml"), build=".", one_shot_secrets=True)
+    cfg = compose_mod.ComposeSettings(
+        Path("examples/paper-filter.toml"), build=".", one_shot_secrets=True, timeout_s=scn.run.timeout_s
+    )
     (path,) = compose_mod.write_compose(scn, compose_mod.single_host(scn), tmp_path, cfg).values()
     # Regenerate it with: hetdat compose examples/paper-filter.toml --one-shot-secrets --build . --out .
     assert path.read_text() == COMPOSE.read_text()
@@ -242,7 +248,10 @@ def test_dockerfile_installs_the_project_with_hetdat_as_entrypoint() -> None:
     assert any(kw == "RUN" and "pip install . -c constraints.txt" in rest for kw, rest in instructions)
     assert keywords.index("COPY") < keywords.index("RUN") < keywords.index("ENTRYPOINT")
     # The secrets volume starts owned by the image's user, private (hetdat secrets writes into it).
-    assert "chown hetdat /out /secrets" in logical and "chmod 700 /secrets" in logical
+    assert "chown hetdat:hetdat /out /secrets" in logical and "chmod 700 /secrets" in logical
+    # An unprivileged user of the fixed uid every generated service runs as.
+    uid = compose_mod.SERVICE_UID
+    assert f"--uid {uid} --gid {uid} hetdat" in logical and ["USER", f"{uid}:{uid}"] in instructions
     ignored = (ROOT / ".dockerignore").read_text().split()
     for needed in ("pyproject.toml", "constraints.txt", "agents", "sim", "router", "examples"):
         assert needed not in ignored and (ROOT / needed).exists()

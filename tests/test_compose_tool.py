@@ -9,6 +9,7 @@ running multi-host test.
 from __future__ import annotations
 
 import json
+import os
 import stat
 from pathlib import Path
 from typing import Any
@@ -103,7 +104,14 @@ def test_three_hosts_each_with_only_its_own_agents_and_credentials(
     out = tmp_path / "deploy"
     sets = ["--set", "run.T=8"]
     assert main(["compose", str(team), *sets, "--hosts", str(tmp_path / "hosts.toml"), "--out", str(out)]) == 0
-    assert "start lab1 first" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "start lab1 first" in said
+    # The port to open, the other hosts' outbound need and the start window, printed and in every header.
+    needs = ["Open TCP port 7500 on the router's host (lab1)", "outbound TCP to 10.1.2.3:7500",
+             "run.timeout_s = 10 s"]  # fmt: skip
+    assert all(n in said for n in needs)
+    run_id = next(line.split("'")[1] for line in said.splitlines() if line.startswith("run id "))
+    assert run_id.startswith("compose-") and len(run_id) == len("compose-") + 8
     assert sorted(p.name for p in out.iterdir()) == ["lab1", "lab2", "lab3"]  # the full secrets folder is gone
     scn = scenario.load(team, ["run.T=8"])
     placed = {"lab1": [], "lab2": [10, 11, 12], "lab3": [20, 21]}
@@ -115,7 +123,10 @@ def test_three_hosts_each_with_only_its_own_agents_and_credentials(
         assert sorted(agents) == [f"agent-{i}" for i in ids]
         # Only this host's agents' credentials, and on the router's host the router's and recorder's files.
         own = {f"agent-{i}.cred" for i in ids}
-        assert secrets_of(folder) == (own | {"users", "acl.json5", "recorder.cred"} if host == "lab1" else own)
+        services_of_router = {"users", "acl.json5", "recorder.cred", "collector.cred"}
+        assert secrets_of(folder) == (own | services_of_router if host == "lab1" else own)
+        header = " ".join(ln[2:] for ln in (folder / "docker-compose.yml").read_text().splitlines() if ln[:1] == "#")
+        assert all(n in header for n in needs), host
         assert stat.S_IMODE((folder / "secrets").stat().st_mode) == 0o700
         assert {stat.S_IMODE(p.stat().st_mode) for p in (folder / "secrets").iterdir()} == {0o600}
         for name, svc in agents.items():
@@ -123,14 +134,15 @@ def test_three_hosts_each_with_only_its_own_agents_and_credentials(
             assert args.command == "agent" and f"agent-{args.id}" == name
             # The router is on another host: reached by its address and published port.
             assert args.connect == ["tcp/10.1.2.3:7500"] and "depends_on" not in svc
-            assert args.run_id == "compose" and args.out == "/out/agents" and args.overrides == ["run.T=8"]
+            assert args.run_id == run_id and args.out == "/out/agents" and args.overrides == ["run.T=8"]
+            assert args.send_results and args.await_recorder
             # The scenario is mounted from the host's folder, and is the user's scenario with its file.
             assert "./scenario:/scenario:ro" in svc["volumes"] and "./out:/out" in svc["volumes"]
             assert scenario.load(on_host(args.scenario, svc, folder), args.overrides) == scn
             cred = Path(on_host(args.credentials, svc, folder))
             assert cred.is_file() and read_credential(cred).user == name
             users.add(read_credential(cred).user)
-            assert svc["user"] and svc["image"] == "hetdat:latest" and "build" not in svc
+            assert svc["user"] == compose.SERVICE_USER and svc["image"] == "hetdat:latest" and "build" not in svc
         if host != "lab1":
             assert set(services) == set(agents)  # no router, recorder or collect off the router's host
     router_host = out / "lab1"
@@ -145,14 +157,16 @@ def test_three_hosts_each_with_only_its_own_agents_and_credentials(
     acl = json.loads((router_host / "secrets" / "acl.json5").read_text())
     assert {s["id"] for s in acl["subjects"]} >= users | {"recorder"}
     rec = record.build_parser().parse_args(services["recorder"]["command"])
-    assert rec.connect == ["tcp/router:7500"] and rec.agents == 5 and rec.run == "compose"
+    assert rec.connect == ["tcp/router:7500"] and rec.agents == 5 and rec.run == run_id
     assert read_credential(Path(on_host(rec.credentials, services["recorder"], router_host))).user == "recorder"
     collect = services["collect"]
     c = build_parser().parse_args(collect["command"])
     assert c.command == "assemble" and c.dir == "/out" and c.overrides == ["run.T=8"]
     assert scenario.load(on_host(c.scenario, collect, router_host), c.overrides) == scn
-    # Its agents are on other hosts: collect waits for their files to be copied, run by hand.
-    assert collect["profiles"] == ["collect"] and "depends_on" not in collect
+    # Its agents are on other hosts: their files come over the run's session, nobody copies them.
+    assert c.connect == ["tcp/router:7500"] and c.run_id == run_id and "profiles" not in collect
+    assert read_credential(Path(on_host(c.credentials, collect, router_host))).user == "collector"
+    assert collect["depends_on"] == {"router": {"condition": "service_healthy"}}
     assert (router_host / "scenario" / "data" / "delays.csv").is_file()
 
 
@@ -163,17 +177,36 @@ def test_one_host_for_the_papers_example_with_generated_secrets(tmp_path: Path) 
     services = read(out / "docker-compose.yml")
     scn = scenario.load(filt)
     assert set(services) == {"router", "recorder", "collect", *(f"agent-{i}" for i in scn.ids)}
-    assert secrets_of(out) == {f"agent-{i}.cred" for i in scn.ids} | {"users", "acl.json5", "recorder.cred"}
+    assert secrets_of(out) == {f"agent-{i}.cred" for i in scn.ids} | {
+        "users",
+        "acl.json5",
+        "recorder.cred",
+        "collector.cred",
+    }
     for i in scn.ids:
         svc = services[f"agent-{i}"]
         args = build_parser().parse_args(svc["command"])
         assert args.connect == ["tcp/router:7600"] and args.run_id == "lab-run"
         assert svc["depends_on"] == {"router": {"condition": "service_healthy"}}
         assert read_credential(Path(on_host(args.credentials, svc, out))).user == f"agent-{i}"
-    # Every agent is here: collect runs once all have finished.
-    assert set(services["collect"]["depends_on"]) == {f"agent-{i}" for i in scn.ids}
+    # collect is up with the router: the agents wait for it, and send it their files at their end.
+    assert services["collect"]["depends_on"] == {"router": {"condition": "service_healthy"}}
     assert (out / "scenario" / "paper-filter.toml").read_text() == filt.read_text()
     assert (out / "out" / "agents").is_dir()
+
+
+def test_each_deployment_has_its_own_run_id(team: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ids = []
+    for n in range(2):
+        assert main(["compose", str(team), "--out", str(tmp_path / str(n))]) == 0
+        ids.append(build_parser().parse_args(read(tmp_path / str(n) / "docker-compose.yml")["agent-10"]["command"]))
+    assert ids[0].run_id != ids[1].run_id and all(a.run_id.startswith("compose-") for a in ids)
+    said = capsys.readouterr().out
+    owners = {(p.stat().st_uid, p.stat().st_gid) for p in (tmp_path / "0" / "secrets").iterdir()}
+    if os.geteuid() == 0:  # generated as root: given to the services' unprivileged user
+        assert owners == {(compose.SERVICE_UID, compose.SERVICE_UID)} and "chown" not in said
+    else:  # the user is told what to chown
+        assert owners == {(os.getuid(), os.getgid())} and "sudo chown -R 10001:10001 secrets out" in said
 
 
 def test_a_second_compose_replaces_the_secrets_and_leaves_none_behind(team: Path, tmp_path: Path) -> None:

@@ -41,8 +41,12 @@ publishes no filter; under Algorithm 2 it subscribes to their ``filter`` only.
 
 Start barrier: no agent takes step 0 before the tokens of every agent of the run
 are alive (a token is declared after its agent's subscriptions, so seeing it
-means the agent hears what is published). An agent still missing after
-``timeout_s`` is named in the error.
+means the agent hears what is published), and, when asked to
+(``await_recorder``, ``send_results``), the recorder's and the collector's
+tokens (declared once they are subscribed: the recording misses no step, the
+results have somewhere to go). Whoever is still missing after ``timeout_s`` is
+named in the error. At its end, with ``send_results``, the agent sends its
+written files to the collector (:mod:`agents.node.results_out`).
 
 Neighbour data enters only through the agent's :class:`~agents.node.receiver.Receiver`,
 which decodes and checks every delivery and knows, from the channel model of
@@ -81,6 +85,7 @@ from agents.node.liveliness import Liveliness
 from agents.node.lockstep import Lockstep
 from agents.node.realtime import Realtime, agree_epoch
 from agents.node.realtime_receiver import receiver_for
+from agents.node.results_out import send_results
 from agents.node.settings import NodeSettings
 from agents.node.startline import up_line
 from agents.node.stepprofile import StepProfile, enabled
@@ -90,6 +95,7 @@ from agents.transport.interface import Delivery, Inbox, Transport
 from agents.transport.session import zenoh_config
 from agents.transport.zenoh_transport import ZenohTransport
 from agents.wire import messages as wire
+from agents.wire import results as results_wire
 
 
 @dataclass(frozen=True)
@@ -246,6 +252,10 @@ class Node:
             self._write(status, detail)
             raise
         path = self._write(status, detail)
+        if settings.send_results and settings.out_dir is not None:
+            step, t = self.stepper.k, self.stepper.t
+            send_results(self.transport, settings.run_id, self.spec.id, settings.out_dir, step, t,
+                         settings.timeout_s, self.say)  # fmt: skip
         if record.write_error is not None and path is None:
             after = f" (after: {detail})" if detail else ""
             status, detail = wire.ERROR, f"agent {self.spec.id}: {record.write_error}{after}"
@@ -280,21 +290,27 @@ class Node:
         start = time.monotonic()
         seen: set[int] = set()
         up: set[int] = set()
+        services = barrier_services(settings)  # the recorder's, the collector's token: each asked for until seen
 
         def tokens() -> Inbox | None:
             alive = self.transport.alive(wire.alive_key(run, "*"))
             up.clear()
             up.update(j for k, j in expected.items() if k in alive)
             seen.update(up)
-            return None if len(up) == len(expected) else self.status_inbox
+            for name, k in list(services.items()):
+                if k in self.transport.alive(k):
+                    del services[name]
+            return None if len(up) == len(expected) and not services else self.status_inbox
 
         def no_tokens() -> None:
             if self.liveliness.router_check("start barrier"):
                 return
             never, gone = sorted(set(settings.all_ids) - seen), sorted(seen - up)
             left = f"; agent(s) {few_ids(gone)} came up and left" if gone else ""
+            missing = [f"agent(s) {few_ids(never)}"] if never or gone else []
+            missing += [f"the {name} ({k})" for name, k in services.items()]
             raise NeighbourTimeout(
-                f"agent {self.spec.id}: start barrier: agent(s) {few_ids(never)} did not come up within "
+                f"agent {self.spec.id}: start barrier: {' and '.join(missing) or 'nobody'} did not come up within "
                 f"{settings.timeout_s:g} s (run {run!r}){left}"
             )
 
@@ -467,6 +483,16 @@ class Node:
         if msg.state == wire.ERROR and self.stepper.k < settings.n_steps:
             detail = f": {msg.detail}" if msg.detail else ""
             raise NodeError(f"agent {self.spec.id}: agent {who} reported {msg.state} at step {msg.step}{detail}")
+
+
+def barrier_services(settings: NodeSettings) -> dict[str, str]:
+    """The tokens besides the agents' the start barrier waits for: the recorder's, the collector's (by name)."""
+    out = {}
+    if settings.await_recorder:
+        out["recorder"] = results_wire.recorder_key(settings.run_id)
+    if settings.send_results:
+        out["collector"] = results_wire.collector_key(settings.run_id)
+    return out
 
 
 def agent_zenoh_config(settings: NodeSettings) -> Any:

@@ -65,6 +65,12 @@ class NodeSettings:
         Realtime: the largest ``|clock_skew|`` and ``jitter`` of any agent of the run;
         a neighbour's step further ahead of this agent's clock than they allow is
         implausible (:meth:`agents.node.receiver.Receiver.set_clock`).
+    await_recorder : bool
+        The start barrier also waits for the live recorder's token (it is subscribed, so it
+        misses no step): a deployment whose recorder is not started before the agents.
+    send_results : bool
+        At its end the agent sends its files to the run's collector
+        (:mod:`agents.node.results_out`); the start barrier then waits for the collector's token too.
     """
 
     run_id: str
@@ -88,6 +94,8 @@ class NodeSettings:
     rejoin: bool = False
     max_clock_skew: float = 0.0
     max_jitter_s: float = 0.0
+    await_recorder: bool = False
+    send_results: bool = False
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""

@@ -70,6 +70,16 @@ def _add_assemble(sub: Subparsers) -> None:
     )
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="first collect the agents' files of run --run over Zenoh (agents started with --send-results), "
+        "until every agent has finished or been lost; then assemble",
+    )
+    p.add_argument("--run", dest="run_id", default=None, help="with --connect: the run id to collect")
+    add_security_args(p, credentials=True, users=False)
     p.set_defaults(func=lazy("sim.net.commands", "assemble_command"))
 
 
@@ -96,6 +106,17 @@ def _add_agent(sub: Subparsers) -> None:
         action="store_true",
         help="come back into a realtime run under way (after this agent was lost): resume from its last "
         "sample in its --out folder, on the run's clock; its neighbours take it back",
+    )
+    p.add_argument(
+        "--await-recorder",
+        action="store_true",
+        help="take step 0 only once the run's live recorder is subscribed (within run.timeout_s)",
+    )
+    p.add_argument(
+        "--send-results",
+        action="store_true",
+        help="at the end send this agent's files to the run's collector (hetdat assemble --connect); "
+        "step 0 waits for the collector too",
     )
     add_security_args(p, credentials=True, users=True)
     p.set_defaults(func=lazy("sim.net.commands", "agent_command"))
@@ -130,7 +151,12 @@ def _add_compose(sub: Subparsers) -> None:
         "--hosts", default=None, metavar="FILE", help="TOML: router = HOST, address = ADDR, [hosts] HOST = [ids]"
     )
     p.add_argument("--out", default=None, help="folder for the compose file(s) (default: out/<scenario name>-compose)")
-    p.add_argument("--run", dest="run_id", default="compose", help="run id of the deployment (default compose)")
+    p.add_argument(
+        "--run",
+        dest="run_id",
+        default=None,
+        help="run id of the deployment (default: a fresh compose-<hex>; 'compose' with --one-shot-secrets)",
+    )
     p.add_argument("--image", default="hetdat:latest", help="the image every service runs (default hetdat:latest)")
     p.add_argument("--port", type=int, default=7447, help="the router's port, published on its host (default 7447)")
     p.add_argument("--build", default=None, metavar="CONTEXT", help="also a build: CONTEXT for the image")

@@ -66,7 +66,13 @@ def agent_command(args: argparse.Namespace) -> int:
                 f"--rejoin: no earlier file of agent {args.id} in --out {args.out!r}: give the folder it wrote to"
             )
         settings = dataclasses.replace(settings, rejoin=True)
-    return node.main(spec, settings)
+    wants = {
+        "await_recorder": getattr(args, "await_recorder", False),
+        "send_results": getattr(args, "send_results", False),
+    }
+    if wants["send_results"] and args.out is None:
+        raise ScenarioError("--send-results: give --out FOLDER, where the agent writes the files it sends")
+    return node.main(spec, dataclasses.replace(settings, **wants))
 
 
 def security_of(args: argparse.Namespace) -> Security | None:
@@ -108,6 +114,10 @@ def assemble_command(args: argparse.Namespace) -> int:
     run`` when it starts), or from ``--scenario`` and ``--set`` for agents started by
     hand. What no agent file covers is NaN, the run is marked incomplete, and the
     metrics are those of what was run. Exit 0 for a complete run, 1 otherwise.
+
+    With ``--connect`` (and ``--run``, ``--credentials``) it first collects the agents'
+    files over the run's Zenoh session (:mod:`sim.net.collect`), until every agent has
+    finished or been lost; what it counted is the summary's ``faults.results_channel``.
     """
     from sim.results.outputs import write_outputs
     from sim.results.summary import show_summary, summary
@@ -124,6 +134,10 @@ def assemble_command(args: argparse.Namespace) -> int:
             raise ScenarioError(f"{manifest}: not a run manifest ({exc}); give --scenario FILE") from None
     else:
         raise ScenarioError(f"{args.dir}: no {RUN_MANIFEST} here; give --scenario FILE (and --set) for this run")
+    collected = None
+    if args.connect:
+        scn = load(scenario, overrides)
+        collected = _collect(args, scn, out_dir / "agents")
     agent_dir = out_dir / "agents" if (out_dir / "agents").is_dir() else out_dir
     if not agent_ids(agent_dir):
         raise ScenarioError(f"{agent_dir}: no agent-<id>.npz files (or parts) to assemble")
@@ -137,9 +151,46 @@ def assemble_command(args: argparse.Namespace) -> int:
     summ["warnings"] = [*summ.get("warnings", []), *notes]
     if len(walls) < len(scn.agents):
         summ["warnings"].append(f"assembled from {len(walls)} of {len(scn.agents)} agent files")
+    if collected is not None:
+        summ.setdefault("faults", {})["results_channel"] = collected
+        summ["warnings"] += collect_warnings(collected)
     write_outputs(out_dir, scn, res, summ, figure=not args.no_figure)
     show_summary(summ, out_dir, figure=not args.no_figure, as_json=args.json)
     return 1 if not summ["complete"] or summ["metrics"]["diverged"] else 0  # a diverged run is no result
+
+
+def _collect(args: argparse.Namespace, scn: Any, agent_dir: Path) -> dict[str, Any]:
+    """``hetdat assemble --connect``: the agents' files over Zenoh first (:func:`sim.net.collect.collect`)."""
+    import sys
+
+    from sim.net.collect import CollectSettings, collect
+
+    if args.run_id is None:
+        raise ScenarioError("--connect: give --run RUN, the run id the agents were started with")
+    check_run_id(args.run_id, "--run")
+    connect = tuple(check_endpoint(e, "--connect") for e in args.connect)
+    cfg = CollectSettings(args.run_id, connect, agent_dir, scn.ids, scn.run.timeout_s, security_of(args))
+    stop = threading.Event()
+    previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
+    try:
+        agent_dir.mkdir(parents=True, exist_ok=True)
+        return collect(cfg, stop, lambda line: print(line, file=sys.stderr, flush=True))
+    except OSError as exc:
+        raise ScenarioError(f"--connect: {exc}") from None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def collect_warnings(stats: dict[str, Any]) -> list[str]:
+    """The summary's warnings of a collected run: agents lost or missing, chunks refused."""
+    out = [f"collect: agent {i} lost ({why}); its file is only on its own host" for i, why in stats["lost"].items()]
+    if stats["missing"]:
+        out.append(f"collect: stopped before the files of agent(s) {stats['missing']} came")
+    if stats["rejected_total"]:
+        why = ", ".join(f"{n} {k}" for k, n in stats["rejected"].items())
+        out.append(f"collect: {stats['rejected_total']} result chunk(s) refused ({why})")
+    return out
 
 
 def run_command(args: argparse.Namespace) -> int:

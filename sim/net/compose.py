@@ -7,8 +7,12 @@ copied to its host as it is:
     The services of that host, all from the one image (``--image``, the
     Dockerfile's): on the router's host the ``router`` (its port published on
     the host, a healthcheck), the ``recorder`` and ``collect`` (``hetdat
-    assemble`` on the run's agent files); on every host one ``agent-<id>``
-    service per agent placed there.
+    assemble --connect``: it receives every agent's files over the run's own
+    Zenoh session, :mod:`sim.net.collect`, says when every agent has finished
+    or been lost, then assembles); on every host one ``agent-<id>`` service per
+    agent placed there, which takes step 0 only once the recorder and the
+    collector are subscribed and sends its files to the collector at its end.
+    The header says which port to open and the start window (``run.timeout_s``).
 ``scenario/``
     A copy of the scenario file (and of any file it names, e.g. an empirical
     delay's samples), mounted read-only at ``/scenario``: the image holds no
@@ -16,17 +20,20 @@ copied to its host as it is:
 ``secrets/`` (0700)
     Only what that host's processes need, written now with fresh passwords
     (:func:`sim.net.credentials.write_secrets`, the same as ``hetdat secrets``):
-    the router's users file and access control and the recorder's credentials on
-    the router's host, each agent's own credentials on its own host and nowhere
-    else. Mounted read-only at ``/secrets``.
+    the router's users file and access control and the recorder's and the
+    collector's credentials on the router's host, each agent's own credentials
+    on its own host and nowhere else. Mounted read-only at ``/secrets``.
 ``out/``
-    Mounted at ``/out``: the agents write ``out/agents/agent-<id>.npz``, the
-    recorder ``out/recording/``, ``collect`` the run's ``summary.json``,
+    Mounted at ``/out``: the agents write ``out/agents/agent-<id>.npz`` on their
+    own host, the recorder ``out/recording/``, ``collect`` every agent's file into
+    the router host's ``out/agents/`` and the run's ``summary.json``,
     ``trajectory.npz`` and figures into ``out/``.
 
-The containers run as the user who ran ``hetdat compose`` (``user: uid:gid``), so
-they can read the 0600 secrets and write ``out/`` of the folder that user owns; on
-another host, copy the folder as that user (or ``chown -R`` it to that uid).
+Every deployment has its own run id (``compose-<hex>``, or ``--run``), so two
+deployments never share keys; its passwords are fresh. The containers run as the
+image's unprivileged user (uid :data:`SERVICE_UID`, ``user:`` in every service),
+never as root: ``secrets/`` and ``out/`` must be owned by that uid. Run as root,
+``hetdat compose`` gives them to it; otherwise it says what to ``chown``.
 
 The hosts file is TOML::
 
@@ -54,13 +61,15 @@ import json
 import os
 import re
 import shutil
+import textwrap
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from secrets import token_hex
 from typing import Any
 
-from sim.net.credentials import RECORDER_USER, agent_user, write_secrets
+from sim.net.credentials import COLLECTOR_USER, RECORDER_USER, agent_user, write_secrets
 from sim.net.options import check_run_id
 from sim.net.processes import ONE_WORKER_ENV
 from sim.results.paths import default_out
@@ -72,7 +81,9 @@ from sim.scenario.runconfig import require_step
 COMPOSE_NAME = "docker-compose.yml"
 IMAGE = "hetdat:latest"
 PORT = 7447
-RUN_ID = "compose"
+RUN_ID = "compose"  # the shipped single-host file's (its one router meets no other deployment)
+SERVICE_UID = 10001  # the Dockerfile's user 'hetdat': every service runs as it, never as root
+SERVICE_USER = f"{SERVICE_UID}:{SERVICE_UID}"
 SCENARIO_DIR = "/scenario"
 SECRETS_DIR = "/secrets"
 OUT_DIR = "/out"
@@ -184,7 +195,8 @@ class ComposeSettings:
     image: str = IMAGE
     build: str | None = None
     one_shot_secrets: bool = False
-    user: str | None = None
+    user: str | None = SERVICE_USER
+    timeout_s: float = 10.0
 
 
 def host_services(scn: Scenario, place: Placement, host: str, cfg: ComposeSettings) -> dict[str, Any]:
@@ -237,6 +249,9 @@ def host_services(scn: Scenario, place: Placement, host: str, cfg: ComposeSettin
                 f"{OUT_DIR}/agents",
                 "--credentials",
                 f"{SECRETS_DIR}/{agent_user(i)}.cred",
+                # Step 0 once the recorder and the collector are subscribed; the files go to the collector.
+                "--await-recorder",
+                "--send-results",
             ],  # fmt: skip
             "volumes": [mounts["out"], mounts["scenario"], mounts["secrets"]],
         }
@@ -263,18 +278,25 @@ def host_services(scn: Scenario, place: Placement, host: str, cfg: ComposeSettin
             "depends_on": {"router": {"condition": "service_healthy"}},
             "volumes": [mounts["out"], mounts["secrets"]],
         }
-        collect: dict[str, Any] = {
-            **_base(cfg, zenoh=False),
-            "command": ["assemble", OUT_DIR, "--scenario", scenario, *sets],
-            "volumes": [mounts["out"], mounts["scenario"]],
+        # The agents' files come over the run's own session (sim/net/collect.py): no copy, on any host.
+        services["collect"] = {
+            **_base(cfg),
+            "command": [
+                "assemble",
+                OUT_DIR,
+                "--scenario",
+                scenario,
+                *sets,
+                "--run",
+                cfg.run_id,
+                "--connect",
+                connect,
+                "--credentials",
+                f"{SECRETS_DIR}/{COLLECTOR_USER}.cred",
+            ],  # fmt: skip
+            "depends_on": {"router": {"condition": "service_healthy"}},
+            "volumes": [mounts["out"], mounts["scenario"], mounts["secrets"]],
         }
-        if len(place.hosts) == 1:
-            # Every agent is here: collect once they have all finished (docker compose run collect otherwise).
-            collect["depends_on"] = {f"agent-{i}": {"condition": "service_completed_successfully"} for i in scn.ids}
-        else:
-            # The other hosts' agent files must be copied into out/agents first: run it by hand.
-            collect["profiles"] = ["collect"]
-        services["collect"] = collect
     doc: dict[str, Any] = {"services": services}
     if cfg.one_shot_secrets:
         doc["volumes"] = {"out": None, "secrets": None}
@@ -341,6 +363,22 @@ def _flat_strings(d: dict[str, Any]) -> bool:
     return bool(d) and all(isinstance(v, str) for v in d.values()) and all(k.isupper() for k in d)
 
 
+def network_lines(place: Placement, cfg: ComposeSettings) -> list[str]:
+    """What the network and the clock need: the router's port to open, the start window."""
+    if len(place.hosts) > 1:
+        lines = [
+            f"Open TCP port {place.port} on the router's host ({place.router}) to the other hosts; they need "
+            f"outbound TCP to {place.address}:{place.port}"
+        ]
+    else:
+        lines = [f"The router's TCP port {place.port} is published on this host (open it to agents from elsewhere)"]
+    lines.append(
+        f"Start window: every agent must be up within run.timeout_s = {cfg.timeout_s:g} s of the first, and the "
+        "recorder and collect with them (the agents wait for both); else the run stops naming who is missing"
+    )
+    return lines
+
+
 def _header(scn: Scenario, place: Placement, host: str, cfg: ComposeSettings) -> str:
     here = ", ".join(f"agent-{i}" for i in place.hosts[host]) or "no agent"
     sets = "".join(f" --set {o}" for o in cfg.overrides)
@@ -352,32 +390,36 @@ def _header(scn: Scenario, place: Placement, host: str, cfg: ComposeSettings) ->
         lines.append(f"# Host {host} of {len(place.hosts)}: {here}{role}.")
     lines.append(f"# The image: docker build -t {cfg.image} . in the hetdat repository (on every host, or push it).")
     lines.append("# The scenario is mounted at /scenario (read-only), not built in: the image runs any team.")
+    lines += [f"# {part}" for line in network_lines(place, cfg) for part in textwrap.wrap(line + ".", 100)]
+    if host == place.router:
+        lines.append(
+            "# collect says when every agent has finished or been lost (docker compose logs -f collect), then\n"
+            "# writes the run's summary.json, trajectory.npz and figure into out/: no file is copied by hand."
+        )
     if cfg.one_shot_secrets:
         lines += [
             "#   docker compose up --build    # agents, recorder and collect stop by themselves; then Ctrl-C",
             "#   docker compose cp collect:/out ./out   # the run's summary.json, trajectory.npz, figures",
             "# The one-shot service 'secrets' writes fresh credentials (0600) into the volume 'secrets' at every",
             "# up; the router admits only those users and its access control lets agent i publish only under",
-            "# hetdat/<run>/agent/<i>/**. Every container runs as the image's user, so on one host the modes do",
-            "# not keep one container from another's file: for several hosts, hetdat compose --hosts FILE gives",
-            "# each host only its own credentials.",
-        ]
-    elif len(place.hosts) == 1:
-        lines += [
-            "#   docker compose up    # agents, recorder and collect stop by themselves; results in ./out",
-            "# secrets/ holds every credential of the run (0600, this user's): the containers run as this user.",
+            "# hetdat/<run>/agent/<i>/** and its results key. Every container runs as the image's user (uid",
+            f"# {SERVICE_UID}), so on one host the modes do not keep one container from another's file: for",
+            "# several hosts, hetdat compose --hosts FILE gives each host only its own credentials.",
         ]
     else:
-        lines += [
-            "# Start the router's host first; every host within run.timeout_s of the first agent (lockstep).",
-            "#   docker compose up",
-            "# secrets/ holds only this host's credentials (0600); the containers run as the uid that owns them.",
-        ]
-        if host == place.router:
+        if len(place.hosts) == 1:
+            lines.append("#   docker compose up    # agents, recorder and collect stop by themselves; results in ./out")
+        else:
             lines += [
-                "# Then copy every host's out/agents/* into this host's out/agents/ and collect:",
-                "#   docker compose --profile collect run --rm collect",
+                "# Start the router's host first, then the others within the start window:",
+                "#   docker compose up    # results in the router host's ./out",
             ]
+        which = "every credential of the run" if len(place.hosts) == 1 else "only this host's credentials"
+        lines += [
+            f"# secrets/ holds {which} (0600). The services run as uid {SERVICE_UID} (the image's user"
+            " 'hetdat'), never root:",
+            f"# secrets/ and out/ must be owned by it: sudo chown -R {SERVICE_USER} secrets out",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -419,7 +461,7 @@ def _host_folder(scn: Scenario, place: Placement, host: str, folder: Path, cfg: 
         stale.unlink()
     names = [agent_user(i) for i in place.hosts[host]]
     if host == place.router:
-        names.append(RECORDER_USER)
+        names += [RECORDER_USER, COLLECTOR_USER]
         _copy_secret(secrets.users, own)
         _copy_secret(secrets.acl, own)
     for name in names:
@@ -476,15 +518,14 @@ def compose_command(args: argparse.Namespace) -> int:
     if args.one_shot_secrets and len(place.hosts) > 1:
         raise ScenarioError("--one-shot-secrets: one host only (each host needs its own credentials); drop --hosts")
     out = Path(args.out) if args.out else default_out(scn.name, "-compose")
-    user = None if args.one_shot_secrets else f"{os.getuid()}:{os.getgid()}"
     cfg = ComposeSettings(
         Path(args.scenario),
         tuple(args.overrides),
-        args.run_id,
+        args.run_id or fresh_run_id(args.one_shot_secrets),
         args.image,
         args.build,
         args.one_shot_secrets,
-        user,
+        timeout_s=scn.run.timeout_s,
     )
     if cfg.one_shot_secrets:
         # The scenario is mounted from where it is, relative to the compose file.
@@ -492,12 +533,34 @@ def compose_command(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, scenario=Path(rel))
     try:
         written = write_compose(scn, place, out, cfg)
+        owned = _own_by_service_user(written, cfg)
     except OSError as exc:
         raise ScenarioError(f"--out {str(out)!r}: cannot write there ({exc.strerror or exc})") from None
     for host, path in written.items():
         agents = ", ".join(map(str, place.hosts[host])) or "none"
         role = " (router, recorder, collect)" if host == place.router else ""
         print(f"wrote {path}: agents {agents}{role}")
+    print(f"run id {cfg.run_id!r}")
+    for line in network_lines(place, cfg):
+        print(line)
+    if not cfg.one_shot_secrets and not owned:
+        print(f"the services run as uid {SERVICE_UID}: on each host, sudo chown -R {SERVICE_USER} secrets out")
     if len(written) > 1:
         print(f"copy each folder to its host, start {place.router} first: docker compose up")
     return 0
+
+
+def fresh_run_id(one_shot: bool = False) -> str:
+    """A deployment's own run id, ``compose-<8 hex>``; the shipped single-host file's fixed :data:`RUN_ID`."""
+    return RUN_ID if one_shot else f"{RUN_ID}-{token_hex(4)}"
+
+
+def _own_by_service_user(written: dict[str, Path], cfg: ComposeSettings) -> bool:
+    """As root, give each folder's ``secrets/`` and ``out/`` to the services' uid; whether that was done."""
+    if cfg.one_shot_secrets or os.geteuid() != 0:
+        return False
+    for path in written.values():
+        for top in (path.parent / "secrets", path.parent / "out"):
+            for p in [top, *top.rglob("*")]:
+                os.chown(p, SERVICE_UID, SERVICE_UID)
+    return True

@@ -1,8 +1,9 @@
 """Credentials and access control of one authenticated run: users, grants, the secrets folder.
 
 :func:`write_secrets` writes, per run, one ``user:password`` credential per agent
-(``agent-<i>``), one for the recorder and one for the launcher's own sessions
-(progress line, recorder wait), the router's users file and its access control
+(``agent-<i>``), one for the recorder, one for the collector of a multi-host run
+(:mod:`sim.net.collect`) and one for the launcher's own sessions (progress line,
+recorder wait), the router's users file and its access control
 (:func:`run_grants`), and with ``tls`` a CA and a certificate per process.
 Passwords travel as file paths on command lines, never as values.
 """
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from agents.wire import messages as wire
+from agents.wire import results as rw
 from sim.net.options import check_run_id
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario
@@ -25,6 +27,7 @@ if TYPE_CHECKING:
 
 RECORDER_USER = "recorder"
 LAUNCHER_USER = "launcher"
+COLLECTOR_USER = "collector"
 ROUTER_NAME = "router"  # a certificate, not a user: the router authenticates others, nobody logs in as it
 
 
@@ -48,7 +51,8 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
     it only those keys. The recorder may subscribe to ``hetdat/<run>/**``,
     watch the ``alive`` tokens and declare its own token; the launcher may
     subscribe to telemetry (the progress line) and look for the recorder's
-    token. Neither may publish.
+    token. Neither may publish. The collector (:mod:`sim.net.collect`) may
+    subscribe to every agent's results key and put only acknowledgements.
 
     Every agent is also told of every subscription within the run (an egress
     ``declare_subscriber`` on ``hetdat/<run>/**``): a declared publisher sends
@@ -71,9 +75,11 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
                 "declare_liveliness_subscriber": (alive,),
                 "liveliness_token": (token,),
             },
-            egress={"put": (f"{root}/**",), "liveliness_token": (alive,)},
+            # The agents' keys only: not the results channel's chunks (megabytes the recorder has no use for).
+            egress={"put": (f"{root}/agent/**",), "liveliness_token": (alive,)},
         )
     )
+    grants.append(_collector_grant(run_id))
     telemetry = wire.key(run_id, "*", "telemetry")
     grants.append(
         Grant(
@@ -86,27 +92,50 @@ def run_grants(scn: Scenario, run_id: str) -> list[Grant]:
 
 
 def _agent_grant(scn: Scenario, run_id: str, i: int) -> Grant:
-    """Agent ``i``'s grant: its own keys out; its neighbours' data, every status and the ``alive`` tokens in."""
+    """Agent ``i``'s grant: its own keys out; its neighbours' data, every status and the ``alive`` tokens in.
+
+    And the results channel (:mod:`agents.wire.results`): a put on its own results key
+    only, its own acknowledgements in, and a look for the recorder's and collector's tokens.
+    """
     from router.security import Grant
 
     root = f"{wire.KEY_ROOT}/{run_id}"
     status = wire.key(run_id, "*", "status")
     alive = wire.alive_key(run_id, "*")
     data = tuple(wire.key(run_id, j, data_channel(scn.algorithm)) for j in scn.agent(i).neighbours)
+    services = (rw.recorder_key(run_id), rw.collector_key(run_id))
+    ack = rw.ack_key(run_id, i)
     return Grant(
         agent_user(i),
         ingress={
-            "put": (wire.key(run_id, i, "**"),),
-            "declare_subscriber": (*data, status),
+            "put": (wire.key(run_id, i, "**"), rw.results_key(run_id, i)),
+            "declare_subscriber": (*data, status, ack),
             "liveliness_token": (wire.alive_key(run_id, i),),
-            "liveliness_query": (alive,),
+            "liveliness_query": (alive, *services),
             "declare_liveliness_subscriber": (alive,),  # agent loss: a dead agent's token goes
         },
         egress={
-            "put": (*data, status),
+            "put": (*data, status, ack),
             "declare_subscriber": (f"{root}/**",),
-            "liveliness_token": (alive,),
+            "liveliness_token": (alive, *services),
         },
+    )
+
+
+def _collector_grant(run_id: str) -> Grant:
+    """The collector's grant: every agent's results in, acknowledgements out, the ``alive`` tokens watched."""
+    from router.security import Grant
+
+    results, acks, alive = rw.results_key(run_id, "*"), rw.ack_key(run_id, "*"), wire.alive_key(run_id, "*")
+    return Grant(
+        COLLECTOR_USER,
+        ingress={
+            "declare_subscriber": (results,),
+            "put": (acks,),
+            "declare_liveliness_subscriber": (alive,),
+            "liveliness_token": (rw.collector_key(run_id),),
+        },
+        egress={"put": (results,), "declare_subscriber": (acks,), "liveliness_token": (alive,)},
     )
 
 

@@ -44,6 +44,7 @@ from agents.node.endings import stop_on_signals
 from agents.transport.session import Security, zenoh_config
 from agents.transport.zenoh_transport import LinkWatch
 from agents.wire import messages as msg
+from agents.wire.results import recorder_key
 from router.security import SecurityError, add_security_args, security_from_args
 from sim.record import EXIT_BAD_INPUT
 from sim.record.disk import DiskBudget, Ending, empty_stats, reason, write_failure, write_json
@@ -410,8 +411,12 @@ class LiveSettings:
 
 
 def recorder_token_key(run: str) -> str:
-    """Return the key of the token the live recorder holds once subscribed: ``hetdat/<run>/recorder/alive``."""
-    return f"{msg.KEY_ROOT}/{run}/recorder/alive"
+    """Return the key of the token the live recorder holds once subscribed: ``hetdat/<run>/recorder/alive``.
+
+    Agents started with ``--await-recorder`` wait for it at their start barrier
+    (:func:`agents.wire.results.recorder_key`, the same key).
+    """
+    return recorder_key(run)
 
 
 def live(settings: LiveSettings, stop: threading.Event | None = None) -> int:
