@@ -20,10 +20,12 @@ the collector's counts (``collect.json`` beside it).
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import threading
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,6 +145,9 @@ class Collector:
         """Check the files as a local agent file is read, in a private folder; then move each into place atomically."""
         staging = self.agent_dir / f".incoming-{agent}"
         shutil.rmtree(staging, ignore_errors=True)
+        bad = [n for n, raw in files.items() if n.endswith(".npz") and not zipfile.is_zipfile(io.BytesIO(raw))]
+        if bad:
+            raise ValueError(f"{bad[0]} is not an .npz file")
         try:
             for name, raw in files.items():
                 write_atomic(staging / name, raw, parents=True)
@@ -153,8 +158,9 @@ class Collector:
                 raise ValueError("its end record is not one")
             for name, raw in files.items():
                 write_atomic(self.agent_dir / name, raw, parents=True)
-        except (OSError, TypeError) as exc:
-            raise ValueError(str(exc)) from None
+        except (OSError, TypeError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            # BadZipFile: the local reader lets a corrupt .npz through (agents/wire/agentfile.py catches no zip error).
+            raise ValueError(f"not a readable file of agent {agent} ({exc})") from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
