@@ -38,7 +38,7 @@ from router.security import (
 )
 from sim.cli import main as cli_main
 from sim.net.cmdline import node_settings
-from sim.net.credentials import LAUNCHER_USER, RECORDER_USER, agent_user, write_secrets
+from sim.net.credentials import COLLECTOR_USER, LAUNCHER_USER, RECORDER_USER, agent_user, write_secrets
 from sim.net.launch import launch
 from sim.net.ports import free_port
 from sim.net.processes import Child, RunHandle, spawn, stop_children
@@ -66,7 +66,7 @@ def test_credentials_and_secrets_are_private_and_distinct(tmp_path: Path) -> Non
     files = [sec.users, sec.acl, *sec.credentials.values()]
     for f in files:
         assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
-    users = {agent_user(i) for i in scn.ids} | {RECORDER_USER, LAUNCHER_USER}
+    users = {agent_user(i) for i in scn.ids} | {RECORDER_USER, LAUNCHER_USER, COLLECTOR_USER}
     assert set(sec.credentials) == users
     creds = {u: read_credential(p) for u, p in sec.credentials.items()}
     assert {c.user for c in creds.values()} == users
