@@ -33,7 +33,8 @@ from tests.test_compose import on_host, parse_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 TEAM = ROOT / "tests" / "data" / "arm-team.toml"
-SETS = ["run.dt=2.5e-4", "run.T=0.05", "run.tail_from=0.025", "run.mode=lockstep"]
+# A start window long enough for a loaded machine: the agents wait in it for the recorder and collect.
+SETS = ["run.dt=2.5e-4", "run.T=0.05", "run.tail_from=0.025", "run.mode=lockstep", "run.timeout_s=60"]
 ADDRESS, PORT = "10.9.8.7", 7447  # what the files say; the test's router is 127.0.0.1 on a free port
 HOSTS = f"""
 router = "hub"
@@ -103,14 +104,19 @@ def test_three_hosts_as_local_processes_collect_the_run_that_hetdat_sim_computes
     }
     hub = deploy / "hub"
     logs = [deploy / h / f"{n}.log" for h, svcs in hosts.items() for n in svcs]
-    # As compose orders it: the router first (the others depend on its health), then everything at once.
+    # The router first (the others depend on its health); then the agents, and only once they are all
+    # connected the recorder and collect (compose orders nothing among them): the agents must wait for both.
     router = start(procs, "router", hosts["hub"]["router"], hub, port)
     wait_for("the router", lambda: "listening on" in (hub / "router.log").read_text(), 30, logs)
     started = {}
     for host, services in hosts.items():
         for name, svc in services.items():
-            if name != "router":
+            if name.startswith("agent-"):
                 started[(host, name)] = start(procs, name, svc, deploy / host, port)
+    connected = lambda: (hub / "router.log").read_text().count("] connected: client") >= 8  # noqa: E731
+    wait_for("the agents' sessions", connected, 120, logs)
+    for name in ("recorder", "collect"):
+        started[("hub", name)] = start(procs, name, hosts["hub"][name], hub, port)
     collect = started[("hub", "collect")]
     wait_for("collect", lambda: collect.poll() is not None, 240, logs)
     for (host, name), p in started.items():
