@@ -7,6 +7,7 @@ collector directly. Nothing it refuses is ever written, and every refusal is cou
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import threading
 from collections.abc import Iterator
@@ -39,11 +40,13 @@ def agent_file(folder: Path, i: int, n: int = 4000, who: int | None = None) -> P
 class Served:
     """A collector on the bus: it takes every chunk, acknowledges it (unless ``ack`` is off) and holds its token."""
 
-    def __init__(self, bus: MemoryBus, agent_dir: Path, ack: bool = True) -> None:
-        self.t = bus.transport()
-        self.c = Collector(IDS, RUN, agent_dir, 10.0, say=lambda line: None)
-        self.inbox = self.t.subscribe(rw.results_key(RUN, "*"))
-        self.t.declare_token(rw.collector_key(RUN))
+    def __init__(
+        self, bus: MemoryBus, agent_dir: Path, ack: bool = True, ids: tuple[int, ...] = IDS, run: str = RUN
+    ) -> None:
+        self.t, self.run = bus.transport(), run
+        self.c = Collector(ids, run, agent_dir, 10.0, say=lambda line: None)
+        self.inbox = self.t.subscribe(rw.results_key(run, "*"))
+        self.t.declare_token(rw.collector_key(run))
         self.ack, self.stop = ack, threading.Event()
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
@@ -55,7 +58,7 @@ class Served:
                 continue
             out = self.c.on_chunk(d.key, d.payload)
             if out is not None and self.ack:
-                self.t.publish(rw.ack_key(RUN, out[0]), out[1])
+                self.t.publish(rw.ack_key(self.run, out[0]), out[1])
 
     def close(self) -> None:
         self.stop.set()
@@ -229,3 +232,44 @@ def test_the_access_control_gives_each_agent_only_its_own_results_key(tmp_path: 
         assert permitted(acl, "agent-3", "ingress", "liveliness_query", key) and permitted(
             acl, who, "ingress", "liveliness_token", key
         )
+
+
+SHORT = ["run.T=0.02", "run.tail_from=0.01"]
+
+
+def test_agents_wait_for_the_recorder_and_collector_and_a_missing_one_is_named(tmp_path: Path) -> None:
+    from sim.net.cmdline import node_settings
+    from tests.equivalence import run_memory_nodes
+
+    scn = load(ROOT / "examples" / "paper-filter.toml", SHORT)
+    base = node_settings(scn, "eq", out_dir=str(tmp_path / "a"))
+    settings = dataclasses.replace(base, await_recorder=True, send_results=True, timeout_s=0.5)
+    bus = MemoryBus()
+    bus.transport().declare_token(rw.recorder_key("eq"))  # a recorder, but no collector
+    outcomes = run_memory_nodes(scn, tmp_path, settings, bus)
+    assert {o.status for o in outcomes.values()} == {"error"} and {o.steps_done for o in outcomes.values()} == {0}
+    detail = outcomes[1].detail
+    assert "start barrier: the collector (hetdat/eq/collector/alive) did not come up within 0.5 s" in detail
+    assert "recorder" not in detail and "agent(s)" not in detail
+
+
+def test_a_run_on_the_memory_bus_is_collected_whole_and_equals_the_engine(tmp_path: Path) -> None:
+    from sim.engine.batch import simulate
+    from sim.net.assemble import assemble
+    from sim.net.cmdline import node_settings
+    from tests.equivalence import max_state_diff, run_memory_nodes
+
+    scn = load(ROOT / "examples" / "paper-filter.toml", SHORT)
+    own, collected = tmp_path / "own", tmp_path / "collected"
+    settings = dataclasses.replace(node_settings(scn, "eq", out_dir=str(own)), await_recorder=True, send_results=True)
+    bus = MemoryBus()
+    bus.transport().declare_token(rw.recorder_key("eq"))
+    served = Served(bus, collected, ids=scn.ids, run="eq")
+    try:
+        outcomes = run_memory_nodes(scn, tmp_path, settings, bus)
+    finally:
+        served.close()
+    assert {o.status for o in outcomes.values()} == {"done"} and served.c.finished()
+    assert sorted(p.name for p in collected.iterdir()) == sorted(p.name for p in own.iterdir())
+    res, _ = assemble(scn, collected, 0.0)
+    assert max_state_diff(res, simulate(scn)) == 0.0
