@@ -212,3 +212,8 @@ def test_a_tampered_agent_file_is_named_and_its_run_read_from_the_samples(
 
     degraded, notes = degradation(scn, res.complete, extra["faults"])
     assert note in notes and not degraded  # named; the run's samples are what they were
+
+
+def test_an_agent_file_that_is_not_a_zip_reads_as_missing(tmp_path: Path) -> None:
+    (tmp_path / "agent-3.npz").write_bytes(b"PK\x03\x04" + b"\x00" * 40)  # a zip's magic, then no archive
+    assert load_agent_file(tmp_path, 3) is None

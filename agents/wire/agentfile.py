@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import re
+import zipfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -132,9 +133,9 @@ def _read(path: Path) -> dict[str, Any] | None:
     try:
         if path.suffix == ".msgpack":
             return unpack(path.read_bytes())
-        with np.load(path, allow_pickle=False) as z:
+        with path.open("rb") as fh, np.load(fh, allow_pickle=False) as z:  # np.load leaks a file it cannot read
             return {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError, EOFError):
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # a file that is not a zip is no agent file
         return None
 
 
