@@ -50,6 +50,11 @@ from sim.study.store import Store, write_shared
 CHECK_FILE = "check.json"
 ENV = "HETDAT_STEP_CHECK"
 """``HETDAT_STEP_CHECK=0`` skips the default check (the test suite sets it); ``--converge`` still checks."""
+REALTIME_WHY = (
+    "realtime: measured, not step-checked: a realtime run is not reproducible, so no rerun at dt/2 is the same run; "
+    "its in-process twins (twin/) are checked as any in-process sweep"
+)
+"""Why a realtime sweep's own runs are not step-checked: said first wherever its check is shown."""
 SAMPLE_FRACTION = 0.1
 SAMPLE_CAP = 8
 PROGRESS_EVERY_S = 20.0  # a line at most this often while the check runs
@@ -499,5 +504,5 @@ def cost_line(res: dict[str, Any]) -> str:
             f"{c['wall_s']:.1f} s{extra}, {c['steps'] / max(1, c['sweep_steps']):.1f}x the sweep's steps")  # fmt: skip
 
 
-__all__ = ["CHECK_FILE", "ENV", "SAMPLE_CAP", "SAMPLE_FRACTION", "Interrupted", "bracket", "check_skipped_by_env",
-           "check_task", "cost_line", "read_check", "skipped", "step_check"]  # fmt: skip
+__all__ = ["CHECK_FILE", "ENV", "REALTIME_WHY", "SAMPLE_CAP", "SAMPLE_FRACTION", "Interrupted", "bracket",
+           "check_skipped_by_env", "check_task", "cost_line", "read_check", "skipped", "step_check"]  # fmt: skip

@@ -25,6 +25,19 @@ _COUNTS = ("links", "offered", "delivered", "lost", "duplicated", "discarded_old
 _DELAYS = ("mean", "p50", "p99", "max")
 # Columns that depend on the machine, not on the model: left out when two sweeps are compared.
 TIMING_COLUMNS = ("wall_time_s", "batch_wall_time_s", "batch_runs", "worker")
+# What a networked run measured of its processes (summary.json network and realtime blocks): None in process.
+MEASURED_COLUMNS = (
+    "net.messages_sent",
+    "net.messages_received",
+    "net.messages_dropped",
+    "net.latency_s.p50",
+    "net.latency_s.p99",
+    "realtime.data_age_s.p50",
+    "realtime.data_age_s.p99",
+    "realtime.steps",
+    "realtime.deadline_misses",
+    "realtime.deadline_miss_fraction",
+)
 
 
 def _column_docs() -> dict[str, str]:
@@ -74,7 +87,25 @@ def _column_docs() -> dict[str, str]:
             " (agents.wire.messages.encode_filter; transport framing not counted)",
             "net_msgs_per_agent_s": "networked runs: messages the agents sent per agent per second, as counted",
             "net_bytes_per_agent_s": "networked runs: payload bytes the agents sent per agent per second, as counted",
-            "twin_max_abs_diff": "networked runs: largest |x| difference from the in-process twin",
+            "twin_max_abs_diff": "lockstep networked runs: largest |x| difference from the in-process twin (None for "
+            "a realtime run: it is measured against its twin in the report, metric by metric)",
+            "run_mode": "networked runs: lockstep or realtime (summary.json network.mode); None in process",
+            "net.messages_sent": "networked runs: messages the agents sent (summary.json network.messages_sent)",
+            "net.messages_received": "networked runs: messages the agents received (network.messages_received)",
+            "net.messages_dropped": "networked runs: messages the agents dropped (network.messages_dropped)",
+            "net.latency_s.p50": "networked runs: median measured message latency, s (network.latency_s.p50)",
+            "net.latency_s.p99": "networked runs: 99th percentile of the measured latency, s (network.latency_s.p99)",
+            "realtime.data_age_s.p50": "realtime runs: median age of the neighbour data a step used, s "
+            "(summary.json realtime.data_age_s.p50)",
+            "realtime.data_age_s.p99": "realtime runs: 99th percentile of that age, s (realtime.data_age_s.p99)",
+            "realtime.steps": "realtime runs: steps the agents took, summed (realtime.steps)",
+            "realtime.deadline_misses": "realtime runs: step deadlines missed, summed (realtime.deadline_misses)",
+            "realtime.deadline_miss_fraction": "realtime runs: deadline_misses / steps "
+            "(realtime.deadline_miss_fraction)",
+            "degraded": "networked runs: summary.json degraded (an outage, a lost agent, missed deadlines beyond "
+            "run.max_miss_fraction, a divergence...); None in process",
+            "degraded_why": "networked runs that degraded: the run's own warnings (summary.json warnings other than "
+            "the scenario's), joined by '; '",
             "wall_time_s": "this run's share of its batch's wall time (batch wall time / runs in the batch), s",
             "batch_wall_time_s": "wall time of the engine batch (or networked run) that produced the row, s",
             "batch_runs": "distinct runs simulated in that batch",
@@ -157,4 +188,30 @@ def summary_row(cell: Cell, scn: Scenario, summ: Mapping[str, Any]) -> dict[str,
     else:
         row["net_msgs_per_agent_s"] = row["net_bytes_per_agent_s"] = None
     row["twin_max_abs_diff"] = None
+    row.update(measured_fields(scn, summ))
     return row
+
+
+def measured_fields(scn: Scenario, summ: Mapping[str, Any]) -> dict[str, Any]:
+    """A networked run's measured columns (:data:`MEASURED_COLUMNS`, run mode, degraded); None in process.
+
+    Read with ``get``: an older summary, or a block a run did not write, leaves its columns None.
+    """
+    net = summ.get("network")
+    out: dict[str, Any] = dict.fromkeys((*MEASURED_COLUMNS, "run_mode", "degraded", "degraded_why"))
+    if net is None:
+        return out
+    out["run_mode"] = net.get("mode")
+    for c in ("messages_sent", "messages_received", "messages_dropped"):
+        out[f"net.{c}"] = net.get(c)
+    lat = net.get("latency_s") or {}
+    out["net.latency_s.p50"], out["net.latency_s.p99"] = lat.get("p50"), lat.get("p99")
+    rt = summ.get("realtime") or {}
+    age = rt.get("data_age_s") or {}
+    out["realtime.data_age_s.p50"], out["realtime.data_age_s.p99"] = age.get("p50"), age.get("p99")
+    for c in ("steps", "deadline_misses", "deadline_miss_fraction"):
+        out[f"realtime.{c}"] = rt.get(c)
+    out["degraded"] = bool(summ.get("degraded"))
+    own = [w for w in summ.get("warnings", []) if w not in scn.warnings]  # the run's, not the scenario's
+    out["degraded_why"] = "; ".join(own) if out["degraded"] else None
+    return out

@@ -2,8 +2,9 @@
 
 Each executor calls ``on_rows`` with the rows of every batch as it finishes and
 raises :class:`Interrupted` when ``stop`` is set. Networked runs (``--networked``)
-are lockstep runs of one OS process per agent (:func:`sim.net.launch.launch`), one
-at a time, each checked against its in-process twin.
+are runs of one OS process per agent (:func:`sim.net.launch.launch`), one at a
+time: a lockstep run is checked against its in-process twin, a realtime run is
+measured (the report sets it beside its twin).
 """
 
 from __future__ import annotations
@@ -183,6 +184,23 @@ def run_cluster(
         client.close()
 
 
+REALTIME = "realtime"
+ERRORS = "errors.json"  # the runs of the last call that were refused before they started, and why
+
+
+def admission_refusal(exc: BaseException) -> str | None:
+    """The text of a refusal to start a run (its measured capacity, budget or disk), else None: a crash.
+
+    Every cell was loaded and validated by the plan, so a :class:`~sim.scenario.fields.ScenarioError`
+    from :func:`sim.net.launch.launch` is a refusal of the run as it would be on this machine now
+    (``sim.scenario.budget``'s estimates, the realtime admission by measured capacity): the cell
+    did not run, which its sweep records and says, and the next cells still run.
+    """
+    from sim.scenario.fields import ScenarioError
+
+    return str(exc) if isinstance(exc, ScenarioError) else None
+
+
 def run_networked(
     plan: Plan,
     todo: list[int],
@@ -190,43 +208,97 @@ def run_networked(
     stop: threading.Event,
     on_rows: Callable[[list[dict[str, Any]]], None],
 ) -> None:
-    """Run the runs ``todo`` of ``plan`` networked, one at a time into ``out/cells``, each against its twin."""
-    from sim.engine.batch import simulate
-    from sim.net.launch import launch
+    """Run the runs ``todo`` of ``plan`` networked, one at a time into ``out/cells``.
 
+    A lockstep run is checked against its in-process twin (``twin_max_abs_diff``); a realtime run is
+    measured (its repeats are independent samples) and its twin is the in-process sweep in
+    ``out/twin`` (:func:`sim.study.sweep.run_sweep`), which the report sets beside it. A realtime run
+    refused before it started (:func:`admission_refusal`) is written to ``out/errors.json``, not to
+    the results: the next call runs it again.
+    """
     scenario_file = _plain_scenario_file(plan, out)
+    errors: dict[str, Any] = {}
+    (out / ERRORS).unlink(missing_ok=True)  # what this call refuses; a refused run is retried by the next
     for n in todo:
         cell, scn = plan.cells[n], plan.scenarios[n]
-        if scn.run.mode != "lockstep":
-            raise SweepError(
-                f"--networked: cell {cell.cell} has run.mode = {scn.run.mode!r}; only lockstep runs have an exact "
-                "in-process twin (--set run.mode=lockstep)"
-            )
-        cdir = out / "cells" / cell_folder(cell)
-        t0 = time.perf_counter()
-        summ = launch(
-            scenario_file,
-            list(cell.overrides),
-            out=cdir,
-            topology="router",
-            record=False,
-            figure=False,
-            stop=stop,
-            log=lambda msg: None,
-        )
-        wall = time.perf_counter() - t0
-        if stop.is_set() or not summ.get("complete", False):
-            raise Interrupted
-        twin = simulate(scn)
-        with np.load(cdir / "trajectory.npz") as z:
-            xn = z["x"]
-        diff = _max_abs_diff(xn, twin.x)
-        row = summary_row(cell, scn, {**summ, "engine": "networked"})
-        row.update(
-            twin_max_abs_diff=diff, wall_time_s=wall, batch_wall_time_s=wall, batch_runs=1,
-            worker=f"{os.uname().nodename}:{os.getpid()}",
-        )  # fmt: skip
+        if scn.run.mode == REALTIME:
+            row = _realtime_run(plan, cell, scn, scenario_file, out, stop)
+            if isinstance(row, str):
+                errors[cell_folder(cell)] = {"cell": cell.cell, "rep": cell.rep, "seed": cell.seed,
+                                             "values": list(cell.values), "error": row}  # fmt: skip
+                write_shared(out / ERRORS, json.dumps({"schema": 1, "refused": errors}, indent=1, default=str) + "\n")
+                continue
+        else:
+            row = _lockstep_run(cell, scn, scenario_file, out, stop)
         on_rows([row])
+
+
+def _launch(cell: Cell, scenario_file: Path, out: Path, stop: threading.Event) -> tuple[dict[str, Any], float, Path]:
+    """One networked run of ``cell`` through a router into its folder; its summary, wall time and folder."""
+    from sim.net.launch import launch
+
+    cdir = out / "cells" / cell_folder(cell)
+    t0 = time.perf_counter()
+    summ = launch(scenario_file, list(cell.overrides), out=cdir, topology="router", record=False, figure=False,
+                  stop=stop, log=lambda msg: None)  # fmt: skip
+    return summ, time.perf_counter() - t0, cdir
+
+
+def _timing(wall: float) -> dict[str, Any]:
+    return {
+        "wall_time_s": wall,
+        "batch_wall_time_s": wall,
+        "batch_runs": 1,
+        "worker": f"{os.uname().nodename}:{os.getpid()}",
+    }
+
+
+def _lockstep_run(cell: Cell, scn: Any, scenario_file: Path, out: Path, stop: threading.Event) -> dict[str, Any]:
+    """A lockstep networked run's row, with its largest difference from the in-process twin."""
+    from sim.engine.batch import simulate
+
+    summ, wall, cdir = _launch(cell, scenario_file, out, stop)
+    if stop.is_set() or not summ.get("complete", False):
+        raise Interrupted
+    twin = simulate(scn)
+    with np.load(cdir / "trajectory.npz") as z:
+        xn = z["x"]
+    row = summary_row(cell, scn, {**summ, "engine": "networked"})
+    row.update(twin_max_abs_diff=_max_abs_diff(xn, twin.x), **_timing(wall))
+    return row
+
+
+def _realtime_run(
+    plan: Plan, cell: Cell, scn: Any, scenario_file: Path, out: Path, stop: threading.Event
+) -> dict[str, Any] | str:
+    """A realtime networked run's row, as measured; the refusal's text if it was refused before it started.
+
+    A run that did not complete (an agent lost, the start window passed) is a row too: it is
+    degraded, and its summary says why. Only a stop ends the sweep.
+    """
+    try:
+        summ, wall, _ = _launch(cell, scenario_file, out, stop)
+    except Exception as exc:  # a refusal is the cell's error; anything else is the sweep's crash
+        why = admission_refusal(exc)
+        if why is None:
+            raise
+        return why
+    if stop.is_set():
+        raise Interrupted
+    row = summary_row(cell, scn, {**summ, "engine": "networked"})
+    row.update(_timing(wall))
+    return row
+
+
+def read_errors(out: str | Path) -> dict[str, Any]:
+    """The runs the last networked call refused before they started (``errors.json``), by run folder; {} if none."""
+    path = Path(out) / ERRORS
+    if not path.exists():
+        return {}
+    try:
+        return dict(json.loads(path.read_text()).get("refused", {}))
+    except (ValueError, AttributeError):
+        return {}
 
 
 def cell_folder(cell: Cell) -> str:

@@ -224,6 +224,19 @@ def widen(plan: Plan, old: Mapping[str, Any]) -> Plan:
     return make_plan(plan.scenario, plan.sets, grid, repeat, plan.networked)
 
 
+def has_realtime(plan: Plan) -> bool:
+    """Whether any run of ``plan`` is a realtime run (``run.mode = "realtime"``)."""
+    return any(s.run.mode == "realtime" for s in plan.scenarios)
+
+
+def twin_plan(plan: Plan) -> Plan:
+    """The in-process sweep of ``plan``'s runs: the same scenario, ``--set`` items, grid and seeds, in the engine.
+
+    The engine reads no ``run.mode``: each of its runs is ``hetdat sim`` of the networked run's cell.
+    """
+    return make_plan(plan.scenario, plan.sets, plan.grid, plan.repeat, networked=False)
+
+
 def _jsonable(obj: Any) -> Any:
     """``obj`` as it reads back from JSON (tuples become lists), so identities compare equal after a round trip."""
     return json.loads(json.dumps(obj))

@@ -6,6 +6,10 @@ The folder holds ``sweep.json`` (what was asked: scenario digest, grid, repeat,
 :data:`sim.study.columns.COLUMNS`), and ``cells.json`` and ``cells.csv`` (one row
 per cell: each metric's mean and 95 % Student-t interval over its seeds).
 
+A realtime sweep's folder also holds ``twin/``, the in-process sweep of the same runs (a sweep
+folder of its own: :func:`sim.study.plan.twin_plan`), and ``errors.json``, the runs refused before
+they started.
+
 Each finished run is appended at once to ``runs.jsonl`` (one JSON row a line); the
 four result files are rewritten atomically from all rows at most every
 :data:`FLUSH_S` seconds (the first run at once) and when the sweep ends, and
@@ -40,6 +44,7 @@ MANIFEST = "sweep.json"
 RESULTS_JSON, RESULTS_CSV = "results.json", "results.csv"
 CELLS_JSON, CELLS_CSV = "cells.json", "cells.csv"
 LOG = "runs.jsonl"
+TWIN_DIR = "twin"  # a realtime sweep's in-process twin: a sweep folder of its own inside the realtime one
 FLUSH_S = 2.0  # the result files are rebuilt from every row: at most this often, so a big sweep stays linear
 RAW_LIMIT = 1_000_000  # characters: a scenario larger than this is not copied into sweep.json
 
@@ -252,6 +257,8 @@ def prepare_folder(out: Path, plan: Plan, force: bool) -> None:
         for name in (RESULTS_JSON, RESULTS_CSV, CELLS_JSON, CELLS_CSV, MANIFEST, LOG):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "cells", ignore_errors=True)
+        shutil.rmtree(out / TWIN_DIR, ignore_errors=True)
+        (out / "errors.json").unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(manifest, _manifest(plan))
 

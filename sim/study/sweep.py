@@ -22,8 +22,17 @@ scenarios are identical (Algorithm 1 does not read the comm channel, Algorithm 2
 does not read sensing, so a cell differing only in a channel the algorithm ignores
 is the same run) are simulated once and reported in every cell they stand for.
 The batches go to ``jobs`` processes, or to a Dask scheduler (``--cluster``).
-``--networked`` runs each cell instead as a lockstep run of one OS process per agent
-(:func:`sim.net.launch.launch`), one at a time, and checks it against its in-process twin.
+``--networked`` runs each cell instead as a run of one OS process per agent
+(:func:`sim.net.launch.launch`), one at a time. A lockstep cell is checked against its
+in-process twin. A realtime cell (``run.mode = "realtime"``) is measured: its repeats are
+independent samples (a realtime run is not reproducible; the seed still sets the impairment
+draws), its row carries the measured latency, data age, deadline misses, message counts and
+whether it degraded (:data:`sim.study.columns.MEASURED_COLUMNS`), and its twin, the same runs
+in the engine, is an in-process sweep of its own in ``OUT/twin`` run first
+(:func:`sim.study.plan.twin_plan`), which ``hetdat report`` sets beside it. A realtime run is
+not step-checked (no rerun at dt / 2 is the same run: :data:`sim.study.check.REALTIME_WHY`);
+its twins are, as any in-process sweep. A realtime run refused before it started (its
+admission, its budget) is named in ``OUT/errors.json`` and run again by the same command.
 
 The folder holds ``sweep.json`` (what was asked: scenario digest, grid, repeat,
 ``--set`` items), ``results.json`` and ``results.csv`` (one row per cell and seed,
@@ -81,11 +90,19 @@ from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
 from sim.scenario.runconfig import AUTO_LEVELS
 from sim.study import autodt
-from sim.study.check import CHECK_FILE, ENV, check_skipped_by_env, cost_line, skipped, step_check
-from sim.study.executors import Interrupted, run_cluster, run_local, run_networked
+from sim.study.check import CHECK_FILE, ENV, REALTIME_WHY, check_skipped_by_env, cost_line, skipped, step_check
+from sim.study.executors import Interrupted, read_errors, run_cluster, run_local, run_networked
 from sim.study.grid import SweepError, parse_grid_args
-from sim.study.plan import DEFAULT_BATCH, Plan, Task, make_plan, make_tasks, widen
-from sim.study.store import MANIFEST, Store, prepare_folder, read_manifest, same_sweep_family, write_shared
+from sim.study.plan import DEFAULT_BATCH, Plan, Task, has_realtime, make_plan, make_tasks, twin_plan, widen
+from sim.study.store import (
+    MANIFEST,
+    TWIN_DIR,
+    Store,
+    prepare_folder,
+    read_manifest,
+    same_sweep_family,
+    write_shared,
+)
 
 TWIN_TOL = 1e-9
 
@@ -156,6 +173,7 @@ class Outcome:
     rows: list[dict[str, Any]]
     plan: Plan | None = None
     grown: bool = False
+    twin: Outcome | None = None  # a realtime sweep's in-process twin (OUT/twin)
 
 
 def run_sweep(
@@ -227,8 +245,13 @@ def run_sweep(
     interrupted = False
     tasks: list[Task] = []
     distinct = 0
+    twin = None
     try:
         if plan.networked:
+            if has_realtime(plan):  # the model's runs first: seconds, beside the realtime runs' minutes
+                twin = run_sweep(twin_plan(plan), out / TWIN_DIR, jobs, None, batch_size, force, stop, False, stream)
+                if twin.interrupted:
+                    raise Interrupted
             distinct = len(todo)
             run_networked(plan, todo, out, stop, on_rows)
         else:
@@ -246,7 +269,7 @@ def run_sweep(
         if bar is not None:
             bar.close()
     return Outcome(out, len(plan.cells), done_before, added, interrupted, time.perf_counter() - start,
-                   len(tasks), distinct, store.sorted_rows(), plan, grown)  # fmt: skip
+                   len(tasks), distinct, store.sorted_rows(), plan, grown, twin)  # fmt: skip
 
 
 @dataclass
@@ -301,8 +324,10 @@ def check_budget(plan: Plan, batch_size: int | None, check: bool = False, every:
             raise ScenarioError(str(exc).replace("--converge:", "the step check (--no-check skips it):", 1)) from None
 
 
-def _why_no_check(no_check: bool, every: bool, networked: bool) -> str | None:
+def _why_no_check(no_check: bool, every: bool, networked: bool, realtime: bool = False) -> str | None:
     """Why the sweep's step check does not run (None: it runs)."""
+    if realtime:
+        return REALTIME_WHY  # said first, --no-check or not: no check could hold for these runs
     if no_check:
         return "--no-check"
     if networked:
@@ -329,6 +354,38 @@ def _run_check(res: Outcome, args: argparse.Namespace, stop: threading.Event, ev
         print(f"hetdat sweep: NOT converged in dt: {len(bad)} of {len(every_x)} crossovers (envelopes' included) "
               "move by more than the tolerance (check.json, hetdat report); exit 1", file=sys.stderr)  # fmt: skip
     return out
+
+
+def _check_twin(twin: Outcome, args: argparse.Namespace, stop: threading.Event, no_check: bool) -> tuple[bool, bool]:
+    """The step check of a realtime sweep's in-process twin, as of any in-process sweep: (stopped, not converged)."""
+    why = _why_no_check(no_check, False, False)
+    if why is not None:
+        skipped(twin.out, why)
+        print(f"hetdat sweep: the in-process twin's step check skipped ({why}): its findings are unchecked in dt",
+              file=sys.stderr)  # fmt: skip
+        return False, False
+    print(f"hetdat sweep: the in-process twin ({twin.out}) is step-checked as any in-process sweep", file=sys.stderr)
+    checked = _run_check(twin, args, stop, False)
+    if checked is None:
+        return True, False
+    return False, any(c["converged"] is not True for c in checked_crossovers(checked))
+
+
+def _realtime_verdict(res: Outcome) -> int:
+    """Say which realtime runs degraded or were refused before they started; 1 if any did, else 0."""
+    rt = [r for r in res.rows if r.get("run_mode") == "realtime"]
+    bad = [r for r in rt if r.get("degraded") or not r.get("complete")]
+    refused = read_errors(res.out)
+    if bad:
+        print(f"hetdat sweep: DEGRADED: {len(bad)} of {len(rt)} realtime runs (degraded and degraded_why in "
+              f"results.csv); the first, cell {bad[0]['cell']} seed {bad[0]['seed']}: "
+              f"{bad[0].get('degraded_why') or 'it did not complete'}", file=sys.stderr)  # fmt: skip
+    if refused:
+        first = next(iter(refused.values()))
+        print(f"hetdat sweep: REFUSED before they started: {len(refused)} realtime runs ({res.out}/errors.json); the "
+              f"first, cell {first['cell']} seed {first['seed']}: {first['error']}. The same command runs them again.",
+              file=sys.stderr)  # fmt: skip
+    return 1 if bad or refused else 0
 
 
 def checked_crossovers(checked: dict[str, Any]) -> list[dict[str, Any]]:
@@ -430,7 +487,8 @@ def sweep_command(args: argparse.Namespace) -> int:
     if every and no_check:
         raise SweepError("--converge and --no-check: choose one (--converge checks every run, --no-check none)")
     plan = make_plan(args.scenario, args.overrides, grid, args.repeat, args.networked)
-    why_not = _why_no_check(no_check, every, args.networked)
+    realtime = bool(args.networked) and has_realtime(plan)
+    why_not = _why_no_check(no_check, every, args.networked, realtime)
     auto = autodt.is_auto(plan)
     out = Path(args.out) if args.out else Path("out") / f"{plan.name}-sweep"
     if args.networked and args.cluster:
@@ -441,6 +499,8 @@ def sweep_command(args: argparse.Namespace) -> int:
     got: list[int] = []
     for line in plan_warnings(plan):
         print(f"hetdat sweep: warning: {line}", file=sys.stderr)
+    if realtime:  # said first: no number of these runs will be said converged
+        print(f"hetdat sweep: {REALTIME_WHY}; each run is set beside its twin by hetdat report", file=sys.stderr)
     previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM), got)
     unconverged = False
     try:
@@ -469,6 +529,9 @@ def sweep_command(args: argparse.Namespace) -> int:
                 unconverged = checked is not None and any(
                     c["converged"] is not True for c in checked_crossovers(checked)
                 )
+            if not res.interrupted and res.twin is not None:
+                res.interrupted, twin_moved = _check_twin(res.twin, args, stop, no_check)
+                unconverged = unconverged or twin_moved
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -493,8 +556,11 @@ def sweep_command(args: argparse.Namespace) -> int:
         f"{res.wall_s:.1f} s)",
         file=sys.stderr,
     )
+    if realtime and _realtime_verdict(res) != 0:
+        return 1
     if plan.networked:
-        bad = [r for r in res.rows if r["twin_max_abs_diff"] is None or not r["twin_max_abs_diff"] <= TWIN_TOL]
+        lockstep = [r for r in res.rows if r.get("run_mode") != "realtime"]  # a realtime run is measured, not equal
+        bad = [r for r in lockstep if r["twin_max_abs_diff"] is None or not r["twin_max_abs_diff"] <= TWIN_TOL]
         if bad:
             worst = max((r["twin_max_abs_diff"] or math.inf) for r in bad)
             print(

@@ -20,6 +20,7 @@ from sim.study.report.cost import cost_section
 from sim.study.report.crossings import crossover_section
 from sim.study.report.draw import line_figure
 from sim.study.report.envelope import envelope_section
+from sim.study.report.realtime import realtime_section
 from sim.study.report.sweeps import check_text, merge_text, sweeps_table, team_text
 from sim.study.report.text import DELAY_KEYS, LOSS_KEY, TRACK, Section
 from sim.study.report.tradeoff import map_sections
@@ -40,6 +41,9 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
     sections: list[Section] = []
     skipped: list[str] = []
     headline: list[str] = []
+    rt_sec, rt_lead, rt_json = realtime_section(main)  # realtime runs beside their twins: what broke there, first
+    if rt_sec is not None:
+        sections.append(rt_sec)
     dkey = main.key(*DELAY_KEYS)
     for key, fig in ((dkey, "error_vs_delay.png"), (LOSS_KEY if LOSS_KEY in main.grid else None, "error_vs_loss.png")):
         if key is None:
@@ -74,7 +78,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         sections.append(sec)
         headline += facts[:1]  # marked by its own runs (the symmetric run and the one-way run it compares)
     # each finding is marked converged or not by its own runs; the cost (counted, not integrated) is not
-    lead = skipped_lead(folder_checks(main), len(main.folders) or 1)
+    lead = [*skipped_lead(folder_checks(main), len(main.folders) or 1), *rt_lead]
     headline = [*lead, *broken_first(headline)]
     abs_lines, abs_json = abstract(main, found, lead)
     conv = convergence_section(main)
@@ -129,6 +133,7 @@ def write_report(dirs: Sequence[str | Path], out: str | Path | None = None) -> P
         "envelope": envelope_block(main),
         "comm_maps": map_json,
         "lossy_links": drifts,
+        "realtime": rt_json,
         "findings": headline,
         "not_drawn": skipped,
     }
