@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -95,7 +96,7 @@ def _assert_row_is_its_summary(row: dict[str, Any], summ: dict[str, Any]) -> Non
     assert row["realtime.steps"] == rt["steps"] and row["realtime.deadline_misses"] == rt["deadline_misses"]
     assert row["degraded"] is bool(summ["degraded"])
     if row["degraded"]:  # why, in the run's own words
-        assert row["degraded_why"] and all(part in summ["warnings"] for part in row["degraded_why"].split("; "))
+        assert row["degraded_why"] and all(w in summ["warnings"] for w in row["degraded_why"])
     else:
         assert row["degraded_why"] is None
     for m in COMPARED:
@@ -104,7 +105,7 @@ def _assert_row_is_its_summary(row: dict[str, Any], summ: dict[str, Any]) -> Non
 
 
 @pytest.mark.multiprocess
-@pytest.mark.slow  # 8 realtime runs of 5 processes each, one after the other: ~70-90 s on 2 loaded cores
+# 8 realtime runs of 5 processes each, one after the other: 33-39 s of the test's own time on 2 loaded cores
 def test_a_realtime_sweep_is_measured_and_reported_beside_its_in_process_twin(tmp_path, capsys, no_process_left_behind):
     scn = _team(tmp_path)
     out = tmp_path / "rt"
@@ -158,7 +159,8 @@ def test_a_realtime_sweep_is_measured_and_reported_beside_its_in_process_twin(tm
         assert c["label"] in section and len(c["seeds"]) == 2
     assert section.count("[measured, not step-checked]") == 4
     # nothing checked, nothing said converged; the realtime line and the skipped check come first
-    assert "converged in dt" not in md
+    claims = [m.start() for m in re.finditer(r"(?<!NOT )converged in dt(?! \|)", md)]  # a column's name is no claim
+    assert claims == [], [md[i - 80 : i + 40] for i in claims]
     findings = md.split("## Findings")[1]
     assert findings.index("The step check was skipped") < findings.index("Realtime processes against the model")
     abstract = md.split("## Abstract")[1].split("## The sweeps")[0]
@@ -216,7 +218,7 @@ def test_a_degraded_cell_is_said_first_and_a_refused_run_is_the_cells_error_not_
     assert "measured capacity" in only["error"] and "REFUSED before they started: 1 realtime runs" in err
     assert "DEGRADED: 1 of 7 realtime runs" in err
     (deg,) = [r for r in rows if r["degraded"]]
-    assert deg["degraded_why"] == "realtime: 40 % of step deadlines missed (test): the result is degraded"
+    assert deg["degraded_why"] == ["realtime: 40 % of step deadlines missed (test): the result is degraded"]
 
     write_report([out])
     md = (out / "report.md").read_text()

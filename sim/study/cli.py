@@ -33,7 +33,10 @@ def _add_sweep(sub: Subparsers) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="distinct runs per engine batch, at most; each "
                    "batch is written when it ends (default 4)")  # fmt: skip
     p.add_argument(
-        "--networked", action="store_true", help="each cell as a lockstep multi-process run, checked against its twin"
+        "--networked",
+        action="store_true",
+        help="each cell as a multi-process run: lockstep, checked against its "
+        "in-process twin; realtime (run.mode=realtime), measured and set beside its twin (OUT/twin) by hetdat report",
     )
     p.add_argument(
         "--cluster", default=None, metavar="ADDRESS", help="Dask scheduler to run the batches on (tcp://host:8786)"

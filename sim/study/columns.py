@@ -104,8 +104,8 @@ def _column_docs() -> dict[str, str]:
             "(realtime.deadline_miss_fraction)",
             "degraded": "networked runs: summary.json degraded (an outage, a lost agent, missed deadlines beyond "
             "run.max_miss_fraction, a divergence...); None in process",
-            "degraded_why": "networked runs that degraded: the run's own warnings (summary.json warnings other than "
-            "the scenario's), joined by '; '",
+            "degraded_why": "networked runs that degraded: the run's own warnings, a list (summary.json warnings "
+            "other than the scenario's); None otherwise",
             "wall_time_s": "this run's share of its batch's wall time (batch wall time / runs in the batch), s",
             "batch_wall_time_s": "wall time of the engine batch (or networked run) that produced the row, s",
             "batch_runs": "distinct runs simulated in that batch",
@@ -213,5 +213,5 @@ def measured_fields(scn: Scenario, summ: Mapping[str, Any]) -> dict[str, Any]:
         out[f"realtime.{c}"] = rt.get(c)
     out["degraded"] = bool(summ.get("degraded"))
     own = [w for w in summ.get("warnings", []) if w not in scn.warnings]  # the run's, not the scenario's
-    out["degraded_why"] = "; ".join(own) if out["degraded"] else None
+    out["degraded_why"] = own if out["degraded"] else None
     return out

@@ -379,7 +379,7 @@ def _realtime_verdict(res: Outcome) -> int:
     if bad:
         print(f"hetdat sweep: DEGRADED: {len(bad)} of {len(rt)} realtime runs (degraded and degraded_why in "
               f"results.csv); the first, cell {bad[0]['cell']} seed {bad[0]['seed']}: "
-              f"{bad[0].get('degraded_why') or 'it did not complete'}", file=sys.stderr)  # fmt: skip
+              f"{'; '.join(bad[0].get('degraded_why') or []) or 'it did not complete'}", file=sys.stderr)  # fmt: skip
     if refused:
         first = next(iter(refused.values()))
         print(f"hetdat sweep: REFUSED before they started: {len(refused)} realtime runs ({res.out}/errors.json); the "

@@ -112,7 +112,7 @@ def compare_cell(rows: Sequence[dict[str, Any]], twins: Twins) -> dict[str, Any]
     paired = [(r, t) for r, t in pairs if t is not None]
     out: dict[str, Any] = {"seeds": [r["seed"] for r in rows]}
     out["twin_missing"] = [r["seed"] for r, t in pairs if t is None]
-    out["degraded"] = [{"seed": r["seed"], "why": r.get("degraded_why") or "it did not complete"}
+    out["degraded"] = [{"seed": r["seed"], "why": "; ".join(r.get("degraded_why") or []) or "it did not complete"}
                        for r in rows if r.get("degraded") or not r.get("complete")]  # fmt: skip
     out["diverged"] = [r["seed"] for r in rows if r.get("diverged")]
     metrics = {}
