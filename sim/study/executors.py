@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.scenario.model import Scenario
 from sim.study.columns import summary_row
 from sim.study.grid import SweepError, canon
 from sim.study.plan import Cell, Plan, Task
@@ -222,7 +223,7 @@ def run_networked(
     for n in todo:
         cell, scn = plan.cells[n], plan.scenarios[n]
         if scn.run.mode == REALTIME:
-            row = _realtime_run(plan, cell, scn, scenario_file, out, stop)
+            row = _realtime_run(cell, scn, scenario_file, out, stop)
             if isinstance(row, str):
                 errors[cell_folder(cell)] = {"cell": cell.cell, "rep": cell.rep, "seed": cell.seed,
                                              "values": list(cell.values), "error": row}  # fmt: skip
@@ -253,7 +254,7 @@ def _timing(wall: float) -> dict[str, Any]:
     }
 
 
-def _lockstep_run(cell: Cell, scn: Any, scenario_file: Path, out: Path, stop: threading.Event) -> dict[str, Any]:
+def _lockstep_run(cell: Cell, scn: Scenario, scenario_file: Path, out: Path, stop: threading.Event) -> dict[str, Any]:
     """A lockstep networked run's row, with its largest difference from the in-process twin."""
     from sim.engine.batch import simulate
 
@@ -269,7 +270,7 @@ def _lockstep_run(cell: Cell, scn: Any, scenario_file: Path, out: Path, stop: th
 
 
 def _realtime_run(
-    plan: Plan, cell: Cell, scn: Any, scenario_file: Path, out: Path, stop: threading.Event
+    cell: Cell, scn: Scenario, scenario_file: Path, out: Path, stop: threading.Event
 ) -> dict[str, Any] | str:
     """A realtime networked run's row, as measured; the refusal's text if it was refused before it started.
 

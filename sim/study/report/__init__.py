@@ -24,6 +24,10 @@ report says so. What it finds, a module each:
   and the cost in messages and bytes (:mod:`sim.study.report.cost`);
 - which runs were checked for convergence in dt (:mod:`sim.study.report.convergence`),
   each finding marked by its own runs (:mod:`sim.study.report.marks`).
+- for a realtime sweep (``hetdat sweep --networked``, ``run.mode = "realtime"``), each realtime cell
+  beside its in-process twin (``OUT/twin``): the difference of each tail metric with its interval
+  over the seeds, and what the processes measured, what degraded said first
+  (:mod:`sim.study.report.realtime`).
 
 Each point is the mean over a cell's seeds with a 95 % Student-t interval
 (:func:`sim.results.intervals.mean_ci`); keys a figure does not plot are held at their first
