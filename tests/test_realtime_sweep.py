@@ -15,7 +15,7 @@ from sim.study.check import REALTIME_WHY, read_check
 from sim.study.executors import cell_folder, read_errors
 from sim.study.plan import make_plan
 from sim.study.report.realtime import COMPARED, TITLE
-from sim.study.report.text import TRACK
+from sim.study.report.text import TRACK, fmt
 from sim.study.report.write import write_report
 from sim.study.store import TWIN_DIR, read_results
 
@@ -105,7 +105,7 @@ def _assert_row_is_its_summary(row: dict[str, Any], summ: dict[str, Any]) -> Non
 
 
 @pytest.mark.multiprocess
-# 8 realtime runs of 5 processes each, one after the other: 33-39 s of the test's own time on 2 loaded cores
+@pytest.mark.slow  # 8 realtime runs of 5 processes each, one after the other: 33-57 s on 2 loaded cores
 def test_a_realtime_sweep_is_measured_and_reported_beside_its_in_process_twin(tmp_path, capsys, no_process_left_behind):
     scn = _team(tmp_path)
     out = tmp_path / "rt"
@@ -156,7 +156,8 @@ def test_a_realtime_sweep_is_measured_and_reported_beside_its_in_process_twin(tm
         mean, half = mean_ci(diffs)
         got = c["metrics"][TRACK]["difference"]
         assert got["mean"] == pytest.approx(mean, rel=1e-12) and got["ci95"] == pytest.approx(half, rel=1e-12)
-        assert c["label"] in section and len(c["seeds"]) == 2
+        (row,) = [ln for ln in section.splitlines() if ln.startswith(f"| {c['label']} |")]
+        assert f"| {fmt(mean)} +- {fmt(half)} |" in row and len(c["seeds"]) == 2  # the difference and its interval
     assert section.count("[measured, not step-checked]") == 4
     # nothing checked, nothing said converged; the realtime line and the skipped check come first
     claims = [m.start() for m in re.finditer(r"(?<!NOT )converged in dt(?! \|)", md)]  # a column's name is no claim
