@@ -3,6 +3,12 @@
 ``HETDAT_STEP_CHECK=0``: the suite calls ``hetdat sim`` hundreds of times, and its default step
 check (a rerun at dt / 2) would double each; the summaries then say the step was not checked
 and why. The tests of the check itself (tests/test_step_check.py) unset it.
+
+``HETDAT_REALTIME_CAPACITY_HZ``: realtime admission (``sim.net.admission``) takes this as the rate
+any team fits, so a loaded machine never refuses the suite's realtime runs and none calibrates;
+``HETDAT_CAPACITY_FILE`` points the capacity cache at the session's temporary folder, so no test
+writes the user's (``hetdat bench load`` stores its capacities there). tests/test_admission.py unsets
+the first to test the admission itself.
 """
 
 from __future__ import annotations
@@ -14,6 +20,19 @@ import psutil
 import pytest
 
 os.environ["HETDAT_STEP_CHECK"] = "0"  # inherited by every CLI call and subprocess of the suite
+os.environ["HETDAT_REALTIME_CAPACITY_HZ"] = "1e9"  # generous: admission never refuses the suite's realtime runs
+
+
+@pytest.fixture(autouse=True, scope="session")
+def capacity_file_of_the_session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """The capacity cache of the whole session, in its temporary folder (never the user's)."""
+    old = os.environ.get("HETDAT_CAPACITY_FILE")
+    os.environ["HETDAT_CAPACITY_FILE"] = str(tmp_path_factory.mktemp("cache") / "capacity.json")
+    yield
+    if old is None:
+        os.environ.pop("HETDAT_CAPACITY_FILE", None)
+    else:
+        os.environ["HETDAT_CAPACITY_FILE"] = old
 
 
 def children() -> list[psutil.Process]:

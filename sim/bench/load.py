@@ -62,6 +62,7 @@ from agents.wire.agentfile import agent_ids, load_agent_file
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.bench.net import pattern_rate
 from sim.net.launch import launch
+from sim.scenario.capacity import Point, store_points, today
 from sim.scenario.model import Scenario, load
 
 MISS_LIMIT = 0.01  # a probe passes when its agents miss fewer than this fraction of their deadlines
@@ -217,7 +218,10 @@ def realtime_run(
     sets = realtime_overrides(rate_hz, seconds) + list(extra or [])
     out = Path(tempfile.mkdtemp(dir=work, prefix=f"rt-{rate_hz:g}hz-"))
     t0 = time.perf_counter()
-    summ = launch(scenario, sets, out=out, topology="router", record=False, figure=False, log=lambda m: None)
+    # Forced: the benchmark measures what the admission (sim.net.admission) would be estimated from.
+    summ = launch(
+        scenario, sets, out=out, topology="router", record=False, figure=False, log=lambda m: None, force=True
+    )
     wall = time.perf_counter() - t0
     scn = load(scenario, sets)
     files = _agent_files(out / "agents")
@@ -365,6 +369,30 @@ def next_rate(lo: float | None, hi: float | None, resolution: float) -> float | 
     return nxt if lo < nxt < hi else None
 
 
+# --------------------------------------------------------------------------- the capacity file
+def keep_capacity(found: list[tuple[Scenario, float | None]], say: Callable[[str], None]) -> str | None:
+    """Store each team's capacity (agents, directed links, Hz) in this machine's capacity file; its path.
+
+    A search whose probes all failed stores nothing for its team; a file that cannot be
+    written is said, not fatal (None). :mod:`sim.scenario.capacity` has the file's form.
+    """
+    now = today()
+    points = [
+        Point(len(scn.agents), sum(len(a.neighbours) for a in scn.agents), float(hz), "bench load", now)
+        for scn, hz in found
+        if hz is not None
+    ]
+    if not points:
+        return None
+    try:
+        path = store_points(points)
+    except OSError as exc:
+        say(f"capacity: not stored ({exc.strerror or exc}); realtime admission will calibrate instead")
+        return None
+    say(f"capacity: stored in {path} (realtime admission reads it)")
+    return str(path)
+
+
 # --------------------------------------------------------------------------- the benchmark
 def bench_load(args: argparse.Namespace, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the workloads of the module docstring; the main run's figures, the capacities, targets, the machine.
@@ -431,6 +459,7 @@ def bench_load(args: argparse.Namespace, log: Callable[[str], None] | None = Non
             return run
 
         out["pattern_capacity_hz"], out["pattern_capacity_probes"] = capacity_search(pattern, rate, max_probes)
+        out["capacity_file"] = keep_capacity([(scn, out["capacity_hz"]), (load(paper), out["capacity_hz_6"])], say)
         cap, pat = out["capacity_hz"], out["pattern_capacity_hz"]
         out["capacity_over_pattern"] = cap / pat if cap is not None and pat else None
     out["probe_seconds"] = probe_s

@@ -18,9 +18,9 @@ from agents.wire.atomic import write_atomic
 from sim.engine.batch import simulate
 from sim.results.convergence import check_finest, convergence, same_realization
 from sim.results.outputs import write_outputs
-from sim.results.paths import output_dir
+from sim.results.paths import default_out, output_dir
 from sim.results.summary import show_summary, summary
-from sim.scenario import budget
+from sim.scenario import budget, diskspace
 from sim.scenario.model import Scenario, load
 
 
@@ -162,6 +162,8 @@ def sim_command(args: argparse.Namespace) -> int:
 
         return auto_command(args, scn)
     budget.check(scn, mode="sim", figure=not args.no_figure)
+    where = args.out if args.out is not None else default_out(scn.name)
+    diskspace.check(scn, where, "sim", not args.no_figure, force=getattr(args, "force", False))
     converge, skip_why = step_check_plan(args, scn)
     if converge and not getattr(args, "force", False):
         check_finest(scn)

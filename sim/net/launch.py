@@ -46,6 +46,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from sim.net.admission import Admission, admit
 from sim.net.assemble import assemble, degradation, run_start_wall
 from sim.net.autostep import choose_networked
 from sim.net.credentials import prepare_secrets
@@ -55,8 +56,11 @@ from sim.net.options import RunOptions, check_run_id
 from sim.net.recording import recording_block, recording_warnings
 from sim.net.router import PortTaken
 from sim.net.start import retry_peer_start, start_retry_notes
+from sim.results.paths import default_out
 from sim.scenario.budget import check as check_budget
 from sim.scenario.budget import prescan_check
+from sim.scenario.diskspace import check as check_disk
+from sim.scenario.fields import ScenarioError
 from sim.scenario.model import Scenario, load
 from sim.scenario.runconfig import require_step
 
@@ -100,6 +104,11 @@ def run(opts: RunOptions) -> dict[str, Any]:
     require_step(scn.run, "hetdat run")
     run_id = check_run_id(opts.run_id or f"run-{secrets.token_hex(4)}")
     check_budget(scn, mode="run", figure=opts.figure, force=opts.force)
+    out = opts.out if opts.out is not None else default_out(scn.name, "-run")
+    check_disk(scn, out, "run", opts.figure, opts.record, opts.record_max_mb, force=opts.force)
+    admission = admit(scn, runner=launch, say=opts.say, force=opts.force)  # before anything is made
+    if not admission.admitted:
+        raise ScenarioError(admission.message())
     folder = prepare_run_folder(opts, scn, run_id)
     stop = opts.stop or threading.Event()
     start = time.perf_counter()
@@ -119,7 +128,7 @@ def run(opts: RunOptions) -> dict[str, Any]:
     rec = procs.recorder
     if rec is not None and rec.proc.returncode not in (0, None, -signal.SIGTERM):
         opts.say(f"hetdat run: warning: the recorder exited with {rec.proc.returncode}: {rec.tail(3)}")
-    return summarise(scn, opts, folder, procs, wall, dt_choice)
+    return summarise(scn, opts, folder, procs, wall, dt_choice, admission)
 
 
 def summarise(
@@ -129,10 +138,12 @@ def summarise(
     procs: RunProcesses,
     wall: float,
     dt_choice: dict[str, Any] | None = None,
+    admission: Admission | None = None,
 ) -> dict[str, Any]:
     """Assemble the agents' files, add what the launcher knows (security, exit codes, faults), write the outputs.
 
-    ``dt_choice`` is the in-process search's record when the file gave ``run.dt = "auto"``.
+    ``dt_choice`` is the in-process search's record when the file gave ``run.dt = "auto"``; a realtime
+    run's ``admission`` becomes its ``realtime.admission`` block.
     """
     from sim.results.outputs import write_outputs
     from sim.results.summary import summary
@@ -157,6 +168,8 @@ def summarise(
     extra["degraded"] = bool(extra.get("degraded")) or degraded
     if dt_choice is not None:
         extra["dt_choice"] = dt_choice
+    if admission is not None and admission.realtime and extra.get("realtime") is not None:
+        extra["realtime"]["admission"] = admission.block()
     summ = summary(scn, res, extra)
     summ["warnings"] = [*summ.get("warnings", []), *fault_notes, *notes]
     write_outputs(folder.out, scn, res, summ, figure=opts.figure)

@@ -20,7 +20,7 @@ from typing import Any
 
 from agents.channel.models import ChannelModel
 from agents.model.spec import AgentSpec, Gains
-from sim.scenario import budget
+from sim.scenario import budget, capacity
 from sim.scenario.model import Scenario, load
 from sim.scenario.runconfig import AUTO_PLAN
 
@@ -91,6 +91,7 @@ def resolved(scn: Scenario) -> dict[str, Any]:
             ],
         },
         "memory": budget.estimate(scn, mode="sim").total,
+        "realtime_admission": realtime_admission(scn),
         "warnings": list(scn.warnings),
         # The integration step, the controllers' periods and the width kept apart (docs/ALGORITHMS.md).
         "time_model": {
@@ -105,6 +106,36 @@ def resolved(scn: Scenario) -> dict[str, Any]:
         "accuracy": list(scn.accuracy),
         "adaptation": _adaptation(scn),
     }
+
+
+def realtime_admission(scn: Scenario) -> dict[str, Any] | None:
+    """A realtime run's admission from the capacity cache only (never measured here); None in lockstep.
+
+    Keys: ``rate_hz``, ``estimate_hz`` (None: not measured), ``source``, ``fits``, ``agents``,
+    ``links`` (:mod:`sim.scenario.capacity`; ``hetdat run`` refuses what does not fit).
+    """
+    if scn.run.mode != "realtime":
+        return None
+    n, m = len(scn.agents), sum(len(a.neighbours) for a in scn.agents)
+    est, _ = capacity.cached_estimate(n, m)
+    rate = 1.0 / scn.run.dt
+    return {"rate_hz": rate, "estimate_hz": est.hz, "source": est.source, "fits": capacity.fits(rate, est.hz),
+            "agents": n, "links": m}  # fmt: skip
+
+
+def admission_line(adm: dict[str, Any]) -> str:
+    """The one line of ``hetdat check`` on a realtime run's admission."""
+    rate, est = adm["rate_hz"], adm["estimate_hz"]
+    if est is None:
+        return (
+            f"  realtime admission: {rate:.4g} Hz, no measured capacity ({adm['source']}): the first realtime "
+            "hetdat run will calibrate it (about 20 s), or hetdat bench load will measure it"
+        )
+    verdict = "fits" if adm["fits"] else "would be refused (--force runs it anyway)"
+    return (
+        f"  realtime admission: {rate:.4g} Hz {verdict}: this machine holds about {est:.4g} Hz "
+        f"(run.dt >= {1.0 / est:.3g} s) for {adm['agents']} agents and {adm['links']} links, from {adm['source']}"
+    )
 
 
 def _adaptation(scn: Scenario) -> dict[str, Any] | None:
@@ -168,6 +199,8 @@ def render(doc: dict[str, Any], path: str, overrides: list[str]) -> str:
             rest = {k: v for k, v in o.items() if k not in ("channel", "from", "to")}
             lines.append(f"  link {o['from']} -> {o['to']} ({o['channel']}): {_keys(rest) if rest else 'ideal'}")
     lines.append(f"  memory: about {budget.human(doc['memory'])} for an in-process run")
+    if doc.get("realtime_admission") is not None:
+        lines.append(admission_line(doc["realtime_admission"]))
     if doc["warnings"]:
         lines.append(f"  warnings ({len(doc['warnings'])}):")
         lines += [f"    - {w}" for w in doc["warnings"]]
