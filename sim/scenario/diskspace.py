@@ -120,12 +120,16 @@ def estimate(
     return DiskEstimate(parts, peak, rec + misc + whole + outputs)
 
 
-def free_bytes(out: str | Path) -> tuple[int, Path]:
-    """Free bytes on the disk of ``out`` (of its nearest existing parent), and that folder."""
+def free_bytes(out: str | Path) -> tuple[int | None, Path]:
+    """Free bytes on the disk of ``out`` (of its nearest existing parent), and that folder.
+
+    None for a file system of no size (``/proc``, ``/sys``): it tells nothing of the space.
+    """
     where = Path(out).absolute()
     while not where.exists() and where != where.parent:
         where = where.parent
-    return shutil.disk_usage(where).free, where
+    usage = shutil.disk_usage(where)
+    return (usage.free if usage.total > 0 else None), where
 
 
 def check(
@@ -147,6 +151,8 @@ def check(
     try:
         free, where = free_bytes(out)
     except OSError:
+        free = None
+    if free is None:
         return None  # the folder's own checks say what is wrong with it
     est = estimate(scn, mode, figure, record, record_max_mb, free)
     if est.peak <= free:
