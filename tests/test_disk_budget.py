@@ -88,7 +88,7 @@ def test_a_networked_run_that_cannot_fit_is_refused_before_anything_is_made(
         "--force to run anyway",
     ):
         assert needle in err, (needle, err)
-    assert "recording" not in err  # below the recorder's reserve, it records nothing
+    assert "recording" not in err and "the part files are gone before the outputs" in err  # no recording: no room
 
 
 def test_forced_the_run_goes_past_the_disk_check(

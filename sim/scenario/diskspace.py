@@ -158,6 +158,8 @@ def check(
     if est.peak <= free:
         return est
     shown = ", ".join(f"{k} {human(v)}" for k, v in est.parts.items() if v)
+    if mode == "run":
+        shown += "; the part files are gone before the outputs are written"
     fixes = "raise run.sample_dt, shorten run.T, give another --out"
     if mode == "run" and est.parts.get("recording"):
         fixes += ", a smaller --record-max-mb (or --no-record)"
