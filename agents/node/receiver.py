@@ -365,16 +365,15 @@ class Receiver:
         Algorithm 1: the held position plus its sensing noise, as a list of
         floats; Algorithm 2: the held :class:`~agents.wire.messages.FilterRecord`.
         """
+        if self._alg == 2:  # the held records themselves: one comprehension, no per-row branches
+            return [row.buf[row.held_m][0] if row.act else None for row in self.rows]
         out: list[Any] = []
-        alg2 = self._alg == 2
         for row in self.rows:
             if not row.act:
                 out.append(None)
                 continue
             msg = row.buf[row.held_m][0]
-            if alg2:
-                out.append(msg)
-            elif row.noisy:
+            if row.noisy:
                 out.append([a + n for a, n in zip(msg.x, self._noise[(row.r, row.held_m)], strict=True)])
             else:
                 out.append(msg.x)
