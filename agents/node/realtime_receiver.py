@@ -60,6 +60,7 @@ class RealtimeReceiver(Receiver):
         self._seq = itertools.count()
         self._stale_log: list[list[int]] = []
         self._open_stale: dict[int, int] = {}
+        self._all_heard = False  # every link has delivered a message (``newest`` never goes back): see unheard
 
     def _horizon(self, k: int) -> int:
         """Unused in realtime: a step is judged against this agent's clock (:meth:`_clock_horizon`)."""
@@ -149,7 +150,11 @@ class RealtimeReceiver(Receiver):
 
     def unheard(self, k: int) -> list[int]:
         """Neighbours that publish by step k (from their offset on) and from which nothing has come yet."""
-        return [row.j for row in self.rows if row.newest < 0 and k >= row.offset and not row.lost]
+        if self._all_heard:  # asked at every step: once each link has been heard, the answer stays empty
+            return []
+        rows = self.rows
+        self._all_heard = all(row.newest >= 0 for row in rows)
+        return [row.j for row in rows if row.newest < 0 and k >= row.offset and not row.lost]
 
     def silent(self, now: float, timeout_s: float) -> tuple[int, float, int] | None:
         """(neighbour, seconds since its last message, its last step) of the first one silent beyond ``timeout_s``."""
