@@ -217,6 +217,7 @@ def test_a_degraded_cell_is_said_first_and_a_refused_run_is_the_cells_error_not_
     assert len(rows) == 7 and len(refused) == 1  # the refused run has no row: the next call runs it again
     (only,) = refused.values()
     assert "measured capacity" in only["error"] and "REFUSED before they started: 1 realtime runs" in err
+    assert "HETDAT_REALTIME_CAPACITY_HZ" in err  # the sweep's --force starts over: the way to admit is named
     assert "DEGRADED: 1 of 7 realtime runs" in err
     (deg,) = [r for r in rows if r["degraded"]]
     assert deg["degraded_why"] == ["realtime: 40 % of step deadlines missed (test): the result is degraded"]

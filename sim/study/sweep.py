@@ -383,7 +383,9 @@ def _realtime_verdict(res: Outcome) -> int:
     if refused:
         first = next(iter(refused.values()))
         print(f"hetdat sweep: REFUSED before they started: {len(refused)} realtime runs ({res.out}/errors.json); the "
-              f"first, cell {first['cell']} seed {first['seed']}: {first['error']}. The same command runs them again.",
+              f"first, cell {first['cell']} seed {first['seed']}: {first['error']}. The same command runs them again; "
+              "here --force starts the folder over and admits nothing: HETDAT_REALTIME_CAPACITY_HZ=<Hz> sets the rate "
+              "this machine is taken to hold (hetdat bench load measures it).",
               file=sys.stderr)  # fmt: skip
     return 1 if bad or refused else 0
 
