@@ -41,8 +41,11 @@ CONTENT, SESSION, INCONSISTENT = 0, 1, 2
 class Counters:
     """Message statistics of one agent.
 
-    ``received`` counts the neighbour messages accepted (valid, new, within the
-    run), whatever the channel model then does with them; every dropped payload
+    ``sent`` counts the messages published (data, telemetry; a lockstep batch is
+    one), ``states_sent`` the data states they carried (a batch counts each of its
+    steps: what the engine counts per link). ``received`` counts the neighbour
+    states accepted (valid, new, within the run; each step of a batch is one),
+    whatever the channel model then does with them; every dropped payload
     is counted once, in ``malformed``, ``stale``, ``implausible``, ``foreign``,
     ``duplicate``, ``conflict`` or ``resend_copies`` (a second copy of a step
     where either copy was a resend: the one count that depends on timing).
@@ -53,6 +56,7 @@ class Counters:
     """
 
     sent: int = 0
+    states_sent: int = 0
     bytes_sent: int = 0
     received: int = 0
     malformed: int = 0
@@ -186,6 +190,10 @@ class Row:
         "ahead",
         "need",
         "box",
+        # lockstep lookahead (agents.node.lockstep)
+        "batch",
+        "lag",
+        "pubs",
     )
 
     def __init__(self, r: int, link: Link, dt: float, chunk: int, realtime: bool) -> None:
@@ -218,6 +226,9 @@ class Row:
         self.ahead = PLAUSIBLE_PERIODS * self.period + 1  # realtime: steps a message may be ahead of the clock
         self.need = -1  # lockstep: the sender's last publication at or before the step begun (-1: none)
         self.box: Any = None  # the inbox the sender's data arrive in (Receiver.attach), what pending_inbox names
+        self.batch = 1  # lockstep: the sender's states per message (Receiver.lookahead)
+        self.lag = 0  # lockstep: steps the need trails the step, (batch - 1) period
+        self.pubs = 0  # lockstep: the sender's publications in the whole run (set with the batch)
 
     def last_pub(self, k: int) -> int:
         """The sender's last publication step at or before k (-1: none yet)."""
@@ -238,6 +249,11 @@ class Row:
                 break
             seen.discard(nxt)
             self.floor = nxt
+
+
+def publications(n_steps: int, period: int, offset: int) -> int:
+    """How many steps of a run of ``n_steps`` an agent updating every ``period`` steps from ``offset`` publishes at."""
+    return 0 if n_steps <= offset else (n_steps - 1 - offset) // period + 1
 
 
 def link_ends(links: Sequence[Link]) -> tuple[NDArray, NDArray]:
@@ -262,4 +278,5 @@ __all__ = [
     "FateStream",
     "Row",
     "link_ends",
+    "publications",
 ]

@@ -76,9 +76,9 @@ from agents.model.spec import AgentSpec
 from agents.model.stepper import AgentStepper
 from agents.node.endings import Diverged, NeighbourTimeout, NodeError, Stopped, few_ids, stop_on_signals
 from agents.node.executor import Executor
-from agents.node.incoming import CONFLICT_LOG_MAX, INCONSISTENT, Counters
+from agents.node.incoming import CONFLICT_LOG_MAX, INCONSISTENT, Counters, publications
 from agents.node.liveliness import Liveliness
-from agents.node.lockstep import Lockstep
+from agents.node.lockstep import Lockstep, resend_depth
 from agents.node.realtime import Realtime, agree_epoch
 from agents.node.realtime_receiver import receiver_for
 from agents.node.settings import NodeSettings
@@ -181,6 +181,12 @@ class Node:
         self.counters = Counters()
         self.receiver = receiver_for(spec, settings.dt, settings.n_steps, settings.time_mode, self.counters)
         self._last_sent: list[bytes] = []
+        # Lockstep lookahead (agents.node.lockstep): states per message, the batch being filled and its first step.
+        self.batch, self._pending, self._pending_k = 1, [], -1
+        self._last_pub = publications(settings.n_steps, spec.period, spec.offset) - 1  # its publication index
+        self._keep = 2  # messages republished while waiting (resend_depth)
+        if settings.time_mode == "lockstep":
+            self._lookahead(spec, settings)
         self.trajectory = Trajectory(spec, settings, self.stepper, self.counters, self.receiver, transport, self.say)
         self.liveliness = Liveliness(
             spec, settings, transport, self.receiver, self.stepper, self.trajectory, self.statuses, self.say
@@ -188,6 +194,14 @@ class Node:
         self.executor = Executor(
             self.receiver, self.stepper, self.liveliness, self.should_stop, self._resend, settings.resend_s
         )
+
+    def _lookahead(self, spec: AgentSpec, settings: NodeSettings) -> None:
+        """Lockstep: this agent's and its neighbours' states per message, told to the receiver."""
+        self.batch = settings.batch_of(spec.id)
+        links = spec.links()
+        of = {lk.src: settings.batch_of(lk.src) for lk in links}
+        self.receiver.lookahead(self.batch, of)
+        self._keep = resend_depth(self.batch, spec.period, [(of[lk.src], lk.src_period) for lk in links])
 
     # ------------------------------------------------------------------ entry
     def run(self) -> Outcome:
@@ -325,31 +339,70 @@ class Node:
         self.trajectory.watch.check()  # the engine's per-step check and running max, on the new state
 
     def publish_step(self, k: int) -> None:
-        """Publish the message of step k: Algorithm 1's position or Algorithm 2's filter and gain."""
+        """Publish the message of step k: Algorithm 1's position or Algorithm 2's filter and gain.
+
+        With lookahead (``batch`` > 1) the state joins the batch being filled, sent once
+        it holds ``batch`` states or this is the run's last publication.
+        """
         st, fin = self.stepper, math.isfinite
         t = k * self.settings.dt
+        b = self.batch
         # A sum is finite if every term is (one test per message); the exact test only when it is not.
         if self.algorithm == 1:
             x = st.x
             if not fin(sum(x)) and not all(map(fin, x)):
+                self._flush()  # the states before it, as they would have gone one by one
                 self.trajectory.diverged_between_samples(k)
+            if b != 1:
+                self._batch(k, list(x))
+                return
             payload = wire.encode_position(self.spec.id, k, t, x)
         else:
-            p, q, b = st.p, st.q, st.filter_gain(k)
-            if not fin(sum(p) + sum(q) + b) and not all(map(fin, (*p, *q, b))):  # type: ignore[arg-type]
+            p, q, beta = st.p, st.q, st.filter_gain(k)
+            if not fin(sum(p) + sum(q) + beta) and not all(map(fin, (*p, *q, beta))):  # type: ignore[arg-type]
+                self._flush()
                 self.trajectory.diverged_between_samples(k)
-            payload = wire.encode_filter(self.spec.id, k, t, p, q, b)
+            if b != 1:
+                self._batch(k, [list(p), list(q), beta])
+                return
+            payload = wire.encode_filter(self.spec.id, k, t, p, q, beta)
+        self._send(payload, 1)
+
+    def _batch(self, k: int, state: list[Any]) -> None:
+        """Add step k's state to the batch; send the batch when it is full or k is the run's last publication."""
+        pending = self._pending
+        if not pending:
+            self._pending_k = k
+        pending.append(state)
+        spec = self.spec
+        if len(pending) == self.batch or (k - spec.offset) // spec.period == self._last_pub:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Send the batch being filled, if any (a batch cut short when the agent stops publishing)."""
+        pending = self._pending
+        if not pending:
+            return
+        k0 = self._pending_k
+        enc = wire.encode_positions if self.algorithm == 1 else wire.encode_filters
+        payload = enc(self.spec.id, k0, k0 * self.settings.dt, pending)
+        self._pending = []
+        self._send(payload, len(pending))
+
+    def _send(self, payload: bytes, states: int) -> None:
+        """Publish a data message of ``states`` states; keep it for a resend."""
         self.transport.publish(self.own_key, payload)
         c = self.counters
         c.sent += 1
+        c.states_sent += states
         c.bytes_sent += len(payload)
         last = self._last_sent
         last.append(payload)
-        if len(last) > 2:
+        if len(last) > self._keep:
             del last[0]
 
     def _resend(self) -> None:
-        """Republish the last two messages published: what a neighbour left waiting most likely lacks."""
+        """Republish the last messages published (two without lookahead): what a waiting neighbour most likely lacks."""
         for payload in self._last_sent:
             self.transport.publish(self.own_key, payload, resend=True)
             self.counters.resent += 1

@@ -59,7 +59,17 @@ from agents.channel.streams import ordinals
 from agents.channel.table import link_table
 from agents.model.spec import AgentSpec
 from agents.node.endings import Conflict
-from agents.node.incoming import CHUNK, CONFLICT_LOG_MAX, CONTENT, PLAUSIBLE_S, RING_MASK, SESSION, Counters, Row
+from agents.node.incoming import (
+    CHUNK,
+    CONFLICT_LOG_MAX,
+    CONTENT,
+    PLAUSIBLE_S,
+    RING_MASK,
+    SESSION,
+    Counters,
+    Row,
+    publications,
+)
 from agents.transport.interface import Delivery
 from agents.wire import messages as wire
 
@@ -109,6 +119,8 @@ class Receiver:
         self.decode_record = wire.decode_record  # an attribute, so a step profile can time it (agents.node.stepprofile)
         self._msg_type: type = wire.Position if spec.algorithm == 1 else wire.FilterState
         self._rec_type: type = wire.PositionRecord if spec.algorithm == 1 else wire.FilterRecord
+        self._batch_type: type = wire.BATCH_OF[self._msg_type]
+        self._ahead = 0  # lockstep lookahead: steps a neighbour may be further ahead, (own batch - 1) period
         self._dim = spec.dim
         self._period, self._offset = spec.period, spec.offset
         self._open = True
@@ -125,6 +137,23 @@ class Receiver:
         self._k0, self._K = 0, 0
         self._cols: list[tuple[Row, list[int], list[bool]]] = []  # each row's held and active of this chunk
         self._noise: dict[tuple[int, int], list[float]] = {}
+
+    def lookahead(self, own: int, of: dict[int, int]) -> None:
+        """Lockstep lookahead (:mod:`agents.node.lockstep`): this agent's states per message, and each neighbour's.
+
+        A neighbour j's batches of ``of[j]`` publications make each step wait for j's
+        latest publication at or before ``k - (of[j] - 1) period_j``; this agent's own
+        let its neighbours be ``(own - 1) period`` steps further ahead (the horizon).
+        Called before the first step.
+        """
+        if own < 1 or any(b < 1 for b in of.values()):
+            raise ValueError(f"agent {self.spec.id}: states per message must be >= 1, got {own} and {of}")
+        self._ahead = (own - 1) * self._period
+        for row in self.rows:
+            b = of.get(row.j, 1)
+            row.batch, row.lag = b, (b - 1) * row.period
+            row.pubs = publications(self.n_steps, row.period, row.offset)
+        self._hz = self._horizon(self._hz_k)
 
     def set_clock(self, epoch_wall: float, max_skew: float = 0.0, max_jitter_s: float = 0.0) -> None:
         """Realtime: the run's epoch (wall clock) and the largest clock skew and jitter of any agent of the run.
@@ -164,7 +193,9 @@ class Receiver:
         c = self.counters
         msg = self.decode_record(d.payload, self._msg_type)
         if type(msg) is not self._rec_type:
-            if isinstance(msg, wire.Rejected):
+            if type(msg) is self._batch_type:
+                self._take_batch(j, msg, d, k)
+            elif isinstance(msg, wire.Rejected):
                 c.malformed += 1
             else:
                 c.foreign += 1
@@ -179,6 +210,9 @@ class Receiver:
             return
         row = self._row_of[j]
         m = msg.step
+        if row.batch != 1:  # its sender sends batches: a lone state is a batch of one (the run's last, or cut short)
+            self._take_run(row, m, (msg,), d, k)
+            return
         if m < 0 or m >= self.n_steps:
             c.stale += 1
             return
@@ -243,7 +277,101 @@ class Receiver:
         step after k (one step of margin).
         """
         off, per = self._offset, self._period
-        return (off if k < off else k + per - (k - off) % per) + 1
+        return (off if k < off else k + per - (k - off) % per) + 1 + self._ahead
+
+    def _take_batch(self, j: int, msg: Any, d: Delivery, k: int) -> None:
+        """A batch on neighbour ``j``'s key (:class:`agents.wire.messages.FilterStates` or ``Positions``): its records.
+
+        Each state becomes the record its own message would have been, of step
+        ``msg.step + n period``; :meth:`_take_run` checks and keeps them.
+        """
+        c = self.counters
+        if msg.sender != j:
+            c.foreign += 1
+            return
+        if self.realtime:  # no realtime sender batches: no message of the run has this form
+            c.foreign += 1
+            return
+        row, dim, dt, m0 = self._row_of[j], self._dim, self.dt, msg.step
+        per = row.period
+        recs: list[Any] = []
+        if self._alg == 2:
+            for n, (p, q, beta) in enumerate(msg.states):
+                if len(p) != dim or len(q) != dim:
+                    c.malformed += 1
+                    return
+                m = m0 + n * per
+                recs.append(wire.FilterRecord(j, m, m * dt, p, q, beta))
+        else:
+            for n, x in enumerate(msg.xs):
+                if len(x) != dim:
+                    c.malformed += 1
+                    return
+                m = m0 + n * per
+                recs.append(wire.PositionRecord(j, m, m * dt, x))
+        self._take_run(row, m0, recs, d, k)
+
+    def _take_run(self, row: Row, m0: int, recs: Any, d: Delivery, k: int) -> None:
+        """Lockstep: the checks of :meth:`take` on a batch of ``row``'s consecutive publications from ``m0``; keep them.
+
+        Beyond a single message's checks, a batch must begin where one of its
+        sender's batches begins (``foreign``: no message of the run does otherwise) and
+        hold no more states than that batch (``malformed``); one cut short (its sender
+        stopped) is taken. Its steps are counted one by one, as their own messages
+        would be; duplicates and conflicts are told by the batch's first step and bytes.
+        """
+        c = self.counters
+        per, off, b = row.period, row.offset, row.batch
+        last = m0 + (len(recs) - 1) * per
+        if m0 < 0 or last >= self.n_steps:
+            c.stale += 1
+            return
+        if last > (self._hz if k == self._hz_k else self._horizon(k)):
+            c.implausible += 1
+            return
+        if m0 < off or (m0 - off) % per or ((m0 - off) // per) % b:
+            c.foreign += 1
+            return
+        idx = (m0 - off) // per
+        if len(recs) > min(b, row.pubs - idx):
+            c.malformed += 1
+            return
+        slot = (idx // b) & RING_MASK
+        if m0 <= row.floor or m0 in row.seen:
+            if row.ring_m[slot] == m0 and row.ring_p[slot] != d.payload:
+                self._conflict(row, m0, CONTENT)
+                return
+            if d.resend or m0 in row.from_resend:
+                c.resend_copies += 1
+            else:
+                c.duplicate += 1
+            return
+        src = d.source
+        if src != row.source:
+            if row.source != -1:
+                self._conflict(row, m0, SESSION)
+                return
+            row.source = src
+        row.ring_m[slot], row.ring_p[slot] = m0, d.payload
+        if d.resend:
+            row.from_resend.add(m0)
+        for n in range(len(recs)):
+            row.mark(m0 + n * per)
+        c.received += len(recs)  # each state as its own message would count: the engine's per-link counts
+        sent = d.sent
+        if sent == sent:
+            c.latency.append(d.received - sent)  # one per message on the wire
+        row.last_arrival = d.received
+        if last > row.newest:
+            row.newest = last
+        if not self._open:
+            return
+        fates, buf = row.fates, row.buf
+        for n, rec in enumerate(recs):
+            m = m0 + n * per
+            until = fates.keep_until(m)
+            if until >= k or m == row.held_m:
+                buf[m] = (rec, until)
 
     def _accept(self, row: Row, m: int, msg: Any, d: Delivery, k: int) -> None:
         """Realtime: what the channel does with an accepted message (lockstep's is written into :meth:`take`)."""
@@ -269,8 +397,8 @@ class Receiver:
         for row, held, active in self._cols:
             h = held[c]
             row.held_m, row.act = h, active[c] and not row.lost
-            off = row.offset
-            row.need = -1 if k < off else k - (k - off) % row.period
+            off, kk = row.offset, k - row.lag  # lookahead: the step's need trails it by the sender's batch
+            row.need = -1 if kk < off else kk - (kk - off) % row.period
             buf = row.buf
             # A message whose last copy became usable by k is held now or never again.
             if len(buf) == 1:  # the usual case: the message held at the step before
@@ -356,7 +484,7 @@ class Receiver:
         return [
             row.j
             for row in self.rows
-            if not row.lost and (row.floor < row.last_pub(k) or (row.act and row.held_m not in row.buf))
+            if not row.lost and (row.floor < row.last_pub(k - row.lag) or (row.act and row.held_m not in row.buf))
         ]
 
     def values(self, k: int, now: float = math.nan) -> list[Any]:

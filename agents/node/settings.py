@@ -65,6 +65,9 @@ class NodeSettings:
         Realtime: the largest ``|clock_skew|`` and ``jitter`` of any agent of the run;
         a neighbour's step further ahead of this agent's clock than they allow is
         implausible (:meth:`agents.node.receiver.Receiver.set_clock`).
+    batch : tuple of (int, int)
+        Lockstep lookahead: ``(id, B)``, agent ``id`` sends ``B`` consecutive states per
+        message (:func:`agents.node.lockstep.batch_sizes`); an agent not listed sends one.
     """
 
     run_id: str
@@ -88,6 +91,7 @@ class NodeSettings:
     rejoin: bool = False
     max_clock_skew: float = 0.0
     max_jitter_s: float = 0.0
+    batch: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""
@@ -105,8 +109,17 @@ class NodeSettings:
             raise ValueError("rejoin needs a realtime run and the folder of the agent's earlier file (out_dir)")
         if self.on_agent_loss not in ON_AGENT_LOSS:
             raise ValueError(f"on_agent_loss must be one of {ON_AGENT_LOSS}, got {self.on_agent_loss!r}")
+        if any(b < 1 for _, b in self.batch) or (self.time_mode != "lockstep" and any(b > 1 for _, b in self.batch)):
+            raise ValueError(f"batch: states per message must be >= 1, and 1 outside lockstep; got {self.batch!r}")
         if not self.run_id or any(c in self.run_id for c in "/*$?#"):
             raise ValueError(f"run_id must be a non-empty key chunk without / * $ ? #, got {self.run_id!r}")
+
+    def batch_of(self, agent_id: int) -> int:
+        """The states agent ``agent_id`` sends per message (1 unless :attr:`batch` says more)."""
+        for i, b in self.batch:
+            if i == agent_id:
+                return b
+        return 1
 
     def agent_file(self, agent_id: int) -> Path | None:
         """Path of agent ``agent_id``'s trajectory file, or None."""

@@ -252,6 +252,8 @@ class Trajectory:
             "v": rows(self.sample_v, "v", p_dim),
             "theta_hat": rows(self.sample_theta_hat, "theta_hat", n_th),
             "sent": np.int64(c.sent),
+            "states_sent": np.int64(c.states_sent),  # the data states those carried (a lockstep batch: several)
+            "batch": np.int64(settings.batch_of(spec.id) if settings.time_mode == "lockstep" else 1),
             "bytes_sent": np.int64(c.bytes_sent),
             "received": np.int64(c.received),
             "dropped": np.int64(c.dropped),

@@ -10,7 +10,17 @@ and reads one of these per neighbour and step, and a map of eight named fields
 costs three times as much to pack and to unpack, for 50 % more bytes.
 :func:`decode` never raises on bad input: it returns a :class:`Rejected` naming
 why (malformed, wrong version, non-finite), so a receiver drops and counts it
-and carries on. Version 1 (maps) is recognised and rejected as ``version``.
+and carries on. Version 1 (maps) is recognised and rejected as ``version``, and so
+is version 2 (the arrays without batches): an agent of another version is refused and
+counted as a whole, never half understood.
+
+A lockstep sender whose links all have a positive smallest delay may put several
+consecutive states in one message (:class:`FilterStates`, :class:`Positions`, the
+lookahead of :mod:`agents.node.lockstep`): ``[schema, "filters", sender, step, t,
+[[p, q, beta], ...]]`` or ``[schema, "positions", sender, step, t, [x, ...]]``, the
+first step and its time, then the states of the sender's next publications in order
+(steps ``step + n period``), at most :data:`BATCH_MAX_STEPS` of them and at most
+:data:`BATCH_MAX_BYTES` in all (well under the router's limit).
 
 Keys (see :func:`key`): ``hetdat/<run>/agent/<i>/pos``, ``.../filter``,
 ``.../telemetry``, ``.../status``; liveliness tokens ``hetdat/<run>/alive/<i>``.
@@ -26,8 +36,12 @@ from typing import Any, ClassVar, NamedTuple
 
 import msgpack
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # 3: the batches (FilterStates, Positions); 2 had none, 1 was maps
 KEY_ROOT = "hetdat"
+BATCH_MAX_STEPS = 64
+"""States one batch carries at most: a longer batch is malformed (no sender of a run writes one)."""
+BATCH_MAX_BYTES = 8192
+"""Bytes of one batch at most, a fifth of the router's limit (:data:`router.server.MAX_PUT_BYTES`)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +66,32 @@ class FilterState:
     p: tuple[float, ...]
     q: tuple[float, ...]
     beta: float
+
+
+@dataclass(frozen=True)
+class FilterStates:
+    """Several consecutive filter states of agent ``sender`` in one message (Algorithm 2, lockstep lookahead).
+
+    ``states[n]`` is ``(p, q, beta)`` of the sender's n-th publication from ``step``
+    (step ``step + n period``); ``t`` is the time of ``step``.
+    """
+
+    TYPE: ClassVar[str] = "filters"
+    sender: int
+    step: int
+    t: float
+    states: tuple[tuple[tuple[float, ...], tuple[float, ...], float], ...]
+
+
+@dataclass(frozen=True)
+class Positions:
+    """Several consecutive positions of agent ``sender`` in one message (Algorithm 1, lockstep lookahead)."""
+
+    TYPE: ClassVar[str] = "positions"
+    sender: int
+    step: int
+    t: float
+    xs: tuple[tuple[float, ...], ...]
 
 
 @dataclass(frozen=True)
@@ -105,9 +145,12 @@ class Status:
     detail: str = ""
 
 
-Message = Position | FilterState | Telemetry | Status
+Message = Position | FilterState | FilterStates | Positions | Telemetry | Status
 _TYPES: dict[str, type] = {cls.TYPE: cls for cls in (Position, FilterState, Telemetry, Status)}
+_BATCHES: dict[str, type] = {cls.TYPE: cls for cls in (FilterStates, Positions)}
 _FIELD_NAMES: dict[type, tuple[str, ...]] = {cls: tuple(f.name for f in fields(cls)) for cls in _TYPES.values()}
+BATCH_OF: dict[type, type] = {FilterState: FilterStates, Position: Positions}
+"""The batch type of each data message type."""
 _packb = msgpack.packb
 _unpackb = msgpack.unpackb
 
@@ -156,6 +199,10 @@ def alive_key(run: str, agent: int | str) -> str:
 
 def encode(msg: Message) -> bytes:
     """Serialise a message: ``[schema, type, sender, step, t, *fields]`` as a msgpack array."""
+    if isinstance(msg, FilterStates):
+        return encode_filters(msg.sender, msg.step, msg.t, [[list(p), list(q), b] for p, q, b in msg.states])
+    if isinstance(msg, Positions):
+        return encode_positions(msg.sender, msg.step, msg.t, [list(x) for x in msg.xs])
     body: list[Any] = [SCHEMA_VERSION, msg.TYPE]
     for name in _FIELD_NAMES[type(msg)]:  # cached: dataclasses.fields() per message costs more than packing
         val = getattr(msg, name)
@@ -190,6 +237,16 @@ def encode_filter(sender: int, step: int, t: float, p: Any, q: Any, beta: float)
     return _packb([SCHEMA_VERSION, "filter", sender, step, t, p, q, beta])
 
 
+def encode_filters(sender: int, step: int, t: float, states: Any) -> bytes:
+    """The bytes of a :class:`FilterStates`: ``states`` a list of ``[p, q, beta]``, the first of step ``step``."""
+    return _packb([SCHEMA_VERSION, "filters", sender, step, t, states])
+
+
+def encode_positions(sender: int, step: int, t: float, xs: Any) -> bytes:
+    """The bytes of a :class:`Positions`: ``xs`` a list of positions, the first of step ``step``."""
+    return _packb([SCHEMA_VERSION, "positions", sender, step, t, xs])
+
+
 def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
     """Parse a payload; a :class:`Rejected` instead of an exception for anything bad."""
     try:
@@ -207,6 +264,8 @@ def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
     version, tag = body[0], body[1]
     if type(version) is not int or version != SCHEMA_VERSION:
         return Rejected("version", f"schema version {version!r}, expected {SCHEMA_VERSION}")
+    if isinstance(tag, str) and tag in _BATCHES:
+        return _decode_batch(_BATCHES[tag], body[2:], len(payload))
     cls = _TYPES.get(tag) if isinstance(tag, str) else None
     if cls is None:
         return Rejected("malformed", f"unknown type {tag!r}")
@@ -229,6 +288,42 @@ def decode(payload: bytes | bytearray | memoryview) -> Message | Rejected:
         if name in _VECTOR_FIELDS and not all(math.isfinite(c) for c in val):
             return Rejected("non-finite", f"{cls.TYPE}.{name} has a non-finite component")
     return cls(**kwargs)
+
+
+def _decode_batch(cls: type, values: list[Any], size: int) -> Message | Rejected:
+    """A :class:`FilterStates` or :class:`Positions` from the array's values after its type; Rejected if bad."""
+    name = cls.TYPE
+    if size > BATCH_MAX_BYTES:
+        return Rejected("malformed", f"{name}: {size} bytes, above the {BATCH_MAX_BYTES} a batch may have")
+    if len(values) != 4:
+        return Rejected("malformed", f"{name}: {len(values)} values after the type, expected 4")
+    try:
+        sender, step, t = _coerce("sender", values[0]), _coerce("step", values[1]), _coerce("t", values[2])
+    except (TypeError, ValueError) as exc:
+        return Rejected("malformed", f"{name}: {exc}")
+    states = values[3]
+    if not isinstance(states, list) or not 1 <= len(states) <= BATCH_MAX_STEPS:
+        n = len(states) if isinstance(states, list) else type(states).__name__
+        return Rejected("malformed", f"{name}: states must be a list of 1 to {BATCH_MAX_STEPS}, got {n}")
+    if not math.isfinite(t):
+        return Rejected("non-finite", f"{name}.t = {t!r}")
+    out: list[Any] = []
+    for n, st in enumerate(states):
+        try:
+            if cls is FilterStates:
+                if not isinstance(st, list) or len(st) != 3:
+                    raise TypeError("expected [p, q, beta]")
+                val: Any = (_coerce("p", st[0]), _coerce("q", st[1]), _coerce("beta", st[2]))
+                nums = (*val[0], *val[1], val[2])
+            else:
+                val = _coerce("x", st)
+                nums = val
+        except (TypeError, ValueError) as exc:
+            return Rejected("malformed", f"{name}: state {n}: {exc}")
+        if not all(math.isfinite(c) for c in nums):
+            return Rejected("non-finite", f"{name}: state {n} has a non-finite component")
+        out.append(val)
+    return cls(sender, step, t, tuple(out))
 
 
 def _coerce(name: str, val: Any) -> Any:

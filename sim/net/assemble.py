@@ -436,7 +436,10 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
     lat = np.concatenate([f["latency"].astype(float) for f in files.values()]) if files else np.zeros(0)
     return {
         "mode": scn.run.mode,
+        # Messages on the wire (a lockstep batch is one), and the data states they carried (a batch counts each
+        # step, as the engine counts messages per link, and as messages_received does).
         "messages_sent": total("sent"),
+        "states_sent": total("states_sent"),
         "messages_received": total("received"),
         "messages_dropped": total("dropped"),
         "bytes_sent": total("bytes_sent"),
@@ -450,6 +453,8 @@ def network_stats(scn: Scenario, files: dict[int, dict[str, Any]]) -> dict[str, 
         "conflict": total("conflict"),
         "inconsistent": total("inconsistent"),
         "latency_s": _dist(lat),
+        # Lockstep lookahead: the agents sending several steps' states per message, and how many (run.lookahead).
+        "states_per_message": {str(i): int(f["batch"]) for i, f in files.items() if int(f.get("batch", 1)) > 1},
     }
 
 

@@ -39,6 +39,13 @@ def node_settings(
 
     check_run_id(run_id, "--run")
     r = scn.run
+    batch: tuple[tuple[int, int], ...] = ()
+    if r.mode == "lockstep" and r.lookahead:
+        from agents.node.lockstep import batch_cap, batch_sizes
+
+        cap = batch_cap(scn.algorithm, scn.dim) if scn.agents else 1
+        sizes = batch_sizes(scn.links(), r.dt, {a.id: a.period for a in scn.agents}, cap)
+        batch = tuple((i, b) for i, b in sizes.items() if b > 1)
     return NodeSettings(
         run_id=run_id,
         dt=r.dt,
@@ -57,6 +64,7 @@ def node_settings(
         on_agent_loss=r.on_agent_loss,
         max_clock_skew=max((abs(a.clock_skew) for a in scn.agents), default=0.0),
         max_jitter_s=max((a.jitter for a in scn.agents), default=0.0),
+        batch=batch,
     )
 
 

@@ -50,6 +50,7 @@ _RUN_KEYS = (
     "converge_tolerance",
     "control_period_s",
     "check_seeds",
+    "lookahead",
 )
 
 
@@ -101,6 +102,10 @@ class RunConfig:
     check_seeds : int
         Seeds (``seed`` .. ``seed + check_seeds - 1``, modulo 2^63) the step check runs at each step when the
         steps draw different realizations of the random impairments; >= 2 (an interval needs two).
+    lookahead : bool
+        Networked lockstep: a sender whose links all have a positive smallest delay sends
+        several steps' states in one message (:mod:`agents.node.lockstep`); false: one per step.
+        The result is the same either way.
     """
 
     T: float = 100.0
@@ -118,6 +123,7 @@ class RunConfig:
     control_period_s: float | None = None
     dt_auto: bool = False
     check_seeds: int = 5
+    lookahead: bool = True
 
     @property
     def n_steps(self) -> int:
@@ -194,6 +200,9 @@ def parse_run(tab: Mapping[str, Any]) -> RunConfig:
     seeds = as_int(tab.get("check_seeds", d.check_seeds), "run.check_seeds")
     if seeds < 2:
         raise ScenarioError(f"run.check_seeds: the seeds' interval needs at least 2 seeds, e.g. 5; got {seeds}")
+    ahead = tab.get("lookahead", d.lookahead)
+    if not isinstance(ahead, bool):
+        raise ScenarioError(f"run.lookahead: expected true or false, got {ahead!r}")
     return RunConfig(
-        T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control, dt_auto, seeds
+        T, dt, tail, seed, sample_dt, mode, timeout, tel, miss, loss, converge, tol, control, dt_auto, seeds, ahead
     )
