@@ -151,6 +151,14 @@ _BATCHES: dict[str, type] = {cls.TYPE: cls for cls in (FilterStates, Positions)}
 _FIELD_NAMES: dict[type, tuple[str, ...]] = {cls: tuple(f.name for f in fields(cls)) for cls in _TYPES.values()}
 BATCH_OF: dict[type, type] = {FilterState: FilterStates, Position: Positions}
 """The batch type of each data message type."""
+_CHANNEL_OF = {FilterStates.TYPE: FilterState.TYPE, Positions.TYPE: Position.TYPE}
+
+
+def channel_of(msg: Message) -> str:
+    """The key channel a message travels on (:func:`key`): its type, or its states' type for a batch."""
+    return _CHANNEL_OF.get(msg.TYPE, msg.TYPE)
+
+
 _packb = msgpack.packb
 _unpackb = msgpack.unpackb
 

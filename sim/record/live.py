@@ -166,7 +166,7 @@ class LiveRecorder:
             self.rejected[decoded.reason] += 1
             return
         # Only an agent's own key speaks for it, with that key's message type (as the agents judge it).
-        if agent != decoded.sender or channel != decoded.TYPE:
+        if agent != decoded.sender or channel != msg.channel_of(decoded):  # a batch travels on its states' key
             self.rejected["foreign"] += 1
             return
         if isinstance(decoded, msg.Telemetry):
