@@ -47,6 +47,16 @@ one invocation are comparable with each other. Workloads:
   declarations settle, and a run that still stalls fails after 120 s. What the
   agents reach is to be read against it: ``lockstep_over_pattern_router``,
   ``..._peer`` and ``..._32`` are ratios within the same invocation.
+- ``lookahead_<d>ms`` (:mod:`sim.bench.lookahead`): the paper's example through the router at the
+  study's step (``examples/study-sensing-vs-comm.toml``) with a constant comm delay of ``d`` ms
+  from the study's grid, so every link's
+  smallest delay is D = d / dt steps and each agent sends D states per message
+  (:mod:`agents.node.lockstep`): ``lockstep_steps_per_s_<d>ms_batched`` and
+  ``..._unbatched`` (``run.lookahead = false``), alternating as above; the bare pattern
+  made to batch the same way (each process sends its B states in one message and
+  step k waits for the neighbours' step k - B + 1), ``pattern_steps_per_s_<d>ms_batched``;
+  and the ratios ``lookahead_<d>ms_batched_over_unbatched`` and
+  ``lookahead_<d>ms_over_pattern_batched``, ``states_per_message_<d>ms`` the B used.
 
 A run's rate is its agents' median of steps over wall time, from passing the
 start barrier to the last step (process start-up is excluded); each key is the
@@ -80,6 +90,7 @@ import numpy as np
 from agents.node.stepprofile import ENV as STEP_PROFILE_ENV
 from agents.node.stepprofile import breakdown_us
 from sim.bench.common import EXAMPLES, IMPAIRMENTS, judge, scenario_toml, stderr_log
+from sim.bench.lookahead import AHEAD_RUNS_OF, AHEAD_SERIES, lookahead_figures, lookahead_runs, pattern_batched
 from sim.net.launch import launch
 from sim.net.options import SECURE_DEFAULT
 from sim.net.ports import free_port, free_ports
@@ -122,6 +133,7 @@ SERIES = (
     "impaired",
     "cpu",
     "p_cpu",
+    *AHEAD_SERIES,
 )
 RUNS_OF = {
     "raw_rtt_s": "raw_rtt_s",
@@ -139,6 +151,7 @@ RUNS_OF = {
     "lockstep_steps_per_s_router_clean": "clean",
     "agent_cpu_per_step_us": "cpu",
     "pattern_cpu_per_step_us": "p_cpu",
+    **AHEAD_RUNS_OF,
 }
 
 
@@ -294,6 +307,7 @@ def figures(runs: dict[str, list[float]], parts: list[dict[str, float]] | None =
     out["pattern_cpu_per_step_us"] = med["p_cpu"]
     out["agent_cpu_over_pattern"] = med["cpu"] / med["p_cpu"]
     out["agent_cpu_per_step_parts_us"] = median_parts(parts or [])
+    out.update(lookahead_figures(med))
     for k, src in RUNS_OF.items():
         out[f"{k}_runs"] = runs[src]
     return out
@@ -376,6 +390,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
                 if key == "p_router":
                     runs["p_cpu"].append(statistics.median(cpus))
                 cpus.clear()
+            ahead = partial(lockstep_rate, work=work), partial(pattern_rate, work=work)
+            lookahead_runs(runs, (r, rep), round(T6 * 1000), rate, say, *ahead)
     out = figures(runs, parts)
     out["targets"] = judge(TARGETS, out, not quick)
     out["start_retries"] = retries
@@ -396,6 +412,7 @@ def pattern_rate(
     cpu: list[float] | None = None,
     hz: float | None = None,
     lines: list[dict[str, Any]] | None = None,
+    batch: int = 1,
 ) -> float:
     """The message pattern alone: ``n`` processes, lockstep (or realtime at ``hz``); their median steps per second.
 
@@ -422,6 +439,10 @@ def pattern_rate(
     lines : list, optional
         Each process's result line (``rate``, ``cpu_per_step_us``, ``steps``,
         ``misses``) is appended to it.
+    batch : int
+        Lockstep: each process sends ``batch`` steps' states in one message (an
+        Algorithm 2 :class:`agents.wire.messages.FilterStates`), and its step k waits for
+        its neighbours' step ``k - batch + 1``, as lookahead agents do (:mod:`agents.node.lockstep`).
 
     Raises
     ------
@@ -450,8 +471,10 @@ def pattern_rate(
         procs: list[Child] = []
         for i in eps:
             args = [*me, str(i), str(n), mode, json.dumps([*eps[i], nbrs[i]]), str(steps), str(barrier_s)]
-            if hz is not None:
-                args.append(repr(float(hz)))
+            if hz is not None or batch != 1:
+                args.append(repr(float(hz)) if hz is not None else "-")
+            if batch != 1:
+                args.append(str(int(batch)))
             procs.append(spawn(f"p{i}", args, log_dir, ONE_WORKER_ENV))
             kids.append(procs[-1])  # stopped in the finally clause even if a later spawn fails
         if on_start is not None:
@@ -498,13 +521,15 @@ def _rate_line(c: Child) -> dict[str, Any]:
     raise RuntimeError(f"pattern process {c.name} printed no rate: {c.tail()}")
 
 
-def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0, hz: float | None = None) -> int:
+def _pattern(
+    i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float = 60.0, hz: float | None = None, batch: int = 1
+) -> int:
     """One process of the bare message pattern: publish a filter message per step, wait for every neighbour's.
 
-    The entry point of ``python -m sim.bench.net pattern I N MODE ENDPOINTS STEPS [BARRIER_S [HZ]]``,
+    The entry point of ``python -m sim.bench.net pattern I N MODE ENDPOINTS STEPS [BARRIER_S [HZ|- [BATCH]]]``,
     which :func:`pattern_rate` starts; ``ENDPOINTS`` is the JSON ``[connect, listen, neighbours]``.
     Once every process's token is seen it says :data:`PATTERN_UP` on stderr. With ``HZ`` it steps
-    in realtime instead (see :func:`pattern_rate`).
+    in realtime instead, with ``BATCH`` it sends that many steps per message (see :func:`pattern_rate`).
     """
     import threading
 
@@ -548,7 +573,9 @@ def _pattern(i: int, n: int, mode: str, eps: str, steps: int, barrier_s: float =
         t0, cpu0, misses = time.perf_counter(), _cpu(), 0
         if hz is not None:
             misses = _pattern_realtime(i, pub, subs, steps, 1.0 / hz)
-        for k in range(steps if hz is None else 0):
+        elif batch != 1:
+            pattern_batched(i, pub, subs, steps, batch)
+        for k in range(steps if hz is None and batch == 1 else 0):
             pub.put(wire.encode_filter(i, k, k * 1e-3, p, q, 3.0), attachment=_STAMP.pack(time.time()))
             for sub, buf in zip(subs, bufs, strict=True):
                 while k not in buf:
@@ -633,6 +660,8 @@ def _pingpong(role: str, ep: str, n: int) -> int:
 if __name__ == "__main__":
     if sys.argv[1] == "pattern":
         barrier = float(sys.argv[7]) if len(sys.argv) > 7 else 60.0
-        hz = float(sys.argv[8]) if len(sys.argv) > 8 else None
-        sys.exit(_pattern(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6]), barrier, hz))
+        hz = float(sys.argv[8]) if len(sys.argv) > 8 and sys.argv[8] != "-" else None
+        batch = int(sys.argv[9]) if len(sys.argv) > 9 else 1
+        a = sys.argv
+        sys.exit(_pattern(int(a[2]), int(a[3]), a[4], a[5], int(a[6]), barrier, hz, batch))
     sys.exit(_pingpong(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0))
