@@ -193,8 +193,13 @@ def _print_run(summ: dict[str, Any], out: Path) -> None:
     net = summ["network"]
     lat = net["latency_s"]
     p50 = "n/a" if lat["p50"] is None else f"{1e6 * lat['p50']:.0f} us"
+    ahead = net.get("states_per_message") or {}
+    # Lookahead: the messages on the wire carried more states than there were messages (received counts states).
+    sent = f"{net['messages_sent']} sent" + (
+        f" carrying {net['states_sent']} states (up to {max(ahead.values())} per message)" if ahead else ""
+    )
     print(
-        f"  network: {net['topology']}, {net['mode']}; {net['messages_sent']} sent, {net['messages_received']} "
+        f"  network: {net['topology']}, {net['mode']}; {sent}, {net['messages_received']} "
         f"received, {net['messages_dropped']} dropped ({net['malformed']} malformed); latency p50 {p50}"
     )
     unwell = [(i, p) for i, p in summ["processes"].items() if p["status"] not in FINISHED]
