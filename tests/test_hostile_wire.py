@@ -224,7 +224,8 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
         ("an empty payload", b""),
         ("truncated msgpack", pack(good)[: len(pack(good)) // 2]),
         ("the schema-1 map form", pack({"schema": 1, "type": ch, "sender": TARGET, "step": now + 1, "t": 0.0})),
-        ("schema version 3", pack(spoil(good, 0, 3))),
+        ("the next schema version", pack(spoil(good, 0, wire.SCHEMA_VERSION + 1))),
+        ("the previous schema version (no batches)", pack(spoil(good, 0, wire.SCHEMA_VERSION - 1))),
         ("the schema version as text", pack(spoil(good, 0, "2"))),
         ("an array of one element", pack([wire.SCHEMA_VERSION])),
         ("an unknown type", pack(spoil(good, 1, ch + "2"))),
@@ -282,7 +283,10 @@ def hostile_messages(scn: Scenario, run_id: str, now: int, rng: random.Random) -
     bad_status = [
         ("a status whose state is a number", pack([wire.SCHEMA_VERSION, "status", TARGET, now, 0.0, 7, ""])),
         ("a diverged status at time NaN", pack([wire.SCHEMA_VERSION, "status", TARGET, now, nan, "diverged", ""])),
-        ("a diverged status of schema 3", pack([3, "status", TARGET, now, 0.0, "diverged", ""])),
+        (
+            "a diverged status of the next schema",
+            pack([wire.SCHEMA_VERSION + 1, "status", TARGET, now, 0.0, "diverged", ""]),
+        ),
         ("a ready status whose time is no time", status(TARGET, now, "ready", "soon")),
     ]
     out += [Hostile(what, st3, p, "malformed") for what, p in bad_status]
