@@ -334,6 +334,7 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     def rate(what: str, run: Callable[[], Any]) -> Any:
         return retry_start(what, run, retries, say)
 
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="hetdat-bench-net-") as tmp:
         work = Path(tmp)
         s2 = work / "bench-2.toml"
@@ -397,7 +398,8 @@ def bench_net(args: argparse.Namespace, log: Callable[[str], None] | None = None
     out["start_retries"] = retries
     out["quick"] = quick
     out["repeats"] = rep
-    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version()}
+    # The machine may be shared: its load average (1, 5, 15 min) when the runs began and ended.
+    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(), "load": [load0, os.getloadavg()]}
     return out
 
 
