@@ -71,6 +71,9 @@ class NodeSettings:
     send_results : bool
         At its end the agent sends its files to the run's collector
         (:mod:`agents.node.results_out`); the start barrier then waits for the collector's token too.
+    batch : tuple of (int, int)
+        Lockstep lookahead: ``(id, B)``, agent ``id`` sends ``B`` consecutive states per
+        message (:func:`agents.node.lockstep.batch_sizes`); an agent not listed sends one.
     """
 
     run_id: str
@@ -96,6 +99,7 @@ class NodeSettings:
     max_jitter_s: float = 0.0
     await_recorder: bool = False
     send_results: bool = False
+    batch: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self) -> None:
         """Reject settings no run can use."""
@@ -113,8 +117,17 @@ class NodeSettings:
             raise ValueError("rejoin needs a realtime run and the folder of the agent's earlier file (out_dir)")
         if self.on_agent_loss not in ON_AGENT_LOSS:
             raise ValueError(f"on_agent_loss must be one of {ON_AGENT_LOSS}, got {self.on_agent_loss!r}")
+        if any(b < 1 for _, b in self.batch) or (self.time_mode != "lockstep" and any(b > 1 for _, b in self.batch)):
+            raise ValueError(f"batch: states per message must be >= 1, and 1 outside lockstep; got {self.batch!r}")
         if not self.run_id or any(c in self.run_id for c in "/*$?#"):
             raise ValueError(f"run_id must be a non-empty key chunk without / * $ ? #, got {self.run_id!r}")
+
+    def batch_of(self, agent_id: int) -> int:
+        """The states agent ``agent_id`` sends per message (1 unless :attr:`batch` says more)."""
+        for i, b in self.batch:
+            if i == agent_id:
+                return b
+        return 1
 
     def agent_file(self, agent_id: int) -> Path | None:
         """Path of agent ``agent_id``'s trajectory file, or None."""
