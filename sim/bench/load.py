@@ -61,11 +61,11 @@ from agents.channel.table import link_table
 from agents.wire.agentfile import agent_ids, load_agent_file
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.bench.net import pattern_rate
+from sim.net.admission import MISS_LIMIT  # one limit for the benchmark's search and the admission's
 from sim.net.launch import launch
 from sim.scenario.capacity import Point, store_points, today
 from sim.scenario.model import Scenario, load
 
-MISS_LIMIT = 0.01  # a probe passes when its agents miss fewer than this fraction of their deadlines
 TARGETS = {
     "deadline_miss_fraction": ("<", MISS_LIMIT),
     "messages_lost_unexplained": ("<=", 0),

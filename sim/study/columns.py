@@ -85,7 +85,8 @@ def _column_docs() -> dict[str, str]:
             " (one per neighbour per control update)",
             "comm_bytes_per_agent_s": "comm_msgs_per_agent_s times the mean msgpack payload of a filter message"
             " (agents.wire.messages.encode_filter; transport framing not counted)",
-            "net_msgs_per_agent_s": "networked runs: messages the agents sent per agent per second, as counted",
+            "net_msgs_per_agent_s": "networked runs: messages the agents sent per agent per second, as counted "
+            "(a lockstep batch of several steps is one)",
             "net_bytes_per_agent_s": "networked runs: payload bytes the agents sent per agent per second, as counted",
             "twin_max_abs_diff": "lockstep networked runs: largest |x| difference from the in-process twin (None for "
             "a realtime run: it is measured against its twin in the report, metric by metric)",
