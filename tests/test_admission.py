@@ -8,8 +8,6 @@ forced realtime run of three agents starts processes, to see the summary's block
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -19,24 +17,16 @@ import pytest
 import sim.net.admission as admission
 import sim.net.launch as launch_module
 from sim.bench.load import keep_capacity
-from sim.cli import main
 from sim.net.admission import admit
 from sim.scenario import capacity
 from sim.scenario.capacity import LINK_WEIGHT, MAX_SCALE_UP, Point, estimate_from, read_points, store_points
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import load
+from tests.clirun import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper-filter.toml"
 REALTIME = ["run.mode=realtime", "run.T=0.3", "run.tail_from=0"]  # 1 kHz, the file's dt
-
-
-def run_cli(argv: list[str]) -> tuple[int, str, str]:
-    """``main(argv)`` in process; its exit code, stdout and stderr."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(argv)
-    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import io
 import json
 import math
 import re
@@ -25,13 +24,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sim.cli import main
 from sim.engine.batch import simulate
 from sim.results.paths import default_out, output_dir, safe_name
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
 from sim.scenario.model import load
 from sim.study.grid import toml_value
+from tests.clirun import run_cli
 from tests.npz import read_npz
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,14 +40,6 @@ EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
 SHORT = ["--set", "run.T=0.01", "--set", "run.tail_from=0"]
 # A path no one can create, not even root (tests may run as root, whom chmod does not stop).
 UNCREATABLE = "/proc/hetdat-test"
-
-
-def run_cli(argv: list[str]) -> tuple[int, str, str]:
-    """``main(argv)`` in process; its exit code, stdout and stderr."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(argv)
-    return code, out.getvalue(), err.getvalue()
 
 
 def assert_one_line(err: str, *needles: str) -> None:

@@ -6,8 +6,6 @@ disk; the estimate is checked against the bytes a real in-process run writes.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import shutil
 from collections import namedtuple
 from pathlib import Path
@@ -15,23 +13,15 @@ from pathlib import Path
 import pytest
 
 import sim.net.launch as launch_module
-from sim.cli import main
 from sim.scenario import diskspace
 from sim.scenario.diskspace import RECORD_RESERVE_BYTES, estimate, free_bytes
 from sim.scenario.model import load
+from tests.clirun import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper-filter.toml"
 SHORT = ["--set", "run.T=5", "--set", "run.tail_from=0"]
 Usage = namedtuple("Usage", "total used free")
-
-
-def run_cli(argv: list[str]) -> tuple[int, str, str]:
-    """``main(argv)`` in process; its exit code, stdout and stderr."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(argv)
-    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture

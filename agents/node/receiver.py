@@ -228,24 +228,8 @@ class Receiver:
             c.foreign += 1
             return
         slot = (m - off) // per & RING_MASK
-        if m <= floor or m in row.seen:
-            if row.ring_m[slot] == m and row.ring_p[slot] != d.payload:
-                self._conflict(row, m, CONTENT)
-                return
-            if d.resend or m in row.from_resend:
-                c.resend_copies += 1
-            else:
-                c.duplicate += 1
+        if not self._admit(row, m, slot, d):
             return
-        src = d.source
-        if src != row.source:
-            if row.source != -1:
-                self._conflict(row, m, SESSION)
-                return
-            row.source = src
-        row.ring_m[slot], row.ring_p[slot] = m, d.payload
-        if d.resend:  # taken from a resend: the original may still come, as a copy that depends on timing too
-            row.from_resend.add(m)
         if m == (off if floor < off else floor + per) and not row.seen:
             row.floor = m  # the next publication, in order: the usual case
         else:
@@ -337,24 +321,8 @@ class Receiver:
             c.malformed += 1
             return
         slot = (idx // b) & RING_MASK
-        if m0 <= row.floor or m0 in row.seen:
-            if row.ring_m[slot] == m0 and row.ring_p[slot] != d.payload:
-                self._conflict(row, m0, CONTENT)
-                return
-            if d.resend or m0 in row.from_resend:
-                c.resend_copies += 1
-            else:
-                c.duplicate += 1
+        if not self._admit(row, m0, slot, d):
             return
-        src = d.source
-        if src != row.source:
-            if row.source != -1:
-                self._conflict(row, m0, SESSION)
-                return
-            row.source = src
-        row.ring_m[slot], row.ring_p[slot] = m0, d.payload
-        if d.resend:
-            row.from_resend.add(m0)
         for n in range(len(recs)):
             row.mark(m0 + n * per)
         c.received += len(recs)  # each state as its own message would count: the engine's per-link counts
@@ -372,6 +340,28 @@ class Receiver:
             until = fates.keep_until(m)
             if until >= k or m == row.held_m:
                 buf[m] = (rec, until)
+
+    def _admit(self, row: Row, m: int, slot: int, d: Delivery) -> bool:
+        """Keep ``row``'s message ``m`` (a batch's first step) in its ring slot; False, counted, for a copy."""
+        if m <= row.floor or m in row.seen:
+            c = self.counters
+            if row.ring_m[slot] == m and row.ring_p[slot] != d.payload:
+                self._conflict(row, m, CONTENT)
+            elif d.resend or m in row.from_resend:
+                c.resend_copies += 1
+            else:
+                c.duplicate += 1
+            return False
+        src = d.source
+        if src != row.source:
+            if row.source != -1:
+                self._conflict(row, m, SESSION)
+                return False
+            row.source = src
+        row.ring_m[slot], row.ring_p[slot] = m, d.payload
+        if d.resend:  # taken from a resend: the original may still come, as a copy that depends on timing too
+            row.from_resend.add(m)
+        return True
 
     def _accept(self, row: Row, m: int, msg: Any, d: Delivery, k: int) -> None:
         """Realtime: what the channel does with an accepted message (lockstep's is written into :meth:`take`)."""

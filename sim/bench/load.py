@@ -44,7 +44,6 @@ before and after. One run per workload, not a median: a 60 s run of 32 agents at
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import platform
 import statistics
@@ -61,7 +60,7 @@ from agents.channel.table import link_table
 from agents.wire.agentfile import agent_ids, load_agent_file
 from sim.bench.common import EXAMPLES, judge, scenario_toml, stderr_log
 from sim.bench.net import pattern_rate
-from sim.net.admission import MISS_LIMIT  # one limit for the benchmark's search and the admission's
+from sim.net.admission import MAX_RATE_HZ, MIN_RATE_HZ, MISS_LIMIT, next_rate  # shared with the calibration
 from sim.net.launch import launch
 from sim.scenario.capacity import Point, store_points, today
 from sim.scenario.model import Scenario, load
@@ -71,7 +70,6 @@ TARGETS = {
     "messages_lost_unexplained": ("<=", 0),
 }
 RESOLUTION = 1.25  # the search stops once the rates that passed and failed are within this factor
-MIN_RATE_HZ, MAX_RATE_HZ = 10.0, 10_000.0
 _TIMEOUT_S = 30.0  # run.timeout_s of every run: 32 processes coming up on two busy cores take a while
 
 
@@ -353,20 +351,6 @@ def capacity_search(
             hi = rate if hi is None else min(hi, rate)
         rate = next_rate(lo, hi, resolution)
     return lo, probes
-
-
-def next_rate(lo: float | None, hi: float | None, resolution: float) -> float | None:
-    """The next rate to probe between the highest pass ``lo`` and the lowest fail ``hi`` (None: done)."""
-    if hi is None:
-        nxt = 2.0 * lo  # type: ignore[operator]
-        return nxt if nxt <= MAX_RATE_HZ else None
-    if lo is None:
-        nxt = hi / 2.0
-        return nxt if nxt >= MIN_RATE_HZ else None
-    if hi / lo <= resolution:
-        return None
-    nxt = float(round(math.sqrt(lo * hi)))
-    return nxt if lo < nxt < hi else None
 
 
 # --------------------------------------------------------------------------- the capacity file

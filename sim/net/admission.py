@@ -235,7 +235,7 @@ def calibrate(scn: Scenario, runner: Runner, say: Callable[[str], None] | None =
             shown = "did not complete" if frac is None else f"{100 * frac:.2f} % missed"
             log(f"    {'passed' if ok else 'failed'}: {shown}")
             lo, hi = (rate if lo is None else max(lo, rate), hi) if ok else (lo, rate if hi is None else min(hi, rate))
-            rate = _next_rate(lo, hi)
+            rate = next_rate(lo, hi)
     took = time.perf_counter() - t0
     if lo is None:
         return CapacityEstimate(None, f"a calibration just now ({took:.0f} s): no probe down to {hi:.4g} Hz passed")
@@ -248,14 +248,19 @@ def calibrate(scn: Scenario, runner: Runner, say: Callable[[str], None] | None =
     return estimate_from([point], n_user, m_user, f"a calibration just now ({took:.0f} s, {where})")
 
 
-def _next_rate(lo: float | None, hi: float | None) -> float | None:
-    """The next probe's rate between the highest pass and the lowest fail (None: done)."""
+def next_rate(lo: float | None, hi: float | None, resolution: float = RESOLUTION) -> float | None:
+    """The next rate to probe between the highest pass ``lo`` and the lowest fail ``hi`` (None: done).
+
+    Doubles from a pass, halves from a fail, then bisects geometrically until ``hi / lo <= resolution``;
+    the calibration here and ``hetdat bench load``'s capacity search take their rates from it.
+    """
     if hi is None:
         nxt = 2.0 * lo  # type: ignore[operator]
         return nxt if nxt <= MAX_RATE_HZ else None
     if lo is None:
         nxt = hi / 2.0
         return nxt if nxt >= MIN_RATE_HZ else None
-    if hi / lo <= RESOLUTION:
+    if hi / lo <= resolution:
         return None
-    return float(round(math.sqrt(lo * hi)))
+    nxt = float(round(math.sqrt(lo * hi)))
+    return nxt if lo < nxt < hi else None
