@@ -161,7 +161,7 @@ def parse_blocks(document: Document) -> Iterator[Region]:
 
 def parse_page(path: Path) -> Document:
     """The page at ``path`` parsed into its examples."""
-    return Document.parse(str(path), parse_blocks)
+    return Document.parse(str(Path(path).resolve()), parse_blocks)
 
 
 def pages(root: Path = ROOT) -> list[Path]:
@@ -324,20 +324,18 @@ def line_matches(pattern: str, line: str) -> bool:
 
 def output_matches(expected: list[str], actual: list[str]) -> bool:
     """Whether ``actual`` is ``expected`` line by line, a line ``...`` matching any number of lines."""
-    memo: dict[tuple[int, int], bool] = {}
-
-    def at(i: int, j: int) -> bool:
-        if (i, j) not in memo:
-            if i == len(expected):
-                memo[i, j] = j == len(actual)
-            elif expected[i].strip() == "...":
-                memo[i, j] = at(i + 1, j) or (j < len(actual) and at(i, j + 1))
-            else:
-                memo[i, j] = j < len(actual) and line_matches(expected[i], actual[j]) and at(i + 1, j + 1)
-        return memo[i, j]
-
-    sys.setrecursionlimit(max(sys.getrecursionlimit(), 4 * (len(expected) + len(actual)) + 1000))
-    return at(0, 0)
+    prev = [True] + [False] * len(actual)  # prev[j]: the expected lines so far match actual[:j]
+    for e in expected:
+        cur = [False] * (len(actual) + 1)
+        if e.strip() == "...":
+            cur[0] = prev[0]
+            for j in range(1, len(actual) + 1):
+                cur[j] = prev[j] or cur[j - 1]
+        else:
+            for j in range(1, len(actual) + 1):
+                cur[j] = prev[j - 1] and line_matches(e, actual[j - 1])
+        prev = cur
+    return prev[-1]
 
 
 def clipped(lines: list[str]) -> list[str]:
@@ -442,13 +440,14 @@ def check_toml(block: Block, folder: Path, where: str) -> str | None:
 def run_python(block: Block, namespace: dict[str, Any], folder: Path, path: str) -> str | None:
     """A python block run in the page's namespace and folder, as a user would (HETDAT_STEP_CHECK unset)."""
     code = compile("\n" * (block.body_line - 1) + block.source, path, "exec")  # tracebacks name the page's lines
+    where = f"{rel(path)}:{block.line}"
     cwd, check = Path.cwd(), os.environ.pop("HETDAT_STEP_CHECK", None)
     try:
         os.chdir(folder)
         exec(code, namespace)
     except Exception as exc:
         tb = traceback.format_exception(type(exc), exc, exc.__traceback__.tb_next if exc.__traceback__ else None)
-        return f"{rel(path)}:{block.line}: the python block raised:\n" + "".join(tb)
+        return f"{where}: the python block raised:\n" + "".join(tb)
     finally:
         os.chdir(cwd)
         if check is not None:

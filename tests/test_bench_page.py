@@ -42,7 +42,12 @@ def test_every_figure_on_the_page_is_its_newest_files_to_four_digits() -> None:
                 assert float(shown) == pytest.approx(value, rel=5e-4), f"{bench} {key}: page {shown}, file {value}"
                 checked += 1
             else:
-                assert shown.strip() == (json.dumps(value) if isinstance(value, bool) else str(value)), (bench, key)
+                assert shown.strip() == (
+                    json.dumps(value) if value is None or isinstance(value, bool) else str(value)
+                ), (
+                    bench,
+                    key,
+                )
     assert checked > 50
 
 

@@ -93,7 +93,11 @@ def test_a_fragment_is_checked_merged_over_its_base_and_a_file_block_is_written(
     (merged,) = (p.folder / "examples").glob(".doc-*-fragment-paper.toml")
     base = tomllib.loads((p.folder / "examples" / "paper.toml").read_text())
     got = tomllib.loads(merged.read_text())
-    assert got["run"] == {**base["run"], "T": 2.0}  # the fragment's key replaced, the base's others kept
+    assert got["run"] == {
+        **base["run"],
+        "T": 2.0,
+        "tail_from": 1.0,
+    }  # the fragment's key replaced, the base's others kept
     assert got["agents"] == base["agents"]
     assert (p.folder / "my-team.toml").read_text().startswith('name = "two-agents"')
 
