@@ -35,7 +35,7 @@ bench: $(STAMP)
 # The benchmark page regenerated from docs/bench/*.json, then the site built with --strict into site/.
 docs: $(DOCS_STAMP)
 	$(BIN)/python -m sim.bench.page
-	$(BIN)/mkdocs build --strict --site-dir site
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 # The site, then every example of README.md and docs/ with the long ones (make test skips those).
 docs-check: docs
