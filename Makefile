@@ -39,6 +39,7 @@ docs: $(DOCS_STAMP)
 
 # The site, then every example of README.md and docs/ with the long ones (make test skips those).
 docs-check: docs
+	$(BIN)/python -m tests.docrunner  # every block and what is done with it (the not-run ones with their reason)
 	HETDAT_DOCS_LONG=1 $(BIN)/python -m pytest -q tests/test_docs.py tests/test_docrunner.py tests/test_bench_page.py
 
 clean:
