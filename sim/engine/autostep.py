@@ -13,12 +13,12 @@ finest candidate), before anything runs.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -38,10 +38,10 @@ from sim.results.convergence import (
 )
 from sim.results.outputs import write_outputs
 from sim.results.paths import output_dir
-from sim.results.summary import show_summary, summary
+from sim.results.summary import summary
 from sim.scenario import budget
 from sim.scenario.fields import ScenarioError
-from sim.scenario.model import Scenario, load
+from sim.scenario.model import Scenario
 from sim.scenario.runconfig import AUTO_LEVELS, AUTO_START, step_of
 
 RULE = (
@@ -184,48 +184,70 @@ def choose(
     return choice, None
 
 
-def auto_command(args: argparse.Namespace, scn: Scenario) -> int:
+def auto_run(
+    scn: Scenario,
+    reload: Callable[[list[str]], Scenario],
+    out: str | Path | None,
+    *,
+    write: bool = True,
+    figure: bool = True,
+    force: bool = False,
+    unskipped: bool = False,
+) -> tuple[Scenario, Result | None, dict[str, Any] | None, Path | None, dict[str, Any]]:
     """``hetdat sim`` of a ``run.dt = "auto"`` scenario ``scn``: choose the step, then write that step's run.
 
-    Exit 1, with the table of every level tried (and ``dt_choice.json`` in the output folder, no
-    ``summary.json``: there is no result), when no candidate agrees with its half.
+    Parameters
+    ----------
+    scn : Scenario
+    reload : callable
+        The same file loaded with these ``--set`` items added (each level's ``run.dt``, a seed).
+    out : str or Path, optional
+        ``--out`` (None: ``out/<name>``); unused when ``write`` is False.
+    write, figure, force
+        Write the outputs (and the figure); skip the budget of the finest level.
+    unskipped : bool
+        Say that a skipped step check was asked for and is not skipped (choosing the step is checking it).
+
+    Returns
+    -------
+    tuple
+        The chosen level's scenario, its result and summary, the folder written (None when nothing
+        was), and the search's record. When no candidate agrees with its half: the given scenario,
+        None, None (there is no result; ``dt_choice.json`` is written, no ``summary.json``).
     """
-    if not getattr(args, "force", False):
+    if not force:
         finest = rescale(scn, 2)  # the half of the finest candidate: the finest step the search may run
         try:
-            budget.check(finest, mode="sim", figure=not args.no_figure)
+            budget.check(finest, mode="sim", figure=figure)
         except ScenarioError as exc:
             raise ScenarioError(f'run.dt = "auto": the search may run at dt = {finest.run.dt:g} s: {exc}') from None
-    out = output_dir(args.out, scn.name)
+    where = output_dir(out, scn.name) if write else None
 
     def say(line: str) -> None:
         print(f'hetdat sim: run.dt = "auto": {line}', file=sys.stderr, flush=True)
 
     tol = scn.run.converge_tolerance
-    if getattr(args, "no_check", False) or scn.run.converge is False:
+    if unskipped:
         say("the step check is not skipped: choosing the step is comparing each step with its half")
     say(f"trying {AUTO_START:g} s and halving until a step agrees with its half ({RULE})")
 
-    def reload(dt: float, seed: int) -> Scenario:
-        return load(args.scenario, [*args.overrides, f"run.dt={dt!r}", f"run.seed={seed}"])
+    def again(dt: float, seed: int) -> Scenario:
+        return reload([f"run.dt={dt!r}", f"run.seed={seed}"])
 
-    choice, found = choose(lambda dt: load(args.scenario, [*args.overrides, f"run.dt={dt!r}"]), tol, say, reload)
+    choice, found = choose(lambda dt: reload([f"run.dt={dt!r}"]), tol, say, again)
     block = choice.block()
     if found is None:
-        write_atomic(out / "dt_choice.json", json.dumps(block, indent=2) + "\n", share=True)
-        if args.json:  # a script reads the record on stdout as it would the summary
-            print(json.dumps({"dt_choice": block}, indent=2))
-        print_no_step(block)
-        print(f"  wrote {out}/dt_choice.json (no summary.json: there is no result)", file=sys.stderr)
-        return 1
+        if where is not None:
+            write_atomic(where / "dt_choice.json", json.dumps(block, indent=2) + "\n", share=True)
+        return scn, None, None, where, block
     chosen, res, pair = found
     say(f"chose dt = {chosen.run.dt:g} s (it agreed with {chosen.run.dt / 2:g} s)")
     summ = summary(chosen, res, {"engine": "in-process"})
     summ["dt_choice"] = block
     summ["convergence"] = {**pair, "checked": True, **trends(pair), "by": "the dt = auto choice (its half agreed)"}
-    write_outputs(out, chosen, res, summ, not args.no_figure)
-    show_summary(summ, out, figure=not args.no_figure, as_json=args.json)
-    return 0 if summ["complete"] else 130
+    if where is not None:
+        write_outputs(where, chosen, res, summ, figure)
+    return chosen, res, summ, where, block
 
 
 def print_no_step(block: dict[str, Any], file: Any = None) -> None:

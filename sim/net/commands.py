@@ -18,6 +18,7 @@ import json
 import math
 import signal
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -195,34 +196,27 @@ def collect_warnings(stats: dict[str, Any]) -> list[str]:
 
 def run_command(args: argparse.Namespace) -> int:
     """``hetdat run SCENARIO``: the networked run; prints the summary (or its JSON)."""
-    stop = threading.Event()
-    previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
-    try:
-        summ = launch(
-            args.scenario,
-            args.overrides,
-            out=args.out,
-            topology=args.topology,
-            run_id=args.run_id,
-            router_listen=args.router_listen,
-            record=not args.no_record,
-            stop=stop,
-            progress=not args.json,
-            secure=args.secure,
-            tls=args.tls,
-            record_max_mb=args.record_max_mb,
-            force=getattr(args, "force", False),
-            share=getattr(args, "share", False),
-        )
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    summ, stopped = launch_stoppable(
+        args.scenario,
+        args.overrides,
+        out=args.out,
+        topology=args.topology,
+        run_id=args.run_id,
+        router_listen=args.router_listen,
+        record=not args.no_record,
+        progress=not args.json,
+        secure=args.secure,
+        tls=args.tls,
+        record_max_mb=args.record_max_mb,
+        force=getattr(args, "force", False),
+        share=getattr(args, "share", False),
+    )
     out = Path(args.out) if args.out else default_out(summ["scenario"], "-run")
     if args.json:
         print(json.dumps(summ, indent=2))
     else:
         _print_run(summ, out)
-    if stop.is_set():
+    if stopped:
         return 130
     if summ.get("degraded"):
         # Complete, but not to be trusted as is: the warnings say why (a router outage, missed deadlines).
@@ -231,6 +225,21 @@ def run_command(args: argparse.Namespace) -> int:
             print("  degraded: " + ("; ".join(why) or "the faults block says why (no warning was given)"))
         return 1
     return 0 if summ["complete"] else 1
+
+
+def launch_stoppable(scenario: str | Path, overrides: Sequence[str], **options: Any) -> tuple[dict[str, Any], bool]:
+    """:func:`sim.net.launch.launch` that SIGINT or SIGTERM ends (what ran is written); its summary, whether stopped.
+
+    What ``hetdat run`` and ``sim.run`` call; ``options`` are :func:`~sim.net.launch.launch`'s keywords but ``stop``.
+    """
+    stop = threading.Event()
+    previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
+    try:
+        summ = launch(scenario, overrides, stop=stop, **options)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return summ, stop.is_set()
 
 
 SHOWN_AGENTS = 5  # agents that did not end well printed one by one
