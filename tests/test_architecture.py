@@ -38,7 +38,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim.study",),
     ("sim.bench",),
     ("sim.demo",),
-    ("sim.cli",),
+    ("sim.cli", "sim.api"),
 )
 MATHS = 2  # the first MATHS layers are the maths: they import only each other
 # Imports that run the other way on purpose, each with the reason.
@@ -95,8 +95,8 @@ def imports(mod: str) -> list[tuple[str, str | None, int]]:
 
 
 def layer_of(mod: str) -> int:
-    if mod == "sim":  # the package itself holds nothing but its docstring
-        return layer_of("sim.scenario")
+    if mod == "sim":  # the package re-exports the public API of sim.api, lazily (PEP 562): the top
+        return layer_of("sim.api")
     if mod == "agents":  # likewise
         return layer_of("agents.channel")
     best, rank = -1, -1
