@@ -80,7 +80,7 @@ def test_load_takes_set_as_the_command_line_would_parse_it() -> None:
     given = {**SHORT, "algorithm.mode": "robust", "agents.4.x0": [0.1, 0.2], "network.comm.delay": {"value": 0.0}}
     items = [*SHORT_SETS, "algorithm.mode=robust", "agents.4.x0=[0.1, 0.2]", "network.comm.delay={ value = 0.0 }"]
     assert resolved(sim.load(ARM, set=given)) == resolved(model_load(ARM, items))
-    assert sim.load(ARM, set={"run.T": np.float64(2.0)}).run.T == 2.0  # a numpy number is a number
+    assert sim.load(ARM, set={**SHORT, "run.T": np.float64(2.0)}).run.T == 2.0  # a numpy number is a number
 
 
 @pytest.mark.parametrize(
@@ -172,7 +172,8 @@ def swept(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, sim.Row
 
 def test_sweep_gives_hetdat_sweeps_rows(swept: tuple[Path, Path, sim.Rows]) -> None:
     cli, api, rows = swept
-    written = json.loads((cli / "results.json").read_text())
+    obj = json.loads((cli / "results.json").read_text())  # {"columns", "data"}: one list of values per row
+    written = [dict(zip(obj["columns"], vals, strict=True)) for vals in obj["data"]]
     assert len(rows) == 2 and stable(list(rows)) == stable(written)
     assert rows.out == api and rows.ok and rows.exit_code == 0
 
@@ -222,7 +223,7 @@ def test_run_is_a_lockstep_networked_run_equal_to_simulate(tmp_path: Path) -> No
     path.write_text(TRIO)
     scn = sim.load(path, set={"run.mode": "lockstep"})
     summ = sim.run(scn, out=tmp_path / "run", record=False, log=lambda _: None)
-    assert summ["complete"] and not summ["degraded"], summ["warnings"]
+    assert summ["complete"] and not summ.get("degraded"), summ["warnings"]
     assert summ["network"]["topology"] == "router" and summ["network"]["mode"] == "lockstep"
     assert json.loads(json.dumps(summ)) == json.loads((tmp_path / "run" / "summary.json").read_text())
     # lockstep over a router is hetdat sim exactly
