@@ -135,5 +135,5 @@ def test_a_tiny_load_benchmark_reports_every_key_in_range() -> None:
     assert res["pattern_capacity_hz"] in (None, 100.0)
     cap, pat = res["capacity_hz"], res["pattern_capacity_hz"]
     assert res["capacity_over_pattern"] == (cap / pat if cap is not None and pat else None)
-    assert set(res["targets"]) == {"deadline_miss_fraction", "messages_lost_unexplained"}
+    assert set(res["targets"]) == {"deadline_miss_fraction", "messages_lost_unexplained", "capacity_over_pattern"}
     assert res["targets"]["messages_lost_unexplained"]["met"] is True

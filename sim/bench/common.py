@@ -98,7 +98,7 @@ def judge(targets: Mapping[str, tuple[str, float]], figures: Mapping[str, Any], 
         Key to ``{"op", "value", "met"}``; ``met`` is None when not judged or the figure is None.
     """
     return {
-        k: {"op": op, "value": v, "met": None if not judged or figures[k] is None else met(figures[k], op, v)}
+        k: {"op": op, "value": v, "met": None if not judged or figures.get(k) is None else met(figures[k], op, v)}
         for k, (op, v) in targets.items()
     }
 

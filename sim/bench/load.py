@@ -68,6 +68,7 @@ from sim.scenario.model import Scenario, load
 TARGETS = {
     "deadline_miss_fraction": ("<", MISS_LIMIT),
     "messages_lost_unexplained": ("<=", 0),
+    "capacity_over_pattern": (">=", 0.8),  # the agents' realtime capacity against the bare pattern's
 }
 RESOLUTION = 1.25  # the search stops once the rates that passed and failed are within this factor
 _TIMEOUT_S = 30.0  # run.timeout_s of every run: 32 processes coming up on two busy cores take a while

@@ -110,6 +110,7 @@ TARGETS = {
     "lockstep_over_pattern_router": (">=", 0.8),
     "lockstep_over_pattern_peer": (">=", 0.8),
     "lockstep_over_pattern_32": (">=", 0.8),
+    "agent_cpu_over_pattern": ("<=", 1.5),  # an agent's CPU per step against the pattern process's
 }
 _RTT_PAYLOAD = 64
 _STAMP = struct.Struct("<d")  # the agents' attachment: their send time
