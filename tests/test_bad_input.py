@@ -223,6 +223,8 @@ def test_estimate_against_what_the_engine_allocates(path: str, sets: list[str]) 
     # A sample every step: the recorded arrays dominate, as in a run that needs the estimate.
     scn = load(path, ["run.T=1", "run.tail_from=0.5", "run.sample_dt=1e-3", *sets])
     est = budget.estimate(scn, mode="sim", figure=False)
+    # The compiled engine loaded (or compiled) first: the estimate is of the run's arrays, not of numba's code.
+    simulate(load(path, ["run.T=0.01", "run.tail_from=0", *sets]))
     tracemalloc.start()
     try:
         simulate(scn)
