@@ -41,8 +41,8 @@ _INTRO = (
     "`paper` is the equations as printed (sgn, node-wise filter coupling), run at dt = 1e-3 s; `robust` is\n"
     "the corrected form (boundary layer of automatic width, edge-wise coupling), at the step it chose\n"
     '(`run.dt = "auto"`: the largest 1e-3 / 2^k that agrees with its half) and checked at dt / 2 and\n'
-    'dt / 4. The step check column says first whether a number holds. See README, "What the equations\n'
-    'really do".\n\n'
+    "dt / 4. The step check column says first whether a number holds. See docs/guide/algorithms.md,\n"
+    '"What the equations really do".\n\n'
 )
 
 
@@ -194,7 +194,7 @@ def accuracy_section(rows: list[Row]) -> str:
         "",
         "These are the ratios a step is judged by before the run; the step check column says whether the numbers",
         "held at dt / 2 and dt / 4 (`hetdat sim` checks by default; `dt -> 0` is the Richardson estimate, given",
-        'only where the three steps show first order). README, "Time model and convergence"; the study:',
+        "only where the three steps show first order). docs/guide/time-model.md; the study:",
         "docs/study/report.md.",
         "",
     ]

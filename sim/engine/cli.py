@@ -20,7 +20,11 @@ def _add_sim(sub: Subparsers) -> None:
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figure", action="store_true", help="skip trajectories.png")
-    p.add_argument("--force", action="store_true", help="try a team this machine likely cannot hold (see README)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="run anyway a run refused before its start: its memory or its outputs' disk space",
+    )
     check = p.add_mutually_exclusive_group()
     check.add_argument(
         "--converge",

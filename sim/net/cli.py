@@ -24,7 +24,12 @@ def _add_run(sub: Subparsers) -> None:
     """``hetdat run``, run by :func:`sim.net.commands.run_command`."""
     p = sub.add_parser("run", help="run a scenario as one OS process per agent over Zenoh")
     scenario_args(p)
-    p.add_argument("--force", action="store_true", help="try a team this machine likely cannot run (see README)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="run anyway what the checks before the start refuse: a team too big, a realtime rate beyond this "
+        "machine's measured capacity (hetdat check prints it), outputs beyond the free disk space",
+    )
     p.add_argument("--out", default=None, help="output folder (default: out/<scenario name>-run)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--topology", choices=("router", "peer"), default="router", help="through a router or peer to peer")
