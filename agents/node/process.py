@@ -382,16 +382,7 @@ class Node:
                 self._batch(k, [list(p), list(q), beta])
                 return
             payload = wire.encode_filter(self.spec.id, k, t, p, q, beta)
-        # One state per message, written out (the hot path without lookahead): what _send does.
-        self.transport.publish(self.own_key, payload)
-        c = self.counters
-        c.sent += 1
-        c.states_sent += 1
-        c.bytes_sent += len(payload)
-        last = self._last_sent
-        last.append(payload)
-        if len(last) > self._keep:
-            del last[0]
+        self._send(payload, 1)
 
     def _batch(self, k: int, state: list[Any]) -> None:
         """Add step k's state to the batch; send the batch when it is full or k is the run's last publication."""
